@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Quick start 2: set up .venv (first time) and run the checks: ruff, mypy --strict, pytest.
+source "$(dirname "$0")/_venv.sh"
+echo "== ruff" >&2
+ruff check uwb_companion tests benchmarks
+ruff format --check uwb_companion tests benchmarks
+echo "== mypy" >&2
+mypy uwb_companion tests
+echo "== pytest" >&2
+export PYTHONASYNCIODEBUG=1
+exec python -m pytest -p no:cacheprovider "$@"

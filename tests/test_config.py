@@ -1,0 +1,76 @@
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from uwb_companion.config import Config, config_to_dict, load_config, parse_config
+from uwb_companion.errors import ConfigError
+
+
+def test_default_toml_equals_embedded_defaults(repo_root: Path) -> None:
+    cfg = load_config(repo_root / "config" / "default.toml")
+    assert dataclasses.replace(cfg, source="<defaults>") == Config()
+
+
+def test_default_toml_documents_every_key(repo_root: Path) -> None:
+    table = tomllib.loads((repo_root / "config" / "default.toml").read_text())
+
+    def keys(d: dict[str, object], prefix: str = "") -> set[str]:
+        out: set[str] = set()
+        for k, v in d.items():
+            out |= keys(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k}
+        return out
+
+    assert keys(table) == keys(config_to_dict(Config()))
+
+
+def test_unknown_key_is_an_error_naming_file_and_key(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("[can]\nbitrat = 5\n")
+    with pytest.raises(ConfigError, match=r"c\.toml: unknown key \[can\]\.bitrat"):
+        load_config(p)
+
+
+def test_bad_value_names_file_key_value_and_expectation(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("[can]\nbitrate = -5\n")
+    with pytest.raises(ConfigError, match=r"c\.toml: \[can\]\.bitrate must be > 0, got -5"):
+        load_config(p)
+
+
+@pytest.mark.parametrize(
+    ("table", "pattern"),
+    [
+        ({"can": {"interface": "pcan"}}, r"\[can\]\.interface must be one of"),
+        ({"can": {"fd": "yes"}}, r"\[can\]\.fd must be a boolean, got 'yes'"),
+        ({"receivers": {"count": 7}}, r"thomson layout has 4, 5, 6 or 8"),
+        ({"receivers": {"offsets_ticks": [1, 2]}}, r"offsets_ticks must have 5 entries"),
+        ({"receivers": {"positions_m": [[0, 0]]}}, r"positions_m\[0\] must be an array of 3"),
+        ({"mavlink": {"system_id": 255}}, r"\[mavlink\]\.system_id must be <= 254"),
+        ({"nope": {}}, r"unknown table \[nope\]"),
+    ],
+)
+def test_validation_messages(table: dict[str, object], pattern: str) -> None:
+    with pytest.raises(ConfigError, match=pattern):
+        parse_config(table, "x.toml")
+
+
+def test_nested_tables_and_int_as_float() -> None:
+    cfg = parse_config({"mavlink": {"obstacle_distance": {"enabled": True, "rate_hz": 5}}})
+    assert cfg.mavlink.obstacle_distance.enabled is True
+    assert cfg.mavlink.obstacle_distance.rate_hz == 5.0
+    assert isinstance(cfg.mavlink.obstacle_distance.rate_hz, float)
+
+
+def test_positions_become_tuples() -> None:
+    pos = [[0.1 * i, 0.0, 0.0] for i in range(4)]
+    cfg = parse_config({"receivers": {"count": 4, "positions_m": pos}})
+    assert cfg.receivers.positions_m[3] == pytest.approx((0.3, 0.0, 0.0))
+
+
+def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "absent.toml")

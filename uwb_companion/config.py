@@ -1,0 +1,417 @@
+"""TOML configuration -> frozen dataclasses, validated.
+
+Stage: shell helper (the only module that reads files for configuration; no environment reads).
+
+Every section is a frozen dataclass whose defaults are the documented defaults of
+``config/default.toml`` (a test keeps the two equal). The loader is generic: it walks the
+dataclass fields, so adding a field with a default and a ``_f(..., ge=...)`` bound is all a new
+key needs. Errors are ``ConfigError`` naming the file, the key, the value and the expectation;
+unknown keys are errors, since a typo must not be silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+from uwb_companion.errors import ConfigError
+
+__all__ = [
+    "BoardConfig",
+    "CanConfig",
+    "Config",
+    "DaemonConfig",
+    "LoggingConfig",
+    "MavlinkConfig",
+    "ObstacleDistance3dConfig",
+    "ObstacleDistanceConfig",
+    "ReceiversConfig",
+    "RecordingConfig",
+    "SimConfig",
+    "SolverConfig",
+    "StatustextConfig",
+    "TrackerConfig",
+    "UwbNeighbourConfig",
+    "config_to_dict",
+    "load_config",
+    "parse_config",
+]
+
+
+def _f(
+    default: Any,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+) -> Any:
+    """A field with a default and numeric bounds the loader checks."""
+    meta = {k: v for k, v in (("ge", ge), ("gt", gt), ("le", le), ("lt", lt)) if v is not None}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CanConfig:
+    """``[can]``: the bus to the UWB hub board, built explicitly (never ~/.canrc or env)."""
+
+    interface: Literal["socketcan", "virtual", "slcan"] = "socketcan"
+    channel: str = "can0"
+    fd: bool = True
+    bitrate: int = _f(1_000_000, gt=0)
+    data_bitrate: int = _f(5_000_000, gt=0)
+    base_id: int = _f(0x300, ge=0, le=0x7FF - 0x20)
+    rx_queue_frames: int = _f(65_536, ge=16)
+    reopen_backoff_s: float = _f(0.25, gt=0)
+    reopen_backoff_max_s: float = _f(5.0, gt=0)
+    slcan_baudrate: int = _f(3_000_000, gt=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BoardConfig:
+    """``[board]``: protocol behaviour and the BEACON_CONFIG sent at start."""
+
+    send_beacon_config: bool = False
+    beacon_interval_ms: int = _f(100, ge=0, le=0xFFFF)
+    own_id: int = _f(0, ge=0, le=0xFFFF)
+    tx_power: int = _f(0, ge=0, le=33)
+    head_timeout_ms: float = _f(20.0, gt=0)
+    expected_protocol_version: int = _f(1, ge=1, le=255)
+    lost_after_s: float = _f(3.0, gt=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReceiversConfig:
+    """``[receivers]``: where our receivers sit (body FRD) and their delays."""
+
+    layout: Literal["thomson"] = "thomson"
+    count: int = _f(5, ge=4, le=8)
+    radius_m: float = _f(0.25, gt=0)
+    positions_m: tuple[tuple[float, float, float], ...] = ()
+    offsets_ticks: tuple[float, ...] = ()
+    sigma_ticks: float = _f(10.0, gt=0)
+
+    def __post_init__(self) -> None:
+        n = len(self.positions_m) if self.positions_m else self.count
+        if self.positions_m and not 4 <= n <= 8:
+            raise ValueError(f"positions_m must list 4 to 8 receivers, got {n}")
+        if self.positions_m and self.count != n:
+            raise ValueError(f"count is {self.count} but positions_m lists {n} receivers")
+        if not self.positions_m and self.count not in (4, 5, 6, 8):
+            raise ValueError(f"a thomson layout has 4, 5, 6 or 8 receivers, got count {n}")
+        if self.offsets_ticks and len(self.offsets_ticks) != n:
+            raise ValueError(f"offsets_ticks must have {n} entries (one per receiver)")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SolverConfig:
+    """``[solver]``."""
+
+    method: Literal["default", "nelder-mead"] = "default"
+    max_range_m: float = _f(50.0, gt=0)
+    max_batch: int = _f(512, ge=1)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TrackerConfig:
+    """``[tracker]``: per-neighbour fusion."""
+
+    enabled: bool = True
+    gate_probability: float = _f(0.999, gt=0, lt=1)
+    coast_after_s: float = _f(0.5, gt=0)
+    timeout_s: float = _f(3.0, gt=0)
+    accel_noise_m_s2: float = _f(1.0, gt=0)
+    use_own_motion: bool = True
+    use_altitude: bool = False
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ObstacleDistance3dConfig:
+    """``[mavlink.obstacle_distance_3d]``: ArduPilot proximity (PRX1_TYPE=2)."""
+
+    enabled: bool = True
+    rate_hz: float = _f(20.0, gt=0, le=200)
+    k_sigma: float = _f(2.0, ge=0)
+    min_distance_m: float = _f(0.2, ge=0)
+    max_distance_m: float = _f(50.0, gt=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ObstacleDistanceConfig:
+    """``[mavlink.obstacle_distance]``: 72 × 5° bins (PX4 collision prevention, ArduPilot)."""
+
+    enabled: bool = False
+    rate_hz: float = _f(10.0, gt=0, le=200)
+    safety_radius_m: float = _f(0.5, ge=0)
+    k_sigma: float = _f(2.0, ge=0)
+    min_distance_m: float = _f(0.2, ge=0)
+    max_distance_m: float = _f(50.0, gt=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UwbNeighbourConfig:
+    """``[mavlink.uwb_neighbour]``: our dialect's full estimate, for logs and ground tools.
+
+    ``url``: an extra link for it (e.g. mavlink-router's UDP port); empty = the main link.
+    """
+
+    enabled: bool = True
+    rate_hz: float = _f(10.0, gt=0, le=200)
+    url: str = ""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StatustextConfig:
+    """``[mavlink.statustext]``: important faults to the autopilot, rate-limited."""
+
+    enabled: bool = True
+    min_interval_s: float = _f(5.0, ge=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MavlinkConfig:
+    """``[mavlink]``: the autopilot link."""
+
+    url: str = "/dev/ttyAMA0:921600"
+    system_id: int = _f(0, ge=0, le=254)
+    component_id: int = _f(191, ge=1, le=254)
+    signing_key_file: str = ""
+    allow_unsigned: tuple[str, ...] = ("HEARTBEAT", "RADIO_STATUS")
+    link_budget_bytes_s: float = _f(46_080.0, gt=0)
+    heartbeat_timeout_s: float = _f(3.0, gt=0)
+    attitude_rate_hz: float = _f(50.0, gt=0)
+    reconnect_backoff_s: float = _f(1.0, gt=0)
+    max_age_s: float = _f(0.5, gt=0)
+    obstacle_distance_3d: ObstacleDistance3dConfig = field(default_factory=ObstacleDistance3dConfig)
+    obstacle_distance: ObstacleDistanceConfig = field(default_factory=ObstacleDistanceConfig)
+    uwb_neighbour: UwbNeighbourConfig = field(default_factory=UwbNeighbourConfig)
+    statustext: StatustextConfig = field(default_factory=StatustextConfig)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecordingConfig:
+    """``[recording]``: MCAP of every stage."""
+
+    enabled: bool = True
+    dir: str = "logs"
+    max_file_mb: float = _f(256.0, gt=0)
+    max_file_s: float = _f(900.0, gt=0)
+    keep_gb: float = _f(4.0, gt=0)
+    chunk_kib: int = _f(256, ge=4, le=256)
+    flush_interval_s: float = _f(0.5, gt=0, le=1.0)
+    queue_messages: int = _f(200_000, ge=100)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LoggingConfig:
+    """``[logging]``: stderr always (journald); ``file`` adds a rotating log file."""
+
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    file: str = ""
+    file_max_mb: float = _f(10.0, gt=0)
+    file_backups: int = _f(3, ge=0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimConfig:
+    """``[sim]``: the board/swarm simulator (``simulate`` and ``demo``)."""
+
+    seed: int = _f(1, ge=0)
+    neighbours: int = _f(5, ge=0, le=1000)
+    motion: Literal["static", "hover", "circle", "random-walk", "mixed"] = "mixed"
+    rate_hz: float = _f(10.0, gt=0)
+    distance_min_m: float = _f(1.0, gt=0)
+    distance_max_m: float = _f(10.0, gt=0)
+    noise: Literal["none", "uniform", "gaussian", "dw1000-measured"] = "dw1000-measured"
+    noise_ticks: float = _f(5.0, ge=0)
+    nlos_fraction: float = _f(0.0, ge=0, le=1)
+    packet_loss: float = _f(0.0, ge=0, le=1)
+    miss_probability: float = _f(0.0, ge=0, le=1)
+    collisions: bool = False
+    own_motion: Literal["static", "hover", "yaw-sweep", "circle"] = "hover"
+    fd: bool = True
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DaemonConfig:
+    """``[daemon]``: lifecycle."""
+
+    shutdown_grace_s: float = _f(4.0, gt=0, le=30)
+    stats_interval_s: float = _f(1.0, gt=0)
+    watchdog: bool = True
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Config:
+    """The whole configuration. ``source`` names the file it came from, for messages."""
+
+    can: CanConfig = field(default_factory=CanConfig)
+    board: BoardConfig = field(default_factory=BoardConfig)
+    receivers: ReceiversConfig = field(default_factory=ReceiversConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    source: str = field(default="<defaults>", metadata={"internal": True})
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _describe(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"an array of {_describe(args[0])}"
+        return f"an array of {len(args)} values"
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, str(tp)
+    )
+
+
+def _convert(value: Any, tp: Any, where: str, source: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` and convert it (lists -> tuples)."""
+    origin = get_origin(tp)
+
+    def bad() -> ConfigError:
+        return ConfigError(f"{source}: {where} must be {_describe(tp)}, got {value!r}")
+
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise bad()
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arm in get_args(tp):
+            if arm is type(None) and value is None:
+                return None
+        for arm in get_args(tp):
+            if arm is type(None):
+                continue
+            try:
+                return _convert(value, arm, where, source)
+            except ConfigError:
+                continue
+        raise bad()
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise bad()
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise bad()
+        return tuple(
+            _convert(v, a, f"{where}[{i}]", source)
+            for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise bad()
+        return _build(tp, value, where, source)  # type: ignore[arg-type]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad()
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad()
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad()
+        return value
+    raise bad()
+
+
+def _within(bound: str, value: float, limit: float) -> bool:
+    if bound == "ge":
+        return value >= limit
+    if bound == "gt":
+        return value > limit
+    if bound == "le":
+        return value <= limit
+    return value < limit
+
+
+def _build(cls: type[Any], table: dict[str, Any], prefix: str, source: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    for key in table:
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            what = f"key [{prefix}].{key}" if prefix else f"table [{key}]"
+            raise ConfigError(f"{source}: unknown {what}; expected one of: {known}")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in table:
+            continue
+        where = f"[{prefix}].{name}" if prefix else f"[{name}]"
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp) and isinstance(table[name], dict):
+            kwargs[name] = _build(tp, table[name], f"{prefix}.{name}" if prefix else name, source)  # type: ignore[arg-type]
+            continue
+        value = _convert(table[name], tp, where, source)
+        for bound, word in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+            b = f.metadata.get(bound)
+            if b is not None and not _within(bound, value, b):
+                raise ConfigError(f"{source}: {where} must be {word} {b}, got {table[name]!r}")
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: [{prefix}]: {exc}") from exc
+
+
+def parse_config(table: dict[str, Any], source: str = "<memory>") -> Config:
+    """Build a :class:`Config` from a parsed TOML table; missing keys take their defaults."""
+    cfg: Config = _build(Config, table, "", source)
+    return dataclasses.replace(cfg, source=source)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read ``path`` (TOML); ``None`` gives the embedded defaults."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the config file: {exc.strerror}") from exc
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    return parse_config(table, str(p))
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as plain TOML/JSON-compatible data (tuples -> lists), for the recording."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        if f.metadata.get("internal"):
+            continue
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = config_to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = [list(x) if isinstance(x, tuple) else x for x in v]
+        else:
+            out[f.name] = v
+    return out

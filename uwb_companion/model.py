@@ -1,0 +1,191 @@
+"""The records that flow through the pipeline.
+
+Stage boundaries (each record is produced by one stage and consumed by the next):
+
+``RawCanFrame`` (io/can_bus, sim) -> board codec + assembler -> ``ArrivalSet``
+-> solver input (seconds, NaN = missing) -> ``Solutions`` (solver, arrays over N packets)
+-> tracker -> ``Track`` per neighbour -> outputs (MAVLink).
+
+The autopilot link produces ``AttitudeSample``, ``OwnPositionSample`` and ``AltitudeSample`` for
+the tracker. Time on the host is an integer of monotonic nanoseconds (``_ns``); UWB time is raw
+40-bit ticks (``_ticks``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NewType
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "MAX_RECEIVERS",
+    "AltitudeSample",
+    "ArrivalSet",
+    "AttitudeSample",
+    "EmitterId",
+    "Float64Array",
+    "OwnPositionSample",
+    "RawCanFrame",
+    "Solutions",
+    "Track",
+]
+
+Float64Array = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.int64]
+
+EmitterId = NewType("EmitterId", int)
+"""802.15.4 short address of a neighbour; it is also its track id."""
+
+MAX_RECEIVERS = 8
+"""Receiver slots in protocol v1."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RawCanFrame:
+    """One CAN frame as received, before any decoding.
+
+    ``host_time_ns`` is the host's monotonic clock when the frame was read (not the bus
+    adapter's timestamp, which is not on our clock).
+    """
+
+    arbitration_id: int
+    data: bytes
+    host_time_ns: int
+    is_fd: bool = False
+    is_extended_id: bool = False
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
+    bitrate_switch: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.arbitration_id < (1 << 29):
+            raise ValueError(f"arbitration_id must be in [0, 2^29), got {self.arbitration_id}")
+        if len(self.data) > 64:
+            raise ValueError(f"data must be at most 64 bytes, got {len(self.data)}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalSet:
+    """The receive timestamps of one UWB packet at our receivers.
+
+    ``ticks[i]`` is receiver i's raw 40-bit RX timestamp (board timebase, offsets not removed),
+    valid where bit i of ``rx_mask`` is set and 0 elsewhere. Powers are dBm, ``None`` when the
+    encoding does not carry them (classic CAN) and NaN per slot when the board reports
+    "unknown" (−128). ``board_seq`` is the ARRIVAL_FD frame counter, ``None`` for classic.
+    ``unhealthy_mask`` marks receivers the last BOARD_STATUS reported unhealthy: they stay in
+    the record (for the recording) but are left out of solving.
+    """
+
+    emitter_id: int
+    seq: int
+    host_time_ns: int
+    rx_mask: int
+    ticks: tuple[int, ...]
+    rx_power_dbm: tuple[float, ...] | None = None
+    fp_power_dbm: tuple[float, ...] | None = None
+    board_seq: int | None = None
+    unhealthy_mask: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.emitter_id <= 0xFFFF:
+            raise ValueError(f"emitter_id must be a u16, got {self.emitter_id}")
+        if not 0 <= self.seq <= 0xFF:
+            raise ValueError(f"seq must be a u8, got {self.seq}")
+        if not 0 <= self.rx_mask <= 0xFF:
+            raise ValueError(f"rx_mask must be a u8, got {self.rx_mask}")
+        if len(self.ticks) != MAX_RECEIVERS:
+            raise ValueError(f"ticks must have {MAX_RECEIVERS} slots, got {len(self.ticks)}")
+
+    @property
+    def usable_mask(self) -> int:
+        """Receivers with a timestamp and reported healthy."""
+        return self.rx_mask & ~self.unhealthy_mask & 0xFF
+
+    @property
+    def receiver_count(self) -> int:
+        """Number of usable receivers."""
+        return self.usable_mask.bit_count()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Solutions:
+    """Solver output for N packets (row i answers row i of the input).
+
+    Positions and covariances are in body FRD, metres. ``direction`` is a unit vector, always
+    finite where ``ok``. ``range_m`` is clamped to the solver's maximum; trust it only where
+    ``range_valid``. ``residual_s`` is the RMS TDoA residual at the solution.
+    """
+
+    position_m: Float64Array  # (N, 3)
+    covariance_m2: Float64Array  # (N, 3, 3)
+    direction: Float64Array  # (N, 3)
+    range_m: Float64Array  # (N,)
+    range_std_m: Float64Array  # (N,)
+    angle_std_rad: Float64Array  # (N,)
+    range_valid: BoolArray  # (N,)
+    ok: BoolArray  # (N,)
+    residual_s: Float64Array  # (N,)
+    receivers_used: IntArray  # (N,)
+
+    def __len__(self) -> int:
+        return int(self.ok.shape[0])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AttitudeSample:
+    """Our attitude at host time ``host_time_ns``: body FRD -> local NED, ``(w, x, y, z)``."""
+
+    host_time_ns: int
+    q_body_to_ned: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OwnPositionSample:
+    """Our position and velocity in the autopilot's local NED frame (LOCAL_POSITION_NED)."""
+
+    host_time_ns: int
+    position_ned_m: tuple[float, float, float]
+    velocity_ned_m_s: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AltitudeSample:
+    """Our altitude (ALTITUDE.altitude_amsl or altitude_local), metres, positive up."""
+
+    host_time_ns: int
+    altitude_m: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Track:
+    """The fused estimate of one neighbour at ``host_time_ns``.
+
+    The tracker keeps its state in local NED; ``position_body_m`` and ``covariance_body_m2`` are
+    rotated back to body FRD with our attitude at ``host_time_ns``. ``range_valid`` says the
+    fused range is observable (its std well below the range).
+    """
+
+    emitter_id: int
+    host_time_ns: int
+    position_body_m: Float64Array  # (3,) FRD
+    covariance_body_m2: Float64Array  # (3, 3) FRD
+    position_ned_m: Float64Array  # (3,) relative position, local NED
+    covariance_ned_m2: Float64Array  # (3, 3)
+    range_m: float
+    range_std_m: float
+    angle_std_rad: float
+    range_valid: bool
+    coasting: bool
+    packets_fused: int
+    receivers_used: int
+    last_update_ns: int
+
+    @property
+    def direction_body(self) -> Float64Array:
+        """Unit vector towards the neighbour in body FRD."""
+        n = float(np.linalg.norm(self.position_body_m))
+        out: Float64Array = self.position_body_m / n if n > 0 else np.array([1.0, 0.0, 0.0])
+        return out
