@@ -14,10 +14,13 @@ Quaternions are ``(w, x, y, z)``, Hamilton convention, as in MAVLink ATTITUDE_QU
 from __future__ import annotations
 
 import math
-from typing import Final, Literal
+from typing import TYPE_CHECKING, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from uwb_companion.config import ReceiversConfig
 
 __all__ = [
     "THOMSON_COUNTS",
@@ -25,9 +28,11 @@ __all__ = [
     "azimuth_elevation_rad",
     "euler_to_quaternion",
     "layout_m",
+    "offsets_from_config",
     "quaternion_multiply",
     "quaternion_slerp",
     "quaternion_to_matrix",
+    "receivers_from_config",
     "thomson_layout_m",
 ]
 
@@ -95,6 +100,34 @@ def layout_m(
     if kind != "thomson":
         raise ValueError(f"unknown layout {kind!r}, expected 'thomson'")
     return thomson_layout_m(count, radius_m)
+
+
+def receivers_from_config(cfg: ReceiversConfig) -> Float64Array:  # shape (s, 3)
+    """Receiver positions in body FRD, metres, from ``[receivers]``.
+
+    Explicit ``positions_m`` win; otherwise the ``layout`` with ``count`` receivers on a sphere
+    of ``radius_m``. Row order is the receiver slot order of the board protocol.
+    """
+    if cfg.positions_m:
+        pos: Float64Array = np.array(cfg.positions_m, dtype=np.float64).reshape(-1, 3)
+        if not np.all(np.isfinite(pos)):
+            raise ValueError(f"receivers positions_m must be finite, got {cfg.positions_m!r}")
+        return pos
+    return layout_m(cfg.layout, cfg.count, cfg.radius_m)
+
+
+def offsets_from_config(cfg: ReceiversConfig) -> Float64Array:  # shape (s,)
+    """Per-receiver delay offsets, ticks (reported = true + offset); zeros when not configured."""
+    n = len(cfg.positions_m) if cfg.positions_m else cfg.count
+    if not cfg.offsets_ticks:
+        zeros: Float64Array = np.zeros(n, dtype=np.float64)
+        return zeros
+    off: Float64Array = np.array(cfg.offsets_ticks, dtype=np.float64)
+    if off.shape != (n,) or not np.all(np.isfinite(off)):
+        raise ValueError(
+            f"receivers offsets_ticks must be {n} finite values, got {cfg.offsets_ticks!r}"
+        )
+    return off
 
 
 def quaternion_to_matrix(q: Float64Array) -> Float64Array:  # (..., 4) -> (..., 3, 3)
