@@ -14,6 +14,7 @@ the tracker. Time on the host is an integer of monotonic nanoseconds (``_ns``); 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntFlag
 from typing import NewType
 
 import numpy as np
@@ -24,6 +25,9 @@ __all__ = [
     "AltitudeSample",
     "ArrivalSet",
     "AttitudeSample",
+    "BoardInfo",
+    "BoardStatus",
+    "BoardStatusFlag",
     "EmitterId",
     "Float64Array",
     "OwnPositionSample",
@@ -108,6 +112,87 @@ class ArrivalSet:
     def receiver_count(self) -> int:
         """Number of usable receivers."""
         return self.usable_mask.bit_count()
+
+
+class BoardStatusFlag(IntFlag):
+    """BOARD_STATUS ``flags`` bits (protocol v1)."""
+
+    CLOCK_LOCKED = 0x01
+    RX_OVERFLOW = 0x02
+    FIRST_AFTER_BOOT = 0x04
+    CALIBRATION_MODE = 0x08
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BoardStatus:
+    """A BOARD_STATUS frame (1 Hz and at every change of flags), received at ``host_time_ns``.
+
+    ``board_time_ticks`` is the board's 40-bit tick counter when the frame was queued;
+    ``rx_healthy`` bit i: receiver i present and locked to the shared clock; ``flags`` are
+    :class:`BoardStatusFlag` bits; ``temperature_c`` is the board temperature, °C.
+    """
+
+    host_time_ns: int
+    board_time_ticks: int
+    rx_healthy: int
+    flags: int
+    temperature_c: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.board_time_ticks < (1 << 40):
+            raise ValueError(f"board_time_ticks must be a u40, got {self.board_time_ticks}")
+        if not 0 <= self.rx_healthy <= 0xFF:
+            raise ValueError(f"rx_healthy must be a u8, got {self.rx_healthy}")
+        if not 0 <= self.flags <= 0xFF:
+            raise ValueError(f"flags must be a u8, got {self.flags}")
+        if not -128 <= self.temperature_c <= 127:
+            raise ValueError(f"temperature_c must be an i8, got {self.temperature_c}")
+
+    @property
+    def clock_locked(self) -> bool:
+        """Bit 0: the receivers are locked to the shared clock."""
+        return bool(self.flags & BoardStatusFlag.CLOCK_LOCKED)
+
+    @property
+    def rx_overflow(self) -> bool:
+        """Bit 1: the board dropped receptions since the last status."""
+        return bool(self.flags & BoardStatusFlag.RX_OVERFLOW)
+
+    @property
+    def first_after_boot(self) -> bool:
+        """Bit 2: the first status after the board booted."""
+        return bool(self.flags & BoardStatusFlag.FIRST_AFTER_BOOT)
+
+    @property
+    def calibration_mode(self) -> bool:
+        """Bit 3: the board is in calibration mode."""
+        return bool(self.flags & BoardStatusFlag.CALIBRATION_MODE)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BoardInfo:
+    """A BOARD_INFO frame (at boot, every 10 s, and as the answer to BEACON_CONFIG)."""
+
+    host_time_ns: int
+    protocol_version: int
+    receiver_count: int
+    firmware: tuple[int, int, int]
+    own_id: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.protocol_version <= 0xFF:
+            raise ValueError(f"protocol_version must be a u8, got {self.protocol_version}")
+        if not 0 <= self.receiver_count <= 0xFF:
+            raise ValueError(f"receiver_count must be a u8, got {self.receiver_count}")
+        if not all(0 <= v <= 0xFF for v in self.firmware):
+            raise ValueError(f"firmware must be 3 u8 (major, minor, patch), got {self.firmware}")
+        if not 0 <= self.own_id <= 0xFFFF:
+            raise ValueError(f"own_id must be a u16, got {self.own_id}")
+
+    @property
+    def firmware_version(self) -> str:
+        """``"major.minor.patch"``."""
+        return ".".join(str(v) for v in self.firmware)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

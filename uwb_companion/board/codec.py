@@ -1,0 +1,360 @@
+"""UWB hub board CAN protocol v1: payload bytes <-> records.
+
+Stage: pure codec (no state, no I/O). ``config/uwb_board.dbc`` is the reference description of
+every frame; this module is the hot path (``struct``), and ``tests/board/test_dbc.py`` checks
+the two agree on random frames, so the simulator (which encodes with this module) and the
+daemon (which decodes with it) cannot drift from the spec.
+
+Identifiers are ``base_id + offset`` (11-bit, ``base_id`` default 0x300); the offsets are the
+``*_OFFSET`` constants. All multi-byte fields are little-endian; ``u40`` is 5 bytes.
+
+- Decoders take the payload bytes and raise only :class:`~uwb_companion.errors.DecodeError`
+  (wrong length, a field outside its range). They never look at the identifier: the assembler
+  dispatches on it.
+- Encoders take records or values and raise ``ValueError`` for out-of-range input (a caller
+  bug); the bytes they produce always decode back to the same values.
+
+Units: timestamps in DW1000 ticks (40-bit, wrapping), powers in dBm (``-128`` on the wire =
+unknown = NaN in records), temperature in °C, intervals in ms.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final
+
+from uwb_companion.errors import DecodeError
+from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, BoardInfo, BoardStatus
+
+__all__ = [
+    "ARRIVAL_DELTA_OFFSETS",
+    "ARRIVAL_FD_LENGTH",
+    "ARRIVAL_FD_OFFSET",
+    "ARRIVAL_HEAD_OFFSET",
+    "BEACON_CONFIG_OFFSET",
+    "BOARD_INFO_OFFSET",
+    "BOARD_STATUS_OFFSET",
+    "CLASSIC_LENGTH",
+    "DELTA_PER_PART",
+    "MAX_DELTA_PARTS",
+    "PROTOCOL_VERSION",
+    "UNKNOWN_POWER_DBM",
+    "ArrivalDelta",
+    "ArrivalFd",
+    "ArrivalHead",
+    "BeaconConfig",
+    "classic_parts_needed",
+    "decode_arrival_delta",
+    "decode_arrival_fd",
+    "decode_arrival_head",
+    "decode_beacon_config",
+    "decode_board_info",
+    "decode_board_status",
+    "encode_arrival_classic",
+    "encode_arrival_delta",
+    "encode_arrival_fd",
+    "encode_arrival_head",
+    "encode_beacon_config",
+    "encode_board_info",
+    "encode_board_status",
+]
+
+PROTOCOL_VERSION: Final = 1
+"""The protocol version this codec speaks (BOARD_INFO ``protocol_version``)."""
+
+ARRIVAL_FD_OFFSET: Final = 0x00
+ARRIVAL_HEAD_OFFSET: Final = 0x01
+ARRIVAL_DELTA_OFFSETS: Final = (0x02, 0x03, 0x04)
+"""DELTA part k is ``base_id + ARRIVAL_DELTA_OFFSETS[k]``."""
+BOARD_STATUS_OFFSET: Final = 0x10
+BOARD_INFO_OFFSET: Final = 0x11
+BEACON_CONFIG_OFFSET: Final = 0x20
+
+ARRIVAL_FD_LENGTH: Final = 64
+CLASSIC_LENGTH: Final = 8
+"""Every classic frame of the protocol (HEAD, DELTA, STATUS, INFO, BEACON_CONFIG) is 8 bytes."""
+DELTA_PER_PART: Final = 3
+MAX_DELTA_PARTS: Final = 3
+UNKNOWN_POWER_DBM: Final = -128
+"""The wire value of an unknown power; records hold NaN instead."""
+
+_U40_MAX: Final = (1 << 40) - 1
+_I16_MIN: Final = -(1 << 15)
+_I16_MAX: Final = (1 << 15) - 1
+
+# ARRIVAL_FD: emitter_id u16, seq u8, rx_mask u8, then per slot: ts as u32 (low) + u8 (high),
+# rx_power i8, fp_power i8; board_seq u8; 3 reserved bytes.
+_FD: Final = struct.Struct("<HBB" + "IBbb" * MAX_RECEIVERS + "B3x")
+# ARRIVAL_HEAD: emitter_id u16, seq u8, ts_ref u32 (low) + u8 (high).
+_HEAD: Final = struct.Struct("<HBIB")
+# ARRIVAL_DELTA: seq u8, rx_mask u8, 3 x i16.
+_DELTA: Final = struct.Struct("<BB3h")
+# BOARD_STATUS: board_time u32 (low) + u8 (high), rx_healthy u8, flags u8, temperature i8.
+_STATUS: Final = struct.Struct("<IBBBb")
+# BOARD_INFO: protocol_version u8, receiver_count u8, firmware 3 x u8, own_id u16, reserved.
+_INFO: Final = struct.Struct("<BB3BHx")
+# BEACON_CONFIG: interval_ms u16, own_id u16, tx_power u8, 3 reserved bytes.
+_BEACON: Final = struct.Struct("<HHB3x")
+
+_NAN: Final = math.nan
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalFd:
+    """A decoded ARRIVAL_FD payload (slots outside ``rx_mask`` are zeroed / NaN)."""
+
+    emitter_id: int
+    seq: int
+    rx_mask: int
+    ticks: tuple[int, ...]
+    rx_power_dbm: tuple[float, ...]
+    fp_power_dbm: tuple[float, ...]
+    board_seq: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalHead:
+    """A decoded ARRIVAL_HEAD payload: ``ts_ref_ticks`` is the lowest receiver's timestamp."""
+
+    emitter_id: int
+    seq: int
+    ts_ref_ticks: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalDelta:
+    """A decoded ARRIVAL_DELTA payload (part ``part`` = 0, 1, 2)."""
+
+    part: int
+    seq: int
+    rx_mask: int
+    deltas_ticks: tuple[int, int, int]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BeaconConfig:
+    """BEACON_CONFIG (companion -> board): ``tx_power`` in 0.5 dB steps (0-33)."""
+
+    interval_ms: int
+    own_id: int
+    tx_power: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.interval_ms <= 0xFFFF:
+            raise ValueError(f"interval_ms must be a u16, got {self.interval_ms}")
+        if not 0 <= self.own_id <= 0xFFFF:
+            raise ValueError(f"own_id must be a u16, got {self.own_id}")
+        if not 0 <= self.tx_power <= 33:
+            raise ValueError(f"tx_power must be in [0, 33], got {self.tx_power}")
+
+
+def _check_length(what: str, data: bytes, expected: int) -> None:
+    if len(data) != expected:
+        raise DecodeError(
+            f"{what} [{bytes(data[:16]).hex()}{'…' if len(data) > 16 else ''}]: "
+            f"payload length {len(data)}, expected {expected}"
+        )
+
+
+def _power_wire(v: float) -> int:
+    if math.isnan(v):
+        return UNKNOWN_POWER_DBM
+    iv = round(v)
+    if not -127 <= iv <= 127:
+        raise ValueError(f"power must be in [-127, 127] dBm or NaN (unknown), got {v}")
+    return int(iv)
+
+
+def classic_parts_needed(rx_mask: int) -> int:
+    """DELTA frames that follow the HEAD of a packet with this mask (1 to 3)."""
+    after_ref = max(rx_mask.bit_count() - 1, 0)
+    return max(1, -(-after_ref // DELTA_PER_PART))
+
+
+# --------------------------------------------------------------------------------- decoders
+
+
+def decode_arrival_fd(data: bytes) -> ArrivalFd:
+    """Decode an ARRIVAL_FD payload (64 bytes). Raises only :class:`DecodeError`."""
+    _check_length("ARRIVAL_FD", data, ARRIVAL_FD_LENGTH)
+    v = _FD.unpack(data)
+    mask = v[2]
+    ticks = [0] * MAX_RECEIVERS
+    rxp = [_NAN] * MAX_RECEIVERS
+    fpp = [_NAN] * MAX_RECEIVERS
+    for i in range(MAX_RECEIVERS):
+        if mask >> i & 1:
+            j = 3 + 4 * i
+            ticks[i] = v[j] | v[j + 1] << 32
+            r = v[j + 2]
+            f = v[j + 3]
+            rxp[i] = _NAN if r == UNKNOWN_POWER_DBM else float(r)
+            fpp[i] = _NAN if f == UNKNOWN_POWER_DBM else float(f)
+    return ArrivalFd(
+        emitter_id=v[0],
+        seq=v[1],
+        rx_mask=mask,
+        ticks=tuple(ticks),
+        rx_power_dbm=tuple(rxp),
+        fp_power_dbm=tuple(fpp),
+        board_seq=v[35],
+    )
+
+
+def decode_arrival_head(data: bytes) -> ArrivalHead:
+    """Decode an ARRIVAL_HEAD payload (8 bytes). Raises only :class:`DecodeError`."""
+    _check_length("ARRIVAL_HEAD", data, CLASSIC_LENGTH)
+    emitter_id, seq, lo, hi = _HEAD.unpack(data)
+    return ArrivalHead(emitter_id=emitter_id, seq=seq, ts_ref_ticks=lo | hi << 32)
+
+
+def decode_arrival_delta(data: bytes, part: int) -> ArrivalDelta:
+    """Decode an ARRIVAL_DELTA payload of part ``part`` (8 bytes). Raises only DecodeError."""
+    if not 0 <= part < MAX_DELTA_PARTS:
+        raise DecodeError(f"ARRIVAL_DELTA part {part}: expected 0, 1 or 2")
+    _check_length(f"ARRIVAL_DELTA{part}", data, CLASSIC_LENGTH)
+    seq, mask, d0, d1, d2 = _DELTA.unpack(data)
+    return ArrivalDelta(part=part, seq=seq, rx_mask=mask, deltas_ticks=(d0, d1, d2))
+
+
+def decode_board_status(data: bytes, host_time_ns: int) -> BoardStatus:
+    """Decode a BOARD_STATUS payload (8 bytes). Raises only :class:`DecodeError`."""
+    _check_length("BOARD_STATUS", data, CLASSIC_LENGTH)
+    lo, hi, healthy, flags, temp = _STATUS.unpack(data)
+    return BoardStatus(
+        host_time_ns=host_time_ns,
+        board_time_ticks=lo | hi << 32,
+        rx_healthy=healthy,
+        flags=flags,
+        temperature_c=temp,
+    )
+
+
+def decode_board_info(data: bytes, host_time_ns: int) -> BoardInfo:
+    """Decode a BOARD_INFO payload (8 bytes). Raises only :class:`DecodeError`."""
+    _check_length("BOARD_INFO", data, CLASSIC_LENGTH)
+    version, count, major, minor, patch, own_id = _INFO.unpack(data)
+    return BoardInfo(
+        host_time_ns=host_time_ns,
+        protocol_version=version,
+        receiver_count=count,
+        firmware=(major, minor, patch),
+        own_id=own_id,
+    )
+
+
+def decode_beacon_config(data: bytes) -> BeaconConfig:
+    """Decode a BEACON_CONFIG payload (8 bytes). Raises only :class:`DecodeError`."""
+    _check_length("BEACON_CONFIG", data, CLASSIC_LENGTH)
+    interval_ms, own_id, tx_power = _BEACON.unpack(data)
+    try:
+        return BeaconConfig(interval_ms=interval_ms, own_id=own_id, tx_power=tx_power)
+    except ValueError as exc:
+        raise DecodeError(f"BEACON_CONFIG [{bytes(data).hex()}]: {exc}") from exc
+
+
+# --------------------------------------------------------------------------------- encoders
+
+
+def _check_set(s: ArrivalSet) -> None:
+    if s.rx_mask == 0:
+        raise ValueError("an arrival set must have at least one receiver (rx_mask 0)")
+    for i, t in enumerate(s.ticks):
+        if s.rx_mask >> i & 1 and not 0 <= t <= _U40_MAX:
+            raise ValueError(f"ticks[{i}] must be a u40, got {t}")
+
+
+def encode_arrival_fd(s: ArrivalSet, *, board_seq: int | None = None) -> bytes:
+    """Encode an ARRIVAL_FD payload (64 bytes).
+
+    ``board_seq`` defaults to ``s.board_seq`` (0 when that is ``None``). Slots outside
+    ``rx_mask`` are written as zeros; missing powers (``None`` or NaN) as -128 (unknown).
+    """
+    _check_set(s)
+    bseq = board_seq if board_seq is not None else (s.board_seq or 0)
+    if not 0 <= bseq <= 0xFF:
+        raise ValueError(f"board_seq must be a u8, got {bseq}")
+    values: list[int] = [s.emitter_id, s.seq, s.rx_mask]
+    rxp = s.rx_power_dbm
+    fpp = s.fp_power_dbm
+    for i in range(MAX_RECEIVERS):
+        if s.rx_mask >> i & 1:
+            t = s.ticks[i]
+            values += (
+                t & 0xFFFFFFFF,
+                t >> 32,
+                _power_wire(rxp[i]) if rxp is not None else UNKNOWN_POWER_DBM,
+                _power_wire(fpp[i]) if fpp is not None else UNKNOWN_POWER_DBM,
+            )
+        else:
+            values += (0, 0, 0, 0)
+    values.append(bseq)
+    return _FD.pack(*values)
+
+
+def encode_arrival_head(emitter_id: int, seq: int, ts_ref_ticks: int) -> bytes:
+    """Encode an ARRIVAL_HEAD payload (8 bytes)."""
+    if not 0 <= ts_ref_ticks <= _U40_MAX:
+        raise ValueError(f"ts_ref_ticks must be a u40, got {ts_ref_ticks}")
+    try:
+        return _HEAD.pack(emitter_id, seq, ts_ref_ticks & 0xFFFFFFFF, ts_ref_ticks >> 32)
+    except struct.error as exc:
+        raise ValueError(f"ARRIVAL_HEAD emitter_id {emitter_id} / seq {seq}: {exc}") from exc
+
+
+def encode_arrival_delta(seq: int, rx_mask: int, deltas_ticks: Sequence[int]) -> bytes:
+    """Encode an ARRIVAL_DELTA payload (8 bytes); ``deltas_ticks`` has up to 3 i16 values."""
+    if len(deltas_ticks) > DELTA_PER_PART:
+        raise ValueError(f"a DELTA part holds at most 3 deltas, got {len(deltas_ticks)}")
+    d = [*deltas_ticks, 0, 0, 0][:DELTA_PER_PART]
+    try:
+        return _DELTA.pack(seq, rx_mask, *d)
+    except struct.error as exc:
+        raise ValueError(f"ARRIVAL_DELTA seq {seq} mask {rx_mask:#04x} {d}: {exc}") from exc
+
+
+def encode_arrival_classic(s: ArrivalSet) -> list[tuple[int, bytes]]:
+    """Encode a set as classic frames: ``[(id offset, payload), ...]``, HEAD then DELTAs.
+
+    The reference is the lowest receiver of the mask. As the board does, a receiver whose
+    delta does not fit an i16 (|Δ| > 32767 ticks ≈ 0.5 µs) is left out of the mask. Deltas are
+    wrap-aware (a set may straddle the 40-bit wrap). Powers and ``board_seq`` are not carried.
+    """
+    _check_set(s)
+    idx = [i for i in range(MAX_RECEIVERS) if s.rx_mask >> i & 1]
+    ref = idx[0]
+    ts_ref = s.ticks[ref]
+    mask = 1 << ref
+    deltas: list[int] = []
+    for i in idx[1:]:
+        # wrap-aware difference: modulo 2^40, sign-extended at 2^39
+        d = ((s.ticks[i] - ts_ref + (1 << 39)) & _U40_MAX) - (1 << 39)
+        if _I16_MIN <= d <= _I16_MAX:
+            mask |= 1 << i
+            deltas.append(d)
+    out = [(ARRIVAL_HEAD_OFFSET, encode_arrival_head(s.emitter_id, s.seq, ts_ref))]
+    for k in range(classic_parts_needed(mask)):
+        chunk = deltas[DELTA_PER_PART * k : DELTA_PER_PART * (k + 1)]
+        out.append((ARRIVAL_DELTA_OFFSETS[k], encode_arrival_delta(s.seq, mask, chunk)))
+    return out
+
+
+def encode_board_status(status: BoardStatus) -> bytes:
+    """Encode a BOARD_STATUS payload (8 bytes) from the record (``host_time_ns`` unused)."""
+    t = status.board_time_ticks
+    return _STATUS.pack(
+        t & 0xFFFFFFFF, t >> 32, status.rx_healthy, status.flags, status.temperature_c
+    )
+
+
+def encode_board_info(info: BoardInfo) -> bytes:
+    """Encode a BOARD_INFO payload (8 bytes) from the record (``host_time_ns`` unused)."""
+    return _INFO.pack(info.protocol_version, info.receiver_count, *info.firmware, info.own_id)
+
+
+def encode_beacon_config(cfg: BeaconConfig) -> bytes:
+    """Encode a BEACON_CONFIG payload (8 bytes)."""
+    return _BEACON.pack(cfg.interval_ms, cfg.own_id, cfg.tx_power)
