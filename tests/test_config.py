@@ -74,3 +74,27 @@ def test_positions_become_tuples() -> None:
 def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "absent.toml")
+
+
+def test_tracker_neighbour_altitudes_table(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text('[tracker]\nneighbour_altitude_m = { "12" = 3, "13" = 5.5 }\n')
+    cfg = load_config(p)
+    assert cfg.tracker.neighbour_altitude_m == {"12": 3.0, "13": 5.5}
+    assert isinstance(cfg.tracker.neighbour_altitude_m["12"], float)
+    assert config_to_dict(cfg)["tracker"]["neighbour_altitude_m"] == {"12": 3.0, "13": 5.5}
+
+
+@pytest.mark.parametrize(
+    ("table", "pattern"),
+    [
+        ({"neighbour_altitude_m": {"x": 1.0}}, r"keys must be emitter ids"),
+        ({"neighbour_altitude_m": {"70000": 1.0}}, r"keys must be emitter ids"),
+        ({"neighbour_altitude_m": {"1": "high"}}, r"neighbour_altitude_m\.1 must be a number"),
+        ({"neighbour_altitude_m": [1.0]}, r"neighbour_altitude_m must be a table of a number"),
+        ({"range_prior_min_m": 60.0}, r"range_prior_max_m .* must be > range_prior_min_m"),
+    ],
+)
+def test_tracker_validation(table: dict[str, object], pattern: str) -> None:
+    with pytest.raises(ConfigError, match=pattern):
+        parse_config({"tracker": table}, "x.toml")

@@ -12,6 +12,7 @@ unknown keys are errors, since a typo must not be silently ignored.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -126,8 +127,39 @@ class TrackerConfig:
     coast_after_s: float = _f(0.5, gt=0)
     timeout_s: float = _f(3.0, gt=0)
     accel_noise_m_s2: float = _f(1.0, gt=0)
+    initial_speed_std_m_s: float = _f(1.0, gt=0)
+    range_prior_min_m: float = _f(0.5, gt=0)
+    range_prior_max_m: float = _f(50.0, gt=0)
+    range_components: int = _f(8, ge=1, le=32)
+    angle_noise_floor_rad: float = _f(0.002, ge=0)
+    range_valid_fraction: float = _f(0.25, gt=0, le=1)
+    reinit_after_gated: int = _f(5, ge=1)
+    history_s: float = _f(2.0, gt=0)
     use_own_motion: bool = True
     use_altitude: bool = False
+    altitude_std_m: float = _f(0.3, gt=0)
+    altitude_noise_m: float = _f(0.1, gt=0)
+    altitude_correlation_s: float = _f(10.0, gt=0)
+    neighbour_altitude_m: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.range_prior_max_m <= self.range_prior_min_m:
+            raise ValueError(
+                f"range_prior_max_m ({self.range_prior_max_m}) must be > range_prior_min_m "
+                f"({self.range_prior_min_m})"
+            )
+        if self.timeout_s < self.coast_after_s:
+            raise ValueError(
+                f"timeout_s ({self.timeout_s}) must be >= coast_after_s ({self.coast_after_s})"
+            )
+        for key, alt in self.neighbour_altitude_m.items():
+            if not key.isdigit() or not 0 <= int(key) <= 0xFFFF:
+                raise ValueError(
+                    f"neighbour_altitude_m keys must be emitter ids 0-65535 written as strings "
+                    f'(e.g. "12" = 3.0), got {key!r}'
+                )
+            if not math.isfinite(alt):
+                raise ValueError(f"neighbour_altitude_m[{key!r}] must be finite, got {alt}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -277,6 +309,8 @@ def _describe(tp: Any) -> str:
         return f"an array of {len(args)} values"
     if dataclasses.is_dataclass(tp):
         return "a table"
+    if origin is dict:
+        return f"a table of {_describe(get_args(tp)[1])}"
     return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
         tp, str(tp)
     )
@@ -321,6 +355,13 @@ def _convert(value: Any, tp: Any, where: str, source: str) -> Any:
         if not isinstance(value, dict):
             raise bad()
         return _build(tp, value, where, source)  # type: ignore[arg-type]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise bad()
+        key_tp, value_tp = get_args(tp)
+        if key_tp is not str:
+            raise bad()
+        return {str(k): _convert(v, value_tp, f"{where}.{k}", source) for k, v in value.items()}
     if tp is bool:
         if not isinstance(value, bool):
             raise bad()
@@ -412,6 +453,8 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
             out[f.name] = config_to_dict(v)
         elif isinstance(v, tuple):
             out[f.name] = [list(x) if isinstance(x, tuple) else x for x in v]
+        elif isinstance(v, dict):
+            out[f.name] = dict(v)
         else:
             out[f.name] = v
     return out
