@@ -1,0 +1,196 @@
+"""The synchronous pipeline: CAN frames -> arrival sets -> solutions -> tracks.
+
+Stage: pure core driver (no clocks, threads or asyncio: time comes in as ``now_ns``). The daemon,
+``replay``, ``calibrate`` and the tests all drive this one class, so a recording replayed through
+it reproduces what the daemon computed.
+
+``step(frames, now_ns)`` pushes frames through the assembler, expires incomplete classic sets at
+``now_ns``, solves the complete sets as one batch (chunks of ``[solver].max_batch``) and updates
+the tracker. Everything a stage produced is returned in ``StepOutputs`` for the recorder; drops
+are counted in ``counters()``, never raised.
+
+Invariants:
+- a set's row in ``solutions`` depends only on that set (the solver is row-independent), so the
+  batching of a replay does not change the solutions;
+- sets with fewer than 4 usable receivers are still solved (they come back ``ok=False``) so the
+  recording shows them; the tracker skips rows that are not ``ok``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from uwb_companion.board import Assembler, to_solver_input
+from uwb_companion.config import Config
+from uwb_companion.geometry import offsets_from_config, receivers_from_config
+from uwb_companion.model import (
+    AltitudeSample,
+    ArrivalSet,
+    AttitudeSample,
+    BoardInfo,
+    BoardStatus,
+    Float64Array,
+    OwnPositionSample,
+    RawCanFrame,
+    Solutions,
+    Track,
+)
+from uwb_companion.solver import solve
+from uwb_companion.timebase import TICK_S
+from uwb_companion.tracker import Tracker
+
+__all__ = ["Pipeline", "StepOutputs", "concat_solutions"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class StepOutputs:
+    """Every stage's products of one ``Pipeline.step`` (what the recorder taps)."""
+
+    frames: Sequence[RawCanFrame] = ()
+    board_events: Sequence[BoardStatus | BoardInfo] = ()
+    arrival_sets: Sequence[ArrivalSet] = ()
+    solved_sets: Sequence[ArrivalSet] = ()
+    solutions: Solutions | None = None
+    tracks: Sequence[Track] = ()
+
+
+def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
+    """Stack several ``Solutions`` row-wise (chunks of one batch)."""
+    if len(parts) == 1:
+        return parts[0]
+    return Solutions(
+        position_m=np.concatenate([p.position_m for p in parts]),
+        covariance_m2=np.concatenate([p.covariance_m2 for p in parts]),
+        direction=np.concatenate([p.direction for p in parts]),
+        range_m=np.concatenate([p.range_m for p in parts]),
+        range_std_m=np.concatenate([p.range_std_m for p in parts]),
+        angle_std_rad=np.concatenate([p.angle_std_rad for p in parts]),
+        range_valid=np.concatenate([p.range_valid for p in parts]),
+        ok=np.concatenate([p.ok for p in parts]),
+        residual_s=np.concatenate([p.residual_s for p in parts]),
+        receivers_used=np.concatenate([p.receivers_used for p in parts]),
+    )
+
+
+class Pipeline:
+    """Decode -> assemble -> solve -> track, synchronously.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration in effect (``[can].base_id``, ``[board]``, ``[receivers]``,
+        ``[solver]``, ``[tracker]``).
+    solver_method : str, optional
+        Overrides ``[solver].method`` (``replay --solver``).
+    """
+
+    def __init__(self, cfg: Config, *, solver_method: str | None = None) -> None:
+        self._cfg = cfg
+        self._receivers_m: Float64Array = receivers_from_config(cfg.receivers)
+        self._offsets_ticks: Float64Array = offsets_from_config(cfg.receivers)
+        self._sigma_s = cfg.receivers.sigma_ticks * TICK_S
+        self._method = solver_method or cfg.solver.method
+        self._max_range_m = cfg.solver.max_range_m
+        self._max_batch = cfg.solver.max_batch
+        self._configured_mask = (1 << len(self._receivers_m)) - 1
+        self._assembler = Assembler(
+            base_id=cfg.can.base_id, head_timeout_ns=int(cfg.board.head_timeout_ms * 1e6)
+        )
+        self._tracker: Tracker | None = Tracker(cfg.tracker) if cfg.tracker.enabled else None
+        self._counters: Counter[str] = Counter()
+
+    @property
+    def receivers_m(self) -> Float64Array:
+        """Receiver positions in body FRD, metres (s, 3)."""
+        return self._receivers_m
+
+    @property
+    def tracker(self) -> Tracker | None:
+        """The tracker, or None when ``[tracker].enabled`` is false."""
+        return self._tracker
+
+    def step(self, frames: Sequence[RawCanFrame], now_ns: int) -> StepOutputs:
+        """Push ``frames``, expire stale partial sets at ``now_ns``, solve and track."""
+        events: list[ArrivalSet | BoardStatus | BoardInfo] = []
+        push = self._assembler.push
+        for frame in frames:
+            events.extend(push(frame))
+        events.extend(self._assembler.flush(now_ns))
+        sets: list[ArrivalSet] = []
+        board: list[BoardStatus | BoardInfo] = []
+        for ev in events:
+            if isinstance(ev, ArrivalSet):
+                sets.append(ev)
+            else:
+                board.append(ev)
+        self._counters["frames"] += len(frames)
+        self._counters["arrival_sets"] += len(sets)
+        if not sets:
+            return StepOutputs(frames=frames, board_events=board)
+        for s in sets:
+            if s.rx_mask & ~self._configured_mask:
+                # The board reports receivers the config does not place: they are ignored.
+                self._counters["sets_with_unconfigured_receivers"] += 1
+        solutions = self.solve(sets)
+        self._counters["solved"] += len(sets)
+        n_ok = int(np.count_nonzero(solutions.ok))
+        self._counters["solve_failed"] += len(sets) - n_ok
+        tracks: list[Track] = []
+        if self._tracker is not None:
+            tracks = self._tracker.update(
+                [s.emitter_id for s in sets], [s.host_time_ns for s in sets], solutions
+            )
+        return StepOutputs(
+            frames=frames,
+            board_events=board,
+            arrival_sets=sets,
+            solved_sets=sets,
+            solutions=solutions,
+            tracks=tracks,
+        )
+
+    def solve(self, sets: Sequence[ArrivalSet]) -> Solutions:
+        """Solve complete sets as one batch (chunks of ``max_batch``), rows in order."""
+        arrivals_s = to_solver_input(sets, self._offsets_ticks)
+        parts = [
+            solve(
+                arrivals_s[i : i + self._max_batch],
+                self._receivers_m,
+                sigma_s=self._sigma_s,
+                method=self._method,  # type: ignore[arg-type]
+                max_range_m=self._max_range_m,
+            )
+            for i in range(0, len(sets), self._max_batch)
+        ]
+        return concat_solutions(parts)
+
+    def push_attitude(self, sample: AttitudeSample) -> None:
+        """Our attitude, for the tracker's local frame."""
+        if self._tracker is not None:
+            self._tracker.push_attitude(sample)
+
+    def push_position(self, sample: OwnPositionSample) -> None:
+        """Our LOCAL_POSITION_NED, for bearing parallax."""
+        if self._tracker is not None:
+            self._tracker.push_position(sample)
+
+    def push_altitude(self, sample: AltitudeSample) -> None:
+        """Our altitude, for the altitude-difference constraint."""
+        if self._tracker is not None:
+            self._tracker.push_altitude(sample)
+
+    def tracks(self, now_ns: int) -> list[Track]:
+        """The tracks predicted to ``now_ns`` (empty when the tracker is disabled)."""
+        return [] if self._tracker is None else self._tracker.tracks(now_ns)
+
+    def counters(self) -> dict[str, int]:
+        """Pipeline, assembler and tracker counters, prefixed by stage."""
+        out = {f"pipeline.{k}": v for k, v in self._counters.items()}
+        out.update({f"board.{k}": v for k, v in self._assembler.counters().items()})
+        if self._tracker is not None:
+            out.update({f"tracker.{k}": v for k, v in self._tracker.counters().items()})
+        return out
