@@ -9,6 +9,23 @@ with it, the daemon decodes with it); ``Assembler`` turns a stream of ``RawCanFr
 from __future__ import annotations
 
 from uwb_companion.board import codec
+from uwb_companion.board.assembler import (
+    COUNTER_NAMES,
+    Assembler,
+    BoardEvent,
+    protocol_mismatch_message,
+)
+from uwb_companion.board.solver_input import to_solver_input
 from uwb_companion.model import BoardInfo, BoardStatus, BoardStatusFlag
 
-__all__ = ["BoardInfo", "BoardStatus", "BoardStatusFlag", "codec"]
+__all__ = [
+    "COUNTER_NAMES",
+    "Assembler",
+    "BoardEvent",
+    "BoardInfo",
+    "BoardStatus",
+    "BoardStatusFlag",
+    "codec",
+    "protocol_mismatch_message",
+    "to_solver_input",
+]

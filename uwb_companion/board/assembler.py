@@ -1,0 +1,519 @@
+"""Frames -> arrival sets: the board protocol's state machine.
+
+Stage: pure core (``push(frame) -> events``, ``flush(now_ns) -> events``; no clock, no I/O).
+Input: :class:`~uwb_companion.model.RawCanFrame` in bus order. Output: one
+:class:`~uwb_companion.model.ArrivalSet` per UWB packet, and the board's
+:class:`~uwb_companion.model.BoardStatus` / :class:`~uwb_companion.model.BoardInfo` frames.
+
+Invariants:
+
+- **Nothing raises.** Bad input is normal: every fault has a named counter (see
+  :data:`COUNTER_NAMES`) and the frame, or the incomplete set, is dropped.
+- FD (one ARRIVAL_FD) and classic (HEAD + 1-3 DELTA) input of the same packet give the same set
+  (emitter, seq, mask, ticks); only FD carries powers and ``board_seq``. A classic set's
+  ``host_time_ns`` is its HEAD's.
+- Ticks stay raw 40-bit values (a set may straddle the wrap: classic deltas are added modulo
+  2^40). Offsets are removed later, by :func:`~uwb_companion.board.to_solver_input`.
+- The last BOARD_STATUS rules: while its clock-locked flag is clear, sets are dropped
+  (``dropped_clock_unlocked``); receivers it reports unhealthy are marked in
+  ``ArrivalSet.unhealthy_mask`` (``unhealthy_receptions``) and left out of solving. Before the
+  first status, sets pass as healthy and locked (``sets_without_status``).
+- A board reboot (status flag "first after boot", or the board's time not advancing with the
+  host's between two statuses) resets the frame-sequence tracking and any pending HEAD.
+- While the last BOARD_INFO speaks another protocol version, arrival frames are dropped
+  (``dropped_protocol_mismatch``); :func:`protocol_mismatch_message` words the error.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Final
+
+from uwb_companion.board import codec
+from uwb_companion.errors import DecodeError
+from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
+from uwb_companion.timebase import TICKS_PER_S, WRAP_TICKS, wrap_diff_ticks
+
+__all__ = ["COUNTER_NAMES", "Assembler", "BoardEvent", "protocol_mismatch_message"]
+
+_logger = logging.getLogger(__name__)
+
+BoardEvent = ArrivalSet | BoardStatus | BoardInfo
+"""What :meth:`Assembler.push` and :meth:`Assembler.flush` return."""
+
+COUNTER_NAMES: Final = (
+    # totals
+    "frames",
+    "frames_arrival_fd",
+    "frames_arrival_head",
+    "frames_arrival_delta",
+    "frames_board_status",
+    "frames_board_info",
+    "frames_beacon_config",
+    "sets",
+    "sets_fd",
+    "sets_classic",
+    # faults: frames dropped
+    "other_id",
+    "error_frames",
+    "remote_frames",
+    "wrong_length",
+    "decode_errors",
+    "empty_mask",
+    "duplicates",
+    # faults: classic assembly
+    "delta_without_head",
+    "delta_seq_mismatch",
+    "delta_mask_mismatch",
+    "delta_out_of_order",
+    "head_incomplete",
+    "head_timeout",
+    # faults: frame sequence (FD)
+    "board_seq_gaps",
+    "frames_lost",
+    "board_seq_out_of_order",
+    # board state
+    "board_reboots",
+    "board_reboot_flag",
+    "board_reboot_time_jump",
+    "board_rx_overflows",
+    "clock_unlock_events",
+    "dropped_clock_unlocked",
+    "dropped_protocol_mismatch",
+    "protocol_version_mismatch",
+    "unhealthy_receptions",
+    "sets_with_unhealthy",
+    "sets_without_status",
+    "board_lost",
+)
+"""Every counter :meth:`Assembler.counters` reports (all present from the start)."""
+
+_NAN: Final = float("nan")
+_NAN8: Final = (_NAN,) * MAX_RECEIVERS
+_U40_MASK: Final = WRAP_TICKS - 1
+
+
+def protocol_mismatch_message(
+    info: BoardInfo, expected: int = codec.PROTOCOL_VERSION
+) -> str | None:
+    """The error to log when a board speaks another protocol version; ``None`` if it matches."""
+    if info.protocol_version == expected:
+        return None
+    return (
+        f"UWB board speaks CAN protocol version {info.protocol_version} (firmware "
+        f"{info.firmware_version}), this companion speaks version {expected}: arrival frames "
+        "are ignored until the board firmware or [board].expected_protocol_version matches"
+    )
+
+
+class _PendingHead:
+    """A classic packet being assembled: its HEAD and the DELTA parts so far."""
+
+    __slots__ = (
+        "deltas",
+        "emitter_id",
+        "host_time_ns",
+        "mask",
+        "next_part",
+        "parts",
+        "seq",
+        "ts_ref",
+    )
+
+    def __init__(self, head: codec.ArrivalHead, host_time_ns: int) -> None:
+        self.emitter_id = head.emitter_id
+        self.seq = head.seq
+        self.host_time_ns = host_time_ns
+        self.ts_ref = head.ts_ref_ticks
+        self.mask = -1
+        self.parts = 0
+        self.next_part = 0
+        self.deltas: list[int] = []
+
+
+class Assembler:
+    """Turns the board's CAN frames into arrival sets and status events (protocol v1).
+
+    Parameters
+    ----------
+    base_id
+        The protocol's BASE identifier (11-bit).
+    head_timeout_ns
+        A classic HEAD whose DELTAs have not all arrived within this is dropped
+        (``head_timeout``); checked on every frame and in :meth:`flush`.
+    expected_protocol_version
+        BOARD_INFO's ``protocol_version`` we speak.
+    lost_after_ns
+        No frame from the board for this long: :meth:`flush` counts ``board_lost`` once and
+        :attr:`board_alive` turns false until the next frame.
+    reboot_tolerance_ns
+        Between two BOARD_STATUS frames the board's time must advance like the host's within
+        this; a larger jump is a reboot.
+    duplicate_window_ns
+        An identical BOARD_INFO within this is a duplicate (BOARD_INFO repeats unchanged).
+    """
+
+    def __init__(
+        self,
+        base_id: int = 0x300,
+        head_timeout_ns: int = 20_000_000,
+        *,
+        expected_protocol_version: int = codec.PROTOCOL_VERSION,
+        lost_after_ns: int = 3_000_000_000,
+        reboot_tolerance_ns: int = 250_000_000,
+        duplicate_window_ns: int = 1_000_000_000,
+    ) -> None:
+        if not 0 <= base_id <= 0x7FF - codec.BEACON_CONFIG_OFFSET:
+            raise ValueError(f"base_id must be an 11-bit id <= 0x7DF, got {base_id:#x}")
+        if head_timeout_ns <= 0:
+            raise ValueError(f"head_timeout_ns must be > 0, got {head_timeout_ns}")
+        self.base_id = base_id
+        self.head_timeout_ns = head_timeout_ns
+        self.expected_protocol_version = expected_protocol_version
+        self.lost_after_ns = lost_after_ns
+        self.reboot_tolerance_ns = reboot_tolerance_ns
+        self.duplicate_window_ns = duplicate_window_ns
+        self._c: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        self._pending: _PendingHead | None = None
+        self._last_head: bytes | None = None
+        self._last_parts: dict[int, bytes] = {}
+        self._last_board_seq: int | None = None
+        self._fd_recent: dict[int, bytes] = {}
+        self._status: BoardStatus | None = None
+        self._status_data: bytes | None = None
+        self._info: BoardInfo | None = None
+        self._info_data: bytes | None = None
+        self._version_ok = True
+        self._last_frame_ns: int | None = None
+        self._alive = False
+
+    # ------------------------------------------------------------------------- public API
+
+    def counters(self) -> dict[str, int]:
+        """A copy of every counter (:data:`COUNTER_NAMES`)."""
+        return dict(self._c)
+
+    @property
+    def last_status(self) -> BoardStatus | None:
+        """The last BOARD_STATUS accepted."""
+        return self._status
+
+    @property
+    def last_info(self) -> BoardInfo | None:
+        """The last BOARD_INFO accepted."""
+        return self._info
+
+    @property
+    def board_alive(self) -> bool:
+        """A board frame arrived within ``lost_after_ns`` (as of the last push / flush)."""
+        return self._alive
+
+    def flush(self, now_ns: int) -> list[BoardEvent]:
+        """Expire a HEAD older than ``head_timeout_ns`` and check the board is still heard."""
+        p = self._pending
+        if p is not None and now_ns - p.host_time_ns > self.head_timeout_ns:
+            self._c["head_timeout"] += 1
+            self._pending = None
+        if (
+            self._alive
+            and self._last_frame_ns is not None
+            and now_ns - self._last_frame_ns > self.lost_after_ns
+        ):
+            self._alive = False
+            self._c["board_lost"] += 1
+            _logger.debug("board: no frame for %.1f s", (now_ns - self._last_frame_ns) / 1e9)
+        return []
+
+    def push(self, frame: RawCanFrame) -> list[BoardEvent]:
+        """Consume one frame; returns the events it completes (often none, at most one)."""
+        c = self._c
+        c["frames"] += 1
+        if frame.is_error_frame:
+            c["error_frames"] += 1
+            return []
+        off = frame.arbitration_id - self.base_id
+        if frame.is_extended_id or not 0 <= off <= codec.BEACON_CONFIG_OFFSET:
+            c["other_id"] += 1
+            return []
+        if frame.is_remote_frame:
+            c["remote_frames"] += 1
+            return []
+        t = frame.host_time_ns
+        p = self._pending
+        if p is not None and t - p.host_time_ns > self.head_timeout_ns:
+            c["head_timeout"] += 1
+            self._pending = None
+        if off == codec.ARRIVAL_FD_OFFSET:
+            out = self._arrival_fd(frame)
+        elif off == codec.ARRIVAL_HEAD_OFFSET:
+            out = self._arrival_head(frame)
+        elif codec.ARRIVAL_DELTA_OFFSETS[0] <= off <= codec.ARRIVAL_DELTA_OFFSETS[-1]:
+            out = self._arrival_delta(frame, off - codec.ARRIVAL_DELTA_OFFSETS[0])
+        elif off == codec.BOARD_STATUS_OFFSET:
+            out = self._board_status(frame)
+        elif off == codec.BOARD_INFO_OFFSET:
+            out = self._board_info(frame)
+        elif off == codec.BEACON_CONFIG_OFFSET:
+            # companion -> board (ours echoed, or another companion's): not an input
+            c["frames_beacon_config"] += 1
+            return []
+        else:
+            c["other_id"] += 1
+            return []
+        self._last_frame_ns = t
+        self._alive = True
+        return out
+
+    # ------------------------------------------------------------------------- arrival frames
+
+    def _arrival_fd(self, frame: RawCanFrame) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) != codec.ARRIVAL_FD_LENGTH:
+            c["wrong_length"] += 1
+            _logger.debug("board: ARRIVAL_FD length %d, expected 64", len(data))
+            return []
+        c["frames_arrival_fd"] += 1
+        if not self._version_ok:
+            c["dropped_protocol_mismatch"] += 1
+            return []
+        try:
+            fd = codec.decode_arrival_fd(data)
+        except DecodeError:  # cannot happen after the length check; counted all the same
+            c["decode_errors"] += 1
+            return []
+        bseq = fd.board_seq
+        if self._fd_recent.get(bseq) == data:
+            c["duplicates"] += 1
+            return []
+        self._fd_recent[bseq] = data
+        last = self._last_board_seq
+        if last is None:
+            self._last_board_seq = bseq
+        else:
+            step = (bseq - last) & 0xFF
+            if step == 1:
+                self._last_board_seq = bseq
+            elif 1 < step <= 128:
+                c["board_seq_gaps"] += 1
+                c["frames_lost"] += step - 1
+                self._last_board_seq = bseq
+            elif step == 0:
+                # same counter, other content: 256 frames lost, or a reboot we did not see
+                c["board_seq_gaps"] += 1
+                self._last_board_seq = bseq
+            else:
+                c["board_seq_out_of_order"] += 1
+        if fd.rx_mask == 0:
+            c["empty_mask"] += 1
+            return []
+        return self._emit(
+            emitter_id=fd.emitter_id,
+            seq=fd.seq,
+            host_time_ns=frame.host_time_ns,
+            rx_mask=fd.rx_mask,
+            ticks=fd.ticks,
+            rx_power_dbm=fd.rx_power_dbm,
+            fp_power_dbm=fd.fp_power_dbm,
+            board_seq=bseq,
+            fd=True,
+        )
+
+    def _arrival_head(self, frame: RawCanFrame) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) != codec.CLASSIC_LENGTH:
+            c["wrong_length"] += 1
+            return []
+        c["frames_arrival_head"] += 1
+        if not self._version_ok:
+            c["dropped_protocol_mismatch"] += 1
+            return []
+        if data == self._last_head:
+            c["duplicates"] += 1
+            return []
+        head = codec.decode_arrival_head(data)
+        if self._pending is not None:
+            c["head_incomplete"] += 1
+        self._pending = _PendingHead(head, frame.host_time_ns)
+        self._last_head = data
+        self._last_parts = {}
+        return []
+
+    def _arrival_delta(self, frame: RawCanFrame, part: int) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) != codec.CLASSIC_LENGTH:
+            c["wrong_length"] += 1
+            return []
+        c["frames_arrival_delta"] += 1
+        if not self._version_ok:
+            c["dropped_protocol_mismatch"] += 1
+            return []
+        if self._last_parts.get(part) == data:
+            c["duplicates"] += 1
+            return []
+        p = self._pending
+        if p is None:
+            c["delta_without_head"] += 1
+            return []
+        d = codec.decode_arrival_delta(data, part)
+        if d.seq != p.seq:
+            c["delta_seq_mismatch"] += 1
+            self._pending = None
+            return []
+        if part != p.next_part:
+            c["delta_out_of_order"] += 1
+            self._pending = None
+            return []
+        if part == 0:
+            if d.rx_mask == 0:
+                c["empty_mask"] += 1
+                self._pending = None
+                return []
+            p.mask = d.rx_mask
+            p.parts = codec.classic_parts_needed(d.rx_mask)
+        elif d.rx_mask != p.mask:
+            c["delta_mask_mismatch"] += 1
+            self._pending = None
+            return []
+        self._last_parts[part] = data
+        p.deltas.extend(d.deltas_ticks)
+        p.next_part = part + 1
+        if p.next_part < p.parts:
+            return []
+        self._pending = None
+        mask = p.mask
+        ticks = [0] * MAX_RECEIVERS
+        k = -1
+        for i in range(MAX_RECEIVERS):
+            if mask >> i & 1:
+                ticks[i] = p.ts_ref if k < 0 else (p.ts_ref + p.deltas[k]) & _U40_MASK
+                k += 1
+        return self._emit(
+            emitter_id=p.emitter_id,
+            seq=p.seq,
+            host_time_ns=p.host_time_ns,
+            rx_mask=mask,
+            ticks=tuple(ticks),
+            rx_power_dbm=None,
+            fp_power_dbm=None,
+            board_seq=None,
+            fd=False,
+        )
+
+    def _emit(
+        self,
+        *,
+        emitter_id: int,
+        seq: int,
+        host_time_ns: int,
+        rx_mask: int,
+        ticks: tuple[int, ...],
+        rx_power_dbm: tuple[float, ...] | None,
+        fp_power_dbm: tuple[float, ...] | None,
+        board_seq: int | None,
+        fd: bool,
+    ) -> list[BoardEvent]:
+        c = self._c
+        st = self._status
+        unhealthy = 0
+        if st is None:
+            c["sets_without_status"] += 1
+        else:
+            if not st.flags & 0x01:
+                c["dropped_clock_unlocked"] += 1
+                return []
+            unhealthy = ~st.rx_healthy & rx_mask & 0xFF
+            if unhealthy:
+                c["sets_with_unhealthy"] += 1
+                c["unhealthy_receptions"] += unhealthy.bit_count()
+        c["sets"] += 1
+        c["sets_fd" if fd else "sets_classic"] += 1
+        return [
+            ArrivalSet(
+                emitter_id=emitter_id,
+                seq=seq,
+                host_time_ns=host_time_ns,
+                rx_mask=rx_mask,
+                ticks=ticks,
+                rx_power_dbm=rx_power_dbm,
+                fp_power_dbm=fp_power_dbm,
+                board_seq=board_seq,
+                unhealthy_mask=unhealthy,
+            )
+        ]
+
+    # ------------------------------------------------------------------------- board state
+
+    def _board_status(self, frame: RawCanFrame) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) != codec.CLASSIC_LENGTH:
+            c["wrong_length"] += 1
+            return []
+        c["frames_board_status"] += 1
+        if data == self._status_data:
+            c["duplicates"] += 1
+            return []
+        st = codec.decode_board_status(data, frame.host_time_ns)
+        prev = self._status
+        if prev is not None:
+            rebooted = False
+            if st.first_after_boot:
+                c["board_reboot_flag"] += 1
+                rebooted = True
+            else:
+                # the board's time must advance like ours: residual of the wrap-aware difference
+                elapsed_ns = st.host_time_ns - prev.host_time_ns
+                expected_ticks = round(elapsed_ns * TICKS_PER_S / 1e9)
+                residual_ticks = wrap_diff_ticks(
+                    st.board_time_ticks - expected_ticks, prev.board_time_ticks
+                )
+                if abs(residual_ticks) > self.reboot_tolerance_ns * TICKS_PER_S / 1e9:
+                    c["board_reboot_time_jump"] += 1
+                    rebooted = True
+            if rebooted:
+                c["board_reboots"] += 1
+                _logger.debug("board: reboot detected (status %s)", data.hex())
+                self._reset_sequence()
+            if prev.clock_locked and not st.clock_locked:
+                c["clock_unlock_events"] += 1
+        elif not st.clock_locked:
+            c["clock_unlock_events"] += 1
+        if st.rx_overflow:
+            c["board_rx_overflows"] += 1
+        self._status = st
+        self._status_data = data
+        return [st]
+
+    def _reset_sequence(self) -> None:
+        self._last_board_seq = None
+        self._fd_recent.clear()
+        self._pending = None
+        self._last_head = None
+        self._last_parts = {}
+
+    def _board_info(self, frame: RawCanFrame) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) != codec.CLASSIC_LENGTH:
+            c["wrong_length"] += 1
+            return []
+        c["frames_board_info"] += 1
+        prev = self._info
+        if (
+            prev is not None
+            and data == self._info_data
+            and frame.host_time_ns - prev.host_time_ns < self.duplicate_window_ns
+        ):
+            c["duplicates"] += 1
+            return []
+        info = codec.decode_board_info(data, frame.host_time_ns)
+        ok = info.protocol_version == self.expected_protocol_version
+        if not ok:
+            c["protocol_version_mismatch"] += 1
+        self._version_ok = ok
+        self._info = info
+        self._info_data = data
+        return [info]
