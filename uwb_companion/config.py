@@ -40,6 +40,7 @@ __all__ = [
     "UwbNeighbourConfig",
     "config_to_dict",
     "load_config",
+    "notify_socket_path",
     "parse_config",
 ]
 
@@ -172,6 +173,13 @@ class ObstacleDistance3dConfig:
     min_distance_m: float = _f(0.2, ge=0)
     max_distance_m: float = _f(50.0, gt=0)
 
+    def __post_init__(self) -> None:
+        if self.min_distance_m >= self.max_distance_m:
+            raise ValueError(
+                f"min_distance_m ({self.min_distance_m}) must be below max_distance_m "
+                f"({self.max_distance_m})"
+            )
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ObstacleDistanceConfig:
@@ -182,7 +190,15 @@ class ObstacleDistanceConfig:
     safety_radius_m: float = _f(0.5, ge=0)
     k_sigma: float = _f(2.0, ge=0)
     min_distance_m: float = _f(0.2, ge=0)
-    max_distance_m: float = _f(50.0, gt=0)
+    max_distance_m: float = _f(50.0, gt=0, le=655.0)
+    max_elevation_deg: float = _f(60.0, ge=0, le=90)
+
+    def __post_init__(self) -> None:
+        if self.min_distance_m >= self.max_distance_m:
+            raise ValueError(
+                f"min_distance_m ({self.min_distance_m}) must be below max_distance_m "
+                f"({self.max_distance_m})"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -215,10 +231,13 @@ class MavlinkConfig:
     signing_key_file: str = ""
     allow_unsigned: tuple[str, ...] = ("HEARTBEAT", "RADIO_STATUS")
     link_budget_bytes_s: float = _f(46_080.0, gt=0)
-    heartbeat_timeout_s: float = _f(3.0, gt=0)
+    heartbeat_timeout_s: float = _f(1.5, gt=0)
     attitude_rate_hz: float = _f(50.0, gt=0)
+    position_rate_hz: float = _f(10.0, ge=0)
     reconnect_backoff_s: float = _f(1.0, gt=0)
+    reconnect_backoff_max_s: float = _f(10.0, gt=0)
     max_age_s: float = _f(0.5, gt=0)
+    timesync_interval_s: float = _f(1.0, gt=0)
     obstacle_distance_3d: ObstacleDistance3dConfig = field(default_factory=ObstacleDistance3dConfig)
     obstacle_distance: ObstacleDistanceConfig = field(default_factory=ObstacleDistanceConfig)
     uwb_neighbour: UwbNeighbourConfig = field(default_factory=UwbNeighbourConfig)
@@ -237,6 +256,8 @@ class RecordingConfig:
     chunk_kib: int = _f(256, ge=4, le=256)
     flush_interval_s: float = _f(0.5, gt=0, le=1.0)
     queue_messages: int = _f(200_000, ge=100)
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    fsync: bool = True
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -267,6 +288,36 @@ class SimConfig:
     collisions: bool = False
     own_motion: Literal["static", "hover", "yaw-sweep", "circle"] = "hover"
     fd: bool = True
+    elevation_max_deg: float = _f(45.0, ge=0, le=90)
+    hover_radius_m: float = _f(0.05, ge=0)
+    circle_radius_m: float = _f(2.0, ge=0)
+    circle_period_s: float = _f(20.0, gt=0)
+    walk_speed_m_s: float = _f(0.5, ge=0)
+    rate_jitter: float = _f(0.1, ge=0, lt=1)
+    first_emitter_id: int = _f(1, ge=0, le=0xFFFF)
+    frame_time_us: float = _f(137.4, gt=0)
+    offsets_ticks: tuple[float, ...] = ()
+    offset_spread_ticks: float = _f(0.0, ge=0)
+    orientation_bias_ticks: float = _f(0.0, ge=0)
+    own_hover_radius_m: float = _f(0.05, ge=0)
+    own_circle_radius_m: float = _f(3.0, ge=0)
+    own_circle_period_s: float = _f(30.0, gt=0)
+    yaw_sweep_period_s: float = _f(20.0, gt=0)
+    yaw_sweep_pitch_deg: float = _f(10.0, ge=0, le=45)
+    clock_start_ticks: int = _f(-1, ge=-1, le=(1 << 40) - 1)
+    temperature_c: int = _f(35, ge=-128, le=127)
+
+    def __post_init__(self) -> None:
+        if self.distance_min_m > self.distance_max_m:
+            raise ValueError(
+                f"distance_min_m ({self.distance_min_m}) must be <= distance_max_m "
+                f"({self.distance_max_m})"
+            )
+        if self.neighbours and self.first_emitter_id + self.neighbours - 1 > 0xFFFF:
+            raise ValueError(
+                f"first_emitter_id {self.first_emitter_id} + {self.neighbours} neighbours "
+                "exceeds the u16 address space"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -458,3 +509,13 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
         else:
             out[f.name] = v
     return out
+
+
+def notify_socket_path() -> str:
+    """systemd's ``$NOTIFY_SOCKET`` ("" when not run by systemd with Type=notify).
+
+    The one environment read of the package: it lives here, beside the other inputs.
+    """
+    import os
+
+    return os.environ.get("NOTIFY_SOCKET", "")

@@ -1,0 +1,451 @@
+"""The service: board link -> pipeline -> autopilot link, with the recorder tapping every stage.
+
+Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
+
+- **can**: ``CanReader`` (its own thread) hands batches of frames over a bounded queue.
+  Policy: drop the oldest frames and count them (``can.dropped_oldest``).
+- **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
+  packets that queue up are solved as one vectorised batch. It wakes at least every
+  ``flush_period_s`` to expire incomplete classic sets.
+- **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
+  tracker) and sends the outputs at their own rates from the latest tracks.
+  Policy: latest value per neighbour, older than ``[mavlink].max_age_s`` not sent.
+- **recorder**: ``Recorder`` (its own thread) behind a bounded queue. Policy: drop and count;
+  recording never blocks control.
+- **stats**: 1 Hz ``/diagnostics``, the systemd watchdog, and the faults that reach the
+  autopilot as STATUSTEXT (board lost, clock unlocked, recording stopped).
+
+Lifecycle: SIGTERM/SIGINT set ``stop``; sources stop, the tasks drain within
+``[daemon].shutdown_grace_s`` and are then cancelled; the recorder is finished in ``finally``;
+exit 0. A second signal exits at once (code 1). A task that crashes ends the TaskGroup and the
+process exits 1, so systemd restarts it: no silent half-running state.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import psutil
+
+from uwb_companion import __version__
+from uwb_companion.board import codec
+from uwb_companion.config import Config, config_to_dict, notify_socket_path
+from uwb_companion.io.can_bus import CanReader
+from uwb_companion.io.mavlink_link import AutopilotLink
+from uwb_companion.io.recorder import Recorder
+from uwb_companion.model import (
+    AltitudeSample,
+    AttitudeSample,
+    BoardInfo,
+    BoardStatus,
+    OwnPositionSample,
+    Track,
+)
+from uwb_companion.pipeline import Pipeline, StepOutputs
+
+__all__ = ["Daemon", "StepObserver", "sd_notify"]
+
+_logger = logging.getLogger(__name__)
+
+StepObserver = Callable[[StepOutputs, int], None]
+"""Called after every pipeline step with its outputs and the host time (demo, tests)."""
+
+
+def sd_notify(message: str, socket_path: str) -> bool:
+    """Send one datagram to systemd's notify socket (no dependency on python-systemd)."""
+    if not socket_path:
+        return False
+    addr = "\0" + socket_path[1:] if socket_path.startswith("@") else socket_path
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.connect(addr)
+            s.sendall(message.encode())
+    except OSError:
+        _logger.debug("sd_notify %r to %s failed", message, socket_path, exc_info=True)
+        return False
+    return True
+
+
+class _LatencyWindow:
+    """Frame-in -> tracks-ready latencies of the last stats interval, ns."""
+
+    def __init__(self) -> None:
+        self._values: deque[int] = deque(maxlen=200_000)
+
+    def add(self, latency_ns: int) -> None:
+        self._values.append(latency_ns)
+
+    def take(self) -> dict[str, float]:
+        if not self._values:
+            return {}
+        arr = np.fromiter(self._values, dtype=np.int64)
+        self._values.clear()
+        p50, p99, pmax = np.percentile(arr, [50, 99, 100])
+        return {"p50_ms": p50 / 1e6, "p99_ms": p99 / 1e6, "max_ms": pmax / 1e6}
+
+
+class Daemon:
+    """The uwb-companion service.
+
+    Parameters
+    ----------
+    cfg : Config
+        The configuration in effect.
+    extra_tasks : sequence of callables
+        Coroutines started in the same TaskGroup, given the stop event (the demo's simulator
+        and mock autopilot). They must return when ``stop`` is set.
+    observer : StepObserver, optional
+        Called after each pipeline step (the demo's live table).
+    install_signals : bool
+        Handle SIGTERM/SIGINT (the CLI); tests that drive the daemon in-process pass False.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        extra_tasks: Sequence[Callable[[asyncio.Event], Awaitable[None]]] = (),
+        observer: StepObserver | None = None,
+        install_signals: bool = True,
+        flush_period_s: float = 0.005,
+    ) -> None:
+        self._cfg = cfg
+        self._pipeline = Pipeline(cfg)
+        self._extra_tasks = tuple(extra_tasks)
+        self._observer = observer
+        self._install_signals = install_signals
+        self._flush_period_s = flush_period_s
+        self.stop = asyncio.Event()
+        self._signals_seen = 0
+        self._recorder: Recorder | None = None
+        self._link: AutopilotLink | None = None
+        self._reader: CanReader | None = None
+        self._latency = _LatencyWindow()
+        self._last_frame_ns = 0
+        self._board_lost = False
+        self._board_info: BoardInfo | None = None
+        self._fault_counts_seen: dict[str, int] = {}
+        self._recording_fault_reported = False
+        self._notify_socket = notify_socket_path()
+        self._process = psutil.Process()
+        self._started_ns = 0
+        self.exit_reason = ""
+
+    # ------------------------------------------------------------------ public surface
+
+    @property
+    def pipeline(self) -> Pipeline:
+        """The pipeline the daemon drives."""
+        return self._pipeline
+
+    @property
+    def recorder(self) -> Recorder | None:
+        """The recorder, when ``[recording].enabled``."""
+        return self._recorder
+
+    @property
+    def link(self) -> AutopilotLink | None:
+        """The autopilot link (None before ``run``)."""
+        return self._link
+
+    def request_stop(self, reason: str = "requested") -> None:
+        """Ask the daemon to stop gracefully (idempotent)."""
+        if not self.stop.is_set():
+            _logger.info("stopping: %s", reason)
+            self.exit_reason = reason
+            self.stop.set()
+
+    def counters(self) -> dict[str, Any]:
+        """Every counter of every stage, flat, for /diagnostics and the stats log."""
+        out: dict[str, Any] = dict(self._pipeline.counters())
+        if self._reader is not None:
+            out.update({f"can.{k}": v for k, v in self._reader.counters().items()})
+            out["can.connected"] = self._reader.connected
+        if self._link is not None:
+            out.update({f"mavlink.{k}": v for k, v in self._link.counters().items()})
+            out["mavlink.alive"] = self._link.alive
+        if self._recorder is not None:
+            out.update({f"recording.{k}": v for k, v in self._recorder.counters().items()})
+        return out
+
+    # TrackSource (for AutopilotLink)
+    def tracks(self, now_ns: int) -> Sequence[Track]:
+        """Latest tracks, predicted to ``now_ns``."""
+        return self._pipeline.tracks(now_ns)
+
+    # LinkEvents (from AutopilotLink)
+    def on_attitude(self, s: AttitudeSample) -> None:
+        """Autopilot attitude -> tracker."""
+        self._pipeline.push_attitude(s)
+
+    def on_local_position(self, s: OwnPositionSample) -> None:
+        """Autopilot LOCAL_POSITION_NED -> tracker."""
+        self._pipeline.push_position(s)
+
+    def on_altitude(self, s: AltitudeSample) -> None:
+        """Autopilot ALTITUDE -> tracker."""
+        self._pipeline.push_altitude(s)
+
+    def on_raw(
+        self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
+    ) -> None:
+        """Every MAVLink message in or out -> /mavlink/rx, /mavlink/tx."""
+        if self._recorder is not None:
+            self._recorder.record_mavlink(direction, data, name, host_time_ns)
+
+    def on_link_state(self, alive: bool) -> None:
+        """Link up/down: logged (the link itself reconnects; we never exit on it)."""
+        if alive:
+            _logger.info("autopilot link up")
+        else:
+            _logger.warning("autopilot link lost; outputs continue when it returns")
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def run(self) -> int:
+        """Run until stopped; returns the process exit code (0 clean, 1 a task crashed)."""
+        loop = asyncio.get_running_loop()
+        self._started_ns = time.monotonic_ns()
+        if self._install_signals:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self._on_signal, sig)
+        cfg = self._cfg
+        if cfg.recording.enabled:
+            self._recorder = Recorder(cfg.recording, self._metadata())
+            self._recorder.start()
+        code = 0
+        try:
+            async with CanReader(cfg.can, loop=loop) as reader:
+                self._reader = reader
+                self._link = AutopilotLink(cfg.mavlink, tracks=self, events=self)
+                if cfg.board.send_beacon_config:
+                    self._send_beacon_config(reader)
+                code = await self._supervise(reader, self._link)
+        except* Exception as group:  # the one supervision point
+            for exc in group.exceptions:
+                _logger.exception("uwb-companion failed: %r", exc, exc_info=exc)
+            code = 1
+        finally:
+            if self._install_signals:
+                for sig in (signal.SIGTERM, signal.SIGINT):
+                    loop.remove_signal_handler(sig)
+            if self._recorder is not None:
+                await asyncio.to_thread(self._recorder.close)
+                _logger.info("recording finalised: %s", self._recorder.path)
+            sd_notify("STOPPING=1", self._notify_socket)
+        return code
+
+    async def _supervise(self, reader: CanReader, link: AutopilotLink) -> int:
+        tasks: list[asyncio.Task[None]] = []
+        async with asyncio.TaskGroup() as tg:
+            tasks.append(tg.create_task(self._pipeline_loop(reader), name="pipeline"))
+            tasks.append(tg.create_task(link.run(self.stop), name="mavlink"))
+            tasks.append(tg.create_task(self._stats_loop(), name="stats"))
+            tasks.extend(
+                tg.create_task(t(self.stop), name=getattr(t, "__name__", "extra"))
+                for t in self._extra_tasks
+            )
+            tg.create_task(self._deadline(tasks), name="deadline")
+            sd_notify("READY=1\nSTATUS=running", self._notify_socket)
+            _logger.info(
+                "uwb-companion %s running: CAN %s:%s (%s), MAVLink %s",
+                __version__,
+                self._cfg.can.interface,
+                self._cfg.can.channel,
+                "FD" if self._cfg.can.fd else "classic",
+                self._cfg.mavlink.url,
+            )
+        return 0
+
+    async def _deadline(self, tasks: list[asyncio.Task[None]]) -> None:
+        """After stop, give the tasks ``shutdown_grace_s`` to drain, then cancel them."""
+        await self.stop.wait()
+        sd_notify("STOPPING=1", self._notify_socket)
+        pending = [t for t in tasks if not t.done()]
+        if not pending:
+            return
+        _done, still = await asyncio.wait(pending, timeout=self._cfg.daemon.shutdown_grace_s)
+        for t in still:
+            _logger.warning("task %s did not stop within the grace period: cancelled", t.get_name())
+            t.cancel("shutdown grace period elapsed")
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        self._signals_seen += 1
+        if self._signals_seen > 1:
+            _logger.error("second %s: exiting at once", sig.name)
+            os._exit(1)
+        self.request_stop(sig.name)
+
+    # ------------------------------------------------------------------ tasks
+
+    async def _pipeline_loop(self, reader: CanReader) -> None:
+        pipe = self._pipeline
+        rec = self._recorder
+        observer = self._observer
+        latency = self._latency
+        while not self.stop.is_set():
+            try:
+                async with asyncio.timeout(self._flush_period_s):
+                    frames = await reader.get_batch()
+            except TimeoutError:
+                frames = []
+            now_ns = time.monotonic_ns()
+            out = pipe.step(frames, now_ns)
+            if frames:
+                self._last_frame_ns = frames[-1].host_time_ns
+            if out.solved_sets:
+                done_ns = time.monotonic_ns()
+                for s in out.solved_sets:
+                    latency.add(done_ns - s.host_time_ns)
+            for ev in out.board_events:
+                self._on_board_event(ev)
+            if rec is not None and (frames or out.arrival_sets):
+                rec.record_step(out, now_ns)
+            if observer is not None:
+                observer(out, now_ns)
+        # Drain what already queued, so a clean stop loses nothing that arrived.
+        for frames in reader.drain():
+            out = pipe.step(frames, time.monotonic_ns())
+            if rec is not None:
+                rec.record_step(out, time.monotonic_ns())
+
+    async def _stats_loop(self) -> None:
+        interval = self._cfg.daemon.stats_interval_s
+        watchdog = self._cfg.daemon.watchdog and bool(self._notify_socket)
+        next_log_ns = 0
+        self._process.cpu_percent(None)
+        while not self.stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(interval):
+                    await self.stop.wait()
+            now_ns = time.monotonic_ns()
+            stats = self._diagnostics(now_ns)
+            self._check_faults(stats, now_ns)
+            if self._recorder is not None:
+                self._recorder.record_diagnostics(stats, now_ns)
+            if watchdog:
+                sd_notify("WATCHDOG=1", self._notify_socket)
+            if now_ns >= next_log_ns:
+                next_log_ns = now_ns + 10_000_000_000
+                _logger.info(
+                    "stats: %d frames, %d sets, %d solved, %d tracks, CAN drops %d, "
+                    "latency p99 %.2f ms, CPU %.0f %%, RSS %.0f MB",
+                    stats.get("pipeline.frames", 0),
+                    stats.get("pipeline.arrival_sets", 0),
+                    stats.get("pipeline.solved", 0),
+                    stats.get("tracks", 0),
+                    stats.get("can.dropped_oldest", 0),
+                    stats.get("latency.p99_ms", float("nan")),
+                    stats.get("process.cpu_percent", 0.0),
+                    stats.get("process.rss_mb", 0.0),
+                )
+
+    # ------------------------------------------------------------------ helpers
+
+    def _diagnostics(self, now_ns: int) -> dict[str, Any]:
+        stats = self.counters()
+        stats.update({f"latency.{k}": v for k, v in self._latency.take().items()})
+        stats["tracks"] = len(self._pipeline.tracks(now_ns))
+        stats["uptime_s"] = (now_ns - self._started_ns) / 1e9
+        stats["process.cpu_percent"] = self._process.cpu_percent(None)
+        stats["process.rss_mb"] = self._process.memory_info().rss / 2**20
+        stats["board.lost"] = self._board_lost
+        return stats
+
+    def _check_faults(self, stats: dict[str, Any], now_ns: int) -> None:
+        link = self._link
+        lost_ns = int(self._cfg.board.lost_after_s * 1e9)
+        last = self._last_frame_ns or self._started_ns
+        lost = now_ns - last > lost_ns
+        if lost and not self._board_lost:
+            _logger.warning("board lost: no CAN frame for %.1f s", (now_ns - last) / 1e9)
+            if link is not None:
+                link.report_fault("board_lost", "UWB: board lost")
+        elif not lost and self._board_lost:
+            _logger.info("board back")
+        self._board_lost = lost
+        unlocked = int(stats.get("board.dropped_clock_unlocked", 0))
+        if unlocked > self._fault_counts_seen.get("clock_unlocked", 0):
+            _logger.warning("UWB clock not locked: %d sets dropped so far", unlocked)
+            if link is not None:
+                link.report_fault("clock_unlocked", "UWB: clock unlocked")
+        self._fault_counts_seen["clock_unlocked"] = unlocked
+        rec = self._recorder
+        if rec is not None and rec.stopped and not self._recording_fault_reported:
+            self._recording_fault_reported = True
+            _logger.error("recording stopped: %s", rec.stop_reason)
+            if link is not None:
+                link.report_fault("recording_stopped", "UWB: recording stopped")
+
+    def _on_board_event(self, ev: BoardStatus | BoardInfo) -> None:
+        if not isinstance(ev, BoardInfo):
+            return
+        prev, self._board_info = self._board_info, ev
+        if prev is not None and (prev.protocol_version, prev.own_id, prev.firmware) == (
+            ev.protocol_version,
+            ev.own_id,
+            ev.firmware,
+        ):
+            return
+        if ev.protocol_version != self._cfg.board.expected_protocol_version:
+            _logger.error(
+                "UWB board speaks protocol version %d, this uwb-companion speaks %d: "
+                "update the board firmware or uwb-companion; frames may be misread",
+                ev.protocol_version,
+                self._cfg.board.expected_protocol_version,
+            )
+            if self._link is not None:
+                self._link.report_fault("protocol_version", "UWB: board protocol mismatch")
+        else:
+            _logger.info(
+                "UWB board: protocol %d, %d receivers, firmware %d.%d.%d, own id 0x%04x",
+                ev.protocol_version,
+                ev.receiver_count,
+                *ev.firmware,
+                ev.own_id,
+            )
+        if ev.receiver_count != len(self._pipeline.receivers_m):
+            _logger.warning(
+                "UWB board has %d receivers but [receivers] places %d",
+                ev.receiver_count,
+                len(self._pipeline.receivers_m),
+            )
+
+    def _send_beacon_config(self, reader: CanReader) -> None:
+        b = self._cfg.board
+        data = codec.encode_beacon_config(
+            codec.BeaconConfig(
+                interval_ms=b.beacon_interval_ms, own_id=b.own_id, tx_power=b.tx_power
+            )
+        )
+        reader.send(self._cfg.can.base_id + codec.BEACON_CONFIG_OFFSET, data, fd=False)
+        _logger.info(
+            "BEACON_CONFIG sent: interval %d ms, own id 0x%04x, tx power %d",
+            b.beacon_interval_ms,
+            b.own_id,
+            b.tx_power,
+        )
+
+    def _metadata(self) -> dict[str, str]:
+        import json
+
+        from uwb_companion.outputs import DIALECT_VERSION
+
+        return {
+            "software_version": __version__,
+            "dialect_version": str(DIALECT_VERSION),
+            "config": json.dumps(config_to_dict(self._cfg)),
+            "config_source": self._cfg.source,
+            "start_time_unix_s": f"{time.time():.3f}",
+            "hostname": socket.gethostname(),
+        }
