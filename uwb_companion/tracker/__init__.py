@@ -1,0 +1,11 @@
+"""Stage 4: per-neighbour tracking and fusion (solver ``Solutions`` -> ``Track``).
+
+Pure and synchronous (no clocks, no asyncio). See ``docs/tracker.md`` for the filter, what each
+range source adds, and the measured figures.
+"""
+
+from __future__ import annotations
+
+from uwb_companion.tracker.tracker import Tracker
+
+__all__ = ["Tracker"]

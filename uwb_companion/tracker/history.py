@@ -1,0 +1,197 @@
+"""Time-stamped histories of our own attitude, position and altitude, with interpolation.
+
+Stage: pure helper of the tracker. Samples arrive from the autopilot link (host monotonic ns);
+packets are placed in the local frame with our attitude and position *at the packet's time*, so
+a yawing or tilting drone does not smear its tracks:
+
+- attitude: slerp between the two samples around the time; held at the ends (no extrapolation);
+- position: linear between samples; beyond the newest, extrapolated with its velocity for at most
+  ``_MAX_EXTRAPOLATION_NS``, then held; before the oldest, held;
+- altitude: linear between samples, held at the ends; ``None`` when the nearest sample is older
+  than ``max_gap_ns`` from the time asked.
+
+Samples are kept for ``history_ns`` behind the newest one. Out-of-order samples are inserted in
+place; non-finite samples are refused (counted by the caller).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from typing import Final
+
+import numpy as np
+
+from uwb_companion.geometry import quaternion_slerp, quaternion_to_matrix
+from uwb_companion.model import AltitudeSample, AttitudeSample, Float64Array, OwnPositionSample
+
+__all__ = ["AltitudeHistory", "AttitudeHistory", "PositionHistory"]
+
+_MAX_EXTRAPOLATION_NS: Final = 250_000_000
+_MAX_SAMPLES: Final = 4096
+
+
+class _Series:
+    """Sorted times with a value per time, trimmed to ``history_ns`` behind the newest."""
+
+    __slots__ = ("_history_ns", "_times", "_values")
+
+    def __init__(self, history_ns: int) -> None:
+        self._history_ns = history_ns
+        self._times: list[int] = []
+        self._values: list[Float64Array] = []
+
+    def __len__(self) -> int:
+        return len(self._times)
+
+    def insert(self, t_ns: int, value: Float64Array) -> None:
+        if self._times and t_ns >= self._times[-1]:
+            if t_ns == self._times[-1]:
+                self._values[-1] = value
+                return
+            self._times.append(t_ns)
+            self._values.append(value)
+        else:
+            i = bisect.bisect_left(self._times, t_ns)
+            if i < len(self._times) and self._times[i] == t_ns:
+                self._values[i] = value
+                return
+            self._times.insert(i, t_ns)
+            self._values.insert(i, value)
+        horizon = self._times[-1] - self._history_ns
+        drop = 0
+        while drop < len(self._times) - 2 and self._times[drop + 1] < horizon:
+            drop += 1
+        drop = max(drop, len(self._times) - _MAX_SAMPLES)
+        if drop > 0:
+            del self._times[:drop]
+            del self._values[:drop]
+
+    def bracket(self, t_ns: int) -> tuple[int, int, float]:
+        """Indices (i, j) around ``t_ns`` and the fraction between them (i == j at the ends)."""
+        n = len(self._times)
+        j = bisect.bisect_left(self._times, t_ns)
+        if j == 0:
+            return 0, 0, 0.0
+        if j >= n:
+            return n - 1, n - 1, 0.0
+        i = j - 1
+        t0, t1 = self._times[i], self._times[j]
+        return i, j, (t_ns - t0) / (t1 - t0)
+
+    def time(self, i: int) -> int:
+        return self._times[i]
+
+    def value(self, i: int) -> Float64Array:
+        return self._values[i]
+
+
+class AttitudeHistory:
+    """Body FRD -> local NED attitude over time; identity (level, north-facing) when empty."""
+
+    __slots__ = ("_series",)
+
+    def __init__(self, history_ns: int) -> None:
+        self._series = _Series(history_ns)
+
+    def __len__(self) -> int:
+        return len(self._series)
+
+    def push(self, s: AttitudeSample) -> bool:
+        """Add a sample; ``False`` (refused) when it is not a finite, non-zero quaternion."""
+        q = np.asarray(s.q_body_to_ned, dtype=np.float64)
+        n = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
+        if not math.isfinite(n) or n < 1e-6:
+            return False
+        self._series.insert(s.host_time_ns, q / n)
+        return True
+
+    def quaternion(self, t_ns: int) -> Float64Array:  # (4,)
+        """Attitude at ``t_ns`` (slerp between samples, held at the ends)."""
+        if not len(self._series):
+            return np.array([1.0, 0.0, 0.0, 0.0])
+        i, j, f = self._series.bracket(t_ns)
+        if i == j:
+            return self._series.value(i)
+        return quaternion_slerp(self._series.value(i), self._series.value(j), f)
+
+    def matrix(self, t_ns: int) -> Float64Array:  # (3, 3), R @ v_body = v_ned
+        """Rotation matrix body FRD -> local NED at ``t_ns``."""
+        if not len(self._series):
+            return np.eye(3)
+        return quaternion_to_matrix(self.quaternion(t_ns))
+
+
+class PositionHistory:
+    """Our LOCAL_POSITION_NED over time; ``None`` when empty."""
+
+    __slots__ = ("_series",)
+
+    def __init__(self, history_ns: int) -> None:
+        self._series = _Series(history_ns)
+
+    def __len__(self) -> int:
+        return len(self._series)
+
+    def push(self, s: OwnPositionSample) -> bool:
+        """Add a sample (position and velocity); ``False`` when the position is not finite.
+
+        A non-finite velocity is taken as zero (only extrapolation uses it).
+        """
+        v = np.array([*s.position_ned_m, *s.velocity_ned_m_s], dtype=np.float64)
+        if v.shape != (6,) or not np.all(np.isfinite(v[:3])):
+            return False
+        v[3:] = np.where(np.isfinite(v[3:]), v[3:], 0.0)
+        self._series.insert(s.host_time_ns, v)
+        return True
+
+    def position(self, t_ns: int) -> Float64Array | None:  # (3,)
+        """Our position at ``t_ns`` in local NED, metres."""
+        if not len(self._series):
+            return None
+        i, j, f = self._series.bracket(t_ns)
+        a = self._series.value(i)
+        if i != j:
+            b = self._series.value(j)
+            out: Float64Array = a[:3] + f * (b[:3] - a[:3])
+            return out
+        dt_ns = t_ns - self._series.time(i)
+        if dt_ns > 0:
+            dt_s = min(dt_ns, _MAX_EXTRAPOLATION_NS) * 1e-9
+            ext: Float64Array = a[:3] + dt_s * a[3:]
+            return ext
+        held: Float64Array = a[:3].copy()
+        return held
+
+
+class AltitudeHistory:
+    """Our altitude (positive up) over time."""
+
+    __slots__ = ("_max_gap_ns", "_series")
+
+    def __init__(self, history_ns: int, max_gap_ns: int) -> None:
+        self._series = _Series(history_ns)
+        self._max_gap_ns = max_gap_ns
+
+    def __len__(self) -> int:
+        return len(self._series)
+
+    def push(self, s: AltitudeSample) -> bool:
+        """Add a sample; ``False`` when it is not finite."""
+        if not math.isfinite(s.altitude_m):
+            return False
+        self._series.insert(s.host_time_ns, np.array([s.altitude_m]))
+        return True
+
+    def altitude(self, t_ns: int) -> float | None:
+        """Our altitude at ``t_ns``, or ``None`` without a sample within ``max_gap_ns``."""
+        if not len(self._series):
+            return None
+        i, j, f = self._series.bracket(t_ns)
+        if i == j:
+            if abs(t_ns - self._series.time(i)) > self._max_gap_ns:
+                return None
+            return float(self._series.value(i)[0])
+        a = float(self._series.value(i)[0])
+        b = float(self._series.value(j)[0])
+        return a + f * (b - a)

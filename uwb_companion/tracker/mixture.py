@@ -1,0 +1,279 @@
+"""The per-neighbour filter: a range-parametrised EKF (a Gaussian mixture of Cartesian EKFs).
+
+Stage: pure maths of the tracker, vectorised over the K components of one track.
+
+Why this filter
+---------------
+One UWB packet gives a precise direction and, beyond a few metres, almost no range (paper §3.2,
+§4.1: the hyperbolas' intersection is an oblong area along the line of sight). A single Cartesian
+EKF started at a guessed range with a huge range variance linearises the bearing measurement at
+the wrong range and becomes overconfident (the classic bearings-only instability). The
+range-parametrised EKF (Peach, IEE Proc. Radar Sonar Navig. 142(2), 1995) splits the range
+interval ``[r_min, r_max]`` into K geometric sub-intervals, one EKF each: every component then
+has a small coefficient of variation ``σ_r / r`` (≈ 0.22 for 8 components over 0.5-50 m), where
+its linearisation holds. Each component gets the same measurements; the weights follow the
+measurement likelihoods. While range is unobservable the weights stay at their prior and the
+mixture's range spread is honest; once parallax (our own motion), a near-field range or the
+altitude difference makes range observable, the weights concentrate and unlikely components are
+pruned, so the cost falls to about one EKF.
+
+State (local NED, gravity-aligned, origin of the autopilot's LOCAL_POSITION_NED)
+-------------------------------------------------------------------------------
+``x = [p (3), v (3), b (1)]``: the neighbour's position and velocity in local NED, and the bias of
+its known altitude (used only with the altitude source). Our own position ``o(t)`` is a known
+input, so the relative position is ``r = p - o(t)``: our motion moves ``o`` and changes the
+bearing to a fixed ``p``, which is exactly bearing parallax; a hovering neighbour keeps
+``v ≈ 0`` whatever we do.
+
+Motion model (white acceleration, Bar-Shalom §6.2.2; Gauss-Markov bias)::
+
+    p' = p + dt v,  v' = v,  b' = φ b,  φ = exp(-dt / τ_b)                     (1)
+    Q_pv = q [[dt³/3 I, dt²/2 I], [dt²/2 I, dt I]],  q = σ_a²;  Q_b = σ_b² (1 - φ²)   (2)
+
+Measurements (each component k linearised at its own mean)::
+
+    bearing  (range not valid): y = -Eᵀ h(x),  h = r/|r|,  H = Eᵀ (I - h hᵀ) / |r|   (3)
+             E: 3×2 orthonormal basis ⟂ the measured direction u; R: 2×2 angular covariance
+    position (range valid):     y = z - (p - o),  H = [I 0 0],  R = solver covariance    (4)
+    altitude:                   y = z - (p_z - o_z + b),  z = our altitude - its altitude  (5)
+
+Update (Joseph form keeps P symmetric positive semi-definite)::
+
+    S = H P Hᵀ + R,  K = P Hᵀ S⁻¹,  x += K y,  P = (I - K H) P (I - K H)ᵀ + K R Kᵀ       (6)
+    d² = yᵀ S⁻¹ y (Mahalanobis),  log w_k += -½ (d² + log det S), normalised            (7)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from uwb_companion.model import BoolArray, Float64Array
+
+__all__ = [
+    "STATE_DIM",
+    "Mixture",
+    "bearing_model",
+    "init_from_bearing",
+    "init_from_position",
+    "moments",
+    "predict",
+    "prune",
+    "tangent_basis",
+    "update",
+]
+
+STATE_DIM: Final = 7
+_MIN_RANGE_M: Final = 0.05
+_PRUNE_WEIGHT: Final = 1e-4
+_I7: Final = np.eye(STATE_DIM)
+
+
+@dataclass(slots=True, eq=False)
+class Mixture:
+    """K weighted Gaussian components: means ``x`` (K, 7), covariances ``P`` (K, 7, 7)."""
+
+    x: Float64Array  # (K, 7)
+    P: Float64Array  # (K, 7, 7)
+    log_w: Float64Array  # (K,) normalised: logsumexp = 0
+
+    def copy(self) -> Mixture:
+        return Mixture(x=self.x.copy(), P=self.P.copy(), log_w=self.log_w.copy())
+
+    @property
+    def weights(self) -> Float64Array:  # (K,)
+        w: Float64Array = np.exp(self.log_w)
+        return w
+
+
+def tangent_basis(u: Float64Array) -> Float64Array:  # (3,) -> (3, 2)
+    """Two orthonormal vectors perpendicular to the unit vector ``u`` (columns)."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(u, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+    out: Float64Array = np.stack([e1, e2], axis=1)
+    return out
+
+
+def _prior_tail(
+    k: int, speed_std_m_s: float, bias_std_m: float
+) -> tuple[Float64Array, Float64Array]:
+    x = np.zeros((k, STATE_DIM))
+    P = np.zeros((k, STATE_DIM, STATE_DIM))
+    P[:, 3:6, 3:6] = np.eye(3) * speed_std_m_s**2
+    P[:, 6, 6] = bias_std_m**2
+    return x, P
+
+
+def init_from_bearing(
+    own_ned_m: Float64Array,
+    u_ned: Float64Array,
+    basis_ned: Float64Array,
+    angle_cov_rad2: Float64Array,
+    *,
+    range_min_m: float,
+    range_max_m: float,
+    components: int,
+    speed_std_m_s: float,
+    bias_std_m: float,
+) -> Mixture:
+    """A track from one direction-only packet: K components spread in range along ``u_ned``.
+
+    Component k covers ``[b_k, b_k+1]`` with ``b_k = r_min (r_max/r_min)^(k/K)``: mean at its
+    middle, range std its width / √12 (a uniform interval's), cross-range covariance the
+    measurement's angular covariance scaled by the range². Prior weights are equal
+    (log-uniform in range: no range scale is preferred).
+    """
+    b = range_min_m * (range_max_m / range_min_m) ** (np.arange(components + 1) / components)
+    r = 0.5 * (b[:-1] + b[1:])
+    sr = (b[1:] - b[:-1]) / math.sqrt(12.0)
+    x, P = _prior_tail(components, speed_std_m_s, bias_std_m)
+    x[:, :3] = own_ned_m + r[:, None] * u_ned
+    cross = basis_ned @ angle_cov_rad2 @ basis_ned.T  # (3, 3) per rad² of angle
+    along = np.outer(u_ned, u_ned)
+    P[:, :3, :3] = sr[:, None, None] ** 2 * along + r[:, None, None] ** 2 * cross
+    log_w = np.full(components, -math.log(components))
+    return Mixture(x=x, P=P, log_w=log_w)
+
+
+def init_from_position(
+    own_ned_m: Float64Array,
+    z_ned_m: Float64Array,
+    cov_ned_m2: Float64Array,
+    *,
+    speed_std_m_s: float,
+    bias_std_m: float,
+) -> Mixture:
+    """A track from one packet with a valid range: one component at the solver's position."""
+    x, P = _prior_tail(1, speed_std_m_s, bias_std_m)
+    x[0, :3] = own_ned_m + z_ned_m
+    P[0, :3, :3] = cov_ned_m2
+    return Mixture(x=x, P=P, log_w=np.zeros(1))
+
+
+def predict(
+    m: Mixture, dt_s: float, accel_noise_m_s2: float, bias_std_m: float, bias_tau_s: float
+) -> None:
+    """Propagate every component by ``dt_s`` (equations 1-2), in place. ``dt_s`` >= 0."""
+    if dt_s <= 0.0:
+        return
+    F = np.eye(STATE_DIM)
+    F[0:3, 3:6] = np.eye(3) * dt_s
+    phi = math.exp(-dt_s / bias_tau_s)
+    F[6, 6] = phi
+    q = accel_noise_m_s2**2
+    Q = np.zeros((STATE_DIM, STATE_DIM))
+    Q[0:3, 0:3] = np.eye(3) * (q * dt_s**3 / 3.0)
+    Q[0:3, 3:6] = Q[3:6, 0:3] = np.eye(3) * (q * dt_s**2 / 2.0)
+    Q[3:6, 3:6] = np.eye(3) * (q * dt_s)
+    Q[6, 6] = bias_std_m**2 * (1.0 - phi * phi)
+    m.x = m.x @ F.T
+    P = F @ m.P @ F.T + Q
+    m.P = 0.5 * (P + np.swapaxes(P, 1, 2))
+
+
+def bearing_model(
+    m: Mixture, own_ned_m: Float64Array, u_ned: Float64Array, basis_ned: Float64Array
+) -> tuple[Float64Array, Float64Array, BoolArray]:
+    """Residuals (K, 2), Jacobians (K, 2, 7) and a validity mask (K,) for equation 3.
+
+    A component whose predicted direction is more than 90° from the measured one is invalid
+    (the tangent-plane residual would fold over).
+    """
+    r = m.x[:, :3] - own_ned_m
+    n = np.maximum(np.linalg.norm(r, axis=1), _MIN_RANGE_M)
+    h = r / n[:, None]
+    eh = h @ basis_ned  # (K, 2) = Eᵀ h
+    y: Float64Array = -eh
+    H = np.zeros((m.x.shape[0], 2, STATE_DIM))
+    H[:, :, :3] = (basis_ned.T[None, :, :] - eh[:, :, None] * h[:, None, :]) / n[:, None, None]
+    valid: BoolArray = (h @ u_ned) > 0.0
+    return y, H, valid
+
+
+def update(
+    m: Mixture,
+    y: Float64Array,  # (K, d)
+    H: Float64Array,  # (K, d, 7)
+    R: Float64Array,  # (d, d)
+    gate_d2: float,
+    valid: BoolArray | None = None,  # (K,)
+) -> tuple[bool, float]:
+    """Equations 6-7 on every component, in place, if the measurement passes the gate.
+
+    The gate: at least one component (with weight ≥ 1e-3 of the largest, and valid) has
+    ``d² <= gate_d2``. Returns ``(accepted, smallest d²)``; a rejected measurement leaves the
+    mixture unchanged.
+    """
+    PHt = m.P @ np.swapaxes(H, 1, 2)  # (K, 7, d)
+    S = H @ PHt + R
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    try:
+        S_inv = np.linalg.inv(S)
+        sign, logdet = np.linalg.slogdet(S)
+    except np.linalg.LinAlgError:
+        return False, math.inf
+    d2 = np.einsum("ki,kij,kj->k", y, S_inv, y)
+    ok = np.isfinite(d2) & (sign > 0)
+    if valid is not None:
+        ok &= valid.astype(bool)
+    w = m.log_w
+    considered = ok & (w >= w.max() - math.log(1e3))
+    d2_min = float(np.min(d2[considered])) if np.any(considered) else math.inf
+    if not d2_min <= gate_d2:
+        return False, d2_min
+    Kg = PHt @ S_inv  # (K, 7, d)
+    x = m.x + np.einsum("kij,kj->ki", Kg, y)
+    IKH = _I7 - Kg @ H
+    P = IKH @ m.P @ np.swapaxes(IKH, 1, 2) + Kg @ R @ np.swapaxes(Kg, 1, 2)
+    P = 0.5 * (P + np.swapaxes(P, 1, 2))
+    log_w = np.where(ok, w - 0.5 * (d2 + logdet), -np.inf)
+    top = float(np.max(log_w))
+    log_w = log_w - (top + math.log(float(np.sum(np.exp(log_w - top)))))
+    good = np.isfinite(log_w) & np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
+    if not np.any(good):
+        return False, d2_min
+    m.x, m.P, m.log_w = x, P, log_w
+    if not np.all(good):
+        _keep(m, good)
+    return True, d2_min
+
+
+def _keep(m: Mixture, keep: BoolArray) -> None:
+    m.x, m.P, lw = m.x[keep], m.P[keep], m.log_w[keep]
+    top = float(np.max(lw))
+    m.log_w = lw - (top + math.log(float(np.sum(np.exp(lw - top)))))
+
+
+def prune(m: Mixture, min_weight: float = _PRUNE_WEIGHT) -> None:
+    """Drop components whose weight fell below ``min_weight`` (at least one stays)."""
+    keep = m.log_w >= math.log(min_weight)
+    if not np.all(keep):
+        if not np.any(keep):
+            keep = m.log_w == m.log_w.max()
+        _keep(m, keep)
+
+
+def moments(m: Mixture) -> tuple[Float64Array, Float64Array]:  # (7,), (7, 7)
+    """Mean and covariance of the mixture (moment matching)."""
+    w = m.weights
+    mean: Float64Array = w @ m.x
+    d = m.x - mean
+    cov: Float64Array = np.einsum("k,kij->ij", w, m.P) + (d.T * w) @ d
+    cov = 0.5 * (cov + cov.T)
+    return mean, cov
+
+
+def range_moments(m: Mixture, own_ned_m: Float64Array, range_m: float) -> float:
+    """Std of the range about ``range_m``: within-component (along each line of sight) and
+    between-component spread."""
+    r = m.x[:, :3] - own_ned_m
+    n = np.maximum(np.linalg.norm(r, axis=1), _MIN_RANGE_M)
+    u = r / n[:, None]
+    var_k = np.einsum("ki,kij,kj->k", u, m.P[:, :3, :3], u)
+    var = float(m.weights @ (var_k + (n - range_m) ** 2))
+    return math.sqrt(max(var, 0.0))

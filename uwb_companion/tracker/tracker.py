@@ -1,0 +1,413 @@
+"""Stage 4: solver ``Solutions`` -> one fused ``Track`` per neighbour.
+
+Pure and synchronous: time comes in as arguments (host monotonic ns), never from a clock.
+
+Inputs
+    - ``push_attitude`` / ``push_position`` / ``push_altitude``: our attitude (body FRD -> local
+      NED), LOCAL_POSITION_NED and altitude from the autopilot link, kept as short histories and
+      interpolated at each packet's time.
+    - ``update(emitter_ids, host_time_ns, sol)``: solver rows, one per packet.
+Outputs
+    - ``update`` returns the tracks it changed (at their packet's time);
+    - ``tracks(now_ns)`` predicts every live track to ``now_ns`` and drops those silent for
+      ``timeout_s``. Positions are relative to us, in local NED and in body FRD (rotated with our
+      attitude at ``now_ns``), with their covariances.
+
+The filter (``mixture``): a range-parametrised EKF in local NED, its state the neighbour's
+position and velocity (our own position is a known input, so our motion is bearing parallax).
+Per packet it fuses either the direction (range not valid: a 2-D bearing measurement with the
+solver's angular covariance; the solver's very elongated position covariance is never used as a
+3-D measurement) or the position (range valid: with the solver's full covariance), then our
+altitude difference to a neighbour of known altitude when enabled. Every measurement is gated by
+its Mahalanobis distance. The track id is the emitter id. Without any attitude sample the
+attitude is the identity (level, facing north); without position samples (or with
+``use_own_motion`` off) our position is taken as fixed at the origin.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+from scipy.stats import chi2
+
+from uwb_companion.config import TrackerConfig
+from uwb_companion.model import (
+    AltitudeSample,
+    AttitudeSample,
+    Float64Array,
+    OwnPositionSample,
+    Solutions,
+    Track,
+)
+from uwb_companion.tracker import mixture as mx
+from uwb_companion.tracker.history import AltitudeHistory, AttitudeHistory, PositionHistory
+
+__all__ = ["Tracker"]
+
+_logger = logging.getLogger(__name__)
+
+_OUT_OF_ORDER_NS: Final = 100_000_000
+"""A packet older than its track's state by up to this is fused at the state's time."""
+_ALTITUDE_MAX_GAP_NS: Final = 1_000_000_000
+_COUNTERS: Final = (
+    "packets",
+    "fused",
+    "fused_bearing",
+    "fused_position",
+    "fused_altitude",
+    "gated",
+    "gated_altitude",
+    "skipped_not_ok",
+    "skipped_invalid",
+    "out_of_order",
+    "created",
+    "reinitialised",
+    "dropped",
+    "bad_attitude",
+    "bad_position",
+    "bad_altitude",
+)
+
+
+@dataclass(slots=True, eq=False)
+class _TrackState:
+    emitter_id: int
+    mix: mx.Mixture
+    t_ns: int
+    created_ns: int
+    last_update_ns: int
+    packets_fused: int
+    receivers_used: int
+    gated_in_row: int = 0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _Measurement:
+    u_ned: Float64Array  # (3,)
+    basis_ned: Float64Array  # (3, 2)
+    angle_cov_rad2: Float64Array  # (2, 2)
+    position_ned_m: Float64Array | None  # (3,) when the range is valid
+    cov_ned_m2: Float64Array | None  # (3, 3)
+    receivers_used: int
+
+
+class Tracker:
+    """Per-neighbour fusion of solver outputs; see the module docstring.
+
+    Parameters
+    ----------
+    cfg : TrackerConfig
+        The ``[tracker]`` section.
+    neighbour_altitude_m : mapping of emitter id -> altitude, optional
+        Known neighbour altitudes (same reference as our ``AltitudeSample``); merged over
+        ``cfg.neighbour_altitude_m``. Used when ``cfg.use_altitude``.
+    """
+
+    def __init__(
+        self, cfg: TrackerConfig, *, neighbour_altitude_m: Mapping[int, float] | None = None
+    ) -> None:
+        self._cfg = cfg
+        alts = {int(k): float(v) for k, v in cfg.neighbour_altitude_m.items()}
+        if neighbour_altitude_m is not None:
+            for k, v in neighbour_altitude_m.items():
+                if not math.isfinite(v):
+                    raise ValueError(f"neighbour_altitude_m[{k}] must be finite, got {v}")
+                alts[int(k)] = float(v)
+        self._neighbour_alt = alts
+        history_ns = int(cfg.history_s * 1e9)
+        self._attitude = AttitudeHistory(history_ns)
+        self._position = PositionHistory(history_ns)
+        self._altitude = AltitudeHistory(history_ns, _ALTITUDE_MAX_GAP_NS)
+        self._tracks: dict[int, _TrackState] = {}
+        self._counters = dict.fromkeys(_COUNTERS, 0)
+        p = cfg.gate_probability
+        self._gate_d2 = {d: float(chi2.ppf(p, d)) for d in (1, 2, 3)}
+        self._coast_ns = int(cfg.coast_after_s * 1e9)
+        self._timeout_ns = int(cfg.timeout_s * 1e9)
+        self._floor2 = cfg.angle_noise_floor_rad**2
+
+    # -- own state ------------------------------------------------------------------------
+
+    def push_attitude(self, s: AttitudeSample) -> None:
+        """Our attitude (body FRD -> local NED) at ``s.host_time_ns``."""
+        if not self._attitude.push(s):
+            self._counters["bad_attitude"] += 1
+
+    def push_position(self, s: OwnPositionSample) -> None:
+        """Our LOCAL_POSITION_NED at ``s.host_time_ns``."""
+        if not self._position.push(s):
+            self._counters["bad_position"] += 1
+
+    def push_altitude(self, s: AltitudeSample) -> None:
+        """Our altitude (positive up) at ``s.host_time_ns``."""
+        if not self._altitude.push(s):
+            self._counters["bad_altitude"] += 1
+
+    def counters(self) -> dict[str, int]:
+        """Every counter, plus ``tracks`` (live tracks now)."""
+        out = dict(self._counters)
+        out["tracks"] = len(self._tracks)
+        return out
+
+    # -- packets --------------------------------------------------------------------------
+
+    def update(
+        self, emitter_ids: Sequence[int], host_time_ns: Sequence[int], sol: Solutions
+    ) -> list[Track]:
+        """Fuse solver rows (row i: packet of ``emitter_ids[i]`` at ``host_time_ns[i]``).
+
+        Rows are processed in time order. Rows with ``ok`` False or non-finite values are
+        skipped (counted). Returns one ``Track`` per neighbour changed by this call, at the time
+        of its last packet here, in emitter-id order.
+        """
+        n = len(sol)
+        if len(emitter_ids) != n or len(host_time_ns) != n:
+            raise ValueError(
+                f"update: {len(emitter_ids)} emitter ids and {len(host_time_ns)} times for "
+                f"{n} solutions; expected one each"
+            )
+        order = sorted(range(n), key=lambda i: int(host_time_ns[i]))
+        changed: dict[int, _TrackState] = {}
+        for i in order:
+            self._counters["packets"] += 1
+            eid, t_ns = int(emitter_ids[i]), int(host_time_ns[i])
+            if not bool(sol.ok[i]):
+                self._counters["skipped_not_ok"] += 1
+                continue
+            meas = self._measurement(sol, i, t_ns)
+            if meas is None:
+                self._counters["skipped_invalid"] += 1
+                continue
+            st = self._fuse(eid, t_ns, meas)
+            if st is not None:
+                changed[eid] = st
+        return [
+            self._to_track(changed[k], changed[k].t_ns, changed[k].mix) for k in sorted(changed)
+        ]
+
+    def tracks(self, now_ns: int) -> list[Track]:
+        """Every live track predicted to ``now_ns`` (timed-out ones are dropped first)."""
+        for eid in [
+            e for e, st in self._tracks.items() if now_ns - st.last_update_ns > self._timeout_ns
+        ]:
+            del self._tracks[eid]
+            self._counters["dropped"] += 1
+        out: list[Track] = []
+        for eid in sorted(self._tracks):
+            st = self._tracks[eid]
+            mix = st.mix
+            if now_ns > st.t_ns:
+                mix = mix.copy()
+                self._predict(mix, (now_ns - st.t_ns) * 1e-9)
+            out.append(self._to_track(st, max(now_ns, st.t_ns), mix))
+        return out
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _own(self, t_ns: int) -> Float64Array:
+        if self._cfg.use_own_motion:
+            p = self._position.position(t_ns)
+            if p is not None:
+                return p
+        return np.zeros(3)
+
+    def _predict(self, mix: mx.Mixture, dt_s: float) -> None:
+        c = self._cfg
+        mx.predict(mix, dt_s, c.accel_noise_m_s2, c.altitude_std_m, c.altitude_correlation_s)
+
+    def _measurement(self, sol: Solutions, i: int, t_ns: int) -> _Measurement | None:
+        """The packet's measurement in local NED, or ``None`` when its values are unusable."""
+        d = np.asarray(sol.direction[i], dtype=np.float64)
+        nd = float(np.linalg.norm(d))
+        if d.shape != (3,) or not math.isfinite(nd) or not 0.5 < nd < 1.5:
+            return None
+        u_body = d / nd
+        basis_body = mx.tangent_basis(u_body)
+        cov = np.asarray(sol.covariance_m2[i], dtype=np.float64)
+        rng = float(sol.range_m[i])
+        cov_ok = cov.shape == (3, 3) and bool(np.all(np.isfinite(cov)))
+        ang: Float64Array | None = None
+        if cov_ok and math.isfinite(rng) and rng > 0.0:
+            a = basis_body.T @ cov @ basis_body / rng**2
+            a = 0.5 * (a + a.T)
+            if _is_pd(a):
+                ang = a
+        if ang is None:
+            s = float(sol.angle_std_rad[i])
+            if not math.isfinite(s) or s <= 0.0:
+                return None
+            ang = np.eye(2) * s * s
+        ang = ang + np.eye(2) * self._floor2
+        Rb = self._attitude.matrix(t_ns)
+        pos_ned: Float64Array | None = None
+        cov_ned: Float64Array | None = None
+        if bool(sol.range_valid[i]) and cov_ok:
+            pos = np.asarray(sol.position_m[i], dtype=np.float64)
+            c = 0.5 * (cov + cov.T)
+            if pos.shape == (3,) and bool(np.all(np.isfinite(pos))) and _is_pd(c):
+                pos_ned = Rb @ pos
+                cov_ned = Rb @ c @ Rb.T
+        used = int(sol.receivers_used[i]) if len(sol.receivers_used) > i else 0
+        return _Measurement(
+            u_ned=Rb @ u_body,
+            basis_ned=Rb @ basis_body,
+            angle_cov_rad2=ang,
+            position_ned_m=pos_ned,
+            cov_ned_m2=cov_ned,
+            receivers_used=used,
+        )
+
+    def _new_mixture(self, own: Float64Array, m: _Measurement) -> mx.Mixture:
+        c = self._cfg
+        if m.position_ned_m is not None and m.cov_ned_m2 is not None:
+            return mx.init_from_position(
+                own,
+                m.position_ned_m,
+                m.cov_ned_m2,
+                speed_std_m_s=c.initial_speed_std_m_s,
+                bias_std_m=c.altitude_std_m,
+            )
+        return mx.init_from_bearing(
+            own,
+            m.u_ned,
+            m.basis_ned,
+            m.angle_cov_rad2,
+            range_min_m=c.range_prior_min_m,
+            range_max_m=c.range_prior_max_m,
+            components=c.range_components,
+            speed_std_m_s=c.initial_speed_std_m_s,
+            bias_std_m=c.altitude_std_m,
+        )
+
+    def _fuse(self, eid: int, t_ns: int, m: _Measurement) -> _TrackState | None:
+        own = self._own(t_ns)
+        st = self._tracks.get(eid)
+        if st is not None and t_ns - st.last_update_ns > self._timeout_ns:
+            del self._tracks[eid]
+            self._counters["dropped"] += 1
+            st = None
+        if st is None:
+            mix = self._new_mixture(own, m)
+            st = _TrackState(
+                emitter_id=eid,
+                mix=mix,
+                t_ns=t_ns,
+                created_ns=t_ns,
+                last_update_ns=t_ns,
+                packets_fused=1,
+                receivers_used=m.receivers_used,
+            )
+            self._tracks[eid] = st
+            self._counters["created"] += 1
+            self._counters["fused"] += 1
+            self._fuse_altitude(st, t_ns, own)
+            return st
+        if t_ns < st.t_ns:
+            if st.t_ns - t_ns > _OUT_OF_ORDER_NS:
+                self._counters["out_of_order"] += 1
+                return None
+        else:
+            self._predict(st.mix, (t_ns - st.t_ns) * 1e-9)
+            st.t_ns = t_ns
+        if m.position_ned_m is not None and m.cov_ned_m2 is not None:
+            y = m.position_ned_m - (st.mix.x[:, :3] - own)
+            H = np.zeros((st.mix.x.shape[0], 3, mx.STATE_DIM))
+            H[:, :, :3] = np.eye(3)
+            ok, _ = mx.update(st.mix, y, H, m.cov_ned_m2, self._gate_d2[3])
+            kind = "fused_position"
+        else:
+            y, H, valid = mx.bearing_model(st.mix, own, m.u_ned, m.basis_ned)
+            ok, _ = mx.update(st.mix, y, H, m.angle_cov_rad2, self._gate_d2[2], valid)
+            kind = "fused_bearing"
+        if not ok:
+            self._counters["gated"] += 1
+            st.gated_in_row += 1
+            if st.gated_in_row < self._cfg.reinit_after_gated:
+                return None
+            _logger.debug("track %d: %d packets gated in a row, restarting", eid, st.gated_in_row)
+            st.mix = self._new_mixture(own, m)
+            st.created_ns = t_ns
+            st.packets_fused = 0
+            st.gated_in_row = 0
+            self._counters["reinitialised"] += 1
+        else:
+            st.gated_in_row = 0
+            self._counters[kind] += 1
+        mx.prune(st.mix)
+        st.packets_fused += 1
+        st.last_update_ns = max(st.last_update_ns, t_ns)
+        st.receivers_used = m.receivers_used
+        self._counters["fused"] += 1
+        self._fuse_altitude(st, t_ns, own)
+        return st
+
+    def _fuse_altitude(self, st: _TrackState, t_ns: int, own: Float64Array) -> None:
+        """Equation 5: our altitude minus the neighbour's known one is its relative down."""
+        if not self._cfg.use_altitude:
+            return
+        alt_n = self._neighbour_alt.get(st.emitter_id)
+        if alt_n is None:
+            return
+        alt_own = self._altitude.altitude(t_ns)
+        if alt_own is None:
+            return
+        z = alt_own - alt_n
+        k = st.mix.x.shape[0]
+        y = (z - (st.mix.x[:, 2] - own[2] + st.mix.x[:, 6]))[:, None]
+        H = np.zeros((k, 1, mx.STATE_DIM))
+        H[:, 0, 2] = 1.0
+        H[:, 0, 6] = 1.0
+        R = np.array([[self._cfg.altitude_noise_m**2]])
+        ok, _ = mx.update(st.mix, y, H, R, self._gate_d2[1])
+        if ok:
+            self._counters["fused_altitude"] += 1
+            mx.prune(st.mix)
+        else:
+            self._counters["gated_altitude"] += 1
+
+    def _to_track(self, st: _TrackState, t_ns: int, mix: mx.Mixture) -> Track:
+        own = self._own(t_ns)
+        mean, cov = mx.moments(mix)
+        rel: Float64Array = mean[:3] - own
+        cov_ned: Float64Array = cov[:3, :3].copy()
+        Rb = self._attitude.matrix(t_ns)
+        pos_body: Float64Array = Rb.T @ rel
+        cov_body: Float64Array = Rb.T @ cov_ned @ Rb
+        cov_body = 0.5 * (cov_body + cov_body.T)
+        rng = float(np.linalg.norm(rel))
+        rng_std = mx.range_moments(mix, own, rng)
+        if rng > 1e-9:
+            e = mx.tangent_basis(rel / rng)
+            lam = float(np.linalg.eigvalsh(e.T @ cov_ned @ e)[-1])
+            ang_std = min(math.sqrt(max(lam, 0.0)) / rng, math.pi)
+        else:
+            ang_std = math.pi
+        return Track(
+            emitter_id=st.emitter_id,
+            host_time_ns=t_ns,
+            position_body_m=pos_body,
+            covariance_body_m2=cov_body,
+            position_ned_m=rel,
+            covariance_ned_m2=cov_ned,
+            range_m=rng,
+            range_std_m=rng_std,
+            angle_std_rad=ang_std,
+            range_valid=rng_std < self._cfg.range_valid_fraction * rng,
+            coasting=t_ns - st.last_update_ns > self._coast_ns,
+            packets_fused=st.packets_fused,
+            receivers_used=st.receivers_used,
+            last_update_ns=st.last_update_ns,
+        )
+
+
+def _is_pd(a: Float64Array) -> bool:
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        return False
+    return True
