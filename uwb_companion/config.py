@@ -72,6 +72,7 @@ class CanConfig:
     reopen_backoff_s: float = _f(0.25, gt=0)
     reopen_backoff_max_s: float = _f(5.0, gt=0)
     slcan_baudrate: int = _f(3_000_000, gt=0)
+    slcan_sleep_after_open_s: float = _f(0.0, ge=0, le=10)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

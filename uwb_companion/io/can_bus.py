@@ -1,0 +1,589 @@
+"""The CAN bus to the UWB board: python-can, built explicitly, read by a thread of our own.
+
+Stage: shell (threads, file descriptors, the host clock). Output: batches of
+:class:`~uwb_companion.model.RawCanFrame` (``host_time_ns`` = ``time.monotonic_ns()`` when read)
+for the pure board assembler.
+
+Why not ``can.Bus(...)`` + ``Notifier`` (pitfalls measured in ``notes/findings.md``):
+
+- ``can.Bus(interface=…, channel=…)`` still merges ``~/.canrc``, ``/etc/can.conf`` and the
+  ``CAN_*`` environment variables into the arguments (``can.util.load_config``): a stray file on
+  the drone could change the bus. :func:`open_bus` instantiates the interface class directly
+  with every argument from ``[can]``, so python-can never reads a config file or the environment.
+- ``Notifier`` + ``AsyncBufferedReader``: an unbounded queue, a reader thread that dies
+  silently (the consumer awaits forever), and a ``stop()`` that blocks the loop. :class:`CanReader`
+  drains ``recv`` in batches on its own thread into a *bounded, drop-oldest* buffer (counted),
+  wakes the loop with at most one ``call_soon_threadsafe`` per consumer drain (so even a stalled
+  loop cannot pile up callbacks: memory stays bounded), forwards a crash of the thread to the
+  consumer, stops without blocking the loop, and reopens a lost bus with exponential backoff.
+- Stock slcan (python-can 4.6) reads one byte per syscall (~0.7 k FD frames/s);
+  :class:`FastSlcanBus` reads what is waiting (tens of k frames/s) and survives garbage lines.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import select
+import threading
+import time
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any, Final
+
+import can
+from can.interfaces.slcan import slcanBus
+
+from uwb_companion.config import CanConfig
+from uwb_companion.errors import ConfigError, SourceError
+from uwb_companion.model import RawCanFrame
+
+__all__ = ["READER_COUNTER_NAMES", "CanReader", "FastSlcanBus", "message_to_frame", "open_bus"]
+
+_logger = logging.getLogger(__name__)
+
+_FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+# what python-can 4.6's slcanBus.set_bitrate accepts ("S0"-"S9", "Y2"/"Y5")
+_SLCAN_BITRATES: Final = frozenset(
+    (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
+)
+_SLCAN_DATA_BITRATES: Final = frozenset((2_000_000, 5_000_000))
+
+READER_COUNTER_NAMES: Final = (
+    "frames",
+    "batches",
+    "dropped_overflow",
+    "queue_high_water",
+    "error_frames",
+    "bus_lost",
+    "open_failures",
+    "reopens",
+    "sent",
+    "send_errors",
+    "send_dropped",
+    "slcan_bad_lines",
+    "bad_messages",
+)
+"""Every counter :meth:`CanReader.counters` reports."""
+
+
+# ------------------------------------------------------------------------------ slcan, fast
+
+
+class FastSlcanBus(slcanBus):
+    """slcan that reads every waiting byte per syscall, and never raises on a garbage line.
+
+    python-can 4.6.1's ``slcanBus._read`` reads one byte per ``read(1)`` call (~0.7 k FD
+    frames/s over a pty). Upstream fix: python-can PR #2028 (merged, not released in 4.6.1);
+    drop this subclass once a release with it is the minimum version.
+
+    Also: a line that is not a valid frame (noise while the adapter starts, a half line after a
+    reconnect) is counted in :attr:`bad_lines` and skipped, where the stock parser raises
+    ``ValueError`` out of ``recv``. ``fileno()`` is hidden, since this bus buffers lines and a
+    ``select`` on the fd would miss them. ``shutdown()`` tolerates an adapter that is already
+    gone (the stock one raises when the other end closed).
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        *,
+        tty_baudrate: int,
+        bitrate: int,
+        data_bitrate: int | None,
+        sleep_after_open: float = 0.0,
+        **kwargs: Any,
+    ) -> None:
+        self.bad_lines = 0
+        self._lines: collections.deque[bytes] = collections.deque()
+        self._rxbuf = bytearray()
+        super().__init__(
+            channel,
+            tty_baudrate=tty_baudrate,
+            bitrate=None,
+            sleep_after_open=sleep_after_open,
+            timeout=0.001,
+            **kwargs,
+        )
+        # set both rates in one close/set/open sequence: "C", "S8", "Y5" (FD), "O"
+        with can.exceptions.error_check(exception_type=can.CanInitializationError):
+            self.set_bitrate(bitrate, data_bitrate)
+        if data_bitrate:
+            self._can_protocol = can.CanProtocol.CAN_FD
+
+    def _fill(self, timeout: float | None) -> None:
+        """Read what is waiting (waiting up to ``timeout`` for the first byte) into lines."""
+        port = self.serialPortOrig
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with can.exceptions.error_check("Could not read from serial device"):
+                waiting = port.in_waiting
+                if waiting:
+                    chunk = port.read(waiting)
+                else:
+                    left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                    ready, _, _ = select.select([port.fileno()], [], [], min(left or 0.05, 0.05))
+                    # readable with nothing waiting = hang-up: pyserial's read raises then
+                    chunk = port.read(max(1, port.in_waiting)) if ready else b""
+            if chunk:
+                buf = self._rxbuf
+                buf += chunk
+                if b"\r" in chunk or b"\a" in chunk:
+                    start = 0
+                    for i, byte in enumerate(buf):
+                        if byte in (13, 7):
+                            self._lines.append(bytes(buf[start : i + 1]))
+                            start = i + 1
+                    del buf[:start]
+                    return
+            if deadline is not None and time.monotonic() >= deadline:
+                return
+
+    def _read(self, timeout: float | None) -> str | None:
+        # used by get_version() / get_serial_number(): same buffering as _recv_internal
+        if not self._lines:
+            self._fill(timeout)
+        if self._lines:
+            return self._lines.popleft().decode("ascii", errors="replace")
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if not self._lines:
+                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                self._fill(left)
+            while self._lines:
+                msg = self._parse(self._lines.popleft())
+                if msg is not None:
+                    return msg, False
+            if deadline is not None and time.monotonic() >= deadline:
+                return None, False
+
+    def _parse(self, line: bytes) -> can.Message | None:
+        kind = line[:1]
+        if kind in (b"\r", b"\a", b"z", b"Z", b"") or line[-1:] != b"\r":
+            return None  # acknowledgements and command answers
+        if kind not in (b"t", b"T", b"d", b"D", b"b", b"B", b"r", b"R"):
+            if not kind.isalpha():
+                self.bad_lines += 1
+            return None
+        ext = kind in (b"T", b"D", b"B", b"R")
+        fd = kind in (b"d", b"D", b"b", b"B")
+        remote = kind in (b"r", b"R")
+        n_id = 8 if ext else 3
+        try:
+            aid = int(line[1 : 1 + n_id], 16)
+            dlc = int(line[1 + n_id : 2 + n_id], 16)
+            length = _FD_LENGTHS[dlc] if fd else dlc
+            start = 2 + n_id
+            data = b"" if remote else bytes.fromhex(line[start : start + 2 * length].decode())
+        except (ValueError, IndexError, UnicodeDecodeError):
+            self.bad_lines += 1
+            return None
+        if (
+            (not fd and length > 8)
+            or (not ext and aid > 0x7FF)
+            or aid >= 1 << 29
+            or (not remote and len(data) != length)
+        ):
+            self.bad_lines += 1
+            return None
+        return can.Message(
+            arbitration_id=aid,
+            is_extended_id=ext,
+            timestamp=time.time(),  # python-can's own convention (wall clock)
+            is_remote_frame=remote,
+            is_fd=fd,
+            bitrate_switch=kind in (b"b", b"B"),
+            dlc=length,
+            data=data,
+            check=False,
+        )
+
+    def flush(self) -> None:
+        self._lines.clear()
+        self._rxbuf.clear()
+        super().flush()
+
+    def fileno(self) -> int:
+        raise NotImplementedError("FastSlcanBus buffers lines: do not select() on its fd")
+
+    def shutdown(self) -> None:
+        try:
+            super().shutdown()
+        except (can.CanError, OSError) as exc:
+            _logger.debug("slcan shutdown: adapter already gone (%s)", exc)
+            with contextlib.suppress(Exception):
+                self.serialPortOrig.close()
+
+
+# ------------------------------------------------------------------------------ open_bus
+
+
+def open_bus(cfg: CanConfig) -> can.BusABC:
+    """Open the bus ``[can]`` describes, passing every argument explicitly.
+
+    The interface class is instantiated directly (not ``can.Bus``), so python-can reads no
+    ``~/.canrc`` / ``/etc/can.conf`` / ``CAN_*`` environment variable.
+
+    - ``socketcan``: ``channel`` is the interface (``can0``); bit rates are the system's
+      (``ip link set can0 type can bitrate 1000000 dbitrate 5000000 fd on``), not ours.
+    - ``virtual``: ``channel`` names an in-process bus (tests, the simulator in-process).
+    - ``slcan``: ``channel`` is the serial device (or a pty / a stable symlink to one);
+      ``bitrate`` / ``data_bitrate`` are sent as ``S``/``Y`` commands.
+
+    Raises ``ConfigError`` for settings the interface cannot take, ``SourceError`` when the
+    bus cannot be opened (device absent, permissions…).
+    """
+    where = f"CAN {cfg.interface} channel {cfg.channel!r}"
+    if cfg.interface == "slcan":
+        if cfg.bitrate not in _SLCAN_BITRATES:
+            raise ConfigError(
+                f"{where}: [can].bitrate {cfg.bitrate} is not an slcan rate; expected one "
+                f"of {sorted(_SLCAN_BITRATES)}"
+            )
+        if cfg.fd and cfg.data_bitrate not in _SLCAN_DATA_BITRATES:
+            raise ConfigError(
+                f"{where}: [can].data_bitrate {cfg.data_bitrate} is not an slcan FD rate; "
+                f"expected one of {sorted(_SLCAN_DATA_BITRATES)}"
+            )
+    try:
+        if cfg.interface == "virtual":
+            from can.interfaces.virtual import VirtualBus
+
+            protocol = can.CanProtocol.CAN_FD if cfg.fd else can.CanProtocol.CAN_20
+            bus: can.BusABC = VirtualBus(
+                channel=cfg.channel, receive_own_messages=False, protocol=protocol
+            )
+        elif cfg.interface == "socketcan":
+            from can.interfaces.socketcan import SocketcanBus
+
+            bus = SocketcanBus(channel=cfg.channel, fd=cfg.fd, receive_own_messages=False)
+        else:
+            bus = FastSlcanBus(
+                cfg.channel,
+                tty_baudrate=cfg.slcan_baudrate,
+                bitrate=cfg.bitrate,
+                data_bitrate=cfg.data_bitrate if cfg.fd else None,
+                sleep_after_open=cfg.slcan_sleep_after_open_s,
+            )
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise SourceError(f"{where}: cannot open the bus: {exc}") from exc
+    return bus
+
+
+def message_to_frame(msg: can.Message, host_time_ns: int) -> RawCanFrame:
+    """python-can ``Message`` -> our record (host monotonic time, not the adapter's stamp)."""
+    return RawCanFrame(
+        arbitration_id=msg.arbitration_id,
+        data=bytes(msg.data),
+        host_time_ns=host_time_ns,
+        is_fd=msg.is_fd,
+        is_extended_id=msg.is_extended_id,
+        is_error_frame=msg.is_error_frame,
+        is_remote_frame=msg.is_remote_frame,
+        bitrate_switch=msg.bitrate_switch,
+    )
+
+
+def _safe_shutdown(bus: can.BusABC) -> None:
+    try:
+        bus.shutdown()
+    except (can.CanError, OSError, ValueError) as exc:
+        _logger.debug("CAN bus shutdown failed (already gone?): %s", exc)
+
+
+# ------------------------------------------------------------------------------ the reader
+
+
+class CanReader:
+    """Reads the bus on its own thread; the event loop awaits :meth:`get_batch`.
+
+    ``async with CanReader(cfg) as reader: frames = await reader.get_batch()``.
+
+    - Bounded: at most ``[can].rx_queue_frames`` frames wait; beyond that the oldest are
+      dropped and counted (``dropped_overflow``).
+    - The thread drains ``recv`` in batches (up to ``batch_max`` frames per handoff).
+    - Bus lost (``recv`` raises: adapter unplugged, pty closed, interface down) or bus not
+      openable: logged, counted (``bus_lost``, ``open_failures``), and reopened with exponential
+      backoff from ``reopen_backoff_s`` to ``reopen_backoff_max_s``; :attr:`connected` says
+      where it stands. The consumer keeps awaiting.
+    - A crash of the thread itself (a bug) reaches the consumer: :meth:`get_batch` raises
+      ``SourceError`` from it. :meth:`get_batch` also raises ``SourceError`` once closed.
+    - :meth:`aclose` never blocks the loop (the join runs in a worker thread).
+    - A ``ConfigError`` on the first open is raised by ``__aenter__`` / :meth:`start`.
+
+    ``bus_factory`` replaces :func:`open_bus` (tests inject failing buses).
+    """
+
+    def __init__(
+        self,
+        cfg: CanConfig,
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+        bus_factory: Callable[[CanConfig], can.BusABC] = open_bus,
+        batch_max: int = 4096,
+        poll_s: float = 0.05,
+    ) -> None:
+        self._cfg = cfg
+        self._loop = loop
+        self._factory = bus_factory
+        self._batch_max = batch_max
+        self._poll_s = poll_s
+        self._buf: collections.deque[RawCanFrame] = collections.deque(maxlen=cfg.rx_queue_frames)
+        self._lock = threading.Lock()
+        self._wake_pending = False
+        self._event: asyncio.Event | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus: can.BusABC | None = None
+        self._connected = False
+        self._closed = False
+        self._failure: BaseException | None = None
+        self._send_q: collections.deque[can.Message] = collections.deque(maxlen=256)
+        self._c: dict[str, int] = dict.fromkeys(READER_COUNTER_NAMES, 0)
+
+    # ------------------------------------------------------------------------- lifecycle
+
+    async def __aenter__(self) -> CanReader:
+        await self.start()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def start(self) -> None:
+        """Open the bus (in a worker thread) and start reading.
+
+        A ``ConfigError`` is raised; a bus that cannot be opened yet is retried by the thread.
+        """
+        if self._thread is not None:
+            raise RuntimeError("CanReader already started")
+        if self._loop is None:
+            self._loop = asyncio.get_running_loop()
+        self._event = asyncio.Event()
+        try:
+            self._bus = await asyncio.to_thread(self._factory, self._cfg)
+            self._connected = True
+            _logger.info("CAN bus open: %s %s", self._cfg.interface, self._cfg.channel)
+        except SourceError as exc:
+            self._c["open_failures"] += 1
+            _logger.warning("%s; retrying with backoff", exc)
+        self._thread = threading.Thread(target=self._run, name="can-reader", daemon=True)
+        self._thread.start()
+
+    async def aclose(self) -> None:
+        """Stop the thread and shut the bus down, without blocking the loop."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        thread = self._thread
+        if thread is not None:
+            await asyncio.to_thread(thread.join, max(2.0, 4 * self._poll_s))
+            if thread.is_alive():  # pragma: no cover - a driver stuck in recv
+                _logger.error("CAN reader thread did not stop in time")
+        elif self._bus is not None:
+            _safe_shutdown(self._bus)
+        if self._event is not None:
+            self._event.set()
+
+    # ------------------------------------------------------------------------- consumer side
+
+    @property
+    def connected(self) -> bool:
+        """The bus is open and reading."""
+        return self._connected
+
+    def counters(self) -> dict[str, int]:
+        """A copy of the counters (:data:`READER_COUNTER_NAMES`)."""
+        with self._lock:
+            return dict(self._c)
+
+    async def get_batch(self, max_frames: int | None = None) -> list[RawCanFrame]:
+        """Wait for frames and return every waiting one (at most ``max_frames``), oldest first.
+
+        Raises ``SourceError`` when the reader is closed, or from a crash of its thread.
+        """
+        event = self._event
+        if event is None:
+            raise SourceError("CanReader.get_batch() before start()")
+        while True:
+            with self._lock:
+                if self._buf:
+                    if max_frames is None or max_frames >= len(self._buf):
+                        out = list(self._buf)
+                        self._buf.clear()
+                    else:
+                        out = [self._buf.popleft() for _ in range(max_frames)]
+                    if not self._buf:
+                        self._wake_pending = False
+                        event.clear()
+                    return out
+                self._wake_pending = False
+                event.clear()
+            if self._failure is not None:
+                raise SourceError(f"CAN reader failed: {self._failure!r}") from self._failure
+            if self._closed:
+                raise SourceError("CAN reader closed")
+            await event.wait()
+
+    def send(self, arbitration_id: int, data: bytes, fd: bool) -> None:
+        """Queue a frame (e.g. BEACON_CONFIG) for the reader thread to send; never blocks.
+
+        Sent as soon as the bus is open (standard id; FD frames with bit-rate switch).
+        Failures are counted (``send_errors``) and logged; a full send queue drops the oldest
+        (``send_dropped``).
+        """
+        msg = can.Message(
+            arbitration_id=arbitration_id,
+            data=data,
+            is_extended_id=False,
+            is_fd=fd,
+            bitrate_switch=fd,
+        )
+        with self._lock:
+            if len(self._send_q) == self._send_q.maxlen:
+                self._c["send_dropped"] += 1
+            self._send_q.append(msg)
+
+    # ------------------------------------------------------------------------- thread side
+
+    def _wake(self) -> None:
+        if self._event is not None:
+            self._event.set()
+
+    def _deliver(self, batch: list[RawCanFrame]) -> None:
+        schedule = False
+        with self._lock:
+            buf = self._buf
+            cap = buf.maxlen or 0
+            over = len(buf) + len(batch) - cap
+            if over > 0:
+                self._c["dropped_overflow"] += over
+            buf.extend(batch)
+            self._c["frames"] += len(batch)
+            self._c["batches"] += 1
+            if len(buf) > self._c["queue_high_water"]:
+                self._c["queue_high_water"] = len(buf)
+            if not self._wake_pending:
+                self._wake_pending = True
+                schedule = True
+        if schedule and self._loop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._wake)
+            except RuntimeError:  # loop closed: nobody is listening any more
+                self._stop.set()
+
+    def _send_pending(self, bus: can.BusABC) -> None:
+        while True:
+            with self._lock:
+                if not self._send_q:
+                    return
+                msg = self._send_q.popleft()
+            try:
+                bus.send(msg, timeout=0.1)
+                with self._lock:
+                    self._c["sent"] += 1
+            except (can.CanError, OSError, ValueError) as exc:
+                with self._lock:
+                    self._c["send_errors"] += 1
+                _logger.warning("CAN send of 0x%03X failed: %s", msg.arbitration_id, exc)
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._c[name] += n
+
+    def _run(self) -> None:
+        try:
+            self._loop_body()
+        except Exception as exc:  # the one supervision point of this thread
+            _logger.exception("CAN reader thread crashed")
+            self._failure = exc
+            if self._loop is not None:
+                with contextlib.suppress(RuntimeError):
+                    self._loop.call_soon_threadsafe(self._wake)
+        finally:
+            self._connected = False
+            if self._bus is not None:
+                _safe_shutdown(self._bus)
+                self._bus = None
+
+    def _loop_body(self) -> None:
+        cfg = self._cfg
+        backoff = cfg.reopen_backoff_s
+        attempts = 0
+        batch_max = self._batch_max
+        convert = message_to_frame
+        clock = time.monotonic_ns
+        while not self._stop.is_set():
+            bus = self._bus
+            if bus is None:
+                if self._stop.wait(backoff):
+                    return
+                attempts += 1
+                try:
+                    bus = self._factory(cfg)
+                except SourceError as exc:
+                    self._count("open_failures")
+                    log = _logger.warning if attempts in (1, 10) else _logger.debug
+                    log("%s (attempt %d); retrying in %.2f s", exc, attempts, backoff)
+                    backoff = min(backoff * 2, cfg.reopen_backoff_max_s)
+                    continue
+                self._bus = bus
+                self._connected = True
+                self._count("reopens")
+                _logger.info(
+                    "CAN bus reopened: %s %s (after %d attempts)",
+                    cfg.interface,
+                    cfg.channel,
+                    attempts,
+                )
+                attempts = 0
+                backoff = cfg.reopen_backoff_s
+            try:
+                if self._send_q:
+                    self._send_pending(bus)
+                first = bus.recv(self._poll_s)
+                if first is None:
+                    continue
+                msgs = [first]
+                while len(msgs) < batch_max:
+                    msg = bus.recv(0.0)
+                    if msg is None:
+                        break
+                    msgs.append(msg)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._connected = False
+                self._count("bus_lost")
+                _logger.warning(
+                    "CAN bus lost (%s %s): %s; reopening with backoff from %.2f s",
+                    cfg.interface,
+                    cfg.channel,
+                    exc,
+                    cfg.reopen_backoff_s,
+                )
+                self._bus = None
+                _safe_shutdown(bus)
+                continue
+            batch: list[RawCanFrame] = []
+            for msg in msgs:
+                try:
+                    batch.append(convert(msg, clock()))
+                except ValueError:  # an id or length no CAN frame has: a driver oddity
+                    self._count("bad_messages")
+            errors = sum(1 for f in batch if f.is_error_frame)
+            if errors:
+                self._count("error_frames", errors)
+            if isinstance(bus, FastSlcanBus) and bus.bad_lines:
+                self._count("slcan_bad_lines", bus.bad_lines)
+                bus.bad_lines = 0
+            self._deliver(batch)
