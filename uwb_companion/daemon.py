@@ -314,10 +314,13 @@ class Daemon:
             if observer is not None:
                 observer(out, now_ns)
         # Drain what already queued, so a clean stop loses nothing that arrived.
-        for frames in reader.drain():
-            out = pipe.step(frames, time.monotonic_ns())
-            if rec is not None:
-                rec.record_step(out, time.monotonic_ns())
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(0.05):
+                frames = await reader.get_batch()
+                now_ns = time.monotonic_ns()
+                out = pipe.step(frames, now_ns)
+                if rec is not None:
+                    rec.record_step(out, now_ns)
 
     async def _stats_loop(self) -> None:
         interval = self._cfg.daemon.stats_interval_s
