@@ -1,0 +1,1 @@
+"""Tests of the MCAP recorder, the recording reader and the replay/inspect/export tools."""

@@ -1,0 +1,609 @@
+"""The MCAP recorder: every stage's products to disk, crash-safe and never in the way.
+
+Stage: shell (a writer thread and files). Inputs: ``StepOutputs`` of each pipeline step, MAVLink
+packets, 1 Hz diagnostics, simulator truth, scene snapshots. Output: MCAP files in
+``[recording].dir`` (topics and schemas in ``io/schemas.py`` and ``docs/recording.md``).
+
+Never in the way of control:
+- ``record_*`` only appends a reference to a bounded queue (counted in messages); encoding and
+  writing happen on the writer thread. A full queue drops the record and counts it.
+- Any ``OSError`` while writing (``ENOSPC`` above all) stops recording for good: later records
+  are dropped and counted, ``fault`` holds a one-line reason (the daemon sends it once as
+  STATUSTEXT via ``take_fault``) and ``counters()`` / ``/diagnostics`` show the state. The control
+  path is never raised into.
+
+Crash safety: files are written as ``NAME.mcap.part`` with chunks of at most
+``[recording].chunk_kib``; every ``flush_interval_s`` the open chunk is closed, the file flushed
+(and fsync'ed), so a crash loses about that much. A clean close writes the summary and renames
+to ``NAME.mcap``; ``start()`` first recovers leftover ``.part`` files into indexed MCAP.
+Files rotate by size and duration; the oldest recordings beyond ``keep_gb`` are deleted.
+
+Threading: call ``record_*`` from one thread (the event loop) or several; counts are guarded by
+a lock on the caller side and written only by the writer thread on the other.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import datetime
+import errno
+import json
+import logging
+import os
+import platform
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import IO, Any, Final, Literal
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from uwb_companion import __version__
+from uwb_companion.config import Config, RecordingConfig, config_to_dict
+from uwb_companion.io import schemas as sc
+from uwb_companion.io.mcap_source import recover_parts
+from uwb_companion.model import Float64Array, Track
+
+__all__ = ["FileOpener", "Recorder", "RecorderState", "build_metadata"]
+
+_logger = logging.getLogger(__name__)
+
+RecorderState = Literal["idle", "disabled", "recording", "stopped", "closed"]
+FileOpener = Callable[[Path], IO[bytes]]
+"""Opens a new recording file for binary writing (a test hook: a file that raises ENOSPC)."""
+
+_FILE_GLOB: Final = "*.mcap"
+_WAKE_MESSAGES: Final = 4096  # wake the writer early once this many messages wait
+_IDLE_WAIT_S: Final = 0.05  # writer drains at least this often (group commit)
+_BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock / yielding
+
+_COMPRESSION: Final = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+
+def _dialect_version() -> str:
+    try:
+        from uwb_companion.outputs import DIALECT_VERSION
+    except ImportError:
+        return "unknown"
+    return str(DIALECT_VERSION)
+
+
+def build_metadata(cfg: Config, **extra: str) -> dict[str, str]:
+    """The ``run`` metadata: config in effect (JSON), software and dialect versions, host."""
+    md = {
+        "software": "uwb-companion",
+        "software_version": __version__,
+        "dialect_version": _dialect_version(),
+        "config": json.dumps(config_to_dict(cfg), sort_keys=True),
+        "config_source": cfg.source,
+        "python": sys.version.split()[0],
+        "host": platform.node(),
+        "platform": platform.platform(),
+        "start_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
+    md.update(extra)
+    return md
+
+
+class _CountingFile:
+    """A binary file wrapper counting bytes written (rotation by size)."""
+
+    def __init__(self, raw: IO[bytes]) -> None:
+        self.raw = raw
+        self.written = 0
+
+    def write(self, data: bytes) -> int:
+        self.raw.write(data)
+        self.written += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.written
+
+    def flush(self) -> None:
+        self.raw.flush()
+
+    def fileno(self) -> int:
+        return self.raw.fileno()
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+class _File:
+    """One open recording: the writer, its channels and finalize-chunk access."""
+
+    def __init__(self, part: Path, raw: IO[bytes], cfg: RecordingConfig) -> None:
+        self.part = part
+        self.final = part.with_name(part.name.removesuffix(".part"))
+        self.stream = _CountingFile(raw)
+        self.writer = Writer(
+            self.stream,  # type: ignore[arg-type]  # duck-typed binary stream
+            chunk_size=cfg.chunk_kib * 1024,
+            compression=_COMPRESSION[cfg.compression],
+        )
+        # The library has no public "close the open chunk now": its private finalize is what
+        # finish() uses; a test pins this (tests/recording/test_recorder.py).
+        self.finalize_chunk: Callable[[], None] = getattr(self.writer, "_Writer__finalize_chunk")  # noqa: B009
+        self.channels: dict[str, int] = {}
+        self.sequence: collections.Counter[int] = collections.Counter()
+        self.opened_s = time.monotonic()
+        self.messages = 0
+
+    def start(self, metadata: Mapping[str, str]) -> None:
+        self.writer.start(profile="", library=f"uwb-companion {__version__}")
+        self.writer.add_metadata("run", dict(metadata))
+        for topic, spec in sc.CHANNELS.items():
+            sid = self.writer.register_schema(
+                spec.schema_name, spec.schema_encoding, spec.schema_data
+            )
+            self.channels[topic] = self.writer.register_channel(topic, spec.message_encoding, sid)
+
+    def add(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
+        cid = self.channels[topic]
+        seq = self.sequence[cid]
+        self.sequence[cid] = seq + 1
+        self.writer.add_message(cid, log_time_ns, data, publish_time_ns, seq)
+        self.messages += 1
+
+
+class Recorder:
+    """MCAP recorder with its own writer thread (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : RecordingConfig
+        ``[recording]``; ``enabled = false`` makes every call a cheap no-op.
+    metadata : Mapping[str, str]
+        Written as the ``run`` metadata record of every file (see :func:`build_metadata`).
+    open_file : FileOpener, optional
+        Opens each new file (default: ``open(path, "wb")``); tests inject failing files.
+    prefix : str
+        File names are ``PREFIX-YYYYmmddTHHMMSSZ-NNN.mcap``.
+    """
+
+    def __init__(
+        self,
+        cfg: RecordingConfig,
+        metadata: Mapping[str, str],
+        *,
+        open_file: FileOpener | None = None,
+        prefix: str = "uwb",
+    ) -> None:
+        self._cfg = cfg
+        self._metadata = dict(metadata)
+        self._open_file: FileOpener = open_file or (lambda p: open(p, "wb"))  # noqa: SIM115
+        self._prefix = prefix
+        self._dir = Path(cfg.dir)
+        self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._state: RecorderState = "idle" if cfg.enabled else "disabled"
+        self._accepting = False
+        self._capacity = cfg.queue_messages
+        # caller side (under _lock)
+        self._enqueued = 0
+        self._dropped_queue = 0
+        self._dropped_stopped = 0
+        # writer side (writer thread only)
+        self._dequeued = 0
+        self._written = 0
+        self._encode_errors = 0
+        self._flushes = 0
+        self._files_closed = 0
+        self._files_deleted = 0
+        self._recovered = 0
+        self._write_errors = 0
+        self._max_queue = 0
+        self._file: _File | None = None
+        self._file_index = 0
+        self._files: list[Path] = []
+        self._fault: str | None = None
+        self._fault_taken = False
+        self._disk_full = False
+
+    # ---- lifecycle -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the writer thread; it recovers leftover ``.part`` files, then opens a file.
+
+        Returns at once and never raises for I/O problems: a directory that cannot be created
+        or written stops recording (``state == "stopped"``, ``fault`` set) and the caller keeps
+        running. Records made before the first file is open wait in the queue.
+        """
+        if self._state != "idle":
+            return
+        self._state = "recording"
+        self._accepting = True
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def _open_first(self) -> None:
+        self._dir.mkdir(parents=True, exist_ok=True)
+        self._recovered = len([r for r in recover_parts(self._dir) if r.output is not None])
+        self._open_next()
+        self._enforce_quota()
+        _logger.info("recording to %s", self._file.part if self._file else self._dir)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Write what is queued, finish the file (summary, index) and rename it to ``.mcap``."""
+        self._accepting = False
+        self._closing = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                _logger.error(
+                    "MCAP writer did not finish within %.1f s; file left as .part", timeout_s
+                )
+        if self._state == "recording":
+            self._state = "closed"
+
+    def __enter__(self) -> Recorder:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- state ---------------------------------------------------------------------------
+
+    @property
+    def state(self) -> RecorderState:
+        """``idle`` (not started), ``disabled``, ``recording``, ``stopped`` (fault), ``closed``."""
+        return self._state
+
+    @property
+    def path(self) -> Path | None:
+        """The file being written (``.part``), or the last file closed."""
+        if self._file is not None:
+            return self._file.part
+        return self._files[-1] if self._files else None
+
+    @property
+    def files(self) -> list[Path]:
+        """Files closed cleanly so far (``.mcap``), oldest first."""
+        return list(self._files)
+
+    @property
+    def disk_full(self) -> bool:
+        """Recording stopped because the disk is full."""
+        return self._disk_full
+
+    @property
+    def fault(self) -> str | None:
+        """Why recording stopped (one line), or ``None`` while all is well."""
+        return self._fault
+
+    def take_fault(self) -> str | None:
+        """The fault text the first time it is asked for (for one STATUSTEXT), else ``None``."""
+        if self._fault is None or self._fault_taken:
+            return None
+        self._fault_taken = True
+        return self._fault
+
+    def queue_depth(self) -> int:
+        """Messages waiting for the writer."""
+        return self._enqueued - self._dequeued
+
+    def counters(self) -> dict[str, int]:
+        """Recorder counters (also written in every ``/diagnostics`` message)."""
+        return {
+            "enqueued": self._enqueued,
+            "written": self._written,
+            "queue_depth": self.queue_depth(),
+            "queue_max": self._max_queue,
+            "dropped_queue_full": self._dropped_queue,
+            "dropped_stopped": self._dropped_stopped,
+            "encode_errors": self._encode_errors,
+            "write_errors": self._write_errors,
+            "flushes": self._flushes,
+            "files_closed": self._files_closed,
+            "files_deleted": self._files_deleted,
+            "recovered_files": self._recovered,
+            "recording": int(self._state == "recording"),
+            "disk_full": int(self._disk_full),
+        }
+
+    # ---- the control-path side -------------------------------------------------------------
+
+    def _put(self, item: tuple[Any, ...], n: int) -> None:
+        with self._lock:
+            if not self._accepting:
+                if self._state != "disabled":
+                    self._dropped_stopped += n
+                return
+            if self._enqueued - self._dequeued + n > self._capacity:
+                self._dropped_queue += n
+                return
+            self._queue.append(item)
+            self._enqueued += n
+            pending = self._enqueued - self._dequeued
+        if pending >= _WAKE_MESSAGES and not self._wake.is_set():
+            self._wake.set()
+
+    def record_step(self, out: sc.StepLike, now_ns: int) -> None:
+        """Every product of one pipeline step: CAN frames, board events, sets, solutions, tracks."""
+        n = (
+            len(out.frames)
+            + len(out.board_events)
+            + len(out.arrival_sets)
+            + (len(out.solved_sets) if out.solutions is not None else 0)
+            + len(out.tracks)
+        )
+        if n:
+            self._put(("step", out, now_ns), n)
+
+    def record_frames(self, frames: Sequence[Any], now_ns: int) -> None:
+        """Raw CAN frames only (e.g. when the pipeline is not running)."""
+        if frames:
+            self._put(("frames", tuple(frames), now_ns), len(frames))
+
+    def record_mavlink(
+        self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
+    ) -> None:
+        """One MAVLink packet sent (``tx``) or received (``rx``), raw bytes and its name."""
+        self._put(("mav", direction, bytes(data), name, host_time_ns), 1)
+
+    def record_diagnostics(self, stats: Mapping[str, Any], now_ns: int) -> None:
+        """1 Hz statistics (every counter, drops, queue depths, CPU); the recorder adds its own."""
+        self._put(("diag", dict(stats), now_ns, self.counters()), 1)
+
+    def record_truth(self, packets: Sequence[Any]) -> None:
+        """Simulator ground truth (``SimPacket``s), one message per packet."""
+        if packets:
+            self._put(("truth", tuple(packets)), len(packets))
+
+    def record_scene(self, tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int) -> None:
+        """A ``foxglove.SceneUpdate`` of our receivers and the neighbours' uncertainty."""
+        self._put(("scene", tuple(tracks), np.array(receivers_m, dtype=np.float64), now_ns), 1)
+
+    # ---- the writer thread -------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            self._open_first()
+            next_flush = time.monotonic() + self._cfg.flush_interval_s
+            while True:
+                self._wake.wait(min(_IDLE_WAIT_S, max(0.0, next_flush - time.monotonic())))
+                self._wake.clear()
+                while self._queue:
+                    self._drain_batch()
+                    if time.monotonic() >= next_flush:
+                        break
+                now = time.monotonic()
+                if now >= next_flush:
+                    self._flush()
+                    next_flush = now + self._cfg.flush_interval_s
+                    self._maybe_rotate()
+                if self._closing and not self._queue:
+                    break
+            self._close_file()
+        except OSError as exc:
+            self._fail(exc)
+        except Exception as exc:  # supervision point of the writer thread
+            _logger.exception("MCAP writer failed")
+            self._fail(exc)
+
+    def _drain_batch(self) -> None:
+        f = self._file
+        if f is None:
+            return
+        q = self._queue
+        for _ in range(_BATCH_ITEMS):
+            try:
+                item = q.popleft()
+            except IndexError:
+                break
+            n = self._write_item(f, item)
+            self._dequeued += n
+        depth = self._enqueued - self._dequeued
+        self._max_queue = max(self._max_queue, depth)
+        # Give the control thread the GIL between batches: encoding is pure Python.
+        time.sleep(0)
+
+    def _write_item(self, f: _File, item: tuple[Any, ...]) -> int:
+        kind = item[0]
+        add = f.add
+        n = 0
+        try:
+            if kind == "step":
+                out, now_ns = item[1], item[2]
+                for fr in out.frames:
+                    add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
+                    n += 1
+                for ev in out.board_events:
+                    t = int(getattr(ev, "host_time_ns", now_ns))
+                    add(sc.TOPIC_BOARD, t, sc.encode_json(sc.board_event_to_dict(ev)), now_ns)
+                    n += 1
+                for a in out.arrival_sets:
+                    add(
+                        sc.TOPIC_ARRIVALS,
+                        a.host_time_ns,
+                        sc.encode_json(sc.arrival_to_dict(a)),
+                        now_ns,
+                    )
+                    n += 1
+                if out.solutions is not None:
+                    for row in sc.solution_rows(out.solved_sets, out.solutions):
+                        add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
+                        n += 1
+                for t in out.tracks:
+                    add(
+                        sc.TOPIC_TRACKS, t.host_time_ns, sc.encode_json(sc.track_to_dict(t)), now_ns
+                    )
+                    n += 1
+                return self._count(n, item)
+            if kind == "frames":
+                for fr in item[1]:
+                    add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), item[2])
+                return self._count(len(item[1]), item)
+            if kind == "mav":
+                _, direction, data, name, t = item
+                topic = sc.TOPIC_MAVLINK_RX if direction == "rx" else sc.TOPIC_MAVLINK_TX
+                add(topic, t, sc.encode_mavlink(name, data), t)
+                return self._count(1, item)
+            if kind == "diag":
+                _, stats, now_ns, rec = item
+                rec = dict(rec)
+                rec["queue_depth"] = self.queue_depth()
+                msg = {"host_time_ns": now_ns, "stats": sc.plain(stats), "recording": rec}
+                add(sc.TOPIC_DIAGNOSTICS, now_ns, sc.encode_json(msg), now_ns)
+                return self._count(1, item)
+            if kind == "truth":
+                for p in item[1]:
+                    d = sc.truth_to_dict(p)
+                    t = int(d.get("time_ns", 0))
+                    add(sc.TOPIC_TRUTH, t, sc.encode_json(d), t)
+                return self._count(len(item[1]), item)
+            if kind == "scene":
+                _, tracks, receivers_m, now_ns = item
+                msg = sc.scene_update(tracks, receivers_m, now_ns)
+                add(sc.TOPIC_SCENE, now_ns, sc.encode_json(msg), now_ns)
+                return self._count(1, item)
+        except (ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
+            # A record we cannot encode is a bug upstream; count it, keep recording.
+            self._encode_errors += 1
+            _logger.debug("cannot encode %s record: %s", kind, exc)
+            self._written += n
+            return self._item_size(item)
+        return 0
+
+    def _count(self, n: int, item: tuple[Any, ...]) -> int:
+        self._written += n
+        return self._item_size(item)
+
+    @staticmethod
+    def _item_size(item: tuple[Any, ...]) -> int:
+        kind = item[0]
+        if kind == "step":
+            out = item[1]
+            return (
+                len(out.frames)
+                + len(out.board_events)
+                + len(out.arrival_sets)
+                + (len(out.solved_sets) if out.solutions is not None else 0)
+                + len(out.tracks)
+            )
+        if kind in ("frames", "truth"):
+            return len(item[1])
+        return 1
+
+    def _flush(self) -> None:
+        f = self._file
+        if f is None:
+            return
+        f.finalize_chunk()
+        f.stream.flush()
+        if self._cfg.fsync:
+            with contextlib.suppress(OSError, ValueError):  # not every stream has an fd
+                os.fsync(f.stream.fileno())
+        self._flushes += 1
+
+    # ---- files ---------------------------------------------------------------------------
+
+    def _new_name(self) -> Path:
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        while True:
+            self._file_index += 1
+            p = self._dir / f"{self._prefix}-{stamp}-{self._file_index:03d}.mcap.part"
+            if not p.exists() and not p.with_name(p.name.removesuffix(".part")).exists():
+                return p
+
+    def _open_next(self) -> None:
+        part = self._new_name()
+        raw = self._open_file(part)
+        f = _File(part, raw, self._cfg)
+        self._file = f
+        md = dict(self._metadata)
+        md["file_index"] = str(self._file_index)
+        md["file_opened_monotonic_ns"] = str(time.monotonic_ns())
+        f.start(md)
+        f.stream.flush()
+
+    def _close_file(self) -> None:
+        f = self._file
+        if f is None:
+            return
+        f.writer.finish()  # type: ignore[no-untyped-call]
+        f.stream.flush()
+        if self._cfg.fsync:
+            with contextlib.suppress(OSError, ValueError):
+                os.fsync(f.stream.fileno())
+        f.stream.close()
+        os.replace(f.part, f.final)
+        self._file = None
+        self._files.append(f.final)
+        self._files_closed += 1
+        _logger.info("recording closed: %s (%d messages)", f.final, f.messages)
+
+    def _maybe_rotate(self) -> None:
+        f = self._file
+        if f is None:
+            return
+        too_big = f.stream.written >= self._cfg.max_file_mb * 1024 * 1024
+        too_long = time.monotonic() - f.opened_s >= self._cfg.max_file_s
+        if too_big or too_long:
+            self._close_file()
+            self._open_next()
+            self._enforce_quota()
+
+    def _enforce_quota(self) -> None:
+        """Delete our oldest closed recordings until the total is within ``keep_gb``."""
+        keep = self._cfg.keep_gb * 1024**3
+        current = self._file.part if self._file is not None else None
+        ours = []
+        for p in self._dir.glob(_FILE_GLOB):
+            if not p.name.startswith(self._prefix + "-"):
+                continue
+            with contextlib.suppress(OSError):
+                st = p.stat()
+                ours.append((st.st_mtime, p.name, p, st.st_size))
+        total = sum(s for *_, s in ours)
+        if current is not None:
+            with contextlib.suppress(OSError):
+                total += current.stat().st_size
+        for _, _, p, size in sorted(ours):
+            if total <= keep:
+                break
+            try:
+                p.unlink()
+            except OSError as exc:
+                _logger.warning("cannot delete old recording %s: %s", p, exc)
+                continue
+            total -= size
+            self._files_deleted += 1
+            _logger.info("deleted old recording %s (keep_gb = %s)", p, self._cfg.keep_gb)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Stop recording for good; keep the ``.part`` for recovery at the next start."""
+        self._accepting = False
+        self._write_errors += 1
+        is_full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+        self._disk_full = self._disk_full or is_full
+        where = str(self._file.part) if self._file is not None else str(self._dir)
+        if is_full:
+            self._fault = f"recording stopped: disk full ({where})"
+        else:
+            self._fault = f"recording stopped: {type(exc).__name__}: {exc} ({where})"
+        self._state = "stopped"
+        f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError, ValueError):
+                f.stream.close()
+        with self._lock:
+            dropped = self._enqueued - self._dequeued
+            self._queue.clear()
+            self._dequeued = self._enqueued
+            self._dropped_stopped += dropped
+        _logger.error("%s", self._fault)
