@@ -549,41 +549,56 @@ class CanReader:
                 )
                 attempts = 0
                 backoff = cfg.reopen_backoff_s
+            msgs: list[can.Message] = []
+            lost: Exception | None = None
             try:
                 if self._send_q:
                     self._send_pending(bus)
                 first = bus.recv(self._poll_s)
-                if first is None:
-                    continue
-                msgs = [first]
-                while len(msgs) < batch_max:
-                    msg = bus.recv(0.0)
-                    if msg is None:
-                        break
-                    msgs.append(msg)
+                if first is not None:
+                    msgs.append(first)
+                    while len(msgs) < batch_max:
+                        msg = bus.recv(0.0)
+                        if msg is None:
+                            break
+                        msgs.append(msg)
             except (can.CanError, OSError, ValueError) as exc:
+                lost = exc
+            finally:
+                # frames read before a failure are delivered, even if the thread then crashes
+                if msgs:
+                    self._deliver_messages(bus, msgs, convert, clock)
+            if lost is not None:
                 self._connected = False
                 self._count("bus_lost")
                 _logger.warning(
                     "CAN bus lost (%s %s): %s; reopening with backoff from %.2f s",
                     cfg.interface,
                     cfg.channel,
-                    exc,
+                    lost,
                     cfg.reopen_backoff_s,
                 )
                 self._bus = None
                 _safe_shutdown(bus)
-                continue
-            batch: list[RawCanFrame] = []
-            for msg in msgs:
-                try:
-                    batch.append(convert(msg, clock()))
-                except ValueError:  # an id or length no CAN frame has: a driver oddity
-                    self._count("bad_messages")
-            errors = sum(1 for f in batch if f.is_error_frame)
-            if errors:
-                self._count("error_frames", errors)
-            if isinstance(bus, FastSlcanBus) and bus.bad_lines:
-                self._count("slcan_bad_lines", bus.bad_lines)
-                bus.bad_lines = 0
+
+    def _deliver_messages(
+        self,
+        bus: can.BusABC,
+        msgs: list[can.Message],
+        convert: Callable[[can.Message, int], RawCanFrame],
+        clock: Callable[[], int],
+    ) -> None:
+        batch: list[RawCanFrame] = []
+        for msg in msgs:
+            try:
+                batch.append(convert(msg, clock()))
+            except ValueError:  # an id or length no CAN frame has: a driver oddity
+                self._count("bad_messages")
+        errors = sum(1 for f in batch if f.is_error_frame)
+        if errors:
+            self._count("error_frames", errors)
+        if isinstance(bus, FastSlcanBus) and bus.bad_lines:
+            self._count("slcan_bad_lines", bus.bad_lines)
+            bus.bad_lines = 0
+        if batch:
             self._deliver(batch)
