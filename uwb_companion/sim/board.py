@@ -48,6 +48,7 @@ from uwb_companion.timebase import WRAP_TICKS
 __all__ = [
     "BOARD_INFO_INTERVAL_NS",
     "BOARD_STATUS_INTERVAL_NS",
+    "GARBAGE_KINDS",
     "FrameSink",
     "SimBoard",
     "SimStep",
@@ -62,6 +63,7 @@ _logger = logging.getLogger(__name__)
 BOARD_STATUS_INTERVAL_NS: Final = 1_000_000_000
 BOARD_INFO_INTERVAL_NS: Final = 10_000_000_000
 FIRMWARE: Final = (1, 0, 0)
+GARBAGE_KINDS: Final = ("other_id", "wrong_length", "random_payload", "unused_id")
 
 
 class SimBoard:
@@ -116,7 +118,7 @@ class SimBoard:
         self._last_status_ns = 0
         self._last_info_ns = 0
         self._pending: list[RawCanFrame] = []
-        self._garbage = 0
+        self._garbage: list[tuple[str, ...]] = []
         self._lose = 0
         self._duplicate = 0
         self._counts: collections.Counter[str] = collections.Counter()
@@ -144,10 +146,15 @@ class SimBoard:
 
     # ------------------------------------------------------------------------- faults
 
-    def inject_garbage(self, count: int = 1) -> None:
-        """Add ``count`` bad frames to the next :meth:`frames`: other ids, wrong lengths,
-        random payloads on our ids."""
-        self._garbage += count
+    def inject_garbage(self, count: int = 1, kinds: Sequence[str] = GARBAGE_KINDS) -> None:
+        """Add ``count`` bad frames to the next :meth:`frames`, of the given kinds (drawn in
+        turn at random): ``other_id`` (another device's frame), ``wrong_length`` (our ids),
+        ``random_payload`` (our ids, right length, random bytes: may decode as a status with
+        odd flags), ``unused_id`` (an id in our range the protocol does not use)."""
+        bad = [k for k in kinds if k not in GARBAGE_KINDS]
+        if bad or not kinds:
+            raise ValueError(f"garbage kinds must be among {GARBAGE_KINDS}, got {list(kinds)}")
+        self._garbage.extend([tuple(kinds)] * count)
 
     def reboot(self, now_ns: int) -> None:
         """The board restarts at ``now_ns``: board time from 0, board_seq from 0, BOARD_INFO and
@@ -241,9 +248,9 @@ class SimBoard:
         self._counts["board_info"] += 1
         return self._frame(codec.BOARD_INFO_OFFSET, codec.encode_board_info(info), now_ns)
 
-    def _garbage_frame(self, now_ns: int) -> RawCanFrame:
+    def _garbage_frame(self, kinds: tuple[str, ...], now_ns: int) -> RawCanFrame:
         g = self._rng
-        kind = int(g.integers(0, 4))
+        kind = GARBAGE_KINDS.index(kinds[int(g.integers(0, len(kinds)))])
         if kind == 0:  # a frame of another device on the bus
             aid = int(g.integers(0, 0x800))
             while self.base_id <= aid <= self.base_id + 0x20:
@@ -289,9 +296,9 @@ class SimBoard:
             out.append(self._status(now_ns))
         elif self._status_due:
             out.append(self._status(now_ns))
-        out.extend(self._garbage_frame(now_ns) for _ in range(self._garbage))
-        self._counts["garbage"] += self._garbage
-        self._garbage = 0
+        out.extend(self._garbage_frame(k, now_ns) for k in self._garbage)
+        self._counts["garbage"] += len(self._garbage)
+        self._garbage.clear()
         for p in packets:
             if p.lost or p.arrival.rx_mask == 0:
                 self._counts["packets_dropped_empty"] += 1

@@ -1,0 +1,266 @@
+"""SimBoard: frames decode back (board codec + assembler) to the swarm's sets; status, info,
+faults, BEACON_CONFIG; the real-time driver on a virtual bus."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import replace
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from uwb_companion.board import Assembler, codec
+from uwb_companion.board.codec import BeaconConfig
+from uwb_companion.config import SimConfig
+from uwb_companion.geometry import thomson_layout_m
+from uwb_companion.model import ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
+from uwb_companion.sim.board import SimBoard, iter_sim_frames, run_sim_on_bus
+from uwb_companion.sim.swarm import SimPacket, Swarm
+from uwb_companion.timebase import WRAP_TICKS
+
+RX = thomson_layout_m(5, 0.25)
+BASE = 0x300
+
+
+def _setup(fd: bool, **sim: Any) -> tuple[Swarm, SimBoard]:
+    base = SimConfig(neighbours=6, rate_hz=40, clock_start_ticks=WRAP_TICKS - 64_000_000_000)
+    cfg = replace(base, **sim)
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(11))
+    board = SimBoard(BASE, fd, 5, 0x42, np.random.default_rng(12), clock=sw.clock)
+    return sw, board
+
+
+def _play(
+    sw: Swarm, board: SimBoard, seconds: float, asm: Assembler | None = None
+) -> tuple[list[SimPacket], list[object], Assembler]:
+    asm = asm if asm is not None else Assembler(base_id=BASE, head_timeout_ns=20_000_000)
+    packets: list[SimPacket] = []
+    events: list[object] = []
+    for step in iter_sim_frames(sw, board, seconds):
+        packets += step.packets
+        for f in step.frames:
+            events += asm.push(f)
+        events += asm.flush(step.now_ns)
+    return packets, events, asm
+
+
+def _sets(events: list[object]) -> list[ArrivalSet]:
+    return [e for e in events if isinstance(e, ArrivalSet)]
+
+
+@pytest.mark.parametrize("fd", [True, False])
+def test_frames_decode_back_to_the_same_sets(fd: bool) -> None:
+    sw, board = _setup(fd, miss_probability=0.2, packet_loss=0.05)
+    packets, events, asm = _play(sw, board, 3.0)  # crosses the 40-bit wrap at ~1 s
+    heard = [p for p in packets if not p.lost]
+    sets = _sets(events)
+    assert len(sets) == len(heard) > 300
+    for p, s in zip(heard, sets, strict=True):
+        a = p.arrival
+        assert (s.emitter_id, s.seq, s.rx_mask, s.ticks) == (
+            a.emitter_id,
+            a.seq,
+            a.rx_mask,
+            a.ticks,
+        )
+        if fd:
+            assert s.rx_power_dbm is not None
+            assert a.rx_power_dbm is not None
+            for i in range(8):
+                if a.rx_mask >> i & 1:
+                    assert s.rx_power_dbm[i] == a.rx_power_dbm[i]
+                    assert s.fp_power_dbm is not None
+                    assert a.fp_power_dbm is not None
+                    assert s.fp_power_dbm[i] == a.fp_power_dbm[i]
+        else:
+            assert s.rx_power_dbm is None
+    if fd:
+        assert [s.board_seq for s in sets] == [i % 256 for i in range(len(sets))]
+    c = asm.counters()
+    faults = {
+        k: v
+        for k, v in c.items()
+        if v
+        and k not in ("frames", "sets", "sets_fd", "sets_classic")
+        and not k.startswith("frames_")
+    }
+    assert faults == {}, faults
+
+
+def test_fd_and_classic_give_the_same_sets() -> None:
+    a = _sets(_play(*_setup(True), 2.0)[1])
+    b = _sets(_play(*_setup(False), 2.0)[1])
+    assert [(s.emitter_id, s.seq, s.rx_mask, s.ticks) for s in a] == [
+        (s.emitter_id, s.seq, s.rx_mask, s.ticks) for s in b
+    ]
+
+
+def test_classic_drops_receivers_whose_delta_overflows_i16() -> None:
+    cfg = SimConfig(
+        neighbours=2, rate_hz=20, offsets_ticks=(0.0, 0.0, 40_000.0, 0.0, 0.0), noise="none"
+    )
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(1))
+    board = SimBoard(BASE, False, 5, 0, np.random.default_rng(1), clock=sw.clock)
+    packets, events, _ = _play(sw, board, 1.0)
+    sets = _sets(events)
+    assert sets
+    for p, s in zip([p for p in packets if not p.lost], sets, strict=True):
+        assert p.arrival.rx_mask == 0b11111
+        assert s.rx_mask == 0b11011  # receiver 2 (40000 ticks late) left out
+        assert s.ticks[2] == 0
+
+
+def test_status_at_1_hz_info_at_boot_and_every_10_s() -> None:
+    sw, board = _setup(True)
+    _, events, _ = _play(sw, board, 21.0)
+    status = [e for e in events if isinstance(e, BoardStatus)]
+    info = [e for e in events if isinstance(e, BoardInfo)]
+    assert len(status) == pytest.approx(21, abs=1)
+    assert [s.first_after_boot for s in status[:3]] == [True, False, False]
+    assert all(s.clock_locked and s.rx_healthy == 0b11111 for s in status)
+    assert len(info) == 3
+    assert all(i.own_id == 0x42 and i.receiver_count == 5 and i.protocol_version == 1 for i in info)
+    # board time follows the swarm's clock (the arrival ticks' timebase)
+    assert status[5].board_time_ticks == sw.clock.wrapped_at(status[5].host_time_ns)
+
+
+def test_clock_unlock_and_unhealthy_receiver_reach_the_assembler() -> None:
+    sw, board = _setup(True)
+    _packets, _events, asm = _play(sw, board, 1.0)
+    board.set_clock_locked(False)
+    frames = board.frames([], 1_000_000_001)
+    st = codec.decode_board_status(frames[0].data, 0)
+    assert not st.clock_locked  # sent at once, on the change
+    for f in frames:
+        asm.push(f)
+    _, ev2, asm = _play(sw, board, 1.5, asm)
+    assert asm.counters()["dropped_clock_unlocked"] > 0
+    assert not _sets(ev2)
+    board.set_clock_locked(True)
+    board.set_receiver_healthy(3, False)
+    _, ev3, asm = _play(sw, board, 2.5, asm)
+    sets = _sets(ev3)
+    assert sets
+    assert all(s.unhealthy_mask == 0b01000 for s in sets)
+
+
+def test_reboot_restarts_board_time_and_seq() -> None:
+    sw, board = _setup(True)
+    _, _, asm = _play(sw, board, 1.0)
+    board.reboot(1_000_000_000)
+    out = board.frames([], 1_000_000_000)
+    info = codec.decode_board_info(out[0].data, 0)
+    st = codec.decode_board_status(out[1].data, 0)
+    assert info.own_id == 0x42
+    assert st.first_after_boot
+    assert st.board_time_ticks == 0
+    for f in out:
+        asm.push(f)
+    _, ev, asm = _play(sw, board, 2.0, asm)
+    sets = _sets(ev)
+    assert sets[0].board_seq == 0
+    assert asm.counters().get("board_reboots", asm.counters().get("reboots", 0)) >= 1
+    assert max(sets[-1].ticks) < 64_000_000_000 + 10**9  # ~1 s of ticks since the reboot
+
+
+def test_garbage_lost_and_duplicated_frames_are_counted_not_raised() -> None:
+    sw, board = _setup(True)
+    _, _ev0, asm = _play(sw, board, 0.5)
+    board.inject_garbage(200, kinds=("other_id", "wrong_length", "unused_id"))
+    board.lose_frames(3)
+    board.duplicate_frames(2)
+    packets, events, asm = _play(sw, board, 1.5, asm)
+    c = asm.counters()
+    assert c["other_id"] > 0
+    assert c["wrong_length"] > 0
+    assert c["frames_lost"] == 3
+    assert c["duplicates"] == 2
+    assert len(_sets(events)) == len([p for p in packets if not p.lost]) - 3
+    board.inject_garbage(300)  # every kind, random payloads on our ids included
+    _play(sw, board, 2.0, asm)  # nothing raises
+    assert board.counters()["garbage"] == 500
+    with pytest.raises(ValueError, match="garbage kinds"):
+        board.inject_garbage(1, kinds=("nonsense",))
+
+
+def test_beacon_config_is_answered_with_board_info() -> None:
+    board = SimBoard(BASE, True, 5, 0x42, np.random.default_rng(1))
+    payload = codec.encode_beacon_config(BeaconConfig(interval_ms=100, own_id=0x1234, tx_power=10))
+    out = board.handle_frame(
+        RawCanFrame(arbitration_id=BASE + 0x20, data=payload, host_time_ns=5), 5
+    )
+    assert len(out) == 1
+    info = codec.decode_board_info(out[0].data, 0)
+    assert info.own_id == 0x1234
+    assert board.beacon_interval_ms == 100
+    bad = board.handle_frame(
+        RawCanFrame(arbitration_id=BASE + 0x20, data=b"\x01", host_time_ns=5), 5
+    )
+    assert bad == []
+    assert board.counters()["beacon_config_invalid"] == 1
+    assert (
+        board.handle_frame(RawCanFrame(arbitration_id=0x123, data=payload, host_time_ns=5), 5) == []
+    )
+
+
+async def test_run_sim_on_a_virtual_bus_in_real_time() -> None:
+    sw, board = _setup(True, neighbours=4, rate_hz=50)
+    tx = can.Bus(
+        interface="virtual",
+        channel="sim-test",
+        receive_own_messages=False,
+        protocol=can.CanProtocol.CAN_FD,
+    )
+    rx = can.Bus(
+        interface="virtual",
+        channel="sim-test",
+        receive_own_messages=False,
+        protocol=can.CanProtocol.CAN_FD,
+    )
+    try:
+        payload = codec.encode_beacon_config(
+            BeaconConfig(interval_ms=50, own_id=0x0777, tx_power=3)
+        )
+        rx.send(can.Message(arbitration_id=BASE + 0x20, data=payload, is_extended_id=False))
+        counts = await asyncio.wait_for(run_sim_on_bus(tx, sw, board, 0.6, step_s=0.005), 5.0)
+        msgs = []
+        while (m := rx.recv(0)) is not None:
+            msgs.append(m)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    asm = Assembler(base_id=BASE, head_timeout_ns=20_000_000)
+    events: list[object] = []
+    for m in msgs:
+        events += asm.push(
+            RawCanFrame(
+                arbitration_id=m.arbitration_id,
+                data=bytes(m.data),
+                host_time_ns=0,
+                is_fd=m.is_fd,
+                bitrate_switch=m.bitrate_switch,
+            )
+        )
+    sets = _sets(events)
+    assert len(sets) == pytest.approx(4 * 50 * 0.6, rel=0.15)
+    infos = [e for e in events if isinstance(e, BoardInfo)]
+    assert any(i.own_id == 0x0777 for i in infos)
+    assert counts["frames_sent"] == len(msgs)
+    assert not math.isnan(counts["packets"])
+
+
+async def test_run_sim_stops_on_the_event() -> None:
+    sw, board = _setup(True, neighbours=2)
+    bus = can.Bus(interface="virtual", channel="sim-stop", receive_own_messages=False)
+    stop = asyncio.Event()
+    try:
+        task = asyncio.create_task(run_sim_on_bus(bus, sw, board, None, stop=stop))
+        await asyncio.sleep(0.2)
+        stop.set()
+        counts = await asyncio.wait_for(task, 2.0)
+    finally:
+        bus.shutdown()
+    assert counts["packets"] > 0
