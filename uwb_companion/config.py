@@ -133,6 +133,7 @@ class TrackerConfig:
     range_prior_min_m: float = _f(0.5, gt=0)
     range_prior_max_m: float = _f(50.0, gt=0)
     range_components: int = _f(8, ge=1, le=32)
+    direction_noise: Literal["isotropic", "full"] = "isotropic"
     angle_noise_floor_rad: float = _f(0.002, ge=0)
     range_valid_fraction: float = _f(0.25, gt=0, le=1)
     reinit_after_gated: int = _f(5, ge=1)

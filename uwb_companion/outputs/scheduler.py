@@ -1,0 +1,293 @@
+"""Output scheduler: which message goes out when, within the link budget (pure).
+
+Input: the tracks at ``now_ns`` (the latest value per neighbour, from the tracker; nothing is
+queued here), the autopilot-clock stamps for this poll, and the config. Output: the messages
+due now, in sending order, each tagged with its route ("main" = the autopilot link,
+"neighbour" = the separate UWB_NEIGHBOUR route when one is configured).
+
+Policy:
+
+- each output runs at its own ``rate_hz``; a late cycle is not caught up (no bursts);
+- a token bucket of ``link_budget_bytes_s`` (burst: 0.25 s of budget) covers everything on the
+  main link; other traffic (HEARTBEAT, commands, TIMESYNC, STATUSTEXT) is charged with
+  :meth:`OutputScheduler.charge`; safety first: OBSTACLE_DISTANCE_3D, then OBSTACLE_DISTANCE,
+  then UWB_NEIGHBOUR, each nearest (most threatening) neighbour first;
+- in an OBSTACLE_DISTANCE_3D cycle the nearest neighbour always goes (the bucket may go
+  negative), the others while the bucket allows; what does not fit is dropped and counted;
+- every OBSTACLE_DISTANCE_3D cycle carries one time_boot_ms, different from the
+  previous cycle's (ArduPilot groups a scan by it); a cycle without a neighbour in range sends
+  the keepalive (see :func:`messages.obstacle_distance_3d_keepalive`);
+- estimates older than ``max_age_s`` (``now - track.host_time_ns``) are not sent (counted).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final, Literal
+
+from uwb_companion.config import MavlinkConfig
+from uwb_companion.model import Track
+from uwb_companion.outputs import _dialect as dialect
+from uwb_companion.outputs import messages as m
+
+__all__ = ["BURST_S", "OutputKind", "OutputScheduler", "ScheduledMessage", "wire_size_max"]
+
+BURST_S: Final = 0.25
+"""Token bucket depth, seconds of budget."""
+
+_HEADER_V2: Final = 10
+_CRC: Final = 2
+_SIGNATURE: Final = 13
+
+
+class OutputKind(enum.Enum):
+    """The outputs the scheduler runs."""
+
+    OBSTACLE_DISTANCE_3D = "obstacle_distance_3d"
+    OBSTACLE_DISTANCE = "obstacle_distance"
+    UWB_NEIGHBOUR = "uwb_neighbour"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ScheduledMessage:
+    """One message due now; ``emitter_id`` is ``None`` for keepalives and the 72-bin map."""
+
+    kind: OutputKind
+    message: dialect.MAVLink_message
+    route: Literal["main", "neighbour"]
+    emitter_id: int | None
+    size_max: int
+
+
+def wire_size_max(msg_type: type[dialect.MAVLink_message], *, signed: bool) -> int:
+    """Upper bound of a MAVLink 2 frame's size (payload not trimmed), bytes."""
+    payload = int(msg_type.unpacker.size)
+    return _HEADER_V2 + payload + _CRC + (_SIGNATURE if signed else 0)
+
+
+class _Rate:
+    __slots__ = ("enabled", "next_ns", "period_ns")
+
+    def __init__(self, enabled: bool, rate_hz: float, start_ns: int) -> None:
+        self.enabled = enabled
+        self.period_ns = round(1e9 / rate_hz)
+        self.next_ns = start_ns
+
+    def due(self, now_ns: int) -> bool:
+        if not self.enabled or now_ns < self.next_ns:
+            return False
+        self.next_ns += self.period_ns
+        if self.next_ns <= now_ns:  # fell behind: restart the cadence, never burst
+            self.next_ns = now_ns + self.period_ns
+        return True
+
+
+class OutputScheduler:
+    """Rates, budget and ordering of the track outputs. ``poll`` is called by the link."""
+
+    def __init__(self, cfg: MavlinkConfig, *, signed: bool = False, start_ns: int = 0) -> None:
+        self._cfg = cfg
+        self._budget_b_s = float(cfg.link_budget_bytes_s)
+        self._depth_b = self._budget_b_s * BURST_S
+        self._tokens_b = self._depth_b
+        self._last_refill_ns = start_ns
+        self._separate_route = bool(cfg.uwb_neighbour.url)
+        self._rates = {
+            OutputKind.OBSTACLE_DISTANCE_3D: _Rate(
+                cfg.obstacle_distance_3d.enabled, cfg.obstacle_distance_3d.rate_hz, start_ns
+            ),
+            OutputKind.OBSTACLE_DISTANCE: _Rate(
+                cfg.obstacle_distance.enabled, cfg.obstacle_distance.rate_hz, start_ns
+            ),
+            OutputKind.UWB_NEIGHBOUR: _Rate(
+                cfg.uwb_neighbour.enabled, cfg.uwb_neighbour.rate_hz, start_ns
+            ),
+        }
+        self._size = {
+            OutputKind.OBSTACLE_DISTANCE_3D: wire_size_max(
+                dialect.MAVLink_obstacle_distance_3d_message, signed=signed
+            ),
+            OutputKind.OBSTACLE_DISTANCE: wire_size_max(
+                dialect.MAVLink_obstacle_distance_message, signed=signed
+            ),
+            OutputKind.UWB_NEIGHBOUR: wire_size_max(
+                dialect.MAVLink_uwb_neighbour_message, signed=signed
+            ),
+        }
+        self._last_boot_ms: int | None = None
+        self._counters: dict[str, int] = {}
+
+    # -- budget ---------------------------------------------------------------------------
+
+    def _refill(self, now_ns: int) -> None:
+        dt_ns = now_ns - self._last_refill_ns
+        if dt_ns > 0:
+            self._tokens_b = min(self._depth_b, self._tokens_b + self._budget_b_s * dt_ns * 1e-9)
+            self._last_refill_ns = now_ns
+
+    def charge(self, nbytes: int, now_ns: int) -> None:
+        """Account bytes sent on the main link outside ``poll`` (heartbeat, commands, ...)."""
+        self._refill(now_ns)
+        self._tokens_b -= nbytes
+
+    def refund(self, nbytes: int) -> None:
+        """Give back the difference between a message's reserved and actual size."""
+        self._tokens_b = min(self._depth_b, self._tokens_b + nbytes)
+
+    @property
+    def tokens_b(self) -> float:
+        """Bytes the main link may still send now (negative after a forced send)."""
+        return self._tokens_b
+
+    def _take(self, kind: OutputKind, *, force: bool) -> bool:
+        size = self._size[kind]
+        if force or self._tokens_b >= size:
+            self._tokens_b -= size
+            return True
+        return False
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counters[name] = self._counters.get(name, 0) + n
+
+    # -- schedule -------------------------------------------------------------------------
+
+    def next_due_ns(self) -> int:
+        """The earliest time an output is due (for the link's sleep)."""
+        due = [r.next_ns for r in self._rates.values() if r.enabled]
+        return min(due) if due else self._last_refill_ns + 1_000_000_000
+
+    def poll(
+        self,
+        now_ns: int,
+        tracks: Sequence[Track],
+        *,
+        time_boot_ms: int,
+        time_usec: int,
+        autopilot_time: bool,
+        main_link_up: bool = True,
+    ) -> list[ScheduledMessage]:
+        """The messages due at ``now_ns``, in sending order.
+
+        ``time_boot_ms``/``time_usec``: ``now_ns`` in the autopilot's clock (or the best
+        stand-in, ``autopilot_time`` False). ``main_link_up`` False: nothing is planned for the
+        main link (counted as ``skipped_link_down``), the separate route still runs.
+        """
+        self._refill(now_ns)
+        due = [k for k, r in self._rates.items() if r.due(now_ns)]
+        if not due:
+            return []
+        max_age_ns = round(self._cfg.max_age_s * 1e9)
+        fresh: list[Track] = []
+        for t in tracks:
+            if now_ns - t.host_time_ns > max_age_ns:
+                self._count("dropped_stale")
+            elif not m.track_is_finite(t):
+                self._count("dropped_invalid")
+            else:
+                fresh.append(t)
+        k3 = self._cfg.obstacle_distance_3d.k_sigma
+        ordered = m.threat_order(fresh, k3)
+        out: list[ScheduledMessage] = []
+        for kind in due:
+            route: Literal["main", "neighbour"] = (
+                "neighbour" if kind is OutputKind.UWB_NEIGHBOUR and self._separate_route else "main"
+            )
+            if route == "main" and not main_link_up:
+                self._count("skipped_link_down")
+                continue
+            self._count(f"cycles_{kind.value}")
+            if kind is OutputKind.OBSTACLE_DISTANCE_3D:
+                out += self._cycle_3d(ordered, time_boot_ms)
+            elif kind is OutputKind.OBSTACLE_DISTANCE:
+                out += self._cycle_bins(ordered, time_usec)
+            else:
+                out += self._cycle_neighbour(ordered, route, time_usec, now_ns, autopilot_time)
+        return out
+
+    def _cycle_3d(self, ordered: Sequence[Track], time_boot_ms: int) -> list[ScheduledMessage]:
+        kind = OutputKind.OBSTACLE_DISTANCE_3D
+        cfg = self._cfg.obstacle_distance_3d
+        boot_ms = int(time_boot_ms) & 0xFFFFFFFF
+        if boot_ms == self._last_boot_ms:
+            # ArduPilot starts a new scan only on a different time_boot_ms (it compares with
+            # !=, so a clock that went back after a reboot is fine).
+            boot_ms = (boot_ms + 1) & 0xFFFFFFFF
+        self._last_boot_ms = boot_ms
+        out: list[ScheduledMessage] = []
+        dropped = 0
+        size = self._size[kind]
+        for t in ordered:
+            if out and self._tokens_b < size:
+                # Out of budget: the rest are not built (the order is by distance, so those
+                # beyond max_distance are still told apart for the counters).
+                d = m.conservative_distance_m(t, cfg.k_sigma, cfg.min_distance_m)
+                if d > cfg.max_distance_m:
+                    self._count("dropped_out_of_range")
+                else:
+                    dropped += 1
+                continue
+            msg = m.obstacle_distance_3d(t, time_boot_ms=boot_ms, cfg=cfg)
+            if msg is None:
+                self._count("dropped_out_of_range")
+                continue
+            self._take(kind, force=not out)
+            out.append(self._scheduled(kind, msg, "main", t.emitter_id))
+        if dropped:
+            self._count(f"dropped_budget_{kind.value}", dropped)
+        if not out:
+            self._take(kind, force=True)
+            keep = m.obstacle_distance_3d_keepalive(time_boot_ms=boot_ms, cfg=cfg)
+            out.append(self._scheduled(kind, keep, "main", None))
+            self._count("keepalive_obstacle_distance_3d")
+        self._count(f"sent_{kind.value}", len(out))
+        return out
+
+    def _cycle_bins(self, ordered: Sequence[Track], time_usec: int) -> list[ScheduledMessage]:
+        kind = OutputKind.OBSTACLE_DISTANCE
+        if not self._take(kind, force=False):
+            self._count(f"dropped_budget_{kind.value}")
+            return []
+        msg = m.obstacle_distance(ordered, time_usec=time_usec, cfg=self._cfg.obstacle_distance)
+        self._count(f"sent_{kind.value}")
+        return [self._scheduled(kind, msg, "main", None)]
+
+    def _cycle_neighbour(
+        self,
+        ordered: Sequence[Track],
+        route: Literal["main", "neighbour"],
+        time_usec: int,
+        now_ns: int,
+        autopilot_time: bool,
+    ) -> list[ScheduledMessage]:
+        kind = OutputKind.UWB_NEIGHBOUR
+        out: list[ScheduledMessage] = []
+        dropped = 0
+        for i, t in enumerate(ordered):
+            if route == "main" and not self._take(kind, force=False):
+                dropped += len(ordered) - i  # the rest cannot fit either
+                break
+            msg = m.uwb_neighbour(
+                t, time_usec=time_usec, now_ns=now_ns, autopilot_time=autopilot_time
+            )
+            out.append(self._scheduled(kind, msg, route, t.emitter_id))
+        if dropped:
+            self._count(f"dropped_budget_{kind.value}", dropped)
+        self._count(f"sent_{kind.value}", len(out))
+        return out
+
+    def _scheduled(
+        self,
+        kind: OutputKind,
+        msg: dialect.MAVLink_message,
+        route: Literal["main", "neighbour"],
+        emitter_id: int | None,
+    ) -> ScheduledMessage:
+        return ScheduledMessage(
+            kind=kind, message=msg, route=route, emitter_id=emitter_id, size_max=self._size[kind]
+        )
+
+    def counters(self) -> dict[str, int]:
+        """Cycles, messages sent and dropped (by reason), per output."""
+        return dict(self._counters)
