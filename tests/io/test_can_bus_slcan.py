@@ -1,0 +1,263 @@
+"""slcan through a pty: the fast adapter bus against the simulated adapter, in and across
+processes."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.board.slcan_board_peer import expected_sets, frames_for
+from uwb_companion.board import Assembler, codec
+from uwb_companion.config import CanConfig
+from uwb_companion.errors import SourceError
+from uwb_companion.io.can_bus import CanReader, FastSlcanBus, open_bus
+from uwb_companion.model import ArrivalSet, RawCanFrame
+from uwb_companion.sim.slcan_pty import SlcanPtyPeer, format_slcan_frame, parse_slcan_line
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _timing(s: ArrivalSet) -> tuple[int, int, int, tuple[int, ...]]:
+    return (s.emitter_id, s.seq, s.rx_mask, s.ticks)
+
+
+def _cfg(path: str, *, fd: bool = True) -> CanConfig:
+    return CanConfig(
+        interface="slcan",
+        channel=path,
+        fd=fd,
+        reopen_backoff_s=0.02,
+        reopen_backoff_max_s=0.1,
+    )
+
+
+async def wait_until(predicate: Callable[[], bool], limit_s: float = 5.0) -> None:
+    async with asyncio.timeout(limit_s):
+        while True:
+            if predicate():
+                return
+            await asyncio.sleep(0.005)
+
+
+async def collect_sets(
+    reader: CanReader, asm: Assembler, n: int, limit_s: float = 10.0
+) -> list[ArrivalSet]:
+    out: list[ArrivalSet] = []
+    async with asyncio.timeout(limit_s):
+        while len(out) < n:
+            for f in await reader.get_batch():
+                out += [e for e in asm.push(f) if isinstance(e, ArrivalSet)]
+    return out
+
+
+@pytest.fixture
+def peer(tmp_path: Path) -> Iterator[SlcanPtyPeer]:
+    with SlcanPtyPeer(link_path=tmp_path / "ttyUWB0") as p:
+        yield p
+
+
+def test_line_format_round_trip() -> None:
+    frames = [
+        RawCanFrame(
+            arbitration_id=0x300,
+            data=bytes(range(64)),
+            host_time_ns=1,
+            is_fd=True,
+            bitrate_switch=True,
+        ),
+        RawCanFrame(arbitration_id=0x301, data=b"\1\2\3", host_time_ns=1),
+        RawCanFrame(
+            arbitration_id=0x1ABCDEF, data=b"\xff" * 8, host_time_ns=1, is_extended_id=True
+        ),
+        RawCanFrame(arbitration_id=0x7FF, data=bytes(12), host_time_ns=1, is_fd=True),
+        RawCanFrame(arbitration_id=0x123, data=b"", host_time_ns=1, is_remote_frame=True),
+    ]
+    assert format_slcan_frame(frames[0]).startswith(b"b300F000102")
+    assert format_slcan_frame(frames[1]) == b"t3013010203\r"
+    for f in frames:
+        assert parse_slcan_line(format_slcan_frame(f)[:-1], 1) == f
+    # FD payloads are padded to the next valid length, as adapters do
+    odd = RawCanFrame(arbitration_id=0x300, data=b"\1" * 10, host_time_ns=1, is_fd=True)
+    assert format_slcan_frame(odd).startswith(b"d3009")
+    assert parse_slcan_line(b"t12", 0) is None
+    assert parse_slcan_line(b"tXYZ8", 0) is None
+
+
+async def test_fd_and_classic_over_the_pty_give_the_same_sets(peer: SlcanPtyPeer) -> None:
+    sets = expected_sets(seed=3, count=300)
+    async with CanReader(_cfg(peer.path)) as reader:
+        await wait_until(lambda: peer.channel_open)
+        assert (peer.bitrate_code, peer.data_bitrate_code) == ("S8", "Y5")
+        assert peer.write_frames(frames_for(sets, fd=True)) == 300
+        fd_sets = await collect_sets(reader, Assembler(), 300)
+        classic = frames_for(sets, fd=False)
+        assert peer.write_frames(classic) == len(classic)
+        classic_sets = await collect_sets(reader, Assembler(), 300)
+    want = [_timing(s) for s in sets]
+    assert [_timing(s) for s in fd_sets] == want
+    assert [_timing(s) for s in classic_sets] == want
+    for got, s in zip(fd_sets, sets, strict=True):
+        assert got.rx_power_dbm is not None
+        assert s.rx_power_dbm is not None
+        for i in range(8):
+            if s.rx_mask >> i & 1:
+                assert got.rx_power_dbm[i] == s.rx_power_dbm[i]
+
+
+async def test_unplug_and_replug_reopens_the_bus(peer: SlcanPtyPeer) -> None:
+    sets = expected_sets(seed=4, count=20)
+    async with CanReader(_cfg(peer.path)) as reader:
+        await wait_until(lambda: peer.channel_open)
+        peer.write_frames(frames_for(sets[:10], fd=True))
+        assert len(await collect_sets(reader, Assembler(), 10)) == 10
+        peer.unplug()
+        await wait_until(lambda: not reader.connected)
+        await asyncio.sleep(0.1)  # a few failed reopen attempts while the link is gone
+        peer.replug()
+        await wait_until(lambda: reader.connected and peer.channel_open)
+        peer.write_frames(frames_for(sets[10:], fd=True))
+        got = await collect_sets(reader, Assembler(), 10)
+        assert [_timing(s) for s in got] == [_timing(s) for s in sets[10:]]
+        c = reader.counters()
+        assert c["bus_lost"] == 1
+        assert c["reopens"] == 1
+        assert c["open_failures"] >= 1
+
+
+async def test_beacon_config_reaches_the_board(peer: SlcanPtyPeer) -> None:
+    async with CanReader(_cfg(peer.path)) as reader:
+        await wait_until(lambda: peer.channel_open)
+        payload = codec.encode_beacon_config(
+            codec.BeaconConfig(interval_ms=50, own_id=0x42, tx_power=20)
+        )
+        reader.send(0x320, payload, False)
+        await wait_until(lambda: len(peer.received) == 1)
+    f = peer.received[0]
+    assert (f.arbitration_id, f.is_fd, f.is_extended_id) == (0x320, False, False)
+    assert codec.decode_beacon_config(f.data) == codec.BeaconConfig(
+        interval_ms=50, own_id=0x42, tx_power=20
+    )
+
+
+async def test_garbage_lines_are_counted_not_raised(peer: SlcanPtyPeer) -> None:
+    async with CanReader(_cfg(peer.path)) as reader:
+        await wait_until(lambda: peer.channel_open)
+        peer._write_lines([b"tZZZ8\r", b"d300F00\r", b"\x01\x02\r", b"t3011\r"])
+        peer.write_frames(frames_for(expected_sets(seed=5, count=3), fd=True))
+        got = await collect_sets(reader, Assembler(), 3)
+        assert len(got) == 3
+        await wait_until(lambda: reader.counters()["slcan_bad_lines"] >= 4)
+        assert reader.counters()["bus_lost"] == 0
+
+
+def test_fast_bus_basics_and_guarded_shutdown(peer: SlcanPtyPeer) -> None:
+    bus = open_bus(_cfg(peer.path))
+    assert isinstance(bus, FastSlcanBus)
+    assert bus.get_version(1.0) == (10, 13)
+    with pytest.raises(NotImplementedError):
+        bus.fileno()
+    peer.unplug()
+    bus.shutdown()  # the stock slcan raises here: the adapter is gone
+
+
+def test_frames_are_dropped_while_the_channel_is_closed(peer: SlcanPtyPeer) -> None:
+    frames = frames_for(expected_sets(seed=6, count=5), fd=True)
+    assert peer.write_frames(frames) == 0
+    assert peer.counters()["frames_dropped_closed"] == 5
+
+
+def test_missing_device_is_a_source_error(tmp_path: Path) -> None:
+    with pytest.raises(SourceError, match="cannot open the bus"):
+        open_bus(_cfg(str(tmp_path / "nothing")))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("classic", [False, True])
+async def test_cross_process_board_on_a_pty(tmp_path: Path, classic: bool) -> None:
+    """The board (a separate process) on a pty; the reader and assembler in this one."""
+    link = tmp_path / "ttyUWB-x"
+    count = 2000
+    cmd = [
+        sys.executable,
+        "-m",
+        "tests.board.slcan_board_peer",
+        "--link",
+        str(link),
+        "--count",
+        str(count),
+        "--seed",
+        "11",
+    ]
+    if classic:
+        cmd.append("--classic")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = await asyncio.create_subprocess_exec(
+        *cmd, cwd=REPO, env=env, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(20):
+            line = (await proc.stdout.readline()).decode().split()
+        assert line[0] == "READY"
+        assert line[1] == str(link)
+        asm = Assembler()
+        t0 = time.monotonic()
+        async with CanReader(_cfg(str(link), fd=True)) as reader:
+            events: list[object] = []
+            sets: list[ArrivalSet] = []
+            async with asyncio.timeout(30):
+                while len(sets) < count:
+                    for f in await reader.get_batch():
+                        for e in asm.push(f):
+                            events.append(e)
+                            if isinstance(e, ArrivalSet):
+                                sets.append(e)
+            elapsed = time.monotonic() - t0
+            reader.send(
+                0x320,
+                codec.encode_beacon_config(
+                    codec.BeaconConfig(interval_ms=100, own_id=7, tx_power=0)
+                ),
+                False,
+            )
+            async with asyncio.timeout(20):
+                out = []
+                while True:
+                    raw = await proc.stdout.readline()
+                    if not raw:
+                        break
+                    out.append(raw.decode().strip())
+            assert any(x.startswith("BEACON 320 6400070000000000") for x in out), out
+        want = expected_sets(seed=11, count=count)
+        assert [_timing(s) for s in sets] == [_timing(s) for s in want]
+        assert asm.counters()["frames_board_info"] == 1
+        assert asm.counters()["frames_board_status"] == 1
+        faults = {
+            k: v
+            for k, v in asm.counters().items()
+            if v
+            and k
+            in (
+                "duplicates",
+                "board_seq_gaps",
+                "wrong_length",
+                "other_id",
+                "delta_out_of_order",
+                "delta_without_head",
+                "head_timeout",
+                "head_incomplete",
+                "dropped_clock_unlocked",
+            )
+        }
+        assert faults == {}
+        assert elapsed < 25
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+        await proc.wait()
