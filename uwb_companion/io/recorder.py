@@ -48,7 +48,14 @@ from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import recover_parts
 from uwb_companion.model import Float64Array, Track
 
-__all__ = ["FileOpener", "Recorder", "RecorderState", "build_metadata"]
+__all__ = [
+    "FileOpener",
+    "Recorder",
+    "RecorderState",
+    "RecordingFile",
+    "build_metadata",
+    "open_recording",
+]
 
 _logger = logging.getLogger(__name__)
 
@@ -118,8 +125,12 @@ class _CountingFile:
         self.raw.close()
 
 
-class _File:
-    """One open recording: the writer, its channels and finalize-chunk access."""
+class RecordingFile:
+    """One MCAP file being written, synchronously: the encoders of every topic.
+
+    The recorder's writer thread drives one; ``replay`` drives one directly (no thread). Call
+    ``start(metadata)`` first and ``finish()`` at the end (both may raise ``OSError``).
+    """
 
     def __init__(self, part: Path, raw: IO[bytes], cfg: RecordingConfig) -> None:
         self.part = part
@@ -148,11 +159,104 @@ class _File:
             self.channels[topic] = self.writer.register_channel(topic, spec.message_encoding, sid)
 
     def add(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
+        """One already-encoded message."""
         cid = self.channels[topic]
         seq = self.sequence[cid]
         self.sequence[cid] = seq + 1
         self.writer.add_message(cid, log_time_ns, data, publish_time_ns, seq)
         self.messages += 1
+
+    def write_step(self, out: sc.StepLike, now_ns: int) -> int:
+        """Every product of one pipeline step; returns the message count."""
+        add = self.add
+        n = 0
+        for fr in out.frames:
+            add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
+            n += 1
+        for ev in out.board_events:
+            t = int(getattr(ev, "host_time_ns", now_ns))
+            add(sc.TOPIC_BOARD, t, sc.encode_json(sc.board_event_to_dict(ev)), now_ns)
+            n += 1
+        for a in out.arrival_sets:
+            add(sc.TOPIC_ARRIVALS, a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a)), now_ns)
+            n += 1
+        if out.solutions is not None:
+            for row in sc.solution_rows(out.solved_sets, out.solutions):
+                add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
+                n += 1
+        for trk in out.tracks:
+            add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)), now_ns)
+            n += 1
+        return n
+
+    def write_frames(self, frames: Sequence[Any], now_ns: int) -> int:
+        """Raw CAN frames only."""
+        for fr in frames:
+            self.add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
+        return len(frames)
+
+    def write_mavlink(self, direction: str, data: bytes, name: str, host_time_ns: int) -> int:
+        """One MAVLink packet (``rx`` or ``tx``)."""
+        topic = sc.TOPIC_MAVLINK_RX if direction == "rx" else sc.TOPIC_MAVLINK_TX
+        self.add(topic, host_time_ns, sc.encode_mavlink(name, data), host_time_ns)
+        return 1
+
+    def write_diagnostics(
+        self, stats: Mapping[str, Any], now_ns: int, recording: Mapping[str, Any]
+    ) -> int:
+        """One ``/diagnostics`` message."""
+        msg = {"host_time_ns": now_ns, "stats": sc.plain(stats), "recording": dict(recording)}
+        self.add(sc.TOPIC_DIAGNOSTICS, now_ns, sc.encode_json(msg), now_ns)
+        return 1
+
+    def write_truth(self, packets: Sequence[Any]) -> int:
+        """Simulator ground truth, one message per packet."""
+        for p in packets:
+            d = sc.truth_to_dict(p)
+            t = int(d.get("time_ns", 0))
+            self.add(sc.TOPIC_TRUTH, t, sc.encode_json(d), t)
+        return len(packets)
+
+    def write_truth_dict(self, d: Mapping[str, Any], log_time_ns: int) -> int:
+        """A ground-truth message already as data (replay copies them)."""
+        self.add(sc.TOPIC_TRUTH, log_time_ns, sc.encode_json(d), log_time_ns)
+        return 1
+
+    def write_scene(self, tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int) -> int:
+        """One ``foxglove.SceneUpdate``."""
+        msg = sc.scene_update(tracks, receivers_m, now_ns)
+        self.add(sc.TOPIC_SCENE, now_ns, sc.encode_json(msg), now_ns)
+        return 1
+
+    def flush(self, *, fsync: bool) -> None:
+        """Close the open chunk and push the file to the OS (and the disk with ``fsync``)."""
+        self.finalize_chunk()
+        self.stream.flush()
+        if fsync:
+            with contextlib.suppress(OSError, ValueError):  # not every stream has an fd
+                os.fsync(self.stream.fileno())
+
+    def finish(self, *, fsync: bool) -> None:
+        """Summary and index, close, rename ``.part`` -> ``.mcap``."""
+        self.writer.finish()  # type: ignore[no-untyped-call]
+        self.stream.flush()
+        if fsync:
+            with contextlib.suppress(OSError, ValueError):
+                os.fsync(self.stream.fileno())
+        self.stream.close()
+        if self.part != self.final:
+            os.replace(self.part, self.final)
+
+
+def open_recording(
+    path: str | os.PathLike[str], metadata: Mapping[str, str], cfg: RecordingConfig | None = None
+) -> RecordingFile:
+    """A synchronous ``RecordingFile`` at ``path`` (written in place, no ``.part``), started."""
+    p = Path(path)
+    f = RecordingFile(p, open(p, "wb"), cfg or RecordingConfig())  # noqa: SIM115 - finish() closes
+    f.final = p
+    f.start(metadata)
+    return f
 
 
 class Recorder:
@@ -205,7 +309,7 @@ class Recorder:
         self._recovered = 0
         self._write_errors = 0
         self._max_queue = 0
-        self._file: _File | None = None
+        self._file: RecordingFile | None = None
         self._file_index = 0
         self._files: list[Path] = []
         self._fault: str | None = None
@@ -279,6 +383,16 @@ class Recorder:
     def disk_full(self) -> bool:
         """Recording stopped because the disk is full."""
         return self._disk_full
+
+    @property
+    def stopped(self) -> bool:
+        """Recording stopped by a fault (disk full, I/O error); see ``fault``."""
+        return self._state == "stopped"
+
+    @property
+    def stop_reason(self) -> str | None:
+        """Alias of ``fault``."""
+        return self._fault
 
     @property
     def fault(self) -> str | None:
@@ -412,76 +526,32 @@ class Recorder:
         # Give the control thread the GIL between batches: encoding is pure Python.
         time.sleep(0)
 
-    def _write_item(self, f: _File, item: tuple[Any, ...]) -> int:
+    def _write_item(self, f: RecordingFile, item: tuple[Any, ...]) -> int:
+        """Encode and write one queued item; returns its size in queued messages."""
         kind = item[0]
-        add = f.add
-        n = 0
+        size = self._item_size(item)
+        before = f.messages
         try:
             if kind == "step":
-                out, now_ns = item[1], item[2]
-                for fr in out.frames:
-                    add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
-                    n += 1
-                for ev in out.board_events:
-                    t = int(getattr(ev, "host_time_ns", now_ns))
-                    add(sc.TOPIC_BOARD, t, sc.encode_json(sc.board_event_to_dict(ev)), now_ns)
-                    n += 1
-                for a in out.arrival_sets:
-                    add(
-                        sc.TOPIC_ARRIVALS,
-                        a.host_time_ns,
-                        sc.encode_json(sc.arrival_to_dict(a)),
-                        now_ns,
-                    )
-                    n += 1
-                if out.solutions is not None:
-                    for row in sc.solution_rows(out.solved_sets, out.solutions):
-                        add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
-                        n += 1
-                for t in out.tracks:
-                    add(
-                        sc.TOPIC_TRACKS, t.host_time_ns, sc.encode_json(sc.track_to_dict(t)), now_ns
-                    )
-                    n += 1
-                return self._count(n, item)
-            if kind == "frames":
-                for fr in item[1]:
-                    add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), item[2])
-                return self._count(len(item[1]), item)
-            if kind == "mav":
-                _, direction, data, name, t = item
-                topic = sc.TOPIC_MAVLINK_RX if direction == "rx" else sc.TOPIC_MAVLINK_TX
-                add(topic, t, sc.encode_mavlink(name, data), t)
-                return self._count(1, item)
-            if kind == "diag":
-                _, stats, now_ns, rec = item
-                rec = dict(rec)
+                f.write_step(item[1], item[2])
+            elif kind == "frames":
+                f.write_frames(item[1], item[2])
+            elif kind == "mav":
+                f.write_mavlink(item[1], item[2], item[3], item[4])
+            elif kind == "diag":
+                rec = dict(item[3])
                 rec["queue_depth"] = self.queue_depth()
-                msg = {"host_time_ns": now_ns, "stats": sc.plain(stats), "recording": rec}
-                add(sc.TOPIC_DIAGNOSTICS, now_ns, sc.encode_json(msg), now_ns)
-                return self._count(1, item)
-            if kind == "truth":
-                for p in item[1]:
-                    d = sc.truth_to_dict(p)
-                    t = int(d.get("time_ns", 0))
-                    add(sc.TOPIC_TRUTH, t, sc.encode_json(d), t)
-                return self._count(len(item[1]), item)
-            if kind == "scene":
-                _, tracks, receivers_m, now_ns = item
-                msg = sc.scene_update(tracks, receivers_m, now_ns)
-                add(sc.TOPIC_SCENE, now_ns, sc.encode_json(msg), now_ns)
-                return self._count(1, item)
+                f.write_diagnostics(item[1], item[2], rec)
+            elif kind == "truth":
+                f.write_truth(item[1])
+            elif kind == "scene":
+                f.write_scene(item[1], item[2], item[3])
         except (ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
             # A record we cannot encode is a bug upstream; count it, keep recording.
             self._encode_errors += 1
             _logger.debug("cannot encode %s record: %s", kind, exc)
-            self._written += n
-            return self._item_size(item)
-        return 0
-
-    def _count(self, n: int, item: tuple[Any, ...]) -> int:
-        self._written += n
-        return self._item_size(item)
+        self._written += f.messages - before
+        return size
 
     @staticmethod
     def _item_size(item: tuple[Any, ...]) -> int:
@@ -500,15 +570,9 @@ class Recorder:
         return 1
 
     def _flush(self) -> None:
-        f = self._file
-        if f is None:
-            return
-        f.finalize_chunk()
-        f.stream.flush()
-        if self._cfg.fsync:
-            with contextlib.suppress(OSError, ValueError):  # not every stream has an fd
-                os.fsync(f.stream.fileno())
-        self._flushes += 1
+        if self._file is not None:
+            self._file.flush(fsync=self._cfg.fsync)
+            self._flushes += 1
 
     # ---- files ---------------------------------------------------------------------------
 
@@ -523,7 +587,7 @@ class Recorder:
     def _open_next(self) -> None:
         part = self._new_name()
         raw = self._open_file(part)
-        f = _File(part, raw, self._cfg)
+        f = RecordingFile(part, raw, self._cfg)
         self._file = f
         md = dict(self._metadata)
         md["file_index"] = str(self._file_index)
@@ -535,13 +599,7 @@ class Recorder:
         f = self._file
         if f is None:
             return
-        f.writer.finish()  # type: ignore[no-untyped-call]
-        f.stream.flush()
-        if self._cfg.fsync:
-            with contextlib.suppress(OSError, ValueError):
-                os.fsync(f.stream.fileno())
-        f.stream.close()
-        os.replace(f.part, f.final)
+        f.finish(fsync=self._cfg.fsync)
         self._file = None
         self._files.append(f.final)
         self._files_closed += 1

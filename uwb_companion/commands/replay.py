@@ -1,0 +1,652 @@
+"""``uwb-companion replay IN.mcap [...] [--out OUT.mcap] [--solver ...] [--config FILE]``.
+
+Feeds a recording's ``/uwb/can`` through the same ``Pipeline`` as the daemon (decode -> assemble
+-> solve -> track), synchronously and as fast as possible, and writes every derived channel to
+OUT. Works on ``.part`` and truncated files (every complete chunk is used).
+
+Exactness: frames are grouped into steps by the ``publish_time`` the recorder stored (the
+``now_ns`` of the live step), so the assembler sees the same batches and timeouts as live, and
+``/uwb/solutions`` comes out byte-identical with the same config (the golden test). Attitude,
+position and altitude recorded on ``/mavlink/rx`` are decoded and pushed to the tracker in file
+order, i.e. interleaved with the steps as the daemon saw them; they are stamped with their
+receive time (the live link may have refined stamps with TIMESYNC, so tracks agree closely but
+not necessarily bit for bit).
+
+The config is, in order: ``--config FILE``, the config recorded in the input's metadata, the
+defaults. The summary gives packets, solves, fault counters and, when ``/sim/truth`` is present,
+the direction and range errors against it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uwb_companion import __version__
+from uwb_companion.config import Config, config_to_dict, load_config, parse_config
+from uwb_companion.errors import ConfigError, DecodeError, SourceError
+from uwb_companion.geometry import euler_to_quaternion
+from uwb_companion.io import schemas as sc
+from uwb_companion.io.mcap_source import McapFile, read_metadata
+from uwb_companion.io.recorder import RecordingFile, open_recording
+from uwb_companion.model import (
+    AltitudeSample,
+    AttitudeSample,
+    OwnPositionSample,
+    RawCanFrame,
+)
+from uwb_companion.pipeline import Pipeline
+
+__all__ = [
+    "MavlinkSampleDecoder",
+    "ReplaySummary",
+    "SolutionLog",
+    "TruthError",
+    "add_arguments",
+    "is_fault_counter",
+    "replay",
+    "run",
+    "truth_errors",
+]
+
+_logger = logging.getLogger(__name__)
+
+SCENE_INTERVAL_NS = 100_000_000  # /viz/scene at 10 Hz of recording time
+DIAG_INTERVAL_NS = 1_000_000_000  # /diagnostics at 1 Hz of recording time
+_QUATERNION_PREFERRED_NS = 500_000_000  # ATTITUDE is ignored this soon after a quaternion
+_TRUTH_MATCH_NS = 2_000_000_000
+
+_FAULT_WORDS = (
+    "drop",
+    "fail",
+    "error",
+    "bad",
+    "timeout",
+    "invalid",
+    "unlock",
+    "lost",
+    "mismatch",
+    "gap",
+    "duplicate",
+    "overflow",
+    "reboot",
+    "unhealthy",
+    "without",
+    "wrong",
+    "empty",
+    "incomplete",
+    "out_of_order",
+    "gated",
+    "unknown",
+    "implausible",
+    "reject",
+    "stale",
+    "expired",
+    "unconfigured",
+    "disk_full",
+)
+
+
+def is_fault_counter(name: str) -> bool:
+    """Whether a counter name denotes a fault (drops, errors, timeouts, ...)."""
+    last = name.rsplit(".", 1)[-1].lower()
+    return any(w in last for w in _FAULT_WORDS)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``replay``."""
+    parser.add_argument(
+        "inputs",
+        nargs="+",
+        type=Path,
+        metavar="IN.mcap",
+        help="recording(s) to replay, in order (.part and truncated files are accepted)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="write every derived channel to this MCAP file"
+    )
+    parser.add_argument(
+        "--solver",
+        choices=["default", "nelder-mead"],
+        default=None,
+        help="solver method (default: the config's [solver].method)",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="config file (default: the config recorded in the input, else the defaults)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print the summary as JSON instead of text"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# MAVLink samples for the tracker
+
+
+class MavlinkSampleDecoder:
+    """Recorded ``/mavlink/rx`` packets -> attitude, position and altitude samples.
+
+    Parses with the project's dialect (MAVLink 2). Only messages of the autopilot are used:
+    the first system/component that sent a HEARTBEAT with a real autopilot type (all sources
+    until one is seen). ATTITUDE is used only while no ATTITUDE_QUATERNION arrived for 0.5 s.
+    """
+
+    def __init__(self) -> None:
+        from uwb_companion.outputs import dialect
+
+        self._dialect = dialect
+        self._codec = dialect.MAVLink(None, 0, 0)
+        self._codec.robust_parsing = True
+        self._target: tuple[int, int] | None = None
+        self._last_q_ns: int | None = None
+        self.counts: Counter[str] = Counter()
+
+    def decode(
+        self, data: bytes, t_ns: int
+    ) -> list[AttitudeSample | OwnPositionSample | AltitudeSample]:
+        """The samples in one recorded packet (usually zero or one)."""
+        d = self._dialect
+        try:
+            msgs = self._codec.parse_buffer(data) or []
+        except (d.MAVError, ValueError, IndexError, TypeError, OverflowError) as exc:
+            self.counts["mavlink_parse_errors"] += 1
+            _logger.debug("replay: MAVLink parse error: %r", exc)
+            self._codec = d.MAVLink(None, 0, 0)
+            self._codec.robust_parsing = True
+            return []
+        out: list[AttitudeSample | OwnPositionSample | AltitudeSample] = []
+        for msg in msgs:
+            s = self._sample(msg, t_ns)
+            if s is not None:
+                out.append(s)
+        return out
+
+    def _sample(
+        self, msg: Any, t_ns: int
+    ) -> AttitudeSample | OwnPositionSample | AltitudeSample | None:
+        d = self._dialect
+        if isinstance(msg, d.MAVLink_bad_data):
+            self.counts["mavlink_bad_data"] += 1
+            return None
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if isinstance(msg, d.MAVLink_heartbeat_message):
+            if self._target is None and msg.autopilot != d.MAV_AUTOPILOT_INVALID:
+                self._target = src
+            return None
+        if self._target is not None and src != self._target:
+            return None
+        name = msg.get_type()
+        if name == "ATTITUDE_QUATERNION":
+            q = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
+            n = math.sqrt(sum(v * v for v in q))
+            if not math.isfinite(n) or n < 1e-6:
+                self.counts["mavlink_invalid_values"] += 1
+                return None
+            self._last_q_ns = t_ns
+            self.counts["attitude_samples"] += 1
+            return AttitudeSample(
+                host_time_ns=t_ns, q_body_to_ned=(q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+            )
+        if name == "ATTITUDE":
+            if self._last_q_ns is not None and t_ns - self._last_q_ns < _QUATERNION_PREFERRED_NS:
+                return None
+            angles = (float(msg.roll), float(msg.pitch), float(msg.yaw))
+            if not all(math.isfinite(a) for a in angles):
+                self.counts["mavlink_invalid_values"] += 1
+                return None
+            qa = euler_to_quaternion(*angles)
+            self.counts["attitude_samples"] += 1
+            return AttitudeSample(
+                host_time_ns=t_ns,
+                q_body_to_ned=(float(qa[0]), float(qa[1]), float(qa[2]), float(qa[3])),
+            )
+        if name == "LOCAL_POSITION_NED":
+            v = [float(x) for x in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)]
+            if not all(math.isfinite(x) for x in v):
+                self.counts["mavlink_invalid_values"] += 1
+                return None
+            self.counts["position_samples"] += 1
+            return OwnPositionSample(
+                host_time_ns=t_ns,
+                position_ned_m=(v[0], v[1], v[2]),
+                velocity_ned_m_s=(v[3], v[4], v[5]),
+            )
+        if name == "ALTITUDE":
+            alt = float(msg.altitude_amsl)
+            if not math.isfinite(alt):
+                alt = float(msg.altitude_local)
+            if not math.isfinite(alt):
+                self.counts["mavlink_invalid_values"] += 1
+                return None
+            self.counts["altitude_samples"] += 1
+            return AltitudeSample(host_time_ns=t_ns, altitude_m=alt)
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# Errors against /sim/truth
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TruthError:
+    """Solutions against simulator truth (matched by emitter, seq and nearest time)."""
+
+    solutions: int
+    matched: int
+    direction_rms_deg: float
+    direction_median_deg: float
+    direction_p95_deg: float
+    range_valid: int
+    range_rms_m: float
+    range_median_abs_m: float
+
+
+@dataclass(slots=True)
+class SolutionLog:
+    """The columns of solutions needed for truth errors, appended per step (compact)."""
+
+    emitter_id: list[Any] = field(default_factory=list)
+    seq: list[Any] = field(default_factory=list)
+    host_time_ns: list[Any] = field(default_factory=list)
+    ok: list[Any] = field(default_factory=list)
+    direction: list[Any] = field(default_factory=list)
+    range_m: list[Any] = field(default_factory=list)
+    range_valid: list[Any] = field(default_factory=list)
+
+    def add(self, sets: Sequence[Any], sol: Any) -> None:
+        """Rows of one step (``sets[i]`` answered by row i of ``sol``)."""
+        n = min(len(sets), len(sol))
+        self.emitter_id.append(np.array([s.emitter_id for s in sets[:n]], dtype=np.int64))
+        self.seq.append(np.array([s.seq for s in sets[:n]], dtype=np.int64))
+        self.host_time_ns.append(np.array([s.host_time_ns for s in sets[:n]], dtype=np.int64))
+        self.ok.append(np.asarray(sol.ok[:n], dtype=bool))
+        self.direction.append(np.asarray(sol.direction[:n], dtype=np.float64))
+        self.range_m.append(np.asarray(sol.range_m[:n], dtype=np.float64))
+        self.range_valid.append(np.asarray(sol.range_valid[:n], dtype=bool))
+
+    def add_rows(self, rows: Sequence[dict[str, Any]]) -> None:
+        """Rows as ``/uwb/solutions`` messages."""
+        nan3 = [float("nan")] * 3
+        self.emitter_id.append(np.array([r["emitter_id"] for r in rows], dtype=np.int64))
+        self.seq.append(np.array([r["seq"] for r in rows], dtype=np.int64))
+        self.host_time_ns.append(np.array([r["host_time_ns"] for r in rows], dtype=np.int64))
+        self.ok.append(np.array([bool(r["ok"]) for r in rows], dtype=bool))
+        self.direction.append(
+            np.array(
+                [[np.nan if v is None else v for v in (r["direction"] or nan3)] for r in rows],
+                dtype=np.float64,
+            ).reshape(-1, 3)
+        )
+        self.range_m.append(
+            np.array([np.nan if r["range_m"] is None else r["range_m"] for r in rows])
+        )
+        self.range_valid.append(np.array([bool(r["range_valid"]) for r in rows], dtype=bool))
+
+    def columns(self) -> dict[str, Any]:
+        """Concatenated columns."""
+        if not self.ok:
+            return {
+                "emitter_id": np.zeros(0, np.int64),
+                "seq": np.zeros(0, np.int64),
+                "host_time_ns": np.zeros(0, np.int64),
+                "ok": np.zeros(0, bool),
+                "direction": np.zeros((0, 3)),
+                "range_m": np.zeros(0),
+                "range_valid": np.zeros(0, bool),
+            }
+        return {
+            k: np.concatenate(getattr(self, k))
+            for k in (
+                "emitter_id",
+                "seq",
+                "host_time_ns",
+                "ok",
+                "direction",
+                "range_m",
+                "range_valid",
+            )
+        }
+
+
+def truth_errors(
+    solutions: SolutionLog | Sequence[dict[str, Any]], truths: Sequence[dict[str, Any]]
+) -> TruthError | None:
+    """Direction error (ok rows) and range error (range-valid rows) of solutions vs truth.
+
+    ``solutions``: a ``SolutionLog`` or ``/uwb/solutions`` messages; ``truths``: ``/sim/truth``
+    messages. A solution matches the truth of the same emitter and seq nearest in time (within
+    2 s). ``None`` when there is no truth.
+    """
+    if not truths:
+        return None
+    if not isinstance(solutions, SolutionLog):
+        log = SolutionLog()
+        if solutions:
+            log.add_rows(solutions)
+        solutions = log
+    cols = solutions.columns()
+    index: dict[tuple[int, int], tuple[list[int], list[Any]]] = defaultdict(lambda: ([], []))
+    for t in sorted(truths, key=lambda d: int(d.get("time_ns", 0))):
+        times, items = index[(int(t["emitter_id"]), int(t["seq"]) & 0xFF)]
+        times.append(int(t.get("time_ns", 0)))
+        items.append(t["position_body_m"])
+    ang: list[float] = []
+    rng: list[float] = []
+    ok_idx = np.flatnonzero(cols["ok"])
+    for i in ok_idx.tolist():
+        key = (int(cols["emitter_id"][i]), int(cols["seq"][i]))
+        entry = index.get(key)
+        if entry is None:
+            continue
+        times, items = entry
+        t_ns = int(cols["host_time_ns"][i])
+        k = bisect.bisect_left(times, t_ns)
+        cands = [j for j in (k - 1, k) if 0 <= j < len(times)]
+        best = min(cands, key=lambda j: abs(times[j] - t_ns))
+        if abs(times[best] - t_ns) > _TRUTH_MATCH_NS:
+            continue
+        truth = np.asarray(items[best], dtype=np.float64)
+        r_true = float(np.linalg.norm(truth))
+        d = cols["direction"][i]
+        dn = float(np.linalg.norm(d))
+        if r_true <= 0 or not np.isfinite(dn) or dn == 0:
+            continue
+        c = float(np.clip(np.dot(d / dn, truth / r_true), -1.0, 1.0))
+        ang.append(math.degrees(math.acos(c)))
+        if cols["range_valid"][i] and np.isfinite(cols["range_m"][i]):
+            rng.append(float(cols["range_m"][i]) - r_true)
+    a = np.asarray(ang)
+    r = np.asarray(rng)
+    nan = float("nan")
+    return TruthError(
+        solutions=len(ok_idx),
+        matched=len(ang),
+        direction_rms_deg=float(np.sqrt(np.mean(a**2))) if a.size else nan,
+        direction_median_deg=float(np.median(a)) if a.size else nan,
+        direction_p95_deg=float(np.percentile(a, 95)) if a.size else nan,
+        range_valid=len(rng),
+        range_rms_m=float(np.sqrt(np.mean(r**2))) if r.size else nan,
+        range_median_abs_m=float(np.median(np.abs(r))) if r.size else nan,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The replay
+
+
+@dataclass(slots=True, kw_only=True)
+class ReplaySummary:
+    """What a replay read, computed and wrote."""
+
+    inputs: list[str]
+    config_source: str
+    solver: str
+    truncated_inputs: list[str] = field(default_factory=list)
+    bad_chunks: int = 0
+    frames: int = 0
+    steps: int = 0
+    arrival_sets: int = 0
+    solved: int = 0
+    solved_ok: int = 0
+    tracks_updated: int = 0
+    board_events: int = 0
+    mavlink_rx: int = 0
+    truth_messages: int = 0
+    wall_s: float = 0.0
+    counters: dict[str, int] = field(default_factory=dict)
+    truth: TruthError | None = None
+    out: str | None = None
+    out_messages: int = 0
+
+    @property
+    def faults(self) -> dict[str, int]:
+        """Nonzero fault counters of the pipeline, assembler, tracker and MAVLink decoding."""
+        return {k: v for k, v in sorted(self.counters.items()) if v and is_fault_counter(k)}
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible form (``--json``)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "truth"}
+        d["faults"] = self.faults
+        d["truth"] = None
+        if self.truth is not None:
+            d["truth"] = {
+                k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in dataclasses.asdict(self.truth).items()
+            }
+        return d
+
+    def text(self) -> str:
+        """The human summary."""
+        rate_f = self.frames / self.wall_s if self.wall_s > 0 else float("inf")
+        rate_p = self.arrival_sets / self.wall_s if self.wall_s > 0 else float("inf")
+        lines = [
+            f"replayed {', '.join(self.inputs)}"
+            + (
+                f" (truncated: {', '.join(self.truncated_inputs)})" if self.truncated_inputs else ""
+            ),
+            f"  config: {self.config_source}; solver: {self.solver}",
+            f"  CAN frames {self.frames}, steps {self.steps}, board events {self.board_events}, "
+            f"MAVLink rx {self.mavlink_rx}",
+            f"  packets (arrival sets) {self.arrival_sets}, solved {self.solved} "
+            f"(ok {self.solved_ok}), track updates {self.tracks_updated}",
+            f"  speed: {rate_p:,.0f} packets/s, {rate_f:,.0f} frames/s ({self.wall_s:.2f} s)",
+        ]
+        if self.bad_chunks:
+            lines.append(f"  damaged chunks skipped: {self.bad_chunks}")
+        faults = self.faults
+        if faults:
+            lines.append("  faults: " + ", ".join(f"{k} {v}" for k, v in faults.items()))
+        else:
+            lines.append("  faults: none")
+        t = self.truth
+        if t is not None:
+            lines.append(
+                f"  vs /sim/truth: {t.matched} of {t.solutions} solutions matched; direction error "
+                f"RMS {t.direction_rms_deg:.2f} deg (median {t.direction_median_deg:.2f}, "
+                f"p95 {t.direction_p95_deg:.2f})"
+            )
+            if t.range_valid:
+                lines.append(
+                    f"  range error (range-valid rows, {t.range_valid}): RMS {t.range_rms_m:.2f} m,"
+                    f" median |error| {t.range_median_abs_m:.2f} m"
+                )
+            else:
+                lines.append("  range error: no solution had an observable range")
+        if self.out is not None:
+            lines.append(f"  wrote {self.out} ({self.out_messages} messages)")
+        return "\n".join(lines)
+
+
+def _recorded_config(path: Path) -> Config | None:
+    try:
+        md = read_metadata(path)
+    except SourceError:
+        return None
+    text = md.get("run", {}).get("config")
+    if not text:
+        return None
+    try:
+        table = json.loads(text)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: the recorded config is not valid JSON: {exc}") from exc
+    return parse_config(table, f"{path} (recorded config)")
+
+
+def resolve_config(inputs: Sequence[Path], config: Path | None) -> Config:
+    """``--config``, else the first input's recorded config, else the defaults."""
+    if config is not None:
+        return load_config(config)
+    for p in inputs:
+        cfg = _recorded_config(p)
+        if cfg is not None:
+            return cfg
+    _logger.warning("no config recorded in %s: replaying with the defaults", inputs[0])
+    return Config()
+
+
+def replay(
+    inputs: Sequence[Path],
+    cfg: Config,
+    *,
+    out: Path | None = None,
+    solver: str | None = None,
+) -> ReplaySummary:
+    """Replay ``inputs`` through a fresh ``Pipeline(cfg)``; optionally write OUT."""
+    method = solver or cfg.solver.method
+    pipe = Pipeline(cfg, solver_method=method)
+    summary = ReplaySummary(
+        inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method
+    )
+    mav = MavlinkSampleDecoder()
+    writer: RecordingFile | None = None
+    if out is not None:
+        md = {}
+        with_md = read_metadata(inputs[0]) if inputs else {}
+        md.update(with_md.get("run", {}))
+        md.update(
+            {
+                "replay_of": ",".join(p.name for p in inputs),
+                "replay_solver": method,
+                "replay_software_version": __version__,
+                "config": json.dumps(config_to_dict(cfg), sort_keys=True),
+                "config_source": cfg.source,
+            }
+        )
+        out.parent.mkdir(parents=True, exist_ok=True)
+        writer = open_recording(out, md, cfg.recording)
+    receivers_m = pipe.receivers_m
+    solutions_seen = SolutionLog()
+    truths: list[dict[str, Any]] = []
+    pending: list[RawCanFrame] = []
+    pending_now: int | None = None
+    next_scene: int | None = None
+    next_diag: int | None = None
+    last_now = 0
+
+    def run_step() -> None:
+        nonlocal pending, pending_now, next_scene, next_diag, last_now
+        if pending_now is None:
+            return
+        now = pending_now
+        frames, pending, pending_now = pending, [], None
+        res = pipe.step(frames, now)
+        last_now = now
+        summary.steps += 1
+        summary.frames += len(frames)
+        summary.arrival_sets += len(res.arrival_sets)
+        summary.board_events += len(res.board_events)
+        summary.tracks_updated += len(res.tracks)
+        if res.solutions is not None:
+            summary.solved += len(res.solved_sets)
+            summary.solved_ok += int(np.count_nonzero(res.solutions.ok))
+            solutions_seen.add(res.solved_sets, res.solutions)
+        if writer is not None:
+            writer.write_step(res, now)
+            if next_scene is None or now >= next_scene:
+                writer.write_scene(pipe.tracks(now), receivers_m, now)
+                next_scene = now + SCENE_INTERVAL_NS
+            if next_diag is None or now >= next_diag:
+                if next_diag is not None:
+                    writer.write_diagnostics(_counters(pipe, mav), now, {"replay": 1})
+                next_diag = now + DIAG_INTERVAL_NS
+
+    t0 = time.perf_counter()
+    try:
+        for path in inputs:
+            mf = McapFile(path)
+            for m in mf.messages([sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_TRUTH]):
+                topic = m.topic
+                if topic == sc.TOPIC_CAN:
+                    try:
+                        frame = sc.decode_can(m.data, m.log_time_ns)
+                    except DecodeError as exc:
+                        _logger.debug("replay: %s", exc)
+                        continue
+                    if pending_now is not None and m.publish_time_ns != pending_now:
+                        run_step()
+                    pending.append(frame)
+                    pending_now = m.publish_time_ns
+                elif topic == sc.TOPIC_MAVLINK_RX:
+                    run_step()
+                    try:
+                        name, data = sc.decode_mavlink(m.data)
+                    except DecodeError:
+                        continue
+                    summary.mavlink_rx += 1
+                    for s in mav.decode(data, m.log_time_ns):
+                        if isinstance(s, AttitudeSample):
+                            pipe.push_attitude(s)
+                        elif isinstance(s, OwnPositionSample):
+                            pipe.push_position(s)
+                        else:
+                            pipe.push_altitude(s)
+                    if writer is not None:
+                        writer.write_mavlink("rx", data, name, m.log_time_ns)
+                else:
+                    try:
+                        truth = m.decode()
+                    except DecodeError:
+                        continue
+                    summary.truth_messages += 1
+                    truths.append(truth)
+                    if writer is not None:
+                        writer.write_truth_dict(truth, m.log_time_ns)
+            run_step()
+            if mf.truncated:
+                summary.truncated_inputs.append(str(path))
+            summary.bad_chunks += mf.bad_chunks
+        summary.wall_s = time.perf_counter() - t0
+        summary.counters = _counters(pipe, mav)
+        if writer is not None:
+            writer.write_diagnostics(summary.counters, last_now, {"replay": 1})
+            writer.finish(fsync=False)
+            summary.out = str(out)
+            summary.out_messages = writer.messages
+            writer = None
+    finally:
+        if writer is not None:
+            writer.stream.close()
+    summary.truth = truth_errors(solutions_seen, truths)
+    return summary
+
+
+def _counters(pipe: Pipeline, mav: MavlinkSampleDecoder) -> dict[str, int]:
+    c = dict(pipe.counters())
+    c.update({f"replay.{k}": v for k, v in mav.counts.items()})
+    return c
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``uwb-companion replay``."""
+    inputs: list[Path] = list(args.inputs)
+    for p in inputs:
+        if not p.is_file():
+            print(f"uwb-companion replay: {p}: no such file", file=sys.stderr)
+            return 1
+    cfg = resolve_config(inputs, args.config)
+    try:
+        summary = replay(inputs, cfg, out=args.out, solver=args.solver)
+    except SourceError as exc:
+        print(f"uwb-companion replay: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary.to_dict(), indent=2, sort_keys=True))
+    else:
+        print(summary.text())
+    return 0
