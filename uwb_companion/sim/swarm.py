@@ -385,6 +385,7 @@ class Swarm:
         self._frame_ns = sim_cfg.frame_time_us * 1e3
         self._recent: Int64Array = np.zeros(0, dtype=np.int64)
         self._time_ns = -1
+        self._next_ns = -1  # earliest pending emission of any neighbour
         self._counts = {"emitted": 0, "collided": 0, "lost": 0, "heard": 0}
 
     # ----------------------------------------------------------------------------- truth
@@ -439,8 +440,8 @@ class Swarm:
         if until_ns < self._time_ns:
             raise ValueError(f"advance: until_ns {until_ns} is before the last {self._time_ns}")
         self._time_ns = until_ns
-        if not self._neighbours:
-            return []
+        if not self._neighbours or until_ns < self._next_ns:
+            return []  # nothing due: the cheap path of small real-time steps
         frame = self._frame_ns
         horizon = until_ns + math.ceil(frame)
         times_l: list[Int64Array] = []
@@ -468,6 +469,7 @@ class Swarm:
             collided = aloha_collided(everything, frame)[k0 : k0 + p]
         recent = np.concatenate([self._recent, times])
         self._recent = recent[recent > until_ns - math.ceil(frame)]
+        self._next_ns = min(int(nb.times[0]) for nb in self._neighbours)
         if p == 0:
             return []
 

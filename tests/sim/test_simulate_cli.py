@@ -1,0 +1,104 @@
+"""Cross-process: ``uwb-companion simulate --slcan-pty`` plays a USB-CAN adapter; this process
+reads it as the daemon would (slcan through a pty), answers nothing, sends BEACON_CONFIG."""
+
+from __future__ import annotations
+
+import csv
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from uwb_companion.board import Assembler, codec
+from uwb_companion.board.codec import BeaconConfig
+from uwb_companion.config import CanConfig
+from uwb_companion.io.can_bus import message_to_frame, open_bus
+from uwb_companion.model import ArrivalSet, BoardInfo
+
+BASE = 0x300
+
+
+def _first_line(proc: subprocess.Popen[bytes], timeout_s: float) -> str:
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    buf = b""
+    end = time.monotonic() + timeout_s
+    while b"\n" not in buf and time.monotonic() < end:
+        r, _, _ = select.select([fd], [], [], 0.1)
+        if r:
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                break
+            buf += chunk
+    return buf.split(b"\n", 1)[0].decode()
+
+
+def _read_as_the_daemon(path: str, fd: bool) -> list[object]:
+    bus = open_bus(CanConfig(interface="slcan", channel=path, fd=fd))
+    asm = Assembler(base_id=BASE, head_timeout_ns=20_000_000)
+    events: list[object] = []
+    try:
+        payload = codec.encode_beacon_config(
+            BeaconConfig(interval_ms=100, own_id=0x0ABC, tx_power=4)
+        )
+        bus.send(can.Message(arbitration_id=BASE + 0x20, data=payload, is_extended_id=False))
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            m = bus.recv(0.05)
+            if m is not None:
+                events += asm.push(message_to_frame(m, time.monotonic_ns()))
+    finally:
+        bus.shutdown()
+    events.append(asm.counters())
+    return events
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("fd", "sig"), [(True, signal.SIGTERM), (False, signal.SIGINT)])
+def test_simulate_on_an_slcan_pty_reaches_another_process(
+    tmp_path: Path, fd: bool, sig: signal.Signals
+) -> None:
+    truth = tmp_path / "truth.csv"
+    cmd = [
+        sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty", "--neighbours", "4",
+        "--rate-hz", "50", "--seed", "3", "--truth-csv", str(truth),
+        "--classic" if not fd else "--fd",
+    ]  # fmt: skip
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+        try:
+            line = _first_line(proc, 20.0)
+            assert line.startswith("slcan pty: /dev/"), line
+            path = line.split(": ", 1)[1]
+            events = _read_as_the_daemon(path, fd)
+            proc.send_signal(sig)
+            _, err_b = proc.communicate(timeout=5.0)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    err = err_b.decode()
+    assert proc.returncode == 0, err
+    assert "done:" in err
+    sets = [e for e in events if isinstance(e, ArrivalSet)]
+    assert len(sets) > 100, events[-1]
+    infos = [e for e in events if isinstance(e, BoardInfo)]
+    assert any(i.own_id == 0x0ABC for i in infos)
+    with truth.open() as f:
+        rows = {
+            (int(r["emitter_id"]), int(r["seq"]), int(r["time_ns"])): r for r in csv.DictReader(f)
+        }
+    by_key = {(k[0], k[1]): v for k, v in rows.items()}
+    for s in sets:
+        r = by_key[(s.emitter_id, s.seq)]
+        assert int(r["rx_mask"]) == s.rx_mask
+        assert r["lost"] == "0"
+    c = events[-1]
+    assert isinstance(c, dict)
+    assert c["decode_errors"] == c["wrong_length"] == c["other_id"] == 0
+    assert c["sets_fd" if fd else "sets_classic"] == len(sets)
