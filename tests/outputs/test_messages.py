@@ -168,7 +168,8 @@ def test_uwb_neighbour_fields() -> None:
     assert flags & m.FLAG_AUTOPILOT_TIME
     assert flags & m.FLAG_RANGE_VALID
     azimuth = f["azimuth"]
-    assert isinstance(azimuth, float) and abs(azimuth - math.pi / 4) < 1e-6
+    assert isinstance(azimuth, float)
+    assert abs(azimuth - math.pi / 4) < 1e-6
     cov = np.asarray(f["covariance"])
     assert cov.shape == (6,)
 

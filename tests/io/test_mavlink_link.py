@@ -1,0 +1,421 @@
+"""AutopilotLink against a pymavlink-codec peer on loopback.
+
+The peer here is our own dialect's codec over a plain UDP socket (not mavsdk): these tests need
+to craft what mavsdk cannot send (signed or corrupted frames, a chosen sysid, silence on
+demand). The mavsdk mock autopilot plays the autopilot in test_mavlink_mavsdk.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import os
+import socket
+import time
+from collections.abc import AsyncIterator, Sequence
+from pathlib import Path
+from typing import Literal
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.outputs.helpers import make_track
+from uwb_companion.config import MavlinkConfig
+from uwb_companion.errors import ConfigError
+from uwb_companion.io.mavlink_link import AutopilotLink, load_signing_key
+from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
+from uwb_companion.outputs import dialect
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Events:
+    """A LinkEvents that keeps everything."""
+
+    def __init__(self) -> None:
+        self.attitude: list[AttitudeSample] = []
+        self.position: list[OwnPositionSample] = []
+        self.altitude: list[AltitudeSample] = []
+        self.raw: list[tuple[str, str]] = []
+        self.states: list[bool] = []
+
+    def on_attitude(self, s: AttitudeSample) -> None:
+        self.attitude.append(s)
+
+    def on_local_position(self, s: OwnPositionSample) -> None:
+        self.position.append(s)
+
+    def on_altitude(self, s: AltitudeSample) -> None:
+        self.altitude.append(s)
+
+    def on_raw(
+        self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
+    ) -> None:
+        del data, host_time_ns
+        self.raw.append((direction, name))
+
+    def on_link_state(self, alive: bool) -> None:
+        self.states.append(alive)
+
+
+class Tracks:
+    def __init__(self, tracks: Sequence[Track] = ()) -> None:
+        self.items = list(tracks)
+
+    def tracks(self, now_ns: int) -> Sequence[Track]:
+        return [dataclasses.replace(t, host_time_ns=now_ns) for t in self.items]
+
+
+class Peer:
+    """A pymavlink-codec autopilot on a UDP socket (sends to the link's udpin port)."""
+
+    def __init__(self, port: int, sysid: int = 7, key: bytes | None = None) -> None:
+        self.addr = ("127.0.0.1", port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.codec = dialect.MAVLink(None, sysid, 1)
+        self.codec.robust_parsing = True
+        self.rx_codec = dialect.MAVLink(None, 0, 0)
+        self.rx_codec.robust_parsing = True
+        if key is not None:
+            for c in (self.codec, self.rx_codec):
+                c.signing.secret_key = key
+                c.signing.timestamp = int(time.time() * 1e5) - 1_420_070_400 * 100_000
+                c.signing.allow_unsigned_callback = lambda _m, _i: False
+            self.codec.signing.sign_outgoing = True
+        self.received: list[dialect.MAVLink_message] = []
+        self.boot_ns = time.monotonic_ns()
+
+    def send(self, msg: dialect.MAVLink_message) -> None:
+        buf = msg.pack(self.codec)
+        self.codec.seq = (self.codec.seq + 1) % 256
+        self.sock.sendto(buf, self.addr)
+
+    def send_raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.addr)
+
+    def heartbeat(self) -> None:
+        self.send(
+            dialect.MAVLink_heartbeat_message(
+                type=dialect.MAV_TYPE_QUADROTOR,
+                autopilot=dialect.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base_mode=0,
+                custom_mode=0,
+                system_status=dialect.MAV_STATE_STANDBY,
+                mavlink_version=3,
+            )
+        )
+
+    def drain(self, *, reply: bool = True) -> None:
+        while True:
+            try:
+                data = self.sock.recv(65536)
+            except BlockingIOError:
+                return
+            for m in self.rx_codec.parse_buffer(data) or []:
+                if reply and m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    now = time.monotonic_ns() - self.boot_ns
+                    self.send(dialect.MAVLink_timesync_message(tc1=now, ts1=m.ts1))
+                self.received.append(m)
+
+    def of(self, name: str) -> list[dialect.MAVLink_message]:
+        return [m for m in self.received if m.get_type() == name]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@contextlib.asynccontextmanager
+async def running(link: AutopilotLink) -> AsyncIterator[asyncio.Event]:
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    async with asyncio.timeout(2):  # the socket is bound before the peer talks
+        while link._main.transport is None:  # noqa: ASYNC110 - no event to wait on here
+            await asyncio.sleep(0.005)
+    try:
+        yield stop
+    finally:
+        stop.set()
+        async with asyncio.timeout(5):
+            await task
+
+
+async def pump(peer: Peer, seconds: float, *, heartbeat: bool = True) -> None:
+    end = time.monotonic() + seconds
+    next_hb = 0.0
+    while time.monotonic() < end:
+        if heartbeat and time.monotonic() >= next_hb:
+            peer.heartbeat()
+            next_hb = time.monotonic() + 0.5
+        peer.drain(reply=heartbeat)  # a silent autopilot answers nothing
+        await asyncio.sleep(0.01)
+    peer.drain(reply=heartbeat)
+
+
+def is_alive(link: AutopilotLink) -> bool:
+    """``link.alive``, read through a call (it changes while we wait)."""
+    return link.alive
+
+
+def link_cfg(port: int, **kw: object) -> MavlinkConfig:
+    return dataclasses.replace(MavlinkConfig(url=f"udpin:127.0.0.1:{port}"), **kw)  # type: ignore[arg-type]
+
+
+async def test_learns_sysid_heartbeat_timesync_and_outputs() -> None:
+    port = free_udp_port()
+    events = Events()
+    link = AutopilotLink(link_cfg(port), Tracks([make_track(3, (2.0, 1.0, 0.0))]), events)
+    peer = Peer(port, sysid=7)
+    try:
+        async with running(link):
+            await pump(peer, 1.6)
+            assert link.target_system == 7
+            assert link.alive
+            hb = peer.of("HEARTBEAT")
+            assert hb, "no heartbeat from the link"
+            h = hb[-1]
+            assert h.get_srcSystem() == 7
+            assert h.get_srcComponent() == 191
+            assert h.type == dialect.MAV_TYPE_ONBOARD_CONTROLLER
+            assert h.autopilot == dialect.MAV_AUTOPILOT_INVALID
+            cmds = [c for c in peer.of("COMMAND_LONG") if c.command == 511]
+            assert {int(c.param1) for c in cmds} >= {31, 32, 141}
+            assert link.timesync.synced
+            od3 = peer.of("OBSTACLE_DISTANCE_3D")
+            assert od3
+            assert all(m.obstacle_id == 3 and m.frame == 12 for m in od3)
+            assert peer.of("UWB_NEIGHBOUR")
+            assert all(m.get_srcSystem() == 7 for m in peer.received)
+    finally:
+        peer.close()
+    assert events.states[0] is True
+    assert ("tx", "HEARTBEAT") in events.raw
+    assert ("rx", "HEARTBEAT") in events.raw
+
+
+async def test_inputs_delivered_and_stamped() -> None:
+    port = free_udp_port()
+    events = Events()
+    link = AutopilotLink(link_cfg(port), Tracks(), events)
+    peer = Peer(port, sysid=1)
+    try:
+        async with running(link):
+            await pump(peer, 0.8)
+            boot_ms = (time.monotonic_ns() - peer.boot_ns) // 1_000_000
+            peer.send(
+                dialect.MAVLink_attitude_quaternion_message(
+                    time_boot_ms=boot_ms,
+                    q1=2.0,
+                    q2=0.0,
+                    q3=0.0,
+                    q4=0.0,
+                    rollspeed=0.0,
+                    pitchspeed=0.0,
+                    yawspeed=0.0,
+                )
+            )
+            peer.send(
+                dialect.MAVLink_local_position_ned_message(
+                    time_boot_ms=boot_ms, x=1.0, y=2.0, z=-3.0, vx=0.1, vy=0.2, vz=0.3
+                )
+            )
+            peer.send(
+                dialect.MAVLink_altitude_message(
+                    time_usec=boot_ms * 1000,
+                    altitude_monotonic=0.0,
+                    altitude_amsl=123.5,
+                    altitude_local=3.0,
+                    altitude_relative=3.0,
+                    altitude_terrain=0.0,
+                    bottom_clearance=0.0,
+                )
+            )
+            await pump(peer, 0.3)
+    finally:
+        peer.close()
+    assert len(events.attitude) == 1
+    a = events.attitude[0]
+    assert a.q_body_to_ned == (1.0, 0.0, 0.0, 0.0)  # normalised
+    assert abs(time.monotonic_ns() - a.host_time_ns) < 2_000_000_000
+    assert events.position[0].position_ned_m == (1.0, 2.0, -3.0)
+    assert events.altitude[0].altitude_m == 123.5
+
+
+async def test_link_loss_and_return_noticed_within_2_s() -> None:
+    port = free_udp_port()
+    events = Events()
+    link = AutopilotLink(link_cfg(port), Tracks(), events)
+    peer = Peer(port)
+    try:
+        async with running(link):
+            await pump(peer, 0.6)
+            assert is_alive(link)
+            t0 = time.monotonic()
+            while is_alive(link) and time.monotonic() - t0 < 3:
+                await pump(peer, 0.05, heartbeat=False)
+            lost_after = time.monotonic() - t0
+            assert not is_alive(link)
+            assert lost_after < 2.0
+            t1 = time.monotonic()
+            while not is_alive(link) and time.monotonic() - t1 < 3:
+                await pump(peer, 0.05)
+            assert is_alive(link)
+            assert time.monotonic() - t1 < 2.0
+            # Outputs keep flowing after the return.
+            n = len(peer.of("OBSTACLE_DISTANCE_3D"))
+            await pump(peer, 0.3)
+            assert len(peer.of("OBSTACLE_DISTANCE_3D")) > n
+    finally:
+        peer.close()
+    assert events.states == [True, False, True, False]  # the last: run() returned
+    assert link.counters()["link_lost"] == 1
+
+
+async def test_waits_for_sysid_before_sending_on_udpin() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks(), Events())
+    peer = Peer(port)
+    try:
+        async with running(link):
+            peer.send_raw(b"\x00")  # lets udpin know our address, not an autopilot
+            await pump(peer, 0.5, heartbeat=False)
+            assert peer.received == []
+            assert link.target_system is None
+    finally:
+        peer.close()
+
+
+async def test_never_learns_sysid_255() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks(), Events())
+    peer = Peer(port, sysid=255)
+    try:
+        async with running(link):
+            await pump(peer, 1.2)
+    finally:
+        peer.close()
+    assert link.target_system is None
+    assert link.counters()["rx_autopilot_sysid_255"] >= 1
+
+
+async def test_udpout_announces_with_default_sysid_then_learns() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.setblocking(False)
+        port = srv.getsockname()[1]
+        link = AutopilotLink(MavlinkConfig(url=f"udpout:127.0.0.1:{port}"), Tracks(), Events())
+        codec = dialect.MAVLink(None, 0, 0)
+        ap = dialect.MAVLink(None, 9, 1)
+        got: list[dialect.MAVLink_message] = []
+        async with running(link):
+            end = time.monotonic() + 1.5
+            peer_addr = None
+            while time.monotonic() < end:
+                with contextlib.suppress(BlockingIOError):
+                    data, peer_addr = srv.recvfrom(4096)
+                    got += codec.parse_buffer(data) or []
+                if peer_addr is not None and not any(m.get_srcSystem() == 9 for m in got):
+                    hb = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3)
+                    srv.sendto(hb.pack(ap), peer_addr)
+                await asyncio.sleep(0.01)
+    hbs = [m for m in got if m.get_type() == "HEARTBEAT"]
+    assert hbs[0].get_srcSystem() == 1  # DEFAULT_SYSID_BEFORE_LEARNING
+    assert hbs[-1].get_srcSystem() == 9
+    assert link.target_system == 9
+
+
+def write_key(tmp_path: Path, key: bytes, *, hex_form: bool) -> Path:
+    p = tmp_path / "signing.key"
+    p.write_bytes(key.hex().encode() + b"\n" if hex_form else key)
+    return p
+
+
+def test_signing_key_file_forms(tmp_path: Path) -> None:
+    key = os.urandom(32)
+    assert load_signing_key(write_key(tmp_path, key, hex_form=True)) == key
+    assert load_signing_key(write_key(tmp_path, key, hex_form=False)) == key
+    bad = tmp_path / "bad.key"
+    bad.write_bytes(b"short")
+    with pytest.raises(ConfigError, match="32-byte"):
+        load_signing_key(bad)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_signing_key(tmp_path / "missing.key")
+
+
+async def test_signing_signs_and_rejects_unsigned(tmp_path: Path) -> None:
+    key = os.urandom(32)
+    port = free_udp_port()
+    cfg = link_cfg(port, signing_key_file=str(write_key(tmp_path, key, hex_form=True)))
+    events = Events()
+    link = AutopilotLink(cfg, Tracks([make_track(1, (2.0, 0.0, 0.0))]), events)
+    signed_peer = Peer(port, sysid=4, key=key)
+    unsigned = dialect.MAVLink(None, 4, 1)
+    try:
+        async with running(link):
+            await pump(signed_peer, 0.8)
+            assert link.target_system == 4
+            # Unsigned HEARTBEAT is allowed; unsigned attitude is not.
+            q = dialect.MAVLink_attitude_quaternion_message(1, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
+            signed_peer.send_raw(q.pack(unsigned))
+            wrong = dialect.MAVLink(None, 4, 1)
+            wrong.signing.secret_key = os.urandom(32)
+            wrong.signing.sign_outgoing = True
+            wrong.signing.timestamp = signed_peer.codec.signing.timestamp
+            signed_peer.send_raw(q.pack(wrong))
+            await pump(signed_peer, 0.3)
+    finally:
+        signed_peer.close()
+    assert signed_peer.received
+    assert all(m._signed for m in signed_peer.received)  # verified with the key
+    c = link.counters()
+    assert c["rx_rejected_unsigned"] >= 1
+    assert c["rx_bad_signature"] >= 1
+    assert c["rx_good_signatures"] > 0
+    assert events.attitude == []
+
+
+async def test_malformed_bytes_counted_never_raised() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks(), Events())
+    peer = Peer(port)
+    try:
+        async with running(link):
+            await pump(peer, 0.3)
+            good = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(peer.codec)
+            corrupt = bytearray(good)
+            corrupt[-1] ^= 0xFF
+            peer.send_raw(bytes(corrupt))
+            peer.send_raw(b"\x55" * 40)
+            peer.send_raw(os.urandom(300))
+            await pump(peer, 0.5)
+            assert link.alive
+    finally:
+        peer.close()
+    c = link.counters()
+    assert c.get("rx_bad_crc", 0) >= 1
+    assert c.get("rx_bad_prefix", 0) >= 1
+
+
+@settings(max_examples=100)
+@given(st.lists(st.binary(min_size=0, max_size=300), max_size=8))
+def test_any_bytes_never_raise(chunks: list[bytes]) -> None:
+    link = AutopilotLink(MavlinkConfig(url="udpin:127.0.0.1:0"), Tracks(), Events())
+    for c in chunks:
+        link._on_data(link._main, c)
+        link._on_data(link._main, b"\xfd" + c)
+
+
+def test_bad_url_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="url"):
+        AutopilotLink(MavlinkConfig(url="udp:nowhere"), Tracks(), Events())
+    with pytest.raises(ConfigError, match="allow_unsigned"):
+        AutopilotLink(
+            MavlinkConfig(url="udpin:127.0.0.1:0", allow_unsigned=("NOPE",)), Tracks(), Events()
+        )

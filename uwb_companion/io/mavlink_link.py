@@ -1,0 +1,803 @@
+"""The autopilot link: an asyncio MAVLink 2 endpoint over our own transports (shell).
+
+Codec: the generated dialect (``uwb_companion.outputs.dialect``), used as a pure codec
+(``MAVLink(None, ...)``, ``parse_buffer``, ``msg.pack``); never ``pymavlink.mavutil``, never
+``MAVLINK20`` in the environment. Transports: :mod:`uwb_companion.io.transports`.
+
+What it does, once ``await run(stop)`` is called (and until ``stop`` is set):
+
+- opens the link and reopens it after any failure with exponential backoff
+  (``reconnect_backoff_s`` doubling up to ``reconnect_backoff_max_s``); a lost link is logged
+  and counted, never raised: ``run`` returns only when ``stop`` is set;
+- identity: HEARTBEAT 1 Hz, MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, component
+  ``component_id`` (191), the vehicle's sysid. With ``system_id = 0`` the sysid is learned
+  from the first autopilot HEARTBEAT (autopilot field not INVALID); until then nothing is sent,
+  except on ``udpout`` where a peer cannot learn our address otherwise: there we send the
+  HEARTBEAT with sysid 1 (the ArduPilot/PX4 default) until the real one is known. sysid 255
+  (a GCS's) is never used or learned;
+- liveness: any message from the autopilot within ``heartbeat_timeout_s`` (1.5 s): ``alive``;
+  transitions go to ``events.on_link_state`` and the log;
+- attitude: ATTITUDE_QUATERNION asked with MAV_CMD_SET_MESSAGE_INTERVAL at
+  ``attitude_rate_hz``, asked again every second while it does not stream; after three
+  unanswered requests ATTITUDE is asked as well and used while no quaternion arrives.
+  LOCAL_POSITION_NED and ALTITUDE are asked at ``position_rate_hz`` (re-asked with backoff to
+  10 s; 30 s after a DENIED/UNSUPPORTED ack). Samples go to ``events`` stamped in host time:
+  the message's time_boot_ms mapped through the TIMESYNC offset (removing transport latency),
+  or the receive time before the offset is known (or when the mapped time is implausible);
+- TIMESYNC: requests every ``timesync_interval_s`` (4x faster until synced), replies to the
+  autopilot's requests (rate-limited); outputs are stamped in the autopilot's clock;
+- outputs: :class:`uwb_companion.outputs.OutputScheduler` (rates, budget, nearest first);
+  UWB_NEIGHBOUR on its own route when ``uwb_neighbour.url`` is set;
+- STATUSTEXT: ``report_fault(kind, text)``, at most one per kind per ``min_interval_s``;
+- signing: with ``signing_key_file`` every message we send is signed and unsigned input is
+  rejected except the ids named in ``allow_unsigned``; bad and hostile input is counted and
+  dropped, never raised.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import binascii
+import contextlib
+import functools
+import logging
+import math
+import struct
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final, Literal, Protocol
+
+from uwb_companion.config import MavlinkConfig
+from uwb_companion.errors import ConfigError, SourceError
+from uwb_companion.geometry import euler_to_quaternion
+from uwb_companion.io.transports import Transport, make_transport, parse_url
+from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
+from uwb_companion.outputs import _dialect as dialect
+from uwb_companion.outputs.scheduler import OutputScheduler
+from uwb_companion.outputs.statustext import StatustextLimiter, statustext_messages
+from uwb_companion.outputs.timesync import TimesyncEstimator
+
+__all__ = [
+    "DEFAULT_SYSID_BEFORE_LEARNING",
+    "AutopilotLink",
+    "LinkEvents",
+    "NullEvents",
+    "TrackSource",
+    "load_signing_key",
+]
+
+_logger = logging.getLogger(__name__)
+
+DEFAULT_SYSID_BEFORE_LEARNING: Final = 1
+"""sysid of our HEARTBEAT on ``udpout`` before the vehicle's is learned."""
+
+_GCS_SYSID: Final = 255
+_HEARTBEAT_PERIOD_NS: Final = 1_000_000_000
+_TICK_MAX_S: Final = 0.1
+_STREAM_RETRY_NS: Final = 1_000_000_000
+_STREAM_RETRY_MAX_NS: Final = 10_000_000_000
+_STREAM_DENIED_NS: Final = 30_000_000_000
+_ATTITUDE_FALLBACK_AFTER: Final = 3
+_QUATERNION_PREFERRED_NS: Final = 500_000_000
+_TIMESYNC_REPLY_MIN_NS: Final = 100_000_000
+_STAMP_MAX_AGE_NS: Final = 500_000_000
+_STATUS_QUEUE: Final = 8
+_SIGNING_EPOCH_S: Final = 1_420_070_400  # 2015-01-01, MAVLink signing timestamps (10 µs units)
+
+
+class TrackSource(Protocol):
+    """Where the link gets the tracks it sends (the daemon's pipeline)."""
+
+    def tracks(self, now_ns: int) -> Sequence[Track]:
+        """The latest tracks, predicted to ``now_ns``."""
+        ...
+
+
+class LinkEvents(Protocol):
+    """What the link reports (inputs for the tracker, raw bytes for the recorder, state)."""
+
+    def on_attitude(self, s: AttitudeSample) -> None:
+        """Our attitude from ATTITUDE_QUATERNION (or ATTITUDE)."""
+        ...
+
+    def on_local_position(self, s: OwnPositionSample) -> None:
+        """LOCAL_POSITION_NED."""
+        ...
+
+    def on_altitude(self, s: AltitudeSample) -> None:
+        """ALTITUDE."""
+        ...
+
+    def on_raw(
+        self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
+    ) -> None:
+        """Every message in or out, as its wire bytes."""
+        ...
+
+    def on_link_state(self, alive: bool) -> None:
+        """The autopilot was heard from again (True) or not for ``heartbeat_timeout_s``."""
+        ...
+
+
+class NullEvents:
+    """A :class:`LinkEvents` that ignores everything (tools, benchmarks)."""
+
+    def on_attitude(self, s: AttitudeSample) -> None:
+        """Ignored."""
+
+    def on_local_position(self, s: OwnPositionSample) -> None:
+        """Ignored."""
+
+    def on_altitude(self, s: AltitudeSample) -> None:
+        """Ignored."""
+
+    def on_raw(
+        self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
+    ) -> None:
+        """Ignored."""
+
+    def on_link_state(self, alive: bool) -> None:
+        """Ignored."""
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """The 32-byte key in ``path``: raw bytes, or 64 hex characters (whitespace ignored)."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(
+            f"[mavlink].signing_key_file {str(p)!r}: cannot read: {exc.strerror}"
+        ) from exc
+    text = raw.strip()
+    if len(text) == 64:
+        try:
+            return binascii.unhexlify(text)
+        except binascii.Error:
+            pass
+    if len(raw) == 32:
+        return raw
+    raise ConfigError(
+        f"[mavlink].signing_key_file {str(p)!r}: {len(raw)} bytes; expected a 32-byte key "
+        "(raw) or 64 hexadecimal characters"
+    )
+
+
+def _message_ids(names: Sequence[str]) -> frozenset[int]:
+    ids = []
+    for name in names:
+        mid = getattr(dialect, f"MAVLINK_MSG_ID_{name.upper()}", None)
+        if not isinstance(mid, int):
+            raise ConfigError(f"[mavlink].allow_unsigned: {name!r} is not a message of the dialect")
+        ids.append(mid)
+    return frozenset(ids)
+
+
+@dataclass(slots=True)
+class _Stream:
+    """A message we ask the autopilot to stream."""
+
+    msg_id: int
+    rate_hz: float
+    last_rx_ns: int | None = None
+    last_request_ns: int | None = None
+    requests: int = 0
+    hold_until_ns: int = 0
+    retry_cap_ns: int = _STREAM_RETRY_NS
+
+    def streaming(self, now_ns: int) -> bool:
+        if self.last_rx_ns is None:
+            return False
+        window_ns = max(round(3e9 / self.rate_hz), 1_000_000_000)
+        return now_ns - self.last_rx_ns <= window_ns
+
+
+@dataclass(slots=True)
+class _Route:
+    """One connection: its URL, codec (own sequence numbers) and current transport."""
+
+    name: str
+    url: str
+    codec: dialect.MAVLink
+    transport: Transport | None = None
+    counters: dict[str, int] = field(default_factory=dict)
+
+
+class AutopilotLink:
+    """The MAVLink 2 endpoint to the autopilot (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: MavlinkConfig,
+        tracks: TrackSource,
+        events: LinkEvents,
+        *,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self._cfg = cfg
+        self._tracks = tracks
+        self._events = events
+        self._clock = clock
+        parse_url(cfg.url)  # a malformed URL is a configuration error, raised now
+        if cfg.uwb_neighbour.url:
+            parse_url(cfg.uwb_neighbour.url)
+        self._key = load_signing_key(cfg.signing_key_file) if cfg.signing_key_file else None
+        self._allowed_unsigned = _message_ids(cfg.allow_unsigned)
+        self._counters: dict[str, int] = {}
+        self._main = _Route("main", cfg.url, self._new_codec(link_id=0))
+        self._neighbour = (
+            _Route("neighbour", cfg.uwb_neighbour.url, self._new_codec(link_id=1))
+            if cfg.uwb_neighbour.url
+            else None
+        )
+        self._udpout = parse_url(cfg.url).scheme == "udpout"
+        now = clock()
+        self._scheduler = OutputScheduler(cfg, signed=self._key is not None, start_ns=now)
+        self._timesync = TimesyncEstimator()
+        self._statustext = StatustextLimiter(cfg.statustext.min_interval_s)
+        self._status_queue: deque[tuple[str, str]] = deque()
+        self._status_chunk_id = 0
+        self._target_system: int | None = cfg.system_id or None
+        self._target_component: int | None = None
+        self._last_ap_rx_ns: int | None = None
+        self._alive = False
+        self._next_heartbeat_ns = now
+        self._next_timesync_ns = now
+        self._last_timesync_reply_ns: int | None = None
+        self._last_quaternion_ns: int | None = None
+        self._streams: list[_Stream] = [
+            _Stream(dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, cfg.attitude_rate_hz)
+        ]
+        if cfg.position_rate_hz > 0:
+            self._streams.append(
+                _Stream(dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, cfg.position_rate_hz)
+            )
+            self._streams.append(_Stream(dialect.MAVLINK_MSG_ID_ALTITUDE, cfg.position_rate_hz))
+        self._attitude_fallback: _Stream | None = None
+        self._last_stream_requested: _Stream | None = None
+        self._confirmation = 0
+        self._warned_sysid_255 = False
+        self._running = False
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def alive(self) -> bool:
+        """True while the autopilot is heard from (any message within the timeout)."""
+        return self._alive
+
+    @property
+    def target_system(self) -> int | None:
+        """The vehicle's sysid (configured or learned), ``None`` before it is known."""
+        return self._target_system
+
+    @property
+    def target_component(self) -> int | None:
+        """The autopilot's component id, once heard."""
+        return self._target_component
+
+    @property
+    def timesync(self) -> TimesyncEstimator:
+        """The clock-offset estimator (read-only use)."""
+        return self._timesync
+
+    def counters(self) -> dict[str, int]:
+        """Every counter: link, transports (``main.*``, ``neighbour.*``), outputs, TIMESYNC."""
+        out = dict(self._counters)
+        for route in (self._main, self._neighbour):
+            if route is None:
+                continue
+            merged = dict(route.counters)
+            if route.transport is not None:
+                for k, v in route.transport.counters.items():
+                    merged[k] = merged.get(k, 0) + v
+            out.update({f"{route.name}.{k}": v for k, v in merged.items()})
+        out.update(self._scheduler.counters())
+        out.update(self._timesync.counters())
+        out.update(self._statustext.counters())
+        sig = self._main.codec.signing
+        if self._key is not None:
+            out["rx_good_signatures"] = int(sig.goodsig_count)
+            out["rx_bad_signatures"] = int(sig.badsig_count)
+            out["rx_unsigned_accepted"] = int(sig.unsigned_count)
+            out["rx_unsigned_rejected"] = int(sig.reject_count)
+        return out
+
+    def report_fault(self, kind: str, text: str) -> None:
+        """Send ``text`` as a STATUSTEXT (WARNING), at most once per ``kind`` per interval."""
+        if not self._cfg.statustext.enabled:
+            self._count("statustext_disabled")
+            return
+        now = self._clock()
+        if not self._statustext.allow(kind, now):
+            return
+        _logger.debug("STATUSTEXT %s: %s", kind, text)
+        if self._can_send_main():
+            self._send_statustext(text, now)
+            return
+        if len(self._status_queue) >= _STATUS_QUEUE:
+            self._status_queue.popleft()
+            self._count("statustext_dropped")
+        self._status_queue.append((kind, text))
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run the link until ``stop`` is set (see the module docstring). Never raises on
+        link failures; returns after closing the transports."""
+        if self._running:
+            raise RuntimeError("AutopilotLink.run is already running")
+        self._running = True
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._connection_loop(stop, self._main), name="mavlink-main")
+                if self._neighbour is not None:
+                    tg.create_task(
+                        self._connection_loop(stop, self._neighbour), name="mavlink-neighbour"
+                    )
+                tg.create_task(self._tick_loop(stop), name="mavlink-tick")
+        finally:
+            self._running = False
+            if self._alive:  # closing is not a loss: report it, do not count it
+                self._alive = False
+                self._events.on_link_state(False)
+
+    # ------------------------------------------------------------------ connection
+
+    def _new_codec(self, *, link_id: int) -> dialect.MAVLink:
+        codec = dialect.MAVLink(
+            None,
+            srcSystem=self._cfg.system_id or DEFAULT_SYSID_BEFORE_LEARNING,
+            srcComponent=self._cfg.component_id,
+        )
+        codec.robust_parsing = True
+        if self._key is not None:
+            allowed = self._allowed_unsigned
+            sig = codec.signing
+            sig.secret_key = self._key
+            sig.sign_outgoing = True
+            sig.link_id = link_id
+            sig.timestamp = max(0, (time.time_ns() // 1000 - _SIGNING_EPOCH_S * 1_000_000) // 10)
+            sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
+        return codec
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counters[name] = self._counters.get(name, 0) + n
+
+    async def _connection_loop(self, stop: asyncio.Event, route: _Route) -> None:
+        base = self._cfg.reconnect_backoff_s
+        backoff = base
+        failures = 0
+        while not stop.is_set():
+            transport = make_transport(route.url, functools.partial(self._on_data, route))
+            try:
+                await transport.open()
+            except SourceError as exc:
+                failures += 1
+                route.counters["open_failures"] = route.counters.get("open_failures", 0) + 1
+                log = _logger.warning if failures == 1 else _logger.debug
+                log("%s; retrying in %.1f s", exc, backoff)
+                if await _stopped_within(stop, backoff):
+                    return
+                backoff = min(backoff * 2, self._cfg.reconnect_backoff_max_s)
+                continue
+            failures = 0
+            backoff = base
+            route.transport = transport
+            route.counters["opens"] = route.counters.get("opens", 0) + 1
+            _logger.info("MAVLink %s link open: %s", route.name, transport.endpoint)
+            lost = asyncio.ensure_future(transport.wait_lost())
+            stopping = asyncio.ensure_future(stop.wait())
+            try:
+                await asyncio.wait({lost, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for t in (lost, stopping):
+                    t.cancel()
+                route.transport = None
+                self._fold_transport_counters(route, transport)
+                transport.close()
+            if stop.is_set():
+                return
+            route.counters["losses"] = route.counters.get("losses", 0) + 1
+            if await _stopped_within(stop, backoff):
+                return
+
+    @staticmethod
+    def _fold_transport_counters(route: _Route, transport: Transport) -> None:
+        for k, v in transport.counters.items():
+            route.counters[k] = route.counters.get(k, 0) + v
+        transport.counters = dict.fromkeys(transport.counters, 0)
+
+    # ------------------------------------------------------------------ periodic work
+
+    async def _tick_loop(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            now = self._clock()
+            self._tick(now)
+            wake = min(self._next_heartbeat_ns, self._next_timesync_ns, self._scheduler_next())
+            delay_s = min(max((wake - self._clock()) * 1e-9, 0.001), _TICK_MAX_S)
+            if await _stopped_within(stop, delay_s):
+                return
+
+    def _scheduler_next(self) -> int:
+        return self._scheduler.next_due_ns()
+
+    def _tick(self, now: int) -> None:
+        self._check_alive(now)
+        if now >= self._next_heartbeat_ns:
+            self._next_heartbeat_ns = now + _HEARTBEAT_PERIOD_NS
+            self._send_heartbeat(now)
+        known = self._target_system is not None
+        if known and now >= self._next_timesync_ns:
+            interval_ns = round(self._cfg.timesync_interval_s * 1e9)
+            if not self._timesync.synced:
+                interval_ns //= 4
+            self._next_timesync_ns = now + interval_ns
+            if self._can_send_main():
+                tc1, ts1 = self._timesync.request(now)
+                self._send(self._main, dialect.MAVLink_timesync_message(tc1=tc1, ts1=ts1), now)
+        if known and self._alive:
+            self._request_streams(now)
+        while self._status_queue and self._can_send_main():
+            _, text = self._status_queue.popleft()
+            self._send_statustext(text, now)
+        if now >= self._scheduler.next_due_ns():
+            self._run_outputs(now)
+
+    def _can_send_main(self) -> bool:
+        tr = self._main.transport
+        return self._target_system is not None and tr is not None and tr.connected
+
+    def _send_heartbeat(self, now: int) -> None:
+        if self._target_system is None and not self._udpout:
+            return  # we wait for the vehicle's sysid (documented in the module docstring)
+        msg = dialect.MAVLink_heartbeat_message(
+            type=dialect.MAV_TYPE_ONBOARD_CONTROLLER,
+            autopilot=dialect.MAV_AUTOPILOT_INVALID,
+            base_mode=0,
+            custom_mode=0,
+            system_status=dialect.MAV_STATE_ACTIVE,
+            mavlink_version=3,
+        )
+        for route in (self._main, self._neighbour):
+            if route is not None and route.transport is not None:
+                self._send(route, msg, now)
+
+    def _request_streams(self, now: int) -> None:
+        for stream in self._streams:
+            self._maybe_request(stream, now)
+        aq = self._streams[0]
+        if (
+            self._attitude_fallback is None
+            and aq.requests >= _ATTITUDE_FALLBACK_AFTER
+            and not aq.streaming(now)
+        ):
+            self._attitude_fallback = _Stream(dialect.MAVLINK_MSG_ID_ATTITUDE, aq.rate_hz)
+            _logger.info("no ATTITUDE_QUATERNION after %d requests: asking ATTITUDE", aq.requests)
+        if self._attitude_fallback is not None and not aq.streaming(now):
+            self._maybe_request(self._attitude_fallback, now)
+
+    def _maybe_request(self, stream: _Stream, now: int) -> None:
+        if stream.streaming(now) or now < stream.hold_until_ns:
+            return
+        if (
+            stream.last_request_ns is not None
+            and now - stream.last_request_ns < stream.retry_cap_ns
+        ):
+            return
+        if not self._can_send_main() or self._target_component is None:
+            return
+        interval_us = round(1e6 / stream.rate_hz)
+        self._confirmation = (self._confirmation + 1) % 256
+        msg = dialect.MAVLink_command_long_message(
+            target_system=self._target_system,
+            target_component=self._target_component,
+            command=dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            confirmation=min(stream.requests, 255),
+            param1=float(stream.msg_id),
+            param2=float(interval_us),
+            param3=0.0,
+            param4=0.0,
+            param5=0.0,
+            param6=0.0,
+            param7=0.0,
+        )
+        stream.requests += 1
+        stream.last_request_ns = now
+        if stream is not self._streams[0]:  # optional streams back off to 10 s
+            stream.retry_cap_ns = min(stream.retry_cap_ns * 2, _STREAM_RETRY_MAX_NS)
+        self._last_stream_requested = stream
+        self._count("stream_requests")
+        self._send(self._main, msg, now)
+
+    def _run_outputs(self, now: int) -> None:
+        ap_ns = self._timesync.to_autopilot_ns(now)
+        stamp_ns = ap_ns if ap_ns is not None and ap_ns >= 0 else now
+        main_up = self._can_send_main()
+        neighbour_up = self._neighbour is not None and self._neighbour.transport is not None
+        if not main_up and not neighbour_up:
+            self._scheduler.poll(now, (), time_boot_ms=0, time_usec=0, autopilot_time=False)
+            self._count("output_cycles_skipped")
+            return
+        tracks = self._tracks.tracks(now)
+        planned = self._scheduler.poll(
+            now,
+            tracks,
+            time_boot_ms=stamp_ns // 1_000_000,
+            time_usec=stamp_ns // 1_000,
+            autopilot_time=self._timesync.synced,
+            main_link_up=main_up,
+        )
+        for item in planned:
+            route = self._main if item.route == "main" else self._neighbour
+            if route is None or route.transport is None:
+                self._count("dropped_route_down")
+                continue
+            n = self._send(route, item.message, now, charge=False)
+            if route is self._main and n:
+                self._scheduler.refund(max(item.size_max - n, 0))
+
+    # ------------------------------------------------------------------ sending
+
+    def _send(
+        self, route: _Route, msg: dialect.MAVLink_message, now: int, *, charge: bool = True
+    ) -> int:
+        """Pack, write and report ``msg``; returns the bytes written (0 if dropped)."""
+        tr = route.transport
+        if tr is None:
+            self._count("tx_dropped_no_transport")
+            return 0
+        codec = route.codec
+        buf = msg.pack(codec)
+        codec.seq = (codec.seq + 1) % 256
+        name = msg.get_type()
+        if not tr.write(buf):
+            self._count("tx_dropped")
+            return 0
+        self._count("tx_messages")
+        self._count(f"tx.{name}")
+        if charge and route is self._main:
+            self._scheduler.charge(len(buf), now)
+        self._events.on_raw("tx", buf, name, now)
+        return len(buf)
+
+    def _send_statustext(self, text: str, now: int) -> None:
+        self._status_chunk_id = self._status_chunk_id % 0xFFFF + 1
+        for msg in statustext_messages(
+            text, severity=dialect.MAV_SEVERITY_WARNING, chunk_id=self._status_chunk_id
+        ):
+            self._send(self._main, msg, now)
+
+    # ------------------------------------------------------------------ receiving
+
+    def _on_data(self, route: _Route, data: bytes) -> None:
+        now = self._clock()
+        codec = route.codec
+        try:
+            msgs = codec.parse_buffer(data) or []
+        except (dialect.MAVError, struct.error, ValueError, IndexError, TypeError) as exc:
+            # robust_parsing returns BAD_DATA for most faults; this is the remainder.
+            self._count("rx_parser_errors")
+            _logger.debug("MAVLink %s: parser error %r: resetting the parser", route.name, exc)
+            codec.buf = bytearray()
+            codec.buf_index = 0
+            codec.expected_length = dialect.HEADER_LEN_V1 + 2
+            return
+        for msg in msgs:
+            self._on_message(route, msg, now)
+
+    def _on_message(self, route: _Route, msg: dialect.MAVLink_message, now: int) -> None:
+        if isinstance(msg, dialect.MAVLink_bad_data):
+            self._count_bad(msg)
+            self._events.on_raw("rx", bytes(msg.data), "BAD_DATA", now)
+            return
+        raw = bytes(msg.get_msgbuf())
+        name = msg.get_type()
+        self._events.on_raw("rx", raw, name, now)
+        if isinstance(msg, dialect.MAVLink_unknown):
+            self._count("rx_unknown_id")
+            return
+        self._count("rx_messages")
+        if route is not self._main:
+            self._count("rx_on_neighbour_route")
+            return
+        src_sys = msg.get_srcSystem()
+        src_comp = msg.get_srcComponent()
+        if src_sys == self._main.codec.srcSystem and src_comp == self._cfg.component_id:
+            self._count("rx_own_echo")
+            return
+        if isinstance(msg, dialect.MAVLink_heartbeat_message):
+            self._on_heartbeat(msg, src_sys, src_comp, now)
+        if src_sys != self._target_system or src_comp != self._target_component:
+            self._count("rx_foreign")
+            return
+        self._last_ap_rx_ns = now
+        if not self._alive:
+            self._check_alive(now)
+        handler = self._handlers.get(name)
+        if handler is not None:
+            handler(self, msg, now)
+
+    def _count_bad(self, msg: dialect.MAVLink_bad_data) -> None:
+        reason = str(msg.reason)
+        if "signature" in reason:
+            data = bytes(msg.data)
+            signed = len(data) > 2 and data[0] == 0xFD and bool(data[2] & 0x01)
+            self._count("rx_bad_signature" if signed else "rx_rejected_unsigned")
+        elif "CRC" in reason:
+            self._count("rx_bad_crc")
+        elif "prefix" in reason:
+            self._count("rx_bad_prefix")
+        else:
+            self._count("rx_malformed")
+        _logger.debug("MAVLink: dropped bad data: %s", reason)
+
+    def _on_heartbeat(
+        self, msg: dialect.MAVLink_heartbeat_message, src_sys: int, src_comp: int, now: int
+    ) -> None:
+        if msg.autopilot == dialect.MAV_AUTOPILOT_INVALID:
+            return  # a GCS, a camera, another companion: not our autopilot
+        if src_sys == _GCS_SYSID:
+            if not self._warned_sysid_255:
+                _logger.error("an autopilot HEARTBEAT from sysid 255 (a GCS id): ignored")
+                self._warned_sysid_255 = True
+            self._count("rx_autopilot_sysid_255")
+            return
+        if self._target_system is None:
+            self._target_system = src_sys
+            _logger.info("autopilot learned: sysid %d component %d", src_sys, src_comp)
+        if src_sys == self._target_system and self._target_component is None:
+            self._target_component = src_comp
+            for route in (self._main, self._neighbour):
+                if route is not None:
+                    route.codec.srcSystem = src_sys
+            self._next_heartbeat_ns = now  # announce ourselves right away
+
+    def _check_alive(self, now: int) -> None:
+        timeout_ns = round(self._cfg.heartbeat_timeout_s * 1e9)
+        alive = self._last_ap_rx_ns is not None and now - self._last_ap_rx_ns <= timeout_ns
+        if alive != self._alive:
+            self._set_alive(alive)
+
+    def _set_alive(self, alive: bool) -> None:
+        self._alive = alive
+        if alive:
+            self._count("link_up")
+            _logger.info("autopilot link alive (sysid %s)", self._target_system)
+        else:
+            self._count("link_lost")
+            _logger.warning(
+                "autopilot link lost: nothing for %.1f s; waiting for it to return",
+                self._cfg.heartbeat_timeout_s,
+            )
+            for s in (*self._streams, self._attitude_fallback):
+                if s is not None:
+                    s.last_rx_ns = None
+                    s.last_request_ns = None
+                    s.retry_cap_ns = _STREAM_RETRY_NS
+                    s.hold_until_ns = 0
+        self._events.on_link_state(alive)
+
+    # -- handlers (the target autopilot only) ---------------------------------------------
+
+    def _stream_seen(self, msg_id: int, now: int) -> None:
+        for s in (*self._streams, self._attitude_fallback):
+            if s is not None and s.msg_id == msg_id:
+                s.last_rx_ns = now
+
+    def _host_stamp(self, time_boot_ms: int, now: int) -> int:
+        ap_ns = int(time_boot_ms) * 1_000_000
+        host = self._timesync.to_host_ns(ap_ns) if self._timesync.synced else None
+        self._timesync.on_stamp(ap_ns, now)
+        if host is None:
+            return now
+        if host > now or now - host > _STAMP_MAX_AGE_NS:
+            self._count("rx_stamp_implausible")
+            return now
+        return host
+
+    def _on_attitude_quaternion(
+        self, msg: dialect.MAVLink_attitude_quaternion_message, now: int
+    ) -> None:
+        self._stream_seen(msg.get_msgId(), now)
+        q = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
+        n = math.sqrt(sum(v * v for v in q))
+        if not math.isfinite(n) or n < 1e-6:
+            self._count("rx_invalid_values")
+            return
+        self._last_quaternion_ns = now
+        qn = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+        stamp = self._host_stamp(msg.time_boot_ms, now)
+        self._events.on_attitude(AttitudeSample(host_time_ns=stamp, q_body_to_ned=qn))
+
+    def _on_attitude(self, msg: dialect.MAVLink_attitude_message, now: int) -> None:
+        self._stream_seen(msg.get_msgId(), now)
+        if (
+            self._last_quaternion_ns is not None
+            and now - self._last_quaternion_ns < _QUATERNION_PREFERRED_NS
+        ):
+            return
+        angles = (float(msg.roll), float(msg.pitch), float(msg.yaw))
+        if not all(math.isfinite(a) for a in angles):
+            self._count("rx_invalid_values")
+            return
+        q = euler_to_quaternion(*angles)
+        stamp = self._host_stamp(msg.time_boot_ms, now)
+        self._events.on_attitude(
+            AttitudeSample(
+                host_time_ns=stamp,
+                q_body_to_ned=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            )
+        )
+
+    def _on_local_position(self, msg: dialect.MAVLink_local_position_ned_message, now: int) -> None:
+        self._stream_seen(msg.get_msgId(), now)
+        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        if not all(math.isfinite(float(v)) for v in values):
+            self._count("rx_invalid_values")
+            return
+        stamp = self._host_stamp(msg.time_boot_ms, now)
+        self._events.on_local_position(
+            OwnPositionSample(
+                host_time_ns=stamp,
+                position_ned_m=(float(msg.x), float(msg.y), float(msg.z)),
+                velocity_ned_m_s=(float(msg.vx), float(msg.vy), float(msg.vz)),
+            )
+        )
+
+    def _on_altitude(self, msg: dialect.MAVLink_altitude_message, now: int) -> None:
+        self._stream_seen(msg.get_msgId(), now)
+        alt = float(msg.altitude_amsl)
+        if not math.isfinite(alt):
+            alt = float(msg.altitude_local)
+        if not math.isfinite(alt):
+            self._count("rx_invalid_values")
+            return
+        stamp = now
+        if msg.time_usec:
+            stamp = self._host_stamp(int(msg.time_usec) // 1000, now)
+        self._events.on_altitude(AltitudeSample(host_time_ns=stamp, altitude_m=alt))
+
+    def _on_timesync(self, msg: dialect.MAVLink_timesync_message, now: int) -> None:
+        tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        if tc1 != 0:
+            if not self._timesync.on_reply(tc1, ts1, now):
+                self._count("rx_timesync_ignored")
+            return
+        last = self._last_timesync_reply_ns
+        if last is not None and now - last < _TIMESYNC_REPLY_MIN_NS:
+            self._count("timesync_replies_suppressed")
+            return
+        self._last_timesync_reply_ns = now
+        self._send(self._main, dialect.MAVLink_timesync_message(tc1=now, ts1=ts1), now)
+
+    def _on_command_ack(self, msg: dialect.MAVLink_command_ack_message, now: int) -> None:
+        if int(msg.command) != dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return
+        if int(msg.result) == dialect.MAV_RESULT_ACCEPTED:
+            self._count("stream_requests_accepted")
+            return
+        self._count("stream_requests_refused")
+        stream = self._last_stream_requested
+        if stream is not None and stream is not self._streams[0]:
+            stream.hold_until_ns = now + _STREAM_DENIED_NS
+
+    _handlers: Final[dict[str, Callable[[AutopilotLink, dialect.MAVLink_message, int], None]]] = {
+        "ATTITUDE_QUATERNION": _on_attitude_quaternion,
+        "ATTITUDE": _on_attitude,
+        "LOCAL_POSITION_NED": _on_local_position,
+        "ALTITUDE": _on_altitude,
+        "TIMESYNC": _on_timesync,
+        "COMMAND_ACK": _on_command_ack,
+    }
+
+
+async def _stopped_within(stop: asyncio.Event, delay_s: float) -> bool:
+    """Wait up to ``delay_s`` for ``stop``; True if it was set."""
+    if stop.is_set():
+        return True
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(delay_s):
+            await stop.wait()
+    return stop.is_set()
