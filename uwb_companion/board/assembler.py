@@ -278,15 +278,15 @@ class Assembler:
             c["dropped_protocol_mismatch"] += 1
             return []
         try:
-            fd = codec.decode_arrival_fd(data)
+            emitter_id, seq, mask, ticks, rxp, fpp, bseq = codec.unpack_arrival_fd(data)
         except DecodeError:  # cannot happen after the length check; counted all the same
             c["decode_errors"] += 1
             return []
-        bseq = fd.board_seq
-        if self._fd_recent.get(bseq) == data:
+        recent = self._fd_recent
+        if recent.get(bseq) == data:
             c["duplicates"] += 1
             return []
-        self._fd_recent[bseq] = data
+        recent[bseq] = data
         last = self._last_board_seq
         if last is None:
             self._last_board_seq = bseq
@@ -304,20 +304,10 @@ class Assembler:
                 self._last_board_seq = bseq
             else:
                 c["board_seq_out_of_order"] += 1
-        if fd.rx_mask == 0:
+        if mask == 0:
             c["empty_mask"] += 1
             return []
-        return self._emit(
-            emitter_id=fd.emitter_id,
-            seq=fd.seq,
-            host_time_ns=frame.host_time_ns,
-            rx_mask=fd.rx_mask,
-            ticks=fd.ticks,
-            rx_power_dbm=fd.rx_power_dbm,
-            fp_power_dbm=fd.fp_power_dbm,
-            board_seq=bseq,
-            fd=True,
-        )
+        return self._emit(emitter_id, seq, frame.host_time_ns, mask, ticks, rxp, fpp, bseq, True)
 
     def _arrival_head(self, frame: RawCanFrame) -> list[BoardEvent]:
         c = self._c
@@ -391,20 +381,11 @@ class Assembler:
                 ticks[i] = p.ts_ref if k < 0 else (p.ts_ref + p.deltas[k]) & _U40_MASK
                 k += 1
         return self._emit(
-            emitter_id=p.emitter_id,
-            seq=p.seq,
-            host_time_ns=p.host_time_ns,
-            rx_mask=mask,
-            ticks=tuple(ticks),
-            rx_power_dbm=None,
-            fp_power_dbm=None,
-            board_seq=None,
-            fd=False,
+            p.emitter_id, p.seq, p.host_time_ns, mask, tuple(ticks), None, None, None, False
         )
 
     def _emit(
         self,
-        *,
         emitter_id: int,
         seq: int,
         host_time_ns: int,
@@ -429,7 +410,10 @@ class Assembler:
                 c["sets_with_unhealthy"] += 1
                 c["unhealthy_receptions"] += unhealthy.bit_count()
         c["sets"] += 1
-        c["sets_fd" if fd else "sets_classic"] += 1
+        if fd:
+            c["sets_fd"] += 1
+        else:
+            c["sets_classic"] += 1
         return [
             ArrivalSet(
                 emitter_id=emitter_id,

@@ -46,6 +46,7 @@ __all__ = [
     "ArrivalFd",
     "ArrivalHead",
     "BeaconConfig",
+    "FdFields",
     "classic_parts_needed",
     "decode_arrival_delta",
     "decode_arrival_fd",
@@ -60,6 +61,7 @@ __all__ = [
     "encode_beacon_config",
     "encode_board_info",
     "encode_board_status",
+    "unpack_arrival_fd",
 ]
 
 PROTOCOL_VERSION: Final = 1
@@ -177,30 +179,51 @@ def classic_parts_needed(rx_mask: int) -> int:
 # --------------------------------------------------------------------------------- decoders
 
 
+# per mask value: which slots are valid (tables keep the hot path free of bit loops)
+_SLOT_ON: Final = tuple(tuple(bool(m >> i & 1) for i in range(MAX_RECEIVERS)) for m in range(256))
+_TS_INDEX: Final = tuple(3 + 4 * i for i in range(MAX_RECEIVERS))
+_POWER_DBM: Final = tuple(_NAN if v == UNKNOWN_POWER_DBM else float(v) for v in range(-128, 128))
+"""i8 wire value + 128 -> dBm (NaN for -128, unknown)."""
+
+FdFields = tuple[int, int, int, tuple[int, ...], tuple[float, ...], tuple[float, ...], int]
+"""(emitter_id, seq, rx_mask, ticks, rx_power_dbm, fp_power_dbm, board_seq)."""
+
+
+def unpack_arrival_fd(data: bytes) -> FdFields:
+    """The fields of an ARRIVAL_FD payload as a plain tuple (the assembler's hot path).
+
+    Same checks and values as :func:`decode_arrival_fd`; raises only :class:`DecodeError`.
+    """
+    if len(data) != ARRIVAL_FD_LENGTH:
+        _check_length("ARRIVAL_FD", data, ARRIVAL_FD_LENGTH)
+    v = _FD.unpack(data)
+    pw = _POWER_DBM
+    ticks: list[int] = []
+    rxp: list[float] = []
+    fpp: list[float] = []
+    for j, on in zip(_TS_INDEX, _SLOT_ON[v[2]], strict=True):
+        if on:
+            ticks.append(v[j] | v[j + 1] << 32)
+            rxp.append(pw[v[j + 2] + 128])
+            fpp.append(pw[v[j + 3] + 128])
+        else:
+            ticks.append(0)
+            rxp.append(_NAN)
+            fpp.append(_NAN)
+    return v[0], v[1], v[2], tuple(ticks), tuple(rxp), tuple(fpp), v[35]
+
+
 def decode_arrival_fd(data: bytes) -> ArrivalFd:
     """Decode an ARRIVAL_FD payload (64 bytes). Raises only :class:`DecodeError`."""
-    _check_length("ARRIVAL_FD", data, ARRIVAL_FD_LENGTH)
-    v = _FD.unpack(data)
-    mask = v[2]
-    ticks = [0] * MAX_RECEIVERS
-    rxp = [_NAN] * MAX_RECEIVERS
-    fpp = [_NAN] * MAX_RECEIVERS
-    for i in range(MAX_RECEIVERS):
-        if mask >> i & 1:
-            j = 3 + 4 * i
-            ticks[i] = v[j] | v[j + 1] << 32
-            r = v[j + 2]
-            f = v[j + 3]
-            rxp[i] = _NAN if r == UNKNOWN_POWER_DBM else float(r)
-            fpp[i] = _NAN if f == UNKNOWN_POWER_DBM else float(f)
+    emitter_id, seq, mask, ticks, rxp, fpp, board_seq = unpack_arrival_fd(data)
     return ArrivalFd(
-        emitter_id=v[0],
-        seq=v[1],
+        emitter_id=emitter_id,
+        seq=seq,
         rx_mask=mask,
-        ticks=tuple(ticks),
-        rx_power_dbm=tuple(rxp),
-        fp_power_dbm=tuple(fpp),
-        board_seq=v[35],
+        ticks=ticks,
+        rx_power_dbm=rxp,
+        fp_power_dbm=fpp,
+        board_seq=board_seq,
     )
 
 

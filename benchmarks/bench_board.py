@@ -1,0 +1,259 @@
+"""Board link benchmarks: decode + assemble, the reader through the virtual bus, slcan over a pty.
+
+Run: ``.venv/bin/python benchmarks/bench_board.py`` (``--quick`` for a short run).
+
+Targets (issue 3):
+
+- decode and assemble >= 50,000 frames/s on one core;
+- reader end to end through the virtual bus >= 20,000 frames/s, memory bounded under overload;
+- slcan over a pty >= 5,000 FD frames/s (stock python-can 4.6 shown for comparison).
+
+Figures are medians of a few repeats; the machine is shared, so expect ±20 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import statistics
+import threading
+import time
+from pathlib import Path
+from tempfile import TemporaryDirectory
+
+import can
+import numpy as np
+import psutil
+from can.interfaces.slcan import slcanBus
+from can.interfaces.virtual import VirtualBus
+
+from uwb_companion.board import Assembler, codec
+from uwb_companion.config import CanConfig
+from uwb_companion.io.can_bus import CanReader
+from uwb_companion.model import ArrivalSet, RawCanFrame
+from uwb_companion.sim.slcan_pty import SlcanPtyPeer
+
+BASE = 0x300
+
+
+def _sets(n: int, seed: int = 1) -> list[ArrivalSet]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        mask = 0b11111 if i % 4 else 0xFF
+        ref = int(rng.integers(0, 1 << 40))
+        ticks = tuple(
+            (ref + int(rng.integers(0, 3000))) % (1 << 40) if mask >> k & 1 else 0 for k in range(8)
+        )
+        out.append(
+            ArrivalSet(
+                emitter_id=1 + i % 20,
+                seq=i & 0xFF,
+                host_time_ns=i * 100_000,
+                rx_mask=mask,
+                ticks=ticks,
+                rx_power_dbm=(-80.0,) * 8,
+                fp_power_dbm=(-85.0,) * 8,
+                board_seq=i & 0xFF,
+            )
+        )
+    return out
+
+
+def _fd_frames(sets: list[ArrivalSet]) -> list[RawCanFrame]:
+    return [
+        RawCanFrame(
+            arbitration_id=BASE,
+            data=codec.encode_arrival_fd(s),
+            host_time_ns=s.host_time_ns,
+            is_fd=True,
+            bitrate_switch=True,
+        )
+        for s in sets
+    ]
+
+
+def _classic_frames(sets: list[ArrivalSet]) -> list[RawCanFrame]:
+    return [
+        RawCanFrame(arbitration_id=BASE + off, data=data, host_time_ns=s.host_time_ns)
+        for s in sets
+        for off, data in codec.encode_arrival_classic(s)
+    ]
+
+
+def bench_assemble(n_sets: int, repeats: int) -> None:
+    sets = _sets(n_sets)
+    for name, frames in (("FD", _fd_frames(sets)), ("classic", _classic_frames(sets))):
+        rates = []
+        cpu_rates = []
+        for _ in range(repeats):
+            asm = Assembler()
+            gc.collect()
+            t0 = time.perf_counter()
+            c0 = time.thread_time()
+            out = 0
+            for f in frames:
+                out += len(asm.push(f))
+            cpu = time.thread_time() - c0
+            dt = time.perf_counter() - t0
+            assert out == n_sets, (name, out, asm.counters())
+            rates.append(len(frames) / dt)
+            cpu_rates.append(len(frames) / cpu)
+        med = statistics.median(rates)
+        cpu_med = statistics.median(cpu_rates)
+        print(
+            f"decode+assemble {name:8s}: {cpu_med:10,.0f} frames/s per CPU-second "
+            f"({cpu_med * n_sets / len(frames):,.0f} sets/s), wall {med:,.0f} frames/s "
+            "(target >= 50,000 frames/s on one core)"
+        )
+
+
+async def _reader_virtual(
+    n: int, queue: int, consumer_sleep_s: float
+) -> tuple[float, dict[str, int], float]:
+    channel = f"bench-{time.monotonic_ns()}"
+    cfg = CanConfig(interface="virtual", channel=channel, fd=True, rx_queue_frames=queue)
+    tx = VirtualBus(channel=channel, protocol=can.CanProtocol.CAN_FD)
+    msg = can.Message(
+        arbitration_id=BASE, data=bytes(64), is_fd=True, bitrate_switch=True, is_extended_id=False
+    )
+    proc = psutil.Process()
+    rss0 = proc.memory_info().rss
+    peak = rss0
+
+    def send() -> None:
+        for _ in range(n):
+            tx.send(msg)
+
+    try:
+        async with CanReader(cfg) as reader:
+            th = threading.Thread(target=send)
+            t0 = time.perf_counter()
+            th.start()
+            got = 0
+            while True:
+                try:
+                    async with asyncio.timeout(1.0):
+                        got += len(await reader.get_batch())
+                except TimeoutError:
+                    break
+                if consumer_sleep_s:
+                    # a stalled consumer: the loop itself blocks (on purpose)
+                    time.sleep(consumer_sleep_s)  # noqa: ASYNC251
+                    peak = max(peak, proc.memory_info().rss)
+                if (
+                    reader.counters()["frames"] >= n
+                    and got + reader.counters()["dropped_overflow"] >= n
+                ):
+                    break
+            dt = time.perf_counter() - t0
+            th.join()
+            c = reader.counters()
+    finally:
+        tx.shutdown()
+    peak = max(peak, proc.memory_info().rss)
+    return c["frames"] / dt, c, (peak - rss0) / 1e6
+
+
+def bench_reader(n: int, repeats: int) -> None:
+    rates = []
+    c: dict[str, int] = {}
+    for _ in range(repeats):
+        rate, c, _ = asyncio.run(_reader_virtual(n, 65_536, 0.0))
+        rates.append(rate)
+    print(
+        f"reader virtual bus      : {statistics.median(rates):10,.0f} frames/s end to end "
+        f"(target >= 20,000; dropped {c['dropped_overflow']}, batches {c['batches']})"
+    )
+    rate, c, rss_mb = asyncio.run(_reader_virtual(n * 2, 4096, 0.05))
+    print(
+        f"reader overload         : consumer stalls 50 ms per batch, queue 4096: "
+        f"dropped {c['dropped_overflow']:,} of {c['frames']:,}, high water "
+        f"{c['queue_high_water']}, RSS growth {rss_mb:.1f} MB (bounded)"
+    )
+
+
+async def _slcan_fast(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> float:
+    cfg = CanConfig(interface="slcan", channel=peer.path, fd=True)
+    async with CanReader(cfg) as reader:
+        while True:
+            if peer.channel_open:
+                break
+            await asyncio.sleep(0.005)
+
+        def write() -> None:
+            for i in range(0, n, 500):
+                peer.write_frames(frames[i : i + 500])
+
+        t0 = time.perf_counter()
+        th = threading.Thread(target=write)
+        th.start()
+        got = 0
+        async with asyncio.timeout(60):
+            while got < n:
+                got += len(await reader.get_batch())
+        dt = time.perf_counter() - t0
+        th.join()
+    return n / dt
+
+
+def _slcan_stock(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> float:
+    bus = slcanBus(channel=peer.path, sleep_after_open=0, bitrate=1_000_000)
+    try:
+        while not peer.channel_open:
+            time.sleep(0.005)
+
+        def write() -> None:
+            for i in range(0, n, 500):
+                peer.write_frames(frames[i : i + 500])
+
+        t0 = time.perf_counter()
+        th = threading.Thread(target=write)
+        th.start()
+        got = 0
+        deadline = time.monotonic() + 60
+        while got < n and time.monotonic() < deadline:
+            if bus.recv(0.5) is not None:
+                got += 1
+        dt = time.perf_counter() - t0
+        th.join()
+    finally:
+        with contextlib.suppress(can.CanError):
+            bus.shutdown()
+    return got / dt
+
+
+def bench_slcan(n: int, n_stock: int, repeats: int) -> None:
+    frames = _fd_frames(_sets(max(n, n_stock)))
+    with TemporaryDirectory() as tmp:
+        rates = []
+        for _ in range(repeats):
+            with SlcanPtyPeer(link_path=Path(tmp) / "tty", write_timeout_s=10.0) as peer:
+                rates.append(asyncio.run(_slcan_fast(n, peer, frames)))
+        print(
+            f"slcan pty FastSlcanBus  : {statistics.median(rates):10,.0f} FD frames/s "
+            "(target >= 5,000)"
+        )
+        with SlcanPtyPeer(link_path=Path(tmp) / "tty", write_timeout_s=30.0) as peer:
+            stock = _slcan_stock(n_stock, peer, frames)
+        print(f"slcan pty stock 4.6.1   : {stock:10,.0f} FD frames/s (for comparison)")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="short run")
+    args = p.parse_args()
+    if args.quick:
+        bench_assemble(20_000, 3)
+        bench_reader(20_000, 1)
+        bench_slcan(10_000, 1_000, 1)
+    else:
+        bench_assemble(100_000, 5)
+        bench_reader(100_000, 3)
+        bench_slcan(50_000, 3_000, 3)
+
+
+if __name__ == "__main__":
+    main()
