@@ -1,0 +1,558 @@
+"""The default TDoA solver: batched, bounded, robust, with an honest covariance.
+
+Stage: pure core. ``arrivals_s`` (N, s) -> :class:`~uwb_companion.model.Solutions`.
+
+Per row (one packet heard by ``n`` of the ``s`` receivers; ``n < 4`` -> ``ok = False``):
+
+1. **Starts.** A far-field plane-wave least-squares direction with a linear inverse-range guess
+   (always exists), and the two closed-form (Chan-style) roots. The start with the lowest TDoA
+   cost is kept.
+2. **Refinement.** Bounded Levenberg-Marquardt on (direction in the tangent plane, inverse range
+   ``w = 1/r`` in ``[0, 1/min_range]``); ``w = 0`` is the plane wave, so an unobservable range
+   never breaks the direction (see :mod:`uwb_companion.solver._kernel` for the model, eq. 1-2).
+3. **Four receivers** (exactly determined: the two-root ambiguity). LM runs from all three
+   starts. Candidates whose cost is within ``4 σ²`` of the best are *consistent*; the rule
+   keeps the **farthest** consistent root (smallest ``w``): the spurious root of an emitter
+   outside the array sits close to the array (median 0.5 m in simulation) while neighbours
+   are usually farther. Every other consistent root widens the covariance as an equal-weight
+   mixture component: ``Σ += ½ Δx Δxᵀ`` (and the angle and range std likewise).
+4. **Outliers** (``n ≥ 5``). If the cost fails the χ² test (p = 0.001, ``n - 4`` degrees of
+   freedom), every single-receiver removal is solved again from the current solution. With
+   ``n ≥ 6`` the removal with the lowest cost wins; with ``n = 5`` the four remaining always fit
+   exactly, so the tie is broken by the NLOS prior: the removed receiver whose arrival is the
+   most *delayed* relative to the others' solution. The removal is kept if its cost passes the
+   χ² test or improves on the old one by more than the test's threshold.
+5. **Covariance.** ``C_θ = (c σ_s)² (Jᵀ P J)⁻¹`` at the solution (P removes the unknown emission
+   time), mapped to position with ``x = r u``: ``∂x/∂δ_k = r e_k``, ``∂x/∂w = -r² u``. The range
+   is clamped to ``max_range_m`` (also inside the Jacobian), ``range_std_m = r² σ_w``,
+   ``angle_std_rad`` = per-axis angular std ``sqrt(tr C_δ / 2)`` (the RMS of the total angle
+   error is ``√2`` times it), and ``range_valid`` = the range was not clamped and
+   ``range_std_m < range_valid_max_rel_std · range_m``.
+
+Rows are bit-identical whatever batch they are solved in: see the module docstring of
+``_kernel``. Up to ``SCALAR_ROWS`` rows are solved one by one with Python floats (the daemon's
+one-packet path), more as numpy columns; both run the same code.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+
+from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
+from uwb_companion.solver import _kernel as k
+from uwb_companion.solver._kernel import ArrayOps, Geometry, Ops, ScalarOps, Subset, V
+from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
+
+__all__ = ["MIN_RANGE_M", "SCALAR_ROWS", "Row", "build_solutions", "describe", "solve_default"]
+
+SCALAR_ROWS: Final = 4
+"""Batches up to this many rows take the Python-float path (same results, less overhead)."""
+MIN_RANGE_M: Final = 0.02
+"""Floor of the range bound during refinement; the bound is the farthest receiver's distance
+from the body origin (the emitter is outside our array), at least this."""
+MAX_ITER: Final = 60
+LM_TOLERANCE: Final = 1e-2
+"""LM stops when a step gains less than this fraction of σ² of cost."""
+# χ²(p = 0.001) for 1..4 degrees of freedom (n = 5..8 receivers)
+_CHI2_999: Final = (0.0, 10.828, 13.816, 16.266, 18.467)
+_CONSISTENT_SIGMA2: Final = 4.0
+
+
+def _chi2_threshold(xp: Ops, dof: V) -> V:
+    t = 0.0 * dof + 1e300
+    for d in range(1, 5):
+        t = xp.where(dof == float(d), _CHI2_999[d], t)
+    return t
+
+
+class Row:
+    """The final estimate of rows (float or (N,) arrays): direction, inverse range, cost,
+    the receiver mask and count actually used."""
+
+    __slots__ = ("cost", "m", "n", "ux", "uy", "uz", "w")
+
+    def __init__(self, ux: V, uy: V, uz: V, w: V, cost: V, m: list[V], n: V) -> None:
+        self.ux, self.uy, self.uz, self.w = ux, uy, uz, w
+        self.cost, self.m, self.n = cost, m, n
+
+
+def _covariance(
+    xp: Ops, g: Geometry, y: list[V], st: Row, sigma_m: float
+) -> tuple[V, V, V, V, V, V, tuple[V, V, V, V, V, V]]:
+    """(Cθ: 6 entries over δ1, δ2, w) and the tangent basis at the final solution."""
+    inv_n = 1.0 / st.n
+    _, _, ss, aa = k.residuals(xp, g, y, st.m, inv_n, st.ux, st.uy, st.uz, st.w)
+    basis = k.tangent_basis(xp, st.ux, st.uy, st.uz)
+    j1, j2, j3 = k.jacobian(g, st.m, inv_n, basis, st.w, ss, aa)
+    h11, h12, h13, h22, h23, h33, _, _, _ = k.normal_matrix(j1, j2, j3, None)
+    i11, i12, i13, i22, i23, i33, _ = k.sym3_inverse(xp, h11, h12, h13, h22, h23, h33)
+    v = sigma_m * sigma_m
+    return i11 * v, i12 * v, i13 * v, i22 * v, i23 * v, i33 * v, basis
+
+
+def _starts(
+    xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, w_max: float
+) -> tuple[tuple[V, V, V, V], ...]:
+    """The plane-wave start and the two closed-form roots."""
+    pw = k.plane_wave(xp, g, y, m, inv_n, w_max)
+    c1, c2, _ = k.chan_roots(xp, g, y, m, inv_n, w_max)
+    return pw, c1, c2
+
+
+def _best_start(
+    xp: Ops,
+    g: Geometry,
+    y: list[V],
+    m: list[V],
+    inv_n: V,
+    starts: tuple[tuple[V, V, V, V], ...],
+) -> tuple[tuple[V, V, V, V], V]:
+    """The start with the lowest cost, and that cost."""
+    best = starts[0]
+    best_cost = k.residuals(xp, g, y, m, inv_n, *best)[1]
+    for st in starts[1:]:
+        c = k.residuals(xp, g, y, m, inv_n, *st)[1]
+        better = c < best_cost
+        best = tuple(xp.where(better, st[j], best[j]) for j in range(4))
+        best_cost = xp.where(better, c, best_cost)
+    return best, best_cost
+
+
+def _solve_from_best_start(
+    xp: Ops,
+    g: Geometry,
+    y: list[V],
+    m: list[V],
+    inv_n: V,
+    extra: tuple[tuple[V, V, V, V], ...],
+    w_max: float,
+    tol: float,
+) -> tuple[V, V, V, V, V]:
+    """LM from the best of the standard starts and ``extra`` ones."""
+    best, _ = _best_start(xp, g, y, m, inv_n, _starts(xp, g, y, m, inv_n, w_max) + extra)
+    return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER, tol)
+
+
+def _choose(
+    xp: Ops,
+    cands: list[tuple[V, V, V, V, V]],
+    keys: list[V],
+    farthest: V,
+) -> tuple[tuple[V, V, V, V, V], V, tuple[V, V, V, V]]:
+    """Pick among candidate solutions (ux, uy, uz, w, cost) by their ``keys`` (lower = better).
+
+    Candidates whose key is within ``_CONSISTENT_SIGMA2`` of the best are *consistent*. Where
+    ``farthest`` holds, the consistent candidate with the smallest ``w`` (the farthest) wins,
+    else the best key. Returns the pick, its index, and the consistent candidate most unlike
+    the pick as ``(ux, uy, uz, w + 1)`` (``w + 1 = 0``: none) to widen the covariance with.
+    """
+    best = keys[0]
+    for kk in keys[1:]:
+        best = xp.where(kk < best, kk, best)
+    thr = best + _CONSISTENT_SIGMA2
+    pick = cands[0]
+    idx = 0.0 * best
+    pick_key = keys[0]
+    for j in range(1, len(cands)):
+        c, kk = cands[j], keys[j]
+        by_w = (kk <= thr) & ((c[3] < pick[3]) | (pick_key > thr))
+        better = xp.where(farthest, by_w, kk < pick_key)
+        pick = tuple(xp.where(better, c[q], pick[q]) for q in range(5))
+        pick_key = xp.where(better, kk, pick_key)
+        idx = xp.where(better, float(j), idx)
+    alt: tuple[V, V, V, V] = (pick[0], pick[1], pick[2], 0.0 * best)
+    alt_d = 0.0 * best
+    for c, kk in zip(cands, keys, strict=True):
+        ddx, ddy, ddz, ddw = c[0] - pick[0], c[1] - pick[1], c[2] - pick[2], c[3] - pick[3]
+        d2 = ddx * ddx + ddy * ddy + ddz * ddz + ddw * ddw
+        better = (kk <= thr) & (d2 > alt_d) & (d2 > 1e-18)
+        alt = (
+            xp.where(better, c[0], alt[0]),
+            xp.where(better, c[1], alt[1]),
+            xp.where(better, c[2], alt[2]),
+            xp.where(better, c[3] + 1.0, alt[3]),
+        )
+        alt_d = xp.where(better, d2, alt_d)
+    return pick, idx, alt
+
+
+def _pipeline(
+    xp: Ops,
+    g: Geometry,
+    y: list[V],
+    m: list[V],
+    n: V,
+    sigma_m: float,
+    w_max: float,
+    outliers: bool,
+) -> tuple[Row, V, V, V, V]:
+    """Solve rows; returns the final row state and the s=4 widening terms (Δx, Δy, Δz, Δang²)."""
+    inv_n = 1.0 / n
+    tol = LM_TOLERANCE * sigma_m * sigma_m
+    starts = _starts(xp, g, y, m, inv_n, w_max)
+    best, best_cost = _best_start(xp, g, y, m, inv_n, starts)
+    ux, uy, uz, w = best
+    cost = best_cost
+    sub = Subset(xp, n >= 5.0)
+    if not sub.empty:
+        res5 = k.levenberg_marquardt(
+            xp,
+            g,
+            [sub.take(v) for v in y],
+            [sub.take(v) for v in m],
+            sub.take(inv_n),
+            tuple(sub.take(v) for v in best),
+            w_max,
+            MAX_ITER,
+            tol,
+        )
+        ux, uy, uz, w, cost = (
+            sub.put(a, b) for a, b in zip((ux, uy, uz, w, cost), res5, strict=True)
+        )
+    sigma2 = sigma_m * sigma_m
+    zero = 0.0 * n
+    wx = wy = wz = wa = zero
+
+    # -- four receivers: the two roots ---------------------------------------------------------
+    sub = Subset(xp, n == 4.0)
+    if not sub.empty:
+        ys = [sub.take(v) for v in y]
+        ms = [sub.take(v) for v in m]
+        ins = sub.take(inv_n)
+        cands = [
+            k.levenberg_marquardt(
+                xp, g, ys, ms, ins, tuple(sub.take(v) for v in st), w_max, MAX_ITER, tol
+            )
+            for st in starts
+        ]
+        keys = [c[4] / sigma2 for c in cands]
+        pick, _, alt = _choose(xp, cands, keys, True)
+        ux = sub.put(ux, pick[0])
+        uy = sub.put(uy, pick[1])
+        uz = sub.put(uz, pick[2])
+        w = sub.put(w, pick[3])
+        cost = sub.put(cost, pick[4])
+        wx = sub.put(wx, alt[0])
+        wy = sub.put(wy, alt[1])
+        wz = sub.put(wz, alt[2])
+        wa = sub.put(wa, alt[3])
+
+    # -- outliers: one NLOS receiver ------------------------------------------------------------
+    mm = list(m)
+    nn = n
+    if outliers:
+        dof = n - 4.0
+        chi2 = cost / sigma2
+        thr_old = _chi2_threshold(xp, dof)
+        sub = Subset(xp, (n >= 5.0) & (chi2 > thr_old))
+        if not sub.empty:
+            ys = [sub.take(v) for v in y]
+            ms = [sub.take(v) for v in m]
+            ns = sub.take(n) - 1.0
+            ins = 1.0 / ns
+            st0 = (sub.take(ux), sub.take(uy), sub.take(uz), sub.take(w))
+            c_old = sub.take(cost)
+            thr_o = sub.take(thr_old)
+            thr_n = _chi2_threshold(xp, ns - 4.0)
+            five = ns == 4.0
+            cands = []
+            keys = []
+            for j in range(g.s):
+                mj = [0.0 * ms[i] if i == j else ms[i] for i in range(g.s)]
+                cj = _solve_from_best_start(xp, g, ys, mj, ins, (st0,), w_max, tol)
+                # delay of the removed receiver relative to the others' solution (NLOS > 0)
+                r_all, _, _, _ = k.residuals(xp, g, ys, ms, 1.0 / (ns + 1.0), *cj[:4])
+                key = xp.where(five, -r_all[j] / sigma_m, cj[4] / sigma2)
+                # an emitter pinned on our own receiver sphere is an alias, not a fix
+                key = xp.where(cj[3] >= w_max, key + 1e6, key)
+                key = xp.where(ms[j] > 0.0, key, 1e300)
+                cands.append(cj)
+                keys.append(key)
+            pick, best_j, alt = _choose(xp, cands, keys, xp.logical_not(five))
+            chi2_new = pick[4] / sigma2
+            accept = (five | (chi2_new <= thr_n) | (c_old / sigma2 - chi2_new > thr_o)) & (
+                ms[0] * 0.0 + 1.0 > 0.0
+            )
+            ux = sub.put(ux, xp.where(accept, pick[0], st0[0]))
+            uy = sub.put(uy, xp.where(accept, pick[1], st0[1]))
+            uz = sub.put(uz, xp.where(accept, pick[2], st0[2]))
+            w = sub.put(w, xp.where(accept, pick[3], st0[3]))
+            cost = sub.put(cost, xp.where(accept, pick[4], c_old))
+            nn = sub.put(n, xp.where(accept, ns, ns + 1.0))
+            use_alt = accept & xp.logical_not(five)
+            wx = sub.put(wx, xp.where(use_alt, alt[0], sub.take(wx)))
+            wy = sub.put(wy, xp.where(use_alt, alt[1], sub.take(wy)))
+            wz = sub.put(wz, xp.where(use_alt, alt[2], sub.take(wz)))
+            wa = sub.put(wa, xp.where(use_alt, alt[3], sub.take(wa)))
+            for i in range(g.s):
+                drop = accept & (best_j == float(i))
+                mm[i] = sub.put(m[i], xp.where(drop, 0.0 * ms[i], ms[i]))
+    return Row(ux, uy, uz, w, cost, mm, nn), wx, wy, wz, wa
+
+
+def solve_default(
+    arrivals_s: Float64Array,
+    receivers_m: Float64Array,
+    *,
+    sigma_s: float,
+    max_range_m: float,
+    range_valid_max_rel_std: float = 0.3,
+    reject_outliers: bool = True,
+) -> Solutions:
+    """Solve N packets (validated inputs: see :func:`uwb_companion.solver.solve`)."""
+    c = SPEED_OF_LIGHT_M_S
+    n_rows, s = arrivals_s.shape
+    finite = np.isfinite(arrivals_s)
+    used = finite.sum(axis=1)
+    good = used >= 4
+    rows = np.flatnonzero(good)
+    g = Geometry(receivers_m)
+    # the emitter is outside our receiver sphere: no interior aliases
+    w_max = 1.0 / max(MIN_RANGE_M, float(np.max(np.linalg.norm(receivers_m, axis=1))))
+    w_min = 1.0 / max_range_m
+    sigma_m = c * sigma_s
+
+    cols: list[Float64Array] | None = None
+    if rows.size:
+        sub_t = arrivals_s[rows]
+        sub_f = finite[rows]
+        t_ref = np.min(np.where(sub_f, sub_t, np.inf), axis=1)
+        ymat = np.where(sub_f, (sub_t - t_ref[:, None]) * c, 0.0)
+        mmat = sub_f.astype(np.float64)
+        nvec = mmat.sum(axis=1)
+        if rows.size <= SCALAR_ROWS:
+            results = []
+            for r in range(rows.size):
+                yr: list[V] = [float(v) for v in ymat[r]]
+                mr: list[V] = [float(v) for v in mmat[r]]
+                results.append(
+                    _finish(
+                        ScalarOps,
+                        g,
+                        yr,
+                        mr,
+                        float(nvec[r]),
+                        sigma_m,
+                        w_max,
+                        w_min,
+                        reject_outliers,
+                        range_valid_max_rel_std,
+                    )
+                )
+            cols = [np.array([res[q] for res in results]) for q in range(len(results[0]))]
+        else:
+            ya: list[V] = [np.ascontiguousarray(ymat[:, i]) for i in range(s)]
+            ma: list[V] = [np.ascontiguousarray(mmat[:, i]) for i in range(s)]
+            res_arr = _finish(
+                ArrayOps,
+                g,
+                ya,
+                ma,
+                nvec,
+                sigma_m,
+                w_max,
+                w_min,
+                reject_outliers,
+                range_valid_max_rel_std,
+            )
+            cols = [np.asarray(v, dtype=np.float64) * np.ones(rows.size) for v in res_arr]
+    return build_solutions(
+        n_rows, rows, cols, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
+    )
+
+
+def build_solutions(
+    n_rows: int,
+    rows: IntArray,
+    cols: list[Float64Array] | None,
+    used: IntArray,
+    *,
+    max_range_m: float,
+    rel_std: float,
+    ok_rows: BoolArray | None = None,
+) -> Solutions:
+    """Scatter per-row columns (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6) into Solutions.
+
+    Rows not in ``rows`` (or with ``ok_rows`` false) get ``ok = False`` and NaN fields.
+    """
+    c = SPEED_OF_LIGHT_M_S
+    out_pos = np.full((n_rows, 3), np.nan)
+    out_cov = np.full((n_rows, 3, 3), np.nan)
+    out_dir = np.full((n_rows, 3), np.nan)
+    out_rng = np.full(n_rows, np.nan)
+    out_rstd = np.full(n_rows, np.nan)
+    out_astd = np.full(n_rows, np.nan)
+    out_res = np.full(n_rows, np.nan)
+    out_used: IntArray = np.asarray(used, dtype=np.int64).copy()
+    out_ok: BoolArray = np.zeros(n_rows, dtype=bool)
+    if cols is not None and rows.size:
+        (ux, uy, uz, rng, rstd, astd, cost, nused, *cov) = cols
+        direction = np.stack([ux, uy, uz], axis=1)
+        c11, c12, c13, c22, c23, c33 = cov
+        covm = np.stack(
+            [
+                np.stack([c11, c12, c13], axis=1),
+                np.stack([c12, c22, c23], axis=1),
+                np.stack([c13, c23, c33], axis=1),
+            ],
+            axis=1,
+        )
+        ok = np.all(np.isfinite(direction), axis=1) & np.isfinite(rng) & (rng > 0.0)
+        if ok_rows is not None:
+            ok &= ok_rows
+        keep = rows[ok]
+        out_dir[keep] = direction[ok]
+        out_pos[keep] = direction[ok] * rng[ok, None]
+        out_rng[keep] = rng[ok]
+        out_rstd[keep] = rstd[ok]
+        out_astd[keep] = astd[ok]
+        out_res[keep] = np.sqrt(cost[ok] / nused[ok]) / c
+        out_used[rows] = nused.astype(np.int64)
+        out_cov[keep] = covm[ok]
+        out_ok[keep] = True
+    with np.errstate(invalid="ignore"):
+        valid: BoolArray = out_ok & (out_rng < max_range_m) & (out_rstd < rel_std * out_rng)
+    return Solutions(
+        position_m=out_pos,
+        covariance_m2=out_cov,
+        direction=out_dir,
+        range_m=out_rng,
+        range_std_m=out_rstd,
+        angle_std_rad=out_astd,
+        range_valid=valid,
+        ok=out_ok,
+        residual_s=out_res,
+        receivers_used=out_used,
+    )
+
+
+def _finish(
+    xp: Ops,
+    g: Geometry,
+    y: list[V],
+    m: list[V],
+    n: V,
+    sigma_m: float,
+    w_max: float,
+    w_min: float,
+    outliers: bool,
+    rel_std: float,
+) -> tuple[V, ...]:
+    """Pipeline + covariance mapped to position: (ux, uy, uz, r, r_std, a_std, cost, n, C×6)."""
+    st, ax, ay, az, aw = _pipeline(xp, g, y, m, n, sigma_m, w_max, outliers)
+    out = describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw))
+    # near-field aliases: where the range looks observable, is a far solution just as good?
+    # (bounded LM with the range at least twice ours, from the plane wave; no alt yet)
+    r, r_std = out[3], out[4]
+    sub = Subset(xp, (r_std < rel_std * r) & (aw == 0.0))
+    if sub.empty:
+        return out
+    ys = [sub.take(v) for v in y]
+    ms = [sub.take(v) for v in st.m]
+    ins = 1.0 / sub.take(st.n)
+    w_cap = 0.5 * sub.take(st.w)
+    pw = k.plane_wave(xp, g, ys, ms, ins, w_max)
+    far = k.levenberg_marquardt(
+        xp,
+        g,
+        ys,
+        ms,
+        ins,
+        (pw[0], pw[1], pw[2], 0.0 * w_cap),
+        w_cap,
+        MAX_ITER,
+        LM_TOLERANCE * sigma_m * sigma_m,
+    )
+    alias = far[4] <= sub.take(st.cost) + _CONSISTENT_SIGMA2 * sigma_m * sigma_m
+    ax = sub.put(ax, xp.where(alias, far[0], sub.take(ax)))
+    ay = sub.put(ay, xp.where(alias, far[1], sub.take(ay)))
+    az = sub.put(az, xp.where(alias, far[2], sub.take(az)))
+    aw = sub.put(aw, xp.where(alias, far[3] + 1.0, sub.take(aw)))
+    return describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw))
+
+
+def describe(
+    xp: Ops,
+    g: Geometry,
+    y: list[V],
+    st: Row,
+    sigma_m: float,
+    w_min: float,
+    alt: tuple[V, V, V, V] | None = None,
+) -> tuple[V, ...]:
+    """Covariance at a solution, mapped to position, widened by ``alt`` = (u, w + 1) if any."""
+    t11, t12, t13, t22, t23, t33, basis = _covariance(xp, g, y, st, sigma_m)
+    e1x, e1y, e1z, e2x, e2y, e2z = basis
+    we = xp.where(st.w > w_min, st.w, w_min)
+    r = 1.0 / we
+    # columns of ∂x/∂θ: r e1, r e2, -r² u
+    ja = (r * e1x, r * e1y, r * e1z)
+    jb = (r * e2x, r * e2y, r * e2z)
+    r2 = r * r
+    jc = (-r2 * st.ux, -r2 * st.uy, -r2 * st.uz)
+
+    def cov(p: int, q: int) -> V:
+        return (
+            ja[p] * (t11 * ja[q] + t12 * jb[q] + t13 * jc[q])
+            + jb[p] * (t12 * ja[q] + t22 * jb[q] + t23 * jc[q])
+            + jc[p] * (t13 * ja[q] + t23 * jb[q] + t33 * jc[q])
+        )
+
+    c11, c12, c13, c22, c23, c33 = cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2), cov(2, 2)
+    r_var = r2 * r2 * t33
+    a_var = 0.5 * (t11 + t22)
+    if alt is None:
+        return (
+            st.ux,
+            st.uy,
+            st.uz,
+            r,
+            xp.sqrt(r_var),
+            xp.sqrt(a_var),
+            st.cost,
+            st.n,
+            c11,
+            c12,
+            c13,
+            c22,
+            c23,
+            c33,
+        )
+    ax, ay, az, aw = alt
+    # four receivers: widen by the alternative consistent root (equal-weight mixture)
+    has_alt = aw > 0.0
+    alt_w = aw - 1.0
+    alt_we = xp.where(alt_w > w_min, alt_w, w_min)
+    alt_r = 1.0 / alt_we
+    dx = xp.where(has_alt, alt_r * ax - r * st.ux, 0.0 * r)
+    dy = xp.where(has_alt, alt_r * ay - r * st.uy, 0.0 * r)
+    dz = xp.where(has_alt, alt_r * az - r * st.uz, 0.0 * r)
+    ddx, ddy, ddz = ax - st.ux, ay - st.uy, az - st.uz
+    dang2 = xp.where(has_alt, ddx * ddx + ddy * ddy + ddz * ddz, 0.0 * r)
+    dr = xp.where(has_alt, alt_r - r, 0.0 * r)
+    c11 = c11 + 0.5 * dx * dx
+    c12 = c12 + 0.5 * dx * dy
+    c13 = c13 + 0.5 * dx * dz
+    c22 = c22 + 0.5 * dy * dy
+    c23 = c23 + 0.5 * dy * dz
+    c33 = c33 + 0.5 * dz * dz
+    r_var = r_var + 0.5 * dr * dr
+    a_var = a_var + 0.25 * dang2
+    return (
+        st.ux,
+        st.uy,
+        st.uz,
+        r,
+        xp.sqrt(r_var),
+        xp.sqrt(a_var),
+        st.cost,
+        st.n,
+        c11,
+        c12,
+        c13,
+        c22,
+        c23,
+        c33,
+    )
