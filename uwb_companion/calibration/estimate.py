@@ -41,10 +41,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
+from scipy import sparse
 
 from uwb_companion.errors import UwbCompanionError
 from uwb_companion.timebase import TICK_M
@@ -107,7 +108,7 @@ class CalibrationOptions:
     min_packets: int = 50
     min_receptions: int = 20
     max_condition: float = 1e6
-    max_offset_std_ticks: float = 5.0
+    max_offset_std_ticks: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("huber_k", "tukey_c", "position_prior_m", "max_condition"):
@@ -262,6 +263,17 @@ class _Problem:
     prior_receivers: Float64Array  # (s, 3)
     position_prior_m: float
     fit_globals: bool = True
+    block_matrix: Any = None  # scipy.sparse (B, N) indicator, built in __post_init__
+    block_is_identity: bool = False
+
+    def __post_init__(self) -> None:
+        n = self.meas.shape[0]
+        self.block_is_identity = self.n_blocks == n and bool(
+            np.array_equal(self.block, np.arange(n))
+        )
+        self.block_matrix = sparse.csr_matrix(
+            (np.ones(n), (self.block, np.arange(n))), shape=(self.n_blocks, n)
+        )
 
     @property
     def s(self) -> int:
@@ -452,8 +464,8 @@ def _project_tau(
     wsum = np.sum(w, axis=1)
     ws = np.where(wsum > 0, wsum, 1.0)
     rbar = np.sum(w * r, axis=1) / ws
-    jdbar = np.einsum("ns,nsk->nk", w, jd) / ws[:, None]
-    jgbar = np.einsum("ns,nsg->ng", w, jg) / ws[:, None]
+    jdbar = np.sum(w[:, :, None] * jd, axis=1) / ws[:, None]
+    jgbar = np.sum(w[:, :, None] * jg, axis=1) / ws[:, None]
     return (
         wsum,
         rbar,
@@ -465,42 +477,59 @@ def _project_tau(
     )
 
 
-def _normal_equations(prob: _Problem, st: _State, w: Float64Array) -> _Normal:
+def _block_sum(prob: _Problem, x: Float64Array) -> Float64Array:
+    """Sum per-packet arrays (N, ...) into their direction blocks (B, ...)."""
+    n = x.shape[0]
+    flat = x.reshape(n, -1)
+    if prob.n_blocks == n and prob.block_is_identity:
+        return x.copy()
+    out: Float64Array = np.asarray(prob.block_matrix @ flat, dtype=np.float64)
+    return out.reshape((prob.n_blocks, *x.shape[1:]))
+
+
+def _normal_equations(
+    prob: _Problem, st: _State, w: Float64Array, *, leverage: bool = False
+) -> _Normal:
     """Gauss-Newton normal equations: tau projected out, direction blocks eliminated (Schur)."""
     r, jd, jg = prob.evaluate(st, jacobian=True)
     if jd is None or jg is None:
         raise RuntimeError("evaluate(jacobian=True) returned no Jacobian")
+    n, s = r.shape
     wsum, rbar, jdbar, jgbar, rt, jdt, jgt = _project_tau(w, r, jd, jg)
     nb, kd = prob.n_blocks, prob.kd
     g = jg.shape[2]
-    a = np.zeros((nb, kd, kd))
-    np.add.at(a, prob.block, np.einsum("nsk,ns,nsl->nkl", jdt, w, jdt))
-    b = np.zeros((nb, kd, g))
-    np.add.at(b, prob.block, np.einsum("nsk,ns,nsg->nkg", jdt, w, jgt))
-    bd = np.zeros((nb, kd))
-    np.add.at(bd, prob.block, np.einsum("nsk,ns,ns->nk", jdt, w, rt))
-    c = np.einsum("nsg,ns,nsh->gh", jgt, w, jgt)
-    bg = np.einsum("nsg,ns,ns->g", jgt, w, rt)
+    wjd = w[:, :, None] * jdt  # (N, s, kd)
+    wjdT = wjd.transpose(0, 2, 1)  # (N, kd, s)
+    a = _block_sum(prob, np.matmul(wjdT, jdt))
+    b = _block_sum(prob, np.matmul(wjdT, jgt))
+    bd = _block_sum(prob, np.matmul(wjdT, rt[:, :, None])[:, :, 0])
+    wjg = (w[:, :, None] * jgt).reshape(n * s, g)
+    c = jgt.reshape(n * s, g).T @ wjg
+    bg = wjg.T @ rt.reshape(n * s)
     pinfo, pgrad = prob.prior_terms(st)
     ainv = _batched_inverse(a) if kd else a
-    ainv_b = np.einsum("bkl,blg->bkg", ainv, b)
-    s_red = c + pinfo - np.einsum("bkg,bkh->gh", b, ainv_b)
-    rhs = bg + pgrad - np.einsum("bkg,bk->g", ainv_b, bd)
-    # leverage (validity weights): tau's share plus the direction block's share
-    wv = prob.valid.astype(np.float64)
-    cnt = np.maximum(wv.sum(axis=1, keepdims=True), 1.0)
-    h = wv / cnt
-    if kd:
-        _, _, _, _, _, jdv, _ = _project_tau(wv, r, jd, jg[:, :, :0])
-        av = np.zeros((nb, kd, kd))
-        np.add.at(av, prob.block, np.einsum("nsk,ns,nsl->nkl", jdv, wv, jdv))
-        avinv = _batched_inverse(av)[prob.block]
-        h = h + np.einsum("nsk,nkl,nsl->ns", jdv, avinv, jdv) * wv
-    return _Normal(r, h, (s_red + s_red.T) / 2, rhs, ainv, ainv_b, bd, wsum, rbar, jdbar, jgbar, jd)
+    ainv_b = np.matmul(ainv, b)
+    s_red = c + pinfo - b.reshape(nb * kd, g).T @ ainv_b.reshape(nb * kd, g)
+    rhs = bg + pgrad - ainv_b.reshape(nb * kd, g).T @ bd.reshape(nb * kd)
+    h: Float64Array = np.zeros((n, s))
+    if leverage:
+        # hat diagonal with validity weights: tau's share plus the direction block's share
+        wv = prob.valid.astype(np.float64)
+        cnt = np.maximum(wv.sum(axis=1, keepdims=True), 1.0)
+        h = wv / cnt
+        if kd:
+            cntv = np.maximum(wv.sum(axis=1), 1.0)
+            jdv = jd - (np.sum(wv[:, :, None] * jd, axis=1) / cntv[:, None])[:, None, :]
+            av = _block_sum(prob, np.matmul((wv[:, :, None] * jdv).transpose(0, 2, 1), jdv))
+            avinv = _batched_inverse(av)[prob.block]
+            h = h + np.einsum("nsk,nsk->ns", np.matmul(jdv, avinv), jdv) * wv
+    return _Normal(
+        rt, h, (s_red + s_red.T) / 2, rhs, ainv, ainv_b, bd, wsum, rbar, jdbar, jgbar, jd
+    )
 
 
 def _standardize(prob: _Problem, ne: _Normal) -> Float64Array:
-    # residuals after removing tau (the weighted mean is the tau step at a stationary point)
+    """Residuals (tau at its optimum) divided by sqrt(1 - leverage)."""
     out: Float64Array = np.where(prob.valid, ne.r / np.sqrt(np.clip(1.0 - ne.h, 0.05, None)), 0.0)
     return out
 
@@ -551,9 +580,8 @@ def _fit(prob: _Problem, st0: _State, opts: CalibrationOptions) -> _Fit:
     for it in range(opts.max_iterations):
         iterations = it + 1
         # tau first (exact in one step for the current weights), then standardise
-        ne = _normal_equations(prob, st, w)
+        ne = _normal_equations(prob, st, w, leverage=True)
         st.tau = st.tau + ne.rbar
-        ne = _normal_equations(prob, st, w)
         t_std = _standardize(prob, ne)
         loss = phases[phase]
         if loss != "tukey":  # the scale is frozen in the redescending phase
@@ -573,8 +601,11 @@ def _fit(prob: _Problem, st0: _State, opts: CalibrationOptions) -> _Fit:
         st = new
         step_o = float(np.max(np.abs(st.offsets - prev_o))) if s > 1 else 0.0
         prev_o = st.offsets.copy()
-        step_d = float(np.max(np.abs(t * dd))) if dd.size else 0.0
-        quiet = step_o < 1e-2 and step_d < 1e-4 if g else step_d < 1e-4
+        # converged: offsets still (when estimated) and the weighted cost no longer falling;
+        # per-block direction steps are not tested (a block with little weight may wander
+        # along a flat direction without changing anything)
+        cost1 = _cost(prob, st, w)
+        quiet = (step_o < 1e-2 or not g) and (cost0 - cost1) <= 1e-6 * max(cost0, 1e-12)
         calm = calm + 1 if quiet else 0
         if calm >= 2:
             if phase + 1 < len(phases):
@@ -584,9 +615,8 @@ def _fit(prob: _Problem, st0: _State, opts: CalibrationOptions) -> _Fit:
             converged = True
             break
     # final residuals, weights and normal matrix at the solution
-    ne = _normal_equations(prob, st, w)
+    ne = _normal_equations(prob, st, w, leverage=True)
     st.tau = st.tau + ne.rbar
-    ne = _normal_equations(prob, st, w)
     t_std = _standardize(prob, ne)
     w = _robust_weights(t_std, valid, scale, phases[phase], opts)
     ne = _normal_equations(prob, st, w)

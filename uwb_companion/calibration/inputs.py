@@ -33,10 +33,9 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from uwb_companion.board import to_solver_input
 from uwb_companion.errors import UwbCompanionError
 from uwb_companion.model import ArrivalSet
-from uwb_companion.timebase import TICK_S
+from uwb_companion.timebase import wrap_diff_ticks_array
 
 __all__ = [
     "ArrivalArrays",
@@ -72,7 +71,9 @@ class ArrivalArrays:
 
 
 def arrival_arrays(sets: Sequence[ArrivalSet], receivers: int) -> ArrivalArrays:
-    """Raw ticks (offsets not removed; wrap-aware) of ``sets`` for ``receivers`` slots."""
+    """Raw ticks of ``sets`` for ``receivers`` slots, relative to each row's first usable
+    receiver (offsets not removed; exact integer differences modulo 2^40). Unhealthy or
+    missing receptions are NaN."""
     if not sets:
         return ArrivalArrays(
             ticks=np.empty((0, receivers)),
@@ -80,7 +81,15 @@ def arrival_arrays(sets: Sequence[ArrivalSet], receivers: int) -> ArrivalArrays:
             seqs=np.empty(0, dtype=np.int64),
             host_time_ns=np.empty(0, dtype=np.int64),
         )
-    ticks: Float64Array = to_solver_input(sets, np.zeros(receivers)) / TICK_S
+    n = len(sets)
+    raw = np.array([a.ticks[:receivers] for a in sets], dtype=np.int64).reshape(n, receivers)
+    usable = np.array([a.usable_mask for a in sets], dtype=np.int64)
+    ok = ((usable[:, None] >> np.arange(receivers, dtype=np.int64)[None, :]) & 1).astype(bool)
+    ref = raw[np.arange(n), np.argmax(ok, axis=1)]
+    # integer differences modulo 2^40 first (exact), then float
+    ticks: Float64Array = np.where(
+        ok, wrap_diff_ticks_array(raw, ref[:, None]).astype(np.float64), np.nan
+    )
     return ArrivalArrays(
         ticks=ticks,
         emitter_ids=np.array([a.emitter_id for a in sets], dtype=np.int64),

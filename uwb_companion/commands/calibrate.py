@@ -107,8 +107,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-std-ticks",
         type=float,
-        default=5.0,
-        help="refuse when an offset's std exceeds this (default 5 ticks)",
+        default=2.0,
+        help="refuse when an offset's std exceeds this (default 2 ticks)",
     )
     parser.add_argument("--position-prior-m", type=float, default=0.02)
     parser.add_argument(
