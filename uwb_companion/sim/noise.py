@@ -270,7 +270,8 @@ def simulate_receptions(
     if m.kind == "uniform":
         a = m.noise_ticks
         if float(a).is_integer():
-            err = rng.integers(-int(a), int(a) + 1, size=shape).astype(np.float64)
+            span = 2 * int(a) + 1  # integer uniform on [-a, a] (faster than rng.integers)
+            err = np.floor(rng.random(shape) * span) - int(a)
         else:
             err = rng.uniform(-a, a, size=shape)
     elif m.kind in ("gaussian", "dw1000-measured"):

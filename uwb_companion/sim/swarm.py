@@ -173,7 +173,9 @@ class _Walk:
         self.min_dist = min_dist
         self.tau_v = 2.0
         self.tau_p = 15.0
-        self.pos = [p0.copy()]
+        self.grid = np.empty((_WALK_BLOCK + 1, 3))
+        self.grid[0] = p0
+        self.count = 1
         self.vel = np.zeros(3)
 
     def _extend(self) -> None:
@@ -181,9 +183,12 @@ class _Walk:
         a = math.exp(-dt / self.tau_v)
         kick = self.speed * math.sqrt(1 - a * a)
         noise = self.rng.standard_normal((_WALK_BLOCK, 3))
-        p = self.pos[-1].copy()
+        p = self.grid[self.count - 1].copy()
         v = self.vel
-        out = np.empty((_WALK_BLOCK, 3))
+        if self.count + _WALK_BLOCK > self.grid.shape[0]:
+            grown = np.empty((2 * self.grid.shape[0] + _WALK_BLOCK, 3))
+            grown[: self.count] = self.grid[: self.count]
+            self.grid = grown
         for k in range(_WALK_BLOCK):
             v = a * v + kick * noise[k] - (p - self.p0) * (dt / self.tau_p)
             v[2] *= 0.3  # drones change altitude less
@@ -191,19 +196,18 @@ class _Walk:
             n = float(np.linalg.norm(p))
             if n < self.min_dist:
                 p = p * (self.min_dist / max(n, 1e-9))
-            out[k] = p
+            self.grid[self.count + k] = p
         self.vel = v
-        self.pos.extend(out)
+        self.count += _WALK_BLOCK
 
     def __call__(self, t_s: Float64Array) -> Float64Array:
         need = int(np.max(t_s, initial=0.0) / _WALK_DT_S) + 2
-        while len(self.pos) < need:
+        while self.count < need:
             self._extend()
-        grid = np.asarray(self.pos[:need])
         x = t_s / _WALK_DT_S
         i = np.floor(x).astype(np.int64)
         f = (x - i)[:, None]
-        out: Float64Array = grid[i] * (1 - f) + grid[i + 1] * f
+        out: Float64Array = self.grid[i] * (1 - f) + self.grid[i + 1] * f
         return out
 
 
@@ -386,6 +390,9 @@ class Swarm:
         self._recent: Int64Array = np.zeros(0, dtype=np.int64)
         self._time_ns = -1
         self._next_ns = -1  # earliest pending emission of any neighbour
+        self._nexts: Int64Array = np.array(
+            [int(nb.times[0]) for nb in self._neighbours], dtype=np.int64
+        )  # each neighbour's first pending emission
         self._counts = {"emitted": 0, "collided": 0, "lost": 0, "heard": 0}
 
     # ----------------------------------------------------------------------------- truth
@@ -448,17 +455,23 @@ class Swarm:
         who_l: list[Int64Array] = []
         seq_l: list[Int64Array] = []
         ahead_l: list[Int64Array] = []
-        for k, nb in enumerate(self._neighbours):
+        nexts = self._nexts
+        for k in np.flatnonzero(nexts <= horizon).tolist():
+            nb = self._neighbours[k]
             nb.extend_until(horizon)
             t = nb.take_until(until_ns)
-            times_l.append(t)
-            who_l.append(np.full(t.shape[0], k, dtype=np.int64))
-            seq_l.append((nb.next_seq + np.arange(t.shape[0])) % 256)
-            nb.next_seq = (nb.next_seq + t.shape[0]) % 256
-            ahead_l.append(nb.peek(until_ns, horizon))
-        times = np.concatenate(times_l)
-        who = np.concatenate(who_l)
-        seqs = np.concatenate(seq_l)
+            if t.shape[0]:
+                times_l.append(t)
+                who_l.append(np.full(t.shape[0], k, dtype=np.int64))
+                seq_l.append((nb.next_seq + np.arange(t.shape[0])) % 256)
+                nb.next_seq = (nb.next_seq + t.shape[0]) % 256
+            if self.cfg.collisions:
+                ahead_l.append(nb.peek(until_ns, horizon))
+            nexts[k] = nb.times[0]
+        empty = np.zeros(0, dtype=np.int64)
+        times = np.concatenate(times_l) if times_l else empty
+        who = np.concatenate(who_l) if who_l else empty
+        seqs = np.concatenate(seq_l) if seq_l else empty
         order = np.argsort(times, kind="stable")
         times, who, seqs = times[order], who[order], seqs[order]
         p = times.shape[0]
@@ -469,7 +482,7 @@ class Swarm:
             collided = aloha_collided(everything, frame)[k0 : k0 + p]
         recent = np.concatenate([self._recent, times])
         self._recent = recent[recent > until_ns - math.ceil(frame)]
-        self._next_ns = min(int(nb.times[0]) for nb in self._neighbours)
+        self._next_ns = int(nexts.min())
         if p == 0:
             return []
 
@@ -477,10 +490,9 @@ class Swarm:
         own_pos = self._own.position(t_s)
         own_q = self._own.quaternion(t_s)
         nb_pos = np.empty((p, 3))
-        for k, nb in enumerate(self._neighbours):
+        for k in np.unique(who).tolist():
             sel = who == k
-            if np.any(sel):
-                nb_pos[sel] = nb.positions_ned(t_s[sel])
+            nb_pos[sel] = self._neighbours[k].positions_ned(t_s[sel])
         rel_ned = nb_pos - own_pos
         rot = quaternion_to_matrix(own_q)  # body -> NED
         body = np.einsum("nji,nj->ni", rot, rel_ned)  # R^T v
