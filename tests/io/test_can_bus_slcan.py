@@ -4,6 +4,7 @@ processes."""
 from __future__ import annotations
 
 import asyncio
+import csv
 import os
 import sys
 import time
@@ -261,3 +262,61 @@ async def test_cross_process_board_on_a_pty(tmp_path: Path, classic: bool) -> No
         if proc.returncode is None:
             proc.kill()
         await proc.wait()
+
+
+@pytest.mark.slow
+async def test_cross_process_simulate_command_on_a_pty(tmp_path: Path) -> None:
+    """``uwb-companion simulate --slcan-pty`` in its own process; reader + assembler here."""
+    link = tmp_path / "ttyUWB-sim"
+    truth_csv = tmp_path / "truth.csv"
+    cmd = [
+        sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty", "--slcan-link", str(link),
+        "--fd", "--duration-s", "4", "--neighbours", "4", "--rate-hz", "50", "--seed", "3",
+        "--truth-csv", str(truth_csv),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = await asyncio.create_subprocess_exec(
+        *cmd, cwd=REPO, env=env, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(20):
+            line = (await proc.stdout.readline()).decode().strip()
+        assert line == f"slcan pty: {link}"
+        asm = Assembler()
+        sets: list[ArrivalSet] = []
+        kinds: set[str] = set()
+        async with CanReader(_cfg(str(link), fd=True)) as reader:
+            async with asyncio.timeout(30):
+                while proc.returncode is None:
+                    try:
+                        async with asyncio.timeout(0.5):
+                            frames = await reader.get_batch()
+                    except TimeoutError:
+                        continue
+                    for f in frames:
+                        for e in asm.push(f):
+                            kinds.add(type(e).__name__)
+                            if isinstance(e, ArrivalSet):
+                                sets.append(e)
+        async with asyncio.timeout(20):
+            await proc.wait()
+        assert proc.returncode == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    with truth_csv.open(encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    heard = {
+        (int(r["emitter_id"]), int(r["seq"]), int(r["rx_mask"]))
+        for r in rows
+        if r["lost"] in ("0", "False") and r["collided"] in ("0", "False")
+    }
+    got = {(s.emitter_id, s.seq, s.rx_mask) for s in sets}
+    assert len(sets) >= 300  # 4 x 50 packets/s for ~3 s after the reader connected
+    assert got <= heard
+    assert {"ArrivalSet", "BoardStatus"} <= kinds
+    c = asm.counters()
+    assert c["wrong_length"] == c["other_id"] == c["duplicates"] == 0
+    assert c["dropped_clock_unlocked"] == 0
