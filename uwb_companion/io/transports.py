@@ -87,7 +87,7 @@ def parse_url(url: str) -> Endpoint:
     if scheme == "serial":
         text = rest
     device, sep3, baud_text = text.rpartition(":")
-    if not sep3 or not device or not baud_text.isdigit() or int(baud_text) <= 0:
+    if not sep3 or not device or ":" in device or not baud_text.isdigit() or int(baud_text) <= 0:
         raise bad("not a known scheme, nor DEVICE:BAUD")
     return Endpoint(scheme="serial", device=device, baudrate=int(baud_text))
 
