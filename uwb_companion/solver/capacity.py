@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Final, Literal
+from typing import Final
 
 __all__ = [
     "ALOHA_EFFICIENCY",
@@ -60,9 +60,9 @@ _RS_PARITY_BITS: Final = 48
 def frame_time_s(
     *,
     payload_bytes: int,
-    prf_mhz: Literal[16, 64] = 64,
+    prf_mhz: int = 64,
     preamble_length: int = 128,
-    data_rate_kbps: Literal[110, 850, 6800] = 6800,
+    data_rate_kbps: int = 6800,
 ) -> float:
     """Air time of one DW1000 frame, seconds.
 
