@@ -64,7 +64,7 @@ def test_frame_time_formula() -> None:
 )
 def test_frame_time_rejects_bad_settings(kwargs: dict[str, int], match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        cap.frame_time_s(**kwargs)  # type: ignore[arg-type]
+        cap.frame_time_s(**kwargs)
 
 
 def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
