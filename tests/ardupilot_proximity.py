@@ -10,11 +10,14 @@ decide whether a message is *used*:
   frame must be MAV_FRAME_BODY_FRD (else ignored); a time_boot_ms different from the previous
   message's, or more than 50 ms since the previous message, resets the boundary (a new scan);
   min/max are taken from the message (metres); the vector (x, y, -z) must be non-zero with
-  length in [min, max]; it lands in one of 8 sectors × 5 layers, which keeps only the closest;
+  length in [min, max]; it lands in one of 8 sectors (45°, centred on 0°, 45°, ...) × 5 layers
+  (pitch limited to [-75°, 74.9°], 30° each), which keeps only the closest;
 - OBSTACLE_DISTANCE: increment from ``increment_f`` or ``increment`` (else ignored); min/max
   in cm; ``_last_update_ms`` refreshed; bins of 0, 65535, < min or > max are skipped; the
   closest valid bin per 45° sector is kept, a sector without one is cleared;
-- faces not refreshed for 1 s expire (the boundary's face timeout).
+- faces not refreshed for 1 s expire (the face timeout noted in shared/notes/findings.md; the
+  AP_Proximity_Boundary_3D version read for this model has none, and a new scan resets the
+  boundary anyway, so with our 20 Hz scans it never decides anything).
 
 The model takes the message fields (a mapping) and the receive time in ms. ``obstacle_id`` is
 not read by ArduPilot, and neither is ``sensor_type``.
@@ -39,7 +42,7 @@ FACE_TIMEOUT_MS: Final = 1000
 NUM_SECTORS: Final = 8
 NUM_LAYERS: Final = 5
 SECTOR_WIDTH_DEG: Final = 45.0
-PITCH_WIDTH_DEG: Final = 36.0
+PITCH_WIDTH_DEG: Final = 30.0  # 150 deg of pitch (-75..75) over 5 layers
 UINT16_MAX: Final = 65535
 
 Verdict = Literal["used", "wrong_frame", "out_of_range", "zero_vector", "farther_in_face"]
@@ -90,9 +93,9 @@ class ProximityMav:
 
     @staticmethod
     def face_of(pitch_deg: float, yaw_deg: float) -> tuple[int, int]:
-        """``boundary.get_face(pitch, yaw)``: layer by 36° of pitch, sector by 45° of yaw."""
+        """``boundary.get_face(pitch, yaw)``: pitch within [-75, 74.9], 30° layers, 45° sectors."""
         sector = int(((yaw_deg + SECTOR_WIDTH_DEG / 2) % 360.0) // SECTOR_WIDTH_DEG)
-        layer = int((pitch_deg + 90.0) // PITCH_WIDTH_DEG)
+        layer = int((min(max(pitch_deg, -75.0), 74.9) + 75.0) // PITCH_WIDTH_DEG)
         return (min(max(layer, 0), NUM_LAYERS - 1), sector % NUM_SECTORS)
 
     def _count(self, verdict: str) -> None:
