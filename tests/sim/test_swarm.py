@@ -229,3 +229,18 @@ def test_advance_backwards_is_an_error() -> None:
     sw.advance(S)
     with pytest.raises(ValueError, match="before"):
         sw.advance(S - 1)
+
+
+def test_own_beacons_take_their_share_of_the_channel() -> None:
+    cfg = SimConfig(neighbours=20, rate_hz=10, collisions=True, noise="none")
+    base = Swarm(cfg, RX, rng=np.random.default_rng(12))
+    ours = Swarm(cfg, RX, rng=np.random.default_rng(12))
+    ours.set_own_beacon(2)  # 500 beacons/s of 137.4 µs: P(hit) ≈ 1 - exp(-2 · 500 · 137.4e-6)
+    pa = base.advance(20 * S)
+    pb = ours.advance(20 * S)
+    assert [p.time_ns for p in pa] == [p.time_ns for p in pb]  # same emissions
+    extra = np.mean([p.collided for p in pb]) - np.mean([p.collided for p in pa])
+    assert extra == pytest.approx(1 - math.exp(-2 * 500 * 137.4e-6), abs=0.03)
+    assert ours.counters()["own_beacons"] == pytest.approx(10_000, rel=0.02)
+    ours.set_own_beacon(0)
+    assert ours.own_beacon_interval_ms == 0

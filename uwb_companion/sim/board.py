@@ -355,6 +355,12 @@ class SimStep:
     packets: list[SimPacket]
 
 
+def _sync_beacon(swarm: Swarm, board: SimBoard, now_ns: int) -> None:
+    """Our own beacons follow the board's BEACON_CONFIG (and stop at a reboot)."""
+    if swarm.own_beacon_interval_ms != board.beacon_interval_ms:
+        swarm.set_own_beacon(board.beacon_interval_ms, now_ns)
+
+
 def iter_sim_frames(
     swarm: Swarm, board: SimBoard, duration_s: float, *, step_s: float = 0.01
 ) -> Iterator[SimStep]:
@@ -367,6 +373,7 @@ def iter_sim_frames(
     now = max(swarm.time_ns, 0)
     while now < end_ns:
         now = min(now + step_ns, end_ns)
+        _sync_beacon(swarm, board, now)
         packets = swarm.advance(now)
         yield SimStep(now_ns=now, frames=board.frames(packets, now), packets=packets)
 
@@ -486,6 +493,7 @@ async def run_sim(
         out: list[RawCanFrame] = []
         for f in sink.received():
             out.extend(board.handle_frame(f, now))
+        _sync_beacon(swarm, board, now)
         packets = swarm.advance(now)
         frames = board.frames(packets, now)
         out.extend(frames)

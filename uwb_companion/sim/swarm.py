@@ -211,6 +211,35 @@ class _Walk:
         return out
 
 
+class _Schedule:
+    """Emission times: intervals period × (1 ± U(jitter)), generated in fixed blocks so the
+    sequence does not depend on how far ahead it is asked for."""
+
+    def __init__(
+        self, rng: np.random.Generator, period_ns: float, jitter: float, first_ns: int
+    ) -> None:
+        self.rng = rng
+        self.period_ns = period_ns
+        self.jitter = jitter
+        self.times: Int64Array = np.array([first_ns], dtype=np.int64)
+
+    def extend_until(self, horizon_ns: int) -> None:
+        while self.times[-1] <= horizon_ns:
+            iv = self.period_ns * (1 + self.rng.uniform(-self.jitter, self.jitter, _SCHED_BLOCK))
+            new = self.times[-1] + np.cumsum(np.rint(iv)).astype(np.int64)
+            self.times = np.concatenate([self.times, new])
+
+    def take_until(self, until_ns: int) -> Int64Array:
+        k = int(np.searchsorted(self.times, until_ns, side="right"))
+        out, self.times = self.times[:k], self.times[k:]
+        return out
+
+    def peek(self, lo_ns: int, hi_ns: int) -> Int64Array:
+        a = int(np.searchsorted(self.times, lo_ns, side="right"))
+        b = int(np.searchsorted(self.times, hi_ns, side="right"))
+        return self.times[a:b]
+
+
 class _Neighbour:
     def __init__(self, emitter_id: int, motion: str, cfg: SimConfig, seed: int) -> None:
         ss = np.random.SeedSequence(seed)
@@ -238,30 +267,11 @@ class _Neighbour:
         self.circle_phi = g.uniform(0, 2 * math.pi)
         self.walk = _Walk(np.random.default_rng(walk_ss), self.p0, cfg.walk_speed_m_s, lo)
         # emission schedule
-        self.sched_rng = np.random.default_rng(sched_ss)
-        self.period_ns = 1e9 / cfg.rate_hz
-        self.jitter = cfg.rate_jitter
-        first = self.sched_rng.uniform(0.0, self.period_ns)
-        self.times: Int64Array = np.array([round(first)], dtype=np.int64)
-        self.next_seq = int(self.sched_rng.integers(0, 256))
-
-    def extend_until(self, horizon_ns: int) -> None:
-        while self.times[-1] <= horizon_ns:
-            iv = self.period_ns * (
-                1 + self.sched_rng.uniform(-self.jitter, self.jitter, _SCHED_BLOCK)
-            )
-            new = self.times[-1] + np.cumsum(np.rint(iv)).astype(np.int64)
-            self.times = np.concatenate([self.times, new])
-
-    def take_until(self, until_ns: int) -> Int64Array:
-        k = int(np.searchsorted(self.times, until_ns, side="right"))
-        out, self.times = self.times[:k], self.times[k:]
-        return out
-
-    def peek(self, lo_ns: int, hi_ns: int) -> Int64Array:
-        a = int(np.searchsorted(self.times, lo_ns, side="right"))
-        b = int(np.searchsorted(self.times, hi_ns, side="right"))
-        return self.times[a:b]
+        sched_rng = np.random.default_rng(sched_ss)
+        period_ns = 1e9 / cfg.rate_hz
+        first = sched_rng.uniform(0.0, period_ns)
+        self.next_seq = int(sched_rng.integers(0, 256))
+        self.sched = _Schedule(sched_rng, period_ns, cfg.rate_jitter, round(first))
 
     def positions_ned(self, t_s: Float64Array) -> Float64Array:  # (n, 3), world NED
         if self.motion == "static":
@@ -386,14 +396,17 @@ class Swarm:
             self._neighbours.append(
                 _Neighbour(sim_cfg.first_emitter_id + i, motion, sim_cfg, int(seeds[i]))
             )
+        self._own_beacon_rng = np.random.default_rng(int(rng.integers(0, 2**63)))
+        self._own_sched: _Schedule | None = None
+        self._own_interval_ms = 0
         self._frame_ns = sim_cfg.frame_time_us * 1e3
         self._recent: Int64Array = np.zeros(0, dtype=np.int64)
         self._time_ns = -1
         self._next_ns = -1  # earliest pending emission of any neighbour
         self._nexts: Int64Array = np.array(
-            [int(nb.times[0]) for nb in self._neighbours], dtype=np.int64
+            [int(nb.sched.times[0]) for nb in self._neighbours], dtype=np.int64
         )  # each neighbour's first pending emission
-        self._counts = {"emitted": 0, "collided": 0, "lost": 0, "heard": 0}
+        self._counts = {"emitted": 0, "collided": 0, "lost": 0, "heard": 0, "own_beacons": 0}
 
     # ----------------------------------------------------------------------------- truth
 
@@ -413,8 +426,29 @@ class Swarm:
         return self._time_ns
 
     def counters(self) -> dict[str, int]:
-        """emitted, collided, lost (any reason), heard (reached the board)."""
+        """emitted, collided, lost (any reason), heard (reached the board), own_beacons."""
         return dict(self._counts)
+
+    @property
+    def own_beacon_interval_ms(self) -> int:
+        """Our own beacon period (0 = we do not emit); see :meth:`set_own_beacon`."""
+        return self._own_interval_ms
+
+    def set_own_beacon(self, interval_ms: int, now_ns: int | None = None) -> None:
+        """Our drone emits beacons every ``interval_ms`` (BEACON_CONFIG; 0 stops them) from
+        ``now_ns`` (default: the last :meth:`advance`). With ``collisions`` they take their share
+        of the channel: a neighbour's packet overlapping one of ours is lost (ALOHA, and our
+        receivers are deaf while we transmit). Our beacons are not reported as packets."""
+        if interval_ms < 0:
+            raise ValueError(f"interval_ms must be >= 0, got {interval_ms}")
+        self._own_interval_ms = interval_ms
+        if interval_ms == 0:
+            self._own_sched = None
+            return
+        start = max(self._time_ns, 0) if now_ns is None else now_ns
+        period_ns = interval_ms * 1e6
+        first = start + round(self._own_beacon_rng.uniform(0.0, period_ns))
+        self._own_sched = _Schedule(self._own_beacon_rng, period_ns, self.cfg.rate_jitter, first)
 
     def own_attitude(self, t_ns: int) -> AttitudeSample:
         """Our attitude at sim time ``t_ns``."""
@@ -458,16 +492,16 @@ class Swarm:
         nexts = self._nexts
         for k in np.flatnonzero(nexts <= horizon).tolist():
             nb = self._neighbours[k]
-            nb.extend_until(horizon)
-            t = nb.take_until(until_ns)
+            nb.sched.extend_until(horizon)
+            t = nb.sched.take_until(until_ns)
             if t.shape[0]:
                 times_l.append(t)
                 who_l.append(np.full(t.shape[0], k, dtype=np.int64))
                 seq_l.append((nb.next_seq + np.arange(t.shape[0])) % 256)
                 nb.next_seq = (nb.next_seq + t.shape[0]) % 256
             if self.cfg.collisions:
-                ahead_l.append(nb.peek(until_ns, horizon))
-            nexts[k] = nb.times[0]
+                ahead_l.append(nb.sched.peek(until_ns, horizon))
+            nexts[k] = nb.sched.times[0]
         empty = np.zeros(0, dtype=np.int64)
         times = np.concatenate(times_l) if times_l else empty
         who = np.concatenate(who_l) if who_l else empty
@@ -476,11 +510,17 @@ class Swarm:
         times, who, seqs = times[order], who[order], seqs[order]
         p = times.shape[0]
         collided = np.zeros(p, dtype=np.bool_)
+        own_taken = empty
+        if self._own_sched is not None:
+            self._own_sched.extend_until(horizon)
+            own_taken = self._own_sched.take_until(until_ns)
+            ahead_l.append(self._own_sched.peek(until_ns, horizon))
+            self._counts["own_beacons"] += own_taken.shape[0]
         if self.cfg.collisions and p:
-            everything = np.concatenate([self._recent, times, *ahead_l])
+            everything = np.concatenate([self._recent, times, own_taken, *ahead_l])
             k0 = self._recent.shape[0]
             collided = aloha_collided(everything, frame)[k0 : k0 + p]
-        recent = np.concatenate([self._recent, times])
+        recent = np.concatenate([self._recent, times, own_taken])
         self._recent = recent[recent > until_ns - math.ceil(frame)]
         self._next_ns = int(nexts.min())
         if p == 0:
