@@ -41,6 +41,17 @@ Update (Joseph form keeps P symmetric positive semi-definite)::
 
     S = H P Hᵀ + R,  K = P Hᵀ S⁻¹,  x += K y,  P = (I - K H) P (I - K H)ᵀ + K R Kᵀ       (6)
     d² = yᵀ S⁻¹ y (Mahalanobis),  log w_k += -½ (d² + log det S), normalised            (7)
+
+Weights while the range is unobservable (measured; see docs/tracker.md)
+-----------------------------------------------------------------------
+With bearings only and no parallax, the components differ only in how far the neighbour's metric
+motion noise spreads their predicted direction (``σ_θ ∝ 1/r``): the exact weight update (7)
+then slowly favours the far components (a steady bearing is likelier far away under the motion
+model), so the mixture's range drifts towards the far end of the prior while its std stays of
+the order of the range: ``range_valid`` is False and the range must be read as unknown. Dropping
+the ``log det S`` term (``occam=False``) turns the drift towards near ranges but lets the
+angularly noisier near components dominate the direction (measured: 3.3° instead of 2.9° after
+2 s); the direction is the product, so the exact update is the default.
 """
 
 from __future__ import annotations
@@ -56,6 +67,7 @@ from uwb_companion.model import BoolArray, Float64Array
 __all__ = [
     "STATE_DIM",
     "Mixture",
+    "angle_moments",
     "bearing_model",
     "init_from_bearing",
     "init_from_position",
@@ -202,8 +214,13 @@ def update(
     R: Float64Array,  # (d, d)
     gate_d2: float,
     valid: BoolArray | None = None,  # (K,)
+    *,
+    occam: bool = True,
 ) -> tuple[bool, float]:
     """Equations 6-7 on every component, in place, if the measurement passes the gate.
+
+    ``occam=False`` leaves the ``log det S`` term out of the weight update (see the module
+    docstring, "Weights while the range is unobservable").
 
     The gate: at least one component (with weight ≥ 1e-3 of the largest, and valid) has
     ``d² <= gate_d2``. Returns ``(accepted, smallest d²)``; a rejected measurement leaves the
@@ -231,7 +248,7 @@ def update(
     IKH = _I7 - Kg @ H
     P = IKH @ m.P @ np.swapaxes(IKH, 1, 2) + Kg @ R @ np.swapaxes(Kg, 1, 2)
     P = 0.5 * (P + np.swapaxes(P, 1, 2))
-    log_w = np.where(ok, w - 0.5 * (d2 + logdet), -np.inf)
+    log_w = np.where(ok, w - 0.5 * (d2 + logdet if occam else d2), -np.inf)
     top = float(np.max(log_w))
     log_w = log_w - (top + math.log(float(np.sum(np.exp(log_w - top)))))
     good = np.isfinite(log_w) & np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(P), axis=(1, 2))
@@ -277,3 +294,22 @@ def range_moments(m: Mixture, own_ned_m: Float64Array, range_m: float) -> float:
     var_k = np.einsum("ki,kij,kj->k", u, m.P[:, :3, :3], u)
     var = float(m.weights @ (var_k + (n - range_m) ** 2))
     return math.sqrt(max(var, 0.0))
+
+
+def angle_moments(m: Mixture, own_ned_m: Float64Array, u: Float64Array) -> Float64Array:  # (2, 2)
+    """Angular covariance (rad²) of the mixture about the direction ``u``, in ``tangent_basis(u)``.
+
+    Per component, its cross-range covariance over its own range², plus the spread of the
+    components' directions: unlike the metric covariance over the mean range², it does not
+    mistake the range spread for an angle spread.
+    """
+    e = tangent_basis(u)
+    r = m.x[:, :3] - own_ned_m
+    n = np.maximum(np.linalg.norm(r, axis=1), _MIN_RANGE_M)
+    d = (r / n[:, None]) @ e  # (K, 2) direction offsets
+    a = np.einsum("ia,kij,jb->kab", e, m.P[:, :3, :3], e) / (n**2)[:, None, None]
+    w = m.weights
+    dm = w @ d
+    dd = d - dm
+    out: Float64Array = np.einsum("k,kab->ab", w, a) + (dd.T * w) @ dd
+    return out

@@ -15,9 +15,11 @@ Outputs
 
 The filter (``mixture``): a range-parametrised EKF in local NED, its state the neighbour's
 position and velocity (our own position is a known input, so our motion is bearing parallax).
-Per packet it fuses either the direction (range not valid: a 2-D bearing measurement with the
-solver's angular covariance; the solver's very elongated position covariance is never used as a
-3-D measurement) or the position (range valid: with the solver's full covariance), then our
+Per packet it fuses either the direction (range not valid: a 2-D bearing measurement whose noise
+is the solver's ``angle_std_rad``, or with ``direction_noise = "full"`` the angular part of its
+covariance; the solver's very elongated position covariance is never used as a 3-D
+measurement) or the position (range valid and not closer than ``range_prior_min_m``: with the
+solver's full covariance), then our
 altitude difference to a neighbour of known altitude when enabled. Every measurement is gated by
 its Mahalanobis distance. The track id is the emitter id. Without any attitude sample the
 attitude is the identity (level, facing north); without position samples (or with
@@ -26,6 +28,7 @@ attitude is the identity (level, facing north); without position samples (or wit
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -64,6 +67,7 @@ _COUNTERS: Final = (
     "gated_altitude",
     "skipped_not_ok",
     "skipped_invalid",
+    "range_too_short",
     "out_of_order",
     "created",
     "reinitialised",
@@ -84,6 +88,36 @@ class _TrackState:
     packets_fused: int
     receivers_used: int
     gated_in_row: int = 0
+    last_position_ns: int | None = None
+    last_altitude_ns: int | None = None
+    own_n: int = 0
+    own_sum: Float64Array = dataclasses.field(default_factory=lambda: np.zeros(3))
+    own_sum2: Float64Array = dataclasses.field(default_factory=lambda: np.zeros((3, 3)))
+
+    def restart(self, t_ns: int) -> None:
+        """Forget the evidence (reinitialised track)."""
+        self.created_ns = t_ns
+        self.packets_fused = 0
+        self.gated_in_row = 0
+        self.last_position_ns = self.last_altitude_ns = None
+        self.own_n = 0
+        self.own_sum = np.zeros(3)
+        self.own_sum2 = np.zeros((3, 3))
+
+    def note_own(self, own: Float64Array) -> None:
+        """Our position at a fused packet (the parallax baseline)."""
+        self.own_n += 1
+        self.own_sum = self.own_sum + own
+        self.own_sum2 = self.own_sum2 + np.outer(own, own)
+
+    def baseline_std_m(self, u: Float64Array) -> float:
+        """Std of our positions at the fused packets, across the line of sight ``u`` (largest)."""
+        if self.own_n < 2:
+            return 0.0
+        mean = self.own_sum / self.own_n
+        c = self.own_sum2 / self.own_n - np.outer(mean, mean)
+        e = mx.tangent_basis(u)
+        return math.sqrt(max(float(np.linalg.eigvalsh(e.T @ c @ e)[-1]), 0.0))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -232,7 +266,7 @@ class Tracker:
         rng = float(sol.range_m[i])
         cov_ok = cov.shape == (3, 3) and bool(np.all(np.isfinite(cov)))
         ang: Float64Array | None = None
-        if cov_ok and math.isfinite(rng) and rng > 0.0:
+        if self._cfg.direction_noise == "full" and cov_ok and math.isfinite(rng) and rng > 0.0:
             a = basis_body.T @ cov @ basis_body / rng**2
             a = 0.5 * (a + a.T)
             if _is_pd(a):
@@ -250,8 +284,13 @@ class Tracker:
             pos = np.asarray(sol.position_m[i], dtype=np.float64)
             c = 0.5 * (cov + cov.T)
             if pos.shape == (3,) and bool(np.all(np.isfinite(pos))) and _is_pd(c):
-                pos_ned = Rb @ pos
-                cov_ned = Rb @ c @ Rb.T
+                if float(np.linalg.norm(pos)) < self._cfg.range_prior_min_m:
+                    # Closer than any neighbour can be: the spurious root inside the array
+                    # (4 receivers or noise), with a covariance far too small. Direction only.
+                    self._counters["range_too_short"] += 1
+                else:
+                    pos_ned = Rb @ pos
+                    cov_ned = Rb @ c @ Rb.T
         used = int(sol.receivers_used[i]) if len(sol.receivers_used) > i else 0
         return _Measurement(
             u_ned=Rb @ u_body,
@@ -302,6 +341,9 @@ class Tracker:
                 packets_fused=1,
                 receivers_used=m.receivers_used,
             )
+            if m.position_ned_m is not None:
+                st.last_position_ns = t_ns
+            st.note_own(own)
             self._tracks[eid] = st
             self._counters["created"] += 1
             self._counters["fused"] += 1
@@ -331,13 +373,14 @@ class Tracker:
                 return None
             _logger.debug("track %d: %d packets gated in a row, restarting", eid, st.gated_in_row)
             st.mix = self._new_mixture(own, m)
-            st.created_ns = t_ns
-            st.packets_fused = 0
-            st.gated_in_row = 0
+            st.restart(t_ns)
             self._counters["reinitialised"] += 1
         else:
             st.gated_in_row = 0
             self._counters[kind] += 1
+        if m.position_ned_m is not None:
+            st.last_position_ns = t_ns
+        st.note_own(own)
         mx.prune(st.mix)
         st.packets_fused += 1
         st.last_update_ns = max(st.last_update_ns, t_ns)
@@ -365,10 +408,33 @@ class Tracker:
         R = np.array([[self._cfg.altitude_noise_m**2]])
         ok, _ = mx.update(st.mix, y, H, R, self._gate_d2[1])
         if ok:
+            st.last_altitude_ns = t_ns
             self._counters["fused_altitude"] += 1
             mx.prune(st.mix)
         else:
             self._counters["gated_altitude"] += 1
+
+    def _range_observed(
+        self, st: _TrackState, t_ns: int, u: Float64Array, rng: float, ang_std: float
+    ) -> bool:
+        """Did a measurement, not only the motion model, tell the range?
+
+        The mixture's weights also move with the motion model's evidence (see ``mixture``), so
+        a small range std alone is not trusted. One of: a valid solver range within the
+        timeout; an altitude fix within the timeout at an elevation where it tells the range
+        (``σ_alt / |sin el| < f r``); or a parallax baseline across the line of sight with
+        ``r σ_θ / σ_baseline < f`` (the bearings-only range std, relative).
+        """
+        f = self._cfg.range_valid_fraction
+        recent = t_ns - self._timeout_ns
+        if st.last_position_ns is not None and st.last_position_ns >= recent:
+            return True
+        if st.last_altitude_ns is not None and st.last_altitude_ns >= recent:
+            sin_el = abs(float(u[2]))
+            if self._cfg.altitude_std_m < f * rng * sin_el:
+                return True
+        b = st.baseline_std_m(u)
+        return b > 0.0 and rng * ang_std < f * b
 
     def _to_track(self, st: _TrackState, t_ns: int, mix: mx.Mixture) -> Track:
         own = self._own(t_ns)
@@ -382,11 +448,14 @@ class Tracker:
         rng = float(np.linalg.norm(rel))
         rng_std = mx.range_moments(mix, own, rng)
         if rng > 1e-9:
-            e = mx.tangent_basis(rel / rng)
-            lam = float(np.linalg.eigvalsh(e.T @ cov_ned @ e)[-1])
-            ang_std = min(math.sqrt(max(lam, 0.0)) / rng, math.pi)
+            u = rel / rng
+            lam = float(np.linalg.eigvalsh(mx.angle_moments(mix, own, u))[-1])
+            ang_std = min(math.sqrt(max(lam, 0.0)), math.pi)
         else:
+            u = np.array([1.0, 0.0, 0.0])
             ang_std = math.pi
+        f = self._cfg.range_valid_fraction
+        range_valid = rng_std < f * rng and self._range_observed(st, t_ns, u, rng, ang_std)
         return Track(
             emitter_id=st.emitter_id,
             host_time_ns=t_ns,
@@ -397,7 +466,7 @@ class Tracker:
             range_m=rng,
             range_std_m=rng_std,
             angle_std_rad=ang_std,
-            range_valid=rng_std < self._cfg.range_valid_fraction * rng,
+            range_valid=range_valid,
             coasting=t_ns - st.last_update_ns > self._coast_ns,
             packets_fused=st.packets_fused,
             receivers_used=st.receivers_used,
