@@ -59,7 +59,7 @@ async def collect_sets(
 
 @pytest.fixture
 def peer(tmp_path: Path) -> Iterator[SlcanPtyPeer]:
-    with SlcanPtyPeer(link_path=tmp_path / "ttyUWB0") as p:
+    with SlcanPtyPeer(link_path=tmp_path / "ttyUWB0", write_timeout_s=10.0) as p:
         yield p
 
 

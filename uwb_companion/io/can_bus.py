@@ -99,6 +99,7 @@ class FastSlcanBus(slcanBus):
         self.bad_lines = 0
         self._lines: collections.deque[bytes] = collections.deque()
         self._rxbuf = bytearray()
+        self._defer_open = True  # the stock __init__ sends "O" before any rate: skip that one
         super().__init__(
             channel,
             tty_baudrate=tty_baudrate,
@@ -107,7 +108,8 @@ class FastSlcanBus(slcanBus):
             timeout=0.001,
             **kwargs,
         )
-        # set both rates in one close/set/open sequence: "C", "S8", "Y5" (FD), "O"
+        # set both rates in one close/set/open sequence: "C", "S8", "Y5" (FD), then "O"
+        self._defer_open = False
         with can.exceptions.error_check(exception_type=can.CanInitializationError):
             self.set_bitrate(bitrate, data_bitrate)
         if data_bitrate:
@@ -202,6 +204,10 @@ class FastSlcanBus(slcanBus):
             data=data,
             check=False,
         )
+
+    def open(self) -> None:
+        if not self._defer_open:
+            super().open()
 
     def flush(self) -> None:
         self._lines.clear()
