@@ -419,3 +419,110 @@ def test_bad_url_is_a_config_error() -> None:
         AutopilotLink(
             MavlinkConfig(url="udpin:127.0.0.1:0", allow_unsigned=("NOPE",)), Tracks(), Events()
         )
+
+
+async def test_statustext_rate_limited_per_kind() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks(), Events())
+    peer = Peer(port)
+    try:
+        link.report_fault("board_lost", "UWB: board lost (queued before the link is up)")
+        async with running(link):
+            await pump(peer, 0.8)
+            for _ in range(5):
+                link.report_fault("board_lost", "UWB: board lost")
+            link.report_fault("clock_unlocked", "UWB: clock unlocked")
+            await pump(peer, 0.3)
+    finally:
+        peer.close()
+    texts = [m.text for m in peer.of("STATUSTEXT")]
+    assert texts == ["UWB: board lost (queued before the link is up)", "UWB: clock unlocked"]
+    assert all(m.severity == dialect.MAV_SEVERITY_WARNING for m in peer.of("STATUSTEXT"))
+    assert link.counters()["statustext_suppressed"] == 5
+
+
+async def test_uwb_neighbour_on_its_own_route() -> None:
+    port = free_udp_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as router:
+        router.bind(("127.0.0.1", 0))
+        router.setblocking(False)
+        rport = router.getsockname()[1]
+        cfg = link_cfg(
+            port,
+            uwb_neighbour=dataclasses.replace(
+                MavlinkConfig().uwb_neighbour, url=f"udpout:127.0.0.1:{rport}"
+            ),
+        )
+        link = AutopilotLink(cfg, Tracks([make_track(5, (2.0, 0.0, 0.0))]), Events())
+        peer = Peer(port, sysid=3)
+        codec = dialect.MAVLink(None, 0, 0)
+        got: list[dialect.MAVLink_message] = []
+        try:
+            async with running(link):
+                end = time.monotonic() + 1.2
+                while time.monotonic() < end:
+                    await pump(peer, 0.05)
+                    with contextlib.suppress(BlockingIOError):
+                        while True:
+                            got += codec.parse_buffer(router.recv(4096)) or []
+        finally:
+            peer.close()
+    names = {m.get_type() for m in got}
+    assert "UWB_NEIGHBOUR" in names
+    assert "OBSTACLE_DISTANCE_3D" not in names
+    assert not peer.of("UWB_NEIGHBOUR")  # not on the autopilot link
+    assert peer.of("OBSTACLE_DISTANCE_3D")
+    assert all(m.get_srcSystem() == 3 for m in got if m.get_type() == "UWB_NEIGHBOUR")
+
+
+async def test_tcp_link_reconnects_after_the_server_goes_away() -> None:
+    accepted: list[asyncio.StreamWriter] = []
+
+    async def on_client(_r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        accepted.append(w)
+
+    server = await asyncio.start_server(on_client, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    cfg = dataclasses.replace(MavlinkConfig(url=f"tcp:127.0.0.1:{port}"), reconnect_backoff_s=0.05)
+    link = AutopilotLink(cfg, Tracks(), Events())
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    try:
+        async with asyncio.timeout(3):
+            while not accepted:  # noqa: ASYNC110 - polling the test server's list
+                await asyncio.sleep(0.01)
+        accepted[0].close()  # the autopilot side drops the connection
+        async with asyncio.timeout(3):
+            while len(accepted) < 2:  # noqa: ASYNC110
+                await asyncio.sleep(0.01)
+        assert link.counters()["main.losses"] >= 1
+    finally:
+        stop.set()
+        async with asyncio.timeout(5):
+            await task
+        for w in accepted:
+            w.close()
+        server.close()
+        await server.wait_closed()
+    assert link.counters()["main.opens"] >= 2
+
+
+async def test_open_failures_are_retried_with_backoff() -> None:
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()  # nobody listens there
+    cfg = dataclasses.replace(
+        MavlinkConfig(url=f"tcp:127.0.0.1:{port}"),
+        reconnect_backoff_s=0.02,
+        reconnect_backoff_max_s=0.1,
+    )
+    link = AutopilotLink(cfg, Tracks(), Events())
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    await asyncio.sleep(0.6)
+    stop.set()
+    async with asyncio.timeout(3):
+        await task  # returns only because stop was set
+    n = link.counters()["main.open_failures"]
+    assert 3 <= n <= 15  # 20, 40, 80, 100, 100 ... ms
