@@ -126,7 +126,8 @@ class FastSlcanBus(slcanBus):
                     chunk = port.read(waiting)
                 else:
                     left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                    ready, _, _ = select.select([port.fileno()], [], [], min(left or 0.05, 0.05))
+                    wait_s = 0.05 if left is None else min(left, 0.05)  # recv(0): no wait
+                    ready, _, _ = select.select([port.fileno()], [], [], wait_s)
                     # readable with nothing waiting = hang-up: pyserial's read raises then
                     chunk = port.read(max(1, port.in_waiting)) if ready else b""
             if chunk:
