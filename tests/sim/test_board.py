@@ -11,6 +11,8 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uwb_companion.board import Assembler, codec
 from uwb_companion.board.codec import BeaconConfig
@@ -19,7 +21,7 @@ from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.model import ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
 from uwb_companion.sim.board import SimBoard, iter_sim_frames, run_sim_on_bus
 from uwb_companion.sim.swarm import SimPacket, Swarm
-from uwb_companion.timebase import WRAP_TICKS
+from uwb_companion.timebase import WRAP_TICKS, wrap_diff_ticks
 
 RX = thomson_layout_m(5, 0.25)
 BASE = 0x300
@@ -264,3 +266,42 @@ async def test_run_sim_stops_on_the_event() -> None:
     finally:
         bus.shutdown()
     assert counts["packets"] > 0
+
+
+@settings(max_examples=25)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    neighbours=st.integers(1, 12),
+    miss=st.sampled_from([0.0, 0.3, 0.8]),
+    count=st.sampled_from([4, 5, 6, 8]),
+    start=st.integers(0, WRAP_TICKS - 1),
+    offsets=st.lists(st.integers(-40_000, 40_000), min_size=8, max_size=8),
+)
+def test_property_fd_and_classic_frames_decode_to_the_swarm_sets(
+    seed: int, neighbours: int, miss: float, count: int, start: int, offsets: list[int]
+) -> None:
+    rx = thomson_layout_m(count, 0.25)
+    cfg = SimConfig(
+        neighbours=neighbours, rate_hz=30, miss_probability=miss, clock_start_ticks=start
+    )
+    off = np.array(offsets[:count], dtype=np.float64)
+    for fd in (True, False):
+        sw = Swarm(cfg, rx, rng=np.random.default_rng(seed), offsets_ticks=off)
+        board = SimBoard(BASE, fd, count, 1, np.random.default_rng(seed), clock=sw.clock)
+        packets, events, asm = _play(sw, board, 0.5)
+        heard = [p.arrival for p in packets if not p.lost]
+        sets = _sets(events)
+        assert len(sets) == len(heard)
+        for a, s in zip(heard, sets, strict=True):
+            assert (s.emitter_id, s.seq) == (a.emitter_id, a.seq)
+            if fd:
+                assert (s.rx_mask, s.ticks) == (a.rx_mask, a.ticks)
+            else:  # receivers > 32767 ticks from the reference are left out by the board
+                assert s.rx_mask & ~a.rx_mask == 0
+                ref = (a.rx_mask & -a.rx_mask).bit_length() - 1
+                for i in range(8):
+                    if s.rx_mask >> i & 1:
+                        assert s.ticks[i] == a.ticks[i]
+                    elif a.rx_mask >> i & 1:
+                        assert abs(wrap_diff_ticks(a.ticks[i], a.ticks[ref])) > 32767
+        assert asm.counters()["decode_errors"] == 0

@@ -3,8 +3,10 @@ reads it as the daemon would (slcan through a pty), answers nothing, sends BEACO
 
 from __future__ import annotations
 
+import argparse
 import csv
 import os
+import re
 import select
 import signal
 import subprocess
@@ -17,7 +19,9 @@ import pytest
 
 from uwb_companion.board import Assembler, codec
 from uwb_companion.board.codec import BeaconConfig
+from uwb_companion.commands import simulate
 from uwb_companion.config import CanConfig
+from uwb_companion.errors import ConfigError
 from uwb_companion.io.can_bus import message_to_frame, open_bus
 from uwb_companion.model import ArrivalSet, BoardInfo
 
@@ -102,3 +106,47 @@ def test_simulate_on_an_slcan_pty_reaches_another_process(
     assert isinstance(c, dict)
     assert c["decode_errors"] == c["wrong_length"] == c["other_id"] == 0
     assert c["sets_fd" if fd else "sets_classic"] == len(sets)
+
+
+def _args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    simulate.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--nlos-fraction", "2"], "nlos-fraction must be in [0, 1]"),
+        (["--rate-hz", "0"], "rate-hz must be > 0"),
+        (["--duration-s", "-1"], "duration-s must be > 0"),
+        (["--slcan-link", "/tmp/x"], "--slcan-link needs --slcan-pty"),
+    ],
+)
+def test_bad_options_are_configuration_errors(argv: list[str], message: str) -> None:
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        simulate.run(_args(argv))
+
+
+def test_simulate_on_a_virtual_bus_with_truth(tmp_path: Path) -> None:
+    truth = tmp_path / "t.csv"
+    rx = can.Bus(
+        interface="virtual", channel="sim-cli", receive_own_messages=False,
+        protocol=can.CanProtocol.CAN_FD,
+    )  # fmt: skip
+    try:
+        code = simulate.run(_args([
+            "--interface", "virtual", "--channel", "sim-cli", "--duration-s", "0.4",
+            "--neighbours", "3", "--rate-hz", "50", "--noise", "uniform", "--noise-ticks", "4",
+            "--truth-csv", str(truth),
+        ]))  # fmt: skip
+        n = 0
+        while rx.recv(0) is not None:
+            n += 1
+    finally:
+        rx.shutdown()
+    assert code == 0
+    with truth.open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == pytest.approx(3 * 50 * 0.4, rel=0.25)
+    assert n >= len(rows)  # one ARRIVAL_FD per heard packet, plus status and info

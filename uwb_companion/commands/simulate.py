@@ -259,6 +259,12 @@ async def _run(args: argparse.Namespace, cfg: Config) -> int:
         else:
             from uwb_companion.io.can_bus import open_bus
 
+            if cfg.can.interface == "virtual":
+                _logger.warning(
+                    "simulate: a virtual bus only reaches this process (channel %r); use "
+                    "--slcan-pty to feed a daemon in another process",
+                    cfg.can.channel,
+                )
             bus = open_bus(cfg.can)
             try:
                 counts = await run_sim_on_bus(
