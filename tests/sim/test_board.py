@@ -6,9 +6,11 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import can
+import cantools
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -305,3 +307,34 @@ def test_property_fd_and_classic_frames_decode_to_the_swarm_sets(
                     elif a.rx_mask >> i & 1:
                         assert abs(wrap_diff_ticks(a.ticks[i], a.ticks[ref])) > 32767
         assert asm.counters()["decode_errors"] == 0
+
+
+def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
+    """The simulator's bytes, decoded by cantools from config/uwb_board.dbc, give the truth."""
+    db = cantools.database.load_file(str(repo_root / "config" / "uwb_board.dbc"))
+    for fd in (True, False):
+        sw, board = _setup(fd, miss_probability=0.2)
+        pk = [p for p in sw.advance(2_000_000_000) if not p.lost]
+        frames = board.frames(pk, 2_000_000_000)
+        arrivals = [f for f in frames if f.arbitration_id in (BASE, BASE + 1)]
+        assert len(arrivals) == len(pk)
+        heads = iter(arrivals)
+        for p in pk:
+            f = next(heads)
+            msg = db.decode_message(f.arbitration_id, f.data, decode_choices=False)
+            a = p.arrival
+            assert (msg["emitter_id"], msg["seq"]) == (a.emitter_id, a.seq)
+            if fd:
+                assert msg["rx_mask"] == a.rx_mask
+                for i in range(8):
+                    if a.rx_mask >> i & 1:
+                        assert msg[f"rx_ts_{i}"] == a.ticks[i]
+                        assert a.rx_power_dbm is not None
+                        assert msg[f"rx_power_{i}"] == a.rx_power_dbm[i]
+            else:
+                ref = (a.rx_mask & -a.rx_mask).bit_length() - 1
+                assert msg["ts_ref"] == a.ticks[ref]
+        status = [f for f in frames if f.arbitration_id == BASE + 0x10]
+        st_msg = db.decode_message(status[0].arbitration_id, status[0].data, decode_choices=False)
+        assert st_msg["board_time"] == board.board_time_ticks(2_000_000_000)
+        assert st_msg["clock_locked"] == 1
