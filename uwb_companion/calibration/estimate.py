@@ -72,6 +72,8 @@ RobustLoss = Literal["none", "huber", "tukey"]
 _MAD_TO_SIGMA: Final = 1.482602218505602
 _MIN_SCALE_TICKS: Final = 0.3  # about the quantisation floor (1/sqrt(12) tick)
 _SERIES_KAPPA: Final = 1e-4  # below this curvature (1/m) the series form of f is used
+_MIN_RANGE_M: Final = 1.0  # per-emitter ranges are kept at or beyond this (and 4 radii)
+_AMBIGUOUS: Final = 0.01  # mirrored solutions whose scales differ less than this: refuse
 
 
 class CalibrationError(UwbCompanionError):
@@ -395,7 +397,9 @@ class _Problem:
             if pos0 >= 0:
                 new.receivers = st.receivers + t * dg[pos0 : pos0 + 3 * self.s].reshape(-1, 3)
             if kap0 >= 0:
-                kmax = 1.0 / (1.5 * float(np.max(np.linalg.norm(st.receivers, axis=1))))
+                kmax = 1.0 / max(
+                    _MIN_RANGE_M, 4.0 * float(np.max(np.linalg.norm(st.receivers, axis=1)))
+                )
                 new.kappa_emitter = np.clip(
                     st.kappa_emitter + t * dg[kap0 : kap0 + self.n_emitters], 0.0, kmax
                 )
@@ -707,6 +711,78 @@ def _plane_wave_directions(
     nv = np.linalg.norm(v, axis=1, keepdims=True)
     u: Float64Array = np.where(nv > 1e-9, v / np.where(nv > 1e-9, nv, 1.0), [[1.0, 0.0, 0.0]])
     return u
+
+
+def _fit_scale(prob: _Problem, fit: _Fit) -> float:
+    """Robust scale of a fit's standardised residuals (1.4826 MAD): the yardstick between
+    candidate solutions."""
+    v = np.abs(fit.standardized[prob.valid])
+    return float(_MAD_TO_SIGMA * np.median(v)) if v.size else math.inf
+
+
+def _mirror_shifts(u: Float64Array, emitter: IntArray) -> list[Float64Array]:
+    """Shifts ``b`` mapping directions on a cone about ``n`` to the mirrored cone.
+
+    Directions that all make one angle with an axis ``n`` (a neighbour at one elevation
+    while we yaw) also fit ``u - b`` with ``b = 2 (u . n) n`` and offsets ``o - b . s``: the
+    mirror solution. Only the direction spread off the cone (pitch, several elevations)
+    tells the two apart, so both are fitted and the better kept.
+    """
+    out: list[Float64Array] = []
+    groups = [np.ones(u.shape[0], dtype=bool)] + [emitter == e for e in np.unique(emitter)]
+    for g in groups:
+        ug = u[g]
+        if ug.shape[0] < 10:
+            continue
+        cov = np.cov(ug.T)
+        _, vecs = np.linalg.eigh(cov)
+        n = vecs[:, 0]
+        c = float(np.mean(ug @ n))
+        if abs(c) < 0.05:
+            continue
+        b: Float64Array = 2.0 * c * n
+        if all(float(np.linalg.norm(b - x)) > 0.1 for x in out):
+            out.append(b)
+    return out
+
+
+def _best_of_mirrors(
+    prob: _Problem, first: _Fit, used: BoolArray, opts: CalibrationOptions, notes: list[str]
+) -> _Fit:
+    """Fit from each mirrored start too; keep the best; refuse when they tie."""
+    u, _ = prob.directions(first.state)
+    best, best_scale = first, _fit_scale(prob, first)
+    s_first = best_scale
+    for b in _mirror_shifts(u[used], prob.emitter_index[used]):
+        st = first.state.copy()
+        ub = st.ub - b[None, :]
+        st.ub = ub / np.clip(np.linalg.norm(ub, axis=1, keepdims=True), 1e-9, None)
+        st.wb = st.wb - np.sum(st.wb * st.ub, axis=1, keepdims=True) * st.ub
+        o = st.offsets - (st.receivers @ b) / TICK_M
+        st.offsets = o - o[0]
+        cand = _fit(prob, st, opts)
+        sc = _fit_scale(prob, cand)
+        if (
+            abs(sc - s_first) < _AMBIGUOUS * min(sc, s_first)
+            and float(np.max(np.abs(cand.state.offsets - first.state.offsets)))
+            > 3.0 * opts.max_offset_std_ticks
+        ):
+            cond = _jacobi_condition(first.reduced)
+            raise CalibrationError(
+                "the data cannot determine the offsets: two mirrored solutions (emitter "
+                f"elevations flipped) fit equally well (residual scale {s_first:.2f} vs "
+                f"{sc:.2f} ticks; condition number {cond:.3g}); the directions are too "
+                "narrow: pitch more during the yaw sweep, or use neighbours at several heights",
+                condition_number=cond,
+            )
+        if sc < best_scale:
+            best, best_scale = cand, sc
+    if best is not first:
+        notes.append(
+            f"a mirrored start fitted better (residual scale {best_scale:.2f} vs "
+            f"{s_first:.2f} ticks) and was kept"
+        )
+    return best
 
 
 def _direction_blocks(
@@ -1085,7 +1161,8 @@ def calibrate_self(
     prob.fit_globals = True
     _guard_start(prob, before.state, opts)
     after = _fit(prob, before.state.copy(), opts)
-    notes = []
+    notes: list[str] = []
+    after = _best_of_mirrors(prob, after, used, opts, notes)
     if kd == 2:
         notes.append(
             "one direction per packet (no packet times): expect a bias of a few ticks at "
