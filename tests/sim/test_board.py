@@ -311,7 +311,7 @@ def test_property_fd_and_classic_frames_decode_to_the_swarm_sets(
 
 def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
     """The simulator's bytes, decoded by cantools from config/uwb_board.dbc, give the truth."""
-    db = cantools.database.load_file(str(repo_root / "config" / "uwb_board.dbc"))
+    db: Any = cantools.database.load_file(str(repo_root / "config" / "uwb_board.dbc"))
     for fd in (True, False):
         sw, board = _setup(fd, miss_probability=0.2)
         pk = [p for p in sw.advance(2_000_000_000) if not p.lost]
@@ -321,7 +321,7 @@ def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
         heads = iter(arrivals)
         for p in pk:
             f = next(heads)
-            msg = db.decode_message(f.arbitration_id, f.data, decode_choices=False)
+            msg: Any = db.decode_message(f.arbitration_id, f.data, decode_choices=False)
             a = p.arrival
             assert (msg["emitter_id"], msg["seq"]) == (a.emitter_id, a.seq)
             if fd:
@@ -335,6 +335,8 @@ def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
                 ref = (a.rx_mask & -a.rx_mask).bit_length() - 1
                 assert msg["ts_ref"] == a.ticks[ref]
         status = [f for f in frames if f.arbitration_id == BASE + 0x10]
-        st_msg = db.decode_message(status[0].arbitration_id, status[0].data, decode_choices=False)
+        st_msg: Any = db.decode_message(
+            status[0].arbitration_id, status[0].data, decode_choices=False
+        )
         assert st_msg["board_time"] == board.board_time_ticks(2_000_000_000)
         assert st_msg["clock_locked"] == 1
