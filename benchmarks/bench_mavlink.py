@@ -7,7 +7,9 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
 2. latency from a Track handed to the scheduler to its bytes read back from loopback (median,
    p99), through the same path the link uses (OutputScheduler.poll -> pack -> UdpTransport);
 3. what a 921,600-baud serial link allows (bytes per message, neighbours per cycle);
-4. memory of the scheduler with 500 neighbours in view over many cycles (tracemalloc).
+4. memory of the scheduler with 500 neighbours in view over many cycles (tracemalloc);
+5. link loss and return: how long the link takes to notice a silent autopilot, and its return
+   (target: within 2 s each), against a pymavlink-codec peer on UDP loopback.
 """
 
 from __future__ import annotations
@@ -127,6 +129,39 @@ def memory(cycles: int) -> tuple[float, float]:
     return samples[0], samples[1]
 
 
+def alive(link: object) -> bool:
+    """``link.alive`` through a call (it changes while we wait)."""
+    return bool(getattr(link, "alive", False))
+
+
+async def loss_and_return() -> tuple[float, float]:
+    from tests.io.test_mavlink_link import Events, Peer, Tracks, free_udp_port, pump
+    from uwb_companion.io.mavlink_link import AutopilotLink
+
+    port = free_udp_port()
+    link = AutopilotLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}"), Tracks(), Events())
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    peer = Peer(port)
+    try:
+        await asyncio.sleep(0.2)  # the link binds its socket
+        await pump(peer, 1.0)
+        peer.heartbeat()  # the last message before the autopilot goes silent
+        t0 = time.monotonic()
+        while alive(link):
+            await pump(peer, 0.01, heartbeat=False)
+        lost_s = time.monotonic() - t0
+        t1 = time.monotonic()
+        while not alive(link):
+            await pump(peer, 0.01)
+        back_s = time.monotonic() - t1
+    finally:
+        stop.set()
+        await task
+        peer.close()
+    return lost_s, back_s
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
@@ -150,6 +185,11 @@ def main() -> int:
     print(
         f"4. scheduler memory, 500 neighbours: {first:.0f} KiB after 1/4 of the cycles, "
         f"{last:.0f} KiB at the end"
+    )
+    lost_s, back_s = asyncio.run(loss_and_return())
+    print(
+        f"5. link loss noticed {lost_s:.2f} s after the autopilot's last message, its return "
+        f"after {back_s:.2f} s (target <= 2 s each)"
     )
     return 0
 
