@@ -501,3 +501,33 @@ def test_board_lost_after_silence() -> None:
     assert asm.counters()["board_lost"] == 1
     asm.push(status_frame(5000 * MS, int(5 * TICKS_PER_S)))
     assert alive(asm)
+
+
+@given(st.permutations(list(range(12))), st.lists(st.integers(1, 0xFF), min_size=4, max_size=4))
+def test_classic_frames_in_any_order_never_give_a_corrupted_set(
+    order: list[int], masks: list[int]
+) -> None:
+    """Shuffled classic frames (distinct seqs): only genuine sets come out, the rest is counted."""
+    sets = [make_set(i, mask=m) for i, m in enumerate(masks)]
+    frames = [f for s in sets for f in classic_frames(s, t_ns=MS)]
+    frames = (frames * 2)[: max(12, len(frames))]
+    shuffled = [frames[i % len(frames)] for i in order] + frames[12:]
+    asm = Assembler()
+    genuine = {timing(dataclasses.replace(s, host_time_ns=MS)) for s in sets}
+    for s in sets_of(push_all(asm, shuffled)):
+        assert timing(s) in genuine
+
+
+def test_from_config_uses_the_can_and_board_sections() -> None:
+    from uwb_companion.config import BoardConfig, CanConfig
+
+    asm = Assembler.from_config(
+        CanConfig(base_id=0x400), BoardConfig(head_timeout_ms=5.0, lost_after_s=1.5)
+    )
+    assert (asm.base_id, asm.head_timeout_ns, asm.lost_after_ns) == (
+        0x400,
+        5_000_000,
+        1_500_000_000,
+    )
+    bc = codec.beacon_config_from(BoardConfig(beacon_interval_ms=50, own_id=0x77, tx_power=12))
+    assert bc == codec.BeaconConfig(interval_ms=50, own_id=0x77, tx_power=12)

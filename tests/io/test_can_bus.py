@@ -243,7 +243,9 @@ async def test_a_lost_bus_is_reopened_with_backoff() -> None:
             assert (c["bus_lost"], c["open_failures"], c["reopens"]) == (1, 2, 1)
             assert lost.shut
             gaps = [b - a for a, b in itertools.pairwise(calls)]
-            assert gaps[1] >= gaps[0] * 1.5  # the backoff doubles (0.01 s, 0.02 s, ...)
+            # the backoff doubles: 0.01 s before attempt 2, then 0.02 s, then 0.04 s
+            assert gaps[1] >= 0.02
+            assert gaps[2] >= 0.04
     finally:
         tx.shutdown()
 
@@ -276,7 +278,7 @@ async def test_config_error_is_raised_at_start() -> None:
 
 
 async def test_stop_does_not_block_the_loop_and_wakes_waiters() -> None:
-    reader = CanReader(_cfg(), poll_s=0.2)
+    reader = CanReader(_cfg(), poll_s=1.0)  # a blocking join would stall the loop ~1 s
     await reader.start()
     waiter = asyncio.create_task(reader.get_batch())
     ticks: list[float] = []
@@ -294,7 +296,7 @@ async def test_stop_does_not_block_the_loop_and_wakes_waiters() -> None:
     with pytest.raises(asyncio.CancelledError):
         await t
     gaps = [b - a for a, b in itertools.pairwise(ticks)]
-    assert max(gaps) < 0.1
+    assert max(gaps) < 0.5
     with pytest.raises(SourceError, match="closed"):
         await waiter
     with pytest.raises(SourceError, match="closed"):
@@ -329,3 +331,23 @@ def test_message_to_frame_keeps_the_flags() -> None:
         True,
         42,
     )
+
+
+async def test_error_frames_are_counted_by_class() -> None:
+    cfg = _cfg()
+    tx = VirtualBus(channel=cfg.channel, protocol=can.CanProtocol.CAN_FD)
+    try:
+        async with CanReader(cfg) as reader:
+            for cls in (0x040, 0x004, 0x100):
+                tx.send(
+                    can.Message(
+                        arbitration_id=cls, is_error_frame=True, is_extended_id=True, data=bytes(8)
+                    )
+                )
+            frames = await _collect(reader, 3)
+            assert all(f.is_error_frame for f in frames)
+            c = reader.counters()
+            assert (c["error_frames"], c["error_bus_off"], c["error_controller"]) == (3, 1, 1)
+            assert c["error_restarted"] == 1
+    finally:
+        tx.shutdown()

@@ -30,6 +30,7 @@ import logging
 from typing import Final
 
 from uwb_companion.board import codec
+from uwb_companion.config import BoardConfig, CanConfig
 from uwb_companion.errors import DecodeError
 from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
 from uwb_companion.timebase import TICKS_PER_S, WRAP_TICKS, wrap_diff_ticks
@@ -186,6 +187,16 @@ class Assembler:
         self._version_ok = True
         self._last_frame_ns: int | None = None
         self._alive = False
+
+    @classmethod
+    def from_config(cls, can_cfg: CanConfig, board_cfg: BoardConfig) -> Assembler:
+        """An assembler for ``[can].base_id`` and the ``[board]`` timeouts and version."""
+        return cls(
+            base_id=can_cfg.base_id,
+            head_timeout_ns=round(board_cfg.head_timeout_ms * 1e6),
+            expected_protocol_version=board_cfg.expected_protocol_version,
+            lost_after_ns=round(board_cfg.lost_after_s * 1e9),
+        )
 
     # ------------------------------------------------------------------------- public API
 

@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
+from uwb_companion.config import BoardConfig
 from uwb_companion.errors import DecodeError
 from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, BoardInfo, BoardStatus
 
@@ -47,6 +48,7 @@ __all__ = [
     "ArrivalHead",
     "BeaconConfig",
     "FdFields",
+    "beacon_config_from",
     "classic_parts_needed",
     "decode_arrival_delta",
     "decode_arrival_fd",
@@ -151,6 +153,13 @@ class BeaconConfig:
             raise ValueError(f"own_id must be a u16, got {self.own_id}")
         if not 0 <= self.tx_power <= 33:
             raise ValueError(f"tx_power must be in [0, 33], got {self.tx_power}")
+
+
+def beacon_config_from(cfg: BoardConfig) -> BeaconConfig:
+    """The BEACON_CONFIG ``[board]`` asks for (``beacon_interval_ms``, ``own_id``, ``tx_power``)."""
+    return BeaconConfig(
+        interval_ms=cfg.beacon_interval_ms, own_id=cfg.own_id, tx_power=cfg.tx_power
+    )
 
 
 def _check_length(what: str, data: bytes, expected: int) -> None:

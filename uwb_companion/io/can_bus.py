@@ -45,6 +45,10 @@ __all__ = ["READER_COUNTER_NAMES", "CanReader", "FastSlcanBus", "message_to_fram
 _logger = logging.getLogger(__name__)
 
 _FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+# SocketCAN error frames: the error class is in arbitration_id (linux/can/error.h)
+_CAN_ERR_CRTL: Final = 0x004
+_CAN_ERR_BUSOFF: Final = 0x040
+_CAN_ERR_RESTARTED: Final = 0x100
 # what python-can 4.6's slcanBus.set_bitrate accepts ("S0"-"S9", "Y2"/"Y5")
 _SLCAN_BITRATES: Final = frozenset(
     (10_000, 20_000, 50_000, 83_300, 100_000, 125_000, 250_000, 500_000, 750_000, 1_000_000)
@@ -65,6 +69,9 @@ READER_COUNTER_NAMES: Final = (
     "send_dropped",
     "slcan_bad_lines",
     "bad_messages",
+    "error_bus_off",
+    "error_controller",
+    "error_restarted",
 )
 """Every counter :meth:`CanReader.counters` reports."""
 
@@ -588,6 +595,21 @@ class CanReader:
                 self._bus = None
                 _safe_shutdown(bus)
 
+    def _error_frames(self, frames: list[RawCanFrame]) -> None:
+        """Count bus error frames by class; bus-off and restarts are logged (they are rare)."""
+        self._count("error_frames", len(frames))
+        for f in frames:
+            cls = f.arbitration_id
+            if cls & _CAN_ERR_BUSOFF:
+                self._count("error_bus_off")
+                _logger.warning("CAN %s: controller is bus-off", self._cfg.channel)
+            if cls & _CAN_ERR_CRTL:
+                self._count("error_controller")
+                _logger.debug("CAN %s: controller error %s", self._cfg.channel, f.data.hex())
+            if cls & _CAN_ERR_RESTARTED:
+                self._count("error_restarted")
+                _logger.warning("CAN %s: controller restarted after bus-off", self._cfg.channel)
+
     def _deliver_messages(
         self,
         bus: can.BusABC,
@@ -601,9 +623,9 @@ class CanReader:
                 batch.append(convert(msg, clock()))
             except ValueError:  # an id or length no CAN frame has: a driver oddity
                 self._count("bad_messages")
-        errors = sum(1 for f in batch if f.is_error_frame)
+        errors = [f for f in batch if f.is_error_frame]
         if errors:
-            self._count("error_frames", errors)
+            self._error_frames(errors)
         if isinstance(bus, FastSlcanBus) and bus.bad_lines:
             self._count("slcan_bad_lines", bus.bad_lines)
             bus.bad_lines = 0
