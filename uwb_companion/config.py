@@ -255,7 +255,7 @@ class RecordingConfig:
     max_file_mb: float = _f(256.0, gt=0)
     max_file_s: float = _f(900.0, gt=0)
     keep_gb: float = _f(4.0, gt=0)
-    chunk_kib: int = _f(256, ge=4, le=256)
+    chunk_kib: int = _f(64, ge=4, le=256)
     flush_interval_s: float = _f(0.5, gt=0, le=1.0)
     queue_messages: int = _f(200_000, ge=100)
     compression: Literal["zstd", "lz4", "none"] = "zstd"

@@ -66,7 +66,8 @@ def test_json_messages_are_strict_json_and_match_their_schema_keys() -> None:
         json.loads(text)
         schema = json.loads(sc.CHANNELS[topic].schema_data)
         assert set(schema["required"]) == set(msg)
-    assert msgs[sc.TOPIC_ARRIVALS]["rx_power_dbm"][2] is None
+    arrival = json.loads(sc.encode_json(msgs[sc.TOPIC_ARRIVALS]))
+    assert arrival["rx_power_dbm"][2] is None  # NaN -> null
 
 
 def test_every_topic_has_a_channel_spec() -> None:

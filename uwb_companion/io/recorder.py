@@ -66,7 +66,9 @@ FileOpener = Callable[[Path], IO[bytes]]
 _FILE_GLOB: Final = "*.mcap"
 _WAKE_MESSAGES: Final = 4096  # wake the writer early once this many messages wait
 _IDLE_WAIT_S: Final = 0.05  # writer drains at least this often (group commit)
-_BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock / yielding
+_BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock
+_SLICE_S: Final = 300e-6  # the writer holds the GIL at most about this long between yields
+_YIELD_S: Final = 20e-6  # a real sleep (not sleep(0)): a waiting control thread takes the GIL
 
 _COMPRESSION: Final = {
     "zstd": CompressionType.ZSTD,
@@ -514,6 +516,10 @@ class Recorder:
         if f is None:
             return
         q = self._queue
+        clock = time.perf_counter
+        depth = self._enqueued - self._dequeued
+        self._max_queue = max(self._max_queue, depth)
+        slice_end = clock() + _SLICE_S
         for _ in range(_BATCH_ITEMS):
             try:
                 item = q.popleft()
@@ -521,10 +527,11 @@ class Recorder:
                 break
             n = self._write_item(f, item)
             self._dequeued += n
-        depth = self._enqueued - self._dequeued
-        self._max_queue = max(self._max_queue, depth)
-        # Give the control thread the GIL between batches: encoding is pure Python.
-        time.sleep(0)
+            if clock() >= slice_end:
+                # Encoding is pure Python and holds the GIL: hand it to the control thread
+                # every ~300 us. sleep(0) is not enough (this thread would take it back first).
+                time.sleep(_YIELD_S)
+                slice_end = clock() + _SLICE_S
 
     def _write_item(self, f: RecordingFile, item: tuple[Any, ...]) -> int:
         """Encode and write one queued item; returns its size in queued messages."""

@@ -31,6 +31,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Final, Protocol
 
 import numpy as np
+import orjson
 
 from uwb_companion.errors import DecodeError
 from uwb_companion.model import ArrivalSet, Float64Array, RawCanFrame, Solutions, Track
@@ -243,12 +244,16 @@ def plain(value: Any) -> Any:
     return str(value)
 
 
-_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False)
+_JSON_OPTIONS: Final = orjson.OPT_SERIALIZE_NUMPY
 
 
 def encode_json(message: Mapping[str, Any]) -> bytes:
-    """Compact strict JSON (the caller has replaced non-finite floats by ``None``)."""
-    return _ENCODER.encode(message).encode("utf-8")
+    """Compact strict JSON; numpy arrays and scalars allowed, NaN/inf become ``null``.
+
+    orjson (10x the standard library here): the float formatting is the shortest round-trip
+    form, deterministic, so a replay writes byte-identical messages.
+    """
+    return orjson.dumps(message, option=_JSON_OPTIONS)
 
 
 def arrival_to_dict(a: ArrivalSet) -> dict[str, Any]:
@@ -259,23 +264,25 @@ def arrival_to_dict(a: ArrivalSet) -> dict[str, Any]:
         "host_time_ns": a.host_time_ns,
         "rx_mask": a.rx_mask,
         "unhealthy_mask": a.unhealthy_mask,
-        "ticks": list(a.ticks),
-        "rx_power_dbm": None if a.rx_power_dbm is None else [_num(p) for p in a.rx_power_dbm],
-        "fp_power_dbm": None if a.fp_power_dbm is None else [_num(p) for p in a.fp_power_dbm],
+        "ticks": a.ticks,
+        "rx_power_dbm": a.rx_power_dbm,
+        "fp_power_dbm": a.fp_power_dbm,
         "board_seq": a.board_seq,
     }
 
 
 def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, Any]]:
-    """``/uwb/solutions`` messages, one per solved packet (row i of ``sol`` answers ``sets[i]``)."""
+    """``/uwb/solutions`` messages, one per solved packet (row i of ``sol`` answers ``sets[i]``).
+
+    Values are numpy rows and scalars (``encode_json`` writes them; NaN -> null)."""
     n = min(len(sets), len(sol))
-    pos = _floats(sol.position_m[:n])
-    cov = _floats(sol.covariance_m2[:n])
-    direction = _floats(sol.direction[:n])
-    rng = _floats(sol.range_m[:n])
-    rstd = _floats(sol.range_std_m[:n])
-    astd = _floats(sol.angle_std_rad[:n])
-    resid = _floats(sol.residual_s[:n])
+    pos = np.ascontiguousarray(sol.position_m[:n], dtype=np.float64)
+    cov = np.ascontiguousarray(sol.covariance_m2[:n], dtype=np.float64)
+    direction = np.ascontiguousarray(sol.direction[:n], dtype=np.float64)
+    rng = sol.range_m[:n].tolist()
+    rstd = sol.range_std_m[:n].tolist()
+    astd = sol.angle_std_rad[:n].tolist()
+    resid = sol.residual_s[:n].tolist()
     rvalid = sol.range_valid[:n].tolist()
     ok = sol.ok[:n].tolist()
     used = sol.receivers_used[:n].tolist()
@@ -299,18 +306,22 @@ def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, 
     ]
 
 
+def _arr(a: Any) -> Any:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 def track_to_dict(t: Track) -> dict[str, Any]:
-    """``/uwb/tracks`` message."""
+    """``/uwb/tracks`` message (numpy values; see ``encode_json``)."""
     return {
         "emitter_id": t.emitter_id,
         "host_time_ns": t.host_time_ns,
-        "position_body_m": _floats(t.position_body_m),
-        "covariance_body_m2": _floats(t.covariance_body_m2),
-        "position_ned_m": _floats(t.position_ned_m),
-        "covariance_ned_m2": _floats(t.covariance_ned_m2),
-        "range_m": _num(float(t.range_m)),
-        "range_std_m": _num(float(t.range_std_m)),
-        "angle_std_rad": _num(float(t.angle_std_rad)),
+        "position_body_m": _arr(t.position_body_m),
+        "covariance_body_m2": _arr(t.covariance_body_m2),
+        "position_ned_m": _arr(t.position_ned_m),
+        "covariance_ned_m2": _arr(t.covariance_ned_m2),
+        "range_m": float(t.range_m),
+        "range_std_m": float(t.range_std_m),
+        "angle_std_rad": float(t.angle_std_rad),
         "range_valid": bool(t.range_valid),
         "coasting": bool(t.coasting),
         "packets_fused": int(t.packets_fused),
@@ -750,8 +761,8 @@ def decode_message(topic: str, message_encoding: str, data: bytes, log_time_ns: 
     """
     if message_encoding == "json":
         try:
-            return json.loads(data)
-        except (ValueError, UnicodeDecodeError) as exc:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError as exc:
             raise DecodeError(f"{topic}: message is not valid JSON: {exc}") from exc
     if message_encoding == "ros1" and topic == TOPIC_CAN:
         f = decode_can(data, log_time_ns)

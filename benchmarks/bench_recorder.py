@@ -1,0 +1,295 @@
+"""Recorder and replay benchmarks (issue 5 targets).
+
+    .venv/bin/python benchmarks/bench_recorder.py [--quick]
+
+Prints:
+1. record throughput: messages/s the writer thread sustains (daemon-like mix: per UWB packet one
+   CAN frame, one arrival set, one solution, one track; JSON + zstd), unthrottled, and a paced
+   run at the 30,000 msg/s target checking nothing is dropped;
+2. control-path stall: p50/p99/max of each ``record_step`` call, and the extra time a fixed
+   control-loop workload takes (p99) while the recorder writes at the target rate vs idle;
+3. replay: packets/s through the full pipeline (``replay``), and of the replay machinery alone
+   (read + decode + regroup + write, no solver/tracker);
+4. SIGKILL: a child records at the target rate and is killed with SIGKILL; the leftover
+   ``.part`` is recovered and compared with what the child had handed to the recorder one
+   second before the kill (target >= 95 %).
+
+Figures vary with the machine and its load (2 shared cores here): quote medians of a few runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from tests.recording import fakes  # noqa: E402
+from uwb_companion.config import RecordingConfig  # noqa: E402
+from uwb_companion.io import schemas as sc  # noqa: E402
+from uwb_companion.io.mcap_source import McapFile, recover_part  # noqa: E402
+from uwb_companion.io.recorder import Recorder, open_recording  # noqa: E402
+
+TARGET_MSGS_S = 30_000
+PACKETS_PER_STEP = 10  # 10 packets per pipeline step: 40 messages
+
+
+def _cfg(d: Path, **kw: object) -> RecordingConfig:
+    base: dict[str, object] = {"dir": str(d), "fsync": True, "queue_messages": 2_000_000}
+    base.update(kw)
+    return RecordingConfig(**base)  # type: ignore[arg-type]
+
+
+def _steps(n: int) -> list[fakes.FakeStep]:
+    rng = np.random.default_rng(0)
+    return [fakes.step(k, k * 1_000_000, rng, packets=PACKETS_PER_STEP) for k in range(n)]
+
+
+def _msgs(s: fakes.FakeStep) -> int:
+    return len(s.frames) + len(s.arrival_sets) + len(s.solved_sets) + len(s.tracks)
+
+
+def bench_throughput(duration_s: float) -> None:
+    steps = _steps(500)
+    per = _msgs(steps[0])
+    with tempfile.TemporaryDirectory() as d:
+        rec = Recorder(_cfg(Path(d)), {})
+        rec.start()
+        n = 0
+        t0 = time.perf_counter()
+        # The producer tops the queue up in bursts and sleeps: the writer thread gets the CPU
+        # and the GIL, so this measures the writer, not the producer.
+        while time.perf_counter() - t0 < duration_s:
+            if rec.queue_depth() < 50_000:
+                for _ in range(200):
+                    rec.record_step(steps[n % len(steps)], n)
+                    n += 1
+            else:
+                time.sleep(0.005)
+        enq_s = time.perf_counter() - t0
+        while rec.queue_depth() > 0:
+            time.sleep(0.005)
+        wall = time.perf_counter() - t0
+        c = rec.counters()
+        rec.close()
+        print(
+            f"record, unthrottled: {c['written'] / wall:,.0f} msgs/s written "
+            f"({c['written']} msgs, {per} per step, {wall:.1f} s; producer {n * per / enq_s:,.0f}"
+            f" msgs/s; dropped {c['dropped_queue_full']})"
+        )
+
+
+def _paced(
+    rec: Recorder, steps: list[fakes.FakeStep], rate_msgs_s: float, duration_s: float, work_s: float
+) -> tuple[list[float], list[float]]:
+    """A control loop: every period, ``work_s`` of CPU work, then one record_step.
+
+    Returns the record_step call durations and the workload durations (seconds)."""
+    per = _msgs(steps[0])
+    period = per / rate_msgs_s
+    calls: list[float] = []
+    works: list[float] = []
+    t_next = time.perf_counter()
+    t_end = t_next + duration_s
+    k = 0
+    while True:
+        now = time.perf_counter()
+        if now >= t_end:
+            break
+        if now < t_next:
+            time.sleep(max(0.0, t_next - now - 0.0002))
+            while time.perf_counter() < t_next:
+                pass
+        t_next += period
+        w0 = time.perf_counter()
+        x = 0
+        while time.perf_counter() - w0 < work_s:
+            x += 1
+        works.append(time.perf_counter() - w0)
+        c0 = time.perf_counter()
+        rec.record_step(steps[k % len(steps)], k)
+        calls.append(time.perf_counter() - c0)
+        k += 1
+    return calls, works
+
+
+def _pct(v: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(v), q))
+
+
+def bench_paced_and_stall(duration_s: float) -> None:
+    steps = _steps(500)
+    work_s = 0.0002
+    with tempfile.TemporaryDirectory() as d:
+        # Baseline: the same loop with a disabled recorder.
+        off = Recorder(_cfg(Path(d), enabled=False), {})
+        off.start()
+        _, base_works = _paced(off, steps, TARGET_MSGS_S, duration_s / 2, work_s)
+        rec = Recorder(_cfg(Path(d)), {})
+        rec.start()
+        time.sleep(0.2)
+        calls, works = _paced(rec, steps, TARGET_MSGS_S, duration_s, work_s)
+        c = rec.counters()
+        rec.close()
+    print(
+        f"record, paced at {TARGET_MSGS_S:,} msgs/s for {duration_s:.0f} s: written "
+        f"{c['written']:,}, dropped {c['dropped_queue_full']}, max queue {c['queue_max']:,} msgs"
+    )
+    us = 1e6
+    print(
+        f"record_step call: p50 {_pct(calls, 50) * us:.1f} us, p99 {_pct(calls, 99) * us:.1f} us,"
+        f" max {max(calls) * us:.0f} us"
+    )
+    added = [w - work_s for w in works]
+    base = [w - work_s for w in base_works]
+    print(
+        f"control-loop stall (200 us workload overrun): idle p99 {_pct(base, 99) * us:.0f} us;"
+        f" recording p99 {_pct(added, 99) * us:.0f} us, p99.9 {_pct(added, 99.9) * us:.0f} us,"
+        f" max {max(added) * us:.0f} us; added p99 "
+        f"{(_pct(added, 99) + _pct(calls, 99) - _pct(base, 99)) * 1e3:.3f} ms"
+    )
+
+
+def bench_replay(quick: bool) -> None:
+    from tests.recording.simrun import record_sim_run, sim_config
+    from uwb_companion.commands.replay import replay, resolve_config
+
+    with tempfile.TemporaryDirectory() as d:
+        dur = 2.0 if quick else 5.0
+        path, _ = record_sim_run(Path(d), sim_config(neighbours=20, rate_hz=50.0), duration_s=dur)
+        cfg = resolve_config([path], None)
+        s = replay([path], cfg, out=Path(d) / "out.mcap")
+        print(
+            f"replay, full pipeline: {s.arrival_sets / s.wall_s:,.0f} packets/s "
+            f"({s.arrival_sets} packets, {s.steps} steps, {s.wall_s:.2f} s; solver+tracker bound)"
+        )
+        # The replay machinery alone: read /uwb/can, decode, regroup by step, write every
+        # derived channel (the recorded StepOutputs stand in for the pipeline's).
+        steps = _steps(400)
+        src = Path(d) / "src.mcap"
+        f = open_recording(src, {})
+        for s2 in steps:
+            f.write_step(s2, s2.frames[0].host_time_ns)
+        f.finish(fsync=False)
+        t0 = time.perf_counter()
+        out = open_recording(Path(d) / "o2.mcap", {})
+        group: list[object] = []
+        now: int | None = None
+        k = 0
+        packets = 0
+        for m in McapFile(src).messages([sc.TOPIC_CAN]):
+            fr = sc.decode_can(m.data, m.log_time_ns)
+            if now is not None and m.publish_time_ns != now:
+                out.write_step(steps[k], now)
+                packets += len(group)
+                k += 1
+                group = []
+            group.append(fr)
+            now = m.publish_time_ns
+        if now is not None:
+            out.write_step(steps[k], now)
+            packets += len(group)
+        out.finish(fsync=False)
+        wall = time.perf_counter() - t0
+        print(
+            f"replay machinery (read+decode+regroup+write, no solver/tracker): "
+            f"{packets / wall:,.0f} packets/s ({packets} packets, {wall:.2f} s)"
+        )
+
+
+# ---- SIGKILL ---------------------------------------------------------------------------------
+
+
+def sigkill_child(directory: str, rate_msgs_s: float) -> None:
+    """Record at ``rate_msgs_s`` until killed; print ``monotonic_ns enqueued`` every 50 ms."""
+    steps = _steps(200)
+    rec = Recorder(_cfg(Path(directory), fsync=False, flush_interval_s=0.5), {"child": "1"})
+    rec.start()
+    per = _msgs(steps[0])
+    period = per / rate_msgs_s
+    t_next = time.perf_counter()
+    next_report = 0.0
+    k = 0
+    while True:
+        now = time.perf_counter()
+        if now < t_next:
+            time.sleep(t_next - now)
+        t_next += period
+        rec.record_step(steps[k % len(steps)], k)
+        k += 1
+        if now >= next_report:
+            c = rec.counters()
+            sys.stdout.write(f"{time.monotonic_ns()} {c['enqueued']} {c['dropped_queue_full']}\n")
+            sys.stdout.flush()
+            next_report = now + 0.05
+
+
+def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int, int, float]:
+    """Returns (recovered, enqueued up to 1 s before the kill, ratio)."""
+    with tempfile.TemporaryDirectory() as d:
+        proc = subprocess.Popen(
+            [sys.executable, __file__, "--sigkill-child", d, str(rate_msgs_s)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert proc.stdout is not None
+        reports: list[tuple[int, int]] = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < run_s:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            t, n, _ = line.split()
+            reports.append((int(t), int(n)))
+        kill_ns = time.monotonic_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        proc.stdout.close()
+        before = [n for t, n in reports if t <= kill_ns - 1_000_000_000]
+        due = before[-1] if before else 0
+        [part] = list(Path(d).glob("*.mcap.part"))
+        res = recover_part(part)
+        got = res.messages
+        # File order is hand-over order, so what was recovered is a prefix: every message up
+        # to the last second is there when got >= due.
+        ratio = min(got, due) / due if due else float("nan")
+        return got, due, ratio
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="short runs")
+    ap.add_argument("--sigkill-child", nargs=2, metavar=("DIR", "RATE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.sigkill_child:
+        sigkill_child(args.sigkill_child[0], float(args.sigkill_child[1]))
+        return
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    dur = 3.0 if args.quick else 10.0
+    bench_throughput(dur)
+    bench_paced_and_stall(dur)
+    ratios = []
+    for _ in range(1 if args.quick else 3):
+        got, due, ratio = bench_sigkill(2.5 if args.quick else 4.0)
+        ratios.append(ratio)
+        print(
+            f"SIGKILL at {TARGET_MSGS_S:,} msgs/s: {got:,} messages recovered; of the {due:,}"
+            f" handed over up to 1 s before the kill: {ratio:.1%}"
+        )
+    if len(ratios) > 1:
+        print(f"SIGKILL recovery median: {statistics.median(ratios):.1%}")
+    bench_replay(args.quick)
+
+
+if __name__ == "__main__":
+    main()
