@@ -31,7 +31,7 @@ import signal
 import socket
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -114,10 +114,11 @@ class Daemon:
         self,
         cfg: Config,
         *,
-        extra_tasks: Sequence[Callable[[asyncio.Event], Awaitable[None]]] = (),
+        extra_tasks: Sequence[Callable[[asyncio.Event], Coroutine[Any, Any, None]]] = (),
         observer: StepObserver | None = None,
         install_signals: bool = True,
         flush_period_s: float = 0.005,
+        max_step_frames: int = 2048,
     ) -> None:
         self._cfg = cfg
         self._pipeline = Pipeline(cfg)
@@ -125,6 +126,7 @@ class Daemon:
         self._observer = observer
         self._install_signals = install_signals
         self._flush_period_s = flush_period_s
+        self._max_step_frames = max_step_frames
         self.stop = asyncio.Event()
         self._signals_seen = 0
         self._recorder: Recorder | None = None
@@ -296,7 +298,7 @@ class Daemon:
         while not self.stop.is_set():
             try:
                 async with asyncio.timeout(self._flush_period_s):
-                    frames = await reader.get_batch()
+                    frames = await reader.get_batch(max_frames=self._max_step_frames)
             except TimeoutError:
                 frames = []
             now_ns = time.monotonic_ns()
@@ -313,6 +315,9 @@ class Daemon:
                 rec.record_step(out, now_ns)
             if observer is not None:
                 observer(out, now_ns)
+            # get_batch returns at once while frames wait: yield, so the MAVLink outputs and
+            # the stats keep their rates under overload.
+            await asyncio.sleep(0)
         # Drain what already queued, so a clean stop loses nothing that arrived.
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(0.05):
