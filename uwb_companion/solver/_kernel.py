@@ -57,6 +57,10 @@ class ScalarOps:
         return not c
 
     @staticmethod
+    def select_list(cond: V, a: list[V], b: list[V]) -> list[V]:
+        return a if cond else b
+
+    @staticmethod
     def any(c: V) -> bool:
         return bool(c)
 
@@ -79,6 +83,10 @@ class ArrayOps:
     @staticmethod
     def logical_not(c: V) -> V:
         return np.logical_not(c)
+
+    @staticmethod
+    def select_list(cond: V, a: list[V], b: list[V]) -> list[V]:
+        return [np.where(cond, x, y) for x, y in zip(a, b, strict=True)]
 
     @staticmethod
     def any(c: V) -> bool:
@@ -210,16 +218,20 @@ def residuals(
 ) -> tuple[list[V], V, list[V], list[V]]:
     """Centred residuals ``r_i = P(y - f)``, their sum of squares, and ``S_i``, ``a_i``."""
     s = g.s
+    where, sqrt = xp.where, xp.sqrt
+    px, py, pz, pb = g.px, g.py, g.pz, g.b
     z: list[V] = []
     ss: list[V] = []
     aa: list[V] = []
     zbar = 0.0 * inv_n
+    ww = w * w
+    w2 = 2.0 * w
     for i in range(s):
-        a = ux * g.px[i] + uy * g.py[i] + uz * g.pz[i]
-        s2 = 1.0 - 2.0 * w * a + w * w * g.b[i]
-        s2 = xp.where(s2 > _S2_MIN, s2, _S2_MIN)
-        si = xp.sqrt(s2)
-        f = (w * g.b[i] - 2.0 * a) / (si + 1.0)  # eq. (1)
+        a = ux * px[i] + uy * py[i] + uz * pz[i]
+        s2 = 1.0 - w2 * a + ww * pb[i]
+        s2 = where(s2 > _S2_MIN, s2, _S2_MIN)
+        si = sqrt(s2)
+        f = (w * pb[i] - 2.0 * a) / (si + 1.0)  # eq. (1)
         zi = y[i] - f
         z.append(zi)
         ss.append(si)
@@ -339,9 +351,9 @@ def _lm_step(
     uz = xp.where(keep, tz, uz)
     w = xp.where(keep, tw, w)
     cost = xp.where(keep, tcost, cost)
-    r = [xp.where(keep, tr[i], r[i]) for i in range(g.s)]
-    ss = [xp.where(keep, tss[i], ss[i]) for i in range(g.s)]
-    aa = [xp.where(keep, taa[i], aa[i]) for i in range(g.s)]
+    r = xp.select_list(keep, tr, r)
+    ss = xp.select_list(keep, tss, ss)
+    aa = xp.select_list(keep, taa, aa)
     # Nielsen's damping update from the gain ratio ρ = actual / predicted decrease
     pred2 = 2.0 * predicted - (
         s1 * (h11 * s1 + h12 * s2 + h13 * s3)

@@ -36,6 +36,7 @@ one-packet path), more as numpy columns; both run the same code.
 
 from __future__ import annotations
 
+import math
 from typing import Final
 
 import numpy as np
@@ -94,11 +95,11 @@ def _covariance(
 
 def _starts(
     xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, w_max: float
-) -> tuple[tuple[V, V, V, V], ...]:
-    """The plane-wave start and the two closed-form roots."""
+) -> tuple[tuple[tuple[V, V, V, V], ...], V]:
+    """The plane-wave start and the two closed-form roots; whether the roots are real."""
     pw = k.plane_wave(xp, g, y, m, inv_n, w_max)
-    c1, c2, _ = k.chan_roots(xp, g, y, m, inv_n, w_max)
-    return pw, c1, c2
+    c1, c2, real = k.chan_roots(xp, g, y, m, inv_n, w_max)
+    return (pw, c1, c2), real
 
 
 def _best_start(
@@ -131,7 +132,7 @@ def _solve_from_best_start(
     tol: float,
 ) -> tuple[V, V, V, V, V]:
     """LM from the best of the standard starts and ``extra`` ones."""
-    best, _ = _best_start(xp, g, y, m, inv_n, _starts(xp, g, y, m, inv_n, w_max) + extra)
+    best, _ = _best_start(xp, g, y, m, inv_n, _starts(xp, g, y, m, inv_n, w_max)[0] + extra)
     return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER, tol)
 
 
@@ -191,7 +192,7 @@ def _pipeline(
     """Solve rows; returns the final row state and the s=4 widening terms (Δx, Δy, Δz, Δang²)."""
     inv_n = 1.0 / n
     tol = LM_TOLERANCE * sigma_m * sigma_m
-    starts = _starts(xp, g, y, m, inv_n, w_max)
+    starts, _ = _starts(xp, g, y, m, inv_n, w_max)
     best, best_cost = _best_start(xp, g, y, m, inv_n, starts)
     ux, uy, uz, w = best
     cost = best_cost
@@ -221,12 +222,35 @@ def _pipeline(
         ys = [sub.take(v) for v in y]
         ms = [sub.take(v) for v in m]
         ins = sub.take(inv_n)
-        cands = [
-            k.levenberg_marquardt(
-                xp, g, ys, ms, ins, tuple(sub.take(v) for v in st), w_max, MAX_ITER, tol
+        # A closed-form root that fits exactly (cost ≈ 0) is one of the two exact solutions:
+        # nothing to refine. Other candidates, and the plane wave unless both roots are exact,
+        # go through LM.
+        sub_starts = [tuple(sub.take(v) for v in st) for st in starts]
+        cands = []
+        exact = []
+        for st in sub_starts:
+            c0 = k.residuals(xp, g, ys, ms, ins, *st)[1]
+            cands.append((st[0], st[1], st[2], st[3], c0))
+            exact.append(c0 < 1e-6 * sigma2)
+        both = exact[1] & exact[2]
+        for j, st in enumerate(sub_starts):
+            sub2 = Subset(xp, xp.logical_not(both if j == 0 else exact[j]))
+            if sub2.empty:
+                continue
+            res = k.levenberg_marquardt(
+                xp,
+                g,
+                [sub2.take(v) for v in ys],
+                [sub2.take(v) for v in ms],
+                sub2.take(ins),
+                tuple(sub2.take(v) for v in st),
+                w_max,
+                MAX_ITER,
+                tol,
             )
-            for st in starts
-        ]
+            cands[j] = tuple(sub2.put(a, b) for a, b in zip(cands[j], res, strict=True))
+        # both roots exact: the plane wave is no candidate (it would only duplicate a root)
+        cands[0] = tuple(xp.where(both, cands[1][q], cands[0][q]) for q in range(5))
         keys = [c[4] / sigma2 for c in cands]
         pick, _, alt = _choose(xp, cands, keys, True)
         ux = sub.put(ux, pick[0])
@@ -310,11 +334,11 @@ def solve_default(
     rows = np.flatnonzero(good)
     g = Geometry(receivers_m)
     # the emitter is outside our receiver sphere: no interior aliases
-    w_max = 1.0 / max(MIN_RANGE_M, float(np.max(np.linalg.norm(receivers_m, axis=1))))
+    w_max = 1.0 / max(MIN_RANGE_M, math.sqrt(max(g.b)))
     w_min = 1.0 / max_range_m
     sigma_m = c * sigma_s
 
-    cols: list[Float64Array] | None = None
+    table: Float64Array | None = None
     if rows.size:
         sub_t = arrivals_s[rows]
         sub_f = finite[rows]
@@ -341,7 +365,7 @@ def solve_default(
                         range_valid_max_rel_std,
                     )
                 )
-            cols = [np.array([res[q] for res in results]) for q in range(len(results[0]))]
+            table = np.array(results, dtype=np.float64)
         else:
             ya: list[V] = [np.ascontiguousarray(ymat[:, i]) for i in range(s)]
             ma: list[V] = [np.ascontiguousarray(mmat[:, i]) for i in range(s)]
@@ -357,61 +381,48 @@ def solve_default(
                 reject_outliers,
                 range_valid_max_rel_std,
             )
-            cols = [np.asarray(v, dtype=np.float64) * np.ones(rows.size) for v in res_arr]
+            table = np.stack([np.broadcast_to(v, (rows.size,)) for v in res_arr], axis=1)
     return build_solutions(
-        n_rows, rows, cols, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
+        n_rows, rows, table, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
     )
+
+
+_COV_INDEX: Final = np.array([[8, 9, 10], [9, 11, 12], [10, 12, 13]])
 
 
 def build_solutions(
     n_rows: int,
     rows: IntArray,
-    cols: list[Float64Array] | None,
+    table: Float64Array | None,
     used: IntArray,
     *,
     max_range_m: float,
     rel_std: float,
     ok_rows: BoolArray | None = None,
 ) -> Solutions:
-    """Scatter per-row columns (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6) into Solutions.
+    """Scatter a per-row table (R, 14) = (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6) for
+    the input rows ``rows`` into Solutions.
 
     Rows not in ``rows`` (or with ``ok_rows`` false) get ``ok = False`` and NaN fields.
     """
-    c = SPEED_OF_LIGHT_M_S
-    out_pos = np.full((n_rows, 3), np.nan)
-    out_cov = np.full((n_rows, 3, 3), np.nan)
-    out_dir = np.full((n_rows, 3), np.nan)
-    out_rng = np.full(n_rows, np.nan)
-    out_rstd = np.full(n_rows, np.nan)
-    out_astd = np.full(n_rows, np.nan)
-    out_res = np.full(n_rows, np.nan)
+    full = np.full((n_rows, 14), np.nan)
     out_used: IntArray = np.asarray(used, dtype=np.int64).copy()
     out_ok: BoolArray = np.zeros(n_rows, dtype=bool)
-    if cols is not None and rows.size:
-        (ux, uy, uz, rng, rstd, astd, cost, nused, *cov) = cols
-        direction = np.stack([ux, uy, uz], axis=1)
-        c11, c12, c13, c22, c23, c33 = cov
-        covm = np.stack(
-            [
-                np.stack([c11, c12, c13], axis=1),
-                np.stack([c12, c22, c23], axis=1),
-                np.stack([c13, c23, c33], axis=1),
-            ],
-            axis=1,
-        )
-        ok = np.all(np.isfinite(direction), axis=1) & np.isfinite(rng) & (rng > 0.0)
+    if table is not None and rows.size:
+        ok = np.isfinite(table[:, :4]).all(axis=1) & (table[:, 3] > 0.0)
         if ok_rows is not None:
             ok &= ok_rows
         keep = rows[ok]
-        out_dir[keep] = direction[ok]
-        out_pos[keep] = direction[ok] * rng[ok, None]
-        out_rng[keep] = rng[ok]
-        out_rstd[keep] = rstd[ok]
-        out_astd[keep] = astd[ok]
-        out_res[keep] = np.sqrt(cost[ok] / nused[ok]) / c
-        out_used[rows] = nused.astype(np.int64)
-        out_cov[keep] = covm[ok]
+        full[keep] = table[ok]
+        out_used[rows] = table[:, 7].astype(np.int64)
         out_ok[keep] = True
+    out_dir = full[:, 0:3].copy()
+    out_rng = full[:, 3].copy()
+    out_rstd = full[:, 4].copy()
+    out_astd = full[:, 5].copy()
+    out_res = np.sqrt(full[:, 6] / full[:, 7]) / SPEED_OF_LIGHT_M_S
+    out_pos = out_dir * out_rng[:, None]
+    out_cov = full[:, _COV_INDEX]
     with np.errstate(invalid="ignore"):
         valid: BoolArray = out_ok & (out_rng < max_range_m) & (out_rstd < rel_std * out_rng)
     return Solutions(

@@ -86,11 +86,7 @@ def solve_nelder_mead(
         out = describe(ScalarOps, g, y, st, sigma_m, w_min)
         r_out = min(r_raw, max_range_m) if math.isfinite(r_raw) else max_range_m
         results.append((*out[:3], r_out, *out[4:]))
-    cols = (
-        [np.array([res[q] for res in results], dtype=np.float64) for q in range(14)]
-        if results
-        else None
-    )
+    cols = np.array(results, dtype=np.float64) if results else None
     return build_solutions(
         n_rows,
         rows,

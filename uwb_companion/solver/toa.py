@@ -77,22 +77,25 @@ def solve_toa(
         proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
         tang = np.einsum("nij,njk,nkl->nil", proj, cov, proj)
         a_std = np.sqrt(np.trace(tang, axis1=1, axis2=2) / 2.0) / safe
-        cols = [
-            u[:, 0],
-            u[:, 1],
-            u[:, 2],
-            r,
-            r_std,
-            a_std,
-            cost,
-            n,
-            cov[:, 0, 0],
-            cov[:, 0, 1],
-            cov[:, 0, 2],
-            cov[:, 1, 1],
-            cov[:, 1, 2],
-            cov[:, 2, 2],
-        ]
+        cols = np.stack(
+            [
+                u[:, 0],
+                u[:, 1],
+                u[:, 2],
+                r,
+                r_std,
+                a_std,
+                cost,
+                n,
+                cov[:, 0, 0],
+                cov[:, 0, 1],
+                cov[:, 0, 2],
+                cov[:, 1, 1],
+                cov[:, 1, 2],
+                cov[:, 2, 2],
+            ],
+            axis=1,
+        )
     return build_solutions(
         n_rows, rows, cols, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
     )
