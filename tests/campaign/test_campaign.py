@@ -107,11 +107,9 @@ def _same(a: list[JobResult], b: list[JobResult]) -> None:
 def test_results_do_not_depend_on_workers_or_order() -> None:
     jobs = _sample_jobs()
     serial = run_jobs(jobs, 5)
-    pooled = run_jobs(jobs, 5, workers=2)
-    _same(serial, pooled)
-    # Job order changes nothing either (results come back in the order asked).
-    rev = run_jobs(jobs[::-1], 5)
-    _same(serial, rev[::-1])
+    # Two processes, jobs submitted in the reverse order: the same numbers, in the order asked.
+    pooled = run_jobs(jobs[::-1], 5, workers=2)
+    _same(serial, pooled[::-1])
     other = run_jobs(jobs[:1], 6)
     assert not np.array_equal(other[0].arrays["angle_rad"], serial[0].arrays["angle_rad"])
 
@@ -202,3 +200,29 @@ def test_smoke_campaign_end_to_end(tmp_path: Path) -> None:
     report = (out / "report.md").read_text(encoding="utf-8")
     for needle in ("0.5°", "> 4 m", "15 %", "Stability check", "fig10_slices.png", "Swarm"):
         assert needle in report, needle
+
+
+@pytest.mark.slow
+def test_cli_same_seed_same_files_whatever_the_workers(tmp_path: Path) -> None:
+    base = [
+        "campaign",
+        "--scale",
+        "smoke",
+        "--configs",
+        "a2s6S25",
+        "--solvers",
+        "default,toa",
+        "--no-tracker",
+        "--no-progress",
+        "--seed",
+        "9",
+    ]
+    for workers, name in ((1, "w1"), (2, "w2")):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*base, "--workers", str(workers), "--out", str(tmp_path / name)])
+        assert exit_info.value.code == 0
+    # Everything but the machine's timings is a function of the seed.
+    for csv_name in ("average_error.csv", "maxmin_error.csv"):
+        a = (tmp_path / "w1" / csv_name).read_bytes()
+        assert a == (tmp_path / "w2" / csv_name).read_bytes(), csv_name
+        assert len(a.splitlines()) > 2, csv_name

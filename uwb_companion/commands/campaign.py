@@ -671,14 +671,14 @@ def _plot_tracker(plt: Any, out: Path, plan: CampaignPlan, tables: CampaignTable
                 d, _positive(t["angle_mean_deg"][idx]), style, color=color, ms=3, label=label
             )
             axes[1].plot(
-                d, _positive(t["distance_mean_m"][idx]), style, color=color, ms=3, label=label
+                d, _positive(t["distance_median_m"][idx]), style, color=color, ms=3, label=label
             )
     for ax in axes:
         ax.set_yscale("log")
         ax.set_xlabel("distance to the hovering neighbour (m)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("average angle error (°)")
-    axes[1].set_ylabel("average distance error (m)")
+    axes[1].set_ylabel("median distance error (m)")
     axes[1].legend(fontsize=6, ncol=2)
     sc = plan.scale
     fig.suptitle(
@@ -746,6 +746,8 @@ def _mean_over(
 def _f(x: float, digits: int = 2, unit: str = "") -> str:
     if not math.isfinite(x):
         return "n/a"
+    if x != 0 and abs(x) < 10.0**-digits:
+        return f"{x:.2g}{unit}"
     return f"{x:.{digits}f}{unit}"
 
 
@@ -860,7 +862,7 @@ def report_markdown(
                     "non-convergence (Fig. 11)",
                     solver,
                     f"5-10 m: mean angle {_f(ang, 2, '°')}, no solution {_f(nc, 1, ' %')}, "
-                    f"absurd distance {_f(ncd, 1, ' %')}",
+                    f"absurd distance {_f(ncd, 1, ' %')} (total {_f(nc + ncd, 1, ' %')})",
                     verdict,
                 ]
             )
@@ -1075,24 +1077,15 @@ def report_markdown(
                     [
                         name,
                         "1 packet" if n_pk == 1 else f"tracker, {n_pk} packets",
+                        _f(_mean_over(tr, "angle_mean_deg", 0, 2, config=name, packets=n_pk), 3),
+                        _f(_mean_over(tr, "angle_mean_deg", 5, 10, config=name, packets=n_pk), 3),
+                        _f(_mean_over(tr, "distance_median_m", 0, 2, config=name, packets=n_pk)),
+                        _f(_mean_over(tr, "distance_median_m", 5, 10, config=name, packets=n_pk)),
+                        _f(_mean_over(tr, "range_valid_pct", 5, 10, config=name, packets=n_pk), 1),
                         _f(
-                            _mean_over(tr, "angle_mean_deg", 0.0, 2.0, config=name, packets=n_pk), 3
-                        ),
-                        _f(
-                            _mean_over(tr, "angle_mean_deg", 5.0, 10.0, config=name, packets=n_pk),
-                            3,
-                        ),
-                        _f(
-                            _mean_over(tr, "distance_mean_m", 0.0, 2.0, config=name, packets=n_pk),
-                            2,
-                        ),
-                        _f(
-                            _mean_over(tr, "distance_mean_m", 5.0, 10.0, config=name, packets=n_pk),
-                            2,
-                        ),
-                        _f(
-                            _mean_over(tr, "range_valid_pct", 0.0, 10.0, config=name, packets=n_pk),
-                            1,
+                            _mean_over(
+                                tr, "distance_mean_valid_m", 5, 10, config=name, packets=n_pk
+                            )
                         ),
                     ]
                 )
@@ -1111,9 +1104,10 @@ def report_markdown(
                     "estimate",
                     "angle ≤ 2 m (°)",
                     "angle 5-10 m (°)",
-                    "distance ≤ 2 m (m)",
-                    "distance 5-10 m (m)",
-                    "range_valid (%)",
+                    "median distance error ≤ 2 m (m)",
+                    "median distance error 5-10 m (m)",
+                    "range_valid 5-10 m (%)",
+                    "distance error where range_valid, 5-10 m (m)",
                 ],
                 rows,
             )
@@ -1124,7 +1118,16 @@ def report_markdown(
     # --- swarm size ---
     s.append("\n## Beyond the paper: swarm size with the solver's real cost\n")
     s.append("![swarm size](fig_swarm_size.png)\n")
-    rows = [[k, f"{v * 1e6:,.1f} µs", f"{1.0 / v:,.0f}"] for k, v in cost.items() if v > 0]
+    labels = {
+        "default_batched_s": "default, batched (N = " + f"{plan.scale.cost_batch:,})",
+        "default_single_s": "default, one packet per call (median)",
+        "nelder_mead_s": "nelder-mead, one packet per call (median)",
+    }
+    rows = [
+        [labels.get(k, k), f"{v * 1e6:,.1f} µs", f"{1.0 / v:,.0f}"]
+        for k, v in cost.items()
+        if v > 0
+    ]
     s.append(
         f"Solver cost per packet measured on this machine ({plan.architectures[0].name}, one "
         "core, after the campaign):\n"
@@ -1133,10 +1136,15 @@ def report_markdown(
     rows = [[k, f"{v:,.0f}", f"{math.floor(v / 10.0):,}"] for k, v in limits.items()]
     s.append("\nPackets per second each stage can take, and the swarm size at 10 Hz:\n")
     s.append(_md_table(["limit", "packets/s", "swarm at 10 Hz"], rows))
+    tdoa = next(r for r in capacity.table1() if r.method == "TDoA")
     s.append(
-        "\nThe paper's Table 1 gives 133 (ALOHA) to 727 (max) neighbours for TDoA at 10 Hz. "
-        "The solver is not the bottleneck when it batches; one packet at a time or "
-        "nelder-mead it may be (see `swarm_size.csv`).\n"
+        f"\n`uwb_companion.solver.capacity.table1()` reproduces the paper's Table 1 for TDoA at "
+        f"10 Hz: {tdoa.aloha} (ALOHA) to {tdoa.max} (max) neighbours; the paper prints 133 to "
+        "727. "
+        "The CPU limit is one core; the daemon batches the packets that queue up "
+        "(`[solver].max_batch`), so under load it moves towards the batched figure. "
+        "Nelder-Mead, the paper's solver, would be the bottleneck of the whole system "
+        "(see `swarm_size.csv`).\n"
     )
     s.append("\n## Files\n")
     s.append(

@@ -41,10 +41,10 @@ import re
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Final, Literal, Protocol
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -75,6 +75,7 @@ __all__ = [
     "TrackerJob",
     "aggregate",
     "architecture_from_file",
+    "iter_architectures",
     "job_seed",
     "measure_solver_cost",
     "parse_architecture",
@@ -276,16 +277,16 @@ SCALES: Final[dict[str, CampaignScale]] = {
         name="smoke",
         distances_m=(0.5, 2.0, 5.0, 10.0),
         average_packets=200,
-        average_packets_nm=25,
+        average_packets_nm=15,
         deltas_m=(0.01, 0.1),
         maxmin_centres=40,
         maxmin_samples=8,
-        maxmin_centres_nm=8,
+        maxmin_centres_nm=6,
         maxmin_samples_nm=4,
         slice_points=1,
-        slice_grid=7,
+        slice_grid=5,
         slice_delta_m=0.005,
-        slice_search=60,
+        slice_search=40,
         tracker_distances_m=(2.0, 8.0),
         tracker_positions=10,
         tracker_packets=(5, 10),
@@ -300,12 +301,12 @@ SCALES: Final[dict[str, CampaignScale]] = {
         name="quick",
         distances_m=tuple(round(0.5 * k, 2) for k in range(1, 21)),
         average_packets=1_000,
-        average_packets_nm=60,
+        average_packets_nm=30,
         deltas_m=_DELTAS,
         maxmin_centres=500,
         maxmin_samples=16,
-        maxmin_centres_nm=40,
-        maxmin_samples_nm=8,
+        maxmin_centres_nm=20,
+        maxmin_samples_nm=6,
         slice_points=2,
         slice_grid=15,
         slice_delta_m=0.005,
@@ -314,23 +315,25 @@ SCALES: Final[dict[str, CampaignScale]] = {
         tracker_positions=40,
         tracker_packets=(10, 20, 50),
     ),
-    # The measured campaign (sized for ~10-15 min on 2 cores of the development machine).
+    # The measured campaign, sized to finish in ~10-15 min on the 2 cores of the development
+    # machine: Nelder-Mead costs ~7 ms per packet there (scipy, one packet at a time), the
+    # default solver ~30 µs batched, so the Nelder-Mead counts are the smaller ones.
     "full": CampaignScale(
         name="full",
         distances_m=_FIG11_D,
-        average_packets=10_000,
-        average_packets_nm=300,
+        average_packets=5_000,
+        average_packets_nm=200,
         deltas_m=_DELTAS,
-        maxmin_centres=8_000,
-        maxmin_samples=32,
-        maxmin_centres_nm=200,
-        maxmin_samples_nm=12,
+        maxmin_centres=4_000,
+        maxmin_samples=24,
+        maxmin_centres_nm=150,
+        maxmin_samples_nm=8,
         slice_points=4,
-        slice_grid=31,
+        slice_grid=25,
         slice_delta_m=0.005,
         slice_search=1_500,
-        tracker_distances_m=(0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0),
-        tracker_positions=200,
+        tracker_distances_m=(0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0),
+        tracker_positions=50,
         tracker_packets=(10, 20, 50),
     ),
 }
@@ -453,7 +456,8 @@ class TrackerJob:
 
     @property
     def cost(self) -> float:
-        return self.positions * max(self.checkpoints) * (_solver_weight("default") + 5.0)
+        # The tracker fuses one packet at a time in Python: ~1 ms per packet, ~30 packets' cost.
+        return self.positions * max(self.checkpoints) * 30.0
 
 
 Job = AverageJob | MaxMinJob | SearchJob | SliceJob | TrackerJob
@@ -470,7 +474,7 @@ class JobResult:
 
 def _solver_weight(solver: str) -> float:
     """Rough relative cost per packet (for chunking and the progress bar only)."""
-    return 150.0 if solver == "nelder-mead" else 1.0
+    return {"nelder-mead": 250.0, "toa": 3.0}.get(solver, 1.0)
 
 
 def job_seed(root_seed: int, key: str) -> np.random.SeedSequence:
@@ -673,6 +677,7 @@ def _run_tracker(job: TrackerJob, rng: np.random.Generator) -> dict[str, npt.NDA
     tr_valid = np.zeros((nc, n), dtype=bool)
     single_angle = np.empty((steps, n))
     single_dist = np.empty((steps, n))
+    single_valid = np.zeros((steps, n), dtype=bool)
     t0_ns = 1_000_000_000
     for t in range(steps):
         truth = paths[t]
@@ -680,6 +685,7 @@ def _run_tracker(job: TrackerJob, rng: np.random.Generator) -> dict[str, npt.NDA
         sol = _solve(job.arch, "default", arr)
         a, d, _ = _errors(sol, truth)
         single_angle[t], single_dist[t] = a, d
+        single_valid[t] = np.asarray(sol.range_valid, dtype=bool) & np.isfinite(a)
         now_ns = t0_ns + round(t * dt_s * 1e9)
         trk.update(ids, [now_ns] * n, sol)
         if (t + 1) in job.checkpoints:
@@ -703,6 +709,7 @@ def _run_tracker(job: TrackerJob, rng: np.random.Generator) -> dict[str, npt.NDA
         "track_range_valid": tr_valid,
         "single_angle_rad": single_angle,
         "single_distance_err_m": single_dist,
+        "single_range_valid": single_valid,
     }
 
 
@@ -876,12 +883,6 @@ def plan_slices(
 
 # ------------------------------------------------------------------------------------------
 # Executors
-
-
-class Progress(Protocol):
-    """What the runner reports to (a tqdm bar, or nothing)."""
-
-    def __call__(self, done_cost: float) -> None: ...
 
 
 def run_jobs(
@@ -1126,35 +1127,28 @@ def aggregate(
                 tv = np.concatenate([g.arrays["track_range_valid"] for g in group], axis=1)
                 sa = np.concatenate([g.arrays["single_angle_rad"] for g in group], axis=1)
                 sd = np.concatenate([g.arrays["single_distance_err_m"] for g in group], axis=1)
-                tr_rows.append(
-                    {
-                        "config": arch.name,
-                        "noise": arch.noise,
-                        "distance_m": d,
-                        "packets": 1,
-                        "positions": sa.shape[1],
-                        "estimator": "single packet (default)",
-                        "angle_mean_deg": math.degrees(_mean_finite(sa.ravel())),
-                        "angle_rms_deg": math.degrees(_rms_finite(sa.ravel())),
-                        "distance_mean_m": _mean_finite(sd.ravel()),
-                        "range_valid_pct": math.nan,
-                        "lost_pct": 100.0 * float(np.mean(~np.isfinite(sa))),
-                    }
+                sv = np.concatenate([g.arrays["single_range_valid"] for g in group], axis=1)
+                estimates = [("single packet (default)", 1, sa.ravel(), sd.ravel(), sv.ravel())]
+                estimates.extend(
+                    (f"tracker after {n_pk} packets", n_pk, ta[c], td[c], tv[c])
+                    for c, n_pk in enumerate(checkpoints)
                 )
-                for c, n_pk in enumerate(checkpoints):
+                for label, n_pk, ang, dist, valid in estimates:
                     tr_rows.append(
                         {
                             "config": arch.name,
                             "noise": arch.noise,
                             "distance_m": d,
                             "packets": n_pk,
-                            "positions": ta.shape[1],
-                            "estimator": f"tracker after {n_pk} packets",
-                            "angle_mean_deg": math.degrees(_mean_finite(ta[c])),
-                            "angle_rms_deg": math.degrees(_rms_finite(ta[c])),
-                            "distance_mean_m": _mean_finite(td[c]),
-                            "range_valid_pct": 100.0 * float(np.mean(tv[c])),
-                            "lost_pct": 100.0 * float(np.mean(~np.isfinite(ta[c]))),
+                            "positions": sa.shape[1],
+                            "estimator": label,
+                            "angle_mean_deg": math.degrees(_mean_finite(ang)),
+                            "angle_rms_deg": math.degrees(_rms_finite(ang)),
+                            "distance_mean_m": _mean_finite(dist),
+                            "distance_median_m": _pct(dist, 50),
+                            "range_valid_pct": 100.0 * float(np.mean(valid)),
+                            "distance_mean_valid_m": _mean_finite(np.where(valid, dist, np.inf)),
+                            "lost_pct": 100.0 * float(np.mean(~np.isfinite(ang))),
                         }
                     )
 
@@ -1297,8 +1291,3 @@ def iter_architectures(
     out = [parse_architecture(n, noise=noise or "uniform") for n in names]
     out.extend(architecture_from_file(f, noise=noise) for f in files)
     return out
-
-
-def with_noise(arch: Architecture, noise: NoiseName) -> Architecture:
-    """The same architecture under another noise model."""
-    return replace(arch, noise=noise)
