@@ -113,11 +113,13 @@ class ReceiversConfig:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SolverConfig:
-    """``[solver]``."""
+    """``[solver]``: :func:`uwb_companion.solver.solve` options (see docs/solver.md)."""
 
     method: Literal["default", "nelder-mead"] = "default"
     max_range_m: float = _f(50.0, gt=0)
     max_batch: int = _f(512, ge=1)
+    range_valid_max_rel_std: float = _f(0.3, gt=0, le=1)
+    reject_outliers: bool = True
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
