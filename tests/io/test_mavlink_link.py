@@ -526,3 +526,53 @@ async def test_open_failures_are_retried_with_backoff() -> None:
         await task  # returns only because stop was set
     n = link.counters()["main.open_failures"]
     assert 3 <= n <= 15  # 20, 40, 80, 100, 100 ... ms
+
+
+async def test_udpin_keeps_answering_the_autopilot_when_a_gcs_talks() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks([make_track(2, (3.0, 0.0, 0.0))]), Events())
+    peer = Peer(port, sysid=5)
+    gcs = Peer(port, sysid=255)
+    try:
+        async with running(link):
+            await pump(peer, 0.6)
+            n_gcs = len(gcs.received)
+            for _ in range(20):
+                gcs.send(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # a GCS
+                await pump(peer, 0.03)
+            gcs.drain()
+            assert len(gcs.received) == n_gcs == 0
+            assert peer.of("OBSTACLE_DISTANCE_3D")
+    finally:
+        peer.close()
+        gcs.close()
+
+
+async def test_serial_link_on_a_pty() -> None:
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    os.set_blocking(master, False)
+    cfg = MavlinkConfig(url=f"{os.ttyname(slave)}:921600")
+    link = AutopilotLink(cfg, Tracks([make_track(8, (2.0, 0.0, 0.0))]), Events())
+    ap = dialect.MAVLink(None, 2, 1)
+    rx = dialect.MAVLink(None, 0, 0)
+    got: list[dialect.MAVLink_message] = []
+    try:
+        async with running(link):
+            end = time.monotonic() + 1.0
+            next_hb = 0.0
+            while time.monotonic() < end:
+                if time.monotonic() >= next_hb:
+                    os.write(master, dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(ap))
+                    next_hb = time.monotonic() + 0.3
+                with contextlib.suppress(BlockingIOError):
+                    got += rx.parse_buffer(os.read(master, 4096)) or []
+                await asyncio.sleep(0.01)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert link.target_system == 2
+    names = {m.get_type() for m in got}
+    assert {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= names

@@ -53,7 +53,7 @@ from typing import Final, Literal, Protocol
 from uwb_companion.config import MavlinkConfig
 from uwb_companion.errors import ConfigError, SourceError
 from uwb_companion.geometry import euler_to_quaternion
-from uwb_companion.io.transports import Transport, make_transport, parse_url
+from uwb_companion.io.transports import Transport, UdpTransport, make_transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import _dialect as dialect
 from uwb_companion.outputs.scheduler import OutputScheduler
@@ -647,12 +647,20 @@ class AutopilotLink:
         if self._target_system is None:
             self._target_system = src_sys
             _logger.info("autopilot learned: sysid %d component %d", src_sys, src_comp)
+        if src_sys == self._target_system and src_comp == self._target_component:
+            self._pin_autopilot_address()
         if src_sys == self._target_system and self._target_component is None:
             self._target_component = src_comp
+            self._pin_autopilot_address()
             for route in (self._main, self._neighbour):
                 if route is not None:
                     route.codec.srcSystem = src_sys
             self._next_heartbeat_ns = now  # announce ourselves right away
+
+    def _pin_autopilot_address(self) -> None:
+        tr = self._main.transport
+        if isinstance(tr, UdpTransport):
+            tr.pin_peer()
 
     def _check_alive(self, now: int) -> None:
         timeout_ns = round(self._cfg.heartbeat_timeout_s * 1e9)
@@ -671,6 +679,9 @@ class AutopilotLink:
                 "autopilot link lost: nothing for %.1f s; waiting for it to return",
                 self._cfg.heartbeat_timeout_s,
             )
+            tr = self._main.transport
+            if isinstance(tr, UdpTransport):
+                tr.unpin_peer()  # it may come back from another address (a reboot)
             for s in (*self._streams, self._attitude_fallback):
                 if s is not None:
                     s.last_rx_ns = None

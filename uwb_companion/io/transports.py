@@ -3,7 +3,9 @@
 One connection URL per link:
 
 - ``udpin:HOST:PORT``: bind and listen; replies go to the last peer heard from (until then
-  writes are dropped and counted as ``tx_no_peer``);
+  writes are dropped and counted as ``tx_no_peer``), or to the peer pinned with ``pin_peer``
+  (the link pins the autopilot's address, so a GCS sending to the same port does not divert
+  our outputs);
 - ``udpout:HOST:PORT``: send to HOST:PORT; replies arrive on the same socket;
 - ``tcp:HOST:PORT``: connect as a client; a closed connection ends the transport;
 - ``tcpin:HOST:PORT``: listen; one client at a time (a new client replaces the old one); the
@@ -202,6 +204,8 @@ class UdpTransport(Transport):
         super().__init__(endpoint, on_data, **kw)
         self._transport: asyncio.DatagramTransport | None = None
         self._peer: tuple[str | Any, int] | None = None
+        self._pinned = False
+        self._last_addr: tuple[str | Any, int] | None = None
 
     async def _open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -231,9 +235,20 @@ class UdpTransport(Transport):
 
     def handle_datagram(self, data: bytes, addr: tuple[str | Any, int]) -> None:
         """A datagram arrived (called by the protocol)."""
-        if self.endpoint.scheme == "udpin":
+        self._last_addr = addr
+        if self.endpoint.scheme == "udpin" and not self._pinned:
             self._peer = addr
         self._received(data)
+
+    def pin_peer(self) -> None:
+        """Answer only the sender of the datagram being handled, until ``unpin_peer``."""
+        if self.endpoint.scheme == "udpin" and self._last_addr is not None:
+            self._peer = self._last_addr
+            self._pinned = True
+
+    def unpin_peer(self) -> None:
+        """Follow the last sender again (e.g. the autopilot went silent)."""
+        self._pinned = False
 
     def _write(self, data: bytes) -> bool:
         tr = self._transport
