@@ -262,9 +262,11 @@ def simulate_receptions(
         raise ValueError(f"t0_ticks must have shape ({n},), got {t0.shape}")
     frac = rng.random(n) if t0_frac is None else np.asarray(t0_frac, dtype=np.float64)
 
-    vec = e[:, None, :] - r[None, :, :]  # (N, s, 3): receiver -> emitter
-    dist_m = np.sqrt(np.einsum("nsk,nsk->ns", vec, vec))
     shape = (n, s)
+    dist_m = np.empty(shape)
+    for i in range(s):  # per receiver: memory O(N·s), not O(N·s·3)
+        v = e - r[i]
+        dist_m[:, i] = np.sqrt(np.einsum("nk,nk->n", v, v))
 
     # --- the core error (one draw per reception) ---
     if m.kind == "uniform":
@@ -283,9 +285,10 @@ def simulate_receptions(
         err[late] += rng.exponential(m.tail_mean_ticks, size=int(late.sum()))
     if m.orientation_bias_ticks > 0:
         a_f, b_f = _bias_field(s, m.bias_seed)
-        u = vec / np.maximum(dist_m, 1e-9)[..., None]
-        field = np.einsum("nsk,sk->ns", u, a_f) + np.einsum("nsi,sij,nsj->ns", u, b_f, u)
-        err += m.orientation_bias_ticks * field
+        for i in range(s):
+            u = (e - r[i]) / np.maximum(dist_m[:, i], 1e-9)[:, None]  # arrival direction
+            field = u @ a_f[i] + np.sum((u @ b_f[i]) * u, axis=1)
+            err[:, i] += m.orientation_bias_ticks * field
     nlos = np.zeros(shape, dtype=np.bool_)
     if m.nlos_fraction > 0:
         nlos = rng.random(shape) < m.nlos_fraction
