@@ -208,10 +208,12 @@ async def test_inputs_delivered_and_stamped() -> None:
     try:
         async with running(link):
             await pump(peer, 0.8)
-            boot_ms = (time.monotonic_ns() - peer.boot_ns) // 1_000_000
+            assert link.timesync.synced
+            sent_ns = time.monotonic_ns()
+            boot_ms = (sent_ns - peer.boot_ns) // 1_000_000
             peer.send(
                 dialect.MAVLink_attitude_quaternion_message(
-                    time_boot_ms=boot_ms,
+                    time_boot_ms=boot_ms - 200,  # measured 200 ms before it was sent
                     q1=2.0,
                     q2=0.0,
                     q3=0.0,
@@ -243,7 +245,8 @@ async def test_inputs_delivered_and_stamped() -> None:
     assert len(events.attitude) == 1
     a = events.attitude[0]
     assert a.q_body_to_ned == (1.0, 0.0, 0.0, 0.0)  # normalised
-    assert abs(time.monotonic_ns() - a.host_time_ns) < 2_000_000_000
+    # Stamped through TIMESYNC at its measurement time, not at receipt.
+    assert abs(a.host_time_ns - (sent_ns - 200_000_000)) < 30_000_000
     assert events.position[0].position_ned_m == (1.0, 2.0, -3.0)
     assert events.altitude[0].altitude_m == 123.5
 

@@ -84,6 +84,7 @@ _ATTITUDE_FALLBACK_AFTER: Final = 3
 _QUATERNION_PREFERRED_NS: Final = 500_000_000
 _TIMESYNC_REPLY_MIN_NS: Final = 100_000_000
 _STAMP_MAX_AGE_NS: Final = 500_000_000
+_STAMP_FUTURE_TOLERANCE_NS: Final = 20_000_000
 _STATUS_QUEUE: Final = 8
 _SIGNING_EPOCH_S: Final = 1_420_070_400  # 2015-01-01, MAVLink signing timestamps (10 µs units)
 
@@ -703,7 +704,12 @@ class AutopilotLink:
         self._timesync.on_stamp(ap_ns, now)
         if host is None:
             return now
-        if host > now or now - host > _STAMP_MAX_AGE_NS:
+        if host > now:
+            # The offset's error (asymmetric delays) may put it slightly in the future.
+            if host - now > _STAMP_FUTURE_TOLERANCE_NS:
+                self._count("rx_stamp_implausible")
+            return now
+        if now - host > _STAMP_MAX_AGE_NS:
             self._count("rx_stamp_implausible")
             return now
         return host
