@@ -77,7 +77,7 @@ def sd_notify(message: str, socket_path: str) -> bool:
 
 
 class _LatencyWindow:
-    """Frame-in -> tracks-ready latencies of the last stats interval, ns."""
+    """Latencies (ns) of the last stats interval: p50, p99, max in ms on ``take``."""
 
     def __init__(self) -> None:
         self._values: deque[int] = deque(maxlen=200_000)
@@ -133,6 +133,7 @@ class Daemon:
         self._link: AutopilotLink | None = None
         self._reader: CanReader | None = None
         self._latency = _LatencyWindow()
+        self._output_age = _LatencyWindow()
         self._last_frame_ns = 0
         self._board_lost = False
         self._board_info: BoardInfo | None = None
@@ -182,8 +183,16 @@ class Daemon:
 
     # TrackSource (for AutopilotLink)
     def tracks(self, now_ns: int) -> Sequence[Track]:
-        """Latest tracks, predicted to ``now_ns``."""
-        return self._pipeline.tracks(now_ns)
+        """Latest tracks, predicted to ``now_ns`` (the link asks when it sends).
+
+        The age of each track's newest fused packet at that moment is the CAN-frame-in to
+        MAVLink-out latency of the data sent (``output_age`` in /diagnostics).
+        """
+        tracks = self._pipeline.tracks(now_ns)
+        for t in tracks:
+            if not t.coasting:
+                self._output_age.add(now_ns - t.last_update_ns)
+        return tracks
 
     # LinkEvents (from AutopilotLink)
     def on_attitude(self, s: AttitudeSample) -> None:
@@ -363,6 +372,7 @@ class Daemon:
     def _diagnostics(self, now_ns: int) -> dict[str, Any]:
         stats = self.counters()
         stats.update({f"latency.{k}": v for k, v in self._latency.take().items()})
+        stats.update({f"output_age.{k}": v for k, v in self._output_age.take().items()})
         stats["tracks"] = len(self._pipeline.tracks(now_ns))
         stats["uptime_s"] = (now_ns - self._started_ns) / 1e9
         stats["process.cpu_percent"] = self._process.cpu_percent(None)

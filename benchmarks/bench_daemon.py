@@ -1,0 +1,175 @@
+"""Daemon throughput, latency, loss, CPU and memory at rising packet rates (issue 6 targets).
+
+Each step runs three processes, as on the drone:
+- ``uwb-companion simulate --slcan-pty``: the board and a swarm of 20 neighbours, each emitting
+  at rate/20 Hz, as CAN FD frames on an slcan pty (a USB-CAN adapter);
+- ``uwb-companion run``: the daemon, reading the pty with ``interface = "slcan"``, recording to
+  MCAP, sending MAVLink to ...
+- ... a UDP sink in this process that plays the autopilot's socket (counts what arrives).
+
+Figures per rate, from the daemon's own 1 Hz /diagnostics (read back from its recording) and
+psutil on its PID: packets/s solved, loss (board_seq gaps + reader overflow + what the adapter
+could not deliver), processing latency p99 (CAN frame read -> tracks updated), output age p99
+(CAN frame read -> the MAVLink message carrying it), CPU % of one core, peak RSS.
+
+Targets: 5,500 packets/s from 20 neighbours on one core, p99 <= 10 ms frame in -> MAVLink out,
+no drops. Run: ``.venv/bin/python benchmarks/bench_daemon.py [--rates 500,2000,5500]
+[--seconds 8]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+from uwb_companion.io.mcap_source import read_topic
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _udp_sink() -> tuple[socket.socket, list[int]]:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.2)
+    counts = [0, 0]
+
+    def pump() -> None:
+        peer = None
+        while True:
+            try:
+                data, peer = s.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            counts[0] += 1
+            counts[1] += len(data)
+            del peer
+
+    threading.Thread(target=pump, daemon=True).start()
+    return s, counts
+
+
+def _run_rate(rate: float, seconds: float, work: Path) -> dict[str, float]:
+    link = work / f"tty-{int(rate)}"
+    logs = work / f"logs-{int(rate)}"
+    sink, counts = _udp_sink()
+    port = sink.getsockname()[1]
+    cfg = work / f"cfg-{int(rate)}.toml"
+    cfg.write_text(
+        f"""
+[can]
+interface = "slcan"
+channel = "{link}"
+fd = true
+[mavlink]
+url = "udpout:127.0.0.1:{port}"
+[recording]
+dir = "{logs}"
+"""
+    )
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty", "--slcan-link",
+         str(link), "--neighbours", "20", "--rate-hz", f"{rate / 20:g}", "--fd",
+         "--duration-s", f"{seconds + 4:g}"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert sim.stdout is not None
+    sim.stdout.readline()  # "slcan pty: ..."
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "uwb_companion", "run", "--config", str(cfg)],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    ps = psutil.Process(daemon.pid)
+    deadline = time.monotonic() + 60
+    while not list(logs.glob("*.part")) and time.monotonic() < deadline:
+        time.sleep(0.1)  # start-up (imports)
+    time.sleep(2.0)  # first packets, tracks created
+    cpu0 = ps.cpu_times()
+    t0 = time.monotonic()
+    rss: list[float] = []
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.5)
+        rss.append(ps.memory_info().rss / 2**20)
+    cpu1 = ps.cpu_times()
+    wall = time.monotonic() - t0
+    cpu_pct = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall
+    daemon.send_signal(signal.SIGTERM)
+    _, daemon_err = daemon.communicate(timeout=15)
+    sim.send_signal(signal.SIGTERM)
+    _out, sim_err = sim.communicate(timeout=15)
+    sink.close()
+    files = sorted(logs.glob("*.mcap"))
+    if not files:
+        raise SystemExit(f"no recording in {logs}; daemon stderr:\n{daemon_err[-3000:]}")
+    diags = [m["stats"] for _t, m in read_topic(files[-1], "/diagnostics")]
+    # steady state: the diagnostics inside the measured window
+    window = diags[3:-1] if len(diags) > 5 else diags
+    solved_rate = (window[-1]["pipeline.solved"] - window[0]["pipeline.solved"]) / max(
+        1, len(window) - 1
+    )
+    p99 = [d["latency.p99_ms"] for d in window if "latency.p99_ms" in d]
+    age99 = [d["output_age.p99_ms"] for d in window if "output_age.p99_ms" in d]
+    last = diags[-1]
+    # what the simulated adapter could not deliver while the daemon's end was open
+    adapter_drops = sum(
+        int(n) for n in re.findall(r"pty\.frames_dropped_(?!closed)\w* (\d+)", sim_err)
+    )
+    return {
+        "rate": rate,
+        "solved_per_s": solved_rate,
+        "lost_board_seq": float(last.get("board.frames_lost", 0)),
+        "dropped_reader": float(last.get("can.dropped_overflow", 0)),
+        "adapter_drops": float(adapter_drops),
+        "latency_p99_ms": statistics.median(p99) if p99 else float("nan"),
+        "output_age_p99_ms": statistics.median(age99) if age99 else float("nan"),
+        "cpu_pct": cpu_pct,
+        "rss_mb": max(rss),
+        "mavlink_datagrams": float(counts[0]),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--rates", default="500,1000,2000,4000,5500")
+    p.add_argument("--seconds", type=float, default=8.0)
+    p.add_argument("--quick", action="store_true", help="two rates, 4 s each")
+    args = p.parse_args()
+    rates = [500.0, 5500.0] if args.quick else [float(r) for r in args.rates.split(",")]
+    seconds = 4.0 if args.quick else args.seconds
+    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
+    header = (
+        f"{'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} {'adapter':>7} "
+        f"{'lat p99 ms':>10} {'age p99 ms':>10} {'CPU %':>6} {'RSS MB':>7}"
+    )
+    print(header)
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in rates:
+            r = _run_rate(rate, seconds, Path(tmp))
+            print(
+                f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
+                f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
+                f"{r['latency_p99_ms']:10.2f} {r['output_age_p99_ms']:10.2f} "
+                f"{r['cpu_pct']:6.0f} {r['rss_mb']:7.0f}",
+                flush=True,
+            )
+            with contextlib.suppress(OSError):
+                (Path(tmp) / f"tty-{int(rate)}").unlink()
+
+
+if __name__ == "__main__":
+    main()
