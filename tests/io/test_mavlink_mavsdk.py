@@ -20,7 +20,7 @@ import pytest
 
 pytest.importorskip("mavsdk")
 
-from tests.ardupilot_proximity import ProximityMav
+from tests.ardupilot_proximity import ProximityMav, px4_blocked_bins
 from tests.mock_autopilot import MockAutopilot
 from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig
@@ -69,11 +69,16 @@ class Tracks:
 
 @contextlib.asynccontextmanager
 async def session(
-    tracks: Sequence[Track], *, quaternion: bool = True
+    tracks: Sequence[Track], *, quaternion: bool = True, bins: bool = False
 ) -> AsyncIterator[tuple[AutopilotLink, MockAutopilot, Events]]:
     port = free_udp_port()
     events = Events()
-    link = AutopilotLink(MavlinkConfig(url=f"udpin:127.0.0.1:{port}"), Tracks(tracks), events)
+    cfg = MavlinkConfig(url=f"udpin:127.0.0.1:{port}")
+    if bins:
+        cfg = dataclasses.replace(
+            cfg, obstacle_distance=dataclasses.replace(cfg.obstacle_distance, enabled=True)
+        )
+    link = AutopilotLink(cfg, Tracks(tracks), events)
     stop = asyncio.Event()
     task = asyncio.create_task(link.run(stop))
     mock = MockAutopilot(link_port=port, quaternion=quaternion)
@@ -160,3 +165,25 @@ async def test_attitude_fallback_when_no_quaternion() -> None:
     assert {30, 31} <= asked
     w, _x, _y, z = events.attitude[-1].q_body_to_ned
     assert abs(abs(w) - abs(z)) < 1e-3  # 90 deg yaw from the telemetry server
+
+
+async def test_obstacle_distance_bins_accepted_by_px4_and_ardupilot() -> None:
+    tracks = [make_track(21, (0.0, 4.0, 0.0), range_std_m=0.2)]  # 90 deg right, 4 m
+    async with session(tracks, bins=True) as (link, mock, _events):
+        assert await wait_for(lambda: link.alive, 6.0)
+        assert await wait_for(lambda: len(mock.of("OBSTACLE_DISTANCE")) >= 5, 4.0)
+    msgs = mock.of("OBSTACLE_DISTANCE")
+    ap = ProximityMav()
+    for r in msgs:
+        f = r.fields
+        assert f["frame"] == 12
+        assert len(f["distances"]) == 72
+        blocked = px4_blocked_bins(f)
+        assert 18 in blocked
+        assert all(14 <= b <= 22 for b in blocked)
+        assert int(f["distances"][18]) == 360  # cm
+        assert int(f["distances"][0]) == int(f["max_distance"]) + 1
+        assert ap.handle_obstacle_distance(f, now_ms=1000 + r.boot_ms) > 0
+    faces = ap.obstacles(1000 + msgs[-1].boot_ms)
+    assert len(faces) == 1
+    assert abs(faces[0].distance_m - 3.6) < 1e-6
