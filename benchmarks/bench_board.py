@@ -157,6 +157,28 @@ async def _reader_virtual(
     return c["frames"] / dt, c, (peak - rss0) / 1e6
 
 
+async def _reader_prefilled(n: int) -> float:
+    """Reader capacity: the bus already holds ``n`` frames when the reader starts."""
+    channel = f"bench-pre-{time.monotonic_ns()}"
+    cfg = CanConfig(interface="virtual", channel=channel, fd=True, rx_queue_frames=n)
+    rx = VirtualBus(channel=channel, protocol=can.CanProtocol.CAN_FD)
+    tx = VirtualBus(channel=channel, protocol=can.CanProtocol.CAN_FD)
+    msg = can.Message(
+        arbitration_id=BASE, data=bytes(64), is_fd=True, bitrate_switch=True, is_extended_id=False
+    )
+    for _ in range(n):
+        tx.send(msg)
+    tx.shutdown()
+    t0 = time.perf_counter()
+    async with CanReader(cfg, bus_factory=lambda _cfg: rx) as reader:
+        got = 0
+        async with asyncio.timeout(60):
+            while got < n:
+                got += len(await reader.get_batch())
+        dt = time.perf_counter() - t0
+    return n / dt
+
+
 def bench_reader(n: int, repeats: int) -> None:
     rates = []
     c: dict[str, int] = {}
@@ -164,12 +186,17 @@ def bench_reader(n: int, repeats: int) -> None:
         rate, c, _ = asyncio.run(_reader_virtual(n, 65_536, 0.0))
         rates.append(rate)
     print(
-        f"reader virtual bus      : {statistics.median(rates):10,.0f} frames/s end to end "
+        f"reader virtual bus, live: {statistics.median(rates):10,.0f} frames/s end to end "
         f"(target >= 20,000; dropped {c['dropped_overflow']}, batches {c['batches']})"
     )
-    rate, c, rss_mb = asyncio.run(_reader_virtual(n * 2, 4096, 0.05))
+    pre = statistics.median(asyncio.run(_reader_prefilled(n)) for _ in range(repeats))
     print(
-        f"reader overload         : consumer stalls 50 ms per batch, queue 4096: "
+        f"reader virtual, prefilled: {pre:9,.0f} frames/s (the reader's own capacity; the live "
+        "figure above is bounded by VirtualBus.send in the same process)"
+    )
+    rate, c, rss_mb = asyncio.run(_reader_virtual(n * 2, 4096, 0.3))
+    print(
+        f"reader overload         : consumer blocks the loop 300 ms per batch, queue 4096: "
         f"dropped {c['dropped_overflow']:,} of {c['frames']:,}, high water "
         f"{c['queue_high_water']}, RSS growth {rss_mb:.1f} MB (bounded)"
     )
