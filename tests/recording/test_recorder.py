@@ -313,3 +313,24 @@ def test_record_calls_from_several_threads_are_counted(tmp_path: Path) -> None:
     assert rec.counters()["written"] == 800
     assert rec.path is not None
     assert sum(1 for _ in read_topic(rec.path, sc.TOPIC_MAVLINK_RX)) == 800
+
+
+def test_files_pass_the_mcap_library_indexed_reader_with_crcs(tmp_path: Path) -> None:
+    rec = Recorder(_cfg(tmp_path, chunk_kib=4), {"x": "y"})
+    rec.start()
+    _record_some(rec, 40)
+    rec.close()
+    assert rec.path is not None
+    with open(rec.path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        msgs = list(reader.iter_messages(log_time_order=True))
+        assert len(msgs) == 40 * 13
+        times = [m.log_time for _, _, m in msgs]
+        assert times == sorted(times)
+        can = list(reader.iter_messages(topics=[sc.TOPIC_CAN]))
+        assert len(can) == 160
+        md = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert md["run"]["x"] == "y"
+        s = reader.get_summary()
+        assert s is not None
+        assert len(s.chunk_indexes) > 3

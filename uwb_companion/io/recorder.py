@@ -32,15 +32,30 @@ import json
 import logging
 import os
 import platform
+import struct
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from uwb_companion import __version__
 from uwb_companion.config import Config, RecordingConfig, config_to_dict
@@ -70,11 +85,11 @@ _BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock
 _SLICE_S: Final = 300e-6  # the writer holds the GIL at most about this long between yields
 _YIELD_S: Final = 20e-6  # a real sleep (not sleep(0)): a waiting control thread takes the GIL
 
-_COMPRESSION: Final = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+_MAGIC: Final = b"\x89MCAP0\r\n"
+_MSG_RECORD: Final = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+_CHUNK_HEAD: Final = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, len(comp)
+_MSG_INDEX_HEAD: Final = struct.Struct("<BQHI")  # opcode, length, channel, len(entries)
+_U64: Final = struct.Struct("<Q")
 
 
 def _dialect_version() -> str:
@@ -127,6 +142,219 @@ class _CountingFile:
         self.raw.close()
 
 
+class McapChunkWriter:
+    """A lean MCAP writer for the recorder's hot path.
+
+    The mcap library's ``Writer`` costs ~5 us per message (a record object per message) and has
+    no public "close the chunk now" for the periodic flush. This one packs each message with one
+    ``struct`` call into the open chunk, builds the message indexes with one ``struct.pack`` per
+    channel, and closes a chunk on demand (``flush_chunk``). Schemas, channels and metadata are
+    written outside chunks right after the header, so every later chunk is readable on its own
+    (a crash cannot lose the channel definitions). ``finish`` writes the summary (schemas,
+    channels, statistics, chunk and metadata indexes, summary offsets) with the library's record
+    classes. The output is standard MCAP (read back by ``mcap.reader.make_reader`` in tests).
+    """
+
+    def __init__(self, stream: _CountingFile, *, chunk_size: int, compression: str) -> None:
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._compression = "" if compression == "none" else compression
+        self._zstd: Any = None
+        if self._compression == "zstd":
+            import zstandard
+
+            self._zstd = zstandard.ZstdCompressor(level=3)
+        elif self._compression == "lz4":
+            import lz4.frame  # type: ignore[import-untyped]
+
+            self._lz4 = lz4.frame
+        self._buf = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: collections.Counter[int] = collections.Counter()
+        self._message_count = 0
+        self._start_time = 0
+        self._end_time = 0
+
+    def _write_record(self, record: Any) -> tuple[int, int]:
+        rb = RecordBuilder()
+        record.write(rb)
+        data: bytes = rb.end()  # type: ignore[no-untyped-call]
+        offset = self._stream.written
+        self._stream.write(data)
+        return offset, len(data)
+
+    def start(self, library: str) -> None:
+        self._stream.write(_MAGIC)
+        self._write_record(Header(profile="", library=library))
+
+    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
+        sch = Schema(id=schema_id, name=name, encoding=encoding, data=data)
+        self._schemas.append(sch)
+        self._write_record(sch)
+
+    def add_channel(self, channel_id: int, topic: str, encoding: str, schema_id: int) -> None:
+        ch = Channel(
+            id=channel_id,
+            topic=topic,
+            message_encoding=encoding,
+            schema_id=schema_id,
+            metadata={},
+        )
+        self._channels.append(ch)
+        self._write_record(ch)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        offset, length = self._write_record(Metadata(name=name, metadata=dict(data)))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        buf = self._buf
+        if not buf:
+            self._chunk_start = self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = []
+        idx.append(log_time)
+        idx.append(len(buf))
+        buf += _MSG_RECORD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
+        buf += data
+        self._counts[channel_id] += 1
+        if len(buf) >= self._chunk_size:
+            self.flush_chunk()
+
+    def flush_chunk(self) -> None:
+        """Close the open chunk (if any) and write it with its message indexes."""
+        buf = self._buf
+        if not buf:
+            return
+        records = bytes(buf)
+        self._buf = bytearray()
+        index, self._index = self._index, {}
+        if self._compression == "zstd":
+            payload = self._zstd.compress(records)  # releases the GIL
+        elif self._compression == "lz4":
+            payload = self._lz4.compress(records)
+        else:
+            payload = records
+        comp = self._compression.encode()
+        head = _CHUNK_HEAD.pack(
+            0x06,
+            8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(payload),
+            self._chunk_start,
+            self._chunk_end,
+            len(records),
+            zlib.crc32(records),
+            len(comp),
+        )
+        chunk_offset = self._stream.written
+        self._stream.write(head + comp + _U64.pack(len(payload)) + payload)
+        chunk_length = self._stream.written - chunk_offset
+        index_start = self._stream.written
+        parts: list[bytes] = []
+        offsets: dict[int, int] = {}
+        pos = index_start
+        for cid in sorted(index):
+            entries = index[cid]
+            n = len(entries)
+            rec = _MSG_INDEX_HEAD.pack(0x07, 2 + 4 + 8 * n, cid, 8 * n) + struct.pack(
+                f"<{n}Q", *entries
+            )
+            offsets[cid] = pos
+            pos += len(rec)
+            parts.append(rec)
+        blob = b"".join(parts)
+        self._stream.write(blob)
+        n_msgs = sum(len(v) // 2 for v in index.values())
+        if self._message_count == 0:
+            self._start_time, self._end_time = self._chunk_start, self._chunk_end
+        else:
+            self._start_time = min(self._start_time, self._chunk_start)
+            self._end_time = max(self._end_time, self._chunk_end)
+        self._message_count += n_msgs
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=len(blob),
+                compression=self._compression,
+                compressed_size=len(payload),
+                uncompressed_size=len(records),
+            )
+        )
+
+    def finish(self) -> None:
+        """The last chunk, DataEnd, the summary and the footer."""
+        self.flush_chunk()
+        self._write_record(DataEnd(data_section_crc=0))
+        summary_start = self._stream.written
+        rb = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: Sequence[Any]) -> None:
+            if not records:
+                return
+            start = rb.count
+            for r in records:
+                r.write(rb)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + start,
+                    group_length=rb.count - start,
+                )
+            )
+
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        stats = Statistics(
+            message_count=self._message_count,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_time,
+            message_end_time=self._end_time,
+            channel_message_counts=dict(self._counts),
+        )
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + rb.count
+        for o in offsets:
+            o.write(rb)
+        summary: bytes = rb.end()  # type: ignore[no-untyped-call]
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start),
+            crc,
+        )
+        self._stream.write(summary)
+        fb = RecordBuilder()
+        Footer(
+            summary_start=summary_start,
+            summary_offset_start=summary_offset_start,
+            summary_crc=crc,
+        ).write(fb)
+        self._stream.write(fb.end())  # type: ignore[no-untyped-call]
+        self._stream.write(_MAGIC)
+
+
 class RecordingFile:
     """One MCAP file being written, synchronously: the encoders of every topic.
 
@@ -138,27 +366,22 @@ class RecordingFile:
         self.part = part
         self.final = part.with_name(part.name.removesuffix(".part"))
         self.stream = _CountingFile(raw)
-        self.writer = Writer(
-            self.stream,  # type: ignore[arg-type]  # duck-typed binary stream
-            chunk_size=cfg.chunk_kib * 1024,
-            compression=_COMPRESSION[cfg.compression],
+        self.writer = McapChunkWriter(
+            self.stream, chunk_size=cfg.chunk_kib * 1024, compression=cfg.compression
         )
-        # The library has no public "close the open chunk now": its private finalize is what
-        # finish() uses; a test pins this (tests/recording/test_recorder.py).
-        self.finalize_chunk: Callable[[], None] = getattr(self.writer, "_Writer__finalize_chunk")  # noqa: B009
         self.channels: dict[str, int] = {}
         self.sequence: collections.Counter[int] = collections.Counter()
         self.opened_s = time.monotonic()
         self.messages = 0
 
     def start(self, metadata: Mapping[str, str]) -> None:
-        self.writer.start(profile="", library=f"uwb-companion {__version__}")
-        self.writer.add_metadata("run", dict(metadata))
-        for topic, spec in sc.CHANNELS.items():
-            sid = self.writer.register_schema(
-                spec.schema_name, spec.schema_encoding, spec.schema_data
-            )
-            self.channels[topic] = self.writer.register_channel(topic, spec.message_encoding, sid)
+        w = self.writer
+        w.start(library=f"uwb-companion {__version__}")
+        w.add_metadata("run", metadata)
+        for i, (topic, spec) in enumerate(sc.CHANNELS.items(), start=1):
+            w.add_schema(i, spec.schema_name, spec.schema_encoding, spec.schema_data)
+            w.add_channel(i, topic, spec.message_encoding, i)
+            self.channels[topic] = i
 
     def add(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
         """One already-encoded message."""
@@ -232,7 +455,7 @@ class RecordingFile:
 
     def flush(self, *, fsync: bool) -> None:
         """Close the open chunk and push the file to the OS (and the disk with ``fsync``)."""
-        self.finalize_chunk()
+        self.writer.flush_chunk()
         self.stream.flush()
         if fsync:
             with contextlib.suppress(OSError, ValueError):  # not every stream has an fd
@@ -240,7 +463,7 @@ class RecordingFile:
 
     def finish(self, *, fsync: bool) -> None:
         """Summary and index, close, rename ``.part`` -> ``.mcap``."""
-        self.writer.finish()  # type: ignore[no-untyped-call]
+        self.writer.finish()
         self.stream.flush()
         if fsync:
             with contextlib.suppress(OSError, ValueError):
