@@ -648,6 +648,18 @@ class AutopilotLink:
         if self._target_system is None:
             self._target_system = src_sys
             _logger.info("autopilot learned: sysid %d component %d", src_sys, src_comp)
+        if (
+            self._target_component is None
+            and src_sys == self._target_system
+            and msg.autopilot == dialect.MAV_AUTOPILOT_ARDUPILOTMEGA
+            and self._cfg.obstacle_distance.enabled
+            and self._cfg.obstacle_distance_3d.enabled
+        ):
+            _logger.warning(
+                "ArduPilot with both [mavlink.obstacle_distance] and [mavlink.obstacle_distance_3d]"
+                " enabled: its MAVLink proximity backend lets OBSTACLE_DISTANCE clear the 3-D "
+                "scan's sectors; enable only obstacle_distance_3d (docs/mavlink.md)"
+            )
         if src_sys == self._target_system and src_comp == self._target_component:
             self._pin_autopilot_address()
         if src_sys == self._target_system and self._target_component is None:
