@@ -192,7 +192,7 @@ def _pipeline(
     """Solve rows; returns the final row state and the s=4 widening terms (Δx, Δy, Δz, Δang²)."""
     inv_n = 1.0 / n
     tol = LM_TOLERANCE * sigma_m * sigma_m
-    starts, _ = _starts(xp, g, y, m, inv_n, w_max)
+    starts, real = _starts(xp, g, y, m, inv_n, w_max)
     best, best_cost = _best_start(xp, g, y, m, inv_n, starts)
     ux, uy, uz, w = best
     cost = best_cost
@@ -222,19 +222,31 @@ def _pipeline(
         ys = [sub.take(v) for v in y]
         ms = [sub.take(v) for v in m]
         ins = sub.take(inv_n)
-        # A closed-form root that fits exactly (cost ≈ 0) is one of the two exact solutions:
-        # nothing to refine. Other candidates, and the plane wave unless both roots are exact,
-        # go through LM.
+        # With real roots of the quadratic, a root that fits exactly (cost ≈ 0) is one of the
+        # two TDoA solutions and needs no refinement; a real root that does not fit is a
+        # spurious root of the squared equations (a negative range) and is no candidate.
+        # Without real roots (noise), LM refines the better vertex candidate. The plane-wave
+        # start is refined and kept as a candidate unless an exact root exists.
         sub_starts = [tuple(sub.take(v) for v in st) for st in starts]
+        real4 = sub.take(real)
         cands = []
         exact = []
         for st in sub_starts:
             c0 = k.residuals(xp, g, ys, ms, ins, *st)[1]
             cands.append((st[0], st[1], st[2], st[3], c0))
             exact.append(c0 < 1e-6 * sigma2)
-        both = exact[1] & exact[2]
-        for j, st in enumerate(sub_starts):
-            sub2 = Subset(xp, xp.logical_not(both if j == 0 else exact[j]))
+        any_exact = exact[1] | exact[2]
+        vertex_first = cands[1][4] <= cands[2][4]
+        refine = (
+            (xp.logical_not(any_exact), 0, sub_starts[0]),
+            (
+                xp.logical_not(real4),
+                1,
+                tuple(xp.where(vertex_first, sub_starts[1][q], sub_starts[2][q]) for q in range(4)),
+            ),
+        )
+        for cond, j, st in refine:
+            sub2 = Subset(xp, cond)
             if sub2.empty:
                 continue
             res = k.levenberg_marquardt(
@@ -249,9 +261,10 @@ def _pipeline(
                 tol,
             )
             cands[j] = tuple(sub2.put(a, b) for a, b in zip(cands[j], res, strict=True))
-        # both roots exact: the plane wave is no candidate (it would only duplicate a root)
-        cands[0] = tuple(xp.where(both, cands[1][q], cands[0][q]) for q in range(5))
         keys = [c[4] / sigma2 for c in cands]
+        keys[0] = xp.where(any_exact, 1e300, keys[0])
+        keys[1] = xp.where(exact[1] | xp.logical_not(real4), keys[1], 1e300)
+        keys[2] = xp.where(exact[2], keys[2], 1e300)
         pick, _, alt = _choose(xp, cands, keys, True)
         ux = sub.put(ux, pick[0])
         uy = sub.put(uy, pick[1])
