@@ -395,6 +395,7 @@ class AutopilotLink:
             finally:
                 for t in (lost, stopping):
                     t.cancel()
+                await asyncio.gather(lost, stopping, return_exceptions=True)
                 route.transport = None
                 self._fold_transport_counters(route, transport)
                 transport.close()
