@@ -1,7 +1,7 @@
 """Simulator throughput: vectorised arrivals for campaigns, and the swarm + board frame path.
 
-Run: ``.venv/bin/python benchmarks/bench_sim.py [--quick]``. Prints medians of 3 runs (the
-machine is shared: quote ratios and medians, re-run near a target).
+Run: ``.venv/bin/python benchmarks/bench_sim.py [--quick]``. Prints the median CPU time of 3
+runs (single-threaded numpy; the machine is shared: re-run near a target).
 """
 
 from __future__ import annotations
@@ -22,11 +22,13 @@ from uwb_companion.sim.swarm import Swarm
 
 
 def _median_s(fn: Callable[[], object], runs: int = 3) -> float:
+    """Median CPU time of this process (``time.process_time``): on a shared, loaded machine
+    the wall time mostly measures the other processes."""
     times = []
     for _ in range(runs):
-        t = time.perf_counter()
+        t = time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
+        times.append(time.process_time() - t)
     return statistics.median(times)
 
 
@@ -46,7 +48,7 @@ def main() -> None:
         ),
         "measured + orientation bias 9": noise_model("dw1000-measured", orientation_bias_ticks=9.0),
     }
-    print(f"simulate_arrivals_s, {n} packets x 5 receivers (median of 3):")
+    print(f"simulate_arrivals_s, {n} packets x 5 receivers (median CPU time of 3):")
     for name, m in models.items():
         dt = _median_s(partial(simulate_arrivals_s, e, rx, m, rng))
         print(f"  {name:<38} {dt:6.3f} s  = {n / dt / 1e6:5.2f} M packets/s")
@@ -65,7 +67,7 @@ def main() -> None:
         print(
             f"swarm + board ({'FD' if fd else 'classic'}), 50 neighbours x 20 Hz, {seconds:g} s "
             f"sim, 10 ms steps: {packets} packets in {dt:.2f} s = {packets / dt:,.0f} packets/s "
-            f"({seconds / dt:.1f}x real time)"
+            f"({seconds / dt:.1f}x real time, CPU)"
         )
 
 

@@ -23,7 +23,8 @@ Our drone: ``static`` (level, facing north), ``hover`` (a few cm and a few degre
 
 Emissions: each neighbour emits at ``rate_hz`` with interval jitter ``rate_jitter`` and a random
 phase; seq numbers count every emission (u8). With ``collisions``, two packets starting less than
-``frame_time_us`` apart are both lost (pure ALOHA, no capture).
+``frame_time_us`` apart are both lost (pure ALOHA, no capture); our own beacons
+(:meth:`Swarm.set_own_beacon`, the board's BEACON_CONFIG interval) take part in that.
 
 Determinism: the trajectories and emission schedules come from per-neighbour generators, so
 they do not depend on how :meth:`Swarm.advance` is chunked; the arrival noise is drawn per call
