@@ -226,7 +226,7 @@ def _pipeline(
         # two TDoA solutions and needs no refinement; a real root that does not fit is a
         # spurious root of the squared equations (a negative range) and is no candidate.
         # Without real roots (noise), LM refines the better vertex candidate. The plane-wave
-        # start is refined and kept as a candidate unless an exact root exists.
+        # start is always refined: often the far-field candidate the rule below prefers.
         sub_starts = [tuple(sub.take(v) for v in st) for st in starts]
         real4 = sub.take(real)
         cands = []
@@ -235,10 +235,9 @@ def _pipeline(
             c0 = k.residuals(xp, g, ys, ms, ins, *st)[1]
             cands.append((st[0], st[1], st[2], st[3], c0))
             exact.append(c0 < 1e-6 * sigma2)
-        any_exact = exact[1] | exact[2]
         vertex_first = cands[1][4] <= cands[2][4]
+        cands[0] = k.levenberg_marquardt(xp, g, ys, ms, ins, sub_starts[0], w_max, MAX_ITER, tol)
         refine = (
-            (xp.logical_not(any_exact), 0, sub_starts[0]),
             (
                 xp.logical_not(real4),
                 1,
@@ -262,7 +261,6 @@ def _pipeline(
             )
             cands[j] = tuple(sub2.put(a, b) for a, b in zip(cands[j], res, strict=True))
         keys = [c[4] / sigma2 for c in cands]
-        keys[0] = xp.where(any_exact, 1e300, keys[0])
         keys[1] = xp.where(exact[1] | xp.logical_not(real4), keys[1], 1e300)
         keys[2] = xp.where(exact[2], keys[2], 1e300)
         pick, _, alt = _choose(xp, cands, keys, True)
