@@ -4,6 +4,8 @@ Stage: pure helper of the tracker. Samples arrive from the autopilot link (host 
 packets are placed in the local frame with our attitude and position *at the packet's time*, so
 a yawing or tilting drone does not smear its tracks:
 
+Non-finite or absurd samples (beyond 10 000 km, a zero quaternion) are refused.
+
 - attitude: slerp between the two samples around the time; held at the ends (no extrapolation);
 - position: linear between samples; beyond the newest, extrapolated with its velocity for at most
   ``_MAX_EXTRAPOLATION_NS``, then held; before the oldest, held;
@@ -29,6 +31,9 @@ __all__ = ["AltitudeHistory", "AttitudeHistory", "PositionHistory"]
 
 _MAX_EXTRAPOLATION_NS: Final = 250_000_000
 _MAX_SAMPLES: Final = 4096
+_MAX_POSITION_M: Final = 1e7
+"""Positions and altitudes beyond this (10 000 km) are refused as nonsense."""
+_MAX_SPEED_M_S: Final = 1e4
 
 
 class _Series:
@@ -100,10 +105,13 @@ class AttitudeHistory:
     def push(self, s: AttitudeSample) -> bool:
         """Add a sample; ``False`` (refused) when it is not a finite, non-zero quaternion."""
         q = np.asarray(s.q_body_to_ned, dtype=np.float64)
-        n = float(np.linalg.norm(q)) if q.shape == (4,) else math.nan
-        if not math.isfinite(n) or n < 1e-6:
+        if q.shape != (4,) or not bool(np.all(np.isfinite(q))):
             return False
-        self._series.insert(s.host_time_ns, q / n)
+        scale = float(np.max(np.abs(q)))
+        if not scale > 1e-6:
+            return False
+        q = q / scale
+        self._series.insert(s.host_time_ns, q / float(np.linalg.norm(q)))
         return True
 
     def quaternion(self, t_ns: int) -> Float64Array:  # (4,)
@@ -141,7 +149,9 @@ class PositionHistory:
         v = np.array([*s.position_ned_m, *s.velocity_ned_m_s], dtype=np.float64)
         if v.shape != (6,) or not np.all(np.isfinite(v[:3])):
             return False
-        v[3:] = np.where(np.isfinite(v[3:]), v[3:], 0.0)
+        if float(np.max(np.abs(v[:3]))) > _MAX_POSITION_M:
+            return False
+        v[3:] = np.where(np.isfinite(v[3:]) & (np.abs(v[3:]) < _MAX_SPEED_M_S), v[3:], 0.0)
         self._series.insert(s.host_time_ns, v)
         return True
 
@@ -178,7 +188,7 @@ class AltitudeHistory:
 
     def push(self, s: AltitudeSample) -> bool:
         """Add a sample; ``False`` when it is not finite."""
-        if not math.isfinite(s.altitude_m):
+        if not math.isfinite(s.altitude_m) or abs(s.altitude_m) > _MAX_POSITION_M:
             return False
         self._series.insert(s.host_time_ns, np.array([s.altitude_m]))
         return True

@@ -57,6 +57,10 @@ _logger = logging.getLogger(__name__)
 _OUT_OF_ORDER_NS: Final = 100_000_000
 """A packet older than its track's state by up to this is fused at the state's time."""
 _ALTITUDE_MAX_GAP_NS: Final = 1_000_000_000
+_MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
+"""A larger angular std is clipped to this: such a direction says almost nothing."""
+_MAX_VAR_M2: Final = 1e8
+_MAX_RANGE_M: Final = 1e6
 _COUNTERS: Final = (
     "packets",
     "fused",
@@ -68,6 +72,7 @@ _COUNTERS: Final = (
     "skipped_not_ok",
     "skipped_invalid",
     "range_too_short",
+    "range_too_long",
     "out_of_order",
     "created",
     "reinitialised",
@@ -257,25 +262,29 @@ class Tracker:
     def _measurement(self, sol: Solutions, i: int, t_ns: int) -> _Measurement | None:
         """The packet's measurement in local NED, or ``None`` when its values are unusable."""
         d = np.asarray(sol.direction[i], dtype=np.float64)
+        if d.shape != (3,) or not _bounded(d, 2.0):
+            return None
         nd = float(np.linalg.norm(d))
-        if d.shape != (3,) or not math.isfinite(nd) or not 0.5 < nd < 1.5:
+        if not 0.5 < nd < 1.5:
             return None
         u_body = d / nd
         basis_body = mx.tangent_basis(u_body)
         cov = np.asarray(sol.covariance_m2[i], dtype=np.float64)
         rng = float(sol.range_m[i])
-        cov_ok = cov.shape == (3, 3) and bool(np.all(np.isfinite(cov)))
+        if not 0.0 < rng < _MAX_RANGE_M:
+            rng = math.nan
+        cov_ok = cov.shape == (3, 3) and _bounded(cov, _MAX_VAR_M2)
         ang: Float64Array | None = None
         if self._cfg.direction_noise == "full" and cov_ok and math.isfinite(rng) and rng > 0.0:
             a = basis_body.T @ cov @ basis_body / rng**2
             a = 0.5 * (a + a.T)
-            if _is_pd(a):
-                ang = a
+            if bool(np.all(np.isfinite(a))) and _is_pd(a):
+                ang = a if np.trace(a) < 2 * _MAX_ANGLE_STD_RAD**2 else None
         if ang is None:
             s = float(sol.angle_std_rad[i])
             if not math.isfinite(s) or s <= 0.0:
                 return None
-            ang = np.eye(2) * s * s
+            ang = np.eye(2) * min(s, _MAX_ANGLE_STD_RAD) ** 2
         ang = ang + np.eye(2) * self._floor2
         Rb = self._attitude.matrix(t_ns)
         pos_ned: Float64Array | None = None
@@ -283,11 +292,14 @@ class Tracker:
         if bool(sol.range_valid[i]) and cov_ok:
             pos = np.asarray(sol.position_m[i], dtype=np.float64)
             c = 0.5 * (cov + cov.T)
-            if pos.shape == (3,) and bool(np.all(np.isfinite(pos))) and _is_pd(c):
-                if float(np.linalg.norm(pos)) < self._cfg.range_prior_min_m:
+            if pos.shape == (3,) and _bounded(pos, _MAX_RANGE_M) and _is_pd(c):
+                r_pos = float(np.linalg.norm(pos))
+                if r_pos < self._cfg.range_prior_min_m:
                     # Closer than any neighbour can be: the spurious root inside the array
                     # (4 receivers or noise), with a covariance far too small. Direction only.
                     self._counters["range_too_short"] += 1
+                elif r_pos > 2.0 * self._cfg.range_prior_max_m or np.trace(c) > _MAX_VAR_M2:
+                    self._counters["range_too_long"] += 1
                 else:
                     pos_ned = Rb @ pos
                     cov_ned = Rb @ c @ Rb.T
@@ -474,7 +486,14 @@ class Tracker:
         )
 
 
+def _bounded(a: Float64Array, limit: float) -> bool:
+    """Every element finite and within ``±limit`` (checked before any arithmetic)."""
+    return bool(np.all(np.isfinite(a))) and float(np.max(np.abs(a))) <= limit
+
+
 def _is_pd(a: Float64Array) -> bool:
+    if not bool(np.all(np.isfinite(a))):
+        return False
     try:
         np.linalg.cholesky(a)
     except np.linalg.LinAlgError:
