@@ -164,7 +164,7 @@ def _mcap_run() -> None:
         t0 = time.perf_counter()
         path = record_sweep(Path(d), sweep_config(neighbours=3), off_m, duration_s=60.0)
         t1 = time.perf_counter()
-        sets, _, _ = _read_sets([path], 0x300, 20_000_000)
+        sets, _, _, _ = _read_sets([path], 0x300, 20_000_000)
         arr = arrays_of(sets, 5)
         t2 = time.perf_counter()
         t = (arr.host_time_ns - arr.host_time_ns[0]) * 1e-9

@@ -115,3 +115,16 @@ def test_refuses_an_empty_recording(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_missing_input_is_an_error(tmp_path: Path) -> None:
     assert _run(["calibrate", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")]) == 1
+
+
+def test_several_recordings_with_overlapping_clocks(
+    sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the same run twice: host times overlap, so direction windows must stay per recording
+    out = tmp_path / "o.toml"
+    code = _run(["calibrate", str(sweep), str(sweep), "--mode", "self", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "read 2 recording(s)" in text
+    assert "(input 1)" in text
+    assert np.max(np.abs(_offsets(out) - TRUE_REL)) < 3.0

@@ -39,6 +39,7 @@ structure: it does not depend on units.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
@@ -753,6 +754,8 @@ def _best_of_mirrors(
     u, _ = prob.directions(first.state)
     best, best_scale = first, _fit_scale(prob, first)
     s_first = best_scale
+    same_basin = 3.0 * opts.max_offset_std_ticks
+    short = dataclasses.replace(opts, max_iterations=min(12, opts.max_iterations))
     for b in _mirror_shifts(u[used], prob.emitter_index[used]):
         st = first.state.copy()
         ub = st.ub - b[None, :]
@@ -760,13 +763,15 @@ def _best_of_mirrors(
         st.wb = st.wb - np.sum(st.wb * st.ub, axis=1, keepdims=True) * st.ub
         o = st.offsets - (st.receivers @ b) / TICK_M
         st.offsets = o - o[0]
-        cand = _fit(prob, st, opts)
+        # a short fit first: a start that falls back into the first basin is dropped cheaply
+        cand = _fit(prob, st, short)
+        if float(np.max(np.abs(cand.state.offsets - first.state.offsets))) < same_basin:
+            continue
+        cand = _fit(prob, cand.state, opts)
+        if float(np.max(np.abs(cand.state.offsets - first.state.offsets))) < same_basin:
+            continue
         sc = _fit_scale(prob, cand)
-        if (
-            abs(sc - s_first) < _AMBIGUOUS * min(sc, s_first)
-            and float(np.max(np.abs(cand.state.offsets - first.state.offsets)))
-            > 3.0 * opts.max_offset_std_ticks
-        ):
+        if abs(sc - s_first) < _AMBIGUOUS * min(sc, s_first):
             cond = _jacobi_condition(first.reduced)
             raise CalibrationError(
                 "the data cannot determine the offsets: two mirrored solutions (emitter "

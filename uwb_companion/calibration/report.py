@@ -90,6 +90,11 @@ def offsets_toml(result: CalibrationResult, *, positions: bool, inputs: list[str
     return "\n".join(out)
 
 
+def _emitter_name(key: int) -> str:
+    """Emitter keys above 0xFFFF are ``recording << 16 | emitter_id`` (several inputs)."""
+    return f"{key & 0xFFFF} (input {key >> 16})" if key > 0xFFFF else str(key)
+
+
 def format_report(result: CalibrationResult, *, positions: bool) -> str:
     """A human-readable report for the terminal."""
     s = result.offsets_ticks.shape[0]
@@ -127,7 +132,7 @@ def format_report(result: CalibrationResult, *, positions: bool) -> str:
         lines.append(
             "estimated range per emitter (m): "
             + ", ".join(
-                f"{k}: {v:.1f}" if math.isfinite(v) else f"{k}: far"
+                f"{_emitter_name(k)}: {v:.1f}" if math.isfinite(v) else f"{_emitter_name(k)}: far"
                 for k, v in result.emitter_ranges_m.items()
             )
         )

@@ -121,24 +121,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _read_sets(
     paths: list[Path], base_id: int, head_timeout_ns: int
-) -> tuple[list[ArrivalSet], int, dict[str, int]]:
+) -> tuple[list[ArrivalSet], list[int], int, dict[str, int]]:
+    """Arrival sets of every recording (assembled as the daemon does), the index of the file
+    each came from, the host time of the first CAN frame, and the assembler's counters."""
     from uwb_companion.io.mcap_source import read_can_frames
 
     sets: list[ArrivalSet] = []
+    source: list[int] = []
     first_ns: int | None = None
     counters: dict[str, int] = {}
-    for p in paths:
+    for k, p in enumerate(paths):
         asm = Assembler(base_id=base_id, head_timeout_ns=head_timeout_ns)
         last = 0
+        got: list[ArrivalSet] = []
         for fr in read_can_frames(p):
             if first_ns is None:
                 first_ns = fr.host_time_ns
             last = fr.host_time_ns
-            sets.extend(e for e in asm.push(fr) if isinstance(e, ArrivalSet))
-        sets.extend(e for e in asm.flush(last + head_timeout_ns + 1) if isinstance(e, ArrivalSet))
-        for k, v in asm.counters().items():
-            counters[k] = counters.get(k, 0) + int(v)
-    return sets, (first_ns if first_ns is not None else 0), counters
+            got.extend(e for e in asm.push(fr) if isinstance(e, ArrivalSet))
+        got.extend(e for e in asm.flush(last + head_timeout_ns + 1) if isinstance(e, ArrivalSet))
+        sets.extend(got)
+        source.extend([k] * len(got))
+        for name, v in asm.counters().items():
+            counters[name] = counters.get(name, 0) + int(v)
+    return sets, source, (first_ns if first_ns is not None else 0), counters
 
 
 def _read_truth(paths: list[Path]) -> list[dict[str, Any]]:
@@ -172,11 +178,12 @@ def run(args: argparse.Namespace) -> int:
     for p in paths:
         if not p.is_file():
             raise SourceError(f"{p}: no such recording")
-    sets, start_ns, counters = _read_sets(
+    sets, source, start_ns, counters = _read_sets(
         paths, cfg.can.base_id, int(cfg.board.head_timeout_ms * 1e6)
     )
     if args.emitter:
         keep = set(args.emitter)
+        source = [k for k, a in zip(source, sets, strict=True) if a.emitter_id in keep]
         sets = [a for a in sets if a.emitter_id in keep]
     print(
         f"read {len(paths)} recording(s): {counters.get('frames', 0)} CAN frames, "
@@ -215,7 +222,16 @@ def run(args: argparse.Namespace) -> int:
         max_offset_std_ticks=args.max_std_ticks,
     )
     try:
-        result = _calibrate(mode, arrays, receivers, emitters, initial, opts, args)
+        result = _calibrate(
+            mode,
+            arrays,
+            np.asarray(source, dtype=np.int64),
+            receivers,
+            emitters,
+            initial,
+            opts,
+            args,
+        )
     except CalibrationError as exc:
         print(f"uwb-companion calibrate: refused: {exc}", file=sys.stderr)
         print(f"condition number: {exc.condition_number:.3g}", file=sys.stderr)
@@ -298,6 +314,7 @@ def _survey(
 def _calibrate(
     mode: str,
     arrays: ArrivalArrays,
+    source: np.ndarray[Any, np.dtype[np.int64]],
     receivers: np.ndarray[Any, np.dtype[np.float64]],
     emitters: np.ndarray[Any, np.dtype[np.float64]] | None,
     initial: np.ndarray[Any, np.dtype[np.float64]],
@@ -310,12 +327,15 @@ def _calibrate(
         return calibrate_surveyed(
             arrays.ticks, receivers, emitters, initial_offsets_ticks=initial, options=opts
         )
+    # Recordings of different runs may overlap in host time: direction windows and ranges are
+    # per (recording, emitter), keyed recording << 16 | emitter_id.
     t0 = int(arrays.host_time_ns.min())
+    times_s = (arrays.host_time_ns - t0).astype(np.float64) * 1e-9
     return calibrate_self(
         arrays.ticks,
         receivers,
-        emitter_ids=arrays.emitter_ids,
-        times_s=(arrays.host_time_ns - t0).astype(np.float64) * 1e-9,
+        emitter_ids=(source << 16) | arrays.emitter_ids,
+        times_s=times_s,
         window_s=args.window_s,
         range_model=args.range_model,
         initial_offsets_ticks=initial,
