@@ -193,22 +193,17 @@ def _pipeline(
     inv_n = 1.0 / n
     tol = LM_TOLERANCE * sigma_m * sigma_m
     starts, real = _starts(xp, g, y, m, inv_n, w_max)
-    best, best_cost = _best_start(xp, g, y, m, inv_n, starts)
-    ux, uy, uz, w = best
-    cost = best_cost
+    ux, uy, uz, w = starts[0]
+    cost = 0.0 * n
     sub = Subset(xp, n >= 5.0)
     if not sub.empty:
-        res5 = k.levenberg_marquardt(
-            xp,
-            g,
-            [sub.take(v) for v in y],
-            [sub.take(v) for v in m],
-            sub.take(inv_n),
-            tuple(sub.take(v) for v in best),
-            w_max,
-            MAX_ITER,
-            tol,
+        ys = [sub.take(v) for v in y]
+        ms = [sub.take(v) for v in m]
+        ins = sub.take(inv_n)
+        best, _ = _best_start(
+            xp, g, ys, ms, ins, tuple(tuple(sub.take(v) for v in st) for st in starts)
         )
+        res5 = k.levenberg_marquardt(xp, g, ys, ms, ins, best, w_max, MAX_ITER, tol)
         ux, uy, uz, w, cost = (
             sub.put(a, b) for a, b in zip((ux, uy, uz, w, cost), res5, strict=True)
         )
@@ -229,14 +224,13 @@ def _pipeline(
         # start is always refined: often the far-field candidate the rule below prefers.
         sub_starts = [tuple(sub.take(v) for v in st) for st in starts]
         real4 = sub.take(real)
-        cands = []
-        exact = []
-        for st in sub_starts:
+        cands = [k.levenberg_marquardt(xp, g, ys, ms, ins, sub_starts[0], w_max, MAX_ITER, tol)]
+        exact = [real4 & xp.logical_not(real4)]
+        for st in sub_starts[1:]:
             c0 = k.residuals(xp, g, ys, ms, ins, *st)[1]
             cands.append((st[0], st[1], st[2], st[3], c0))
             exact.append(c0 < 1e-6 * sigma2)
         vertex_first = cands[1][4] <= cands[2][4]
-        cands[0] = k.levenberg_marquardt(xp, g, ys, ms, ins, sub_starts[0], w_max, MAX_ITER, tol)
         refine = (
             (
                 xp.logical_not(real4),
