@@ -20,6 +20,7 @@ Figures vary with the machine and its load (2 shared cores here): quote medians 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import statistics
@@ -127,36 +128,53 @@ def _pct(v: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(v), q))
 
 
-def bench_paced_and_stall(duration_s: float) -> None:
+def bench_paced_and_stall(duration_s: float, rounds: int = 5) -> None:
+    """Alternating windows (the machine's load varies): idle recorder, then recording at the
+    target rate; per round the p99 of the workload overrun in each; the added stall is the
+    median over rounds of (recording p99 + record_step p99 - idle p99)."""
     steps = _steps(500)
     work_s = 0.0002
+    win = duration_s / rounds
+    us = 1e6
+    added_p99: list[float] = []
+    written = dropped = qmax = 0
+    all_calls: list[float] = []
     with tempfile.TemporaryDirectory() as d:
-        # Baseline: the same loop with a disabled recorder.
         off = Recorder(_cfg(Path(d), enabled=False), {})
         off.start()
-        _, base_works = _paced(off, steps, TARGET_MSGS_S, duration_s / 2, work_s)
         rec = Recorder(_cfg(Path(d)), {})
         rec.start()
         time.sleep(0.2)
-        calls, works = _paced(rec, steps, TARGET_MSGS_S, duration_s, work_s)
+        for r in range(rounds):
+            _, base = _paced(off, steps, TARGET_MSGS_S, win, work_s)
+            calls, works = _paced(rec, steps, TARGET_MSGS_S, win, work_s)
+            while rec.queue_depth() > 0:
+                time.sleep(0.01)
+            b99 = _pct([w - work_s for w in base], 99)
+            r99 = _pct([w - work_s for w in works], 99)
+            c99 = _pct(calls, 99)
+            added_p99.append(r99 + c99 - b99)
+            all_calls.extend(calls)
+            print(
+                f"  round {r}: load {os.getloadavg()[0]:.1f}, idle p99 {b99 * us:.0f} us, "
+                f"recording p99 {r99 * us:.0f} us, record_step p99 {c99 * us:.0f} us, "
+                f"{len(calls) * _msgs(steps[0]) / win:,.0f} msgs/s offered"
+            )
         c = rec.counters()
+        written, dropped, qmax = c["written"], c["dropped_queue_full"], c["queue_max"]
         rec.close()
     print(
-        f"record, paced at {TARGET_MSGS_S:,} msgs/s for {duration_s:.0f} s: written "
-        f"{c['written']:,}, dropped {c['dropped_queue_full']}, max queue {c['queue_max']:,} msgs"
+        f"record, paced at {TARGET_MSGS_S:,} msgs/s ({rounds} x {win:.1f} s): written "
+        f"{written:,}, dropped {dropped}, max queue {qmax:,} msgs"
     )
-    us = 1e6
     print(
-        f"record_step call: p50 {_pct(calls, 50) * us:.1f} us, p99 {_pct(calls, 99) * us:.1f} us,"
-        f" max {max(calls) * us:.0f} us"
+        f"record_step call: p50 {_pct(all_calls, 50) * us:.1f} us, p99 "
+        f"{_pct(all_calls, 99) * us:.1f} us, max {max(all_calls) * us:.0f} us"
     )
-    added = [w - work_s for w in works]
-    base = [w - work_s for w in base_works]
     print(
-        f"control-loop stall (200 us workload overrun): idle p99 {_pct(base, 99) * us:.0f} us;"
-        f" recording p99 {_pct(added, 99) * us:.0f} us, p99.9 {_pct(added, 99.9) * us:.0f} us,"
-        f" max {max(added) * us:.0f} us; added p99 "
-        f"{(_pct(added, 99) + _pct(calls, 99) - _pct(base, 99)) * 1e3:.3f} ms"
+        f"added control-path stall p99 (median of rounds): "
+        f"{statistics.median(added_p99) * 1e3:.3f} ms (best round "
+        f"{min(added_p99) * 1e3:.3f} ms, worst {max(added_p99) * 1e3:.3f} ms)"
     )
 
 
@@ -172,6 +190,12 @@ def bench_replay(quick: bool) -> None:
         print(
             f"replay, full pipeline: {s.arrival_sets / s.wall_s:,.0f} packets/s "
             f"({s.arrival_sets} packets, {s.steps} steps, {s.wall_s:.2f} s; solver+tracker bound)"
+        )
+        no_trk = dataclasses.replace(cfg, tracker=dataclasses.replace(cfg.tracker, enabled=False))
+        s = replay([path], no_trk, out=Path(d) / "out2.mcap")
+        print(
+            f"replay, tracker disabled: {s.arrival_sets / s.wall_s:,.0f} packets/s "
+            f"({s.arrival_sets} packets, {s.wall_s:.2f} s; solver bound)"
         )
         # The replay machinery alone: read /uwb/can, decode, regroup by step, write every
         # derived channel (the recorded StepOutputs stand in for the pipeline's).

@@ -236,6 +236,8 @@ class McapFile:
     ) -> Iterator[RecordedMessage]:
         if op == _OP_CHUNK:
             self.chunks += 1
+            if wanted is not None and not wanted:
+                return  # metadata only: no need to decompress
             chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
             data = self._chunk_records(chunk, offset)
             if data is not None:
@@ -284,7 +286,7 @@ def read_can_frames(path: str | os.PathLike[str]) -> Iterator[RawCanFrame]:
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
-    """The metadata records of a recording (they sit at its start; stops at the first chunk)."""
+    """The metadata records of a recording (chunks are skipped, not decompressed)."""
     mf = McapFile(path)
     it = mf.messages(topics=())
     for _ in it:
