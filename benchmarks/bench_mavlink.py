@@ -4,6 +4,8 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
 
 1. encode + send: OBSTACLE_DISTANCE_3D built from a Track, packed by the generated dialect and
    written to a UDP loopback socket, one core (target >= 20,000 messages/s), unsigned and signed;
+   and through the whole AutopilotLink output path (scheduler, builders, pack, counters, UDP)
+   with 500 neighbours in view and an unlimited budget;
 2. latency from a Track handed to the scheduler to its bytes read back from loopback (median,
    p99), through the same path the link uses (OutputScheduler.poll -> pack -> UdpTransport);
 3. what a 921,600-baud serial link allows (bytes per message, neighbours per cycle);
@@ -31,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig, ObstacleDistance3dConfig
 from uwb_companion.io.transports import UdpTransport, parse_url
+from uwb_companion.model import Track
 from uwb_companion.outputs import OutputScheduler, dialect, obstacle_distance_3d
 from uwb_companion.outputs.scheduler import wire_size_max
 
@@ -61,6 +64,37 @@ def encode_send_rate(n: int, *, signed: bool) -> float:
     rx.close()
     tx.close()
     return n / dt
+
+
+async def link_path_rate(cycles: int) -> float:
+    from uwb_companion.io.mavlink_link import AutopilotLink, NullEvents
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    url = f"udpout:127.0.0.1:{rx.getsockname()[1]}"
+    cfg = dataclasses.replace(MavlinkConfig(url=url, system_id=1), link_budget_bytes_s=1e9)
+    tracks = [make_track(i, (1.0 + 0.05 * i, 0.3, 0.0)) for i in range(500)]
+
+    class Source:
+        def tracks(self, now_ns: int) -> list[Track]:
+            del now_ns
+            return tracks  # already fresh: host_time_ns set below
+
+    link = AutopilotLink(cfg, Source(), NullEvents())
+    tr = UdpTransport(parse_url(url), lambda _b: None)
+    await tr.open()
+    link._main.transport = tr  # noqa: SLF001 - drive the output path without the tick loop
+    now = time.monotonic_ns()
+    t0 = time.perf_counter()
+    for _ in range(cycles):
+        now += 50 * MS
+        for i, t in enumerate(tracks):
+            tracks[i] = dataclasses.replace(t, host_time_ns=now)
+        link._run_outputs(now)  # noqa: SLF001
+    dt = time.perf_counter() - t0
+    tr.close()
+    rx.close()
+    return link.counters()["tx_messages"] / dt
 
 
 async def latency(n: int) -> tuple[float, float]:
@@ -174,6 +208,8 @@ def main() -> int:
             f"  {'signed  ' if signed else 'unsigned'}: median {statistics.median(runs):,.0f} "
             f"messages/s (target >= 20,000)"
         )
+    rate = asyncio.run(link_path_rate(10 if args.quick else 40))
+    print(f"  whole AutopilotLink output path, 500 neighbours: {rate:,.0f} messages/s")
     med, p99 = asyncio.run(latency(500 if args.quick else 5000))
     print(
         "2. Track -> bytes on the wire (poll + build + pack + UDP): "

@@ -29,7 +29,7 @@ from typing import Final
 import numpy as np
 
 from uwb_companion.config import ObstacleDistance3dConfig, ObstacleDistanceConfig
-from uwb_companion.model import Float64Array, Track
+from uwb_companion.model import Track
 from uwb_companion.outputs import _dialect as dialect
 
 __all__ = [
@@ -67,9 +67,17 @@ _U16_UNKNOWN: Final = 65535
 _REL_MARGIN: Final = 1e-5
 
 
+def _xyz(track: Track) -> tuple[float, float, float]:
+    x, y, z = track.position_body_m.tolist()
+    return (float(x), float(y), float(z))
+
+
 def track_is_finite(track: Track) -> bool:
     """True when the position and range can be sent (no NaN or inf)."""
-    return bool(np.all(np.isfinite(track.position_body_m))) and math.isfinite(track.range_m)
+    x, y, z = _xyz(track)
+    return (
+        math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(track.range_m)
+    )
 
 
 def conservative_distance_m(track: Track, k_sigma: float, min_distance_m: float) -> float:
@@ -108,21 +116,27 @@ def obstacle_distance_3d(
     The vector points at the neighbour (body FRD) with length ``max(r - k·σ_r, min)``;
     ``obstacle_id`` is the neighbour id. ``None`` also for a non-finite track.
     """
-    if not track_is_finite(track):
+    x, y, z = _xyz(track)
+    n = math.sqrt(x * x + y * y + z * z)
+    if not (math.isfinite(n) and math.isfinite(track.range_m)):
         return None
     d = conservative_distance_m(track, cfg.k_sigma, cfg.min_distance_m)
     if d > cfg.max_distance_m:
         return None
     d = _clip_in_range(d, cfg.min_distance_m, cfg.max_distance_m)
-    u: Float64Array = track.direction_body
+    if n > 0.0:
+        scale = d / n
+        ux, uy, uz = x * scale, y * scale, z * scale
+    else:  # no direction: straight ahead, as Track.direction_body does
+        ux, uy, uz = d, 0.0, 0.0
     return dialect.MAVLink_obstacle_distance_3d_message(
         time_boot_ms=int(time_boot_ms) & 0xFFFFFFFF,
         sensor_type=dialect.MAV_DISTANCE_SENSOR_UNKNOWN,
         frame=dialect.MAV_FRAME_BODY_FRD,
         obstacle_id=int(track.emitter_id) & 0xFFFF,
-        x=float(u[0] * d),
-        y=float(u[1] * d),
-        z=float(u[2] * d),
+        x=ux,
+        y=uy,
+        z=uz,
         min_distance=float(cfg.min_distance_m),
         max_distance=float(cfg.max_distance_m),
     )
@@ -173,7 +187,7 @@ def obstacle_distance_bins_cm(tracks: Iterable[Track], cfg: ObstacleDistanceConf
     for t in tracks:
         if not track_is_finite(t):
             continue
-        x, y, z = (float(v) for v in t.position_body_m)
+        x, y, z = _xyz(t)
         rho = math.hypot(x, y)
         elevation_deg = math.degrees(math.atan2(-z, rho))
         if abs(elevation_deg) > cfg.max_elevation_deg:
@@ -220,10 +234,9 @@ def uwb_neighbour(
     track: Track, *, time_usec: int, now_ns: int, autopilot_time: bool
 ) -> dialect.MAVLink_uwb_neighbour_message:
     """UWB_NEIGHBOUR: the full estimate (body FRD) with the covariance's upper triangle."""
-    x, y, z = (float(v) for v in track.position_body_m)
-    c = track.covariance_body_m2
-    cov = [float(c[0, 0]), float(c[0, 1]), float(c[0, 2])]
-    cov += [float(c[1, 1]), float(c[1, 2]), float(c[2, 2])]
+    x, y, z = _xyz(track)
+    c = track.covariance_body_m2.tolist()
+    cov = [c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2]]
     flags = FLAG_TRACKED
     if track.range_valid:
         flags |= FLAG_RANGE_VALID
