@@ -102,12 +102,22 @@ class Mixture:
 
 
 def tangent_basis(u: Float64Array) -> Float64Array:  # (3,) -> (3, 2)
-    """Two orthonormal vectors perpendicular to the unit vector ``u`` (columns)."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, a)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
-    out: Float64Array = np.stack([e1, e2], axis=1)
+    """Two orthonormal vectors perpendicular to the unit vector ``u`` (columns).
+
+    ``e1 = u × a`` normalised with ``a`` the x axis (the y axis when ``u`` is near x), and
+    ``e2 = u × e1``; written out (``np.cross`` costs more than the whole update).
+    """
+    ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
+    if abs(ux) < 0.9:  # a = x: u × a = (0, uz, -uy)
+        e1x, e1y, e1z = 0.0, uz, -uy
+    else:  # a = y: u × a = (-uz, 0, ux)
+        e1x, e1y, e1z = -uz, 0.0, ux
+    n = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    e1x, e1y, e1z = e1x / n, e1y / n, e1z / n
+    e2x = uy * e1z - uz * e1y
+    e2y = uz * e1x - ux * e1z
+    e2z = ux * e1y - uy * e1x
+    out: Float64Array = np.array([[e1x, e2x], [e1y, e2y], [e1z, e2z]])
     return out
 
 
