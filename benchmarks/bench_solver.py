@@ -37,8 +37,9 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.solver.simdata import simulate  # noqa: E402
+from tests.solver.simdata import Packets, simulate  # noqa: E402
 from uwb_companion.geometry import thomson_layout_m  # noqa: E402
+from uwb_companion.model import Float64Array  # noqa: E402
 from uwb_companion.solver import solve  # noqa: E402
 from uwb_companion.solver.bounds import (  # noqa: E402
     QUANTISATION_SIGMA_TICKS,
@@ -81,7 +82,9 @@ CASES = (
 )
 
 
-def _packets(case: Case, n: int, rng: np.random.Generator, miss: float = 0.0):  # type: ignore[no-untyped-def]
+def _packets(
+    case: Case, n: int, rng: np.random.Generator, miss: float = 0.0
+) -> tuple[Float64Array, Packets]:
     rec = thomson_layout_m(case.receivers, case.radius_m)
     p = simulate(
         rng,

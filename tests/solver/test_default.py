@@ -32,11 +32,11 @@ def _assert_rows_equal(a: Solutions, b: Solutions, rows: np.ndarray) -> None:
         )
 
 
-@pytest.mark.parametrize("s", [4, 5, 8])
-def test_rows_do_not_depend_on_their_batch(s: int) -> None:
+@pytest.mark.parametrize(("s", "shift_m"), [(4, 0.0), (5, 0.0), (6, 0.05), (8, 0.0)])
+def test_rows_do_not_depend_on_their_batch(s: int, shift_m: float) -> None:
     """Bit-identical per row: alone (Python-float path), in small and large batches."""
     rng = np.random.default_rng(11)
-    rec = thomson_layout_m(s, 0.25)
+    rec = thomson_layout_m(s, 0.25) + shift_m
     p = simulate(
         rng,
         rec,
