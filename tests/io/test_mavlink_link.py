@@ -579,3 +579,53 @@ async def test_serial_link_on_a_pty() -> None:
     assert link.target_system == 2
     names = {m.get_type() for m in got}
     assert {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= names
+
+
+async def test_timesync_request_flood_is_rate_limited() -> None:
+    port = free_udp_port()
+    link = AutopilotLink(link_cfg(port), Tracks(), Events())
+    peer = Peer(port)
+    try:
+        async with running(link):
+            await pump(peer, 0.5)
+            before = len([m for m in peer.of("TIMESYNC") if m.tc1 != 0 and m.ts1 == 42])
+            for _ in range(200):
+                peer.send(dialect.MAVLink_timesync_message(tc1=0, ts1=42))
+            await pump(peer, 0.3)
+    finally:
+        peer.close()
+    replies = [m for m in peer.of("TIMESYNC") if m.tc1 != 0 and m.ts1 == 42]
+    assert before == 0
+    assert 1 <= len(replies) <= 5
+    assert link.counters()["timesync_replies_suppressed"] >= 190
+
+
+async def test_port_in_use_is_retried_until_free() -> None:
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 0))
+    port = blocker.getsockname()[1]
+    cfg = dataclasses.replace(link_cfg(port), reconnect_backoff_s=0.05, reconnect_backoff_max_s=0.1)
+    link = AutopilotLink(cfg, Tracks(), Events())
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    try:
+        await asyncio.sleep(0.3)
+        assert link.counters()["main.open_failures"] >= 2
+        blocker.close()
+        async with asyncio.timeout(2):
+            while link._main.transport is None:  # noqa: ASYNC110 - polling the link's state
+                await asyncio.sleep(0.01)
+    finally:
+        blocker.close()
+        stop.set()
+        async with asyncio.timeout(5):
+            await task
+    assert link.counters()["main.opens"] == 1
+
+
+@given(st.text(max_size=40))
+def test_parse_url_raises_only_config_error(url: str) -> None:
+    from uwb_companion.io.transports import parse_url
+
+    with contextlib.suppress(ConfigError):
+        parse_url(url)

@@ -6,6 +6,9 @@ import dataclasses
 import tracemalloc
 from collections.abc import Callable
 
+from hypothesis import given
+from hypothesis import strategies as st
+
 from tests.ardupilot_proximity import ProximityMav
 from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig, ObstacleDistanceConfig, UwbNeighbourConfig
@@ -174,3 +177,43 @@ def test_memory_bounded_with_500_neighbours() -> None:
     assert current - first < 100_000  # nothing accumulates with time
     c = sched.counters()
     assert c["dropped_budget_obstacle_distance_3d"] > 0
+
+
+@given(
+    positions=st.lists(
+        st.tuples(st.floats(-80, 80), st.floats(-80, 80), st.floats(-30, 30)),
+        max_size=40,
+    ),
+    stds=st.floats(0.0, 5.0),
+    budget=st.floats(500.0, 100_000.0),
+    steps=st.lists(st.integers(1, 120), min_size=1, max_size=30),
+)
+def test_every_planned_obstacle_is_used_by_ardupilot(
+    positions: list[tuple[float, float, float]], stds: float, budget: float, steps: list[int]
+) -> None:
+    sched = OutputScheduler(cfg(link_budget_bytes_s=budget), start_ns=0)
+    tracks = [
+        make_track(i, p, range_std_m=stds)
+        for i, p in enumerate(positions)
+        if sum(v * v for v in p) > 1e-6
+    ]
+    ap = ProximityMav()
+    t_ms = 1000
+    last_stamp = None
+    for step in steps:
+        t_ms += step
+        t = t_ms * MS
+        live = [dataclasses.replace(x, host_time_ns=t) for x in tracks]
+        out = sched.poll(t, live, time_boot_ms=t_ms, time_usec=t_ms * 1000, autopilot_time=True)
+        od3 = [i for i in out if i.kind is OutputKind.OBSTACLE_DISTANCE_3D]
+        if not od3:
+            continue
+        stamps = {int(i.message.time_boot_ms) for i in od3}
+        assert len(stamps) == 1
+        assert stamps != {last_stamp}
+        last_stamp = stamps.pop()
+        for i in od3:
+            verdict = ap.handle_obstacle_distance_3d(i.message.to_dict(), now_ms=t_ms)
+            assert verdict in ("used", "farther_in_face", "zero_vector")
+            assert (verdict == "zero_vector") == (i.emitter_id is None)
+        assert ap.status(t_ms) == "Good"
