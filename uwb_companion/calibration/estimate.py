@@ -266,6 +266,7 @@ class _Problem:
     prior_receivers: Float64Array  # (s, 3)
     position_prior_m: float
     fit_globals: bool = True
+    noise_scale: float = 10.0  # ticks: the prior is weighted against residuals in these units
     block_matrix: Any = None  # scipy.sparse (B, N) indicator, built in __post_init__
     block_is_identity: bool = False
 
@@ -412,7 +413,9 @@ class _Problem:
         info: Float64Array = np.zeros((g, g))
         grad: Float64Array = np.zeros(g)
         if pos0 >= 0:
-            w = 1.0 / self.position_prior_m**2
+            # the data term is sum w r^2 (ticks^2, robust weights without 1/sigma^2), so the
+            # prior enters as sigma^2 / prior^2 to keep the posterior in proportion
+            w = self.noise_scale**2 / self.position_prior_m**2
             idx = np.arange(pos0, pos0 + 3 * self.s)
             info[idx, idx] = w
             grad[idx] = -w * (st.receivers - self.prior_receivers).ravel()
@@ -592,6 +595,7 @@ def _fit(prob: _Problem, st0: _State, opts: CalibrationOptions) -> _Fit:
         if loss != "tukey":  # the scale is frozen in the redescending phase
             med = float(np.median(np.abs(t_std[valid]))) if np.any(valid) else 1.0
             scale = max(_MAD_TO_SIGMA * med, _MIN_SCALE_TICKS)
+            prob.noise_scale = scale
         w = _robust_weights(t_std, valid, scale, loss, opts)
         ne = _normal_equations(prob, st, w)
         dtau, dd, dg = _solve_step(prob, ne)
@@ -635,7 +639,11 @@ def _cost(prob: _Problem, st: _State, w: Float64Array) -> float:
     rt = r - rbar[:, None]  # tau at its optimum for these weights
     c = float(np.sum(w * rt * rt))
     if prob.refine_positions and prob.fit_globals:
-        c += float(np.sum((st.receivers - prob.prior_receivers) ** 2)) / prob.position_prior_m**2
+        c += (
+            prob.noise_scale**2
+            * float(np.sum((st.receivers - prob.prior_receivers) ** 2))
+            / prob.position_prior_m**2
+        )
     return c
 
 
