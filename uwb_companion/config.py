@@ -83,7 +83,7 @@ class BoardConfig:
     beacon_interval_ms: int = _f(100, ge=0, le=0xFFFF)
     own_id: int = _f(0, ge=0, le=0xFFFF)
     tx_power: int = _f(0, ge=0, le=33)
-    head_timeout_ms: float = _f(20.0, gt=0)
+    head_timeout_ms: float = _f(100.0, gt=0)
     expected_protocol_version: int = _f(1, ge=1, le=255)
     lost_after_s: float = _f(3.0, gt=0)
 

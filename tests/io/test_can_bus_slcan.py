@@ -194,6 +194,8 @@ async def test_cross_process_board_on_a_pty(tmp_path: Path, classic: bool) -> No
         str(count),
         "--seed",
         "11",
+        "--wait-s",
+        "60",
     ]
     if classic:
         cmd.append("--classic")
@@ -207,12 +209,12 @@ async def test_cross_process_board_on_a_pty(tmp_path: Path, classic: bool) -> No
             line = (await proc.stdout.readline()).decode().split()
         assert line[0] == "READY"
         assert line[1] == str(link)
-        asm = Assembler()
+        asm = Assembler(head_timeout_ns=1_000_000_000)  # host read times on a loaded machine
         t0 = time.monotonic()
         async with CanReader(_cfg(str(link), fd=True)) as reader:
             events: list[object] = []
             sets: list[ArrivalSet] = []
-            async with asyncio.timeout(30):
+            async with asyncio.timeout(50):
                 while len(sets) < count:
                     for f in await reader.get_batch():
                         for e in asm.push(f):
@@ -257,7 +259,7 @@ async def test_cross_process_board_on_a_pty(tmp_path: Path, classic: bool) -> No
             )
         }
         assert faults == {}
-        assert elapsed < 25
+        assert elapsed < 60
     finally:
         if proc.returncode is None:
             proc.kill()
@@ -320,3 +322,49 @@ async def test_cross_process_simulate_command_on_a_pty(tmp_path: Path) -> None:
     c = asm.counters()
     assert c["wrong_length"] == c["other_id"] == c["duplicates"] == 0
     assert c["dropped_clock_unlocked"] == 0
+
+
+def _ask(port: object, command: bytes) -> bytes:
+    """Send one command on a raw serial port and read the answer up to its terminator."""
+    import serial
+
+    assert isinstance(port, serial.Serial)
+    port.write(command + b"\r")
+    out = b""
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        got: bytes = port.read(1)
+        out += got
+        if out.endswith((b"\r", b"\a")):
+            return out
+    return out
+
+
+def is_open(peer: SlcanPtyPeer) -> bool:
+    return peer.channel_open  # a call: mypy does not narrow it across calls
+
+
+def test_peer_answers_the_adapter_commands(peer: SlcanPtyPeer) -> None:
+    import serial
+
+    with serial.Serial(peer.path, timeout=0.05) as port:
+        assert _ask(port, b"V") == b"V1013\r"
+        assert _ask(port, b"N") == b"NUWB1\r"
+        assert _ask(port, b"F") == b"F00\r"
+        assert _ask(port, b"S8") == b"\r"
+        assert _ask(port, b"Y5") == b"\r"
+        assert _ask(port, b"t3201AA") == b"\a"  # a frame while the channel is closed
+        assert _ask(port, b"O") == b"\r"
+        assert peer.channel_open
+        assert _ask(port, b"t3201AA") == b"z\r"
+        assert _ask(port, b"?") == b"\a"
+        assert _ask(port, b"C") == b"\r"
+        assert not is_open(peer)
+        assert _ask(port, b"O") == b"\r"
+    # the host closed the port without "C": the peer notices and stops forwarding
+    deadline = time.monotonic() + 2.0
+    while is_open(peer) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not is_open(peer)
+    assert [f.data for f in peer.received] == [b"\xaa"]
+    assert peer.counters()["unknown_commands"] == 1

@@ -141,7 +141,10 @@ class Assembler:
         The protocol's BASE identifier (11-bit).
     head_timeout_ns
         A classic HEAD whose DELTAs have not all arrived within this is dropped
-        (``head_timeout``); checked on every frame and in :meth:`flush`.
+        (``head_timeout``); checked on every frame and in :meth:`flush`. The board sends a
+        packet's frames back to back (< 1 ms), but the times are the host's read times, which
+        carry USB batching and scheduling jitter: the default (100 ms) leaves room for that. A
+        stale HEAD is also dropped as soon as the next HEAD arrives (``head_incomplete``).
     expected_protocol_version
         BOARD_INFO's ``protocol_version`` we speak.
     lost_after_ns
@@ -157,7 +160,7 @@ class Assembler:
     def __init__(
         self,
         base_id: int = 0x300,
-        head_timeout_ns: int = 20_000_000,
+        head_timeout_ns: int = 100_000_000,
         *,
         expected_protocol_version: int = codec.PROTOCOL_VERSION,
         lost_after_ns: int = 3_000_000_000,
