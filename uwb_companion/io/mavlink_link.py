@@ -462,7 +462,8 @@ class AutopilotLink:
             system_status=dialect.MAV_STATE_ACTIVE,
             mavlink_version=3,
         )
-        for route in (self._main, self._neighbour):
+        routes = (self._main, self._neighbour) if self._target_system is not None else (self._main,)
+        for route in routes:
             if route is not None and route.transport is not None:
                 self._send(route, msg, now)
 
@@ -517,9 +518,15 @@ class AutopilotLink:
         ap_ns = self._timesync.to_autopilot_ns(now)
         stamp_ns = ap_ns if ap_ns is not None and ap_ns >= 0 else now
         main_up = self._can_send_main()
-        neighbour_up = self._neighbour is not None and self._neighbour.transport is not None
+        neighbour_up = (
+            self._neighbour is not None
+            and self._neighbour.transport is not None
+            and self._target_system is not None  # never send under a sysid not the vehicle's
+        )
         if not main_up and not neighbour_up:
-            self._scheduler.poll(now, (), time_boot_ms=0, time_usec=0, autopilot_time=False)
+            self._scheduler.poll(
+                now, (), time_boot_ms=0, time_usec=0, autopilot_time=False, main_link_up=False
+            )
             self._count("output_cycles_skipped")
             return
         tracks = self._tracks.tracks(now)
