@@ -24,7 +24,7 @@ import struct
 import zlib
 from collections.abc import Collection, Iterator
 from pathlib import Path
-from typing import Any, BinaryIO, Final
+from typing import Any, BinaryIO, Final, NamedTuple
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -62,9 +62,8 @@ _MSG_HEAD: Final = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, pub
 _MAX_RECORD: Final = 1 << 31
 
 
-@dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
-class RecordedMessage:
-    """One message as stored, with its channel's topic and encoding."""
+class RecordedMessage(NamedTuple):
+    """One message as stored, with its channel's topic and encoding (a tuple: cheap to make)."""
 
     topic: str
     channel_id: int
@@ -151,14 +150,14 @@ class McapFile:
             return None
         schema = self.schemas.get(ch.schema_id)
         return RecordedMessage(
-            topic=ch.topic,
-            channel_id=cid,
-            message_encoding=ch.message_encoding,
-            schema_name=schema.name if schema is not None else "",
-            log_time_ns=log_t,
-            publish_time_ns=pub_t,
-            sequence=seq,
-            data=bytes(body[_MSG_HEAD.size :]),
+            ch.topic,
+            cid,
+            ch.message_encoding,
+            schema.name if schema is not None else "",
+            log_t,
+            pub_t,
+            seq,
+            bytes(body[_MSG_HEAD.size :]),
         )
 
     def _inner(
