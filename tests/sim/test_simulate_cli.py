@@ -23,7 +23,7 @@ from uwb_companion.commands import simulate
 from uwb_companion.config import CanConfig
 from uwb_companion.errors import ConfigError
 from uwb_companion.io.can_bus import message_to_frame, open_bus
-from uwb_companion.model import ArrivalSet, BoardInfo
+from uwb_companion.model import ArrivalSet, BoardInfo, BoardStatus
 
 BASE = 0x300
 
@@ -93,6 +93,10 @@ def test_simulate_on_an_slcan_pty_reaches_another_process(
     assert len(sets) > 100, events[-1]
     infos = [e for e in events if isinstance(e, BoardInfo)]
     assert any(i.own_id == 0x0ABC for i in infos)
+    # the board booted when we opened the adapter: its boot INFO and first status reached us
+    assert infos[0].own_id == 0
+    status = [e for e in events if isinstance(e, BoardStatus)]
+    assert status[0].first_after_boot
     with truth.open() as f:
         rows = {
             (int(r["emitter_id"]), int(r["seq"]), int(r["time_ns"])): r for r in csv.DictReader(f)

@@ -476,11 +476,16 @@ async def run_sim(
     stop: asyncio.Event | None = None,
     step_s: float = 0.005,
     on_step: Callable[[SimStep], None] | None = None,
+    powered: Callable[[], bool] | None = None,
 ) -> dict[str, int]:
     """Play the swarm and board in real time into ``sink`` until ``duration_s`` (``None``: until
     ``stop`` is set). Sim time 0 is the call time; frames carry host monotonic ns. Companion
-    frames (BEACON_CONFIG) are answered. Returns counters."""
+    frames (BEACON_CONFIG) are answered. Returns counters.
+
+    ``powered``: the board stays off (sends nothing, has not booted) until this first returns
+    True; the swarm runs meanwhile (its packets are counted as ``packets_unpowered``)."""
     stop = stop if stop is not None else asyncio.Event()
+    is_on = powered is None
     step_ns = max(1, round(step_s * 1e9))
     end_ns = None if duration_s is None else round(duration_s * 1e9)
     t0 = time.monotonic_ns() - max(swarm.time_ns, 0)
@@ -491,12 +496,19 @@ async def run_sim(
         if end_ns is not None:
             now = min(now, end_ns)
         out: list[RawCanFrame] = []
-        for f in sink.received():
-            out.extend(board.handle_frame(f, now))
+        received = sink.received()
+        if not is_on and powered is not None and (received or powered()):
+            # (frames from the host mean it has opened the channel: the board is up)
+            is_on = True
+            _logger.info("sim board: powered at sim time %.3f s", now * 1e-9)
         _sync_beacon(swarm, board, now)
         packets = swarm.advance(now)
-        frames = board.frames(packets, now)
-        out.extend(frames)
+        if is_on:
+            out.extend(board.frames(packets, now))
+        else:
+            counts["packets_unpowered"] += len(packets)
+        for f in received:  # after frames(): a boot's BOARD_INFO goes out first
+            out.extend(board.handle_frame(f, now))
         if out:
             host = t0 + now
             out = [replace(f, host_time_ns=host) for f in out]
@@ -549,9 +561,20 @@ async def run_sim_on_pty(
     stop: asyncio.Event | None = None,
     step_s: float = 0.005,
     on_step: Callable[[SimStep], None] | None = None,
+    boot_on_open: bool = True,
 ) -> dict[str, int]:
     """:func:`run_sim` on an open :class:`~uwb_companion.sim.slcan_pty.SlcanPtyPeer` (made
     without ``on_frame``): frames go out as slcan lines while the host has the channel open;
-    the host's BEACON_CONFIG is answered."""
+    the host's BEACON_CONFIG is answered. With ``boot_on_open`` the board boots (BOARD_INFO,
+    first status) when the host first opens the channel, as if both were powered together,
+    instead of booting into a closed adapter and being heard only at the next 10 s info."""
     sink = _PtySink(peer)
-    return await run_sim(sink, swarm, board, duration_s, stop=stop, step_s=step_s, on_step=on_step)
+    powered: Callable[[], bool] | None = None
+    if boot_on_open:
+
+        def powered() -> bool:
+            return bool(peer.channel_open)
+
+    return await run_sim(
+        sink, swarm, board, duration_s, stop=stop, step_s=step_s, on_step=on_step, powered=powered
+    )
