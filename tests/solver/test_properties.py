@@ -154,3 +154,27 @@ def test_rows_with_fewer_than_four_receivers_are_not_ok(
         assert np.all(np.isnan(sol.direction[1]))
         assert not sol.range_valid[1]
     assert sol.receivers_used[1] == s - min(n_missing, s)
+
+
+@settings(max_examples=40)
+@given(
+    s=st.sampled_from([4, 5, 6, 8]),
+    seed=st.integers(0, 2**32 - 1),
+    scale_s=st.sampled_from([1e-12, 1e-9, 1e-6, 1e-3, 1.0]),
+    sigma_ticks=st.floats(0.01, 1000.0),
+    nan_fraction=st.floats(0.0, 0.5),
+)
+def test_garbage_rows_never_raise_or_warn(
+    s: int, seed: int, scale_s: float, sigma_ticks: float, nan_fraction: float
+) -> None:
+    """Arrival sets inconsistent with any emitter: no exception, no warning, finite output."""
+    rng = np.random.default_rng(seed)
+    rec = thomson_layout_m(s, 0.25)
+    t = rng.normal(size=(8, s)) * scale_s
+    t[rng.random((8, s)) < nan_fraction] = np.nan
+    sol = solve(t, rec, sigma_s=sigma_ticks * TICK_S, max_range_m=30.0)
+    heard = np.isfinite(t).sum(axis=1) >= 4
+    assert np.array_equal(sol.ok, heard)
+    assert np.all(np.isfinite(sol.direction[sol.ok]))
+    assert np.all(np.isfinite(sol.covariance_m2[sol.ok]))
+    assert np.all(sol.range_m[sol.ok] <= 30.0)

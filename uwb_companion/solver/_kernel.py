@@ -369,6 +369,8 @@ def _lm_step(
     lam = xp.where(keep, lam * shrink, lam * nu)
     nu = xp.where(keep, 2.0 + 0.0 * nu, nu * 2.0)
     lam = xp.where(lam > 1e-9, lam, 1e-9)
+    lam = xp.where(lam < 1e12, lam, 1e12)  # frozen rows keep their state: no overflow
+    nu = xp.where(nu < 1e6, nu, 1e6)
     done = (
         (keep & (gain < tol_m2))
         | (xp.logical_not(keep) & (predicted < tol_m2))

@@ -53,7 +53,11 @@ SCALAR_ROWS: Final = 4
 MIN_RANGE_M: Final = 0.02
 """Floor of the range bound during refinement; the bound is the farthest receiver's distance
 from the body origin (the emitter is outside our array), at least this."""
-MAX_ITER: Final = 60
+MAX_ITER: Final = 40
+"""LM iteration cap (most packets stop after 1-3 steps)."""
+MAX_ITER_RESOLVE: Final = 20
+"""LM cap of the re-solves of the outlier test (``n`` of them for a failing packet): bounds
+the cost of a garbage arrival set to a few milliseconds."""
 LM_TOLERANCE: Final = 1e-2
 """LM stops when a step gains less than this fraction of σ² of cost."""
 # χ²(p = 0.001) for 1..4 degrees of freedom (n = 5..8 receivers)
@@ -133,7 +137,7 @@ def _solve_from_best_start(
 ) -> tuple[V, V, V, V, V]:
     """LM from the best of the standard starts and ``extra`` ones."""
     best, _ = _best_start(xp, g, y, m, inv_n, _starts(xp, g, y, m, inv_n, w_max)[0] + extra)
-    return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER, tol)
+    return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER_RESOLVE, tol)
 
 
 def _choose(
