@@ -121,8 +121,10 @@ def _args(argv: list[str]) -> argparse.Namespace:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--nlos-fraction", "2"], "nlos-fraction must be in [0, 1]"),
-        (["--rate-hz", "0"], "rate-hz must be > 0"),
+        (["--nlos-fraction", "2"], "command line: [sim].nlos_fraction must be <= 1"),
+        (["--rate-hz", "0"], "[sim].rate_hz must be > 0"),
+        (["--neighbours", "5000"], "[sim].neighbours must be <= 1000"),
+        (["--motion", "static", "--seed", "-1"], "[sim].seed must be >= 0"),
         (["--duration-s", "-1"], "duration-s must be > 0"),
         (["--slcan-link", "/tmp/x"], "--slcan-link needs --slcan-pty"),
     ],

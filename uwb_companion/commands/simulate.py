@@ -19,7 +19,6 @@ import argparse
 import asyncio
 import contextlib
 import csv
-import dataclasses
 import logging
 import math
 import signal
@@ -29,7 +28,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from uwb_companion.config import Config, load_config
+from uwb_companion.config import Config, config_to_dict, load_config, parse_config
 from uwb_companion.errors import ConfigError
 from uwb_companion.geometry import azimuth_elevation_rad, receivers_from_config
 from uwb_companion.sim.board import SimBoard, SimStep, run_sim_on_bus, run_sim_on_pty
@@ -138,25 +137,17 @@ def _config(args: argparse.Namespace) -> Config:
         sim_over["fd"] = False
     elif args.fd:
         sim_over["fd"] = True
-    try:
-        sim_cfg = dataclasses.replace(cfg.sim, **sim_over)
-    except ValueError as exc:
-        raise ConfigError(f"simulate: {exc}") from exc
-    for name in ("neighbours", "seed"):
-        if getattr(sim_cfg, name) < 0:
-            raise ConfigError(f"simulate: --{name} must be >= 0, got {getattr(sim_cfg, name)}")
-    if not sim_cfg.rate_hz > 0:
-        raise ConfigError(f"simulate: --rate-hz must be > 0, got {sim_cfg.rate_hz}")
-    for name in ("nlos_fraction", "packet_loss", "miss_probability"):
-        v = getattr(sim_cfg, name)
-        if not 0.0 <= v <= 1.0:
-            raise ConfigError(f"simulate: --{name.replace('_', '-')} must be in [0, 1], got {v}")
-    can_over: dict[str, Any] = {"fd": sim_cfg.fd}
+    can_over: dict[str, Any] = {}
     if args.interface is not None:
         can_over["interface"] = args.interface
     if args.channel is not None:
         can_over["channel"] = args.channel
-    return dataclasses.replace(cfg, sim=sim_cfg, can=dataclasses.replace(cfg.can, **can_over))
+    # Through the loader again, so options get the config's checks and messages.
+    table = config_to_dict(cfg)
+    table["sim"].update(sim_over)
+    table["can"].update(can_over)
+    table["can"]["fd"] = table["sim"]["fd"]
+    return parse_config(table, f"{cfg.source} + command line")
 
 
 class _TruthWriter:
