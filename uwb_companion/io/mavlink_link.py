@@ -417,7 +417,9 @@ class AutopilotLink:
         while not stop.is_set():
             now = self._clock()
             self._tick(now)
-            wake = min(self._next_heartbeat_ns, self._next_timesync_ns, self._scheduler_next())
+            wake = min(self._next_heartbeat_ns, self._scheduler_next())
+            if self._target_system is not None:  # TIMESYNC waits for the sysid
+                wake = min(wake, self._next_timesync_ns)
             delay_s = min(max((wake - self._clock()) * 1e-9, 0.001), _TICK_MAX_S)
             if await _stopped_within(stop, delay_s):
                 return
