@@ -5,24 +5,33 @@ Stage: pure core. ``arrivals_s`` (N, s) -> :class:`~uwb_companion.model.Solution
 Per row (one packet heard by ``n`` of the ``s`` receivers; ``n < 4`` -> ``ok = False``):
 
 1. **Starts.** A far-field plane-wave least-squares direction with a linear inverse-range guess
-   (always exists), and the two closed-form (Chan-style) roots. The start with the lowest TDoA
-   cost is kept.
+   (always exists), and the two closed-form (Chan-style) roots. With ``n ≥ 5`` the start with
+   the lowest TDoA cost is refined.
 2. **Refinement.** Bounded Levenberg-Marquardt on (direction in the tangent plane, inverse range
-   ``w = 1/r`` in ``[0, 1/min_range]``); ``w = 0`` is the plane wave, so an unobservable range
-   never breaks the direction (see :mod:`uwb_companion.solver._kernel` for the model, eq. 1-2).
-3. **Four receivers** (exactly determined: the two-root ambiguity). LM runs from all three
-   starts. Candidates whose cost is within ``4 σ²`` of the best are *consistent*; the rule
-   keeps the **farthest** consistent root (smallest ``w``): the spurious root of an emitter
-   outside the array sits close to the array (median 0.5 m in simulation) while neighbours
-   are usually farther. Every other consistent root widens the covariance as an equal-weight
-   mixture component: ``Σ += ½ Δx Δxᵀ`` (and the angle and range std likewise).
+   ``w = 1/r`` in ``[0, 1/R]``, ``R`` the farthest receiver: the emitter is outside our array);
+   ``w = 0`` is the plane wave, so an unobservable range never breaks the direction (see
+   :mod:`uwb_companion.solver._kernel` for the model, eq. 1-2).
+3. **Four receivers** (exactly determined: the two-root ambiguity). Candidates: the refined
+   plane-wave start; each real closed-form root that fits exactly (a real root that does not
+   is a spurious root of the squared equations and is dropped); without real roots, the
+   refined better vertex candidate. Candidates whose χ² is within 4 of the best are
+   *consistent*; the rule keeps the **farthest** consistent one (smallest ``w``): the spurious
+   solution for an emitter outside the array usually sits close to it (median 0.5 m in
+   simulation) while neighbours are usually farther. The consistent candidate most unlike the
+   pick widens the covariance as an equal-weight mixture component: ``Σ += ½ Δx Δxᵀ``,
+   ``angle_std² += ¼ |Δu|²``, ``range_std² += ½ Δr²``.
 4. **Outliers** (``n ≥ 5``). If the cost fails the χ² test (p = 0.001, ``n - 4`` degrees of
-   freedom), every single-receiver removal is solved again from the current solution. With
-   ``n ≥ 6`` the removal with the lowest cost wins; with ``n = 5`` the four remaining always fit
-   exactly, so the tie is broken by the NLOS prior: the removed receiver whose arrival is the
-   most *delayed* relative to the others' solution. The removal is kept if its cost passes the
-   χ² test or improves on the old one by more than the test's threshold.
-5. **Covariance.** ``C_θ = (c σ_s)² (Jᵀ P J)⁻¹`` at the solution (P removes the unknown emission
+   freedom), every single-receiver removal is solved again (all starts plus the current
+   solution). With ``n ≥ 6`` removals are ranked by χ², a solution pinned on our receiver
+   sphere is an alias and loses, and among consistent removals the farthest wins, the most
+   unlike consistent one widening the covariance as in (3). With ``n = 5`` the four remaining
+   always fit exactly, so the tie is broken by the NLOS prior: the removed receiver whose
+   arrival is the most *delayed* relative to the others' solution. The removal is kept if its
+   χ² passes the test or improves on the old one by more than the test's threshold.
+5. **Near-field aliases.** Where the range looks observable, a bounded LM looks for a solution
+   at least twice as far; if it fits as well (Δχ² ≤ 4) it widens the covariance, so an
+   ambiguous range is not reported as valid.
+6. **Covariance.** ``C_θ = (c σ_s)² (Jᵀ P J)⁻¹`` at the solution (P removes the unknown emission
    time), mapped to position with ``x = r u``: ``∂x/∂δ_k = r e_k``, ``∂x/∂w = -r² u``. The range
    is clamped to ``max_range_m`` (also inside the Jacobian), ``range_std_m = r² σ_w``,
    ``angle_std_rad`` = per-axis angular std ``sqrt(tr C_δ / 2)`` (the RMS of the total angle
