@@ -629,3 +629,21 @@ def test_parse_url_raises_only_config_error(url: str) -> None:
 
     with contextlib.suppress(ConfigError):
         parse_url(url)
+
+
+async def test_idle_link_does_not_spin() -> None:
+    calls = 0
+
+    def clock() -> int:
+        nonlocal calls
+        calls += 1
+        return time.monotonic_ns()
+
+    link = AutopilotLink(MavlinkConfig(url="udpin:127.0.0.1:0"), Tracks(), Events(), clock=clock)
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    await asyncio.sleep(1.0)
+    stop.set()
+    async with asyncio.timeout(5):
+        await task
+    assert calls < 150  # about 20 wake-ups a second (the output cadence), two reads each
