@@ -96,6 +96,24 @@ def fit_los_mixture(r: np.ndarray) -> tuple[float, float, float]:
     return abs(float(s)), float(1.0 / (1.0 + math.exp(-logit_p))), float(math.exp(log_t))
 
 
+def _summary_table(path: Path) -> list[list[str]]:
+    out = []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 7 and (parts[0].startswith(("angleT", "distT"))):
+            out.append(parts)
+    return out
+
+
+def _summary_names(path: Path) -> list[str]:
+    return [p[0] for p in _summary_table(path)]
+
+
+def _summary_rows(path: Path) -> list[tuple[float, float]]:
+    """(bias cm, std cm) per test of the repository's SUMMARY.txt."""
+    return [(float(p[3]), float(p[4])) for p in _summary_table(path)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the UTIL data folder")
@@ -187,6 +205,25 @@ def main(argv: list[str] | None = None) -> int:
         f"{np.mean(x > 3 * s_tdoa):.3f}"
     )
     print(f"  RX - first-path power (NLOS link): mean {pd1.mean():.1f} dB, std {pd1.std():.1f} dB")
+
+    summary = static_dir / "SUMMARY.txt"
+    if summary.is_file():
+        rows = _summary_rows(summary)
+        if rows:
+            bias = np.array([r[0] for r in rows])
+            std = np.array([r[1] for r in rows])
+            heavy = [n for n, (_, sd) in zip(_summary_names(summary), rows, strict=True) if sd > 15]
+            print()
+            print(f"SUMMARY.txt ({len(rows)} LOS tests, of which only 4 have CSVs here):")
+            print(
+                f"  per-test bias RMS {np.sqrt(np.mean(bias**2)):.1f} cm "
+                f"({np.sqrt(np.mean(bias**2)) / TICK_M / 100:.1f} ticks TDoA, "
+                f"{np.sqrt(np.mean(bias**2)) / TICK_M / 100 / math.sqrt(2):.1f} per reception)"
+            )
+            print(
+                f"  per-test std: median {np.median(std):.1f} cm; tests with std > 15 cm "
+                f"(gross outliers the 4 CSVs do not show): {', '.join(heavy) or 'none'}"
+            )
 
     print()
     print("# constants for uwb_companion/sim/presets.py")

@@ -18,6 +18,9 @@ from ``../shared/data/util/util_static`` (not redistributed). Its output on 2026
       excess delay Gamma (LOS core removed): mean 45.4, std 7.4, shape k = 37.27, θ = 1.22 ticks
       fraction of the blocked link's receptions showing an excess > 3 LOS σ_TDoA: 0.894
       RX - first-path power (NLOS link): mean 25.1 dB, std 1.5 dB
+    SUMMARY.txt (24 LOS tests, only 4 with CSVs): per-test bias RMS 5.9 cm (8.9 ticks per
+      reception); median std 5.1 cm; angleT5, angleT9, angleT11 have std > 15 cm (gross LOS
+      outliers absent from the 4 CSVs: the LOS tail here is probably light).
 
 Per-reception figures are the TDoA ones / √2 (scatter) or / 2 (tail fraction): a TDoA is the
 difference of two independent receptions. The NLOS fraction of a scene is not a property of the
