@@ -110,6 +110,10 @@ def main() -> int:
                 continue
             times.setdefault(key, []).append(time.perf_counter() - t0)
             rows.setdefault(key, []).append(float(np.max(np.abs(rs.offsets_ticks - rel))))
+            print(
+                f"  seed {seed} {key}: worst error {rows[key][-1]:.2f} ticks, max std "
+                f"{float(np.max(rs.offsets_std_ticks)):.2f}, condition {rs.condition_number:.3g}"
+            )
             if nb == 1:
                 d_est = _direction_rms_deg(arr_t, truth_t, rs.offsets_ticks)
                 ratios.append(d_est / d_true)

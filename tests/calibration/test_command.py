@@ -128,3 +128,30 @@ def test_several_recordings_with_overlapping_clocks(
     assert "read 2 recording(s)" in text
     assert "(input 1)" in text
     assert np.max(np.abs(_offsets(out) - TRUE_REL)) < 3.0
+
+
+def test_surveyed_refine_positions_and_apply(
+    sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg_path = tmp_path / "uwb.toml"
+    cfg_path.write_text("# my drone\n[receivers]\ncount = 5  # five\n", encoding="utf-8")
+    out = tmp_path / "o.toml"
+    code = _run(
+        [
+            "calibrate",
+            str(sweep),
+            "--refine-positions",
+            "--out",
+            str(out),
+            "--apply",
+            str(cfg_path),
+        ]
+    )
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "refined receiver positions" in text
+    applied = load_config(cfg_path)
+    assert len(applied.receivers.positions_m) == 5
+    assert np.max(np.abs(np.asarray(applied.receivers.offsets_ticks) - TRUE_REL)) < 3.0
+    assert cfg_path.read_text(encoding="utf-8").startswith("# my drone\n[receivers]\n")
+    assert "count = 5  # five" in cfg_path.read_text(encoding="utf-8")

@@ -1,6 +1,10 @@
 """Receiver delay calibration (``uwb-companion calibrate``).
 
-Stage: pure core. See :mod:`uwb_companion.calibration.estimate` for the model and the maths.
+Stage: pure core. :mod:`.estimate` holds the model and the estimator (surveyed weighted least
+squares; self-calibration jointly with the emitter directions; IRLS Huber/Tukey; the
+conditioning guard), :mod:`.inputs` the arrival arrays and the survey (CSV or ``/sim/truth``),
+:mod:`.report` the report, the ``[receivers]`` lines and the config editor, :mod:`.plot` the
+residual plot. Offsets are in the gauge receiver 0 = 0 (only differences are observable).
 """
 
 from __future__ import annotations
@@ -15,14 +19,42 @@ from uwb_companion.calibration.estimate import (
     calibrate_self,
     calibrate_surveyed,
 )
+from uwb_companion.calibration.inputs import (
+    ArrivalArrays,
+    Survey,
+    SurveyError,
+    arrival_arrays,
+    match_sim_truth,
+    parse_survey_csv,
+    survey_positions,
+)
+from uwb_companion.calibration.report import (
+    GAUGE_NOTE,
+    apply_to_config_text,
+    format_report,
+    offsets_toml,
+    receivers_lines,
+)
 
 __all__ = [
+    "GAUGE_NOTE",
+    "ArrivalArrays",
     "CalibrationError",
     "CalibrationOptions",
     "CalibrationResult",
     "Mode",
     "RangeModel",
     "RobustLoss",
+    "Survey",
+    "SurveyError",
+    "apply_to_config_text",
+    "arrival_arrays",
     "calibrate_self",
     "calibrate_surveyed",
+    "format_report",
+    "match_sim_truth",
+    "offsets_toml",
+    "parse_survey_csv",
+    "receivers_lines",
+    "survey_positions",
 ]
