@@ -163,10 +163,16 @@ def test_reboot_restarts_board_time_and_seq() -> None:
     assert st.board_time_ticks == 0
     for f in out:
         asm.push(f)
-    _, ev, asm = _play(sw, board, 2.0, asm)
+    packets, ev, asm = _play(sw, board, 2.0, asm)
     sets = _sets(ev)
     assert sets[0].board_seq == 0
-    assert asm.counters().get("board_reboots", asm.counters().get("reboots", 0)) >= 1
+    shift = board.tick_shift_ticks
+    assert shift != 0
+    heard = [p for p in packets if not p.lost]
+    assert len(heard) == len(sets)
+    for p, s in zip(heard, sets, strict=True):  # the truth maps onto the rebooted timebase
+        assert s.ticks[0] == (p.arrival.ticks[0] + shift) % WRAP_TICKS
+    assert asm.counters()["board_reboots"] >= 1
     assert max(sets[-1].ticks) < 64_000_000_000 + 10**9  # ~1 s of ticks since the reboot
 
 

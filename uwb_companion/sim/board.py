@@ -135,6 +135,11 @@ class SimBoard:
         """The clock-locked flag."""
         return self._locked
 
+    @property
+    def tick_shift_ticks(self) -> int:
+        """Added (mod 2^40) to the swarm's ticks since the last :meth:`reboot` (0 before)."""
+        return self._shift_ticks
+
     def board_time_ticks(self, now_ns: int) -> int:
         """The board's 40-bit tick counter at sim time ``now_ns``."""
         return (self.clock.ticks_at(now_ns) + self._shift_ticks) % WRAP_TICKS
