@@ -96,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "or plane waves (far field)",
     )
     parser.add_argument(
+        "--range-m",
+        type=float,
+        metavar="R",
+        help="self-calibration: the neighbour's range is known (metres): near-field model with "
+        "this range for every packet (overrides --range-model)",
+    )
+    parser.add_argument(
         "--window-s",
         type=float,
         default=1.0,
@@ -213,6 +220,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+    if args.range_m is not None and not args.range_m > 0:
+        raise ConfigError(f"--range-m must be > 0, got {args.range_m}")
     opts = CalibrationOptions(
         robust=args.robust,
         refine_positions=args.refine_positions,
@@ -337,7 +346,8 @@ def _calibrate(
         emitter_ids=(source << 16) | arrays.emitter_ids,
         times_s=times_s,
         window_s=args.window_s,
-        range_model=args.range_model,
+        range_model="known" if args.range_m is not None else args.range_model,
+        ranges_m=args.range_m,
         initial_offsets_ticks=initial,
         options=opts,
     )
