@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from tests.recording import fakes
@@ -334,3 +335,14 @@ def test_files_pass_the_mcap_library_indexed_reader_with_crcs(tmp_path: Path) ->
         s = reader.get_summary()
         assert s is not None
         assert len(s.chunk_indexes) > 3
+
+
+def test_switch_interval_lowered_while_recording_and_restored(tmp_path: Path) -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    rec = Recorder(_cfg(tmp_path), {}, switch_interval_s=0.0005)
+    rec.start()
+    assert sys.getswitchinterval() <= 0.0005 + 1e-9
+    rec.close()
+    assert sys.getswitchinterval() == pytest.approx(before)

@@ -497,6 +497,11 @@ class Recorder:
         Opens each new file (default: ``open(path, "wb")``); tests inject failing files.
     prefix : str
         File names are ``PREFIX-YYYYmmddTHHMMSSZ-NNN.mcap``.
+    switch_interval_s : float or None
+        While recording, the interpreter's GIL switch interval is lowered to this (if higher;
+        restored by ``close``). A thread waiting for the GIL forces a hand-over after this long,
+        and the holder then waits until it was taken: with the default 5 ms the writer thread
+        could delay the control thread by up to 5 ms. ``None`` leaves the interpreter alone.
     """
 
     def __init__(
@@ -506,11 +511,14 @@ class Recorder:
         *,
         open_file: FileOpener | None = None,
         prefix: str = "uwb",
+        switch_interval_s: float | None = 0.0005,
     ) -> None:
         self._cfg = cfg
         self._metadata = dict(metadata)
         self._open_file: FileOpener = open_file or (lambda p: open(p, "wb"))  # noqa: SIM115
         self._prefix = prefix
+        self._switch_interval_s = switch_interval_s
+        self._saved_switch_interval: float | None = None
         self._dir = Path(cfg.dir)
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._lock = threading.Lock()
@@ -554,6 +562,10 @@ class Recorder:
             return
         self._state = "recording"
         self._accepting = True
+        si = self._switch_interval_s
+        if si is not None and sys.getswitchinterval() > si:
+            self._saved_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(si)
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -577,6 +589,9 @@ class Recorder:
                 )
         if self._state == "recording":
             self._state = "closed"
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
 
     def __enter__(self) -> Recorder:
         self.start()
