@@ -190,3 +190,13 @@ def test_surveyed_noise_free_recovery_property(offsets: list[float], seed: int) 
     arr = d + off[None, :] + rng.uniform(0, 1e5, (120, 1))
     r = calibrate_surveyed(arr, REC, pos, options=CalibrationOptions(robust="none"))
     np.testing.assert_allclose(r.offsets_ticks, off - off[0], atol=1e-4)
+
+
+def test_self_calibration_rejects_nlos() -> None:
+    rng = np.random.default_rng(12)
+    off = _offsets(rng)
+    t, pos = synth.yaw_sweep(60.0, 10.0)
+    arr = synth.arrivals(pos, off, rng, sigma_ticks=7.0, nlos_fraction=0.08, nlos_mean_ticks=120.0)
+    r = calibrate_self(arr, REC, times_s=t)
+    assert r.receptions_rejected > 0.03 * r.receptions_used
+    assert np.max(np.abs(r.offsets_ticks - (off - off[0]))) < 3.0
