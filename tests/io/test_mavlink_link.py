@@ -647,3 +647,32 @@ async def test_idle_link_does_not_spin() -> None:
     async with asyncio.timeout(5):
         await task
     assert calls < 150  # about 20 wake-ups a second (the output cadence), two reads each
+
+
+async def test_a_blocked_event_loop_is_not_a_link_loss() -> None:
+    port = free_udp_port()
+    events = Events()
+    link = AutopilotLink(link_cfg(port), Tracks(), events)
+    peer = Peer(port)
+    try:
+        async with running(link):
+            await pump(peer, 0.6)
+            assert is_alive(link)
+            # The autopilot keeps talking while something blocks our loop for 2 s.
+            loop = asyncio.get_running_loop()
+            sender = loop.run_in_executor(None, _heartbeats_for, peer, 2.2)
+            time.sleep(2.0)  # noqa: ASYNC251 - the point: a blocked event loop
+            await sender
+            await pump(peer, 0.3)
+            assert is_alive(link)
+    finally:
+        peer.close()
+    assert events.states == [True, False]  # up, then down only when run() returned
+    assert link.counters()["loop_stalls"] >= 1
+
+
+def _heartbeats_for(peer: Peer, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        peer.heartbeat()
+        time.sleep(0.2)

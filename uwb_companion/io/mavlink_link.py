@@ -86,6 +86,7 @@ _TIMESYNC_REPLY_MIN_NS: Final = 100_000_000
 _STAMP_MAX_AGE_NS: Final = 500_000_000
 _STAMP_FUTURE_TOLERANCE_NS: Final = 20_000_000
 _STATUS_QUEUE: Final = 8
+_LOOP_STALL_NS: Final = 500_000_000  # a tick this late means the loop was blocked
 _SIGNING_EPOCH_S: Final = 1_420_070_400  # 2015-01-01, MAVLink signing timestamps (10 µs units)
 
 
@@ -262,6 +263,7 @@ class AutopilotLink:
         self._confirmation = 0
         self._warned_sysid_255 = False
         self._running = False
+        self._last_tick_ns: int | None = None
 
     # ------------------------------------------------------------------ public API
 
@@ -428,7 +430,14 @@ class AutopilotLink:
         return self._scheduler.next_due_ns()
 
     def _tick(self, now: int) -> None:
-        self._check_alive(now)
+        last = self._last_tick_ns
+        self._last_tick_ns = now
+        if last is not None and now - last > _LOOP_STALL_NS:
+            # The event loop was blocked: datagrams from the autopilot may still be queued
+            # behind this tick, so do not call the link lost on this tick.
+            self._count("loop_stalls")
+        else:
+            self._check_alive(now)
         if now >= self._next_heartbeat_ns:
             self._next_heartbeat_ns = now + _HEARTBEAT_PERIOD_NS
             self._send_heartbeat(now)
