@@ -187,3 +187,19 @@ async def test_obstacle_distance_bins_accepted_by_px4_and_ardupilot() -> None:
     faces = ap.obstacles(1000 + msgs[-1].boot_ms)
     assert len(faces) == 1
     assert abs(faces[0].distance_m - 3.6) < 1e-6
+
+
+async def test_link_loss_and_return_with_mavsdk() -> None:
+    async with session([make_track(31, (2.0, 0.0, 0.0))]) as (link, mock, events):
+        assert await wait_for(lambda: link.alive, 6.0)
+        await mock.pause()
+        t0 = time.monotonic()
+        assert await wait_for(lambda: not link.alive, 3.0)
+        assert time.monotonic() - t0 < 2.0
+        await mock.resume()
+        t1 = time.monotonic()
+        assert await wait_for(lambda: link.alive, 3.0)
+        assert time.monotonic() - t1 < 2.0
+        n = len(mock.of("OBSTACLE_DISTANCE_3D"))
+        assert await wait_for(lambda: len(mock.of("OBSTACLE_DISTANCE_3D")) > n + 5, 3.0)
+    assert events.states[:3] == [True, False, True]
