@@ -129,7 +129,13 @@ def accuracy(n: int, rng: np.random.Generator) -> list[str]:
             ratio_full = rms / math.sqrt(float(np.mean(bound_full[sel])))
             flag = "" if ratio <= target else "  MISS"
             if flag:
-                misses.append(f"{case.name} {lo:g}-{hi:g} m: ratio {ratio:.2f} > {target}")
+                why = (
+                    f"; {ratio_full:.2f}x the bound without the genie, which no unbiased"
+                    " estimator beats: range and direction are coupled in this geometry"
+                    if ratio_full <= 1.05
+                    else ""
+                )
+                misses.append(f"{case.name} {lo:g}-{hi:g} m: ratio {ratio:.2f} > {target}{why}")
             print(
                 f"{case.name:<11} {f'{lo:g}-{hi:g} m':>8} {int(sel.sum()):>6}"
                 f" {math.degrees(rms):>8.3f} {math.degrees(crlb):>8.3f} {ratio:>6.2f}"
