@@ -201,6 +201,13 @@ def run(args: argparse.Namespace) -> int:
             else ""
         )
     )
+    faults = {
+        k: v
+        for k, v in counters.items()
+        if v and not k.startswith(("frames", "sets")) and k not in ("other_id",)
+    }
+    if faults:
+        print("board link faults: " + ", ".join(f"{k} {v}" for k, v in sorted(faults.items())))
     if not sets:
         print(
             "uwb-companion calibrate: refused: no arrival sets in the recording(s) "
