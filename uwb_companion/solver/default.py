@@ -69,14 +69,32 @@ MAX_ITER_RESOLVE: Final = 20
 the cost of a garbage arrival set to a few milliseconds."""
 LM_TOLERANCE: Final = 1e-2
 """LM stops when a step gains less than this fraction of σ² of cost."""
-# χ²(p = 0.001) for 1..4 degrees of freedom (n = 5..8 receivers)
-_CHI2_999: Final = (0.0, 10.828, 13.816, 16.266, 18.467)
+# χ²(p = 0.001) by degrees of freedom (n - 4); beyond the table the outlier test is off
+_CHI2_999: Final = (
+    0.0,
+    10.828,
+    13.816,
+    16.266,
+    18.467,
+    20.515,
+    22.458,
+    24.322,
+    26.124,
+    27.877,
+    29.588,
+    31.264,
+    32.909,
+    34.528,
+    36.123,
+    37.697,
+    39.252,
+)  # scipy.stats.chi2.ppf(0.999, dof), dof = 0..16 (up to 20 receivers)
 _CONSISTENT_SIGMA2: Final = 4.0
 
 
-def _chi2_threshold(xp: Ops, dof: V) -> V:
+def _chi2_threshold(xp: Ops, dof: V, g_max_dof: int) -> V:
     t = 0.0 * dof + 1e300
-    for d in range(1, 5):
+    for d in range(1, min(len(_CHI2_999), g_max_dof + 1)):
         t = xp.where(dof == float(d), _CHI2_999[d], t)
     return t
 
@@ -287,7 +305,7 @@ def _pipeline(
     if outliers:
         dof = n - 4.0
         chi2 = cost / sigma2
-        thr_old = _chi2_threshold(xp, dof)
+        thr_old = _chi2_threshold(xp, dof, g.s - 4)
         sub = Subset(xp, (n >= 5.0) & (chi2 > thr_old))
         if not sub.empty:
             ys = [sub.take(v) for v in y]
@@ -297,7 +315,7 @@ def _pipeline(
             st0 = (sub.take(ux), sub.take(uy), sub.take(uz), sub.take(w))
             c_old = sub.take(cost)
             thr_o = sub.take(thr_old)
-            thr_n = _chi2_threshold(xp, ns - 4.0)
+            thr_n = _chi2_threshold(xp, ns - 4.0, g.s - 4)
             five = ns == 4.0
             cands = []
             keys = []
