@@ -38,14 +38,22 @@ def _rms(x: list[float]) -> float:
     return math.sqrt(float(np.mean(np.square(x)))) if x else math.nan
 
 
-def direction_table(runs: int, rng: np.random.Generator, cfg: TrackerConfig, noise: str) -> None:
-    print(f"\n## Direction, hovering neighbour (5 cm), 10 Hz, {noise}: RMS total angle")
+def direction_table(
+    runs: int,
+    rng: np.random.Generator,
+    cfg: TrackerConfig,
+    label: str,
+    noise: str = "dw1000-measured",
+    noise_ticks: float = 5.0,
+) -> None:
+    print(f"\n## Direction, hovering neighbour (5 cm), 10 Hz, {label}: RMS total angle")
     print(f"{'range':>6} {'1 packet':>9} {'1 s':>7} {'2 s':>7} {'5 s':>7} {'ideal 2 s':>10}")
     for r in RANGES_M:
         fused: dict[float, list[float]] = {1.0: [], 2.0: [], 5.0: []}
         single: list[float] = []
         for _ in range(runs):
-            ss = fly(Flight(p0_ned_m=(r, 0.0, 0.0), tracker=cfg, noise=noise), rng)
+            f = Flight(p0_ned_m=(r, 0.0, 0.0), tracker=cfg, noise=noise, noise_ticks=noise_ticks)
+            ss = fly(f, rng)
             for t in fused:
                 s = at_time(ss, t)
                 assert s.track is not None
@@ -158,13 +166,14 @@ def main() -> int:
     cfg = TrackerConfig()
     print(f"# Tracker benchmark: {runs} flights per case, seed {args.seed}, defaults of [tracker]")
     t0 = time.perf_counter()
-    direction_table(runs, rng, cfg, "dw1000-measured")
+    direction_table(runs, rng, cfg, "dw1000-measured, defaults")
     range_table(runs, rng, cfg, "defaults")
     hover = dataclasses.replace(cfg, accel_noise_m_s2=0.02, initial_speed_std_m_s=0.05)
     range_table(
         runs, rng, hover, "hover-tuned: accel_noise_m_s2 = 0.02, initial_speed_std_m_s = 0.05"
     )
     direction_table(runs, rng, hover, "dw1000-measured, hover-tuned")
+    direction_table(runs, rng, cfg, "uniform ±2 ticks (paper a2), defaults", "uniform", 2.0)
     cost(rng, cfg, 300 if args.quick else 2000)
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     return 0
