@@ -189,7 +189,8 @@ def _choose(
     pick_key = keys[0]
     for j in range(1, len(cands)):
         c, kk = cands[j], keys[j]
-        by_w = (kk <= thr) & ((c[3] < pick[3]) | (pick_key > thr))
+        farther = (c[3] < pick[3]) | ((c[3] == pick[3]) & (kk < pick_key))
+        by_w = (kk <= thr) & (farther | (pick_key > thr))
         better = xp.where(farthest, by_w, kk < pick_key)
         pick = tuple(xp.where(better, c[q], pick[q]) for q in range(5))
         pick_key = xp.where(better, kk, pick_key)
