@@ -118,7 +118,7 @@ def test_classic_drops_receivers_whose_delta_overflows_i16() -> None:
 
 
 def test_status_at_1_hz_info_at_boot_and_every_10_s() -> None:
-    sw, board = _setup(True)
+    sw, board = _setup(True, rate_hz=2)
     _, events, _ = _play(sw, board, 21.0)
     status = [e for e in events if isinstance(e, BoardStatus)]
     info = [e for e in events if isinstance(e, BoardInfo)]
@@ -346,3 +346,24 @@ def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
         )
         assert st_msg["board_time"] == board.board_time_ticks(2_000_000_000)
         assert st_msg["clock_locked"] == 1
+
+
+@pytest.mark.parametrize(("fd", "capacity"), [(True, 1e9 / 181_000), (False, 1e9 / (3 * 125_000))])
+def test_bus_capacity_overflow_drops_packets_and_sets_the_flag(fd: bool, capacity: float) -> None:
+    cfg = SimConfig(neighbours=300, rate_hz=30, noise="none")  # 9000 packets/s offered
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(2))
+    board = SimBoard(BASE, fd, 5, 0, np.random.default_rng(2), clock=sw.clock)
+    packets, events, asm = _play(sw, board, 1.0)
+    sets = _sets(events)
+    heard = sum(1 for p in packets if not p.lost)
+    assert len(sets) / 1.0 == pytest.approx(capacity, rel=0.05)
+    assert board.counters()["bus_overflow_dropped"] == heard - len(sets)
+    assert any(e.rx_overflow for e in events if isinstance(e, BoardStatus))
+    assert asm.counters()["board_rx_overflows"] >= 1
+    if fd:
+        assert asm.counters()["board_seq_gaps"] == 0  # dropped before numbering: no gap
+    light = SimBoard(BASE, fd, 5, 0, np.random.default_rng(2), clock=sw.clock)
+    sw2 = Swarm(SimConfig(neighbours=20, rate_hz=30), RX, rng=np.random.default_rng(2))
+    light.clock = sw2.clock
+    _play(sw2, light, 1.0)
+    assert light.counters().get("bus_overflow_dropped", 0) == 0

@@ -46,8 +46,10 @@ from uwb_companion.sim.swarm import BoardClock, SimPacket, Swarm
 from uwb_companion.timebase import WRAP_TICKS
 
 __all__ = [
+    "ARRIVAL_FD_FRAME_NS",
     "BOARD_INFO_INTERVAL_NS",
     "BOARD_STATUS_INTERVAL_NS",
+    "CLASSIC_FRAME_NS",
     "GARBAGE_KINDS",
     "FrameSink",
     "SimBoard",
@@ -64,6 +66,10 @@ BOARD_STATUS_INTERVAL_NS: Final = 1_000_000_000
 BOARD_INFO_INTERVAL_NS: Final = 10_000_000_000
 FIRMWARE: Final = (1, 0, 0)
 GARBAGE_KINDS: Final = ("other_id", "wrong_length", "random_payload", "unused_id")
+ARRIVAL_FD_FRAME_NS: Final = 181_000
+"""Bus time of one 64-byte ARRIVAL_FD at 1/5 Mbit/s with bit-rate switch (the spec's figure)."""
+CLASSIC_FRAME_NS: Final = 125_000
+"""Bus time of one 8-byte classic frame at 1 Mbit/s (111 bits + stuffing)."""
 
 
 class SimBoard:
@@ -77,6 +83,8 @@ class SimBoard:
     own_id : the short address our UAV emits with (BOARD_INFO; BEACON_CONFIG changes it).
     rng : randomness for fault injection (garbage frames).
     clock : the board tick counter (use the swarm's: ``swarm.clock``).
+    bus_limit : model the bus capacity: packets beyond it are dropped with RX_OVERFLOW.
+    tx_queue_frames : the board's transmit queue, frames.
     """
 
     def __init__(
@@ -90,6 +98,8 @@ class SimBoard:
         clock: BoardClock | None = None,
         temperature_c: int = 35,
         firmware: tuple[int, int, int] = FIRMWARE,
+        bus_limit: bool = True,
+        tx_queue_frames: int = 64,
     ) -> None:
         if not 0 <= base_id <= 0x7FF - 0x20:
             raise ValueError(f"base_id must be in [0, 0x7df], got {base_id:#x}")
@@ -98,6 +108,9 @@ class SimBoard:
         self.base_id = base_id
         self.fd = fd
         self.receiver_count = receiver_count
+        self.bus_limit = bus_limit
+        self.tx_queue_frames = tx_queue_frames
+        self._bus_busy_until_ns = 0
         self._boot_own_id = own_id
         self.own_id = own_id
         self.beacon_interval_ms = 0
@@ -169,6 +182,7 @@ class SimBoard:
         self._booted = False
         self._first_status = True
         self._overflow = False
+        self._bus_busy_until_ns = 0
         self.own_id = self._boot_own_id
         self.beacon_interval_ms = 0
         self._counts["reboots"] += 1
@@ -290,6 +304,23 @@ class SimBoard:
         self._counts["arrival_delta"] += len(parts) - 1
         return [self._frame(off, data, now_ns) for off, data in parts]
 
+    def _bus_accepts(self, p: SimPacket) -> bool:
+        """The bus as a queue: the packet's frames wait for the bus from the packet's time; when
+        the board's TX queue (``tx_queue_frames``) is full the packet is dropped and RX_OVERFLOW
+        set, as the board would (FD about 5500 packets/s, classic about 2700)."""
+        if self.fd:
+            cost = ARRIVAL_FD_FRAME_NS
+        else:
+            cost = CLASSIC_FRAME_NS * (1 + codec.classic_parts_needed(p.arrival.rx_mask))
+        start = max(self._bus_busy_until_ns, p.time_ns)
+        limit = self.tx_queue_frames * (ARRIVAL_FD_FRAME_NS if self.fd else CLASSIC_FRAME_NS)
+        if start - p.time_ns > limit:
+            self._counts["bus_overflow_dropped"] += 1
+            self.signal_overflow()
+            return False
+        self._bus_busy_until_ns = start + cost
+        return True
+
     def frames(self, packets: Sequence[SimPacket], now_ns: int) -> list[RawCanFrame]:
         """The frames the board sends by ``now_ns`` for these packets (in order), plus the
         BOARD_INFO / BOARD_STATUS that are due. Lost packets produce nothing."""
@@ -307,6 +338,8 @@ class SimBoard:
         for p in packets:
             if p.lost or p.arrival.rx_mask == 0:
                 self._counts["packets_dropped_empty"] += 1
+                continue
+            if self.bus_limit and not self._bus_accepts(p):
                 continue
             fr = self._arrival_frames(p.arrival, now_ns)
             if self._lose:
