@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +32,19 @@ def record_sim_run(
     step_ns: int = 10_000_000,
     seed: int = 3,
     attitude: bool = True,
+    max_file_mb: float = 256.0,
 ) -> tuple[Path, Pipeline]:
     """Simulate ``duration_s`` of swarm + board, step the pipeline, record everything.
 
     Returns the closed recording and the pipeline (its counters are the live reference).
     """
     rcfg = dataclasses.replace(
-        RecordingConfig(), dir=str(directory), fsync=False, flush_interval_s=0.1
+        RecordingConfig(),
+        dir=str(directory),
+        fsync=False,
+        flush_interval_s=0.1,
+        max_file_mb=max_file_mb,
+        chunk_kib=16,
     )
     cfg = dataclasses.replace(cfg, recording=rcfg)
     pipe = Pipeline(cfg)
@@ -69,6 +76,8 @@ def record_sim_run(
         out = pipe.step(frames, now)
         rec.record_step(out, now)
         rec.record_truth(packets)
+        if max_file_mb < 1 and (t // step_ns) % 20 == 0:
+            time.sleep(0.11)  # let the writer reach its flush (rotation is checked there)
     rec.close()
     assert rec.state == "closed"
     path = rec.path

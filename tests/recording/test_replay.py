@@ -70,11 +70,15 @@ def test_replay_cli_prints_a_summary(
 ) -> None:
     path, _ = recorded
     out = tmp_path / "o.mcap"
+    short = tmp_path / "short.mcap.part"  # nelder-mead is slow: a sixth of the recording
+    data = path.read_bytes()
+    short.write_bytes(data[: len(data) // 6])
     with pytest.raises(SystemExit) as e:
-        main(["replay", str(path), "--out", str(out), "--solver", "nelder-mead"])
+        main(["replay", str(short), "--out", str(out), "--solver", "nelder-mead"])
     assert e.value.code == 0
     text = capsys.readouterr().out
     assert "solver: nelder-mead" in text
+    assert "truncated" in text
     assert "vs /sim/truth" in text
     assert "packets/s" in text
     assert out.exists()
@@ -101,3 +105,17 @@ def test_replay_with_config_file(recorded: tuple[Path, dict[str, int]], tmp_path
     shutil.copy(Path(__file__).resolve().parents[2] / "config" / "default.toml", cfgfile)
     cfg = resolve_config([path], cfgfile)
     assert cfg.source == str(cfgfile)
+
+
+def test_replay_of_a_rotated_series_matches_the_live_run(tmp_path: Path) -> None:
+    _, _ = record_sim_run(
+        tmp_path, sim_config(neighbours=3, rate_hz=20.0), duration_s=1.5, max_file_mb=0.04
+    )
+    files = sorted(tmp_path.glob("uwb-*.mcap"))
+    assert len(files) >= 2
+    out = tmp_path / "out" / "all.mcap"
+    replay(files, resolve_config(files, None), out=out)
+    live = [r for f in files for r in _raw(f, sc.TOPIC_SOLUTIONS)]
+    assert len(live) > 50
+    assert _raw(out, sc.TOPIC_SOLUTIONS) == live
+    assert _raw(out, sc.TOPIC_TRACKS) == [r for f in files for r in _raw(f, sc.TOPIC_TRACKS)]
