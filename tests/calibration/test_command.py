@@ -155,3 +155,22 @@ def test_surveyed_refine_positions_and_apply(
     assert np.max(np.abs(np.asarray(applied.receivers.offsets_ticks) - TRUE_REL)) < 3.0
     assert cfg_path.read_text(encoding="utf-8").startswith("# my drone\n[receivers]\n")
     assert "count = 5  # five" in cfg_path.read_text(encoding="utf-8")
+
+
+def test_the_apply_file_is_the_config_when_no_config_is_given(
+    sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg_path = tmp_path / "uwb.toml"
+    listed = ", ".join(f"{v:.1f}" for v in OFFSETS)
+    cfg_path.write_text(f"[receivers]\noffsets_ticks = [{listed}]  # old\n", encoding="utf-8")
+    out = tmp_path / "o.toml"
+    code = _run(["calibrate", str(sweep), "--out", str(out), "--apply", str(cfg_path)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert f"config {cfg_path}: 5 receivers" in text
+    assert "offsets in use -31, 55, 12, -58, 40" in text
+    # the offsets in use were right: the residual barely changes
+    before_after = next(ln for ln in text.splitlines() if ln.startswith("residual RMS before"))
+    before, after = (float(x) for x in before_after.split(":")[1].split("ticks")[0].split("->"))
+    assert before < 1.1 * after
+    assert "# old" in cfg_path.read_text(encoding="utf-8")

@@ -64,7 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="survey: emitter positions in body FRD (time_s,x_m,y_m,z_m[,emitter_id]; "
         "see docs/calibration.md); without it /sim/truth is used when recorded",
     )
-    parser.add_argument("--config", metavar="FILE", help="config (receiver layout, offsets in use)")
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="config: receiver layout and the offsets in use (default: the --apply file, "
+        "else the built-in defaults)",
+    )
     parser.add_argument("--out", metavar="offsets.toml", required=True, help="output file")
     parser.add_argument(
         "--apply", metavar="CONFIG", help="write the offsets into this config file, in place"
@@ -177,10 +182,16 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the calibration; 0 = written, 1 = refused or input error."""
-    cfg = load_config(args.config)
+    # The layout and the offsets in use come from --config, else from the file --apply edits.
+    cfg = load_config(args.config or args.apply)
     receivers = receivers_from_config(cfg.receivers)
     initial = offsets_from_config(cfg.receivers)
     s = receivers.shape[0]
+    layout = "positions_m" if cfg.receivers.positions_m else f"{cfg.receivers.layout} layout"
+    print(
+        f"config {cfg.source}: {s} receivers ({layout}), offsets in use "
+        + (", ".join(f"{v:g}" for v in initial) if cfg.receivers.offsets_ticks else "none")
+    )
     paths = [Path(p) for p in args.inputs]
     for p in paths:
         if not p.is_file():
