@@ -10,7 +10,8 @@ Survey CSV (``--truth FILE.csv``): one header line, then one row per surveyed in
   y right, z down, origin at the centre of the receiver array), metres.
 - Time base: ``time_s`` is seconds since the first ``/uwb/can`` frame of the first recording
   given (the recording's own clock, host monotonic); or name the column ``host_time_ns`` to
-  give absolute host monotonic nanoseconds (the recordings' log times, as ``export`` writes).
+  give absolute host monotonic nanoseconds (the recordings' log times, ``export``'s
+  ``log_time_ns``).
   ``time``/``x``/``y``/``z`` are accepted as short names for the first four columns.
 - Each packet takes the position linearly interpolated at its host time; a packet before the
   first or after the last row, or inside a gap between rows longer than ``max_gap_s``, is not
