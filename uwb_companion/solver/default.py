@@ -18,8 +18,9 @@ Per row (one packet heard by ``n`` of the ``s`` receivers; ``n < 4`` -> ``ok = F
    *consistent*; the rule keeps the **farthest** consistent one (smallest ``w``): the spurious
    solution for an emitter outside the array usually sits close to it (median 0.5 m in
    simulation) while neighbours are usually farther. The consistent candidate most unlike the
-   pick widens the covariance as an equal-weight mixture component: ``Σ += ½ Δx Δxᵀ``,
-   ``angle_std² += ¼ |Δu|²``, ``range_std² += ½ Δr²``.
+   pick widens the covariance as an equal-weight mixture component: ``Σ += ½ Δx Δxᵀ`` with
+   ``Δx = r (u_alt - (u·u_alt) u) + Δr u`` (the alternative's angular offset at the reported
+   range plus the range offset), ``angle_std² += ¼ |Δu|²``, ``range_std² += ½ Δr²``.
 4. **Outliers** (``n ≥ 5``). If the cost fails the χ² test (p = 0.001, ``n - 4`` degrees of
    freedom), every single-receiver removal is solved again (all starts plus the current
    solution). With ``n ≥ 6`` removals are ranked by χ², a solution pinned on our receiver
@@ -574,12 +575,16 @@ def describe(
     alt_w = aw - 1.0
     alt_we = xp.where(alt_w > w_min, alt_w, w_min)
     alt_r = 1.0 / alt_we
-    dx = xp.where(has_alt, alt_r * ax - r * st.ux, 0.0 * r)
-    dy = xp.where(has_alt, alt_r * ay - r * st.uy, 0.0 * r)
-    dz = xp.where(has_alt, alt_r * az - r * st.uz, 0.0 * r)
+    # the alternative seen from the pick, in the pick's (direction, range) terms: the angular
+    # offset at the reported range plus the range offset, so the widened covariance around the
+    # reported position covers the alternative's direction (direction NEES stays honest)
+    cos_a = ax * st.ux + ay * st.uy + az * st.uz
+    dr = xp.where(has_alt, alt_r - r, 0.0 * r)
+    dx = xp.where(has_alt, r * (ax - cos_a * st.ux) + dr * st.ux, 0.0 * r)
+    dy = xp.where(has_alt, r * (ay - cos_a * st.uy) + dr * st.uy, 0.0 * r)
+    dz = xp.where(has_alt, r * (az - cos_a * st.uz) + dr * st.uz, 0.0 * r)
     ddx, ddy, ddz = ax - st.ux, ay - st.uy, az - st.uz
     dang2 = xp.where(has_alt, ddx * ddx + ddy * ddy + ddz * ddz, 0.0 * r)
-    dr = xp.where(has_alt, alt_r - r, 0.0 * r)
     c11 = c11 + 0.5 * dx * dx
     c12 = c12 + 0.5 * dx * dy
     c13 = c13 + 0.5 * dx * dz
