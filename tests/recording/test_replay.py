@@ -119,3 +119,24 @@ def test_replay_of_a_rotated_series_matches_the_live_run(tmp_path: Path) -> None
     assert len(live) > 50
     assert _raw(out, sc.TOPIC_SOLUTIONS) == live
     assert _raw(out, sc.TOPIC_TRACKS) == [r for f in files for r in _raw(f, sc.TOPIC_TRACKS)]
+
+
+def test_recorded_config_this_version_rejects_names_the_fix(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from uwb_companion.config import RecordingConfig
+    from uwb_companion.io.recorder import Recorder
+
+    rec = Recorder(
+        RecordingConfig(dir=str(tmp_path), fsync=False),
+        {"config": json.dumps({"can": {"bogus": 1}}), "software_version": "0.0.1"},
+    )
+    rec.start()
+    rec.close()
+    assert rec.path is not None
+    with pytest.raises(SystemExit) as e:
+        main(["replay", str(rec.path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown key [can].bogus" in err
+    assert "--config FILE" in err

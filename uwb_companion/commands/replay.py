@@ -485,7 +485,14 @@ def _recorded_config(path: Path) -> Config | None:
         table = json.loads(text)
     except ValueError as exc:
         raise ConfigError(f"{path}: the recorded config is not valid JSON: {exc}") from exc
-    return parse_config(table, f"{path} (recorded config)")
+    try:
+        return parse_config(table, f"{path} (recorded config)")
+    except ConfigError as exc:
+        raise ConfigError(
+            f"{exc} (the recording was made by uwb-companion "
+            f"{md.get('run', {}).get('software_version', '?')}; pass --config FILE to replay "
+            "with a config this version accepts)"
+        ) from exc
 
 
 def resolve_config(inputs: Sequence[Path], config: Path | None) -> Config:
