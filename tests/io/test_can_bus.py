@@ -179,8 +179,10 @@ async def test_reader_is_bounded_and_drops_the_oldest() -> None:
             for i in range(1000):
                 tx.send(_msg(i))
             await wait_until(lambda: reader.counters()["frames"] >= 1000)
+            assert reader.counters()["queued"] == 16
             frames = await reader.get_batch()
             assert len(frames) == 16
+            assert reader.counters()["queued"] == 0
             assert [int.from_bytes(f.data[:4], "little") for f in frames] == list(range(984, 1000))
             c = reader.counters()
             assert c["dropped_overflow"] == 984

@@ -418,9 +418,12 @@ class CanReader:
         return self._connected
 
     def counters(self) -> dict[str, int]:
-        """A copy of the counters (:data:`READER_COUNTER_NAMES`)."""
+        """A copy of the counters (:data:`READER_COUNTER_NAMES`), plus ``queued``: the frames
+        waiting for the consumer now (a gauge, not a count)."""
         with self._lock:
-            return dict(self._c)
+            out = dict(self._c)
+            out["queued"] = len(self._buf)
+            return out
 
     async def get_batch(self, max_frames: int | None = None) -> list[RawCanFrame]:
         """Wait for frames and return every waiting one (at most ``max_frames``), oldest first.
@@ -521,6 +524,7 @@ class CanReader:
             self._loop_body()
         except Exception as exc:  # the one supervision point of this thread
             _logger.exception("CAN reader thread crashed")
+            self._connected = False
             self._failure = exc
             if self._loop is not None:
                 with contextlib.suppress(RuntimeError):
