@@ -244,3 +244,17 @@ def test_own_beacons_take_their_share_of_the_channel() -> None:
     assert ours.counters()["own_beacons"] == pytest.approx(10_000, rel=0.02)
     ours.set_own_beacon(0)
     assert ours.own_beacon_interval_ms == 0
+
+
+def test_rate_spread_gives_each_neighbour_its_own_rate() -> None:
+    cfg = SimConfig(neighbours=30, rate_hz=20, rate_spread=0.5)
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(13))
+    rates = sw.rates_hz
+    assert min(rates.values()) >= 10
+    assert max(rates.values()) <= 30
+    assert np.std(list(rates.values())) > 3
+    pk = sw.advance(10 * S)
+    for nid, r in rates.items():
+        assert sum(p.emitter_id == nid for p in pk) == pytest.approx(10 * r, abs=4)
+    same = Swarm(replace(cfg, rate_spread=0.0), RX, rng=np.random.default_rng(13)).rates_hz
+    assert set(same.values()) == {20.0}

@@ -244,7 +244,7 @@ class _Schedule:
 class _Neighbour:
     def __init__(self, emitter_id: int, motion: str, cfg: SimConfig, seed: int) -> None:
         ss = np.random.SeedSequence(seed)
-        geo_ss, sched_ss, walk_ss = ss.spawn(3)
+        geo_ss, sched_ss, walk_ss, rate_ss = ss.spawn(4)
         g = np.random.default_rng(geo_ss)
         self.id = emitter_id
         self.motion = motion
@@ -269,7 +269,9 @@ class _Neighbour:
         self.walk = _Walk(np.random.default_rng(walk_ss), self.p0, cfg.walk_speed_m_s, lo)
         # emission schedule
         sched_rng = np.random.default_rng(sched_ss)
-        period_ns = 1e9 / cfg.rate_hz
+        spread = cfg.rate_spread
+        self.rate_hz = cfg.rate_hz * np.random.default_rng(rate_ss).uniform(1 - spread, 1 + spread)
+        period_ns = 1e9 / self.rate_hz
         first = sched_rng.uniform(0.0, period_ns)
         self.next_seq = int(sched_rng.integers(0, 256))
         self.sched = _Schedule(sched_rng, period_ns, cfg.rate_jitter, round(first))
@@ -415,6 +417,11 @@ class Swarm:
     def neighbour_ids(self) -> list[int]:
         """Emitter ids (802.15.4 short addresses) of the neighbours, in creation order."""
         return [n.id for n in self._neighbours]
+
+    @property
+    def rates_hz(self) -> dict[int, float]:
+        """Emission rate per neighbour id (``rate_hz``, spread by ``rate_spread``)."""
+        return {n.id: float(n.rate_hz) for n in self._neighbours}
 
     @property
     def motions(self) -> dict[int, str]:
