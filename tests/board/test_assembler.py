@@ -375,6 +375,13 @@ def test_arbitrary_frames_give_only_counted_drops(frames: list[RawCanFrame], now
     assert set(c) == set(COUNTER_NAMES)
     assert c["frames"] == len(frames)
     assert all(v >= 0 for v in c.values())
+    # every frame lands in exactly one first-level bucket: nothing is dropped uncounted
+    buckets = (
+        "error_frames", "other_id", "remote_frames", "wrong_length", "frames_arrival_fd",
+        "frames_arrival_head", "frames_arrival_delta", "frames_board_status",
+        "frames_board_info", "frames_beacon_config",
+    )  # fmt: skip
+    assert sum(c[k] for k in buckets) == len(frames)
 
 
 @given(st.lists(st.binary(max_size=64), max_size=40), st.lists(st.integers(0, 0x22), max_size=40))
@@ -531,3 +538,20 @@ def test_from_config_uses_the_can_and_board_sections() -> None:
     )
     bc = codec.beacon_config_from(BoardConfig(beacon_interval_ms=50, own_id=0x77, tx_power=12))
     assert bc == codec.BeaconConfig(interval_ms=50, own_id=0x77, tx_power=12)
+
+
+@given(st.lists(st.booleans(), min_size=1, max_size=300))
+def test_lost_fd_frames_are_counted_exactly(kept: list[bool]) -> None:
+    """Drop any frames (runs shorter than 128): frames_lost counts exactly the missing ones."""
+    kept = [True, *kept, True]
+    run = 0
+    for k in kept:
+        run = 0 if k else run + 1
+        if run >= 127:
+            return
+    sets = [make_set(i) for i in range(len(kept))]
+    asm = Assembler()
+    got = sets_of(push_all(asm, [fd_frame(s) for s, k in zip(sets, kept, strict=True) if k]))
+    assert len(got) == sum(kept)
+    assert asm.counters()["frames_lost"] == len(kept) - sum(kept)
+    assert asm.counters()["board_seq_out_of_order"] == 0
