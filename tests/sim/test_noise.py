@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.sim import presets
@@ -18,7 +20,7 @@ from uwb_companion.sim.noise import (
     simulate_receptions,
     simulate_ticks,
 )
-from uwb_companion.timebase import SPEED_OF_LIGHT_M_S, TICK_M, TICK_S, WRAP_TICKS
+from uwb_companion.timebase import SPEED_OF_LIGHT_M_S, TICK_M, TICK_S, WRAP_TICKS, wrap_diff_ticks
 
 RX = thomson_layout_m(5, 0.25)
 
@@ -204,3 +206,26 @@ def test_bad_model_values_are_rejected() -> None:
         simulate_arrivals_s(
             _emitters(3), RX, noise_model("none"), np.random.default_rng(), np.zeros(2)
         )
+
+
+@settings(max_examples=60)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    count=st.sampled_from([4, 5, 6, 8]),
+    radius=st.floats(0.05, 1.0),
+    position=st.tuples(*[st.floats(-50.0, 50.0)] * 3),
+    t0=st.integers(0, WRAP_TICKS - 1),
+)
+def test_property_noise_free_ticks_give_the_tdoa_within_a_tick(
+    seed: int, count: int, radius: float, position: tuple[float, float, float], t0: int
+) -> None:
+    rx = thomson_layout_m(count, radius)
+    e = np.array([position])
+    ticks, received = simulate_ticks(
+        e, rx, noise_model("none"), np.random.default_rng(seed), t0_ticks=np.array([t0])
+    )
+    assert received.all()
+    d = np.linalg.norm(e - rx, axis=1) / TICK_M
+    for i in range(1, count):
+        diff = wrap_diff_ticks(int(ticks[0, i]), int(ticks[0, 0]))
+        assert abs(diff - (d[i] - d[0])) <= 1.0 + 1e-6
