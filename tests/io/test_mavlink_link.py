@@ -676,3 +676,35 @@ def _heartbeats_for(peer: Peer, seconds: float) -> None:
     while time.monotonic() < end:
         peer.heartbeat()
         time.sleep(0.2)
+
+
+def test_non_finite_inputs_are_counted_not_delivered() -> None:
+    events = Events()
+    link = AutopilotLink(MavlinkConfig(url="udpin:127.0.0.1:0"), Tracks(), events)
+    ap = dialect.MAVLink(None, 1, 1)
+    nan = float("nan")
+
+    def feed(msg: dialect.MAVLink_message) -> None:
+        buf = msg.pack(ap)
+        ap.seq = (ap.seq + 1) % 256
+        link._on_data(link._main, buf)
+
+    feed(dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3))
+    assert link.target_system == 1
+    feed(dialect.MAVLink_attitude_quaternion_message(5, nan, 0.0, 0.0, 0.0, 0, 0, 0))
+    feed(dialect.MAVLink_attitude_quaternion_message(5, 0.0, 0.0, 0.0, 0.0, 0, 0, 0))
+    feed(dialect.MAVLink_attitude_message(5, float("inf"), 0.0, 0.0, 0, 0, 0))
+    feed(dialect.MAVLink_local_position_ned_message(5, nan, 0.0, 0.0, 0.0, 0.0, 0.0))
+    feed(dialect.MAVLink_altitude_message(5000, 0.0, nan, nan, 0.0, 0.0, 0.0))
+    assert events.attitude == []
+    assert events.position == []
+    assert events.altitude == []
+    assert link.counters()["rx_invalid_values"] == 5
+    # A foreign system's attitude is not ours.
+    other = dialect.MAVLink(None, 9, 1)
+    link._on_data(
+        link._main,
+        dialect.MAVLink_attitude_quaternion_message(5, 1.0, 0.0, 0.0, 0.0, 0, 0, 0).pack(other),
+    )
+    assert events.attitude == []
+    assert link.counters()["rx_foreign"] >= 1
