@@ -128,6 +128,7 @@ async def _simulate(
         receiver_count=len(swarm.receivers_m),
         own_id=cfg.board.own_id,
         rng=np.random.default_rng(cfg.sim.seed + 1),
+        clock=swarm.clock,
     )
     bus = can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False)
     try:
