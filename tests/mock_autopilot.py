@@ -5,8 +5,9 @@ plays an autopilot on loopback (``ComponentType.AUTOPILOT``, sysid 1 by default,
 
 - HEARTBEAT: mavsdk's own (1 Hz);
 - MAV_CMD_SET_MESSAGE_INTERVAL: mavsdk's telemetry server answers it (COMMAND_ACK) and, for
-  ATTITUDE, streams through ``publish_attitude``; for ATTITUDE_QUATERNION (which the telemetry
-  server does not publish) the mock streams it itself through mavlink_direct once asked;
+  ATTITUDE, streams through ``publish_attitude``; ATTITUDE_QUATERNION and LOCAL_POSITION_NED
+  (which the telemetry server does not publish as such) the mock streams itself through
+  mavlink_direct once asked;
 - TIMESYNC: mavsdk does not answer a companion's TIMESYNC requests, so the mock answers them
   through mavlink_direct (tc1 = its boot clock in ns, ts1 echoed), as ArduPilot and PX4 do;
 - it receives our messages through mavlink_direct (``load_custom_xml`` with our dialect, so
@@ -69,6 +70,8 @@ class MockAutopilot:
     _boot_ns: int = field(default_factory=time.monotonic_ns)
     _aq_interval_s: float | None = None
     _att_interval_s: float | None = None
+    _pos_interval_s: float | None = None
+    position_ned_m: tuple[float, float, float] = (1.0, 2.0, -3.0)
     timesync_replies: int = 0
 
     def boot_ms(self) -> int:
@@ -152,6 +155,8 @@ class MockAutopilot:
                 self._aq_interval_s = interval_s
             if msg_id == dialect.MAVLINK_MSG_ID_ATTITUDE:
                 self._att_interval_s = interval_s
+            if msg_id == dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                self._pos_interval_s = interval_s
 
     async def send(self, name: str, **fields: Any) -> None:
         """Send one message to the companion through mavlink_direct (fields validated)."""
@@ -165,7 +170,7 @@ class MockAutopilot:
         await self._direct.send_message(message)
 
     async def _stream(self) -> None:
-        next_aq = next_att = time.monotonic()
+        next_aq = next_att = next_pos = time.monotonic()
         while True:
             await asyncio.sleep(0.005)
             now = time.monotonic()
@@ -182,6 +187,19 @@ class MockAutopilot:
                     rollspeed=0.0,
                     pitchspeed=0.0,
                     yawspeed=0.0,
+                )
+            if self._pos_interval_s is not None and now >= next_pos:
+                next_pos = now + self._pos_interval_s
+                x, y, z = self.position_ned_m
+                await self.send(
+                    "LOCAL_POSITION_NED",
+                    time_boot_ms=self.boot_ms(),
+                    x=x,
+                    y=y,
+                    z=z,
+                    vx=0.0,
+                    vy=0.0,
+                    vz=0.0,
                 )
             if self._att_interval_s is not None and now >= next_att:
                 next_att = now + self._att_interval_s

@@ -39,13 +39,14 @@ def free_udp_port() -> int:
 class Events:
     def __init__(self) -> None:
         self.attitude: list[AttitudeSample] = []
+        self.position: list[OwnPositionSample] = []
         self.states: list[bool] = []
 
     def on_attitude(self, s: AttitudeSample) -> None:
         self.attitude.append(s)
 
     def on_local_position(self, s: OwnPositionSample) -> None:
-        del s
+        self.position.append(s)
 
     def on_altitude(self, s: AltitudeSample) -> None:
         del s
@@ -108,6 +109,7 @@ async def test_mock_autopilot_accepts_our_outputs() -> None:
     async with session(tracks) as (link, mock, events):
         assert await wait_for(lambda: link.alive and link.timesync.synced, 6.0)
         assert await wait_for(lambda: len(events.attitude) >= 5, 4.0)
+        assert await wait_for(lambda: len(events.position) >= 2, 4.0)
         await asyncio.sleep(1.0)
     assert link.target_system == 1
     hb = [r for r in mock.of("HEARTBEAT") if r.component_id == 191]
@@ -137,6 +139,7 @@ async def test_mock_autopilot_accepts_our_outputs() -> None:
     assert all(r.fields["dialect_version"] == 1 for r in un)
     # The attitude was stamped through TIMESYNC, not just at receipt.
     assert events.attitude[-1].q_body_to_ned == pytest.approx((1.0, 0.0, 0.0, 0.0))
+    assert events.position[-1].position_ned_m == pytest.approx((1.0, 2.0, -3.0))
 
 
 async def test_keepalive_keeps_ardupilot_healthy_without_neighbours() -> None:
