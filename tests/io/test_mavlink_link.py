@@ -708,3 +708,33 @@ def test_non_finite_inputs_are_counted_not_delivered() -> None:
     )
     assert events.attitude == []
     assert link.counters()["rx_foreign"] >= 1
+
+
+async def test_tcpin_link_serves_a_client_autopilot() -> None:
+    probe = socket.socket()
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    link = AutopilotLink(
+        MavlinkConfig(url=f"tcpin:127.0.0.1:{port}"),
+        Tracks([make_track(4, (2.0, 0.0, 0.0))]),
+        Events(),
+    )
+    ap = dialect.MAVLink(None, 6, 1)
+    rx = dialect.MAVLink(None, 0, 0)
+    got: list[dialect.MAVLink_message] = []
+    async with running(link):
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                writer.write(dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(ap))
+                await writer.drain()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(0.2):
+                        got += rx.parse_buffer(await reader.read(4096)) or []
+        finally:
+            writer.close()
+            await writer.wait_closed()
+    assert link.target_system == 6
+    assert {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= {m.get_type() for m in got}
