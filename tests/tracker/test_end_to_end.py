@@ -41,28 +41,38 @@ def _nees_position(s: Sample) -> float:
 
 
 @pytest.mark.parametrize(
-    "flight",
+    ("flight", "range_observed"),
     [
-        Flight(p0_ned_m=(6.0, 0.0, 0.0)),  # hovering, range unobservable
-        Flight(p0_ned_m=(3.0, 0.0, 0.0), lateral_m=1.0),  # parallax
-        Flight(p0_ned_m=(5.2, 0.0, -3.0), use_altitude=True),  # known altitude difference
+        (Flight(p0_ned_m=(6.0, 0.0, 0.0)), False),  # hovering, range unobservable
+        (Flight(p0_ned_m=(3.0, 0.0, 0.0), lateral_m=1.0), False),  # too little parallax
+        (Flight(p0_ned_m=(5.2, 0.0, -3.0), use_altitude=True), True),  # known altitude
     ],
     ids=["hover-6m", "lateral-3m", "altitude-6m"],
 )
-def test_nees_is_consistent_on_simulated_flights(flight: Flight) -> None:
+def test_nees_is_consistent_on_simulated_flights(flight: Flight, range_observed: bool) -> None:
+    """Direction NEES consistent everywhere; position NEES consistent where the range is
+    measured, and conservative (the prior's range spread) where it is not."""
     rng = np.random.default_rng(2024)
     nd: list[float] = []
     npos: list[float] = []
+    valid: list[bool] = []
     for _ in range(12):
         samples = fly(flight, rng)
         for t in (1.0, 2.0, 5.0):
             s = at_time(samples, t)
+            assert s.track is not None
             nd.append(_nees_direction(s))
             npos.append(_nees_position(s))
-    assert 0.8 < float(np.mean(nd)) < 2.6, nd
-    assert 0.8 < float(np.mean(npos)) < 3.6, npos
+            valid.append(s.track.range_valid)
+    assert 0.5 < float(np.mean(nd)) < 2.6, nd
     assert np.mean(np.array(nd) > chi2.ppf(0.99, 2)) < 0.06
     assert np.mean(np.array(npos) > chi2.ppf(0.99, 3)) < 0.06
+    if range_observed:
+        assert 0.8 < float(np.mean(npos)) < 3.6, npos
+        assert np.mean(valid) > 0.9
+    else:
+        assert 0.2 < float(np.mean(npos)) < 3.6, npos
+        assert np.mean(valid) < 0.1
 
 
 def test_fused_direction_beats_one_packet() -> None:

@@ -301,8 +301,11 @@ def test_coasting_growing_uncertainty_and_timeout() -> None:
     last_ns = 9 * DT_NS
     seq = [trk.tracks(last_ns + int(dt * NS))[0] for dt in (0.0, 0.3, 0.6, 1.0, 1.9)]
     assert [t.coasting for t in seq] == [False, False, True, True, True]
-    traces = [float(np.trace(t.covariance_ned_m2)) for t in seq]
-    assert all(b > a for a, b in itertools.pairwise(traces))
+    # the direction's uncertainty and the covariance's volume grow while coasting (the range
+    # spread of an unobserved range stays at its prior)
+    assert all(b.angle_std_rad > a.angle_std_rad for a, b in itertools.pairwise(seq))
+    dets = [float(np.linalg.det(t.covariance_ned_m2)) for t in seq]
+    assert all(b > a for a, b in itertools.pairwise(dets))
     assert all(t.last_update_ns == last_ns for t in seq)
     assert trk.tracks(last_ns + int(2.1 * NS)) == []
     assert trk.counters()["dropped"] == 1

@@ -61,6 +61,8 @@ _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 """A larger angular std is clipped to this: such a direction says almost nothing."""
 _MAX_VAR_M2: Final = 1e8
 _MAX_RANGE_M: Final = 1e6
+_EVIDENCE_FOR_WEIGHTS: Final = 1.0
+"""Below this relative range std from measured sources, the mixture's weights are used."""
 _COUNTERS: Final = (
     "packets",
     "fused",
@@ -393,7 +395,7 @@ class Tracker:
         if m.position_ned_m is not None:
             st.last_position_ns = t_ns
         st.note_own(own)
-        mx.prune(st.mix)
+        self._prune(st, t_ns, own)
         st.packets_fused += 1
         st.last_update_ns = max(st.last_update_ns, t_ns)
         st.receivers_used = m.receivers_used
@@ -422,52 +424,79 @@ class Tracker:
         if ok:
             st.last_altitude_ns = t_ns
             self._counters["fused_altitude"] += 1
-            mx.prune(st.mix)
+            self._prune(st, t_ns, own)
         else:
             self._counters["gated_altitude"] += 1
 
-    def _range_observed(
+    def _range_evidence(
         self, st: _TrackState, t_ns: int, u: Float64Array, rng: float, ang_std: float
-    ) -> bool:
-        """Did a measurement, not only the motion model, tell the range?
+    ) -> float:
+        """The relative range std (σ_r / r) the measured sources alone can give; inf if none.
 
-        The mixture's weights also move with the motion model's evidence (see ``mixture``), so
-        a small range std alone is not trusted. One of: a valid solver range within the
-        timeout; an altitude fix within the timeout at an elevation where it tells the range
-        (``σ_alt / |sin el| < f r``); or a parallax baseline across the line of sight with
-        ``r σ_θ / σ_baseline < f`` (the bearings-only range std, relative).
+        The mixture's weights also move on the motion model's evidence (see ``mixture``), so its
+        own range std is not trusted alone. Sources: a valid solver range within the timeout
+        (0); an altitude fix within the timeout (``σ_alt / (r |sin el|)``); the parallax of our
+        own positions at the fused packets across the line of sight (``r σ_θ / σ_baseline``,
+        the bearings-only bound for a still neighbour).
         """
-        f = self._cfg.range_valid_fraction
         recent = t_ns - self._timeout_ns
         if st.last_position_ns is not None and st.last_position_ns >= recent:
-            return True
+            return 0.0
+        best = math.inf
         if st.last_altitude_ns is not None and st.last_altitude_ns >= recent:
             sin_el = abs(float(u[2]))
-            if self._cfg.altitude_std_m < f * rng * sin_el:
-                return True
+            if sin_el > 0.0 and rng > 0.0:
+                best = self._cfg.altitude_std_m / (rng * sin_el)
         b = st.baseline_std_m(u)
-        return b > 0.0 and rng * ang_std < f * b
+        if b > 0.0:
+            best = min(best, rng * ang_std / b)
+        return best
+
+    def _estimate(
+        self, st: _TrackState, t_ns: int, mix: mx.Mixture, own: Float64Array
+    ) -> tuple[Float64Array, Float64Array, float, float, float, float]:
+        """(relative position, its covariance, range, range std, angle std, range evidence).
+
+        While the measured sources cannot tell the range to better than 100 %
+        (``_range_evidence``), the mixture's weights have moved mostly on motion-model evidence
+        (see ``mixture``): the direction comes from the mixture as it is (its best estimate),
+        the range from the components with their prior (equal) weights, so an unobserved range
+        keeps its prior spread (``r - 2σ`` below ``range_prior_min_m``) instead of drifting to
+        the far end.
+        """
+        mean, cov = mx.moments(mix)
+        rel: Float64Array = mean[:3] - own
+        rng = float(np.linalg.norm(rel))
+        if rng > 1e-9:
+            u: Float64Array = rel / rng
+        else:
+            u = np.array([1.0, 0.0, 0.0])
+        ang = mx.angle_moments(mix, own, u)
+        ang_std = min(math.sqrt(max(float(np.linalg.eigvalsh(ang)[-1]), 0.0)), math.pi)
+        rng_std = mx.range_moments(mix, own, rng)
+        evidence = self._range_evidence(st, t_ns, u, rng, ang_std)
+        if evidence >= _EVIDENCE_FOR_WEIGHTS and mix.x.shape[0] > 1:
+            prior = mx.Mixture(
+                x=mix.x, P=mix.P, log_w=np.full(mix.x.shape[0], -math.log(mix.x.shape[0]))
+            )
+            ranges = np.linalg.norm(mix.x[:, :3] - own, axis=1)
+            rng = float(np.mean(ranges))
+            rng_std = mx.range_moments(prior, own, rng)
+            rel = u * rng
+            e = mx.tangent_basis(u)
+            cov = rng * rng * (e @ ang @ e.T) + rng_std * rng_std * np.outer(u, u)
+        cov_ned: Float64Array = 0.5 * (cov[:3, :3] + cov[:3, :3].T)
+        return rel, cov_ned, rng, rng_std, ang_std, evidence
 
     def _to_track(self, st: _TrackState, t_ns: int, mix: mx.Mixture) -> Track:
         own = self._own(t_ns)
-        mean, cov = mx.moments(mix)
-        rel: Float64Array = mean[:3] - own
-        cov_ned: Float64Array = cov[:3, :3].copy()
+        rel, cov_ned, rng, rng_std, ang_std, evidence = self._estimate(st, t_ns, mix, own)
         Rb = self._attitude.matrix(t_ns)
         pos_body: Float64Array = Rb.T @ rel
         cov_body: Float64Array = Rb.T @ cov_ned @ Rb
         cov_body = 0.5 * (cov_body + cov_body.T)
-        rng = float(np.linalg.norm(rel))
-        rng_std = mx.range_moments(mix, own, rng)
-        if rng > 1e-9:
-            u = rel / rng
-            lam = float(np.linalg.eigvalsh(mx.angle_moments(mix, own, u))[-1])
-            ang_std = min(math.sqrt(max(lam, 0.0)), math.pi)
-        else:
-            u = np.array([1.0, 0.0, 0.0])
-            ang_std = math.pi
         f = self._cfg.range_valid_fraction
-        range_valid = rng_std < f * rng and self._range_observed(st, t_ns, u, rng, ang_std)
+        range_valid = evidence < f and rng_std < f * rng
         return Track(
             emitter_id=st.emitter_id,
             host_time_ns=t_ns,
@@ -484,6 +513,11 @@ class Tracker:
             receivers_used=st.receivers_used,
             last_update_ns=st.last_update_ns,
         )
+
+    def _prune(self, st: _TrackState, t_ns: int, own: Float64Array) -> None:
+        """Drop negligible components, but only once a measured source tells the range."""
+        if st.mix.x.shape[0] > 1 and self._estimate(st, t_ns, st.mix, own)[5] < 1.0:
+            mx.prune(st.mix)
 
 
 def _bounded(a: Float64Array, limit: float) -> bool:
