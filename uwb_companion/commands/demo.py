@@ -18,7 +18,6 @@ import contextlib
 import dataclasses
 import math
 import os
-import shutil
 import sys
 import time
 from collections import defaultdict, deque
@@ -91,6 +90,12 @@ class DemoTruth:
         self.packets: dict[int, int] = defaultdict(int)
         self.angle_err_deg: dict[int, list[float]] = defaultdict(list)
         self.range_err_m: dict[int, list[float]] = defaultdict(list)
+        self.link_up_ns: int | None = None
+        self.range_outputs: dict[int, int] = defaultdict(int)
+
+    def steady(self, now_ns: int) -> bool:
+        """The tracker has had our attitude for 2 s: the summary's errors count from then."""
+        return self.link_up_ns is not None and now_ns - self.link_up_ns >= 2_000_000_000
 
     def sim_ns(self, host_ns: int) -> int:
         return max(0, host_ns - self.t0_ns)
@@ -147,7 +152,9 @@ async def _simulate(
                     )
                 )
             if record is not None and packets:
-                record(packets)
+                # /sim/truth on the host clock, as every other topic (the swarm runs on sim
+                # time from 0 = the demo's start)
+                record([_on_host_clock(p, truth.t0_ns) for p in packets])
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(0.01):
                     await stop.wait()
@@ -155,8 +162,17 @@ async def _simulate(
         bus.shutdown()
 
 
+def _on_host_clock(p: SimPacket, t0_ns: int) -> SimPacket:
+    host_ns = p.time_ns + t0_ns
+    return dataclasses.replace(
+        p, time_ns=host_ns, arrival=dataclasses.replace(p.arrival, host_time_ns=host_ns)
+    )
+
+
 def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool) -> None:
     tracks = {t.emitter_id: t for t in daemon.pipeline.tracks(now_ns)}
+    if truth.link_up_ns is None and daemon.link is not None and daemon.link.alive:
+        truth.link_up_ns = now_ns
     true_body = truth.truth_body_m(now_ns)
     lines = [
         f"uwb-companion demo  t={truth.sim_ns(now_ns) / 1e9:5.1f} s   "
@@ -184,8 +200,11 @@ def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool)
         err_deg = math.degrees(math.acos(float(np.clip(np.dot(d, t_dir), -1.0, 1.0))))
         true_r = float(np.linalg.norm(tb))
         r_err = tr.range_m - true_r
-        truth.angle_err_deg[nid].append(err_deg)
-        truth.range_err_m[nid].append(r_err)
+        if truth.steady(now_ns):
+            truth.angle_err_deg[nid].append(err_deg)
+            truth.range_outputs[nid] += 1
+            if tr.range_valid:
+                truth.range_err_m[nid].append(r_err)
         rng_txt = (
             f"{tr.range_m:6.2f} ± {tr.range_std_m:5.2f}"
             if tr.range_valid
@@ -280,9 +299,11 @@ def _summary(truth: DemoTruth, daemon: Any, autopilot: SimAutopilot) -> None:
         f"ArduPilot proximity model: {autopilot.counts.get('proximity.accepted', 0)} "
         f"OBSTACLE_DISTANCE_3D accepted, {autopilot.counts.get('proximity.rejected', 0)} rejected"
     )
+    print("errors against the truth, once the autopilot's attitude had streamed for 2 s")
+    print("(range: RMS over the outputs whose range was observable, and how often it was):")
     print(
         f"{'neighbour':>9} {'motion':>12} {'packets':>8} "
-        f"{'dir RMS (deg)':>14} {'range RMS (m)':>14}"
+        f"{'dir RMS (deg)':>14} {'range RMS (m)':>14} {'range valid':>12}"
     )
     motions = truth.swarm.motions
     for nid in truth.swarm.neighbour_ids:
@@ -290,23 +311,32 @@ def _summary(truth: DemoTruth, daemon: Any, autopilot: SimAutopilot) -> None:
         r = truth.range_err_m.get(nid, [])
         a_rms = math.sqrt(sum(x * x for x in a) / len(a)) if a else float("nan")
         r_rms = math.sqrt(sum(x * x for x in r) / len(r)) if r else float("nan")
+        n_out = truth.range_outputs.get(nid, 0)
+        valid = f"{100.0 * len(r) / n_out:.0f} %" if n_out else "-"
         print(
             f"{nid:>9} {motions.get(nid, '?'):>12} {truth.packets.get(nid, 0):8d} "
-            f"{a_rms:14.2f} {r_rms:14.2f}"
+            f"{a_rms:14.2f} {r_rms:14.2f} {valid:>12}"
         )
     rec = daemon.recorder
     if rec is not None and rec.path is not None:
         path = str(rec.path)
         print(f"\nrecording: {path}")
-        exe = (
-            "uwb-companion"
-            if shutil.which("uwb-companion")
-            else f"{sys.executable} -m uwb_companion"
-        )
+        exe = _command_name()
         print("try next:")
         print(f"  {exe} inspect {path}")
         print(f"  {exe} replay {path} --out /tmp/replayed.mcap")
         print(f"  {exe} export {path} --topic /uwb/tracks --csv /tmp/tracks.csv")
+
+
+def _command_name() -> str:
+    """How to call us from the user's own shell: the venv's console script (relative when the
+    venv is below the working directory), which works whether or not the venv is activated."""
+    script = Path(sys.executable).parent / "uwb-companion"
+    if not script.exists():
+        return f"{sys.executable} -m uwb_companion"
+    with contextlib.suppress(ValueError):
+        return str(script.relative_to(Path.cwd()))
+    return str(script)
 
 
 def run(args: argparse.Namespace) -> int:
