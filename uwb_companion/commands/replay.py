@@ -52,6 +52,7 @@ from uwb_companion.pipeline import Pipeline
 
 __all__ = [
     "MavlinkSampleDecoder",
+    "OutputsReplay",
     "ReplaySummary",
     "SolutionLog",
     "TruthError",
@@ -133,6 +134,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json", action="store_true", help="print the summary as JSON instead of text"
     )
+    parser.add_argument(
+        "--no-mavlink-outputs",
+        action="store_true",
+        help="do not regenerate the track outputs on OUT's /mavlink/tx",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,6 +162,11 @@ class MavlinkSampleDecoder:
         self._target: tuple[int, int] | None = None
         self._last_q_ns: int | None = None
         self.counts: Counter[str] = Counter()
+
+    @property
+    def target(self) -> tuple[int, int] | None:
+        """The autopilot's (system id, component id), once its HEARTBEAT was seen."""
+        return self._target
 
     def decode(
         self, data: bytes, t_ns: int
@@ -237,6 +248,54 @@ class MavlinkSampleDecoder:
             self.counts["altitude_samples"] += 1
             return AltitudeSample(host_time_ns=t_ns, altitude_m=alt)
         return None
+
+
+class OutputsReplay:
+    """What the autopilot link would have sent: the pure ``OutputScheduler`` driven at the
+    recording's time, its messages packed with the dialect codec (``/mavlink/tx`` of OUT).
+
+    Only the track outputs (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE, UWB_NEIGHBOUR) are
+    regenerated, stamped with host time (no TIMESYNC), from the system id in the config (else
+    the autopilot's seen on ``/mavlink/rx``, else 1); HEARTBEAT, commands and STATUSTEXT are not.
+    """
+
+    def __init__(self, cfg: Config) -> None:
+        from uwb_companion.outputs import dialect
+        from uwb_companion.outputs.scheduler import OutputScheduler
+
+        self._dialect = dialect
+        self._cfg = cfg.mavlink
+        self._scheduler: OutputScheduler | None = None
+        self._make = OutputScheduler
+        self._codec: Any = None
+        self.messages = 0
+
+    def poll(self, pipe: Pipeline, now_ns: int, sysid: int | None) -> list[tuple[str, bytes]]:
+        """``(name, packet)`` of the outputs due at ``now_ns``."""
+        if self._scheduler is None:
+            self._scheduler = self._make(self._cfg, start_ns=now_ns)
+            sid = self._cfg.system_id or sysid or 1
+            self._codec = self._dialect.MAVLink(None, sid, self._cfg.component_id)
+        if self._scheduler.next_due_ns() > now_ns:
+            return []
+        planned = self._scheduler.poll(
+            now_ns,
+            pipe.tracks(now_ns),
+            time_boot_ms=now_ns // 1_000_000,
+            time_usec=now_ns // 1_000,
+            autopilot_time=False,
+        )
+        out = []
+        for item in planned:
+            buf = bytes(item.message.pack(self._codec))
+            self._codec.seq = (self._codec.seq + 1) % 256
+            out.append((item.message.get_type(), buf))
+        self.messages += len(out)
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """The scheduler's counters."""
+        return {} if self._scheduler is None else dict(self._scheduler.counters())
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,6 +466,7 @@ class ReplaySummary:
     tracks_updated: int = 0
     board_events: int = 0
     mavlink_rx: int = 0
+    mavlink_tx: int = 0
     truth_messages: int = 0
     wall_s: float = 0.0
     counters: dict[str, int] = field(default_factory=dict)
@@ -442,7 +502,7 @@ class ReplaySummary:
             ),
             f"  config: {self.config_source}; solver: {self.solver}",
             f"  CAN frames {self.frames}, steps {self.steps}, board events {self.board_events}, "
-            f"MAVLink rx {self.mavlink_rx}",
+            f"MAVLink rx {self.mavlink_rx}, outputs regenerated {self.mavlink_tx}",
             f"  packets (arrival sets) {self.arrival_sets}, solved {self.solved} "
             f"(ok {self.solved_ok}), track updates {self.tracks_updated}",
             f"  speed: {rate_p:,.0f} packets/s, {rate_f:,.0f} frames/s ({self.wall_s:.2f} s)",
@@ -513,14 +573,19 @@ def replay(
     *,
     out: Path | None = None,
     solver: str | None = None,
+    mavlink_outputs: bool = True,
 ) -> ReplaySummary:
-    """Replay ``inputs`` through a fresh ``Pipeline(cfg)``; optionally write OUT."""
+    """Replay ``inputs`` through a fresh ``Pipeline(cfg)``; optionally write OUT.
+
+    With ``mavlink_outputs``, OUT's ``/mavlink/tx`` holds the track outputs the link would have
+    sent (see ``OutputsReplay``)."""
     method = solver or cfg.solver.method
     pipe = Pipeline(cfg, solver_method=method)
     summary = ReplaySummary(
         inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method
     )
     mav = MavlinkSampleDecoder()
+    outputs = OutputsReplay(cfg) if out is not None and mavlink_outputs else None
     writer: RecordingFile | None = None
     if out is not None:
         md = {}
@@ -565,6 +630,10 @@ def replay(
             solutions_seen.add(res.solved_sets, res.solutions)
         if writer is not None:
             writer.write_step(res, now)
+            if outputs is not None:
+                target = mav.target
+                for name, buf in outputs.poll(pipe, now, target[0] if target else None):
+                    writer.write_mavlink("tx", buf, name, now)
             if next_scene is None or now >= next_scene:
                 writer.write_scene(pipe.tracks(now), receivers_m, now)
                 next_scene = now + SCENE_INTERVAL_NS
@@ -620,6 +689,9 @@ def replay(
             summary.bad_chunks += mf.bad_chunks
         summary.wall_s = time.perf_counter() - t0
         summary.counters = _counters(pipe, mav)
+        if outputs is not None:
+            summary.counters.update({f"outputs.{k}": v for k, v in outputs.counters().items()})
+            summary.mavlink_tx = outputs.messages
         if writer is not None:
             writer.write_diagnostics(summary.counters, last_now, {"replay": 1})
             writer.finish(fsync=False)
@@ -648,7 +720,13 @@ def run(args: argparse.Namespace) -> int:
             return 1
     cfg = resolve_config(inputs, args.config)
     try:
-        summary = replay(inputs, cfg, out=args.out, solver=args.solver)
+        summary = replay(
+            inputs,
+            cfg,
+            out=args.out,
+            solver=args.solver,
+            mavlink_outputs=not args.no_mavlink_outputs,
+        )
     except SourceError as exc:
         print(f"uwb-companion replay: {exc}", file=sys.stderr)
         return 1
