@@ -72,13 +72,16 @@ async def link_path_rate(cycles: int) -> float:
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     url = f"udpout:127.0.0.1:{rx.getsockname()[1]}"
-    cfg = dataclasses.replace(MavlinkConfig(url=url, system_id=1), link_budget_bytes_s=1e9)
+    # max_age_s huge: the fixed tracks stay "fresh", so the loop times the link alone.
+    cfg = dataclasses.replace(
+        MavlinkConfig(url=url, system_id=1), link_budget_bytes_s=1e9, max_age_s=1e9
+    )
     tracks = [make_track(i, (1.0 + 0.05 * i, 0.3, 0.0)) for i in range(500)]
 
     class Source:
         def tracks(self, now_ns: int) -> list[Track]:
             del now_ns
-            return tracks  # already fresh: host_time_ns set below
+            return tracks
 
     link = AutopilotLink(cfg, Source(), NullEvents())
     tr = UdpTransport(parse_url(url), lambda _b: None)
@@ -88,8 +91,6 @@ async def link_path_rate(cycles: int) -> float:
     t0 = time.perf_counter()
     for _ in range(cycles):
         now += 50 * MS
-        for i, t in enumerate(tracks):
-            tracks[i] = dataclasses.replace(t, host_time_ns=now)
         link._run_outputs(now)  # noqa: SLF001
     dt = time.perf_counter() - t0
     tr.close()
