@@ -110,6 +110,8 @@ def range_table(runs: int, rng: np.random.Generator, cfg: TrackerConfig, label: 
             ]
             print(f"{kind:>9} {r:>5.0f}m | {cells[0]} | {cells[1]}")
     print("lateral: y(t) = 0.5 m sin(2π t / 2.5 s) across the line of sight (1 m peak to peak)")
+    print("valid 0 %: the track reports its prior range (≈ 11 m ± 12.7 m for 0.5-50 m), so a")
+    print("small rms there (10 m) is the prior's mean, not a measurement")
     print(
         "altitude: neighbour 30° above, its altitude known (altitude_std_m = "
         f"{cfg.altitude_std_m} m), our altitude noise 5 cm"

@@ -62,6 +62,7 @@ _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 _MAX_VAR_M2: Final = 1e8
 _MAX_RANGE_M: Final = 1e6
 _EVIDENCE_FOR_WEIGHTS: Final = 1.0
+_LOG_PRUNE_WEIGHT: Final = math.log(1e-4)  # mixture.prune's default
 """Below this relative range std from measured sources, the mixture's weights are used."""
 _COUNTERS: Final = (
     "packets",
@@ -516,7 +517,9 @@ class Tracker:
 
     def _prune(self, st: _TrackState, t_ns: int, own: Float64Array) -> None:
         """Drop negligible components, but only once a measured source tells the range."""
-        if st.mix.x.shape[0] > 1 and self._estimate(st, t_ns, st.mix, own)[5] < 1.0:
+        if st.mix.x.shape[0] < 2 or float(np.min(st.mix.log_w)) >= _LOG_PRUNE_WEIGHT:
+            return
+        if self._estimate(st, t_ns, st.mix, own)[5] < _EVIDENCE_FOR_WEIGHTS:
             mx.prune(st.mix)
 
 
