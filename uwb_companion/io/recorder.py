@@ -578,8 +578,9 @@ class Recorder:
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Write what is queued, finish the file (summary, index) and rename it to ``.mcap``."""
-        self._accepting = False
-        self._closing = True
+        with self._lock:  # no record slips in after the writer's last look at the queue
+            self._accepting = False
+            self._closing = True
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
