@@ -130,5 +130,6 @@ def test_swarm_packets_through_solver_and_tracker() -> None:
         tracks = trk.tracks(now)
     assert sorted(t.emitter_id for t in tracks) == swarm.neighbour_ids
     assert all(t.packets_fused > 20 for t in tracks)
-    assert math.degrees(math.sqrt(float(np.mean(np.square(errors))))) < 6.0
+    rms_deg = math.degrees(math.sqrt(float(np.mean(np.square(errors)))))
+    assert rms_deg < 6.0  # measured 2.7°
     assert trk.counters()["reinitialised"] == 0

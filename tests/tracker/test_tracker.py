@@ -381,3 +381,19 @@ def test_full_direction_noise_option_uses_the_solver_covariance() -> None:
     sol = dataclasses.replace(sol, covariance_m2=c[None, :, :])
     (t,) = trk.update([1], [0], sol)
     assert t.angle_std_rad == pytest.approx(0.1, rel=0.05)
+
+
+def test_a_moving_neighbour_is_followed() -> None:
+    """1 m/s across the line of sight at 5 m (≈ 11°/s) with 3° bearings: tracked, not restarted."""
+    rng = np.random.default_rng(16)
+    trk = Tracker(TrackerConfig())
+    errs: list[float] = []
+    for k in range(51):
+        t_s = k * 0.1
+        p = np.array([5.0, -2.5 + 1.0 * t_s, 0.0])
+        (t,) = trk.update([1], [k * DT_NS], solutions(p[None, :], rng, angle_std_rad=0.05))
+        if k >= 20:
+            errs.append(_angle(t.position_ned_m, p))
+    assert trk.counters()["reinitialised"] == 0
+    assert trk.counters()["gated"] <= 2
+    assert math.degrees(math.sqrt(float(np.mean(np.square(errs))))) < 4.0
