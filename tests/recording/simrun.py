@@ -54,6 +54,12 @@ def record_sim_run(
     decoder = MavlinkSampleDecoder()
     rec = Recorder(rcfg, build_metadata(cfg))
     rec.start()
+    hb = codec.heartbeat_encode(
+        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+    )
+    hb_raw = bytes(hb.pack(codec))
+    rec.record_mavlink("rx", hb_raw, "HEARTBEAT", 1)
+    assert decoder.decode(hb_raw, 1) == []
     t = 0
     end = int(duration_s * 1e9)
     boot_ms = 0

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import dataclasses
 import json
 import logging
@@ -146,27 +147,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class MavlinkSampleDecoder:
-    """Recorded ``/mavlink/rx`` packets -> attitude, position and altitude samples.
+    """Recorded ``/mavlink/rx`` packets -> attitude, position and altitude samples, exactly as
+    ``io/mavlink_link.AutopilotLink`` made them live.
 
-    Parses with the project's dialect (MAVLink 2). Only messages of the autopilot are used:
-    the first system/component that sent a HEARTBEAT with a real autopilot type (all sources
-    until one is seen). ATTITUDE is used only while no ATTITUDE_QUATERNION arrived for 0.5 s.
+    The same rules, in the same order: the autopilot is learned from its HEARTBEAT (not a GCS
+    id, not ``MAV_AUTOPILOT_INVALID``) and only its messages are used; TIMESYNC replies feed a
+    ``TimesyncEstimator``; each sample's stamp is its ``time_boot_ms`` mapped to host time once
+    the offset is known (else the receive time, also when implausible); ATTITUDE is used only
+    while no ATTITUDE_QUATERNION came for 0.5 s. The recorded receive time of each packet is the
+    link's ``now``, so the stamps, and with them the tracks, reproduce.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, own_system_id: int = 0, own_component_id: int = 191) -> None:
+        # The link's own thresholds, so they are kept in one place (the link).
+        from uwb_companion.io.mavlink_link import (
+            _GCS_SYSID,
+            _QUATERNION_PREFERRED_NS,
+            _STAMP_FUTURE_TOLERANCE_NS,
+            _STAMP_MAX_AGE_NS,
+        )
         from uwb_companion.outputs import dialect
+        from uwb_companion.outputs.timesync import TimesyncEstimator
 
         self._dialect = dialect
         self._codec = dialect.MAVLink(None, 0, 0)
         self._codec.robust_parsing = True
-        self._target: tuple[int, int] | None = None
+        self._timesync = TimesyncEstimator()
+        self._tx_codec = dialect.MAVLink(None, 0, 0)
+        self._tx_codec.robust_parsing = True
+        self._quaternion_preferred_ns: int = _QUATERNION_PREFERRED_NS
+        self._stamp_max_age_ns: int = _STAMP_MAX_AGE_NS
+        self._stamp_future_ns: int = _STAMP_FUTURE_TOLERANCE_NS
+        self._gcs_sysid: int = _GCS_SYSID
+        self._own_system_id = own_system_id
+        self._own_component_id = own_component_id
+        self._target_system: int | None = own_system_id or None  # as the link: preset by config
+        self._target_component: int | None = None
         self._last_q_ns: int | None = None
         self.counts: Counter[str] = Counter()
 
     @property
     def target(self) -> tuple[int, int] | None:
         """The autopilot's (system id, component id), once its HEARTBEAT was seen."""
-        return self._target
+        if self._target_system is None or self._target_component is None:
+            return None
+        return self._target_system, self._target_component
 
     def decode(
         self, data: bytes, t_ns: int
@@ -188,19 +213,59 @@ class MavlinkSampleDecoder:
                 out.append(s)
         return out
 
+    def on_sent(self, data: bytes) -> None:
+        """A recorded ``/mavlink/tx`` packet: our TIMESYNC requests arm the estimator."""
+        d = self._dialect
+        try:
+            msgs = self._tx_codec.parse_buffer(data) or []
+        except (d.MAVError, ValueError, IndexError, TypeError, OverflowError):
+            self._tx_codec = d.MAVLink(None, 0, 0)
+            self._tx_codec.robust_parsing = True
+            return
+        for msg in msgs:
+            if isinstance(msg, d.MAVLink_timesync_message) and int(msg.tc1) == 0:
+                self._timesync.request(int(msg.ts1))
+
+    def _stamp(self, time_boot_ms: int, now: int) -> int:
+        ap_ns = int(time_boot_ms) * 1_000_000
+        ts = self._timesync
+        host = ts.to_host_ns(ap_ns) if ts.synced else None
+        ts.on_stamp(ap_ns, now)
+        if host is None:
+            return now
+        if host > now:
+            if host - now > self._stamp_future_ns:
+                self.counts["mavlink_stamp_implausible"] += 1
+            return now
+        if now - host > self._stamp_max_age_ns:
+            self.counts["mavlink_stamp_implausible"] += 1
+            return now
+        return host
+
     def _sample(
-        self, msg: Any, t_ns: int
+        self, msg: Any, now: int
     ) -> AttitudeSample | OwnPositionSample | AltitudeSample | None:
         d = self._dialect
         if isinstance(msg, d.MAVLink_bad_data):
             self.counts["mavlink_bad_data"] += 1
             return None
-        src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if isinstance(msg, d.MAVLink_heartbeat_message):
-            if self._target is None and msg.autopilot != d.MAV_AUTOPILOT_INVALID:
-                self._target = src
+        if isinstance(msg, d.MAVLink_unknown):
             return None
-        if self._target is not None and src != self._target:
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        # Our own packets echoed back (the link's codec takes the vehicle's sysid once learned).
+        own_sys = self._target_system or self._own_system_id
+        if src_sys == own_sys and src_comp == self._own_component_id:
+            return None
+        if (
+            isinstance(msg, d.MAVLink_heartbeat_message)
+            and msg.autopilot != d.MAV_AUTOPILOT_INVALID
+            and src_sys != self._gcs_sysid
+        ):
+            if self._target_system is None:
+                self._target_system = src_sys
+            if src_sys == self._target_system and self._target_component is None:
+                self._target_component = src_comp
+        if src_sys != self._target_system or src_comp != self._target_component:
             return None
         name = msg.get_type()
         if name == "ATTITUDE_QUATERNION":
@@ -209,13 +274,17 @@ class MavlinkSampleDecoder:
             if not math.isfinite(n) or n < 1e-6:
                 self.counts["mavlink_invalid_values"] += 1
                 return None
-            self._last_q_ns = t_ns
+            self._last_q_ns = now
             self.counts["attitude_samples"] += 1
             return AttitudeSample(
-                host_time_ns=t_ns, q_body_to_ned=(q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+                host_time_ns=self._stamp(msg.time_boot_ms, now),
+                q_body_to_ned=(q[0] / n, q[1] / n, q[2] / n, q[3] / n),
             )
         if name == "ATTITUDE":
-            if self._last_q_ns is not None and t_ns - self._last_q_ns < _QUATERNION_PREFERRED_NS:
+            if (
+                self._last_q_ns is not None
+                and now - self._last_q_ns < self._quaternion_preferred_ns
+            ):
                 return None
             angles = (float(msg.roll), float(msg.pitch), float(msg.yaw))
             if not all(math.isfinite(a) for a in angles):
@@ -224,7 +293,7 @@ class MavlinkSampleDecoder:
             qa = euler_to_quaternion(*angles)
             self.counts["attitude_samples"] += 1
             return AttitudeSample(
-                host_time_ns=t_ns,
+                host_time_ns=self._stamp(msg.time_boot_ms, now),
                 q_body_to_ned=(float(qa[0]), float(qa[1]), float(qa[2]), float(qa[3])),
             )
         if name == "LOCAL_POSITION_NED":
@@ -234,7 +303,7 @@ class MavlinkSampleDecoder:
                 return None
             self.counts["position_samples"] += 1
             return OwnPositionSample(
-                host_time_ns=t_ns,
+                host_time_ns=self._stamp(msg.time_boot_ms, now),
                 position_ned_m=(v[0], v[1], v[2]),
                 velocity_ned_m_s=(v[3], v[4], v[5]),
             )
@@ -245,8 +314,15 @@ class MavlinkSampleDecoder:
             if not math.isfinite(alt):
                 self.counts["mavlink_invalid_values"] += 1
                 return None
+            stamp = now
+            if msg.time_usec:
+                stamp = self._stamp(int(msg.time_usec) // 1000, now)
             self.counts["altitude_samples"] += 1
-            return AltitudeSample(host_time_ns=t_ns, altitude_m=alt)
+            return AltitudeSample(host_time_ns=stamp, altitude_m=alt)
+        if name == "TIMESYNC":
+            tc1, ts1 = int(msg.tc1), int(msg.ts1)
+            if tc1 != 0 and not self._timesync.on_reply(tc1, ts1, now):
+                self.counts["mavlink_timesync_ignored"] += 1
         return None
 
 
@@ -584,7 +660,7 @@ def replay(
     summary = ReplaySummary(
         inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method
     )
-    mav = MavlinkSampleDecoder()
+    mav = MavlinkSampleDecoder(cfg.mavlink.system_id, cfg.mavlink.component_id)
     outputs = OutputsReplay(cfg) if out is not None and mavlink_outputs else None
     writer: RecordingFile | None = None
     if out is not None:
@@ -646,8 +722,15 @@ def replay(
     try:
         for path in inputs:
             mf = McapFile(path)
-            for m in mf.messages([sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_TRUTH]):
+            topics = [sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_MAVLINK_TX, sc.TOPIC_TRUTH]
+            for m in mf.messages(topics):
                 topic = m.topic
+                if topic == sc.TOPIC_MAVLINK_TX:
+                    # Not copied (OUT's /mavlink/tx is regenerated); our TIMESYNC requests
+                    # are needed to stamp the autopilot's samples as the link did.
+                    with contextlib.suppress(DecodeError):
+                        mav.on_sent(sc.decode_mavlink(m.data)[1])
+                    continue
                 if topic == sc.TOPIC_CAN:
                     try:
                         frame = sc.decode_can(m.data, m.log_time_ns)
