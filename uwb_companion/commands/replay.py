@@ -8,9 +8,9 @@ Exactness: frames are grouped into steps by the ``publish_time`` the recorder st
 ``now_ns`` of the live step), so the assembler sees the same batches and timeouts as live, and
 ``/uwb/solutions`` comes out byte-identical with the same config (the golden test). Attitude,
 position and altitude recorded on ``/mavlink/rx`` are decoded and pushed to the tracker in file
-order, i.e. interleaved with the steps as the daemon saw them; they are stamped with their
-receive time (the live link may have refined stamps with TIMESYNC, so tracks agree closely but
-not necessarily bit for bit).
+order, i.e. interleaved with the steps as the daemon saw them, and stamped exactly as the link
+stamped them (``MavlinkSampleDecoder``: HEARTBEAT target, TIMESYNC from the recorded requests
+and replies), so ``/uwb/tracks`` reproduces too.
 
 The config is, in order: ``--config FILE``, the config recorded in the input's metadata, the
 defaults. The summary gives packets, solves, fault counters and, when ``/sim/truth`` is present,
