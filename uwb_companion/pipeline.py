@@ -163,6 +163,8 @@ class Pipeline:
                 sigma_s=self._sigma_s,
                 method=self._method,  # type: ignore[arg-type]
                 max_range_m=self._max_range_m,
+                range_valid_max_rel_std=self._cfg.solver.range_valid_max_rel_std,
+                reject_outliers=self._cfg.solver.reject_outliers,
             )
             for i in range(0, len(sets), self._max_batch)
         ]
