@@ -6,7 +6,9 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_oldest``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets.
+  ``flush_period_s`` to expire incomplete classic sets. Under load (a step solved
+  ``busy_sets`` or more) steps start at most every ``busy_step_s``, so batches grow with the
+  rate instead of the per-call cost growing with it.
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks.
   Policy: latest value per neighbour, older than ``[mavlink].max_age_s`` not sent.
@@ -119,6 +121,8 @@ class Daemon:
         install_signals: bool = True,
         flush_period_s: float = 0.005,
         max_step_frames: int = 2048,
+        busy_step_s: float = 0.004,
+        busy_sets: int = 8,
     ) -> None:
         self._cfg = cfg
         self._pipeline = Pipeline(cfg)
@@ -127,6 +131,8 @@ class Daemon:
         self._install_signals = install_signals
         self._flush_period_s = flush_period_s
         self._max_step_frames = max_step_frames
+        self._busy_step_s = busy_step_s
+        self._busy_sets = busy_sets
         self.stop = asyncio.Event()
         self._signals_seen = 0
         self._recorder: Recorder | None = None
@@ -304,7 +310,15 @@ class Daemon:
         rec = self._recorder
         observer = self._observer
         latency = self._latency
+        busy_ns = int(self._busy_step_s * 1e9)
+        step_start_ns = 0
         while not self.stop.is_set():
+            if busy_ns and step_start_ns:
+                # Under load, let packets gather for a few ms so they are solved as one
+                # vectorised batch (the solver's cost per call is mostly fixed).
+                wait_s = (step_start_ns + busy_ns - time.monotonic_ns()) / 1e9
+                if wait_s > 0:
+                    await asyncio.sleep(wait_s)
             try:
                 async with asyncio.timeout(self._flush_period_s):
                     frames = await reader.get_batch(max_frames=self._max_step_frames)
@@ -312,6 +326,7 @@ class Daemon:
                 frames = []
             now_ns = time.monotonic_ns()
             out = pipe.step(frames, now_ns)
+            step_start_ns = now_ns if len(out.solved_sets) >= self._busy_sets else 0
             if frames:
                 self._last_frame_ns = frames[-1].host_time_ns
             if out.solved_sets:
