@@ -2,18 +2,30 @@
 
     .venv/bin/python benchmarks/bench_tracker.py            # 60 flights per case (~3 min)
     .venv/bin/python benchmarks/bench_tracker.py --quick    # 8 flights per case
+    .venv/bin/python benchmarks/bench_tracker.py --cost     # CPU cost only (20 neighbours)
 
 Prints:
 1. direction RMS (total angle between the fused and the true direction) after 1, 2 and 5 s for a
    hovering neighbour (5 cm random motion) at 3, 6, 10 m, against one packet, at 10 Hz;
 2. range RMS (relative) after 2 and 5 s at 3, 6, 10 m with no own motion, 1 m of own lateral
    motion, and a known altitude difference (neighbour 30° above us);
-3. the cost of one ``Tracker.update`` (one packet) and of ``tracks()`` per track.
+3. the cost of one ``Tracker.update`` (one packet) and of ``tracks()`` per track;
+4. with ``--cost`` (alone): the daemon's load, 20 neighbours at 250 Hz each (5,000 packets/s) with
+   attitude at 50 Hz and our position at 10 Hz: CPU µs per packet of ``update`` called with one
+   packet, and with batches of 20 / 100 / 300 packets across the 20 neighbours, and CPU µs of one
+   ``tracks(now)`` with 20 live tracks (medians; ``time.process_time_ns``; BLAS/OpenMP threads
+   pinned to 1 as in the daemon).
 
 The flights are :mod:`tests.tracker.flights` (the same as the end-to-end NEES tests).
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
 import dataclasses
@@ -29,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tests.tracker.flights import Flight, Sample, angle_between_rad, at_time, fly
 from uwb_companion.config import TrackerConfig
+from uwb_companion.geometry import euler_to_quaternion, quaternion_to_matrix
+from uwb_companion.model import AttitudeSample, OwnPositionSample, Solutions
 from uwb_companion.tracker import Tracker
 
 RANGES_M = (3.0, 6.0, 10.0)
@@ -157,12 +171,150 @@ def cost(rng: np.random.Generator, cfg: TrackerConfig, n: int) -> None:
     print(f"tracks(now), per track: {statistics.median(t3):.0f} µs")
 
 
+_SOL_FIELDS = (
+    "position_m",
+    "covariance_m2",
+    "direction",
+    "range_m",
+    "range_std_m",
+    "angle_std_rad",
+    "range_valid",
+    "ok",
+    "residual_s",
+    "receivers_used",
+)
+
+
+def _rows(sol: Solutions, lo: int, hi: int) -> Solutions:
+    return Solutions(**{k: getattr(sol, k)[lo:hi] for k in _SOL_FIELDS})
+
+
+def _q4(q: np.ndarray) -> tuple[float, float, float, float]:
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
+def _load(
+    rng: np.random.Generator, duration_s: float, neighbours: int = 20, rate_hz: float = 250.0
+) -> tuple[list[int], list[int], Solutions, list[AttitudeSample], list[OwnPositionSample]]:
+    """Interleaved packets of ``neighbours`` hovering neighbours (2-20 m, all around us), sorted
+    by time, seen by a drone yawing at 20°/s with ±3° of tilt and 0.5 m of lateral sway."""
+    from tests.tracker.synth import solutions
+
+    p_ned = []
+    for _ in range(neighbours):
+        r = rng.uniform(2.0, 20.0)
+        az, el = rng.uniform(-math.pi, math.pi), rng.uniform(-0.4, 0.4)
+        p_ned.append(
+            r * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), -math.sin(el)])
+        )
+    period_ns = int(1e9 / rate_hz)
+    ev: list[tuple[int, int]] = []
+    for k in range(neighbours):
+        phase = int(rng.integers(0, period_ns))
+        ev += [(phase + j * period_ns, k) for j in range(int(duration_s * rate_hz))]
+    ev.sort()
+
+    def att(t_ns: int) -> np.ndarray:
+        t = t_ns * 1e-9
+        return euler_to_quaternion(0.05 * math.sin(2.1 * t), 0.05 * math.cos(1.7 * t), 0.35 * t)
+
+    def own(t_ns: int) -> np.ndarray:
+        return np.array([0.0, 0.25 * math.sin(2 * math.pi * t_ns * 1e-9 / 2.5), 0.0])
+
+    p_body = np.array([quaternion_to_matrix(att(t)).T @ (p_ned[k] - own(t)) for t, k in ev])
+    sol = solutions(p_body, rng, angle_std_rad=0.1)
+    atts = [
+        AttitudeSample(host_time_ns=t, q_body_to_ned=_q4(att(t)))
+        for t in range(0, int(duration_s * 1e9) + 40_000_000, 20_000_000)
+    ]
+    poss = [
+        OwnPositionSample(
+            host_time_ns=t,
+            position_ned_m=(0.0, float(own(t)[1]), 0.0),
+            velocity_ned_m_s=(0.0, 0.0, 0.0),
+        )
+        for t in range(0, int(duration_s * 1e9) + 200_000_000, 100_000_000)
+    ]
+    return [100 + k for _, k in ev], [t for t, _ in ev], sol, atts, poss
+
+
+def _run_load(
+    cfg: TrackerConfig,
+    load: tuple[list[int], list[int], Solutions, list[AttitudeSample], list[OwnPositionSample]],
+    batch: int,
+) -> tuple[list[float], Tracker, int]:
+    """CPU µs per packet of each ``update`` call; own-state samples pushed 50 ms ahead."""
+    ids, times, sol, atts, poss = load
+    trk = Tracker(cfg)
+    chunks = [_rows(sol, i, min(i + batch, len(ids))) for i in range(0, len(ids), batch)]
+    ia = ip = 0
+    out: list[float] = []
+    for c, i in enumerate(range(0, len(ids), batch)):
+        horizon = times[min(i + batch, len(ids)) - 1] + 50_000_000
+        while ia < len(atts) and atts[ia].host_time_ns <= horizon:
+            trk.push_attitude(atts[ia])
+            ia += 1
+        while ip < len(poss) and poss[ip].host_time_ns <= horizon:
+            trk.push_position(poss[ip])
+            ip += 1
+        n = len(chunks[c])
+        t0 = time.process_time_ns()
+        trk.update(ids[i : i + n], times[i : i + n], chunks[c])
+        out.append((time.process_time_ns() - t0) / 1000 / n)
+    return out, trk, times[-1]
+
+
+def cost_load(rng: np.random.Generator, cfg: TrackerConfig, duration_s: float) -> None:
+    """Section 4 of the module docstring."""
+    print(
+        f"\n## Cost under the daemon's load: 20 neighbours x 250 Hz, {duration_s:.0f} s, "
+        "CPU time (process_time), threads = 1"
+    )
+    load = _load(rng, duration_s)
+    print(f"{'update':>28} {'median µs/packet':>17} {'mean µs/packet':>15} {'calls':>7}")
+    trk: Tracker | None = None
+    end_ns = 0
+    for batch in (1, 20, 100, 300):
+        per, trk, end_ns = _run_load(cfg, load, batch)
+        label = "1 packet per call" if batch == 1 else f"batches of {batch}"
+        print(
+            f"{label:>28} {statistics.median(per):>17.1f} {statistics.fmean(per):>15.1f} "
+            f"{len(per):>7}"
+        )
+    assert trk is not None
+    c = trk.counters()
+    print(
+        f"(last run: {c['packets']} packets, {c['fused']} fused, {c['gated']} gated, "
+        f"{c['tracks']} tracks, {c['created']} created)"
+    )
+    walk: list[float] = []
+    same: list[float] = []
+    live = trk.tracks(end_ns)
+    for k in range(300):
+        now = end_ns + k * 1_000_000
+        t0 = time.process_time_ns()
+        live = trk.tracks(now)
+        walk.append((time.process_time_ns() - t0) / 1000)
+        t0 = time.process_time_ns()
+        trk.tracks(now)
+        same.append((time.process_time_ns() - t0) / 1000)
+    print(
+        f"tracks(now) with {len(live)} tracks: {statistics.median(walk):.0f} µs per call "
+        f"(new now_ns each call), {statistics.median(same):.0f} µs (same now_ns again)"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="8 flights per case")
     ap.add_argument("--runs", type=int, default=60, help="flights per case")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--cost", action="store_true", help="only the CPU cost under the daemon's load")
+    ap.add_argument("--cost-seconds", type=float, default=2.0, help="simulated time for --cost")
     args = ap.parse_args()
+    if args.cost:
+        cost_load(np.random.default_rng(args.seed), TrackerConfig(), args.cost_seconds)
+        return 0
     runs = 8 if args.quick else args.runs
     rng = np.random.default_rng(args.seed)
     cfg = TrackerConfig()
