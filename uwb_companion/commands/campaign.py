@@ -980,8 +980,10 @@ def report_markdown(
                         _f(float(mm["maxmin_angle_deg"][i]), 3),
                         _f(float(mm["maxmin_distance_m"][i]), 2),
                         _f(float(mm["nonconverging_centres_pct"][i]), 1),
-                        _f(float(mm["stability_angle_pct"][i]), 0),
-                        _f(float(mm["stability_distance_pct"][i]), 0),
+                        _f(float(mm["stability_centres_angle_pct"][i]), 0),
+                        _f(float(mm["stability_samples_angle_pct"][i]), 0),
+                        _f(float(mm["stability_centres_distance_pct"][i]), 0),
+                        _f(float(mm["stability_samples_distance_pct"][i]), 0),
                     ]
                 )
     s.append(
@@ -993,21 +995,29 @@ def report_markdown(
                 "max-min angle (°)",
                 "max-min distance (m)",
                 "centres without solution (%)",
-                "stability, angle (%)",
-                "stability, distance (%)",
+                "angle Δ, ½ centres (%)",
+                "angle Δ, ½ samples (%)",
+                "distance Δ, ½ centres (%)",
+                "distance Δ, ½ samples (%)",
             ],
             rows,
         )
     )
     s.append(
-        "\n**Stability check.** Two halvings cost nothing extra: the same statistic over the "
-        "first half of the centres (all samples), which can only lower a maximum, and over all "
-        "centres with the first half of the samples per ball, which can only raise it "
-        "(`half_centres_*`, `half_samples_*` in `maxmin_error.csv`; the band in the figures). "
-        "The *stability* columns give the larger relative change of the two. A few per cent "
-        "means the density is enough; a large change means the worst case is a rare event "
-        "(an extreme-value statistic converges slowly): read such a point as a bound, not a "
-        "value, and the 99th percentile (`p99_min_*`) as the robust figure.\n"
+        "\n**Stability check.** Two halvings cost nothing extra. *½ centres*: the same "
+        "statistic over the first half of the centres (all samples); it can only lower the "
+        "maximum, and its change says whether the worst case over p0 is found. *½ samples*: "
+        "all centres, the first half of the samples per ball; it can only raise the minimum. "
+        "(`half_centres_*`, `half_samples_*`, `stability_*_pct` in `maxmin_error.csv`; the "
+        "band in the figures.) A few per cent means the density is enough. Two caveats a "
+        "reader of the paper's Figures 7/9 should know. (1) With timestamping noise each "
+        "packet is an independent draw, so the minimum over K packets keeps falling as K "
+        "grows: the noisy statistic is a function of K, not a limit, and the ½-samples "
+        "change measures that dependence rather than a sampling defect (the table states K). "
+        "(2) The maximum over p0 is an extreme-value statistic, driven by the rare positions "
+        "where the solver fails over a whole δ-ball (for nelder-mead, the layered failure "
+        "regions of Figure 10): it converges slowly, so read large ½-centres changes as "
+        "lower bounds and the 99th percentile (`p99_min_*`) as the robust figure.\n"
     )
 
     # --- Figure 10 ---

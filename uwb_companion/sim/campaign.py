@@ -1105,12 +1105,10 @@ def aggregate(
                         "half_centres_maxmin_distance_m": hc_d,
                         "half_samples_maxmin_angle_deg": math.degrees(hs_a),
                         "half_samples_maxmin_distance_m": hs_d,
-                        "stability_angle_pct": max(
-                            _rel_change(worst_a, hc_a), _rel_change(worst_a, hs_a)
-                        ),
-                        "stability_distance_pct": max(
-                            _rel_change(worst_d, hc_d), _rel_change(worst_d, hs_d)
-                        ),
+                        "stability_centres_angle_pct": _rel_change(worst_a, hc_a),
+                        "stability_centres_distance_pct": _rel_change(worst_d, hc_d),
+                        "stability_samples_angle_pct": _rel_change(worst_a, hs_a),
+                        "stability_samples_distance_pct": _rel_change(worst_d, hs_d),
                     }
                 )
 
