@@ -8,4 +8,5 @@ echo "== mypy" >&2
 mypy uwb_companion tests
 echo "== pytest" >&2
 export PYTHONASYNCIODEBUG=1
-exec python -m pytest -p no:cacheprovider "$@"
+# two workers (CI has 2 cores); the SITL tests share one worker so they do not compete
+exec python -m pytest -p no:cacheprovider -n 2 --dist loadgroup "$@"

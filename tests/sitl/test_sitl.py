@@ -36,7 +36,7 @@ from tests.sitl.harness import (
 from uwb_companion.io.mcap_source import read_topic
 from uwb_companion.outputs import dialect
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(120), pytest.mark.xdist_group("sitl")]
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
