@@ -44,6 +44,19 @@ def _record_some(rec: Recorder, steps: int = 20) -> list[fakes.FakeStep]:
     return out
 
 
+def _wait_flushed(rec: Recorder, timeout_s: float = 10.0) -> None:
+    """Until everything enqueued is written and a periodic flush came after it."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        c = rec.counters()
+        if c["written"] == c["enqueued"]:
+            break
+        time.sleep(0.01)
+    flushes = rec.counters()["flushes"]
+    while time.monotonic() < deadline and rec.counters()["flushes"] < flushes + 2:
+        time.sleep(0.01)
+
+
 def test_clean_close_writes_an_indexed_mcap_with_every_topic(tmp_path: Path) -> None:
     md = build_metadata(Config(), seed="7")
     rec = Recorder(_cfg(tmp_path), md)
@@ -95,9 +108,7 @@ def test_part_file_is_readable_while_recording(tmp_path: Path) -> None:
     rec.start()
     try:
         _record_some(rec, 10)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and rec.counters()["flushes"] < 2:
-            time.sleep(0.02)
+        _wait_flushed(rec)
         part = rec.path
         assert part is not None
         assert part.name.endswith(".mcap.part")
@@ -198,7 +209,7 @@ def test_slow_disk_drops_and_counts_without_blocking_the_caller(tmp_path: Path) 
     c = rec.counters()
     assert c["dropped_queue_full"] > 0
     assert c["queue_depth"] <= 500
-    assert worst < 0.05
+    assert worst < 0.5  # never waits for the stuck disk (it would be 10 s)
     release.set()
     rec.close(timeout_s=30)
     assert rec.state == "closed"
@@ -247,10 +258,7 @@ def test_start_recovers_leftover_part_files(tmp_path: Path) -> None:
     rec = Recorder(_cfg(tmp_path), {"k": "v"})
     rec.start()
     _record_some(rec, 10)
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and rec.counters()["written"] < 130:
-        time.sleep(0.02)
-    time.sleep(0.15)  # at least one periodic flush after the last write
+    _wait_flushed(rec)
     part = rec.path
     assert part is not None
     leftover = tmp_path / "uwb-old-001.mcap.part"

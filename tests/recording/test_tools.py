@@ -20,7 +20,7 @@ from uwb_companion.io.recorder import Recorder
 
 @pytest.fixture
 def recording(tmp_path: Path) -> Path:
-    cfg = RecordingConfig(dir=str(tmp_path), fsync=False, flush_interval_s=0.05)
+    cfg = RecordingConfig(dir=str(tmp_path), fsync=False, flush_interval_s=0.05, chunk_kib=8)
     rec = Recorder(cfg, {"software_version": "9.9", "dialect_version": "1"})
     rec.start()
     rng = np.random.default_rng(2)

@@ -661,7 +661,7 @@ def replay(
         inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method
     )
     mav = MavlinkSampleDecoder(cfg.mavlink.system_id, cfg.mavlink.component_id)
-    outputs = OutputsReplay(cfg) if out is not None and mavlink_outputs else None
+    outputs = OutputsReplay(cfg) if mavlink_outputs else None
     writer: RecordingFile | None = None
     if out is not None:
         md = {}
@@ -706,17 +706,22 @@ def replay(
             solutions_seen.add(res.solved_sets, res.solutions)
         if writer is not None:
             writer.write_step(res, now)
-            if outputs is not None:
-                target = mav.target
-                for name, buf in outputs.poll(pipe, now, target[0] if target else None):
+        # The queries of the tracker (outputs, scene) run with or without OUT: the tracker drops
+        # timed-out tracks when asked, so the same queries keep the same tracks.
+        if outputs is not None:
+            target = mav.target
+            for name, buf in outputs.poll(pipe, now, target[0] if target else None):
+                if writer is not None:
                     writer.write_mavlink("tx", buf, name, now)
-            if next_scene is None or now >= next_scene:
-                writer.write_scene(pipe.tracks(now), receivers_m, now)
-                next_scene = now + SCENE_INTERVAL_NS
-            if next_diag is None or now >= next_diag:
-                if next_diag is not None:
-                    writer.write_diagnostics(_counters(pipe, mav), now, {"replay": 1})
-                next_diag = now + DIAG_INTERVAL_NS
+        if next_scene is None or now >= next_scene:
+            tracks_now = pipe.tracks(now)
+            if writer is not None:
+                writer.write_scene(tracks_now, receivers_m, now)
+            next_scene = now + SCENE_INTERVAL_NS
+        if writer is not None and (next_diag is None or now >= next_diag):
+            if next_diag is not None:
+                writer.write_diagnostics(_counters(pipe, mav), now, {"replay": 1})
+            next_diag = now + DIAG_INTERVAL_NS
 
     t0 = time.perf_counter()
     try:
