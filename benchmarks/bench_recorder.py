@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import select
 import signal
 import statistics
 import subprocess
@@ -268,17 +269,29 @@ def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int
         )
         assert proc.stdout is not None
         reports: list[tuple[int, int]] = []
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < run_s:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            t, n, _ = line.split()
-            reports.append((int(t), int(n)))
-        kill_ns = time.monotonic_ns()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-        proc.stdout.close()
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < run_s:
+                ready, _, _ = select.select([proc.stdout], [], [], 1.0)
+                if not ready:
+                    continue  # the child is slow to start: keep waiting until run_s
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                t, n, _ = line.split()
+                reports.append((int(t), int(n)))
+            kill_ns = time.monotonic_ns()
+            os.kill(proc.pid, signal.SIGKILL)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            rest = proc.stdout.read()  # lines written before the kill, not read yet
+            proc.stdout.close()
+        for line in rest.splitlines():
+            parts = line.split()
+            if len(parts) == 3:
+                reports.append((int(parts[0]), int(parts[1])))
         before = [n for t, n in reports if t <= kill_ns - 1_000_000_000]
         due = before[-1] if before else 0
         [part] = list(Path(d).glob("*.mcap.part"))
