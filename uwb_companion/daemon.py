@@ -312,6 +312,7 @@ class Daemon:
         latency = self._latency
         busy_ns = int(self._busy_step_s * 1e9)
         step_start_ns = 0
+        next_scene_ns = 0
         while not self.stop.is_set():
             if busy_ns and step_start_ns:
                 # Under load, let packets gather for a few ms so they are solved as one
@@ -335,8 +336,13 @@ class Daemon:
                     latency.add(done_ns - s.host_time_ns)
             for ev in out.board_events:
                 self._on_board_event(ev)
-            if rec is not None and (frames or out.arrival_sets):
-                rec.record_step(out, now_ns)
+            if rec is not None:
+                if frames or out.arrival_sets:
+                    rec.record_step(out, now_ns)
+                if now_ns >= next_scene_ns:
+                    # /viz/scene at 10 Hz: our receivers and each neighbour's uncertainty
+                    next_scene_ns = now_ns + 100_000_000
+                    rec.record_scene(pipe.tracks(now_ns), pipe.receivers_m, now_ns)
             if observer is not None:
                 observer(out, now_ns)
             # get_batch returns at once while frames wait: yield, so the MAVLink outputs and
