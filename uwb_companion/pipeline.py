@@ -43,7 +43,7 @@ from uwb_companion.solver import solve
 from uwb_companion.timebase import TICK_S
 from uwb_companion.tracker import Tracker
 
-__all__ = ["Pipeline", "StepOutputs", "concat_solutions"]
+__all__ = ["Pipeline", "StepOutputs", "concat_solutions", "take_rows"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -73,6 +73,22 @@ def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
         ok=np.concatenate([p.ok for p in parts]),
         residual_s=np.concatenate([p.residual_s for p in parts]),
         receivers_used=np.concatenate([p.receivers_used for p in parts]),
+    )
+
+
+def take_rows(sol: Solutions, start: int, stop: int) -> Solutions:
+    """Rows ``start:stop`` of ``sol`` (views)."""
+    return Solutions(
+        position_m=sol.position_m[start:stop],
+        covariance_m2=sol.covariance_m2[start:stop],
+        direction=sol.direction[start:stop],
+        range_m=sol.range_m[start:stop],
+        range_std_m=sol.range_std_m[start:stop],
+        angle_std_rad=sol.angle_std_rad[start:stop],
+        range_valid=sol.range_valid[start:stop],
+        ok=sol.ok[start:stop],
+        residual_s=sol.residual_s[start:stop],
+        receivers_used=sol.receivers_used[start:stop],
     )
 
 
@@ -115,6 +131,17 @@ class Pipeline:
 
     def step(self, frames: Sequence[RawCanFrame], now_ns: int) -> StepOutputs:
         """Push ``frames``, expire stale partial sets at ``now_ns``, solve and track."""
+        sets, board = self.assemble(frames, now_ns)
+        return self.finish(frames, sets, board, self.solve(sets) if sets else None)
+
+    def assemble(
+        self, frames: Sequence[RawCanFrame], now_ns: int
+    ) -> tuple[list[ArrivalSet], list[BoardStatus | BoardInfo]]:
+        """The first half of :meth:`step`: frames -> complete sets and board events.
+
+        ``replay`` assembles a window of steps, solves all their sets as one large batch
+        (rows do not depend on the batch), then calls :meth:`finish` step by step.
+        """
         events: list[ArrivalSet | BoardStatus | BoardInfo] = []
         push = self._assembler.push
         for frame in frames:
@@ -127,15 +154,24 @@ class Pipeline:
                 sets.append(ev)
             else:
                 board.append(ev)
+        return sets, board
+
+    def finish(
+        self,
+        frames: Sequence[RawCanFrame],
+        sets: Sequence[ArrivalSet],
+        board: Sequence[BoardStatus | BoardInfo],
+        solutions: Solutions | None,
+    ) -> StepOutputs:
+        """The second half of :meth:`step`: count, then track ``solutions`` (rows of ``sets``)."""
         self._counters["frames"] += len(frames)
         self._counters["arrival_sets"] += len(sets)
-        if not sets:
+        if not sets or solutions is None:
             return StepOutputs(frames=frames, board_events=board)
         for s in sets:
             if s.rx_mask & ~self._configured_mask:
                 # The board reports receivers the config does not place: they are ignored.
                 self._counters["sets_with_unconfigured_receivers"] += 1
-        solutions = self.solve(sets)
         self._counters["solved"] += len(sets)
         n_ok = int(np.count_nonzero(solutions.ok))
         self._counters["solve_failed"] += len(sets) - n_ok

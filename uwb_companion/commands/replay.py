@@ -49,7 +49,7 @@ from uwb_companion.model import (
     OwnPositionSample,
     RawCanFrame,
 )
-from uwb_companion.pipeline import Pipeline
+from uwb_companion.pipeline import Pipeline, take_rows
 
 __all__ = [
     "MavlinkSampleDecoder",
@@ -68,6 +68,7 @@ _logger = logging.getLogger(__name__)
 
 SCENE_INTERVAL_NS = 100_000_000  # /viz/scene at 10 Hz of recording time
 DIAG_INTERVAL_NS = 1_000_000_000  # /diagnostics at 1 Hz of recording time
+REPLAY_WINDOW_SETS = 2048  # arrival sets solved together (rows are batch-independent)
 _QUATERNION_PREFERRED_NS = 500_000_000  # ATTITUDE is ignored this soon after a quaternion
 _TRUTH_MATCH_NS = 2_000_000_000
 
@@ -687,13 +688,51 @@ def replay(
     next_diag: int | None = None
     last_now = 0
 
+    # A window of assembled steps (and the autopilot samples between them, in order) whose
+    # arrival sets are solved together as one large batch before the steps are finished: the
+    # solver's rows do not depend on the batch, so this is exact, and much faster than
+    # solving each recorded step's few packets on their own.
+    window: list[tuple[Any, ...]] = []
+    window_sets = 0
+
     def run_step() -> None:
-        nonlocal pending, pending_now, next_scene, next_diag, last_now
+        nonlocal pending, pending_now, window_sets
         if pending_now is None:
             return
         now = pending_now
         frames, pending, pending_now = pending, [], None
-        res = pipe.step(frames, now)
+        sets, board = pipe.assemble(frames, now)
+        window.append(("step", frames, now, sets, board))
+        window_sets += len(sets)
+        if window_sets >= REPLAY_WINDOW_SETS:
+            flush_window()
+
+    def flush_window() -> None:
+        nonlocal window, window_sets
+        items, window, window_sets = window, [], 0
+        all_sets = [st for it in items if it[0] == "step" for st in it[3]]
+        sol_all = pipe.solve(all_sets) if all_sets else None
+        k = 0
+        for it in items:
+            if it[0] == "step":
+                _, frames, now, sets, board = it
+                sol = None
+                if sets and sol_all is not None:
+                    sol = take_rows(sol_all, k, k + len(sets))
+                    k += len(sets)
+                finish_step(frames, now, sets, board, sol)
+            else:
+                for smp in it[1]:
+                    if isinstance(smp, AttitudeSample):
+                        pipe.push_attitude(smp)
+                    elif isinstance(smp, OwnPositionSample):
+                        pipe.push_position(smp)
+                    else:
+                        pipe.push_altitude(smp)
+
+    def finish_step(frames: list[RawCanFrame], now: int, sets: Any, board: Any, sol: Any) -> None:
+        nonlocal next_scene, next_diag, last_now
+        res = pipe.finish(frames, sets, board, sol)
         last_now = now
         summary.steps += 1
         summary.frames += len(frames)
@@ -753,13 +792,9 @@ def replay(
                     except DecodeError:
                         continue
                     summary.mavlink_rx += 1
-                    for s in mav.decode(data, m.log_time_ns):
-                        if isinstance(s, AttitudeSample):
-                            pipe.push_attitude(s)
-                        elif isinstance(s, OwnPositionSample):
-                            pipe.push_position(s)
-                        else:
-                            pipe.push_altitude(s)
+                    # decoded now (the stamping follows the recorded TIMESYNC in file order),
+                    # pushed to the tracker in order with the steps of the window
+                    window.append(("rx", list(mav.decode(data, m.log_time_ns))))
                     if writer is not None:
                         writer.write_mavlink("rx", data, name, m.log_time_ns)
                 else:
@@ -772,6 +807,7 @@ def replay(
                     if writer is not None:
                         writer.write_truth_dict(truth, m.log_time_ns)
             run_step()
+            flush_window()
             if mf.truncated:
                 summary.truncated_inputs.append(str(path))
             summary.bad_chunks += mf.bad_chunks
