@@ -36,6 +36,9 @@ import numpy as np
 
 # A value: float (one packet) or (N,) float64 array (a batch). ``Any`` keeps one body for both.
 V = Any
+# Per-receiver values: a list of s values (one packet) or an (s, N) float64 array (a batch,
+# row i = receiver i). ``Any`` again: indexing ``[i]`` gives receiver i in both.
+VL = Any
 
 TINY: Final = 1e-300
 _S2_MIN: Final = 1e-12  # S² floor: the emitter sitting on a receiver
@@ -57,8 +60,16 @@ class ScalarOps:
         return not c
 
     @staticmethod
-    def select_list(cond: V, a: list[V], b: list[V]) -> list[V]:
+    def select_list(cond: V, a: VL, b: VL) -> VL:
         return a if cond else b
+
+    @staticmethod
+    def drop_receiver(m: VL, j: int) -> VL:
+        return [0.0 * m[i] if i == j else m[i] for i in range(len(m))]
+
+    @staticmethod
+    def stack_receivers(m: VL) -> VL:
+        return m
 
     @staticmethod
     def any(c: V) -> bool:
@@ -85,8 +96,19 @@ class ArrayOps:
         return np.logical_not(c)
 
     @staticmethod
-    def select_list(cond: V, a: list[V], b: list[V]) -> list[V]:
-        return [np.where(cond, x, y) for x, y in zip(a, b, strict=True)]
+    def select_list(cond: V, a: V, b: V) -> V:
+        # receiver "lists" are (s, N) arrays here: one call for all receivers
+        return np.where(cond, a, b)
+
+    @staticmethod
+    def drop_receiver(m: V, j: int) -> V:
+        out = np.array(m, copy=True)
+        out[j] = 0.0 * m[j]
+        return out
+
+    @staticmethod
+    def stack_receivers(m: VL) -> V:
+        return np.stack(m)
 
     @staticmethod
     def any(c: V) -> bool:
@@ -139,7 +161,7 @@ def tangent_basis(xp: Ops, ux: V, uy: V, uz: V) -> tuple[V, V, V, V, V, V]:
 class Geometry:
     """Receiver positions as Python floats (constants shared by every row)."""
 
-    __slots__ = ("b", "px", "py", "pz", "s")
+    __slots__ = ("b", "cb", "cx", "cy", "cz", "px", "py", "pz", "s")
 
     def __init__(self, receivers_m: np.ndarray[Any, Any]) -> None:
         self.s = int(receivers_m.shape[0])
@@ -150,16 +172,32 @@ class Geometry:
             self.px[i] * self.px[i] + self.py[i] * self.py[i] + self.pz[i] * self.pz[i]
             for i in range(self.s)
         ]
+        # the same constants as (s, 1) columns for the batched back-end's (s, N) arrays
+        self.cx = np.array(self.px, dtype=np.float64)[:, None]
+        self.cy = np.array(self.py, dtype=np.float64)[:, None]
+        self.cz = np.array(self.pz, dtype=np.float64)[:, None]
+        self.cb = np.array(self.b, dtype=np.float64)[:, None]
 
 
-def plane_wave(
-    xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, w_max: float
-) -> tuple[V, V, V, V]:
+def _rsum(terms: V, init: V) -> V:
+    """Sums over receivers of (…, s, N) terms, in the scalar loops' order
+    ``acc = init; for i: acc = acc + t_i`` (so bit-identical to them; never ``np.sum``, whose
+    pairwise summation reorders, nor ``np.add.accumulate`` over a strided axis, which is slow).
+    """
+    acc = init + terms[..., 0, :]
+    for i in range(1, terms.shape[-2]):
+        np.add(acc, terms[..., i, :], out=acc)
+    return acc
+
+
+def plane_wave(xp: Ops, g: Geometry, y: VL, m: VL, inv_n: V, w_max: float) -> tuple[V, V, V, V]:
     """Far-field least-squares direction, then a linear inverse-range guess: (ux, uy, uz, w).
 
     ``y_c ≈ -P p · v`` is linear in ``v`` (≈ u) and always has a solution with ≥ 4 receivers
     not all in one plane; the curvature term ``y_c + a_c ≈ w (b - a²)_c / 2`` gives ``w``.
     """
+    if xp is ArrayOps:
+        return _plane_wave_a(g, y, m, inv_n, w_max)
     s = g.s
     mx = my = mz = my_ = 0.0 * inv_n
     for i in range(s):
@@ -214,15 +252,17 @@ def plane_wave(
 
 
 def residuals(
-    xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, ux: V, uy: V, uz: V, w: V
-) -> tuple[list[V], V, list[V], list[V]]:
+    xp: Ops, g: Geometry, y: VL, m: VL, inv_n: V, ux: V, uy: V, uz: V, w: V
+) -> tuple[VL, V, VL, VL]:
     """Centred residuals ``r_i = P(y - f)``, their sum of squares, and ``S_i``, ``a_i``."""
+    if xp is ArrayOps:
+        return _residuals_a(g, y, m, inv_n, ux, uy, uz, w)
     s = g.s
     where, sqrt = xp.where, xp.sqrt
     px, py, pz, pb = g.px, g.py, g.pz, g.b
-    z: list[V] = []
-    ss: list[V] = []
-    aa: list[V] = []
+    z: VL = []
+    ss: VL = []
+    aa: VL = []
     zbar = 0.0 * inv_n
     ww = w * w
     w2 = 2.0 * w
@@ -238,7 +278,7 @@ def residuals(
         aa.append(a)
         zbar = zbar + m[i] * zi
     zbar = zbar * inv_n
-    r: list[V] = []
+    r: VL = []
     cost = 0.0 * inv_n
     for i in range(s):
         ri = m[i] * (z[i] - zbar)
@@ -249,19 +289,21 @@ def residuals(
 
 def jacobian(
     g: Geometry,
-    m: list[V],
+    m: VL,
     inv_n: V,
     basis: tuple[V, V, V, V, V, V],
     w: V,
-    ss: list[V],
-    aa: list[V],
-) -> tuple[list[V], list[V], list[V]]:
+    ss: VL,
+    aa: VL,
+) -> tuple[VL, VL, VL]:
     """Centred Jacobian columns of ``f`` for (δ1, δ2, w): ``P ∂f/∂θ`` (eq. 2)."""
+    if isinstance(m, np.ndarray):
+        return _jacobian_a(g, m, inv_n, basis, w, ss, aa)
     e1x, e1y, e1z, e2x, e2y, e2z = basis
     s = g.s
-    j1: list[V] = []
-    j2: list[V] = []
-    j3: list[V] = []
+    j1: VL = []
+    j2: VL = []
+    j3: VL = []
     b1 = b2 = b3 = 0.0 * inv_n
     for i in range(s):
         si = ss[i]
@@ -284,10 +326,10 @@ def jacobian(
     return j1, j2, j3
 
 
-def normal_matrix(
-    j1: list[V], j2: list[V], j3: list[V], r: list[V] | None
-) -> tuple[V, V, V, V, V, V, V, V, V]:
+def normal_matrix(j1: VL, j2: VL, j3: VL, r: VL | None) -> tuple[V, V, V, V, V, V, V, V, V]:
     """``H = JᵀJ`` (6 entries) and ``Jᵀr`` (3 entries; zeros when ``r`` is None)."""
+    if isinstance(j1, np.ndarray) and j1.ndim == 2:
+        return _normal_matrix_a(j1, j2, j3, r)
     h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
     for i in range(len(j1)):
         h11 = h11 + j1[i] * j1[i]
@@ -306,8 +348,8 @@ def normal_matrix(
 def _lm_step(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     inv_n: V,
     st: list[Any],
     w_max: V,
@@ -384,8 +426,8 @@ def _lm_step(
 def levenberg_marquardt(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     inv_n: V,
     start: tuple[V, V, V, V],
     w_max: V,
@@ -419,33 +461,72 @@ def levenberg_marquardt(
     final = [np.array(v, dtype=np.float64, copy=True) for v in st[:5]]
     idx = np.arange(np.shape(inv_n)[0])
     yw, mw, nw, wmw = y, m, inv_n, w_max
-    for _ in range(max_iter):
+    left = max_iter
+    while left > 0:
+        if idx.size <= LM_SCALAR_ROWS:
+            # a few rows left: finish them one by one with Python floats (a numpy step costs
+            # as much as ~15 scalar row-steps); the same arithmetic, so the same bits
+            _lm_finish_scalar(g, yw, mw, nw, st, wmw, tol_m2, left, idx, final)
+            break
         st = _lm_step(xp, g, yw, mw, nw, st, wmw, tol_m2)
+        left -= 1
         act = st[7]
         n_act = int(np.count_nonzero(act))
-        if n_act == 0 or n_act < 0.7 * idx.size:
+        if n_act == 0 or n_act < 0.7 * idx.size or left == 0:
             for q in range(5):
                 final[q][idx] = st[q]
-            if n_act == 0:
-                return final[0], final[1], final[2], final[3], final[4]
+            if n_act == 0 or left == 0:
+                break
             keep = np.flatnonzero(act)
             idx = idx[keep]
-            yw = [v[keep] for v in yw]
-            mw = [v[keep] for v in mw]
+            yw = yw[:, keep]
+            mw = mw[:, keep]
             nw = nw[keep]
             if not isinstance(wmw, float):
                 wmw = wmw[keep]
             st = [
                 *(v[keep] for v in st[:8]),
-                *([v[keep] for v in lst] for lst in st[8:]),
+                *(v[:, keep] for v in st[8:]),
             ]
-    for q in range(5):
-        final[q][idx] = st[q]
     return final[0], final[1], final[2], final[3], final[4]
 
 
+LM_SCALAR_ROWS: Final = 12
+"""The batched LM hands its working set to the scalar back-end once this few rows are left."""
+
+
+def _lm_finish_scalar(
+    g: Geometry,
+    y: V,
+    m: V,
+    inv_n: V,
+    st: list[Any],
+    w_max: V,
+    tol_m2: float,
+    left: int,
+    idx: np.ndarray[Any, Any],
+    final: list[np.ndarray[Any, Any]],
+) -> None:
+    """Run the remaining ``left`` LM iterations of the batched rows ``idx`` one row at a time
+    in the scalar back-end, writing each row's (ux, uy, uz, w, cost) into ``final``."""
+    cols = [v.tolist() for v in st[:8]]
+    lists = [v.T.tolist() for v in st[8:]]
+    yr, mr, nr = y.T.tolist(), m.T.tolist(), inv_n.tolist()
+    wm = [w_max] * idx.size if isinstance(w_max, float) else w_max.tolist()
+    for j in range(idx.size):
+        row: list[Any] = [c[j] for c in cols] + [lst[j] for lst in lists]
+        if row[7]:
+            for _ in range(left):
+                row = _lm_step(ScalarOps, g, yr[j], mr[j], nr[j], row, wm[j], tol_m2)
+                if not row[7]:
+                    break
+        i = idx[j]
+        for q in range(5):
+            final[q][i] = row[q]
+
+
 def chan_roots(
-    xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, w_max: float
+    xp: Ops, g: Geometry, y: VL, m: VL, inv_n: V, w_max: float
 ) -> tuple[tuple[V, V, V, V], tuple[V, V, V, V], V]:
     """The two closed-form (Chan-style) candidates, as (ux, uy, uz, w) starts, and ``real``.
 
@@ -456,6 +537,13 @@ def chan_roots(
     more, they are approximate. Where the quadratic has no real root (noise), both candidates
     are its vertex and ``real`` is false.
     """
+    if xp is ArrayOps:
+        mx, my, mz, ybar, c0, a11, a12, a13, a22, a23, a33, hx, hy, hz, gx, gy, gz = _chan_sums_a(
+            g, y, m, inv_n
+        )
+        return _chan_finish(
+            xp, mx, my, mz, ybar, c0, a11, a12, a13, a22, a23, a33, hx, hy, hz, gx, gy, gz, w_max
+        )
     s = g.s
     mx = my = mz = ybar = c0 = 0.0 * inv_n
     for i in range(s):
@@ -485,6 +573,33 @@ def chan_roots(
         gx = gx + cx * yc
         gy = gy + cy * yc
         gz = gz + cz * yc
+    return _chan_finish(
+        xp, mx, my, mz, ybar, c0, a11, a12, a13, a22, a23, a33, hx, hy, hz, gx, gy, gz, w_max
+    )
+
+
+def _chan_finish(
+    xp: Ops,
+    mx: V,
+    my: V,
+    mz: V,
+    ybar: V,
+    c0: V,
+    a11: V,
+    a12: V,
+    a13: V,
+    a22: V,
+    a23: V,
+    a33: V,
+    hx: V,
+    hy: V,
+    hz: V,
+    gx: V,
+    gy: V,
+    gz: V,
+    w_max: float,
+) -> tuple[tuple[V, V, V, V], tuple[V, V, V, V], V]:
+    """The per-row part of :func:`chan_roots` after its sums over receivers."""
     i11, i12, i13, i22, i23, i33, _ = sym3_inverse(xp, a11, a12, a13, a22, a23, a33)
     hx, hy, hz = 0.5 * hx, 0.5 * hy, 0.5 * hz
     alx = i11 * hx + i12 * hy + i13 * hz
@@ -555,9 +670,152 @@ class Subset:
             return v
         return v[self.idx]
 
+    def take_r(self, v: V) -> V:
+        """Rows of a receiver list (scalar: the list; batched: columns of the (s, N) array)."""
+        if self.scalar:
+            return v
+        return v[:, self.idx]
+
     def put(self, full: V, part: V) -> V:
         if self.scalar:
             return part
         out = np.array(full, copy=True)
         out[self.idx] = part
         return out
+
+
+# -- the batched back-end's receiver loops, vectorised over receivers -------------------------
+# Receiver "lists" of the batched back-end are (s, N) arrays (row i = receiver i). These bodies
+# perform, element by element, exactly the operations of the scalar loops above, in the same
+# order (products and differences broadcast over (s, N); the sums over receivers go through
+# ``_rsum``, which is sequential), so a row's result stays bit-identical in both back-ends.
+
+
+def _plane_wave_a(g: Geometry, y: V, m: V, inv_n: V, w_max: float) -> tuple[V, V, V, V]:
+    xp = ArrayOps
+    z = 0.0 * inv_n
+    mx, my, mz, my_ = _rsum(np.stack((m * g.cx, m * g.cy, m * g.cz, m * y)), z)
+    mx, my, mz, my_ = mx * inv_n, my * inv_n, mz * inv_n, my_ * inv_n
+    cx = m * (g.cx - mx)
+    cy = m * (g.cy - my)
+    cz = m * (g.cz - mz)
+    yc = m * (y - my_)
+    a11, a12, a13, a22, a23, a33, g1, g2, g3 = _rsum(
+        np.stack(
+            (
+                cx * cx,
+                cx * cy,
+                cx * cz,
+                cy * cy,
+                cy * cz,
+                cz * cz,
+                -(cx * yc),
+                -(cy * yc),
+                -(cz * yc),
+            )
+        ),
+        z,
+    )
+    i11, i12, i13, i22, i23, i33, _ = sym3_inverse(xp, a11, a12, a13, a22, a23, a33)
+    vx = i11 * g1 + i12 * g2 + i13 * g3
+    vy = i12 * g1 + i22 * g2 + i23 * g3
+    vz = i13 * g1 + i23 * g2 + i33 * g3
+    vn = xp.sqrt(vx * vx + vy * vy + vz * vz)
+    bad = vn < 1e-12
+    vn = xp.where(bad, 1.0, vn)
+    ux = xp.where(bad, 1.0, vx / vn)
+    uy = xp.where(bad, 0.0, vy / vn)
+    uz = xp.where(bad, 0.0, vz / vn)
+    a = ux * g.cx + uy * g.cy + uz * g.cz
+    q = g.cb - a * a
+    ma, mq = _rsum(np.stack((m * a, m * q)), z)
+    ma, mq = ma * inv_n, mq * inv_n
+    e = m * ((y - my_) + (a - ma))
+    h = m * (0.5 * (q - mq))
+    num, den = _rsum(np.stack((e * h, h * h)), z)
+    w = num / (den + TINY)
+    w = xp.where(w > 0.0, w, 0.0)
+    w = xp.where(w < w_max, w, w_max)
+    return ux, uy, uz, w
+
+
+def _residuals_a(g: Geometry, y: V, m: V, inv_n: V, ux: V, uy: V, uz: V, w: V) -> tuple[V, V, V, V]:
+    z = 0.0 * inv_n
+    ww = w * w
+    w2 = 2.0 * w
+    a = ux * g.cx + uy * g.cy + uz * g.cz
+    s2 = 1.0 - w2 * a + ww * g.cb
+    s2 = np.where(s2 > _S2_MIN, s2, _S2_MIN)
+    si = np.sqrt(s2)
+    f = (w * g.cb - 2.0 * a) / (si + 1.0)  # eq. (1)
+    zi = y - f
+    zbar = _rsum(m * zi, z) * inv_n
+    r = m * (zi - zbar)
+    cost = _rsum(r * r, z)
+    return r, cost, si, a
+
+
+def _jacobian_a(
+    g: Geometry,
+    m: V,
+    inv_n: V,
+    basis: tuple[V, V, V, V, V, V],
+    w: V,
+    ss: V,
+    aa: V,
+) -> tuple[V, V, V]:
+    e1x, e1y, e1z, e2x, e2y, e2z = basis
+    z = 0.0 * inv_n
+    f = (w * g.cb - 2.0 * aa) / (ss + 1.0)
+    d1 = -(g.cx * e1x + g.cy * e1y + g.cz * e1z) / ss
+    d2 = -(g.cx * e2x + g.cy * e2y + g.cz * e2z) / ss
+    d3 = (g.cb + aa * f) / (ss * (ss + 1.0))
+    b1, b2, b3 = _rsum(np.stack((m * d1, m * d2, m * d3)), z)
+    b1, b2, b3 = b1 * inv_n, b2 * inv_n, b3 * inv_n
+    return m * (d1 - b1), m * (d2 - b2), m * (d3 - b3)
+
+
+def _normal_matrix_a(j1: V, j2: V, j3: V, r: V | None) -> tuple[V, V, V, V, V, V, V, V, V]:
+    z = 0.0 * j1[0]
+    if r is None:
+        h11, h12, h13, h22, h23, h33 = _rsum(
+            np.stack((j1 * j1, j1 * j2, j1 * j3, j2 * j2, j2 * j3, j3 * j3)), z
+        )
+        return h11, h12, h13, h22, h23, h33, z, z, z
+    h11, h12, h13, h22, h23, h33, g1, g2, g3 = _rsum(
+        np.stack((j1 * j1, j1 * j2, j1 * j3, j2 * j2, j2 * j3, j3 * j3, j1 * r, j2 * r, j3 * r)),
+        z,
+    )
+    return h11, h12, h13, h22, h23, h33, g1, g2, g3
+
+
+def _chan_sums_a(g: Geometry, y: V, m: V, inv_n: V) -> tuple[V, ...]:
+    z = 0.0 * inv_n
+    bmy = g.cb - y * y
+    mx, my, mz, ybar, c0 = _rsum(np.stack((m * g.cx, m * g.cy, m * g.cz, m * y, m * bmy)), z)
+    mx, my, mz, ybar, c0 = mx * inv_n, my * inv_n, mz * inv_n, ybar * inv_n, c0 * inv_n
+    cx = m * (g.cx - mx)
+    cy = m * (g.cy - my)
+    cz = m * (g.cz - mz)
+    yc = m * (y - ybar)
+    hc = m * (bmy - c0)
+    sums = _rsum(
+        np.stack(
+            (
+                cx * cx,
+                cx * cy,
+                cx * cz,
+                cy * cy,
+                cy * cz,
+                cz * cz,
+                cx * hc,
+                cy * hc,
+                cz * hc,
+                cx * yc,
+                cy * yc,
+                cz * yc,
+            )
+        ),
+        z,
+    )
+    return (mx, my, mz, ybar, c0, *sums)

@@ -53,13 +53,24 @@ import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.solver import _kernel as k
-from uwb_companion.solver._kernel import ArrayOps, Geometry, Ops, ScalarOps, Subset, V
+from uwb_companion.solver._kernel import VL, ArrayOps, Geometry, Ops, ScalarOps, Subset, V
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
-__all__ = ["MIN_RANGE_M", "SCALAR_ROWS", "Row", "build_solutions", "describe", "solve_default"]
+__all__ = [
+    "CHUNK_ROWS",
+    "MIN_RANGE_M",
+    "SCALAR_ROWS",
+    "Row",
+    "build_solutions",
+    "describe",
+    "solve_default",
+]
 
 SCALAR_ROWS: Final = 4
 """Batches up to this many rows take the Python-float path (same results, less overhead)."""
+CHUNK_ROWS: Final = 4096
+"""Batches are solved in chunks of at most this many rows: the (s, N) working arrays then
+stay in the CPU caches (bigger chunks are slower per row); rows are independent."""
 MIN_RANGE_M: Final = 0.02
 """Floor of the range bound during refinement; the bound is the farthest receiver's distance
 from the body origin (the emitter is outside our array), at least this."""
@@ -106,13 +117,13 @@ class Row:
 
     __slots__ = ("cost", "m", "n", "ux", "uy", "uz", "w")
 
-    def __init__(self, ux: V, uy: V, uz: V, w: V, cost: V, m: list[V], n: V) -> None:
+    def __init__(self, ux: V, uy: V, uz: V, w: V, cost: V, m: VL, n: V) -> None:
         self.ux, self.uy, self.uz, self.w = ux, uy, uz, w
         self.cost, self.m, self.n = cost, m, n
 
 
 def _covariance(
-    xp: Ops, g: Geometry, y: list[V], st: Row, sigma_m: float
+    xp: Ops, g: Geometry, y: VL, st: Row, sigma_m: float
 ) -> tuple[V, V, V, V, V, V, tuple[V, V, V, V, V, V]]:
     """(Cθ: 6 entries over δ1, δ2, w) and the tangent basis at the final solution."""
     inv_n = 1.0 / st.n
@@ -126,7 +137,7 @@ def _covariance(
 
 
 def _starts(
-    xp: Ops, g: Geometry, y: list[V], m: list[V], inv_n: V, w_max: float
+    xp: Ops, g: Geometry, y: VL, m: VL, inv_n: V, w_max: float
 ) -> tuple[tuple[tuple[V, V, V, V], ...], V]:
     """The plane-wave start and the two closed-form roots; whether the roots are real."""
     pw = k.plane_wave(xp, g, y, m, inv_n, w_max)
@@ -137,8 +148,8 @@ def _starts(
 def _best_start(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     inv_n: V,
     starts: tuple[tuple[V, V, V, V], ...],
 ) -> tuple[tuple[V, V, V, V], V]:
@@ -156,8 +167,8 @@ def _best_start(
 def _solve_from_best_start(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     inv_n: V,
     extra: tuple[tuple[V, V, V, V], ...],
     w_max: float,
@@ -171,7 +182,7 @@ def _solve_from_best_start(
 def _choose(
     xp: Ops,
     cands: list[tuple[V, V, V, V, V]],
-    keys: list[V],
+    keys: VL,
     farthest: V,
 ) -> tuple[tuple[V, V, V, V, V], V, tuple[V, V, V, V]]:
     """Pick among candidate solutions (ux, uy, uz, w, cost) by their ``keys`` (lower = better).
@@ -215,8 +226,8 @@ def _choose(
 def _pipeline(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     n: V,
     sigma_m: float,
     w_max: float,
@@ -230,8 +241,8 @@ def _pipeline(
     cost = 0.0 * n
     sub = Subset(xp, n >= 5.0)
     if not sub.empty:
-        ys = [sub.take(v) for v in y]
-        ms = [sub.take(v) for v in m]
+        ys = sub.take_r(y)
+        ms = sub.take_r(m)
         ins = sub.take(inv_n)
         best, _ = _best_start(
             xp, g, ys, ms, ins, tuple(tuple(sub.take(v) for v in st) for st in starts)
@@ -247,8 +258,8 @@ def _pipeline(
     # -- four receivers: the two roots ---------------------------------------------------------
     sub = Subset(xp, n == 4.0)
     if not sub.empty:
-        ys = [sub.take(v) for v in y]
-        ms = [sub.take(v) for v in m]
+        ys = sub.take_r(y)
+        ms = sub.take_r(m)
         ins = sub.take(inv_n)
         # With real roots of the quadratic, a root that fits exactly (cost ≈ 0) is one of the
         # two TDoA solutions and needs no refinement; a real root that does not fit is a
@@ -278,8 +289,8 @@ def _pipeline(
             res = k.levenberg_marquardt(
                 xp,
                 g,
-                [sub2.take(v) for v in ys],
-                [sub2.take(v) for v in ms],
+                sub2.take_r(ys),
+                sub2.take_r(ms),
                 sub2.take(ins),
                 tuple(sub2.take(v) for v in st),
                 w_max,
@@ -302,7 +313,7 @@ def _pipeline(
         wa = sub.put(wa, alt[3])
 
     # -- outliers: one NLOS receiver ------------------------------------------------------------
-    mm = list(m)
+    mm = m
     nn = n
     if outliers:
         dof = n - 4.0
@@ -310,8 +321,8 @@ def _pipeline(
         thr_old = _chi2_threshold(xp, dof, g.s - 4)
         sub = Subset(xp, (n >= 5.0) & (chi2 > thr_old))
         if not sub.empty:
-            ys = [sub.take(v) for v in y]
-            ms = [sub.take(v) for v in m]
+            ys = sub.take_r(y)
+            ms = sub.take_r(m)
             ns = sub.take(n) - 1.0
             ins = 1.0 / ns
             st0 = (sub.take(ux), sub.take(uy), sub.take(uz), sub.take(w))
@@ -322,7 +333,7 @@ def _pipeline(
             cands = []
             keys = []
             for j in range(g.s):
-                mj = [0.0 * ms[i] if i == j else ms[i] for i in range(g.s)]
+                mj = xp.drop_receiver(ms, j)
                 cj = _solve_from_best_start(xp, g, ys, mj, ins, (st0,), w_max, tol)
                 # delay of the removed receiver relative to the others' solution (NLOS > 0)
                 r_all, _, _, _ = k.residuals(xp, g, ys, ms, 1.0 / (ns + 1.0), *cj[:4])
@@ -348,9 +359,11 @@ def _pipeline(
             wy = sub.put(wy, xp.where(use_alt, alt[1], sub.take(wy)))
             wz = sub.put(wz, xp.where(use_alt, alt[2], sub.take(wz)))
             wa = sub.put(wa, xp.where(use_alt, alt[3], sub.take(wa)))
+            mm_l = list(m)
             for i in range(g.s):
                 drop = accept & (best_j == float(i))
-                mm[i] = sub.put(m[i], xp.where(drop, 0.0 * ms[i], ms[i]))
+                mm_l[i] = sub.put(m[i], xp.where(drop, 0.0 * ms[i], ms[i]))
+            mm = xp.stack_receivers(mm_l)
     return Row(ux, uy, uz, w, cost, mm, nn), wx, wy, wz, wa
 
 
@@ -365,7 +378,7 @@ def solve_default(
 ) -> Solutions:
     """Solve N packets (validated inputs: see :func:`uwb_companion.solver.solve`)."""
     c = SPEED_OF_LIGHT_M_S
-    n_rows, s = arrivals_s.shape
+    n_rows = arrivals_s.shape[0]
     finite = np.isfinite(arrivals_s)
     used = finite.sum(axis=1)
     good = used >= 4
@@ -387,8 +400,8 @@ def solve_default(
         if rows.size <= SCALAR_ROWS:
             results = []
             for r in range(rows.size):
-                yr: list[V] = [float(v) for v in ymat[r]]
-                mr: list[V] = [float(v) for v in mmat[r]]
+                yr: VL = [float(v) for v in ymat[r]]
+                mr: VL = [float(v) for v in mmat[r]]
                 results.append(
                     _finish(
                         ScalarOps,
@@ -405,21 +418,26 @@ def solve_default(
                 )
             table = np.array(results, dtype=np.float64)
         else:
-            ya: list[V] = [np.ascontiguousarray(ymat[:, i]) for i in range(s)]
-            ma: list[V] = [np.ascontiguousarray(mmat[:, i]) for i in range(s)]
-            res_arr = _finish(
-                ArrayOps,
-                g,
-                ya,
-                ma,
-                nvec,
-                sigma_m,
-                w_max,
-                w_min,
-                reject_outliers,
-                range_valid_max_rel_std,
-            )
-            table = np.stack([np.broadcast_to(v, (rows.size,)) for v in res_arr], axis=1)
+            # receivers as rows: (s, N) arrays, one numpy call per step for all receivers;
+            # large batches go in chunks that stay in the CPU caches (rows are independent)
+            parts = []
+            for c0 in range(0, rows.size, CHUNK_ROWS):
+                sl = slice(c0, min(rows.size, c0 + CHUNK_ROWS))
+                res_arr = _finish(
+                    ArrayOps,
+                    g,
+                    np.ascontiguousarray(ymat[sl].T),
+                    np.ascontiguousarray(mmat[sl].T),
+                    nvec[sl],
+                    sigma_m,
+                    w_max,
+                    w_min,
+                    reject_outliers,
+                    range_valid_max_rel_std,
+                )
+                n_sl = sl.stop - sl.start
+                parts.append(np.stack([np.broadcast_to(v, (n_sl,)) for v in res_arr], axis=1))
+            table = parts[0] if len(parts) == 1 else np.concatenate(parts)
     return build_solutions(
         n_rows, rows, table, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
     )
@@ -480,8 +498,8 @@ def build_solutions(
 def _finish(
     xp: Ops,
     g: Geometry,
-    y: list[V],
-    m: list[V],
+    y: VL,
+    m: VL,
     n: V,
     sigma_m: float,
     w_max: float,
@@ -498,8 +516,8 @@ def _finish(
     sub = Subset(xp, (r_std < rel_std * r) & (aw == 0.0))
     if sub.empty:
         return out
-    ys = [sub.take(v) for v in y]
-    ms = [sub.take(v) for v in st.m]
+    ys = sub.take_r(y)
+    ms = sub.take_r(st.m)
     ins = 1.0 / sub.take(st.n)
     w_cap = 0.5 * sub.take(st.w)
     pw = k.plane_wave(xp, g, ys, ms, ins, w_max)
@@ -525,7 +543,7 @@ def _finish(
 def describe(
     xp: Ops,
     g: Geometry,
-    y: list[V],
+    y: VL,
     st: Row,
     sigma_m: float,
     w_min: float,
