@@ -14,7 +14,9 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   100 %), including a case with 10 % missing receivers; Nelder-Mead's share for comparison.
 - Speed on one core (BLAS/OpenMP threads forced to 1 before numpy loads): batched solves/s at
   N = 20,000 (target ≥ 100,000), one-packet p50/p99 latency (target p99 ≤ 500 µs), and the
-  Nelder-Mead baseline on a sample, as a speed ratio. Rates and latencies are measured in
+  Nelder-Mead baseline on a sample, as a speed ratio; and the CPU cost of one call by batch
+  size N = 1 … 20,000 (targets: N = 1 ≤ 150 µs, N = 32 ≤ 1 ms, N = 256 ≤ 4 ms per call).
+  Rates and latencies are measured in
   process CPU time (the wall rate is printed too): the development machine is shared by
   several jobs, and wall time there measures the neighbours.
 """
@@ -215,12 +217,50 @@ def speed(n_batch: int, n_single: int, n_nm: int, rng: np.random.Generator) -> l
     return misses
 
 
+PER_CALL_N = (1, 4, 8, 16, 32, 64, 128, 256, 1024, 20_000)
+
+
+def per_call(quick: bool, rng: np.random.Generator) -> list[str]:
+    """CPU time of one ``solve`` call by batch size (the daemon and replay solve whatever
+    queued since their last step: batches of ~10-100 packets)."""
+    misses: list[str] = []
+    targets = {1: 150e-6, 32: 1.0e-3, 256: 4.0e-3}  # p50 / median per call
+    print("\n## Cost per call by batch size N (CPU time, median over calls on distinct rows)")
+    print(f"{'config':<11} " + " ".join(f"{f'N={n}':>10}" for n in PER_CALL_N))
+    for case in (CASES[0], CASES[4], CASES[6], CASES[1]):
+        rec, p = _packets(case, 40_000, rng)
+        sigma_s = case.sigma_ticks * TICK_S
+        solve(p.arrivals_s[:300], rec, sigma_s=sigma_s)  # warm-up
+        cells, per_pkt = [], []
+        for n in PER_CALL_N:
+            calls = 3 if n >= 20_000 else max(5, min(100 if quick else 300, 20_000 // n))
+            times = []
+            for j in range(calls):
+                i0 = (j * n) % (p.arrivals_s.shape[0] - n + 1)
+                c0 = time.process_time()
+                solve(p.arrivals_s[i0 : i0 + n], rec, sigma_s=sigma_s)
+                times.append(time.process_time() - c0)
+            med = float(np.median(times))
+            cells.append(f"{med * 1e3:>8.3f}ms" if med >= 1e-3 else f"{med * 1e6:>8.0f}us")
+            per_pkt.append(f"{med / n * 1e6:>8.1f}us")
+            if n in targets and med > targets[n]:
+                misses.append(
+                    f"{case.name}: N={n} {med * 1e3:.3f} ms per call > {targets[n] * 1e3:g} ms"
+                )
+        print(f"{case.name:<11} " + " ".join(f"{c:>10}" for c in cells))
+        print(f"{'  per pkt':<11} " + " ".join(f"{c:>10}" for c in per_pkt))
+    return misses
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer packets (a rough run)")
     ap.add_argument("--seed", type=int, default=2023)
     ap.add_argument(
-        "--only", choices=("accuracy", "convergence", "speed"), default=None, help="one part"
+        "--only",
+        choices=("accuracy", "convergence", "speed", "per-call"),
+        default=None,
+        help="one part",
     )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -233,6 +273,8 @@ def main() -> int:
         misses += convergence(n_conv, rng)
     if args.only in (None, "speed"):
         misses += speed(20_000, 300 if args.quick else 3000, 30 if args.quick else 200, rng)
+    if args.only in (None, "per-call"):
+        misses += per_call(args.quick, rng)
     print("\n## Targets missed" if misses else "\n## All targets met")
     for m in misses:
         print(" -", m)
