@@ -25,7 +25,13 @@ from typing import Final
 import numpy as np
 
 from uwb_companion.geometry import quaternion_slerp, quaternion_to_matrix
-from uwb_companion.model import AltitudeSample, AttitudeSample, Float64Array, OwnPositionSample
+from uwb_companion.model import (
+    AltitudeSample,
+    AttitudeSample,
+    Float64Array,
+    IntArray,
+    OwnPositionSample,
+)
 
 __all__ = ["AltitudeHistory", "AttitudeHistory", "PositionHistory"]
 
@@ -34,17 +40,43 @@ _MAX_SAMPLES: Final = 4096
 _MAX_POSITION_M: Final = 1e7
 """Positions and altitudes beyond this (10 000 km) are refused as nonsense."""
 _MAX_SPEED_M_S: Final = 1e4
+_MAX_CACHE: Final = 256
+"""Attitude matrices kept per asked time (cleared by every new sample)."""
 
 
 class _Series:
     """Sorted times with a value per time, trimmed to ``history_ns`` behind the newest."""
 
-    __slots__ = ("_history_ns", "_times", "_values")
+    __slots__ = ("_arrays", "_history_ns", "_times", "_values")
 
     def __init__(self, history_ns: int) -> None:
         self._history_ns = history_ns
         self._times: list[int] = []
         self._values: list[Float64Array] = []
+        self._arrays: tuple[IntArray, Float64Array] | None = None
+
+    def arrays(self) -> tuple[IntArray, Float64Array]:
+        """Times (n,) and values (n, d) as arrays (cached until the next insert)."""
+        if self._arrays is None:
+            self._arrays = (np.array(self._times, dtype=np.int64), np.stack(self._values))
+        return self._arrays
+
+    def brackets(self, t_ns: IntArray) -> tuple[IntArray, IntArray, Float64Array]:
+        """``bracket`` of every time in ``t_ns`` (same rule; needs a non-empty series)."""
+        times, _ = self.arrays()
+        n = times.shape[0]
+        j = np.searchsorted(times, t_ns, side="left")
+        lo = j == 0
+        hi = j >= n
+        i = np.clip(j - 1, 0, n - 1)
+        j = np.clip(j, 0, n - 1)
+        i = np.where(lo, 0, i)
+        i = np.where(hi, n - 1, i)
+        j = np.where(lo | hi, i, j)
+        t0, t1 = times[i], times[j]
+        span = np.where(i == j, 1, t1 - t0)
+        f: Float64Array = np.where(i == j, 0.0, (t_ns - t0) / span)
+        return i, j, f
 
     def __len__(self) -> int:
         return len(self._times)
@@ -53,16 +85,20 @@ class _Series:
         if self._times and t_ns >= self._times[-1]:
             if t_ns == self._times[-1]:
                 self._values[-1] = value
+                self._arrays = None
                 return
             self._times.append(t_ns)
             self._values.append(value)
         else:
+            self._arrays = None
             i = bisect.bisect_left(self._times, t_ns)
             if i < len(self._times) and self._times[i] == t_ns:
                 self._values[i] = value
+                self._arrays = None
                 return
             self._times.insert(i, t_ns)
             self._values.insert(i, value)
+        self._arrays = None
         horizon = self._times[-1] - self._history_ns
         drop = 0
         while drop < len(self._times) - 2 and self._times[drop + 1] < horizon:
@@ -94,10 +130,11 @@ class _Series:
 class AttitudeHistory:
     """Body FRD -> local NED attitude over time; identity (level, north-facing) when empty."""
 
-    __slots__ = ("_series",)
+    __slots__ = ("_cache", "_series")
 
     def __init__(self, history_ns: int) -> None:
         self._series = _Series(history_ns)
+        self._cache: dict[int, Float64Array] = {}
 
     def __len__(self) -> int:
         return len(self._series)
@@ -112,6 +149,7 @@ class AttitudeHistory:
             return False
         q = q / scale
         self._series.insert(s.host_time_ns, q / float(np.linalg.norm(q)))
+        self._cache.clear()
         return True
 
     def quaternion(self, t_ns: int) -> Float64Array:  # (4,)
@@ -125,9 +163,41 @@ class AttitudeHistory:
 
     def matrix(self, t_ns: int) -> Float64Array:  # (3, 3), R @ v_body = v_ned
         """Rotation matrix body FRD -> local NED at ``t_ns``."""
+        m = self._cache.get(t_ns)
+        if m is None:
+            if len(self._cache) >= _MAX_CACHE:
+                self._cache.clear()
+            m = self._cache[t_ns] = (
+                quaternion_to_matrix(self.quaternion(t_ns)) if len(self._series) else np.eye(3)
+            )
+        return m
+
+    def matrices(self, t_ns: IntArray) -> Float64Array:  # (n,) -> (n, 3, 3)
+        """``matrix`` of every time in ``t_ns``, vectorised (the same slerp, row by row)."""
+        n = t_ns.shape[0]
         if not len(self._series):
-            return np.eye(3)
-        return quaternion_to_matrix(self.quaternion(t_ns))
+            return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        _, vals = self._series.arrays()
+        i, j, f = self._series.brackets(t_ns)
+        a, b = vals[i], vals[j]
+        a = a / np.linalg.norm(a, axis=1, keepdims=True)
+        b = b / np.linalg.norm(b, axis=1, keepdims=True)
+        dot = np.einsum("ni,ni->n", a, b)
+        b = np.where((dot < 0.0)[:, None], -b, b)
+        dot = np.abs(dot)
+        lin = a + f[:, None] * (b - a)
+        lin /= np.linalg.norm(lin, axis=1, keepdims=True)
+        theta = np.arccos(np.minimum(dot, 1.0))
+        sn = np.sin(theta)
+        near = dot > 0.9995
+        sn_safe = np.where(near, 1.0, sn)
+        sl = (np.sin((1 - f) * theta) / sn_safe)[:, None] * a + (np.sin(f * theta) / sn_safe)[
+            :, None
+        ] * b
+        q = np.where(near[:, None], lin, sl)
+        q = np.where((i == j)[:, None], vals[i], q)
+        out: Float64Array = quaternion_to_matrix(q)
+        return out
 
 
 class PositionHistory:
@@ -172,6 +242,22 @@ class PositionHistory:
             return ext
         held: Float64Array = a[:3].copy()
         return held
+
+    def positions(self, t_ns: IntArray) -> Float64Array | None:  # (n,) -> (n, 3)
+        """``position`` of every time in ``t_ns`` (same rules), vectorised."""
+        if not len(self._series):
+            return None
+        times, vals = self._series.arrays()
+        i, j, f = self._series.brackets(t_ns)
+        a, b = vals[i], vals[j]
+        inner = a[:, :3] + f[:, None] * (b[:, :3] - a[:, :3])
+        dt_ns = t_ns - times[i]
+        dt_s = np.minimum(dt_ns, _MAX_EXTRAPOLATION_NS) * 1e-9
+        ext = a[:, :3] + dt_s[:, None] * a[:, 3:]
+        out: Float64Array = np.where(
+            (i != j)[:, None], inner, np.where((dt_ns > 0)[:, None], ext, a[:, :3])
+        )
+        return out
 
 
 class AltitudeHistory:

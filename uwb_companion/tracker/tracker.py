@@ -43,10 +43,12 @@ from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
     Float64Array,
+    IntArray,
     OwnPositionSample,
     Solutions,
     Track,
 )
+from uwb_companion.tracker import bank
 from uwb_companion.tracker import mixture as mx
 from uwb_companion.tracker.history import AltitudeHistory, AttitudeHistory, PositionHistory
 
@@ -101,6 +103,10 @@ class _TrackState:
     own_n: int = 0
     own_sum: Float64Array = dataclasses.field(default_factory=lambda: np.zeros(3))
     own_sum2: Float64Array = dataclasses.field(default_factory=lambda: np.zeros((3, 3)))
+    version: int = 0
+    """Bumped by every change of the state (``tracks`` caches its output per version)."""
+    cached: tuple[int, int, int, Track] | None = None
+    """(now_ns, version, own-state version, the Track ``tracks(now_ns)`` returned)."""
 
     def restart(self, t_ns: int) -> None:
         """Forget the evidence (reinitialised track)."""
@@ -118,14 +124,47 @@ class _TrackState:
         self.own_sum = self.own_sum + own
         self.own_sum2 = self.own_sum2 + np.outer(own, own)
 
-    def baseline_std_m(self, u: Float64Array) -> float:
-        """Std of our positions at the fused packets, across the line of sight ``u`` (largest)."""
+    def baseline_std_m(self, u: Float64Array, e: Float64Array | None = None) -> float:
+        """Std of our positions at the fused packets, across the line of sight ``u`` (largest).
+
+        ``e``: ``tangent_basis(u)`` when the caller has it.
+        """
         if self.own_n < 2:
             return 0.0
         mean = self.own_sum / self.own_n
         c = self.own_sum2 / self.own_n - np.outer(mean, mean)
-        e = mx.tangent_basis(u)
-        return math.sqrt(max(float(np.linalg.eigvalsh(e.T @ c @ e)[-1]), 0.0))
+        if e is None:
+            e = mx.tangent_basis(u)
+        m = e.T @ c @ e
+        a, b, d = float(m[0, 0]), float(m[1, 0]), float(m[1, 1])
+        half = 0.5 * (a - d)
+        lam = 0.5 * (a + d) + math.sqrt(half * half + b * b)  # largest eigenvalue (eigvalsh)
+        return math.sqrt(max(lam, 0.0))
+
+
+@dataclass(slots=True, eq=False)
+class _Rows:
+    """The usable rows of one ``update`` call, in time order, prepared at once (vectorised)."""
+
+    eid: list[int]
+    t_ns: list[int]
+    u_ned: Float64Array  # (n, 3)
+    basis_ned: Float64Array  # (n, 3, 2)
+    angle_cov_rad2: Float64Array  # (n, 2, 2)
+    own: Float64Array  # (n, 3)
+    position_ned_m: list[Float64Array | None]
+    cov_ned_m2: list[Float64Array | None]
+    receivers_used: list[int]
+
+    def measurement(self, k: int) -> _Measurement:
+        return _Measurement(
+            u_ned=self.u_ned[k],
+            basis_ned=self.basis_ned[k],
+            angle_cov_rad2=self.angle_cov_rad2[k],
+            position_ned_m=self.position_ned_m[k],
+            cov_ned_m2=self.cov_ned_m2[k],
+            receivers_used=self.receivers_used[k],
+        )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -172,21 +211,25 @@ class Tracker:
         self._coast_ns = int(cfg.coast_after_s * 1e9)
         self._timeout_ns = int(cfg.timeout_s * 1e9)
         self._floor2 = cfg.angle_noise_floor_rad**2
+        self._own_version = 0
 
     # -- own state ------------------------------------------------------------------------
 
     def push_attitude(self, s: AttitudeSample) -> None:
         """Our attitude (body FRD -> local NED) at ``s.host_time_ns``."""
+        self._own_version += 1
         if not self._attitude.push(s):
             self._counters["bad_attitude"] += 1
 
     def push_position(self, s: OwnPositionSample) -> None:
         """Our LOCAL_POSITION_NED at ``s.host_time_ns``."""
+        self._own_version += 1
         if not self._position.push(s):
             self._counters["bad_position"] += 1
 
     def push_altitude(self, s: AltitudeSample) -> None:
         """Our altitude (positive up) at ``s.host_time_ns``."""
+        self._own_version += 1
         if not self._altitude.push(s):
             self._counters["bad_altitude"] += 1
 
@@ -213,40 +256,81 @@ class Tracker:
                 f"update: {len(emitter_ids)} emitter ids and {len(host_time_ns)} times for "
                 f"{n} solutions; expected one each"
             )
-        order = sorted(range(n), key=lambda i: int(host_time_ns[i]))
+        self._counters["packets"] += n
+        if n == 0:
+            return []
+        t_all = np.fromiter((int(t) for t in host_time_ns), dtype=np.int64, count=n)
+        order = np.argsort(t_all, kind="stable")
+        rows = self._prepare(emitter_ids, t_all, order, sol)
+        # Tracks are independent: round r fuses the r-th packet of every neighbour at once.
+        queues: dict[int, list[int]] = {}
+        for k, eid in enumerate(rows.eid):
+            queues.setdefault(eid, []).append(k)
         changed: dict[int, _TrackState] = {}
-        for i in order:
-            self._counters["packets"] += 1
-            eid, t_ns = int(emitter_ids[i]), int(host_time_ns[i])
-            if not bool(sol.ok[i]):
-                self._counters["skipped_not_ok"] += 1
-                continue
-            meas = self._measurement(sol, i, t_ns)
-            if meas is None:
-                self._counters["skipped_invalid"] += 1
-                continue
-            st = self._fuse(eid, t_ns, meas)
-            if st is not None:
-                changed[eid] = st
-        return [
-            self._to_track(changed[k], changed[k].t_ns, changed[k].mix) for k in sorted(changed)
-        ]
+        depth = max((len(q) for q in queues.values()), default=0)
+        for r in range(depth):
+            self._round(rows, [q[r] for q in queues.values() if len(q) > r], changed)
+        return self._to_tracks(
+            [(changed[k], changed[k].t_ns, changed[k].mix) for k in sorted(changed)]
+        )
 
     def tracks(self, now_ns: int) -> list[Track]:
-        """Every live track predicted to ``now_ns`` (timed-out ones are dropped first)."""
+        """Every live track predicted to ``now_ns`` (timed-out ones are dropped first).
+
+        A track unchanged since the previous call at the same ``now_ns`` (and no new own-state
+        sample since) is returned from a cache.
+        """
         for eid in [
             e for e, st in self._tracks.items() if now_ns - st.last_update_ns > self._timeout_ns
         ]:
             del self._tracks[eid]
             self._counters["dropped"] += 1
-        out: list[Track] = []
-        for eid in sorted(self._tracks):
-            st = self._tracks[eid]
-            mix = st.mix
-            if now_ns > st.t_ns:
-                mix = mix.copy()
-                self._predict(mix, (now_ns - st.t_ns) * 1e-9)
-            out.append(self._to_track(st, max(now_ns, st.t_ns), mix))
+        states = [self._tracks[eid] for eid in sorted(self._tracks)]
+        out: list[Track | None] = [None] * len(states)
+        todo: list[int] = []
+        for i, st in enumerate(states):
+            c = st.cached
+            if (
+                c is not None
+                and c[0] == now_ns
+                and c[1] == st.version
+                and c[2] == self._own_version
+            ):
+                out[i] = c[3]
+            else:
+                todo.append(i)
+        if todo:
+            sts = [states[i] for i in todo]
+            mixes = self._predicted([st.mix for st in sts], [st.t_ns for st in sts], now_ns)
+            fresh = self._to_tracks(
+                [(st, max(now_ns, st.t_ns), m) for st, m in zip(sts, mixes, strict=True)]
+            )
+            for i, st, trk in zip(todo, sts, fresh, strict=True):
+                st.cached = (now_ns, st.version, self._own_version, trk)
+                out[i] = trk
+        return [t for t in out if t is not None]
+
+    def _predicted(self, mixes: list[mx.Mixture], t_ns: list[int], now_ns: int) -> list[mx.Mixture]:
+        """Copies of ``mixes`` predicted to ``now_ns`` (those at or after it as they are)."""
+        ahead = [now_ns > t for t in t_ns]
+        if not any(ahead):
+            return mixes
+        counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
+        dt = np.repeat([max(now_ns - t, 0) * 1e-9 for t in t_ns], counts)
+        c = self._cfg
+        X, P = bank.predict(
+            np.concatenate([m.x for m in mixes]),
+            np.concatenate([m.P for m in mixes]),
+            dt,
+            c.accel_noise_m_s2,
+            c.altitude_std_m,
+            c.altitude_correlation_s,
+        )
+        out: list[mx.Mixture] = []
+        a = 0
+        for m, k, go in zip(mixes, counts.tolist(), ahead, strict=True):
+            out.append(mx.Mixture(x=X[a : a + k], P=P[a : a + k], log_w=m.log_w) if go else m)
+            a += k
         return out
 
     # -- internals ------------------------------------------------------------------------
@@ -257,6 +341,120 @@ class Tracker:
             if p is not None:
                 return p
         return np.zeros(3)
+
+    def _owns(self, t_ns: IntArray) -> Float64Array:  # (n,) -> (n, 3)
+        if self._cfg.use_own_motion:
+            p = self._position.positions(t_ns)
+            if p is not None:
+                return p
+        return np.zeros((t_ns.shape[0], 3))
+
+    def _prepare(
+        self, emitter_ids: Sequence[int], t_all: IntArray, order: IntArray, sol: Solutions
+    ) -> _Rows:
+        """The usable rows in time order, in local NED (``_measurement``, vectorised)."""
+        n = t_all.shape[0]
+        ok = np.asarray(sol.ok, dtype=bool)
+        d = np.asarray(sol.direction, dtype=np.float64)
+        s_ang = np.asarray(sol.angle_std_rad, dtype=np.float64)
+        if (
+            self._cfg.direction_noise != "isotropic"
+            or ok.shape != (n,)
+            or d.shape != (n, 3)
+            or s_ang.shape != (n,)
+        ):
+            return self._prepare_rowwise(emitter_ids, t_all, order, sol)
+        ok, d, s_ang = ok[order], d[order], s_ang[order]
+        with np.errstate(invalid="ignore"):
+            fin = np.all(np.isfinite(d), axis=1)
+            d = np.where(fin[:, None], d, 0.0)
+            fin &= np.max(np.abs(d), axis=1) <= 2.0
+            nd = np.sqrt(np.einsum("ni,ni->n", d, d))
+            good = fin & (nd > 0.5) & (nd < 1.5) & np.isfinite(s_ang) & (s_ang > 0.0)
+        self._counters["skipped_not_ok"] += int(np.count_nonzero(~ok))
+        self._counters["skipped_invalid"] += int(np.count_nonzero(ok & ~good))
+        use = ok & good
+        idx = order[use]
+        u_body = d[use] / nd[use][:, None]
+        basis_body = bank.tangent_bases(u_body)
+        m = idx.shape[0]
+        ang = np.zeros((m, 2, 2))
+        var = np.minimum(s_ang[use], _MAX_ANGLE_STD_RAD) ** 2 + self._floor2
+        ang[:, 0, 0] = ang[:, 1, 1] = var
+        ts = t_all[idx]
+        Rb = self._attitude.matrices(ts)
+        pos: list[Float64Array | None] = [None] * m
+        covs: list[Float64Array | None] = [None] * m
+        rv = np.asarray(sol.range_valid, dtype=bool)
+        if rv.shape == (n,) and bool(np.any(rv[idx])):
+            for k in np.flatnonzero(rv[idx]).tolist():
+                pos[k], covs[k] = self._position_part(sol, int(idx[k]), Rb[k])
+        ru = np.asarray(sol.receivers_used)
+        used = [int(ru[i]) if ru.shape[0] > i else 0 for i in idx.tolist()]
+        return _Rows(
+            eid=[int(emitter_ids[i]) for i in idx.tolist()],
+            t_ns=ts.tolist(),
+            u_ned=np.einsum("nij,nj->ni", Rb, u_body),
+            basis_ned=Rb @ basis_body,
+            angle_cov_rad2=ang,
+            own=self._owns(ts),
+            position_ned_m=pos,
+            cov_ned_m2=covs,
+            receivers_used=used,
+        )
+
+    def _prepare_rowwise(
+        self, emitter_ids: Sequence[int], t_all: IntArray, order: IntArray, sol: Solutions
+    ) -> _Rows:
+        """``_prepare`` one row at a time (``direction_noise = "full"``, odd shapes)."""
+        ms: list[_Measurement] = []
+        idx: list[int] = []
+        for i in order.tolist():
+            if not bool(sol.ok[i]):
+                self._counters["skipped_not_ok"] += 1
+                continue
+            meas = self._measurement(sol, i, int(t_all[i]))
+            if meas is None:
+                self._counters["skipped_invalid"] += 1
+                continue
+            ms.append(meas)
+            idx.append(i)
+        ts = t_all[np.array(idx, dtype=np.int64)]
+        return _Rows(
+            eid=[int(emitter_ids[i]) for i in idx],
+            t_ns=ts.tolist(),
+            u_ned=np.array([m.u_ned for m in ms]).reshape(-1, 3),
+            basis_ned=np.array([m.basis_ned for m in ms]).reshape(-1, 3, 2),
+            angle_cov_rad2=np.array([m.angle_cov_rad2 for m in ms]).reshape(-1, 2, 2),
+            own=self._owns(ts),
+            position_ned_m=[m.position_ned_m for m in ms],
+            cov_ned_m2=[m.cov_ned_m2 for m in ms],
+            receivers_used=[m.receivers_used for m in ms],
+        )
+
+    def _position_part(
+        self, sol: Solutions, i: int, Rb: Float64Array
+    ) -> tuple[Float64Array | None, Float64Array | None]:
+        """A valid row's position and covariance in local NED, or ``(None, None)`` (counted)."""
+        cov = np.asarray(sol.covariance_m2[i], dtype=np.float64)
+        if not (cov.shape == (3, 3) and _bounded(cov, _MAX_VAR_M2)):
+            return None, None
+        pos = np.asarray(sol.position_m[i], dtype=np.float64)
+        c = 0.5 * (cov + cov.T)
+        if not (pos.shape == (3,) and _bounded(pos, _MAX_RANGE_M) and _is_pd(c)):
+            return None, None
+        r_pos = float(np.linalg.norm(pos))
+        if r_pos < self._cfg.range_prior_min_m:
+            # Closer than any neighbour can be: the spurious root inside the array
+            # (4 receivers or noise), with a covariance far too small. Direction only.
+            self._counters["range_too_short"] += 1
+            return None, None
+        if r_pos > 2.0 * self._cfg.range_prior_max_m or np.trace(c) > _MAX_VAR_M2:
+            self._counters["range_too_long"] += 1
+            return None, None
+        pos_ned: Float64Array = Rb @ pos
+        cov_ned: Float64Array = Rb @ c @ Rb.T
+        return pos_ned, cov_ned
 
     def _predict(self, mix: mx.Mixture, dt_s: float) -> None:
         c = self._cfg
@@ -293,19 +491,7 @@ class Tracker:
         pos_ned: Float64Array | None = None
         cov_ned: Float64Array | None = None
         if bool(sol.range_valid[i]) and cov_ok:
-            pos = np.asarray(sol.position_m[i], dtype=np.float64)
-            c = 0.5 * (cov + cov.T)
-            if pos.shape == (3,) and _bounded(pos, _MAX_RANGE_M) and _is_pd(c):
-                r_pos = float(np.linalg.norm(pos))
-                if r_pos < self._cfg.range_prior_min_m:
-                    # Closer than any neighbour can be: the spurious root inside the array
-                    # (4 receivers or noise), with a covariance far too small. Direction only.
-                    self._counters["range_too_short"] += 1
-                elif r_pos > 2.0 * self._cfg.range_prior_max_m or np.trace(c) > _MAX_VAR_M2:
-                    self._counters["range_too_long"] += 1
-                else:
-                    pos_ned = Rb @ pos
-                    cov_ned = Rb @ c @ Rb.T
+            pos_ned, cov_ned = self._position_part(sol, i, Rb)
         used = int(sol.receivers_used[i]) if len(sol.receivers_used) > i else 0
         return _Measurement(
             u_ned=Rb @ u_body,
@@ -338,82 +524,158 @@ class Tracker:
             bias_std_m=c.altitude_std_m,
         )
 
-    def _fuse(self, eid: int, t_ns: int, m: _Measurement) -> _TrackState | None:
-        own = self._own(t_ns)
-        st = self._tracks.get(eid)
-        if st is not None and t_ns - st.last_update_ns > self._timeout_ns:
-            del self._tracks[eid]
-            self._counters["dropped"] += 1
-            st = None
-        if st is None:
-            mix = self._new_mixture(own, m)
-            st = _TrackState(
-                emitter_id=eid,
-                mix=mix,
-                t_ns=t_ns,
-                created_ns=t_ns,
-                last_update_ns=t_ns,
-                packets_fused=1,
-                receivers_used=m.receivers_used,
+    def _round(self, rows: _Rows, ks: list[int], changed: dict[int, _TrackState]) -> None:
+        """Fuse rows ``ks`` (at most one per neighbour): bearings of all tracks at once."""
+        cfg = self._cfg
+        bearing: list[tuple[_TrackState, int, float]] = []
+        prune: list[tuple[_TrackState, int, Float64Array]] = []
+        alt: list[tuple[_TrackState, int]] = []
+        for k in ks:
+            eid, t_ns, own = rows.eid[k], rows.t_ns[k], rows.own[k]
+            st = self._tracks.get(eid)
+            if st is not None and t_ns - st.last_update_ns > self._timeout_ns:
+                del self._tracks[eid]
+                self._counters["dropped"] += 1
+                st = None
+            if st is None:
+                m = rows.measurement(k)
+                st = _TrackState(
+                    emitter_id=eid,
+                    mix=self._new_mixture(own, m),
+                    t_ns=t_ns,
+                    created_ns=t_ns,
+                    last_update_ns=t_ns,
+                    packets_fused=1,
+                    receivers_used=m.receivers_used,
+                )
+                if m.position_ned_m is not None:
+                    st.last_position_ns = t_ns
+                st.note_own(own)
+                self._tracks[eid] = st
+                self._counters["created"] += 1
+                self._counters["fused"] += 1
+                changed[eid] = st
+                alt.append((st, k))
+                continue
+            dt_s = 0.0
+            if t_ns < st.t_ns:
+                if st.t_ns - t_ns > _OUT_OF_ORDER_NS:
+                    self._counters["out_of_order"] += 1
+                    continue
+            else:
+                dt_s = (t_ns - st.t_ns) * 1e-9
+                st.t_ns = t_ns
+            st.version += 1
+            pos, cov = rows.position_ned_m[k], rows.cov_ned_m2[k]
+            if pos is not None and cov is not None:
+                self._predict(st.mix, dt_s)
+                y = pos - (st.mix.x[:, :3] - own)
+                H = np.zeros((st.mix.x.shape[0], 3, mx.STATE_DIM))
+                H[:, :, :3] = np.eye(3)
+                ok, _ = mx.update(st.mix, y, H, cov, self._gate_d2[3])
+                self._after(rows, k, st, ok, "fused_position", changed, prune, alt)
+            else:
+                bearing.append((st, k, dt_s))
+        if bearing:
+            mixes = [st.mix for st, _, _ in bearing]
+            counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
+            starts = np.zeros(len(mixes), dtype=np.int64)
+            np.cumsum(counts[:-1], out=starts[1:])
+            seg = np.repeat(np.arange(len(mixes)), counts)
+            rep = np.repeat(np.array([k for _, k, _ in bearing], dtype=np.int64), counts)
+            X, P = bank.predict(
+                np.concatenate([m.x for m in mixes]),
+                np.concatenate([m.P for m in mixes]),
+                np.repeat([dt for _, _, dt in bearing], counts),
+                cfg.accel_noise_m_s2,
+                cfg.altitude_std_m,
+                cfg.altitude_correlation_s,
             )
-            if m.position_ned_m is not None:
-                st.last_position_ns = t_ns
-            st.note_own(own)
-            self._tracks[eid] = st
-            self._counters["created"] += 1
-            self._counters["fused"] += 1
-            self._fuse_altitude(st, t_ns, own)
-            return st
-        if t_ns < st.t_ns:
-            if st.t_ns - t_ns > _OUT_OF_ORDER_NS:
-                self._counters["out_of_order"] += 1
-                return None
-        else:
-            self._predict(st.mix, (t_ns - st.t_ns) * 1e-9)
-            st.t_ns = t_ns
-        if m.position_ned_m is not None and m.cov_ned_m2 is not None:
-            y = m.position_ned_m - (st.mix.x[:, :3] - own)
-            H = np.zeros((st.mix.x.shape[0], 3, mx.STATE_DIM))
-            H[:, :, :3] = np.eye(3)
-            ok, _ = mx.update(st.mix, y, H, m.cov_ned_m2, self._gate_d2[3])
-            kind = "fused_position"
-        else:
-            y, H, valid = mx.bearing_model(st.mix, own, m.u_ned, m.basis_ned)
-            ok, _ = mx.update(st.mix, y, H, m.angle_cov_rad2, self._gate_d2[2], valid)
-            kind = "fused_bearing"
+            accepted, Xn, Pn, LWn, keep = bank.bearing_update(
+                X,
+                P,
+                np.concatenate([m.log_w for m in mixes]),
+                starts,
+                seg,
+                rows.own[rep],
+                rows.u_ned[rep],
+                rows.basis_ned[rep],
+                rows.angle_cov_rad2[rep],
+                self._gate_d2[2],
+            )
+            for (st, k, _), a, c, acc in zip(
+                bearing, starts.tolist(), counts.tolist(), accepted.tolist(), strict=True
+            ):
+                b = a + c
+                mix = st.mix
+                if acc:
+                    kp = keep[a:b]
+                    if bool(np.all(kp)):
+                        mix.x, mix.P, mix.log_w = Xn[a:b], Pn[a:b], LWn[a:b]
+                    else:
+                        mix.x, mix.P = Xn[a:b][kp], Pn[a:b][kp]
+                        mix.log_w = bank.renormalise(LWn[a:b][kp])
+                else:
+                    mix.x, mix.P = X[a:b], P[a:b]
+                self._after(rows, k, st, acc, "fused_bearing", changed, prune, alt)
+        self._prune_many(prune)
+        if cfg.use_altitude:
+            again = [
+                (st, rows.t_ns[k], rows.own[k])
+                for st, k in alt
+                if self._fuse_altitude(st, rows.t_ns[k], rows.own[k])
+            ]
+            self._prune_many(again)
+
+    def _after(
+        self,
+        rows: _Rows,
+        k: int,
+        st: _TrackState,
+        ok: bool,
+        kind: str,
+        changed: dict[int, _TrackState],
+        prune: list[tuple[_TrackState, int, Float64Array]],
+        alt: list[tuple[_TrackState, int]],
+    ) -> None:
+        """Bookkeeping after a packet's update of ``st`` (gated, restarted or fused)."""
+        t_ns, own = rows.t_ns[k], rows.own[k]
         if not ok:
             self._counters["gated"] += 1
             st.gated_in_row += 1
             if st.gated_in_row < self._cfg.reinit_after_gated:
-                return None
-            _logger.debug("track %d: %d packets gated in a row, restarting", eid, st.gated_in_row)
-            st.mix = self._new_mixture(own, m)
+                return
+            _logger.debug(
+                "track %d: %d packets gated in a row, restarting", st.emitter_id, st.gated_in_row
+            )
+            st.mix = self._new_mixture(own, rows.measurement(k))
             st.restart(t_ns)
             self._counters["reinitialised"] += 1
         else:
             st.gated_in_row = 0
             self._counters[kind] += 1
-        if m.position_ned_m is not None:
+        if rows.position_ned_m[k] is not None:
             st.last_position_ns = t_ns
         st.note_own(own)
-        self._prune(st, t_ns, own)
+        prune.append((st, t_ns, own))
         st.packets_fused += 1
         st.last_update_ns = max(st.last_update_ns, t_ns)
-        st.receivers_used = m.receivers_used
+        st.receivers_used = rows.receivers_used[k]
         self._counters["fused"] += 1
-        self._fuse_altitude(st, t_ns, own)
-        return st
+        changed[st.emitter_id] = st
+        alt.append((st, k))
 
-    def _fuse_altitude(self, st: _TrackState, t_ns: int, own: Float64Array) -> None:
-        """Equation 5: our altitude minus the neighbour's known one is its relative down."""
-        if not self._cfg.use_altitude:
-            return
+    def _fuse_altitude(self, st: _TrackState, t_ns: int, own: Float64Array) -> bool:
+        """Equation 5: our altitude minus the neighbour's known one is its relative down.
+
+        Returns whether an altitude was fused (the caller then checks pruning).
+        """
         alt_n = self._neighbour_alt.get(st.emitter_id)
         if alt_n is None:
-            return
+            return False
         alt_own = self._altitude.altitude(t_ns)
         if alt_own is None:
-            return
+            return False
         z = alt_own - alt_n
         k = st.mix.x.shape[0]
         y = (z - (st.mix.x[:, 2] - own[2] + st.mix.x[:, 6]))[:, None]
@@ -422,15 +684,22 @@ class Tracker:
         H[:, 0, 6] = 1.0
         R = np.array([[self._cfg.altitude_noise_m**2]])
         ok, _ = mx.update(st.mix, y, H, R, self._gate_d2[1])
+        st.version += 1
         if ok:
             st.last_altitude_ns = t_ns
             self._counters["fused_altitude"] += 1
-            self._prune(st, t_ns, own)
-        else:
-            self._counters["gated_altitude"] += 1
+            return True
+        self._counters["gated_altitude"] += 1
+        return False
 
     def _range_evidence(
-        self, st: _TrackState, t_ns: int, u: Float64Array, rng: float, ang_std: float
+        self,
+        st: _TrackState,
+        t_ns: int,
+        u: Float64Array,
+        rng: float,
+        ang_std: float,
+        e: Float64Array | None = None,
     ) -> float:
         """The relative range std (σ_r / r) the measured sources alone can give; inf if none.
 
@@ -438,7 +707,7 @@ class Tracker:
         own range std is not trusted alone. Sources: a valid solver range within the timeout
         (0); an altitude fix within the timeout (``σ_alt / (r |sin el|)``); the parallax of our
         own positions at the fused packets across the line of sight (``r σ_θ / σ_baseline``,
-        the bearings-only bound for a still neighbour).
+        the bearings-only bound for a still neighbour). ``e``: ``tangent_basis(u)`` if known.
         """
         recent = t_ns - self._timeout_ns
         if st.last_position_ns is not None and st.last_position_ns >= recent:
@@ -448,79 +717,118 @@ class Tracker:
             sin_el = abs(float(u[2]))
             if sin_el > 0.0 and rng > 0.0:
                 best = self._cfg.altitude_std_m / (rng * sin_el)
-        b = st.baseline_std_m(u)
+        b = st.baseline_std_m(u, e)
         if b > 0.0:
             best = min(best, rng * ang_std / b)
         return best
 
-    def _estimate(
-        self, st: _TrackState, t_ns: int, mix: mx.Mixture, own: Float64Array
-    ) -> tuple[Float64Array, Float64Array, float, float, float, float]:
-        """(relative position, its covariance, range, range std, angle std, range evidence).
+    def _to_tracks(self, items: list[tuple[_TrackState, int, mx.Mixture]]) -> list[Track]:
+        """``Track`` of each ``(state, time, mixture)``, all moments computed at once.
 
         While the measured sources cannot tell the range to better than 100 %
-        (``_range_evidence``), the mixture's weights have moved mostly on motion-model evidence
-        (see ``mixture``): the direction comes from the mixture as it is (its best estimate),
-        the range from the components with their prior (equal) weights, so an unobserved range
-        keeps its prior spread (``r - 2σ`` below ``range_prior_min_m``) instead of drifting to
-        the far end.
+        (``_range_evidence``), the mixture's weights have moved mostly on motion-model
+        evidence (see ``mixture``): the direction comes from the mixture as it is (its best
+        estimate), the range from the components with their prior (equal) weights, so an
+        unobserved range keeps its prior spread (``r - 2σ`` below ``range_prior_min_m``)
+        instead of drifting to the far end.
         """
-        mean, cov = mx.moments(mix)
-        rel: Float64Array = mean[:3] - own
-        rng = float(np.linalg.norm(rel))
-        if rng > 1e-9:
-            u: Float64Array = rel / rng
-        else:
-            u = np.array([1.0, 0.0, 0.0])
-        ang = mx.angle_moments(mix, own, u)
-        ang_std = min(math.sqrt(max(float(np.linalg.eigvalsh(ang)[-1]), 0.0)), math.pi)
-        rng_std = mx.range_moments(mix, own, rng)
-        evidence = self._range_evidence(st, t_ns, u, rng, ang_std)
-        if evidence >= _EVIDENCE_FOR_WEIGHTS and mix.x.shape[0] > 1:
-            prior = mx.Mixture(
-                x=mix.x, P=mix.P, log_w=np.full(mix.x.shape[0], -math.log(mix.x.shape[0]))
-            )
-            ranges = np.linalg.norm(mix.x[:, :3] - own, axis=1)
-            rng = float(np.mean(ranges))
-            rng_std = mx.range_moments(prior, own, rng)
-            rel = u * rng
-            e = mx.tangent_basis(u)
-            cov = rng * rng * (e @ ang @ e.T) + rng_std * rng_std * np.outer(u, u)
-        cov_ned: Float64Array = 0.5 * (cov[:3, :3] + cov[:3, :3].T)
-        return rel, cov_ned, rng, rng_std, ang_std, evidence
-
-    def _to_track(self, st: _TrackState, t_ns: int, mix: mx.Mixture) -> Track:
-        own = self._own(t_ns)
-        rel, cov_ned, rng, rng_std, ang_std, evidence = self._estimate(st, t_ns, mix, own)
-        Rb = self._attitude.matrix(t_ns)
-        pos_body: Float64Array = Rb.T @ rel
-        cov_body: Float64Array = Rb.T @ cov_ned @ Rb
-        cov_body = 0.5 * (cov_body + cov_body.T)
-        f = self._cfg.range_valid_fraction
-        range_valid = evidence < f and rng_std < f * rng
-        return Track(
-            emitter_id=st.emitter_id,
-            host_time_ns=t_ns,
-            position_body_m=pos_body,
-            covariance_body_m2=cov_body,
-            position_ned_m=rel,
-            covariance_ned_m2=cov_ned,
-            range_m=rng,
-            range_std_m=rng_std,
-            angle_std_rad=ang_std,
-            range_valid=range_valid,
-            coasting=t_ns - st.last_update_ns > self._coast_ns,
-            packets_fused=st.packets_fused,
-            receivers_used=st.receivers_used,
-            last_update_ns=st.last_update_ns,
+        if not items:
+            return []
+        ts = np.array([t for _, t, _ in items], dtype=np.int64)
+        own = self._owns(ts)
+        mo = bank.moments(
+            [m.x for _, _, m in items],
+            [m.P for _, _, m in items],
+            [m.log_w for _, _, m in items],
+            own,
         )
+        n = len(items)
+        rel, cov = mo.rel.copy(), mo.cov.copy()
+        rng, rng_std = mo.rng.copy(), mo.rng_std.copy()
+        evidence = [
+            self._range_evidence(
+                st, t, mo.u[i], float(mo.rng[i]), float(mo.ang_std[i]), mo.basis[i]
+            )
+            for i, (st, t, _) in enumerate(items)
+        ]
+        prior = np.array(
+            [
+                ev >= _EVIDENCE_FOR_WEIGHTS and m.x.shape[0] > 1
+                for ev, (_, _, m) in zip(evidence, items, strict=True)
+            ]
+        )
+        if bool(np.any(prior)):
+            u, e, ang = mo.u[prior], mo.basis[prior], mo.ang[prior]
+            r, rs = mo.prior_rng[prior], mo.prior_rng_std[prior]
+            rng[prior], rng_std[prior] = r, rs
+            rel[prior] = u * r[:, None]
+            cp = (r * r)[:, None, None] * (e @ ang @ np.swapaxes(e, 1, 2)) + (rs * rs)[
+                :, None, None
+            ] * (u[:, :, None] * u[:, None, :])
+            cov[prior] = 0.5 * (cp + np.swapaxes(cp, 1, 2))
+        Rb = self._attitude.matrices(ts)
+        RbT = np.swapaxes(Rb, 1, 2)
+        pos_body = np.einsum("nij,nj->ni", RbT, rel)
+        cov_body = RbT @ cov @ Rb
+        cov_body = 0.5 * (cov_body + np.swapaxes(cov_body, 1, 2))
+        f = self._cfg.range_valid_fraction
+        out: list[Track] = []
+        for i in range(n):
+            st, t_ns, _ = items[i]
+            r_i, rs_i = float(rng[i]), float(rng_std[i])
+            out.append(
+                Track(
+                    emitter_id=st.emitter_id,
+                    host_time_ns=t_ns,
+                    position_body_m=pos_body[i],
+                    covariance_body_m2=cov_body[i],
+                    position_ned_m=rel[i],
+                    covariance_ned_m2=cov[i],
+                    range_m=r_i,
+                    range_std_m=rs_i,
+                    angle_std_rad=float(mo.ang_std[i]),
+                    range_valid=evidence[i] < f and rs_i < f * r_i,
+                    coasting=t_ns - st.last_update_ns > self._coast_ns,
+                    packets_fused=st.packets_fused,
+                    receivers_used=st.receivers_used,
+                    last_update_ns=st.last_update_ns,
+                )
+            )
+        return out
 
-    def _prune(self, st: _TrackState, t_ns: int, own: Float64Array) -> None:
+    def _prune_many(self, items: list[tuple[_TrackState, int, Float64Array]]) -> None:
         """Drop negligible components, but only once a measured source tells the range."""
-        if st.mix.x.shape[0] < 2 or float(np.min(st.mix.log_w)) >= _LOG_PRUNE_WEIGHT:
+        cand = [
+            it
+            for it in items
+            if it[0].mix.x.shape[0] >= 2 and float(np.min(it[0].mix.log_w)) < _LOG_PRUNE_WEIGHT
+        ]
+        if not cand:
             return
-        if self._estimate(st, t_ns, st.mix, own)[5] < _EVIDENCE_FOR_WEIGHTS:
-            mx.prune(st.mix)
+        recent_pos = [
+            st.last_position_ns is not None and st.last_position_ns >= t - self._timeout_ns
+            for st, t, _ in cand
+        ]
+        rest = [it for it, rp in zip(cand, recent_pos, strict=True) if not rp]
+        for (st, _, _), rp in zip(cand, recent_pos, strict=True):
+            if rp:  # evidence 0: a valid solver range within the timeout
+                mx.prune(st.mix)
+                st.version += 1
+        if not rest:
+            return
+        mo = bank.moments(
+            [st.mix.x for st, _, _ in rest],
+            [st.mix.P for st, _, _ in rest],
+            [st.mix.log_w for st, _, _ in rest],
+            np.array([own for _, _, own in rest]),
+        )
+        for i, (st, t, _) in enumerate(rest):
+            ev = self._range_evidence(
+                st, t, mo.u[i], float(mo.rng[i]), float(mo.ang_std[i]), mo.basis[i]
+            )
+            if ev < _EVIDENCE_FOR_WEIGHTS:
+                mx.prune(st.mix)
+                st.version += 1
 
 
 def _bounded(a: Float64Array, limit: float) -> bool:
