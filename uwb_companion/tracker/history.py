@@ -24,7 +24,7 @@ from typing import Final
 
 import numpy as np
 
-from uwb_companion.geometry import quaternion_slerp, quaternion_to_matrix
+from uwb_companion.geometry import quaternion_to_matrix
 from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
@@ -42,6 +42,45 @@ _MAX_POSITION_M: Final = 1e7
 _MAX_SPEED_M_S: Final = 1e4
 _MAX_CACHE: Final = 256
 """Attitude matrices kept per asked time (cleared by every new sample)."""
+
+
+_SMALL: Final = 4
+"""Up to this many times, the vectorised lookups loop over the scalar ones (cheaper)."""
+
+
+def _slerp(q0: Float64Array, q1: Float64Array, t: float) -> Float64Array:
+    """``geometry.quaternion_slerp`` of two unit quaternions, in scalar arithmetic."""
+    a0, a1, a2, a3 = (float(v) for v in q0)
+    b0, b1, b2, b3 = (float(v) for v in q1)
+    na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
+    a0, a1, a2, a3 = a0 / na, a1 / na, a2 / na, a3 / na
+    b0, b1, b2, b3 = b0 / nb, b1 / nb, b2 / nb, b3 / nb
+    dot = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+    if dot < 0.0:
+        b0, b1, b2, b3, dot = -b0, -b1, -b2, -b3, -dot
+    if dot > 0.9995:
+        c = [a0 + t * (b0 - a0), a1 + t * (b1 - a1), a2 + t * (b2 - a2), a3 + t * (b3 - a3)]
+        n = math.sqrt(sum(v * v for v in c))
+        return np.array([v / n for v in c])
+    theta = math.acos(min(dot, 1.0))
+    s = math.sin(theta)
+    ka, kb = math.sin((1 - t) * theta) / s, math.sin(t * theta) / s
+    return np.array([ka * a0 + kb * b0, ka * a1 + kb * b1, ka * a2 + kb * b2, ka * a3 + kb * b3])
+
+
+def _matrix(q: Float64Array) -> Float64Array:
+    """``geometry.quaternion_to_matrix`` of one quaternion, in scalar arithmetic."""
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 class _Series:
@@ -159,7 +198,7 @@ class AttitudeHistory:
         i, j, f = self._series.bracket(t_ns)
         if i == j:
             return self._series.value(i)
-        return quaternion_slerp(self._series.value(i), self._series.value(j), f)
+        return _slerp(self._series.value(i), self._series.value(j), f)
 
     def matrix(self, t_ns: int) -> Float64Array:  # (3, 3), R @ v_body = v_ned
         """Rotation matrix body FRD -> local NED at ``t_ns``."""
@@ -168,7 +207,7 @@ class AttitudeHistory:
             if len(self._cache) >= _MAX_CACHE:
                 self._cache.clear()
             m = self._cache[t_ns] = (
-                quaternion_to_matrix(self.quaternion(t_ns)) if len(self._series) else np.eye(3)
+                _matrix(self.quaternion(t_ns)) if len(self._series) else np.eye(3)
             )
         return m
 
@@ -177,6 +216,8 @@ class AttitudeHistory:
         n = t_ns.shape[0]
         if not len(self._series):
             return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        if n <= _SMALL:
+            return np.array([self.matrix(t) for t in t_ns.tolist()]).reshape(n, 3, 3)
         _, vals = self._series.arrays()
         i, j, f = self._series.brackets(t_ns)
         a, b = vals[i], vals[j]
@@ -247,6 +288,8 @@ class PositionHistory:
         """``position`` of every time in ``t_ns`` (same rules), vectorised."""
         if not len(self._series):
             return None
+        if t_ns.shape[0] <= _SMALL:
+            return np.array([self.position(t) for t in t_ns.tolist()]).reshape(-1, 3)
         times, vals = self._series.arrays()
         i, j, f = self._series.brackets(t_ns)
         a, b = vals[i], vals[j]

@@ -121,25 +121,8 @@ class _TrackState:
     def note_own(self, own: Float64Array) -> None:
         """Our position at a fused packet (the parallax baseline)."""
         self.own_n += 1
-        self.own_sum = self.own_sum + own
-        self.own_sum2 = self.own_sum2 + np.outer(own, own)
-
-    def baseline_std_m(self, u: Float64Array, e: Float64Array | None = None) -> float:
-        """Std of our positions at the fused packets, across the line of sight ``u`` (largest).
-
-        ``e``: ``tangent_basis(u)`` when the caller has it.
-        """
-        if self.own_n < 2:
-            return 0.0
-        mean = self.own_sum / self.own_n
-        c = self.own_sum2 / self.own_n - np.outer(mean, mean)
-        if e is None:
-            e = mx.tangent_basis(u)
-        m = e.T @ c @ e
-        a, b, d = float(m[0, 0]), float(m[1, 0]), float(m[1, 1])
-        half = 0.5 * (a - d)
-        lam = 0.5 * (a + d) + math.sqrt(half * half + b * b)  # largest eigenvalue (eigvalsh)
-        return math.sqrt(max(lam, 0.0))
+        self.own_sum += own
+        self.own_sum2 += own[:, None] * own[None, :]
 
 
 @dataclass(slots=True, eq=False)
@@ -692,41 +675,52 @@ class Tracker:
         self._counters["gated_altitude"] += 1
         return False
 
-    def _range_evidence(
-        self,
-        st: _TrackState,
-        t_ns: int,
-        u: Float64Array,
-        rng: float,
-        ang_std: float,
-        e: Float64Array | None = None,
-    ) -> float:
+    def _evidences(
+        self, states: Sequence[_TrackState], ts: IntArray, mo: bank.Moments
+    ) -> Float64Array:  # (T,)
         """The relative range std (σ_r / r) the measured sources alone can give; inf if none.
 
         The mixture's weights also move on the motion model's evidence (see ``mixture``), so its
         own range std is not trusted alone. Sources: a valid solver range within the timeout
         (0); an altitude fix within the timeout (``σ_alt / (r |sin el|)``); the parallax of our
         own positions at the fused packets across the line of sight (``r σ_θ / σ_baseline``,
-        the bearings-only bound for a still neighbour). ``e``: ``tangent_basis(u)`` if known.
+        the bearings-only bound for a still neighbour; ``σ_baseline`` the largest std of those
+        positions across ``u``). One row per state, all at once.
         """
-        recent = t_ns - self._timeout_ns
-        if st.last_position_ns is not None and st.last_position_ns >= recent:
-            return 0.0
-        best = math.inf
-        if st.last_altitude_ns is not None and st.last_altitude_ns >= recent:
-            sin_el = abs(float(u[2]))
-            if sin_el > 0.0 and rng > 0.0:
-                best = self._cfg.altitude_std_m / (rng * sin_el)
-        b = st.baseline_std_m(u, e)
-        if b > 0.0:
-            best = min(best, rng * ang_std / b)
-        return best
+        never = np.iinfo(np.int64).min
+        recent = ts - self._timeout_ns
+        lp = np.array([never if s.last_position_ns is None else s.last_position_ns for s in states])
+        la = np.array([never if s.last_altitude_ns is None else s.last_altitude_ns for s in states])
+        rng, u = mo.rng, mo.u
+        sin_el = np.abs(u[:, 2])
+        ev = np.full(len(states), math.inf)
+        alt = (la >= recent) & (sin_el > 0.0) & (rng > 0.0)
+        if bool(np.any(alt)):
+            ev[alt] = self._cfg.altitude_std_m / (rng[alt] * sin_el[alt])
+        n_own = np.array([s.own_n for s in states], dtype=np.float64)
+        moved = n_own >= 2
+        if bool(np.any(moved)):
+            idx = np.flatnonzero(moved)
+            s1 = np.array([states[i].own_sum for i in idx.tolist()]) / n_own[idx, None]
+            s2 = np.array([states[i].own_sum2 for i in idx.tolist()]) / n_own[idx, None, None]
+            c = s2 - s1[:, :, None] * s1[:, None, :]
+            e = mo.basis[idx]
+            m = np.swapaxes(e, 1, 2) @ c @ e
+            half = 0.5 * (m[:, 0, 0] - m[:, 1, 1])
+            lam = 0.5 * (m[:, 0, 0] + m[:, 1, 1]) + np.sqrt(half * half + m[:, 1, 0] ** 2)
+            b = np.sqrt(np.maximum(lam, 0.0))
+            pos = b > 0.0
+            if bool(np.any(pos)):
+                j = idx[pos]
+                ev[j] = np.minimum(ev[j], rng[j] * mo.ang_std[j] / b[pos])
+        ev[lp >= recent] = 0.0
+        return ev
 
     def _to_tracks(self, items: list[tuple[_TrackState, int, mx.Mixture]]) -> list[Track]:
         """``Track`` of each ``(state, time, mixture)``, all moments computed at once.
 
         While the measured sources cannot tell the range to better than 100 %
-        (``_range_evidence``), the mixture's weights have moved mostly on motion-model
+        (``_evidences``), the mixture's weights have moved mostly on motion-model
         evidence (see ``mixture``): the direction comes from the mixture as it is (its best
         estimate), the range from the components with their prior (equal) weights, so an
         unobserved range keeps its prior spread (``r - 2σ`` below ``range_prior_min_m``)
@@ -735,7 +729,8 @@ class Tracker:
         if not items:
             return []
         ts = np.array([t for _, t, _ in items], dtype=np.int64)
-        own = self._owns(ts)
+        uniq, inv = np.unique(ts, return_inverse=True)
+        own = self._owns(uniq)[inv]
         mo = bank.moments(
             [m.x for _, _, m in items],
             [m.P for _, _, m in items],
@@ -745,18 +740,9 @@ class Tracker:
         n = len(items)
         rel, cov = mo.rel.copy(), mo.cov.copy()
         rng, rng_std = mo.rng.copy(), mo.rng_std.copy()
-        evidence = [
-            self._range_evidence(
-                st, t, mo.u[i], float(mo.rng[i]), float(mo.ang_std[i]), mo.basis[i]
-            )
-            for i, (st, t, _) in enumerate(items)
-        ]
-        prior = np.array(
-            [
-                ev >= _EVIDENCE_FOR_WEIGHTS and m.x.shape[0] > 1
-                for ev, (_, _, m) in zip(evidence, items, strict=True)
-            ]
-        )
+        evidence = self._evidences([st for st, _, _ in items], ts, mo)
+        multi = np.array([m.x.shape[0] > 1 for _, _, m in items])
+        prior = (evidence >= _EVIDENCE_FOR_WEIGHTS) & multi
         if bool(np.any(prior)):
             u, e, ang = mo.u[prior], mo.basis[prior], mo.ang[prior]
             r, rs = mo.prior_rng[prior], mo.prior_rng_std[prior]
@@ -766,7 +752,7 @@ class Tracker:
                 :, None, None
             ] * (u[:, :, None] * u[:, None, :])
             cov[prior] = 0.5 * (cp + np.swapaxes(cp, 1, 2))
-        Rb = self._attitude.matrices(ts)
+        Rb = self._attitude.matrices(uniq)[inv]
         RbT = np.swapaxes(Rb, 1, 2)
         pos_body = np.einsum("nij,nj->ni", RbT, rel)
         cov_body = RbT @ cov @ Rb
@@ -787,7 +773,7 @@ class Tracker:
                     range_m=r_i,
                     range_std_m=rs_i,
                     angle_std_rad=float(mo.ang_std[i]),
-                    range_valid=evidence[i] < f and rs_i < f * r_i,
+                    range_valid=bool(evidence[i] < f) and rs_i < f * r_i,
                     coasting=t_ns - st.last_update_ns > self._coast_ns,
                     packets_fused=st.packets_fused,
                     receivers_used=st.receivers_used,
@@ -801,7 +787,7 @@ class Tracker:
         cand = [
             it
             for it in items
-            if it[0].mix.x.shape[0] >= 2 and float(np.min(it[0].mix.log_w)) < _LOG_PRUNE_WEIGHT
+            if it[0].mix.x.shape[0] >= 2 and float(it[0].mix.log_w.min()) < _LOG_PRUNE_WEIGHT
         ]
         if not cand:
             return
@@ -822,11 +808,11 @@ class Tracker:
             [st.mix.log_w for st, _, _ in rest],
             np.array([own for _, _, own in rest]),
         )
-        for i, (st, t, _) in enumerate(rest):
-            ev = self._range_evidence(
-                st, t, mo.u[i], float(mo.rng[i]), float(mo.ang_std[i]), mo.basis[i]
-            )
-            if ev < _EVIDENCE_FOR_WEIGHTS:
+        ev = self._evidences(
+            [st for st, _, _ in rest], np.array([t for _, t, _ in rest], dtype=np.int64), mo
+        )
+        for (st, _, _), e in zip(rest, ev.tolist(), strict=True):
+            if e < _EVIDENCE_FOR_WEIGHTS:
                 mx.prune(st.mix)
                 st.version += 1
 
