@@ -586,14 +586,15 @@ class Tracker:
                 rows.angle_cov_rad2[rep],
                 self._gate_d2[2],
             )
-            for (st, k, _), a, c, acc in zip(
-                bearing, starts.tolist(), counts.tolist(), accepted.tolist(), strict=True
+            all_kept = np.logical_and.reduceat(keep, starts).tolist()
+            for (st, k, _), a, c, acc, whole in zip(
+                bearing, starts.tolist(), counts.tolist(), accepted.tolist(), all_kept, strict=True
             ):
                 b = a + c
                 mix = st.mix
                 if acc:
                     kp = keep[a:b]
-                    if bool(np.all(kp)):
+                    if whole:
                         mix.x, mix.P, mix.log_w = Xn[a:b], Pn[a:b], LWn[a:b]
                     else:
                         mix.x, mix.P = Xn[a:b][kp], Pn[a:b][kp]
@@ -784,11 +785,14 @@ class Tracker:
 
     def _prune_many(self, items: list[tuple[_TrackState, int, Float64Array]]) -> None:
         """Drop negligible components, but only once a measured source tells the range."""
-        cand = [
-            it
-            for it in items
-            if it[0].mix.x.shape[0] >= 2 and float(it[0].mix.log_w.min()) < _LOG_PRUNE_WEIGHT
-        ]
+        multi = [it for it in items if it[0].mix.x.shape[0] >= 2]
+        if not multi:
+            return
+        lws = [st.mix.log_w for st, _, _ in multi]
+        starts = np.zeros(len(lws), dtype=np.int64)
+        np.cumsum([w.shape[0] for w in lws[:-1]], out=starts[1:])
+        low = np.minimum.reduceat(np.concatenate(lws), starts) < _LOG_PRUNE_WEIGHT
+        cand = [it for it, lo in zip(multi, low.tolist(), strict=True) if lo]
         if not cand:
             return
         recent_pos = [
