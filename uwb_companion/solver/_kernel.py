@@ -29,6 +29,7 @@ residual of row is ``r = P(y - f)`` and its Fisher information for (direction, w
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Final
 
@@ -177,6 +178,25 @@ class Geometry:
         self.cy = np.array(self.py, dtype=np.float64)[:, None]
         self.cz = np.array(self.pz, dtype=np.float64)[:, None]
         self.cb = np.array(self.b, dtype=np.float64)[:, None]
+        for col in (self.cx, self.cy, self.cz, self.cb):
+            col.flags.writeable = False
+
+
+def geometry_for(receivers_m: np.ndarray[Any, Any]) -> Geometry:
+    """The :class:`Geometry` of a receiver layout, built once per layout.
+
+    A ``functools`` cache keyed on the positions' bytes (a layout rarely changes, and a changed
+    one is simply a new key), so the one-packet path does not rebuild the constants on every
+    call. Geometry objects are never modified after construction, so sharing them is safe;
+    this is the solver's only cross-call state.
+    """
+    rec = np.ascontiguousarray(receivers_m, dtype=np.float64)
+    return _geometry_cached(rec.tobytes(), int(rec.shape[0]))
+
+
+@functools.lru_cache(maxsize=16)
+def _geometry_cached(key: bytes, s: int) -> Geometry:
+    return Geometry(np.frombuffer(key, dtype=np.float64).reshape(s, 3))
 
 
 def _rsum(terms: V, init: V) -> V:

@@ -53,7 +53,16 @@ import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.solver import _kernel as k
-from uwb_companion.solver._kernel import VL, ArrayOps, Geometry, Ops, ScalarOps, Subset, V
+from uwb_companion.solver._kernel import (
+    VL,
+    ArrayOps,
+    Geometry,
+    Ops,
+    ScalarOps,
+    Subset,
+    V,
+    geometry_for,
+)
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
 __all__ = [
@@ -379,15 +388,53 @@ def solve_default(
     """Solve N packets (validated inputs: see :func:`uwb_companion.solver.solve`)."""
     c = SPEED_OF_LIGHT_M_S
     n_rows = arrivals_s.shape[0]
-    finite = np.isfinite(arrivals_s)
-    used = finite.sum(axis=1)
-    good = used >= 4
-    rows = np.flatnonzero(good)
-    g = Geometry(receivers_m)
+    g = geometry_for(receivers_m)
     # the emitter is outside our receiver sphere: no interior aliases
     w_max = 1.0 / max(MIN_RANGE_M, math.sqrt(max(g.b)))
     w_min = 1.0 / max_range_m
     sigma_m = c * sigma_s
+    if n_rows <= SCALAR_ROWS:
+        # the one-packet path: Python floats from the start (the same operations as the
+        # batched preparation below, element by element)
+        rows_l: list[int] = []
+        used_l: list[int] = []
+        results: list[tuple[V, ...]] = []
+        for r, vals in enumerate(arrivals_s.tolist()):
+            fin = [math.isfinite(v) for v in vals]
+            k_used = sum(fin)
+            used_l.append(k_used)
+            if k_used < 4:
+                continue
+            t_ref = min(v for v, f in zip(vals, fin, strict=True) if f)
+            yr = [(v - t_ref) * c if f else 0.0 for v, f in zip(vals, fin, strict=True)]
+            mr = [1.0 if f else 0.0 for f in fin]
+            results.append(
+                _finish(
+                    ScalarOps,
+                    g,
+                    yr,
+                    mr,
+                    float(k_used),
+                    sigma_m,
+                    w_max,
+                    w_min,
+                    reject_outliers,
+                    range_valid_max_rel_std,
+                )
+            )
+            rows_l.append(r)
+        return build_solutions(
+            n_rows,
+            np.array(rows_l, dtype=np.intp),
+            np.array(results, dtype=np.float64) if results else None,
+            np.array(used_l, dtype=np.int64),
+            max_range_m=max_range_m,
+            rel_std=range_valid_max_rel_std,
+        )
+    finite = np.isfinite(arrivals_s)
+    used = finite.sum(axis=1)
+    good = used >= 4
+    rows = np.flatnonzero(good)
 
     table: Float64Array | None = None
     if rows.size:
@@ -397,17 +444,14 @@ def solve_default(
         ymat = np.where(sub_f, (sub_t - t_ref[:, None]) * c, 0.0)
         mmat = sub_f.astype(np.float64)
         nvec = mmat.sum(axis=1)
-        if rows.size <= SCALAR_ROWS:
-            results = []
-            for r in range(rows.size):
-                yr: VL = [float(v) for v in ymat[r]]
-                mr: VL = [float(v) for v in mmat[r]]
-                results.append(
+        if rows.size <= SCALAR_ROWS:  # few good rows in a bigger batch: one by one
+            table = np.array(
+                [
                     _finish(
                         ScalarOps,
                         g,
-                        yr,
-                        mr,
+                        ymat[r].tolist(),
+                        mmat[r].tolist(),
                         float(nvec[r]),
                         sigma_m,
                         w_max,
@@ -415,29 +459,33 @@ def solve_default(
                         reject_outliers,
                         range_valid_max_rel_std,
                     )
-                )
-            table = np.array(results, dtype=np.float64)
-        else:
-            # receivers as rows: (s, N) arrays, one numpy call per step for all receivers;
-            # large batches go in chunks that stay in the CPU caches (rows are independent)
-            parts = []
-            for c0 in range(0, rows.size, CHUNK_ROWS):
-                sl = slice(c0, min(rows.size, c0 + CHUNK_ROWS))
-                res_arr = _finish(
-                    ArrayOps,
-                    g,
-                    np.ascontiguousarray(ymat[sl].T),
-                    np.ascontiguousarray(mmat[sl].T),
-                    nvec[sl],
-                    sigma_m,
-                    w_max,
-                    w_min,
-                    reject_outliers,
-                    range_valid_max_rel_std,
-                )
-                n_sl = sl.stop - sl.start
-                parts.append(np.stack([np.broadcast_to(v, (n_sl,)) for v in res_arr], axis=1))
-            table = parts[0] if len(parts) == 1 else np.concatenate(parts)
+                    for r in range(rows.size)
+                ],
+                dtype=np.float64,
+            )
+            return build_solutions(
+                n_rows, rows, table, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
+            )
+        # receivers as rows: (s, N) arrays, one numpy call per step for all receivers;
+        # large batches go in chunks that stay in the CPU caches (rows are independent)
+        parts = []
+        for c0 in range(0, rows.size, CHUNK_ROWS):
+            sl = slice(c0, min(rows.size, c0 + CHUNK_ROWS))
+            res_arr = _finish(
+                ArrayOps,
+                g,
+                np.ascontiguousarray(ymat[sl].T),
+                np.ascontiguousarray(mmat[sl].T),
+                nvec[sl],
+                sigma_m,
+                w_max,
+                w_min,
+                reject_outliers,
+                range_valid_max_rel_std,
+            )
+            n_sl = sl.stop - sl.start
+            parts.append(np.stack([np.broadcast_to(v, (n_sl,)) for v in res_arr], axis=1))
+        table = parts[0] if len(parts) == 1 else np.concatenate(parts)
     return build_solutions(
         n_rows, rows, table, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
     )
@@ -509,7 +557,8 @@ def _finish(
 ) -> tuple[V, ...]:
     """Pipeline + covariance mapped to position: (ux, uy, uz, r, r_std, a_std, cost, n, C×6)."""
     st, ax, ay, az, aw = _pipeline(xp, g, y, m, n, sigma_m, w_max, outliers)
-    out = describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw))
+    base = _describe_base(xp, g, y, st, sigma_m, w_min)
+    out = describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw), base)
     # near-field aliases: where the range looks observable, is a far solution just as good?
     # (bounded LM with the range at least twice ours, from the plane wave; no alt yet)
     r, r_std = out[3], out[4]
@@ -537,19 +586,14 @@ def _finish(
     ay = sub.put(ay, xp.where(alias, far[1], sub.take(ay)))
     az = sub.put(az, xp.where(alias, far[2], sub.take(az)))
     aw = sub.put(aw, xp.where(alias, far[3] + 1.0, sub.take(aw)))
-    return describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw))
+    return describe(xp, g, y, st, sigma_m, w_min, (ax, ay, az, aw), base)
 
 
-def describe(
-    xp: Ops,
-    g: Geometry,
-    y: VL,
-    st: Row,
-    sigma_m: float,
-    w_min: float,
-    alt: tuple[V, V, V, V] | None = None,
+def _describe_base(
+    xp: Ops, g: Geometry, y: VL, st: Row, sigma_m: float, w_min: float
 ) -> tuple[V, ...]:
-    """Covariance at a solution, mapped to position, widened by ``alt`` = (u, w + 1) if any."""
+    """The covariance part of :func:`describe`, before any widening:
+    (r, c11, c12, c13, c22, c23, c33, r_var, a_var)."""
     t11, t12, t13, t22, t23, t33, basis = _covariance(xp, g, y, st, sigma_m)
     e1x, e1y, e1z, e2x, e2y, e2z = basis
     we = xp.where(st.w > w_min, st.w, w_min)
@@ -570,6 +614,26 @@ def describe(
     c11, c12, c13, c22, c23, c33 = cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2), cov(2, 2)
     r_var = r2 * r2 * t33
     a_var = 0.5 * (t11 + t22)
+    return r, c11, c12, c13, c22, c23, c33, r_var, a_var
+
+
+def describe(
+    xp: Ops,
+    g: Geometry,
+    y: VL,
+    st: Row,
+    sigma_m: float,
+    w_min: float,
+    alt: tuple[V, V, V, V] | None = None,
+    base: tuple[V, ...] | None = None,
+) -> tuple[V, ...]:
+    """Covariance at a solution, mapped to position, widened by ``alt`` = (u, w + 1) if any.
+
+    ``base``: :func:`_describe_base` of the same solution, if already computed.
+    """
+    if base is None:
+        base = _describe_base(xp, g, y, st, sigma_m, w_min)
+    r, c11, c12, c13, c22, c23, c33, r_var, a_var = base
     if alt is None:
         return (
             st.ux,
