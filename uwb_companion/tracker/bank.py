@@ -27,6 +27,7 @@ from typing import Final
 import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray
+from uwb_companion.tracker.mixture import tangent_basis
 
 __all__ = [
     "Moments",
@@ -43,6 +44,8 @@ _IDX3: Final = np.arange(3)
 
 def tangent_bases(u: Float64Array) -> Float64Array:  # (N, 3) -> (N, 3, 2)
     """``mixture.tangent_basis`` of every row (same branches, same formulas)."""
+    if u.shape[0] <= 2:  # scalar arithmetic is cheaper for a row or two
+        return np.array([tangent_basis(r) for r in u]).reshape(-1, 3, 2)
     ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
     near_x = np.abs(ux) >= 0.9
     zero = np.zeros_like(ux)
@@ -95,12 +98,33 @@ def _seg_logsumexp(v: Float64Array, starts: IntArray, seg: IntArray) -> Float64A
     top = np.maximum.reduceat(v, starts)
     safe = np.where(np.isfinite(top), top, 0.0)
     s = np.add.reduceat(np.exp(v - safe[seg]), starts)
-    with np.errstate(divide="ignore"):
-        out: Float64Array = safe + np.log(s)
+    out: Float64Array = safe + np.log(s)  # callers silence divide by zero
     return out
 
 
 def bearing_update(
+    x: Float64Array,
+    P: Float64Array,
+    log_w: Float64Array,
+    starts: IntArray,
+    seg: IntArray,
+    own: Float64Array,
+    u: Float64Array,
+    basis: Float64Array,
+    R: Float64Array,
+    gate_d2: float,
+) -> tuple[BoolArray, Float64Array, Float64Array, Float64Array, BoolArray]:
+    """Equations 3 and 6-7 for one bearing per track, with ``mixture.update``'s gate.
+
+    Arguments as ``_bearing_update``. Non-finite intermediate values (a degenerate
+    component) are expected and silenced: such components are dropped, or the track's
+    measurement rejected, exactly as ``mixture.update`` does.
+    """
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _bearing_update(x, P, log_w, starts, seg, own, u, basis, R, gate_d2)
+
+
+def _bearing_update(
     x: Float64Array,  # (M, 7)
     P: Float64Array,  # (M, 7, 7)
     log_w: Float64Array,  # (M,)
@@ -130,17 +154,14 @@ def bearing_update(
     S = H3 @ PHt[:, :3, :] + R
     a, b, d = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]  # S symmetrised
     det = a * d - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_det = 1.0 / det
-        Si = np.empty_like(S)
-        Si[:, 0, 0] = d * inv_det
-        Si[:, 1, 1] = a * inv_det
-        Si[:, 0, 1] = Si[:, 1, 0] = -b * inv_det
-        y0, y1 = y[:, 0], y[:, 1]
-        d2 = (y0 * (Si[:, 0, 0] * y0 + Si[:, 0, 1] * y1)) + (
-            y1 * (Si[:, 1, 0] * y0 + Si[:, 1, 1] * y1)
-        )
-        logdet = np.log(np.where(det > 0.0, det, 1.0))
+    inv_det = 1.0 / det
+    Si = np.empty_like(S)
+    Si[:, 0, 0] = d * inv_det
+    Si[:, 1, 1] = a * inv_det
+    Si[:, 0, 1] = Si[:, 1, 0] = -b * inv_det
+    y0, y1 = y[:, 0], y[:, 1]
+    d2 = (y0 * (Si[:, 0, 0] * y0 + Si[:, 0, 1] * y1)) + (y1 * (Si[:, 1, 0] * y0 + Si[:, 1, 1] * y1))
+    logdet = np.log(np.where(det > 0.0, det, 1.0))
     ok = np.isfinite(d2) & (det > 0.0) & valid
     wmax = np.maximum.reduceat(log_w, starts)
     considered = ok & (log_w >= wmax[seg] - _LOG_CONSIDER)
@@ -153,8 +174,7 @@ def bearing_update(
     Pn += Kg @ R @ np.swapaxes(Kg, 1, 2)
     Pn = 0.5 * (Pn + np.swapaxes(Pn, 1, 2))
     lw = np.where(ok, log_w - 0.5 * (np.where(ok, d2, 0.0) + logdet), -np.inf)
-    with np.errstate(invalid="ignore"):  # a track with no finite weight: NaN, not kept
-        lw = lw - _seg_logsumexp(lw, starts, seg)[seg]
+    lw = lw - _seg_logsumexp(lw, starts, seg)[seg]  # a track with no finite weight: NaN
     keep: BoolArray = (
         np.isfinite(lw)
         & np.all(np.isfinite(xn), axis=1)

@@ -730,7 +730,10 @@ class Tracker:
         if not items:
             return []
         ts = np.array([t for _, t, _ in items], dtype=np.int64)
-        uniq, inv = np.unique(ts, return_inverse=True)
+        if len(items) == 1:
+            uniq, inv = ts, np.zeros(1, dtype=np.int64)
+        else:
+            uniq, inv = np.unique(ts, return_inverse=True)
         own = self._owns(uniq)[inv]
         mo = bank.moments(
             [m.x for _, _, m in items],
