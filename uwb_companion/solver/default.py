@@ -75,7 +75,7 @@ __all__ = [
     "solve_default",
 ]
 
-SCALAR_ROWS: Final = 4
+SCALAR_ROWS: Final = 8
 """Batches up to this many rows take the Python-float path (same results, less overhead)."""
 CHUNK_ROWS: Final = 4096
 """Batches are solved in chunks of at most this many rows: the (s, N) working arrays then
@@ -423,14 +423,7 @@ def solve_default(
                 )
             )
             rows_l.append(r)
-        return build_solutions(
-            n_rows,
-            np.array(rows_l, dtype=np.intp),
-            np.array(results, dtype=np.float64) if results else None,
-            np.array(used_l, dtype=np.int64),
-            max_range_m=max_range_m,
-            rel_std=range_valid_max_rel_std,
-        )
+        return _build_small(n_rows, rows_l, results, used_l, max_range_m, range_valid_max_rel_std)
     finite = np.isfinite(arrivals_s)
     used = finite.sum(axis=1)
     good = used >= 4
@@ -492,6 +485,63 @@ def solve_default(
 
 
 _COV_INDEX: Final = np.array([[8, 9, 10], [9, 11, 12], [10, 12, 13]])
+
+
+def _build_small(
+    n_rows: int,
+    rows: list[int],
+    results: list[tuple[V, ...]],
+    used: list[int],
+    max_range_m: float,
+    rel_std: float,
+) -> Solutions:
+    """:func:`build_solutions` for a few rows of Python floats, without numpy's per-call cost
+    (the same values: the same float operations, element by element)."""
+    c = SPEED_OF_LIGHT_M_S
+    nan14 = (math.nan,) * 14
+    full: list[tuple[V, ...]] = []
+    ok_l: list[bool] = []
+    used_out = list(used)
+    by_row = dict(zip(rows, results, strict=True))
+    for i in range(n_rows):
+        t = by_row.get(i)
+        ok = False
+        if t is not None:
+            used_out[i] = int(t[7])
+            ok = (
+                math.isfinite(t[0])
+                and math.isfinite(t[1])
+                and math.isfinite(t[2])
+                and math.isfinite(t[3])
+                and t[3] > 0.0
+            )
+        full.append(t if ok and t is not None else nan14)
+        ok_l.append(ok)
+    rng_l = [v[3] for v in full]
+    rstd_l = [v[4] for v in full]
+    return Solutions(
+        position_m=np.array(
+            [(v[0] * v[3], v[1] * v[3], v[2] * v[3]) for v in full], dtype=np.float64
+        ).reshape(n_rows, 3),
+        covariance_m2=np.array(
+            [((v[8], v[9], v[10]), (v[9], v[11], v[12]), (v[10], v[12], v[13])) for v in full],
+            dtype=np.float64,
+        ).reshape(n_rows, 3, 3),
+        direction=np.array([v[0:3] for v in full], dtype=np.float64).reshape(n_rows, 3),
+        range_m=np.array(rng_l, dtype=np.float64),
+        range_std_m=np.array(rstd_l, dtype=np.float64),
+        angle_std_rad=np.array([v[5] for v in full], dtype=np.float64),
+        range_valid=np.array(
+            [
+                ok and r < max_range_m and sd < rel_std * r
+                for ok, r, sd in zip(ok_l, rng_l, rstd_l, strict=True)
+            ],
+            dtype=bool,
+        ),
+        ok=np.array(ok_l, dtype=bool),
+        residual_s=np.array([math.sqrt(v[6] / v[7]) / c for v in full], dtype=np.float64),
+        receivers_used=np.array(used_out, dtype=np.int64),
+    )
 
 
 def build_solutions(
