@@ -561,30 +561,36 @@ class Tracker:
                 bearing.append((st, k, dt_s))
         if bearing:
             mixes = [st.mix for st, _, _ in bearing]
-            counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
-            starts = np.zeros(len(mixes), dtype=np.int64)
-            np.cumsum(counts[:-1], out=starts[1:])
-            seg = np.repeat(np.arange(len(mixes)), counts)
-            rep = np.repeat(np.array([k for _, k, _ in bearing], dtype=np.int64), counts)
+            if len(bearing) == 1:  # one track: its arrays as they are, the row broadcast
+                (_, k1, dt1), m1 = bearing[0], mixes[0]
+                n1 = m1.x.shape[0]
+                counts = np.array([n1])
+                starts = np.zeros(1, dtype=np.int64)
+                seg = np.zeros(n1, dtype=np.int64)
+                x0, P0, lw0, dt = m1.x, m1.P, m1.log_w, np.full(n1, dt1)
+                own_c = np.broadcast_to(rows.own[k1], (n1, 3))
+                u_c = np.broadcast_to(rows.u_ned[k1], (n1, 3))
+                e_c = np.broadcast_to(rows.basis_ned[k1], (n1, 3, 2))
+                r_c = np.broadcast_to(rows.angle_cov_rad2[k1], (n1, 2, 2))
+            else:
+                counts = np.fromiter(
+                    (m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes)
+                )
+                starts = np.zeros(len(mixes), dtype=np.int64)
+                np.cumsum(counts[:-1], out=starts[1:])
+                seg = np.repeat(np.arange(len(mixes)), counts)
+                rep = np.repeat(np.array([k for _, k, _ in bearing], dtype=np.int64), counts)
+                x0 = np.concatenate([m.x for m in mixes])
+                P0 = np.concatenate([m.P for m in mixes])
+                lw0 = np.concatenate([m.log_w for m in mixes])
+                dt = np.repeat([dt for _, _, dt in bearing], counts)
+                own_c, u_c = rows.own[rep], rows.u_ned[rep]
+                e_c, r_c = rows.basis_ned[rep], rows.angle_cov_rad2[rep]
             X, P = bank.predict(
-                np.concatenate([m.x for m in mixes]),
-                np.concatenate([m.P for m in mixes]),
-                np.repeat([dt for _, _, dt in bearing], counts),
-                cfg.accel_noise_m_s2,
-                cfg.altitude_std_m,
-                cfg.altitude_correlation_s,
+                x0, P0, dt, cfg.accel_noise_m_s2, cfg.altitude_std_m, cfg.altitude_correlation_s
             )
             accepted, Xn, Pn, LWn, keep = bank.bearing_update(
-                X,
-                P,
-                np.concatenate([m.log_w for m in mixes]),
-                starts,
-                seg,
-                rows.own[rep],
-                rows.u_ned[rep],
-                rows.basis_ned[rep],
-                rows.angle_cov_rad2[rep],
-                self._gate_d2[2],
+                X, P, lw0, starts, seg, own_c, u_c, e_c, r_c, self._gate_d2[2]
             )
             all_kept = np.logical_and.reduceat(keep, starts).tolist()
             for (st, k, _), a, c, acc, whole in zip(
