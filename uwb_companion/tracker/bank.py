@@ -197,17 +197,15 @@ class Moments:
     Attributes (T rows): ``rel`` (T, 3) relative mean position, ``cov`` (T, 3, 3) its covariance
     (position block of the moment-matched mixture), ``rng`` (T,), ``u`` (T, 3) direction,
     ``ang`` (T, 2, 2) angular covariance about ``u`` in ``tangent_bases(u)``, ``ang_std`` (T,),
-    ``rng_std`` (T,); and, for the prior-weight range of an unobserved track:
-    ``prior_rng`` (T,) and ``prior_rng_std`` (T,).
+    ``rng_std`` (T,); and, for the prior-weight range of an unobserved track, ``prior()``.
     """
 
     __slots__ = (
+        "_lazy",
         "ang",
         "ang_std",
         "basis",
         "cov",
-        "prior_rng",
-        "prior_rng_std",
         "rel",
         "rng",
         "rng_std",
@@ -261,10 +259,14 @@ class Moments:
         var_k = np.einsum("mi,mij,mj->m", hk, P3, hk)
         var = np.add.reduceat(w * (var_k + (n - rng[seg]) ** 2), starts)
         self.rng_std = np.sqrt(np.maximum(var, 0.0))
-        prior_rng = np.add.reduceat(nr, starts) / counts
+        self._lazy = (nr, n, var_k, starts, seg, counts)
+
+    def prior(self) -> tuple[Float64Array, Float64Array]:
+        """(range, range std) of each mixture with its components' prior (equal) weights."""
+        nr, n, var_k, starts, seg, counts = self._lazy
+        prior_rng: Float64Array = np.add.reduceat(nr, starts) / counts
         pvar = np.add.reduceat(var_k + (n - prior_rng[seg]) ** 2, starts) / counts
-        self.prior_rng = prior_rng
-        self.prior_rng_std = np.sqrt(np.maximum(pvar, 0.0))
+        return prior_rng, np.sqrt(np.maximum(pvar, 0.0))
 
 
 def moments(

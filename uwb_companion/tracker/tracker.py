@@ -242,9 +242,12 @@ class Tracker:
         self._counters["packets"] += n
         if n == 0:
             return []
-        t_all = np.fromiter((int(t) for t in host_time_ns), dtype=np.int64, count=n)
-        order = np.argsort(t_all, kind="stable")
-        rows = self._prepare(emitter_ids, t_all, order, sol)
+        if n == 1 and self._cfg.direction_noise == "isotropic" and sol.direction.shape == (1, 3):
+            rows = self._prepare_one(int(emitter_ids[0]), int(host_time_ns[0]), sol)
+        else:
+            t_all = np.fromiter((int(t) for t in host_time_ns), dtype=np.int64, count=n)
+            order = np.argsort(t_all, kind="stable")
+            rows = self._prepare(emitter_ids, t_all, order, sol)
         # Tracks are independent: round r fuses the r-th packet of every neighbour at once.
         queues: dict[int, list[int]] = {}
         for k, eid in enumerate(rows.eid):
@@ -385,6 +388,50 @@ class Tracker:
             cov_ned_m2=covs,
             receivers_used=used,
         )
+
+    def _prepare_one(self, eid: int, t_ns: int, sol: Solutions) -> _Rows:
+        """``_prepare`` of a single row, in scalar arithmetic (same checks, same counters)."""
+        rows = _Rows(
+            eid=[],
+            t_ns=[],
+            u_ned=np.zeros((0, 3)),
+            basis_ned=np.zeros((0, 3, 2)),
+            angle_cov_rad2=np.zeros((0, 2, 2)),
+            own=np.zeros((0, 3)),
+            position_ned_m=[],
+            cov_ned_m2=[],
+            receivers_used=[],
+        )
+        if not bool(sol.ok[0]):
+            self._counters["skipped_not_ok"] += 1
+            return rows
+        dx, dy, dz = (float(v) for v in sol.direction[0])
+        s = float(sol.angle_std_rad[0])
+        nd = math.sqrt(dx * dx + dy * dy + dz * dz) if math.isfinite(dx + dy + dz) else 0.0
+        if (
+            not max(abs(dx), abs(dy), abs(dz)) <= 2.0
+            or not 0.5 < nd < 1.5
+            or not math.isfinite(s)
+            or s <= 0.0
+        ):
+            self._counters["skipped_invalid"] += 1
+            return rows
+        u_body = np.array([dx / nd, dy / nd, dz / nd])
+        var = min(s, _MAX_ANGLE_STD_RAD) ** 2 + self._floor2
+        Rb = self._attitude.matrix(t_ns)
+        pos: Float64Array | None = None
+        cov: Float64Array | None = None
+        if bool(sol.range_valid[0]):
+            pos, cov = self._position_part(sol, 0, Rb)
+        ru = sol.receivers_used
+        rows.eid, rows.t_ns = [eid], [t_ns]
+        rows.u_ned = (Rb @ u_body)[None, :]
+        rows.basis_ned = (Rb @ mx.tangent_basis(u_body))[None, :, :]
+        rows.angle_cov_rad2 = np.array([[[var, 0.0], [0.0, var]]])
+        rows.own = self._owns(np.array([t_ns], dtype=np.int64))
+        rows.position_ned_m, rows.cov_ned_m2 = [pos], [cov]
+        rows.receivers_used = [int(ru[0]) if len(ru) > 0 else 0]
+        return rows
 
     def _prepare_rowwise(
         self, emitter_ids: Sequence[int], t_all: IntArray, order: IntArray, sol: Solutions
@@ -694,6 +741,8 @@ class Tracker:
         the bearings-only bound for a still neighbour; ``σ_baseline`` the largest std of those
         positions across ``u``). One row per state, all at once.
         """
+        if len(states) == 1:
+            return np.array([self._evidence_one(states[0], int(ts[0]), mo)])
         never = np.iinfo(np.int64).min
         recent = ts - self._timeout_ns
         lp = np.array([never if s.last_position_ns is None else s.last_position_ns for s in states])
@@ -722,6 +771,29 @@ class Tracker:
                 ev[j] = np.minimum(ev[j], rng[j] * mo.ang_std[j] / b[pos])
         ev[lp >= recent] = 0.0
         return ev
+
+    def _evidence_one(self, st: _TrackState, t_ns: int, mo: bank.Moments) -> float:
+        """``_evidences`` of a single track (row 0 of ``mo``), in scalar arithmetic."""
+        recent = t_ns - self._timeout_ns
+        if st.last_position_ns is not None and st.last_position_ns >= recent:
+            return 0.0
+        rng = float(mo.rng[0])
+        best = math.inf
+        if st.last_altitude_ns is not None and st.last_altitude_ns >= recent:
+            sin_el = abs(float(mo.u[0, 2]))
+            if sin_el > 0.0 and rng > 0.0:
+                best = self._cfg.altitude_std_m / (rng * sin_el)
+        if st.own_n >= 2:
+            mean = st.own_sum / st.own_n
+            c = st.own_sum2 / st.own_n - mean[:, None] * mean[None, :]
+            e = mo.basis[0]
+            m = e.T @ c @ e
+            a, b, d = float(m[0, 0]), float(m[1, 0]), float(m[1, 1])
+            half = 0.5 * (a - d)
+            base = math.sqrt(max(0.5 * (a + d) + math.sqrt(half * half + b * b), 0.0))
+            if base > 0.0:
+                best = min(best, rng * float(mo.ang_std[0]) / base)
+        return best
 
     def _to_tracks(self, items: list[tuple[_TrackState, int, mx.Mixture]]) -> list[Track]:
         """``Track`` of each ``(state, time, mixture)``, all moments computed at once.
@@ -755,7 +827,8 @@ class Tracker:
         prior = (evidence >= _EVIDENCE_FOR_WEIGHTS) & multi
         if bool(np.any(prior)):
             u, e, ang = mo.u[prior], mo.basis[prior], mo.ang[prior]
-            r, rs = mo.prior_rng[prior], mo.prior_rng_std[prior]
+            pr, prs = mo.prior()
+            r, rs = pr[prior], prs[prior]
             rng[prior], rng_std[prior] = r, rs
             rel[prior] = u * r[:, None]
             cp = (r * r)[:, None, None] * (e @ ang @ np.swapaxes(e, 1, 2)) + (rs * rs)[
