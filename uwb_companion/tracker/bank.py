@@ -270,14 +270,20 @@ class Moments:
 
 
 def moments(
-    xs: list[Float64Array], Ps: list[Float64Array], lws: list[Float64Array], own_t: Float64Array
+    xs: list[Float64Array],
+    Ps: list[Float64Array],
+    lws: list[Float64Array],
+    own_t: Float64Array,
+    flat: tuple[Float64Array, Float64Array, Float64Array] | None = None,
 ) -> Moments:
-    """``Moments`` of the mixtures ``(xs[t], Ps[t], lws[t])``."""
+    """``Moments`` of the mixtures ``(xs[t], Ps[t], lws[t])``; ``flat``: the same stacked."""
     counts = np.fromiter((a.shape[0] for a in xs), dtype=np.int64, count=len(xs))
     starts = np.zeros(len(xs), dtype=np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     seg = np.repeat(np.arange(len(xs)), counts)
-    if len(xs) == 1:
+    if flat is not None:
+        x, P, lw = flat
+    elif len(xs) == 1:
         x, P, lw = xs[0], Ps[0], lws[0]
     else:
         x, P, lw = np.concatenate(xs), np.concatenate(Ps), np.concatenate(lws)

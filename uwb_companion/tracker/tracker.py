@@ -125,6 +125,10 @@ class _TrackState:
         self.own_sum2 += own[:, None] * own[None, :]
 
 
+_Flat = tuple[Float64Array, Float64Array, Float64Array]
+"""Components of several mixtures stacked: x (M, 7), P (M, 7, 7), log_w (M,)."""
+
+
 @dataclass(slots=True, eq=False)
 class _Rows:
     """The usable rows of one ``update`` call, in time order, prepared at once (vectorised)."""
@@ -287,37 +291,38 @@ class Tracker:
                 todo.append(i)
         if todo:
             sts = [states[i] for i in todo]
-            mixes = self._predicted([st.mix for st in sts], [st.t_ns for st in sts], now_ns)
+            mixes, flat = self._predicted([st.mix for st in sts], [st.t_ns for st in sts], now_ns)
             fresh = self._to_tracks(
-                [(st, max(now_ns, st.t_ns), m) for st, m in zip(sts, mixes, strict=True)]
+                [(st, max(now_ns, st.t_ns), m) for st, m in zip(sts, mixes, strict=True)], flat
             )
             for i, st, trk in zip(todo, sts, fresh, strict=True):
                 st.cached = (now_ns, st.version, self._own_version, trk)
                 out[i] = trk
         return [t for t in out if t is not None]
 
-    def _predicted(self, mixes: list[mx.Mixture], t_ns: list[int], now_ns: int) -> list[mx.Mixture]:
-        """Copies of ``mixes`` predicted to ``now_ns`` (those at or after it as they are)."""
+    def _predicted(
+        self, mixes: list[mx.Mixture], t_ns: list[int], now_ns: int
+    ) -> tuple[list[mx.Mixture], _Flat]:
+        """Copies of ``mixes`` predicted to ``now_ns`` (those at or after it as they are),
+        and the same components stacked (for ``bank.moments``)."""
+        counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
+        X = np.concatenate([m.x for m in mixes])
+        P = np.concatenate([m.P for m in mixes])
+        LW = np.concatenate([m.log_w for m in mixes])
         ahead = [now_ns > t for t in t_ns]
         if not any(ahead):
-            return mixes
-        counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
+            return mixes, (X, P, LW)
         dt = np.repeat([max(now_ns - t, 0) * 1e-9 for t in t_ns], counts)
         c = self._cfg
         X, P = bank.predict(
-            np.concatenate([m.x for m in mixes]),
-            np.concatenate([m.P for m in mixes]),
-            dt,
-            c.accel_noise_m_s2,
-            c.altitude_std_m,
-            c.altitude_correlation_s,
+            X, P, dt, c.accel_noise_m_s2, c.altitude_std_m, c.altitude_correlation_s
         )
         out: list[mx.Mixture] = []
         a = 0
         for m, k, go in zip(mixes, counts.tolist(), ahead, strict=True):
             out.append(mx.Mixture(x=X[a : a + k], P=P[a : a + k], log_w=m.log_w) if go else m)
             a += k
-        return out
+        return out, (X, P, LW)
 
     # -- internals ------------------------------------------------------------------------
 
@@ -795,8 +800,12 @@ class Tracker:
                 best = min(best, rng * float(mo.ang_std[0]) / base)
         return best
 
-    def _to_tracks(self, items: list[tuple[_TrackState, int, mx.Mixture]]) -> list[Track]:
+    def _to_tracks(
+        self, items: list[tuple[_TrackState, int, mx.Mixture]], flat: _Flat | None = None
+    ) -> list[Track]:
         """``Track`` of each ``(state, time, mixture)``, all moments computed at once.
+
+        ``flat``: the mixtures' ``x``, ``P``, ``log_w`` already stacked, when the caller has them.
 
         While the measured sources cannot tell the range to better than 100 %
         (``_evidences``), the mixture's weights have moved mostly on motion-model
@@ -818,6 +827,7 @@ class Tracker:
             [m.P for _, _, m in items],
             [m.log_w for _, _, m in items],
             own,
+            flat,
         )
         n = len(items)
         rel, cov = mo.rel.copy(), mo.cov.copy()
