@@ -188,6 +188,44 @@ def _solve_from_best_start(
     return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER_RESOLVE, tol)
 
 
+def _solve_removals(
+    xp: Ops,
+    g: Geometry,
+    y: VL,
+    m: VL,
+    inv_n: V,
+    st0: tuple[V, V, V, V],
+    w_max: float,
+    tol: float,
+) -> list[tuple[V, V, V, V, V]]:
+    """The outlier test's re-solves, one per removed receiver ``j``: LM from the best of the
+    standard starts and ``st0`` with receiver ``j`` masked out (``inv_n``: 1 / receivers left).
+
+    The batched back-end solves all ``s`` removals of all rows as one batch of ``s × N`` rows
+    (block ``j`` = removal ``j``) instead of ``s`` batches: rows are independent, so the
+    results are the same, for a ``s``-th of the numpy calls.
+    """
+    if xp is ScalarOps:
+        return [
+            _solve_from_best_start(xp, g, y, xp.drop_receiver(m, j), inv_n, (st0,), w_max, tol)
+            for j in range(g.s)
+        ]
+    n = int(np.shape(inv_n)[0])
+    m_all = np.concatenate([xp.drop_receiver(m, j) for j in range(g.s)], axis=1)
+    ux, uy, uz, w = (np.tile(v, g.s) for v in st0)
+    res = _solve_from_best_start(
+        xp,
+        g,
+        np.tile(y, (1, g.s)),
+        m_all,
+        np.tile(inv_n, g.s),
+        ((ux, uy, uz, w),),
+        w_max,
+        tol,
+    )
+    return [tuple(v[j * n : (j + 1) * n] for v in res) for j in range(g.s)]
+
+
 def _choose(
     xp: Ops,
     cands: list[tuple[V, V, V, V, V]],
@@ -341,9 +379,9 @@ def _pipeline(
             five = ns == 4.0
             cands = []
             keys = []
+            removals = _solve_removals(xp, g, ys, ms, ins, st0, w_max, tol)
             for j in range(g.s):
-                mj = xp.drop_receiver(ms, j)
-                cj = _solve_from_best_start(xp, g, ys, mj, ins, (st0,), w_max, tol)
+                cj = removals[j]
                 # delay of the removed receiver relative to the others' solution (NLOS > 0)
                 r_all, _, _, _ = k.residuals(xp, g, ys, ms, 1.0 / (ns + 1.0), *cj[:4])
                 key = xp.where(five, -r_all[j] / sigma_m, cj[4] / sigma2)
