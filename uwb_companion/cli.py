@@ -49,7 +49,15 @@ def setup_logging(
         }
     }
     if file:
-        Path(file).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            Path(file).parent.mkdir(parents=True, exist_ok=True)
+            with open(file, "a", encoding="utf-8"):
+                pass
+        except OSError as exc:
+            raise ConfigError(
+                f"[logging].file {file!r} cannot be written ({exc.strerror}); expected a "
+                'writable path, or "" for stderr only'
+            ) from exc
         handlers["file"] = {
             "class": "logging.handlers.RotatingFileHandler",
             "filename": file,

@@ -3,7 +3,7 @@
 Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
 
 - **can**: ``CanReader`` (its own thread) hands batches of frames over a bounded queue.
-  Policy: drop the oldest frames and count them (``can.dropped_oldest``).
+  Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
   ``flush_period_s`` to expire incomplete classic sets. Under load (a step solved
@@ -42,7 +42,8 @@ import psutil
 from uwb_companion import __version__
 from uwb_companion.board import codec
 from uwb_companion.config import Config, config_to_dict, notify_socket_path
-from uwb_companion.io.can_bus import CanReader
+from uwb_companion.errors import ConfigError
+from uwb_companion.io.can_bus import CanReader, check_can_config
 from uwb_companion.io.mavlink_link import AutopilotLink
 from uwb_companion.io.recorder import Recorder
 from uwb_companion.model import (
@@ -141,6 +142,7 @@ class Daemon:
         self._latency = _LatencyWindow()
         self._output_age = _LatencyWindow()
         self._last_frame_ns = 0
+        self._frames_read_seen = 0
         self._board_lost = False
         self._board_info: BoardInfo | None = None
         self._fault_counts_seen: dict[str, int] = {}
@@ -224,19 +226,38 @@ class Daemon:
         """Link up/down: logged (the link itself reconnects; we never exit on it)."""
         if alive:
             _logger.info("autopilot link up")
-        else:
+        elif not self.stop.is_set():  # the link also reports "down" when we stop it
             _logger.warning("autopilot link lost; outputs continue when it returns")
 
     # ------------------------------------------------------------------ lifecycle
 
+    def check(self) -> None:
+        """Validate what only the links can check (URLs, signing key, allowed messages, CAN
+        rates), without any I/O; raises ``ConfigError`` naming the config file.
+
+        ``run`` calls it first, and ``run --check`` too, so a bad value exits 2 at start instead
+        of failing inside a task (exit 1, and a systemd restart loop).
+        """
+        try:
+            check_can_config(self._cfg.can)
+            AutopilotLink(self._cfg.mavlink, tracks=self, events=self)
+        except ConfigError as exc:
+            raise ConfigError(f"{self._cfg.source}: {exc}") from exc
+
     async def run(self) -> int:
-        """Run until stopped; returns the process exit code (0 clean, 1 a task crashed)."""
+        """Run until stopped; returns the process exit code (0 clean, 1 a task crashed).
+
+        Raises ``ConfigError`` before anything starts when the configuration cannot work.
+        """
+        self.check()
         loop = asyncio.get_running_loop()
         self._started_ns = time.monotonic_ns()
+        cfg = self._cfg
+        link = AutopilotLink(cfg.mavlink, tracks=self, events=self)
+        self._link = link
         if self._install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self._on_signal, sig)
-        cfg = self._cfg
         if cfg.recording.enabled:
             self._recorder = Recorder(cfg.recording, self._metadata())
             self._recorder.start()
@@ -244,10 +265,9 @@ class Daemon:
         try:
             async with CanReader(cfg.can, loop=loop) as reader:
                 self._reader = reader
-                self._link = AutopilotLink(cfg.mavlink, tracks=self, events=self)
                 if cfg.board.send_beacon_config:
                     self._send_beacon_config(reader)
-                code = await self._supervise(reader, self._link)
+                code = await self._supervise(reader, link)
         except* Exception as group:  # the one supervision point
             for exc in group.exceptions:
                 _logger.exception("uwb-companion failed: %r", exc, exc_info=exc)
@@ -258,7 +278,8 @@ class Daemon:
                     loop.remove_signal_handler(sig)
             if self._recorder is not None:
                 await asyncio.to_thread(self._recorder.close)
-                _logger.info("recording finalised: %s", self._recorder.path)
+                if self._recorder.path is not None:
+                    _logger.info("recording finalised: %s", self._recorder.path)
             sd_notify("STOPPING=1", self._notify_socket)
         return code
 
@@ -328,8 +349,6 @@ class Daemon:
             now_ns = time.monotonic_ns()
             out = pipe.step(frames, now_ns)
             step_start_ns = now_ns if len(out.solved_sets) >= self._busy_sets else 0
-            if frames:
-                self._last_frame_ns = frames[-1].host_time_ns
             if out.solved_sets:
                 done_ns = time.monotonic_ns()
                 for s in out.solved_sets:
@@ -382,7 +401,7 @@ class Daemon:
                     stats.get("pipeline.arrival_sets", 0),
                     stats.get("pipeline.solved", 0),
                     stats.get("tracks", 0),
-                    stats.get("can.dropped_oldest", 0),
+                    stats.get("can.dropped_overflow", 0),
                     stats.get("latency.p99_ms", float("nan")),
                     stats.get("process.cpu_percent", 0.0),
                     stats.get("process.rss_mb", 0.0),
@@ -404,6 +423,12 @@ class Daemon:
     def _check_faults(self, stats: dict[str, Any], now_ns: int) -> None:
         link = self._link
         lost_ns = int(self._cfg.board.lost_after_s * 1e9)
+        # frames *read* (the reader's counter), not frames processed: a pipeline that lags
+        # under load is not a lost board
+        read = int(stats.get("can.frames", 0))
+        if read != self._frames_read_seen:
+            self._frames_read_seen = read
+            self._last_frame_ns = now_ns
         last = self._last_frame_ns or self._started_ns
         lost = now_ns - last > lost_ns
         if lost and not self._board_lost:
@@ -422,7 +447,7 @@ class Daemon:
         rec = self._recorder
         if rec is not None and rec.stopped and not self._recording_fault_reported:
             self._recording_fault_reported = True
-            _logger.error("recording stopped: %s", rec.stop_reason)
+            _logger.error("%s", rec.stop_reason or "recording stopped")
             if link is not None:
                 link.report_fault("recording_stopped", "UWB: recording stopped")
 

@@ -65,7 +65,9 @@ class Tracks:
         self.items = list(tracks)
 
     def tracks(self, now_ns: int) -> Sequence[Track]:
-        return [dataclasses.replace(t, host_time_ns=now_ns) for t in self.items]
+        return [
+            dataclasses.replace(t, host_time_ns=now_ns, last_update_ns=now_ns) for t in self.items
+        ]
 
 
 @contextlib.asynccontextmanager

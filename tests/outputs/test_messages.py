@@ -36,6 +36,9 @@ def test_conservative_distance() -> None:
     assert m.conservative_distance_m(t, 2.0, 0.2) == 0.2
     t = make_track(1, (1.0, 0.0, 0.0), range_std_m=math.inf)
     assert m.conservative_distance_m(t, 2.0, 0.2) == 0.2
+    # a range the tracker does not call observable is unknown, however small its std claims
+    t = make_track(1, (30.0, 0.0, 0.0), range_std_m=1.0, range_valid=False)
+    assert m.conservative_distance_m(t, 2.0, 0.2) == 0.2
 
 
 def test_obstacle_distance_3d_fields_and_acceptance() -> None:

@@ -51,7 +51,11 @@ def fields(item: ScheduledMessage) -> dict[str, object]:
 def test_rates_and_scan_grouping() -> None:
     sched = OutputScheduler(cfg(), start_ns=0)
     tracks = [make_track(i, (2.0 + i, 0.5 * i, 0.0)) for i in range(3)]
-    out = run(sched, lambda t: [dataclasses.replace(x, host_time_ns=t) for x in tracks], 1000 * MS)
+    out = run(
+        sched,
+        lambda t: [dataclasses.replace(x, host_time_ns=t, last_update_ns=t) for x in tracks],
+        1000 * MS,
+    )
     three_d = [(t, i) for t, i in out if i.kind is OutputKind.OBSTACLE_DISTANCE_3D]
     cycles: dict[int, list[int]] = {}
     for t, i in three_d:
@@ -95,6 +99,15 @@ def test_keepalive_without_neighbours() -> None:
     assert sched.counters()["keepalive_obstacle_distance_3d"] == len(out) == 41
 
 
+def test_a_track_predicted_to_now_is_stale_when_its_last_packet_is() -> None:
+    # The tracker stamps host_time_ns with the query time; freshness is the last packet's age.
+    sched = OutputScheduler(cfg(), start_ns=0)
+    coasting = make_track(1, (2.0, 0.0, 0.0), host_time_ns=600 * MS, last_update_ns=0)
+    out = sched.poll(600 * MS, [coasting], time_boot_ms=600, time_usec=0, autopilot_time=True)
+    assert all(i.emitter_id is None for i in out)
+    assert sched.counters()["dropped_stale"] == 1
+
+
 def test_stale_tracks_not_sent() -> None:
     sched = OutputScheduler(cfg(), start_ns=0)
     old = make_track(1, (2.0, 0.0, 0.0), host_time_ns=0)
@@ -114,7 +127,7 @@ def test_budget_nearest_first_and_counted() -> None:
     firsts = []
     t = 0
     for _ in range(200):
-        live = [dataclasses.replace(x, host_time_ns=t) for x in reversed(tracks)]
+        live = [dataclasses.replace(x, host_time_ns=t, last_update_ns=t) for x in reversed(tracks)]
         out = sched.poll(t, live, time_boot_ms=t // MS, time_usec=0, autopilot_time=True)
         if out:
             firsts.append(out[0].emitter_id)
@@ -163,7 +176,7 @@ def test_memory_bounded_with_500_neighbours() -> None:
     def cycles(n: int) -> None:
         nonlocal t
         for _ in range(n):
-            live = [dataclasses.replace(x, host_time_ns=t) for x in tracks]
+            live = [dataclasses.replace(x, host_time_ns=t, last_update_ns=t) for x in tracks]
             sched.poll(t, live, time_boot_ms=t // MS, time_usec=0, autopilot_time=True)
             t += 50 * MS
 
@@ -203,7 +216,7 @@ def test_every_planned_obstacle_is_used_by_ardupilot(
     for step in steps:
         t_ms += step
         t = t_ms * MS
-        live = [dataclasses.replace(x, host_time_ns=t) for x in tracks]
+        live = [dataclasses.replace(x, host_time_ns=t, last_update_ns=t) for x in tracks]
         out = sched.poll(t, live, time_boot_ms=t_ms, time_usec=t_ms * 1000, autopilot_time=True)
         od3 = [i for i in out if i.kind is OutputKind.OBSTACLE_DISTANCE_3D]
         if not od3:

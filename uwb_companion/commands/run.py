@@ -73,9 +73,16 @@ def run(args: argparse.Namespace) -> int:
     from uwb_companion.cli import setup_logging
 
     cfg = apply_overrides(load_config(args.config), args)
-    setup_logging(
-        cfg.logging.level, cfg.logging.file, cfg.logging.file_max_mb, cfg.logging.file_backups
-    )
+    try:
+        setup_logging(
+            cfg.logging.level, cfg.logging.file, cfg.logging.file_max_mb, cfg.logging.file_backups
+        )
+    except ConfigError as exc:
+        raise ConfigError(f"{cfg.source}: {exc}") from exc
+    from uwb_companion.daemon import Daemon  # heavy imports only when running
+
+    daemon = Daemon(cfg)
+    daemon.check()  # URLs, signing key, allowed messages, CAN rates: exit 2 now, not later
     if args.check:
         import json
 
@@ -84,6 +91,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(config_to_dict(cfg), indent=2))
         print(f"{cfg.source}: OK", file=sys.stderr)
         return 0
-    from uwb_companion.daemon import Daemon
-
-    return asyncio.run(Daemon(cfg).run())
+    return asyncio.run(daemon.run())

@@ -40,7 +40,14 @@ from uwb_companion.config import CanConfig
 from uwb_companion.errors import ConfigError, SourceError
 from uwb_companion.model import RawCanFrame
 
-__all__ = ["READER_COUNTER_NAMES", "CanReader", "FastSlcanBus", "message_to_frame", "open_bus"]
+__all__ = [
+    "READER_COUNTER_NAMES",
+    "CanReader",
+    "FastSlcanBus",
+    "check_can_config",
+    "message_to_frame",
+    "open_bus",
+]
 
 _logger = logging.getLogger(__name__)
 
@@ -237,6 +244,23 @@ class FastSlcanBus(slcanBus):
 # ------------------------------------------------------------------------------ open_bus
 
 
+def check_can_config(cfg: CanConfig) -> str:
+    """Raise ``ConfigError`` for settings the interface cannot take (no I/O); returns a label."""
+    where = f"CAN {cfg.interface} channel {cfg.channel!r}"
+    if cfg.interface == "slcan":
+        if cfg.bitrate not in _SLCAN_BITRATES:
+            raise ConfigError(
+                f"{where}: [can].bitrate {cfg.bitrate} is not an slcan rate; expected one "
+                f"of {sorted(_SLCAN_BITRATES)}"
+            )
+        if cfg.fd and cfg.data_bitrate not in _SLCAN_DATA_BITRATES:
+            raise ConfigError(
+                f"{where}: [can].data_bitrate {cfg.data_bitrate} is not an slcan FD rate; "
+                f"expected one of {sorted(_SLCAN_DATA_BITRATES)}"
+            )
+    return where
+
+
 def open_bus(cfg: CanConfig) -> can.BusABC:
     """Open the bus ``[can]`` describes, passing every argument explicitly.
 
@@ -252,18 +276,7 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
     Raises ``ConfigError`` for settings the interface cannot take, ``SourceError`` when the
     bus cannot be opened (device absent, permissions…).
     """
-    where = f"CAN {cfg.interface} channel {cfg.channel!r}"
-    if cfg.interface == "slcan":
-        if cfg.bitrate not in _SLCAN_BITRATES:
-            raise ConfigError(
-                f"{where}: [can].bitrate {cfg.bitrate} is not an slcan rate; expected one "
-                f"of {sorted(_SLCAN_BITRATES)}"
-            )
-        if cfg.fd and cfg.data_bitrate not in _SLCAN_DATA_BITRATES:
-            raise ConfigError(
-                f"{where}: [can].data_bitrate {cfg.data_bitrate} is not an slcan FD rate; "
-                f"expected one of {sorted(_SLCAN_DATA_BITRATES)}"
-            )
+    where = check_can_config(cfg)
     try:
         if cfg.interface == "virtual":
             from can.interfaces.virtual import VirtualBus

@@ -81,7 +81,14 @@ def track_is_finite(track: Track) -> bool:
 
 
 def conservative_distance_m(track: Track, k_sigma: float, min_distance_m: float) -> float:
-    """``r - k·σ_r`` clipped below at ``min_distance_m``; unknown range -> ``min_distance_m``."""
+    """``r - k·σ_r`` clipped below at ``min_distance_m``; unknown range -> ``min_distance_m``.
+
+    A range the tracker does not call observable (``range_valid`` false) is unknown, whatever
+    its value and std say: the message carries no uncertainty, so the only safe distance is
+    the minimum (the neighbour may be right here).
+    """
+    if not track.range_valid:
+        return min_distance_m
     r = track.range_m
     s = track.range_std_m if math.isfinite(track.range_std_m) else math.inf
     d = r - k_sigma * s

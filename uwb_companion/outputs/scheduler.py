@@ -181,7 +181,8 @@ class OutputScheduler:
         max_age_ns = round(self._cfg.max_age_s * 1e9)
         fresh: list[Track] = []
         for t in tracks:
-            if now_ns - t.host_time_ns > max_age_ns:
+            # age of the newest packet fused (a track predicted to now is not fresh data)
+            if now_ns - t.last_update_ns > max_age_ns:
                 self._count("dropped_stale")
             elif not m.track_is_finite(t):
                 self._count("dropped_invalid")
