@@ -113,7 +113,7 @@ async def latency(n: int) -> tuple[float, float]:
     for _ in range(n):
         t_sched += 50 * MS  # one 3D cycle due each time
         t0 = time.perf_counter_ns()
-        live = dataclasses.replace(track, host_time_ns=t_sched)
+        live = dataclasses.replace(track, host_time_ns=t_sched, last_update_ns=t_sched)
         items = sched.poll(
             t_sched, [live], time_boot_ms=t_sched // MS, time_usec=0, autopilot_time=True
         )
@@ -155,7 +155,7 @@ def memory(cycles: int) -> tuple[float, float]:
     tracemalloc.start()
     samples = []
     for k in range(cycles):
-        live = [dataclasses.replace(x, host_time_ns=t) for x in tracks]
+        live = [dataclasses.replace(x, host_time_ns=t, last_update_ns=t) for x in tracks]
         sched.poll(t, live, time_boot_ms=t // MS, time_usec=0, autopilot_time=True)
         t += 50 * MS
         if k in (cycles // 4, cycles - 1):
