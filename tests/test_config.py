@@ -47,7 +47,9 @@ def test_bad_value_names_file_key_value_and_expectation(tmp_path: Path) -> None:
         ({"can": {"interface": "pcan"}}, r"\[can\]\.interface must be one of"),
         ({"can": {"fd": "yes"}}, r"\[can\]\.fd must be a boolean, got 'yes'"),
         ({"receivers": {"count": 7}}, r"thomson layout has 4, 5, 6 or 8"),
-        ({"receivers": {"offsets_ticks": [1, 2]}}, r"offsets_ticks must have 5 entries"),
+        ({"receivers": {"offsets_ticks": [1, 2]}}, r"offsets_ticks must have 5 entries .*got 2"),
+        ({"daemon": {"stats_interval_s": float("inf")}}, r"must be a finite number, got inf"),
+        ({"solver": {"max_range_m": float("nan")}}, r"must be a finite number, got nan"),
         ({"receivers": {"positions_m": [[0, 0]]}}, r"positions_m\[0\] must be an array of 3"),
         ({"mavlink": {"system_id": 255}}, r"\[mavlink\]\.system_id must be <= 254"),
         ({"nope": {}}, r"unknown table \[nope\]"),
@@ -63,6 +65,11 @@ def test_nested_tables_and_int_as_float() -> None:
     assert cfg.mavlink.obstacle_distance.enabled is True
     assert cfg.mavlink.obstacle_distance.rate_hz == 5.0
     assert isinstance(cfg.mavlink.obstacle_distance.rate_hz, float)
+
+
+def test_positions_give_the_count() -> None:
+    pos = [[0.1 * i, 0.0, 0.0] for i in range(4)]
+    assert parse_config({"receivers": {"positions_m": pos}}).receivers.count == 4
 
 
 def test_positions_become_tuples() -> None:

@@ -104,11 +104,15 @@ class ReceiversConfig:
         if self.positions_m and not 4 <= n <= 8:
             raise ValueError(f"positions_m must list 4 to 8 receivers, got {n}")
         if self.positions_m and self.count != n:
-            raise ValueError(f"count is {self.count} but positions_m lists {n} receivers")
+            # positions_m places the receivers: their number is the count
+            object.__setattr__(self, "count", n)
         if not self.positions_m and self.count not in (4, 5, 6, 8):
             raise ValueError(f"a thomson layout has 4, 5, 6 or 8 receivers, got count {n}")
         if self.offsets_ticks and len(self.offsets_ticks) != n:
-            raise ValueError(f"offsets_ticks must have {n} entries (one per receiver)")
+            raise ValueError(
+                f"offsets_ticks must have {n} entries (one per receiver), "
+                f"got {len(self.offsets_ticks)}: {list(self.offsets_ticks)}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -429,6 +433,8 @@ def _convert(value: Any, tp: Any, where: str, source: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad()
+        if not math.isfinite(value):
+            raise ConfigError(f"{source}: {where} must be a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
