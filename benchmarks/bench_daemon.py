@@ -77,6 +77,7 @@ channel = "{link}"
 fd = true
 [mavlink]
 url = "udpout:127.0.0.1:{port}"
+system_id = 1  # the sink sends no HEARTBEAT to learn it from
 [recording]
 dir = "{logs}"
 """
