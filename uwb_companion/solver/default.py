@@ -188,6 +188,54 @@ def _solve_from_best_start(
     return k.levenberg_marquardt(xp, g, y, m, inv_n, best, w_max, MAX_ITER_RESOLVE, tol)
 
 
+def _lm_jobs(
+    xp: Ops,
+    g: Geometry,
+    jobs: list[tuple[VL, VL, V, tuple[V, V, V, V]]],
+    w_max: float,
+    max_iter: int,
+    tol: float,
+) -> list[tuple[V, V, V, V, V]]:
+    """Run independent LM problems ``(y, m, inv_n, start)``; the batched back-end runs them
+    as one batch (rows are independent, so each job gets the results it would alone)."""
+    if xp is ScalarOps or len(jobs) <= 1:
+        return [
+            k.levenberg_marquardt(xp, g, y, m, inv_n, st, w_max, max_iter, tol)
+            for y, m, inv_n, st in jobs
+        ]
+    sizes = [int(np.shape(j[2])[0]) for j in jobs]
+    res = k.levenberg_marquardt(
+        xp,
+        g,
+        np.concatenate([j[0] for j in jobs], axis=1),
+        np.concatenate([j[1] for j in jobs], axis=1),
+        np.concatenate([j[2] for j in jobs]),
+        (
+            np.concatenate([j[3][0] for j in jobs]),
+            np.concatenate([j[3][1] for j in jobs]),
+            np.concatenate([j[3][2] for j in jobs]),
+            np.concatenate([j[3][3] for j in jobs]),
+        ),
+        w_max,
+        max_iter,
+        tol,
+    )
+    out = []
+    c0 = 0
+    for n_j in sizes:
+        out.append(
+            (
+                res[0][c0 : c0 + n_j],
+                res[1][c0 : c0 + n_j],
+                res[2][c0 : c0 + n_j],
+                res[3][c0 : c0 + n_j],
+                res[4][c0 : c0 + n_j],
+            )
+        )
+        c0 += n_j
+    return out
+
+
 def _solve_removals(
     xp: Ops,
     g: Geometry,
@@ -286,28 +334,32 @@ def _pipeline(
     starts, real = _starts(xp, g, y, m, inv_n, w_max)
     ux, uy, uz, w = starts[0]
     cost = 0.0 * n
-    sub = Subset(xp, n >= 5.0)
-    if not sub.empty:
-        ys = sub.take_r(y)
-        ms = sub.take_r(m)
-        ins = sub.take(inv_n)
-        best, _ = _best_start(
-            xp, g, ys, ms, ins, tuple(tuple(sub.take(v) for v in st) for st in starts)
-        )
-        res5 = k.levenberg_marquardt(xp, g, ys, ms, ins, best, w_max, MAX_ITER, tol)
-        ux, uy, uz, w, cost = (
-            sub.put(a, b) for a, b in zip((ux, uy, uz, w, cost), res5, strict=True)
-        )
     sigma2 = sigma_m * sigma_m
     zero = 0.0 * n
     wx = wy = wz = wa = zero
+    # The refinements below are independent LM problems on disjoint or repeated rows; they are
+    # collected as jobs and run as one batch (the same results, fewer numpy calls).
+    jobs: list[tuple[VL, VL, V, tuple[V, V, V, V]]] = []
+    sub5 = Subset(xp, n >= 5.0)
+    if not sub5.empty:
+        ys = sub5.take_r(y)
+        ms = sub5.take_r(m)
+        ins = sub5.take(inv_n)
+        best, _ = _best_start(
+            xp, g, ys, ms, ins, tuple(tuple(sub5.take(v) for v in st) for st in starts)
+        )
+        jobs.append((ys, ms, ins, best))
 
     # -- four receivers: the two roots ---------------------------------------------------------
     sub = Subset(xp, n == 4.0)
+    sub2 = sub
+    real4: V = zero
+    exact: list[V] = []
+    cands4: list[tuple[V, V, V, V, V]] = []
     if not sub.empty:
-        ys = sub.take_r(y)
-        ms = sub.take_r(m)
-        ins = sub.take(inv_n)
+        ys4 = sub.take_r(y)
+        ms4 = sub.take_r(m)
+        ins4 = sub.take(inv_n)
         # With real roots of the quadratic, a root that fits exactly (cost ≈ 0) is one of the
         # two TDoA solutions and needs no refinement; a real root that does not fit is a
         # spurious root of the squared equations (a negative range) and is no candidate.
@@ -315,36 +367,35 @@ def _pipeline(
         # start is always refined: often the far-field candidate the rule below prefers.
         sub_starts = [tuple(sub.take(v) for v in st) for st in starts]
         real4 = sub.take(real)
-        cands = [k.levenberg_marquardt(xp, g, ys, ms, ins, sub_starts[0], w_max, MAX_ITER, tol)]
-        exact = [real4 & xp.logical_not(real4)]
+        jobs.append((ys4, ms4, ins4, sub_starts[0]))
+        exact.append(real4 & xp.logical_not(real4))
         for st in sub_starts[1:]:
-            c0 = k.residuals(xp, g, ys, ms, ins, *st)[1]
-            cands.append((st[0], st[1], st[2], st[3], c0))
+            c0 = k.residuals(xp, g, ys4, ms4, ins4, *st)[1]
+            cands4.append((st[0], st[1], st[2], st[3], c0))
             exact.append(c0 < 1e-6 * sigma2)
-        vertex_first = cands[1][4] <= cands[2][4]
-        refine = (
-            (
-                xp.logical_not(real4),
-                1,
-                tuple(xp.where(vertex_first, sub_starts[1][q], sub_starts[2][q]) for q in range(4)),
-            ),
-        )
-        for cond, j, st in refine:
-            sub2 = Subset(xp, cond)
-            if sub2.empty:
-                continue
-            res = k.levenberg_marquardt(
-                xp,
-                g,
-                sub2.take_r(ys),
-                sub2.take_r(ms),
-                sub2.take(ins),
-                tuple(sub2.take(v) for v in st),
-                w_max,
-                MAX_ITER,
-                tol,
+        vertex_first = cands4[0][4] <= cands4[1][4]
+        vertex = tuple(xp.where(vertex_first, sub_starts[1][q], sub_starts[2][q]) for q in range(4))
+        sub2 = Subset(xp, xp.logical_not(real4))
+        if not sub2.empty:
+            jobs.append(
+                (
+                    sub2.take_r(ys4),
+                    sub2.take_r(ms4),
+                    sub2.take(ins4),
+                    tuple(sub2.take(v) for v in vertex),
+                )
             )
-            cands[j] = tuple(sub2.put(a, b) for a, b in zip(cands[j], res, strict=True))
+    results = _lm_jobs(xp, g, jobs, w_max, MAX_ITER, tol)
+    if not sub5.empty:
+        res5 = results.pop(0)
+        ux, uy, uz, w, cost = (
+            sub5.put(a, b) for a, b in zip((ux, uy, uz, w, cost), res5, strict=True)
+        )
+    if not sub.empty:
+        cands = [results.pop(0), *cands4]
+        if not sub2.empty:
+            res = results.pop(0)
+            cands[1] = tuple(sub2.put(a, b) for a, b in zip(cands[1], res, strict=True))
         keys = [c[4] / sigma2 for c in cands]
         keys[1] = xp.where(exact[1] | xp.logical_not(real4), keys[1], 1e300)
         keys[2] = xp.where(exact[2], keys[2], 1e300)
