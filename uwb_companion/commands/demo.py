@@ -29,6 +29,7 @@ import numpy as np
 
 from uwb_companion.config import Config, load_config
 from uwb_companion.geometry import quaternion_to_matrix, receivers_from_config
+from uwb_companion.io.can_bus import open_bus
 from uwb_companion.model import AttitudeSample, OwnPositionSample
 from uwb_companion.pipeline import StepOutputs
 from uwb_companion.sim.autopilot import SimAutopilot
@@ -135,7 +136,7 @@ async def _simulate(
         rng=np.random.default_rng(cfg.sim.seed + 1),
         clock=swarm.clock,
     )
-    bus = can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False)
+    bus = open_bus(cfg.can)  # the daemon's own explicit constructor (no ~/.canrc merge)
     try:
         while not stop.is_set():
             now = time.monotonic_ns()
@@ -226,7 +227,8 @@ def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool)
     if clear:
         out.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
     else:
-        out.write(lines[0] + " | " + " ; ".join(x.strip() for x in lines[3:-2]) + "\n")
+        rows = " ; ".join(" ".join(x.split()) for x in lines[3:-2])
+        out.write(f"{lines[0]} | id bearing elev range±σ err° err_m true_m Hz packets: {rows}\n")
     out.flush()
 
 
