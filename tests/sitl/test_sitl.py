@@ -214,6 +214,7 @@ async def test_faults_garbage_unplug_link_loss(tmp_path: Path) -> None:
     log = daemon.log()
     assert "board lost" in log
     assert "autopilot link lost" in log
+    assert "autopilot link up" in log.split("autopilot link lost", 1)[1]  # ... and back
     files = _recordings(record_dir)
     assert files
     assert not list(record_dir.glob("*.part"))
@@ -230,6 +231,8 @@ async def test_faults_garbage_unplug_link_loss(tmp_path: Path) -> None:
     )
     assert garbage >= 100, {k: v for k, v in counters.items() if k.startswith(("board.", "can."))}
     assert int(counters.get("can.bus_lost", 0)) >= 1
+    assert int(counters.get("mavlink.link_lost", 0)) >= 1
+    assert int(counters.get("can.reopens", 0)) >= 1
 
 
 async def test_sigkill_then_replay_and_recovery(tmp_path: Path) -> None:

@@ -182,8 +182,18 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the calibration; 0 = written, 1 = refused or input error."""
-    # The layout and the offsets in use come from --config, else from the file --apply edits.
-    cfg = load_config(args.config or args.apply)
+    paths = [Path(p) for p in args.inputs]
+    for p in paths:
+        if not p.is_file():
+            raise SourceError(f"{p}: no such recording")
+    # The layout and the offsets in use come from --config, else from the file --apply edits,
+    # else from the config recorded in the first recording (as replay does).
+    if args.config or args.apply:
+        cfg = load_config(args.config or args.apply)
+    else:
+        from uwb_companion.commands.replay import resolve_config
+
+        cfg = resolve_config(paths, None)
     receivers = receivers_from_config(cfg.receivers)
     initial = offsets_from_config(cfg.receivers)
     s = receivers.shape[0]
@@ -192,10 +202,6 @@ def run(args: argparse.Namespace) -> int:
         f"config {cfg.source}: {s} receivers ({layout}), offsets in use "
         + (", ".join(f"{v:g}" for v in initial) if cfg.receivers.offsets_ticks else "none")
     )
-    paths = [Path(p) for p in args.inputs]
-    for p in paths:
-        if not p.is_file():
-            raise SourceError(f"{p}: no such recording")
     sets, source, start_ns, counters = _read_sets(
         paths, cfg.can.base_id, int(cfg.board.head_timeout_ms * 1e6)
     )
