@@ -31,8 +31,6 @@ def _cfg(tmp_path: Path, *, record: bool = True) -> Config:
 
 
 async def test_request_stop_returns_zero_and_finalises_the_recording(tmp_path: Path) -> None:
-    daemon = Daemon(_cfg(tmp_path), install_signals=False)
-
     async def stopper(stop: asyncio.Event) -> None:
         await asyncio.sleep(0.5)
         daemon.request_stop("test")
@@ -130,6 +128,18 @@ def test_cli_bad_config_exits_2_naming_file_key_value(tmp_path: Path) -> None:
     r = _cli("run", "--config", str(typo))
     assert r.returncode == 2
     assert "unknown key [can].interfce" in r.stderr
+    # errors only the links can see still stop the start with exit 2 (not a crash, exit 1,
+    # which systemd would restart forever), also under --check
+    for text, expect in (
+        ('[mavlink]\nallow_unsigned = ["HEARTBEET"]\n', "'HEARTBEET' is not a message"),
+        ('[mavlink]\nsigning_key_file = "/nonexistent/key"\n', "signing"),
+        ('[can]\ninterface = "slcan"\nchannel = "/dev/null"\nbitrate = 1234\n', "slcan rate"),
+    ):
+        bad.write_text(text)
+        for extra in ((), ("--check",)):
+            r = _cli("run", "--config", str(bad), *extra)
+            assert r.returncode == 2, (text, r.stderr[-2000:])
+            assert str(bad) in r.stderr and expect in r.stderr, r.stderr[-2000:]
 
 
 def test_cli_check_and_overrides(tmp_path: Path) -> None:
