@@ -139,7 +139,8 @@ def test_cli_bad_config_exits_2_naming_file_key_value(tmp_path: Path) -> None:
         for extra in ((), ("--check",)):
             r = _cli("run", "--config", str(bad), *extra)
             assert r.returncode == 2, (text, r.stderr[-2000:])
-            assert str(bad) in r.stderr and expect in r.stderr, r.stderr[-2000:]
+            assert str(bad) in r.stderr, r.stderr[-2000:]
+            assert expect in r.stderr, r.stderr[-2000:]
 
 
 def test_cli_check_and_overrides(tmp_path: Path) -> None:
