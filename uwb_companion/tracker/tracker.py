@@ -289,7 +289,16 @@ class Tracker:
                 out[i] = c[3]
             else:
                 todo.append(i)
-        if todo:
+        if len(todo) == 1:
+            st = states[todo[0]]
+            mix = st.mix
+            if now_ns > st.t_ns:
+                mix = mix.copy()
+                self._predict(mix, (now_ns - st.t_ns) * 1e-9)
+            trk = self._to_track(st, max(now_ns, st.t_ns), mix)
+            st.cached = (now_ns, st.version, self._own_version, trk)
+            out[todo[0]] = trk
+        elif todo:
             sts = [states[i] for i in todo]
             mixes, flat = self._predicted([st.mix for st in sts], [st.t_ns for st in sts], now_ns)
             fresh = self._to_tracks(
@@ -611,33 +620,25 @@ class Tracker:
                 self._after(rows, k, st, ok, "fused_position", changed, prune, alt)
             else:
                 bearing.append((st, k, dt_s))
-        if bearing:
+        if len(bearing) == 1:  # one track: the reference maths (fewer numpy calls)
+            st, k, dt_s = bearing[0]
+            self._predict(st.mix, dt_s)
+            y, H, valid = mx.bearing_model(st.mix, rows.own[k], rows.u_ned[k], rows.basis_ned[k])
+            ok, _ = mx.update(st.mix, y, H, rows.angle_cov_rad2[k], self._gate_d2[2], valid)
+            self._after(rows, k, st, ok, "fused_bearing", changed, prune, alt)
+        elif bearing:
             mixes = [st.mix for st, _, _ in bearing]
-            if len(bearing) == 1:  # one track: its arrays as they are, the row broadcast
-                (_, k1, dt1), m1 = bearing[0], mixes[0]
-                n1 = m1.x.shape[0]
-                counts = np.array([n1])
-                starts = np.zeros(1, dtype=np.int64)
-                seg = np.zeros(n1, dtype=np.int64)
-                x0, P0, lw0, dt = m1.x, m1.P, m1.log_w, np.full(n1, dt1)
-                own_c = np.broadcast_to(rows.own[k1], (n1, 3))
-                u_c = np.broadcast_to(rows.u_ned[k1], (n1, 3))
-                e_c = np.broadcast_to(rows.basis_ned[k1], (n1, 3, 2))
-                r_c = np.broadcast_to(rows.angle_cov_rad2[k1], (n1, 2, 2))
-            else:
-                counts = np.fromiter(
-                    (m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes)
-                )
-                starts = np.zeros(len(mixes), dtype=np.int64)
-                np.cumsum(counts[:-1], out=starts[1:])
-                seg = np.repeat(np.arange(len(mixes)), counts)
-                rep = np.repeat(np.array([k for _, k, _ in bearing], dtype=np.int64), counts)
-                x0 = np.concatenate([m.x for m in mixes])
-                P0 = np.concatenate([m.P for m in mixes])
-                lw0 = np.concatenate([m.log_w for m in mixes])
-                dt = np.repeat([dt for _, _, dt in bearing], counts)
-                own_c, u_c = rows.own[rep], rows.u_ned[rep]
-                e_c, r_c = rows.basis_ned[rep], rows.angle_cov_rad2[rep]
+            counts = np.fromiter((m.x.shape[0] for m in mixes), dtype=np.int64, count=len(mixes))
+            starts = np.zeros(len(mixes), dtype=np.int64)
+            np.cumsum(counts[:-1], out=starts[1:])
+            seg = np.repeat(np.arange(len(mixes)), counts)
+            rep = np.repeat(np.array([k for _, k, _ in bearing], dtype=np.int64), counts)
+            x0 = np.concatenate([m.x for m in mixes])
+            P0 = np.concatenate([m.P for m in mixes])
+            lw0 = np.concatenate([m.log_w for m in mixes])
+            dt = np.repeat([dt for _, _, dt in bearing], counts)
+            own_c, u_c = rows.own[rep], rows.u_ned[rep]
+            e_c, r_c = rows.basis_ned[rep], rows.angle_cov_rad2[rep]
             X, P = bank.predict(
                 x0, P0, dt, cfg.accel_noise_m_s2, cfg.altitude_std_m, cfg.altitude_correlation_s
             )
@@ -779,26 +780,93 @@ class Tracker:
 
     def _evidence_one(self, st: _TrackState, t_ns: int, mo: bank.Moments) -> float:
         """``_evidences`` of a single track (row 0 of ``mo``), in scalar arithmetic."""
+        return self._evidence(
+            st, t_ns, mo.u[0], float(mo.rng[0]), float(mo.ang_std[0]), mo.basis[0]
+        )
+
+    def _evidence(
+        self,
+        st: _TrackState,
+        t_ns: int,
+        u: Float64Array,
+        rng: float,
+        ang_std: float,
+        e: Float64Array,
+    ) -> float:
+        """``_evidences`` of one track from its direction ``u`` (basis ``e``), range and
+        angular std."""
         recent = t_ns - self._timeout_ns
         if st.last_position_ns is not None and st.last_position_ns >= recent:
             return 0.0
-        rng = float(mo.rng[0])
         best = math.inf
         if st.last_altitude_ns is not None and st.last_altitude_ns >= recent:
-            sin_el = abs(float(mo.u[0, 2]))
+            sin_el = abs(float(u[2]))
             if sin_el > 0.0 and rng > 0.0:
                 best = self._cfg.altitude_std_m / (rng * sin_el)
         if st.own_n >= 2:
             mean = st.own_sum / st.own_n
             c = st.own_sum2 / st.own_n - mean[:, None] * mean[None, :]
-            e = mo.basis[0]
             m = e.T @ c @ e
             a, b, d = float(m[0, 0]), float(m[1, 0]), float(m[1, 1])
             half = 0.5 * (a - d)
             base = math.sqrt(max(0.5 * (a + d) + math.sqrt(half * half + b * b), 0.0))
             if base > 0.0:
-                best = min(best, rng * float(mo.ang_std[0]) / base)
+                best = min(best, rng * ang_std / base)
         return best
+
+    def _estimate(
+        self, st: _TrackState, t_ns: int, mix: mx.Mixture, own: Float64Array
+    ) -> tuple[Float64Array, Float64Array, float, float, float, float]:
+        """(relative position, its covariance, range, range std, angle std, range evidence)
+        of one track with the reference maths of ``mixture`` (``_to_tracks`` for one track:
+        fewer numpy calls than the stacked path)."""
+        mean, cov = mx.moments(mix)
+        rel: Float64Array = mean[:3] - own
+        rng = float(np.linalg.norm(rel))
+        u: Float64Array = rel / rng if rng > 1e-9 else np.array([1.0, 0.0, 0.0])
+        e = mx.tangent_basis(u)
+        ang = mx.angle_moments(mix, own, u)
+        a00, a10, a11 = float(ang[0, 0]), float(ang[1, 0]), float(ang[1, 1])
+        half = 0.5 * (a00 - a11)
+        lam = 0.5 * (a00 + a11) + math.sqrt(half * half + a10 * a10)
+        ang_std = min(math.sqrt(max(lam, 0.0)), math.pi)
+        rng_std = mx.range_moments(mix, own, rng)
+        evidence = self._evidence(st, t_ns, u, rng, ang_std, e)
+        if evidence >= _EVIDENCE_FOR_WEIGHTS and mix.x.shape[0] > 1:
+            k = mix.x.shape[0]
+            prior = mx.Mixture(x=mix.x, P=mix.P, log_w=np.full(k, -math.log(k)))
+            rng = float(np.mean(np.linalg.norm(mix.x[:, :3] - own, axis=1)))
+            rng_std = mx.range_moments(prior, own, rng)
+            rel = u * rng
+            cov = rng * rng * (e @ ang @ e.T) + rng_std * rng_std * np.outer(u, u)
+        cov_ned: Float64Array = 0.5 * (cov[:3, :3] + cov[:3, :3].T)
+        return rel, cov_ned, rng, rng_std, ang_std, evidence
+
+    def _to_track(self, st: _TrackState, t_ns: int, mix: mx.Mixture) -> Track:
+        """``_to_tracks`` of one track (see ``_estimate``)."""
+        own = self._own(t_ns)
+        rel, cov_ned, rng, rng_std, ang_std, evidence = self._estimate(st, t_ns, mix, own)
+        Rb = self._attitude.matrix(t_ns)
+        pos_body: Float64Array = Rb.T @ rel
+        cov_body: Float64Array = Rb.T @ cov_ned @ Rb
+        cov_body = 0.5 * (cov_body + cov_body.T)
+        f = self._cfg.range_valid_fraction
+        return Track(
+            emitter_id=st.emitter_id,
+            host_time_ns=t_ns,
+            position_body_m=pos_body,
+            covariance_body_m2=cov_body,
+            position_ned_m=rel,
+            covariance_ned_m2=cov_ned,
+            range_m=rng,
+            range_std_m=rng_std,
+            angle_std_rad=ang_std,
+            range_valid=evidence < f and rng_std < f * rng,
+            coasting=t_ns - st.last_update_ns > self._coast_ns,
+            packets_fused=st.packets_fused,
+            receivers_used=st.receivers_used,
+            last_update_ns=st.last_update_ns,
+        )
 
     def _to_tracks(
         self, items: list[tuple[_TrackState, int, mx.Mixture]], flat: _Flat | None = None
@@ -816,6 +884,8 @@ class Tracker:
         """
         if not items:
             return []
+        if len(items) == 1:
+            return [self._to_track(*items[0])]
         ts = np.array([t for _, t, _ in items], dtype=np.int64)
         if len(items) == 1:
             uniq, inv = ts, np.zeros(1, dtype=np.int64)
@@ -897,6 +967,12 @@ class Tracker:
                 mx.prune(st.mix)
                 st.version += 1
         if not rest:
+            return
+        if len(rest) == 1:
+            st, t, own = rest[0]
+            if self._estimate(st, t, st.mix, own)[5] < _EVIDENCE_FOR_WEIGHTS:
+                mx.prune(st.mix)
+                st.version += 1
             return
         mo = bank.moments(
             [st.mix.x for st, _, _ in rest],
