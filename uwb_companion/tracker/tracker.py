@@ -2,6 +2,12 @@
 
 Pure and synchronous: time comes in as arguments (host monotonic ns), never from a clock.
 
+Cost: ``update`` fuses the rows of a call in rounds, one packet per neighbour per round, and the
+bearing updates of a round are one set of numpy operations over every track's components
+(``bank``); the result is the same as one packet per call in time order. ``tracks(now_ns)``
+computes every track's output at once and caches it per ``(now_ns, state version)``. See
+docs/tracker.md, "Cost".
+
 Inputs
     - ``push_attitude`` / ``push_position`` / ``push_altitude``: our attitude (body FRD -> local
       NED), LOCAL_POSITION_NED and altitude from the autopilot link, kept as short histories and
