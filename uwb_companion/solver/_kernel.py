@@ -3,12 +3,15 @@
 Stage: pure core, private to :mod:`uwb_companion.solver.default`.
 
 Every quantity of one packet is a Python ``float`` (the one-packet path, ~50 ns per operation)
-or an ``(N,)`` float64 array (the batched path, one numpy call per operation over N packets).
-The same function body runs on both, receiver by receiver, with the same operations in the same
-order: IEEE-754 ``+ - * /`` and ``sqrt`` are correctly rounded in Python and in numpy, so a row
+or an ``(N,)`` float64 array (the batched path, one numpy call per operation over N packets);
+per-receiver values are a list of s floats or an ``(s, N)`` array (row i = receiver i). The
+same function bodies run on both; the receiver loops have a batched twin (``_*_a``) that does,
+element by element, the same operations in the same order over the ``(s, N)`` arrays.
+IEEE-754 ``+ - * /`` and ``sqrt`` are correctly rounded in Python and in numpy, so a row
 gets bit-identical results whether it is solved alone or in any batch (the replay golden test
-relies on it, and ``tests/solver/test_batch_independence.py`` checks it). Hence the rules here:
-no transcendental functions, no numpy reductions (sums are explicit loops over receivers), no
+relies on it, and ``tests/solver/test_default.py`` and ``test_batch_paths.py`` check it).
+Hence the rules here:
+no transcendental functions, no numpy reductions (sums over receivers are sequential), no
 NaN or inf inside (missing receivers are zeros with a 0/1 mask), and no division that can be
 by zero.
 
@@ -790,22 +793,31 @@ def _jacobian_a(
     d1 = -(g.cx * e1x + g.cy * e1y + g.cz * e1z) / ss
     d2 = -(g.cx * e2x + g.cy * e2y + g.cz * e2z) / ss
     d3 = (g.cb + aa * f) / (ss * (ss + 1.0))
-    b1, b2, b3 = _rsum(np.stack((m * d1, m * d2, m * d3)), z)
+    t = np.empty((3, *d1.shape))
+    np.multiply(m, d1, out=t[0])
+    np.multiply(m, d2, out=t[1])
+    np.multiply(m, d3, out=t[2])
+    b1, b2, b3 = _rsum(t, z)
     b1, b2, b3 = b1 * inv_n, b2 * inv_n, b3 * inv_n
     return m * (d1 - b1), m * (d2 - b2), m * (d3 - b3)
 
 
 def _normal_matrix_a(j1: V, j2: V, j3: V, r: V | None) -> tuple[V, V, V, V, V, V, V, V, V]:
     z = 0.0 * j1[0]
+    t = np.empty((6 if r is None else 9, *j1.shape))
+    np.multiply(j1, j1, out=t[0])
+    np.multiply(j1, j2, out=t[1])
+    np.multiply(j1, j3, out=t[2])
+    np.multiply(j2, j2, out=t[3])
+    np.multiply(j2, j3, out=t[4])
+    np.multiply(j3, j3, out=t[5])
     if r is None:
-        h11, h12, h13, h22, h23, h33 = _rsum(
-            np.stack((j1 * j1, j1 * j2, j1 * j3, j2 * j2, j2 * j3, j3 * j3)), z
-        )
+        h11, h12, h13, h22, h23, h33 = _rsum(t, z)
         return h11, h12, h13, h22, h23, h33, z, z, z
-    h11, h12, h13, h22, h23, h33, g1, g2, g3 = _rsum(
-        np.stack((j1 * j1, j1 * j2, j1 * j3, j2 * j2, j2 * j3, j3 * j3, j1 * r, j2 * r, j3 * r)),
-        z,
-    )
+    np.multiply(j1, r, out=t[6])
+    np.multiply(j2, r, out=t[7])
+    np.multiply(j3, r, out=t[8])
+    h11, h12, h13, h22, h23, h33, g1, g2, g3 = _rsum(t, z)
     return h11, h12, h13, h22, h23, h33, g1, g2, g3
 
 
