@@ -76,11 +76,10 @@ def predict(
     xn = x.copy()
     xn[:, :3] += dt[:, None] * x[:, 3:6]
     xn[:, 6] *= phi
-    fp = P.copy()  # F P
-    fp[:, :3, :] += dt[:, None, None] * P[:, 3:6, :]
-    fp[:, 6, :] *= phi[:, None]
-    pn = fp.copy()  # (F P) Fᵀ
-    pn[:, :, :3] += dt[:, None, None] * fp[:, :, 3:6]
+    pn = P.copy()  # F P, then (F P) Fᵀ in place (the columns read are not those written)
+    pn[:, :3, :] += dt[:, None, None] * P[:, 3:6, :]
+    pn[:, 6, :] *= phi[:, None]
+    pn[:, :, :3] += dt[:, None, None] * pn[:, :, 3:6]
     pn[:, :, 6] *= phi[:, None]
     q = accel_noise_m_s2**2
     i, j = _IDX3, _IDX3 + 3
@@ -90,8 +89,9 @@ def predict(
     pn[:, j, i] += cross
     pn[:, j, j] += (q * dt)[:, None]
     pn[:, 6, 6] += bias_std_m**2 * (1.0 - phi * phi)
-    pn = 0.5 * (pn + np.swapaxes(pn, 1, 2))
-    return xn, pn
+    out = pn + np.swapaxes(pn, 1, 2)
+    out *= 0.5
+    return xn, out
 
 
 def _seg_logsumexp(v: Float64Array, starts: IntArray, seg: IntArray) -> Float64Array:
@@ -159,8 +159,7 @@ def _bearing_update(
     Si[:, 0, 0] = d * inv_det
     Si[:, 1, 1] = a * inv_det
     Si[:, 0, 1] = Si[:, 1, 0] = -b * inv_det
-    y0, y1 = y[:, 0], y[:, 1]
-    d2 = (y0 * (Si[:, 0, 0] * y0 + Si[:, 0, 1] * y1)) + (y1 * (Si[:, 1, 0] * y0 + Si[:, 1, 1] * y1))
+    d2 = np.einsum("mi,mij,mj->m", y, Si, y)
     logdet = np.log(np.where(det > 0.0, det, 1.0))
     ok = np.isfinite(d2) & (det > 0.0) & valid
     wmax = np.maximum.reduceat(log_w, starts)

@@ -107,8 +107,8 @@ class _TrackState:
     last_position_ns: int | None = None
     last_altitude_ns: int | None = None
     own_n: int = 0
-    own_sum: Float64Array = dataclasses.field(default_factory=lambda: np.zeros(3))
-    own_sum2: Float64Array = dataclasses.field(default_factory=lambda: np.zeros((3, 3)))
+    own_stats: Float64Array = dataclasses.field(default_factory=lambda: np.zeros(12))
+    """Σ own position (3) and Σ its outer product (9) at the fused packets."""
     version: int = 0
     """Bumped by every change of the state (``tracks`` caches its output per version)."""
     cached: tuple[int, int, int, Track] | None = None
@@ -121,14 +121,25 @@ class _TrackState:
         self.gated_in_row = 0
         self.last_position_ns = self.last_altitude_ns = None
         self.own_n = 0
-        self.own_sum = np.zeros(3)
-        self.own_sum2 = np.zeros((3, 3))
+        self.own_stats = np.zeros(12)
 
-    def note_own(self, own: Float64Array) -> None:
-        """Our position at a fused packet (the parallax baseline)."""
+    @property
+    def own_sum(self) -> Float64Array:  # (3,)
+        return self.own_stats[:3]
+
+    @property
+    def own_sum2(self) -> Float64Array:  # (3, 3)
+        return self.own_stats[3:].reshape(3, 3)
+
+    def note_own(self, own: Float64Array, stats: Float64Array | None = None) -> None:
+        """Our position at a fused packet (the parallax baseline); ``stats``: its
+        ``own_stats`` row (own, own ⊗ own) when the caller has it."""
         self.own_n += 1
-        self.own_sum += own
-        self.own_sum2 += own[:, None] * own[None, :]
+        if stats is None:
+            self.own_stats[:3] += own
+            self.own_stats[3:] += (own[:, None] * own[None, :]).ravel()
+        else:
+            self.own_stats += stats
 
 
 _Flat = tuple[Float64Array, Float64Array, Float64Array]
@@ -652,21 +663,32 @@ class Tracker:
                 X, P, lw0, starts, seg, own_c, u_c, e_c, r_c, self._gate_d2[2]
             )
             all_kept = np.logical_and.reduceat(keep, starts).tolist()
-            for (st, k, _), a, c, acc, whole in zip(
-                bearing, starts.tolist(), counts.tolist(), accepted.tolist(), all_kept, strict=True
+            o = rows.own[[k for _, k, _ in bearing]]
+            stats = np.empty((o.shape[0], 12))
+            stats[:, :3] = o
+            stats[:, 3:] = (o[:, :, None] * o[:, None, :]).reshape(-1, 9)
+            for i, ((st, k, _), a, c, acc, whole) in enumerate(
+                zip(
+                    bearing,
+                    starts.tolist(),
+                    counts.tolist(),
+                    accepted.tolist(),
+                    all_kept,
+                    strict=True,
+                )
             ):
                 b = a + c
                 mix = st.mix
                 if acc:
-                    kp = keep[a:b]
                     if whole:
                         mix.x, mix.P, mix.log_w = Xn[a:b], Pn[a:b], LWn[a:b]
                     else:
+                        kp = keep[a:b]
                         mix.x, mix.P = Xn[a:b][kp], Pn[a:b][kp]
                         mix.log_w = bank.renormalise(LWn[a:b][kp])
                 else:
                     mix.x, mix.P = X[a:b], P[a:b]
-                self._after(rows, k, st, acc, "fused_bearing", changed, prune, alt)
+                self._after(rows, k, st, acc, "fused_bearing", changed, prune, alt, stats[i])
         self._prune_many(prune)
         if cfg.use_altitude:
             again = [
@@ -686,6 +708,7 @@ class Tracker:
         changed: dict[int, _TrackState],
         prune: list[tuple[_TrackState, int, Float64Array]],
         alt: list[tuple[_TrackState, int]],
+        own_stats: Float64Array | None = None,
     ) -> None:
         """Bookkeeping after a packet's update of ``st`` (gated, restarted or fused)."""
         t_ns, own = rows.t_ns[k], rows.own[k]
@@ -705,7 +728,7 @@ class Tracker:
             self._counters[kind] += 1
         if rows.position_ned_m[k] is not None:
             st.last_position_ns = t_ns
-        st.note_own(own)
+        st.note_own(own, own_stats)
         prune.append((st, t_ns, own))
         st.packets_fused += 1
         st.last_update_ns = max(st.last_update_ns, t_ns)
