@@ -40,8 +40,8 @@ _MAX_SAMPLES: Final = 4096
 _MAX_POSITION_M: Final = 1e7
 """Positions and altitudes beyond this (10 000 km) are refused as nonsense."""
 _MAX_SPEED_M_S: Final = 1e4
-_MAX_CACHE: Final = 256
-"""Attitude matrices kept per asked time (cleared by every new sample)."""
+_MAX_CACHE: Final = 4096
+"""Attitude matrices / positions kept per asked time (cleared by every new sample)."""
 
 
 _SMALL: Final = 4
@@ -216,8 +216,20 @@ class AttitudeHistory:
         n = t_ns.shape[0]
         if not len(self._series):
             return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        times = t_ns.tolist()
         if n <= _SMALL:
-            return np.array([self.matrix(t) for t in t_ns.tolist()]).reshape(n, 3, 3)
+            return np.array([self.matrix(t) for t in times]).reshape(n, 3, 3)
+        cache = self._cache
+        hits = [cache.get(t) for t in times]
+        if all(h is not None for h in hits):
+            return np.array(hits)
+        out = self._matrices(t_ns)
+        if len(cache) + n > _MAX_CACHE:
+            cache.clear()
+        cache.update(zip(times, out, strict=True))
+        return out
+
+    def _matrices(self, t_ns: IntArray) -> Float64Array:
         _, vals = self._series.arrays()
         i, j, f = self._series.brackets(t_ns)
         a, b = vals[i], vals[j]
@@ -244,10 +256,11 @@ class AttitudeHistory:
 class PositionHistory:
     """Our LOCAL_POSITION_NED over time; ``None`` when empty."""
 
-    __slots__ = ("_series",)
+    __slots__ = ("_cache", "_series")
 
     def __init__(self, history_ns: int) -> None:
         self._series = _Series(history_ns)
+        self._cache: dict[int, Float64Array] = {}
 
     def __len__(self) -> int:
         return len(self._series)
@@ -264,6 +277,7 @@ class PositionHistory:
             return False
         v[3:] = np.where(np.isfinite(v[3:]) & (np.abs(v[3:]) < _MAX_SPEED_M_S), v[3:], 0.0)
         self._series.insert(s.host_time_ns, v)
+        self._cache.clear()
         return True
 
     def position(self, t_ns: int) -> Float64Array | None:  # (3,)
@@ -288,8 +302,20 @@ class PositionHistory:
         """``position`` of every time in ``t_ns`` (same rules), vectorised."""
         if not len(self._series):
             return None
-        if t_ns.shape[0] <= _SMALL:
-            return np.array([self.position(t) for t in t_ns.tolist()]).reshape(-1, 3)
+        asked = t_ns.tolist()
+        if len(asked) <= _SMALL:
+            return np.array([self.position(t) for t in asked]).reshape(-1, 3)
+        cache = self._cache
+        hits = [cache.get(t) for t in asked]
+        if all(h is not None for h in hits):
+            return np.array(hits)
+        out = self._positions(t_ns)
+        if len(cache) + len(asked) > _MAX_CACHE:
+            cache.clear()
+        cache.update(zip(asked, out, strict=True))
+        return out
+
+    def _positions(self, t_ns: IntArray) -> Float64Array:
         times, vals = self._series.arrays()
         i, j, f = self._series.brackets(t_ns)
         a, b = vals[i], vals[j]

@@ -951,9 +951,11 @@ class Tracker:
         cov_body = 0.5 * (cov_body + np.swapaxes(cov_body, 1, 2))
         f = self._cfg.range_valid_fraction
         out: list[Track] = []
+        rngs, rstds, astds = rng.tolist(), rng_std.tolist(), mo.ang_std.tolist()
+        evs = evidence.tolist()
         for i in range(n):
             st, t_ns, _ = items[i]
-            r_i, rs_i = float(rng[i]), float(rng_std[i])
+            r_i, rs_i = rngs[i], rstds[i]
             out.append(
                 Track(
                     emitter_id=st.emitter_id,
@@ -964,8 +966,8 @@ class Tracker:
                     covariance_ned_m2=cov[i],
                     range_m=r_i,
                     range_std_m=rs_i,
-                    angle_std_rad=float(mo.ang_std[i]),
-                    range_valid=bool(evidence[i] < f) and rs_i < f * r_i,
+                    angle_std_rad=astds[i],
+                    range_valid=evs[i] < f and rs_i < f * r_i,
                     coasting=t_ns - st.last_update_ns > self._coast_ns,
                     packets_fused=st.packets_fused,
                     receivers_used=st.receivers_used,
