@@ -248,3 +248,45 @@ def test_batched_update_returns_tracks_like_single_calls_full_noise() -> None:
     now = times[-1]
     for a, b in zip(one.tracks(now), batched.tracks(now), strict=True):
         _same(a, b)
+
+
+def test_history_lookups_match_scalar_ones_and_follow_new_samples() -> None:
+    from uwb_companion.tracker.history import AttitudeHistory, PositionHistory
+
+    rng = np.random.default_rng(4)
+    att, pos = AttitudeHistory(2_000_000_000), PositionHistory(2_000_000_000)
+    for k in range(40):
+        q = euler_to_quaternion(*(float(v) for v in rng.normal(0.0, 1.0, 3)))
+        att.push(AttitudeSample(host_time_ns=k * 20_000_000, q_body_to_ned=tuple(q)))
+        p = rng.normal(0.0, 1.0, 3)
+        pos.push(
+            OwnPositionSample(
+                host_time_ns=k * 20_000_000,
+                position_ned_m=(float(p[0]), float(p[1]), float(p[2])),
+                velocity_ned_m_s=(1.0, 0.0, 0.0),
+            )
+        )
+    # some beyond the newest sample (held / extrapolated), which a newer sample changes
+    ts = np.sort(rng.integers(-50_000_000, 1_000_000_000, 30))
+    before = att.matrices(ts), pos.positions(ts)
+    att.push(AttitudeSample(host_time_ns=900_000_000, q_body_to_ned=(0.0, 1.0, 0.0, 0.0)))
+    pos.push(
+        OwnPositionSample(
+            host_time_ns=900_000_000,
+            position_ned_m=(50.0, 0.0, 0.0),
+            velocity_ned_m_s=(0.0, 0.0, 0.0),
+        )
+    )
+    m, o = att.matrices(ts), pos.positions(ts)
+    assert o is not None
+    assert before[1] is not None
+    late = ts > 780_000_000
+    assert np.any(late)
+    assert not np.allclose(m[late], before[0][late])
+    assert not np.allclose(o[late], before[1][late])
+    np.testing.assert_allclose(m[~late], before[0][~late], atol=1e-12)
+    for i, t in enumerate(ts.tolist()):
+        np.testing.assert_allclose(m[i], quaternion_to_matrix(att.quaternion(t)), atol=1e-12)
+        p1 = pos.position(t)
+        assert p1 is not None
+        np.testing.assert_allclose(o[i], p1, atol=1e-12)
