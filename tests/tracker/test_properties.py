@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from uwb_companion.config import TrackerConfig
@@ -117,6 +117,14 @@ def _not_ok(sol: Solutions) -> Solutions:
     st.lists(st.integers(1, 400_000_000), min_size=2, max_size=6),
     st.integers(0, 2**32 - 1),
 )
+# found by hypothesis in a review run: the angular std shrank by 1.3e-6 (relative) over 322 ns
+@example(
+    points=[(0.0, 97.0, 0.0)] + [(0.0, 0.0, 0.0)] * 4,
+    ang=0.03125,
+    valid=True,
+    gaps_ns=[1, 322],
+    seed=0,
+)
 def test_uncertainty_grows_without_updates(
     points: list[tuple[float, float, float]],
     ang: float,
@@ -143,7 +151,10 @@ def test_uncertainty_grows_without_updates(
             # spread between range components can shrink a little as their velocities move
             # them together.)
             assert _logdet(tr.covariance_ned_m2) >= _logdet(prev.covariance_ned_m2) - 1e-6
-            assert tr.angle_std_rad >= prev.angle_std_rad * (1 - 1e-6)
+            # The angular std is a cross-range std over the range: when the predicted range
+            # grows (a component's velocity carries it outward) the angle may shrink while the
+            # cross-range std in metres does not (hypothesis found one such case, pinned above).
+            assert tr.angle_std_rad * tr.range_m >= prev.angle_std_rad * prev.range_m * (1 - 1e-6)
         prev = tr
 
 
