@@ -249,12 +249,12 @@ def _dask_client(address: str | None, workers: int) -> tuple[Any, Any]:
             "--cluster needs dask.distributed: pip install 'uwb-companion[cluster]'"
         ) from exc
     if address == "local":
-        cluster = LocalCluster(  # type: ignore[no-untyped-call]
+        cluster = LocalCluster(  # type: ignore[no-untyped-call,unused-ignore]  # typed only with dask installed
             n_workers=workers, threads_per_worker=1, processes=True
         )
-        return Client(cluster), cluster  # type: ignore[no-untyped-call]
+        return Client(cluster), cluster  # type: ignore[no-untyped-call,unused-ignore]  # typed only with dask installed
     try:
-        return Client(address, timeout="10s"), None  # type: ignore[no-untyped-call]
+        return Client(address, timeout="10s"), None  # type: ignore[no-untyped-call,unused-ignore]  # typed only with dask installed
     except OSError as exc:
         raise ConfigError(f"--cluster {address}: cannot reach the Dask scheduler: {exc}") from exc
 

@@ -908,7 +908,7 @@ def run_jobs(
 
         futures = client.map(run_job, list(jobs), root_seed=root_seed, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
-        for fut in as_completed(futures):  # type: ignore[no-untyped-call]
+        for fut in as_completed(futures):  # type: ignore[no-untyped-call,unused-ignore]  # typed only with dask installed
             i = index[fut.key]
             results[i] = fut.result()
             if progress is not None:
