@@ -183,3 +183,54 @@ def test_demo_runs_and_prints_the_next_commands(tmp_path: Path) -> None:
     assert " inspect " in r.stdout
     assert " replay " in r.stdout
     assert list(tmp_path.glob("*.mcap"))
+
+
+async def test_beacon_config_at_start_and_protocol_mismatch_is_a_clear_error(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import can
+    from can.interfaces.virtual import VirtualBus
+
+    from uwb_companion.board import codec
+    from uwb_companion.model import BoardInfo
+
+    base = _cfg(tmp_path, record=False)
+    cfg = dataclasses.replace(
+        base,
+        board=dataclasses.replace(
+            base.board, send_beacon_config=True, beacon_interval_ms=250, own_id=0x1234
+        ),
+    )
+    board = VirtualBus(channel=cfg.can.channel)
+    got: list[can.Message] = []
+
+    async def board_side(stop: asyncio.Event) -> None:
+        # the board answers nothing but a BOARD_INFO of another protocol version
+        info = codec.encode_board_info(
+            BoardInfo(
+                host_time_ns=0, protocol_version=2, receiver_count=5, firmware=(2, 0, 0), own_id=1
+            )
+        )
+        board.send(
+            can.Message(
+                arbitration_id=cfg.can.base_id + codec.BOARD_INFO_OFFSET,
+                data=info,
+                is_extended_id=False,
+            )
+        )
+        for _ in range(40):
+            msg = await asyncio.to_thread(board.recv, 0.05)
+            if msg is not None:
+                got.append(msg)
+        daemon.request_stop("test")
+
+    daemon = Daemon(cfg, install_signals=False, extra_tasks=(board_side,))
+    try:
+        assert await asyncio.wait_for(daemon.run(), 15.0) == 0
+    finally:
+        board.shutdown()
+    beacons = [m for m in got if m.arbitration_id == cfg.can.base_id + codec.BEACON_CONFIG_OFFSET]
+    assert len(beacons) == 1
+    decoded = codec.decode_beacon_config(bytes(beacons[0].data))
+    assert (decoded.interval_ms, decoded.own_id) == (250, 0x1234)
+    assert any("speaks protocol version 2" in r.getMessage() for r in caplog.records)
