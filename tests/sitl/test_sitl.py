@@ -296,10 +296,22 @@ async def test_overload_5000_packets_per_second(tmp_path: Path) -> None:
         async with MockAutopilot(link_port=port) as mock:
             await wait_for(lambda: len(_ids_seen(mock)) >= 15, 30.0, "outputs under load")
             ps = psutil.Process(daemon.pid)
+            t_load = mock.boot_ms()
             for _ in range(10):
                 await asyncio.sleep(1.0)
                 assert daemon.popen.poll() is None, daemon.log()[-3000:]
                 rss_mb.append(ps.memory_info().rss / 2**20)
+            # Under overload the autopilot still gets its proximity data: never 500 ms without
+            # a message (ArduPilot's "PRX1: No Data"), and every neighbour keeps being sent.
+            stamps = [r.boot_ms for r in mock.of("OBSTACLE_DISTANCE_3D") if r.boot_ms >= t_load]
+            gaps = np.diff(stamps) if len(stamps) > 1 else np.array([10_000])
+            assert int(gaps.max()) < 500, int(gaps.max())
+            per_id = [
+                sum(1 for f in _obstacles(mock, t_load) if int(f["obstacle_id"]) == i)
+                for i in _ids_seen(mock, t_load)
+            ]
+            assert len(per_id) >= 15
+            assert min(per_id) >= 20, per_id  # >= 2 Hz each over 10 s (20 Hz configured)
         code, took = await _stop(daemon)
         assert code == 0, daemon.log()[-3000:]
         assert took < 5.0
