@@ -53,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-table", action="store_true", help="no live table (a line per second instead)"
     )
+    parser.add_argument(
+        "--no-altitude",
+        action="store_true",
+        help="do not give the tracker the neighbours' altitudes (then ranges stay unobservable)",
+    )
 
 
 def demo_config(base: Config, args: argparse.Namespace, autopilot_port: int) -> Config:
@@ -163,6 +168,29 @@ async def _simulate(
         bus.shutdown()
 
 
+_ALTITUDE_BASE_M = 100.0  # the simulated autopilot's AMSL origin (SimAutopilot's default)
+
+
+def _with_known_altitudes(cfg: Config, swarm: Swarm) -> Config:
+    """Give the tracker the altitudes of the neighbours that keep theirs (static, hover,
+    circle), as ``[tracker].neighbour_altitude_m`` would on a real swarm (e.g. each drone
+    holding an assigned altitude); with our own ALTITUDE from the autopilot, the altitude
+    difference makes their range observable (docs/tracker.md)."""
+    own_down = swarm.own_position(0).position_ned_m[2]
+    rel = swarm.neighbour_positions_ned(0)
+    known = {
+        str(nid): _ALTITUDE_BASE_M - (own_down + float(rel[nid][2]))
+        for nid, motion in swarm.motions.items()
+        if motion in ("static", "hover", "circle")
+    }
+    tracker = dataclasses.replace(
+        cfg.tracker,
+        use_altitude=True,
+        neighbour_altitude_m={**cfg.tracker.neighbour_altitude_m, **known},
+    )
+    return dataclasses.replace(cfg, tracker=tracker)
+
+
 def _on_host_clock(p: SimPacket, t0_ns: int) -> SimPacket:
     host_ns = p.time_ns + t0_ns
     return dataclasses.replace(
@@ -252,6 +280,8 @@ async def _demo(args: argparse.Namespace) -> int:
     cfg = demo_config(base, args, autopilot.port)
     receivers = receivers_from_config(cfg.receivers)
     swarm = Swarm(cfg.sim, receivers, rng=np.random.default_rng(cfg.sim.seed))
+    if not args.no_altitude:
+        cfg = _with_known_altitudes(cfg, swarm)
     truth = DemoTruth(swarm, time.monotonic_ns())
     swarm_box.append(truth)
     tty = sys.stdout.isatty() and not args.no_table

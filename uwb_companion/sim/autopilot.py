@@ -4,7 +4,8 @@ Shell (asyncio). It plays the ArduPilot side of the link with our generated dial
 codec:
 
 - HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, sysid 1, compid 1);
-- ATTITUDE_QUATERNION and LOCAL_POSITION_NED from the simulated own drone, at the rates asked
+- ATTITUDE_QUATERNION, LOCAL_POSITION_NED and ALTITUDE (AMSL = ``altitude_base_m`` − down)
+  from the simulated own drone, at the rates asked
   with MAV_CMD_SET_MESSAGE_INTERVAL (nothing streams until asked, as on a real autopilot with
   SRx rates at 0), answered with COMMAND_ACK;
 - TIMESYNC replies (tc1 = our boot time in ns);
@@ -35,6 +36,7 @@ _logger = logging.getLogger(__name__)
 _MSG_ATTITUDE_QUATERNION = 31
 _MSG_LOCAL_POSITION_NED = 32
 _MSG_ATTITUDE = 30
+_MSG_ALTITUDE = 141
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -68,9 +70,11 @@ class SimAutopilot:
         host: str = "127.0.0.1",
         port: int = 0,
         system_id: int = 1,
+        altitude_base_m: float = 100.0,
     ) -> None:
         self._attitude = attitude
         self._position = position
+        self._altitude_base_m = altitude_base_m
         self._host = host
         self._port = port
         self._mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=1)
@@ -143,7 +147,7 @@ class SimAutopilot:
         """Stream until ``stop`` is set."""
         if self._transport is None:
             await self.start()
-        next_hb = next_att = next_pos = 0
+        next_hb = next_att = next_pos = next_alt = 0
         try:
             while not stop.is_set():
                 now_ns = time.monotonic_ns()
@@ -166,6 +170,16 @@ class SimAutopilot:
                     self._send(
                         self._mav.local_position_ned_encode(
                             self._boot_ms(now_ns), *p.position_ned_m, *p.velocity_ned_m_s
+                        )
+                    )
+                alt_us = self._intervals_us.get(_MSG_ALTITUDE, 0)
+                if alt_us > 0 and now_ns >= next_alt:
+                    next_alt = now_ns + alt_us * 1000
+                    z = self._position(now_ns).position_ned_m[2]
+                    amsl = self._altitude_base_m - z
+                    self._send(
+                        self._mav.altitude_encode(
+                            (now_ns - self._boot_ns) // 1000, amsl, amsl, -z, -z, float("nan"), -1.0
                         )
                     )
                 with contextlib.suppress(TimeoutError):
