@@ -303,15 +303,67 @@ def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int
         return got, due, ratio
 
 
+def bench_per_packet(n_steps: int = 2000) -> None:
+    """CPU microseconds per recorded UWB packet: caller (``record_step``) + writer (encode,
+    chunk, compress), on the daemon mix (per packet a CAN frame, arrival set, solution and a
+    ``/mavlink/tx`` packet; 5 tracks per step of 10 packets)."""
+    rng = np.random.default_rng(0)
+    steps = []
+    for k in range(n_steps):
+        s = fakes.step(k, k * 1_000_000, rng, packets=PACKETS_PER_STEP)
+        trk = [fakes.track(0x100 + e, k * 1_000_000 + e) for e in range(5)]
+        steps.append(dataclasses.replace(s, tracks=trk))
+    mav = bytes(range(40))
+    packets = n_steps * PACKETS_PER_STEP
+    with tempfile.TemporaryDirectory() as d:
+        # writer side: the writer thread's work, synchronously, on this thread's CPU clock
+        writer_us = []
+        for _ in range(3):
+            f = open_recording(Path(d) / "pp.mcap", {}, _cfg(Path(d)))
+            t0 = time.thread_time()
+            for k, s in enumerate(steps):
+                f.write_step(s, k * 1_000_000)
+                for j in range(PACKETS_PER_STEP):
+                    f.write_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", k * 1_000_000 + j)
+                if k % 500 == 499:
+                    f.flush(fsync=False)
+            f.finish(fsync=False)
+            writer_us.append((time.thread_time() - t0) / packets * 1e6)
+        # caller side: record_step + record_mavlink on the control thread
+        caller_us = []
+        for _ in range(3):
+            rec = Recorder(_cfg(Path(d), fsync=False), {}, switch_interval_s=None)
+            rec.start()
+            t0 = time.thread_time()
+            for k, s in enumerate(steps):
+                rec.record_step(s, k * 1_000_000)
+                for j in range(PACKETS_PER_STEP):
+                    rec.record_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", k * 1_000_000 + j)
+            caller_us.append((time.thread_time() - t0) / packets * 1e6)
+            rec.close()
+    w, c = statistics.median(writer_us), statistics.median(caller_us)
+    print(
+        f"per packet (median of 3, {packets:,} packets): writer {w:.1f} us CPU,"
+        f" caller {c:.2f} us CPU, total {w + c:.1f} us"
+        f" -> {(w + c) * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short runs")
+    ap.add_argument(
+        "--only", choices=["per-packet"], help="run one benchmark only (per-packet CPU cost)"
+    )
     ap.add_argument("--sigkill-child", nargs=2, metavar=("DIR", "RATE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.sigkill_child:
         sigkill_child(args.sigkill_child[0], float(args.sigkill_child[1]))
         return
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    if args.only == "per-packet":
+        bench_per_packet()
+        return
     dur = 3.0 if args.quick else 10.0
     bench_throughput(dur)
     bench_paced_and_stall(dur)

@@ -140,3 +140,48 @@ def test_scene_matches_the_foxglove_sdk_schema() -> None:
         ]
     )
     assert len(fg.encode()) > 0
+
+
+_floats_any = st.floats(allow_nan=True, allow_infinity=True, width=64) | st.sampled_from(
+    [0.0, -0.0, 5e-324, 1e308, float("nan"), float("inf"), float("-inf")]
+)
+
+
+@given(frames)
+def test_batched_can_encoder_matches_encode_can(frame: RawCanFrame) -> None:
+    assert sc.encode_can_frames([frame, frame]) == [(frame.host_time_ns, sc.encode_can(frame))] * 2
+
+
+@given(st.lists(_floats_any, min_size=33, max_size=33), st.integers(1, 6))
+def test_batched_json_encoders_match_the_row_encoders(vals: list[float], n: int) -> None:
+    """encode_solutions / encode_tracks / encode_arrivals write exactly the bytes of
+    encode_json on the dict builders (the golden replay tests rely on the bytes)."""
+    rng = np.random.default_rng(n)
+    s = fakes.step(3, 1000, rng, packets=n)
+    sol = s.solutions
+    assert sol is not None
+    v = np.array(vals)
+    sol = dataclasses.replace(
+        sol,
+        position_m=np.resize(v[:3], (n, 3)),
+        covariance_m2=np.resize(v[3:12], (n, 3, 3)),
+        direction=np.resize(v[12:15], (n, 3))[:, ::-1],  # a strided view
+        range_m=np.resize(v[15:16], n),
+        residual_s=np.resize(v[16:17], n),
+    )
+    rows = sc.solution_rows(s.solved_sets, sol)
+    assert sc.encode_solutions(s.solved_sets, sol) == [
+        (r["host_time_ns"], sc.encode_json(r)) for r in rows
+    ]
+    trk = dataclasses.replace(
+        s.tracks[0],
+        position_body_m=v[17:20],
+        covariance_body_m2=v[20:29].reshape(3, 3),
+        position_ned_m=tuple(v[29:32].tolist()),  # type: ignore[arg-type]
+        covariance_ned_m2=v[20:29].reshape(3, 3).T,  # not C-contiguous
+        range_m=float(v[32]),
+    )
+    assert sc.encode_tracks([trk]) == [(trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)))]
+    assert sc.encode_arrivals(s.arrival_sets) == [
+        (a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a))) for a in s.arrival_sets
+    ]

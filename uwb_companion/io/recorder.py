@@ -163,7 +163,7 @@ class McapChunkWriter:
         if self._compression == "zstd":
             import zstandard
 
-            self._zstd = zstandard.ZstdCompressor(level=3)
+            self._zstd = zstandard.ZstdCompressor(level=1)
         elif self._compression == "lz4":
             import lz4.frame  # type: ignore[import-untyped]
 
@@ -233,6 +233,51 @@ class McapChunkWriter:
         self._counts[channel_id] += 1
         if len(buf) >= self._chunk_size:
             self.flush_chunk()
+
+    def add_messages(
+        self,
+        channel_id: int,
+        messages: Sequence[tuple[int, bytes]],
+        publish_time: int,
+        sequence: int,
+    ) -> None:
+        """Several ``(log_time, data)`` messages of one channel, sequences ``sequence, +1, ...``.
+
+        The same records as ``add_message`` called once per message (chunks close at the same
+        places), without the per-message call and bookkeeping overhead.
+        """
+        if not messages:
+            return
+        pack = _MSG_RECORD.pack
+        limit = self._chunk_size
+        buf = self._buf
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = []
+        append = idx.append
+        start, end = self._chunk_start, self._chunk_end
+        for log_time, data in messages:
+            if not buf:
+                start = end = log_time
+            elif log_time < start:
+                start = log_time
+            elif log_time > end:
+                end = log_time
+            append(log_time)
+            append(len(buf))
+            buf += pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
+            buf += data
+            sequence += 1
+            if len(buf) >= limit:
+                self._chunk_start, self._chunk_end = start, end
+                self.flush_chunk()
+                buf = self._buf
+                idx = self._index[channel_id] = []
+                append = idx.append
+        self._chunk_start, self._chunk_end = start, end
+        if not idx:
+            del self._index[channel_id]
+        self._counts[channel_id] += len(messages)
 
     def flush_chunk(self) -> None:
         """Close the open chunk (if any) and write it with its message indexes."""
@@ -391,27 +436,51 @@ class RecordingFile:
         self.writer.add_message(cid, log_time_ns, data, publish_time_ns, seq)
         self.messages += 1
 
+    def add_batch(
+        self, topic: str, messages: Sequence[tuple[int, bytes]], publish_time_ns: int
+    ) -> None:
+        """Already-encoded ``(log_time_ns, data)`` messages of one topic, in order."""
+        if not messages:
+            return
+        cid = self.channels[topic]
+        seq = self.sequence[cid]
+        self.sequence[cid] = seq + len(messages)
+        self.writer.add_messages(cid, messages, publish_time_ns, seq)
+        self.messages += len(messages)
+
     def write_step(self, out: sc.StepLike, now_ns: int) -> int:
-        """Every product of one pipeline step; returns the message count."""
-        add = self.add
+        """Every product of one pipeline step; returns the message count.
+
+        One batch per topic (frames, board events, arrival sets, solutions, tracks: the
+        order of the records in the file is the same as one ``add`` per message)."""
+        batch = self.add_batch
         n = 0
-        for fr in out.frames:
-            add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
-            n += 1
-        for ev in out.board_events:
-            t = int(getattr(ev, "host_time_ns", now_ns))
-            add(sc.TOPIC_BOARD, t, sc.encode_json(sc.board_event_to_dict(ev)), now_ns)
-            n += 1
-        for a in out.arrival_sets:
-            add(sc.TOPIC_ARRIVALS, a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a)), now_ns)
-            n += 1
+        if out.frames:
+            msgs = sc.encode_can_frames(out.frames)
+            batch(sc.TOPIC_CAN, msgs, now_ns)
+            n += len(msgs)
+        if out.board_events:
+            msgs = [
+                (
+                    int(getattr(ev, "host_time_ns", now_ns)),
+                    sc.encode_json(sc.board_event_to_dict(ev)),
+                )
+                for ev in out.board_events
+            ]
+            batch(sc.TOPIC_BOARD, msgs, now_ns)
+            n += len(msgs)
+        if out.arrival_sets:
+            msgs = sc.encode_arrivals(out.arrival_sets)
+            batch(sc.TOPIC_ARRIVALS, msgs, now_ns)
+            n += len(msgs)
         if out.solutions is not None:
-            for row in sc.solution_rows(out.solved_sets, out.solutions):
-                add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
-                n += 1
-        for trk in out.tracks:
-            add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)), now_ns)
-            n += 1
+            msgs = sc.encode_solutions(out.solved_sets, out.solutions)
+            batch(sc.TOPIC_SOLUTIONS, msgs, now_ns)
+            n += len(msgs)
+        if out.tracks:
+            msgs = sc.encode_tracks(out.tracks)
+            batch(sc.TOPIC_TRACKS, msgs, now_ns)
+            n += len(msgs)
         return n
 
     def write_frames(self, frames: Sequence[Any], now_ns: int) -> int:

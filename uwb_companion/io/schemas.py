@@ -56,9 +56,13 @@ __all__ = [
     "decode_can",
     "decode_mavlink",
     "decode_message",
+    "encode_arrivals",
     "encode_can",
+    "encode_can_frames",
     "encode_json",
     "encode_mavlink",
+    "encode_solutions",
+    "encode_tracks",
     "plain",
     "scene_update",
     "solution_rows",
@@ -303,6 +307,143 @@ def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, 
             "covariance_m2": cov[i],
         }
         for i in range(n)
+    ]
+
+
+def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
+    """``(host_time_ns, encode_can(frame))`` of each frame (the same bytes, less overhead)."""
+    pack = _CAN_HEAD.pack
+    return [
+        (
+            fr.host_time_ns,
+            pack(
+                fr.arbitration_id,
+                (FLAG_FD if fr.is_fd else 0)
+                | (FLAG_EXTENDED if fr.is_extended_id else 0)
+                | (FLAG_ERROR if fr.is_error_frame else 0)
+                | (FLAG_REMOTE if fr.is_remote_frame else 0)
+                | (FLAG_BRS if fr.bitrate_switch else 0),
+                len(fr.data),
+            )
+            + fr.data,
+        )
+        for fr in frames
+    ]
+
+
+def encode_arrivals(sets: Sequence[ArrivalSet]) -> list[tuple[int, bytes]]:
+    """``(host_time_ns, encode_json(arrival_to_dict(a)))`` of each arrival set."""
+    dumps = orjson.dumps
+    opt = _JSON_OPTIONS
+    return [
+        (
+            a.host_time_ns,
+            dumps(
+                {
+                    "emitter_id": a.emitter_id,
+                    "seq": a.seq,
+                    "host_time_ns": a.host_time_ns,
+                    "rx_mask": a.rx_mask,
+                    "unhealthy_mask": a.unhealthy_mask,
+                    "ticks": a.ticks,
+                    "rx_power_dbm": a.rx_power_dbm,
+                    "fp_power_dbm": a.fp_power_dbm,
+                    "board_seq": a.board_seq,
+                },
+                option=opt,
+            ),
+        )
+        for a in sets
+    ]
+
+
+def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[int, bytes]]:
+    """``(host_time_ns, encode_json(row))`` of each row of :func:`solution_rows`.
+
+    Byte-identical to encoding those rows: each field is converted to Python lists and scalars
+    once per batch (``tolist``), and orjson writes a Python float exactly as it writes the
+    same numpy float64 (shortest round-trip form, non-finite -> ``null``)."""
+    n = min(len(sets), len(sol))
+    if n == 0:
+        return []
+    f64 = np.float64
+    pos = np.asarray(sol.position_m[:n], dtype=f64).tolist()
+    cov = np.asarray(sol.covariance_m2[:n], dtype=f64).tolist()
+    direction = np.asarray(sol.direction[:n], dtype=f64).tolist()
+    rng = sol.range_m[:n].tolist()
+    rstd = sol.range_std_m[:n].tolist()
+    astd = sol.angle_std_rad[:n].tolist()
+    resid = sol.residual_s[:n].tolist()
+    rvalid = sol.range_valid[:n].tolist()
+    ok = sol.ok[:n].tolist()
+    used = sol.receivers_used[:n].tolist()
+    dumps = orjson.dumps
+    opt = _JSON_OPTIONS
+    out = []
+    for i in range(n):
+        a = sets[i]
+        t = a.host_time_ns
+        out.append(
+            (
+                t,
+                dumps(
+                    {
+                        "emitter_id": a.emitter_id,
+                        "seq": a.seq,
+                        "host_time_ns": t,
+                        "ok": ok[i],
+                        "position_m": pos[i],
+                        "direction": direction[i],
+                        "range_m": rng[i],
+                        "range_std_m": rstd[i],
+                        "range_valid": rvalid[i],
+                        "angle_std_rad": astd[i],
+                        "residual_s": resid[i],
+                        "receivers_used": used[i],
+                        "covariance_m2": cov[i],
+                    },
+                    option=opt,
+                ),
+            )
+        )
+    return out
+
+
+def _lst(a: Any) -> Any:
+    """Array-like of floats -> (nested) lists of Python floats (``tolist``)."""
+    if type(a) is np.ndarray and a.dtype.char == "d":  # float64, any byte order
+        return a.tolist()
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def encode_tracks(tracks: Sequence[Track]) -> list[tuple[int, bytes]]:
+    """``(host_time_ns, encode_json(track_to_dict(t)))`` of each track (arrays as lists)."""
+    dumps = orjson.dumps
+    opt = _JSON_OPTIONS
+    return [
+        (
+            t.host_time_ns,
+            dumps(
+                {
+                    "emitter_id": t.emitter_id,
+                    "host_time_ns": t.host_time_ns,
+                    "position_body_m": _lst(t.position_body_m),
+                    "covariance_body_m2": _lst(t.covariance_body_m2),
+                    "position_ned_m": _lst(t.position_ned_m),
+                    "covariance_ned_m2": _lst(t.covariance_ned_m2),
+                    "range_m": float(t.range_m),
+                    "range_std_m": float(t.range_std_m),
+                    "angle_std_rad": float(t.angle_std_rad),
+                    "range_valid": bool(t.range_valid),
+                    "coasting": bool(t.coasting),
+                    "packets_fused": int(t.packets_fused),
+                    "receivers_used": int(t.receivers_used),
+                    "last_update_ns": int(t.last_update_ns),
+                },
+                option=opt,
+            ),
+        )
+        for t in tracks
     ]
 
 
