@@ -202,7 +202,8 @@ def bench_reader(n: int, repeats: int) -> None:
     )
 
 
-async def _slcan_fast(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> float:
+async def _slcan_fast(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> tuple[float, float]:
+    """(frames/s, CPU µs per frame of the reader thread + the loop, the pty writer left out)."""
     cfg = CanConfig(interface="slcan", channel=peer.path, fd=True)
     async with CanReader(cfg) as reader:
         while True:
@@ -210,11 +211,16 @@ async def _slcan_fast(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> 
                 break
             await asyncio.sleep(0.005)
 
+        writer_cpu_s = [0.0]
+
         def write() -> None:
+            c0 = time.thread_time()
             for i in range(0, n, 500):
                 peer.write_frames(frames[i : i + 500])
+            writer_cpu_s[0] = time.thread_time() - c0
 
         t0 = time.perf_counter()
+        cpu0 = time.process_time()
         th = threading.Thread(target=write)
         th.start()
         got = 0
@@ -222,8 +228,9 @@ async def _slcan_fast(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> 
             while got < n:
                 got += len(await reader.get_batch())
         dt = time.perf_counter() - t0
+        cpu = time.process_time() - cpu0
         th.join()
-    return n / dt
+    return n / dt, (cpu - writer_cpu_s[0]) / n * 1e6
 
 
 def _slcan_stock(n: int, peer: SlcanPtyPeer, frames: list[RawCanFrame]) -> float:
@@ -256,12 +263,16 @@ def bench_slcan(n: int, n_stock: int, repeats: int) -> None:
     frames = _fd_frames(_sets(max(n, n_stock)))
     with TemporaryDirectory() as tmp:
         rates = []
+        cpus = []
         for _ in range(repeats):
             with SlcanPtyPeer(link_path=Path(tmp) / "tty", write_timeout_s=10.0) as peer:
-                rates.append(asyncio.run(_slcan_fast(n, peer, frames)))
+                rate, cpu_us = asyncio.run(_slcan_fast(n, peer, frames))
+            rates.append(rate)
+            cpus.append(cpu_us)
         print(
             f"slcan pty FastSlcanBus  : {statistics.median(rates):10,.0f} FD frames/s "
-            "(target >= 5,000)"
+            f"(target >= 5,000), {statistics.median(cpus):.1f} CPU µs/frame "
+            "(reader thread + event loop: process_time less the writer's thread_time)"
         )
         with SlcanPtyPeer(link_path=Path(tmp) / "tty", write_timeout_s=30.0) as peer:
             stock = _slcan_stock(n_stock, peer, frames)

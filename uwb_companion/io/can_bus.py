@@ -23,9 +23,11 @@ Why not ``can.Bus(...)`` + ``Notifier`` (pitfalls measured in ``notes/findings.m
 from __future__ import annotations
 
 import asyncio
+import binascii
 import collections
 import contextlib
 import logging
+import os
 import select
 import threading
 import time
@@ -52,6 +54,19 @@ __all__ = [
 _logger = logging.getLogger(__name__)
 
 _FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+# slcan line kinds: first byte -> (extended, fd, remote, bitrate switch, id digits, max id)
+_SLCAN_KINDS: Final[dict[int, tuple[bool, bool, bool, bool, int, int]]] = {
+    ord("t"): (False, False, False, False, 3, 0x7FF),
+    ord("T"): (True, False, False, False, 8, 0x1FFFFFFF),
+    ord("r"): (False, False, True, False, 3, 0x7FF),
+    ord("R"): (True, False, True, False, 8, 0x1FFFFFFF),
+    ord("d"): (False, True, False, False, 3, 0x7FF),
+    ord("D"): (True, True, False, False, 8, 0x1FFFFFFF),
+    ord("b"): (False, True, False, True, 3, 0x7FF),
+    ord("B"): (True, True, False, True, 8, 0x1FFFFFFF),
+}
+_HEX_DIGITS: Final = {ord(c): int(c, 16) for c in "0123456789abcdefABCDEF"}
+_READ_BYTES: Final = 65536
 # SocketCAN error frames: the error class is in arbitration_id (linux/can/error.h)
 _CAN_ERR_CRTL: Final = 0x004
 _CAN_ERR_BUSOFF: Final = 0x040
@@ -113,6 +128,7 @@ class FastSlcanBus(slcanBus):
         self.bad_lines = 0
         self._lines: collections.deque[bytes] = collections.deque()
         self._rxbuf = bytearray()
+        self._fill_time_ns = 0
         self._defer_open = True  # the stock __init__ sends "O" before any rate: skip that one
         super().__init__(
             channel,
@@ -130,41 +146,111 @@ class FastSlcanBus(slcanBus):
             self._can_protocol = can.CanProtocol.CAN_FD
 
     def _fill(self, timeout: float | None) -> None:
-        """Read what is waiting (waiting up to ``timeout`` for the first byte) into lines."""
+        """Read what is waiting (waiting up to ``timeout`` for the first byte) into lines.
+
+        One ``os.read`` of up to 64 KiB per wake-up on a real fd (pyserial opens it
+        non-blocking); ports without an fd (``socket://`` URLs…) go through pyserial. Lines are
+        stored without their ``\r``; a line ended by a bell (``\a``, a NACK) keeps the bell.
+        :attr:`_fill_time_ns` is the host time of the read that completed the lines: every
+        line of one read shares it.
+        """
         port = self.serialPortOrig
+        fd = getattr(port, "fd", None)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             with can.exceptions.error_check("Could not read from serial device"):
-                waiting = port.in_waiting
-                if waiting:
-                    chunk = port.read(waiting)
-                else:
-                    left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                    wait_s = 0.05 if left is None else min(left, 0.05)  # recv(0): no wait
-                    ready, _, _ = select.select([port.fileno()], [], [], wait_s)
-                    # readable with nothing waiting = hang-up: pyserial's read raises then
-                    chunk = port.read(max(1, port.in_waiting)) if ready else b""
+                chunk = self._read_chunk(port, fd, deadline)
             if chunk:
                 buf = self._rxbuf
                 buf += chunk
-                if b"\r" in chunk or b"\a" in chunk:
-                    start = 0
-                    for i, byte in enumerate(buf):
-                        if byte in (13, 7):
-                            self._lines.append(bytes(buf[start : i + 1]))
-                            start = i + 1
-                    del buf[:start]
+                if 13 in chunk or 7 in chunk:
+                    self._fill_time_ns = time.monotonic_ns()
+                    if 7 in buf:
+                        self._split_with_bells(buf)
+                    else:
+                        parts = bytes(buf).split(b"\r")
+                        rest = parts.pop()
+                        self._lines.extend(parts)
+                        buf[:] = rest
                     return
             if deadline is not None and time.monotonic() >= deadline:
                 return
+
+    @staticmethod
+    def _read_chunk(port: Any, fd: int | None, deadline: float | None) -> bytes:
+        if isinstance(fd, int):
+            # a raw tty (VMIN = VTIME = 0) returns b"" when nothing waits: not an EOF
+            with contextlib.suppress(BlockingIOError):
+                chunk = os.read(fd, _READ_BYTES)
+                if chunk:
+                    return chunk
+        elif port.in_waiting:
+            return bytes(port.read(port.in_waiting))
+        left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+        wait_s = 0.05 if left is None else min(left, 0.05)  # recv(0): no wait
+        ready, _, _ = select.select([port.fileno()], [], [], wait_s)
+        if not ready:
+            return b""
+        if isinstance(fd, int):
+            try:
+                chunk = os.read(fd, _READ_BYTES)
+            except BlockingIOError:
+                return b""
+            if not chunk:  # readable with nothing to read: the other end hung up
+                raise can.CanOperationError("serial device reports readiness but no data")
+            return chunk
+        # readable with nothing waiting = hang-up: pyserial's read raises then
+        return bytes(port.read(max(1, port.in_waiting)))
+
+    def _split_with_bells(self, buf: bytearray) -> None:
+        start = 0
+        for i, byte in enumerate(buf):
+            if byte == 13:
+                self._lines.append(bytes(buf[start:i]))
+                start = i + 1
+            elif byte == 7:
+                self._lines.append(bytes(buf[start : i + 1]))
+                start = i + 1
+        del buf[:start]
 
     def _read(self, timeout: float | None) -> str | None:
         # used by get_version() / get_serial_number(): same buffering as _recv_internal
         if not self._lines:
             self._fill(timeout)
         if self._lines:
-            return self._lines.popleft().decode("ascii", errors="replace")
+            line = self._lines.popleft()
+            if line[-1:] != b"\a":
+                line += b"\r"
+            return line.decode("ascii", errors="replace")
         return None
+
+    def recv_frames(self, max_frames: int, timeout: float | None) -> list[RawCanFrame]:
+        """Up to ``max_frames`` frames, parsed straight into records (no python-can Message).
+
+        Waits up to ``timeout`` for the first complete line (``None``: forever; ``0``: no
+        wait); returns ``[]`` when none came. Every frame of one read shares that read's
+        ``host_time_ns`` (taken when the read returned). Raises ``CanOperationError`` when
+        the adapter is gone. Garbage lines are counted in :attr:`bad_lines`.
+        """
+        lines = self._lines
+        if not lines:
+            self._fill(timeout)
+            if not lines:
+                return []
+        t_ns = self._fill_time_ns
+        parse = self._parse_frame
+        out: list[RawCanFrame] = []
+        append = out.append
+        if len(lines) <= max_frames:
+            todo = list(lines)
+            lines.clear()
+        else:
+            todo = [lines.popleft() for _ in range(max_frames)]
+        for line in todo:
+            frame = parse(line, t_ns)
+            if frame is not None:
+                append(frame)
+        return out
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -180,44 +266,55 @@ class FastSlcanBus(slcanBus):
                 return None, False
 
     def _parse(self, line: bytes) -> can.Message | None:
-        kind = line[:1]
-        if kind in (b"\r", b"\a", b"z", b"Z", b"") or line[-1:] != b"\r":
-            return None  # acknowledgements and command answers
-        if kind not in (b"t", b"T", b"d", b"D", b"b", b"B", b"r", b"R"):
-            if not kind.isalpha():
-                self.bad_lines += 1
-            return None
-        ext = kind in (b"T", b"D", b"B", b"R")
-        fd = kind in (b"d", b"D", b"b", b"B")
-        remote = kind in (b"r", b"R")
-        n_id = 8 if ext else 3
-        try:
-            aid = int(line[1 : 1 + n_id], 16)
-            dlc = int(line[1 + n_id : 2 + n_id], 16)
-            length = _FD_LENGTHS[dlc] if fd else dlc
-            start = 2 + n_id
-            data = b"" if remote else bytes.fromhex(line[start : start + 2 * length].decode())
-        except (ValueError, IndexError, UnicodeDecodeError):
-            self.bad_lines += 1
-            return None
-        if (
-            (not fd and length > 8)
-            or (not ext and aid > 0x7FF)
-            or aid >= 1 << 29
-            or (not remote and len(data) != length)
-        ):
-            self.bad_lines += 1
+        f = self._parse_frame(line, 0)
+        if f is None:
             return None
         return can.Message(
-            arbitration_id=aid,
-            is_extended_id=ext,
+            arbitration_id=f.arbitration_id,
+            is_extended_id=f.is_extended_id,
             timestamp=time.time(),  # python-can's own convention (wall clock)
-            is_remote_frame=remote,
-            is_fd=fd,
-            bitrate_switch=kind in (b"b", b"B"),
-            dlc=length,
-            data=data,
+            is_remote_frame=f.is_remote_frame,
+            is_fd=f.is_fd,
+            bitrate_switch=f.bitrate_switch,
+            dlc=len(f.data),
+            data=f.data,
             check=False,
+        )
+
+    def _parse_frame(self, line: bytes, host_time_ns: int) -> RawCanFrame | None:
+        """One stored line (``\r`` stripped) -> a record, or ``None`` (answer, garbage)."""
+        if not line:
+            return None  # "\r": an acknowledgement
+        spec = _SLCAN_KINDS.get(line[0])
+        if spec is None or line[-1] == 7:
+            # command answers ("z", "V1013"…), a NACK; anything else is garbage
+            if line[-1] != 7 and not line[:1].isalpha():
+                self.bad_lines += 1
+            return None
+        ext, fd, remote, brs, n_id, max_id = spec
+        try:
+            aid = int(line[1 : 1 + n_id], 16)
+            dlc = _HEX_DIGITS[line[1 + n_id]]
+            length = _FD_LENGTHS[dlc] if fd else dlc
+            if remote:
+                data = b""
+            else:
+                start = 2 + n_id
+                data = binascii.unhexlify(line[start : start + 2 * length])
+        except (ValueError, IndexError, KeyError):  # binascii.Error is a ValueError
+            self.bad_lines += 1
+            return None
+        if (length > 8 and not fd) or not 0 <= aid <= max_id or len(data) != length:
+            self.bad_lines += 1
+            return None
+        return RawCanFrame(
+            arbitration_id=aid,
+            data=data,
+            host_time_ns=host_time_ns,
+            is_fd=fd,
+            is_extended_id=ext,
+            is_remote_frame=remote,
+            bitrate_switch=brs,
         )
 
     def open(self) -> None:
@@ -553,8 +650,6 @@ class CanReader:
         backoff = cfg.reopen_backoff_s
         attempts = 0
         batch_max = self._batch_max
-        convert = message_to_frame
-        clock = time.monotonic_ns
         while not self._stop.is_set():
             bus = self._bus
             if bus is None:
@@ -580,25 +675,10 @@ class CanReader:
                 )
                 attempts = 0
                 backoff = cfg.reopen_backoff_s
-            msgs: list[can.Message] = []
-            lost: Exception | None = None
-            try:
-                if self._send_q:
-                    self._send_pending(bus)
-                first = bus.recv(self._poll_s)
-                if first is not None:
-                    msgs.append(first)
-                    while len(msgs) < batch_max:
-                        msg = bus.recv(0.0)
-                        if msg is None:
-                            break
-                        msgs.append(msg)
-            except (can.CanError, OSError, ValueError) as exc:
-                lost = exc
-            finally:
-                # frames read before a failure are delivered, even if the thread then crashes
-                if msgs:
-                    self._deliver_messages(bus, msgs, convert, clock)
+            if isinstance(bus, FastSlcanBus):
+                lost = self._read_slcan(bus, batch_max)
+            else:
+                lost = self._read_generic(bus, batch_max)
             if lost is not None:
                 self._connected = False
                 self._count("bus_lost")
@@ -611,6 +691,47 @@ class CanReader:
                 )
                 self._bus = None
                 _safe_shutdown(bus)
+
+    def _read_slcan(self, bus: FastSlcanBus, batch_max: int) -> Exception | None:
+        """One read of the slcan adapter, lines parsed straight into records."""
+        try:
+            if self._send_q:
+                self._send_pending(bus)
+            frames = bus.recv_frames(batch_max, self._poll_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            return exc
+        finally:
+            if bus.bad_lines:
+                self._count("slcan_bad_lines", bus.bad_lines)
+                bus.bad_lines = 0
+        if frames:
+            self._deliver(frames)
+        return None
+
+    def _read_generic(self, bus: can.BusABC, batch_max: int) -> Exception | None:
+        """Drain ``recv``: one waiting call, then what is already there (python-can Messages)."""
+        convert = message_to_frame
+        clock = time.monotonic_ns
+        msgs: list[can.Message] = []
+        lost: Exception | None = None
+        try:
+            if self._send_q:
+                self._send_pending(bus)
+            first = bus.recv(self._poll_s)
+            if first is not None:
+                msgs.append(first)
+                while len(msgs) < batch_max:
+                    msg = bus.recv(0.0)
+                    if msg is None:
+                        break
+                    msgs.append(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            lost = exc
+        finally:
+            # frames read before a failure are delivered, even if the thread then crashes
+            if msgs:
+                self._deliver_messages(bus, msgs, convert, clock)
+        return lost
 
     def _error_frames(self, frames: list[RawCanFrame]) -> None:
         """Count bus error frames by class; bus-off and restarts are logged (they are rare)."""
