@@ -766,7 +766,7 @@ class Recorder:
             + len(out.tracks)
         )
         if n:
-            self._put(("step", out, now_ns), n)
+            self._put(("step", out, now_ns, n), n)
 
     def record_frames(self, frames: Sequence[Any], now_ns: int) -> None:
         """Raw CAN frames only (e.g. when the pipeline is not running)."""
@@ -777,7 +777,9 @@ class Recorder:
         self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
     ) -> None:
         """One MAVLink packet sent (``tx``) or received (``rx``), raw bytes and its name."""
-        self._put(("mav", direction, bytes(data), name, host_time_ns), 1)
+        if type(data) is not bytes:
+            data = bytes(data)  # a bytearray may be reused by the caller
+        self._put(("mav", direction, data, name, host_time_ns), 1)
 
     def record_diagnostics(self, stats: Mapping[str, Any], now_ns: int) -> None:
         """1 Hz statistics (every counter, drops, queue depths, CPU); the recorder adds its own."""
@@ -872,14 +874,7 @@ class Recorder:
     def _item_size(item: tuple[Any, ...]) -> int:
         kind = item[0]
         if kind == "step":
-            out = item[1]
-            return (
-                len(out.frames)
-                + len(out.board_events)
-                + len(out.arrival_sets)
-                + (len(out.solved_sets) if out.solutions is not None else 0)
-                + len(out.tracks)
-            )
+            return int(item[3])  # counted by record_step
         if kind in ("frames", "truth"):
             return len(item[1])
         return 1
