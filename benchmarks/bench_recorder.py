@@ -30,6 +30,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -303,49 +304,85 @@ def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int
         return got, due, ratio
 
 
-def bench_per_packet(n_steps: int = 2000) -> None:
-    """CPU microseconds per recorded UWB packet: caller (``record_step``) + writer (encode,
-    chunk, compress), on the daemon mix (per packet a CAN frame, arrival set, solution and a
-    ``/mavlink/tx`` packet; 5 tracks per step of 10 packets)."""
-    rng = np.random.default_rng(0)
-    steps = []
-    for k in range(n_steps):
-        s = fakes.step(k, k * 1_000_000, rng, packets=PACKETS_PER_STEP)
-        trk = [fakes.track(0x100 + e, k * 1_000_000 + e) for e in range(5)]
-        steps.append(dataclasses.replace(s, tracks=trk))
+def _pipeline_steps(seconds: float, rate_hz: float = 100.0, neighbours: int = 20) -> list[Any]:
+    """Real ``StepOutputs`` (Pipeline fed by the simulator, 2 ms steps), with their ``now_ns``."""
+    from tests.recording.simrun import sim_config
+    from uwb_companion.pipeline import Pipeline
+    from uwb_companion.sim.board import SimBoard
+    from uwb_companion.sim.swarm import Swarm
+
+    cfg = sim_config(neighbours=neighbours, rate_hz=rate_hz)
+    pipe = Pipeline(cfg)
+    swarm = Swarm(cfg.sim, pipe.receivers_m, rng=np.random.default_rng(1))
+    board = SimBoard(cfg.can.base_id, cfg.sim.fd, len(pipe.receivers_m), clock=swarm.clock)
+    out: list[Any] = []
+    t = 0
+    while t < seconds * 1e9:
+        t += 2_000_000
+        frames = board.frames(swarm.advance(t), t)
+        out.append((pipe.step(frames, t + 100_000), t + 100_000))
+    return out
+
+
+def _write_reference(f: Any, s: Any, now_ns: int) -> None:
+    """The per-message path (one dict build, encode and ``add`` per message): the cost before
+    the per-topic batches, for comparison."""
+    for fr in s.frames:
+        f.add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
+    for a in s.arrival_sets:
+        f.add(sc.TOPIC_ARRIVALS, a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a)), now_ns)
+    if s.solutions is not None:
+        for row in sc.solution_rows(s.solved_sets, s.solutions):
+            f.add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
+    for trk in s.tracks:
+        f.add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)), now_ns)
+
+
+def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
+    """CPU microseconds per recorded UWB packet: writer (encode, chunk, compress, on this
+    thread's CPU clock) and caller (``record_step`` + ``record_mavlink``), on real pipeline
+    outputs (20 neighbours, 2,000 packets/s, 2 ms steps) plus one ``/mavlink/tx`` per packet."""
+    steps = _pipeline_steps(seconds)
+    packets = sum(len(s.arrival_sets) for s, _ in steps)
     mav = bytes(range(40))
-    packets = n_steps * PACKETS_PER_STEP
+
+    def writer(d: Path, reference: bool, compression: str) -> float:
+        f = open_recording(Path(d) / "pp.mcap", {}, _cfg(Path(d), compression=compression))
+        t0 = time.thread_time()
+        for s, now in steps:
+            if reference:
+                _write_reference(f, s, now)
+            else:
+                f.write_step(s, now)
+            for _ in s.solved_sets:
+                f.write_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
+        f.flush(fsync=False)
+        dt = time.thread_time() - t0
+        f.finish(fsync=False)
+        return dt / packets * 1e6
+
     with tempfile.TemporaryDirectory() as d:
-        # writer side: the writer thread's work, synchronously, on this thread's CPU clock
-        writer_us = []
-        for _ in range(3):
-            f = open_recording(Path(d) / "pp.mcap", {}, _cfg(Path(d)))
-            t0 = time.thread_time()
-            for k, s in enumerate(steps):
-                f.write_step(s, k * 1_000_000)
-                for j in range(PACKETS_PER_STEP):
-                    f.write_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", k * 1_000_000 + j)
-                if k % 500 == 499:
-                    f.flush(fsync=False)
-            f.finish(fsync=False)
-            writer_us.append((time.thread_time() - t0) / packets * 1e6)
-        # caller side: record_step + record_mavlink on the control thread
-        caller_us = []
-        for _ in range(3):
+        res: dict[str, list[float]] = {"batched": [], "reference": [], "none": [], "caller": []}
+        for _ in range(rounds):
+            res["batched"].append(writer(Path(d), False, "zstd"))
+            res["reference"].append(writer(Path(d), True, "zstd"))
+            res["none"].append(writer(Path(d), False, "none"))
             rec = Recorder(_cfg(Path(d), fsync=False), {}, switch_interval_s=None)
             rec.start()
             t0 = time.thread_time()
-            for k, s in enumerate(steps):
-                rec.record_step(s, k * 1_000_000)
-                for j in range(PACKETS_PER_STEP):
-                    rec.record_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", k * 1_000_000 + j)
-            caller_us.append((time.thread_time() - t0) / packets * 1e6)
+            for s, now in steps:
+                rec.record_step(s, now)
+                for _ in s.solved_sets:
+                    rec.record_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
+            res["caller"].append((time.thread_time() - t0) / packets * 1e6)
             rec.close()
-    w, c = statistics.median(writer_us), statistics.median(caller_us)
+    m = {k: statistics.median(v) for k, v in res.items()}
+    total = m["batched"] + m["caller"]
     print(
-        f"per packet (median of 3, {packets:,} packets): writer {w:.1f} us CPU,"
-        f" caller {c:.2f} us CPU, total {w + c:.1f} us"
-        f" -> {(w + c) * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
+        f"per packet (median of {rounds}, {packets:,} packets, 5 messages each): writer"
+        f" {m['batched']:.1f} us CPU (zstd; {m['none']:.1f} uncompressed; per-message reference"
+        f" path {m['reference']:.1f}), caller {m['caller']:.2f} us;"
+        f" total {total:.1f} us = {total * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
     )
 
 

@@ -255,23 +255,28 @@ class McapChunkWriter:
         if idx is None:
             idx = self._index[channel_id] = []
         append = idx.append
+        head = _MSG_RECORD.size
         start, end = self._chunk_start, self._chunk_end
+        pos = len(buf)
         for log_time, data in messages:
-            if not buf:
+            if not pos:
                 start = end = log_time
             elif log_time < start:
                 start = log_time
             elif log_time > end:
                 end = log_time
             append(log_time)
-            append(len(buf))
-            buf += pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
+            append(pos)
+            m = len(data)
+            buf += pack(0x05, 22 + m, channel_id, sequence, log_time, publish_time)
             buf += data
             sequence += 1
-            if len(buf) >= limit:
+            pos += head + m
+            if pos >= limit:
                 self._chunk_start, self._chunk_end = start, end
                 self.flush_chunk()
                 buf = self._buf
+                pos = 0
                 idx = self._index[channel_id] = []
                 append = idx.append
         self._chunk_start, self._chunk_end = start, end
