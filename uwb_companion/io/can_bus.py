@@ -178,13 +178,9 @@ class FastSlcanBus(slcanBus):
 
     @staticmethod
     def _read_chunk(port: Any, fd: int | None, deadline: float | None) -> bytes:
-        if isinstance(fd, int):
-            # a raw tty (VMIN = VTIME = 0) returns b"" when nothing waits: not an EOF
-            with contextlib.suppress(BlockingIOError):
-                chunk = os.read(fd, _READ_BYTES)
-                if chunk:
-                    return chunk
-        elif port.in_waiting:
+        # with an fd: select, then one read (2 syscalls per wake-up; a raw tty, VMIN = VTIME =
+        # 0, also returns b"" when nothing waits, so only a readable-but-empty read is EOF)
+        if not isinstance(fd, int) and port.in_waiting:
             return bytes(port.read(port.in_waiting))
         left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
         wait_s = 0.05 if left is None else min(left, 0.05)  # recv(0): no wait
