@@ -354,3 +354,42 @@ def test_switch_interval_lowered_while_recording_and_restored(tmp_path: Path) ->
     assert sys.getswitchinterval() <= 0.0005 + 1e-9
     rec.close()
     assert sys.getswitchinterval() == pytest.approx(before)
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_batched_messages_write_the_same_file_as_one_call_per_message(compression: str) -> None:
+    """``add_messages`` closes chunks where ``add_message`` does: the files are identical,
+    and the batch spans chunk boundaries here (1 KiB chunks)."""
+    from uwb_companion.io.recorder import McapChunkWriter, _CountingFile
+
+    rng = np.random.default_rng(2)
+    batches = [
+        (
+            int(rng.integers(1, 4)),
+            [(int(t), bytes(rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8)))
+             for t in rng.integers(0, 10**9, int(rng.integers(0, 12)))],
+        )
+        for _ in range(200)
+    ]  # fmt: skip
+    outs = []
+    for batched in (False, True):
+        raw = io.BytesIO()
+        w = McapChunkWriter(_CountingFile(raw), chunk_size=1024, compression=compression)
+        w.start("test")
+        for cid in (1, 2, 3):
+            w.add_schema(cid, "s", "jsonschema", b"{}")
+            w.add_channel(cid, f"/t{cid}", "json", cid)
+        seqs = [0, 0, 0, 0]
+        for k, (cid, msgs) in enumerate(batches):
+            if batched:
+                w.add_messages(cid, msgs, k, seqs[cid])
+            else:
+                for j, (t, data) in enumerate(msgs):
+                    w.add_message(cid, t, data, k, seqs[cid] + j)
+            seqs[cid] += len(msgs)
+        w.finish()
+        outs.append(raw.getvalue())
+    assert outs[0] == outs[1]
+    reader = make_reader(io.BytesIO(outs[1]), validate_crcs=True)
+    n = sum(1 for _ in reader.iter_messages(log_time_order=False))
+    assert n == sum(len(m) for _, m in batches) > 0
