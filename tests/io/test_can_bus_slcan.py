@@ -368,3 +368,90 @@ def test_peer_answers_the_adapter_commands(peer: SlcanPtyPeer) -> None:
     assert not is_open(peer)
     assert [f.data for f in peer.received] == [b"\xaa"]
     assert peer.counters()["unknown_commands"] == 1
+
+
+def _parse(line: bytes, host_time_ns: int = 5) -> tuple[RawCanFrame | None, int]:
+    """FastSlcanBus's line parser on a stand-in bus (it only touches ``bad_lines``)."""
+    stand_in = type("StandIn", (), {"bad_lines": 0})()
+    frame = FastSlcanBus._parse_frame(stand_in, line, host_time_ns)
+    return frame, int(stand_in.bad_lines)
+
+
+def test_lines_parse_straight_into_records() -> None:
+    frames = [
+        RawCanFrame(
+            arbitration_id=0x300,
+            data=bytes(range(64)),
+            host_time_ns=5,
+            is_fd=True,
+            bitrate_switch=True,
+        ),
+        RawCanFrame(arbitration_id=0x301, data=b"\1\2\3", host_time_ns=5),
+        RawCanFrame(
+            arbitration_id=0x1ABCDEF, data=b"\xff" * 8, host_time_ns=5, is_extended_id=True
+        ),
+        RawCanFrame(arbitration_id=0x7FF, data=bytes(12), host_time_ns=5, is_fd=True),
+        RawCanFrame(
+            arbitration_id=0x1FFFFFFF,
+            data=bytes(20),
+            host_time_ns=5,
+            is_fd=True,
+            is_extended_id=True,
+            bitrate_switch=True,
+        ),
+        RawCanFrame(arbitration_id=0x123, data=b"", host_time_ns=5, is_remote_frame=True),
+    ]
+    for f in frames:
+        line = format_slcan_frame(f)
+        assert line.endswith(b"\r")
+        assert _parse(line[:-1]) == (f, 0)
+        assert parse_slcan_line(line[:-1], 5) == f  # the simulator's parser agrees
+    # answers and NACKs are skipped, not counted
+    for answer in (b"", b"z", b"Z", b"V1013", b"\a", b"t3011\a"):
+        assert _parse(answer) == (None, 0), answer
+    # garbage is counted: bad hex, short lines, an id or length no frame has
+    for bad in (
+        b"tZZZ8",
+        b"t-018" + b"00" * 8,
+        b"t800100",
+        b"t30",
+        b"t3019" + b"00" * 9,
+        b"d300F00",
+        b"T2000000010FF",
+        b"d300G",
+        b"\x01\x02",
+        b"t3012zz00",
+    ):
+        assert _parse(bad) == (None, 1), bad
+
+
+def test_frames_of_one_read_share_its_host_time(peer: SlcanPtyPeer) -> None:
+    bus = open_bus(_cfg(peer.path))
+    assert isinstance(bus, FastSlcanBus)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not peer.channel_open and time.monotonic() < deadline:
+            time.sleep(0.005)
+        frames = frames_for(expected_sets(seed=7, count=20), fd=True)
+        before_ns = time.monotonic_ns()
+        assert peer.write_frames(frames) == len(frames)
+        got: list[RawCanFrame] = []
+        first = bus.recv_frames(3, 1.0)  # at most max_frames; the rest stay queued
+        assert 1 <= len(first) <= 3
+        got += first
+        while len(got) < len(frames) and time.monotonic() < deadline:
+            got += bus.recv_frames(1000, 0.2)
+        after_ns = time.monotonic_ns()
+        assert [(f.arbitration_id, f.data) for f in got] == [
+            (f.arbitration_id, f.data) for f in frames
+        ]
+        stamps = [f.host_time_ns for f in got]
+        assert stamps == sorted(stamps)  # never backwards
+        assert before_ns <= stamps[0]
+        assert stamps[-1] <= after_ns
+        # one clock reading per read, not per frame: far fewer distinct stamps than frames
+        assert len(set(stamps)) < len(frames)
+        assert bus.recv_frames(10, 0.0) == []  # nothing left, no wait
+        assert bus.bad_lines == 0
+    finally:
+        bus.shutdown()

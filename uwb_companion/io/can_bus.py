@@ -223,30 +223,28 @@ class FastSlcanBus(slcanBus):
     def recv_frames(self, max_frames: int, timeout: float | None) -> list[RawCanFrame]:
         """Up to ``max_frames`` frames, parsed straight into records (no python-can Message).
 
-        Waits up to ``timeout`` for the first complete line (``None``: forever; ``0``: no
-        wait); returns ``[]`` when none came. Every frame of one read shares that read's
-        ``host_time_ns`` (taken when the read returned). Raises ``CanOperationError`` when
-        the adapter is gone. Garbage lines are counted in :attr:`bad_lines`.
+        Waits up to ``timeout`` for a frame (``None``: forever; ``0``: no wait); returns
+        ``[]`` when none came. Every frame of one read shares that read's ``host_time_ns``
+        (taken when the read returned): the frames of one read arrived together, and the
+        assembler's timeouts only compare times across reads. Raises ``CanOperationError``
+        when the adapter is gone. Garbage lines are counted in :attr:`bad_lines`.
         """
         lines = self._lines
-        if not lines:
-            self._fill(timeout)
-            if not lines:
-                return []
-        t_ns = self._fill_time_ns
         parse = self._parse_frame
         out: list[RawCanFrame] = []
         append = out.append
-        if len(lines) <= max_frames:
-            todo = list(lines)
-            lines.clear()
-        else:
-            todo = [lines.popleft() for _ in range(max_frames)]
-        for line in todo:
-            frame = parse(line, t_ns)
-            if frame is not None:
-                append(frame)
-        return out
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if not lines:
+                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                self._fill(left)
+            t_ns = self._fill_time_ns
+            while lines and len(out) < max_frames:
+                frame = parse(lines.popleft(), t_ns)
+                if frame is not None:
+                    append(frame)
+            if out or (deadline is not None and time.monotonic() >= deadline):
+                return out
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
