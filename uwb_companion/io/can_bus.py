@@ -1,8 +1,9 @@
 """The CAN bus to the UWB board: python-can, built explicitly, read by a thread of our own.
 
 Stage: shell (threads, file descriptors, the host clock). Output: batches of
-:class:`~uwb_companion.model.RawCanFrame` (``host_time_ns`` = ``time.monotonic_ns()`` when read)
-for the pure board assembler.
+:class:`~uwb_companion.model.RawCanFrame` (``host_time_ns`` = ``time.monotonic_ns()`` when read;
+over slcan, one reading per read of the adapter, shared by the frames that read returned) for
+the pure board assembler.
 
 Why not ``can.Bus(...)`` + ``Notifier`` (pitfalls measured in ``notes/findings.md``):
 
@@ -17,7 +18,10 @@ Why not ``can.Bus(...)`` + ``Notifier`` (pitfalls measured in ``notes/findings.m
   loop cannot pile up callbacks: memory stays bounded), forwards a crash of the thread to the
   consumer, stops without blocking the loop, and reopens a lost bus with exponential backoff.
 - Stock slcan (python-can 4.6) reads one byte per syscall (~0.7 k FD frames/s);
-  :class:`FastSlcanBus` reads what is waiting (tens of k frames/s) and survives garbage lines.
+  :class:`FastSlcanBus` reads what is waiting (one ``os.read`` of up to 64 KiB), parses the lines
+  straight into records (:meth:`FastSlcanBus.recv_frames`, no python-can ``Message``: ~3 µs of
+  CPU per FD frame, > 100 k frames/s) and survives garbage lines. Other buses go through
+  ``recv`` and :func:`message_to_frame`.
 """
 
 from __future__ import annotations
