@@ -6,7 +6,10 @@ Targets (issue 3):
 
 - decode and assemble >= 50,000 frames/s on one core;
 - reader end to end through the virtual bus >= 20,000 frames/s, memory bounded under overload;
-- slcan over a pty >= 5,000 FD frames/s (stock python-can 4.6 shown for comparison).
+- slcan over a pty >= 5,000 FD frames/s (stock python-can 4.6 shown for comparison);
+- the reader thread's share of a core at the daemon's 5,500 packets/s (one FD frame each), fed
+  by ``uwb-companion simulate --slcan-pty`` in its own process, as in ``bench_daemon.py``: the
+  reader competes with the control path for the GIL, so it should stay a few % of a core.
 
 Figures are medians of a few repeats; the machine is shared, so expect ±20 %.
 """
@@ -17,7 +20,10 @@ import argparse
 import asyncio
 import contextlib
 import gc
+import os
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -36,6 +42,7 @@ from uwb_companion.model import ArrivalSet, RawCanFrame
 from uwb_companion.sim.slcan_pty import SlcanPtyPeer
 
 BASE = 0x300
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _sets(n: int, seed: int = 1) -> list[ArrivalSet]:
@@ -279,6 +286,57 @@ def bench_slcan(n: int, n_stock: int, repeats: int) -> None:
         print(f"slcan pty stock 4.6.1   : {stock:10,.0f} FD frames/s (for comparison)")
 
 
+def _thread_cpu_s(native_id: int) -> float:
+    """utime + stime of one thread of this process (Linux ``/proc``)."""
+    with open(f"/proc/self/task/{native_id}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _slcan_live(sim: subprocess.Popen[str], link: Path, seconds: float) -> str:
+    assert sim.stdout is not None
+    line = await asyncio.to_thread(sim.stdout.readline)
+    if not line.startswith("slcan pty:"):
+        return f"simulate did not start ({line.strip()!r})"
+    cfg = CanConfig(interface="slcan", channel=str(link), fd=True)
+    async with CanReader(cfg) as reader:
+        await asyncio.sleep(1.5)  # the swarm spins up
+        tid = next(t.native_id for t in threading.enumerate() if t.name == "can-reader")
+        assert tid is not None
+        c0, cpu0, t0 = reader.counters(), _thread_cpu_s(tid), time.monotonic()
+        async with asyncio.timeout(seconds + 5):
+            while time.monotonic() - t0 < seconds:
+                await reader.get_batch()
+        c1, cpu1, dt = reader.counters(), _thread_cpu_s(tid), time.monotonic() - t0
+    n = c1["frames"] - c0["frames"]
+    reads = c1["batches"] - c0["batches"]
+    cpu = cpu1 - cpu0
+    return (
+        f"{n / dt:,.0f} frames/s in {reads / dt:,.0f} reads/s, reader thread "
+        f"{cpu / dt:.1%} of a core ({cpu / max(n, 1) * 1e6:.1f} µs/frame), dropped "
+        f"{c1['dropped_overflow'] - c0['dropped_overflow']}"
+    )
+
+
+def bench_slcan_live(rate_hz: float, seconds: float) -> None:
+    with TemporaryDirectory() as tmp:
+        link = Path(tmp) / "tty-live"
+        sim = subprocess.Popen(
+            [
+                sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty",
+                "--slcan-link", str(link), "--neighbours", "20", "--rate-hz", str(rate_hz / 20),
+                "--duration-s", str(seconds + 6),
+            ],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )  # fmt: skip
+        try:
+            figures = asyncio.run(_slcan_live(sim, link, seconds))
+        finally:
+            sim.terminate()
+            sim.wait(10)
+    print(f"slcan live {rate_hz:,.0f} pkt/s : {figures}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
@@ -287,10 +345,12 @@ def main() -> None:
         bench_assemble(20_000, 3)
         bench_reader(20_000, 1)
         bench_slcan(10_000, 1_000, 1)
+        bench_slcan_live(5_500, 3.0)
     else:
         bench_assemble(100_000, 5)
         bench_reader(100_000, 3)
         bench_slcan(50_000, 3_000, 3)
+        bench_slcan_live(5_500, 8.0)
 
 
 if __name__ == "__main__":
