@@ -455,3 +455,20 @@ def test_frames_of_one_read_share_its_host_time(peer: SlcanPtyPeer) -> None:
         assert bus.bad_lines == 0
     finally:
         bus.shutdown()
+
+
+async def test_a_crash_in_the_slcan_read_reaches_the_consumer(peer: SlcanPtyPeer) -> None:
+    def broken(max_frames: int, timeout: float | None) -> list[RawCanFrame]:
+        raise RuntimeError("a bug in the parser")
+
+    def factory(cfg: CanConfig) -> FastSlcanBus:
+        bus = open_bus(cfg)
+        assert isinstance(bus, FastSlcanBus)
+        bus.recv_frames = broken  # type: ignore[method-assign]
+        return bus
+
+    async with CanReader(_cfg(peer.path), bus_factory=factory) as reader:
+        with pytest.raises(SourceError, match="a bug in the parser"):
+            async with asyncio.timeout(5.0):
+                await reader.get_batch()
+        assert not reader.connected
