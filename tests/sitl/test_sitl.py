@@ -206,7 +206,21 @@ async def test_faults_garbage_unplug_link_loss(tmp_path: Path) -> None:
             )
             await wait_for(lambda: len(_ids_seen(mock, t_back)) == 2, 10.0, "outputs after return")
 
-        # 4. SIGTERM: clean stop within 5 s, recording finalised.
+            # 4. The board's clock unlocked: its sets are dropped (counted) and the autopilot
+            #    is told once; locked again, the neighbours come back.
+            command(board, "unlock")
+            await wait_for(
+                lambda: any(
+                    "clock unlocked" in r.fields.get("text", "") for r in mock.of("STATUSTEXT")
+                ),
+                10.0,
+                "STATUSTEXT 'clock unlocked'",
+            )
+            command(board, "lock")
+            t_lock = mock.boot_ms()
+            await wait_for(lambda: len(_ids_seen(mock, t_lock)) == 2, 10.0, "outputs after lock")
+
+        # 5. SIGTERM: clean stop within 5 s, recording finalised.
         code, took = await _stop(daemon)
         assert code == 0, daemon.log()[-3000:]
         assert took < 5.0
@@ -233,6 +247,7 @@ async def test_faults_garbage_unplug_link_loss(tmp_path: Path) -> None:
     assert int(counters.get("can.bus_lost", 0)) >= 1
     assert int(counters.get("mavlink.link_lost", 0)) >= 1
     assert int(counters.get("can.reopens", 0)) >= 1
+    assert int(counters.get("board.dropped_clock_unlocked", 0)) >= 1
 
 
 async def test_sigkill_then_replay_and_recovery(tmp_path: Path) -> None:
