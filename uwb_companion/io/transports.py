@@ -145,6 +145,20 @@ class Transport:
     def _write(self, data: bytes) -> bool:
         raise NotImplementedError
 
+    def _write_stream(self, tr: asyncio.WriteTransport | None, data: bytes) -> bool:
+        """The bounded write of the stream transports (TCP client and server): no peer or a
+        full buffer drops and counts."""
+        if tr is None or tr.is_closing():
+            self.counters["tx_no_peer"] += 1
+            self._drop(data)
+            return False
+        if tr.get_write_buffer_size() + len(data) > self._max_buffer:
+            self._drop(data)
+            return False
+        tr.write(data)
+        self.counters["tx_bytes"] += len(data)
+        return True
+
     def _drop(self, data: bytes) -> None:
         self.counters["tx_dropped"] += 1
         self.counters["tx_dropped_bytes"] += len(data)
@@ -314,17 +328,7 @@ class TcpClientTransport(Transport):
         return self._transport is not None and not self._transport.is_closing()
 
     def _write(self, data: bytes) -> bool:
-        tr = self._transport
-        if tr is None or tr.is_closing():
-            self.counters["tx_no_peer"] += 1
-            self._drop(data)
-            return False
-        if tr.get_write_buffer_size() + len(data) > self._max_buffer:
-            self._drop(data)
-            return False
-        tr.write(data)
-        self.counters["tx_bytes"] += len(data)
-        return True
+        return self._write_stream(self._transport, data)
 
     def _close(self) -> None:
         if self._transport is not None:
@@ -385,17 +389,7 @@ class TcpServerTransport(Transport):
         return self._client is not None and not self._client.is_closing()
 
     def _write(self, data: bytes) -> bool:
-        tr = self._client
-        if tr is None or tr.is_closing():
-            self.counters["tx_no_peer"] += 1
-            self._drop(data)
-            return False
-        if tr.get_write_buffer_size() + len(data) > self._max_buffer:
-            self._drop(data)
-            return False
-        tr.write(data)
-        self.counters["tx_bytes"] += len(data)
-        return True
+        return self._write_stream(self._client, data)
 
     def _close(self) -> None:
         if self._client is not None:
