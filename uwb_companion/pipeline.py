@@ -18,9 +18,11 @@ Invariants:
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 
@@ -58,38 +60,21 @@ class StepOutputs:
     tracks: Sequence[Track] = ()
 
 
+_SOLUTION_FIELDS: Final = tuple(f.name for f in dataclasses.fields(Solutions))
+
+
 def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
     """Stack several ``Solutions`` row-wise (chunks of one batch)."""
     if len(parts) == 1:
         return parts[0]
     return Solutions(
-        position_m=np.concatenate([p.position_m for p in parts]),
-        covariance_m2=np.concatenate([p.covariance_m2 for p in parts]),
-        direction=np.concatenate([p.direction for p in parts]),
-        range_m=np.concatenate([p.range_m for p in parts]),
-        range_std_m=np.concatenate([p.range_std_m for p in parts]),
-        angle_std_rad=np.concatenate([p.angle_std_rad for p in parts]),
-        range_valid=np.concatenate([p.range_valid for p in parts]),
-        ok=np.concatenate([p.ok for p in parts]),
-        residual_s=np.concatenate([p.residual_s for p in parts]),
-        receivers_used=np.concatenate([p.receivers_used for p in parts]),
+        **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _SOLUTION_FIELDS}
     )
 
 
 def take_rows(sol: Solutions, start: int, stop: int) -> Solutions:
     """Rows ``start:stop`` of ``sol`` (views)."""
-    return Solutions(
-        position_m=sol.position_m[start:stop],
-        covariance_m2=sol.covariance_m2[start:stop],
-        direction=sol.direction[start:stop],
-        range_m=sol.range_m[start:stop],
-        range_std_m=sol.range_std_m[start:stop],
-        angle_std_rad=sol.angle_std_rad[start:stop],
-        range_valid=sol.range_valid[start:stop],
-        ok=sol.ok[start:stop],
-        residual_s=sol.residual_s[start:stop],
-        receivers_used=sol.receivers_used[start:stop],
-    )
+    return Solutions(**{name: getattr(sol, name)[start:stop] for name in _SOLUTION_FIELDS})
 
 
 class Pipeline:
