@@ -231,16 +231,17 @@ class Daemon:
 
     # ------------------------------------------------------------------ lifecycle
 
-    def check(self) -> None:
+    def check(self) -> AutopilotLink:
         """Validate what only the links can check (URLs, signing key, allowed messages, CAN
-        rates), without any I/O; raises ``ConfigError`` naming the config file.
+        rates) without opening anything; returns the autopilot link, built but not started.
+        Raises ``ConfigError`` naming the config file.
 
         ``run`` calls it first, and ``run --check`` too, so a bad value exits 2 at start instead
         of failing inside a task (exit 1, and a systemd restart loop).
         """
         try:
             check_can_config(self._cfg.can)
-            AutopilotLink(self._cfg.mavlink, tracks=self, events=self)
+            return AutopilotLink(self._cfg.mavlink, tracks=self, events=self)
         except ConfigError as exc:
             raise ConfigError(f"{self._cfg.source}: {exc}") from exc
 
@@ -249,11 +250,10 @@ class Daemon:
 
         Raises ``ConfigError`` before anything starts when the configuration cannot work.
         """
-        self.check()
+        link = self.check()  # the link is built (and validated) before anything starts
         loop = asyncio.get_running_loop()
         self._started_ns = time.monotonic_ns()
         cfg = self._cfg
-        link = AutopilotLink(cfg.mavlink, tracks=self, events=self)
         self._link = link
         if self._install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
