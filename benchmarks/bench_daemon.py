@@ -63,7 +63,9 @@ def _udp_sink() -> tuple[socket.socket, list[int]]:
     return s, counts
 
 
-def _run_rate(rate: float, seconds: float, work: Path) -> dict[str, float]:
+def _run_rate(
+    rate: float, seconds: float, work: Path, profile: Path | None = None
+) -> dict[str, float]:
     link = work / f"tty-{int(rate)}"
     logs = work / f"logs-{int(rate)}"
     sink, counts = _udp_sink()
@@ -100,6 +102,14 @@ dir = "{logs}"
     while not list(logs.glob("*.part")) and time.monotonic() < deadline:
         time.sleep(0.1)  # start-up (imports)
     time.sleep(2.0)  # first packets, tracks created
+    spy = None
+    if profile is not None:  # collapsed stacks of every thread, for _top_functions
+        spy = subprocess.Popen(
+            [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(daemon.pid),
+             "--duration", f"{seconds:g}", "--rate", "200", "--threads", "--nonblocking",
+             "--format", "raw", "--output", str(profile)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
     cpu0 = ps.cpu_times()
     t0 = time.monotonic()
     rss: list[float] = []
@@ -108,6 +118,8 @@ dir = "{logs}"
         rss.append(ps.memory_info().rss / 2**20)
     cpu1 = ps.cpu_times()
     wall = time.monotonic() - t0
+    if spy is not None:
+        spy.wait(timeout=30)
     cpu_pct = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall
     daemon.send_signal(signal.SIGTERM)
     _, daemon_err = daemon.communicate(timeout=15)
@@ -144,11 +156,35 @@ dir = "{logs}"
     }
 
 
+def _top_functions(collapsed: Path, n: int = 30) -> str:
+    """Inclusive and self share of samples per function, from py-spy's collapsed stacks."""
+    incl: dict[str, int] = {}
+    own: dict[str, int] = {}
+    total = 0
+    for line in collapsed.read_text().splitlines():
+        stack, _, count_s = line.rpartition(" ")
+        if not stack:
+            continue
+        count = int(count_s)
+        total += count
+        frames = stack.split(";")
+        for f in set(frames[1:]):
+            incl[f] = incl.get(f, 0) + count
+        own[frames[-1]] = own.get(frames[-1], 0) + count
+    lines = [f"{total} samples; inclusive % / self % (threads are the first frame)"]
+    for f, c in sorted(incl.items(), key=lambda kv: -kv[1])[:n]:
+        lines.append(f"{100 * c / total:6.1f} {100 * own.get(f, 0) / total:6.1f}  {f[:110]}")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--rates", default="500,1000,2000,4000,5500")
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--quick", action="store_true", help="two rates, 4 s each")
+    p.add_argument(
+        "--profile", type=Path, help="py-spy the daemon at each rate; collapsed stacks go here"
+    )
     args = p.parse_args()
     rates = [500.0, 5500.0] if args.quick else [float(r) for r in args.rates.split(",")]
     seconds = 4.0 if args.quick else args.seconds
@@ -160,7 +196,11 @@ def main() -> None:
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
         for rate in rates:
-            r = _run_rate(rate, seconds, Path(tmp))
+            prof = None
+            if args.profile is not None:
+                args.profile.mkdir(parents=True, exist_ok=True)
+                prof = args.profile / f"daemon-{int(rate)}.txt"
+            r = _run_rate(rate, seconds, Path(tmp), prof)
             print(
                 f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
                 f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
@@ -168,6 +208,8 @@ def main() -> None:
                 f"{r['cpu_pct']:6.0f} {r['rss_mb']:7.0f}",
                 flush=True,
             )
+            if prof is not None and prof.exists():
+                print(_top_functions(prof), flush=True)
             with contextlib.suppress(OSError):
                 (Path(tmp) / f"tty-{int(rate)}").unlink()
 
