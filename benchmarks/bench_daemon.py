@@ -9,12 +9,20 @@ Each step runs three processes, as on the drone:
 
 Figures per rate, from the daemon's own 1 Hz /diagnostics (read back from its recording) and
 psutil on its PID: packets/s solved, loss (board_seq gaps + reader overflow + what the adapter
-could not deliver), processing latency p99 (CAN frame read -> tracks updated), output age p99
-(CAN frame read -> the MAVLink message carrying it), CPU % of one core, peak RSS.
+could not deliver), CPU % of one core, peak RSS, and three latencies (p99, median of the 1 s
+windows):
+
+- ``lat``: CAN frame read -> tracks updated (every packet);
+- ``out``: CAN frame read -> MAVLink out, per output cycle: the age of the newest packet the
+  OBSTACLE_DISTANCE_3D scan carries when it is written (scans are data-aligned: sent right
+  after the step that fused fresh packets);
+- ``age``: per neighbour in each scan, the age of its newest fused packet; it also holds that
+  neighbour's own packet interval (20 neighbours at 500 packets/s send every 40 ms each).
 
 Targets: 5,500 packets/s from 20 neighbours on one core, p99 <= 10 ms frame in -> MAVLink out,
 no drops. Run: ``.venv/bin/python benchmarks/bench_daemon.py [--rates 500,2000,5500]
-[--seconds 8]``.
+[--seconds 8] [--one-core] [--profile DIR]``; ``--one-core`` pins the daemon (all its
+threads) to core 0 and the simulator to the other cores.
 """
 
 from __future__ import annotations
@@ -64,7 +72,7 @@ def _udp_sink() -> tuple[socket.socket, list[int]]:
 
 
 def _run_rate(
-    rate: float, seconds: float, work: Path, profile: Path | None = None
+    rate: float, seconds: float, work: Path, profile: Path | None = None, one_core: bool = False
 ) -> dict[str, float]:
     link = work / f"tty-{int(rate)}"
     logs = work / f"logs-{int(rate)}"
@@ -98,6 +106,13 @@ dir = "{logs}"
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     ps = psutil.Process(daemon.pid)
+    if one_core:
+        # the daemon on core 0 only (threads included), the simulator and this process on the
+        # others: "sustained on one core" is then what the daemon does with one core
+        ps.cpu_affinity([0])
+        others = list(range(1, os.cpu_count() or 2))
+        psutil.Process(sim.pid).cpu_affinity(others)
+        psutil.Process().cpu_affinity(others)
     deadline = time.monotonic() + 60
     while not list(logs.glob("*.part")) and time.monotonic() < deadline:
         time.sleep(0.1)  # start-up (imports)
@@ -137,6 +152,7 @@ dir = "{logs}"
     )
     p99 = [d["latency.p99_ms"] for d in window if "latency.p99_ms" in d]
     age99 = [d["output_age.p99_ms"] for d in window if "output_age.p99_ms" in d]
+    out99 = [d["output_latency.p99_ms"] for d in window if "output_latency.p99_ms" in d]
     last = diags[-1]
     # what the simulated adapter could not deliver while the daemon's end was open
     adapter_drops = sum(
@@ -150,6 +166,7 @@ dir = "{logs}"
         "adapter_drops": float(adapter_drops),
         "latency_p99_ms": statistics.median(p99) if p99 else float("nan"),
         "output_age_p99_ms": statistics.median(age99) if age99 else float("nan"),
+        "output_latency_p99_ms": statistics.median(out99) if out99 else float("nan"),
         "cpu_pct": cpu_pct,
         "rss_mb": max(rss),
         "mavlink_datagrams": float(counts[0]),
@@ -183,15 +200,23 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--quick", action="store_true", help="two rates, 4 s each")
     p.add_argument(
+        "--one-core",
+        action="store_true",
+        help="pin the daemon to core 0 and everything else to the other cores",
+    )
+    p.add_argument(
         "--profile", type=Path, help="py-spy the daemon at each rate; collapsed stacks go here"
     )
     args = p.parse_args()
     rates = [500.0, 5500.0] if args.quick else [float(r) for r in args.rates.split(",")]
     seconds = 4.0 if args.quick else args.seconds
-    print(f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+        + (", daemon pinned to core 0" if args.one_core else "")
+    )
     header = (
         f"{'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} {'adapter':>7} "
-        f"{'lat p99 ms':>10} {'age p99 ms':>10} {'CPU %':>6} {'RSS MB':>7}"
+        f"{'lat p99 ms':>10} {'out p99 ms':>10} {'age p99 ms':>10} {'CPU %':>6} {'RSS MB':>7}"
     )
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
@@ -200,11 +225,12 @@ def main() -> None:
             if args.profile is not None:
                 args.profile.mkdir(parents=True, exist_ok=True)
                 prof = args.profile / f"daemon-{int(rate)}.txt"
-            r = _run_rate(rate, seconds, Path(tmp), prof)
+            r = _run_rate(rate, seconds, Path(tmp), prof, args.one_core)
             print(
                 f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
                 f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
-                f"{r['latency_p99_ms']:10.2f} {r['output_age_p99_ms']:10.2f} "
+                f"{r['latency_p99_ms']:10.2f} {r['output_latency_p99_ms']:10.2f} "
+                f"{r['output_age_p99_ms']:10.2f} "
                 f"{r['cpu_pct']:6.0f} {r['rss_mb']:7.0f}",
                 flush=True,
             )

@@ -10,7 +10,10 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   ``busy_sets`` or more) steps start at most every ``busy_step_s``, so batches grow with the
   rate instead of the per-call cost growing with it.
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
-  tracker) and sends the outputs at their own rates from the latest tracks.
+  tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
+  data-aligned: the pipeline task sends a due scan right after the step that updated the
+  tracks (``send_due_outputs``), so the freshest packet is on the wire within one step; the
+  link's timer sends it ``output_grace_s`` late when no packet comes (keepalive).
   Policy: latest value per neighbour, older than ``[mavlink].max_age_s`` not sent.
 - **recorder**: ``Recorder`` (its own thread) behind a bounded queue. Policy: drop and count;
   recording never blocks control.
@@ -124,6 +127,7 @@ class Daemon:
         max_step_frames: int = 2048,
         busy_step_s: float = 0.004,
         busy_sets: int = 8,
+        output_grace_s: float = 0.01,
     ) -> None:
         self._cfg = cfg
         self._pipeline = Pipeline(cfg)
@@ -134,6 +138,7 @@ class Daemon:
         self._max_step_frames = max_step_frames
         self._busy_step_s = busy_step_s
         self._busy_sets = busy_sets
+        self._output_grace_s = output_grace_s
         self.stop = asyncio.Event()
         self._signals_seen = 0
         self._recorder: Recorder | None = None
@@ -141,6 +146,7 @@ class Daemon:
         self._reader: CanReader | None = None
         self._latency = _LatencyWindow()
         self._output_age = _LatencyWindow()
+        self._output_latency = _LatencyWindow()
         self._last_frame_ns = 0
         self._frames_read_seen = 0
         self._board_lost = False
@@ -193,13 +199,19 @@ class Daemon:
     def tracks(self, now_ns: int) -> Sequence[Track]:
         """Latest tracks, predicted to ``now_ns`` (the link asks when it sends).
 
-        The age of each track's newest fused packet at that moment is the CAN-frame-in to
-        MAVLink-out latency of the data sent (``output_age`` in /diagnostics).
+        Two figures per output cycle go to /diagnostics: ``output_latency`` is the age of the
+        newest packet the cycle carries (CAN frame read -> MAVLink out: with data-aligned
+        outputs, the step's processing time); ``output_age`` is the age of each neighbour's
+        newest fused packet, which also holds that neighbour's own packet interval.
         """
         tracks = self._pipeline.tracks(now_ns)
+        newest = 0
         for t in tracks:
             if not t.coasting:
                 self._output_age.add(now_ns - t.last_update_ns)
+                newest = max(newest, t.last_update_ns)
+        if newest:
+            self._output_latency.add(now_ns - newest)
         return tracks
 
     # LinkEvents (from AutopilotLink)
@@ -241,7 +253,9 @@ class Daemon:
         """
         try:
             check_can_config(self._cfg.can)
-            return AutopilotLink(self._cfg.mavlink, tracks=self, events=self)
+            return AutopilotLink(
+                self._cfg.mavlink, tracks=self, events=self, output_grace_s=self._output_grace_s
+            )
         except ConfigError as exc:
             raise ConfigError(f"{self._cfg.source}: {exc}") from exc
 
@@ -286,7 +300,7 @@ class Daemon:
     async def _supervise(self, reader: CanReader, link: AutopilotLink) -> int:
         tasks: list[asyncio.Task[None]] = []
         async with asyncio.TaskGroup() as tg:
-            tasks.append(tg.create_task(self._pipeline_loop(reader), name="pipeline"))
+            tasks.append(tg.create_task(self._pipeline_loop(reader, link), name="pipeline"))
             tasks.append(tg.create_task(link.run(self.stop), name="mavlink"))
             tasks.append(tg.create_task(self._stats_loop(), name="stats"))
             tasks.extend(
@@ -326,7 +340,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ tasks
 
-    async def _pipeline_loop(self, reader: CanReader) -> None:
+    async def _pipeline_loop(self, reader: CanReader, link: AutopilotLink) -> None:
         pipe = self._pipeline
         rec = self._recorder
         observer = self._observer
@@ -353,6 +367,8 @@ class Daemon:
                 done_ns = time.monotonic_ns()
                 for s in out.solved_sets:
                     latency.add(done_ns - s.host_time_ns)
+                # a due MAVLink scan leaves now, with these tracks (data-aligned outputs)
+                link.send_due_outputs(done_ns)
             for ev in out.board_events:
                 self._on_board_event(ev)
             if rec is not None:
@@ -413,6 +429,7 @@ class Daemon:
         stats = self.counters()
         stats.update({f"latency.{k}": v for k, v in self._latency.take().items()})
         stats.update({f"output_age.{k}": v for k, v in self._output_age.take().items()})
+        stats.update({f"output_latency.{k}": v for k, v in self._output_latency.take().items()})
         stats["tracks"] = len(self._pipeline.tracks(now_ns))
         stats["uptime_s"] = (now_ns - self._started_ns) / 1e9
         stats["process.cpu_percent"] = self._process.cpu_percent(None)

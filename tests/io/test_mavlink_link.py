@@ -740,3 +740,36 @@ async def test_tcpin_link_serves_a_client_autopilot() -> None:
             await writer.wait_closed()
     assert link.target_system == 6
     assert {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= {m.get_type() for m in got}
+
+
+async def test_data_aligned_outputs_leave_at_once_and_keep_the_rate() -> None:
+    """send_due_outputs (called by the daemon after each step) sends a due scan at once; the
+    timer waits ``output_grace_s`` more, so here (grace 0.4 s) only the data-aligned calls
+    can reach the configured 20 Hz."""
+    port = free_udp_port()
+    link = AutopilotLink(
+        link_cfg(port), Tracks([make_track(3, (2.0, 1.0, 0.0))]), Events(), output_grace_s=0.4
+    )
+    assert not link.send_due_outputs(time.monotonic_ns())  # not running: nothing sent
+    peer = Peer(port, sysid=7)
+    try:
+        async with running(link):
+            await pump(peer, 0.5)  # sysid learnt, link alive
+            peer.received.clear()
+            sent = 0
+            calls = 0
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                calls += 1
+                sent += link.send_due_outputs(time.monotonic_ns())
+                peer.drain()
+                await asyncio.sleep(0.005)
+            await pump(peer, 0.05)
+            scans = {m.time_boot_ms for m in peer.of("OBSTACLE_DISTANCE_3D")}
+    finally:
+        peer.close()
+    # OBSTACLE_DISTANCE_3D at 20 Hz, UWB_NEIGHBOUR at 10 Hz: 30 due cycles, never one per call
+    assert 16 <= len(scans) <= 22, (len(scans), sent, calls)
+    assert 24 <= sent <= 33
+    assert calls > 3 * sent
+    assert link.counters()["outputs_data_aligned"] == sent

@@ -218,9 +218,14 @@ class AutopilotLink:
         events: LinkEvents,
         *,
         clock: Callable[[], int] = time.monotonic_ns,
+        output_grace_s: float = 0.0,
     ) -> None:
         self._cfg = cfg
         self._tracks = tracks
+        # With a data source that calls send_due_outputs after each update (the daemon), the
+        # timer sends a due output only this late: the scan normally goes right after the
+        # pipeline step that brought fresh tracks, so it carries them at once.
+        self._output_grace_ns = round(output_grace_s * 1e9)
         self._events = events
         self._clock = clock
         parse_url(cfg.url)  # a malformed URL is a configuration error, raised now
@@ -427,7 +432,20 @@ class AutopilotLink:
                 return
 
     def _scheduler_next(self) -> int:
-        return self._scheduler.next_due_ns()
+        return self._scheduler.next_due_ns() + self._output_grace_ns
+
+    def send_due_outputs(self, now_ns: int) -> bool:
+        """Send the track outputs now if one is due; returns whether it ran.
+
+        The daemon calls this right after each pipeline step that updated tracks, so an
+        OBSTACLE_DISTANCE_3D scan leaves with the freshest estimates instead of waiting for the
+        link's timer (which still sends, ``output_grace_s`` late, when no data comes).
+        """
+        if not self._running or now_ns < self._scheduler.next_due_ns():
+            return False
+        self._run_outputs(now_ns)
+        self._count("outputs_data_aligned")
+        return True
 
     def _tick(self, now: int) -> None:
         last = self._last_tick_ns
@@ -455,7 +473,7 @@ class AutopilotLink:
         while self._status_queue and self._can_send_main():
             _, text = self._status_queue.popleft()
             self._send_statustext(text, now)
-        if now >= self._scheduler.next_due_ns():
+        if now >= self._scheduler.next_due_ns() + self._output_grace_ns:
             self._run_outputs(now)
 
     def _can_send_main(self) -> bool:
