@@ -773,7 +773,9 @@ def replay(
                     # Not copied (OUT's /mavlink/tx is regenerated); our TIMESYNC requests
                     # are needed to stamp the autopilot's samples as the link did.
                     with contextlib.suppress(DecodeError):
-                        mav.on_sent(sc.decode_mavlink(m.data)[1])
+                        name, data = sc.decode_mavlink(m.data)
+                        if name == "TIMESYNC":  # the other ~all are outputs: not parsed
+                            mav.on_sent(data)
                     continue
                 if topic == sc.TOPIC_CAN:
                     try:
