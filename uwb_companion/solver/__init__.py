@@ -9,12 +9,16 @@ returns :class:`uwb_companion.model.Solutions`, one row per input row.
   (``offsets_ticks * TICK_S``; reported = true + offset, see ``[receivers].offsets_ticks``).
 - ``receivers_m`` (s, 3): receiver positions, body FRD, metres.
 - ``sigma_s``: std of one timestamp's error, seconds (> 0); it scales every covariance.
-- Methods: ``"default"`` (:mod:`.default`, batched, robust), ``"nelder-mead"``
+- Methods: ``"default"`` (:mod:`.default`, compiled per row, robust), ``"nelder-mead"``
   (:mod:`.nelder_mead`, the paper's baseline, one packet at a time), ``"toa"`` (:mod:`.toa`,
   arrivals are absolute times of flight; simulation only).
 
 Bad rows never raise: fewer than 4 usable receivers gives ``ok = False`` and NaN fields.
 Bad *arguments* (shapes, sigma, method) raise ``ValueError``.
+
+The default method is a numba kernel: :func:`warm_up` compiles it (or loads it from the
+on-disk cache) on a tiny input, so the first packet does not wait for the compiler; the
+daemon should call it before READY. Without it the first ``solve`` does the same.
 """
 
 from __future__ import annotations
@@ -26,11 +30,12 @@ import numpy as np
 
 from uwb_companion.model import Float64Array, Solutions
 from uwb_companion.solver import bounds, capacity
+from uwb_companion.solver._compiled import warm_up
 from uwb_companion.solver.default import solve_default
 from uwb_companion.solver.nelder_mead import solve_nelder_mead
 from uwb_companion.solver.toa import solve_toa
 
-__all__ = ["METHODS", "Method", "bounds", "capacity", "solve"]
+__all__ = ["METHODS", "Method", "bounds", "capacity", "solve", "warm_up"]
 
 Method = Literal["default", "nelder-mead", "toa"]
 METHODS: tuple[Method, ...] = ("default", "nelder-mead", "toa")

@@ -53,6 +53,7 @@ import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.solver import _kernel as k
+from uwb_companion.solver._compiled import solve_rows
 from uwb_companion.solver._kernel import (
     VL,
     ArrayOps,
@@ -73,6 +74,7 @@ __all__ = [
     "build_solutions",
     "describe",
     "solve_default",
+    "solve_reference",
 ]
 
 SCALAR_ROWS: Final = 8
@@ -475,7 +477,51 @@ def solve_default(
     range_valid_max_rel_std: float = 0.3,
     reject_outliers: bool = True,
 ) -> Solutions:
-    """Solve N packets (validated inputs: see :func:`uwb_companion.solver.solve`)."""
+    """Solve N packets (validated inputs: see :func:`uwb_companion.solver.solve`).
+
+    Every row runs the compiled per-row pipeline (:mod:`._compiled`), whatever N: bit-identical
+    to :func:`solve_reference`, ~3 µs per row plus ~10 µs per call.
+    """
+    arr = np.ascontiguousarray(arrivals_s, dtype=np.float64)
+    rec = np.ascontiguousarray(receivers_m, dtype=np.float64)
+    pos, cov, dirn, rng, rstd, astd, valid, ok, res, used = solve_rows(
+        arr,
+        rec,
+        SPEED_OF_LIGHT_M_S * sigma_s,
+        max_range_m,
+        range_valid_max_rel_std,
+        reject_outliers,
+    )
+    return Solutions(
+        position_m=pos,
+        covariance_m2=cov,
+        direction=dirn,
+        range_m=rng,
+        range_std_m=rstd,
+        angle_std_rad=astd,
+        range_valid=valid,
+        ok=ok,
+        residual_s=res,
+        receivers_used=used,
+    )
+
+
+def solve_reference(
+    arrivals_s: Float64Array,
+    receivers_m: Float64Array,
+    *,
+    sigma_s: float,
+    max_range_m: float,
+    range_valid_max_rel_std: float = 0.3,
+    reject_outliers: bool = True,
+) -> Solutions:
+    """The Python implementation of :func:`solve_default` (the same results to the bit).
+
+    The readable form of the algorithm, which the compiled kernel transcribes and the tests
+    check it against: one row at a time in Python floats up to ``SCALAR_ROWS`` rows, as
+    ``(s, N)`` numpy columns beyond. Not used in the pipeline (~100 µs per row alone,
+    ~5 µs per row in large batches).
+    """
     c = SPEED_OF_LIGHT_M_S
     n_rows = arrivals_s.shape[0]
     g = geometry_for(receivers_m)
