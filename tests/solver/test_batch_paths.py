@@ -1,9 +1,15 @@
-"""The default method's execution paths agree to the bit: the one-packet path (Python floats),
-the batched path ((s, N) arrays), its scalar LM tail and its chunking of large batches."""
+"""The default method's execution paths agree to the bit.
+
+``solve`` runs one compiled function per row, so its rows cannot depend on the batch; these
+tests check that anyway, and check the Python reference (``solve_reference``, the oracle the
+compiled kernel is tested against in ``test_compiled.py``) the same way over its own paths:
+the one-packet path (Python floats), the batched path ((s, N) arrays), its scalar LM tail and
+its chunking of large batches."""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -12,10 +18,18 @@ from tests.solver.simdata import simulate
 from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.model import Solutions
 from uwb_companion.solver import _kernel, solve
-from uwb_companion.solver.default import CHUNK_ROWS, SCALAR_ROWS
+from uwb_companion.solver.default import CHUNK_ROWS, SCALAR_ROWS, solve_reference
 from uwb_companion.timebase import TICK_S
 
 SIGMA_S = 6 * TICK_S
+Solver = Callable[..., Solutions]
+
+
+def _reference(t: np.ndarray, rec: np.ndarray, *, sigma_s: float) -> Solutions:
+    return solve_reference(t, rec, sigma_s=sigma_s, max_range_m=50.0)
+
+
+SOLVERS = pytest.mark.parametrize("solver", [solve, _reference], ids=["compiled", "reference"])
 
 
 def _assert_rows_equal(a: Solutions, b: Solutions, rows: np.ndarray) -> None:
@@ -41,38 +55,42 @@ def _messy(s: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return p.arrivals_s, rec
 
 
-def test_chunked_batch_matches_rows_alone() -> None:
-    """A batch bigger than one chunk: rows on both sides of the chunk boundary, alone."""
+@SOLVERS
+def test_chunked_batch_matches_rows_alone(solver: Solver) -> None:
+    """A batch bigger than one chunk of the reference: rows on both sides of the chunk
+    boundary, alone."""
     t, rec = _messy(6, CHUNK_ROWS + 300, 21)
-    full = solve(t, rec, sigma_s=SIGMA_S)
+    full = solver(t, rec, sigma_s=SIGMA_S)
     for i in (0, CHUNK_ROWS - 1, CHUNK_ROWS, CHUNK_ROWS + 299, *range(1, CHUNK_ROWS, 411)):
-        _assert_rows_equal(full, solve(t[i : i + 1], rec, sigma_s=SIGMA_S), np.array([i]))
+        _assert_rows_equal(full, solver(t[i : i + 1], rec, sigma_s=SIGMA_S), np.array([i]))
     sl = slice(CHUNK_ROWS - 40, CHUNK_ROWS + 40)
-    _assert_rows_equal(full, solve(t[sl], rec, sigma_s=SIGMA_S), np.arange(t.shape[0])[sl])
+    _assert_rows_equal(full, solver(t[sl], rec, sigma_s=SIGMA_S), np.arange(t.shape[0])[sl])
 
 
+@SOLVERS
 @pytest.mark.parametrize("s", [4, 5, 8])
-def test_every_batch_size_gives_the_same_rows(s: int) -> None:
-    """Batch sizes around the scalar/batched switch and the LM's scalar tail."""
+def test_every_batch_size_gives_the_same_rows(solver: Solver, s: int) -> None:
+    """Batch sizes around the reference's scalar/batched switch and its LM's scalar tail."""
     t, rec = _messy(s, 200, 30 + s)
-    full = solve(t, rec, sigma_s=SIGMA_S)
+    full = solver(t, rec, sigma_s=SIGMA_S)
     sizes = (1, 2, SCALAR_ROWS, SCALAR_ROWS + 1, _kernel.LM_SCALAR_ROWS + 1, 37, 64)
     for n in sizes:
         for i0 in (0, 101):
             rows = np.arange(i0, i0 + n)
-            _assert_rows_equal(full, solve(t[rows], rec, sigma_s=SIGMA_S), rows)
+            _assert_rows_equal(full, solver(t[rows], rec, sigma_s=SIGMA_S), rows)
 
 
-def test_few_good_rows_in_a_bigger_batch() -> None:
+@SOLVERS
+def test_few_good_rows_in_a_bigger_batch(solver: Solver) -> None:
     """A batch with at most SCALAR_ROWS usable rows among unusable ones (the batched entry
     point handing them to the one-packet path) and an all-bad batch."""
     t, rec = _messy(6, 40, 5)
-    full = solve(t, rec, sigma_s=SIGMA_S)
+    full = solver(t, rec, sigma_s=SIGMA_S)
     mixed = np.full_like(t, np.nan)
     good = np.array([3, 17, 30])
     mixed[good] = t[good]
     mixed[5, :3] = t[5, :3]  # three receivers: ok = False, receivers_used = 3
-    sol = solve(mixed, rec, sigma_s=SIGMA_S)
+    sol = solver(mixed, rec, sigma_s=SIGMA_S)
     _assert_rows_equal(
         full,
         Solutions(**{f.name: getattr(sol, f.name)[good] for f in dataclasses.fields(Solutions)}),
@@ -82,10 +100,10 @@ def test_few_good_rows_in_a_bigger_batch() -> None:
     assert sol.receivers_used[5] == 3
     assert sol.receivers_used[0] == 0
     assert np.isnan(sol.direction[5]).all()
-    bad = solve(np.full((SCALAR_ROWS + 3, 6), np.nan), rec, sigma_s=SIGMA_S)
+    bad = solver(np.full((SCALAR_ROWS + 3, 6), np.nan), rec, sigma_s=SIGMA_S)
     assert not bad.ok.any()
     assert bad.direction.shape == (SCALAR_ROWS + 3, 3)
-    small = solve(np.full((2, 6), np.nan), rec, sigma_s=SIGMA_S)
+    small = solver(np.full((2, 6), np.nan), rec, sigma_s=SIGMA_S)
     for f in dataclasses.fields(Solutions):
         np.testing.assert_array_equal(
             getattr(small, f.name), getattr(bad, f.name)[:2], err_msg=f.name, strict=True
@@ -103,6 +121,9 @@ def test_geometry_is_cached_per_layout() -> None:
     assert g2.px == [float(v) for v in moved[:, 0]]
     assert not g.cx.flags.writeable
     t, _ = _messy(6, 10, 8)
+    a = _reference(t, moved, sigma_s=SIGMA_S)
+    b = _reference(t, rec, sigma_s=SIGMA_S)
+    assert not np.array_equal(a.direction, b.direction)
     a = solve(t, moved, sigma_s=SIGMA_S)
     b = solve(t, rec, sigma_s=SIGMA_S)
     assert not np.array_equal(a.direction, b.direction)
