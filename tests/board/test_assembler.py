@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import Counter
 from collections.abc import Sequence
 
@@ -555,3 +556,124 @@ def test_lost_fd_frames_are_counted_exactly(kept: list[bool]) -> None:
     assert len(got) == sum(kept)
     assert asm.counters()["frames_lost"] == len(kept) - sum(kept)
     assert asm.counters()["board_seq_out_of_order"] == 0
+
+
+# ---------------------------------------------------------------------------- batch path
+
+
+@st.composite
+def _mixed_frames(draw: st.DrawFn) -> RawCanFrame:
+    """Any frame the board link sees, weighted towards well-formed FD frames."""
+    kind = draw(st.sampled_from(["fd"] * 6 + ["fd_odd", "classic", "status", "info", "raw"]))
+    t = draw(st.integers(0, 400 * MS))
+    if kind in ("fd", "fd_odd"):
+        s = dataclasses.replace(draw(arrival_sets()), board_seq=draw(st.integers(0, 6)))
+        data = bytearray(codec.encode_arrival_fd(s))
+        if draw(st.booleans()):
+            data[3] = draw(st.sampled_from([0, data[3]]))  # an empty mask now and then
+        f = fd_frame(s, t)
+        f = dataclasses.replace(f, data=bytes(data))
+        if kind == "fd_odd":  # the flags and lengths the batch path hands to push()
+            f = draw(
+                st.sampled_from(
+                    [
+                        dataclasses.replace(f, is_error_frame=True),
+                        dataclasses.replace(f, is_remote_frame=True),
+                        dataclasses.replace(f, is_extended_id=True),
+                        dataclasses.replace(f, data=f.data[:48]),
+                        dataclasses.replace(f, arbitration_id=BASE + 0x22),
+                    ]
+                )
+            )
+        return f
+    if kind == "classic":
+        frames = classic_frames(draw(arrival_sets(with_powers=False)), t)
+        return frames[draw(st.integers(0, len(frames) - 1))]
+    if kind == "status":
+        return status_frame(
+            t,
+            draw(st.integers(0, 1 << 40)),
+            healthy=draw(st.sampled_from([0xFF, 0x7F, 0x00, 0x3C])),
+            flags=draw(st.sampled_from([1, 0, 3, 5])),
+        )
+    if kind == "info":
+        return info_frame(t, version=draw(st.sampled_from([1, 1, 2])))
+    return draw(raw_frames())
+
+
+def _state(asm: Assembler) -> tuple[object, ...]:
+    return (asm.counters(), asm.board_alive, asm.last_status, asm.last_info)
+
+
+@given(
+    st.lists(_mixed_frames(), max_size=80),
+    st.lists(st.sampled_from([0, 0, MS, 40 * MS, 120 * MS, 4000 * MS]), min_size=1),
+    st.lists(st.integers(1, 30), min_size=1, max_size=10),
+    st.integers(0, 400 * MS),
+)
+def test_push_many_equals_push_one_by_one(
+    frames: list[RawCanFrame], steps_ns: list[int], sizes: list[int], now: int
+) -> None:
+    # host times in bus order, with gaps that expire HEADs and lose the board now and then
+    t = 0
+    for j, f in enumerate(frames):
+        t += steps_ns[j % len(steps_ns)]
+        frames[j] = dataclasses.replace(f, host_time_ns=t)
+    now += t
+    one, many = Assembler(), Assembler()
+    i = k = 0
+    while i < len(frames):
+        batch = frames[i : i + sizes[k % len(sizes)]]
+        i += len(batch)
+        k += 1
+        want = [e for f in batch for e in one.push(f)]
+        got = many.push_many(batch)
+        # repr: the NaN of an unknown power compares unequal to itself
+        assert repr(got) == repr(want)
+        assert all(type(e) is type(w) for e, w in zip(got, want, strict=True))
+        assert _state(many) == _state(one)
+    assert many.push_many([]) == []
+    assert repr(many.flush(now)) == repr(one.flush(now))
+    assert _state(many) == _state(one)
+    # the next frame sees the same state (pending HEAD, frame sequence, duplicates)
+    tail = [fd_frame(make_set(i), now) for i in range(3)]
+    assert repr(many.push_many(tail)) == repr([e for f in tail for e in one.push(f)])
+    assert _state(many) == _state(one)
+
+
+def test_push_many_sets_are_ordinary_records() -> None:
+    s = dataclasses.replace(
+        make_set(1, mask=0b1010_0101),
+        rx_power_dbm=(-80.0, math.nan, -81.0, math.nan, math.nan, -3.0, math.nan, 127.0),
+        fp_power_dbm=(-90.0,) * 8,
+    )
+    frames = [fd_frame(dataclasses.replace(s, board_seq=b)) for b in range(20)]
+    got = sets_of(Assembler().push_many(frames))
+    want = sets_of(push_all(Assembler(), frames))
+    assert len(got) == 20
+    for g, w in zip(got, want, strict=True):
+        assert type(g) is ArrivalSet
+        assert dataclasses.astuple(g)[:5] == dataclasses.astuple(w)[:5]
+        assert repr(g) == repr(w)
+        assert dataclasses.replace(g) == g  # validated constructor accepts the same values
+        assert hash(g.ticks) == hash(w.ticks)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            g.seq = 3  # type: ignore[misc]
+
+
+@given(st.lists(raw_frames(), max_size=60), st.integers(0, 1 << 62))
+def test_arbitrary_frames_through_push_many_give_only_counted_drops(
+    frames: list[RawCanFrame], now: int
+) -> None:
+    asm = Assembler()
+    for e in asm.push_many(frames):
+        assert isinstance(e, ArrivalSet | BoardStatus | BoardInfo)
+    asm.flush(now)
+    c = asm.counters()
+    assert c["frames"] == len(frames)
+    buckets = (
+        "error_frames", "other_id", "remote_frames", "wrong_length", "frames_arrival_fd",
+        "frames_arrival_head", "frames_arrival_delta", "frames_board_status",
+        "frames_board_info", "frames_beacon_config",
+    )  # fmt: skip
+    assert sum(c[k] for k in buckets) == len(frames)

@@ -164,3 +164,27 @@ def test_encoders_reject_caller_bugs() -> None:
 )
 def test_parts_needed(mask: int, parts: int) -> None:
     assert codec.classic_parts_needed(mask) == parts
+
+
+@given(st.lists(st.binary(min_size=64, max_size=64), max_size=40))
+def test_fd_batch_decode_equals_one_by_one(payloads: list[bytes]) -> None:
+    cols = codec.unpack_arrival_fd_many(payloads)
+    rows = [codec.unpack_arrival_fd(p) for p in payloads]
+    # repr: the NaN of an unknown power compares unequal to itself
+    assert repr([tuple(r) for r in zip(*cols, strict=True)]) == repr(rows)
+    assert all(len(col) == len(payloads) for col in cols)
+    for r in zip(*cols, strict=True):
+        assert all(type(t) is int for t in r[3])
+        assert all(type(p) is float for p in r[4] + r[5])
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 30])
+def test_fd_batch_decode_rejects_a_wrong_length(n: int) -> None:
+    payloads = [bytes(64)] * n
+    for bad in (bytes(63), bytes(65)):
+        with pytest.raises(DecodeError, match=r"ARRIVAL_FD.*length"):
+            codec.unpack_arrival_fd_many([*payloads[:-1], bad])
+    # lengths that add up to n * 64 are still caught
+    if n >= 2:
+        with pytest.raises(DecodeError, match="length 63"):
+            codec.unpack_arrival_fd_many([bytes(63), bytes(65), *payloads[2:]])

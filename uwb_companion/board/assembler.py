@@ -1,6 +1,7 @@
 """Frames -> arrival sets: the board protocol's state machine.
 
-Stage: pure core (``push(frame) -> events``, ``flush(now_ns) -> events``; no clock, no I/O).
+Stage: pure core (``push(frame) -> events``, ``push_many(frames) -> events``, ``flush(now_ns) ->
+events``; no clock, no I/O).
 Input: :class:`~uwb_companion.model.RawCanFrame` in bus order. Output: one
 :class:`~uwb_companion.model.ArrivalSet` per UWB packet, and the board's
 :class:`~uwb_companion.model.BoardStatus` / :class:`~uwb_companion.model.BoardInfo` frames.
@@ -26,8 +27,10 @@ Invariants:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from typing import Final
+from collections.abc import Sequence
+from typing import Final, cast
 
 from uwb_companion.board import codec
 from uwb_companion.config import BoardConfig, CanConfig
@@ -92,6 +95,64 @@ COUNTER_NAMES: Final = (
 _NAN: Final = float("nan")
 _NAN8: Final = (_NAN,) * MAX_RECEIVERS
 _U40_MASK: Final = WRAP_TICKS - 1
+
+
+# A trusted constructor for the batch path: ArrivalSet's generated __init__ (frozen: one
+# object.__setattr__ per field, then __post_init__'s range checks) costs ~1.5 µs, as much as
+# decoding the frame. The batch path's values are in range by construction (u16 / u8 fields of
+# the wire format, 8-slot tuples), so it fills the slots directly (~0.5 µs). The field list is
+# checked here, so a field added to ArrivalSet fails at import instead of being left unset;
+# tests/board/test_assembler.py checks the records equal the validated constructor's.
+_ARRIVAL_FIELDS: Final = (
+    "emitter_id",
+    "seq",
+    "host_time_ns",
+    "rx_mask",
+    "ticks",
+    "rx_power_dbm",
+    "fp_power_dbm",
+    "board_seq",
+    "unhealthy_mask",
+)
+if tuple(f.name for f in dataclasses.fields(ArrivalSet)) != _ARRIVAL_FIELDS:  # pragma: no cover
+    raise ImportError("ArrivalSet's fields changed: update assembler._new_arrival_set")
+_NEW = object.__new__
+(
+    _SET_EMITTER,
+    _SET_SEQ,
+    _SET_TIME,
+    _SET_MASK,
+    _SET_TICKS,
+    _SET_RXP,
+    _SET_FPP,
+    _SET_BSEQ,
+    _SET_UNHEALTHY,
+) = (getattr(ArrivalSet, name).__set__ for name in _ARRIVAL_FIELDS)
+
+
+def _new_arrival_set(
+    emitter_id: int,
+    seq: int,
+    host_time_ns: int,
+    rx_mask: int,
+    ticks: tuple[int, ...],
+    rx_power_dbm: tuple[float, ...],
+    fp_power_dbm: tuple[float, ...],
+    board_seq: int,
+    unhealthy_mask: int,
+) -> ArrivalSet:
+    """``ArrivalSet(...)`` without the range checks, for values already in range."""
+    s: ArrivalSet = _NEW(ArrivalSet)
+    _SET_EMITTER(s, emitter_id)
+    _SET_SEQ(s, seq)
+    _SET_TIME(s, host_time_ns)
+    _SET_MASK(s, rx_mask)
+    _SET_TICKS(s, ticks)
+    _SET_RXP(s, rx_power_dbm)
+    _SET_FPP(s, fp_power_dbm)
+    _SET_BSEQ(s, board_seq)
+    _SET_UNHEALTHY(s, unhealthy_mask)
+    return s
 
 
 def protocol_mismatch_message(
@@ -277,6 +338,151 @@ class Assembler:
         self._last_frame_ns = t
         self._alive = True
         return out
+
+    def push_many(self, frames: Sequence[RawCanFrame]) -> list[BoardEvent]:
+        """Consume frames in order; returns the events they complete, in order.
+
+        Exactly ``[e for f in frames for e in self.push(f)]`` (same events, counters and
+        state), but ARRIVAL_FD frames take a batch path: the sequence checks run frame by frame
+        on the raw bytes, and the payloads of the sets emitted are decoded in one numpy pass
+        (:func:`~uwb_companion.board.codec.unpack_arrival_fd_many`). Every other frame goes
+        through :meth:`push`.
+        """
+        c = self._c
+        fd_id = self.base_id + codec.ARRIVAL_FD_OFFSET
+        fd_len = codec.ARRIVAL_FD_LENGTH
+        timeout = self.head_timeout_ns
+        recent = self._fd_recent
+        # events in order; None marks the place of an FD set decoded after the loop
+        out: list[BoardEvent | None] = []
+        emit_pos: list[int] = []
+        emit_data: list[bytes] = []
+        emit_time: list[int] = []
+        emit_unhealthy: list[int] = []
+        n_fast = n_head_timeout = n_dup = n_gaps = n_lost = n_ooo = n_empty = 0
+        n_sets = n_without_status = n_unlocked = n_unhealthy_sets = n_unhealthy_rx = 0
+        # state the FD path reads and writes, kept in locals between two slow frames
+        pending: _PendingHead | None = None
+        last: int | None = None
+        last_t: int | None = None
+        st: BoardStatus | None = None
+        fast_ok = locked = False
+        not_healthy = 0
+        reload = True
+        for f in frames:
+            if reload:
+                pending = self._pending
+                last = self._last_board_seq
+                fast_ok = self._version_ok
+                st = self._status
+                if st is not None:
+                    locked = bool(st.flags & 0x01)
+                    not_healthy = ~st.rx_healthy & 0xFF
+                last_t = None
+                reload = False
+            data = f.data
+            if not (
+                fast_ok
+                and f.arbitration_id == fd_id
+                and len(data) == fd_len
+                and not (f.is_error_frame or f.is_extended_id or f.is_remote_frame)
+            ):
+                # any other frame: write the state back, push, read it again
+                self._last_board_seq = last
+                if last_t is not None:
+                    self._last_frame_ns = last_t
+                    self._alive = True
+                out += self.push(f)
+                reload = True
+                continue
+            n_fast += 1
+            t = f.host_time_ns
+            last_t = t
+            if pending is not None and t - pending.host_time_ns > timeout:
+                n_head_timeout += 1
+                pending = self._pending = None
+            bseq = data[60]
+            if recent.get(bseq) == data:
+                n_dup += 1
+                continue
+            recent[bseq] = data
+            if last is None:
+                last = bseq
+            else:
+                step = (bseq - last) & 0xFF
+                if step == 1:
+                    last = bseq
+                elif 1 < step <= 128:
+                    n_gaps += 1
+                    n_lost += step - 1
+                    last = bseq
+                elif step == 0:
+                    n_gaps += 1
+                else:
+                    n_ooo += 1
+            mask = data[3]
+            if mask == 0:
+                n_empty += 1
+                continue
+            if st is None:
+                n_without_status += 1
+                unhealthy = 0
+            elif not locked:
+                n_unlocked += 1
+                continue
+            else:
+                unhealthy = not_healthy & mask
+                if unhealthy:
+                    n_unhealthy_sets += 1
+                    n_unhealthy_rx += unhealthy.bit_count()
+            n_sets += 1
+            emit_pos.append(len(out))
+            out.append(None)
+            emit_data.append(data)
+            emit_time.append(t)
+            emit_unhealthy.append(unhealthy)
+        if not reload:
+            self._last_board_seq = last
+            if last_t is not None:
+                self._last_frame_ns = last_t
+                self._alive = True
+        if n_fast:
+            c["frames"] += n_fast
+            c["frames_arrival_fd"] += n_fast
+            c["head_timeout"] += n_head_timeout
+            c["duplicates"] += n_dup
+            c["board_seq_gaps"] += n_gaps
+            c["frames_lost"] += n_lost
+            c["board_seq_out_of_order"] += n_ooo
+            c["empty_mask"] += n_empty
+            c["sets_without_status"] += n_without_status
+            c["dropped_clock_unlocked"] += n_unlocked
+            c["sets_with_unhealthy"] += n_unhealthy_sets
+            c["unhealthy_receptions"] += n_unhealthy_rx
+            c["sets"] += n_sets
+            c["sets_fd"] += n_sets
+        if not emit_pos:
+            return cast(list[BoardEvent], out)
+        cols = codec.unpack_arrival_fd_many(emit_data)
+        sets = list(
+            map(
+                _new_arrival_set,
+                cols.emitter_id,
+                cols.seq,
+                emit_time,
+                cols.rx_mask,
+                cols.ticks,
+                cols.rx_power_dbm,
+                cols.fp_power_dbm,
+                cols.board_seq,
+                emit_unhealthy,
+            )
+        )
+        if len(emit_pos) == len(out):
+            return cast(list[BoardEvent], sets)
+        for pos, s in zip(emit_pos, sets, strict=True):
+            out[pos] = s
+        return cast(list[BoardEvent], out)
 
     # ------------------------------------------------------------------------- arrival frames
 

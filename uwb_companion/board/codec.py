@@ -24,7 +24,10 @@ import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
 
 from uwb_companion.config import BoardConfig
 from uwb_companion.errors import DecodeError
@@ -47,6 +50,7 @@ __all__ = [
     "ArrivalFd",
     "ArrivalHead",
     "BeaconConfig",
+    "FdColumns",
     "FdFields",
     "beacon_config_from",
     "classic_parts_needed",
@@ -64,6 +68,7 @@ __all__ = [
     "encode_board_info",
     "encode_board_status",
     "unpack_arrival_fd",
+    "unpack_arrival_fd_many",
 ]
 
 PROTOCOL_VERSION: Final = 1
@@ -220,6 +225,87 @@ def unpack_arrival_fd(data: bytes) -> FdFields:
             rxp.append(_NAN)
             fpp.append(_NAN)
     return v[0], v[1], v[2], tuple(ticks), tuple(rxp), tuple(fpp), v[35]
+
+
+class FdColumns(NamedTuple):
+    """The fields of many ARRIVAL_FD payloads, one list per field (row k = payload k).
+
+    Each row holds the values :func:`unpack_arrival_fd` gives for that payload.
+    """
+
+    emitter_id: list[int]
+    seq: list[int]
+    rx_mask: list[int]
+    ticks: list[tuple[int, ...]]
+    rx_power_dbm: list[tuple[float, ...]]
+    fp_power_dbm: list[tuple[float, ...]]
+    board_seq: list[int]
+
+
+# ARRIVAL_FD as a numpy record (the layout of _FD): one row per payload
+_FD_SLOT: Final = np.dtype([("lo", "<u4"), ("hi", "u1"), ("rxp", "u1"), ("fpp", "u1")])
+_FD_DTYPE: Final = np.dtype(
+    [
+        ("emitter_id", "<u2"),
+        ("seq", "u1"),
+        ("rx_mask", "u1"),
+        ("slot", _FD_SLOT, (MAX_RECEIVERS,)),
+        ("board_seq", "u1"),
+        ("reserved", "V3"),
+    ]
+)
+assert _FD_DTYPE.itemsize == ARRIVAL_FD_LENGTH == _FD.size
+_ON_TABLE: Final[npt.NDArray[np.intp]] = np.array(_SLOT_ON, dtype=np.intp)
+"""mask -> 0/1 per slot (256, 8)."""
+_POWER_TABLE: Final[npt.NDArray[np.float64]] = np.array(
+    [[_NAN] * 256, [_POWER_DBM[(u ^ 0x80)] for u in range(256)]], dtype=np.float64
+)
+"""[slot on, i8 wire value as u8] -> dBm: NaN for a slot outside the mask or -128 (unknown)."""
+_BATCH_MIN: Final = 8
+"""Below this many payloads, :func:`unpack_arrival_fd_many` decodes one by one (numpy's fixed
+cost per call is larger than the per-payload saving)."""
+
+
+def unpack_arrival_fd_many(payloads: Sequence[bytes]) -> FdColumns:
+    """:func:`unpack_arrival_fd` of many payloads in one pass (the assembler's batch path).
+
+    Same values as decoding each payload alone; raises only :class:`DecodeError` (a payload
+    that is not 64 bytes, naming the first one).
+    """
+    n = len(payloads)
+    if n < _BATCH_MIN:
+        rows = [unpack_arrival_fd(p) for p in payloads]
+        if not rows:
+            return FdColumns([], [], [], [], [], [], [])
+        return FdColumns(*(list(col) for col in zip(*rows, strict=True)))
+    buf = b"".join(payloads)
+    # every payload is 64 bytes iff the longest is and they add up to n * 64
+    if len(buf) != n * ARRIVAL_FD_LENGTH or max(map(len, payloads)) != ARRIVAL_FD_LENGTH:
+        for p in payloads:
+            _check_length("ARRIVAL_FD", p, ARRIVAL_FD_LENGTH)
+    rec = np.frombuffer(buf, dtype=_FD_DTYPE)
+    masks = rec["rx_mask"]
+    slot = rec["slot"]
+    on = _ON_TABLE[masks]
+    ticks = slot["hi"].astype(np.int64)
+    ticks <<= 32
+    ticks |= slot["lo"]
+    ticks *= on
+    return FdColumns(
+        emitter_id=rec["emitter_id"].tolist(),
+        seq=rec["seq"].tolist(),
+        rx_mask=masks.tolist(),
+        ticks=_rows(ticks),
+        rx_power_dbm=_rows(_POWER_TABLE[on, slot["rxp"]]),
+        fp_power_dbm=_rows(_POWER_TABLE[on, slot["fpp"]]),
+        board_seq=rec["board_seq"].tolist(),
+    )
+
+
+def _rows(a: npt.NDArray[Any]) -> list[tuple[Any, ...]]:
+    """The rows of a (n, 8) array as tuples of Python scalars (no per-row list)."""
+    it = iter(a.ravel().tolist())
+    return list(zip(*[it] * MAX_RECEIVERS, strict=True))
 
 
 def decode_arrival_fd(data: bytes) -> ArrivalFd:
