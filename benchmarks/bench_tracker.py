@@ -145,7 +145,8 @@ def cost(rng: np.random.Generator, cfg: TrackerConfig, n: int) -> None:
         t0 = time.perf_counter_ns()
         trk.update([1], [k * 100_000_000], sol)
         times.append((time.perf_counter_ns() - t0) / 1000)
-        comps.append(trk._tracks[1].mix.x.shape[0])  # noqa: SLF001 (a benchmark's peek)
+        mix = trk.mixture(1)
+        comps.append(0 if mix is None else mix.x.shape[0])
     early = statistics.median(times[: n // 10])
     late = statistics.median(times[-n // 10 :])
     print(

@@ -44,14 +44,17 @@ def _check_track(t: Track) -> None:
 
 
 def _check_state(trk: Tracker) -> None:
-    for s in trk._tracks.values():
-        P = s.mix.P
+    for eid in range(4):  # the emitters of _packet
+        mix = trk.mixture(eid)
+        if mix is None:
+            continue
+        P = mix.P
         assert np.all(np.isfinite(P))
         assert np.allclose(P, np.swapaxes(P, 1, 2))
         for p in P:
             ev = np.linalg.eigvalsh(p)
             assert ev.min() >= -1e-9 * max(1.0, float(ev.max()))
-        assert math.isclose(float(np.sum(np.exp(s.mix.log_w))), 1.0, rel_tol=1e-9)
+        assert math.isclose(float(np.sum(np.exp(mix.log_w))), 1.0, rel_tol=1e-9)
 
 
 _packet = st.tuples(

@@ -86,10 +86,11 @@ def _matrix(q: Float64Array) -> Float64Array:
 class _Series:
     """Sorted times with a value per time, trimmed to ``history_ns`` behind the newest."""
 
-    __slots__ = ("_arrays", "_history_ns", "_times", "_values")
+    __slots__ = ("_arrays", "_dim", "_history_ns", "_times", "_values")
 
-    def __init__(self, history_ns: int) -> None:
+    def __init__(self, history_ns: int, dim: int) -> None:
         self._history_ns = history_ns
+        self._dim = dim
         self._times: list[int] = []
         self._values: list[Float64Array] = []
         self._arrays: tuple[IntArray, Float64Array] | None = None
@@ -97,7 +98,8 @@ class _Series:
     def arrays(self) -> tuple[IntArray, Float64Array]:
         """Times (n,) and values (n, d) as arrays (cached until the next insert)."""
         if self._arrays is None:
-            self._arrays = (np.array(self._times, dtype=np.int64), np.stack(self._values))
+            values = np.stack(self._values) if self._values else np.zeros((0, self._dim))
+            self._arrays = (np.array(self._times, dtype=np.int64), values)
         return self._arrays
 
     def brackets(self, t_ns: IntArray) -> tuple[IntArray, IntArray, Float64Array]:
@@ -172,11 +174,15 @@ class AttitudeHistory:
     __slots__ = ("_cache", "_series")
 
     def __init__(self, history_ns: int) -> None:
-        self._series = _Series(history_ns)
+        self._series = _Series(history_ns, 4)
         self._cache: dict[int, Float64Array] = {}
 
     def __len__(self) -> int:
         return len(self._series)
+
+    def arrays(self) -> tuple[IntArray, Float64Array]:
+        """Sample times (n,) and unit quaternions (n, 4) (cached until the next sample)."""
+        return self._series.arrays()
 
     def push(self, s: AttitudeSample) -> bool:
         """Add a sample; ``False`` (refused) when it is not a finite, non-zero quaternion."""
@@ -259,11 +265,15 @@ class PositionHistory:
     __slots__ = ("_cache", "_series")
 
     def __init__(self, history_ns: int) -> None:
-        self._series = _Series(history_ns)
+        self._series = _Series(history_ns, 6)
         self._cache: dict[int, Float64Array] = {}
 
     def __len__(self) -> int:
         return len(self._series)
+
+    def arrays(self) -> tuple[IntArray, Float64Array]:
+        """Sample times (n,) and position, velocity (n, 6) (cached until the next sample)."""
+        return self._series.arrays()
 
     def push(self, s: OwnPositionSample) -> bool:
         """Add a sample (position and velocity); ``False`` when the position is not finite.
@@ -335,11 +345,16 @@ class AltitudeHistory:
     __slots__ = ("_max_gap_ns", "_series")
 
     def __init__(self, history_ns: int, max_gap_ns: int) -> None:
-        self._series = _Series(history_ns)
+        self._series = _Series(history_ns, 1)
         self._max_gap_ns = max_gap_ns
 
     def __len__(self) -> int:
         return len(self._series)
+
+    def arrays(self) -> tuple[IntArray, Float64Array]:
+        """Sample times (n,) and altitudes (n,) (cached until the next sample)."""
+        times, values = self._series.arrays()
+        return times, np.ascontiguousarray(values[:, 0])
 
     def push(self, s: AltitudeSample) -> bool:
         """Add a sample; ``False`` when it is not finite."""

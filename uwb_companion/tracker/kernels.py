@@ -1,0 +1,1353 @@
+"""Compiled kernels of the tracker: every track's mixture in persistent arrays, one call per
+``update`` / ``tracks``.
+
+Stage: pure maths of the tracker (its hot path), compiled with numba (``uwb_companion._jit``).
+The equations are those of :mod:`mixture` (numbered there), written as loops over the
+components of one track with the structure of ``F`` and ``H`` used (the forms of the former
+numpy ``bank``): predict as row/column operations on the position/velocity blocks; the
+bearing's ``H`` non-zero in its position block only, its 2×2 innovation covariance inverted by
+formula; the Joseph form as ``A = P − K (H P)``, ``P⁺ = A − (A Hᵀ) Kᵀ + K R Kᵀ`` (identical to
+``(I − KH) P (I − KH)ᵀ + K R Kᵀ``); the 3×3 position innovation inverted by cofactors.
+Differences from ``mixture`` are rounding only.
+
+State (``Store`` in ``tracker``): track slot ``s`` owns ``X[s, :nc]`` (K, 7), ``P[s, :nc]``
+(K, 7, 7), ``LW[s, :nc]`` (log weights, normalised), its integers ``IS[s]`` (columns ``I_*``),
+``OS[s]`` (Σ own position, Σ its outer product at the fused packets) and ``ALTN[s]`` (the
+neighbour's known altitude, NaN if none). Components stay packed at the front, in order.
+
+Rows are fused one after the other in time order (per track that is the order of the former
+rounds; tracks are independent, so the results and counters are those of one packet per
+call). Counters (``C_*``) are added into an int64 array in place.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Final
+
+import numpy as np
+
+from uwb_companion._jit import jit
+from uwb_companion.model import BoolArray, Float64Array, IntArray
+
+__all__ = [
+    "CF_SIZE",
+    "CI_SIZE",
+    "I_SIZE",
+    "NEVER",
+    "fuse_rows",
+    "outputs",
+    "update_iso",
+]
+
+STATE_DIM: Final = 7
+NEVER: Final = -(2**63)
+"""``last_position_ns`` / ``last_altitude_ns`` of a track that never had one."""
+
+# IS columns
+I_EID: Final = 0
+I_ALIVE: Final = 1
+I_NC: Final = 2
+I_T: Final = 3
+I_CREATED: Final = 4
+I_LU: Final = 5
+I_PF: Final = 6
+I_RECV: Final = 7
+I_GIR: Final = 8
+I_LP: Final = 9
+I_LA: Final = 10
+I_OWN_N: Final = 11
+I_VERSION: Final = 12
+I_SIZE: Final = 13
+
+# float parameters (cf)
+F_ACCEL: Final = 0
+F_BIAS_STD: Final = 1
+F_BIAS_TAU: Final = 2
+F_RMIN: Final = 3
+F_RMAX: Final = 4
+F_SPEED_STD: Final = 5
+F_ALT_NOISE: Final = 6
+F_GATE1: Final = 7
+F_GATE2: Final = 8
+F_GATE3: Final = 9
+F_FLOOR2: Final = 10
+F_VALID_FRACTION: Final = 11
+CF_SIZE: Final = 12
+
+# integer parameters (ci)
+P_TIMEOUT: Final = 0
+P_COAST: Final = 1
+P_REINIT: Final = 2
+P_USE_ALT: Final = 3
+P_USE_OWN: Final = 4
+P_COMPONENTS: Final = 5
+P_ALT_GAP: Final = 6
+CI_SIZE: Final = 7
+
+# counters, in tracker._COUNTERS order
+C_FUSED: Final = 1
+C_FUSED_BEARING: Final = 2
+C_FUSED_POSITION: Final = 3
+C_FUSED_ALTITUDE: Final = 4
+C_GATED: Final = 5
+C_GATED_ALTITUDE: Final = 6
+C_SKIPPED_NOT_OK: Final = 7
+C_SKIPPED_INVALID: Final = 8
+C_RANGE_TOO_SHORT: Final = 9
+C_RANGE_TOO_LONG: Final = 10
+C_OUT_OF_ORDER: Final = 11
+C_CREATED: Final = 12
+C_REINITIALISED: Final = 13
+C_DROPPED: Final = 14
+
+_OUT_OF_ORDER_NS: Final = 100_000_000
+_MAX_EXTRAPOLATION_NS: Final = 250_000_000
+_MIN_RANGE_M: Final = 0.05
+_LOG_CONSIDER: Final = math.log(1e3)
+_LOG_PRUNE: Final = math.log(1e-4)
+_EVIDENCE_FOR_WEIGHTS: Final = 1.0
+_MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
+_MAX_VAR_M2: Final = 1e8
+_MAX_RANGE_M: Final = 1e6
+
+
+# -- own state: the histories' interpolation (history.py), one time at a time ----------------
+
+
+@jit
+def _bracket(times: IntArray, t: int) -> tuple[int, int, float]:
+    """``history._Series.bracket`` (needs a non-empty series)."""
+    n = times.shape[0]
+    j = int(np.searchsorted(times, t))
+    if j == 0:
+        return 0, 0, 0.0
+    if j >= n:
+        return n - 1, n - 1, 0.0
+    i = j - 1
+    return i, j, (t - times[i]) / (times[j] - times[i])
+
+
+@jit
+def _own_at(pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Float64Array) -> None:
+    """``Tracker._own``: our position at ``t`` (``PositionHistory.position``), else zeros."""
+    if not use_own or pos_t.shape[0] == 0:
+        out[0] = out[1] = out[2] = 0.0
+        return
+    i, j, f = _bracket(pos_t, t)
+    if i != j:
+        for c in range(3):
+            out[c] = pos_v[i, c] + f * (pos_v[j, c] - pos_v[i, c])
+        return
+    dt_ns = t - pos_t[i]
+    if dt_ns > 0:
+        dt_s = min(dt_ns, _MAX_EXTRAPOLATION_NS) * 1e-9
+        for c in range(3):
+            out[c] = pos_v[i, c] + dt_s * pos_v[i, 3 + c]
+    else:
+        for c in range(3):
+            out[c] = pos_v[i, c]
+
+
+@jit
+def _altitude_at(alt_t: IntArray, alt_v: Float64Array, max_gap_ns: int, t: int) -> float:
+    """``AltitudeHistory.altitude`` (NaN for ``None``)."""
+    if alt_t.shape[0] == 0:
+        return math.nan
+    i, j, f = _bracket(alt_t, t)
+    if i == j:
+        if abs(t - alt_t[i]) > max_gap_ns:
+            return math.nan
+        return float(alt_v[i])
+    a, b = alt_v[i], alt_v[j]
+    return float(a + f * (b - a))
+
+
+@jit
+def _matrix_at(att_t: IntArray, att_q: Float64Array, t: int, R: Float64Array) -> None:
+    """``AttitudeHistory.matrix``: body FRD -> local NED at ``t`` (slerp, held at the ends)."""
+    if att_t.shape[0] == 0:
+        for r in range(3):
+            for c in range(3):
+                R[r, c] = 1.0 if r == c else 0.0
+        return
+    i, j, f = _bracket(att_t, t)
+    w, x, y, z = att_q[i, 0], att_q[i, 1], att_q[i, 2], att_q[i, 3]
+    if i != j:
+        a0, a1, a2, a3 = w, x, y, z
+        b0, b1, b2, b3 = att_q[j, 0], att_q[j, 1], att_q[j, 2], att_q[j, 3]
+        na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+        nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
+        a0, a1, a2, a3 = a0 / na, a1 / na, a2 / na, a3 / na
+        b0, b1, b2, b3 = b0 / nb, b1 / nb, b2 / nb, b3 / nb
+        dot = a0 * b0 + a1 * b1 + a2 * b2 + a3 * b3
+        if dot < 0.0:
+            b0, b1, b2, b3, dot = -b0, -b1, -b2, -b3, -dot
+        if dot > 0.9995:
+            w, x = a0 + f * (b0 - a0), a1 + f * (b1 - a1)
+            y, z = a2 + f * (b2 - a2), a3 + f * (b3 - a3)
+            n = math.sqrt(w * w + x * x + y * y + z * z)
+            w, x, y, z = w / n, x / n, y / n, z / n
+        else:
+            theta = math.acos(min(dot, 1.0))
+            s = math.sin(theta)
+            ka, kb = math.sin((1 - f) * theta) / s, math.sin(f * theta) / s
+            w, x = ka * a0 + kb * b0, ka * a1 + kb * b1
+            y, z = ka * a2 + kb * b2, ka * a3 + kb * b3
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - w * z)
+    R[0, 2] = 2 * (x * z + w * y)
+    R[1, 0] = 2 * (x * y + w * z)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - w * x)
+    R[2, 0] = 2 * (x * z - w * y)
+    R[2, 1] = 2 * (y * z + w * x)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@jit
+def _tangent_basis(ux: float, uy: float, uz: float, out: Float64Array) -> None:
+    """``mixture.tangent_basis`` into ``out`` (3, 2)."""
+    if abs(ux) < 0.9:
+        e1x, e1y, e1z = 0.0, uz, -uy
+    else:
+        e1x, e1y, e1z = -uz, 0.0, ux
+    n = math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    e1x, e1y, e1z = e1x / n, e1y / n, e1z / n
+    out[0, 0], out[1, 0], out[2, 0] = e1x, e1y, e1z
+    out[0, 1] = uy * e1z - uz * e1y
+    out[1, 1] = uz * e1x - ux * e1z
+    out[2, 1] = ux * e1y - uy * e1x
+
+
+# -- mixture maths on one track ------------------------------------------------------------
+
+
+@jit
+def _predict(x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Array) -> None:
+    """Equations 1-2 on the ``nc`` components, in place (``dt`` > 0)."""
+    phi = math.exp(-dt / cf[F_BIAS_TAU])
+    q = cf[F_ACCEL] ** 2
+    q3 = q * dt**3 / 3.0
+    q2 = q * dt**2 / 2.0
+    q1 = q * dt
+    qb = cf[F_BIAS_STD] ** 2 * (1.0 - phi * phi)
+    for k in range(nc):
+        for i in range(3):
+            x[k, i] += dt * x[k, 3 + i]
+        x[k, 6] *= phi
+        p = P[k]
+        for i in range(3):  # F P: rows 0-2 += dt rows 3-5 (read before any write to them)
+            for c in range(STATE_DIM):
+                p[i, c] += dt * p[3 + i, c]
+        for c in range(STATE_DIM):
+            p[6, c] *= phi
+        for r in range(STATE_DIM):  # (F P) Fᵀ: columns likewise
+            for i in range(3):
+                p[r, i] += dt * p[r, 3 + i]
+            p[r, 6] *= phi
+        for i in range(3):
+            p[i, i] += q3
+            p[i, 3 + i] += q2
+            p[3 + i, i] += q2
+            p[3 + i, 3 + i] += q1
+        p[6, 6] += qb
+        _symmetrise(p)
+
+
+@jit
+def _symmetrise(p: Float64Array) -> None:
+    n = p.shape[0]
+    for r in range(n):
+        for c in range(r + 1, n):
+            v = (p[r, c] + p[c, r]) * 0.5
+            p[r, c] = v
+            p[c, r] = v
+
+
+@jit
+def _normalise(lw: Float64Array, nc: int) -> None:
+    """``lw[:nc]`` -= its logsumexp."""
+    top = -math.inf
+    for k in range(nc):
+        top = max(top, lw[k])
+    if not math.isfinite(top):
+        top = 0.0
+    s = 0.0
+    for k in range(nc):
+        s += math.exp(lw[k] - top)
+    lse = top + math.log(s) if s > 0.0 else -math.inf
+    for k in range(nc):
+        lw[k] = lw[k] - lse
+
+
+@jit
+def _finite_state(xn: Float64Array, Pn: Float64Array, k: int) -> bool:
+    for i in range(STATE_DIM):
+        if not math.isfinite(xn[k, i]):
+            return False
+        for j in range(STATE_DIM):
+            if not math.isfinite(Pn[k, i, j]):
+                return False
+    return True
+
+
+@jit
+def _commit(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    nc: int,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+) -> int:
+    """Copy the kept components of the updated mixture into the track; its new count."""
+    m = 0
+    for k in range(nc):
+        if keep[k]:
+            x[m] = xn[k]
+            P[m] = Pn[k]
+            lw[m] = lwn[k]
+            m += 1
+    if m < nc:
+        _normalise(lw, m)
+    return m
+
+
+@jit
+def _a_minus_khp(
+    p: Float64Array, K: Float64Array, HP: Float64Array, d: int, out: Float64Array
+) -> None:
+    """``out = A = P − K (H P)``, the first half of the Joseph form (``K`` (7, d))."""
+    for r in range(STATE_DIM):
+        for c in range(STATE_DIM):
+            v = 0.0
+            for a in range(d):
+                v += K[r, a] * HP[a, c]
+            out[r, c] = p[r, c] - v
+
+
+@jit
+def _bearing_update(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    nc: int,
+    own: Float64Array,
+    u: Float64Array,
+    e: Float64Array,
+    R: Float64Array,
+    gate_d2: float,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+) -> int:
+    """Equations 3 and 6-7 with ``mixture.update``'s gate. Returns the new component count
+    (0: rejected, the mixture unchanged)."""
+    d2s = np.empty(nc)
+    oks = np.empty(nc, dtype=np.bool_)
+    h = np.empty(3)
+    H3 = np.empty((2, 3))
+    PHt = np.empty((STATE_DIM, 2))
+    K = np.empty((STATE_DIM, 2))
+    HP = np.empty((2, STATE_DIM))
+    AHt = np.empty((STATE_DIM, 2))
+    KR = np.empty((STATE_DIM, 2))
+    wmax = -math.inf
+    for k in range(nc):
+        wmax = max(wmax, lw[k])
+    d2_min = math.inf
+    for k in range(nc):
+        xk = x[k]
+        p = P[k]
+        r0, r1, r2 = xk[0] - own[0], xk[1] - own[1], xk[2] - own[2]
+        nn = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), _MIN_RANGE_M)
+        h[0], h[1], h[2] = r0 / nn, r1 / nn, r2 / nn
+        eh0 = h[0] * e[0, 0] + h[1] * e[1, 0] + h[2] * e[2, 0]
+        eh1 = h[0] * e[0, 1] + h[1] * e[1, 1] + h[2] * e[2, 1]
+        y0, y1 = -eh0, -eh1
+        for i in range(3):
+            H3[0, i] = (e[i, 0] - eh0 * h[i]) / nn
+            H3[1, i] = (e[i, 1] - eh1 * h[i]) / nn
+        valid = h[0] * u[0] + h[1] * u[1] + h[2] * u[2] > 0.0
+        for r in range(STATE_DIM):
+            for a in range(2):
+                PHt[r, a] = p[r, 0] * H3[a, 0] + p[r, 1] * H3[a, 1] + p[r, 2] * H3[a, 2]
+        s00 = H3[0, 0] * PHt[0, 0] + H3[0, 1] * PHt[1, 0] + H3[0, 2] * PHt[2, 0] + R[0, 0]
+        s01 = H3[0, 0] * PHt[0, 1] + H3[0, 1] * PHt[1, 1] + H3[0, 2] * PHt[2, 1] + R[0, 1]
+        s10 = H3[1, 0] * PHt[0, 0] + H3[1, 1] * PHt[1, 0] + H3[1, 2] * PHt[2, 0] + R[1, 0]
+        s11 = H3[1, 0] * PHt[0, 1] + H3[1, 1] * PHt[1, 1] + H3[1, 2] * PHt[2, 1] + R[1, 1]
+        sa, sb, sd = s00, 0.5 * (s01 + s10), s11
+        det = sa * sd - sb * sb
+        if not det > 0.0:  # a degenerate component: dropped (weight -inf)
+            oks[k] = False
+            d2s[k] = math.nan
+            continue
+        inv_det = 1.0 / det
+        i00, i11, i01 = sd * inv_det, sa * inv_det, -sb * inv_det
+        d2 = y0 * (i00 * y0 + i01 * y1) + y1 * (i01 * y0 + i11 * y1)
+        ok = math.isfinite(d2) and valid
+        oks[k] = ok
+        d2s[k] = d2
+        if ok and lw[k] >= wmax - _LOG_CONSIDER:
+            d2_min = min(d2_min, d2)
+        if not ok:
+            continue
+        lwn[k] = lw[k] - 0.5 * (d2 + math.log(det))
+        for r in range(STATE_DIM):
+            K[r, 0] = PHt[r, 0] * i00 + PHt[r, 1] * i01
+            K[r, 1] = PHt[r, 0] * i01 + PHt[r, 1] * i11
+            xn[k, r] = xk[r] + (K[r, 0] * y0 + K[r, 1] * y1)
+        for a in range(2):
+            for c in range(STATE_DIM):
+                HP[a, c] = H3[a, 0] * p[0, c] + H3[a, 1] * p[1, c] + H3[a, 2] * p[2, c]
+        pn = Pn[k]
+        _a_minus_khp(p, K, HP, 2, pn)  # pn = A
+        for r in range(STATE_DIM):
+            for a in range(2):
+                AHt[r, a] = pn[r, 0] * H3[a, 0] + pn[r, 1] * H3[a, 1] + pn[r, 2] * H3[a, 2]
+                KR[r, a] = K[r, 0] * R[0, a] + K[r, 1] * R[1, a]
+        for r in range(STATE_DIM):
+            for c in range(STATE_DIM):
+                pn[r, c] = (pn[r, c] - (AHt[r, 0] * K[c, 0] + AHt[r, 1] * K[c, 1])) + (
+                    KR[r, 0] * K[c, 0] + KR[r, 1] * K[c, 1]
+                )
+        _symmetrise(pn)
+    if not d2_min <= gate_d2:
+        return 0
+    for k in range(nc):
+        if not oks[k]:
+            lwn[k] = -math.inf
+    _normalise(lwn, nc)
+    kept = 0
+    for k in range(nc):
+        keep[k] = oks[k] and math.isfinite(lwn[k]) and _finite_state(xn, Pn, k)
+        if keep[k]:
+            kept += 1
+    if kept == 0:
+        return 0
+    return _commit(x, P, lw, nc, xn, Pn, lwn, keep)
+
+
+@jit
+def _inv3(s: Float64Array, out: Float64Array) -> float:
+    """Inverse of the 3×3 ``s`` into ``out`` by cofactors; returns det (``out`` unset if 0)."""
+    c00 = s[1, 1] * s[2, 2] - s[1, 2] * s[2, 1]
+    c01 = s[1, 2] * s[2, 0] - s[1, 0] * s[2, 2]
+    c02 = s[1, 0] * s[2, 1] - s[1, 1] * s[2, 0]
+    det: float = s[0, 0] * c00 + s[0, 1] * c01 + s[0, 2] * c02
+    if det == 0.0 or not math.isfinite(det):
+        return det
+    inv = 1.0 / det
+    out[0, 0] = c00 * inv
+    out[1, 0] = c01 * inv
+    out[2, 0] = c02 * inv
+    out[0, 1] = (s[0, 2] * s[2, 1] - s[0, 1] * s[2, 2]) * inv
+    out[1, 1] = (s[0, 0] * s[2, 2] - s[0, 2] * s[2, 0]) * inv
+    out[2, 1] = (s[0, 1] * s[2, 0] - s[0, 0] * s[2, 1]) * inv
+    out[0, 2] = (s[0, 1] * s[1, 2] - s[0, 2] * s[1, 1]) * inv
+    out[1, 2] = (s[0, 2] * s[1, 0] - s[0, 0] * s[1, 2]) * inv
+    out[2, 2] = (s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]) * inv
+    return det
+
+
+@jit
+def _linear_update(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    nc: int,
+    own: Float64Array,
+    z: Float64Array,
+    R: Float64Array,
+    d: int,
+    gate_d2: float,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+) -> int:
+    """Equations 4 (``d`` = 3: ``z`` our relative position, ``R`` its covariance) or 5
+    (``d`` = 1: ``z[0]`` the relative down from the altitudes, ``R[0, 0]`` its variance), 6-7,
+    with ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
+    oks = np.empty(nc, dtype=np.bool_)
+    S = np.empty((3, 3))
+    Si = np.empty((3, 3))
+    y = np.empty(3)
+    PHt = np.empty((STATE_DIM, 3))
+    K = np.empty((STATE_DIM, 3))
+    HP = np.empty((3, STATE_DIM))
+    AHt = np.empty((STATE_DIM, 3))
+    KR = np.empty((STATE_DIM, 3))
+    wmax = -math.inf
+    for k in range(nc):
+        wmax = max(wmax, lw[k])
+    d2_min = math.inf
+    for k in range(nc):
+        xk = x[k]
+        p = P[k]
+        if d == 3:
+            for i in range(3):
+                y[i] = z[i] - (xk[i] - own[i])
+                for c in range(STATE_DIM):
+                    HP[i, c] = p[i, c]
+        else:
+            y[0] = z[0] - (xk[2] - own[2] + xk[6])
+            for c in range(STATE_DIM):
+                HP[0, c] = p[2, c] + p[6, c]
+        for r in range(STATE_DIM):
+            if d == 3:
+                PHt[r, 0], PHt[r, 1], PHt[r, 2] = p[r, 0], p[r, 1], p[r, 2]
+            else:
+                PHt[r, 0] = p[r, 2] + p[r, 6]
+        for a in range(d):
+            for b in range(d):
+                S[a, b] = (PHt[2, b] + PHt[6, b] if d == 1 else PHt[a, b]) + R[a, b]
+        for a in range(d):
+            for b in range(a + 1, d):
+                v = 0.5 * (S[a, b] + S[b, a])
+                S[a, b] = v
+                S[b, a] = v
+        if d == 3:
+            det = _inv3(S, Si)
+        else:
+            det = S[0, 0]
+            if det != 0.0:
+                Si[0, 0] = 1.0 / det
+        if det == 0.0:  # singular: np.linalg.inv raised, the measurement is rejected
+            return 0
+        if not det > 0.0 or not math.isfinite(det):
+            oks[k] = False
+            continue
+        d2 = 0.0
+        for a in range(d):
+            v = 0.0
+            for b in range(d):
+                v += Si[a, b] * y[b]
+            d2 += y[a] * v
+        ok = math.isfinite(d2)
+        oks[k] = ok
+        if ok and lw[k] >= wmax - _LOG_CONSIDER:
+            d2_min = min(d2_min, d2)
+        if not ok:
+            continue
+        lwn[k] = lw[k] - 0.5 * (d2 + math.log(det))
+        for r in range(STATE_DIM):
+            v = 0.0
+            for a in range(d):
+                kv = 0.0
+                for b in range(d):
+                    kv += PHt[r, b] * Si[b, a]
+                K[r, a] = kv
+                v += kv * y[a]
+            xn[k, r] = xk[r] + v
+        pn = Pn[k]
+        _a_minus_khp(p, K, HP, d, pn)  # pn = A
+        for r in range(STATE_DIM):
+            for a in range(d):
+                AHt[r, a] = pn[r, 2] + pn[r, 6] if d == 1 else pn[r, a]
+                v = 0.0
+                for b in range(d):
+                    v += K[r, b] * R[b, a]
+                KR[r, a] = v
+        for r in range(STATE_DIM):
+            for c in range(STATE_DIM):
+                v1 = 0.0
+                v2 = 0.0
+                for a in range(d):
+                    v1 += AHt[r, a] * K[c, a]
+                    v2 += KR[r, a] * K[c, a]
+                pn[r, c] = (pn[r, c] - v1) + v2
+        _symmetrise(pn)
+    if not d2_min <= gate_d2:
+        return 0
+    for k in range(nc):
+        if not oks[k]:
+            lwn[k] = -math.inf
+    _normalise(lwn, nc)
+    kept = 0
+    for k in range(nc):
+        keep[k] = oks[k] and math.isfinite(lwn[k]) and _finite_state(xn, Pn, k)
+        if keep[k]:
+            kept += 1
+    if kept == 0:
+        return 0
+    return _commit(x, P, lw, nc, xn, Pn, lwn, keep)
+
+
+@jit
+def _prune(lw: Float64Array, x: Float64Array, P: Float64Array, nc: int) -> int:
+    """``mixture.prune``: drop components below 1e-4 of weight (at least one stays)."""
+    top = -math.inf
+    kept = 0
+    for k in range(nc):
+        top = max(top, lw[k])
+        if lw[k] >= _LOG_PRUNE:
+            kept += 1
+    if kept == nc:
+        return nc
+    m = 0
+    for k in range(nc):
+        if (lw[k] >= _LOG_PRUNE) if kept > 0 else (lw[k] == top):
+            if m != k:
+                x[m] = x[k]
+                P[m] = P[k]
+                lw[m] = lw[k]
+            m += 1
+    _normalise(lw, m)
+    return m
+
+
+@jit
+def _init_track(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    own: Float64Array,
+    u: Float64Array,
+    e: Float64Array,
+    A: Float64Array,
+    has_pos: bool,
+    z: Float64Array,
+    Z: Float64Array,
+    cf: Float64Array,
+    components: int,
+) -> int:
+    """``mixture.init_from_position`` / ``init_from_bearing``; returns the component count."""
+    nc = 1 if has_pos else components
+    speed2 = cf[F_SPEED_STD] ** 2
+    bias2 = cf[F_BIAS_STD] ** 2
+    for k in range(nc):
+        for i in range(STATE_DIM):
+            x[k, i] = 0.0
+            for j in range(STATE_DIM):
+                P[k, i, j] = 0.0
+        for i in range(3, 6):
+            P[k, i, i] = speed2
+        P[k, 6, 6] = bias2
+    if has_pos:
+        for i in range(3):
+            x[0, i] = own[i] + z[i]
+            for j in range(3):
+                P[0, i, j] = Z[i, j]
+        lw[0] = 0.0
+        return 1
+    cross = np.empty((3, 3))  # E A Eᵀ: the cross-range covariance per rad² of angle
+    for i in range(3):
+        for j in range(3):
+            v = 0.0
+            for a in range(2):
+                ea = 0.0
+                for b in range(2):
+                    ea += e[i, b] * A[b, a]
+                v += ea * e[j, a]
+            cross[i, j] = v
+    rmin, rmax = cf[F_RMIN], cf[F_RMAX]
+    ratio = rmax / rmin
+    w0 = -math.log(nc)
+    for k in range(nc):
+        b0 = rmin * ratio ** (k / nc)
+        b1 = rmin * ratio ** ((k + 1) / nc)
+        r = 0.5 * (b0 + b1)
+        sr = (b1 - b0) / math.sqrt(12.0)
+        for i in range(3):
+            x[k, i] = own[i] + r * u[i]
+            for j in range(3):
+                P[k, i, j] = sr**2 * (u[i] * u[j]) + r**2 * cross[i, j]
+        lw[k] = w0
+    return nc
+
+
+@jit
+def _moments(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    nc: int,
+    own: Float64Array,
+    rel: Float64Array,  # out (3,)
+    cov: Float64Array,  # out (3, 3)
+    u: Float64Array,  # out (3,)
+    e: Float64Array,  # out (3, 2)
+    ang: Float64Array,  # out (2, 2)
+    sc: Float64Array,  # out: rng, ang_std, rng_std, prior rng, prior rng std
+) -> None:
+    """What the outputs need of a mixture (``tracker._estimate``; position block only)."""
+    w = np.empty(nc)
+    nr = np.empty(nc)
+    n = np.empty(nc)
+    var_k = np.empty(nc)
+    dk = np.empty((nc, 2))
+    mean = np.zeros(3)
+    for k in range(nc):
+        w[k] = math.exp(lw[k])
+        for i in range(3):
+            mean[i] += w[k] * x[k, i]
+    for i in range(3):
+        for j in range(3):
+            cov[i, j] = 0.0
+    for k in range(nc):
+        wk = w[k]
+        d0, d1, d2 = x[k, 0] - mean[0], x[k, 1] - mean[1], x[k, 2] - mean[2]
+        dd = (d0, d1, d2)
+        for i in range(3):
+            for j in range(3):
+                cov[i, j] += wk * P[k, i, j] + (wk * dd[i]) * dd[j]
+    _symmetrise(cov)
+    for i in range(3):
+        rel[i] = mean[i] - own[i]
+    rng = math.sqrt(rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2])
+    if rng > 1e-9:
+        u[0], u[1], u[2] = rel[0] / rng, rel[1] / rng, rel[2] / rng
+    else:
+        u[0], u[1], u[2] = 1.0, 0.0, 0.0
+    _tangent_basis(u[0], u[1], u[2], e)
+    dm0 = 0.0
+    dm1 = 0.0
+    for a in range(2):
+        for b in range(2):
+            ang[a, b] = 0.0
+    pe = np.empty((3, 2))
+    for k in range(nc):
+        r0, r1, r2 = x[k, 0] - own[0], x[k, 1] - own[1], x[k, 2] - own[2]
+        nr[k] = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        n[k] = max(nr[k], _MIN_RANGE_M)
+        h0, h1, h2 = r0 / n[k], r1 / n[k], r2 / n[k]
+        dk[k, 0] = h0 * e[0, 0] + h1 * e[1, 0] + h2 * e[2, 0]
+        dk[k, 1] = h0 * e[0, 1] + h1 * e[1, 1] + h2 * e[2, 1]
+        dm0 += w[k] * dk[k, 0]
+        dm1 += w[k] * dk[k, 1]
+        for i in range(3):
+            for b in range(2):
+                pe[i, b] = P[k, i, 0] * e[0, b] + P[k, i, 1] * e[1, b] + P[k, i, 2] * e[2, b]
+        n2 = n[k] ** 2
+        for a in range(2):
+            for b in range(2):
+                ak = (e[0, a] * pe[0, b] + e[1, a] * pe[1, b] + e[2, a] * pe[2, b]) / n2
+                ang[a, b] += w[k] * ak
+        v = 0.0
+        hh = (h0, h1, h2)
+        for i in range(3):
+            for j in range(3):
+                v += hh[i] * P[k, i, j] * hh[j]
+        var_k[k] = v
+    var = 0.0
+    for k in range(nc):
+        dd0, dd1 = dk[k, 0] - dm0, dk[k, 1] - dm1
+        ang[0, 0] += (w[k] * dd0) * dd0
+        ang[0, 1] += (w[k] * dd0) * dd1
+        ang[1, 0] += (w[k] * dd1) * dd0
+        ang[1, 1] += (w[k] * dd1) * dd1
+        var += w[k] * (var_k[k] + (n[k] - rng) ** 2)
+    a00, a10, a11 = ang[0, 0], ang[1, 0], ang[1, 1]
+    half = 0.5 * (a00 - a11)
+    lam = 0.5 * (a00 + a11) + math.sqrt(half * half + a10 * a10)
+    sc[0] = rng
+    sc[1] = min(math.sqrt(max(lam, 0.0)), math.pi)
+    sc[2] = math.sqrt(max(var, 0.0))
+    pr = 0.0
+    for k in range(nc):
+        pr += nr[k]
+    pr /= nc
+    pvar = 0.0
+    for k in range(nc):
+        pvar += var_k[k] + (n[k] - pr) ** 2
+    sc[3] = pr
+    sc[4] = math.sqrt(max(pvar / nc, 0.0))
+
+
+@jit
+def _evidence(
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    u: Float64Array,
+    rng: float,
+    ang_std: float,
+    e: Float64Array,
+    cf: Float64Array,
+    timeout_ns: int,
+) -> float:
+    """``Tracker._evidence``: the relative range std the measured sources alone can give."""
+    recent = t - timeout_ns
+    if IS[s, I_LP] >= recent:
+        return 0.0
+    best = math.inf
+    if IS[s, I_LA] >= recent:
+        sin_el = abs(u[2])
+        if sin_el > 0.0 and rng > 0.0:
+            best = cf[F_BIAS_STD] / (rng * sin_el)
+    n_own = IS[s, I_OWN_N]
+    if n_own >= 2:
+        st = OS[s]
+        m0, m1, m2 = st[0] / n_own, st[1] / n_own, st[2] / n_own
+        mean = (m0, m1, m2)
+        c = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                c[i, j] = st[3 + 3 * i + j] / n_own - mean[i] * mean[j]
+        m = np.empty((2, 2))
+        for a in range(2):
+            for b in range(2):
+                v = 0.0
+                for i in range(3):
+                    ce = c[i, 0] * e[0, b] + c[i, 1] * e[1, b] + c[i, 2] * e[2, b]
+                    v += e[i, a] * ce
+                m[a, b] = v
+        a_, b_, d_ = m[0, 0], m[1, 0], m[1, 1]
+        half = 0.5 * (a_ - d_)
+        base = math.sqrt(max(0.5 * (a_ + d_) + math.sqrt(half * half + b_ * b_), 0.0))
+        if base > 0.0:
+            best = min(best, rng * ang_std / base)
+    return best
+
+
+@jit
+def _maybe_prune(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    own: Float64Array,
+    cf: Float64Array,
+    timeout_ns: int,
+) -> None:
+    """``Tracker._prune_many`` of one track: prune once a measured source tells the range."""
+    nc = IS[s, I_NC]
+    if nc < 2:
+        return
+    low = False
+    for k in range(nc):
+        low |= LW[s, k] < _LOG_PRUNE
+    if not low:
+        return
+    if IS[s, I_LP] < t - timeout_ns:
+        rel, cov, u = np.empty(3), np.empty((3, 3)), np.empty(3)
+        e, ang, sc = np.empty((3, 2)), np.empty((2, 2)), np.empty(5)
+        _moments(X[s], P[s], LW[s], nc, own, rel, cov, u, e, ang, sc)
+        ev = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns)
+        if not ev < _EVIDENCE_FOR_WEIGHTS:
+            return
+    IS[s, I_NC] = _prune(LW[s], X[s], P[s], nc)
+    IS[s, I_VERSION] += 1
+
+
+@jit
+def _note_own(OS: Float64Array, IS: IntArray, s: int, own: Float64Array) -> None:
+    IS[s, I_OWN_N] += 1
+    for i in range(3):
+        OS[s, i] += own[i]
+    for i in range(3):
+        for j in range(3):
+            OS[s, 3 + 3 * i + j] += own[i] * own[j]
+
+
+@jit
+def _fuse_altitude(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    ALTN: Float64Array,
+    s: int,
+    t: int,
+    own: Float64Array,
+    alt_own: float,
+    cf: Float64Array,
+    counts: IntArray,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+) -> bool:
+    """Equation 5 (``Tracker._fuse_altitude``); whether an altitude was fused."""
+    alt_n = ALTN[s]
+    if math.isnan(alt_n) or math.isnan(alt_own):
+        return False
+    z = np.empty(1)
+    z[0] = alt_own - alt_n
+    R = np.empty((1, 1))
+    R[0, 0] = cf[F_ALT_NOISE] ** 2
+    nc = _linear_update(
+        X[s], P[s], LW[s], IS[s, I_NC], own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep
+    )
+    IS[s, I_VERSION] += 1
+    if nc > 0:
+        IS[s, I_NC] = nc
+        IS[s, I_LA] = t
+        counts[C_FUSED_ALTITUDE] += 1
+        return True
+    counts[C_GATED_ALTITUDE] += 1
+    return False
+
+
+@jit
+def _fuse(
+    slot: IntArray,  # (n,) track slot of each row, rows in time order
+    tr: IntArray,  # (n,)
+    u: Float64Array,  # (n, 3) direction, local NED
+    e: Float64Array,  # (n, 3, 2) its tangent basis
+    A: Float64Array,  # (n, 2, 2) angular covariance
+    own: Float64Array,  # (n, 3) our position
+    has_pos: BoolArray,  # (n,)
+    zp: Float64Array,  # (n, 3) relative position, local NED (where has_pos)
+    zc: Float64Array,  # (n, 3, 3) its covariance
+    recv: IntArray,  # (n,)
+    alt_own: Float64Array,  # (n,) our altitude at the row (NaN: none)
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    ALTN: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+    counts: IntArray,
+    changed: BoolArray,  # (cap,) out
+) -> None:
+    """Fuse the rows one after the other (``Tracker._round`` and ``_after``, per row)."""
+    kmax = X.shape[1]
+    xn = np.empty((kmax, STATE_DIM))
+    Pn = np.empty((kmax, STATE_DIM, STATE_DIM))
+    lwn = np.empty(kmax)
+    keep = np.empty(kmax, dtype=np.bool_)
+    timeout, reinit = ci[P_TIMEOUT], ci[P_REINIT]
+    use_alt = ci[P_USE_ALT] != 0
+    for k in range(slot.shape[0]):
+        s, t = slot[k], tr[k]
+        o = own[k]
+        alive = IS[s, I_ALIVE] != 0
+        if alive and t - IS[s, I_LU] > timeout:
+            counts[C_DROPPED] += 1
+            alive = False
+        if not alive:
+            IS[s, I_NC] = _init_track(
+                X[s],
+                P[s],
+                LW[s],
+                o,
+                u[k],
+                e[k],
+                A[k],
+                has_pos[k],
+                zp[k],
+                zc[k],
+                cf,
+                ci[P_COMPONENTS],
+            )
+            IS[s, I_ALIVE] = 1
+            IS[s, I_T] = IS[s, I_CREATED] = IS[s, I_LU] = t
+            IS[s, I_PF] = 1
+            IS[s, I_RECV] = recv[k]
+            IS[s, I_GIR] = 0
+            IS[s, I_LP] = t if has_pos[k] else NEVER
+            IS[s, I_LA] = NEVER
+            IS[s, I_OWN_N] = 0
+            IS[s, I_VERSION] += 1
+            OS[s, :] = 0.0
+            _note_own(OS, IS, s, o)
+            counts[C_CREATED] += 1
+            counts[C_FUSED] += 1
+            changed[s] = True
+            if use_alt and _fuse_altitude(
+                X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep
+            ):
+                _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+            continue
+        dt = 0.0
+        if t < IS[s, I_T]:
+            if IS[s, I_T] - t > _OUT_OF_ORDER_NS:
+                counts[C_OUT_OF_ORDER] += 1
+                continue
+        else:
+            dt = (t - IS[s, I_T]) * 1e-9
+            IS[s, I_T] = t
+        IS[s, I_VERSION] += 1
+        nc = IS[s, I_NC]
+        if dt > 0.0:
+            _predict(X[s], P[s], nc, dt, cf)
+        if has_pos[k]:
+            nn = _linear_update(
+                X[s], P[s], LW[s], nc, o, zp[k], zc[k], 3, cf[F_GATE3], xn, Pn, lwn, keep
+            )
+            kind = C_FUSED_POSITION
+        else:
+            nn = _bearing_update(
+                X[s], P[s], LW[s], nc, o, u[k], e[k], A[k], cf[F_GATE2], xn, Pn, lwn, keep
+            )
+            kind = C_FUSED_BEARING
+        if nn == 0:
+            counts[C_GATED] += 1
+            IS[s, I_GIR] += 1
+            if IS[s, I_GIR] < reinit:
+                continue
+            IS[s, I_NC] = _init_track(
+                X[s],
+                P[s],
+                LW[s],
+                o,
+                u[k],
+                e[k],
+                A[k],
+                has_pos[k],
+                zp[k],
+                zc[k],
+                cf,
+                ci[P_COMPONENTS],
+            )
+            IS[s, I_CREATED] = t
+            IS[s, I_PF] = 0
+            IS[s, I_GIR] = 0
+            IS[s, I_LP] = IS[s, I_LA] = NEVER
+            IS[s, I_OWN_N] = 0
+            OS[s, :] = 0.0
+            counts[C_REINITIALISED] += 1
+        else:
+            IS[s, I_NC] = nn
+            IS[s, I_GIR] = 0
+            counts[kind] += 1
+        if has_pos[k]:
+            IS[s, I_LP] = t
+        _note_own(OS, IS, s, o)
+        IS[s, I_PF] += 1
+        IS[s, I_LU] = max(IS[s, I_LU], t)
+        IS[s, I_RECV] = recv[k]
+        counts[C_FUSED] += 1
+        changed[s] = True
+        _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+        if use_alt and _fuse_altitude(
+            X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep
+        ):
+            _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+
+
+@jit
+def outputs(
+    slots: IntArray,  # (m,)
+    t_out: IntArray,  # (m,) output times (a track behind its time is predicted to it)
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    att_t: IntArray,
+    att_q: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+) -> tuple[Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray]:
+    """The ``Track`` values of ``slots`` at ``t_out`` (``Tracker._to_tracks``).
+
+    Returns position body (m, 3), covariance body (m, 3, 3), position NED (m, 3), covariance
+    NED (m, 3, 3), scalars (m, 3: range, range std, angle std) and flags (m, 2: range valid,
+    coasting).
+    """
+    m = slots.shape[0]
+    kmax = X.shape[1]
+    pb = np.empty((m, 3))
+    cb = np.empty((m, 3, 3))
+    rel = np.empty((m, 3))
+    cov = np.empty((m, 3, 3))
+    sc_out = np.empty((m, 3))
+    flags = np.empty((m, 2), dtype=np.bool_)
+    xs = np.empty((kmax, STATE_DIM))
+    ps = np.empty((kmax, STATE_DIM, STATE_DIM))
+    own = np.empty(3)
+    u = np.empty(3)
+    e = np.empty((3, 2))
+    ang = np.empty((2, 2))
+    sc = np.empty(5)
+    Rb = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    timeout = ci[P_TIMEOUT]
+    f = cf[F_VALID_FRACTION]
+    for i in range(m):
+        s, t = slots[i], t_out[i]
+        nc = IS[s, I_NC]
+        x, p = X[s], P[s]
+        if t > IS[s, I_T]:
+            xs[:nc] = x[:nc]
+            ps[:nc] = p[:nc]
+            _predict(xs, ps, nc, (t - IS[s, I_T]) * 1e-9, cf)
+            x, p = xs, ps
+        _own_at(pos_t, pos_v, ci[P_USE_OWN] != 0, t, own)
+        r_i, c_i = rel[i], cov[i]
+        _moments(x, p, LW[s], nc, own, r_i, c_i, u, e, ang, sc)
+        rng, ang_std, rng_std = sc[0], sc[1], sc[2]
+        ev = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout)
+        if ev >= _EVIDENCE_FOR_WEIGHTS and nc > 1:
+            rng, rng_std = sc[3], sc[4]
+            for a in range(3):
+                r_i[a] = u[a] * rng
+            for a in range(3):
+                for b in range(3):
+                    v = 0.0
+                    for j in range(2):
+                        v += (e[a, 0] * ang[0, j] + e[a, 1] * ang[1, j]) * e[b, j]
+                    c_i[a, b] = (rng * rng) * v + (rng_std * rng_std) * (u[a] * u[b])
+            _symmetrise(c_i)
+        _matrix_at(att_t, att_q, t, Rb)
+        for a in range(3):  # Rbᵀ rel, Rbᵀ cov Rb
+            pb[i, a] = Rb[0, a] * r_i[0] + Rb[1, a] * r_i[1] + Rb[2, a] * r_i[2]
+            for b in range(3):
+                tmp[a, b] = c_i[a, 0] * Rb[0, b] + c_i[a, 1] * Rb[1, b] + c_i[a, 2] * Rb[2, b]
+        for a in range(3):
+            for b in range(3):
+                cb[i, a, b] = Rb[0, a] * tmp[0, b] + Rb[1, a] * tmp[1, b] + Rb[2, a] * tmp[2, b]
+        _symmetrise(cb[i])
+        sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
+        flags[i, 0] = ev < f and rng_std < f * rng
+        flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
+    return pb, cb, rel, cov, sc_out, flags
+
+
+@jit
+def _changed_outputs(
+    changed: BoolArray,
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    att_t: IntArray,
+    att_q: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+) -> tuple[
+    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
+]:
+    """``outputs`` of the changed slots at their own time, in emitter-id order."""
+    idx = np.flatnonzero(changed)
+    order = np.argsort(IS[idx, I_EID])
+    slots = idx[order]
+    t_out = np.empty(slots.shape[0], dtype=np.int64)
+    for i in range(slots.shape[0]):
+        t_out[i] = IS[slots[i], I_T]
+    pb, cb, rel, cov, sc, flags = outputs(
+        slots, t_out, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci
+    )
+    return slots, pb, cb, rel, cov, sc, flags
+
+
+@jit
+def fuse_rows(
+    slot: IntArray,
+    tr: IntArray,
+    u: Float64Array,
+    e: Float64Array,
+    A: Float64Array,
+    own: Float64Array,
+    has_pos: BoolArray,
+    zp: Float64Array,
+    zc: Float64Array,
+    recv: IntArray,
+    alt_own: Float64Array,
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    ALTN: Float64Array,
+    att_t: IntArray,
+    att_q: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+    counts: IntArray,
+) -> tuple[
+    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
+]:
+    """Rows prepared by the caller (``direction_noise = "full"``, odd shapes): fuse them, then
+    the outputs of the changed tracks (``_changed_outputs``)."""
+    changed = np.zeros(IS.shape[0], dtype=np.bool_)
+    _fuse(
+        slot,
+        tr,
+        u,
+        e,
+        A,
+        own,
+        has_pos,
+        zp,
+        zc,
+        recv,
+        alt_own,
+        X,
+        P,
+        LW,
+        IS,
+        OS,
+        ALTN,
+        cf,
+        ci,
+        counts,
+        changed,
+    )
+    return _changed_outputs(changed, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
+
+
+@jit
+def _bounded(a: Float64Array, limit: float) -> bool:
+    ok = True
+    for v in a.ravel():
+        ok = ok and math.isfinite(v) and bool(abs(v) <= limit)
+    return ok
+
+
+@jit
+def _is_pd3(c: Float64Array) -> bool:
+    """Cholesky of the symmetric 3×3 ``c`` succeeds (``np.linalg.cholesky``)."""
+    l00 = c[0, 0]
+    if not l00 > 0.0:
+        return False
+    l00 = math.sqrt(l00)
+    l10 = c[1, 0] / l00
+    l20 = c[2, 0] / l00
+    d1 = c[1, 1] - l10 * l10
+    if not d1 > 0.0:
+        return False
+    l11 = math.sqrt(d1)
+    l21 = (c[2, 1] - l20 * l10) / l11
+    d2: float = c[2, 2] - l20 * l20 - l21 * l21
+    return d2 > 0.0
+
+
+@jit
+def update_iso(
+    slot_all: IntArray,  # (n,) slot of each input row
+    t_all: IntArray,  # (n,)
+    ok: BoolArray,  # (n,)
+    d: Float64Array,  # (n, 3) solver direction, body
+    s_ang: Float64Array,  # (n,)
+    rv: BoolArray,  # (n,)
+    pos: Float64Array,  # (n, 3) solver position, body
+    cov: Float64Array,  # (n, 3, 3)
+    ru: IntArray,  # (<= n,) receivers used
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    ALTN: Float64Array,
+    att_t: IntArray,
+    att_q: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
+    alt_t: IntArray,
+    alt_v: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+    counts: IntArray,
+) -> tuple[
+    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
+]:
+    """One ``update`` call with isotropic direction noise: the rows checked, sorted by time,
+    put in local NED (``Tracker._prepare``), fused, and the outputs of the changed tracks."""
+    n = t_all.shape[0]
+    order = np.argsort(t_all, kind="mergesort")
+    slot = np.empty(n, dtype=np.int64)
+    tr = np.empty(n, dtype=np.int64)
+    u = np.empty((n, 3))
+    e = np.empty((n, 3, 2))
+    A = np.zeros((n, 2, 2))
+    own = np.empty((n, 3))
+    has_pos = np.zeros(n, dtype=np.bool_)
+    zp = np.zeros((n, 3))
+    zc = np.zeros((n, 3, 3))
+    recv = np.empty(n, dtype=np.int64)
+    alt_own = np.full(n, math.nan)
+    Rb = np.empty((3, 3))
+    eb = np.empty((3, 2))
+    c = np.empty((3, 3))
+    use_own = ci[P_USE_OWN] != 0
+    use_alt = ci[P_USE_ALT] != 0
+    rmin, rmax = cf[F_RMIN], cf[F_RMAX]
+    m = 0
+    for i in order:
+        if not ok[i]:
+            counts[C_SKIPPED_NOT_OK] += 1
+            continue
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        s = s_ang[i]
+        good = math.isfinite(dx) and math.isfinite(dy) and math.isfinite(dz)
+        good = good and max(abs(dx), abs(dy), abs(dz)) <= 2.0
+        nd = math.sqrt(dx * dx + dy * dy + dz * dz) if good else 0.0
+        if not (good and 0.5 < nd < 1.5 and math.isfinite(s) and s > 0.0):
+            counts[C_SKIPPED_INVALID] += 1
+            continue
+        t = t_all[i]
+        ux, uy, uz = dx / nd, dy / nd, dz / nd
+        _tangent_basis(ux, uy, uz, eb)
+        var = min(s, _MAX_ANGLE_STD_RAD) ** 2 + cf[F_FLOOR2]
+        A[m, 0, 0] = A[m, 1, 1] = var
+        _matrix_at(att_t, att_q, t, Rb)
+        for r in range(3):
+            u[m, r] = Rb[r, 0] * ux + Rb[r, 1] * uy + Rb[r, 2] * uz
+            for a in range(2):
+                e[m, r, a] = Rb[r, 0] * eb[0, a] + Rb[r, 1] * eb[1, a] + Rb[r, 2] * eb[2, a]
+        if rv[i] and _bounded(cov[i], _MAX_VAR_M2):  # Tracker._position_part
+            p = pos[i]
+            for a in range(3):
+                for b in range(3):
+                    c[a, b] = 0.5 * (cov[i, a, b] + cov[i, b, a])
+            if _bounded(p, _MAX_RANGE_M) and _is_pd3(c):
+                r_pos = math.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
+                if r_pos < rmin:
+                    counts[C_RANGE_TOO_SHORT] += 1
+                elif r_pos > 2.0 * rmax or c[0, 0] + c[1, 1] + c[2, 2] > _MAX_VAR_M2:
+                    counts[C_RANGE_TOO_LONG] += 1
+                else:
+                    has_pos[m] = True
+                    for a in range(3):
+                        zp[m, a] = Rb[a, 0] * p[0] + Rb[a, 1] * p[1] + Rb[a, 2] * p[2]
+                    for a in range(3):
+                        for b in range(3):
+                            v = 0.0
+                            for j in range(3):
+                                rc = Rb[a, 0] * c[0, j] + Rb[a, 1] * c[1, j] + Rb[a, 2] * c[2, j]
+                                v += rc * Rb[b, j]
+                            zc[m, a, b] = v
+        recv[m] = ru[i] if i < ru.shape[0] else 0
+        _own_at(pos_t, pos_v, use_own, t, own[m])
+        if use_alt:
+            alt_own[m] = _altitude_at(alt_t, alt_v, ci[P_ALT_GAP], t)
+        slot[m], tr[m] = slot_all[i], t
+        m += 1
+    changed = np.zeros(IS.shape[0], dtype=np.bool_)
+    _fuse(
+        slot[:m],
+        tr[:m],
+        u[:m],
+        e[:m],
+        A[:m],
+        own[:m],
+        has_pos[:m],
+        zp[:m],
+        zc[:m],
+        recv[:m],
+        alt_own[:m],
+        X,
+        P,
+        LW,
+        IS,
+        OS,
+        ALTN,
+        cf,
+        ci,
+        counts,
+        changed,
+    )
+    return _changed_outputs(changed, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
