@@ -15,7 +15,9 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
 - Speed on one core (BLAS/OpenMP threads forced to 1 before numpy loads): batched solves/s at
   N = 20,000 (target ≥ 100,000), one-packet p50/p99 latency (target p99 ≤ 500 µs), and the
   Nelder-Mead baseline on a sample, as a speed ratio; and the CPU cost of one call by batch
-  size N = 1 … 20,000 (targets: N = 1 ≤ 150 µs, N = 32 ≤ 1 ms, N = 256 ≤ 4 ms per call).
+  size N = 1 … 20,000 (targets: N = 1 ≤ 30 µs, N = 32 ≤ 300 µs, N = 256 ≤ 1.5 ms per call;
+  the daemon solves ~20-40 packets every ~4 ms). The compiled kernel is loaded by
+  ``warm_up()`` first, so no figure includes the compiler.
   Rates and latencies are measured in
   process CPU time (the wall rate is printed too): the development machine is shared by
   several jobs, and wall time there measures the neighbours.
@@ -42,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from tests.solver.simdata import Packets, simulate  # noqa: E402
 from uwb_companion.geometry import thomson_layout_m  # noqa: E402
 from uwb_companion.model import Float64Array  # noqa: E402
-from uwb_companion.solver import solve  # noqa: E402
+from uwb_companion.solver import solve, warm_up  # noqa: E402
 from uwb_companion.solver.bounds import (  # noqa: E402
     QUANTISATION_SIGMA_TICKS,
     angle_error_rad,
@@ -224,7 +226,7 @@ def per_call(quick: bool, rng: np.random.Generator) -> list[str]:
     """CPU time of one ``solve`` call by batch size (the daemon and replay solve whatever
     queued since their last step: batches of ~10-100 packets)."""
     misses: list[str] = []
-    targets = {1: 150e-6, 32: 1.0e-3, 256: 4.0e-3}  # p50 / median per call
+    targets = {1: 30e-6, 32: 300e-6, 256: 1.5e-3}  # median per call
     print("\n## Cost per call by batch size N (CPU time, median over calls on distinct rows)")
     print(f"{'config':<11} " + " ".join(f"{f'N={n}':>10}" for n in PER_CALL_N))
     for case in (CASES[0], CASES[4], CASES[6], CASES[1]):
@@ -263,6 +265,7 @@ def main() -> int:
         help="one part",
     )
     args = ap.parse_args()
+    warm_up()
     rng = np.random.default_rng(args.seed)
     n_acc = 4000 if args.quick else 40_000
     n_conv = 2000 if args.quick else 20_000

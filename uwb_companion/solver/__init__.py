@@ -82,7 +82,7 @@ def solve(
     rec = np.asarray(receivers_m, dtype=np.float64)
     if rec.ndim != 2 or rec.shape[1] != 3 or rec.shape[0] < 4:
         raise ValueError(f"receivers_m must have shape (s, 3) with s >= 4, got {rec.shape}")
-    if not np.all(np.isfinite(rec)):
+    if not np.isfinite(rec).all():
         raise ValueError("receivers_m must be finite")
     if arr.ndim != 2 or arr.shape[1] != rec.shape[0]:
         raise ValueError(
