@@ -1,6 +1,8 @@
 """The default TDoA solver's per-row arithmetic, written once for two back-ends.
 
-Stage: pure core, private to :mod:`uwb_companion.solver.default`.
+Stage: pure core, private to :mod:`uwb_companion.solver.default`: the Python reference
+(``default.solve_reference``) that the compiled kernel (:mod:`._compiled`) transcribes and is
+tested against, and the covariance of the baselines.
 
 Every quantity of one packet is a Python ``float`` (the one-packet path, ~50 ns per operation)
 or an ``(N,)`` float64 array (the batched path, one numpy call per operation over N packets);

@@ -39,9 +39,12 @@ Per row (one packet heard by ``n`` of the ``s`` receivers; ``n < 4`` -> ``ok = F
    error is ``√2`` times it), and ``range_valid`` = the range was not clamped and
    ``range_std_m < range_valid_max_rel_std · range_m``.
 
-Rows are bit-identical whatever batch they are solved in: see the module docstring of
-``_kernel``. Up to ``SCALAR_ROWS`` rows are solved one by one with Python floats (the daemon's
-one-packet path), more as numpy columns; both run the same code.
+:func:`solve_default` runs the compiled per-row kernel (:mod:`._compiled`) for every N: one
+function per row, so rows are bit-identical whatever batch they are solved in. This module
+also holds the Python implementation it transcribes, :func:`solve_reference` (the readable
+form and the tests' oracle; equal results to the bit): up to ``SCALAR_ROWS`` rows one by one
+with Python floats, more as numpy columns, both running the same code (see ``_kernel``).
+:func:`describe`, :class:`Row` and :func:`build_solutions` also serve the baselines.
 """
 
 from __future__ import annotations
@@ -78,9 +81,10 @@ __all__ = [
 ]
 
 SCALAR_ROWS: Final = 8
-"""Batches up to this many rows take the Python-float path (same results, less overhead)."""
+"""The reference solves batches up to this many rows with Python floats (same results, less
+overhead)."""
 CHUNK_ROWS: Final = 32768
-"""Batches are solved in chunks of at most this many rows, which bounds the working memory
+"""The reference solves batches in chunks of at most this many rows, which bounds the working memory
 (~20 MB per temporary array with 8 receivers); rows are independent. Smaller chunks cost
 more: measured, 4096-row chunks made N = 20,000 ~10-25 % slower."""
 MIN_RANGE_M: Final = 0.02
