@@ -266,6 +266,9 @@ class Daemon:
         """
         link = self.check()  # the link is built (and validated) before anything starts
         loop = asyncio.get_running_loop()
+        t0 = time.perf_counter()
+        await asyncio.to_thread(Pipeline.warm_up)  # compiled kernels (cached after the first run)
+        _logger.debug("kernels ready in %.2f s", time.perf_counter() - t0)
         self._started_ns = time.monotonic_ns()
         cfg = self._cfg
         self._link = link

@@ -26,6 +26,8 @@ from typing import Final
 
 import numpy as np
 
+from uwb_companion import solver as _solver
+from uwb_companion import tracker as _tracker
 from uwb_companion.board import Assembler, to_solver_input
 from uwb_companion.config import Config
 from uwb_companion.geometry import offsets_from_config, receivers_from_config
@@ -104,6 +106,13 @@ class Pipeline:
         self._tracker: Tracker | None = Tracker(cfg.tracker) if cfg.tracker.enabled else None
         self._counters: Counter[str] = Counter()
 
+    @staticmethod
+    def warm_up() -> None:
+        """Compile (first run after an install) or load the solver's and tracker's kernels, so
+        no packet waits on the compiler; the daemon calls it before it reports READY."""
+        _solver.warm_up()
+        _tracker.warm_up()
+
     @property
     def receivers_m(self) -> Float64Array:
         """Receiver positions in body FRD, metres (s, 3)."""
@@ -127,10 +136,7 @@ class Pipeline:
         ``replay`` assembles a window of steps, solves all their sets as one large batch
         (rows do not depend on the batch), then calls :meth:`finish` step by step.
         """
-        events: list[ArrivalSet | BoardStatus | BoardInfo] = []
-        push = self._assembler.push
-        for frame in frames:
-            events.extend(push(frame))
+        events: list[ArrivalSet | BoardStatus | BoardInfo] = self._assembler.push_many(frames)
         events.extend(self._assembler.flush(now_ns))
         sets: list[ArrivalSet] = []
         board: list[BoardStatus | BoardInfo] = []

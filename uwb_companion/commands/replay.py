@@ -657,6 +657,7 @@ def replay(
     With ``mavlink_outputs``, OUT's ``/mavlink/tx`` holds the track outputs the link would have
     sent (see ``OutputsReplay``)."""
     method = solver or cfg.solver.method
+    Pipeline.warm_up()  # compile or load the kernels before the clock starts
     pipe = Pipeline(cfg, solver_method=method)
     summary = ReplaySummary(
         inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method
