@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from tests.solver.simdata import simulate
 from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.model import Solutions
 from uwb_companion.solver import solve, warm_up
+from uwb_companion.solver._compiled import solve_rows
 from uwb_companion.solver.default import solve_default, solve_reference
 from uwb_companion.timebase import TICK_S
 
@@ -79,12 +81,31 @@ def test_compiled_matches_reference(
 
 
 def test_layout_of_inputs_does_not_matter() -> None:
-    """Fortran-ordered, strided and integer-free inputs give the same rows."""
+    """Fortran-ordered, strided, read-only and unaligned inputs give the same rows, through
+    the one compiled signature (another would mean a compilation mid-flight)."""
     t, rec = _messy(6, 60, 3)
     base = solve(t, rec, sigma_s=6 * TICK_S)
     _assert_same(solve(np.asfortranarray(t), np.asfortranarray(rec), sigma_s=6 * TICK_S), base)
     wide = np.repeat(t, 2, axis=1)[:, ::2]
     _assert_same(solve(wide, rec, sigma_s=6 * TICK_S), base)
+    frozen_t, frozen_rec = t.copy(), rec.copy()
+    frozen_t.flags.writeable = False
+    frozen_rec.flags.writeable = False
+    _assert_same(solve(frozen_t, frozen_rec, sigma_s=6 * TICK_S), base)
+    raw = np.zeros(t.size * 8 + 1, dtype=np.uint8)
+    unaligned = np.frombuffer(raw.data, dtype=np.float64, count=t.size, offset=1).reshape(t.shape)
+    assert not unaligned.flags.aligned
+    unaligned[...] = t
+    _assert_same(solve(unaligned, rec, sigma_s=6 * TICK_S), base)
+    # numpy scalars, ints for floats: converted, not another signature
+    odd: dict[str, Any] = {
+        "sigma_s": np.float32(6 * TICK_S),
+        "max_range_m": 50,
+        "reject_outliers": 0,
+    }
+    assert np.array_equal(solve(t, rec, **odd).ok, base.ok)
+    solve(t, rec, sigma_s=6 * TICK_S, range_valid_max_rel_std=1)
+    assert len(cast(Any, solve_rows).signatures) == 1
 
 
 def test_overflowing_rows_never_raise_or_warn() -> None:

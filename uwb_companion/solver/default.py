@@ -486,15 +486,14 @@ def solve_default(
     Every row runs the compiled per-row pipeline (:mod:`._compiled`), whatever N: bit-identical
     to :func:`solve_reference`, ~3 µs per row plus ~10 µs per call.
     """
-    arr = np.ascontiguousarray(arrivals_s, dtype=np.float64)
-    rec = np.ascontiguousarray(receivers_m, dtype=np.float64)
     pos, cov, dirn, rng, rstd, astd, valid, ok, res, used = solve_rows(
-        arr,
-        rec,
-        SPEED_OF_LIGHT_M_S * sigma_s,
-        max_range_m,
-        range_valid_max_rel_std,
-        reject_outliers,
+        _c_array(arrivals_s),
+        _c_array(receivers_m),
+        # Python floats and bool whatever the caller passed: one compiled signature
+        float(SPEED_OF_LIGHT_M_S * sigma_s),
+        float(max_range_m),
+        float(range_valid_max_rel_std),
+        bool(reject_outliers),
     )
     return Solutions(
         position_m=pos,
@@ -508,6 +507,16 @@ def solve_default(
         residual_s=res,
         receivers_used=used,
     )
+
+
+def _c_array(a: Float64Array) -> Float64Array:
+    """``a`` as a C-contiguous, aligned, writeable float64 array: the one array type the
+    kernel is compiled for (a read-only or unaligned array would be another numba type, and a
+    compilation of several seconds in the middle of a flight)."""
+    out = np.ascontiguousarray(a, dtype=np.float64)
+    if not (out.flags.writeable and out.flags.aligned):
+        out = out.copy()
+    return out
 
 
 def solve_reference(
