@@ -1,4 +1,4 @@
-"""The tracker's vectorised paths (``bank``, batched ``update``, cached ``tracks``) against the
+"""The tracker's compiled paths (``kernels``, batched ``update``, cached ``tracks``) against the
 reference maths of ``mixture`` and against one packet per call."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ import pytest
 from uwb_companion.config import TrackerConfig
 from uwb_companion.geometry import euler_to_quaternion, quaternion_to_matrix
 from uwb_companion.model import AttitudeSample, OwnPositionSample, Solutions, Track
-from uwb_companion.tracker import Tracker, bank
+from uwb_companion.tracker import Tracker, warm_up
+from uwb_companion.tracker import kernels as kn
 from uwb_companion.tracker import mixture as mx
 
 from .synth import concat, solutions
@@ -54,81 +55,109 @@ def _random_mixture(rng: np.random.Generator, k: int) -> mx.Mixture:
     return m
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_bank_predict_and_bearing_update_match_mixture(seed: int) -> None:
+def _cf(cfg: TrackerConfig | None = None) -> np.ndarray:
+    return Tracker(cfg or TrackerConfig())._cf
+
+
+def _kernel_update(
+    m: mx.Mixture, kind: str, own: np.ndarray, z: np.ndarray, R: np.ndarray, gate: float
+) -> tuple[int, mx.Mixture]:
+    """One kernel update of a copy of ``m``: (component count, 0 if rejected; the mixture)."""
+    k = m.x.shape[0]
+    x, P, lw = m.x.copy(), m.P.copy(), m.log_w.copy()
+    xn, Pn, lwn = np.empty_like(x), np.empty_like(P), np.empty_like(lw)
+    keep = np.empty(k, dtype=np.bool_)
+    wv, wb, wm = kn._workspace(k)
+    if kind == "bearing":
+        e = mx.tangent_basis(z)
+        nc = kn._bearing_update(x, P, lw, k, own, z, e, R, gate, xn, Pn, lwn, keep, wv, wb, wm)
+    else:
+        d = 3 if kind == "position" else 1
+        nc = kn._linear_update(x, P, lw, k, own, z, R, d, gate, xn, Pn, lwn, keep, wv, wb, wm)
+    n = nc if nc > 0 else k
+    return nc, mx.Mixture(x=x[:n], P=P[:n], log_w=lw[:n])
+
+
+def _close(a: mx.Mixture, b: mx.Mixture) -> None:
+    np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(a.log_w, b.log_w, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_kernel_predict_and_updates_match_mixture(seed: int) -> None:
+    """The compiled per-track maths (equations 1-7) against the reference ``mixture``."""
     rng = np.random.default_rng(seed)
-    mixes = [_random_mixture(rng, k) for k in (8, 1, 5)]
-    dts = [0.1, 0.0, 0.37]
-    owns, us = [], []
-    for m in mixes:
+    cfg = TrackerConfig()
+    cf = _cf(cfg)
+    for k in (8, 1, 5):
+        m = _random_mixture(rng, k)
+        dt = float(rng.uniform(0.0, 0.5))
+        ref = m.copy()
+        mx.predict(ref, dt, cfg.accel_noise_m_s2, cfg.altitude_std_m, cfg.altitude_correlation_s)
+        got = m.copy()
+        if dt > 0:
+            kn._predict(got.x, got.P, k, dt, cf)
+        _close(got, ref)
         own = rng.normal(size=3)
         mean = np.mean(m.x[:, :3], axis=0) - own
-        u = mean / np.linalg.norm(mean) + rng.normal(0.0, 0.05, size=3)
-        owns.append(own)
-        us.append(u / np.linalg.norm(u))
-    R = np.eye(2) * 0.01**2
-    # reference: one mixture at a time
-    ref = []
-    for m, dt, own, u in zip(mixes, dts, owns, us, strict=True):
-        r = m.copy()
-        mx.predict(r, dt, 0.3, 0.3, 10.0)
-        y, H, valid = mx.bearing_model(r, own, u, mx.tangent_basis(u))
-        ok, _ = mx.update(r, y, H, R, 13.8, valid)
-        ref.append((ok, r))
-    counts = np.array([m.x.shape[0] for m in mixes])
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    seg = np.repeat(np.arange(3), counts)
-    X, P = bank.predict(
-        np.concatenate([m.x for m in mixes]),
-        np.concatenate([m.P for m in mixes]),
-        np.repeat(dts, counts),
-        0.3,
-        0.3,
-        10.0,
-    )
-    acc, Xn, Pn, LWn, keep = bank.bearing_update(
-        X,
-        P,
-        np.concatenate([m.log_w for m in mixes]),
-        starts,
-        seg,
-        np.repeat(owns, counts, axis=0),
-        np.repeat(us, counts, axis=0),
-        np.repeat([mx.tangent_basis(u) for u in us], counts, axis=0),
-        np.repeat([R], counts.sum(), axis=0),
-        13.8,
-    )
-    for t, (ok, r) in enumerate(ref):
-        a, b = starts[t], starts[t] + counts[t]
-        assert bool(acc[t]) == ok
-        if ok:
-            kp = keep[a:b]
-            np.testing.assert_allclose(Xn[a:b][kp], r.x, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(Pn[a:b][kp], r.P, rtol=1e-7, atol=1e-12)
-            lw = LWn[a:b][kp] if np.all(kp) else bank.renormalise(LWn[a:b][kp])
-            np.testing.assert_allclose(lw, r.log_w, rtol=1e-9, atol=1e-9)
-        else:
-            np.testing.assert_allclose(X[a:b], r.x, rtol=1e-12, atol=1e-12)
+        # bearing: near the mixture's direction (accepted) and far from it (gated)
+        for spread in (0.05, 2.0):
+            u = mean / np.linalg.norm(mean) + rng.normal(0.0, spread, size=3)
+            u /= np.linalg.norm(u)
+            R = np.eye(2) * 0.01**2
+            r = ref.copy()
+            y, H, valid = mx.bearing_model(r, own, u, mx.tangent_basis(u))
+            ok, _ = mx.update(r, y, H, R, 13.8, valid)
+            nc, g = _kernel_update(ref, "bearing", own, u, R, 13.8)
+            assert (nc > 0) == ok
+            _close(g, r if ok else ref)
+        # position (3-D) and altitude (1-D)
+        z3 = mean + rng.normal(0.0, 0.5, size=3)
+        c3 = np.diag(rng.uniform(0.1, 2.0, size=3))
+        r = ref.copy()
+        H = np.zeros((k, 3, mx.STATE_DIM))
+        H[:, :, :3] = np.eye(3)
+        ok, _ = mx.update(r, z3 - (r.x[:, :3] - own), H, c3, 11.3)
+        nc, g = _kernel_update(ref, "position", own, z3, c3, 11.3)
+        assert (nc > 0) == ok
+        _close(g, r if ok else ref)
+        z1 = np.array([mean[2] + rng.normal(0.0, 0.3)])
+        r1 = np.array([[0.1**2]])
+        r = ref.copy()
+        H = np.zeros((k, 1, mx.STATE_DIM))
+        H[:, 0, 2] = H[:, 0, 6] = 1.0
+        ok, _ = mx.update(r, (z1 - (r.x[:, 2] - own[2] + r.x[:, 6]))[:, None], H, r1, 10.8)
+        nc, g = _kernel_update(ref, "altitude", own, z1, r1, 10.8)
+        assert (nc > 0) == ok
+        _close(g, r if ok else ref)
 
 
-def test_bank_moments_match_mixture() -> None:
+def test_kernel_moments_match_mixture() -> None:
     rng = np.random.default_rng(3)
-    mixes = [_random_mixture(rng, k) for k in (8, 3, 1)]
-    own = rng.normal(size=(3, 3))
-    mo = bank.moments([m.x for m in mixes], [m.P for m in mixes], [m.log_w for m in mixes], own)
-    for t, m in enumerate(mixes):
-        mean, cov = mx.moments(m)
-        rel = mean[:3] - own[t]
-        np.testing.assert_allclose(mo.rel[t], rel, rtol=1e-12)
-        np.testing.assert_allclose(mo.cov[t], cov[:3, :3], rtol=1e-9, atol=1e-12)
-        u = rel / np.linalg.norm(rel)
-        np.testing.assert_allclose(mo.u[t], u, rtol=1e-12)
-        ang = mx.angle_moments(m, own[t], u)
-        np.testing.assert_allclose(mo.ang[t], ang, rtol=1e-9, atol=1e-15)
-        ang_std = math.sqrt(max(float(np.linalg.eigvalsh(ang)[-1]), 0.0))
-        assert mo.ang_std[t] == pytest.approx(ang_std, rel=1e-9)
+    for k in (8, 3, 1):
+        m = _random_mixture(rng, k)
+        own = rng.normal(size=3)
+        rel, cov, u = np.empty(3), np.empty((3, 3)), np.empty(3)
+        e, ang, sc = np.empty((3, 2)), np.empty((2, 2)), np.empty(5)
+        wv, _, wm = kn._workspace(k)
+        kn._moments(m.x, m.P, m.log_w, k, own, rel, cov, u, e, ang, sc, wv, wm)
+        mean, full = mx.moments(m)
+        np.testing.assert_allclose(rel, mean[:3] - own, rtol=1e-12)
+        np.testing.assert_allclose(cov, full[:3, :3], rtol=1e-9, atol=1e-12)
         rng_m = float(np.linalg.norm(rel))
-        assert mo.rng_std[t] == pytest.approx(mx.range_moments(m, own[t], rng_m), rel=1e-9)
+        np.testing.assert_allclose(u, rel / rng_m, rtol=1e-12)
+        np.testing.assert_allclose(e, mx.tangent_basis(u), rtol=1e-12)
+        ref_ang = mx.angle_moments(m, own, u)
+        np.testing.assert_allclose(ang, ref_ang, rtol=1e-9, atol=1e-15)
+        ang_std = math.sqrt(max(float(np.linalg.eigvalsh(ref_ang)[-1]), 0.0))
+        assert sc[0] == pytest.approx(rng_m, rel=1e-12)
+        assert sc[1] == pytest.approx(ang_std, rel=1e-9)
+        assert sc[2] == pytest.approx(mx.range_moments(m, own, rng_m), rel=1e-9)
+        prior = mx.Mixture(x=m.x, P=m.P, log_w=np.full(k, -math.log(k)))
+        prior_rng = float(np.mean(np.linalg.norm(m.x[:, :3] - own, axis=1)))
+        assert sc[3] == pytest.approx(prior_rng, rel=1e-12)
+        assert sc[4] == pytest.approx(mx.range_moments(prior, own, prior_rng), rel=1e-9)
 
 
 def _scenario(
@@ -290,3 +319,65 @@ def test_history_lookups_match_scalar_ones_and_follow_new_samples() -> None:
         p1 = pos.position(t)
         assert p1 is not None
         np.testing.assert_allclose(o[i], p1, atol=1e-12)
+
+
+def test_many_neighbours_grow_the_store_and_silent_tracks_free_their_slots() -> None:
+    """More neighbours than the store's first size: batched equals one packet per call;
+    timed-out tracks are dropped and their slots reused."""
+    ids, times, sol, atts, poss = _scenario(11, neighbours=40, packets=400)
+    one, batched = Tracker(TrackerConfig()), Tracker(TrackerConfig())
+    for trk in (one, batched):
+        for s in atts:
+            trk.push_attitude(s)
+        for p in poss:
+            trk.push_position(p)
+    for i in range(len(ids)):
+        one.update([ids[i]], [times[i]], _row(sol, i))
+    batched.update(ids, times, sol)
+    assert one.counters() == batched.counters()
+    assert batched.counters()["tracks"] == len(set(ids)) > 16
+    now = times[-1] + 100_000_000
+    for a, b in zip(one.tracks(now), batched.tracks(now), strict=True):
+        _same(a, b)
+    assert batched.tracks(now + 10_000_000_000) == []
+    assert batched.counters()["dropped"] == len(set(ids))
+    later = [t + 20_000_000_000 for t in times[:60]]
+    changed = batched.update(ids[:60], later, _rows(sol, 0, 60))
+    assert [t.emitter_id for t in changed] == sorted(set(ids[:60]))
+    assert batched.counters()["tracks"] == len(set(ids[:60]))
+
+
+def _rows(sol: Solutions, a: int, b: int) -> Solutions:
+    return Solutions(**{k: getattr(sol, k)[a:b] for k in _FIELDS})
+
+
+def test_read_only_and_other_dtypes_give_the_same_tracks() -> None:
+    ids, times, sol, _, _ = _scenario(3, neighbours=4, packets=40)
+    ref = Tracker(TrackerConfig()).update(ids, times, sol)
+    odd = {k: np.array(getattr(sol, k)) for k in _FIELDS}
+    odd["receivers_used"] = odd["receivers_used"].astype(np.int32)
+    odd["ok"] = odd["ok"].astype(np.int8)
+    for arr in odd.values():
+        arr.flags.writeable = False
+    got = Tracker(TrackerConfig()).update(ids, times, Solutions(**odd))
+    assert len(got) == len(ref)
+    for a, b in zip(ref, got, strict=True):
+        _same(a, b)
+
+
+def test_a_new_neighbour_whose_rows_are_all_skipped_has_no_track() -> None:
+    ids, times, sol, _, _ = _scenario(3, neighbours=2, packets=4)
+    bad = dataclasses.replace(sol, ok=np.zeros(len(ids), dtype=bool))
+    trk = Tracker(TrackerConfig())
+    assert trk.update(ids, times, bad) == []
+    assert trk.counters()["tracks"] == 0
+    assert trk.counters()["skipped_not_ok"] == len(ids)
+    assert trk.tracks(times[-1]) == []
+    assert trk.mixture(ids[0]) is None
+
+
+def test_warm_up_leaves_no_state_and_is_cheap_the_second_time() -> None:
+    warm_up()
+    warm_up()
+    trk = Tracker(TrackerConfig())
+    assert trk.counters()["tracks"] == 0

@@ -3,10 +3,10 @@
 
 Stage: pure maths of the tracker (its hot path), compiled with numba (``uwb_companion._jit``).
 The equations are those of :mod:`mixture` (numbered there), written as loops over the
-components of one track with the structure of ``F`` and ``H`` used (the forms of the former
-numpy ``bank``): predict as row/column operations on the position/velocity blocks; the
-bearing's ``H`` non-zero in its position block only, its 2×2 innovation covariance inverted by
-formula; the Joseph form as ``A = P − K (H P)``, ``P⁺ = A − (A Hᵀ) Kᵀ + K R Kᵀ`` (identical to
+components of one track with the structure of ``F`` and ``H`` used (as the numpy version before
+them did): predict as row/column operations on the position/velocity blocks; the bearing's
+``H`` non-zero in its position block only, its 2×2 innovation covariance inverted by formula;
+the Joseph form as ``A = P − K (H P)``, ``P⁺ = A − (A Hᵀ) Kᵀ + K R Kᵀ`` (identical to
 ``(I − KH) P (I − KH)ᵀ + K R Kᵀ``); the 3×3 position innovation inverted by cofactors.
 Differences from ``mixture`` are rounding only.
 
@@ -111,6 +111,11 @@ _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 _MAX_VAR_M2: Final = 1e8
 _MAX_RANGE_M: Final = 1e6
 
+
+Outputs = tuple[
+    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
+]
+"""What ``outputs`` returns (see there)."""
 
 # -- own state: the histories' interpolation (history.py), one time at a time ----------------
 
@@ -346,18 +351,15 @@ def _bearing_update(
     Pn: Float64Array,
     lwn: Float64Array,
     keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
 ) -> int:
     """Equations 3 and 6-7 with ``mixture.update``'s gate. Returns the new component count
     (0: rejected, the mixture unchanged)."""
-    d2s = np.empty(nc)
-    oks = np.empty(nc, dtype=np.bool_)
-    h = np.empty(3)
-    H3 = np.empty((2, 3))
-    PHt = np.empty((STATE_DIM, 2))
-    K = np.empty((STATE_DIM, 2))
-    HP = np.empty((2, STATE_DIM))
-    AHt = np.empty((STATE_DIM, 2))
-    KR = np.empty((STATE_DIM, 2))
+    d2s, oks, h = wv[0], wb[0], wv[1]
+    H3, PHt, K = wm[0, :2, :3], wm[1, :, :2], wm[2, :, :2]
+    HP, AHt, KR = wm[3, :2, :], wm[4, :, :2], wm[5, :, :2]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -471,19 +473,17 @@ def _linear_update(
     Pn: Float64Array,
     lwn: Float64Array,
     keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
 ) -> int:
     """Equations 4 (``d`` = 3: ``z`` our relative position, ``R`` its covariance) or 5
     (``d`` = 1: ``z[0]`` the relative down from the altitudes, ``R[0, 0]`` its variance), 6-7,
     with ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
-    oks = np.empty(nc, dtype=np.bool_)
-    S = np.empty((3, 3))
-    Si = np.empty((3, 3))
-    y = np.empty(3)
-    PHt = np.empty((STATE_DIM, 3))
-    K = np.empty((STATE_DIM, 3))
-    HP = np.empty((3, STATE_DIM))
-    AHt = np.empty((STATE_DIM, 3))
-    KR = np.empty((STATE_DIM, 3))
+    oks, y = wb[0], wv[0]
+    S, Si = wm[6, :3, :3], wm[7, :3, :3]
+    PHt, K = wm[1, :, :3], wm[2, :, :3]
+    HP, AHt, KR = wm[3, :3, :], wm[4, :, :3], wm[5, :, :3]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -676,14 +676,13 @@ def _moments(
     e: Float64Array,  # out (3, 2)
     ang: Float64Array,  # out (2, 2)
     sc: Float64Array,  # out: rng, ang_std, rng_std, prior rng, prior rng std
+    wv: Float64Array,
+    wm: Float64Array,
 ) -> None:
     """What the outputs need of a mixture (``tracker._estimate``; position block only)."""
-    w = np.empty(nc)
-    nr = np.empty(nc)
-    n = np.empty(nc)
-    var_k = np.empty(nc)
-    dk = np.empty((nc, 2))
-    mean = np.zeros(3)
+    w, nr, n, var_k, dk0, dk1 = wv[0], wv[1], wv[2], wv[3], wv[4], wv[5]
+    mean, hh = wv[6, :3], wv[8, :3]
+    mean[:] = 0.0
     for k in range(nc):
         w[k] = math.exp(lw[k])
         for i in range(3):
@@ -693,11 +692,10 @@ def _moments(
             cov[i, j] = 0.0
     for k in range(nc):
         wk = w[k]
-        d0, d1, d2 = x[k, 0] - mean[0], x[k, 1] - mean[1], x[k, 2] - mean[2]
-        dd = (d0, d1, d2)
         for i in range(3):
+            wdi = wk * (x[k, i] - mean[i])
             for j in range(3):
-                cov[i, j] += wk * P[k, i, j] + (wk * dd[i]) * dd[j]
+                cov[i, j] += wk * P[k, i, j] + wdi * (x[k, j] - mean[j])
     _symmetrise(cov)
     for i in range(3):
         rel[i] = mean[i] - own[i]
@@ -712,16 +710,16 @@ def _moments(
     for a in range(2):
         for b in range(2):
             ang[a, b] = 0.0
-    pe = np.empty((3, 2))
+    pe = wm[0, :3, :2]
     for k in range(nc):
         r0, r1, r2 = x[k, 0] - own[0], x[k, 1] - own[1], x[k, 2] - own[2]
         nr[k] = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
         n[k] = max(nr[k], _MIN_RANGE_M)
         h0, h1, h2 = r0 / n[k], r1 / n[k], r2 / n[k]
-        dk[k, 0] = h0 * e[0, 0] + h1 * e[1, 0] + h2 * e[2, 0]
-        dk[k, 1] = h0 * e[0, 1] + h1 * e[1, 1] + h2 * e[2, 1]
-        dm0 += w[k] * dk[k, 0]
-        dm1 += w[k] * dk[k, 1]
+        dk0[k] = h0 * e[0, 0] + h1 * e[1, 0] + h2 * e[2, 0]
+        dk1[k] = h0 * e[0, 1] + h1 * e[1, 1] + h2 * e[2, 1]
+        dm0 += w[k] * dk0[k]
+        dm1 += w[k] * dk1[k]
         for i in range(3):
             for b in range(2):
                 pe[i, b] = P[k, i, 0] * e[0, b] + P[k, i, 1] * e[1, b] + P[k, i, 2] * e[2, b]
@@ -730,15 +728,15 @@ def _moments(
             for b in range(2):
                 ak = (e[0, a] * pe[0, b] + e[1, a] * pe[1, b] + e[2, a] * pe[2, b]) / n2
                 ang[a, b] += w[k] * ak
+        hh[0], hh[1], hh[2] = h0, h1, h2
         v = 0.0
-        hh = (h0, h1, h2)
         for i in range(3):
             for j in range(3):
                 v += hh[i] * P[k, i, j] * hh[j]
         var_k[k] = v
     var = 0.0
     for k in range(nc):
-        dd0, dd1 = dk[k, 0] - dm0, dk[k, 1] - dm1
+        dd0, dd1 = dk0[k] - dm0, dk1[k] - dm1
         ang[0, 0] += (w[k] * dd0) * dd0
         ang[0, 1] += (w[k] * dd0) * dd1
         ang[1, 0] += (w[k] * dd1) * dd0
@@ -773,6 +771,7 @@ def _evidence(
     e: Float64Array,
     cf: Float64Array,
     timeout_ns: int,
+    wm: Float64Array,
 ) -> float:
     """``Tracker._evidence``: the relative range std the measured sources alone can give."""
     recent = t - timeout_ns
@@ -788,11 +787,11 @@ def _evidence(
         st = OS[s]
         m0, m1, m2 = st[0] / n_own, st[1] / n_own, st[2] / n_own
         mean = (m0, m1, m2)
-        c = np.empty((3, 3))
+        c = wm[1, :3, :3]
         for i in range(3):
             for j in range(3):
                 c[i, j] = st[3 + 3 * i + j] / n_own - mean[i] * mean[j]
-        m = np.empty((2, 2))
+        m = wm[2, :2, :2]
         for a in range(2):
             for b in range(2):
                 v = 0.0
@@ -820,6 +819,8 @@ def _maybe_prune(
     own: Float64Array,
     cf: Float64Array,
     timeout_ns: int,
+    wv: Float64Array,
+    wm: Float64Array,
 ) -> None:
     """``Tracker._prune_many`` of one track: prune once a measured source tells the range."""
     nc = IS[s, I_NC]
@@ -831,10 +832,10 @@ def _maybe_prune(
     if not low:
         return
     if IS[s, I_LP] < t - timeout_ns:
-        rel, cov, u = np.empty(3), np.empty((3, 3)), np.empty(3)
-        e, ang, sc = np.empty((3, 2)), np.empty((2, 2)), np.empty(5)
-        _moments(X[s], P[s], LW[s], nc, own, rel, cov, u, e, ang, sc)
-        ev = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns)
+        rel, cov, u = wm[3, 0, :3], wm[4, :3, :3], wm[3, 1, :3]
+        e, ang, sc = wm[5, :3, :2], wm[6, :2, :2], wm[7, 0, :5]
+        _moments(X[s], P[s], LW[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
+        ev = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
         if not ev < _EVIDENCE_FOR_WEIGHTS:
             return
     IS[s, I_NC] = _prune(LW[s], X[s], P[s], nc)
@@ -868,17 +869,20 @@ def _fuse_altitude(
     Pn: Float64Array,
     lwn: Float64Array,
     keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
 ) -> bool:
     """Equation 5 (``Tracker._fuse_altitude``); whether an altitude was fused."""
     alt_n = ALTN[s]
     if math.isnan(alt_n) or math.isnan(alt_own):
         return False
-    z = np.empty(1)
+    z = wv[7, :1]
     z[0] = alt_own - alt_n
-    R = np.empty((1, 1))
+    R = wm[0, :1, :1]
     R[0, 0] = cf[F_ALT_NOISE] ** 2
     nc = _linear_update(
-        X[s], P[s], LW[s], IS[s, I_NC], own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep
+        X[s], P[s], LW[s], IS[s, I_NC], own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep, wv, wb, wm
     )
     IS[s, I_VERSION] += 1
     if nc > 0:
@@ -888,6 +892,16 @@ def _fuse_altitude(
         return True
     counts[C_GATED_ALTITUDE] += 1
     return False
+
+
+@jit
+def _workspace(kmax: int) -> tuple[Float64Array, BoolArray, Float64Array]:
+    """Scratch of the per-track functions (allocated once per kernel call)."""
+    return (
+        np.empty((9, max(kmax, 3))),
+        np.empty((1, kmax), dtype=np.bool_),
+        np.empty((8, STATE_DIM, STATE_DIM)),
+    )
 
 
 @jit
@@ -920,6 +934,7 @@ def _fuse(
     Pn = np.empty((kmax, STATE_DIM, STATE_DIM))
     lwn = np.empty(kmax)
     keep = np.empty(kmax, dtype=np.bool_)
+    wv, wb, wm = _workspace(kmax)
     timeout, reinit = ci[P_TIMEOUT], ci[P_REINIT]
     use_alt = ci[P_USE_ALT] != 0
     for k in range(slot.shape[0]):
@@ -959,9 +974,9 @@ def _fuse(
             counts[C_FUSED] += 1
             changed[s] = True
             if use_alt and _fuse_altitude(
-                X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep
+                X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep, wv, wb, wm
             ):
-                _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+                _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
             continue
         dt = 0.0
         if t < IS[s, I_T]:
@@ -977,12 +992,42 @@ def _fuse(
             _predict(X[s], P[s], nc, dt, cf)
         if has_pos[k]:
             nn = _linear_update(
-                X[s], P[s], LW[s], nc, o, zp[k], zc[k], 3, cf[F_GATE3], xn, Pn, lwn, keep
+                X[s],
+                P[s],
+                LW[s],
+                nc,
+                o,
+                zp[k],
+                zc[k],
+                3,
+                cf[F_GATE3],
+                xn,
+                Pn,
+                lwn,
+                keep,
+                wv,
+                wb,
+                wm,
             )
             kind = C_FUSED_POSITION
         else:
             nn = _bearing_update(
-                X[s], P[s], LW[s], nc, o, u[k], e[k], A[k], cf[F_GATE2], xn, Pn, lwn, keep
+                X[s],
+                P[s],
+                LW[s],
+                nc,
+                o,
+                u[k],
+                e[k],
+                A[k],
+                cf[F_GATE2],
+                xn,
+                Pn,
+                lwn,
+                keep,
+                wv,
+                wb,
+                wm,
             )
             kind = C_FUSED_BEARING
         if nn == 0:
@@ -1023,11 +1068,11 @@ def _fuse(
         IS[s, I_RECV] = recv[k]
         counts[C_FUSED] += 1
         changed[s] = True
-        _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+        _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
         if use_alt and _fuse_altitude(
-            X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep
+            X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep, wv, wb, wm
         ):
-            _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout)
+            _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
 
 
 @jit
@@ -1045,12 +1090,13 @@ def outputs(
     pos_v: Float64Array,
     cf: Float64Array,
     ci: IntArray,
-) -> tuple[Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray]:
+) -> Outputs:
     """The ``Track`` values of ``slots`` at ``t_out`` (``Tracker._to_tracks``).
 
     Returns position body (m, 3), covariance body (m, 3, 3), position NED (m, 3), covariance
     NED (m, 3, 3), scalars (m, 3: range, range std, angle std) and flags (m, 2: range valid,
-    coasting).
+    coasting), after the integers (m, 5: emitter id, time, packets fused, receivers used, last
+    update).
     """
     m = slots.shape[0]
     kmax = X.shape[1]
@@ -1060,6 +1106,7 @@ def outputs(
     cov = np.empty((m, 3, 3))
     sc_out = np.empty((m, 3))
     flags = np.empty((m, 2), dtype=np.bool_)
+    ints = np.empty((m, 5), dtype=np.int64)
     xs = np.empty((kmax, STATE_DIM))
     ps = np.empty((kmax, STATE_DIM, STATE_DIM))
     own = np.empty(3)
@@ -1069,6 +1116,7 @@ def outputs(
     sc = np.empty(5)
     Rb = np.empty((3, 3))
     tmp = np.empty((3, 3))
+    wv, _, wm = _workspace(kmax)
     timeout = ci[P_TIMEOUT]
     f = cf[F_VALID_FRACTION]
     for i in range(m):
@@ -1082,9 +1130,9 @@ def outputs(
             x, p = xs, ps
         _own_at(pos_t, pos_v, ci[P_USE_OWN] != 0, t, own)
         r_i, c_i = rel[i], cov[i]
-        _moments(x, p, LW[s], nc, own, r_i, c_i, u, e, ang, sc)
+        _moments(x, p, LW[s], nc, own, r_i, c_i, u, e, ang, sc, wv, wm)
         rng, ang_std, rng_std = sc[0], sc[1], sc[2]
-        ev = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout)
+        ev = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout, wm)
         if ev >= _EVIDENCE_FOR_WEIGHTS and nc > 1:
             rng, rng_std = sc[3], sc[4]
             for a in range(3):
@@ -1108,7 +1156,9 @@ def outputs(
         sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
         flags[i, 0] = ev < f and rng_std < f * rng
         flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
-    return pb, cb, rel, cov, sc_out, flags
+        ints[i, 0], ints[i, 1], ints[i, 2] = IS[s, I_EID], t, IS[s, I_PF]
+        ints[i, 3], ints[i, 4] = IS[s, I_RECV], IS[s, I_LU]
+    return ints, pb, cb, rel, cov, sc_out, flags
 
 
 @jit
@@ -1125,9 +1175,7 @@ def _changed_outputs(
     pos_v: Float64Array,
     cf: Float64Array,
     ci: IntArray,
-) -> tuple[
-    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
-]:
+) -> Outputs:
     """``outputs`` of the changed slots at their own time, in emitter-id order."""
     idx = np.flatnonzero(changed)
     order = np.argsort(IS[idx, I_EID])
@@ -1135,10 +1183,7 @@ def _changed_outputs(
     t_out = np.empty(slots.shape[0], dtype=np.int64)
     for i in range(slots.shape[0]):
         t_out[i] = IS[slots[i], I_T]
-    pb, cb, rel, cov, sc, flags = outputs(
-        slots, t_out, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci
-    )
-    return slots, pb, cb, rel, cov, sc, flags
+    return outputs(slots, t_out, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
 
 
 @jit
@@ -1167,9 +1212,7 @@ def fuse_rows(
     cf: Float64Array,
     ci: IntArray,
     counts: IntArray,
-) -> tuple[
-    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
-]:
+) -> Outputs:
     """Rows prepared by the caller (``direction_noise = "full"``, odd shapes): fuse them, then
     the outputs of the changed tracks (``_changed_outputs``)."""
     changed = np.zeros(IS.shape[0], dtype=np.bool_)
@@ -1251,9 +1294,7 @@ def update_iso(
     cf: Float64Array,
     ci: IntArray,
     counts: IntArray,
-) -> tuple[
-    IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
-]:
+) -> Outputs:
     """One ``update`` call with isotropic direction noise: the rows checked, sorted by time,
     put in local NED (``Tracker._prepare``), fused, and the outputs of the changed tracks."""
     n = t_all.shape[0]

@@ -49,7 +49,6 @@ from uwb_companion.config import TrackerConfig
 from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
-    BoolArray,
     Float64Array,
     IntArray,
     OwnPositionSample,
@@ -97,7 +96,6 @@ _C_BAD_POSITION: Final = _COUNTERS.index("bad_position")
 _C_BAD_ALTITUDE: Final = _COUNTERS.index("bad_altitude")
 
 _AnyArray = npt.NDArray[Any]
-_Outputs = tuple[Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray]
 
 
 def _arr(a: object, dtype: type) -> _AnyArray:
@@ -283,11 +281,7 @@ class Tracker:
             s = slot[e]
             if self._IS[s, kn.I_ALIVE] == 0:
                 self._release(e)
-        changed = res[0]
-        if changed.shape[0] == 0:
-            return []
-        t_out = self._IS[changed, kn.I_T]
-        return self._tracks_of(changed, t_out.tolist(), res[1:])
+        return self._tracks_of(res)
 
     def tracks(self, now_ns: int) -> list[Track]:
         """Every live track predicted to ``now_ns`` (timed-out ones are dropped first).
@@ -337,7 +331,7 @@ class Tracker:
                 self._cf,
                 self._ci,
             )
-            fresh = self._tracks_of(ts, t_out.tolist(), res)
+            fresh = self._tracks_of(res)
             for i, s, trk in zip(todo, ts.tolist(), fresh, strict=True):
                 cache[s] = (now_ns, versions[i], own_v, trk)
                 out[i] = trk
@@ -345,31 +339,30 @@ class Tracker:
 
     # -- internals ------------------------------------------------------------------------
 
-    def _tracks_of(self, slots: IntArray, t_out: list[int], res: _Outputs) -> list[Track]:
-        """``Track`` objects of ``slots`` at ``t_out`` from the kernels' output arrays."""
-        pb, cb, rel, cov, sc, flags = res
-        rows = self._IS[slots].tolist()
-        scl = sc.tolist()
-        fl = flags.tolist()
-        eid, pf, recv, lu = kn.I_EID, kn.I_PF, kn.I_RECV, kn.I_LU
+    @staticmethod
+    def _tracks_of(res: kn.Outputs) -> list[Track]:
+        """``Track`` objects from the kernels' output arrays (``kernels.outputs``)."""
+        ints, pb, cb, rel, cov, sc, flags = res
         return [
             Track(
-                emitter_id=r[eid],
+                emitter_id=e,
                 host_time_ns=t,
-                position_body_m=pb[i],
-                covariance_body_m2=cb[i],
-                position_ned_m=rel[i],
-                covariance_ned_m2=cov[i],
-                range_m=s[0],
-                range_std_m=s[1],
-                angle_std_rad=s[2],
-                range_valid=f[0],
-                coasting=f[1],
-                packets_fused=r[pf],
-                receivers_used=r[recv],
-                last_update_ns=r[lu],
+                position_body_m=a,
+                covariance_body_m2=b,
+                position_ned_m=c,
+                covariance_ned_m2=d,
+                range_m=r,
+                range_std_m=rs,
+                angle_std_rad=an,
+                range_valid=rv,
+                coasting=co,
+                packets_fused=pf,
+                receivers_used=ru,
+                last_update_ns=lu,
             )
-            for i, (r, t, s, f) in enumerate(zip(rows, t_out, scl, fl, strict=True))
+            for (e, t, pf, ru, lu), a, b, c, d, (r, rs, an), (rv, co) in zip(
+                ints.tolist(), pb, cb, rel, cov, sc.tolist(), flags.tolist(), strict=True
+            )
         ]
 
     def _live(self) -> IntArray:
@@ -417,11 +410,7 @@ class Tracker:
                 return p
         return np.zeros(3)
 
-    def _update_rowwise(
-        self, slots: IntArray, t_all: IntArray, sol: Solutions
-    ) -> tuple[
-        IntArray, Float64Array, Float64Array, Float64Array, Float64Array, Float64Array, BoolArray
-    ]:
+    def _update_rowwise(self, slots: IntArray, t_all: IntArray, sol: Solutions) -> kn.Outputs:
         """``update`` with the rows checked and put in local NED here, one at a time
         (``direction_noise = "full"``, odd shapes); then the same fusion kernel."""
         order = np.argsort(t_all, kind="stable").tolist()
