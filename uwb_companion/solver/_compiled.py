@@ -31,39 +31,22 @@ import numba
 import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray
+from uwb_companion.solver._kernel import (
+    _S2_MIN,
+    CHI2_999,
+    CONSISTENT_SIGMA2,
+    LM_TOLERANCE,
+    MAX_ITER,
+    MAX_ITER_RESOLVE,
+    MIN_RANGE_M,
+    TINY,
+)
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
 __all__ = ["solve_rows", "warm_up"]
 
 _C: Final = SPEED_OF_LIGHT_M_S
-TINY: Final = 1e-300
-_S2_MIN: Final = 1e-12
-MIN_RANGE_M: Final = 0.02
-MAX_ITER: Final = 40
-MAX_ITER_RESOLVE: Final = 20
-LM_TOLERANCE: Final = 1e-2
-_CONSISTENT_SIGMA2: Final = 4.0
-_CHI2_999: Final = np.array(
-    [
-        0.0,
-        10.828,
-        13.816,
-        16.266,
-        18.467,
-        20.515,
-        22.458,
-        24.322,
-        26.124,
-        27.877,
-        29.588,
-        31.264,
-        32.909,
-        34.528,
-        36.123,
-        37.697,
-        39.252,
-    ]
-)
+_CHI2_999: Final = np.array(CHI2_999)
 F = TypeVar("F", bound=Callable[..., object])
 
 
@@ -514,7 +497,7 @@ def _choose(
     best = keys[0]
     for j in range(1, nc):
         best = keys[j] if keys[j] < best else best
-    thr = best + _CONSISTENT_SIGMA2
+    thr = best + CONSISTENT_SIGMA2
     p = 0
     idx = 0.0 * best
     pick_key = keys[0]
@@ -824,7 +807,7 @@ def _finish(
             LM_TOLERANCE * sigma_m * sigma_m,
             wk,
         )
-        if far[4] <= cost + _CONSISTENT_SIGMA2 * sigma_m * sigma_m:
+        if far[4] <= cost + CONSISTENT_SIGMA2 * sigma_m * sigma_m:
             _describe(out, ux, uy, uz, cost, nn, base, far[0], far[1], far[2], far[3] + 1.0, w_min)
 
 

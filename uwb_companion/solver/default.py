@@ -58,6 +58,12 @@ from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.solver import _kernel as k
 from uwb_companion.solver._compiled import solve_rows
 from uwb_companion.solver._kernel import (
+    CHI2_999,
+    CONSISTENT_SIGMA2,
+    LM_TOLERANCE,
+    MAX_ITER,
+    MAX_ITER_RESOLVE,
+    MIN_RANGE_M,
     VL,
     ArrayOps,
     Geometry,
@@ -87,43 +93,12 @@ CHUNK_ROWS: Final = 32768
 """The reference solves batches in chunks of at most this many rows, which bounds the working memory
 (~20 MB per temporary array with 8 receivers); rows are independent. Smaller chunks cost
 more: measured, 4096-row chunks made N = 20,000 ~10-25 % slower."""
-MIN_RANGE_M: Final = 0.02
-"""Floor of the range bound during refinement; the bound is the farthest receiver's distance
-from the body origin (the emitter is outside our array), at least this."""
-MAX_ITER: Final = 40
-"""LM iteration cap (most packets stop after 1-3 steps)."""
-MAX_ITER_RESOLVE: Final = 20
-"""LM cap of the re-solves of the outlier test (``n`` of them for a failing packet): bounds
-the cost of a garbage arrival set to a few milliseconds."""
-LM_TOLERANCE: Final = 1e-2
-"""LM stops when a step gains less than this fraction of σ² of cost."""
-# χ²(p = 0.001) by degrees of freedom (n - 4); beyond the table the outlier test is off
-_CHI2_999: Final = (
-    0.0,
-    10.828,
-    13.816,
-    16.266,
-    18.467,
-    20.515,
-    22.458,
-    24.322,
-    26.124,
-    27.877,
-    29.588,
-    31.264,
-    32.909,
-    34.528,
-    36.123,
-    37.697,
-    39.252,
-)  # scipy.stats.chi2.ppf(0.999, dof), dof = 0..16 (up to 20 receivers)
-_CONSISTENT_SIGMA2: Final = 4.0
 
 
 def _chi2_threshold(xp: Ops, dof: V, g_max_dof: int) -> V:
     t = 0.0 * dof + 1e300
-    for d in range(1, min(len(_CHI2_999), g_max_dof + 1)):
-        t = xp.where(dof == float(d), _CHI2_999[d], t)
+    for d in range(1, min(len(CHI2_999), g_max_dof + 1)):
+        t = xp.where(dof == float(d), CHI2_999[d], t)
     return t
 
 
@@ -289,7 +264,7 @@ def _choose(
 ) -> tuple[tuple[V, V, V, V, V], V, tuple[V, V, V, V]]:
     """Pick among candidate solutions (ux, uy, uz, w, cost) by their ``keys`` (lower = better).
 
-    Candidates whose key is within ``_CONSISTENT_SIGMA2`` of the best are *consistent*. Where
+    Candidates whose key is within ``CONSISTENT_SIGMA2`` of the best are *consistent*. Where
     ``farthest`` holds, the consistent candidate with the smallest ``w`` (the farthest) wins,
     else the best key. Returns the pick, its index, and the consistent candidate most unlike
     the pick as ``(ux, uy, uz, w + 1)`` (``w + 1 = 0``: none) to widen the covariance with.
@@ -297,7 +272,7 @@ def _choose(
     best = keys[0]
     for kk in keys[1:]:
         best = xp.where(kk < best, kk, best)
-    thr = best + _CONSISTENT_SIGMA2
+    thr = best + CONSISTENT_SIGMA2
     pick = cands[0]
     idx = 0.0 * best
     pick_key = keys[0]
@@ -780,7 +755,7 @@ def _finish(
         MAX_ITER,
         LM_TOLERANCE * sigma_m * sigma_m,
     )
-    alias = far[4] <= sub.take(st.cost) + _CONSISTENT_SIGMA2 * sigma_m * sigma_m
+    alias = far[4] <= sub.take(st.cost) + CONSISTENT_SIGMA2 * sigma_m * sigma_m
     ax = sub.put(ax, xp.where(alias, far[0], sub.take(ax)))
     ay = sub.put(ay, xp.where(alias, far[1], sub.take(ay)))
     az = sub.put(az, xp.where(alias, far[2], sub.take(az)))
