@@ -325,17 +325,17 @@ def _pipeline_steps(seconds: float, rate_hz: float = 100.0, neighbours: int = 20
 
 
 def _write_reference(f: Any, s: Any, now_ns: int) -> None:
-    """The per-message path (one dict build, encode and ``add`` per message): the cost before
-    the per-topic batches, for comparison."""
+    """The per-message path (the per-row reference encoders, one ``add`` per message): what
+    the batched record encoders must match byte for byte, for comparison."""
     for fr in s.frames:
         f.add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
     for a in s.arrival_sets:
-        f.add(sc.TOPIC_ARRIVALS, a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a)), now_ns)
+        f.add(sc.TOPIC_ARRIVALS, a.host_time_ns, sc.encode_arrival(a), now_ns)
     if s.solutions is not None:
-        for row in sc.solution_rows(s.solved_sets, s.solutions):
-            f.add(sc.TOPIC_SOLUTIONS, row["host_time_ns"], sc.encode_json(row), now_ns)
+        for i, a in enumerate(s.solved_sets[: len(s.solutions)]):
+            f.add(sc.TOPIC_SOLUTIONS, a.host_time_ns, sc.encode_solution(a, s.solutions, i), now_ns)
     for trk in s.tracks:
-        f.add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)), now_ns)
+        f.add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_track(trk), now_ns)
 
 
 def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:

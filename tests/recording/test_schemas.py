@@ -3,6 +3,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from hypothesis import strategies as st
 from tests.recording import fakes
 from uwb_companion.errors import DecodeError
 from uwb_companion.io import schemas as sc
+from uwb_companion.io.mcap_source import McapFile
+from uwb_companion.io.recorder import open_recording
 from uwb_companion.model import RawCanFrame
 
 frames = st.builds(
@@ -51,33 +54,63 @@ def test_mavlink_decoder_raises_only_decode_error(data: bytes) -> None:
         sc.decode_mavlink(data)
 
 
-def test_json_messages_are_strict_json_and_match_their_schema_keys() -> None:
+def _ros1_fields(spec: sc.ChannelSpec) -> list[str]:
+    lines = spec.schema_data.decode().splitlines()
+    return [ln.split()[1] for ln in lines if ln.strip() and not ln.startswith("#")]
+
+
+def test_binary_records_decode_to_the_dicts_of_the_json_format() -> None:
+    """/uwb/arrivals, /uwb/solutions, /uwb/tracks decode to exactly the dicts the JSON of
+    format-1 recordings gives (NaN -> None), with every schema field."""
     rng = np.random.default_rng(0)
     s = fakes.step(0, 10, rng)
-    rows = sc.solution_rows(s.solved_sets, s.solutions)  # type: ignore[arg-type]
-    msgs = {
-        sc.TOPIC_SOLUTIONS: rows[0],
-        sc.TOPIC_ARRIVALS: sc.arrival_to_dict(s.arrival_sets[0]),
-        sc.TOPIC_TRACKS: sc.track_to_dict(s.tracks[0]),
-    }
-    for topic, msg in msgs.items():
-        text = sc.encode_json(msg).decode()
-        assert "NaN" not in text
-        json.loads(text)
-        schema = json.loads(sc.CHANNELS[topic].schema_data)
-        assert set(schema["required"]) == set(msg)
-    arrival = json.loads(sc.encode_json(msgs[sc.TOPIC_ARRIVALS]))
-    assert arrival["rx_power_dbm"][2] is None  # NaN -> null
+    sol = s.solutions
+    assert sol is not None
+    cases = [
+        (
+            sc.TOPIC_ARRIVALS,
+            sc.encode_arrival(s.arrival_sets[0]),
+            sc.arrival_to_dict(s.arrival_sets[0]),
+        ),
+        (
+            sc.TOPIC_SOLUTIONS,
+            sc.encode_solution(s.solved_sets[0], sol, 0),
+            sc.solution_rows(s.solved_sets, sol)[0],
+        ),
+        (sc.TOPIC_TRACKS, sc.encode_track(s.tracks[0]), sc.track_to_dict(s.tracks[0])),
+    ]
+    for topic, data, row in cases:
+        spec = sc.CHANNELS[topic]
+        assert spec.message_encoding == "ros1"
+        got = sc.decode_message(topic, "ros1", data, 0)
+        legacy = sc.decode_message(topic, "json", sc.encode_json(row), 0)
+        assert got == legacy
+        assert list(got) == list(legacy)  # same key order: export's columns
+        assert set(_ros1_fields(spec)) - {"present"} == set(got)
+    arrival = sc.decode_arrival(cases[0][1])
+    assert arrival["rx_power_dbm"][2] is None  # NaN -> None
+    assert arrival["fp_power_dbm"] is None  # not carried
 
 
 def test_every_topic_has_a_channel_spec() -> None:
     assert set(sc.CHANNELS) == set(sc.ALL_TOPICS)
     for spec in sc.CHANNELS.values():
         if spec.schema_encoding == "jsonschema":
+            assert spec.message_encoding == "json"
             json.loads(spec.schema_data)
         else:
             assert spec.schema_encoding == "ros1msg"
-            assert b"uint8[] data" in spec.schema_data
+            assert spec.message_encoding == "ros1"
+            assert _ros1_fields(spec)
+    for topic in (sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_MAVLINK_TX):
+        assert b"uint8[] data" in sc.CHANNELS[topic].schema_data
+
+
+@given(st.binary(max_size=400))
+def test_binary_decoders_raise_only_decode_error(data: bytes) -> None:
+    for topic in (sc.TOPIC_ARRIVALS, sc.TOPIC_SOLUTIONS, sc.TOPIC_TRACKS):
+        with contextlib.suppress(DecodeError):
+            sc.decode_message(topic, "ros1", data, 0)
 
 
 def test_scene_ellipsoid_follows_the_covariance() -> None:
@@ -147,15 +180,30 @@ _floats_any = st.floats(allow_nan=True, allow_infinity=True, width=64) | st.samp
 )
 
 
+def _head(payload: bytes, cid: int, seq: int, t: int, pub: int) -> bytes:
+    return sc.MESSAGE_HEAD.pack(0x05, 22 + len(payload), cid, seq, t, pub) + payload
+
+
 @given(frames)
 def test_batched_can_encoder_matches_encode_can(frame: RawCanFrame) -> None:
     assert sc.encode_can_frames([frame, frame]) == [(frame.host_time_ns, sc.encode_can(frame))] * 2
+    times, recs = sc.can_records([frame, frame], 3, 7, 99)
+    assert times == [frame.host_time_ns] * 2
+    assert recs == [_head(sc.encode_can(frame), 3, 7 + i, frame.host_time_ns, 99) for i in (0, 1)]
 
 
-@given(st.lists(_floats_any, min_size=33, max_size=33), st.integers(1, 6))
-def test_batched_json_encoders_match_the_row_encoders(vals: list[float], n: int) -> None:
-    """encode_solutions / encode_tracks / encode_arrivals write exactly the bytes of
-    encode_json on the dict builders (the golden replay tests rely on the bytes)."""
+@given(
+    st.lists(_floats_any, min_size=33, max_size=33),
+    st.integers(1, 6),
+    st.sampled_from([None, 0, 3, 8]),
+    st.booleans(),
+)
+def test_batched_record_encoders_match_the_row_encoders(
+    vals: list[float], n: int, n_power: int | None, board_seq: bool
+) -> None:
+    """solution_records / track_records / arrival_records write exactly the MCAP records of
+    the per-row reference encoders (the golden replay tests rely on the bytes), and decode to
+    the values (non-finite -> None)."""
     rng = np.random.default_rng(n)
     s = fakes.step(3, 1000, rng, packets=n)
     sol = s.solutions
@@ -169,10 +217,15 @@ def test_batched_json_encoders_match_the_row_encoders(vals: list[float], n: int)
         range_m=np.resize(v[15:16], n),
         residual_s=np.resize(v[16:17], n),
     )
-    rows = sc.solution_rows(s.solved_sets, sol)
-    assert sc.encode_solutions(s.solved_sets, sol) == [
-        (r["host_time_ns"], sc.encode_json(r)) for r in rows
+    times, recs = sc.solution_records(s.solved_sets, sol, 4, 10, 77)
+    sets = s.solved_sets
+    assert times == [a.host_time_ns for a in sets]
+    assert recs == [
+        _head(sc.encode_solution(a, sol, i), 4, 10 + i, a.host_time_ns, 77)
+        for i, a in enumerate(sets)
     ]
+    legacy = [json.loads(sc.encode_json(r)) for r in sc.solution_rows(sets, sol)]
+    assert [sc.decode_solution(p) for _, p in sc.encode_solutions(sets, sol)] == legacy
     trk = dataclasses.replace(
         s.tracks[0],
         position_body_m=v[17:20],
@@ -181,7 +234,40 @@ def test_batched_json_encoders_match_the_row_encoders(vals: list[float], n: int)
         covariance_ned_m2=v[20:29].reshape(3, 3).T,  # not C-contiguous
         range_m=float(v[32]),
     )
-    assert sc.encode_tracks([trk]) == [(trk.host_time_ns, sc.encode_json(sc.track_to_dict(trk)))]
-    assert sc.encode_arrivals(s.arrival_sets) == [
-        (a.host_time_ns, sc.encode_json(sc.arrival_to_dict(a))) for a in s.arrival_sets
+    fast = dataclasses.replace(trk, position_ned_m=v[29:32], range_std_m=np.float64(v[0]))
+    for t in (trk, fast):
+        times, recs = sc.track_records([t, t], 5, 0, 1)
+        assert recs == [_head(sc.encode_track(t), 5, i, t.host_time_ns, 1) for i in (0, 1)]
+        legacy_t = json.loads(sc.encode_json(sc.track_to_dict(t)))
+        assert sc.decode_track(sc.encode_tracks([t])[0][1]) == legacy_t
+    powers = None if n_power is None else tuple(vals[:n_power])
+    arrivals = [
+        dataclasses.replace(
+            a,
+            rx_power_dbm=powers,
+            fp_power_dbm=a.rx_power_dbm,
+            board_seq=a.board_seq if board_seq else None,
+        )
+        for a in s.arrival_sets
     ]
+    times, recs = sc.arrival_records(arrivals, 6, 2, 3)
+    assert recs == [
+        _head(sc.encode_arrival(a), 6, 2 + i, a.host_time_ns, 3) for i, a in enumerate(arrivals)
+    ]
+    assert [sc.decode_arrival(p) for _, p in sc.encode_arrivals(arrivals)] == [
+        json.loads(sc.encode_json(sc.arrival_to_dict(a))) for a in arrivals
+    ]
+
+
+def test_a_bad_row_is_skipped_and_counted_not_the_step(tmp_path: Path) -> None:
+    """An arrival set the encoder cannot write (a bug upstream) costs that row only."""
+    rng = np.random.default_rng(1)
+    s = fakes.step(0, 1000, rng, packets=3)
+    bad = dataclasses.replace(s.arrival_sets[1], board_seq=-1)  # not a u32
+    step = dataclasses.replace(s, arrival_sets=[s.arrival_sets[0], bad, s.arrival_sets[2]])
+    f = open_recording(tmp_path / "x.mcap", {})
+    assert f.write_step(step, 5000) == 3 + 2 + 3 + 1
+    assert f.encode_errors == 1
+    f.finish(fsync=False)
+    seqs = [m.sequence for m in McapFile(tmp_path / "x.mcap").messages([sc.TOPIC_ARRIVALS])]
+    assert seqs == [0, 1]

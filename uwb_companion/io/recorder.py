@@ -24,6 +24,7 @@ a lock on the caller side and written only by the writer thread on the other.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import contextlib
 import datetime
@@ -38,6 +39,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
+from itertools import accumulate, chain
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
@@ -117,6 +119,24 @@ def build_metadata(cfg: Config, **extra: str) -> dict[str, str]:
     return md
 
 
+def _split_runs(
+    runs: Sequence[tuple[int, int]], k: int
+) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """``(channel, count)`` runs of the first ``k`` records, and of the rest."""
+    first: list[tuple[int, int]] = []
+    rest: list[tuple[int, int]] = []
+    for cid, m in runs:
+        if k >= m:
+            first.append((cid, m))
+        elif k > 0:
+            first.append((cid, k))
+            rest.append((cid, m - k))
+        else:
+            rest.append((cid, m))
+        k -= m
+    return first, rest
+
+
 class _CountingFile:
     """A binary file wrapper counting bytes written (rotation by size)."""
 
@@ -169,7 +189,7 @@ class McapChunkWriter:
 
             self._lz4 = lz4.frame
         self._buf = bytearray()
-        self._index: dict[int, list[int]] = {}
+        self._index: dict[int, list[int]] = {}  # open chunk: channel -> [log time, offset, ...]
         self._chunk_start = 0
         self._chunk_end = 0
         self._schemas: list[Schema] = []
@@ -213,11 +233,11 @@ class McapChunkWriter:
         offset, length = self._write_record(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-    def add_message(
-        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
-    ) -> None:
+    def add_record(self, channel_id: int, log_time: int, record: bytes) -> None:
+        """One complete MCAP Message record (its head names ``channel_id``) with its log time."""
         buf = self._buf
-        if not buf:
+        pos = len(buf)
+        if not pos:
             self._chunk_start = self._chunk_end = log_time
         elif log_time < self._chunk_start:
             self._chunk_start = log_time
@@ -227,12 +247,73 @@ class McapChunkWriter:
         if idx is None:
             idx = self._index[channel_id] = []
         idx.append(log_time)
-        idx.append(len(buf))
-        buf += _MSG_RECORD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
-        buf += data
-        self._counts[channel_id] += 1
+        idx.append(pos)
+        buf += record
         if len(buf) >= self._chunk_size:
             self.flush_chunk()
+
+    def add_records(
+        self,
+        runs: Sequence[tuple[int, int]],
+        log_times: Sequence[int],
+        records: Sequence[bytes],
+    ) -> None:
+        """Complete MCAP Message records (``schemas.*_records``) with their log times, in
+        order; ``runs`` says whose they are: ``(channel id, count)`` of consecutive records.
+
+        The same file as ``add_record`` once per record: the chunk closes right after the
+        record that reaches ``chunk_size``. One ``join`` per call and one index extend per
+        run."""
+        n = len(records)
+        if not n:
+            return
+        limit = self._chunk_size
+        buf = self._buf
+        pos = len(buf)
+        starts = list(accumulate(map(len, records), initial=pos))
+        if starts[n] >= limit and n > 1:
+            k = bisect.bisect_left(starts, limit, 1)  # records[:k] fill the chunk
+            if k < n:
+                first, rest = _split_runs(runs, k)
+                self.add_records(first, log_times[:k], records[:k])
+                self.add_records(rest, log_times[k:], records[k:])
+                return
+        lo = min(log_times)
+        hi = max(log_times)
+        if not pos:
+            self._chunk_start, self._chunk_end = lo, hi
+        else:
+            if lo < self._chunk_start:
+                self._chunk_start = lo
+            if hi > self._chunk_end:
+                self._chunk_end = hi
+        index = self._index
+        i = 0
+        for cid, m in runs:
+            idx = index.get(cid)
+            if idx is None:
+                idx = index[cid] = []
+            if m == 1:
+                idx.append(log_times[i])
+                idx.append(starts[i])
+            else:
+                pairs = zip(log_times[i : i + m], starts[i : i + m], strict=True)
+                idx.extend(chain.from_iterable(pairs))
+            i += m
+        buf += records[0] if n == 1 else b"".join(records)
+        if starts[n] >= limit:
+            self.flush_chunk()
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        """One message (payload ``data``)."""
+        self.add_record(
+            channel_id,
+            log_time,
+            _MSG_RECORD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
+            + data,
+        )
 
     def add_messages(
         self,
@@ -244,52 +325,21 @@ class McapChunkWriter:
         """Several ``(log_time, data)`` messages of one channel, sequences ``sequence, +1, ...``.
 
         The same records as ``add_message`` called once per message (chunks close at the same
-        places), without the per-message call and bookkeeping overhead.
-        """
+        places)."""
         if not messages:
             return
         pack = _MSG_RECORD.pack
-        limit = self._chunk_size
-        buf = self._buf
-        idx = self._index.get(channel_id)
-        if idx is None:
-            idx = self._index[channel_id] = []
-        append = idx.append
-        head = _MSG_RECORD.size
-        start, end = self._chunk_start, self._chunk_end
-        pos = len(buf)
-        for log_time, data in messages:
-            if not pos:
-                start = end = log_time
-            elif log_time < start:
-                start = log_time
-            elif log_time > end:
-                end = log_time
-            append(log_time)
-            append(pos)
-            m = len(data)
-            buf += pack(0x05, 22 + m, channel_id, sequence, log_time, publish_time)
-            buf += data
-            sequence += 1
-            pos += head + m
-            if pos >= limit:
-                self._chunk_start, self._chunk_end = start, end
-                self.flush_chunk()
-                buf = self._buf
-                pos = 0
-                idx = self._index[channel_id] = []
-                append = idx.append
-        self._chunk_start, self._chunk_end = start, end
-        if not idx:
-            del self._index[channel_id]
-        self._counts[channel_id] += len(messages)
+        records = [
+            pack(0x05, 22 + len(data), channel_id, sequence + i, t, publish_time) + data
+            for i, (t, data) in enumerate(messages)
+        ]
+        self.add_records([(channel_id, len(records))], [t for t, _ in messages], records)
 
     def flush_chunk(self) -> None:
         """Close the open chunk (if any) and write it with its message indexes."""
-        buf = self._buf
-        if not buf:
+        records = self._buf
+        if not records:
             return
-        records = bytes(buf)
         self._buf = bytearray()
         index, self._index = self._index, {}
         if self._compression == "zstd":
@@ -308,13 +358,16 @@ class McapChunkWriter:
             zlib.crc32(records),
             len(comp),
         )
-        chunk_offset = self._stream.written
-        self._stream.write(head + comp + _U64.pack(len(payload)) + payload)
-        chunk_length = self._stream.written - chunk_offset
-        index_start = self._stream.written
+        stream = self._stream
+        chunk_offset = stream.written
+        stream.write(head + comp + _U64.pack(len(payload)))
+        stream.write(payload)
+        chunk_length = stream.written - chunk_offset
         parts: list[bytes] = []
         offsets: dict[int, int] = {}
-        pos = index_start
+        pos = stream.written
+        n_msgs = 0
+        counts = self._counts
         for cid in sorted(index):
             entries = index[cid]
             n = len(entries)
@@ -324,9 +377,10 @@ class McapChunkWriter:
             offsets[cid] = pos
             pos += len(rec)
             parts.append(rec)
+            counts[cid] += n // 2
+            n_msgs += n // 2
         blob = b"".join(parts)
-        self._stream.write(blob)
-        n_msgs = sum(len(v) // 2 for v in index.values())
+        stream.write(blob)
         if self._message_count == 0:
             self._start_time, self._end_time = self._chunk_start, self._chunk_end
         else:
@@ -405,6 +459,40 @@ class McapChunkWriter:
         self._stream.write(_MAGIC)
 
 
+_ENCODE_ERRORS: Final = (
+    ValueError,
+    TypeError,
+    AttributeError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    struct.error,
+)
+"""What an encoder raises for a record it cannot encode (a bug upstream, never the disk)."""
+
+
+def _can_row(fr: Any) -> tuple[int, bytes]:
+    return int(fr.host_time_ns), sc.encode_can(fr)
+
+
+def _board_row(row: tuple[Any, int]) -> tuple[int, bytes]:
+    ev, now_ns = row
+    return int(getattr(ev, "host_time_ns", now_ns)), sc.encode_json(sc.board_event_to_dict(ev))
+
+
+def _arrival_row(a: Any) -> tuple[int, bytes]:
+    return int(a.host_time_ns), sc.encode_arrival(a)
+
+
+def _solution_row(row: tuple[Any, Any, int]) -> tuple[int, bytes]:
+    a, sol, i = row
+    return int(a.host_time_ns), sc.encode_solution(a, sol, i)
+
+
+def _track_row(t: Any) -> tuple[int, bytes]:
+    return int(t.host_time_ns), sc.encode_track(t)
+
+
 class RecordingFile:
     """One MCAP file being written, synchronously: the encoders of every topic.
 
@@ -420,9 +508,12 @@ class RecordingFile:
             self.stream, chunk_size=cfg.chunk_kib * 1024, compression=cfg.compression
         )
         self.channels: dict[str, int] = {}
-        self.sequence: collections.Counter[int] = collections.Counter()
+        self.sequence: list[int] = [0] * (len(sc.CHANNELS) + 1)  # next sequence per channel id
         self.opened_s = time.monotonic()
         self.messages = 0
+        self.encode_errors = 0  # rows skipped because they could not be encoded
+        self._step_cids = (0, 0, 0, 0, 0)  # /uwb/can, board, arrivals, solutions, tracks
+        self._mav_cids = (0, 0)  # /mavlink/rx, /mavlink/tx
 
     def start(self, metadata: Mapping[str, str]) -> None:
         w = self.writer
@@ -432,6 +523,15 @@ class RecordingFile:
             w.add_schema(i, spec.schema_name, spec.schema_encoding, spec.schema_data)
             w.add_channel(i, topic, spec.message_encoding, i)
             self.channels[topic] = i
+        ch = self.channels
+        self._step_cids = (
+            ch[sc.TOPIC_CAN],
+            ch[sc.TOPIC_BOARD],
+            ch[sc.TOPIC_ARRIVALS],
+            ch[sc.TOPIC_SOLUTIONS],
+            ch[sc.TOPIC_TRACKS],
+        )
+        self._mav_cids = (ch[sc.TOPIC_MAVLINK_RX], ch[sc.TOPIC_MAVLINK_TX])
 
     def add(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
         """One already-encoded message."""
@@ -456,48 +556,116 @@ class RecordingFile:
     def write_step(self, out: sc.StepLike, now_ns: int) -> int:
         """Every product of one pipeline step; returns the message count.
 
-        One batch per topic (frames, board events, arrival sets, solutions, tracks: the
-        order of the records in the file is the same as one ``add`` per message)."""
-        batch = self.add_batch
-        n = 0
+        Frames, board events, arrival sets, solutions, tracks, in that order (the order of the
+        records in the file is the same as one ``add`` per message), handed to the chunk
+        writer in one call. Rows that cannot be encoded are skipped and counted
+        (``encode_errors``); the rest of the step is written."""
+        times: list[int] = []
+        records: list[bytes] = []
+        runs: list[tuple[int, int]] = []
+        cids = self._step_cids
+        seq = self.sequence
         if out.frames:
-            msgs = sc.encode_can_frames(out.frames)
-            batch(sc.TOPIC_CAN, msgs, now_ns)
-            n += len(msgs)
+            cid = cids[0]
+            try:
+                t, r = sc.can_records(out.frames, cid, seq[cid], now_ns)
+            except _ENCODE_ERRORS:
+                t, r = self._rows(cid, now_ns, [(_can_row, fr) for fr in out.frames])
+            times += t
+            records += r
+            runs.append((cid, len(r)))
+            seq[cid] += len(r)
         if out.board_events:
-            msgs = [
-                (
-                    int(getattr(ev, "host_time_ns", now_ns)),
-                    sc.encode_json(sc.board_event_to_dict(ev)),
-                )
-                for ev in out.board_events
-            ]
-            batch(sc.TOPIC_BOARD, msgs, now_ns)
-            n += len(msgs)
+            cid = cids[1]
+            t, r = self._rows(cid, now_ns, [(_board_row, (ev, now_ns)) for ev in out.board_events])
+            times += t
+            records += r
+            runs.append((cid, len(r)))
+            seq[cid] += len(r)
         if out.arrival_sets:
-            msgs = sc.encode_arrivals(out.arrival_sets)
-            batch(sc.TOPIC_ARRIVALS, msgs, now_ns)
-            n += len(msgs)
-        if out.solutions is not None:
-            msgs = sc.encode_solutions(out.solved_sets, out.solutions)
-            batch(sc.TOPIC_SOLUTIONS, msgs, now_ns)
-            n += len(msgs)
+            cid = cids[2]
+            try:
+                t, r = sc.arrival_records(out.arrival_sets, cid, seq[cid], now_ns)
+            except _ENCODE_ERRORS:
+                t, r = self._rows(cid, now_ns, [(_arrival_row, a) for a in out.arrival_sets])
+            times += t
+            records += r
+            runs.append((cid, len(r)))
+            seq[cid] += len(r)
+        sol = out.solutions
+        if sol is not None:
+            cid = cids[3]
+            sets = out.solved_sets
+            try:
+                t, r = sc.solution_records(sets, sol, cid, seq[cid], now_ns)
+            except _ENCODE_ERRORS:
+                rows = [(_solution_row, (sets[i], sol, i)) for i in range(min(len(sets), len(sol)))]
+                t, r = self._rows(cid, now_ns, rows)
+            times += t
+            records += r
+            runs.append((cid, len(r)))
+            seq[cid] += len(r)
         if out.tracks:
-            msgs = sc.encode_tracks(out.tracks)
-            batch(sc.TOPIC_TRACKS, msgs, now_ns)
-            n += len(msgs)
-        return n
+            cid = cids[4]
+            try:
+                t, r = sc.track_records(out.tracks, cid, seq[cid], now_ns)
+            except _ENCODE_ERRORS:
+                t, r = self._rows(cid, now_ns, [(_track_row, trk) for trk in out.tracks])
+            times += t
+            records += r
+            runs.append((cid, len(r)))
+            seq[cid] += len(r)
+        if records:
+            self.writer.add_records(runs, times, records)
+            self.messages += len(records)
+        return len(records)
+
+    def _rows(
+        self, cid: int, now_ns: int, rows: Sequence[tuple[Callable[[Any], tuple[int, bytes]], Any]]
+    ) -> tuple[list[int], list[bytes]]:
+        """Records one row at a time with the reference encoders; rows that fail are counted
+        in ``encode_errors`` and skipped (a bug upstream must not lose the rest of the step)."""
+        times: list[int] = []
+        records: list[bytes] = []
+        seq = self.sequence[cid]
+        pack = _MSG_RECORD.pack
+        for encode, row in rows:
+            try:
+                t, payload = encode(row)
+                rec = pack(0x05, 22 + len(payload), cid, seq, t, now_ns) + payload
+            except _ENCODE_ERRORS as exc:
+                self.encode_errors += 1
+                _logger.debug("cannot encode a record of channel %d: %s", cid, exc)
+                continue
+            times.append(t)
+            records.append(rec)
+            seq += 1
+        return times, records
 
     def write_frames(self, frames: Sequence[Any], now_ns: int) -> int:
         """Raw CAN frames only."""
-        for fr in frames:
-            self.add(sc.TOPIC_CAN, fr.host_time_ns, sc.encode_can(fr), now_ns)
-        return len(frames)
+        cid = self.channels[sc.TOPIC_CAN]
+        seq = self.sequence
+        try:
+            t, r = sc.can_records(frames, cid, seq[cid], now_ns)
+        except _ENCODE_ERRORS:
+            t, r = self._rows(cid, now_ns, [(_can_row, fr) for fr in frames])
+        if r:
+            self.writer.add_records([(cid, len(r))], t, r)
+            seq[cid] += len(r)
+            self.messages += len(r)
+        return len(r)
 
     def write_mavlink(self, direction: str, data: bytes, name: str, host_time_ns: int) -> int:
         """One MAVLink packet (``rx`` or ``tx``)."""
-        topic = sc.TOPIC_MAVLINK_RX if direction == "rx" else sc.TOPIC_MAVLINK_TX
-        self.add(topic, host_time_ns, sc.encode_mavlink(name, data), host_time_ns)
+        cid = self._mav_cids[0] if direction == "rx" else self._mav_cids[1]
+        seq = self.sequence
+        s = seq[cid]
+        seq[cid] = s + 1
+        self.writer.add_record(
+            cid, host_time_ns, sc.mavlink_record(name, data, cid, s, host_time_ns, host_time_ns)
+        )
+        self.messages += 1
         return 1
 
     def write_diagnostics(
@@ -771,12 +939,12 @@ class Recorder:
             + len(out.tracks)
         )
         if n:
-            self._put(("step", out, now_ns, n), n)
+            self._put(("step", n, out, now_ns), n)
 
     def record_frames(self, frames: Sequence[Any], now_ns: int) -> None:
         """Raw CAN frames only (e.g. when the pipeline is not running)."""
         if frames:
-            self._put(("frames", tuple(frames), now_ns), len(frames))
+            self._put(("frames", len(frames), tuple(frames), now_ns), len(frames))
 
     def record_mavlink(
         self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
@@ -784,20 +952,20 @@ class Recorder:
         """One MAVLink packet sent (``tx``) or received (``rx``), raw bytes and its name."""
         if type(data) is not bytes:
             data = bytes(data)  # a bytearray may be reused by the caller
-        self._put(("mav", direction, data, name, host_time_ns), 1)
+        self._put(("mav", 1, direction, data, name, host_time_ns), 1)
 
     def record_diagnostics(self, stats: Mapping[str, Any], now_ns: int) -> None:
         """1 Hz statistics (every counter, drops, queue depths, CPU); the recorder adds its own."""
-        self._put(("diag", dict(stats), now_ns, self.counters()), 1)
+        self._put(("diag", 1, dict(stats), now_ns, self.counters()), 1)
 
     def record_truth(self, packets: Sequence[Any]) -> None:
         """Simulator ground truth (``SimPacket``s), one message per packet."""
         if packets:
-            self._put(("truth", tuple(packets)), len(packets))
+            self._put(("truth", len(packets), tuple(packets)), len(packets))
 
     def record_scene(self, tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int) -> None:
         """A ``foxglove.SceneUpdate`` of our receivers and the neighbours' uncertainty."""
-        self._put(("scene", tuple(tracks), np.array(receivers_m, dtype=np.float64), now_ns), 1)
+        self._put(("scene", 1, tuple(tracks), np.array(receivers_m, dtype=np.float64), now_ns), 1)
 
     # ---- the writer thread -------------------------------------------------------------------
 
@@ -849,40 +1017,34 @@ class Recorder:
                 slice_end = clock() + _SLICE_S
 
     def _write_item(self, f: RecordingFile, item: tuple[Any, ...]) -> int:
-        """Encode and write one queued item; returns its size in queued messages."""
+        """Encode and write one queued item ``(kind, size in messages, *args)``; returns its
+        size."""
         kind = item[0]
-        size = self._item_size(item)
         before = f.messages
+        errors = f.encode_errors
         try:
             if kind == "step":
-                f.write_step(item[1], item[2])
-            elif kind == "frames":
-                f.write_frames(item[1], item[2])
+                f.write_step(item[2], item[3])
             elif kind == "mav":
-                f.write_mavlink(item[1], item[2], item[3], item[4])
+                f.write_mavlink(item[2], item[3], item[4], item[5])
+            elif kind == "frames":
+                f.write_frames(item[2], item[3])
             elif kind == "diag":
-                rec = dict(item[3])
+                rec = dict(item[4])
                 rec["queue_depth"] = self.queue_depth()
-                f.write_diagnostics(item[1], item[2], rec)
+                f.write_diagnostics(item[2], item[3], rec)
             elif kind == "truth":
-                f.write_truth(item[1])
+                f.write_truth(item[2])
             elif kind == "scene":
-                f.write_scene(item[1], item[2], item[3])
-        except (ValueError, TypeError, AttributeError, KeyError, IndexError) as exc:
+                f.write_scene(item[2], item[3], item[4])
+        except _ENCODE_ERRORS as exc:
             # A record we cannot encode is a bug upstream; count it, keep recording.
             self._encode_errors += 1
             _logger.debug("cannot encode %s record: %s", kind, exc)
+        self._encode_errors += f.encode_errors - errors
         self._written += f.messages - before
-        return size
-
-    @staticmethod
-    def _item_size(item: tuple[Any, ...]) -> int:
-        kind = item[0]
-        if kind == "step":
-            return int(item[3])  # counted by record_step
-        if kind in ("frames", "truth"):
-            return len(item[1])
-        return 1
+        n: int = item[1]
+        return n
 
     def _flush(self) -> None:
         if self._file is not None:

@@ -5,16 +5,26 @@ recorder's writer thread calls these, and tests call them directly).
 
 Topics are fixed (outside tools rely on them) and documented in ``docs/recording.md``:
 
-* ``/uwb/can`` and ``/mavlink/rx|tx`` carry bytes, so they use the compact ``ros1`` binary
-  encoding (little-endian, a ``ros1msg`` text schema Foxglove decodes): a CAN frame costs
-  9 bytes plus its payload. ``log_time`` is the frame's ``host_time_ns``; for ``/uwb/can``
-  ``publish_time`` is the ``now_ns`` of the pipeline step that consumed the frame, so replay
-  reproduces the live step boundaries exactly.
+* The per-packet topics ``/uwb/can``, ``/uwb/arrivals``, ``/uwb/solutions``, ``/uwb/tracks``
+  and the byte topics ``/mavlink/rx|tx`` use the compact ``ros1`` binary encoding
+  (little-endian, a ``ros1msg`` text schema Foxglove decodes): one ``struct`` call per message
+  instead of a dict and JSON float formatting, and half the bytes to compress. ``log_time`` is
+  the record's own host time (the frame's receive time, the packet's arrival for arrivals and
+  solutions, the track time); ``publish_time`` is the ``now_ns`` of the pipeline step that
+  produced (for ``/uwb/can``: consumed) the message, so replay reproduces the live step
+  boundaries and, with the same config, byte-identical messages.
+* Recordings made before (format 1) carry ``/uwb/arrivals``, ``/uwb/solutions`` and
+  ``/uwb/tracks`` as JSON; ``decode_message`` reads both and returns the same dicts (non-finite
+  floats as ``None``, as JSON's ``null``), so replay, inspect and export take either.
 * Every other topic is JSON with an embedded JSON Schema. Non-finite floats are written as
-  ``null`` (strict JSON); ``log_time`` is the record's own host time (the packet's arrival for
-  arrivals and solutions), so a replay with the same config writes byte-identical messages.
+  ``null`` (strict JSON).
 * ``/viz/scene`` is a ``foxglove.SceneUpdate`` (JSON encoding of the well-known schema): our
   receivers, and each neighbour as an ellipsoid of its 1-sigma uncertainty with a label.
+
+The record encoders (``can_records``, ``arrival_records``, ``solution_records``,
+``track_records``) build whole MCAP Message records (head + payload, one ``struct`` call per
+message) for ``McapChunkWriter.add_records``; ``encode_arrival`` and friends are the per-row
+reference encoders they must match byte for byte (property-tested).
 
 Units: times are host monotonic integer nanoseconds, positions metres in body FRD unless the
 name says ``_ned``.
@@ -27,7 +37,8 @@ import enum
 import json
 import math
 import struct
-from collections.abc import Mapping, Sequence
+import sys
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final, Protocol
 
 import numpy as np
@@ -39,6 +50,7 @@ from uwb_companion.model import ArrivalSet, Float64Array, RawCanFrame, Solutions
 __all__ = [
     "ALL_TOPICS",
     "CHANNELS",
+    "MESSAGE_HEAD",
     "TOPIC_ARRIVALS",
     "TOPIC_BOARD",
     "TOPIC_CAN",
@@ -51,21 +63,32 @@ __all__ = [
     "TOPIC_TRUTH",
     "ChannelSpec",
     "StepLike",
+    "arrival_records",
     "arrival_to_dict",
     "board_event_to_dict",
+    "can_records",
+    "decode_arrival",
     "decode_can",
     "decode_mavlink",
     "decode_message",
+    "decode_solution",
+    "decode_track",
+    "encode_arrival",
     "encode_arrivals",
     "encode_can",
     "encode_can_frames",
     "encode_json",
     "encode_mavlink",
+    "encode_solution",
     "encode_solutions",
+    "encode_track",
     "encode_tracks",
+    "mavlink_record",
     "plain",
     "scene_update",
+    "solution_records",
     "solution_rows",
+    "track_records",
     "track_to_dict",
     "truth_to_dict",
 ]
@@ -312,139 +335,530 @@ def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, 
 
 def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_can(frame))`` of each frame (the same bytes, less overhead)."""
-    pack = _CAN_HEAD.pack
-    return [
-        (
-            fr.host_time_ns,
+    times, records = can_records(frames, 0, 0, 0)
+    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+
+
+# --------------------------------------------------------------------------------------------
+# MCAP Message records (head + payload), for McapChunkWriter.add_records
+
+MESSAGE_HEAD: Final = struct.Struct("<BQHIQQ")
+"""An MCAP Message record's head: opcode 0x05, record length (22 + payload length), channel id,
+sequence, log_time, publish_time (then the payload)."""
+_OP_MESSAGE: Final = 0x05
+_MSG_BODY: Final = 22  # channel id, sequence, log_time, publish_time
+_CAN_RECORD: Final = struct.Struct("<BQHIQQIBI")  # message head, then the /uwb/can head
+_LITTLE: Final = sys.byteorder == "little"  # ndarray.tobytes() is little-endian here
+
+
+def can_records(
+    frames: Sequence[RawCanFrame], channel_id: int, sequence: int, publish_time_ns: int
+) -> tuple[list[int], list[bytes]]:
+    """``(log times, MCAP Message records)`` of ``/uwb/can`` frames, sequences from
+    ``sequence``; the payload is exactly :func:`encode_can`."""
+    pack = _CAN_RECORD.pack
+    times: list[int] = []
+    out: list[bytes] = []
+    for fr in frames:
+        data = fr.data
+        n = len(data)
+        t = fr.host_time_ns
+        times.append(t)
+        out.append(
             pack(
+                _OP_MESSAGE,
+                _MSG_BODY + 9 + n,
+                channel_id,
+                sequence,
+                t,
+                publish_time_ns,
                 fr.arbitration_id,
                 (FLAG_FD if fr.is_fd else 0)
                 | (FLAG_EXTENDED if fr.is_extended_id else 0)
                 | (FLAG_ERROR if fr.is_error_frame else 0)
                 | (FLAG_REMOTE if fr.is_remote_frame else 0)
                 | (FLAG_BRS if fr.bitrate_switch else 0),
-                len(fr.data),
+                n,
             )
-            + fr.data,
+            + data
         )
-        for fr in frames
-    ]
+        sequence += 1
+    return times, out
+
+
+def mavlink_record(
+    name: str, data: bytes, channel_id: int, sequence: int, log_time_ns: int, publish_time_ns: int
+) -> bytes:
+    """One ``/mavlink/rx|tx`` MCAP Message record (payload: :func:`encode_mavlink`)."""
+    raw = name.encode("utf-8")
+    return b"".join(
+        (
+            MESSAGE_HEAD.pack(
+                _OP_MESSAGE,
+                _MSG_BODY + 8 + len(raw) + len(data),
+                channel_id,
+                sequence,
+                log_time_ns,
+                publish_time_ns,
+            ),
+            _U32.pack(len(raw)),
+            raw,
+            _U32.pack(len(data)),
+            data,
+        )
+    )
+
+
+# ---- /uwb/arrivals
+
+_ARRIVAL_MSG: Final = """\
+# uwb_companion/ArrivalSet: the receive timestamps of one UWB packet (log_time = host_time_ns).
+# ticks: raw 40-bit RX timestamps per receiver, 0 = none. Powers in dBm, NaN = unknown.
+# present: bit 0 rx_power_dbm, bit 1 fp_power_dbm, bit 2 board_seq carried (else null).
+uint16 emitter_id
+uint8 seq
+int64 host_time_ns
+uint8 rx_mask
+uint8 unhealthy_mask
+uint8 present
+uint32 board_seq
+uint64[8] ticks
+float64[] rx_power_dbm
+float64[] fp_power_dbm
+"""
+
+_ARRIVAL_HEAD: Final = struct.Struct("<HBqBBBI8Q")
+_ARRIVAL_STRUCTS: dict[tuple[int, int], tuple[struct.Struct, struct.Struct]] = {}
+# A cache of compiled formats (record, payload) per (len(rx_power_dbm), len(fp_power_dbm));
+# filled once per shape (in practice one: 8 and 8). Not state: the same for every caller.
+
+
+def _arrival_structs(nrx: int, nfp: int) -> tuple[struct.Struct, struct.Struct]:
+    s = _ARRIVAL_STRUCTS.get((nrx, nfp))
+    if s is None:
+        body = f"HBqBBBI8QI{nrx}dI{nfp}d"
+        s = _ARRIVAL_STRUCTS[(nrx, nfp)] = (
+            struct.Struct("<BQHIQQ" + body),
+            struct.Struct("<" + body),
+        )
+    return s
+
+
+def encode_arrival(a: ArrivalSet) -> bytes:
+    """The ``/uwb/arrivals`` payload of one arrival set (the per-row reference encoder)."""
+    rx = a.rx_power_dbm
+    fp = a.fp_power_dbm
+    rx_v = () if rx is None else tuple(float(v) for v in rx)
+    fp_v = () if fp is None else tuple(float(v) for v in fp)
+    present = (rx is not None) | (fp is not None) << 1 | (a.board_seq is not None) << 2
+    return _arrival_structs(len(rx_v), len(fp_v))[1].pack(
+        a.emitter_id,
+        a.seq,
+        a.host_time_ns,
+        a.rx_mask,
+        a.unhealthy_mask,
+        present,
+        0 if a.board_seq is None else a.board_seq,
+        *a.ticks,
+        len(rx_v),
+        *rx_v,
+        len(fp_v),
+        *fp_v,
+    )
+
+
+def arrival_records(
+    sets: Sequence[ArrivalSet], channel_id: int, sequence: int, publish_time_ns: int
+) -> tuple[list[int], list[bytes]]:
+    """``(log times, MCAP Message records)`` of arrival sets; payloads as
+    :func:`encode_arrival`."""
+    times: list[int] = []
+    out: list[bytes] = []
+    cache = _ARRIVAL_STRUCTS
+    for a in sets:
+        rx = a.rx_power_dbm
+        fp = a.fp_power_dbm
+        bs = a.board_seq
+        present = 0 if bs is None else 4
+        if rx is None:
+            rx = ()
+        else:
+            present |= 1
+        if fp is None:
+            fp = ()
+        else:
+            present |= 2
+        nrx = len(rx)
+        nfp = len(fp)
+        rec = cache.get((nrx, nfp)) or _arrival_structs(nrx, nfp)
+        rec_struct = rec[0]
+        t = a.host_time_ns
+        times.append(t)
+        out.append(
+            rec_struct.pack(
+                _OP_MESSAGE,
+                rec_struct.size - 9,
+                channel_id,
+                sequence,
+                t,
+                publish_time_ns,
+                a.emitter_id,
+                a.seq,
+                t,
+                a.rx_mask,
+                a.unhealthy_mask,
+                present,
+                0 if bs is None else bs,
+                *a.ticks,
+                nrx,
+                *rx,
+                nfp,
+                *fp,
+            )
+        )
+        sequence += 1
+    return times, out
 
 
 def encode_arrivals(sets: Sequence[ArrivalSet]) -> list[tuple[int, bytes]]:
-    """``(host_time_ns, encode_json(arrival_to_dict(a)))`` of each arrival set."""
-    dumps = orjson.dumps
-    opt = _JSON_OPTIONS
-    return [
+    """``(host_time_ns, encode_arrival(a))`` of each arrival set."""
+    times, records = arrival_records(sets, 0, 0, 0)
+    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+
+
+def _finite(values: Sequence[float]) -> list[float | None]:
+    """Non-finite -> ``None`` (JSON's ``null``; ``x - x`` is 0 only for finite ``x``)."""
+    return [v if v - v == 0.0 else None for v in values]
+
+
+def _fin(v: float) -> float | None:
+    return v if v - v == 0.0 else None
+
+
+def decode_arrival(data: bytes) -> dict[str, Any]:
+    """A ``/uwb/arrivals`` payload -> the message as a dict (keys as :func:`arrival_to_dict`,
+    non-finite powers ``None``); raises ``DecodeError`` if malformed."""
+    n = len(data)
+    h = _ARRIVAL_HEAD.size
+    try:
+        head = _ARRIVAL_HEAD.unpack_from(data)
+        (nrx,) = _U32.unpack_from(data, h)
+        rx = struct.unpack_from(f"<{nrx}d", data, h + 4)
+        o = h + 4 + 8 * nrx
+        (nfp,) = _U32.unpack_from(data, o)
+        fp = struct.unpack_from(f"<{nfp}d", data, o + 4)
+    except struct.error as exc:
+        raise DecodeError(f"/uwb/arrivals record of {n} bytes is malformed: {exc}") from exc
+    if o + 4 + 8 * nfp != n:
+        raise DecodeError(f"/uwb/arrivals record of {n} bytes, expected {o + 4 + 8 * nfp}")
+    present = head[5]
+    return {
+        "emitter_id": head[0],
+        "seq": head[1],
+        "host_time_ns": head[2],
+        "rx_mask": head[3],
+        "unhealthy_mask": head[4],
+        "ticks": list(head[7:]),
+        "rx_power_dbm": _finite(rx) if present & 1 else None,
+        "fp_power_dbm": _finite(fp) if present & 2 else None,
+        "board_seq": head[6] if present & 4 else None,
+    }
+
+
+# ---- /uwb/solutions
+
+_SOLUTION_MSG: Final = """\
+# uwb_companion/Solution: the solver's answer for one packet (log_time = host_time_ns).
+# Body FRD, metres; NaN where undefined. covariance_m2: 3x3, row-major.
+uint16 emitter_id
+uint8 seq
+int64 host_time_ns
+bool ok
+bool range_valid
+int32 receivers_used
+float64[3] position_m
+float64[3] direction
+float64 range_m
+float64 range_std_m
+float64 angle_std_rad
+float64 residual_s
+float64[9] covariance_m2
+"""
+
+_SOLUTION_HEAD: Final = struct.Struct("<HBq??i")
+_SOLUTION_RECORD_HEAD: Final = struct.Struct("<BQHIQQHBq??i")
+_SOLUTION_FLOATS: Final = 19
+_SOLUTION_PAYLOAD: Final = struct.Struct(f"<HBq??i{_SOLUTION_FLOATS}d")
+_F64_LE: Final = np.dtype("<f8")
+
+
+def encode_solution(a: ArrivalSet, sol: Solutions, i: int) -> bytes:
+    """The ``/uwb/solutions`` payload of row ``i`` of ``sol`` (answering ``a``): the per-row
+    reference encoder."""
+    f64 = np.float64
+    return _SOLUTION_PAYLOAD.pack(
+        a.emitter_id,
+        a.seq,
+        a.host_time_ns,
+        bool(sol.ok[i]),
+        bool(sol.range_valid[i]),
+        int(sol.receivers_used[i]),
+        *np.asarray(sol.position_m[i], dtype=f64).reshape(3).tolist(),
+        *np.asarray(sol.direction[i], dtype=f64).reshape(3).tolist(),
+        float(sol.range_m[i]),
+        float(sol.range_std_m[i]),
+        float(sol.angle_std_rad[i]),
+        float(sol.residual_s[i]),
+        *np.asarray(sol.covariance_m2[i], dtype=f64).reshape(9).tolist(),
+    )
+
+
+def solution_records(
+    sets: Sequence[ArrivalSet],
+    sol: Solutions,
+    channel_id: int,
+    sequence: int,
+    publish_time_ns: int,
+) -> tuple[list[int], list[bytes]]:
+    """``(log times, MCAP Message records)`` of the solved packets (row i of ``sol`` answers
+    ``sets[i]``); payloads as :func:`encode_solution`. The floats of all rows are laid out by
+    one numpy call; each record is one ``struct`` call plus its row of floats."""
+    n = min(len(sets), len(sol))
+    if n == 0:
+        return [], []
+    floats = np.concatenate(
         (
-            a.host_time_ns,
-            dumps(
-                {
-                    "emitter_id": a.emitter_id,
-                    "seq": a.seq,
-                    "host_time_ns": a.host_time_ns,
-                    "rx_mask": a.rx_mask,
-                    "unhealthy_mask": a.unhealthy_mask,
-                    "ticks": a.ticks,
-                    "rx_power_dbm": a.rx_power_dbm,
-                    "fp_power_dbm": a.fp_power_dbm,
-                    "board_seq": a.board_seq,
-                },
-                option=opt,
-            ),
+            sol.position_m[:n],
+            sol.direction[:n],
+            sol.range_m[:n, None],
+            sol.range_std_m[:n, None],
+            sol.angle_std_rad[:n, None],
+            sol.residual_s[:n, None],
+            sol.covariance_m2[:n].reshape(n, 9),
+        ),
+        axis=1,
+        dtype=_F64_LE,
+    )
+    if floats.shape != (n, _SOLUTION_FLOATS):
+        raise ValueError(f"solution rows of {floats.shape[1]} floats, expected {_SOLUTION_FLOATS}")
+    block = floats.tobytes()
+    pack = _SOLUTION_RECORD_HEAD.pack
+    length = _MSG_BODY + _SOLUTION_PAYLOAD.size
+    width = 8 * _SOLUTION_FLOATS
+    times: list[int] = []
+    out: list[bytes] = []
+    o = 0
+    for a, ok, valid, used in zip(
+        sets[:n] if len(sets) != n else sets,
+        sol.ok[:n].tolist(),
+        sol.range_valid[:n].tolist(),
+        sol.receivers_used[:n].tolist(),
+        strict=True,
+    ):
+        t = a.host_time_ns
+        times.append(t)
+        out.append(
+            pack(
+                _OP_MESSAGE,
+                length,
+                channel_id,
+                sequence,
+                t,
+                publish_time_ns,
+                a.emitter_id,
+                a.seq,
+                t,
+                ok,
+                valid,
+                used,
+            )
+            + block[o : o + width]
         )
-        for a in sets
-    ]
+        o += width
+        sequence += 1
+    return times, out
 
 
 def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[int, bytes]]:
-    """``(host_time_ns, encode_json(row))`` of each row of :func:`solution_rows`.
+    """``(host_time_ns, encode_solution(sets[i], sol, i))`` of each solved packet."""
+    times, records = solution_records(sets, sol, 0, 0, 0)
+    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
 
-    Byte-identical to encoding those rows: each field is converted to Python lists and scalars
-    once per batch (``tolist``), and orjson writes a Python float exactly as it writes the
-    same numpy float64 (shortest round-trip form, non-finite -> ``null``)."""
-    n = min(len(sets), len(sol))
-    if n == 0:
-        return []
-    f64 = np.float64
-    pos = np.asarray(sol.position_m[:n], dtype=f64).tolist()
-    cov = np.asarray(sol.covariance_m2[:n], dtype=f64).tolist()
-    direction = np.asarray(sol.direction[:n], dtype=f64).tolist()
-    rng = sol.range_m[:n].tolist()
-    rstd = sol.range_std_m[:n].tolist()
-    astd = sol.angle_std_rad[:n].tolist()
-    resid = sol.residual_s[:n].tolist()
-    rvalid = sol.range_valid[:n].tolist()
-    ok = sol.ok[:n].tolist()
-    used = sol.receivers_used[:n].tolist()
-    dumps = orjson.dumps
-    opt = _JSON_OPTIONS
-    out = []
-    for i in range(n):
-        a = sets[i]
-        t = a.host_time_ns
-        out.append(
-            (
-                t,
-                dumps(
-                    {
-                        "emitter_id": a.emitter_id,
-                        "seq": a.seq,
-                        "host_time_ns": t,
-                        "ok": ok[i],
-                        "position_m": pos[i],
-                        "direction": direction[i],
-                        "range_m": rng[i],
-                        "range_std_m": rstd[i],
-                        "range_valid": rvalid[i],
-                        "angle_std_rad": astd[i],
-                        "residual_s": resid[i],
-                        "receivers_used": used[i],
-                        "covariance_m2": cov[i],
-                    },
-                    option=opt,
-                ),
-            )
+
+def _mat(v: Sequence[float]) -> list[list[float | None]]:
+    return [_finite(v[0:3]), _finite(v[3:6]), _finite(v[6:9])]
+
+
+def decode_solution(data: bytes) -> dict[str, Any]:
+    """A ``/uwb/solutions`` payload -> the message as a dict (keys as :func:`solution_rows`,
+    non-finite values ``None``); raises ``DecodeError`` if malformed."""
+    if len(data) != _SOLUTION_PAYLOAD.size:
+        raise DecodeError(
+            f"/uwb/solutions record of {len(data)} bytes, expected {_SOLUTION_PAYLOAD.size}"
         )
-    return out
+    v = _SOLUTION_PAYLOAD.unpack(data)
+    return {
+        "emitter_id": v[0],
+        "seq": v[1],
+        "host_time_ns": v[2],
+        "ok": v[3],
+        "position_m": _finite(v[6:9]),
+        "direction": _finite(v[9:12]),
+        "range_m": _fin(v[12]),
+        "range_std_m": _fin(v[13]),
+        "range_valid": v[4],
+        "angle_std_rad": _fin(v[14]),
+        "residual_s": _fin(v[15]),
+        "receivers_used": v[5],
+        "covariance_m2": _mat(v[16:25]),
+    }
 
 
-def _lst(a: Any) -> Any:
-    """Array-like of floats -> (nested) lists of Python floats (``tolist``)."""
-    if type(a) is np.ndarray and a.dtype.char == "d":  # float64, any byte order
-        return a.tolist()
-    return np.asarray(a, dtype=np.float64).tolist()
+# ---- /uwb/tracks
+
+_TRACK_MSG: Final = """\
+# uwb_companion/Track: the fused estimate of one neighbour (log_time = host_time_ns).
+# Positions in metres (body FRD, and relative local NED); covariances 3x3, row-major, m^2.
+# NaN where undefined.
+uint16 emitter_id
+int64 host_time_ns
+int64 last_update_ns
+bool range_valid
+bool coasting
+uint32 packets_fused
+uint32 receivers_used
+float64 range_m
+float64 range_std_m
+float64 angle_std_rad
+float64[3] position_body_m
+float64[9] covariance_body_m2
+float64[3] position_ned_m
+float64[9] covariance_ned_m2
+"""
+
+_TRACK_HEAD: Final = struct.Struct("<Hqq??IIddd")
+_TRACK_RECORD_HEAD: Final = struct.Struct("<BQHIQQHqq??IIddd")
+_TRACK_PAYLOAD: Final = struct.Struct("<Hqq??IIddd24d")
+_F64: Final = np.dtype(np.float64)
+
+
+def _track_arrays(t: Track) -> list[float]:
+    f64 = np.float64
+    return [
+        *np.asarray(t.position_body_m, dtype=f64).reshape(3).tolist(),
+        *np.asarray(t.covariance_body_m2, dtype=f64).reshape(9).tolist(),
+        *np.asarray(t.position_ned_m, dtype=f64).reshape(3).tolist(),
+        *np.asarray(t.covariance_ned_m2, dtype=f64).reshape(9).tolist(),
+    ]
+
+
+def encode_track(t: Track) -> bytes:
+    """The ``/uwb/tracks`` payload of one track (the per-row reference encoder)."""
+    return _TRACK_PAYLOAD.pack(
+        t.emitter_id,
+        t.host_time_ns,
+        t.last_update_ns,
+        bool(t.range_valid),
+        bool(t.coasting),
+        t.packets_fused,
+        t.receivers_used,
+        float(t.range_m),
+        float(t.range_std_m),
+        float(t.angle_std_rad),
+        *_track_arrays(t),
+    )
+
+
+def track_records(
+    tracks: Sequence[Track], channel_id: int, sequence: int, publish_time_ns: int
+) -> tuple[list[int], list[bytes]]:
+    """``(log times, MCAP Message records)`` of track updates; payloads as
+    :func:`encode_track`. float64 arrays of the right sizes are copied with ``tobytes`` (C
+    order, as ``tolist``; the record length checks the last one); anything else goes through
+    the reference conversion."""
+    pack = _TRACK_RECORD_HEAD.pack
+    size = MESSAGE_HEAD.size + _TRACK_PAYLOAD.size
+    length = _MSG_BODY + _TRACK_PAYLOAD.size
+    f64 = _F64
+    times: list[int] = []
+    out: list[bytes] = []
+    for t in tracks:
+        h = t.host_time_ns
+        times.append(h)
+        head = pack(
+            _OP_MESSAGE,
+            length,
+            channel_id,
+            sequence,
+            h,
+            publish_time_ns,
+            t.emitter_id,
+            h,
+            t.last_update_ns,
+            t.range_valid,
+            t.coasting,
+            t.packets_fused,
+            t.receivers_used,
+            t.range_m,
+            t.range_std_m,
+            t.angle_std_rad,
+        )
+        pb = t.position_body_m
+        cb = t.covariance_body_m2
+        pn = t.position_ned_m
+        cn = t.covariance_ned_m2
+        rec = b""
+        try:
+            if (
+                _LITTLE
+                and pb.dtype == f64
+                and cb.dtype == f64
+                and pn.dtype == f64
+                and cn.dtype == f64
+                and pb.size == 3
+                and pn.size == 3
+                and cb.size == 9
+            ):
+                rec = b"".join((head, pb.tobytes(), cb.tobytes(), pn.tobytes(), cn.tobytes()))
+        except AttributeError:  # not an ndarray
+            pass
+        if len(rec) != size:
+            rec = head + struct.pack("<24d", *_track_arrays(t))
+        out.append(rec)
+        sequence += 1
+    return times, out
 
 
 def encode_tracks(tracks: Sequence[Track]) -> list[tuple[int, bytes]]:
-    """``(host_time_ns, encode_json(track_to_dict(t)))`` of each track (arrays as lists)."""
-    dumps = orjson.dumps
-    opt = _JSON_OPTIONS
-    return [
-        (
-            t.host_time_ns,
-            dumps(
-                {
-                    "emitter_id": t.emitter_id,
-                    "host_time_ns": t.host_time_ns,
-                    "position_body_m": _lst(t.position_body_m),
-                    "covariance_body_m2": _lst(t.covariance_body_m2),
-                    "position_ned_m": _lst(t.position_ned_m),
-                    "covariance_ned_m2": _lst(t.covariance_ned_m2),
-                    "range_m": float(t.range_m),
-                    "range_std_m": float(t.range_std_m),
-                    "angle_std_rad": float(t.angle_std_rad),
-                    "range_valid": bool(t.range_valid),
-                    "coasting": bool(t.coasting),
-                    "packets_fused": int(t.packets_fused),
-                    "receivers_used": int(t.receivers_used),
-                    "last_update_ns": int(t.last_update_ns),
-                },
-                option=opt,
-            ),
+    """``(host_time_ns, encode_track(t))`` of each track."""
+    times, records = track_records(tracks, 0, 0, 0)
+    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+
+
+def decode_track(data: bytes) -> dict[str, Any]:
+    """A ``/uwb/tracks`` payload -> the message as a dict (keys as :func:`track_to_dict`,
+    non-finite values ``None``); raises ``DecodeError`` if malformed."""
+    if len(data) != _TRACK_PAYLOAD.size:
+        raise DecodeError(
+            f"/uwb/tracks record of {len(data)} bytes, expected {_TRACK_PAYLOAD.size}"
         )
-        for t in tracks
-    ]
+    v = _TRACK_PAYLOAD.unpack(data)
+    return {
+        "emitter_id": v[0],
+        "host_time_ns": v[1],
+        "position_body_m": _finite(v[10:13]),
+        "covariance_body_m2": _mat(v[13:22]),
+        "position_ned_m": _finite(v[22:25]),
+        "covariance_ned_m2": _mat(v[25:34]),
+        "range_m": _fin(v[7]),
+        "range_std_m": _fin(v[8]),
+        "angle_std_rad": _fin(v[9]),
+        "range_valid": v[3],
+        "coasting": v[4],
+        "packets_fused": v[5],
+        "receivers_used": v[6],
+        "last_update_ns": v[2],
+    }
 
 
 def _arr(a: Any) -> Any:
@@ -642,75 +1056,6 @@ def _vec_schema(n: int) -> dict[str, Any]:
     return {"type": "array", "items": _NUM, "minItems": n, "maxItems": n}
 
 
-def _mat_schema() -> dict[str, Any]:
-    return {"type": "array", "items": _vec_schema(3), "minItems": 3, "maxItems": 3}
-
-
-def _obj(title: str, props: dict[str, Any], extra: bool = False) -> dict[str, Any]:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "type": "object",
-        "properties": props,
-        "required": sorted(props),
-        "additionalProperties": extra,
-    }
-
-
-_ARRIVAL_SCHEMA: Final = _obj(
-    "uwb_companion.ArrivalSet",
-    {
-        "emitter_id": _INT,
-        "seq": _INT,
-        "host_time_ns": _INT,
-        "rx_mask": _INT,
-        "unhealthy_mask": _INT,
-        "ticks": {"type": "array", "items": _INT, "description": "raw 40-bit RX ticks, 0 = none"},
-        "rx_power_dbm": {"type": ["array", "null"], "items": _NUM},
-        "fp_power_dbm": {"type": ["array", "null"], "items": _NUM},
-        "board_seq": {"type": ["integer", "null"]},
-    },
-)
-
-_SOLUTION_SCHEMA: Final = _obj(
-    "uwb_companion.Solution",
-    {
-        "emitter_id": _INT,
-        "seq": _INT,
-        "host_time_ns": _INT,
-        "ok": _BOOL,
-        "position_m": _vec_schema(3) | {"description": "body FRD, metres"},
-        "direction": _vec_schema(3) | {"description": "unit vector, body FRD"},
-        "range_m": _NUM,
-        "range_std_m": _NUM,
-        "range_valid": _BOOL,
-        "angle_std_rad": _NUM,
-        "residual_s": _NUM,
-        "receivers_used": _INT,
-        "covariance_m2": _mat_schema(),
-    },
-)
-
-_TRACK_SCHEMA: Final = _obj(
-    "uwb_companion.Track",
-    {
-        "emitter_id": _INT,
-        "host_time_ns": _INT,
-        "position_body_m": _vec_schema(3),
-        "covariance_body_m2": _mat_schema(),
-        "position_ned_m": _vec_schema(3),
-        "covariance_ned_m2": _mat_schema(),
-        "range_m": _NUM,
-        "range_std_m": _NUM,
-        "angle_std_rad": _NUM,
-        "range_valid": _BOOL,
-        "coasting": _BOOL,
-        "packets_fused": _INT,
-        "receivers_used": _INT,
-        "last_update_ns": _INT,
-    },
-)
-
 _BOARD_SCHEMA: Final = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "uwb_companion.BoardEvent",
@@ -863,6 +1208,16 @@ def _json_channel(topic: str, name: str, schema: Mapping[str, Any]) -> ChannelSp
     )
 
 
+def _ros1_channel(topic: str, name: str, msg: str) -> ChannelSpec:
+    return ChannelSpec(
+        topic=topic,
+        message_encoding="ros1",
+        schema_name=name,
+        schema_encoding="ros1msg",
+        schema_data=msg.encode("utf-8"),
+    )
+
+
 CHANNELS: Final[Mapping[str, ChannelSpec]] = {
     TOPIC_CAN: ChannelSpec(
         topic=TOPIC_CAN,
@@ -872,9 +1227,9 @@ CHANNELS: Final[Mapping[str, ChannelSpec]] = {
         schema_data=_CAN_MSG.encode("utf-8"),
     ),
     TOPIC_BOARD: _json_channel(TOPIC_BOARD, "uwb_companion.BoardEvent", _BOARD_SCHEMA),
-    TOPIC_ARRIVALS: _json_channel(TOPIC_ARRIVALS, "uwb_companion.ArrivalSet", _ARRIVAL_SCHEMA),
-    TOPIC_SOLUTIONS: _json_channel(TOPIC_SOLUTIONS, "uwb_companion.Solution", _SOLUTION_SCHEMA),
-    TOPIC_TRACKS: _json_channel(TOPIC_TRACKS, "uwb_companion.Track", _TRACK_SCHEMA),
+    TOPIC_ARRIVALS: _ros1_channel(TOPIC_ARRIVALS, "uwb_companion/ArrivalSet", _ARRIVAL_MSG),
+    TOPIC_SOLUTIONS: _ros1_channel(TOPIC_SOLUTIONS, "uwb_companion/Solution", _SOLUTION_MSG),
+    TOPIC_TRACKS: _ros1_channel(TOPIC_TRACKS, "uwb_companion/Track", _TRACK_MSG),
     TOPIC_MAVLINK_RX: ChannelSpec(
         topic=TOPIC_MAVLINK_RX,
         message_encoding="ros1",
@@ -895,10 +1250,19 @@ CHANNELS: Final[Mapping[str, ChannelSpec]] = {
 }
 
 
+_ROS1_DECODERS: Final[Mapping[str, Callable[[bytes], dict[str, Any]]]] = {
+    TOPIC_ARRIVALS: decode_arrival,
+    TOPIC_SOLUTIONS: decode_solution,
+    TOPIC_TRACKS: decode_track,
+}
+
+
 def decode_message(topic: str, message_encoding: str, data: bytes, log_time_ns: int) -> Any:
     """Any recorded message -> plain data (``dict``); binary topics become readable dicts.
 
-    Raises ``DecodeError`` for a malformed message or an encoding we do not know.
+    ``/uwb/arrivals``, ``/uwb/solutions`` and ``/uwb/tracks`` give the same dicts from the
+    binary records as from the JSON of format-1 recordings. Raises ``DecodeError`` for a
+    malformed message or an encoding we do not know.
     """
     if message_encoding == "json":
         try:
@@ -921,4 +1285,8 @@ def decode_message(topic: str, message_encoding: str, data: bytes, log_time_ns: 
     if message_encoding == "ros1" and topic in (TOPIC_MAVLINK_RX, TOPIC_MAVLINK_TX):
         name, body = decode_mavlink(data)
         return {"host_time_ns": log_time_ns, "name": name, "length": len(body), "data": body.hex()}
+    if message_encoding == "ros1":
+        decoder = _ROS1_DECODERS.get(topic)
+        if decoder is not None:
+            return decoder(data)
     raise DecodeError(f"{topic}: unknown message encoding {message_encoding!r}")
