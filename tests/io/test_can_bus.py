@@ -353,3 +353,41 @@ async def test_error_frames_are_counted_by_class() -> None:
             assert c["error_restarted"] == 1
     finally:
         tx.shutdown()
+
+
+async def test_the_loop_is_woken_only_when_the_consumer_waits() -> None:
+    """Frames that arrive while the consumer is busy wait for its next call: no wake-up (a
+    syscall each) per delivery; a waiting consumer is woken by the next one."""
+    cfg = _cfg()
+    tx = VirtualBus(channel=cfg.channel, protocol=can.CanProtocol.CAN_FD)
+    try:
+        async with CanReader(cfg) as reader:
+            wakes = [0]
+            wake = reader._wake
+
+            def counting_wake() -> None:
+                wakes[0] += 1
+                wake()
+
+            reader._wake = counting_wake  # type: ignore[method-assign]
+            tx.send(_msg(0))
+            assert len(await _collect(reader, 1)) == 1
+            await asyncio.sleep(0.05)  # a wake-up already scheduled has run
+            woken = wakes[0]
+            assert woken >= 1
+            # busy (not in get_batch): deliveries queue up without waking the loop
+            for i in range(1, 50):
+                tx.send(_msg(i))
+                if i % 10 == 0:
+                    await asyncio.sleep(0.01)  # several deliveries, the loop runs meanwhile
+            await wait_until(lambda: reader.counters()["frames"] >= 50)
+            assert reader.counters()["batches"] >= 2
+            assert wakes[0] == woken
+            frames = await reader.get_batch()  # waiting frames: returned without a wake-up
+            assert [int.from_bytes(f.data[:4], "little") for f in frames] == list(range(1, 50))
+            # waiting again: the next delivery wakes it
+            tx.send(_msg(50))
+            assert len(await _collect(reader, 1)) == 1
+            assert wakes[0] == woken + 1
+    finally:
+        tx.shutdown()

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
+import itertools
 import os
 import sys
 import time
@@ -12,6 +14,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from tests.board.slcan_board_peer import expected_sets, frames_for
 from uwb_companion.board import Assembler, codec
@@ -472,3 +476,109 @@ async def test_a_crash_in_the_slcan_read_reaches_the_consumer(peer: SlcanPtyPeer
             async with asyncio.timeout(5.0):
                 await reader.get_batch()
         assert not reader.connected
+
+
+# ---------------------------------------------------------------------------- batch parsing
+
+
+def _fd64_line(aid: int = 0x300, *, brs: bool = True, fill: int = 0) -> bytes:
+    frame = RawCanFrame(
+        arbitration_id=aid,
+        data=bytes((fill + k) & 0xFF for k in range(64)),
+        host_time_ns=0,
+        is_fd=True,
+        bitrate_switch=brs,
+    )
+    return format_slcan_frame(frame)
+
+
+def _odd_lines() -> list[bytes]:
+    """Lines next to the FD64 shape: each must parse exactly as :meth:`_parse_frame` says."""
+    ok = _fd64_line()
+    return [
+        _fd64_line(brs=False),
+        _fd64_line(0x7FF),
+        _fd64_line(0x123, fill=9).lower(),
+        b"B" + ok[1:],  # extended kinds: another layout
+        b"D" + ok[1:],
+        ok[:1] + b"800" + ok[4:],  # an id above 0x7FF
+        ok[:1] + b"FFF" + ok[4:],
+        ok[:1] + b" 30" + ok[4:],  # int() takes these digits, unhexlify does not
+        ok[:1] + b"+30" + ok[4:],
+        ok[:4] + b"E" + ok[5:],  # DLC 14: 48 bytes, the line is too long
+        ok[:4] + b"f" + ok[5:],
+        ok[:50] + b"G" + ok[51:],  # not hex
+        ok[:-2] + b"\a",  # a NACK's bell at the end
+        ok[:-1] + b"00\r",  # trailing digits (ignored by the line parser)
+        b"t3118" + b"01" * 8 + b"\r",  # BOARD_STATUS, classic
+        b"z\r",
+        b"\r",
+        b"\x01\x02\r",
+    ]
+
+
+_LINE = st.one_of(
+    st.builds(
+        _fd64_line, st.sampled_from([0x300, 0x300, 0x300, 0x301, 0x0]), fill=st.integers(0, 255)
+    ),
+    st.sampled_from(_odd_lines()),
+)
+
+
+def _stand_in_bus(chunks: list[bytes]) -> FastSlcanBus:
+    """A FastSlcanBus without a port: its reads return ``chunks``, then nothing."""
+    bus = FastSlcanBus.__new__(FastSlcanBus)
+    bus._init_parser()
+    bus.serialPortOrig = None
+    it = iter(chunks)
+
+    def read_chunk(port: object, fd: object, deadline: object) -> bytes:
+        return next(it, b"")
+
+    bus._read_chunk = read_chunk  # type: ignore[method-assign]
+    return bus
+
+
+def _reference(stream: bytes) -> tuple[list[RawCanFrame], int]:
+    """Line by line with the reference parser: ``\\r`` ends a line, a bell ends it too (kept)."""
+    frames: list[RawCanFrame] = []
+    bad = 0
+    start = 0
+    for i, byte in enumerate(stream):
+        if byte in (13, 7):
+            frame, n_bad = _parse(stream[start : i + (byte == 7)], 0)
+            bad += n_bad
+            if frame is not None:
+                frames.append(frame)
+            start = i + 1
+    return frames, bad
+
+
+@given(
+    st.lists(_LINE, max_size=120),
+    st.lists(st.integers(0, 6000), max_size=12),
+    st.booleans(),
+    st.sampled_from([1, 3, 50, 4096]),
+)
+def test_reads_parse_as_the_line_parser_says(
+    lines: list[bytes], cuts: list[int], aligned: bool, max_frames: int
+) -> None:
+    stream = b"".join(lines)
+    if aligned:  # reads that end at line ends (the batch path), or anywhere
+        ends = sorted({sum(len(x) for x in lines[: c % (len(lines) + 1)]) for c in cuts})
+    else:
+        ends = sorted({c % (len(stream) + 1) for c in cuts})
+    bounds = [0, *ends, len(stream)]
+    chunks = [stream[a:b] for a, b in itertools.pairwise(bounds) if b > a]
+    bus = _stand_in_bus(chunks)
+    got: list[RawCanFrame] = []
+    for _ in range(len(chunks) + len(lines) + 2):
+        batch = bus.recv_frames(max_frames, 0)
+        assert len(batch) <= max_frames
+        assert len({f.host_time_ns for f in batch}) <= 1 or len(chunks) > 1
+        got += batch
+    want, bad = _reference(stream)
+    assert [dataclasses.replace(f, host_time_ns=0) for f in got] == want
+    assert bus.bad_lines == bad
+    assert all(type(f) is RawCanFrame for f in got)
+    assert all(dataclasses.replace(f) == f for f in got)  # the validated constructor agrees

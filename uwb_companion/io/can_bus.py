@@ -30,6 +30,7 @@ import asyncio
 import binascii
 import collections
 import contextlib
+import dataclasses
 import logging
 import os
 import select
@@ -81,6 +82,62 @@ _SLCAN_BITRATES: Final = frozenset(
 )
 _SLCAN_DATA_BITRATES: Final = frozenset((2_000_000, 5_000_000))
 
+# the dominant line: a 64-byte FD frame with a standard id, "b" (bit-rate switch) or "d",
+# 3 id digits, DLC "F", 128 hex digits: parsed by a shorter path (same result, same checks)
+_FD64_STD_LINE_LENGTH: Final = 1 + 3 + 1 + 2 * 64
+_FD64_STD_KINDS: Final = frozenset((ord("b"), ord("d")))
+_DLC_64: Final = ord("F")
+_ID_CACHE_MAX: Final = 4096
+_DLC_F_BYTES: Final = bytes(range(0x0F, 256, 16))
+"""The bytes whose low digit is F (id digit 3 + DLC F, in :meth:`FastSlcanBus._fd64_chunk`)."""
+
+# A trusted constructor for that path: RawCanFrame's generated __init__ (frozen: one
+# object.__setattr__ per field, then __post_init__'s checks) costs ~1.4 µs, as much as parsing
+# the line. The values are checked by the parser (id <= 0x7FF, 64 bytes), so the slots are
+# filled directly (~0.5 µs). The field list is checked here, so a field added to RawCanFrame
+# fails at import instead of being left unset; tests/io/test_can_bus_slcan.py checks the
+# records equal the validated parser's.
+_FRAME_FIELDS: Final = (
+    "arbitration_id",
+    "data",
+    "host_time_ns",
+    "is_fd",
+    "is_extended_id",
+    "is_error_frame",
+    "is_remote_frame",
+    "bitrate_switch",
+)
+if tuple(f.name for f in dataclasses.fields(RawCanFrame)) != _FRAME_FIELDS:  # pragma: no cover
+    raise ImportError("RawCanFrame's fields changed: update can_bus._new_std_fd_frame")
+_NEW = object.__new__
+(
+    _SET_ID,
+    _SET_DATA,
+    _SET_TIME,
+    _SET_FD,
+    _SET_EXTENDED,
+    _SET_ERROR,
+    _SET_REMOTE,
+    _SET_BRS,
+) = (getattr(RawCanFrame, name).__set__ for name in _FRAME_FIELDS)
+
+
+def _new_std_fd_frame(
+    arbitration_id: int, data: bytes, host_time_ns: int, bitrate_switch: bool
+) -> RawCanFrame:
+    """``RawCanFrame(...)`` of an FD data frame with a standard id, without the checks."""
+    f: RawCanFrame = _NEW(RawCanFrame)
+    _SET_ID(f, arbitration_id)
+    _SET_DATA(f, data)
+    _SET_TIME(f, host_time_ns)
+    _SET_FD(f, True)
+    _SET_EXTENDED(f, False)
+    _SET_ERROR(f, False)
+    _SET_REMOTE(f, False)
+    _SET_BRS(f, bitrate_switch)
+    return f
+
+
 READER_COUNTER_NAMES: Final = (
     "frames",
     "batches",
@@ -129,10 +186,7 @@ class FastSlcanBus(slcanBus):
         sleep_after_open: float = 0.0,
         **kwargs: Any,
     ) -> None:
-        self.bad_lines = 0
-        self._lines: collections.deque[bytes] = collections.deque()
-        self._rxbuf = bytearray()
-        self._fill_time_ns = 0
+        self._init_parser()
         self._defer_open = True  # the stock __init__ sends "O" before any rate: skip that one
         super().__init__(
             channel,
@@ -149,7 +203,18 @@ class FastSlcanBus(slcanBus):
         if data_bitrate:
             self._can_protocol = can.CanProtocol.CAN_FD
 
-    def _fill(self, timeout: float | None) -> None:
+    def _init_parser(self) -> None:
+        """The line parser's state (also what a test needs to drive the parser without a
+        port: ``FastSlcanBus.__new__``, this, and a ``_read_chunk`` of its own)."""
+        self.bad_lines = 0
+        self._lines: collections.deque[bytes] = collections.deque()
+        self._rxbuf = bytearray()
+        self._fill_time_ns = 0
+        self._std_ids: dict[bytes, int] = {}  # id digits of FD64 lines -> id (a memo)
+
+    def _fill(
+        self, timeout: float | None, frames: list[RawCanFrame] | None = None, room: int = 0
+    ) -> None:
         """Read what is waiting (waiting up to ``timeout`` for the first byte) into lines.
 
         One ``os.read`` of up to 64 KiB per wake-up on a real fd (pyserial opens it
@@ -157,28 +222,139 @@ class FastSlcanBus(slcanBus):
         stored without their ``\r``; a line ended by a bell (``\a``, a NACK) keeps the bell.
         :attr:`_fill_time_ns` is the host time of the read that completed the lines: every
         line of one read shares it.
+
+        With ``frames``: a read made only of whole 64-byte standard-id FD lines (the board's
+        ARRIVAL_FD stream), at most ``room`` of them, is parsed straight into ``frames``
+        (:meth:`_fd64_chunk`) instead of into lines.
         """
         port = self.serialPortOrig
         fd = getattr(port, "fd", None)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            with can.exceptions.error_check("Could not read from serial device"):
+            try:  # what python-can's error_check does, without a generator per read
                 chunk = self._read_chunk(port, fd, deadline)
+            except Exception as exc:
+                raise can.CanOperationError("Could not read from serial device") from exc
             if chunk:
                 buf = self._rxbuf
-                buf += chunk
-                if 13 in chunk or 7 in chunk:
+                if 7 in chunk:
                     self._fill_time_ns = time.monotonic_ns()
-                    if 7 in buf:
-                        self._split_with_bells(buf)
-                    else:
-                        parts = bytes(buf).split(b"\r")
+                    buf += chunk
+                    self._split_with_bells(buf)
+                    return
+                if 13 in chunk:
+                    self._fill_time_ns = t_ns = time.monotonic_ns()
+                    if frames is None or room <= 0 or self._lines:
+                        if buf:  # a line begun by the previous read
+                            buf += chunk
+                            chunk = bytes(buf)
+                            buf.clear()
+                        parts = chunk.split(b"\r")
                         rest = parts.pop()
                         self._lines.extend(parts)
-                        buf[:] = rest
+                        if rest:
+                            buf += rest
+                        return
+                    self._fill_frames(chunk, t_ns, frames, room)
                     return
+                buf += chunk
             if deadline is not None and time.monotonic() >= deadline:
                 return
+
+    def _fill_frames(
+        self, chunk: bytes, host_time_ns: int, frames: list[RawCanFrame], room: int
+    ) -> None:
+        """A read with a ``\r`` (no bell), nothing queued: the lines it completes, in order.
+
+        A line begun by the previous read is parsed first, into ``frames``; then the whole
+        lines of this read, straight into ``frames`` when :meth:`_fd64_chunk` takes them,
+        else queued as lines; a line this read leaves unfinished waits in :attr:`_rxbuf`.
+        (Reads of a pty stop at 4095 bytes, mid-line: without this, every other read of the
+        board's stream would go line by line.)
+        """
+        buf = self._rxbuf
+        start = 0
+        if buf:
+            start = chunk.index(b"\r") + 1
+            buf += chunk[: start - 1]
+            line = bytes(buf)
+            buf.clear()
+            frame = self._parse_frame(line, host_time_ns)
+            if frame is not None:
+                frames.append(frame)
+                room -= 1
+        end = chunk.rindex(b"\r") + 1
+        if end > start:
+            body = chunk[start:end] if start or end < len(chunk) else chunk
+            if not self._fd64_chunk(body, host_time_ns, frames, room):
+                parts = body.split(b"\r")
+                parts.pop()  # b"": the body ends with its last line's \r
+                self._lines.extend(parts)
+        if end < len(chunk):
+            buf += chunk[end:]
+
+    @staticmethod
+    def _fd64_chunk(chunk: bytes, host_time_ns: int, frames: list[RawCanFrame], room: int) -> bool:
+        """Parse a read made only of whole ``b``/``d`` 64-byte standard-id lines into
+        ``frames`` (at most ``room``); ``False`` (nothing done) for any other read.
+
+        Same frames as :meth:`_parse_frame` line by line, with one ``unhexlify`` for the whole
+        read: every such line is 133 hex digits (``b``, ``d`` and ``F`` are hex digits too), so
+        ``"0" + line`` is 67 bytes: ``0b``/``0d``, the id's two high digits, the id's low digit
+        with the DLC, then the 64 payload bytes.
+        """
+        size = _FD64_STD_LINE_LENGTH + 1
+        n, extra = divmod(len(chunk), size)
+        if extra or not n or n > room or chunk[size - 1 :: size] != b"\r" * n:
+            return False
+        kinds = chunk[::size]
+        if kinds.translate(None, b"bd"):
+            return False  # another kind of line ("B"/"D" are extended: other layout)
+        try:
+            raw = binascii.unhexlify(b"0" + chunk[:-1].replace(b"\r", b"0"))
+        except ValueError:  # binascii.Error: not hex (garbage; the line path counts it)
+            return False
+        step = size // 2
+        id_hi = raw[1::step]
+        id_lo = raw[2::step]
+        if id_lo.translate(None, _DLC_F_BYTES) or max(id_hi) > 0x7F:
+            return False  # a DLC other than F, an id above 0x7FF
+        append = frames.append
+        if id_hi.count(id_hi[0]) == n and id_lo.count(id_lo[0]) == n and kinds.count(98) in (0, n):
+            # one id, one kind (the board's ARRIVAL_FD stream): the constructor inlined
+            aid = id_hi[0] << 4 | id_lo[0] >> 4
+            brs = kinds[0] == 98
+            new, set_id, set_data, set_time = _NEW, _SET_ID, _SET_DATA, _SET_TIME
+            set_fd, set_ext, set_err, set_rem, set_brs = (
+                _SET_FD,
+                _SET_EXTENDED,
+                _SET_ERROR,
+                _SET_REMOTE,
+                _SET_BRS,
+            )
+            for i in range(3, step * n, step):
+                f = new(RawCanFrame)
+                set_id(f, aid)
+                set_data(f, raw[i : i + 64])
+                set_time(f, host_time_ns)
+                set_fd(f, True)
+                set_ext(f, False)
+                set_err(f, False)
+                set_rem(f, False)
+                set_brs(f, brs)
+                append(f)
+            return True
+        for k in range(n):
+            i = step * k
+            append(
+                _new_std_fd_frame(
+                    raw[i + 1] << 4 | raw[i + 2] >> 4,
+                    raw[i + 3 : i + step],
+                    host_time_ns,
+                    kinds[k] == 98,
+                )
+            )
+        return True
 
     @staticmethod
     def _read_chunk(port: Any, fd: int | None, deadline: float | None) -> bytes:
@@ -241,14 +417,52 @@ class FastSlcanBus(slcanBus):
         while True:
             if not lines:
                 left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                self._fill(left)
+                self._fill(left, out, max_frames - len(out))
             t_ns = self._fill_time_ns
+            if len(lines) <= max_frames - len(out):
+                # every waiting line fits (a line gives at most one frame): one pass
+                self._parse_lines(lines, t_ns, out)
+                lines.clear()
             while lines and len(out) < max_frames:
                 frame = parse(lines.popleft(), t_ns)
                 if frame is not None:
                     append(frame)
             if out or (deadline is not None and time.monotonic() >= deadline):
                 return out
+
+    def _parse_lines(
+        self, lines: collections.deque[bytes], host_time_ns: int, out: list[RawCanFrame]
+    ) -> None:
+        """:meth:`_parse_frame` of every line, appended to ``out``; a shorter path for the
+        64-byte standard-id FD lines (the board's ARRIVAL_FD), same results and counts."""
+        ids = self._std_ids
+        append = out.append
+        unhexlify = binascii.unhexlify
+        for line in lines:
+            if (
+                len(line) == _FD64_STD_LINE_LENGTH
+                and line[4] == _DLC_64
+                and line[0] in _FD64_STD_KINDS
+            ):
+                aid = ids.get(line[1:4])
+                if aid is not None:
+                    try:
+                        data = unhexlify(line[5:])
+                    except ValueError:  # binascii.Error: not hex (garbage, or a NACK's bell)
+                        pass
+                    else:
+                        append(_new_std_fd_frame(aid, data, host_time_ns, line[0] == 98))
+                        continue
+                frame = self._parse_frame(line, host_time_ns)
+                if frame is not None:
+                    # the id digits parsed to a valid id: remember them (a bounded memo)
+                    if len(ids) < _ID_CACHE_MAX:
+                        ids[line[1:4]] = frame.arbitration_id
+                    append(frame)
+                continue
+            frame = self._parse_frame(line, host_time_ns)
+            if frame is not None:
+                append(frame)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -428,7 +642,10 @@ class CanReader:
 
     - Bounded: at most ``[can].rx_queue_frames`` frames wait; beyond that the oldest are
       dropped and counted (``dropped_overflow``).
-    - The thread drains ``recv`` in batches (up to ``batch_max`` frames per handoff).
+    - The thread drains ``recv`` in batches (up to ``batch_max`` frames per handoff). It wakes
+      the loop (``call_soon_threadsafe``, a syscall) only when the consumer waits in
+      :meth:`get_batch` with nothing queued: frames delivered while the consumer is busy wait
+      for its next call, with no wake-up.
     - Bus lost (``recv`` raises: adapter unplugged, pty closed, interface down) or bus not
       openable: logged, counted (``bus_lost``, ``open_failures``), and reopened with exponential
       backoff from ``reopen_backoff_s`` to ``reopen_backoff_max_s``; :attr:`connected` says
@@ -549,10 +766,9 @@ class CanReader:
                         self._buf.clear()
                     else:
                         out = [self._buf.popleft() for _ in range(max_frames)]
-                    if not self._buf:
-                        self._wake_pending = False
-                        event.clear()
                     return out
+                # about to wait: the next delivery must wake us (until then, deliveries
+                # while we are busy need no wake-up, the next call finds their frames)
                 self._wake_pending = False
                 event.clear()
             if self._failure is not None:
