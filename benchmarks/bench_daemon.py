@@ -96,7 +96,7 @@ dir = "{logs}"
     sim = subprocess.Popen(
         [sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty", "--slcan-link",
          str(link), "--neighbours", "20", "--rate-hz", f"{rate / 20:g}", "--fd",
-         "--duration-s", f"{seconds + 4:g}"],
+         "--duration-s", f"{seconds + 90:g}"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert sim.stdout is not None
