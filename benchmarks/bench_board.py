@@ -4,12 +4,13 @@ Run: ``.venv/bin/python benchmarks/bench_board.py`` (``--quick`` for a short run
 
 Targets (issue 3):
 
-- decode and assemble >= 50,000 frames/s on one core;
+- decode and assemble >= 50,000 frames/s on one core; ``Assembler.push_many`` (the pipeline's
+  batch path) <= 4 CPU µs per FD packet in steps of 20-2,000 frames;
 - reader end to end through the virtual bus >= 20,000 frames/s, memory bounded under overload;
 - slcan over a pty >= 5,000 FD frames/s (stock python-can 4.6 shown for comparison);
 - the reader thread's share of a core at the daemon's 5,500 packets/s (one FD frame each), fed
   by ``uwb-companion simulate --slcan-pty`` in its own process, as in ``bench_daemon.py``: the
-  reader competes with the control path for the GIL, so it should stay a few % of a core.
+  reader competes with the control path for the GIL, so it should stay <= 3 % of a core.
 
 Figures are medians of a few repeats; the machine is shared, so expect ±20 %.
 """
@@ -113,7 +114,36 @@ def bench_assemble(n_sets: int, repeats: int) -> None:
         print(
             f"decode+assemble {name:8s}: {cpu_med:10,.0f} frames/s per CPU-second "
             f"({cpu_med * n_sets / len(frames):,.0f} sets/s), wall {med:,.0f} frames/s "
-            "(target >= 50,000 frames/s on one core)"
+            "(push, one frame per call; target >= 50,000 frames/s on one core)"
+        )
+    bench_assemble_batches(sets, repeats)
+
+
+def bench_assemble_batches(sets: list[ArrivalSet], repeats: int) -> None:
+    """``Assembler.push_many`` (the pipeline's path) in steps of 20-2,000 FD frames, against
+    ``push`` one frame at a time, on the same frames (CPU µs per frame, medians)."""
+    frames = _fd_frames(sets)
+    n = len(frames)
+    for batch in (1, 20, 200, 2000):
+        cpu_us = []
+        for _ in range(repeats):
+            asm = Assembler()
+            chunks = [frames[i : i + batch] for i in range(0, n, batch)]
+            gc.collect()
+            out = 0
+            c0 = time.thread_time()
+            if batch == 1:
+                for f in frames:
+                    out += len(asm.push(f))
+            else:
+                for chunk in chunks:
+                    out += len(asm.push_many(chunk))
+            cpu_us.append((time.thread_time() - c0) / n * 1e6)
+            assert out == n, (batch, out, asm.counters())
+        how = "push     " if batch == 1 else f"push_many {batch:5,d} frames/call"
+        print(
+            f"decode+assemble FD {how:27s}: {statistics.median(cpu_us):5.2f} CPU µs/frame"
+            + ("" if batch == 1 else " (target <= 4 µs per FD packet)")
         )
 
 
