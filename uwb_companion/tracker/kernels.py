@@ -337,6 +337,20 @@ def _a_minus_khp(
 
 
 @jit
+def _minus_mkt(pn: Float64Array, M: Float64Array, K: Float64Array, d: int) -> None:
+    """``pn = A − M Kᵀ`` with ``pn`` holding ``A`` and ``M = A Hᵀ − K R``: the Joseph form
+    ``A − (A Hᵀ) Kᵀ + K R Kᵀ``, symmetric, so its upper triangle is computed and mirrored."""
+    for r in range(STATE_DIM):
+        for c in range(r, STATE_DIM):
+            v = 0.0
+            for a in range(d):
+                v += M[r, a] * K[c, a]
+            v = pn[r, c] - v
+            pn[r, c] = v
+            pn[c, r] = v
+
+
+@jit
 def _bearing_update(
     x: Float64Array,
     P: Float64Array,
@@ -359,7 +373,7 @@ def _bearing_update(
     (0: rejected, the mixture unchanged)."""
     d2s, oks, h = wv[0], wb[0], wv[1]
     H3, PHt, K = wm[0, :2, :3], wm[1, :, :2], wm[2, :, :2]
-    HP, AHt, KR = wm[3, :2, :], wm[4, :, :2], wm[5, :, :2]
+    HP, AHt = wm[3, :2, :], wm[4, :, :2]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -410,16 +424,12 @@ def _bearing_update(
                 HP[a, c] = H3[a, 0] * p[0, c] + H3[a, 1] * p[1, c] + H3[a, 2] * p[2, c]
         pn = Pn[k]
         _a_minus_khp(p, K, HP, 2, pn)  # pn = A
-        for r in range(STATE_DIM):
+        for r in range(STATE_DIM):  # M = A Hᵀ − K R
             for a in range(2):
-                AHt[r, a] = pn[r, 0] * H3[a, 0] + pn[r, 1] * H3[a, 1] + pn[r, 2] * H3[a, 2]
-                KR[r, a] = K[r, 0] * R[0, a] + K[r, 1] * R[1, a]
-        for r in range(STATE_DIM):
-            for c in range(STATE_DIM):
-                pn[r, c] = (pn[r, c] - (AHt[r, 0] * K[c, 0] + AHt[r, 1] * K[c, 1])) + (
-                    KR[r, 0] * K[c, 0] + KR[r, 1] * K[c, 1]
+                AHt[r, a] = (pn[r, 0] * H3[a, 0] + pn[r, 1] * H3[a, 1] + pn[r, 2] * H3[a, 2]) - (
+                    K[r, 0] * R[0, a] + K[r, 1] * R[1, a]
                 )
-        _symmetrise(pn)
+        _minus_mkt(pn, AHt, K, 2)
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):
@@ -483,7 +493,7 @@ def _linear_update(
     oks, y = wb[0], wv[0]
     S, Si = wm[6, :3, :3], wm[7, :3, :3]
     PHt, K = wm[1, :, :3], wm[2, :, :3]
-    HP, AHt, KR = wm[3, :3, :], wm[4, :, :3], wm[5, :, :3]
+    HP, AHt = wm[3, :3, :], wm[4, :, :3]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -548,22 +558,13 @@ def _linear_update(
             xn[k, r] = xk[r] + v
         pn = Pn[k]
         _a_minus_khp(p, K, HP, d, pn)  # pn = A
-        for r in range(STATE_DIM):
+        for r in range(STATE_DIM):  # M = A Hᵀ − K R
             for a in range(d):
-                AHt[r, a] = pn[r, 2] + pn[r, 6] if d == 1 else pn[r, a]
                 v = 0.0
                 for b in range(d):
                     v += K[r, b] * R[b, a]
-                KR[r, a] = v
-        for r in range(STATE_DIM):
-            for c in range(STATE_DIM):
-                v1 = 0.0
-                v2 = 0.0
-                for a in range(d):
-                    v1 += AHt[r, a] * K[c, a]
-                    v2 += KR[r, a] * K[c, a]
-                pn[r, c] = (pn[r, c] - v1) + v2
-        _symmetrise(pn)
+                AHt[r, a] = (pn[r, 2] + pn[r, 6] if d == 1 else pn[r, a]) - v
+        _minus_mkt(pn, AHt, K, d)
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):

@@ -230,12 +230,16 @@ class Tracker:
         self._counts[_C_PACKETS] += n
         if n == 0:
             return []
-        ids = [int(e) for e in emitter_ids]
-        fresh = [e for e in dict.fromkeys(ids) if e not in self._slot]
-        for e in fresh:
-            self._new_slot(e)
         slot = self._slot
-        slots = np.array([slot[e] for e in ids], dtype=np.int64)
+        fresh: list[int] = []
+        try:  # every neighbour known (the steady state)
+            slots = np.array([slot[e] for e in emitter_ids], dtype=np.int64)
+        except KeyError:
+            ids = [int(e) for e in emitter_ids]
+            fresh = [e for e in dict.fromkeys(ids) if e not in slot]
+            for e in fresh:
+                self._new_slot(e)
+            slots = np.array([slot[e] for e in ids], dtype=np.int64)
         t_all = _arr(host_time_ns, np.int64)
         att_t, att_q = self._attitude.arrays()
         pos_t, pos_v = self._position.arrays()
