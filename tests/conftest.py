@@ -30,3 +30,12 @@ def util_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"UTIL dataset not found at {SHARED_DATA} (only on the development machines)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels() -> None:
+    """Compile (first run after a change) or load the numba kernels once per test process, so
+    the daemons the SITL tests start as subprocesses find them cached and start at once."""
+    from uwb_companion.pipeline import Pipeline
+
+    Pipeline.warm_up()
