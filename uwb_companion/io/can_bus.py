@@ -19,9 +19,11 @@ Why not ``can.Bus(...)`` + ``Notifier`` (pitfalls measured in ``notes/findings.m
   consumer, stops without blocking the loop, and reopens a lost bus with exponential backoff.
 - Stock slcan (python-can 4.6) reads one byte per syscall (~0.7 k FD frames/s);
   :class:`FastSlcanBus` reads what is waiting (one ``os.read`` of up to 64 KiB), parses the lines
-  straight into records (:meth:`FastSlcanBus.recv_frames`, no python-can ``Message``: ~3 µs of
-  CPU per FD frame, > 100 k frames/s) and survives garbage lines. Other buses go through
-  ``recv`` and :func:`message_to_frame`.
+  straight into records (:meth:`FastSlcanBus.recv_frames`, no python-can ``Message``; a read of
+  whole 64-byte FD lines, the board's ARRIVAL_FD stream, in one ``unhexlify``: ~2 µs of CPU per
+  FD frame with the event loop's share, > 100 k frames/s; ~2.7 % of a core at 5,500 frames/s
+  live, wake-ups included) and survives garbage lines. Other buses go through ``recv`` and
+  :func:`message_to_frame`.
 """
 
 from __future__ import annotations
