@@ -268,7 +268,7 @@ def _levenberg_marquardt(
     uz: float,
     w: float,
     w_max: float,
-    max_iter: int,
+    max_iter: int | np.int64,
     tol_m2: float,
     wk: Float64Array,
 ) -> tuple[float, float, float, float, float]:
@@ -456,7 +456,7 @@ def _refine_best_start(
     w_max: float,
     extra: tuple[float, float, float, float],
     use_extra: bool,
-    max_iter: int,
+    max_iter: int | np.int64,
     tol: float,
     wk: Float64Array,
 ) -> tuple[float, float, float, float, float]:
@@ -546,13 +546,19 @@ def _pipeline(
     inv_n = 1.0 / n
     tol = LM_TOLERANCE * sigma_m * sigma_m
     sigma2 = sigma_m * sigma_m
+    # Constants passed to the jitted callees as runtime values (np.int64, comparisons), not
+    # literals: numba compiles a callee once per literal argument value, which would double
+    # the compile time of the LM and its callers for nothing. (n < 0.0 is false, n >= 5.0 and
+    # n == 4.0 are true where they are passed.)
+    max_iter = np.int64(MAX_ITER)
+    max_resolve = np.int64(MAX_ITER_RESOLVE)
     zero = 0.0 * n
     wx = wy = wz = wa = zero
     # n >= 4 here: one of the two branches sets the solution
     ux = uy = uz = w = cost = zero
     if n >= 5.0:
         ux, uy, uz, w, cost = _refine_best_start(
-            geo, y, m, inv_n, w_max, (0.0, 0.0, 0.0, 0.0), False, MAX_ITER, tol, wk
+            geo, y, m, inv_n, w_max, (0.0, 0.0, 0.0, 0.0), n < 0.0, max_iter, tol, wk
         )
     if n == 4.0:
         pwx, pwy, pwz, pww = _plane_wave(geo, y, m, inv_n, w_max)
@@ -562,7 +568,7 @@ def _pipeline(
         c2 = _cost(geo, y, m, inv_n, x2, y2, z2, w2, wk)
         exact1 = c1 < 1e-6 * sigma2
         exact2 = c2 < 1e-6 * sigma2
-        r0 = _levenberg_marquardt(geo, y, m, inv_n, pwx, pwy, pwz, pww, w_max, MAX_ITER, tol, wk)
+        r0 = _levenberg_marquardt(geo, y, m, inv_n, pwx, pwy, pwz, pww, w_max, max_iter, tol, wk)
         for q in range(5):
             cands[0, q] = r0[q]
         cands[1, 0], cands[1, 1], cands[1, 2], cands[1, 3], cands[1, 4] = x1, y1, z1, w1, c1
@@ -570,11 +576,11 @@ def _pipeline(
         if not real4:
             if c1 <= c2:
                 rv = _levenberg_marquardt(
-                    geo, y, m, inv_n, x1, y1, z1, w1, w_max, MAX_ITER, tol, wk
+                    geo, y, m, inv_n, x1, y1, z1, w1, w_max, max_iter, tol, wk
                 )
             else:
                 rv = _levenberg_marquardt(
-                    geo, y, m, inv_n, x2, y2, z2, w2, w_max, MAX_ITER, tol, wk
+                    geo, y, m, inv_n, x2, y2, z2, w2, w_max, max_iter, tol, wk
                 )
             for q in range(5):
                 cands[1, q] = rv[q]
@@ -582,7 +588,7 @@ def _pipeline(
             keys[j] = cands[j, 4] / sigma2
         keys[1] = keys[1] if (exact1 or (not real4)) else 1e300
         keys[2] = keys[2] if exact2 else 1e300
-        p, _, wx, wy, wz, wa = _choose(cands[:3], keys[:3], True)
+        p, _, wx, wy, wz, wa = _choose(cands[:3], keys[:3], n == 4.0)  # true here
         ux, uy, uz, w, cost = cands[p, 0], cands[p, 1], cands[p, 2], cands[p, 3], cands[p, 4]
 
     # -- outliers: one NLOS receiver ----------------------------------------------------------
@@ -602,7 +608,7 @@ def _pipeline(
                 for i in range(s):
                     mj[i] = 0.0 * m[i] if i == j else m[i]
                 cj = _refine_best_start(
-                    geo, y, mj, ins, w_max, (ux, uy, uz, w), True, MAX_ITER_RESOLVE, tol, wk
+                    geo, y, mj, ins, w_max, (ux, uy, uz, w), n >= 5.0, max_resolve, tol, wk
                 )
                 for q in range(5):
                     cands[j, q] = cj[q]
@@ -803,7 +809,7 @@ def _finish(
             pz,
             0.0 * w_cap,
             w_cap,
-            MAX_ITER,
+            np.int64(MAX_ITER),  # not a literal: see _pipeline
             LM_TOLERANCE * sigma_m * sigma_m,
             wk,
         )
