@@ -43,7 +43,7 @@ from tests.tracker.flights import Flight, Sample, angle_between_rad, at_time, fl
 from uwb_companion.config import TrackerConfig
 from uwb_companion.geometry import euler_to_quaternion, quaternion_to_matrix
 from uwb_companion.model import AttitudeSample, OwnPositionSample, Solutions
-from uwb_companion.tracker import Tracker
+from uwb_companion.tracker import Tracker, warm_up
 
 RANGES_M = (3.0, 6.0, 10.0)
 
@@ -313,6 +313,9 @@ def main() -> int:
     ap.add_argument("--cost", action="store_true", help="only the CPU cost under the daemon's load")
     ap.add_argument("--cost-seconds", type=float, default=2.0, help="simulated time for --cost")
     args = ap.parse_args()
+    t0 = time.perf_counter()
+    warm_up()  # numba: compile (first run) or load the kernels, outside every timed call
+    print(f"(tracker kernels ready in {time.perf_counter() - t0:.1f} s)")
     if args.cost:
         cost_load(np.random.default_rng(args.seed), TrackerConfig(), args.cost_seconds)
         return 0

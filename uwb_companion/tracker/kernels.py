@@ -259,12 +259,12 @@ def _predict(x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Ar
             p[3 + i, i] += q2
             p[3 + i, 3 + i] += q1
         p[6, 6] += qb
-        _symmetrise(p)
+        _symmetrise(p, STATE_DIM)
 
 
 @jit
-def _symmetrise(p: Float64Array) -> None:
-    n = p.shape[0]
+def _symmetrise(p: Float64Array, n: int) -> None:
+    """``p[:n, :n] = (p + pᵀ) / 2``, in place."""
     for r in range(n):
         for c in range(r + 1, n):
             v = (p[r, c] + p[c, r]) * 0.5
@@ -372,8 +372,8 @@ def _bearing_update(
     """Equations 3 and 6-7 with ``mixture.update``'s gate. Returns the new component count
     (0: rejected, the mixture unchanged)."""
     d2s, oks, h = wv[0], wb[0], wv[1]
-    H3, PHt, K = wm[0, :2, :3], wm[1, :, :2], wm[2, :, :2]
-    HP, AHt = wm[3, :2, :], wm[4, :, :2]
+    # 7×7 scratch, the parts used: H3 (2, 3), PHt (7, 2), K (7, 2), HP (2, 7), A Hᵀ (7, 2)
+    H3, PHt, K, HP, AHt = wm[0], wm[1], wm[2], wm[3], wm[4]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -491,9 +491,8 @@ def _linear_update(
     (``d`` = 1: ``z[0]`` the relative down from the altitudes, ``R[0, 0]`` its variance), 6-7,
     with ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
     oks, y = wb[0], wv[0]
-    S, Si = wm[6, :3, :3], wm[7, :3, :3]
-    PHt, K = wm[1, :, :3], wm[2, :, :3]
-    HP, AHt = wm[3, :3, :], wm[4, :, :3]
+    S, Si = wm[6], wm[7]  # the top-left (d, d) of 7×7 scratch (one array type for all)
+    PHt, K, HP, AHt = wm[1], wm[2], wm[3], wm[4]
     wmax = -math.inf
     for k in range(nc):
         wmax = max(wmax, lw[k])
@@ -682,7 +681,7 @@ def _moments(
 ) -> None:
     """What the outputs need of a mixture (``tracker._estimate``; position block only)."""
     w, nr, n, var_k, dk0, dk1 = wv[0], wv[1], wv[2], wv[3], wv[4], wv[5]
-    mean, hh = wv[6, :3], wv[8, :3]
+    mean, hh = wv[6], wv[8]
     mean[:] = 0.0
     for k in range(nc):
         w[k] = math.exp(lw[k])
@@ -697,7 +696,7 @@ def _moments(
             wdi = wk * (x[k, i] - mean[i])
             for j in range(3):
                 cov[i, j] += wk * P[k, i, j] + wdi * (x[k, j] - mean[j])
-    _symmetrise(cov)
+    _symmetrise(cov, 3)
     for i in range(3):
         rel[i] = mean[i] - own[i]
     rng = math.sqrt(rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2])
@@ -711,7 +710,7 @@ def _moments(
     for a in range(2):
         for b in range(2):
             ang[a, b] = 0.0
-    pe = wm[0, :3, :2]
+    pe = wm[0]
     for k in range(nc):
         r0, r1, r2 = x[k, 0] - own[0], x[k, 1] - own[1], x[k, 2] - own[2]
         nr[k] = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
@@ -788,11 +787,11 @@ def _evidence(
         st = OS[s]
         m0, m1, m2 = st[0] / n_own, st[1] / n_own, st[2] / n_own
         mean = (m0, m1, m2)
-        c = wm[1, :3, :3]
+        c = wm[1]
         for i in range(3):
             for j in range(3):
                 c[i, j] = st[3 + 3 * i + j] / n_own - mean[i] * mean[j]
-        m = wm[2, :2, :2]
+        m = wm[2]
         for a in range(2):
             for b in range(2):
                 v = 0.0
@@ -833,8 +832,8 @@ def _maybe_prune(
     if not low:
         return
     if IS[s, I_LP] < t - timeout_ns:
-        rel, cov, u = wm[3, 0, :3], wm[4, :3, :3], wm[3, 1, :3]
-        e, ang, sc = wm[5, :3, :2], wm[6, :2, :2], wm[7, 0, :5]
+        rel, cov, u = wv[9], wm[4], wv[10]
+        e, ang, sc = wm[5], wm[6], wv[11]
         _moments(X[s], P[s], LW[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
         ev = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
         if not ev < _EVIDENCE_FOR_WEIGHTS:
@@ -878,9 +877,9 @@ def _fuse_altitude(
     alt_n = ALTN[s]
     if math.isnan(alt_n) or math.isnan(alt_own):
         return False
-    z = wv[7, :1]
+    z = wv[7]
     z[0] = alt_own - alt_n
-    R = wm[0, :1, :1]
+    R = wm[0]
     R[0, 0] = cf[F_ALT_NOISE] ** 2
     nc = _linear_update(
         X[s], P[s], LW[s], IS[s, I_NC], own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep, wv, wb, wm
@@ -897,9 +896,11 @@ def _fuse_altitude(
 
 @jit
 def _workspace(kmax: int) -> tuple[Float64Array, BoolArray, Float64Array]:
-    """Scratch of the per-track functions (allocated once per kernel call)."""
+    """Scratch of the per-track functions (allocated once per kernel call): vectors (12, ≥ K),
+    flags (1, K), 7×7 matrices (8) of which each function uses a top-left block. Whole rows
+    and matrices only, so every function is compiled for C-contiguous arrays alone."""
     return (
-        np.empty((9, max(kmax, 3))),
+        np.empty((12, max(kmax, 5))),
         np.empty((1, kmax), dtype=np.bool_),
         np.empty((8, STATE_DIM, STATE_DIM)),
     )
@@ -1144,7 +1145,7 @@ def outputs(
                     for j in range(2):
                         v += (e[a, 0] * ang[0, j] + e[a, 1] * ang[1, j]) * e[b, j]
                     c_i[a, b] = (rng * rng) * v + (rng_std * rng_std) * (u[a] * u[b])
-            _symmetrise(c_i)
+            _symmetrise(c_i, 3)
         _matrix_at(att_t, att_q, t, Rb)
         for a in range(3):  # Rbᵀ rel, Rbᵀ cov Rb
             pb[i, a] = Rb[0, a] * r_i[0] + Rb[1, a] * r_i[1] + Rb[2, a] * r_i[2]
@@ -1153,7 +1154,7 @@ def outputs(
         for a in range(3):
             for b in range(3):
                 cb[i, a, b] = Rb[0, a] * tmp[0, b] + Rb[1, a] * tmp[1, b] + Rb[2, a] * tmp[2, b]
-        _symmetrise(cb[i])
+        _symmetrise(cb[i], 3)
         sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
         flags[i, 0] = ev < f and rng_std < f * rng
         flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
