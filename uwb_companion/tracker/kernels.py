@@ -6,14 +6,19 @@ The equations are those of :mod:`mixture` (numbered there), written as loops ove
 components of one track with the structure of ``F`` and ``H`` used (as the numpy version before
 them did): predict as row/column operations on the position/velocity blocks; the bearing's
 ``H`` non-zero in its position block only, its 2×2 innovation covariance inverted by formula;
-the Joseph form as ``A = P − K (H P)``, ``P⁺ = A − (A Hᵀ) Kᵀ + K R Kᵀ`` (identical to
-``(I − KH) P (I − KH)ᵀ + K R Kᵀ``); the 3×3 position innovation inverted by cofactors.
+the Joseph form as ``A = P − K (H P)``, ``P⁺ = A − (A Hᵀ − K R) Kᵀ`` (identical to
+``(I − KH) P (I − KH)ᵀ + K R Kᵀ``; upper triangle computed, mirrored); the 3×3 position
+innovation inverted by cofactors.
 Differences from ``mixture`` are rounding only.
 
-State (``Store`` in ``tracker``): track slot ``s`` owns ``X[s, :nc]`` (K, 7), ``P[s, :nc]``
-(K, 7, 7), ``LW[s, :nc]`` (log weights, normalised), its integers ``IS[s]`` (columns ``I_*``),
-``OS[s]`` (Σ own position, Σ its outer product at the fused packets) and ``ALTN[s]`` (the
-neighbour's known altitude, NaN if none). Components stay packed at the front, in order.
+State (the arrays ``Tracker`` allocates and grows): track slot ``s`` owns ``X[s, :nc]``
+(K, 7), ``P[s, :nc]`` (K, 7, 7), ``LW[s, :nc]`` (log weights, normalised), its integers
+``IS[s]`` (columns ``I_*``), ``OS[s]`` (Σ own position, Σ its outer product at the fused
+packets) and ``ALTN[s]`` (the neighbour's known altitude, NaN if none). Components stay
+packed at the front, in order. A kernel call allocates its outputs and a few scratch arrays
+(and one small array per new track), never raises on bad numbers (divisions are guarded: a
+degenerate component is dropped, a degenerate measurement rejected, as ``mixture.update``
+does), and releases the GIL.
 
 Rows are fused one after the other in time order (per track that is the order of the former
 rounds; tracks are independent, so the results and counters are those of one packet per
