@@ -187,8 +187,7 @@ def _head(payload: bytes, cid: int, seq: int, t: int, pub: int) -> bytes:
 @given(frames)
 def test_batched_can_encoder_matches_encode_can(frame: RawCanFrame) -> None:
     assert sc.encode_can_frames([frame, frame]) == [(frame.host_time_ns, sc.encode_can(frame))] * 2
-    times, recs = sc.can_records([frame, frame], 3, 7, 99)
-    assert times == [frame.host_time_ns] * 2
+    recs = sc.can_records([frame, frame], 3, 7, 99)
     assert recs == [_head(sc.encode_can(frame), 3, 7 + i, frame.host_time_ns, 99) for i in (0, 1)]
 
 
@@ -217,9 +216,8 @@ def test_batched_record_encoders_match_the_row_encoders(
         range_m=np.resize(v[15:16], n),
         residual_s=np.resize(v[16:17], n),
     )
-    times, recs = sc.solution_records(s.solved_sets, sol, 4, 10, 77)
+    recs = sc.solution_records(s.solved_sets, sol, 4, 10, 77)
     sets = s.solved_sets
-    assert times == [a.host_time_ns for a in sets]
     assert recs == [
         _head(sc.encode_solution(a, sol, i), 4, 10 + i, a.host_time_ns, 77)
         for i, a in enumerate(sets)
@@ -236,7 +234,7 @@ def test_batched_record_encoders_match_the_row_encoders(
     )
     fast = dataclasses.replace(trk, position_ned_m=v[29:32], range_std_m=np.float64(v[0]))
     for t in (trk, fast):
-        times, recs = sc.track_records([t, t], 5, 0, 1)
+        recs = sc.track_records([t, t], 5, 0, 1)
         assert recs == [_head(sc.encode_track(t), 5, i, t.host_time_ns, 1) for i in (0, 1)]
         legacy_t = json.loads(sc.encode_json(sc.track_to_dict(t)))
         assert sc.decode_track(sc.encode_tracks([t])[0][1]) == legacy_t
@@ -250,9 +248,9 @@ def test_batched_record_encoders_match_the_row_encoders(
         )
         for a in s.arrival_sets
     ]
-    times, recs = sc.arrival_records(arrivals, 6, 2, 3)
+    recs = sc.arrival_records(arrivals, 6, 2, [3 + i for i in range(len(arrivals))])
     assert recs == [
-        _head(sc.encode_arrival(a), 6, 2 + i, a.host_time_ns, 3) for i, a in enumerate(arrivals)
+        _head(sc.encode_arrival(a), 6, 2 + i, a.host_time_ns, 3 + i) for i, a in enumerate(arrivals)
     ]
     assert [sc.decode_arrival(p) for _, p in sc.encode_arrivals(arrivals)] == [
         json.loads(sc.encode_json(sc.arrival_to_dict(a))) for a in arrivals
@@ -266,8 +264,9 @@ def test_a_bad_row_is_skipped_and_counted_not_the_step(tmp_path: Path) -> None:
     bad = dataclasses.replace(s.arrival_sets[1], board_seq=-1)  # not a u32
     step = dataclasses.replace(s, arrival_sets=[s.arrival_sets[0], bad, s.arrival_sets[2]])
     f = open_recording(tmp_path / "x.mcap", {})
-    assert f.write_step(step, 5000) == 3 + 2 + 3 + 1
-    assert f.encode_errors == 1
+    f.write_step(step, 5000)
     f.finish(fsync=False)
+    assert f.encode_errors == 1
+    assert f.messages == 3 + 2 + 3 + 1
     seqs = [m.sequence for m in McapFile(tmp_path / "x.mcap").messages([sc.TOPIC_ARRIVALS])]
     assert seqs == [0, 1]

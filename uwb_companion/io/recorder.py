@@ -27,6 +27,7 @@ from __future__ import annotations
 import bisect
 import collections
 import contextlib
+import dataclasses
 import datetime
 import errno
 import json
@@ -39,11 +40,12 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from itertools import accumulate, chain
+from itertools import accumulate
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
 import numpy as np
+import numpy.typing as npt
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -60,18 +62,21 @@ from mcap.records import (
 )
 
 from uwb_companion import __version__
+from uwb_companion._jit import jit
 from uwb_companion.config import Config, RecordingConfig, config_to_dict
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import recover_parts
-from uwb_companion.model import Float64Array, Track
+from uwb_companion.model import Float64Array, IntArray, Solutions, Track
 
 __all__ = [
+    "DEFER_ROWS",
     "FileOpener",
     "Recorder",
     "RecorderState",
     "RecordingFile",
     "build_metadata",
     "open_recording",
+    "warm_up",
 ]
 
 _logger = logging.getLogger(__name__)
@@ -92,6 +97,7 @@ _MSG_RECORD: Final = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequen
 _CHUNK_HEAD: Final = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, len(comp)
 _MSG_INDEX_HEAD: Final = struct.Struct("<BQHI")  # opcode, length, channel, len(entries)
 _U64: Final = struct.Struct("<Q")
+_LITTLE: Final = sys.byteorder == "little"
 
 
 def _dialect_version() -> str:
@@ -119,22 +125,89 @@ def build_metadata(cfg: Config, **extra: str) -> dict[str, str]:
     return md
 
 
-def _split_runs(
-    runs: Sequence[tuple[int, int]], k: int
-) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-    """``(channel, count)`` runs of the first ``k`` records, and of the rest."""
-    first: list[tuple[int, int]] = []
-    rest: list[tuple[int, int]] = []
-    for cid, m in runs:
-        if k >= m:
-            first.append((cid, m))
-        elif k > 0:
-            first.append((cid, k))
-            rest.append((cid, m - k))
-        else:
-            rest.append((cid, m))
-        k -= m
-    return first, rest
+U8Array = npt.NDArray[np.uint8]
+U64Array = npt.NDArray[np.uint64]
+
+
+@jit
+def _le_u64(buf: U8Array, p: int | np.int64) -> np.uint64:
+    v = np.uint64(0)
+    for k in range(8):
+        v |= np.uint64(buf[p + k]) << np.uint64(8 * k)
+    return v
+
+
+@jit
+def _chunk_index(buf: U8Array) -> tuple[IntArray, IntArray, U64Array, np.uint64, np.uint64]:
+    """The message index of a chunk's records (walked by their lengths, in one pass each).
+
+    Returns ``(channels, counts, entries, start, end)``: the channel ids present (ascending),
+    their message counts, ``entries[i] = (log_time, offset)`` grouped by channel (file order
+    within a channel), and the first and last log time."""
+    n = buf.shape[0]
+    pos = np.int64(0)
+    m = 0
+    top = np.int64(0)
+    while pos + 9 <= n:
+        length = np.int64(_le_u64(buf, pos + 1))
+        if length < 0 or pos + 9 + length > n:
+            break
+        if buf[pos] == 0x05 and length >= 22:
+            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
+            if c > top:
+                top = c
+            m += 1
+        pos += 9 + length
+    per = np.zeros(top + 1, np.int64)
+    cids = np.empty(m, np.int64)
+    offs = np.empty(m, np.int64)
+    pos = np.int64(0)
+    i = 0
+    while i < m:
+        length = np.int64(_le_u64(buf, pos + 1))
+        if buf[pos] == 0x05 and length >= 22:
+            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
+            per[c] += 1
+            cids[i] = c
+            offs[i] = pos
+            i += 1
+        pos += 9 + length
+    k = 0
+    for ch in range(top + 1):
+        if per[ch]:
+            k += 1
+    channels = np.empty(k, np.int64)
+    counts = np.empty(k, np.int64)
+    first = np.zeros(top + 1, np.int64)
+    j = 0
+    acc = 0
+    for ch in range(top + 1):
+        if per[ch]:
+            channels[j] = ch
+            counts[j] = per[ch]
+            first[ch] = acc
+            acc += per[ch]
+            j += 1
+    entries = np.empty((m, 2), np.uint64)
+    start = np.uint64(0xFFFFFFFFFFFFFFFF)
+    end = np.uint64(0)
+    for i in range(m):
+        t = _le_u64(buf, offs[i] + 15)  # opcode, length, channel, sequence, then log_time
+        start = min(start, t)
+        end = max(end, t)
+        c = cids[i]
+        entries[first[c], 0] = t
+        entries[first[c], 1] = np.uint64(offs[i])
+        first[c] += 1
+    if m == 0:
+        start = np.uint64(0)
+    return channels, counts, entries, start, end
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the recorder's kernel on a tiny chunk."""
+    rec = _MSG_RECORD.pack(0x05, 22 + 1, 1, 0, 5, 5) + b"x"
+    _chunk_index(np.frombuffer(rec * 2, dtype=np.uint8))
 
 
 class _CountingFile:
@@ -183,15 +256,12 @@ class McapChunkWriter:
         if self._compression == "zstd":
             import zstandard
 
-            self._zstd = zstandard.ZstdCompressor(level=1)
+            self._zstd = zstandard.ZstdCompressor(level=1, write_checksum=True)
         elif self._compression == "lz4":
             import lz4.frame  # type: ignore[import-untyped]
 
             self._lz4 = lz4.frame
         self._buf = bytearray()
-        self._index: dict[int, list[int]] = {}  # open chunk: channel -> [log time, offset, ...]
-        self._chunk_start = 0
-        self._chunk_end = 0
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -233,86 +303,45 @@ class McapChunkWriter:
         offset, length = self._write_record(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-    def add_record(self, channel_id: int, log_time: int, record: bytes) -> None:
-        """One complete MCAP Message record (its head names ``channel_id``) with its log time."""
+    def add_record(self, record: bytes) -> None:
+        """One complete MCAP Message record (``schemas.*_record``)."""
         buf = self._buf
-        pos = len(buf)
-        if not pos:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time < self._chunk_start:
-            self._chunk_start = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        idx = self._index.get(channel_id)
-        if idx is None:
-            idx = self._index[channel_id] = []
-        idx.append(log_time)
-        idx.append(pos)
         buf += record
         if len(buf) >= self._chunk_size:
             self.flush_chunk()
 
-    def add_records(
-        self,
-        runs: Sequence[tuple[int, int]],
-        log_times: Sequence[int],
-        records: Sequence[bytes],
-    ) -> None:
-        """Complete MCAP Message records (``schemas.*_records``) with their log times, in
-        order; ``runs`` says whose they are: ``(channel id, count)`` of consecutive records.
+    def add_records(self, records: Sequence[bytes]) -> None:
+        """Complete MCAP Message records (``schemas.*_records``), in order (any channels).
 
         The same file as ``add_record`` once per record: the chunk closes right after the
-        record that reaches ``chunk_size``. One ``join`` per call and one index extend per
-        run."""
+        record that reaches ``chunk_size``. One ``join`` per call; the message indexes, time
+        range and counts are read off the records when the chunk closes."""
         n = len(records)
         if not n:
             return
-        limit = self._chunk_size
         buf = self._buf
         pos = len(buf)
-        starts = list(accumulate(map(len, records), initial=pos))
-        if starts[n] >= limit and n > 1:
-            k = bisect.bisect_left(starts, limit, 1)  # records[:k] fill the chunk
-            if k < n:
-                first, rest = _split_runs(runs, k)
-                self.add_records(first, log_times[:k], records[:k])
-                self.add_records(rest, log_times[k:], records[k:])
-                return
-        lo = min(log_times)
-        hi = max(log_times)
-        if not pos:
-            self._chunk_start, self._chunk_end = lo, hi
-        else:
-            if lo < self._chunk_start:
-                self._chunk_start = lo
-            if hi > self._chunk_end:
-                self._chunk_end = hi
-        index = self._index
-        i = 0
-        for cid, m in runs:
-            idx = index.get(cid)
-            if idx is None:
-                idx = index[cid] = []
-            if m == 1:
-                idx.append(log_times[i])
-                idx.append(starts[i])
-            else:
-                pairs = zip(log_times[i : i + m], starts[i : i + m], strict=True)
-                idx.extend(chain.from_iterable(pairs))
-            i += m
         buf += records[0] if n == 1 else b"".join(records)
-        if starts[n] >= limit:
-            self.flush_chunk()
+        limit = self._chunk_size
+        if len(buf) < limit:
+            return
+        if n > 1:
+            ends = list(accumulate(map(len, records), initial=pos))
+            k = bisect.bisect_left(ends, limit, 1)  # records[:k] fill the chunk
+            if k < n:
+                del buf[ends[k] :]
+                self.flush_chunk()
+                self.add_records(records[k:])
+                return
+        self.flush_chunk()
 
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
     ) -> None:
         """One message (payload ``data``)."""
         self.add_record(
-            channel_id,
-            log_time,
             _MSG_RECORD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
-            + data,
+            + data
         )
 
     def add_messages(
@@ -326,14 +355,13 @@ class McapChunkWriter:
 
         The same records as ``add_message`` called once per message (chunks close at the same
         places)."""
-        if not messages:
-            return
         pack = _MSG_RECORD.pack
-        records = [
-            pack(0x05, 22 + len(data), channel_id, sequence + i, t, publish_time) + data
-            for i, (t, data) in enumerate(messages)
-        ]
-        self.add_records([(channel_id, len(records))], [t for t, _ in messages], records)
+        self.add_records(
+            [
+                pack(0x05, 22 + len(data), channel_id, sequence + i, t, publish_time) + data
+                for i, (t, data) in enumerate(messages)
+            ]
+        )
 
     def flush_chunk(self) -> None:
         """Close the open chunk (if any) and write it with its message indexes."""
@@ -341,21 +369,25 @@ class McapChunkWriter:
         if not records:
             return
         self._buf = bytearray()
-        index, self._index = self._index, {}
+        channels, counts, entries, lo, hi = _chunk_index(np.frombuffer(records, dtype=np.uint8))
+        start, end = int(lo), int(hi)
         if self._compression == "zstd":
             payload = self._zstd.compress(records)  # releases the GIL
+            crc = 0  # the zstd frame carries its own checksum (xxh64), checked on read
         elif self._compression == "lz4":
             payload = self._lz4.compress(records)
+            crc = zlib.crc32(records)
         else:
             payload = records
+            crc = zlib.crc32(records)
         comp = self._compression.encode()
         head = _CHUNK_HEAD.pack(
             0x06,
             8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(payload),
-            self._chunk_start,
-            self._chunk_end,
+            start,
+            end,
             len(records),
-            zlib.crc32(records),
+            crc,
             len(comp),
         )
         stream = self._stream
@@ -363,34 +395,35 @@ class McapChunkWriter:
         stream.write(head + comp + _U64.pack(len(payload)))
         stream.write(payload)
         chunk_length = stream.written - chunk_offset
+        if not _LITTLE:
+            entries = entries.astype("<u8")
         parts: list[bytes] = []
         offsets: dict[int, int] = {}
         pos = stream.written
-        n_msgs = 0
-        counts = self._counts
-        for cid in sorted(index):
-            entries = index[cid]
-            n = len(entries)
-            rec = _MSG_INDEX_HEAD.pack(0x07, 2 + 4 + 8 * n, cid, 8 * n) + struct.pack(
-                f"<{n}Q", *entries
+        first = 0
+        tally = self._counts
+        for cid, m in zip(channels.tolist(), counts.tolist(), strict=True):
+            rec = (
+                _MSG_INDEX_HEAD.pack(0x07, 2 + 4 + 16 * m, cid, 16 * m)
+                + entries[first : first + m].tobytes()
             )
+            first += m
             offsets[cid] = pos
             pos += len(rec)
             parts.append(rec)
-            counts[cid] += n // 2
-            n_msgs += n // 2
+            tally[cid] += m
         blob = b"".join(parts)
         stream.write(blob)
         if self._message_count == 0:
-            self._start_time, self._end_time = self._chunk_start, self._chunk_end
+            self._start_time, self._end_time = start, end
         else:
-            self._start_time = min(self._start_time, self._chunk_start)
-            self._end_time = max(self._end_time, self._chunk_end)
-        self._message_count += n_msgs
+            self._start_time = min(self._start_time, start)
+            self._end_time = max(self._end_time, end)
+        self._message_count += first
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=self._chunk_start,
-                message_end_time=self._chunk_end,
+                message_start_time=start,
+                message_end_time=end,
                 chunk_start_offset=chunk_offset,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
@@ -459,6 +492,11 @@ class McapChunkWriter:
         self._stream.write(_MAGIC)
 
 
+DEFER_ROWS: Final = 128
+"""Derived-topic rows (board events, arrival sets, solutions, tracks) a ``RecordingFile``
+collects before it encodes them as one batch (see ``RecordingFile.write_step``)."""
+_SOLUTION_FIELDS: Final = tuple(f.name for f in dataclasses.fields(Solutions))
+
 _ENCODE_ERRORS: Final = (
     ValueError,
     TypeError,
@@ -513,6 +551,8 @@ class RecordingFile:
         self.messages = 0
         self.encode_errors = 0  # rows skipped because they could not be encoded
         self._step_cids = (0, 0, 0, 0, 0)  # /uwb/can, board, arrivals, solutions, tracks
+        self._pending: list[tuple[sc.StepLike, int]] = []  # steps: derived topics not written
+        self._pending_rows = 0
         self._mav_cids = (0, 0)  # /mavlink/rx, /mavlink/tx
 
     def start(self, metadata: Mapping[str, str]) -> None:
@@ -554,106 +594,138 @@ class RecordingFile:
         self.messages += len(messages)
 
     def write_step(self, out: sc.StepLike, now_ns: int) -> int:
-        """Every product of one pipeline step; returns the message count.
+        """Every product of one pipeline step; returns its message count.
 
-        Frames, board events, arrival sets, solutions, tracks, in that order (the order of the
-        records in the file is the same as one ``add`` per message), handed to the chunk
-        writer in one call. Rows that cannot be encoded are skipped and counted
-        (``encode_errors``); the rest of the step is written."""
-        times: list[int] = []
-        records: list[bytes] = []
-        runs: list[tuple[int, int]] = []
-        cids = self._step_cids
-        seq = self.sequence
-        if out.frames:
-            cid = cids[0]
-            try:
-                t, r = sc.can_records(out.frames, cid, seq[cid], now_ns)
-            except _ENCODE_ERRORS:
-                t, r = self._rows(cid, now_ns, [(_can_row, fr) for fr in out.frames])
-            times += t
-            records += r
-            runs.append((cid, len(r)))
-            seq[cid] += len(r)
-        if out.board_events:
-            cid = cids[1]
-            t, r = self._rows(cid, now_ns, [(_board_row, (ev, now_ns)) for ev in out.board_events])
-            times += t
-            records += r
-            runs.append((cid, len(r)))
-            seq[cid] += len(r)
-        if out.arrival_sets:
-            cid = cids[2]
-            try:
-                t, r = sc.arrival_records(out.arrival_sets, cid, seq[cid], now_ns)
-            except _ENCODE_ERRORS:
-                t, r = self._rows(cid, now_ns, [(_arrival_row, a) for a in out.arrival_sets])
-            times += t
-            records += r
-            runs.append((cid, len(r)))
-            seq[cid] += len(r)
+        ``/uwb/can`` is written at once: its order relative to ``/mavlink/*`` and
+        ``/sim/truth`` is what replay relies on. The derived topics (board events, arrival
+        sets, solutions, tracks) wait until ``DEFER_ROWS`` of them are pending, or the next
+        ``flush``/``finish``, and are then encoded together (one numpy layout for every
+        solution, one writer call): each topic keeps its order, and each record the
+        ``publish_time`` of its step. Rows that cannot be encoded are skipped and counted
+        (``encode_errors``); the rest is written."""
+        n = 0
+        frames = out.frames
+        if frames:
+            n = self.write_frames(frames, now_ns)
         sol = out.solutions
-        if sol is not None:
-            cid = cids[3]
-            sets = out.solved_sets
-            try:
-                t, r = sc.solution_records(sets, sol, cid, seq[cid], now_ns)
-            except _ENCODE_ERRORS:
-                rows = [(_solution_row, (sets[i], sol, i)) for i in range(min(len(sets), len(sol)))]
-                t, r = self._rows(cid, now_ns, rows)
-            times += t
+        rows = (
+            len(out.board_events)
+            + len(out.arrival_sets)
+            + (min(len(out.solved_sets), len(sol)) if sol is not None else 0)
+            + len(out.tracks)
+        )
+        if rows:
+            self._pending.append((out, now_ns))
+            self._pending_rows += rows
+            if self._pending_rows >= DEFER_ROWS:
+                self.write_pending()
+        return n + rows
+
+    def write_pending(self) -> int:
+        """Write the derived topics of the steps waiting (see ``write_step``); returns the
+        message count."""
+        steps = self._pending
+        if not steps:
+            return 0
+        self._pending = []
+        self._pending_rows = 0
+        records: list[bytes] = []
+        _, board_cid, arr_cid, sol_cid, trk_cid = self._step_cids
+        seq = self.sequence
+        board = [(_board_row, (ev, now), now) for out, now in steps for ev in out.board_events]
+        if board:
+            r = self._rows(board_cid, board)
             records += r
-            runs.append((cid, len(r)))
-            seq[cid] += len(r)
-        if out.tracks:
-            cid = cids[4]
+            seq[board_cid] += len(r)
+        sets = [a for out, _ in steps for a in out.arrival_sets]
+        if sets:
+            pubs = [now for out, now in steps for _ in out.arrival_sets]
             try:
-                t, r = sc.track_records(out.tracks, cid, seq[cid], now_ns)
+                r = sc.arrival_records(sets, arr_cid, seq[arr_cid], pubs)
             except _ENCODE_ERRORS:
-                t, r = self._rows(cid, now_ns, [(_track_row, trk) for trk in out.tracks])
-            times += t
+                r = self._rows(
+                    arr_cid, [(_arrival_row, a, p) for a, p in zip(sets, pubs, strict=True)]
+                )
             records += r
-            runs.append((cid, len(r)))
-            seq[cid] += len(r)
-        if records:
-            self.writer.add_records(runs, times, records)
-            self.messages += len(records)
+            seq[arr_cid] += len(r)
+        solved = [
+            (out.solved_sets, out.solutions, now) for out, now in steps if out.solutions is not None
+        ]
+        if solved:
+            r = self._solution_records(sol_cid, solved)
+            records += r
+            seq[sol_cid] += len(r)
+        tracks = [trk for out, _ in steps for trk in out.tracks]
+        if tracks:
+            pubs = [now for out, now in steps for _ in out.tracks]
+            try:
+                r = sc.track_records(tracks, trk_cid, seq[trk_cid], pubs)
+            except _ENCODE_ERRORS:
+                r = self._rows(
+                    trk_cid, [(_track_row, x, p) for x, p in zip(tracks, pubs, strict=True)]
+                )
+            records += r
+            seq[trk_cid] += len(r)
+        self.writer.add_records(records)
+        self.messages += len(records)
         return len(records)
 
+    def _solution_records(
+        self, cid: int, solved: Sequence[tuple[Sequence[Any], Any, int]]
+    ) -> list[bytes]:
+        """The solutions of several steps as one batch (their rows stacked)."""
+        parts = [(sets[: len(sol)], sol, now) for sets, sol, now in solved]
+        sets = [a for s, _, _ in parts for a in s]
+        pubs = [now for s, _, now in parts for _ in s]
+        try:
+            if len(parts) == 1:
+                sol = parts[0][1]
+            else:
+                sol = Solutions(
+                    **{
+                        name: np.concatenate([getattr(p[1], name)[: len(p[0])] for p in parts])
+                        for name in _SOLUTION_FIELDS
+                    }
+                )
+            return sc.solution_records(sets, sol, cid, self.sequence[cid], pubs)
+        except _ENCODE_ERRORS:
+            rows = [
+                (_solution_row, (a, sol, i), now) for s, sol, now in parts for i, a in enumerate(s)
+            ]
+            return self._rows(cid, rows)
+
     def _rows(
-        self, cid: int, now_ns: int, rows: Sequence[tuple[Callable[[Any], tuple[int, bytes]], Any]]
-    ) -> tuple[list[int], list[bytes]]:
-        """Records one row at a time with the reference encoders; rows that fail are counted
-        in ``encode_errors`` and skipped (a bug upstream must not lose the rest of the step)."""
-        times: list[int] = []
+        self, cid: int, rows: Sequence[tuple[Callable[[Any], tuple[int, bytes]], Any, int]]
+    ) -> list[bytes]:
+        """Records one row at a time with the reference encoders (``(encoder, row,
+        publish_time)``); rows that fail are counted in ``encode_errors`` and skipped (a bug
+        upstream must not lose the rest of the step)."""
         records: list[bytes] = []
         seq = self.sequence[cid]
         pack = _MSG_RECORD.pack
-        for encode, row in rows:
+        for encode, row, pub in rows:
             try:
                 t, payload = encode(row)
-                rec = pack(0x05, 22 + len(payload), cid, seq, t, now_ns) + payload
+                rec = pack(0x05, 22 + len(payload), cid, seq, t, pub) + payload
             except _ENCODE_ERRORS as exc:
                 self.encode_errors += 1
                 _logger.debug("cannot encode a record of channel %d: %s", cid, exc)
                 continue
-            times.append(t)
             records.append(rec)
             seq += 1
-        return times, records
+        return records
 
     def write_frames(self, frames: Sequence[Any], now_ns: int) -> int:
-        """Raw CAN frames only."""
-        cid = self.channels[sc.TOPIC_CAN]
+        """Raw CAN frames (``/uwb/can``), written at once; returns the count."""
+        cid = self._step_cids[0]
         seq = self.sequence
         try:
-            t, r = sc.can_records(frames, cid, seq[cid], now_ns)
+            r = sc.can_records(frames, cid, seq[cid], now_ns)
         except _ENCODE_ERRORS:
-            t, r = self._rows(cid, now_ns, [(_can_row, fr) for fr in frames])
-        if r:
-            self.writer.add_records([(cid, len(r))], t, r)
-            seq[cid] += len(r)
-            self.messages += len(r)
+            r = self._rows(cid, [(_can_row, fr, now_ns) for fr in frames])
+        self.writer.add_records(r)
+        seq[cid] += len(r)
+        self.messages += len(r)
         return len(r)
 
     def write_mavlink(self, direction: str, data: bytes, name: str, host_time_ns: int) -> int:
@@ -662,9 +734,7 @@ class RecordingFile:
         seq = self.sequence
         s = seq[cid]
         seq[cid] = s + 1
-        self.writer.add_record(
-            cid, host_time_ns, sc.mavlink_record(name, data, cid, s, host_time_ns, host_time_ns)
-        )
+        self.writer.add_record(sc.mavlink_record(name, data, cid, s, host_time_ns, host_time_ns))
         self.messages += 1
         return 1
 
@@ -697,6 +767,7 @@ class RecordingFile:
 
     def flush(self, *, fsync: bool) -> None:
         """Close the open chunk and push the file to the OS (and the disk with ``fsync``)."""
+        self.write_pending()
         self.writer.flush_chunk()
         self.stream.flush()
         if fsync:
@@ -705,6 +776,7 @@ class RecordingFile:
 
     def finish(self, *, fsync: bool) -> None:
         """Summary and index, close, rename ``.part`` -> ``.mcap``."""
+        self.write_pending()
         self.writer.finish()
         self.stream.flush()
         if fsync:
@@ -776,8 +848,8 @@ class Recorder:
         self._dropped_stopped = 0
         # writer side (writer thread only)
         self._dequeued = 0
-        self._written = 0
-        self._encode_errors = 0
+        self._written = 0  # messages in the files closed (or abandoned) so far
+        self._encode_errors = 0  # items that failed as a whole, and rows of closed files
         self._flushes = 0
         self._files_closed = 0
         self._files_deleted = 0
@@ -895,14 +967,15 @@ class Recorder:
 
     def counters(self) -> dict[str, int]:
         """Recorder counters (also written in every ``/diagnostics`` message)."""
+        f = self._file
         return {
             "enqueued": self._enqueued,
-            "written": self._written,
+            "written": self._written + (f.messages if f is not None else 0),
             "queue_depth": self.queue_depth(),
             "queue_max": self._max_queue,
             "dropped_queue_full": self._dropped_queue,
             "dropped_stopped": self._dropped_stopped,
-            "encode_errors": self._encode_errors,
+            "encode_errors": self._encode_errors + (f.encode_errors if f is not None else 0),
             "write_errors": self._write_errors,
             "flushes": self._flushes,
             "files_closed": self._files_closed,
@@ -971,6 +1044,7 @@ class Recorder:
 
     def _run(self) -> None:
         try:
+            warm_up()  # the chunk index kernel: compiled or loaded here, not at the first flush
             self._open_first()
             next_flush = time.monotonic() + self._cfg.flush_interval_s
             while True:
@@ -1020,8 +1094,6 @@ class Recorder:
         """Encode and write one queued item ``(kind, size in messages, *args)``; returns its
         size."""
         kind = item[0]
-        before = f.messages
-        errors = f.encode_errors
         try:
             if kind == "step":
                 f.write_step(item[2], item[3])
@@ -1041,8 +1113,6 @@ class Recorder:
             # A record we cannot encode is a bug upstream; count it, keep recording.
             self._encode_errors += 1
             _logger.debug("cannot encode %s record: %s", kind, exc)
-        self._encode_errors += f.encode_errors - errors
-        self._written += f.messages - before
         n: int = item[1]
         return n
 
@@ -1077,6 +1147,8 @@ class Recorder:
         if f is None:
             return
         f.finish(fsync=self._cfg.fsync)
+        self._written += f.messages
+        self._encode_errors += f.encode_errors
         self._file = None
         self._files.append(f.final)
         self._files_closed += 1
@@ -1134,6 +1206,8 @@ class Recorder:
         self._state = "stopped"
         f, self._file = self._file, None
         if f is not None:
+            self._written += f.messages
+            self._encode_errors += f.encode_errors
             with contextlib.suppress(OSError, ValueError):
                 f.stream.close()
         with self._lock:

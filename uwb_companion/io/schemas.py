@@ -38,7 +38,8 @@ import json
 import math
 import struct
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from itertools import repeat
 from typing import Any, Final, Protocol
 
 import numpy as np
@@ -335,8 +336,8 @@ def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, 
 
 def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_can(frame))`` of each frame (the same bytes, less overhead)."""
-    times, records = can_records(frames, 0, 0, 0)
-    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+    records = can_records(frames, 0, 0, 0)
+    return [(f.host_time_ns, r[MESSAGE_HEAD.size :]) for f, r in zip(frames, records, strict=True)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -353,17 +354,15 @@ _LITTLE: Final = sys.byteorder == "little"  # ndarray.tobytes() is little-endian
 
 def can_records(
     frames: Sequence[RawCanFrame], channel_id: int, sequence: int, publish_time_ns: int
-) -> tuple[list[int], list[bytes]]:
-    """``(log times, MCAP Message records)`` of ``/uwb/can`` frames, sequences from
+) -> list[bytes]:
+    """The MCAP Message records of ``/uwb/can`` frames, sequences from
     ``sequence``; the payload is exactly :func:`encode_can`."""
     pack = _CAN_RECORD.pack
-    times: list[int] = []
     out: list[bytes] = []
     for fr in frames:
         data = fr.data
         n = len(data)
         t = fr.host_time_ns
-        times.append(t)
         out.append(
             pack(
                 _OP_MESSAGE,
@@ -383,7 +382,7 @@ def can_records(
             + data
         )
         sequence += 1
-    return times, out
+    return out
 
 
 def mavlink_record(
@@ -467,15 +466,24 @@ def encode_arrival(a: ArrivalSet) -> bytes:
     )
 
 
+def _publish_times(publish_time_ns: int | Sequence[int]) -> Iterable[int]:
+    """One publish time for every row (an endless repeat), or one per row."""
+    if isinstance(publish_time_ns, int | np.integer):
+        return repeat(int(publish_time_ns))
+    return publish_time_ns
+
+
 def arrival_records(
-    sets: Sequence[ArrivalSet], channel_id: int, sequence: int, publish_time_ns: int
-) -> tuple[list[int], list[bytes]]:
-    """``(log times, MCAP Message records)`` of arrival sets; payloads as
-    :func:`encode_arrival`."""
-    times: list[int] = []
+    sets: Sequence[ArrivalSet],
+    channel_id: int,
+    sequence: int,
+    publish_time_ns: int | Sequence[int],
+) -> list[bytes]:
+    """The MCAP Message records of arrival sets; payloads as
+    :func:`encode_arrival`. ``publish_time_ns``: one for all, or one per set."""
     out: list[bytes] = []
     cache = _ARRIVAL_STRUCTS
-    for a in sets:
+    for a, pub in zip(sets, _publish_times(publish_time_ns), strict=False):
         rx = a.rx_power_dbm
         fp = a.fp_power_dbm
         bs = a.board_seq
@@ -493,7 +501,6 @@ def arrival_records(
         rec = cache.get((nrx, nfp)) or _arrival_structs(nrx, nfp)
         rec_struct = rec[0]
         t = a.host_time_ns
-        times.append(t)
         out.append(
             rec_struct.pack(
                 _OP_MESSAGE,
@@ -501,7 +508,7 @@ def arrival_records(
                 channel_id,
                 sequence,
                 t,
-                publish_time_ns,
+                pub,
                 a.emitter_id,
                 a.seq,
                 t,
@@ -517,13 +524,13 @@ def arrival_records(
             )
         )
         sequence += 1
-    return times, out
+    return out
 
 
 def encode_arrivals(sets: Sequence[ArrivalSet]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_arrival(a))`` of each arrival set."""
-    times, records = arrival_records(sets, 0, 0, 0)
-    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+    records = arrival_records(sets, 0, 0, 0)
+    return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=True)]
 
 
 def _finite(values: Sequence[float]) -> list[float | None]:
@@ -618,14 +625,15 @@ def solution_records(
     sol: Solutions,
     channel_id: int,
     sequence: int,
-    publish_time_ns: int,
-) -> tuple[list[int], list[bytes]]:
-    """``(log times, MCAP Message records)`` of the solved packets (row i of ``sol`` answers
-    ``sets[i]``); payloads as :func:`encode_solution`. The floats of all rows are laid out by
-    one numpy call; each record is one ``struct`` call plus its row of floats."""
+    publish_time_ns: int | Sequence[int],
+) -> list[bytes]:
+    """The MCAP Message records of the solved packets (row i of ``sol`` answers
+    ``sets[i]``); payloads as :func:`encode_solution`. ``publish_time_ns``: one for all, or
+    one per row. The floats of all rows are laid out by one numpy call; each record is one
+    ``struct`` call plus its row of floats."""
     n = min(len(sets), len(sol))
     if n == 0:
-        return [], []
+        return []
     floats = np.concatenate(
         (
             sol.position_m[:n],
@@ -645,18 +653,17 @@ def solution_records(
     pack = _SOLUTION_RECORD_HEAD.pack
     length = _MSG_BODY + _SOLUTION_PAYLOAD.size
     width = 8 * _SOLUTION_FLOATS
-    times: list[int] = []
     out: list[bytes] = []
     o = 0
-    for a, ok, valid, used in zip(
+    for a, ok, valid, used, pub in zip(
         sets[:n] if len(sets) != n else sets,
         sol.ok[:n].tolist(),
         sol.range_valid[:n].tolist(),
         sol.receivers_used[:n].tolist(),
-        strict=True,
+        _publish_times(publish_time_ns),
+        strict=False,  # the publish times may be an endless repeat
     ):
         t = a.host_time_ns
-        times.append(t)
         out.append(
             pack(
                 _OP_MESSAGE,
@@ -664,7 +671,7 @@ def solution_records(
                 channel_id,
                 sequence,
                 t,
-                publish_time_ns,
+                pub,
                 a.emitter_id,
                 a.seq,
                 t,
@@ -676,13 +683,13 @@ def solution_records(
         )
         o += width
         sequence += 1
-    return times, out
+    return out
 
 
 def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_solution(sets[i], sol, i))`` of each solved packet."""
-    times, records = solution_records(sets, sol, 0, 0, 0)
-    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+    records = solution_records(sets, sol, 0, 0, 0)
+    return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=False)]
 
 
 def _mat(v: Sequence[float]) -> list[list[float | None]]:
@@ -770,28 +777,29 @@ def encode_track(t: Track) -> bytes:
 
 
 def track_records(
-    tracks: Sequence[Track], channel_id: int, sequence: int, publish_time_ns: int
-) -> tuple[list[int], list[bytes]]:
-    """``(log times, MCAP Message records)`` of track updates; payloads as
+    tracks: Sequence[Track],
+    channel_id: int,
+    sequence: int,
+    publish_time_ns: int | Sequence[int],
+) -> list[bytes]:
+    """The MCAP Message records of track updates; payloads as
     :func:`encode_track`. float64 arrays of the right sizes are copied with ``tobytes`` (C
     order, as ``tolist``; the record length checks the last one); anything else goes through
-    the reference conversion."""
+    the reference conversion. ``publish_time_ns``: one for all, or one per track."""
     pack = _TRACK_RECORD_HEAD.pack
     size = MESSAGE_HEAD.size + _TRACK_PAYLOAD.size
     length = _MSG_BODY + _TRACK_PAYLOAD.size
     f64 = _F64
-    times: list[int] = []
     out: list[bytes] = []
-    for t in tracks:
+    for t, pub in zip(tracks, _publish_times(publish_time_ns), strict=False):
         h = t.host_time_ns
-        times.append(h)
         head = pack(
             _OP_MESSAGE,
             length,
             channel_id,
             sequence,
             h,
-            publish_time_ns,
+            pub,
             t.emitter_id,
             h,
             t.last_update_ns,
@@ -826,13 +834,13 @@ def track_records(
             rec = head + struct.pack("<24d", *_track_arrays(t))
         out.append(rec)
         sequence += 1
-    return times, out
+    return out
 
 
 def encode_tracks(tracks: Sequence[Track]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_track(t))`` of each track."""
-    times, records = track_records(tracks, 0, 0, 0)
-    return [(t, r[MESSAGE_HEAD.size :]) for t, r in zip(times, records, strict=True)]
+    records = track_records(tracks, 0, 0, 0)
+    return [(t.host_time_ns, r[MESSAGE_HEAD.size :]) for t, r in zip(tracks, records, strict=True)]
 
 
 def decode_track(data: bytes) -> dict[str, Any]:
