@@ -26,11 +26,14 @@ from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final, NamedTuple
 
+import numpy as np
+import numpy.typing as npt
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Header, Metadata, Schema
+from mcap.records import Channel, Header, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from uwb_companion._jit import jit
 from uwb_companion.errors import DecodeError, SourceError
 from uwb_companion.io.schemas import TOPIC_CAN, decode_can, decode_message
 from uwb_companion.model import RawCanFrame
@@ -44,6 +47,7 @@ __all__ = [
     "read_topic",
     "recover_part",
     "recover_parts",
+    "warm_up",
 ]
 
 _logger = logging.getLogger(__name__)
@@ -79,18 +83,93 @@ class RecordedMessage(NamedTuple):
         return decode_message(self.topic, self.message_encoding, self.data, self.log_time_ns)
 
 
-def _zstd_decompress(data: bytes, size: int) -> bytes:
-    import zstandard
-
-    out: bytes = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    return out
-
-
 def _lz4_decompress(data: bytes) -> bytes:
     import lz4.frame  # type: ignore[import-untyped]
 
     out: bytes = lz4.frame.decompress(data)
     return out
+
+
+U8Array = npt.NDArray[np.uint8]
+BoolArray = npt.NDArray[np.bool_]
+U64Array = npt.NDArray[np.uint64]
+IntArray = npt.NDArray[np.int64]
+
+
+@jit
+def _le_u64(buf: U8Array, p: int | np.int64) -> np.uint64:
+    v = np.uint64(0)
+    for k in range(8):
+        v |= np.uint64(buf[p + k]) << np.uint64(8 * k)
+    return v
+
+
+@jit
+def _scan_chunk(buf: U8Array, wanted: BoolArray) -> tuple[IntArray, IntArray, U64Array, bool]:
+    """The records of a decompressed chunk, walked by their lengths.
+
+    Returns ``(others, messages, times, complete)``: ``others[i] = (opcode, offset, length)``
+    of every record that is not a Message; ``messages[i] = (offset, length, channel,
+    sequence)`` and ``times[i] = (log_time, publish_time)`` of the Messages whose channel is
+    ``wanted``, in file order; ``complete`` is False if a record runs past the end (or a
+    Message is too short), where the walk stops."""
+    n = buf.shape[0]
+    pos = np.int64(0)
+    n_other = 0
+    n_msg = 0
+    complete = True
+    while pos + 9 <= n:
+        length = np.int64(_le_u64(buf, pos + 1))
+        if length < 0 or pos + 9 + length > n or (buf[pos] == 0x05 and length < 22):
+            complete = False
+            break
+        if buf[pos] == 0x05:
+            if wanted[np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8]:
+                n_msg += 1
+        else:
+            n_other += 1
+        pos += 9 + length
+    stop = pos
+    others = np.empty((n_other, 3), np.int64)
+    messages = np.empty((n_msg, 4), np.int64)
+    times = np.empty((n_msg, 2), np.uint64)
+    pos = np.int64(0)
+    i = 0
+    j = 0
+    while pos < stop:
+        length = np.int64(_le_u64(buf, pos + 1))
+        if buf[pos] == 0x05:
+            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
+            if wanted[c]:
+                messages[j, 0] = pos
+                messages[j, 1] = length
+                messages[j, 2] = c
+                messages[j, 3] = np.int64(
+                    np.uint64(buf[pos + 11])
+                    | np.uint64(buf[pos + 12]) << np.uint64(8)
+                    | np.uint64(buf[pos + 13]) << np.uint64(16)
+                    | np.uint64(buf[pos + 14]) << np.uint64(24)
+                )
+                times[j, 0] = _le_u64(buf, pos + 15)
+                times[j, 1] = _le_u64(buf, pos + 23)
+                j += 1
+        else:
+            others[i, 0] = buf[pos]
+            others[i, 1] = pos
+            others[i, 2] = length
+            i += 1
+        pos += 9 + length
+    return others, messages, times, complete
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the reader's kernel on a tiny chunk."""
+    rec = struct.pack("<BQHIQQ", 0x05, 23, 1, 0, 5, 5) + b"x"
+    _scan_chunk(np.frombuffer(rec * 2, dtype=np.uint8), np.ones(65536, dtype=np.bool_))
+
+
+_CHUNK_FIXED: Final = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(comp)
+_make_tuple = tuple.__new__
 
 
 class McapFile:
@@ -99,6 +178,9 @@ class McapFile:
     After (or during) iteration of :meth:`messages`: ``metadata`` (name -> dict), ``channels``,
     ``schemas``, ``truncated`` (the file ends inside a record, or before the footer),
     ``complete`` (the footer and closing magic were read), ``bad_chunks``, ``errors``.
+
+    A chunk is decompressed once and its records are walked by a compiled kernel that picks
+    the wanted channels' messages; only those become Python objects.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
@@ -113,76 +195,113 @@ class McapFile:
         self.chunks = 0
         self.valid_bytes = 0
         self.errors: list[str] = []
+        self._wanted: set[str] | None = None
+        self._mask = np.zeros(1 << 16, dtype=np.bool_)  # channel id -> wanted and known
+        self._info: dict[int, tuple[str, str, str]] = {}  # id -> topic, encoding, schema name
+        self._zstd: Any = None
 
     def _error(self, text: str) -> None:
         self.errors.append(text)
         _logger.warning("%s: %s", self.path, text)
 
-    def _chunk_records(self, chunk: Chunk, offset: int) -> bytes | None:
+    def _refresh(self) -> None:
+        """The wanted mask and the channel info after channels or schemas changed."""
+        self._mask[:] = False
+        self._info.clear()
+        wanted = self._wanted
+        for cid, ch in self.channels.items():
+            schema = self.schemas.get(ch.schema_id)
+            self._info[cid] = (ch.topic, ch.message_encoding, schema.name if schema else "")
+            self._mask[cid] = wanted is None or ch.topic in wanted
+
+    def _chunk_records(self, body: bytes, offset: int) -> bytes | None:
+        start = 0
         try:
-            if chunk.compression == "zstd":
-                data = _zstd_decompress(chunk.data, chunk.uncompressed_size)
-            elif chunk.compression == "lz4":
-                data = _lz4_decompress(chunk.data)
-            elif chunk.compression == "":
-                data = chunk.data
+            _, _, size, crc, n = _CHUNK_FIXED.unpack_from(body, 0)
+            compression = body[32 : 32 + n].decode()
+            (length,) = struct.unpack_from("<Q", body, 32 + n)
+            start = 40 + n
+        except (struct.error, UnicodeDecodeError) as exc:
+            self.bad_chunks += 1
+            self._error(f"chunk at byte {offset} is malformed: {exc}")
+            return None
+        packed = memoryview(body)[start : start + length]
+        if len(packed) != length:
+            self.bad_chunks += 1
+            self._error(f"chunk at byte {offset} is shorter than it says; skipped")
+            return None
+        try:
+            if compression == "zstd":
+                if self._zstd is None:
+                    import zstandard
+
+                    self._zstd = zstandard.ZstdDecompressor()
+                data: bytes = self._zstd.decompress(packed, max_output_size=size)
+            elif compression == "lz4":
+                data = _lz4_decompress(bytes(packed))
+            elif compression == "":
+                data = bytes(packed)
             else:
-                self._error(f"chunk at byte {offset}: unknown compression {chunk.compression!r}")
+                self._error(f"chunk at byte {offset}: unknown compression {compression!r}")
                 return None
         except Exception as exc:  # noqa: BLE001 - any codec failure means a damaged chunk
             self.bad_chunks += 1
             self._error(f"chunk at byte {offset} does not decompress: {exc}")
             return None
-        if len(data) != chunk.uncompressed_size or (
-            chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc
-        ):
+        if len(data) != size or (crc != 0 and zlib.crc32(data) != crc):
             self.bad_chunks += 1
             self._error(f"chunk at byte {offset} fails its CRC or size check; skipped")
             return None
         return data
 
-    def _message(self, body: memoryview, wanted: Collection[str] | None) -> RecordedMessage | None:
+    def _message(self, body: bytes) -> RecordedMessage | None:
         cid, seq, log_t, pub_t = _MSG_HEAD.unpack_from(body, 0)
-        ch = self.channels.get(cid)
-        if ch is None:
+        if not self._mask[cid]:
             return None
-        if wanted is not None and ch.topic not in wanted:
-            return None
-        schema = self.schemas.get(ch.schema_id)
+        topic, encoding, schema_name = self._info[cid]
         return RecordedMessage(
-            ch.topic,
-            cid,
-            ch.message_encoding,
-            schema.name if schema is not None else "",
-            log_t,
-            pub_t,
-            seq,
-            bytes(body[_MSG_HEAD.size :]),
+            topic, cid, encoding, schema_name, log_t, pub_t, seq, bytes(body[_MSG_HEAD.size :])
         )
 
-    def _inner(
-        self, data: bytes, wanted: Collection[str] | None, offset: int
-    ) -> Iterator[RecordedMessage]:
-        view = memoryview(data)
-        pos, end = 0, len(data)
-        while pos + 9 <= end:
-            op, length = _REC_HEAD.unpack_from(view, pos)
-            body = view[pos + 9 : pos + 9 + length]
-            pos += 9 + length
-            if len(body) != length:
-                self.bad_chunks += 1
-                self._error(f"chunk at byte {offset}: record runs past the chunk end")
-                return
-            if op == _OP_MESSAGE:
-                m = self._message(body, wanted)
-                if m is not None:
-                    yield m
-            elif op == _OP_CHANNEL:
-                ch = Channel.read(ReadDataStream(io.BytesIO(bytes(body))))
-                self.channels[ch.id] = ch
-            elif op == _OP_SCHEMA:
-                sc = Schema.read(ReadDataStream(io.BytesIO(bytes(body))))
-                self.schemas[sc.id] = sc
+    def _inner(self, data: bytes, offset: int) -> Iterator[RecordedMessage]:
+        buf = np.frombuffer(data, dtype=np.uint8)
+        others, msgs, times, complete = _scan_chunk(buf, self._mask)
+        if others.shape[0]:
+            # Schemas and channels inside the chunk (other writers put them there): define
+            # them all, then pick the messages again.
+            for op, p, length in others.tolist():
+                body = data[p + 9 : p + 9 + length]
+                if op == _OP_CHANNEL:
+                    ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+                    self.channels[ch.id] = ch
+                elif op == _OP_SCHEMA:
+                    sch = Schema.read(ReadDataStream(io.BytesIO(body)))
+                    self.schemas[sch.id] = sch
+            self._refresh()
+            others, msgs, times, complete = _scan_chunk(buf, self._mask)
+        info = self._info
+        make = _make_tuple
+        cls = RecordedMessage
+        for (p, length, cid, seq), (log_t, pub_t) in zip(
+            msgs.tolist(), times.tolist(), strict=True
+        ):
+            topic, encoding, schema_name = info[cid]
+            yield make(
+                cls,
+                (
+                    topic,
+                    cid,
+                    encoding,
+                    schema_name,
+                    log_t,
+                    pub_t,
+                    seq,
+                    data[p + 31 : p + 9 + length],
+                ),
+            )
+        if not complete:
+            self.bad_chunks += 1
+            self._error(f"chunk at byte {offset}: record runs past the chunk end")
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[RecordedMessage]:
         """Every readable message in file order (``topics`` filters; ``None`` = all).
@@ -190,6 +309,8 @@ class McapFile:
         Raises ``SourceError`` if the file cannot be opened or is not MCAP at all.
         """
         wanted = set(topics) if topics is not None else None
+        self._wanted = wanted
+        self._refresh()
         try:
             f: BinaryIO = open(self.path, "rb")  # noqa: SIM115 - closed in finally below
         except OSError as exc:
@@ -237,20 +358,23 @@ class McapFile:
             self.chunks += 1
             if wanted is not None and not wanted:
                 return  # metadata only: no need to decompress
-            chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-            data = self._chunk_records(chunk, offset)
+            data = self._chunk_records(body, offset)
             if data is not None:
-                yield from self._inner(data, wanted, offset)
+                yield from self._inner(data, offset)
         elif op == _OP_MESSAGE:
-            m = self._message(memoryview(body), wanted)
+            m = self._message(body)
             if m is not None:
                 yield m
         elif op == _OP_CHANNEL:
             ch = Channel.read(ReadDataStream(io.BytesIO(body)))
-            self.channels.setdefault(ch.id, ch)
+            if ch.id not in self.channels:
+                self.channels[ch.id] = ch
+                self._refresh()
         elif op == _OP_SCHEMA:
-            sc = Schema.read(ReadDataStream(io.BytesIO(body)))
-            self.schemas.setdefault(sc.id, sc)
+            sch = Schema.read(ReadDataStream(io.BytesIO(body)))
+            if sch.id not in self.schemas:
+                self.schemas[sch.id] = sch
+                self._refresh()
         elif op == _OP_METADATA:
             md = Metadata.read(ReadDataStream(io.BytesIO(body)))
             self.metadata[md.name] = dict(md.metadata)

@@ -187,23 +187,39 @@ def encode_can(frame: RawCanFrame) -> bytes:
     return _CAN_HEAD.pack(frame.arbitration_id, flags, len(frame.data)) + frame.data
 
 
+_FLAG_KWARGS: Final = tuple(
+    {
+        name: True
+        for name, bit in (
+            ("is_fd", FLAG_FD),
+            ("is_extended_id", FLAG_EXTENDED),
+            ("is_error_frame", FLAG_ERROR),
+            ("is_remote_frame", FLAG_REMOTE),
+            ("bitrate_switch", FLAG_BRS),
+        )
+        if flags & bit
+    }
+    for flags in range(32)
+)
+"""The ``RawCanFrame`` flag arguments of each ``/uwb/can`` flags value (bits 0-4)."""
+
+
 def decode_can(data: bytes, host_time_ns: int) -> RawCanFrame:
     """Inverse of :func:`encode_can`; raises ``DecodeError`` on a malformed record."""
-    if len(data) < _CAN_HEAD.size:
+    if len(data) < 9:
         raise DecodeError(f"/uwb/can record of {len(data)} bytes, expected at least 9")
     arb, flags, n = _CAN_HEAD.unpack_from(data)
-    if len(data) != _CAN_HEAD.size + n:
+    if len(data) != 9 + n:
         raise DecodeError(f"/uwb/can record says {n} data bytes but carries {len(data) - 9}")
+    payload = data[9:]
+    if type(payload) is not bytes:
+        payload = bytes(payload)
     try:
         return RawCanFrame(
             arbitration_id=arb,
-            data=bytes(data[_CAN_HEAD.size :]),
+            data=payload,
             host_time_ns=host_time_ns,
-            is_fd=bool(flags & FLAG_FD),
-            is_extended_id=bool(flags & FLAG_EXTENDED),
-            is_error_frame=bool(flags & FLAG_ERROR),
-            is_remote_frame=bool(flags & FLAG_REMOTE),
-            bitrate_switch=bool(flags & FLAG_BRS),
+            **_FLAG_KWARGS[flags & 0x1F],
         )
     except ValueError as exc:
         raise DecodeError(f"/uwb/can record: {exc}") from exc
