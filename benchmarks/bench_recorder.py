@@ -20,6 +20,7 @@ Figures vary with the machine and its load (2 shared cores here): quote medians 
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import os
 import select
@@ -40,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 from tests.recording import fakes  # noqa: E402
 from uwb_companion.config import RecordingConfig  # noqa: E402
 from uwb_companion.io import schemas as sc  # noqa: E402
-from uwb_companion.io.mcap_source import McapFile, recover_part  # noqa: E402
+from uwb_companion.io.mcap_source import McapFile, read_can_frames, recover_part  # noqa: E402
 from uwb_companion.io.recorder import Recorder, open_recording  # noqa: E402
 
 TARGET_MSGS_S = 30_000
@@ -304,8 +305,11 @@ def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int
         return got, due, ratio
 
 
-def _pipeline_steps(seconds: float, rate_hz: float = 100.0, neighbours: int = 20) -> list[Any]:
-    """Real ``StepOutputs`` (Pipeline fed by the simulator, 2 ms steps), with their ``now_ns``."""
+def _pipeline_steps(
+    seconds: float, rate_hz: float = 100.0, neighbours: int = 20, step_ns: int = 2_000_000
+) -> list[Any]:
+    """Real ``StepOutputs`` (Pipeline fed by the simulator, ``step_ns`` steps), with their
+    ``now_ns``."""
     from tests.recording.simrun import sim_config
     from uwb_companion.pipeline import Pipeline
     from uwb_companion.sim.board import SimBoard
@@ -318,7 +322,7 @@ def _pipeline_steps(seconds: float, rate_hz: float = 100.0, neighbours: int = 20
     out: list[Any] = []
     t = 0
     while t < seconds * 1e9:
-        t += 2_000_000
+        t += step_ns
         frames = board.frames(swarm.advance(t), t)
         out.append((pipe.step(frames, t + 100_000), t + 100_000))
     return out
@@ -338,15 +342,12 @@ def _write_reference(f: Any, s: Any, now_ns: int) -> None:
         f.add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_track(trk), now_ns)
 
 
-def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
-    """CPU microseconds per recorded UWB packet: writer (encode, chunk, compress, on this
-    thread's CPU clock) and caller (``record_step`` + ``record_mavlink``), on real pipeline
-    outputs (20 neighbours, 2,000 packets/s, 2 ms steps) plus one ``/mavlink/tx`` per packet."""
-    steps = _pipeline_steps(seconds)
+def _per_packet(steps: list[Any], rounds: int, label: str) -> None:
     packets = sum(len(s.arrival_sets) for s, _ in steps)
+    frames = sum(len(s.frames) for s, _ in steps)
     mav = bytes(range(40))
 
-    def writer(d: Path, reference: bool, compression: str) -> float:
+    def writer(d: Path, *, reference: bool, compression: str, mavlink: bool) -> float:
         f = open_recording(Path(d) / "pp.mcap", {}, _cfg(Path(d), compression=compression))
         t0 = time.thread_time()
         for s, now in steps:
@@ -354,36 +355,71 @@ def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
                 _write_reference(f, s, now)
             else:
                 f.write_step(s, now)
-            for _ in s.solved_sets:
-                f.write_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
+            if mavlink:
+                for _ in s.solved_sets:
+                    f.write_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
         f.flush(fsync=False)
         dt = time.thread_time() - t0
         f.finish(fsync=False)
         return dt / packets * 1e6
 
-    with tempfile.TemporaryDirectory() as d:
-        res: dict[str, list[float]] = {"batched": [], "reference": [], "none": [], "caller": []}
-        for _ in range(rounds):
-            res["batched"].append(writer(Path(d), False, "zstd"))
-            res["reference"].append(writer(Path(d), True, "zstd"))
-            res["none"].append(writer(Path(d), False, "none"))
-            rec = Recorder(_cfg(Path(d), fsync=False), {}, switch_interval_s=None)
-            rec.start()
-            t0 = time.thread_time()
-            for s, now in steps:
-                rec.record_step(s, now)
+    def caller(d: Path, *, mavlink: bool) -> float:
+        rec = Recorder(_cfg(Path(d), fsync=False), {}, switch_interval_s=None)
+        rec.start()
+        t0 = time.thread_time()
+        for s, now in steps:
+            rec.record_step(s, now)
+            if mavlink:
                 for _ in s.solved_sets:
                     rec.record_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
-            res["caller"].append((time.thread_time() - t0) / packets * 1e6)
-            rec.close()
+        dt = time.thread_time() - t0
+        rec.close()
+        return dt / packets * 1e6
+
+    def reader(d: Path) -> float:
+        t0 = time.thread_time()
+        n = sum(1 for _ in read_can_frames(Path(d) / "pp.mcap"))
+        assert n == frames, (n, frames)
+        return (time.thread_time() - t0) / frames * 1e6
+
+    res: dict[str, list[float]] = collections.defaultdict(list)
+    with tempfile.TemporaryDirectory() as d:
+        for _ in range(rounds):
+            p = Path(d)
+            res["steps"].append(writer(p, reference=False, compression="zstd", mavlink=False))
+            res["read"].append(reader(p))
+            res["steps_caller"].append(caller(p, mavlink=False))
+            res["mav"].append(writer(p, reference=False, compression="zstd", mavlink=True))
+            res["mav_caller"].append(caller(p, mavlink=True))
+            res["none"].append(writer(p, reference=False, compression="none", mavlink=False))
+            res["reference"].append(writer(p, reference=True, compression="zstd", mavlink=False))
     m = {k: statistics.median(v) for k, v in res.items()}
-    total = m["batched"] + m["caller"]
+    steps_total = m["steps"] + m["steps_caller"]
+    mav_total = m["mav"] + m["mav_caller"]
+    print(f"per packet, {label} ({packets:,} packets in {len(steps):,} steps, median of {rounds}):")
     print(
-        f"per packet (median of {rounds}, {packets:,} packets, 5 messages each): writer"
-        f" {m['batched']:.1f} us CPU (zstd; {m['none']:.1f} uncompressed; per-message reference"
-        f" path {m['reference']:.1f}), caller {m['caller']:.2f} us;"
-        f" total {total:.1f} us = {total * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
+        f"  step channels (/uwb/can, arrivals, solutions, tracks): writer {m['steps']:.1f} us"
+        f" CPU (zstd; {m['none']:.1f} uncompressed; per-message reference path"
+        f" {m['reference']:.1f}), caller {m['steps_caller']:.2f} us; total {steps_total:.1f} us"
+        f" = {steps_total * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
     )
+    print(
+        f"  plus one /mavlink/tx per packet: writer {m['mav']:.1f} us, caller"
+        f" {m['mav_caller']:.2f} us; total {mav_total:.1f} us"
+        f" = {mav_total * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
+    )
+    print(f"  reading /uwb/can back (read_can_frames): {m['read']:.2f} us CPU per frame")
+
+
+def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
+    """CPU microseconds per recorded UWB packet: writer (encode, chunk, compress, on this
+    thread's CPU clock) and caller (``record_step``, ``record_mavlink``), on real pipeline
+    outputs of 20 neighbours: 2,000 packets/s in 2 ms steps (~4 packets a step), and the
+    daemon's case at 5,500 packets/s, ~4 ms steps (~22 packets a step); and the CPU per frame
+    of reading ``/uwb/can`` back."""
+    _per_packet(_pipeline_steps(seconds), rounds, "2,000 packets/s, 2 ms steps")
+    daemon = _pipeline_steps(seconds, rate_hz=275.0, step_ns=4_000_000)
+    _per_packet(daemon, rounds, "5,500 packets/s, 4 ms steps (the daemon's)")
 
 
 def main() -> None:
