@@ -168,8 +168,9 @@ class Tracker:
         self._ALTN = np.full(n, math.nan)
         self._slot: dict[int, int] = {}
         self._free = list(range(n - 1, -1, -1))
-        self._cache: list[tuple[int, int, int, Track] | None] = [None] * n
-        """Per slot: (now_ns, version, own-state version, the Track ``tracks(now_ns)`` gave)."""
+        self._last: tuple[int, int, IntArray, list[int], list[Track]] | None = None
+        """The previous ``tracks`` call: now_ns, own-state version, live slots, their state
+        versions, the Tracks it returned."""
         self._sorted: IntArray | None = None
         """Slots of the live tracks in emitter-id order (None: to recompute)."""
 
@@ -304,17 +305,18 @@ class Tracker:
                 self._counts[_C_DROPPED] += 1
             slots = self._live()
         versions = IS[slots, kn.I_VERSION].tolist()
-        cache = self._cache
-        own_v = self._own_version
-        out: list[Track | None] = []
-        todo: list[int] = []
-        for i, s in enumerate(slots.tolist()):
-            c = cache[s]
-            if c is not None and c[0] == now_ns and c[1] == versions[i] and c[2] == own_v:
-                out.append(c[3])
-            else:
-                out.append(None)
-                todo.append(i)
+        last = self._last
+        if (
+            last is not None
+            and last[0] == now_ns
+            and last[1] == self._own_version
+            and last[2] is slots
+        ):
+            out = list(last[4])
+            todo = [i for i, (v, w) in enumerate(zip(versions, last[3], strict=True)) if v != w]
+        else:
+            out = []
+            todo = list(range(slots.shape[0]))
         if todo:
             ts = slots[todo] if len(todo) < slots.shape[0] else slots
             t_out = np.maximum(IS[ts, kn.I_T], now_ns)
@@ -336,10 +338,13 @@ class Tracker:
                 self._ci,
             )
             fresh = self._tracks_of(res)
-            for i, s, trk in zip(todo, ts.tolist(), fresh, strict=True):
-                cache[s] = (now_ns, versions[i], own_v, trk)
-                out[i] = trk
-        return [t for t in out if t is not None]
+            if out:
+                for i, trk in zip(todo, fresh, strict=True):
+                    out[i] = trk
+            else:
+                out = fresh
+        self._last = (now_ns, self._own_version, slots, versions, out)
+        return list(out)
 
     # -- internals ------------------------------------------------------------------------
 
@@ -382,14 +387,12 @@ class Tracker:
         self._IS[s] = 0
         self._IS[s, kn.I_EID] = eid
         self._ALTN[s] = self._neighbour_alt.get(eid, math.nan)
-        self._cache[s] = None
         self._slot[eid] = s
         self._sorted = None
 
     def _release(self, eid: int) -> None:
         s = self._slot.pop(eid)
         self._IS[s, kn.I_ALIVE] = 0
-        self._cache[s] = None
         self._free.append(s)
         self._sorted = None
 
@@ -404,7 +407,6 @@ class Tracker:
         self._X, self._P, self._LW = more(self._X), more(self._P), more(self._LW)
         self._IS, self._OS = more(self._IS), more(self._OS)
         self._ALTN = more(self._ALTN, math.nan)
-        self._cache += [None] * n
         self._free += list(range(2 * n - 1, n - 1, -1))
 
     def _own(self, t_ns: int) -> Float64Array:
