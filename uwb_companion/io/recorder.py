@@ -728,6 +728,26 @@ class RecordingFile:
         self.messages += len(r)
         return len(r)
 
+    def write_mavlinks(self, packets: Sequence[tuple[str, bytes, str, int]]) -> int:
+        """MAVLink packets ``(direction, data, name, host_time_ns)``, in order: one writer call
+        (all or nothing: an exception writes none)."""
+        rx, tx = self._mav_cids
+        seq = self.sequence
+        n_rx, n_tx = seq[rx], seq[tx]
+        record = sc.mavlink_record
+        records = []
+        for direction, data, name, t in packets:
+            if direction == "rx":
+                records.append(record(name, data, rx, n_rx, t, t))
+                n_rx += 1
+            else:
+                records.append(record(name, data, tx, n_tx, t, t))
+                n_tx += 1
+        seq[rx], seq[tx] = n_rx, n_tx
+        self.writer.add_records(records)
+        self.messages += len(records)
+        return len(records)
+
     def write_mavlink(self, direction: str, data: bytes, name: str, host_time_ns: int) -> int:
         """One MAVLink packet (``rx`` or ``tx``)."""
         cid = self._mav_cids[0] if direction == "rx" else self._mav_cids[1]
@@ -1082,13 +1102,29 @@ class Recorder:
                 item = q.popleft()
             except IndexError:
                 break
-            n = self._write_item(f, item)
+            if item[0] == "mav":
+                # consecutive MAVLink packets: one writer call
+                run = [item]
+                while q and q[0][0] == "mav" and len(run) < _BATCH_ITEMS:
+                    run.append(q.popleft())
+                self._write_mavlink_items(f, run)
+                n = len(run)
+            else:
+                n = self._write_item(f, item)
             self._dequeued += n
             if clock() >= slice_end:
                 # Encoding is pure Python and holds the GIL: hand it to the control thread
                 # every ~300 us. sleep(0) is not enough (this thread would take it back first).
                 time.sleep(_YIELD_S)
                 slice_end = clock() + _SLICE_S
+
+    def _write_mavlink_items(self, f: RecordingFile, items: Sequence[tuple[Any, ...]]) -> None:
+        """Queued ``("mav", 1, direction, data, name, host_time_ns)`` items, in order."""
+        try:
+            f.write_mavlinks([it[2:] for it in items])
+        except _ENCODE_ERRORS:
+            for it in items:  # find the bad one(s); write the rest
+                self._write_item(f, it)
 
     def _write_item(self, f: RecordingFile, item: tuple[Any, ...]) -> int:
         """Encode and write one queued item ``(kind, size in messages, *args)``; returns its

@@ -401,24 +401,28 @@ def can_records(
     return out
 
 
+_MAVLINK_NAMES: dict[str, tuple[bytes, int]] = {}
+# A cache of each message name's encoded prefix (u32 length + UTF-8) and its record length
+# before the packet: filled once per name (a few dozen). Not state: the same for every caller.
+
+
 def mavlink_record(
     name: str, data: bytes, channel_id: int, sequence: int, log_time_ns: int, publish_time_ns: int
 ) -> bytes:
     """One ``/mavlink/rx|tx`` MCAP Message record (payload: :func:`encode_mavlink`)."""
-    raw = name.encode("utf-8")
+    known = _MAVLINK_NAMES.get(name)
+    if known is None:
+        raw = name.encode("utf-8")
+        known = _MAVLINK_NAMES[name] = (_U32.pack(len(raw)) + raw, _MSG_BODY + 8 + len(raw))
+    prefix, length = known
+    n = len(data)
     return b"".join(
         (
             MESSAGE_HEAD.pack(
-                _OP_MESSAGE,
-                _MSG_BODY + 8 + len(raw) + len(data),
-                channel_id,
-                sequence,
-                log_time_ns,
-                publish_time_ns,
+                _OP_MESSAGE, length + n, channel_id, sequence, log_time_ns, publish_time_ns
             ),
-            _U32.pack(len(raw)),
-            raw,
-            _U32.pack(len(data)),
+            prefix,
+            _U32.pack(n),
             data,
         )
     )
@@ -499,6 +503,7 @@ def arrival_records(
     :func:`encode_arrival`. ``publish_time_ns``: one for all, or one per set."""
     out: list[bytes] = []
     cache = _ARRIVAL_STRUCTS
+    full = _arrival_structs(8, 8)[0]  # the FD board's: every power carried
     for a, pub in zip(sets, _publish_times(publish_time_ns), strict=False):
         rx = a.rx_power_dbm
         fp = a.fp_power_dbm
@@ -514,8 +519,10 @@ def arrival_records(
             present |= 2
         nrx = len(rx)
         nfp = len(fp)
-        rec = cache.get((nrx, nfp)) or _arrival_structs(nrx, nfp)
-        rec_struct = rec[0]
+        if nrx == 8 and nfp == 8:
+            rec_struct = full
+        else:
+            rec_struct = (cache.get((nrx, nfp)) or _arrival_structs(nrx, nfp))[0]
         t = a.host_time_ns
         out.append(
             rec_struct.pack(
