@@ -6,7 +6,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Literal
 
 import numpy as np
 import pytest
@@ -393,3 +393,35 @@ def test_batched_messages_write_the_same_file_as_one_call_per_message(compressio
     reader = make_reader(io.BytesIO(outs[1]), validate_crcs=True)
     n = sum(1 for _ in reader.iter_messages(log_time_order=False))
     assert n == sum(len(m) for _, m in batches) > 0
+
+
+def test_mavlink_packets_keep_their_order_with_the_can_frames(tmp_path: Path) -> None:
+    """Runs of queued MAVLink packets are written with one call; file order of /uwb/can and
+    /mavlink/* (what replay relies on) is the order of the record calls, and each channel's
+    sequence counts up from 0."""
+    rec = Recorder(_cfg(tmp_path), {})
+    rng = np.random.default_rng(3)
+    expected: list[tuple[str, int]] = []
+    rec.start()
+    for k in range(30):
+        t = 1_000_000 + k * 1000
+        s = fakes.step(k, t, rng, packets=2)
+        rec.record_step(s, t + 5)
+        expected += [(sc.TOPIC_CAN, fr.host_time_ns) for fr in s.frames]
+        for j in range(k % 4):
+            direction: Literal["rx", "tx"] = "rx" if j % 2 else "tx"
+            rec.record_mavlink(direction, bytes([k, j]), f"MSG{j}", t + 10 + j)
+            topic = sc.TOPIC_MAVLINK_RX if direction == "rx" else sc.TOPIC_MAVLINK_TX
+            expected.append((topic, t + 10 + j))
+    rec.close()
+    assert rec.path is not None
+    topics = [sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_MAVLINK_TX]
+    got = list(McapFile(rec.path).messages(topics))
+    assert [(m.topic, m.log_time_ns) for m in got] == expected
+    for topic in topics:
+        assert [m.sequence for m in got if m.topic == topic] == list(
+            range(sum(1 for t, _ in expected if t == topic))
+        )
+    tx = [m.decode() for m in got if m.topic == sc.TOPIC_MAVLINK_TX]
+    assert tx[0] == {"host_time_ns": 1_001_010, "name": "MSG0", "length": 2, "data": "0100"}
+    assert rec.counters()["written"] == rec.counters()["enqueued"]
