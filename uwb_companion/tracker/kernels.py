@@ -268,6 +268,38 @@ def _predict(x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Ar
 
 
 @jit
+def _predict_position(
+    x: Float64Array,
+    P: Float64Array,
+    nc: int,
+    dt: float,
+    cf: Float64Array,
+    xs: Float64Array,
+    ps: Float64Array,
+) -> None:
+    """``_predict`` of the position and its covariance block only (all the outputs read),
+    into ``xs[:, :3]``, ``ps[:, :3, :3]``: the same operations in the same order, so the same
+    values."""
+    q3 = cf[F_ACCEL] ** 2 * dt**3 / 3.0
+    for k in range(nc):
+        for i in range(3):
+            xs[k, i] = x[k, i] + dt * x[k, 3 + i]
+        p = P[k]
+        o = ps[k]
+        for i in range(3):
+            for j in range(3):
+                a = p[i, j] + dt * p[3 + i, j]  # F P, rows
+                a3 = p[i, 3 + j] + dt * p[3 + i, 3 + j]
+                o[i, j] = a + dt * a3  # (F P) Fᵀ, columns
+            o[i, i] += q3
+        for i in range(3):
+            for j in range(i + 1, 3):
+                v = (o[i, j] + o[j, i]) * 0.5
+                o[i, j] = v
+                o[j, i] = v
+
+
+@jit
 def _symmetrise(p: Float64Array, n: int) -> None:
     """``p[:n, :n] = (p + pᵀ) / 2``, in place."""
     for r in range(n):
@@ -1131,9 +1163,7 @@ def outputs(
         nc = IS[s, I_NC]
         x, p = X[s], P[s]
         if t > IS[s, I_T]:
-            xs[:nc] = x[:nc]
-            ps[:nc] = p[:nc]
-            _predict(xs, ps, nc, (t - IS[s, I_T]) * 1e-9, cf)
+            _predict_position(x, p, nc, (t - IS[s, I_T]) * 1e-9, cf, xs, ps)
             x, p = xs, ps
         _own_at(pos_t, pos_v, ci[P_USE_OWN] != 0, t, own)
         r_i, c_i = rel[i], cov[i]
