@@ -20,9 +20,9 @@ packed at the front, in order. A kernel call allocates its outputs and a few scr
 degenerate component is dropped, a degenerate measurement rejected, as ``mixture.update``
 does), and releases the GIL.
 
-Rows are fused one after the other in time order (per track that is the order of the former
-rounds; tracks are independent, so the results and counters are those of one packet per
-call). Counters (``C_*``) are added into an int64 array in place.
+Rows are fused one after the other in time order; tracks are independent, so a call's results
+and counters are those of one packet per call. Counters (``C_*``) are added into an int64
+array in place.
 """
 
 from __future__ import annotations
@@ -140,7 +140,8 @@ def _bracket(times: IntArray, t: int) -> tuple[int, int, float]:
 
 @jit
 def _own_at(pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Float64Array) -> None:
-    """``Tracker._own``: our position at ``t`` (``PositionHistory.position``), else zeros."""
+    """Our position at ``t`` (``PositionHistory.position``); zeros without samples or with
+    ``use_own_motion`` off."""
     if not use_own or pos_t.shape[0] == 0:
         out[0] = out[1] = out[2] = 0.0
         return
@@ -716,7 +717,10 @@ def _moments(
     wv: Float64Array,
     wm: Float64Array,
 ) -> None:
-    """What the outputs need of a mixture (``tracker._estimate``; position block only)."""
+    """What the outputs need of a mixture (position block only): the moment-matched mean and
+    covariance (``mixture.moments``), range and direction, the angular covariance about it in
+    its tangent basis (``mixture.angle_moments``) and its largest std, the range std
+    (``mixture.range_moments``), and the range and range std with equal (prior) weights."""
     w, nr, n, var_k, dk0, dk1 = wv[0], wv[1], wv[2], wv[3], wv[4], wv[5]
     mean, hh = wv[6], wv[8]
     mean[:] = 0.0
@@ -810,7 +814,11 @@ def _evidence(
     timeout_ns: int,
     wm: Float64Array,
 ) -> float:
-    """``Tracker._evidence``: the relative range std the measured sources alone can give."""
+    """The relative range std (σ_r / r) the measured sources alone can give; inf if none.
+
+    A valid solver range within the timeout: 0; an altitude fix within it:
+    ``σ_alt / (r |sin el|)``; the parallax of our positions at the fused packets across the line
+    of sight: ``r σ_θ / σ_baseline`` (docs/tracker.md, "While the range is unobservable")."""
     recent = t - timeout_ns
     if IS[s, I_LP] >= recent:
         return 0.0
@@ -859,7 +867,8 @@ def _maybe_prune(
     wv: Float64Array,
     wm: Float64Array,
 ) -> None:
-    """``Tracker._prune_many`` of one track: prune once a measured source tells the range."""
+    """Drop negligible components (``mixture.prune``), but only once a measured source tells
+    the range (evidence < 1): before that the weights moved on the motion model alone."""
     nc = IS[s, I_NC]
     if nc < 2:
         return
@@ -910,7 +919,8 @@ def _fuse_altitude(
     wb: BoolArray,
     wm: Float64Array,
 ) -> bool:
-    """Equation 5 (``Tracker._fuse_altitude``); whether an altitude was fused."""
+    """Equation 5: our altitude minus the neighbour's known one is its relative down (when
+    both are known); whether an altitude was fused (counted either way)."""
     alt_n = ALTN[s]
     if math.isnan(alt_n) or math.isnan(alt_own):
         return False
@@ -967,7 +977,10 @@ def _fuse(
     counts: IntArray,
     changed: BoolArray,  # (cap,) out
 ) -> None:
-    """Fuse the rows one after the other (``Tracker._round`` and ``_after``, per row)."""
+    """Fuse the rows one after the other: a silent track is dropped, a new one created from
+    the row; else predicted and updated with the bearing or the position (gated; after
+    ``reinit_after_gated`` gated rows in a row, restarted from the row), then pruned, then the
+    altitude fused and pruned again. Marks the changed slots."""
     kmax = X.shape[1]
     xn = np.empty((kmax, STATE_DIM))
     Pn = np.empty((kmax, STATE_DIM, STATE_DIM))
@@ -1130,7 +1143,9 @@ def outputs(
     cf: Float64Array,
     ci: IntArray,
 ) -> Outputs:
-    """The ``Track`` values of ``slots`` at ``t_out`` (``Tracker._to_tracks``).
+    """The ``Track`` values of ``slots`` at ``t_out``: while the range evidence is ≥ 1 the
+    range, its std and the range part of the covariance come from the prior weights
+    (docs/tracker.md, "While the range is unobservable").
 
     Returns position body (m, 3), covariance body (m, 3, 3), position NED (m, 3), covariance
     NED (m, 3, 3), scalars (m, 3: range, range std, angle std) and flags (m, 2: range valid,
@@ -1333,7 +1348,9 @@ def update_iso(
     counts: IntArray,
 ) -> Outputs:
     """One ``update`` call with isotropic direction noise: the rows checked, sorted by time,
-    put in local NED (``Tracker._prepare``), fused, and the outputs of the changed tracks."""
+    put in local NED (direction, tangent basis, angular covariance; a valid range's position
+    and covariance when usable, else counted as too short / too long), fused, and the outputs
+    of the changed tracks."""
     n = t_all.shape[0]
     order = np.argsort(t_all, kind="mergesort")
     slot = np.empty(n, dtype=np.int64)
@@ -1376,7 +1393,7 @@ def update_iso(
             u[m, r] = Rb[r, 0] * ux + Rb[r, 1] * uy + Rb[r, 2] * uz
             for a in range(2):
                 e[m, r, a] = Rb[r, 0] * eb[0, a] + Rb[r, 1] * eb[1, a] + Rb[r, 2] * eb[2, a]
-        if rv[i] and _bounded(cov[i], _MAX_VAR_M2):  # Tracker._position_part
+        if rv[i] and _bounded(cov[i], _MAX_VAR_M2):  # as Tracker._position_part
             p = pos[i]
             for a in range(3):
                 for b in range(3):
