@@ -270,3 +270,25 @@ def test_a_bad_row_is_skipped_and_counted_not_the_step(tmp_path: Path) -> None:
     assert f.messages == 3 + 2 + 3 + 1
     seqs = [m.sequence for m in McapFile(tmp_path / "x.mcap").messages([sc.TOPIC_ARRIVALS])]
     assert seqs == [0, 1]
+
+
+def test_the_scene_of_many_tracks_is_the_scene_of_each_track() -> None:
+    """The ellipsoids of all tracks are computed at once: the same entities as one by one."""
+    rng = np.random.default_rng(4)
+    tracks = []
+    for i in range(12):
+        a = rng.normal(size=(3, 3))
+        cov = a @ a.T + 0.01 * np.eye(3)
+        tracks.append(
+            dataclasses.replace(
+                fakes.track(i, 7), position_body_m=rng.normal(size=3) * 5, covariance_body_m2=cov
+            )
+        )
+    tracks.append(
+        dataclasses.replace(fakes.track(99, 7), covariance_body_m2=np.full((3, 3), np.nan))
+    )
+    rx = np.eye(3)
+    whole = sc.scene_update(tracks, rx, 7)["entities"]
+    single = [e for t in tracks for e in sc.scene_update([t], rx, 7)["entities"][1:]]
+    assert whole[1:] == single
+    assert len(single) == 12

@@ -46,7 +46,14 @@ import numpy as np
 import orjson
 
 from uwb_companion.errors import DecodeError
-from uwb_companion.model import ArrivalSet, Float64Array, RawCanFrame, Solutions, Track
+from uwb_companion.model import (
+    ArrivalSet,
+    BoolArray,
+    Float64Array,
+    RawCanFrame,
+    Solutions,
+    Track,
+)
 
 __all__ = [
     "ALL_TOPICS",
@@ -947,25 +954,25 @@ def _stamp(t_ns: int) -> dict[str, int]:
     return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
 
 
-def _rotation_to_quaternion(R: Float64Array) -> dict[str, float]:
-    """Proper rotation matrix (3, 3) -> ``{"x","y","z","w"}`` (Shepperd's method)."""
-    tr = float(R[0, 0] + R[1, 1] + R[2, 2])
+def _rotation_to_quaternion(R: Sequence[Sequence[float]]) -> dict[str, float]:
+    """Proper rotation matrix (3 rows of 3) -> ``{"x","y","z","w"}`` (Shepperd's method)."""
+    tr = float(R[0][0] + R[1][1] + R[2][2])
     if tr > 0:
         s = math.sqrt(tr + 1.0) * 2.0
-        w, x = 0.25 * s, (R[2, 1] - R[1, 2]) / s
-        y, z = (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
-        w, x = (R[2, 1] - R[1, 2]) / s, 0.25 * s
-        y, z = (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
-        w, x = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s
-        y, z = 0.25 * s, (R[1, 2] + R[2, 1]) / s
+        w, x = 0.25 * s, (R[2][1] - R[1][2]) / s
+        y, z = (R[0][2] - R[2][0]) / s, (R[1][0] - R[0][1]) / s
+    elif R[0][0] > R[1][1] and R[0][0] > R[2][2]:
+        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2.0
+        w, x = (R[2][1] - R[1][2]) / s, 0.25 * s
+        y, z = (R[0][1] + R[1][0]) / s, (R[0][2] + R[2][0]) / s
+    elif R[1][1] > R[2][2]:
+        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2.0
+        w, x = (R[0][2] - R[2][0]) / s, (R[0][1] + R[1][0]) / s
+        y, z = 0.25 * s, (R[1][2] + R[2][1]) / s
     else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
-        w, x = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s
-        y, z = (R[1, 2] + R[2, 1]) / s, 0.25 * s
+        s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2.0
+        w, x = (R[1][0] - R[0][1]) / s, (R[0][2] + R[2][0]) / s
+        y, z = (R[1][2] + R[2][1]) / s, 0.25 * s
     return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
 
 
@@ -995,6 +1002,54 @@ def _entity(t_ns: int, entity_id: str) -> dict[str, Any]:
 _IDENTITY_Q: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
+def _neighbour(
+    t: Track, now_ns: int, pos: Any, size: Any, orientation: dict[str, float]
+) -> dict[str, Any]:
+    """The ``neighbour/<id>`` entity: its ellipsoid (``size``: full axes, ``orientation``: of
+    the eigenvectors), a line from our origin, a label."""
+    e = _entity(now_ns, f"neighbour/{t.emitter_id}")
+    colour = (
+        {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
+        if t.coasting
+        else {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
+    )
+    e["spheres"].append(
+        {
+            "pose": {"position": _vec(pos), "orientation": orientation},
+            "size": _vec(size),
+            "color": colour,
+        }
+    )
+    e["lines"].append(
+        {
+            "type": 0,
+            "pose": {"position": _vec((0.0, 0.0, 0.0)), "orientation": _IDENTITY_Q},
+            "thickness": 0.01,
+            "scale_invariant": False,
+            "points": [_vec((0.0, 0.0, 0.0)), _vec(pos)],
+            "color": {"r": colour["r"], "g": colour["g"], "b": colour["b"], "a": 0.8},
+            "colors": [],
+            "indices": [],
+        }
+    )
+    rng = "" if t.range_valid else " (range unobservable)"
+    e["texts"].append(
+        {
+            "pose": {"position": _vec(pos), "orientation": _IDENTITY_Q},
+            "billboard": True,
+            "font_size": 14.0,
+            "scale_invariant": True,
+            "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+            "text": f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
+        }
+    )
+    e["metadata"] = [
+        {"key": "emitter_id", "value": str(t.emitter_id)},
+        {"key": "coasting", "value": str(bool(t.coasting)).lower()},
+    ]
+    return e
+
+
 def scene_update(
     tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int, *, max_size_m: float = 100.0
 ) -> dict[str, Any]:
@@ -1021,57 +1076,46 @@ def scene_update(
             }
         )
     entities = [rx]
-    for t in tracks:
-        pos = np.asarray(t.position_body_m, dtype=np.float64)
-        cov = np.asarray(t.covariance_body_m2, dtype=np.float64)
-        if not (np.isfinite(pos).all() and np.isfinite(cov).all()):
-            continue
-        e = _entity(now_ns, f"neighbour/{t.emitter_id}")
-        sym = 0.5 * (cov + cov.T)
-        evals, evecs = np.linalg.eigh(sym)
-        if np.linalg.det(evecs) < 0:
-            evecs[:, 2] = -evecs[:, 2]
-        size = np.minimum(2.0 * np.sqrt(np.maximum(evals, 0.0)), max_size_m)
-        colour = (
-            {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
-            if t.coasting
-            else {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
+    if not tracks:
+        pass
+    elif all(
+        np.shape(t.position_body_m) == (3,) and np.shape(t.covariance_body_m2) == (3, 3)
+        for t in tracks
+    ):
+        # every ellipsoid at once: one eigh over the stack (LAPACK per matrix, as one by one)
+        pos_all = np.array([t.position_body_m for t in tracks], dtype=np.float64)
+        cov_all = np.array([t.covariance_body_m2 for t in tracks], dtype=np.float64)
+        keep: BoolArray = np.asarray(
+            np.isfinite(pos_all).all(axis=1) & np.isfinite(cov_all).all(axis=(1, 2))
         )
-        e["spheres"].append(
-            {
-                "pose": {"position": _vec(pos), "orientation": _rotation_to_quaternion(evecs)},
-                "size": _vec(size),
-                "color": colour,
-            }
-        )
-        e["lines"].append(
-            {
-                "type": 0,
-                "pose": {"position": _vec((0.0, 0.0, 0.0)), "orientation": _IDENTITY_Q},
-                "thickness": 0.01,
-                "scale_invariant": False,
-                "points": [_vec((0.0, 0.0, 0.0)), _vec(pos)],
-                "color": {"r": colour["r"], "g": colour["g"], "b": colour["b"], "a": 0.8},
-                "colors": [],
-                "indices": [],
-            }
-        )
-        rng = "" if t.range_valid else " (range unobservable)"
-        e["texts"].append(
-            {
-                "pose": {"position": _vec(pos), "orientation": _IDENTITY_Q},
-                "billboard": True,
-                "font_size": 14.0,
-                "scale_invariant": True,
-                "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-                "text": f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
-            }
-        )
-        e["metadata"] = [
-            {"key": "emitter_id", "value": str(t.emitter_id)},
-            {"key": "coasting", "value": str(bool(t.coasting)).lower()},
-        ]
-        entities.append(e)
+        sym = 0.5 * (cov_all[keep] + cov_all[keep].transpose(0, 2, 1))
+        sizes: list[list[float]] = []
+        rots: list[list[list[float]]] = []
+        if sym.shape[0]:
+            evals, evecs = np.linalg.eigh(sym)
+            flip = np.linalg.det(evecs) < 0
+            evecs[flip, :, 2] = -evecs[flip, :, 2]
+            sizes = np.minimum(2.0 * np.sqrt(np.maximum(evals, 0.0)), max_size_m).tolist()
+            rots = evecs.tolist()
+        kept_mask: list[bool] = keep.tolist()
+        kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
+        positions: list[list[float]] = pos_all[keep].tolist()
+        for t, p, size, rot in zip(kept, positions, sizes, rots, strict=True):
+            entities.append(_neighbour(t, now_ns, p, size, _rotation_to_quaternion(rot)))
+    else:
+        for t in tracks:
+            pos = np.asarray(t.position_body_m, dtype=np.float64)
+            cov = np.asarray(t.covariance_body_m2, dtype=np.float64)
+            if not (np.isfinite(pos).all() and np.isfinite(cov).all()):
+                continue
+            sym = 0.5 * (cov + cov.T)
+            ev, vecs = np.linalg.eigh(sym)
+            if np.linalg.det(vecs) < 0:
+                vecs[:, 2] = -vecs[:, 2]
+            size_1 = np.minimum(2.0 * np.sqrt(np.maximum(ev, 0.0)), max_size_m)
+            entities.append(
+                _neighbour(t, now_ns, pos, size_1, _rotation_to_quaternion(vecs.tolist()))
+            )
     return {"deletions": [{"timestamp": _stamp(now_ns), "type": 1, "id": ""}], "entities": entities}
 
 
