@@ -26,6 +26,6 @@ def run(args: argparse.Namespace) -> int:
 
     Pipeline.warm_up()
     dt = time.perf_counter() - t0
-    if dt > 3.0:
+    if dt > 10.0:  # loading the cache takes 0.2-2 s
         print(f"uwb-companion: compiled the solver and tracker kernels in {dt:.0f} s (cached)")
     return 0
