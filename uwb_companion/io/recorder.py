@@ -674,16 +674,22 @@ class RecordingFile:
         self, cid: int, solved: Sequence[tuple[Sequence[Any], Any, int]]
     ) -> list[bytes]:
         """The solutions of several steps as one batch (their rows stacked)."""
-        parts = [(sets[: len(sol)], sol, now) for sets, sol, now in solved]
+        parts = []
+        for sets, sol, now in solved:
+            n = min(len(sets), len(sol))
+            if n < len(sol):  # rows without a set: not recorded (solution_records does the same)
+                sol = Solutions(**{k: getattr(sol, k)[:n] for k in _SOLUTION_FIELDS})
+            parts.append((sets if n == len(sets) else sets[:n], sol, now))
         sets = [a for s, _, _ in parts for a in s]
         pubs = [now for s, _, now in parts for _ in s]
         try:
             if len(parts) == 1:
                 sol = parts[0][1]
             else:
+                sols = [p[1] for p in parts]
                 sol = Solutions(
                     **{
-                        name: np.concatenate([getattr(p[1], name)[: len(p[0])] for p in parts])
+                        name: np.concatenate([getattr(x, name) for x in sols])
                         for name in _SOLUTION_FIELDS
                     }
                 )
