@@ -425,3 +425,33 @@ def test_mavlink_packets_keep_their_order_with_the_can_frames(tmp_path: Path) ->
     tx = [m.decode() for m in got if m.topic == sc.TOPIC_MAVLINK_TX]
     assert tx[0] == {"host_time_ns": 1_001_010, "name": "MSG0", "length": 2, "data": "0100"}
     assert rec.counters()["written"] == rec.counters()["enqueued"]
+
+
+def test_derived_topics_keep_their_step_publish_time_across_deferred_batches(
+    tmp_path: Path,
+) -> None:
+    """The derived topics of many steps are written in batches (DEFER_ROWS): every record
+    still carries its own step's publish_time and log time, in order, sequences consecutive."""
+    from uwb_companion.io.recorder import DEFER_ROWS, open_recording
+
+    rng = np.random.default_rng(5)
+    f = open_recording(tmp_path / "x.mcap", {})
+    expected: dict[str, list[tuple[int, int]]] = {
+        sc.TOPIC_ARRIVALS: [],
+        sc.TOPIC_SOLUTIONS: [],
+        sc.TOPIC_TRACKS: [],
+    }
+    for k in range(3 * DEFER_ROWS // 4):
+        t = 1_000_000 + k * 1000
+        now = t + 7
+        s = fakes.step(k, t, rng, packets=1 + k % 3)
+        f.write_step(s, now)
+        expected[sc.TOPIC_ARRIVALS] += [(a.host_time_ns, now) for a in s.arrival_sets]
+        expected[sc.TOPIC_SOLUTIONS] += [(a.host_time_ns, now) for a in s.solved_sets]
+        expected[sc.TOPIC_TRACKS] += [(trk.host_time_ns, now) for trk in s.tracks]
+    f.finish(fsync=False)
+    for topic, times in expected.items():
+        got = list(McapFile(tmp_path / "x.mcap").messages([topic]))
+        assert [(m.log_time_ns, m.publish_time_ns) for m in got] == times, topic
+        assert [m.sequence for m in got] == list(range(len(times)))
+    assert f.messages == sum(len(v) for v in expected.values()) + len(expected[sc.TOPIC_ARRIVALS])
