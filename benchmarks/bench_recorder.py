@@ -1,11 +1,13 @@
 """Recorder and replay benchmarks (issue 5 targets).
 
-    .venv/bin/python benchmarks/bench_recorder.py [--quick]
+    .venv/bin/python benchmarks/bench_recorder.py [--quick] [--only per-packet]
 
 Prints:
-1. record throughput: messages/s the writer thread sustains (daemon-like mix: per UWB packet one
-   CAN frame, one arrival set, one solution, one track; JSON + zstd), unthrottled, and a paced
-   run at the 30,000 msg/s target checking nothing is dropped;
+0. (``--only per-packet``) CPU microseconds per recorded packet on real pipeline outputs,
+   writer and caller, with and without one /mavlink/tx per packet, and per frame read back;
+1. record throughput: messages/s the writer thread sustains (per UWB packet one CAN frame, one
+   arrival set, one solution, a track per step; binary records + zstd), unthrottled, and a
+   paced run at the 30,000 msg/s target checking nothing is dropped;
 2. control-path stall: p50/p99/max of each ``record_step`` call, and the extra time a fixed
    control-loop workload takes (p99) while the recorder writes at the target rate vs idle;
 3. replay: packets/s through the full pipeline (``replay``), and of the replay machinery alone
