@@ -89,7 +89,7 @@ _FILE_GLOB: Final = "*.mcap"
 _WAKE_MESSAGES: Final = 4096  # wake the writer early once this many messages wait
 _IDLE_WAIT_S: Final = 0.05  # writer drains at least this often (group commit)
 _BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock
-_SLICE_S: Final = 300e-6  # the writer holds the GIL at most about this long between yields
+_SLICE_S: Final = 300e-6  # the writer runs at most about this long (its CPU) between yields
 _YIELD_S: Final = 20e-6  # a real sleep (not sleep(0)): a waiting control thread takes the GIL
 
 _MAGIC: Final = b"\x89MCAP0\r\n"
@@ -1099,7 +1099,10 @@ class Recorder:
         if f is None:
             return
         q = self._queue
-        clock = time.perf_counter
+        # The slice is measured in this thread's CPU time: time spent waiting for the GIL (the
+        # control thread running) does not count, or a busy control thread would make this
+        # one sleep after every item (a syscall and two context switches each).
+        clock = time.thread_time
         depth = self._enqueued - self._dequeued
         self._max_queue = max(self._max_queue, depth)
         slice_end = clock() + _SLICE_S
