@@ -408,6 +408,7 @@ def can_records(
     return out
 
 
+_CACHE_LIMIT: Final = 1024  # entries of each encoder cache below (then: computed each time)
 _MAVLINK_NAMES: dict[str, tuple[bytes, int]] = {}
 # A cache of each message name's encoded prefix (u32 length + UTF-8) and its record length
 # before the packet: filled once per name (a few dozen). Not state: the same for every caller.
@@ -420,7 +421,9 @@ def mavlink_record(
     known = _MAVLINK_NAMES.get(name)
     if known is None:
         raw = name.encode("utf-8")
-        known = _MAVLINK_NAMES[name] = (_U32.pack(len(raw)) + raw, _MSG_BODY + 8 + len(raw))
+        known = (_U32.pack(len(raw)) + raw, _MSG_BODY + 8 + len(raw))
+        if len(_MAVLINK_NAMES) < _CACHE_LIMIT:
+            _MAVLINK_NAMES[name] = known
     prefix, length = known
     n = len(data)
     return b"".join(
@@ -463,10 +466,9 @@ def _arrival_structs(nrx: int, nfp: int) -> tuple[struct.Struct, struct.Struct]:
     s = _ARRIVAL_STRUCTS.get((nrx, nfp))
     if s is None:
         body = f"HBqBBBI8QI{nrx}dI{nfp}d"
-        s = _ARRIVAL_STRUCTS[(nrx, nfp)] = (
-            struct.Struct("<BQHIQQ" + body),
-            struct.Struct("<" + body),
-        )
+        s = (struct.Struct("<BQHIQQ" + body), struct.Struct("<" + body))
+        if len(_ARRIVAL_STRUCTS) < _CACHE_LIMIT:
+            _ARRIVAL_STRUCTS[(nrx, nfp)] = s
     return s
 
 
