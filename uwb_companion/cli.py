@@ -34,7 +34,10 @@ _COMMANDS: Final = {
     "calibrate": ("calibrate", "estimate per-receiver delay offsets from recordings"),
     "campaign": ("campaign", "simulation campaign: the paper's figures and ours"),
     "capacity": ("capacity", "swarm capacity (the paper's Table 1) and UWB frame time"),
-    "warm-up": ("warm_up", "compile the solver and tracker kernels once after an install"),
+    "warm-up": (
+        "warm_up",
+        "compile the numba kernels (solver, tracker, MCAP) once after an install",
+    ),
 }
 
 

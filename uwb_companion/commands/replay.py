@@ -40,6 +40,7 @@ from uwb_companion import __version__
 from uwb_companion.config import Config, config_to_dict, load_config, parse_config
 from uwb_companion.errors import ConfigError, DecodeError, SourceError
 from uwb_companion.geometry import euler_to_quaternion
+from uwb_companion.io import mcap_source
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_metadata
 from uwb_companion.io.recorder import RecordingFile, open_recording
@@ -658,6 +659,7 @@ def replay(
     sent (see ``OutputsReplay``)."""
     method = solver or cfg.solver.method
     Pipeline.warm_up()  # compile or load the kernels before the clock starts
+    mcap_source.warm_up()
     pipe = Pipeline(cfg, solver_method=method)
     summary = ReplaySummary(
         inputs=[str(p) for p in inputs], config_source=cfg.source, solver=method

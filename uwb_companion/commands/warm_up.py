@@ -1,4 +1,4 @@
-"""``uwb-companion warm-up``: compile (or load) the solver and tracker kernels.
+"""``uwb-companion warm-up``: compile (or load) the solver, tracker and MCAP kernels.
 
 numba caches the compiled kernels on disk (beside the sources, or in ``NUMBA_CACHE_DIR``); the
 first process after an install or an upgrade compiles them, which takes tens of seconds on a
@@ -22,10 +22,15 @@ def run(args: argparse.Namespace) -> int:
     """Warm the kernels up; says how long it took when it had to compile."""
     del args
     t0 = time.perf_counter()
+    from uwb_companion.io import mcap_source, recorder
     from uwb_companion.pipeline import Pipeline
 
     Pipeline.warm_up()
+    recorder.warm_up()
+    mcap_source.warm_up()
     dt = time.perf_counter() - t0
     if dt > 10.0:  # loading the cache takes 0.2-2 s
-        print(f"uwb-companion: compiled the solver and tracker kernels in {dt:.0f} s (cached)")
+        print(
+            f"uwb-companion: compiled the solver, tracker and MCAP kernels in {dt:.0f} s (cached)"
+        )
     return 0
