@@ -36,7 +36,7 @@ _COMMANDS: Final = {
     "capacity": ("capacity", "swarm capacity (the paper's Table 1) and UWB frame time"),
     "warm-up": (
         "warm_up",
-        "compile the numba kernels (solver, tracker, MCAP) once after an install",
+        "compile the numba kernels once after an install",
     ),
 }
 
