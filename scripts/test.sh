@@ -5,7 +5,7 @@ echo "== ruff" >&2
 ruff check uwb_companion tests benchmarks
 ruff format --check uwb_companion tests benchmarks
 echo "== mypy" >&2
-mypy uwb_companion tests
+mypy uwb_companion tests benchmarks
 echo "== pytest" >&2
 export PYTHONASYNCIODEBUG=1
 # two workers (CI has 2 cores); the SITL tests share one worker so they do not compete
