@@ -46,43 +46,13 @@ V = Any
 # row i = receiver i). ``Any`` again: indexing ``[i]`` gives receiver i in both.
 VL = Any
 
-TINY: Final = 1e-300
-_S2_MIN: Final = 1e-12  # S² floor: the emitter sitting on a receiver
-
-# -- constants of the default method (shared by the reference and the compiled kernel) ---
-MIN_RANGE_M: Final = 0.02
-"""Floor of the range bound during refinement; the bound is the farthest receiver's distance
-from the body origin (the emitter is outside our array), at least this."""
-MAX_ITER: Final = 40
-"""LM iteration cap (most packets stop after 1-3 steps)."""
-MAX_ITER_RESOLVE: Final = 20
-"""LM cap of the re-solves of the outlier test (``n`` of them for a failing packet): bounds
-the cost of a garbage arrival set (15-30 µs compiled)."""
-LM_TOLERANCE: Final = 1e-2
-"""LM stops when a step gains less than this fraction of σ² of cost."""
-# χ²(p = 0.001) by degrees of freedom (n - 4); beyond the table the outlier test is off
-CHI2_999: Final = (
-    0.0,
-    10.828,
-    13.816,
-    16.266,
-    18.467,
-    20.515,
-    22.458,
-    24.322,
-    26.124,
-    27.877,
-    29.588,
-    31.264,
-    32.909,
-    34.528,
-    36.123,
-    37.697,
-    39.252,
-)  # scipy.stats.chi2.ppf(0.999, dof), dof = 0..16 (up to 20 receivers)
-CONSISTENT_SIGMA2: Final = 4.0
-"""Candidates whose χ² is within this of the best are *consistent* (the two-root and
-outlier rules)."""
+# The constants of the default method live in ``_compiled`` (shared by this reference and the
+# compiled kernel): numba bakes globals into its on-disk cache and only notices a change of the
+# file that defines the kernel, so they must be defined there.
+from uwb_companion.solver._compiled import (  # noqa: E402
+    _S2_MIN,
+    TINY,
+)
 
 
 class ScalarOps:

@@ -56,14 +56,16 @@ import numpy as np
 
 from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.solver import _kernel as k
-from uwb_companion.solver._compiled import solve_rows
-from uwb_companion.solver._kernel import (
+from uwb_companion.solver._compiled import (
     CHI2_999,
     CONSISTENT_SIGMA2,
     LM_TOLERANCE,
     MAX_ITER,
     MAX_ITER_RESOLVE,
     MIN_RANGE_M,
+    solve_rows,
+)
+from uwb_companion.solver._kernel import (
     VL,
     ArrayOps,
     Geometry,
