@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Final, TypeVar, cast
+from typing import Final, TypeVar
 
-import numba
 import numpy as np
 
+from uwb_companion._jit import jit_numpy_errors
 from uwb_companion.model import BoolArray, Float64Array, IntArray
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
@@ -82,7 +82,7 @@ F = TypeVar("F", bound=Callable[..., object])
 
 
 def jit(fn: F) -> F:
-    """``uwb_companion._jit.jit`` (njit, on-disk cache, no GIL) with numpy's float errors.
+    """``uwb_companion._jit.jit_numpy_errors`` (njit, on-disk cache, no GIL, numpy's errors).
 
     numba's default error model raises ``ZeroDivisionError`` for ``x / 0.0`` (as Python
     floats do); garbage rows (arrival times so large that their squares overflow) reach such
@@ -90,7 +90,7 @@ def jit(fn: F) -> F:
     (``±inf``, NaN), as the batched numpy reference does, and such a row comes out
     ``ok = False``. Same flags otherwise (no fast-math: the arithmetic stays exact IEEE).
     """
-    return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+    return jit_numpy_errors(fn)
 
 
 # scratch rows of the (_NW, s) work array
