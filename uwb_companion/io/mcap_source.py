@@ -120,7 +120,7 @@ def _scan_chunk(buf: U8Array, wanted: BoolArray) -> tuple[IntArray, IntArray, U6
     complete = True
     while pos + 9 <= n:
         length = np.int64(_le_u64(buf, pos + 1))
-        if length < 0 or pos + 9 + length > n or (buf[pos] == 0x05 and length < 22):
+        if length < 0 or length > n - pos - 9 or (buf[pos] == 0x05 and length < 22):
             complete = False
             break
         if buf[pos] == 0x05:

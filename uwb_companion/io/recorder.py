@@ -150,7 +150,7 @@ def _chunk_index(buf: U8Array) -> tuple[IntArray, IntArray, U64Array, np.uint64,
     top = np.int64(0)
     while pos + 9 <= n:
         length = np.int64(_le_u64(buf, pos + 1))
-        if length < 0 or pos + 9 + length > n:
+        if length < 0 or length > n - pos - 9:  # (no int64 overflow on a huge length)
             break
         if buf[pos] == 0x05 and length >= 22:
             c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
@@ -207,7 +207,8 @@ def _chunk_index(buf: U8Array) -> tuple[IntArray, IntArray, U64Array, np.uint64,
 def warm_up() -> None:
     """Compile (or load from numba's cache) the recorder's kernel on a tiny chunk."""
     rec = _MSG_RECORD.pack(0x05, 22 + 1, 1, 0, 5, 5) + b"x"
-    _chunk_index(np.frombuffer(rec * 2, dtype=np.uint8))
+    # writeable, as flush_chunk passes it (a read-only array would compile a second variant)
+    _chunk_index(np.frombuffer(bytearray(rec * 2), dtype=np.uint8))
 
 
 class _CountingFile:
