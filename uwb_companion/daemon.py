@@ -267,6 +267,11 @@ class Daemon:
         link = self.check()  # the link is built (and validated) before anything starts
         loop = asyncio.get_running_loop()
         t0 = time.perf_counter()
+        if self._install_signals:
+            # Nothing is open yet, so a signal while the kernels compile (the first start after
+            # an install: tens of seconds) is a clean stop at once.
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self._exit_during_start, sig)
         await asyncio.to_thread(Pipeline.warm_up)  # compiled kernels (cached after the first run)
         _logger.debug("kernels ready in %.2f s", time.perf_counter() - t0)
         self._started_ns = time.monotonic_ns()
@@ -333,6 +338,12 @@ class Daemon:
         for t in still:
             _logger.warning("task %s did not stop within the grace period: cancelled", t.get_name())
             t.cancel("shutdown grace period elapsed")
+
+    @staticmethod
+    def _exit_during_start(sig: signal.Signals) -> None:
+        _logger.info("stopping: %s while loading the kernels (nothing was open yet)", sig.name)
+        logging.shutdown()
+        os._exit(0)
 
     def _on_signal(self, sig: signal.Signals) -> None:
         self._signals_seen += 1

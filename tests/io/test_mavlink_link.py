@@ -744,8 +744,8 @@ async def test_tcpin_link_serves_a_client_autopilot() -> None:
 
 async def test_data_aligned_outputs_leave_at_once_and_keep_the_rate() -> None:
     """send_due_outputs (called by the daemon after each step) sends a due scan at once; the
-    timer waits ``output_grace_s`` more, so here (grace 0.4 s) only the data-aligned calls
-    can reach the configured 20 Hz."""
+    timer waits ``output_grace_s`` more (capped at half the shortest period), and the rate
+    stays the configured 20 Hz."""
     port = free_udp_port()
     link = AutopilotLink(
         link_cfg(port), Tracks([make_track(3, (2.0, 1.0, 0.0))]), Events(), output_grace_s=0.4
@@ -768,8 +768,20 @@ async def test_data_aligned_outputs_leave_at_once_and_keep_the_rate() -> None:
             scans = {m.time_boot_ms for m in peer.of("OBSTACLE_DISTANCE_3D")}
     finally:
         peer.close()
-    # OBSTACLE_DISTANCE_3D at 20 Hz, UWB_NEIGHBOUR at 10 Hz: 30 due cycles, never one per call
+    # OBSTACLE_DISTANCE_3D at 20 Hz, UWB_NEIGHBOUR at 10 Hz: 30 due cycles, never one per call;
+    # the timer sends a cycle the calls missed 25 ms late (grace capped at half a period)
     assert 16 <= len(scans) <= 22, (len(scans), sent, calls)
-    assert 24 <= sent <= 33
+    assert 12 <= sent <= 33
     assert calls > 3 * sent
     assert link.counters()["outputs_data_aligned"] == sent
+
+
+def test_output_grace_is_capped_at_half_the_fastest_period() -> None:
+    cfg = link_cfg(free_udp_port())
+    fast = dataclasses.replace(
+        cfg, obstacle_distance_3d=dataclasses.replace(cfg.obstacle_distance_3d, rate_hz=100.0)
+    )
+    link = AutopilotLink(fast, Tracks(), Events(), output_grace_s=0.01)
+    assert link._output_grace_ns == 5_000_000  # 100 Hz: half of 10 ms
+    slow = AutopilotLink(cfg, Tracks(), Events(), output_grace_s=0.01)
+    assert slow._output_grace_ns == 10_000_000  # 20 Hz: the 10 ms asked

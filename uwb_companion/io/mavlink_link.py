@@ -225,7 +225,14 @@ class AutopilotLink:
         # With a data source that calls send_due_outputs after each update (the daemon), the
         # timer sends a due output only this late: the scan normally goes right after the
         # pipeline step that brought fresh tracks, so it carries them at once.
-        self._output_grace_ns = round(output_grace_s * 1e9)
+        # At most half the shortest enabled period, or a fast output would fall behind its
+        # cadence each timer-driven cycle (the scheduler restarts a late cadence).
+        periods = [
+            1.0 / o.rate_hz
+            for o in (cfg.obstacle_distance_3d, cfg.obstacle_distance, cfg.uwb_neighbour)
+            if o.enabled
+        ]
+        self._output_grace_ns = round(min([output_grace_s, *(0.5 * p for p in periods)]) * 1e9)
         self._events = events
         self._clock = clock
         parse_url(cfg.url)  # a malformed URL is a configuration error, raised now
