@@ -428,7 +428,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short runs")
     ap.add_argument(
-        "--only", choices=["per-packet"], help="run one benchmark only (per-packet CPU cost)"
+        "--only",
+        choices=["per-packet", "replay"],
+        help="run one benchmark only (per-packet CPU cost, or replay speed)",
     )
     ap.add_argument("--sigkill-child", nargs=2, metavar=("DIR", "RATE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -438,6 +440,9 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if args.only == "per-packet":
         bench_per_packet()
+        return
+    if args.only == "replay":
+        bench_replay(args.quick)
         return
     dur = 3.0 if args.quick else 10.0
     bench_throughput(dur)

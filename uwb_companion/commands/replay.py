@@ -809,8 +809,8 @@ def replay(
                         continue
                     summary.truth_messages += 1
                     truths.append(truth)
-                    if writer is not None:
-                        writer.write_truth_dict(truth, m.log_time_ns)
+                    if writer is not None:  # the recorded JSON, copied as it is
+                        writer.add(sc.TOPIC_TRUTH, m.log_time_ns, m.data, m.log_time_ns)
             run_step()
             flush_window()
             if mf.truncated:
