@@ -21,6 +21,6 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   echo "$WANT" > "$STAMP"
 fi
 export PATH="$ROOT/.venv/bin:$PATH"
-# The solver and tracker are numba kernels: compile them once per install (about 30 s; later
+# The solver and tracker are numba kernels: compile them once per install (25-40 s here; later
 # runs load numba's on-disk cache in well under a second).
 .venv/bin/uwb-companion warm-up --log-level WARNING

@@ -1,10 +1,10 @@
 """``uwb-companion warm-up``: compile (or load) the solver, tracker and MCAP kernels.
 
 numba caches the compiled kernels on disk (beside the sources, or in ``NUMBA_CACHE_DIR``); the
-first process after an install or an upgrade compiles them, which takes tens of seconds on a
-small computer (about 30 s on this project's 2-core CI machine). The setup scripts run this
-once, so the demo, the tests and the service start at once; after installing the service, run
-it as the service user (README, "Deployment"). ``run`` warms up too before it reports READY.
+first process after an install or an upgrade compiles them (25-40 s on a 2-core x86 VM; more on
+a Pi, not measured). The setup scripts run this once, so the demo, the tests and the service
+start at once; after installing the service, run it as the service user (README,
+"Deployment"). ``run`` warms up too before it reports READY.
 """
 
 from __future__ import annotations
