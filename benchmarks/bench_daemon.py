@@ -5,7 +5,8 @@ Each step runs three processes, as on the drone:
   at rate/20 Hz, as CAN FD frames on an slcan pty (a USB-CAN adapter);
 - ``uwb-companion run``: the daemon, reading the pty with ``interface = "slcan"``, recording to
   MCAP, sending MAVLink to ...
-- ... a UDP sink in this process that plays the autopilot's socket (counts what arrives).
+- ... a UDP sink in this process that plays the autopilot's socket: it counts what arrives
+  and streams HEARTBEAT, ATTITUDE_QUATERNION (50 Hz) and LOCAL_POSITION_NED (10 Hz) back.
 
 Figures per rate, from the daemon's own 1 Hz /diagnostics (read back from its recording) and
 psutil on its PID: packets/s solved, loss (board_seq gaps + reader overflow + what the adapter
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import re
 import signal
@@ -48,30 +50,73 @@ from uwb_companion.io.mcap_source import read_topic
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _udp_sink() -> tuple[socket.socket, list[int]]:
+def _udp_sink(*, autopilot: bool = True) -> tuple[socket.socket, list[int]]:
+    """The autopilot's end of the daemon's ``udpout`` link: counts what arrives and, with
+    ``autopilot``, answers as a flying vehicle would: HEARTBEAT at 1 Hz, ATTITUDE_QUATERNION at
+    50 Hz (a slow yaw) and LOCAL_POSITION_NED at 10 Hz, so the tracker works on a real own
+    state and the recording carries /mavlink/rx like a flight's."""
+    from uwb_companion.outputs import dialect
+
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     s.settimeout(0.2)
     counts = [0, 0]
+    peer: list[tuple[str, int]] = []
 
     def pump() -> None:
-        peer = None
         while True:
             try:
-                data, peer = s.recvfrom(65536)
+                data, addr = s.recvfrom(65536)
             except TimeoutError:
                 continue
             except OSError:
                 return
             counts[0] += 1
             counts[1] += len(data)
-            del peer
+            if not peer:
+                peer.append(addr)
+
+    def fly() -> None:
+        codec = dialect.MAVLink(None, 1, 1)
+        t0 = time.monotonic()
+        k = 0
+        while True:
+            time.sleep(0.02)
+            if not peer:
+                continue
+            t = time.monotonic() - t0
+            ms = int(t * 1000)
+            yaw = 0.2 * t
+            msgs: list[dialect.MAVLink_message] = [
+                dialect.MAVLink_attitude_quaternion_message(
+                    ms, math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2), 0.0, 0.0, 0.2
+                )
+            ]
+            if k % 5 == 0:
+                msgs.append(
+                    dialect.MAVLink_local_position_ned_message(ms, 0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
+                )
+            if k % 50 == 0:
+                msgs.append(
+                    dialect.MAVLink_heartbeat_message(
+                        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+                    )
+                )
+            k += 1
+            try:
+                for m in msgs:
+                    s.sendto(m.pack(codec), peer[0])
+                    codec.seq = (codec.seq + 1) % 256
+            except OSError:
+                return
 
     threading.Thread(target=pump, daemon=True).start()
+    if autopilot:
+        threading.Thread(target=fly, daemon=True).start()
     return s, counts
 
 
-def _run_rate(
+def run_rate(
     rate: float, seconds: float, work: Path, profile: Path | None = None, one_core: bool = False
 ) -> dict[str, float]:
     link = work / f"tty-{int(rate)}"
@@ -87,7 +132,7 @@ channel = "{link}"
 fd = true
 [mavlink]
 url = "udpout:127.0.0.1:{port}"
-system_id = 1  # the sink sends no HEARTBEAT to learn it from
+system_id = 1  # the sink answers as system 1 (HEARTBEAT, attitude, position)
 [recording]
 dir = "{logs}"
 """
@@ -225,7 +270,7 @@ def main() -> None:
             if args.profile is not None:
                 args.profile.mkdir(parents=True, exist_ok=True)
                 prof = args.profile / f"daemon-{int(rate)}.txt"
-            r = _run_rate(rate, seconds, Path(tmp), prof, args.one_core)
+            r = run_rate(rate, seconds, Path(tmp), prof, args.one_core)
             print(
                 f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
                 f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
