@@ -863,6 +863,7 @@ class Recorder:
         self._dir = Path(cfg.dir)
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._lock = threading.Lock()
+        self._count_lock = threading.Lock()  # _written/_encode_errors with _file (counters())
         self._wake = threading.Event()
         self._closing = False
         self._thread: threading.Thread | None = None
@@ -994,15 +995,18 @@ class Recorder:
 
     def counters(self) -> dict[str, int]:
         """Recorder counters (also written in every ``/diagnostics`` message)."""
-        f = self._file
+        with self._count_lock:  # the closed files' totals and the open file, consistently
+            f = self._file
+            written = self._written + (f.messages if f is not None else 0)
+            encode_errors = self._encode_errors + (f.encode_errors if f is not None else 0)
         return {
             "enqueued": self._enqueued,
-            "written": self._written + (f.messages if f is not None else 0),
+            "written": written,
             "queue_depth": self.queue_depth(),
             "queue_max": self._max_queue,
             "dropped_queue_full": self._dropped_queue,
             "dropped_stopped": self._dropped_stopped,
-            "encode_errors": self._encode_errors + (f.encode_errors if f is not None else 0),
+            "encode_errors": encode_errors,
             "write_errors": self._write_errors,
             "flushes": self._flushes,
             "files_closed": self._files_closed,
@@ -1193,9 +1197,10 @@ class Recorder:
         if f is None:
             return
         f.finish(fsync=self._cfg.fsync)
-        self._written += f.messages
-        self._encode_errors += f.encode_errors
-        self._file = None
+        with self._count_lock:
+            self._written += f.messages
+            self._encode_errors += f.encode_errors
+            self._file = None
         self._files.append(f.final)
         self._files_closed += 1
         _logger.info("recording closed: %s (%d messages)", f.final, f.messages)
@@ -1250,10 +1255,12 @@ class Recorder:
         else:
             self._fault = f"recording stopped: {type(exc).__name__}: {exc} ({where})"
         self._state = "stopped"
-        f, self._file = self._file, None
+        with self._count_lock:
+            f, self._file = self._file, None
+            if f is not None:
+                self._written += f.messages
+                self._encode_errors += f.encode_errors
         if f is not None:
-            self._written += f.messages
-            self._encode_errors += f.encode_errors
             with contextlib.suppress(OSError, ValueError):
                 f.stream.close()
         with self._lock:
