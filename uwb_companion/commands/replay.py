@@ -483,41 +483,45 @@ def truth_errors(
         times, items = index[(int(t["emitter_id"]), int(t["seq"]) & 0xFF)]
         times.append(int(t.get("time_ns", 0)))
         items.append(t["position_body_m"])
-    ang: list[float] = []
-    rng: list[float] = []
     ok_idx = np.flatnonzero(cols["ok"])
+    rows: list[int] = []  # matched solution rows, and their truth positions
+    truth_pos: list[Any] = []
+    em, sq, ht = cols["emitter_id"], cols["seq"], cols["host_time_ns"]
     for i in ok_idx.tolist():
-        key = (int(cols["emitter_id"][i]), int(cols["seq"][i]))
-        entry = index.get(key)
+        entry = index.get((int(em[i]), int(sq[i])))
         if entry is None:
             continue
         times, items = entry
-        t_ns = int(cols["host_time_ns"][i])
+        t_ns = int(ht[i])
         k = bisect.bisect_left(times, t_ns)
         cands = [j for j in (k - 1, k) if 0 <= j < len(times)]
         best = min(cands, key=lambda j: abs(times[j] - t_ns))
         if abs(times[best] - t_ns) > _TRUTH_MATCH_NS:
             continue
-        truth = np.asarray(items[best], dtype=np.float64)
-        r_true = float(np.linalg.norm(truth))
-        d = cols["direction"][i]
-        dn = float(np.linalg.norm(d))
-        if r_true <= 0 or not np.isfinite(dn) or dn == 0:
-            continue
-        c = float(np.clip(np.dot(d / dn, truth / r_true), -1.0, 1.0))
-        ang.append(math.degrees(math.acos(c)))
-        if cols["range_valid"][i] and np.isfinite(cols["range_m"][i]):
-            rng.append(float(cols["range_m"][i]) - r_true)
-    a = np.asarray(ang)
-    r = np.asarray(rng)
+        rows.append(i)
+        truth_pos.append(items[best])
+    # the errors of every matched row at once
+    idx = np.asarray(rows, dtype=np.int64)
+    truth = np.asarray(truth_pos, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(cols["direction"], dtype=np.float64).reshape(-1, 3)[idx]
+    r_true = np.linalg.norm(truth, axis=1)
+    dn = np.linalg.norm(d, axis=1)
+    use = (r_true > 0) & np.isfinite(dn) & (dn != 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.einsum("ij,ij->i", d, truth) / (dn * r_true)
+    a = np.degrees(np.arccos(np.clip(c[use], -1.0, 1.0)))
+    rv = np.asarray(cols["range_valid"], dtype=bool)[idx] & use
+    rm = np.asarray(cols["range_m"], dtype=np.float64)[idx]
+    rv &= np.isfinite(rm)
+    r = rm[rv] - r_true[rv]
     nan = float("nan")
     return TruthError(
         solutions=len(ok_idx),
-        matched=len(ang),
+        matched=int(a.size),
         direction_rms_deg=float(np.sqrt(np.mean(a**2))) if a.size else nan,
         direction_median_deg=float(np.median(a)) if a.size else nan,
         direction_p95_deg=float(np.percentile(a, 95)) if a.size else nan,
-        range_valid=len(rng),
+        range_valid=int(r.size),
         range_rms_m=float(np.sqrt(np.mean(r**2))) if r.size else nan,
         range_median_abs_m=float(np.median(np.abs(r))) if r.size else nan,
     )
