@@ -13,6 +13,8 @@ the tracker. Time on the host is an integer of monotonic nanoseconds (``_ns``); 
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
 from typing import NewType
@@ -34,6 +36,8 @@ __all__ = [
     "RawCanFrame",
     "Solutions",
     "Track",
+    "concat_solutions",
+    "take_rows",
 ]
 
 Float64Array = npt.NDArray[np.float64]
@@ -217,6 +221,25 @@ class Solutions:
 
     def __len__(self) -> int:
         return int(self.ok.shape[0])
+
+
+def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
+    """Stack several ``Solutions`` row-wise (chunks of one batch, or several steps)."""
+    if len(parts) == 1:
+        return parts[0]
+    return Solutions(
+        **{
+            f.name: np.concatenate([getattr(p, f.name) for p in parts])
+            for f in dataclasses.fields(Solutions)
+        }
+    )
+
+
+def take_rows(sol: Solutions, start: int, stop: int) -> Solutions:
+    """Rows ``start:stop`` of ``sol`` (views)."""
+    return Solutions(
+        **{f.name: getattr(sol, f.name)[start:stop] for f in dataclasses.fields(Solutions)}
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

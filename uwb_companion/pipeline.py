@@ -18,11 +18,9 @@ Invariants:
 
 from __future__ import annotations
 
-import dataclasses
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Final
 
 import numpy as np
 
@@ -42,6 +40,8 @@ from uwb_companion.model import (
     RawCanFrame,
     Solutions,
     Track,
+    concat_solutions,
+    take_rows,
 )
 from uwb_companion.solver import solve
 from uwb_companion.timebase import TICK_S
@@ -60,23 +60,6 @@ class StepOutputs:
     solved_sets: Sequence[ArrivalSet] = ()
     solutions: Solutions | None = None
     tracks: Sequence[Track] = ()
-
-
-_SOLUTION_FIELDS: Final = tuple(f.name for f in dataclasses.fields(Solutions))
-
-
-def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
-    """Stack several ``Solutions`` row-wise (chunks of one batch)."""
-    if len(parts) == 1:
-        return parts[0]
-    return Solutions(
-        **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _SOLUTION_FIELDS}
-    )
-
-
-def take_rows(sol: Solutions, start: int, stop: int) -> Solutions:
-    """Rows ``start:stop`` of ``sol`` (views)."""
-    return Solutions(**{name: getattr(sol, name)[start:stop] for name in _SOLUTION_FIELDS})
 
 
 class Pipeline:

@@ -27,7 +27,6 @@ from __future__ import annotations
 import bisect
 import collections
 import contextlib
-import dataclasses
 import datetime
 import errno
 import json
@@ -66,7 +65,13 @@ from uwb_companion._jit import jit
 from uwb_companion.config import Config, RecordingConfig, config_to_dict
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import recover_parts
-from uwb_companion.model import Float64Array, IntArray, Solutions, Track
+from uwb_companion.model import (
+    Float64Array,
+    IntArray,
+    Track,
+    concat_solutions,
+    take_rows,
+)
 
 __all__ = [
     "DEFER_ROWS",
@@ -496,7 +501,6 @@ class McapChunkWriter:
 DEFER_ROWS: Final = 128
 """Derived-topic rows (board events, arrival sets, solutions, tracks) a ``RecordingFile``
 collects before it encodes them as one batch (see ``RecordingFile.write_step``)."""
-_SOLUTION_FIELDS: Final = tuple(f.name for f in dataclasses.fields(Solutions))
 
 _ENCODE_ERRORS: Final = (
     ValueError,
@@ -679,21 +683,12 @@ class RecordingFile:
         for sets, sol, now in solved:
             n = min(len(sets), len(sol))
             if n < len(sol):  # rows without a set: not recorded (solution_records does the same)
-                sol = Solutions(**{k: getattr(sol, k)[:n] for k in _SOLUTION_FIELDS})
+                sol = take_rows(sol, 0, n)
             parts.append((sets if n == len(sets) else sets[:n], sol, now))
         sets = [a for s, _, _ in parts for a in s]
         pubs = [now for s, _, now in parts for _ in s]
         try:
-            if len(parts) == 1:
-                sol = parts[0][1]
-            else:
-                sols = [p[1] for p in parts]
-                sol = Solutions(
-                    **{
-                        name: np.concatenate([getattr(x, name) for x in sols])
-                        for name in _SOLUTION_FIELDS
-                    }
-                )
+            sol = concat_solutions([p[1] for p in parts])
             return sc.solution_records(sets, sol, cid, self.sequence[cid], pubs)
         except _ENCODE_ERRORS:
             rows = [

@@ -34,7 +34,6 @@ attitude is the identity (level, facing north); without position samples (or wit
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -54,6 +53,7 @@ from uwb_companion.model import (
     OwnPositionSample,
     Solutions,
     Track,
+    take_rows,
 )
 from uwb_companion.tracker import kernels as kn
 from uwb_companion.tracker import mixture as mx
@@ -597,6 +597,6 @@ def warm_up() -> None:
             )
             t = 10_000_000 * (k + 1)
             trk.update([1, 2], [t, t + 1], sol)
-            one = Solutions(**{f.name: getattr(sol, f.name)[:1] for f in dataclasses.fields(sol)})
+            one = take_rows(sol, 0, 1)
             trk.update([1], [t + 2], one)
         trk.tracks(200_000_000)
