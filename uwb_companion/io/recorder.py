@@ -645,12 +645,7 @@ class RecordingFile:
         sets = [a for out, _ in steps for a in out.arrival_sets]
         if sets:
             pubs = [now for out, now in steps for _ in out.arrival_sets]
-            try:
-                r = sc.arrival_records(sets, arr_cid, seq[arr_cid], pubs)
-            except _ENCODE_ERRORS:
-                r = self._rows(
-                    arr_cid, [(_arrival_row, a, p) for a, p in zip(sets, pubs, strict=True)]
-                )
+            r = self._batch(arr_cid, sets, pubs, sc.arrival_records, _arrival_row)
             records += r
             seq[arr_cid] += len(r)
         solved = [
@@ -663,17 +658,26 @@ class RecordingFile:
         tracks = [trk for out, _ in steps for trk in out.tracks]
         if tracks:
             pubs = [now for out, now in steps for _ in out.tracks]
-            try:
-                r = sc.track_records(tracks, trk_cid, seq[trk_cid], pubs)
-            except _ENCODE_ERRORS:
-                r = self._rows(
-                    trk_cid, [(_track_row, x, p) for x, p in zip(tracks, pubs, strict=True)]
-                )
+            r = self._batch(trk_cid, tracks, pubs, sc.track_records, _track_row)
             records += r
             seq[trk_cid] += len(r)
         self.writer.add_records(records)
         self.messages += len(records)
         return len(records)
+
+    def _batch(
+        self,
+        cid: int,
+        items: Sequence[Any],
+        pubs: Sequence[int],
+        encode: Callable[[Sequence[Any], int, int, Sequence[int]], list[bytes]],
+        row: Callable[[Any], tuple[int, bytes]],
+    ) -> list[bytes]:
+        """``items`` encoded as one batch; if that fails, row by row (bad rows counted)."""
+        try:
+            return encode(items, cid, self.sequence[cid], pubs)
+        except _ENCODE_ERRORS:
+            return self._rows(cid, [(row, x, p) for x, p in zip(items, pubs, strict=True)])
 
     def _solution_records(
         self, cid: int, solved: Sequence[tuple[Sequence[Any], Any, int]]
