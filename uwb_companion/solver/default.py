@@ -810,25 +810,40 @@ def describe(
     if base is None:
         base = _describe_base(xp, g, y, st, sigma_m, w_min)
     r, c11, c12, c13, c22, c23, c33, r_var, a_var = base
-    if alt is None:
-        return (
-            st.ux,
-            st.uy,
-            st.uz,
-            r,
-            xp.sqrt(r_var),
-            xp.sqrt(a_var),
-            st.cost,
-            st.n,
-            c11,
-            c12,
-            c13,
-            c22,
-            c23,
-            c33,
+    if alt is not None:
+        c11, c12, c13, c22, c23, c33, r_var, a_var = _widen(
+            xp, st, r, (c11, c12, c13, c22, c23, c33, r_var, a_var), alt, w_min
         )
+    return (
+        st.ux,
+        st.uy,
+        st.uz,
+        r,
+        xp.sqrt(r_var),
+        xp.sqrt(a_var),
+        st.cost,
+        st.n,
+        c11,
+        c12,
+        c13,
+        c22,
+        c23,
+        c33,
+    )
+
+
+def _widen(
+    xp: Ops,
+    st: Row,
+    r: V,
+    cov: tuple[V, V, V, V, V, V, V, V],
+    alt: tuple[V, V, V, V],
+    w_min: float,
+) -> tuple[V, V, V, V, V, V, V, V]:
+    """Four receivers: widen (c11..c33, r_var, a_var) by the alternative consistent root
+    ``alt`` = (u, w + 1) (an equal-weight mixture)."""
+    c11, c12, c13, c22, c23, c33, r_var, a_var = cov
     ax, ay, az, aw = alt
-    # four receivers: widen by the alternative consistent root (equal-weight mixture)
     has_alt = aw > 0.0
     alt_w = aw - 1.0
     alt_we = xp.where(alt_w > w_min, alt_w, w_min)
@@ -851,19 +866,4 @@ def describe(
     c33 = c33 + 0.5 * dz * dz
     r_var = r_var + 0.5 * dr * dr
     a_var = a_var + 0.25 * dang2
-    return (
-        st.ux,
-        st.uy,
-        st.uz,
-        r,
-        xp.sqrt(r_var),
-        xp.sqrt(a_var),
-        st.cost,
-        st.n,
-        c11,
-        c12,
-        c13,
-        c22,
-        c23,
-        c33,
-    )
+    return c11, c12, c13, c22, c23, c33, r_var, a_var
