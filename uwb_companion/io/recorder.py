@@ -780,11 +780,6 @@ class RecordingFile:
             self.add(sc.TOPIC_TRUTH, t, sc.encode_json(d), t)
         return len(packets)
 
-    def write_truth_dict(self, d: Mapping[str, Any], log_time_ns: int) -> int:
-        """A ground-truth message already as data (replay copies them)."""
-        self.add(sc.TOPIC_TRUTH, log_time_ns, sc.encode_json(d), log_time_ns)
-        return 1
-
     def write_scene(self, tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int) -> int:
         """One ``foxglove.SceneUpdate``."""
         msg = sc.scene_update(tracks, receivers_m, now_ns)
