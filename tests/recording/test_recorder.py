@@ -220,7 +220,9 @@ def test_rotation_by_size_and_duration_and_quota(tmp_path: Path) -> None:
     rec.start()
     for _ in range(10):
         _record_some(rec, 20)
-        time.sleep(0.06)
+        # each round written and flushed (the size check runs at a flush) before the next, so
+        # a starved writer thread on a loaded machine cannot fold rounds into fewer files
+        _wait_flushed(rec)
     rec.close()
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) >= 3
@@ -247,7 +249,7 @@ def test_rotation_by_size_and_duration_and_quota(tmp_path: Path) -> None:
     rec3.start()
     for _ in range(5):
         _record_some(rec3, 20)
-        time.sleep(0.06)
+        _wait_flushed(rec3)
     rec3.close()
     assert rec3.counters()["files_deleted"] > 0
     left = sum(p.stat().st_size for p in tmp_path.glob("*.mcap"))
