@@ -32,7 +32,10 @@ __all__ = [
     "BoardStatusFlag",
     "EmitterId",
     "Float64Array",
+    "NeighbourState",
+    "NeighbourStateFlag",
     "OwnPositionSample",
+    "RangeSource",
     "RawCanFrame",
     "Solutions",
     "Track",
@@ -96,6 +99,9 @@ class ArrivalSet:
     fp_power_dbm: tuple[float, ...] | None = None
     board_seq: int | None = None
     unhealthy_mask: int = 0
+    payload: bytes | None = None
+    """The UWB packet's payload as received (protocol 2's ARRIVAL_PAYLOAD), ``None`` when the
+    packet carried none, its payload frames were faulty, or the board speaks protocol 1."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.emitter_id <= 0xFFFF:
@@ -267,6 +273,74 @@ class AltitudeSample:
     altitude_m: float
 
 
+class NeighbourStateFlag(IntFlag):
+    """``flags`` of the neighbour-state payload, format 1 (protocol 2)."""
+
+    ALTITUDE_VALID = 0x01
+    VELOCITY_VALID = 0x02
+    HEADING_VALID = 0x04
+    LANDED = 0x08
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NeighbourState:
+    """A drone's own state as its autopilot knows it: payload format 1 (16 bytes on the wire).
+
+    What we put in our BEACON_PAYLOAD and read from a neighbour's ARRIVAL_PAYLOAD. Units are SI
+    here (the wire has mm, cm/s, centidegrees; ``board.payload`` converts). ``altitude_m`` is
+    positive up in the swarm's common reference; ``velocity_ned_m_s`` in the emitter's local NED;
+    ``heading_rad`` clockwise from north in [0, 2π); ``age_ms`` the state's age when handed to
+    the board (65535 = older). A field is meaningful only where its ``flags`` bit is set.
+    """
+
+    flags: int
+    altitude_m: float
+    velocity_ned_m_s: tuple[float, float, float]
+    heading_rad: float
+    age_ms: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.flags <= 0xFF:
+            raise ValueError(f"flags must be a u8, got {self.flags}")
+        if not 0 <= self.age_ms <= 0xFFFF:
+            raise ValueError(f"age_ms must be a u16, got {self.age_ms}")
+
+    @property
+    def altitude_valid(self) -> bool:
+        """Bit 0: ``altitude_m`` holds a fresh altitude."""
+        return bool(self.flags & NeighbourStateFlag.ALTITUDE_VALID)
+
+    @property
+    def velocity_valid(self) -> bool:
+        """Bit 1: ``velocity_ned_m_s`` holds a fresh velocity."""
+        return bool(self.flags & NeighbourStateFlag.VELOCITY_VALID)
+
+    @property
+    def heading_valid(self) -> bool:
+        """Bit 2: ``heading_rad`` holds a fresh heading."""
+        return bool(self.flags & NeighbourStateFlag.HEADING_VALID)
+
+    @property
+    def landed(self) -> bool:
+        """Bit 3: the emitter reports it is on the ground."""
+        return bool(self.flags & NeighbourStateFlag.LANDED)
+
+
+class RangeSource(IntFlag):
+    """What made a track's range known (``Track.range_sources``); 0 = only the prior."""
+
+    SOLVER = 0x01
+    """valid single-packet ranges (near field)"""
+    CURVATURE = 0x02
+    """the wavefront's curvature accumulated over packets (a lower bound far away)"""
+    PARALLAX = 0x04
+    """our own motion across the line of sight"""
+    ALTITUDE = 0x08
+    """the altitude difference (a neighbour's payload or the static table)"""
+    VELOCITY = 0x10
+    """the neighbour's reported velocity with the bearing rate"""
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class Track:
     """The fused estimate of one neighbour at ``host_time_ns``.
@@ -290,6 +364,11 @@ class Track:
     packets_fused: int
     receivers_used: int
     last_update_ns: int
+    range_lower_m: float = 0.0
+    """One-sided lower confidence bound of the range at ``[tracker].distance_probability``
+    (0.99): the distance the obstacle outputs send. 0 when nothing bounds it."""
+    range_sources: int = 0
+    """:class:`RangeSource` bits: what the range (and its bound) rests on."""
 
     @property
     def direction_body(self) -> Float64Array:

@@ -44,7 +44,13 @@ import numpy.typing as npt
 
 from uwb_companion.config import SimConfig
 from uwb_companion.geometry import quaternion_to_matrix
-from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, AttitudeSample, OwnPositionSample
+from uwb_companion.model import (
+    MAX_RECEIVERS,
+    ArrivalSet,
+    AttitudeSample,
+    NeighbourState,
+    OwnPositionSample,
+)
 from uwb_companion.sim.noise import NoiseModel, aloha_collided, noise_model, simulate_receptions
 from uwb_companion.timebase import WRAP_TICKS
 
@@ -112,6 +118,8 @@ class SimPacket:
     collided: bool
     lost: bool
     nlos_mask: int = 0
+    state: NeighbourState | None = None
+    """The state this packet's payload carries (protocol 2), ``None`` for a packet without one."""
 
 
 def euler_to_quaternion_array(
