@@ -113,6 +113,7 @@ _ARRIVAL_FIELDS: Final = (
     "fp_power_dbm",
     "board_seq",
     "unhealthy_mask",
+    "payload",
 )
 if tuple(f.name for f in dataclasses.fields(ArrivalSet)) != _ARRIVAL_FIELDS:  # pragma: no cover
     raise ImportError("ArrivalSet's fields changed: update assembler._new_arrival_set")
@@ -127,6 +128,7 @@ _NEW = object.__new__
     _SET_FPP,
     _SET_BSEQ,
     _SET_UNHEALTHY,
+    _SET_PAYLOAD,
 ) = (getattr(ArrivalSet, name).__set__ for name in _ARRIVAL_FIELDS)
 
 
@@ -140,6 +142,7 @@ def _new_arrival_set(
     fp_power_dbm: tuple[float, ...],
     board_seq: int,
     unhealthy_mask: int,
+    payload: bytes | None = None,
 ) -> ArrivalSet:
     """``ArrivalSet(...)`` without the range checks, for values already in range."""
     s: ArrivalSet = _NEW(ArrivalSet)
@@ -152,6 +155,7 @@ def _new_arrival_set(
     _SET_FPP(s, fp_power_dbm)
     _SET_BSEQ(s, board_seq)
     _SET_UNHEALTHY(s, unhealthy_mask)
+    _SET_PAYLOAD(s, payload)
     return s
 
 
