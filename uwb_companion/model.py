@@ -224,9 +224,25 @@ class Solutions:
     ok: BoolArray  # (N,)
     residual_s: Float64Array  # (N,)
     receivers_used: IntArray  # (N,)
+    inverse_range_per_m: Float64Array = dataclasses.field(default_factory=lambda: _no_rows())
+    """(N,) the inverse range ρ = 1/r the packet's wavefront curvature says, *not* bounded
+    (may be ≤ 0 far away: a plane wave), NaN where the method gives none (not given: NaN)."""
+    inverse_range_std_per_m: Float64Array = dataclasses.field(default_factory=lambda: _no_rows())
+    """(N,) its std (1/m); NaN where none."""
+
+    def __post_init__(self) -> None:
+        n = self.ok.shape[0] if np.ndim(self.ok) == 1 else 0
+        for name in ("inverse_range_per_m", "inverse_range_std_per_m"):
+            if n and getattr(self, name).shape == (0,):  # not given: NaN rows
+                object.__setattr__(self, name, np.full(n, np.nan))
 
     def __len__(self) -> int:
         return int(self.ok.shape[0])
+
+
+def _no_rows() -> Float64Array:
+    out: Float64Array = np.empty(0)
+    return out
 
 
 def concat_solutions(parts: Sequence[Solutions]) -> Solutions:
