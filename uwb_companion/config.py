@@ -238,6 +238,8 @@ class MavlinkConfig:
     component_id: int = _f(191, ge=1, le=254)
     signing_key_file: str = ""
     allow_unsigned: tuple[str, ...] = ("HEARTBEAT", "RADIO_STATUS")
+    signing_streams_max: int = _f(64, ge=1, le=65_536)
+    allow_obstacle_distance_with_ardupilot: bool = False
     link_budget_bytes_s: float = _f(46_080.0, gt=0)
     heartbeat_timeout_s: float = _f(1.5, gt=0)
     attitude_rate_hz: float = _f(50.0, gt=0)
