@@ -317,6 +317,15 @@ class SimConfig:
     yaw_sweep_pitch_deg: float = _f(10.0, ge=0, le=45)
     clock_start_ticks: int = _f(-1, ge=-1, le=(1 << 40) - 1)
     temperature_c: int = _f(35, ge=-128, le=127)
+    protocol: int = _f(2, ge=1, le=2)
+    altitude_base_m: float = _f(100.0, ge=-1000, le=10000)
+    payload_altitude_offset_std_m: float = _f(0.5, ge=0, le=100)
+    payload_altitude_drift_std_m_s: float = _f(0.005, ge=0, le=10)
+    payload_velocity_noise_m_s: float = _f(0.1, ge=0, le=100)
+    payload_heading_misalignment_deg: float = _f(3.0, ge=0, le=180)
+    payload_stale_fraction: float = _f(0.05, ge=0, le=1)
+    payload_missing_fraction: float = _f(0.05, ge=0, le=1)
+    payload_absent_neighbours: int = _f(1, ge=0, le=1000)
 
     def __post_init__(self) -> None:
         if self.distance_min_m > self.distance_max_m:
@@ -329,6 +338,16 @@ class SimConfig:
                 f"first_emitter_id {self.first_emitter_id} + {self.neighbours} neighbours "
                 "exceeds the u16 address space"
             )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BeaconConfig:
+    """``[beacon]``: our own state in every beacon (BEACON_PAYLOAD, protocol 2)."""
+
+    enabled: bool = True
+    altitude_reference: Literal["amsl", "local", "relative"] = "amsl"
+    interval_ms: int = _f(100, ge=10, le=900)
+    stale_after_s: float = _f(0.5, gt=0, le=5)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -353,6 +372,7 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    beacon: BeaconConfig = field(default_factory=BeaconConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     source: str = field(default="<defaults>", metadata={"internal": True})
 
