@@ -698,14 +698,16 @@ def _describe_base(
     sigma_m: float,
     w_min: float,
     wk: Float64Array,
-) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """``default._describe_base``: (r, c11, c12, c13, c22, c23, c33, r_var, a_var)."""
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float]:
+    """``default._describe_base``: (r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est,
+    w_var), then ``w``."""
     inv_n = 1.0 / n
     _residuals(geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], wk[_TSS], wk[_TAA], wk[_Z])
     e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
     j1, j2, j3 = wk[_J1], wk[_J2], wk[_J3]
     _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, w, wk[_TSS], wk[_TAA], j1, j2, j3)
-    h11 = h12 = h13 = h22 = h23 = h33 = 0.0 * j1[0]
+    res = wk[_TR]
+    h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
     for i in range(geo.shape[1]):
         h11 = h11 + j1[i] * j1[i]
         h12 = h12 + j1[i] * j2[i]
@@ -713,8 +715,12 @@ def _describe_base(
         h22 = h22 + j2[i] * j2[i]
         h23 = h23 + j2[i] * j3[i]
         h33 = h33 + j3[i] * j3[i]
+        g1 = g1 + j1[i] * res[i]
+        g2 = g2 + j2[i] * res[i]
+        g3 = g3 + j3[i] * res[i]
     i11, i12, i13, i22, i23, i33 = _sym3_inverse(h11, h12, h13, h22, h23, h33)
     v = sigma_m * sigma_m
+    dw = i13 * g1 + i23 * g2 + i33 * g3
     t11, t12, t13, t22, t23, t33 = i11 * v, i12 * v, i13 * v, i22 * v, i23 * v, i33 * v
     we = w if w > w_min else w_min
     r = 1.0 / we
@@ -731,7 +737,7 @@ def _describe_base(
     c33 = _cov(ja2, jb2, jc2, ja2, jb2, jc2, t11, t12, t13, t22, t23, t33)
     r_var = r2 * r2 * t33
     a_var = 0.5 * (t11 + t22)
-    return r, c11, c12, c13, c22, c23, c33, r_var, a_var
+    return r, c11, c12, c13, c22, c23, c33, r_var, a_var, w + dw, t33, w
 
 
 @jit
@@ -764,16 +770,16 @@ def _describe(
     uz: float,
     cost: float,
     n: float,
-    base: tuple[float, float, float, float, float, float, float, float, float],
+    base: tuple[float, float, float, float, float, float, float, float, float, float, float, float],
     ax: float,
     ay: float,
     az: float,
     aw: float,
     w_min: float,
 ) -> None:
-    """``default.describe`` with an alternative: the 14 table entries
-    (ux, uy, uz, r, r_std, a_std, cost, n, C×6) into ``out``."""
-    r, c11, c12, c13, c22, c23, c33, r_var, a_var = base
+    """``default.describe`` with an alternative: the 16 table entries
+    (ux, uy, uz, r, r_std, a_std, cost, n, C×6, w_est, w_std) into ``out``."""
+    r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est, w_var, w = base
     has_alt = aw > 0.0
     alt_w = aw - 1.0
     alt_we = alt_w if alt_w > w_min else w_min
@@ -799,6 +805,9 @@ def _describe(
     out[11] = c22 + 0.5 * dy * dy
     out[12] = c23 + 0.5 * dy * dz
     out[13] = c33 + 0.5 * dz * dz
+    dw = alt_w - w if has_alt else 0.0 * r
+    out[14] = w_est
+    out[15] = math.sqrt(w_var + 0.5 * dw * dw)
 
 
 @jit
@@ -881,10 +890,12 @@ def solve_rows(
     BoolArray,
     Float64Array,
     IntArray,
+    Float64Array,
+    Float64Array,
 ]:
     """Solve every row of ``arrivals_s`` (N, s) (C-contiguous float64; validated by the
     caller): the fields of Solutions, in its order (position, covariance, direction, range,
-    range std, angle std, range_valid, ok, residual, receivers used)."""
+    range std, angle std, range_valid, ok, residual, receivers used, inverse range, its std)."""
     n_rows, s = arrivals_s.shape
     geo = np.empty((4, s))
     for i in range(s):
@@ -908,7 +919,7 @@ def solve_rows(
     keys = np.empty(max(s, 3))
     y = np.empty(s)
     m = np.empty(s)
-    row = np.empty(14)
+    row = np.empty(16)
     position = np.full((n_rows, 3), np.nan)
     covariance = np.full((n_rows, 3, 3), np.nan)
     direction = np.full((n_rows, 3), np.nan)
@@ -919,6 +930,8 @@ def solve_rows(
     ok = np.zeros(n_rows, dtype=np.bool_)
     residual = np.full(n_rows, np.nan)
     used = np.zeros(n_rows, dtype=np.int64)
+    inv_range = np.full(n_rows, np.nan)
+    inv_range_std = np.full(n_rows, np.nan)
     for k in range(n_rows):
         t = arrivals_s[k]
         k_used = 0
@@ -963,6 +976,8 @@ def solve_rows(
         covariance[k, 2, 1] = row[12]
         covariance[k, 2, 2] = row[13]
         valid[k] = r < max_range_m and row[4] < rel_std * r
+        inv_range[k] = row[14]
+        inv_range_std[k] = row[15]
     return (
         position,
         covariance,
@@ -974,6 +989,8 @@ def solve_rows(
         ok,
         residual,
         used,
+        inv_range,
+        inv_range_std,
     )
 
 

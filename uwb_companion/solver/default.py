@@ -117,16 +117,20 @@ class Row:
 
 def _covariance(
     xp: Ops, g: Geometry, y: VL, st: Row, sigma_m: float
-) -> tuple[V, V, V, V, V, V, tuple[V, V, V, V, V, V]]:
-    """(Cθ: 6 entries over δ1, δ2, w) and the tangent basis at the final solution."""
+) -> tuple[V, V, V, V, V, V, tuple[V, V, V, V, V, V], V]:
+    """(Cθ: 6 entries over δ1, δ2, w), the tangent basis at the final solution, and the
+    inverse-range part of one unbounded Gauss-Newton step from it (``(JᵀJ)⁻¹ Jᵀ r``: 0 at an
+    interior minimum; at the bound ``w = 0`` it gives the negative inverse range the data
+    point to, so ``w + δw`` is an uncensored measurement of the inverse range)."""
     inv_n = 1.0 / st.n
-    _, _, ss, aa = k.residuals(xp, g, y, st.m, inv_n, st.ux, st.uy, st.uz, st.w)
+    r, _, ss, aa = k.residuals(xp, g, y, st.m, inv_n, st.ux, st.uy, st.uz, st.w)
     basis = k.tangent_basis(xp, st.ux, st.uy, st.uz)
     j1, j2, j3 = k.jacobian(g, st.m, inv_n, basis, st.w, ss, aa)
-    h11, h12, h13, h22, h23, h33, _, _, _ = k.normal_matrix(j1, j2, j3, None)
+    h11, h12, h13, h22, h23, h33, g1, g2, g3 = k.normal_matrix(j1, j2, j3, r)
     i11, i12, i13, i22, i23, i33, _ = k.sym3_inverse(xp, h11, h12, h13, h22, h23, h33)
     v = sigma_m * sigma_m
-    return i11 * v, i12 * v, i13 * v, i22 * v, i23 * v, i33 * v, basis
+    dw = i13 * g1 + i23 * g2 + i33 * g3
+    return i11 * v, i12 * v, i13 * v, i22 * v, i23 * v, i33 * v, basis, dw
 
 
 def _starts(
@@ -463,7 +467,7 @@ def solve_default(
     Every row runs the compiled per-row pipeline (:mod:`._compiled`), whatever N: bit-identical
     to :func:`solve_reference`, ~3 µs per row plus ~10 µs per call.
     """
-    pos, cov, dirn, rng, rstd, astd, valid, ok, res, used = solve_rows(
+    pos, cov, dirn, rng, rstd, astd, valid, ok, res, used, w_est, w_std = solve_rows(
         _c_array(arrivals_s),
         _c_array(receivers_m),
         # Python floats and bool whatever the caller passed: one compiled signature
@@ -483,6 +487,8 @@ def solve_default(
         ok=ok,
         residual_s=res,
         receivers_used=used,
+        inverse_range_per_m=w_est,
+        inverse_range_std_per_m=w_std,
     )
 
 
@@ -624,7 +630,7 @@ def _build_small(
     """:func:`build_solutions` for a few rows of Python floats, without numpy's per-call cost
     (the same values: the same float operations, element by element)."""
     c = SPEED_OF_LIGHT_M_S
-    nan14 = (math.nan,) * 14
+    nan16 = (math.nan,) * 16
     full: list[tuple[V, ...]] = []
     ok_l: list[bool] = []
     used_out = list(used)
@@ -641,7 +647,7 @@ def _build_small(
                 and math.isfinite(t[3])
                 and t[3] > 0.0
             )
-        full.append(t if ok and t is not None else nan14)
+        full.append(t if ok and t is not None else nan16)
         ok_l.append(ok)
     rng_l = [v[3] for v in full]
     rstd_l = [v[4] for v in full]
@@ -667,6 +673,8 @@ def _build_small(
         ok=np.array(ok_l, dtype=bool),
         residual_s=np.array([math.sqrt(v[6] / v[7]) / c for v in full], dtype=np.float64),
         receivers_used=np.array(used_out, dtype=np.int64),
+        inverse_range_per_m=np.array([v[14] for v in full], dtype=np.float64),
+        inverse_range_std_per_m=np.array([v[15] for v in full], dtype=np.float64),
     )
 
 
@@ -680,12 +688,13 @@ def build_solutions(
     rel_std: float,
     ok_rows: BoolArray | None = None,
 ) -> Solutions:
-    """Scatter a per-row table (R, 14) = (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6) for
-    the input rows ``rows`` into Solutions.
+    """Scatter a per-row table (R, 16) = (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6,
+    inverse range, its std) for the input rows ``rows`` into Solutions (a table of 14
+    columns: no inverse range, NaN).
 
     Rows not in ``rows`` (or with ``ok_rows`` false) get ``ok = False`` and NaN fields.
     """
-    full = np.full((n_rows, 14), np.nan)
+    full = np.full((n_rows, 16), np.nan)
     out_used: IntArray = np.asarray(used, dtype=np.int64).copy()
     out_ok: BoolArray = np.zeros(n_rows, dtype=bool)
     if table is not None and rows.size:
@@ -693,7 +702,7 @@ def build_solutions(
         if ok_rows is not None:
             ok &= ok_rows
         keep = rows[ok]
-        full[keep] = table[ok]
+        full[keep, : table.shape[1]] = table[ok]
         out_used[rows] = table[:, 7].astype(np.int64)
         out_ok[keep] = True
     out_dir = full[:, 0:3].copy()
@@ -716,6 +725,8 @@ def build_solutions(
         ok=out_ok,
         residual_s=out_res,
         receivers_used=out_used,
+        inverse_range_per_m=full[:, 14].copy(),
+        inverse_range_std_per_m=full[:, 15].copy(),
     )
 
 
@@ -769,8 +780,8 @@ def _describe_base(
     xp: Ops, g: Geometry, y: VL, st: Row, sigma_m: float, w_min: float
 ) -> tuple[V, ...]:
     """The covariance part of :func:`describe`, before any widening:
-    (r, c11, c12, c13, c22, c23, c33, r_var, a_var)."""
-    t11, t12, t13, t22, t23, t33, basis = _covariance(xp, g, y, st, sigma_m)
+    (r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est, w_var)."""
+    t11, t12, t13, t22, t23, t33, basis, dw = _covariance(xp, g, y, st, sigma_m)
     e1x, e1y, e1z, e2x, e2y, e2z = basis
     we = xp.where(st.w > w_min, st.w, w_min)
     r = 1.0 / we
@@ -790,7 +801,7 @@ def _describe_base(
     c11, c12, c13, c22, c23, c33 = cov(0, 0), cov(0, 1), cov(0, 2), cov(1, 1), cov(1, 2), cov(2, 2)
     r_var = r2 * r2 * t33
     a_var = 0.5 * (t11 + t22)
-    return r, c11, c12, c13, c22, c23, c33, r_var, a_var
+    return r, c11, c12, c13, c22, c23, c33, r_var, a_var, st.w + dw, t33
 
 
 def describe(
@@ -809,10 +820,10 @@ def describe(
     """
     if base is None:
         base = _describe_base(xp, g, y, st, sigma_m, w_min)
-    r, c11, c12, c13, c22, c23, c33, r_var, a_var = base
+    r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est, w_var = base
     if alt is not None:
-        c11, c12, c13, c22, c23, c33, r_var, a_var = _widen(
-            xp, st, r, (c11, c12, c13, c22, c23, c33, r_var, a_var), alt, w_min
+        c11, c12, c13, c22, c23, c33, r_var, a_var, w_var = _widen(
+            xp, st, r, (c11, c12, c13, c22, c23, c33, r_var, a_var, w_var), alt, w_min
         )
     return (
         st.ux,
@@ -829,6 +840,8 @@ def describe(
         c22,
         c23,
         c33,
+        w_est,
+        xp.sqrt(w_var),
     )
 
 
@@ -836,13 +849,13 @@ def _widen(
     xp: Ops,
     st: Row,
     r: V,
-    cov: tuple[V, V, V, V, V, V, V, V],
+    cov: tuple[V, V, V, V, V, V, V, V, V],
     alt: tuple[V, V, V, V],
     w_min: float,
-) -> tuple[V, V, V, V, V, V, V, V]:
-    """Four receivers: widen (c11..c33, r_var, a_var) by the alternative consistent root
-    ``alt`` = (u, w + 1) (an equal-weight mixture)."""
-    c11, c12, c13, c22, c23, c33, r_var, a_var = cov
+) -> tuple[V, V, V, V, V, V, V, V, V]:
+    """Four receivers: widen (c11..c33, r_var, a_var, w_var) by the alternative consistent
+    root ``alt`` = (u, w + 1) (an equal-weight mixture)."""
+    c11, c12, c13, c22, c23, c33, r_var, a_var, w_var = cov
     ax, ay, az, aw = alt
     has_alt = aw > 0.0
     alt_w = aw - 1.0
@@ -866,4 +879,6 @@ def _widen(
     c33 = c33 + 0.5 * dz * dz
     r_var = r_var + 0.5 * dr * dr
     a_var = a_var + 0.25 * dang2
-    return c11, c12, c13, c22, c23, c33, r_var, a_var
+    dw = xp.where(has_alt, alt_w - st.w, 0.0 * r)
+    w_var = w_var + 0.5 * dw * dw
+    return c11, c12, c13, c22, c23, c33, r_var, a_var, w_var

@@ -93,6 +93,8 @@ def solve_toa(
                 cov[:, 1, 1],
                 cov[:, 1, 2],
                 cov[:, 2, 2],
+                1.0 / safe,
+                r_std / safe**2,
             ],
             axis=1,
         )
