@@ -67,7 +67,7 @@ class CanConfig:
     fd: bool = True
     bitrate: int = _f(1_000_000, gt=0)
     data_bitrate: int = _f(5_000_000, gt=0)
-    base_id: int = _f(0x300, ge=0, le=0x7FF - 0x20)
+    base_id: int = _f(0x300, ge=0, le=0x7FF - 0x21)
     rx_queue_frames: int = _f(8192, ge=16)
     reopen_backoff_s: float = _f(0.25, gt=0)
     reopen_backoff_max_s: float = _f(5.0, gt=0)
@@ -84,8 +84,17 @@ class BoardConfig:
     own_id: int = _f(0, ge=0, le=0xFFFF)
     tx_power: int = _f(0, ge=0, le=33)
     head_timeout_ms: float = _f(100.0, gt=0)
-    expected_protocol_version: int = _f(1, ge=1, le=255)
+    protocol_versions: tuple[int, ...] = (1, 2)
+    """BOARD_INFO protocol versions accepted: 1 (timestamps only), 2 (1 + payloads)."""
+    payload_wait_ms: float = _f(2.0, gt=0, le=100)
     lost_after_s: float = _f(3.0, gt=0)
+
+    def __post_init__(self) -> None:
+        if not self.protocol_versions or not set(self.protocol_versions) <= {1, 2}:
+            raise ValueError(
+                "protocol_versions must list versions this uwb-companion speaks (1, 2), got "
+                f"{list(self.protocol_versions)}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
