@@ -492,12 +492,13 @@ class Daemon:
             ev.firmware,
         ):
             return
-        if ev.protocol_version != self._cfg.board.expected_protocol_version:
+        if ev.protocol_version not in self._cfg.board.protocol_versions:
             _logger.error(
-                "UWB board speaks protocol version %d, this uwb-companion speaks %d: "
-                "update the board firmware or uwb-companion; frames may be misread",
+                "UWB board speaks protocol version %d, this uwb-companion accepts %s "
+                "([board].protocol_versions): update the board firmware or uwb-companion; "
+                "arrival frames are ignored",
                 ev.protocol_version,
-                self._cfg.board.expected_protocol_version,
+                ", ".join(map(str, self._cfg.board.protocol_versions)),
             )
             if self._link is not None:
                 self._link.report_fault("protocol_version", "UWB: board protocol mismatch")
