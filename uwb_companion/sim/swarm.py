@@ -49,6 +49,7 @@ from uwb_companion.model import (
     ArrivalSet,
     AttitudeSample,
     NeighbourState,
+    NeighbourStateFlag,
     OwnPositionSample,
 )
 from uwb_companion.sim.noise import NoiseModel, aloha_collided, noise_model, simulate_receptions
@@ -252,7 +253,9 @@ class _Schedule:
 class _Neighbour:
     def __init__(self, emitter_id: int, motion: str, cfg: SimConfig, seed: int) -> None:
         ss = np.random.SeedSequence(seed)
-        geo_ss, sched_ss, walk_ss, rate_ss = ss.spawn(4)
+        # the 5th child is new (payload errors): the first four, and so every trajectory and
+        # schedule of a seed, are what they were before payloads existed
+        geo_ss, sched_ss, walk_ss, rate_ss, pay_ss = ss.spawn(5)
         g = np.random.default_rng(geo_ss)
         self.id = emitter_id
         self.motion = motion
@@ -283,6 +286,76 @@ class _Neighbour:
         first = sched_rng.uniform(0.0, period_ns)
         self.next_seq = int(sched_rng.integers(0, 256))
         self.sched = _Schedule(sched_rng, period_ns, cfg.rate_jitter, round(first))
+        # payload (protocol 2): this drone's errors, as a real swarm has them
+        pg = np.random.default_rng(pay_ss)
+        self.pay_rng = pg
+        self.has_payload = True  # the swarm clears it for its last payload_absent_neighbours
+        self.alt_offset_m = float(pg.normal(0.0, cfg.payload_altitude_offset_std_m))
+        self.alt_drift_m_s = float(pg.normal(0.0, cfg.payload_altitude_drift_std_m_s))
+        self.misalign_rad = float(
+            pg.normal(0.0, math.radians(cfg.payload_heading_misalignment_deg))
+        )
+        self.heading0_rad = float(pg.uniform(0.0, 2 * math.pi))
+
+    def states(
+        self, t_ns: Int64Array, own_origin_alt_m: float, cfg: SimConfig
+    ) -> list[NeighbourState | None]:
+        """The state each packet emitted at ``t_ns`` carries (``None``: no payload).
+
+        What the emitter's autopilot knows, in its own frames: altitude ``base − down`` plus its
+        barometric offset and drift against us; velocity in its local NED, which is yawed by
+        ``misalign_rad`` from ours, plus white noise; heading (along its path when it moves
+        fast, else a fixed yaw) in the same frame. A stale state is the state ``age`` ago.
+        """
+        n = t_ns.shape[0]
+        if not self.has_payload or n == 0:
+            return [None] * n
+        g = self.pay_rng
+        draws: Float64Array = g.random((2, n))
+        missing = (draws[0] < cfg.payload_missing_fraction).tolist()
+        stale = draws[1] < cfg.payload_stale_fraction
+        age_s = np.where(stale, g.uniform(0.3, 3.0, n), g.uniform(0.0, 0.05, n))
+        vel_noise = g.normal(0.0, cfg.payload_velocity_noise_m_s, (n, 3))
+        t_s = np.maximum(t_ns.astype(np.float64) * 1e-9 - age_s, 0.0)
+        h = 5e-3
+        p_a = self.positions_ned(np.maximum(t_s - h, 0.0))
+        p_b = self.positions_ned(t_s + h)
+        p = 0.5 * (p_a + p_b)
+        v = (p_b - p_a) / (np.maximum(t_s + h, 0.0) - np.maximum(t_s - h, 0.0))[:, None]
+        c, si = math.cos(self.misalign_rad), math.sin(self.misalign_rad)
+        vn = c * v[:, 0] - si * v[:, 1]
+        ve = si * v[:, 0] + c * v[:, 1]
+        speed = np.hypot(v[:, 0], v[:, 1])
+        heading = np.where(speed > 0.3, np.arctan2(v[:, 1], v[:, 0]), self.heading0_rad)
+        heading = np.mod(heading + self.misalign_rad, 2 * math.pi)
+        alt = own_origin_alt_m - p[:, 2] + self.alt_offset_m + self.alt_drift_m_s * t_s
+        fresh = (age_s <= 1.0).tolist()
+        flags_ok = int(
+            NeighbourStateFlag.ALTITUDE_VALID
+            | NeighbourStateFlag.VELOCITY_VALID
+            | NeighbourStateFlag.HEADING_VALID
+        )
+        out: list[NeighbourState | None] = []
+        rows = np.stack(
+            [alt, vn + vel_noise[:, 0], ve + vel_noise[:, 1], v[:, 2] + vel_noise[:, 2], heading],
+            axis=1,
+        ).tolist()
+        ages = np.minimum(np.round(age_s * 1000.0), 65535).astype(np.int64).tolist()
+        for i in range(n):
+            if missing[i]:
+                out.append(None)
+                continue
+            a, n_, e, d, hd = rows[i]
+            out.append(
+                NeighbourState(
+                    flags=flags_ok if fresh[i] else 0,
+                    altitude_m=a,
+                    velocity_ned_m_s=(n_, e, d),
+                    heading_rad=hd,
+                    age_ms=int(ages[i]),
+                )
+            )
+        return out
 
     def positions_ned(self, t_s: Float64Array) -> Float64Array:  # (n, 3), world NED
         if self.motion == "static":
@@ -407,6 +480,9 @@ class Swarm:
             self._neighbours.append(
                 _Neighbour(sim_cfg.first_emitter_id + i, motion, sim_cfg, int(seeds[i]))
             )
+        absent = min(sim_cfg.payload_absent_neighbours, len(self._neighbours))
+        for nb in self._neighbours[len(self._neighbours) - absent :]:
+            nb.has_payload = False
         self._own_beacon_rng = np.random.default_rng(int(rng.integers(0, 2**63)))
         self._own_sched: _Schedule | None = None
         self._own_interval_ms = 0
@@ -577,6 +653,15 @@ class Swarm:
         fpp = np.where(received, fp_db, np.nan)
         pad = MAX_RECEIVERS - s
         ids = [nb.id for nb in self._neighbours]
+        states: list[NeighbourState | None] = [None] * p
+        for k in np.unique(who).tolist():
+            idx = np.flatnonzero(who == k)
+            for j, st in zip(
+                idx.tolist(),
+                self._neighbours[k].states(times[idx], self.cfg.altitude_base_m, self.cfg),
+                strict=True,
+            ):
+                states[j] = st
         out: list[SimPacket] = []
         tick_rows = np.where(received, wrapped, 0).tolist()
         rxp_rows = rxp.tolist()
@@ -608,6 +693,7 @@ class Swarm:
                     collided=bool(collided[i]),
                     lost=bool(lost[i]),
                     nlos_mask=int(nlos_masks[i]),
+                    state=states[i],
                 )
             )
         self._counts["emitted"] += p
