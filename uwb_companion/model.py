@@ -14,6 +14,7 @@ the tracker. Time on the host is an integer of monotonic nanoseconds (``_ns``); 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
@@ -283,10 +284,29 @@ class OwnPositionSample:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class AltitudeSample:
-    """Our altitude (ALTITUDE.altitude_amsl or altitude_local), metres, positive up."""
+    """Our altitude (ALTITUDE.altitude_amsl or altitude_local), metres, positive up.
+
+    ``amsl_m``, ``local_m`` and ``relative_m`` are ALTITUDE's three references where the link
+    has them (NaN otherwise): the pipeline picks ``[beacon].altitude_reference`` among them, for
+    the tracker and for our own payload alike, so both sides of an altitude difference use the
+    swarm's common reference.
+    """
 
     host_time_ns: int
     altitude_m: float
+    amsl_m: float = math.nan
+    local_m: float = math.nan
+    relative_m: float = math.nan
+
+    def reference_m(self, reference: str) -> float:
+        """The altitude in ``reference`` ("amsl", "local", "relative"); ``altitude_m`` when the
+        link did not report that one (a sample built before the references existed)."""
+        v = {"amsl": self.amsl_m, "local": self.local_m, "relative": self.relative_m}.get(
+            reference, math.nan
+        )
+        if math.isnan(v) and math.isnan(self.amsl_m + self.local_m + self.relative_m):
+            return self.altitude_m
+        return v
 
 
 class NeighbourStateFlag(IntFlag):
