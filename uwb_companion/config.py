@@ -16,9 +16,10 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin
+from typing import Any, Final, Literal, get_args, get_origin
 
 from uwb_companion.errors import ConfigError
 
@@ -180,22 +181,26 @@ class TrackerConfig:
                 raise ValueError(f"neighbour_altitude_m[{key!r}] must be finite, got {alt}")
 
 
+def _check_obstacle_range(min_distance_m: float, max_distance_m: float) -> None:
+    # A bound below the minimum is sent as min + 1 cm (outputs.messages.MIN_DISTANCE_MARGIN_M).
+    if min_distance_m + 0.01 >= max_distance_m:
+        raise ValueError(
+            f"max_distance_m ({max_distance_m}) must exceed min_distance_m ({min_distance_m}) "
+            "by more than 0.01 (a distance below the minimum is sent as min + 1 cm)"
+        )
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ObstacleDistance3dConfig:
     """``[mavlink.obstacle_distance_3d]``: ArduPilot proximity (PRX1_TYPE=2)."""
 
     enabled: bool = True
     rate_hz: float = _f(20.0, gt=0, le=200)
-    k_sigma: float = _f(2.0, ge=0)
     min_distance_m: float = _f(0.2, ge=0)
     max_distance_m: float = _f(50.0, gt=0)
 
     def __post_init__(self) -> None:
-        if self.min_distance_m >= self.max_distance_m:
-            raise ValueError(
-                f"min_distance_m ({self.min_distance_m}) must be below max_distance_m "
-                f"({self.max_distance_m})"
-            )
+        _check_obstacle_range(self.min_distance_m, self.max_distance_m)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -205,17 +210,13 @@ class ObstacleDistanceConfig:
     enabled: bool = False
     rate_hz: float = _f(10.0, gt=0, le=200)
     safety_radius_m: float = _f(0.5, ge=0)
-    k_sigma: float = _f(2.0, ge=0)
+    angle_k_sigma: float = _f(2.58, ge=0)
     min_distance_m: float = _f(0.2, ge=0)
     max_distance_m: float = _f(50.0, gt=0, le=655.0)
     max_elevation_deg: float = _f(60.0, ge=0, le=90)
 
     def __post_init__(self) -> None:
-        if self.min_distance_m >= self.max_distance_m:
-            raise ValueError(
-                f"min_distance_m ({self.min_distance_m}) must be below max_distance_m "
-                f"({self.max_distance_m})"
-            )
+        _check_obstacle_range(self.min_distance_m, self.max_distance_m)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -484,10 +485,29 @@ def _within(bound: str, value: float, limit: float) -> bool:
     return value < limit
 
 
+_REMOVED_KEYS: Final[Mapping[str, str]] = types.MappingProxyType(
+    {
+        "mavlink.obstacle_distance_3d.k_sigma": (
+            "was removed: the distance sent is now the track's lower confidence bound of its "
+            "range at [tracker].distance_probability (docs/mavlink.md); delete the key"
+        ),
+        "mavlink.obstacle_distance.k_sigma": (
+            "was removed: the bin distance is now the track's lower confidence bound of its "
+            "range at [tracker].distance_probability; the angular widening it also set is "
+            "[mavlink.obstacle_distance].angle_k_sigma (docs/mavlink.md)"
+        ),
+    }
+)
+"""Keys of older versions: a config that still has one gets this message, not "unknown"."""
+
+
 def _build(cls: type[Any], table: dict[str, Any], prefix: str, source: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     for key in table:
+        removed = _REMOVED_KEYS.get(f"{prefix}.{key}" if prefix else key)
+        if removed is not None and key not in fields:
+            raise ConfigError(f"{source}: [{prefix}].{key} {removed}")
         if key not in fields:
             known = ", ".join(sorted(fields))
             what = f"key [{prefix}].{key}" if prefix else f"table [{key}]"
