@@ -304,7 +304,9 @@ class AltitudeSample:
         v = {"amsl": self.amsl_m, "local": self.local_m, "relative": self.relative_m}.get(
             reference, math.nan
         )
-        if math.isnan(v) and math.isnan(self.amsl_m + self.local_m + self.relative_m):
+        if math.isnan(v) and all(
+            math.isnan(a) for a in (self.amsl_m, self.local_m, self.relative_m)
+        ):
             return self.altitude_m
         return v
 
