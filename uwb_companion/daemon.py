@@ -19,6 +19,10 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   recording never blocks control.
 - **stats**: 1 Hz ``/diagnostics``, the systemd watchdog, and the faults that reach the
   autopilot as STATUSTEXT (board lost, clock unlocked, recording stopped).
+- **our state out** (protocol 2): the autopilot's attitude, position and altitude also feed
+  ``OwnStateBeacon``; once the board has said (BOARD_INFO) that it speaks protocol 2, the
+  pipeline task hands it our state as BEACON_PAYLOAD every ``[beacon].interval_ms``, so every
+  beacon we emit carries it (``beacon.*`` counters).
 
 Lifecycle: SIGTERM/SIGINT set ``stop``; sources stop, the tasks drain within
 ``[daemon].shutdown_grace_s`` and are then cancelled; the recorder is finished in ``finally``;
@@ -43,7 +47,9 @@ import numpy as np
 import psutil
 
 from uwb_companion import __version__
+from uwb_companion.beacon import OwnStateBeacon
 from uwb_companion.board import codec
+from uwb_companion.board.payload import encode_neighbour_state
 from uwb_companion.config import Config, config_to_dict, notify_socket_path
 from uwb_companion.errors import ConfigError
 from uwb_companion.io.can_bus import CanReader, check_can_config
@@ -151,6 +157,8 @@ class Daemon:
         self._frames_read_seen = 0
         self._board_lost = False
         self._board_info: BoardInfo | None = None
+        self._beacon = OwnStateBeacon(cfg.beacon)
+        self._beacon_frames_sent = 0
         self._fault_counts_seen: dict[str, int] = {}
         self._recording_fault_reported = False
         self._notify_socket = notify_socket_path()
@@ -193,6 +201,8 @@ class Daemon:
             out["mavlink.alive"] = self._link.alive
         if self._recorder is not None:
             out.update({f"recording.{k}": v for k, v in self._recorder.counters().items()})
+        out.update({f"beacon.{k}": v for k, v in self._beacon.counters().items()})
+        out["beacon.frames_sent"] = self._beacon_frames_sent
         return out
 
     # TrackSource (for AutopilotLink)
@@ -216,16 +226,19 @@ class Daemon:
 
     # LinkEvents (from AutopilotLink)
     def on_attitude(self, s: AttitudeSample) -> None:
-        """Autopilot attitude -> tracker."""
+        """Autopilot attitude -> tracker, and our heading for our payload."""
         self._pipeline.push_attitude(s)
+        self._beacon.push_attitude(s)
 
     def on_local_position(self, s: OwnPositionSample) -> None:
-        """Autopilot LOCAL_POSITION_NED -> tracker."""
+        """Autopilot LOCAL_POSITION_NED -> tracker, and our velocity for our payload."""
         self._pipeline.push_position(s)
+        self._beacon.push_position(s)
 
     def on_altitude(self, s: AltitudeSample) -> None:
-        """Autopilot ALTITUDE -> tracker."""
+        """Autopilot ALTITUDE -> tracker, and our altitude for our payload."""
         self._pipeline.push_altitude(s)
+        self._beacon.push_altitude(s)
 
     def on_raw(
         self, direction: Literal["rx", "tx"], data: bytes, name: str, host_time_ns: int
@@ -385,6 +398,8 @@ class Daemon:
                 link.send_due_outputs(done_ns)
             for ev in out.board_events:
                 self._on_board_event(ev)
+            if self._sends_payload() and self._beacon.due(now_ns):
+                self._send_beacon_payload(reader, now_ns)
             if rec is not None:
                 if frames or out.arrival_sets:
                     rec.record_step(out, now_ns)
@@ -531,6 +546,19 @@ class Daemon:
             b.own_id,
             b.tx_power,
         )
+
+    def _sends_payload(self) -> bool:
+        """Our state goes out once the board has said it speaks protocol 2 (never to a
+        protocol-1 board: nothing changes on its bus)."""
+        info = self._board_info
+        return self._cfg.beacon.enabled and info is not None and info.protocol_version >= 2
+
+    def _send_beacon_payload(self, reader: CanReader, now_ns: int) -> None:
+        payload = encode_neighbour_state(self._beacon.take(now_ns))
+        base = self._cfg.can.base_id
+        for offset, data in codec.encode_beacon_payload(payload, fd=self._cfg.can.fd):
+            reader.send(base + offset, data, fd=self._cfg.can.fd)
+            self._beacon_frames_sent += 1
 
     def _metadata(self) -> dict[str, str]:
         import json
