@@ -184,7 +184,10 @@ def test_other_ids_lengths_and_flags_are_counted() -> None:
             is_fd=True,
             is_extended_id=True,
         ),
+        RawCanFrame(arbitration_id=BASE + 0x06, data=b"\0" * 8, host_time_ns=1),
+        RawCanFrame(arbitration_id=BASE + 0x22, data=b"\0" * 8, host_time_ns=1),
         RawCanFrame(arbitration_id=BASE + 0x05, data=b"\0" * 8, host_time_ns=1),
+        RawCanFrame(arbitration_id=BASE + 0x05, data=b"\0" * 3, host_time_ns=1, is_fd=True),
         RawCanFrame(arbitration_id=BASE + 0x21, data=b"\0" * 8, host_time_ns=1),
         RawCanFrame(arbitration_id=BASE, data=b"\0" * 48, host_time_ns=1, is_fd=True),
         RawCanFrame(arbitration_id=BASE + 1, data=b"\0" * 7, host_time_ns=1),
@@ -198,10 +201,14 @@ def test_other_ids_lengths_and_flags_are_counted() -> None:
     assert push_all(asm, frames) == []
     c = asm.counters()
     assert c["other_id"] == 4
-    assert c["wrong_length"] == 5
+    assert c["wrong_length"] == 6
     assert c["error_frames"] == 1
     assert c["remote_frames"] == 1
     assert c["frames_beacon_config"] == 1
+    # protocol 2's frames: a segment "0 of 0" is malformed; BEACON_PAYLOAD is not an input
+    assert c["frames_arrival_payload"] == 1
+    assert c["payload_bad_segment"] == 1
+    assert c["frames_beacon_payload"] == 1
     assert c["frames"] == len(frames)
 
 
@@ -380,7 +387,8 @@ def test_arbitrary_frames_give_only_counted_drops(frames: list[RawCanFrame], now
     buckets = (
         "error_frames", "other_id", "remote_frames", "wrong_length", "frames_arrival_fd",
         "frames_arrival_head", "frames_arrival_delta", "frames_board_status",
-        "frames_board_info", "frames_beacon_config",
+        "frames_board_info", "frames_beacon_config", "frames_arrival_payload",
+        "frames_beacon_payload",
     )  # fmt: skip
     assert sum(c[k] for k in buckets) == len(frames)
 
@@ -477,12 +485,13 @@ def test_rx_overflow_is_counted() -> None:
 
 def test_protocol_version_mismatch_drops_arrivals() -> None:
     asm = Assembler()
-    (info,) = asm.push(info_frame(0, version=2))
+    (info,) = asm.push(info_frame(0, version=3))
     assert isinstance(info, BoardInfo)
     msg = protocol_mismatch_message(info)
     assert msg is not None
-    assert "version 2" in msg
-    assert "version 1" in msg
+    assert "version 3" in msg
+    assert "accepts 1, 2" in msg
+    assert protocol_mismatch_message(info, accepted=(1, 2, 3)) is None
     assert asm.push(fd_frame(make_set(1))) == []
     c = asm.counters()
     assert (c["protocol_version_mismatch"], c["dropped_protocol_mismatch"]) == (1, 1)
@@ -490,6 +499,15 @@ def test_protocol_version_mismatch_drops_arrivals() -> None:
     assert isinstance(ok, BoardInfo)
     assert protocol_mismatch_message(ok) is None
     assert len(sets_of(asm.push(fd_frame(make_set(2))))) == 1
+
+
+def test_only_the_accepted_versions_pass() -> None:
+    asm = Assembler(protocol_versions=[1])
+    (info,) = asm.push(info_frame(0, version=2))
+    assert isinstance(info, BoardInfo)
+    assert protocol_mismatch_message(info, accepted=asm.protocol_versions) is not None
+    assert asm.push(fd_frame(make_set(1))) == []
+    assert asm.counters()["dropped_protocol_mismatch"] == 1
 
 
 def alive(asm: Assembler) -> bool:
@@ -530,13 +548,18 @@ def test_from_config_uses_the_can_and_board_sections() -> None:
     from uwb_companion.config import BoardConfig, CanConfig
 
     asm = Assembler.from_config(
-        CanConfig(base_id=0x400), BoardConfig(head_timeout_ms=5.0, lost_after_s=1.5)
+        CanConfig(base_id=0x400),
+        BoardConfig(
+            head_timeout_ms=5.0, lost_after_s=1.5, protocol_versions=(2,), payload_wait_ms=3.5
+        ),
     )
     assert (asm.base_id, asm.head_timeout_ns, asm.lost_after_ns) == (
         0x400,
         5_000_000,
         1_500_000_000,
     )
+    assert (asm.protocol_versions, asm.payload_wait_ns) == ({2}, 3_500_000)
+    assert Assembler.from_config(CanConfig(), BoardConfig()).protocol_versions == {1, 2}
     bc = codec.beacon_config_from(BoardConfig(beacon_interval_ms=50, own_id=0x77, tx_power=12))
     assert bc == codec.BeaconConfig(interval_ms=50, own_id=0x77, tx_power=12)
 
@@ -674,6 +697,7 @@ def test_arbitrary_frames_through_push_many_give_only_counted_drops(
     buckets = (
         "error_frames", "other_id", "remote_frames", "wrong_length", "frames_arrival_fd",
         "frames_arrival_head", "frames_arrival_delta", "frames_board_status",
-        "frames_board_info", "frames_beacon_config",
+        "frames_board_info", "frames_beacon_config", "frames_arrival_payload",
+        "frames_beacon_payload",
     )  # fmt: skip
     assert sum(c[k] for k in buckets) == len(frames)

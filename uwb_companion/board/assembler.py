@@ -21,15 +21,25 @@ Invariants:
   first status, sets pass as healthy and locked (``sets_without_status``).
 - A board reboot (status flag "first after boot", or the board's time not advancing with the
   host's between two statuses) resets the frame-sequence tracking and any pending HEAD.
-- While the last BOARD_INFO speaks another protocol version, arrival frames are dropped
-  (``dropped_protocol_mismatch``); :func:`protocol_mismatch_message` words the error.
+- While the last BOARD_INFO speaks a protocol version not in ``protocol_versions`` (default 1
+  and 2), arrival frames are dropped (``dropped_protocol_mismatch``);
+  :func:`protocol_mismatch_message` words the error.
+- Protocol 2 (payloads): a set may wait for its ARRIVAL_PAYLOAD (``ArrivalSet.payload``). It
+  waits only if its emitter's packets carry payloads (learned per emitter: the last packet had
+  one, or, for an emitter not seen yet, the board says protocol 2), and only until the next
+  board -> companion frame that is not a payload, or ``payload_wait_ns`` of host time (checked
+  on every frame and in :meth:`Assembler.flush`). A payload that matches no waiting set, a
+  missing, repeated or out-of-order segment, or a length beyond the frame is a counted fault and
+  dropped; the set is still emitted, without payload. Payload bytes are kept raw (classic
+  payloads with their zero padding to a multiple of 6): their format is the caller's business.
+  Frames are dispatched by offset through :data:`~uwb_companion.board.codec.FRAMES`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Collection, Sequence
 from typing import Final, cast
 
 from uwb_companion.board import codec
@@ -54,9 +64,24 @@ COUNTER_NAMES: Final = (
     "frames_board_status",
     "frames_board_info",
     "frames_beacon_config",
+    "frames_arrival_payload",
+    "frames_beacon_payload",
     "sets",
     "sets_fd",
     "sets_classic",
+    # protocol 2: payloads
+    "sets_held",
+    "sets_with_payload",
+    "sets_no_payload",
+    "payload_orphan_dropped",
+    "payload_late_dropped",
+    "payload_bad_length",
+    "payload_bad_segment",
+    "payload_segments_lost",
+    "payload_segment_duplicates",
+    "payload_segment_out_of_order",
+    "payload_incomplete",
+    "payload_dropped_protocol_1",
     # faults: frames dropped
     "other_id",
     "error_frames",
@@ -92,6 +117,9 @@ COUNTER_NAMES: Final = (
 )
 """Every counter :meth:`Assembler.counters` reports (all present from the start)."""
 
+_MISSES_BEFORE_NO_WAIT: Final = 3
+"""Protocol 2: after this many packets in a row without payload, an emitter's sets no longer
+wait for one (until a payload of it turns up again, late: ``payload_late_dropped``)."""
 _NAN: Final = float("nan")
 _NAN8: Final = (_NAN,) * MAX_RECEIVERS
 _U40_MASK: Final = WRAP_TICKS - 1
@@ -138,9 +166,9 @@ def _new_arrival_set(
     host_time_ns: int,
     rx_mask: int,
     ticks: tuple[int, ...],
-    rx_power_dbm: tuple[float, ...],
-    fp_power_dbm: tuple[float, ...],
-    board_seq: int,
+    rx_power_dbm: tuple[float, ...] | None,
+    fp_power_dbm: tuple[float, ...] | None,
+    board_seq: int | None,
     unhealthy_mask: int,
     payload: bytes | None = None,
 ) -> ArrivalSet:
@@ -160,15 +188,36 @@ def _new_arrival_set(
 
 
 def protocol_mismatch_message(
-    info: BoardInfo, expected: int = codec.PROTOCOL_VERSION
+    info: BoardInfo, accepted: Collection[int] = codec.PROTOCOL_VERSIONS
 ) -> str | None:
-    """The error to log when a board speaks another protocol version; ``None`` if it matches."""
-    if info.protocol_version == expected:
+    """The error to log when a board speaks a version not ``accepted``; ``None`` if accepted."""
+    if info.protocol_version in accepted:
         return None
+    versions = ", ".join(map(str, sorted(accepted)))
     return (
         f"UWB board speaks CAN protocol version {info.protocol_version} (firmware "
-        f"{info.firmware_version}), this companion speaks version {expected}: arrival frames "
-        "are ignored until the board firmware or [board].expected_protocol_version matches"
+        f"{info.firmware_version}), this companion accepts {versions}: arrival frames are "
+        "ignored until the board firmware or [board].protocol_versions matches"
+    )
+
+
+def _key(emitter_id: int, seq: int) -> bytes:
+    """A packet's (emitter, seq) as the first 3 bytes of ARRIVAL_FD / FD ARRIVAL_PAYLOAD."""
+    return bytes((emitter_id & 0xFF, emitter_id >> 8, seq))
+
+
+def _with_payload(s: ArrivalSet, payload: bytes) -> ArrivalSet:
+    return _new_arrival_set(
+        s.emitter_id,
+        s.seq,
+        s.host_time_ns,
+        s.rx_mask,
+        s.ticks,
+        s.rx_power_dbm,
+        s.fp_power_dbm,
+        s.board_seq,
+        s.unhealthy_mask,
+        payload,
     )
 
 
@@ -210,8 +259,11 @@ class Assembler:
         packet's frames back to back (< 1 ms), but the times are the host's read times, which
         carry USB batching and scheduling jitter: the default (100 ms) leaves room for that. A
         stale HEAD is also dropped as soon as the next HEAD arrives (``head_incomplete``).
-    expected_protocol_version
-        BOARD_INFO's ``protocol_version`` we speak.
+    protocol_versions
+        BOARD_INFO ``protocol_version`` values accepted (default 1 and 2).
+    payload_wait_ns
+        Protocol 2: the longest a set waits (host time) for its ARRIVAL_PAYLOAD; the next board
+        frame that is not a payload also ends the wait.
     lost_after_ns
         No frame from the board for this long: :meth:`flush` counts ``board_lost`` once and
         :attr:`board_alive` turns false until the next frame.
@@ -227,18 +279,24 @@ class Assembler:
         base_id: int = 0x300,
         head_timeout_ns: int = 100_000_000,
         *,
-        expected_protocol_version: int = codec.PROTOCOL_VERSION,
+        protocol_versions: Collection[int] = codec.PROTOCOL_VERSIONS,
+        payload_wait_ns: int = 2_000_000,
         lost_after_ns: int = 3_000_000_000,
         reboot_tolerance_ns: int = 250_000_000,
         duplicate_window_ns: int = 1_000_000_000,
     ) -> None:
-        if not 0 <= base_id <= 0x7FF - codec.BEACON_CONFIG_OFFSET:
-            raise ValueError(f"base_id must be an 11-bit id <= 0x7DF, got {base_id:#x}")
+        if not 0 <= base_id <= 0x7FF - codec.MAX_OFFSET:
+            raise ValueError(
+                f"base_id must be an 11-bit id <= {0x7FF - codec.MAX_OFFSET:#x}, got {base_id:#x}"
+            )
+        if payload_wait_ns <= 0:
+            raise ValueError(f"payload_wait_ns must be > 0, got {payload_wait_ns}")
         if head_timeout_ns <= 0:
             raise ValueError(f"head_timeout_ns must be > 0, got {head_timeout_ns}")
         self.base_id = base_id
         self.head_timeout_ns = head_timeout_ns
-        self.expected_protocol_version = expected_protocol_version
+        self.protocol_versions = frozenset(protocol_versions)
+        self.payload_wait_ns = payload_wait_ns
         self.lost_after_ns = lost_after_ns
         self.reboot_tolerance_ns = reboot_tolerance_ns
         self.duplicate_window_ns = duplicate_window_ns
@@ -255,6 +313,34 @@ class Assembler:
         self._version_ok = True
         self._last_frame_ns: int | None = None
         self._alive = False
+        # protocol 2: the set waiting for its payload, its classic segments so far
+        self._payload_board = False  # the last BOARD_INFO says protocol >= 2
+        self._unknown_misses = _MISSES_BEFORE_NO_WAIT  # an emitter not seen yet: wait or not
+        # emitter -> packets in a row without payload (capped at _MISSES_BEFORE_NO_WAIT)
+        self._carrier: dict[int, int] = {}
+        self._held: ArrivalSet | None = None
+        self._seg_chunks: list[bytes] = []
+        self._seg_count = 0
+        self._skip_seq: int | None = None  # the rest of a classic payload already counted
+        self._last_key: bytes | None = None  # (emitter, seq) of the last set released
+        self._last_had_payload = False
+        handlers: dict[str, Callable[[RawCanFrame], list[BoardEvent]]] = {
+            "ARRIVAL_FD": self._arrival_fd,
+            "ARRIVAL_HEAD": self._arrival_head,
+            "ARRIVAL_DELTA0": lambda f: self._arrival_delta(f, 0),
+            "ARRIVAL_DELTA1": lambda f: self._arrival_delta(f, 1),
+            "ARRIVAL_DELTA2": lambda f: self._arrival_delta(f, 2),
+            "ARRIVAL_PAYLOAD": self._arrival_payload,
+            "BOARD_STATUS": self._board_status,
+            "BOARD_INFO": self._board_info,
+            "BEACON_CONFIG": self._to_board("frames_beacon_config"),
+            "BEACON_PAYLOAD": self._to_board("frames_beacon_payload"),
+        }
+        self._handlers = {off: handlers[spec.name] for off, spec in codec.FRAMES.items()}
+        self._to_board_offsets = frozenset(o for o, spec in codec.FRAMES.items() if spec.to_board)
+        # the board frames that end a set's wait for its payload: all but the payload itself
+        self._releases = frozenset(codec.FRAMES) - self._to_board_offsets
+        self._releases -= {codec.ARRIVAL_PAYLOAD_OFFSET}
 
     @classmethod
     def from_config(cls, can_cfg: CanConfig, board_cfg: BoardConfig) -> Assembler:
@@ -262,7 +348,8 @@ class Assembler:
         return cls(
             base_id=can_cfg.base_id,
             head_timeout_ns=round(board_cfg.head_timeout_ms * 1e6),
-            expected_protocol_version=board_cfg.expected_protocol_version,
+            protocol_versions=board_cfg.protocol_versions,
+            payload_wait_ns=round(board_cfg.payload_wait_ms * 1e6),
             lost_after_ns=round(board_cfg.lost_after_s * 1e9),
         )
 
@@ -287,8 +374,18 @@ class Assembler:
         """A board frame arrived within ``lost_after_ns`` (as of the last push / flush)."""
         return self._alive
 
+    @property
+    def held(self) -> ArrivalSet | None:
+        """The set waiting for its payload (protocol 2), if any."""
+        return self._held
+
     def flush(self, now_ns: int) -> list[BoardEvent]:
-        """Expire a HEAD older than ``head_timeout_ns`` and check the board is still heard."""
+        """Expire a HEAD older than ``head_timeout_ns``, release a set that has waited
+        ``payload_wait_ns`` for its payload, and check the board is still heard."""
+        out: list[BoardEvent] = []
+        h = self._held
+        if h is not None and now_ns - h.host_time_ns > self.payload_wait_ns:
+            out = self._release()
         p = self._pending
         if p is not None and now_ns - p.host_time_ns > self.head_timeout_ns:
             self._c["head_timeout"] += 1
@@ -301,7 +398,7 @@ class Assembler:
             self._alive = False
             self._c["board_lost"] += 1
             _logger.debug("board: no frame for %.1f s", (now_ns - self._last_frame_ns) / 1e9)
-        return []
+        return out
 
     def push(self, frame: RawCanFrame) -> list[BoardEvent]:
         """Consume one frame; returns the events it completes (often none, at most one)."""
@@ -311,73 +408,88 @@ class Assembler:
             c["error_frames"] += 1
             return []
         off = frame.arbitration_id - self.base_id
-        if frame.is_extended_id or not 0 <= off <= codec.BEACON_CONFIG_OFFSET:
+        handler = self._handlers.get(off)
+        if frame.is_extended_id or handler is None:
             c["other_id"] += 1
             return []
         if frame.is_remote_frame:
             c["remote_frames"] += 1
             return []
+        if off in self._to_board_offsets:
+            # companion -> board (ours echoed, or another companion's): not an input
+            return handler(frame)
         t = frame.host_time_ns
         p = self._pending
         if p is not None and t - p.host_time_ns > self.head_timeout_ns:
             c["head_timeout"] += 1
             self._pending = None
-        if off == codec.ARRIVAL_FD_OFFSET:
-            out = self._arrival_fd(frame)
-        elif off == codec.ARRIVAL_HEAD_OFFSET:
-            out = self._arrival_head(frame)
-        elif codec.ARRIVAL_DELTA_OFFSETS[0] <= off <= codec.ARRIVAL_DELTA_OFFSETS[-1]:
-            out = self._arrival_delta(frame, off - codec.ARRIVAL_DELTA_OFFSETS[0])
-        elif off == codec.BOARD_STATUS_OFFSET:
-            out = self._board_status(frame)
-        elif off == codec.BOARD_INFO_OFFSET:
-            out = self._board_info(frame)
-        elif off == codec.BEACON_CONFIG_OFFSET:
-            # companion -> board (ours echoed, or another companion's): not an input
-            c["frames_beacon_config"] += 1
-            return []
-        else:
-            c["other_id"] += 1
-            return []
+        out: list[BoardEvent] = []
+        h = self._held
+        if h is not None and (off in self._releases or t - h.host_time_ns > self.payload_wait_ns):
+            out = self._release()
+        out += handler(frame)
         self._last_frame_ns = t
         self._alive = True
         return out
+
+    def _to_board(self, counter: str) -> Callable[[RawCanFrame], list[BoardEvent]]:
+        def seen(_frame: RawCanFrame) -> list[BoardEvent]:
+            self._c[counter] += 1
+            return []
+
+        return seen
 
     def push_many(self, frames: Sequence[RawCanFrame]) -> list[BoardEvent]:
         """Consume frames in order; returns the events they complete, in order.
 
         Exactly ``[e for f in frames for e in self.push(f)]`` (same events, counters and
-        state), but ARRIVAL_FD frames take a batch path: the sequence checks run frame by frame
-        on the raw bytes, and the payloads of the sets emitted are decoded in one numpy pass
+        state), but ARRIVAL_FD frames, and the FD ARRIVAL_PAYLOAD right after one, take a batch
+        path: the sequence checks run frame by frame on the raw bytes, and the payloads of the
+        sets emitted are decoded in one numpy pass
         (:func:`~uwb_companion.board.codec.unpack_arrival_fd_many`). Every other frame goes
         through :meth:`push`.
         """
         c = self._c
         fd_id = self.base_id + codec.ARRIVAL_FD_OFFSET
+        pay_id = self.base_id + codec.ARRIVAL_PAYLOAD_OFFSET
         fd_len = codec.ARRIVAL_FD_LENGTH
+        max_pay = codec.MAX_ARRIVAL_PAYLOAD_FD
         timeout = self.head_timeout_ns
+        wait = self.payload_wait_ns
         recent = self._fd_recent
+        carrier = self._carrier
         # events in order; None marks the place of an FD set decoded after the loop
         out: list[BoardEvent | None] = []
         emit_pos: list[int] = []
         emit_data: list[bytes] = []
         emit_time: list[int] = []
         emit_unhealthy: list[int] = []
+        emit_payload: list[bytes | None] = []
         n_fast = n_head_timeout = n_dup = n_gaps = n_lost = n_ooo = n_empty = 0
         n_sets = n_without_status = n_unlocked = n_unhealthy_sets = n_unhealthy_rx = 0
+        n_pay = n_held = n_no_payload = n_with_payload = 0
         # state the FD path reads and writes, kept in locals between two slow frames
         pending: _PendingHead | None = None
         last: int | None = None
         last_t: int | None = None
         st: BoardStatus | None = None
         fast_ok = locked = False
+        unknown = _MISSES_BEFORE_NO_WAIT
         not_healthy = 0
         reload = True
+        held = -1  # index (in emit_*) of the FD set waiting for its payload, -1: none
+        held_key = b""
+        last_key: bytes | None = None
+        last_had = False
         for f in frames:
             if reload:
                 pending = self._pending
                 last = self._last_board_seq
-                fast_ok = self._version_ok
+                # a set held by the slow path is released by the slow path
+                fast_ok = self._version_ok and self._held is None
+                unknown = self._unknown_misses
+                last_key = self._last_key
+                last_had = self._last_had_payload
                 st = self._status
                 if st is not None:
                     locked = bool(st.flags & 0x01)
@@ -385,14 +497,46 @@ class Assembler:
                 last_t = None
                 reload = False
             data = f.data
+            aid = f.arbitration_id
+            if (
+                held >= 0
+                and aid == pay_id
+                and f.is_fd
+                and data[:3] == held_key
+                and len(data) >= 4
+                and data[3] <= max_pay
+                and 4 + data[3] <= len(data)
+                and f.host_time_ns - emit_time[held] <= wait
+                and not (f.is_error_frame or f.is_extended_id or f.is_remote_frame)
+            ):
+                # the payload of the set just emitted
+                n_pay += 1
+                t = last_t = f.host_time_ns
+                if pending is not None and t - pending.host_time_ns > timeout:
+                    n_head_timeout += 1
+                    pending = self._pending = None
+                emit_payload[held] = data[4 : 4 + data[3]]
+                n_with_payload += 1
+                carrier[data[0] | data[1] << 8] = 0
+                last_key = held_key
+                last_had = True
+                held = -1
+                continue
             if not (
                 fast_ok
-                and f.arbitration_id == fd_id
+                and aid == fd_id
                 and len(data) == fd_len
                 and not (f.is_error_frame or f.is_extended_id or f.is_remote_frame)
             ):
                 # any other frame: write the state back, push, read it again
+                if held >= 0:
+                    self._hold_from_batch(
+                        out, emit_pos, emit_data, emit_time, emit_unhealthy, emit_payload
+                    )
+                    held = -1
                 self._last_board_seq = last
+                self._last_key = last_key
+                self._last_had_payload = last_had
                 if last_t is not None:
                     self._last_frame_ns = last_t
                     self._alive = True
@@ -405,6 +549,16 @@ class Assembler:
             if pending is not None and t - pending.host_time_ns > timeout:
                 n_head_timeout += 1
                 pending = self._pending = None
+            if held >= 0:
+                # released by the next board frame, without payload
+                n_no_payload += 1
+                e = held_key[0] | held_key[1] << 8
+                misses = carrier.get(e, 0)
+                if misses < _MISSES_BEFORE_NO_WAIT:
+                    carrier[e] = misses + 1
+                last_key = held_key
+                last_had = False
+                held = -1
             bseq = data[60]
             if recent.get(bseq) == data:
                 n_dup += 1
@@ -445,14 +599,29 @@ class Assembler:
             emit_data.append(data)
             emit_time.append(t)
             emit_unhealthy.append(unhealthy)
+            emit_payload.append(None)
+            if carrier.get(data[0] | data[1] << 8, unknown) < _MISSES_BEFORE_NO_WAIT:
+                n_held += 1
+                held = len(emit_pos) - 1
+                held_key = data[:3]
+            else:
+                last_key = data[:3]
+                last_had = False
         if not reload:
+            if held >= 0:
+                self._hold_from_batch(
+                    out, emit_pos, emit_data, emit_time, emit_unhealthy, emit_payload
+                )
             self._last_board_seq = last
+            self._last_key = last_key
+            self._last_had_payload = last_had
             if last_t is not None:
                 self._last_frame_ns = last_t
                 self._alive = True
-        if n_fast:
-            c["frames"] += n_fast
+        if n_fast or n_pay:
+            c["frames"] += n_fast + n_pay
             c["frames_arrival_fd"] += n_fast
+            c["frames_arrival_payload"] += n_pay
             c["head_timeout"] += n_head_timeout
             c["duplicates"] += n_dup
             c["board_seq_gaps"] += n_gaps
@@ -465,6 +634,9 @@ class Assembler:
             c["unhealthy_receptions"] += n_unhealthy_rx
             c["sets"] += n_sets
             c["sets_fd"] += n_sets
+            c["sets_held"] += n_held
+            c["sets_no_payload"] += n_no_payload
+            c["sets_with_payload"] += n_with_payload
         if not emit_pos:
             return cast(list[BoardEvent], out)
         cols = codec.unpack_arrival_fd_many(emit_data)
@@ -480,6 +652,7 @@ class Assembler:
                 cols.fp_power_dbm,
                 cols.board_seq,
                 emit_unhealthy,
+                emit_payload,
             )
         )
         if len(emit_pos) == len(out):
@@ -487,6 +660,27 @@ class Assembler:
         for pos, s in zip(emit_pos, sets, strict=True):
             out[pos] = s
         return cast(list[BoardEvent], out)
+
+    def _hold_from_batch(
+        self,
+        out: list[BoardEvent | None],
+        emit_pos: list[int],
+        emit_data: list[bytes],
+        emit_time: list[int],
+        emit_unhealthy: list[int],
+        emit_payload: list[bytes | None],
+    ) -> None:
+        """The batch path's waiting set (its last entry) becomes :attr:`held`."""
+        del out[emit_pos.pop()]
+        data = emit_data.pop()
+        emitter_id, seq, mask, ticks, rxp, fpp, bseq = codec.unpack_arrival_fd(data)
+        emit_payload.pop()
+        self._held = _new_arrival_set(
+            emitter_id, seq, emit_time.pop(), mask, ticks, rxp, fpp, bseq, emit_unhealthy.pop()
+        )
+        self._seg_chunks = []
+        self._seg_count = 0
+        self._skip_seq = None
 
     # ------------------------------------------------------------------------- arrival frames
 
@@ -638,19 +832,137 @@ class Assembler:
             c["sets_fd"] += 1
         else:
             c["sets_classic"] += 1
-        return [
-            ArrivalSet(
-                emitter_id=emitter_id,
-                seq=seq,
-                host_time_ns=host_time_ns,
-                rx_mask=rx_mask,
-                ticks=ticks,
-                rx_power_dbm=rx_power_dbm,
-                fp_power_dbm=fp_power_dbm,
-                board_seq=board_seq,
-                unhealthy_mask=unhealthy,
-            )
-        ]
+        s = ArrivalSet(
+            emitter_id=emitter_id,
+            seq=seq,
+            host_time_ns=host_time_ns,
+            rx_mask=rx_mask,
+            ticks=ticks,
+            rx_power_dbm=rx_power_dbm,
+            fp_power_dbm=fp_power_dbm,
+            board_seq=board_seq,
+            unhealthy_mask=unhealthy,
+        )
+        if self._carrier.get(emitter_id, self._unknown_misses) < _MISSES_BEFORE_NO_WAIT:
+            # protocol 2: wait (briefly) for the payload that follows the packet's frames
+            c["sets_held"] += 1
+            self._held = s
+            self._skip_seq = None
+            return []
+        self._last_key = _key(emitter_id, seq)
+        self._last_had_payload = False
+        return [s]
+
+    # ------------------------------------------------------------------------- payloads
+
+    def _release(self, payload: bytes | None = None) -> list[BoardEvent]:
+        """The held set, with ``payload`` if it came; resets the segment state."""
+        s = self._held
+        if s is None:  # pragma: no cover - callers check
+            return []
+        c = self._c
+        self._held = None
+        self._seg_count = 0
+        self._last_key = _key(s.emitter_id, s.seq)
+        self._last_had_payload = payload is not None
+        if payload is None:
+            if self._seg_chunks:
+                c["payload_incomplete"] += 1
+            self._seg_chunks = []
+            c["sets_no_payload"] += 1
+            misses = self._carrier.get(s.emitter_id, 0)
+            if misses < _MISSES_BEFORE_NO_WAIT:
+                self._carrier[s.emitter_id] = misses + 1
+            return [s]
+        self._seg_chunks = []
+        self._carrier[s.emitter_id] = 0
+        c["sets_with_payload"] += 1
+        return [_with_payload(s, payload)]
+
+    def _arrival_payload(self, frame: RawCanFrame) -> list[BoardEvent]:
+        c = self._c
+        data = frame.data
+        if len(data) < 4 if frame.is_fd else len(data) != codec.CLASSIC_LENGTH:
+            c["wrong_length"] += 1
+            return []
+        c["frames_arrival_payload"] += 1
+        if not self._version_ok:
+            c["dropped_protocol_mismatch"] += 1
+            return []
+        if self._info is not None and not self._payload_board:
+            c["payload_dropped_protocol_1"] += 1
+            return []
+        if frame.is_fd:
+            return self._payload_fd(data)
+        return self._payload_segment(data)
+
+    def _payload_fd(self, data: bytes) -> list[BoardEvent]:
+        c = self._c
+        try:
+            p = codec.decode_arrival_payload_fd(data)
+        except DecodeError:
+            c["payload_bad_length"] += 1
+            return []
+        key = data[:3]
+        h = self._held
+        if h is not None and _key(h.emitter_id, h.seq) == key:
+            return self._release(p.payload)
+        out = self._release() if h is not None else []
+        self._unmatched(key, p.emitter_id)
+        return out
+
+    def _unmatched(self, key: bytes, emitter_id: int) -> None:
+        """A payload that joins no waiting set: a repeat, a late one, or an orphan."""
+        c = self._c
+        if key != self._last_key:
+            c["payload_orphan_dropped"] += 1
+        elif self._last_had_payload:
+            c["duplicates"] += 1
+        else:
+            # the set went out without it: its emitter does carry payloads, wait next time
+            c["payload_late_dropped"] += 1
+            self._carrier[emitter_id] = 0
+
+    def _payload_segment(self, data: bytes) -> list[BoardEvent]:
+        c = self._c
+        try:
+            seg = codec.decode_arrival_payload_segment(data)
+        except DecodeError:
+            c["payload_bad_segment"] += 1
+            return []
+        h = self._held
+        chunks = self._seg_chunks
+        if h is not None and seg.seq == h.seq:
+            n = len(chunks)
+            if n == 0 and seg.index == 0:
+                self._seg_count = seg.count
+                chunks.append(seg.chunk)
+            elif n and seg.count == self._seg_count and seg.index == n:
+                chunks.append(seg.chunk)
+            elif n and seg.index == n - 1 and seg.chunk == chunks[-1]:
+                c["payload_segment_duplicates"] += 1
+                return []
+            else:
+                if not n or (seg.count == self._seg_count and seg.index > n):
+                    c["payload_segments_lost"] += 1
+                else:
+                    c["payload_segment_out_of_order"] += 1
+                self._seg_chunks = []
+                self._skip_seq = seg.seq
+                return self._release()
+            if len(chunks) < self._seg_count:
+                return []
+            return self._release(b"".join(chunks))
+        if seg.index > 0 and seg.seq == self._skip_seq:
+            return []  # the rest of a payload already counted
+        out = self._release() if h is not None else []
+        self._skip_seq = seg.seq
+        last = self._last_key
+        if seg.index == 0 and last is not None and last[2] == seg.seq:
+            self._unmatched(last, last[0] | last[1] << 8)
+        else:
+            c["payload_orphan_dropped"] += 1
+        return out
 
     # ------------------------------------------------------------------------- board state
 
@@ -718,10 +1030,14 @@ class Assembler:
             c["duplicates"] += 1
             return []
         info = codec.decode_board_info(data, frame.host_time_ns)
-        ok = info.protocol_version == self.expected_protocol_version
+        ok = info.protocol_version in self.protocol_versions
         if not ok:
             c["protocol_version_mismatch"] += 1
         self._version_ok = ok
+        self._payload_board = ok and info.protocol_version >= 2
+        self._unknown_misses = 0 if self._payload_board else _MISSES_BEFORE_NO_WAIT
+        if not self._payload_board:
+            self._carrier.clear()  # protocol 1: no set waits
         self._info = info
         self._info_data = data
         return [info]

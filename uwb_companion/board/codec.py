@@ -1,4 +1,4 @@
-"""UWB hub board CAN protocol v1: payload bytes <-> records.
+"""UWB hub board CAN protocol (versions 1 and 2): payload bytes <-> records, and the frame table.
 
 Stage: pure codec (no state, no I/O). ``config/uwb_board.dbc`` is the reference description of
 every frame; this module is the hot path (``struct``), and ``tests/board/test_dbc.py`` checks
@@ -6,7 +6,14 @@ the two agree on random frames, so the simulator (which encodes with this module
 daemon (which decodes with it) cannot drift from the spec.
 
 Identifiers are ``base_id + offset`` (11-bit, ``base_id`` default 0x300); the offsets are the
-``*_OFFSET`` constants. All multi-byte fields are little-endian; ``u40`` is 5 bytes.
+``*_OFFSET`` constants, and :data:`FRAMES` is the table of every frame by offset (name, length,
+direction, the protocol version that introduced it): the assembler's dispatch, the DBC test and
+``inspect`` derive from it. All multi-byte fields are little-endian; ``u40`` is 5 bytes.
+
+Protocol 2 adds the payloads (the UWB packet's own bytes, see :mod:`~uwb_companion.board.payload`
+for the neighbour-state format): ARRIVAL_PAYLOAD (board -> us, right after the packet's frames;
+one FD frame, or 1-4 classic segments of 6 payload bytes) and BEACON_PAYLOAD (us -> board, the
+payload of our own beacons; one FD frame, or 1-5 classic segments of 7 bytes).
 
 - Decoders take the payload bytes and raise only :class:`~uwb_companion.errors.DecodeError`
   (wrong length, a field outside its range). They never look at the identifier: the assembler
@@ -38,41 +45,67 @@ __all__ = [
     "ARRIVAL_FD_LENGTH",
     "ARRIVAL_FD_OFFSET",
     "ARRIVAL_HEAD_OFFSET",
+    "ARRIVAL_PAYLOAD_OFFSET",
     "BEACON_CONFIG_OFFSET",
+    "BEACON_PAYLOAD_OFFSET",
     "BOARD_INFO_OFFSET",
     "BOARD_STATUS_OFFSET",
     "CLASSIC_LENGTH",
     "DELTA_PER_PART",
+    "FD_LENGTHS",
+    "FRAMES",
+    "MAX_ARRIVAL_PAYLOAD_CLASSIC",
+    "MAX_ARRIVAL_PAYLOAD_FD",
+    "MAX_BEACON_PAYLOAD",
     "MAX_DELTA_PARTS",
+    "MAX_OFFSET",
     "PROTOCOL_VERSION",
+    "PROTOCOL_VERSIONS",
     "UNKNOWN_POWER_DBM",
     "ArrivalDelta",
     "ArrivalFd",
     "ArrivalHead",
+    "ArrivalPayload",
+    "ArrivalPayloadSegment",
     "BeaconConfig",
+    "BeaconPayloadSegment",
     "FdColumns",
     "FdFields",
+    "FrameSpec",
     "beacon_config_from",
     "classic_parts_needed",
     "decode_arrival_delta",
     "decode_arrival_fd",
     "decode_arrival_head",
+    "decode_arrival_payload_fd",
+    "decode_arrival_payload_segment",
     "decode_beacon_config",
+    "decode_beacon_payload_fd",
+    "decode_beacon_payload_segment",
     "decode_board_info",
     "decode_board_status",
     "encode_arrival_classic",
     "encode_arrival_delta",
     "encode_arrival_fd",
     "encode_arrival_head",
+    "encode_arrival_payload",
+    "encode_arrival_payload_fd",
+    "encode_arrival_payload_segments",
     "encode_beacon_config",
+    "encode_beacon_payload",
+    "encode_beacon_payload_fd",
+    "encode_beacon_payload_segments",
     "encode_board_info",
     "encode_board_status",
+    "fd_length",
     "unpack_arrival_fd",
     "unpack_arrival_fd_many",
 ]
 
-PROTOCOL_VERSION: Final = 1
-"""The protocol version this codec speaks (BOARD_INFO ``protocol_version``)."""
+PROTOCOL_VERSION: Final = 2
+"""The newest protocol version this codec speaks (BOARD_INFO ``protocol_version``)."""
+PROTOCOL_VERSIONS: Final = (1, 2)
+"""Every version this codec speaks: 1 (timestamps only) and 2 (1 + payloads)."""
 
 ARRIVAL_FD_OFFSET: Final = 0x00
 ARRIVAL_HEAD_OFFSET: Final = 0x01
@@ -81,6 +114,10 @@ ARRIVAL_DELTA_OFFSETS: Final = (0x02, 0x03, 0x04)
 BOARD_STATUS_OFFSET: Final = 0x10
 BOARD_INFO_OFFSET: Final = 0x11
 BEACON_CONFIG_OFFSET: Final = 0x20
+ARRIVAL_PAYLOAD_OFFSET: Final = 0x05
+"""Protocol 2: the payload of the packet just reported (board -> us)."""
+BEACON_PAYLOAD_OFFSET: Final = 0x21
+"""Protocol 2: the payload of our own beacons (us -> board)."""
 
 ARRIVAL_FD_LENGTH: Final = 64
 CLASSIC_LENGTH: Final = 8
@@ -89,6 +126,64 @@ DELTA_PER_PART: Final = 3
 MAX_DELTA_PARTS: Final = 3
 UNKNOWN_POWER_DBM: Final = -128
 """The wire value of an unknown power; records hold NaN instead."""
+MAX_ARRIVAL_PAYLOAD_FD: Final = 60
+MAX_ARRIVAL_PAYLOAD_CLASSIC: Final = 24
+"""4 segments of 6 bytes."""
+MAX_BEACON_PAYLOAD: Final = 32
+FD_LENGTHS: Final = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+"""The payload lengths a CAN FD frame can have (DLC 0-15)."""
+_ARRIVAL_SEGMENT_BYTES: Final = 6
+_BEACON_SEGMENT_BYTES: Final = 7
+_MAX_ARRIVAL_SEGMENTS: Final = 4
+_MAX_BEACON_SEGMENTS: Final = 5
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrameSpec:
+    """One frame of the protocol: ``base_id + offset``.
+
+    ``length``: the payload length (``None``: variable, FD frames rounded up to a valid DLC);
+    ``fd``: sent as CAN FD only (ARRIVAL_FD) or on both kinds of bus (``None``: FD on an FD
+    bus, classic segments on a classic one); ``to_board``: companion -> board; ``version``:
+    the protocol version that introduced it.
+    """
+
+    offset: int
+    name: str
+    length: int | None
+    fd: bool | None
+    to_board: bool
+    version: int
+
+
+FRAMES: Final = {
+    f.offset: f
+    for f in (
+        FrameSpec(offset=0x00, name="ARRIVAL_FD", length=64, fd=True, to_board=False, version=1),
+        FrameSpec(offset=0x01, name="ARRIVAL_HEAD", length=8, fd=False, to_board=False, version=1),
+        FrameSpec(
+            offset=0x02, name="ARRIVAL_DELTA0", length=8, fd=False, to_board=False, version=1
+        ),
+        FrameSpec(
+            offset=0x03, name="ARRIVAL_DELTA1", length=8, fd=False, to_board=False, version=1
+        ),
+        FrameSpec(
+            offset=0x04, name="ARRIVAL_DELTA2", length=8, fd=False, to_board=False, version=1
+        ),
+        FrameSpec(
+            offset=0x05, name="ARRIVAL_PAYLOAD", length=None, fd=None, to_board=False, version=2
+        ),
+        FrameSpec(offset=0x10, name="BOARD_STATUS", length=8, fd=False, to_board=False, version=1),
+        FrameSpec(offset=0x11, name="BOARD_INFO", length=8, fd=False, to_board=False, version=1),
+        FrameSpec(offset=0x20, name="BEACON_CONFIG", length=8, fd=False, to_board=True, version=1),
+        FrameSpec(
+            offset=0x21, name="BEACON_PAYLOAD", length=None, fd=None, to_board=True, version=2
+        ),
+    )
+}
+"""Every frame of the protocol by offset (the one list the assembler, DBC test and tools use)."""
+MAX_OFFSET: Final = max(FRAMES)
+"""The highest offset in use: ``base_id`` can be at most ``0x7FF - MAX_OFFSET``."""
 
 _U40_MAX: Final = (1 << 40) - 1
 _I16_MIN: Final = -(1 << 15)
@@ -476,3 +571,163 @@ def encode_board_info(info: BoardInfo) -> bytes:
 def encode_beacon_config(cfg: BeaconConfig) -> bytes:
     """Encode a BEACON_CONFIG payload (8 bytes)."""
     return _BEACON.pack(cfg.interval_ms, cfg.own_id, cfg.tx_power)
+
+
+# --------------------------------------------------------------------------------- protocol 2
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalPayload:
+    """A decoded FD ARRIVAL_PAYLOAD: the payload of packet (``emitter_id``, ``seq``)."""
+
+    emitter_id: int
+    seq: int
+    payload: bytes
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArrivalPayloadSegment:
+    """A decoded classic ARRIVAL_PAYLOAD segment: ``index`` of ``count``, 6 payload bytes."""
+
+    seq: int
+    index: int
+    count: int
+    chunk: bytes
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BeaconPayloadSegment:
+    """A decoded classic BEACON_PAYLOAD segment: ``index`` of ``count``, 7 payload bytes."""
+
+    index: int
+    count: int
+    chunk: bytes
+
+
+def fd_length(n: int) -> int:
+    """The smallest CAN FD payload length (a valid DLC) that holds ``n`` bytes (n <= 64)."""
+    for length in FD_LENGTHS:
+        if length >= n:
+            return length
+    raise ValueError(f"a CAN FD frame holds at most 64 bytes, got {n}")
+
+
+def _pad_fd(data: bytes) -> bytes:
+    return data + bytes(fd_length(len(data)) - len(data))
+
+
+def encode_arrival_payload_fd(emitter_id: int, seq: int, payload: bytes) -> bytes:
+    """The FD ARRIVAL_PAYLOAD of a packet: 4-byte header + payload, zero-padded to a valid DLC."""
+    n = len(payload)
+    if n > MAX_ARRIVAL_PAYLOAD_FD:
+        raise ValueError(f"an FD ARRIVAL_PAYLOAD holds at most 60 bytes, got {n}")
+    if not 0 <= emitter_id <= 0xFFFF or not 0 <= seq <= 0xFF:
+        raise ValueError(f"ARRIVAL_PAYLOAD emitter_id {emitter_id} / seq {seq} out of range")
+    return _pad_fd(struct.pack("<HBB", emitter_id, seq, n) + bytes(payload))
+
+
+def decode_arrival_payload_fd(data: bytes) -> ArrivalPayload:
+    """Decode an FD ARRIVAL_PAYLOAD. Raises only :class:`DecodeError` (shorter than the 4-byte
+    header, or a ``length`` beyond 60 or beyond the frame). Padding after the payload is ignored."""
+    if len(data) < 4:
+        raise DecodeError(
+            f"ARRIVAL_PAYLOAD [{bytes(data).hex()}]: {len(data)} bytes, expected >= 4"
+        )
+    emitter_id, seq, n = struct.unpack_from("<HBB", data)
+    if n > MAX_ARRIVAL_PAYLOAD_FD or 4 + n > len(data):
+        raise DecodeError(
+            f"ARRIVAL_PAYLOAD [{bytes(data[:16]).hex()}…]: length {n} beyond the frame of "
+            f"{len(data)} bytes (at most {min(MAX_ARRIVAL_PAYLOAD_FD, len(data) - 4)})"
+        )
+    return ArrivalPayload(emitter_id=emitter_id, seq=seq, payload=bytes(data[4 : 4 + n]))
+
+
+def _segments(payload: bytes, size: int, max_count: int, what: str) -> list[tuple[int, bytes]]:
+    n = len(payload)
+    count = -(-n // size)
+    if not 1 <= count <= max_count:
+        raise ValueError(f"{what} holds 1 to {size * max_count} bytes in segments, got {n}")
+    padded = bytes(payload) + bytes(count * size - n)
+    return [(k << 4 | count, padded[k * size : (k + 1) * size]) for k in range(count)]
+
+
+def encode_arrival_payload_segments(seq: int, payload: bytes) -> list[bytes]:
+    """The classic ARRIVAL_PAYLOAD segments of a packet (1-24 payload bytes): ⌈n/6⌉ frames of
+    8 bytes (seq, index << 4 | count, 6 bytes; the last zero-padded)."""
+    if not 0 <= seq <= 0xFF:
+        raise ValueError(f"ARRIVAL_PAYLOAD seq must be a u8, got {seq}")
+    segs = _segments(payload, _ARRIVAL_SEGMENT_BYTES, _MAX_ARRIVAL_SEGMENTS, "ARRIVAL_PAYLOAD")
+    return [bytes((seq, ic)) + chunk for ic, chunk in segs]
+
+
+def _segment_byte(what: str, data: bytes, b: int, max_count: int) -> tuple[int, int]:
+    index, count = b >> 4, b & 0x0F
+    if not 1 <= count <= max_count or index >= count:
+        raise DecodeError(
+            f"{what} [{bytes(data).hex()}]: segment {index} of {count}, expected index < count "
+            f"<= {max_count}"
+        )
+    return index, count
+
+
+def decode_arrival_payload_segment(data: bytes) -> ArrivalPayloadSegment:
+    """Decode a classic ARRIVAL_PAYLOAD segment (8 bytes). Raises only :class:`DecodeError`
+    (wrong length, a count outside 1-4, an index not below the count)."""
+    _check_length("ARRIVAL_PAYLOAD segment", data, CLASSIC_LENGTH)
+    index, count = _segment_byte("ARRIVAL_PAYLOAD segment", data, data[1], _MAX_ARRIVAL_SEGMENTS)
+    return ArrivalPayloadSegment(seq=data[0], index=index, count=count, chunk=bytes(data[2:8]))
+
+
+def encode_arrival_payload(
+    emitter_id: int, seq: int, payload: bytes, *, fd: bool
+) -> list[tuple[int, bytes]]:
+    """ARRIVAL_PAYLOAD as the board sends it: ``[(offset, data), ...]``, one FD frame or the
+    classic segments (a classic payload must be 1-24 bytes)."""
+    if fd:
+        return [(ARRIVAL_PAYLOAD_OFFSET, encode_arrival_payload_fd(emitter_id, seq, payload))]
+    return [(ARRIVAL_PAYLOAD_OFFSET, d) for d in encode_arrival_payload_segments(seq, payload)]
+
+
+def encode_beacon_payload_fd(payload: bytes) -> bytes:
+    """The FD BEACON_PAYLOAD: length byte + payload (0-32 bytes), zero-padded to a valid DLC."""
+    n = len(payload)
+    if n > MAX_BEACON_PAYLOAD:
+        raise ValueError(f"a BEACON_PAYLOAD holds at most 32 bytes, got {n}")
+    return _pad_fd(bytes((n,)) + bytes(payload))
+
+
+def decode_beacon_payload_fd(data: bytes) -> bytes:
+    """Decode an FD BEACON_PAYLOAD -> the payload. Raises only :class:`DecodeError` (empty frame,
+    or a length beyond 32 or beyond the frame)."""
+    if not data:
+        raise DecodeError("BEACON_PAYLOAD []: 0 bytes, expected >= 1")
+    n = data[0]
+    if n > MAX_BEACON_PAYLOAD or 1 + n > len(data):
+        raise DecodeError(
+            f"BEACON_PAYLOAD [{bytes(data[:16]).hex()}…]: length {n} beyond the frame of "
+            f"{len(data)} bytes (at most {min(MAX_BEACON_PAYLOAD, len(data) - 1)})"
+        )
+    return bytes(data[1 : 1 + n])
+
+
+def encode_beacon_payload_segments(payload: bytes) -> list[bytes]:
+    """The classic BEACON_PAYLOAD segments (1-32 payload bytes): ⌈n/7⌉ frames of 8 bytes
+    (index << 4 | count, 7 bytes; the last zero-padded)."""
+    segs = _segments(payload, _BEACON_SEGMENT_BYTES, _MAX_BEACON_SEGMENTS, "BEACON_PAYLOAD")
+    return [bytes((ic,)) + chunk for ic, chunk in segs]
+
+
+def decode_beacon_payload_segment(data: bytes) -> BeaconPayloadSegment:
+    """Decode a classic BEACON_PAYLOAD segment (8 bytes). Raises only :class:`DecodeError`."""
+    _check_length("BEACON_PAYLOAD segment", data, CLASSIC_LENGTH)
+    index, count = _segment_byte("BEACON_PAYLOAD segment", data, data[0], _MAX_BEACON_SEGMENTS)
+    return BeaconPayloadSegment(index=index, count=count, chunk=bytes(data[1:8]))
+
+
+def encode_beacon_payload(payload: bytes, *, fd: bool) -> list[tuple[int, bytes]]:
+    """BEACON_PAYLOAD as the companion sends it: ``[(offset, data), ...]``, one FD frame or the
+    classic segments (a classic payload must be 1-32 bytes). The daemon sends each with
+    ``reader.send(base_id + offset, data, fd=fd)``."""
+    if fd:
+        return [(BEACON_PAYLOAD_OFFSET, encode_beacon_payload_fd(payload))]
+    return [(BEACON_PAYLOAD_OFFSET, d) for d in encode_beacon_payload_segments(payload)]

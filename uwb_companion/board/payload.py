@@ -1,0 +1,133 @@
+"""Neighbour state <-> payload bytes: the payload format 1 of protocol 2 (16 bytes).
+
+Stage: pure codec (no state, no I/O). What uwb-companion puts in BEACON_PAYLOAD (our own state,
+from our autopilot) and reads from a neighbour's ARRIVAL_PAYLOAD. The wire format
+(``../shared/specs/uwb-can-protocol.md``, "Neighbour state, payload format 1"), little-endian:
+
+| bytes | field | wire | record (:class:`~uwb_companion.model.NeighbourState`) |
+|---|---|---|---|
+| 0 | format | u8 = 1 | |
+| 1 | flags | u8 | ``flags`` (:class:`~uwb_companion.model.NeighbourStateFlag`) |
+| 2-5 | altitude | i32, mm, up | ``altitude_m`` |
+| 6-11 | velocity | 3 x i16, cm/s, NED | ``velocity_ned_m_s`` |
+| 12-13 | heading | u16, cdeg, 0-35999 | ``heading_rad`` in [0, 2π) |
+| 14-15 | age | u16, ms (65535 = older) | ``age_ms`` |
+
+- :func:`encode_neighbour_state` rounds to the wire's resolution (1 mm, 1 cm/s, 0.01°),
+  saturates at the wire's range (altitude ±2,147 km, velocity ±327.67 m/s), normalises the
+  heading to 0-35999 cdeg, and never raises for a valid record: a non-finite field is sent as 0
+  with its valid bit cleared (a NaN altitude is not an altitude).
+- :func:`decode_neighbour_state` raises only :class:`~uwb_companion.errors.DecodeError`: shorter
+  than 16 bytes, an unknown format byte, a heading beyond 35999. Bytes after the 16th are ignored
+  (classic CAN carries payloads in 6-byte segments, so a 16-byte payload arrives as 18 bytes,
+  zero-padded). The caller counts the error and keeps the packet's timestamps.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Final
+
+from uwb_companion.errors import DecodeError
+from uwb_companion.model import NeighbourState, NeighbourStateFlag
+
+__all__ = [
+    "NEIGHBOUR_STATE_FORMAT",
+    "NEIGHBOUR_STATE_LENGTH",
+    "decode_neighbour_state",
+    "encode_neighbour_state",
+    "payload_format",
+]
+
+NEIGHBOUR_STATE_FORMAT: Final = 1
+"""Byte 0 of a neighbour-state payload."""
+NEIGHBOUR_STATE_LENGTH: Final = 16
+
+# format u8, flags u8, altitude_mm i32, velocity_ned_cm_s 3 x i16, heading_cdeg u16, age_ms u16
+_STATE: Final = struct.Struct("<BBi3hHH")
+assert _STATE.size == NEIGHBOUR_STATE_LENGTH
+
+_I32_MIN: Final = -(1 << 31)
+_I32_MAX: Final = (1 << 31) - 1
+_I16_MIN: Final = -(1 << 15)
+_I16_MAX: Final = (1 << 15) - 1
+_CDEG_PER_TURN: Final = 36_000
+_CDEG_PER_RAD: Final = 18_000 / math.pi
+
+
+def _saturate(value: float, lo: int, hi: int) -> int:
+    """``round(value)`` clamped to [lo, hi] (``value`` finite)."""
+    if value <= lo:
+        return lo
+    if value >= hi:
+        return hi
+    return round(value)
+
+
+def encode_neighbour_state(state: NeighbourState) -> bytes:
+    """The 16-byte payload (format 1) of ``state``; never raises for a valid record.
+
+    Values are rounded to the wire's resolution and saturated at its range; a non-finite
+    altitude, velocity component or heading is sent as 0 with its valid bit cleared.
+    """
+    flags = state.flags
+    alt = state.altitude_m
+    if math.isfinite(alt):
+        alt_mm = _saturate(alt * 1000.0, _I32_MIN, _I32_MAX)
+    else:
+        alt_mm = 0
+        flags &= ~int(NeighbourStateFlag.ALTITUDE_VALID)
+    vel = state.velocity_ned_m_s
+    if all(math.isfinite(v) for v in vel):
+        vel_cm_s = [_saturate(v * 100.0, _I16_MIN, _I16_MAX) for v in vel]
+    else:
+        vel_cm_s = [0, 0, 0]
+        flags &= ~int(NeighbourStateFlag.VELOCITY_VALID)
+    hdg = state.heading_rad
+    if math.isfinite(hdg):
+        # round first, then wrap: 359.996° is 0 cdeg, not 36000
+        hdg_cdeg = round(math.fmod(hdg * _CDEG_PER_RAD, _CDEG_PER_TURN)) % _CDEG_PER_TURN
+    else:
+        hdg_cdeg = 0
+        flags &= ~int(NeighbourStateFlag.HEADING_VALID)
+    return _STATE.pack(
+        NEIGHBOUR_STATE_FORMAT, int(flags), alt_mm, *vel_cm_s, hdg_cdeg, state.age_ms
+    )
+
+
+def payload_format(payload: bytes) -> int | None:
+    """Byte 0 of a payload (its format), ``None`` for an empty payload."""
+    return payload[0] if payload else None
+
+
+def decode_neighbour_state(payload: bytes) -> NeighbourState:
+    """A format-1 payload -> :class:`NeighbourState` (SI units). Raises only DecodeError.
+
+    Raises :class:`DecodeError` for a payload shorter than 16 bytes, a format byte other than 1,
+    or a heading beyond 35999 cdeg; bytes after the 16th (classic padding) are ignored.
+    """
+    n = len(payload)
+    if n < NEIGHBOUR_STATE_LENGTH:
+        raise DecodeError(
+            f"neighbour state [{bytes(payload).hex()}]: {n} bytes, expected at least "
+            f"{NEIGHBOUR_STATE_LENGTH}"
+        )
+    fmt, flags, alt_mm, vn, ve, vd, hdg_cdeg, age_ms = _STATE.unpack_from(payload)
+    if fmt != NEIGHBOUR_STATE_FORMAT:
+        raise DecodeError(
+            f"neighbour state [{bytes(payload[:16]).hex()}]: format {fmt}, expected "
+            f"{NEIGHBOUR_STATE_FORMAT}"
+        )
+    if hdg_cdeg >= _CDEG_PER_TURN:
+        raise DecodeError(
+            f"neighbour state [{bytes(payload[:16]).hex()}]: heading {hdg_cdeg} cdeg, "
+            "expected 0-35999"
+        )
+    return NeighbourState(
+        flags=flags,
+        altitude_m=alt_mm / 1000.0,
+        velocity_ned_m_s=(vn / 100.0, ve / 100.0, vd / 100.0),
+        heading_rad=hdg_cdeg / _CDEG_PER_RAD,
+        age_ms=age_ms,
+    )
