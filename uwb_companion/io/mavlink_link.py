@@ -30,8 +30,24 @@ What it does, once ``await run(stop)`` is called (and until ``stop`` is set):
   UWB_NEIGHBOUR on its own route when ``uwb_neighbour.url`` is set;
 - STATUSTEXT: ``report_fault(kind, text)``, at most one per kind per ``min_interval_s``;
 - signing: with ``signing_key_file`` every message we send is signed and unsigned input is
-  rejected except the ids named in ``allow_unsigned``; bad and hostile input is counted and
-  dropped, never raised.
+  rejected except the ids named in ``allow_unsigned``; a signed message whose signature or
+  timestamp fails is rejected, whatever its id (never "allowed unsigned"). The signature is
+  verified before its timestamp is trusted (:class:`SigningCodec`: pymavlink's generated
+  ``check_signature`` stores the timestamp first, so one forged packet with a high timestamp
+  would make every genuine one "old"); the per-(link, sysid, compid) timestamp table keeps at
+  most ``signing_streams_max`` streams (least recently used forgotten first). Rejected input
+  is counted and logged at most once per 10 s (a summary), never raised;
+- peer pinning (``udpin``): outputs go only to the address that proved to be the autopilot (a
+  HEARTBEAT from its sysid/compid, not MAV_AUTOPILOT_INVALID; with signing, validly signed).
+  Messages with the autopilot's ids from any other address are dropped and counted
+  (``rx_other_address``), reported by STATUSTEXT (kind ``peer``) and a rate-limited WARNING.
+  The pin moves only after the pinned address has been silent for ``heartbeat_timeout_s`` and
+  a new address proves itself (``peer_moved``);
+- ArduPilot and OBSTACLE_DISTANCE: an ArduPilot autopilot (learned from its HEARTBEAT) resets
+  its whole proximity boundary on every OBSTACLE_DISTANCE, so with both outputs enabled
+  OBSTACLE_DISTANCE is not sent to it (logged as an ERROR, STATUSTEXT kind
+  ``obstacle_distance``, counted ``obstacle_distance_refused``) unless
+  ``allow_obstacle_distance_with_ardupilot`` is true.
 """
 
 from __future__ import annotations
@@ -40,11 +56,13 @@ import asyncio
 import binascii
 import contextlib
 import functools
+import hashlib
+import hmac
 import logging
 import math
 import struct
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +83,7 @@ __all__ = [
     "AutopilotLink",
     "LinkEvents",
     "NullEvents",
+    "SigningCodec",
     "TrackSource",
     "load_signing_key",
 ]
@@ -88,6 +107,9 @@ _STAMP_FUTURE_TOLERANCE_NS: Final = 20_000_000
 _STATUS_QUEUE: Final = 8
 _LOOP_STALL_NS: Final = 500_000_000  # a tick this late means the loop was blocked
 _SIGNING_EPOCH_S: Final = 1_420_070_400  # 2015-01-01, MAVLink signing timestamps (10 µs units)
+_NEW_STREAM_MAX_BEHIND: Final = 6_000_000  # 60 s in 10 µs units (the MAVLink signing spec)
+_REJECT_LOG_INTERVAL_NS: Final = 10_000_000_000  # one summary line per kind per 10 s at most
+_KEY_FILE_MAX_BYTES: Final = 4096  # a key file is 32 bytes or 64 hex characters (+ whitespace)
 
 
 class TrackSource(Protocol):
@@ -149,11 +171,17 @@ def load_signing_key(path: str | Path) -> bytes:
     """The 32-byte key in ``path``: raw bytes, or 64 hex characters (whitespace ignored)."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        with p.open("rb") as f:
+            raw = f.read(_KEY_FILE_MAX_BYTES + 1)
     except OSError as exc:
         raise ConfigError(
             f"[mavlink].signing_key_file {str(p)!r}: cannot read: {exc.strerror}"
         ) from exc
+    if len(raw) > _KEY_FILE_MAX_BYTES:
+        raise ConfigError(
+            f"[mavlink].signing_key_file {str(p)!r}: larger than {_KEY_FILE_MAX_BYTES} bytes; "
+            "expected a 32-byte key (raw) or 64 hexadecimal characters"
+        )
     text = raw.strip()
     if len(text) == 64:
         try:
@@ -176,6 +204,106 @@ def _message_ids(names: Sequence[str]) -> frozenset[int]:
             raise ConfigError(f"[mavlink].allow_unsigned: {name!r} is not a message of the dialect")
         ids.append(mid)
     return frozenset(ids)
+
+
+class SigningCodec(dialect.MAVLink):  # type: ignore[misc]  # the dialect is untyped to mypy
+    """The dialect's codec with a signature check that cannot be poisoned.
+
+    pymavlink's generated ``MAVLink.check_signature`` (mavgen_python.py) stores
+    ``signing.stream_timestamps[(link_id, sysid, compid)] = timestamp`` *before* it compares
+    the signature: one packet signed with a wrong key and a high timestamp makes every later
+    genuine packet of that stream "old". Here the signature is verified first (constant-time
+    compare), and only a verified packet moves its stream's timestamp. The table is an LRU of at
+    most ``streams_max`` streams. A signed packet that fails sets ``signature_failed`` for the
+    decode in progress, so the ``allow_unsigned`` callback can refuse it (the generated
+    ``decode`` otherwise lets a bad signature through as "unsigned" for allowed ids). Nothing
+    is logged per packet: the failures are counted in ``signature_failures`` by reason.
+    """
+
+    def __init__(self, *args: object, streams_max: int = 64, **kw: object) -> None:
+        super().__init__(*args, **kw)
+        if streams_max < 1:
+            raise ValueError(f"streams_max must be >= 1, got {streams_max}")
+        self._streams_max = streams_max
+        self._stream_ts: OrderedDict[tuple[int, int, int], int] = OrderedDict()
+        self.signing.stream_timestamps = self._stream_ts
+        self.signature_failed = False
+        self.signature_failures: dict[str, int] = {
+            "bad_signature": 0,
+            "old_timestamp": 0,
+            "stale_new_stream": 0,
+            "streams_evicted": 0,
+        }
+
+    @property
+    def streams(self) -> int:
+        """Streams in the timestamp table."""
+        return len(self._stream_ts)
+
+    def decode(self, msgbuf: bytearray) -> dialect.MAVLink_message:
+        """The generated decode, with the per-message signature flag reset first."""
+        self.signature_failed = False
+        return super().decode(msgbuf)
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """True if the signature verifies and the timestamp moves its stream forward."""
+        key = self.signing.secret_key
+        self.signature_failed = True
+        if key is None or len(msgbuf) < dialect.MAVLINK_SIGNATURE_BLOCK_LEN + 12:
+            self.signature_failures["bad_signature"] += 1
+            return False
+        digest = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self.signature_failures["bad_signature"] += 1
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(bytes(msgbuf[-12:-6]))
+        timestamp = int(tlow) + (int(thigh) << 32)
+        stream = (int(msgbuf[-13]), srcSystem, srcComponent)
+        last = self._stream_ts.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                self.signature_failures["old_timestamp"] += 1  # a replay
+                return False
+        elif timestamp + _NEW_STREAM_MAX_BEHIND < self.signing.timestamp:
+            self.signature_failures["stale_new_stream"] += 1
+            return False
+        self._stream_ts[stream] = timestamp
+        self._stream_ts.move_to_end(stream)
+        while len(self._stream_ts) > self._streams_max:
+            self._stream_ts.popitem(last=False)
+            self.signature_failures["streams_evicted"] += 1
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        self.signature_failed = False
+        return True
+
+
+class _RateLimitedLog:
+    """At most one log line per kind per interval; the rest are counted into the next line."""
+
+    def __init__(self, interval_ns: int) -> None:
+        self._interval_ns = interval_ns
+        self._last_ns: dict[str, int] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, kind: str, now_ns: int, msg: str, *args: object) -> None:
+        last = self._last_ns.get(kind)
+        if last is not None and now_ns - last < self._interval_ns:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        self._last_ns[kind] = now_ns
+        n = self._suppressed.pop(kind, 0)
+        if n:
+            _logger.warning("%s (and %d more like it since the last report)", msg % args, n)
+        else:
+            _logger.warning(msg, *args)
+
+
+def _allow_unsigned(allowed: frozenset[int], mav: dialect.MAVLink, msg_id: int) -> bool:
+    """The ``allow_unsigned`` callback: only unsigned messages of the allowed ids; a signed
+    message whose check failed is never let through as "unsigned"."""
+    if isinstance(mav, SigningCodec) and mav.signature_failed:
+        return False
+    return msg_id in allowed
 
 
 @dataclass(slots=True)
@@ -203,7 +331,7 @@ class _Route:
 
     name: str
     url: str
-    codec: dialect.MAVLink
+    codec: SigningCodec
     transport: Transport | None = None
     counters: dict[str, int] = field(default_factory=dict)
 
@@ -274,6 +402,9 @@ class AutopilotLink:
         self._last_stream_requested: _Stream | None = None
         self._confirmation = 0
         self._warned_sysid_255 = False
+        self._autopilot_type: int | None = None
+        self._od_refused_logged = False
+        self._rate_log = _RateLimitedLog(_REJECT_LOG_INTERVAL_NS)
         self._running = False
         self._last_tick_ns: int | None = None
 
@@ -293,6 +424,19 @@ class AutopilotLink:
     def target_component(self) -> int | None:
         """The autopilot's component id, once heard."""
         return self._target_component
+
+    @property
+    def autopilot_type(self) -> int | None:
+        """The autopilot's MAV_AUTOPILOT (from its HEARTBEAT), once heard."""
+        return self._autopilot_type
+
+    @property
+    def peer_address(self) -> tuple[str, int] | None:
+        """The pinned address of the autopilot on ``udpin`` (``None`` elsewhere or before)."""
+        tr = self._main.transport
+        if isinstance(tr, UdpTransport) and tr.pinned is not None:
+            return (str(tr.pinned[0]), int(tr.pinned[1]))
+        return None
 
     @property
     def timesync(self) -> TimesyncEstimator:
@@ -319,6 +463,9 @@ class AutopilotLink:
             out["rx_bad_signatures"] = int(sig.badsig_count)
             out["rx_unsigned_accepted"] = int(sig.unsigned_count)
             out["rx_unsigned_rejected"] = int(sig.reject_count)
+            codec = self._main.codec
+            out.update({f"signing.{k}": v for k, v in codec.signature_failures.items()})
+            out["signing.streams"] = codec.streams
         return out
 
     def report_fault(self, kind: str, text: str) -> None:
@@ -360,11 +507,12 @@ class AutopilotLink:
 
     # ------------------------------------------------------------------ connection
 
-    def _new_codec(self, *, link_id: int) -> dialect.MAVLink:
-        codec = dialect.MAVLink(
+    def _new_codec(self, *, link_id: int) -> SigningCodec:
+        codec = SigningCodec(
             None,
             srcSystem=self._cfg.system_id or DEFAULT_SYSID_BEFORE_LEARNING,
             srcComponent=self._cfg.component_id,
+            streams_max=self._cfg.signing_streams_max,
         )
         codec.robust_parsing = True
         if self._key is not None:
@@ -374,7 +522,7 @@ class AutopilotLink:
             sig.sign_outgoing = True
             sig.link_id = link_id
             sig.timestamp = max(0, (time.time_ns() // 1000 - _SIGNING_EPOCH_S * 1_000_000) // 10)
-            sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in allowed
+            sig.allow_unsigned_callback = functools.partial(_allow_unsigned, allowed)
         return codec
 
     def _count(self, name: str, n: int = 1) -> None:
@@ -385,7 +533,11 @@ class AutopilotLink:
         backoff = base
         failures = 0
         while not stop.is_set():
-            transport = make_transport(route.url, functools.partial(self._on_data, route))
+            transport = make_transport(
+                route.url,
+                functools.partial(self._on_data, route),
+                require_pin=route is self._main,  # the autopilot's address, once proven
+            )
             try:
                 await transport.open()
             except SourceError as exc:
@@ -574,14 +726,45 @@ class AutopilotLink:
             autopilot_time=self._timesync.synced,
             main_link_up=main_up,
         )
+        refuse_od = self._refuse_obstacle_distance()
         for item in planned:
             route = self._main if item.route == "main" else self._neighbour
             if route is None or route.transport is None:
                 self._count("dropped_route_down")
                 continue
+            if refuse_od and isinstance(item.message, dialect.MAVLink_obstacle_distance_message):
+                self._count("obstacle_distance_refused")
+                self._scheduler.refund(item.size_max)
+                continue
             n = self._send(route, item.message, now, charge=False)
             if route is self._main and n:
                 self._scheduler.refund(max(item.size_max - n, 0))
+
+    def _refuse_obstacle_distance(self) -> bool:
+        """True while OBSTACLE_DISTANCE must not go out (ArduPilot with both scans enabled)."""
+        cfg = self._cfg
+        if (
+            self._autopilot_type != dialect.MAV_AUTOPILOT_ARDUPILOTMEGA
+            or not cfg.obstacle_distance.enabled
+            or not cfg.obstacle_distance_3d.enabled
+            or cfg.allow_obstacle_distance_with_ardupilot
+        ):
+            return False
+        if not self._od_refused_logged:
+            self._od_refused_logged = True
+            _logger.error(
+                "the autopilot is ArduPilot and both [mavlink.obstacle_distance] and "
+                "[mavlink.obstacle_distance_3d] are enabled: OBSTACLE_DISTANCE is NOT sent "
+                "(ArduPilot resets its whole proximity boundary, every layer and every PRX "
+                "instance, on each one, erasing the 3-D scan). Disable "
+                "[mavlink.obstacle_distance], or set [mavlink] "
+                "allow_obstacle_distance_with_ardupilot = true to send it anyway "
+                "(docs/mavlink.md)"
+            )
+            self.report_fault(
+                "obstacle_distance", "UWB: OBSTACLE_DISTANCE off (ArduPilot, 3D scan on)"
+            )
+        return True
 
     # ------------------------------------------------------------------ sending
 
@@ -652,11 +835,19 @@ class AutopilotLink:
         if src_sys == self._main.codec.srcSystem and src_comp == self._cfg.component_id:
             self._count("rx_own_echo")
             return
-        if isinstance(msg, dialect.MAVLink_heartbeat_message):
-            self._on_heartbeat(msg, src_sys, src_comp, now)
+        heartbeat = isinstance(msg, dialect.MAVLink_heartbeat_message)
+        proves = heartbeat and self._proves_autopilot(msg)
+        if proves:
+            self._on_heartbeat(src_sys, src_comp, now)
+        elif heartbeat and self._key is not None and msg.autopilot != dialect.MAV_AUTOPILOT_INVALID:
+            self._count("rx_unsigned_autopilot_heartbeat")  # allowed unsigned, proves nothing
         if src_sys != self._target_system or src_comp != self._target_component:
             self._count("rx_foreign")
             return
+        if not self._from_pinned_peer(proves, now):
+            return
+        if proves:
+            self._autopilot_type = int(msg.autopilot)
         self._last_ap_rx_ns = now
         if not self._alive:
             self._check_alive(now)
@@ -664,12 +855,73 @@ class AutopilotLink:
         if handler is not None:
             handler(self, msg, now)
 
+    def _proves_autopilot(self, msg: dialect.MAVLink_message) -> bool:
+        """A HEARTBEAT of an autopilot (not INVALID) that, with signing, was validly signed."""
+        if msg.autopilot == dialect.MAV_AUTOPILOT_INVALID:
+            return False
+        return self._key is None or bool(msg.get_signed())
+
+    def _from_pinned_peer(self, proves: bool, now: int) -> bool:
+        """On ``udpin``: True if the message being handled came from the pinned autopilot
+        address, pinning (first proof) or moving (old address silent, new proof) the pin."""
+        tr = self._main.transport
+        if not isinstance(tr, UdpTransport) or tr.endpoint.scheme != "udpin":
+            return True
+        addr = tr.last_addr
+        pinned = tr.pinned
+        if addr is None or addr == pinned:
+            return True
+        timeout_ns = round(self._cfg.heartbeat_timeout_s * 1e9)
+        silent = self._last_ap_rx_ns is None or now - self._last_ap_rx_ns > timeout_ns
+        if proves and (pinned is None or silent):
+            tr.pin_peer(addr)
+            if pinned is None:
+                _logger.info("MAVLink: autopilot pinned at %s:%s", addr[0], addr[1])
+            else:
+                self._count("peer_moved")
+                _logger.warning(
+                    "MAVLink: autopilot moved from %s:%s (silent) to %s:%s",
+                    pinned[0],
+                    pinned[1],
+                    addr[0],
+                    addr[1],
+                )
+            return True
+        self._count("rx_other_address")
+        if pinned is None:
+            return False  # not proven yet: nothing counts before its HEARTBEAT
+        self._rate_log.warning(
+            "other_address",
+            now,
+            "MAVLink: a message with the autopilot's ids (sysid %d) from %s:%s, not from the "
+            "pinned %s:%s: dropped (a spoofer, or a second route to the autopilot)",
+            self._target_system,
+            addr[0],
+            addr[1],
+            pinned[0],
+            pinned[1],
+        )
+        self.report_fault("peer", "UWB: autopilot ids from another address, ignored")
+        return False
+
     def _count_bad(self, msg: dialect.MAVLink_bad_data) -> None:
         reason = str(msg.reason)
         if "signature" in reason:
             data = bytes(msg.data)
             signed = len(data) > 2 and data[0] == 0xFD and bool(data[2] & 0x01)
-            self._count("rx_bad_signature" if signed else "rx_rejected_unsigned")
+            kind = "rx_bad_signature" if signed else "rx_rejected_unsigned"
+            self._count(kind)
+            sysid = data[5] if len(data) > 6 else -1
+            compid = data[6] if len(data) > 6 else -1
+            self._rate_log.warning(
+                kind,
+                self._clock(),
+                "MAVLink: rejected a%s message from sysid %d component %d (%s)",
+                "" if signed else "n unsigned",
+                sysid,
+                compid,
+                "bad signature or replayed timestamp" if signed else "signing is required",
+            )
         elif "CRC" in reason:
             self._count("rx_bad_crc")
         elif "prefix" in reason:
@@ -678,11 +930,8 @@ class AutopilotLink:
             self._count("rx_malformed")
         _logger.debug("MAVLink: dropped bad data: %s", reason)
 
-    def _on_heartbeat(
-        self, msg: dialect.MAVLink_heartbeat_message, src_sys: int, src_comp: int, now: int
-    ) -> None:
-        if msg.autopilot == dialect.MAV_AUTOPILOT_INVALID:
-            return  # a GCS, a camera, another companion: not our autopilot
+    def _on_heartbeat(self, src_sys: int, src_comp: int, now: int) -> None:
+        """An autopilot's HEARTBEAT (see ``_proves_autopilot``): learn the target from it."""
         if src_sys == _GCS_SYSID:
             if not self._warned_sysid_255:
                 _logger.error("an autopilot HEARTBEAT from sysid 255 (a GCS id): ignored")
@@ -692,32 +941,12 @@ class AutopilotLink:
         if self._target_system is None:
             self._target_system = src_sys
             _logger.info("autopilot learned: sysid %d component %d", src_sys, src_comp)
-        if (
-            self._target_component is None
-            and src_sys == self._target_system
-            and msg.autopilot == dialect.MAV_AUTOPILOT_ARDUPILOTMEGA
-            and self._cfg.obstacle_distance.enabled
-            and self._cfg.obstacle_distance_3d.enabled
-        ):
-            _logger.warning(
-                "ArduPilot with both [mavlink.obstacle_distance] and [mavlink.obstacle_distance_3d]"
-                " enabled: its MAVLink proximity backend lets OBSTACLE_DISTANCE clear the 3-D "
-                "scan's sectors; enable only obstacle_distance_3d (docs/mavlink.md)"
-            )
-        if src_sys == self._target_system and src_comp == self._target_component:
-            self._pin_autopilot_address()
         if src_sys == self._target_system and self._target_component is None:
             self._target_component = src_comp
-            self._pin_autopilot_address()
             for route in (self._main, self._neighbour):
                 if route is not None:
                     route.codec.srcSystem = src_sys
             self._next_heartbeat_ns = now  # announce ourselves right away
-
-    def _pin_autopilot_address(self) -> None:
-        tr = self._main.transport
-        if isinstance(tr, UdpTransport):
-            tr.pin_peer()
 
     def _check_alive(self, now: int) -> None:
         timeout_ns = round(self._cfg.heartbeat_timeout_s * 1e9)
@@ -736,9 +965,7 @@ class AutopilotLink:
                 "autopilot link lost: nothing for %.1f s; waiting for it to return",
                 self._cfg.heartbeat_timeout_s,
             )
-            tr = self._main.transport
-            if isinstance(tr, UdpTransport):
-                tr.unpin_peer()  # it may come back from another address (a reboot)
+            # The pin stays: a new address may take it once it proves itself (a reboot).
             for s in (*self._streams, self._attitude_fallback):
                 if s is not None:
                     s.last_rx_ns = None

@@ -2,10 +2,10 @@
 
 One connection URL per link:
 
-- ``udpin:HOST:PORT``: bind and listen; replies go to the last peer heard from (until then
-  writes are dropped and counted as ``tx_no_peer``), or to the peer pinned with ``pin_peer``
-  (the link pins the autopilot's address, so a GCS sending to the same port does not divert
-  our outputs);
+- ``udpin:HOST:PORT``: bind and listen; replies go to the peer pinned with ``pin_peer`` (the
+  link pins the address that proved to be the autopilot, so a GCS or a spoofer sending to the
+  same port cannot divert our outputs). Before a pin, writes go to the last peer heard from,
+  or, with ``require_pin`` (the autopilot link), are dropped and counted as ``tx_no_peer``;
 - ``udpout:HOST:PORT``: send to HOST:PORT; replies arrive on the same socket;
 - ``tcp:HOST:PORT``: connect as a client; a closed connection ends the transport;
 - ``tcpin:HOST:PORT``: listen; one client at a time (a new client replaces the old one); the
@@ -212,13 +212,21 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpTransport(Transport):
-    """``udpin`` (listen, answer the last peer) and ``udpout`` (send to a fixed address)."""
+    """``udpin`` (listen, answer the pinned or last peer) and ``udpout`` (a fixed address)."""
 
-    def __init__(self, endpoint: Endpoint, on_data: Callable[[bytes], None], **kw: Any) -> None:
+    def __init__(
+        self,
+        endpoint: Endpoint,
+        on_data: Callable[[bytes], None],
+        *,
+        require_pin: bool = False,
+        **kw: Any,
+    ) -> None:
         super().__init__(endpoint, on_data, **kw)
         self._transport: asyncio.DatagramTransport | None = None
         self._peer: tuple[str | Any, int] | None = None
-        self._pinned = False
+        self._pinned: tuple[str | Any, int] | None = None
+        self._require_pin = require_pin
         self._last_addr: tuple[str | Any, int] | None = None
 
     async def _open(self) -> None:
@@ -250,19 +258,34 @@ class UdpTransport(Transport):
     def handle_datagram(self, data: bytes, addr: tuple[str | Any, int]) -> None:
         """A datagram arrived (called by the protocol)."""
         self._last_addr = addr
-        if self.endpoint.scheme == "udpin" and not self._pinned:
+        if self.endpoint.scheme == "udpin" and self._pinned is None and not self._require_pin:
             self._peer = addr
         self._received(data)
 
-    def pin_peer(self) -> None:
-        """Answer only the sender of the datagram being handled, until ``unpin_peer``."""
-        if self.endpoint.scheme == "udpin" and self._last_addr is not None:
-            self._peer = self._last_addr
-            self._pinned = True
+    @property
+    def last_addr(self) -> tuple[str | Any, int] | None:
+        """The sender of the datagram being handled (the last one received)."""
+        return self._last_addr
+
+    @property
+    def pinned(self) -> tuple[str | Any, int] | None:
+        """The pinned peer (``udpin``), ``None`` before ``pin_peer``."""
+        return self._pinned
+
+    def pin_peer(self, addr: tuple[str | Any, int] | None = None) -> None:
+        """Answer only ``addr`` (default: the sender of the datagram being handled), until
+        ``unpin_peer`` or another ``pin_peer``."""
+        addr = addr if addr is not None else self._last_addr
+        if self.endpoint.scheme == "udpin" and addr is not None:
+            self._peer = addr
+            self._pinned = addr
 
     def unpin_peer(self) -> None:
-        """Follow the last sender again (e.g. the autopilot went silent)."""
-        self._pinned = False
+        """Forget the pin: follow the last sender again (without ``require_pin``) or answer
+        nobody until the next ``pin_peer``."""
+        self._pinned = None
+        if self._require_pin:
+            self._peer = None
 
     def _write(self, data: bytes) -> bool:
         tr = self._transport
@@ -510,14 +533,18 @@ class SerialTransport(Transport):
 
 
 def make_transport(
-    url: str, on_data: Callable[[bytes], None], *, max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES
+    url: str,
+    on_data: Callable[[bytes], None],
+    *,
+    max_buffer_bytes: int = DEFAULT_MAX_BUFFER_BYTES,
+    require_pin: bool = False,
 ) -> Transport:
-    """The transport for ``url`` (not yet opened)."""
+    """The transport for ``url`` (not yet opened); ``require_pin``: see ``udpin`` above."""
     ep = parse_url(url)
     cls: type[Transport]
     if ep.scheme in ("udpin", "udpout"):
-        cls = UdpTransport
-    elif ep.scheme == "tcp":
+        return UdpTransport(ep, on_data, max_buffer_bytes=max_buffer_bytes, require_pin=require_pin)
+    if ep.scheme == "tcp":
         cls = TcpClientTransport
     elif ep.scheme == "tcpin":
         cls = TcpServerTransport
