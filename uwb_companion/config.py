@@ -160,6 +160,15 @@ class TrackerConfig:
     altitude_noise_m: float = _f(0.1, gt=0)
     altitude_correlation_s: float = _f(10.0, gt=0)
     neighbour_altitude_m: dict[str, float] = field(default_factory=dict)
+    distance_probability: float = _f(0.99, gt=0.5, lt=1)
+    use_curvature: bool = True
+    use_payloads: bool = True
+    payload_max_age_ms: int = _f(500, ge=0, le=65535)
+    payload_altitude_std_m: float = _f(0.5, gt=0)
+    payload_altitude_noise_m: float = _f(0.1, gt=0)
+    payload_velocity_noise_m_s: float = _f(0.15, gt=0)
+    payload_heading_misalignment_deg: float = _f(5.0, ge=0, le=90)
+    own_position_jump_m: float = _f(1.0, gt=0)
 
     def __post_init__(self) -> None:
         if self.range_prior_max_m <= self.range_prior_min_m:
