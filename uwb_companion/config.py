@@ -43,6 +43,7 @@ __all__ = [
     "load_config",
     "notify_socket_path",
     "parse_config",
+    "watchdog_usec",
 ]
 
 
@@ -373,8 +374,11 @@ class BeaconConfig:
 class DaemonConfig:
     """``[daemon]``: lifecycle."""
 
+    # the stop timeout follows: on stop the daemon asks systemd for grace + 5 s
+    # (EXTEND_TIMEOUT_USEC), whatever the unit's TimeoutStopSec
     shutdown_grace_s: float = _f(4.0, gt=0, le=30)
-    stats_interval_s: float = _f(1.0, gt=0)
+    # /diagnostics and STATUS=; the watchdog has its own timer (half of $WATCHDOG_USEC)
+    stats_interval_s: float = _f(1.0, gt=0, le=60)
     watchdog: bool = True
 
 
@@ -590,3 +594,19 @@ def notify_socket_path() -> str:
     import os
 
     return os.environ.get("NOTIFY_SOCKET", "")
+
+
+def watchdog_usec() -> int:
+    """systemd's ``$WATCHDOG_USEC`` (the unit's ``WatchdogSec=`` in µs) for this process; 0 when
+    there is no watchdog, or when ``$WATCHDOG_PID`` names another process (sd_watchdog_enabled).
+    """
+    import os
+
+    pid = os.environ.get("WATCHDOG_PID", "")
+    if pid and pid != str(os.getpid()):
+        return 0
+    try:
+        usec = int(os.environ.get("WATCHDOG_USEC", "0"))
+    except ValueError:
+        return 0
+    return max(usec, 0)
