@@ -17,8 +17,13 @@ def make_track(
     range_valid: bool = True,
     coasting: bool = False,
     last_update_ns: int | None = None,
+    range_lower_m: float | None = None,
 ) -> Track:
-    """A track at ``position_body_m`` (FRD) with an isotropic-ish covariance."""
+    """A track at ``position_body_m`` (FRD) with an isotropic-ish covariance.
+
+    ``range_lower_m`` defaults to ``max(r - 2·range_std, 0)`` (what the tracker's bound is for a
+    Gaussian range at about 0.98); pass it to test the bound itself.
+    """
     p = np.asarray(position_body_m, dtype=np.float64)
     r = float(np.linalg.norm(p))
     cov = np.diag([range_std_m**2, (r * angle_std_rad) ** 2, (r * angle_std_rad) ** 2])
@@ -37,4 +42,5 @@ def make_track(
         packets_fused=10,
         receivers_used=5,
         last_update_ns=host_time_ns if last_update_ns is None else last_update_ns,
+        range_lower_m=max(r - 2.0 * range_std_m, 0.0) if range_lower_m is None else range_lower_m,
     )

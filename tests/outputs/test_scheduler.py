@@ -73,7 +73,9 @@ def test_rates_and_scan_grouping() -> None:
     # The nearest comes first in each cycle, so later ones in the same sector are "farther".
     assert verdicts.count("used") == 21
     assert set(verdicts) == {"used", "farther_in_face"}
-    assert ap.scans == 21
+    # every cycle commits the previous scan, but the first (time_boot_ms 0 at 0 ms) finds the
+    # stamp ArduPilot starts with (0) and starts none
+    assert ap.scans == 20
     assert ap.status(1000) == "Good"
     assert len(ap.obstacles(1000)) == 1  # all three ahead: one face keeps the closest
 

@@ -5,7 +5,7 @@ ardupilotmega.xml). Use its ``MAVLink(None, srcSystem, srcComponent)`` as a pure
 ``pymavlink.mavutil``. The rest of this package is pure and clock-free (time is an argument):
 
 - :mod:`.messages`: message builders from tracks (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE,
-  UWB_NEIGHBOUR), the conservative distance and the 72-bin map;
+  UWB_NEIGHBOUR), the distance sent (the track's lower confidence bound) and the 72-bin map;
 - :mod:`.scheduler`: output rates, the link budget in bytes/s, nearest first, drop counting;
 - :mod:`.timesync`: the offset to the autopilot's boot clock from TIMESYNC;
 - :mod:`.statustext`: STATUSTEXT rate limiting and chunking.
@@ -16,9 +16,11 @@ from __future__ import annotations
 from uwb_companion.outputs import _dialect as dialect
 from uwb_companion.outputs.messages import (
     DIALECT_VERSION,
+    MIN_DISTANCE_MARGIN_M,
     OBSTACLE_BIN_DEG,
     OBSTACLE_BINS,
-    conservative_distance_m,
+    bin_half_width_rad,
+    distance_sent_m,
     obstacle_distance,
     obstacle_distance_3d,
     obstacle_distance_3d_keepalive,
@@ -32,6 +34,7 @@ from uwb_companion.outputs.timesync import TimesyncEstimator
 
 __all__ = [
     "DIALECT_VERSION",
+    "MIN_DISTANCE_MARGIN_M",
     "OBSTACLE_BINS",
     "OBSTACLE_BIN_DEG",
     "OutputKind",
@@ -39,8 +42,9 @@ __all__ = [
     "ScheduledMessage",
     "StatustextLimiter",
     "TimesyncEstimator",
-    "conservative_distance_m",
+    "bin_half_width_rad",
     "dialect",
+    "distance_sent_m",
     "obstacle_distance",
     "obstacle_distance_3d",
     "obstacle_distance_3d_keepalive",

@@ -4,20 +4,32 @@ Inputs are tracks in body FRD (metres) and times already in the autopilot's cloc
 (``time_boot_ms``/``time_usec``, the caller converts with TIMESYNC). Outputs are message objects
 of :mod:`uwb_companion.outputs._dialect`, ready for ``msg.pack(mav)``.
 
-What the autopilots do with them (read from their sources; see docs/mavlink.md):
+**The distance sent** (both obstacle messages) is :func:`distance_sent_m`: the track's
+``range_lower_m``, the one-sided lower confidence bound of its range at
+``[tracker].distance_probability`` (0.99) that the tracker computes for every track, observable
+or not (the wavefront's curvature bounds a far neighbour from below). Neither message has an
+uncertainty field, so we send the distance the neighbour is beyond with that probability. A
+bound below ``min_distance`` is sent as ``min_distance + 1 cm`` (:data:`MIN_DISTANCE_MARGIN_M`),
+never as the minimum itself: PX4 brakes only for bins with ``bin_distance > min_distance``
+(``CollisionPrevention::_getVelocityCompensationAcceleration``) and a float32 or centimetre
+rounding must not push a distance onto (or below) the minimum. ``range_valid`` only sets the
+RANGE_VALID flag of UWB_NEIGHBOUR.
+
+What the autopilots do with them (read from their sources; docs/mavlink.md, and the models in
+``tests/ardupilot_proximity.py`` and ``tests/px4_collision.py``):
 
 - OBSTACLE_DISTANCE_3D (ArduPilot AP_Proximity_MAV, PRX1_TYPE=2): only MAV_FRAME_BODY_FRD is
   used; x, y, z and min/max in metres (float); a vector whose length is outside
   [min_distance, max_distance] or zero is dropped; messages sharing one time_boot_ms form one
-  scan. The message has no uncertainty field, so we send the neighbour's direction at the
-  conservative distance ``r - k·σ_r`` clipped to ``min_distance``.
+  scan, committed to the boundary when the next scan starts.
 - OBSTACLE_DISTANCE (PX4 collision prevention, also ArduPilot): 72 bins of 5°, distances and
   min/max in **centimetres** (uint16); bin ``j`` is centred on ``j·5°`` clockwise from the nose
   (angle_offset 0); ``max_distance + 1`` means "nothing in this bin" (PX4: out of range = free;
   ArduPilot: above max = face cleared); 65535 means "unknown" and is never sent.
 
-Invariants: every distance sent lies in [min, max]; no NaN reaches the wire (a track with a
-non-finite position is skipped).
+Invariants: every distance sent lies in ``(min, max]`` (strictly above the minimum, in float32
+metres and in integer centimetres); no NaN reaches the wire (a track with a non-finite position
+is skipped).
 """
 
 from __future__ import annotations
@@ -38,9 +50,11 @@ __all__ = [
     "FLAG_COASTING",
     "FLAG_RANGE_VALID",
     "FLAG_TRACKED",
+    "MIN_DISTANCE_MARGIN_M",
     "OBSTACLE_BINS",
     "OBSTACLE_BIN_DEG",
-    "conservative_distance_m",
+    "bin_half_width_rad",
+    "distance_sent_m",
     "obstacle_distance",
     "obstacle_distance_3d",
     "obstacle_distance_3d_keepalive",
@@ -56,6 +70,10 @@ DIALECT_VERSION: Final = int(dialect.UWB_COMPANION_DIALECT_VERSION_CURRENT)
 OBSTACLE_BINS: Final = 72
 OBSTACLE_BIN_DEG: Final = 5.0
 
+MIN_DISTANCE_MARGIN_M: Final = 0.01
+"""A distance bound below ``min_distance`` is sent as ``min_distance`` + this (1 cm: one unit
+of OBSTACLE_DISTANCE, far above float32 resolution)."""
+
 FLAG_RANGE_VALID: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_RANGE_VALID)
 FLAG_TRACKED: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_TRACKED)
 FLAG_COASTING: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_COASTING)
@@ -63,7 +81,7 @@ FLAG_AUTOPILOT_TIME: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_AUTOPILOT_TIME)
 
 _U16_UNKNOWN: Final = 65535
 # Float32 on the wire: keep a margin so the vector's length, recomputed in float32 by the
-# autopilot, still lies inside [min, max].
+# autopilot, still lies below max.
 _REL_MARGIN: Final = 1e-5
 
 
@@ -80,39 +98,31 @@ def track_is_finite(track: Track) -> bool:
     )
 
 
-def conservative_distance_m(track: Track, k_sigma: float, min_distance_m: float) -> float:
-    """``r - k·σ_r`` clipped below at ``min_distance_m``; unknown range -> ``min_distance_m``.
+def _lower_m(track: Track) -> float:
+    """``range_lower_m``; a non-finite or negative bound says nothing: 0."""
+    lower = track.range_lower_m
+    return lower if math.isfinite(lower) and lower > 0.0 else 0.0
 
-    A range the tracker does not call observable (``range_valid`` false) is unknown, whatever
-    its value and std say: the message carries no uncertainty, so the only safe distance is
-    the minimum (the neighbour may be right here).
+
+def distance_sent_m(track: Track, min_distance_m: float) -> float:
+    """The distance both obstacle messages carry for ``track`` (metres).
+
+    ``Track.range_lower_m`` (the range exceeds it with probability
+    ``[tracker].distance_probability``), raised to ``min_distance_m + 1 cm`` when it is below
+    that: a neighbour whose range nothing bounds may be touching us, but the minimum itself is
+    skipped by PX4. Whether the range is observable (``range_valid``) does not matter here: the
+    bound already says how far the neighbour surely is.
     """
-    if not track.range_valid:
-        return min_distance_m
-    r = track.range_m
-    s = track.range_std_m if math.isfinite(track.range_std_m) else math.inf
-    d = r - k_sigma * s
-    if not math.isfinite(d):
-        return min_distance_m
-    return max(min_distance_m, d)
+    return max(_lower_m(track), min_distance_m + MIN_DISTANCE_MARGIN_M)
 
 
-def threat_order(tracks: Iterable[Track], k_sigma: float) -> list[Track]:
-    """Tracks, most threatening first: smallest conservative distance, then lowest id.
+def threat_order(tracks: Iterable[Track]) -> list[Track]:
+    """Tracks, most threatening first: smallest distance bound (``range_lower_m``), then id.
 
     Tracks carry no relative velocity (the tracker's state stays internal), so threat is the
-    conservative distance ``r - k·σ_r``: the neighbour that may be closest goes first.
+    distance the neighbour is surely beyond: the one that may be closest goes first.
     """
-
-    def key(t: Track) -> tuple[float, int]:
-        d = t.range_m - k_sigma * (t.range_std_m if math.isfinite(t.range_std_m) else math.inf)
-        return (d if math.isfinite(d) else -math.inf, t.emitter_id)
-
-    return sorted(tracks, key=key)
-
-
-def _clip_in_range(d: float, lo: float, hi: float) -> float:
-    return min(max(d, lo * (1.0 + _REL_MARGIN) + 1e-6), hi * (1.0 - _REL_MARGIN))
+    return sorted(tracks, key=lambda t: (_lower_m(t), t.emitter_id))
 
 
 def obstacle_distance_3d(
@@ -120,17 +130,17 @@ def obstacle_distance_3d(
 ) -> dialect.MAVLink_obstacle_distance_3d_message | None:
     """OBSTACLE_DISTANCE_3D for one neighbour, or ``None`` when it is beyond ``max_distance``.
 
-    The vector points at the neighbour (body FRD) with length ``max(r - k·σ_r, min)``;
+    The vector points at the neighbour (body FRD) with length :func:`distance_sent_m`;
     ``obstacle_id`` is the neighbour id. ``None`` also for a non-finite track.
     """
     x, y, z = _xyz(track)
     n = math.sqrt(x * x + y * y + z * z)
     if not (math.isfinite(n) and math.isfinite(track.range_m)):
         return None
-    d = conservative_distance_m(track, cfg.k_sigma, cfg.min_distance_m)
+    d = distance_sent_m(track, cfg.min_distance_m)
     if d > cfg.max_distance_m:
         return None
-    d = _clip_in_range(d, cfg.min_distance_m, cfg.max_distance_m)
+    d = min(d, cfg.max_distance_m * (1.0 - _REL_MARGIN))
     if n > 0.0:
         scale = d / n
         ux, uy, uz = x * scale, y * scale, z * scale
@@ -155,9 +165,10 @@ def obstacle_distance_3d_keepalive(
     """The keepalive sent in a cycle without any neighbour in range.
 
     A zero vector in MAV_FRAME_BODY_FRD with a new time_boot_ms. AP_Proximity_MAV refreshes its
-    ``_last_update_ms`` before any validity check (so "PRX1: No Data" never appears), resets
-    the boundary because the time_boot_ms is new (stale neighbours disappear), then drops the
-    zero vector (``obstacle.is_zero()``): nothing false enters the boundary. obstacle_id 65535.
+    ``_last_update_ms`` before any validity check (so "PRX1: No Data" never appears), commits
+    the previous scan (its new time_boot_ms starts a scan), then drops the zero vector:
+    nothing false enters the boundary. obstacle_id 65535. Faces of neighbours that left are
+    not cleared by it: ArduPilot times them out (1 s, checked every 750 ms).
     """
     return dialect.MAVLink_obstacle_distance_3d_message(
         time_boot_ms=int(time_boot_ms) & 0xFFFFFFFF,
@@ -176,15 +187,31 @@ def _cm(x_m: float) -> int:
     return round(x_m * 100.0)
 
 
+def bin_half_width_rad(track: Track, cfg: ObstacleDistanceConfig) -> float:
+    """Half the azimuth span a neighbour covers in the 72-bin map (radians, up to π).
+
+    A body of radius ``safety_radius_m`` at the horizontal distance it is sent at,
+    ``ρ = distance_sent · cos(elevation)``, spans ``asin(R/ρ)`` (all around when ``R >= ρ``);
+    the direction's own uncertainty widens that by ``angle_k_sigma · angle_std``.
+    """
+    x, y, z = _xyz(track)
+    cos_el = math.hypot(x, y) / max(math.sqrt(x * x + y * y + z * z), 1e-12)
+    rho = distance_sent_m(track, cfg.min_distance_m) * cos_el
+    if cfg.safety_radius_m >= rho:
+        return math.pi
+    angle_std = track.angle_std_rad if math.isfinite(track.angle_std_rad) else math.pi
+    half = math.asin(cfg.safety_radius_m / rho) + cfg.angle_k_sigma * max(angle_std, 0.0)
+    return min(half, math.pi)
+
+
 def obstacle_distance_bins_cm(tracks: Iterable[Track], cfg: ObstacleDistanceConfig) -> list[int]:
     """The 72 distances (cm) of OBSTACLE_DISTANCE from the tracks.
 
-    Bin ``j`` is centred on azimuth ``j·5°`` (body FRD, clockwise from the nose). A neighbour at
-    azimuth ``a`` and horizontal distance ``ρ`` covers every bin whose 5° span meets
-    ``a ± asin(min(1, R/ρ))`` with ``R = safety_radius + k·σ_lat`` and ``σ_lat = r·σ_angle``
-    (all bins when ``R >= ρ``); each covered bin holds the smallest conservative distance
-    ``max(r - k·σ_r, min)`` (cm). Neighbours more than ``max_elevation_deg`` above or below the
-    body XY plane, or beyond ``max_distance``, are left out. Empty bins hold ``max + 1``.
+    Bin ``j`` is centred on azimuth ``j·5°`` (body FRD, clockwise from the nose). A neighbour
+    covers every bin whose 5° span meets its azimuth ± :func:`bin_half_width_rad`; each covered
+    bin holds the smallest :func:`distance_sent_m` (cm, rounded down, at least ``min + 1``).
+    Neighbours more than ``max_elevation_deg`` above or below the body XY plane, or beyond
+    ``max_distance``, are left out. Empty bins hold ``max + 1``.
     """
     min_cm = _cm(cfg.min_distance_m)
     max_cm = _cm(cfg.max_distance_m)
@@ -199,16 +226,15 @@ def obstacle_distance_bins_cm(tracks: Iterable[Track], cfg: ObstacleDistanceConf
         elevation_deg = math.degrees(math.atan2(-z, rho))
         if abs(elevation_deg) > cfg.max_elevation_deg:
             continue
-        d_m = conservative_distance_m(t, cfg.k_sigma, cfg.min_distance_m)
+        d_m = distance_sent_m(t, cfg.min_distance_m)
         if d_m > cfg.max_distance_m:
             continue
-        d_cm = min(max(_cm(d_m), min_cm), max_cm)
-        angle_std = t.angle_std_rad if math.isfinite(t.angle_std_rad) else math.pi
-        extent_m = cfg.safety_radius_m + cfg.k_sigma * max(t.range_m, 0.0) * angle_std
-        if rho <= 1e-9 or extent_m >= rho:
+        # Rounded down (a bin never claims more room than the bound) and above the minimum.
+        d_cm = min(max(math.floor(d_m * 100.0 + 1e-6), min_cm + 1), max_cm)
+        half_deg = math.degrees(bin_half_width_rad(t, cfg))
+        if half_deg >= 180.0:
             bins = np.minimum(bins, d_cm)
             continue
-        half_deg = math.degrees(math.asin(extent_m / rho))
         az_deg = math.degrees(math.atan2(y, x)) % 360.0
         sep = np.abs((centres_deg - az_deg + 180.0) % 360.0 - 180.0)
         covered = sep <= half_deg + OBSTACLE_BIN_DEG / 2.0

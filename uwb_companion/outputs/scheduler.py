@@ -11,7 +11,8 @@ Policy:
 - a token bucket of ``link_budget_bytes_s`` (burst: 0.25 s of budget) covers everything on the
   main link; other traffic (HEARTBEAT, commands, TIMESYNC, STATUSTEXT) is charged with
   :meth:`OutputScheduler.charge`; safety first: OBSTACLE_DISTANCE_3D, then OBSTACLE_DISTANCE,
-  then UWB_NEIGHBOUR, each nearest (most threatening) neighbour first;
+  then UWB_NEIGHBOUR, each nearest (most threatening: smallest ``range_lower_m``) neighbour
+  first;
 - in an OBSTACLE_DISTANCE_3D cycle the nearest neighbour always goes (the bucket may go
   negative), the others while the bucket allows; what does not fit is dropped and counted;
 - every OBSTACLE_DISTANCE_3D cycle carries one time_boot_ms, different from the
@@ -188,8 +189,7 @@ class OutputScheduler:
                 self._count("dropped_invalid")
             else:
                 fresh.append(t)
-        k3 = self._cfg.obstacle_distance_3d.k_sigma
-        ordered = m.threat_order(fresh, k3)
+        ordered = m.threat_order(fresh)
         out: list[ScheduledMessage] = []
         for kind in due:
             route: Literal["main", "neighbour"] = (
@@ -223,8 +223,7 @@ class OutputScheduler:
             if out and self._tokens_b < size:
                 # Out of budget: the rest are not built (the order is by distance, so those
                 # beyond max_distance are still told apart for the counters).
-                d = m.conservative_distance_m(t, cfg.k_sigma, cfg.min_distance_m)
-                if d > cfg.max_distance_m:
+                if m.distance_sent_m(t, cfg.min_distance_m) > cfg.max_distance_m:
                     self._count("dropped_out_of_range")
                 else:
                     dropped += 1
