@@ -558,8 +558,8 @@ def test_from_config_uses_the_can_and_board_sections() -> None:
         5_000_000,
         1_500_000_000,
     )
-    assert (asm.protocol_versions, asm.payload_wait_ns) == ({2}, 3_500_000)
-    assert Assembler.from_config(CanConfig(), BoardConfig()).protocol_versions == {1, 2}
+    assert (asm.protocol_versions, asm.payload_wait_ns) == (frozenset({2}), 3_500_000)
+    assert Assembler.from_config(CanConfig(), BoardConfig()).protocol_versions == frozenset({1, 2})
     bc = codec.beacon_config_from(BoardConfig(beacon_interval_ms=50, own_id=0x77, tx_power=12))
     assert bc == codec.BeaconConfig(interval_ms=50, own_id=0x77, tx_power=12)
 

@@ -1,6 +1,7 @@
 """The struct hot path against the reference DBC (cantools), on random frames.
 
-``config/uwb_board.dbc`` describes every frame of protocol v1; the simulator encodes with the
+``config/uwb_board.dbc`` describes every frame of protocols 1 and 2 (the payload frames in their
+CAN FD layout; the classic segments are tested in test_codec.py); the simulator encodes with the
 codec and the daemon decodes with it, so checking the codec against cantools in both directions
 keeps all three equal to the spec.
 """
@@ -57,12 +58,24 @@ def test_every_frame_is_described(db: Any) -> None:
         "ARRIVAL_DELTA0": (BASE + 0x02, 8, False),
         "ARRIVAL_DELTA1": (BASE + 0x03, 8, False),
         "ARRIVAL_DELTA2": (BASE + 0x04, 8, False),
+        "ARRIVAL_PAYLOAD": (BASE + 0x05, 64, True),
         "BOARD_STATUS": (BASE + 0x10, 8, False),
         "BOARD_INFO": (BASE + 0x11, 8, False),
         "BEACON_CONFIG": (BASE + 0x20, 8, False),
+        "BEACON_PAYLOAD": (BASE + 0x21, 48, True),
     }
     got = {m.name: (m.frame_id, m.length, m.is_fd) for m in db.messages}
     assert got == expected
+    # the codec's frame table names the same frames at the same offsets
+    assert {f.name: BASE + off for off, f in codec.FRAMES.items()} == {
+        k: v[0] for k, v in expected.items()
+    }
+    for f in codec.FRAMES.values():
+        if f.length is not None:
+            assert f.length == expected[f.name][1]
+        senders = db.get_message_by_name(f.name).senders
+        assert senders == (["COMPANION"] if f.to_board else ["UWB_BOARD"])
+    assert codec.MAX_OFFSET == 0x21
     assert all(not m.is_extended_frame for m in db.messages)
     assert codec.ARRIVAL_FD_OFFSET == 0x00
     assert codec.ARRIVAL_DELTA_OFFSETS == (0x02, 0x03, 0x04)
@@ -240,3 +253,34 @@ def test_info_and_beacon_config_match_dbc(
         {"interval_ms": interval, "own_id": own_id, "tx_power": power, "reserved": 0},
     )
     assert codec.decode_beacon_config(data) == bc
+
+
+def _padded(name: str, data: bytes) -> bytes:
+    """``data`` zero-padded to the DBC message's length (the DBC has the longest layout)."""
+    return data + bytes(_db().get_message_by_name(name).length - len(data))
+
+
+@given(st.integers(0, 0xFFFF), st.integers(0, 255), st.binary(max_size=60))
+def test_arrival_payload_fd_matches_dbc(emitter_id: int, seq: int, payload: bytes) -> None:
+    ours = codec.encode_arrival_payload_fd(emitter_id, seq, payload)
+    assert len(ours) in codec.FD_LENGTHS
+    values = {"emitter_id": emitter_id, "seq": seq, "length": len(payload)}
+    values |= {f"payload_{i}": payload[i] if i < len(payload) else 0 for i in range(60)}
+    assert _padded("ARRIVAL_PAYLOAD", ours) == _encode("ARRIVAL_PAYLOAD", values)
+    ref = _decode("ARRIVAL_PAYLOAD", _padded("ARRIVAL_PAYLOAD", ours))
+    d = codec.decode_arrival_payload_fd(ours)
+    assert (d.emitter_id, d.seq, len(d.payload)) == (ref["emitter_id"], ref["seq"], ref["length"])
+    assert d.payload == bytes(ref[f"payload_{i}"] for i in range(ref["length"]))
+
+
+@given(st.binary(max_size=32))
+def test_beacon_payload_fd_matches_dbc(payload: bytes) -> None:
+    ours = codec.encode_beacon_payload_fd(payload)
+    assert len(ours) in codec.FD_LENGTHS
+    values = {"length": len(payload)}
+    values |= {f"payload_{i}": payload[i] if i < len(payload) else 0 for i in range(32)}
+    assert _padded("BEACON_PAYLOAD", ours) == _encode("BEACON_PAYLOAD", values)
+    ref = _decode("BEACON_PAYLOAD", _padded("BEACON_PAYLOAD", ours))
+    assert codec.decode_beacon_payload_fd(ours) == bytes(
+        ref[f"payload_{i}"] for i in range(ref["length"])
+    )

@@ -604,6 +604,7 @@ class Assembler:
                 n_held += 1
                 held = len(emit_pos) - 1
                 held_key = data[:3]
+                self._skip_seq = None
             else:
                 last_key = data[:3]
                 last_had = False
@@ -953,7 +954,7 @@ class Assembler:
             if len(chunks) < self._seg_count:
                 return []
             return self._release(b"".join(chunks))
-        if seg.index > 0 and seg.seq == self._skip_seq:
+        if seg.seq == self._skip_seq:
             return []  # the rest of a payload already counted
         out = self._release() if h is not None else []
         self._skip_seq = seg.seq

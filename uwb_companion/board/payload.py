@@ -87,7 +87,7 @@ def encode_neighbour_state(state: NeighbourState) -> bytes:
     hdg = state.heading_rad
     if math.isfinite(hdg):
         # round first, then wrap: 359.996° is 0 cdeg, not 36000
-        hdg_cdeg = round(math.fmod(hdg * _CDEG_PER_RAD, _CDEG_PER_TURN)) % _CDEG_PER_TURN
+        hdg_cdeg = round(math.fmod(hdg, math.tau) * _CDEG_PER_RAD) % _CDEG_PER_TURN
     else:
         hdg_cdeg = 0
         flags &= ~int(NeighbourStateFlag.HEADING_VALID)
