@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -18,10 +19,17 @@ from hypothesis import strategies as st
 
 from uwb_companion.board import Assembler, codec
 from uwb_companion.board.codec import BeaconConfig
+from uwb_companion.board.payload import decode_neighbour_state, encode_neighbour_state
 from uwb_companion.config import SimConfig
 from uwb_companion.geometry import thomson_layout_m
-from uwb_companion.model import ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
-from uwb_companion.sim.board import SimBoard, iter_sim_frames, run_sim_on_bus
+from uwb_companion.model import ArrivalSet, BoardInfo, BoardStatus, NeighbourState, RawCanFrame
+from uwb_companion.sim.board import (
+    ARRIVAL_FD_FRAME_NS,
+    CLASSIC_FRAME_NS,
+    SimBoard,
+    iter_sim_frames,
+    run_sim_on_bus,
+)
 from uwb_companion.sim.swarm import SimPacket, Swarm
 from uwb_companion.timebase import WRAP_TICKS, wrap_diff_ticks
 
@@ -43,15 +51,19 @@ def _play(
     asm = asm if asm is not None else Assembler(base_id=BASE, head_timeout_ns=20_000_000)
     packets: list[SimPacket] = []
     events: list[object] = []
+    now = 0
     for step in iter_sim_frames(sw, board, seconds):
         packets += step.packets
         for f in step.frames:
             events += asm.push(f)
         events += asm.flush(step.now_ns)
+        now = step.now_ns
+    # protocol 2: the last set may still wait for a payload; a later flush releases it
+    events += asm.flush(now + asm.payload_wait_ns + 1)
     return packets, events, asm
 
 
-def _sets(events: list[object]) -> list[ArrivalSet]:
+def _sets(events: Sequence[object]) -> list[ArrivalSet]:
     return [e for e in events if isinstance(e, ArrivalSet)]
 
 
@@ -89,7 +101,7 @@ def test_frames_decode_back_to_the_same_sets(fd: bool) -> None:
         for k, v in c.items()
         if v
         and k not in ("frames", "sets", "sets_fd", "sets_classic")
-        and not k.startswith("frames_")
+        and not k.startswith(("frames_", "sets_"))  # sets_held / _with_payload / _no_payload
     }
     assert faults == {}, faults
 
@@ -126,7 +138,7 @@ def test_status_at_1_hz_info_at_boot_and_every_10_s() -> None:
     assert [s.first_after_boot for s in status[:3]] == [True, False, False]
     assert all(s.clock_locked and s.rx_healthy == 0b11111 for s in status)
     assert len(info) == 3
-    assert all(i.own_id == 0x42 and i.receiver_count == 5 and i.protocol_version == 1 for i in info)
+    assert all(i.own_id == 0x42 and i.receiver_count == 5 and i.protocol_version == 2 for i in info)
     # board time follows the swarm's clock (the arrival ticks' timebase)
     assert status[5].board_time_ticks == sw.clock.wrapped_at(status[5].host_time_ns)
 
@@ -352,7 +364,8 @@ def test_simulator_frames_read_by_the_reference_dbc(repo_root: Path) -> None:
 def test_bus_capacity_overflow_drops_packets_and_sets_the_flag(fd: bool, capacity: float) -> None:
     cfg = SimConfig(neighbours=300, rate_hz=30, noise="none")  # 9000 packets/s offered
     sw = Swarm(cfg, RX, rng=np.random.default_rng(2))
-    board = SimBoard(BASE, fd, 5, 0, np.random.default_rng(2), clock=sw.clock)
+    # protocol 1: arrival frames only (the payload frames' share: the test below)
+    board = SimBoard(BASE, fd, 5, 0, np.random.default_rng(2), clock=sw.clock, protocol_version=1)
     packets, events, asm = _play(sw, board, 1.0)
     sets = _sets(events)
     heard = sum(1 for p in packets if not p.lost)
@@ -367,3 +380,136 @@ def test_bus_capacity_overflow_drops_packets_and_sets_the_flag(fd: bool, capacit
     light.clock = sw2.clock
     _play(sw2, light, 1.0)
     assert light.counters().get("bus_overflow_dropped", 0) == 0
+
+
+# ---------------------------------------------------------------------------- protocol 2
+
+
+def _state(k: int) -> NeighbourState:
+    return NeighbourState(
+        flags=0x07,
+        altitude_m=100.0 + k * 0.25,
+        velocity_ned_m_s=(0.5 * k, -1.0, 0.1),
+        heading_rad=0.1 * k,
+        age_ms=k,
+    )
+
+
+@pytest.mark.parametrize("fd", [True, False])
+def test_protocol_2_payloads_follow_their_packets_and_decode_to_the_states(fd: bool) -> None:
+    sw, board = _setup(fd)
+    pk = [p for p in sw.advance(1_000_000_000) if not p.lost]
+    # the packets of odd emitters carry a state, the others none
+    pk = [
+        replace(p, state=_state(k) if p.arrival.emitter_id % 2 else None) for k, p in enumerate(pk)
+    ]
+    frames = board.frames(pk, 1_000_000_000)
+    pay_id = BASE + codec.ARRIVAL_PAYLOAD_OFFSET
+    # each payload frame comes right after its packet's frames
+    for i, f in enumerate(frames):
+        if f.arbitration_id == pay_id and (i == 0 or frames[i - 1].arbitration_id != pay_id):
+            assert frames[i - 1].arbitration_id in (BASE + 0, BASE + 2, BASE + 3, BASE + 4)
+    n_with = sum(p.state is not None for p in pk)
+    assert board.counters()["arrival_payload"] == n_with * (1 if fd else 3)
+    asm = Assembler(base_id=BASE)
+    events = asm.push_many(frames) + asm.flush(1 << 50)
+    sets = _sets(events)
+    assert [(s.emitter_id, s.seq) for s in sets] == [
+        (p.arrival.emitter_id, p.arrival.seq) for p in pk
+    ]
+    for p, s in zip(pk, sets, strict=True):
+        if p.state is None:
+            assert s.payload is None
+        else:
+            assert s.payload is not None
+            assert s.payload[:16] == encode_neighbour_state(p.state)
+            got = decode_neighbour_state(s.payload)
+            assert got.altitude_m == pytest.approx(p.state.altitude_m, abs=1e-3)
+    c = asm.counters()
+    assert c["sets_with_payload"] == n_with
+    assert {k: v for k, v in c.items() if v and k.startswith("payload_")} == {}
+
+
+def test_protocol_1_board_sends_no_payloads_and_ignores_beacon_payload() -> None:
+    sw, _ = _setup(True)
+    board = SimBoard(BASE, True, 5, 0x42, clock=sw.clock, protocol_version=1)
+    pk = [replace(p, state=_state(1)) for p in sw.advance(500_000_000) if not p.lost]
+    frames = board.frames(pk, 500_000_000)
+    assert all(f.arbitration_id != BASE + codec.ARRIVAL_PAYLOAD_OFFSET for f in frames)
+    infos = [
+        codec.decode_board_info(f.data, 0)
+        for f in frames
+        if f.arbitration_id == BASE + codec.BOARD_INFO_OFFSET
+    ]
+    assert [i.protocol_version for i in infos] == [1]
+    ((off, data),) = codec.encode_beacon_payload(b"abc", fd=True)
+    board.handle_frame(RawCanFrame(arbitration_id=BASE + off, data=data, host_time_ns=0), 0)
+    assert board.own_payload is None
+    assert board.counters()["beacon_payload_ignored"] == 1
+    with pytest.raises(ValueError, match="protocol_version"):
+        SimBoard(protocol_version=3)
+
+
+def test_beacon_payload_is_taken_fd_or_in_segments_and_expires_after_1_s() -> None:
+    board = SimBoard(BASE)
+    payload = encode_neighbour_state(_state(3))
+
+    def send(fd: bool, t: int, frames: list[tuple[int, bytes]] | None = None) -> None:
+        for off, data in frames or codec.encode_beacon_payload(payload, fd=fd):
+            board.handle_frame(
+                RawCanFrame(arbitration_id=BASE + off, data=data, host_time_ns=t, is_fd=fd), t
+            )
+
+    assert board.own_payload_at(0) is None
+    send(True, 0)
+    assert board.own_payload == payload  # as of the board's latest time (0 here)
+    assert board.own_payload_at(1_000_000_000) == payload
+    assert board.own_payload_at(1_000_000_001) is None  # 1 s without a new one
+    assert board.counters()["beacon_payload_expired"] == 1
+    segs = codec.encode_beacon_payload(payload, fd=False)
+    assert len(segs) == 3
+    send(False, 2_000_000_000, segs[:2])
+    assert board.own_payload_at(2_000_000_000) is None  # not complete yet
+    send(False, 2_000_000_000, segs[2:])
+    # three 7-byte segments: the payload and its zero padding
+    assert board.own_payload_at(2_000_000_000) == payload + bytes(5)
+    # a segment out of order: counted, the payload so far is dropped, the last complete kept
+    send(False, 2_100_000_000, [segs[0], segs[2], segs[1]])
+    assert board.counters()["beacon_payload_invalid"] == 2
+    assert board.own_payload_at(2_100_000_000) == payload + bytes(5)
+    send(False, 2_200_000_000, [(codec.BEACON_PAYLOAD_OFFSET, bytes(8))])  # "0 of 0"
+    assert board.counters()["beacon_payload_invalid"] == 3
+    assert board.counters()["beacon_payload"] == 2
+
+
+def test_lost_payload_frames_leave_the_sets_without_payload() -> None:
+    sw, board = _setup(True)
+    pk = [replace(p, state=_state(2)) for p in sw.advance(300_000_000) if not p.lost]
+    board.lose_payloads(2)
+    asm = Assembler(base_id=BASE)
+    sets = _sets(asm.push_many(board.frames(pk, 300_000_000)) + asm.flush(1 << 50))
+    assert len(sets) == len(pk)
+    assert [s.payload is None for s in sets[:3]] == [True, True, False]
+    assert board.counters()["payloads_lost"] == 2
+
+
+@pytest.mark.parametrize(
+    ("fd", "capacity"),
+    [(True, 1e9 / (ARRIVAL_FD_FRAME_NS + 81_600)), (False, 1e9 / (6 * CLASSIC_FRAME_NS))],
+)
+def test_bus_capacity_counts_the_payload_frames(fd: bool, capacity: float) -> None:
+    # 9000 packets/s offered, each with a 16-byte payload: the bus carries what the arrival
+    # and payload frames' bus time allows (FD 64 + 20 bytes; classic HEAD, 2 DELTAs, 3 segments)
+    cfg = SimConfig(neighbours=300, rate_hz=30, noise="none", miss_probability=0.0)
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(2))
+    board = SimBoard(BASE, fd, 5, 0, np.random.default_rng(2), clock=sw.clock)
+    asm = Assembler(base_id=BASE)
+    got = 0
+    t = 0
+    while t < 1_000_000_000:
+        t += 10_000_000
+        pk = [replace(p, state=_state(1)) for p in sw.advance(t)]
+        got += sum(s.payload is not None for s in _sets(asm.push_many(board.frames(pk, t))))
+    got += sum(s.payload is not None for s in _sets(asm.flush(1 << 50)))
+    assert got == pytest.approx(capacity, rel=0.05)
+    assert board.counters()["bus_overflow_dropped"] > 0

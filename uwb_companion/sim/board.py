@@ -5,18 +5,24 @@ the generator given); :func:`run_sim_on_bus` and :func:`run_sim_on_pty` are the 
 that paces them in real time.
 
 ``SimBoard`` encodes with the daemon's own codec (:mod:`uwb_companion.board.codec`), so the two
-cannot drift. What it emits (protocol v1, ``base_id`` + offset):
+cannot drift. What it emits (``protocol_version`` 2 by default, or 1; ``base_id`` + offset):
 
 - ARRIVAL_FD (FD, one per heard packet, ``board_seq`` +1 per frame), or classic ARRIVAL_HEAD +
   DELTA parts (the codec leaves out receivers whose delta overflows an i16, as the spec says);
+- protocol 2: ARRIVAL_PAYLOAD right after the frames of each packet whose ``SimPacket.state``
+  is set (its neighbour-state payload, format 1: one FD frame or 3 classic segments);
 - BOARD_STATUS at 1 Hz and at every change of flags or healthy mask (clock locked, RX
   overflow, first status after boot, calibration mode);
 - BOARD_INFO at boot, every 10 s, and as the answer to BEACON_CONFIG (carrying the new own_id).
 
+Protocol 2 also takes our BEACON_PAYLOAD (FD frame or classic segments) in
+:meth:`SimBoard.handle_frame` and keeps the latest complete one (:attr:`SimBoard.own_payload`),
+forgotten after 1 s without a new one, as the spec says. Protocol 1 ignores it.
+
 Fault injection for tests: :meth:`SimBoard.inject_garbage`, :meth:`SimBoard.reboot` (board time
 restarts at 0, board_seq at 0, first-after-boot status), :meth:`SimBoard.set_clock_locked`,
 :meth:`SimBoard.set_receiver_healthy`, :meth:`SimBoard.signal_overflow`,
-:meth:`SimBoard.lose_frames`, :meth:`SimBoard.duplicate_frames`.
+:meth:`SimBoard.lose_frames`, :meth:`SimBoard.duplicate_frames`, :meth:`SimBoard.lose_payloads`.
 """
 
 from __future__ import annotations
@@ -32,7 +38,8 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
-from uwb_companion.board import codec
+from uwb_companion.board import bustime, codec
+from uwb_companion.board.payload import encode_neighbour_state
 from uwb_companion.errors import DecodeError
 from uwb_companion.model import (
     MAX_RECEIVERS,
@@ -47,6 +54,7 @@ from uwb_companion.timebase import WRAP_TICKS
 
 __all__ = [
     "ARRIVAL_FD_FRAME_NS",
+    "BEACON_PAYLOAD_TIMEOUT_NS",
     "BOARD_INFO_INTERVAL_NS",
     "BOARD_STATUS_INTERVAL_NS",
     "CLASSIC_FRAME_NS",
@@ -70,6 +78,8 @@ ARRIVAL_FD_FRAME_NS: Final = 181_000
 """Bus time of one 64-byte ARRIVAL_FD at 1/5 Mbit/s with bit-rate switch (the spec's figure)."""
 CLASSIC_FRAME_NS: Final = 125_000
 """Bus time of one 8-byte classic frame at 1 Mbit/s (111 bits + stuffing)."""
+BEACON_PAYLOAD_TIMEOUT_NS: Final = 1_000_000_000
+"""No BEACON_PAYLOAD for this long: the board's beacons go out without payload (the spec)."""
 
 
 class SimBoard:
@@ -85,6 +95,7 @@ class SimBoard:
     clock : the board tick counter (use the swarm's: ``swarm.clock``).
     bus_limit : model the bus capacity: packets beyond it are dropped with RX_OVERFLOW.
     tx_queue_frames : the board's transmit queue, frames.
+    protocol_version : 2 (payloads: ARRIVAL_PAYLOAD out, BEACON_PAYLOAD in) or 1 (neither).
     """
 
     def __init__(
@@ -100,12 +111,18 @@ class SimBoard:
         firmware: tuple[int, int, int] = FIRMWARE,
         bus_limit: bool = True,
         tx_queue_frames: int = 64,
+        protocol_version: int = 2,
     ) -> None:
-        if not 0 <= base_id <= 0x7FF - 0x20:
-            raise ValueError(f"base_id must be in [0, 0x7df], got {base_id:#x}")
+        if not 0 <= base_id <= 0x7FF - codec.MAX_OFFSET:
+            raise ValueError(
+                f"base_id must be in [0, {0x7FF - codec.MAX_OFFSET:#x}], got {base_id:#x}"
+            )
+        if protocol_version not in codec.PROTOCOL_VERSIONS:
+            raise ValueError(f"protocol_version must be 1 or 2, got {protocol_version}")
         if not 1 <= receiver_count <= MAX_RECEIVERS:
             raise ValueError(f"receiver_count must be in [1, 8], got {receiver_count}")
         self.base_id = base_id
+        self.protocol_version = protocol_version
         self.fd = fd
         self.receiver_count = receiver_count
         self.bus_limit = bus_limit
@@ -134,7 +151,14 @@ class SimBoard:
         self._garbage: list[tuple[str, ...]] = []
         self._lose = 0
         self._duplicate = 0
+        self._lose_payloads = 0
         self._counts: collections.Counter[str] = collections.Counter()
+        # protocol 2: our BEACON_PAYLOAD (latest complete) and the classic segments so far
+        self._own_payload: bytes | None = None
+        self._own_payload_ns = 0
+        self._beacon_segments: list[bytes] = []
+        self._beacon_count = 0
+        self._now_ns = 0
 
     # ------------------------------------------------------------------------- state
 
@@ -158,9 +182,30 @@ class SimBoard:
         return (self.clock.ticks_at(now_ns) + self._shift_ticks) % WRAP_TICKS
 
     def counters(self) -> dict[str, int]:
-        """arrival_fd, arrival_head, arrival_delta, board_status, board_info, garbage, lost,
-        duplicated, beacon_config, beacon_config_invalid, packets_dropped_empty."""
+        """arrival_fd, arrival_head, arrival_delta, arrival_payload (frames), board_status,
+        board_info, garbage, lost, duplicated, payloads_lost, beacon_config,
+        beacon_config_invalid, beacon_payload (complete payloads taken),
+        beacon_payload_invalid, beacon_payload_ignored (protocol 1), beacon_payload_expired,
+        packets_dropped_empty, bus_overflow_dropped."""
         return dict(self._counts)
+
+    def own_payload_at(self, now_ns: int) -> bytes | None:
+        """The payload our beacons carry at ``now_ns``: the latest complete BEACON_PAYLOAD,
+        ``None`` before the first or once 1 s has passed without a new one (protocol 2)."""
+        p = self._own_payload
+        if p is None:
+            return None
+        if now_ns - self._own_payload_ns > BEACON_PAYLOAD_TIMEOUT_NS:
+            self._own_payload = None
+            self._counts["beacon_payload_expired"] += 1
+            return None
+        return p
+
+    @property
+    def own_payload(self) -> bytes | None:
+        """:meth:`own_payload_at` the latest time the board saw (a ``frames`` or
+        ``handle_frame`` call)."""
+        return self.own_payload_at(self._now_ns)
 
     # ------------------------------------------------------------------------- faults
 
@@ -222,6 +267,11 @@ class SimBoard:
         """The next ``count`` arrival frames are sent twice."""
         self._duplicate += count
 
+    def lose_payloads(self, count: int = 1) -> None:
+        """The ARRIVAL_PAYLOAD frames of the next ``count`` packets with a payload are lost
+        (their arrival frames still go out)."""
+        self._lose_payloads += count
+
     # ------------------------------------------------------------------------- frames
 
     def _frame(self, offset: int, data: bytes, now_ns: int, fd: bool = False) -> RawCanFrame:
@@ -258,7 +308,7 @@ class SimBoard:
     def _info(self, now_ns: int) -> RawCanFrame:
         info = BoardInfo(
             host_time_ns=now_ns,
-            protocol_version=codec.PROTOCOL_VERSION,
+            protocol_version=self.protocol_version,
             receiver_count=self.receiver_count,
             firmware=self.firmware,
             own_id=self.own_id,
@@ -272,7 +322,7 @@ class SimBoard:
         kind = GARBAGE_KINDS.index(kinds[int(g.integers(0, len(kinds)))])
         if kind == 0:  # a frame of another device on the bus
             aid = int(g.integers(0, 0x800))
-            while self.base_id <= aid <= self.base_id + 0x20:
+            while self.base_id <= aid <= self.base_id + codec.MAX_OFFSET:
                 aid = int(g.integers(0, 0x800))
             n = int(g.integers(0, 9))
             return RawCanFrame(arbitration_id=aid, data=g.bytes(n), host_time_ns=now_ns)
@@ -285,7 +335,7 @@ class SimBoard:
             n = codec.ARRIVAL_FD_LENGTH if off == 0 else codec.CLASSIC_LENGTH
             return self._frame(off, g.bytes(n), now_ns, fd=off == 0)
         # an id inside our range that the protocol does not use
-        return self._frame(int(g.integers(0x05, 0x10)), g.bytes(8), now_ns)
+        return self._frame(int(g.integers(0x06, 0x10)), g.bytes(8), now_ns)
 
     def _arrival_frames(self, a: ArrivalSet, now_ns: int) -> list[RawCanFrame]:
         if self._shift_ticks:
@@ -304,14 +354,31 @@ class SimBoard:
         self._counts["arrival_delta"] += len(parts) - 1
         return [self._frame(off, data, now_ns) for off, data in parts]
 
-    def _bus_accepts(self, p: SimPacket) -> bool:
-        """The bus as a queue: the packet's frames wait for the bus from the packet's time; when
-        the board's TX queue (``tx_queue_frames``) is full the packet is dropped and RX_OVERFLOW
-        set, as the board would (FD about 5500 packets/s, classic about 2700)."""
+    def _payload(self, p: SimPacket) -> bytes | None:
+        """The payload this packet carries on the air (protocol 2 and a state), else None."""
+        if self.protocol_version < 2 or p.state is None:
+            return None
+        return encode_neighbour_state(p.state)
+
+    def _payload_frames(self, a: ArrivalSet, payload: bytes, now_ns: int) -> list[RawCanFrame]:
+        frames = codec.encode_arrival_payload(a.emitter_id, a.seq, payload, fd=self.fd)
+        self._counts["arrival_payload"] += len(frames)
+        return [self._frame(off, data, now_ns, fd=self.fd) for off, data in frames]
+
+    def _bus_accepts(self, p: SimPacket, payload: bytes | None) -> bool:
+        """The bus as a queue: the packet's frames (and its payload frames) wait for the bus
+        from the packet's time; when the board's TX queue (``tx_queue_frames``) is full the
+        packet is dropped and RX_OVERFLOW set, as the board would (FD about 5,500 packets/s
+        without payloads, 3,800 with a 16-byte one; classic with 5 receivers about 2,700 and
+        1,330)."""
         if self.fd:
             cost = ARRIVAL_FD_FRAME_NS
+            if payload is not None:
+                cost += round(bustime.can_fd_frame_s(codec.fd_length(4 + len(payload))) * 1e9)
         else:
             cost = CLASSIC_FRAME_NS * (1 + codec.classic_parts_needed(p.arrival.rx_mask))
+            if payload is not None:
+                cost += CLASSIC_FRAME_NS * -(-len(payload) // 6)
         start = max(self._bus_busy_until_ns, p.time_ns)
         limit = self.tx_queue_frames * (ARRIVAL_FD_FRAME_NS if self.fd else CLASSIC_FRAME_NS)
         if start - p.time_ns > limit:
@@ -326,6 +393,7 @@ class SimBoard:
         BOARD_INFO / BOARD_STATUS that are due. Lost packets produce nothing."""
         out: list[RawCanFrame] = list(self._pending)
         self._pending.clear()
+        self._now_ns = max(self._now_ns, now_ns)
         if not self._booted:
             self._booted = True
             out.append(self._info(now_ns))
@@ -339,15 +407,24 @@ class SimBoard:
             if p.lost or p.arrival.rx_mask == 0:
                 self._counts["packets_dropped_empty"] += 1
                 continue
-            if self.bus_limit and not self._bus_accepts(p):
+            payload = self._payload(p)
+            if self.bus_limit and not self._bus_accepts(p, payload):
                 continue
             fr = self._arrival_frames(p.arrival, now_ns)
+            pay: list[RawCanFrame] = []
+            if payload is not None:
+                if self._lose_payloads:
+                    self._lose_payloads -= 1
+                    self._counts["payloads_lost"] += 1
+                else:
+                    pay = self._payload_frames(p.arrival, payload, now_ns)
             if self._lose:
                 self._lose -= 1
                 self._counts["lost"] += 1
                 continue
             out.extend(fr)
-            if self._duplicate:
+            out.extend(pay)
+            if self._duplicate:  # the arrival frames (not the payload) go out again
                 self._duplicate -= 1
                 self._counts["duplicated"] += 1
                 out.extend(fr)
@@ -359,7 +436,12 @@ class SimBoard:
 
     def handle_frame(self, frame: RawCanFrame, now_ns: int) -> list[RawCanFrame]:
         """A frame from the companion. BEACON_CONFIG sets own_id / interval / power and is
-        answered with a BOARD_INFO (returned); anything else is ignored."""
+        answered with a BOARD_INFO (returned); BEACON_PAYLOAD (protocol 2) sets the payload of
+        our beacons (:attr:`own_payload`); anything else is ignored."""
+        self._now_ns = max(self._now_ns, now_ns)
+        if frame.arbitration_id == self.base_id + codec.BEACON_PAYLOAD_OFFSET:
+            self._beacon_payload(frame, now_ns)
+            return []
         if frame.arbitration_id != self.base_id + codec.BEACON_CONFIG_OFFSET:
             return []
         try:
@@ -379,6 +461,42 @@ class SimBoard:
             cfg.tx_power,
         )
         return [self._info(now_ns)]
+
+    def _beacon_payload(self, frame: RawCanFrame, now_ns: int) -> None:
+        c = self._counts
+        if self.protocol_version < 2:
+            c["beacon_payload_ignored"] += 1
+            return
+        try:
+            if frame.is_fd:
+                self._take_beacon_payload(codec.decode_beacon_payload_fd(frame.data), now_ns)
+                return
+            seg = codec.decode_beacon_payload_segment(frame.data)
+        except DecodeError as exc:
+            c["beacon_payload_invalid"] += 1
+            _logger.debug("sim board: bad BEACON_PAYLOAD: %s", exc)
+            return
+        segs = self._beacon_segments
+        if seg.index == 0:
+            if segs:
+                c["beacon_payload_invalid"] += 1  # the previous one never completed
+            self._beacon_segments = segs = [seg.chunk]
+            self._beacon_count = seg.count
+        elif segs and seg.count == self._beacon_count and seg.index == len(segs):
+            segs.append(seg.chunk)
+        else:
+            c["beacon_payload_invalid"] += 1
+            self._beacon_segments = []
+            return
+        if len(segs) == self._beacon_count:
+            self._beacon_segments = []
+            # the segments carry 7 bytes each, the last zero-padded (the format says its length)
+            self._take_beacon_payload(b"".join(segs), now_ns)
+
+    def _take_beacon_payload(self, payload: bytes, now_ns: int) -> None:
+        self._counts["beacon_payload"] += 1
+        self._own_payload = payload or None  # an empty payload: beacons without one
+        self._own_payload_ns = now_ns
 
 
 # ----------------------------------------------------------------------------- drivers
