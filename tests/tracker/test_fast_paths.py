@@ -97,7 +97,7 @@ def test_kernel_predict_and_updates_match_mixture(seed: int) -> None:
         mx.predict(ref, dt, cfg.accel_noise_m_s2, cfg.altitude_std_m, cfg.altitude_correlation_s)
         got = m.copy()
         if dt > 0:
-            kn._predict(got.x, got.P, k, dt, cf)
+            kn._predict(got.x, got.P, k, dt, cf, cfg.altitude_std_m)
         _close(got, ref)
         own = rng.normal(size=3)
         mean = np.mean(m.x[:, :3], axis=0) - own
@@ -141,7 +141,9 @@ def test_kernel_moments_match_mixture() -> None:
         rel, cov, u = np.empty(3), np.empty((3, 3)), np.empty(3)
         e, ang, sc = np.empty((3, 2)), np.empty((2, 2)), np.empty(5)
         wv, _, wm = kn._workspace(k)
-        kn._moments(m.x, m.P, m.log_w, k, own, rel, cov, u, e, ang, sc, wv, wm)
+        kn._moments(
+            m.x, m.P, m.log_w, np.full(k, -math.log(k)), k, own, rel, cov, u, e, ang, sc, wv, wm
+        )
         mean, full = mx.moments(m)
         np.testing.assert_allclose(rel, mean[:3] - own, rtol=1e-12)
         np.testing.assert_allclose(cov, full[:3, :3], rtol=1e-9, atol=1e-12)

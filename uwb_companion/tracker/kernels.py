@@ -63,7 +63,30 @@ I_LP: Final = 9
 I_LA: Final = 10
 I_OWN_N: Final = 11
 I_VERSION: Final = 12
-I_SIZE: Final = 13
+I_LC: Final = 13
+"""time of the last fused inverse range (curvature)"""
+I_LV: Final = 14
+"""time of the last fused payload velocity"""
+I_LPA: Final = 15
+"""time of the last fused payload altitude"""
+I_LRHO: Final = 16
+"""time of the inverse-range filter's state"""
+I_SIZE: Final = 17
+
+# OS columns beyond the own-position sums (0-11)
+O_CURV_INFO: Final = 12
+"""Σ 1/σ_ρ² of the fused inverse ranges, forgotten with ``_CURVATURE_MEMORY_S``"""
+O_DISP: Final = 13
+"""(3) the neighbour's displacement integrated from its reported velocity"""
+O_VEL: Final = 16
+"""(3) its last reported velocity"""
+O_BIAS_STD: Final = 19
+"""the track's altitude-bias std (static table or payload)"""
+O_RHO: Final = 20
+"""the inverse-range filter (curvature alone): mean, 1/m, ..."""
+O_RHO_VAR: Final = 21
+"""... and variance"""
+O_SIZE: Final = 22
 
 # float parameters (cf)
 F_ACCEL: Final = 0
@@ -78,7 +101,15 @@ F_GATE2: Final = 8
 F_GATE3: Final = 9
 F_FLOOR2: Final = 10
 F_VALID_FRACTION: Final = 11
-CF_SIZE: Final = 12
+F_DIST_ALPHA: Final = 12
+"""1 − distance_probability: the lower bound's tail"""
+F_PAY_BIAS_STD: Final = 13
+F_PAY_ALT_NOISE: Final = 14
+F_PAY_VEL_NOISE: Final = 15
+F_PAY_MISALIGN: Final = 16
+F_DIST_Z: Final = 17
+"""the normal quantile of distance_probability"""
+CF_SIZE: Final = 18
 
 # integer parameters (ci)
 P_TIMEOUT: Final = 0
@@ -88,7 +119,9 @@ P_USE_ALT: Final = 3
 P_USE_OWN: Final = 4
 P_COMPONENTS: Final = 5
 P_ALT_GAP: Final = 6
-CI_SIZE: Final = 7
+P_USE_CURV: Final = 7
+P_USE_PAYLOAD: Final = 8
+CI_SIZE: Final = 9
 
 # counters, in tracker._COUNTERS order
 C_FUSED: Final = 1
@@ -105,6 +138,12 @@ C_OUT_OF_ORDER: Final = 11
 C_CREATED: Final = 12
 C_REINITIALISED: Final = 13
 C_DROPPED: Final = 14
+C_FUSED_CURVATURE: Final = 18
+C_GATED_CURVATURE: Final = 19
+C_FUSED_PAYLOAD_ALTITUDE: Final = 20
+C_GATED_PAYLOAD_ALTITUDE: Final = 21
+C_FUSED_PAYLOAD_VELOCITY: Final = 22
+C_GATED_PAYLOAD_VELOCITY: Final = 23
 
 _OUT_OF_ORDER_NS: Final = 100_000_000
 _MAX_EXTRAPOLATION_NS: Final = 250_000_000
@@ -112,6 +151,15 @@ _MIN_RANGE_M: Final = 0.05
 _LOG_CONSIDER: Final = math.log(1e3)
 _LOG_PRUNE: Final = math.log(1e-4)
 _EVIDENCE_FOR_WEIGHTS: Final = 1.0
+_CURVATURE_MEMORY_S: Final = 10.0
+"""the inverse-range information fades with this time constant (the neighbour may move)"""
+_PAYLOAD_RECENT_NS: Final = 1_000_000_000
+"""a reported velocity older than this is not integrated into the displacement"""
+_SRC_SOLVER: Final = 0x01
+_SRC_CURVATURE: Final = 0x02
+_SRC_PARALLAX: Final = 0x04
+_SRC_ALTITUDE: Final = 0x08
+_SRC_VELOCITY: Final = 0x10
 _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 _MAX_VAR_M2: Final = 1e8
 _MAX_RANGE_M: Final = 1e6
@@ -237,14 +285,17 @@ def _tangent_basis(ux: float, uy: float, uz: float, out: Float64Array) -> None:
 
 
 @jit
-def _predict(x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Array) -> None:
-    """Equations 1-2 on the ``nc`` components, in place (``dt`` > 0)."""
+def _predict(
+    x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Array, bias_std: float
+) -> None:
+    """Equations 1-2 on the ``nc`` components, in place (``dt`` > 0); ``bias_std``: the
+    track's altitude-bias std."""
     phi = math.exp(-dt / cf[F_BIAS_TAU])
     q = cf[F_ACCEL] ** 2
     q3 = q * dt**3 / 3.0
     q2 = q * dt**2 / 2.0
     q1 = q * dt
-    qb = cf[F_BIAS_STD] ** 2 * (1.0 - phi * phi)
+    qb = bias_std**2 * (1.0 - phi * phi)
     for k in range(nc):
         for i in range(3):
             x[k, i] += dt * x[k, 3 + i]
@@ -524,8 +575,10 @@ def _linear_update(
     wv: Float64Array,
     wb: BoolArray,
     wm: Float64Array,
+    off: int = 0,
 ) -> int:
-    """Equations 4 (``d`` = 3: ``z`` our relative position, ``R`` its covariance) or 5
+    """Equations 4 (``d`` = 3, ``off`` = 0: ``z`` our relative position, ``R`` its
+    covariance), 8 (``d`` = 3, ``off`` = 3: ``z`` the neighbour's reported velocity) or 5
     (``d`` = 1: ``z[0]`` the relative down from the altitudes, ``R[0, 0]`` its variance), 6-7,
     with ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
     oks, y = wb[0], wv[0]
@@ -540,21 +593,21 @@ def _linear_update(
         p = P[k]
         if d == 3:
             for i in range(3):
-                y[i] = z[i] - (xk[i] - own[i])
+                y[i] = z[i] - (xk[off + i] - own[i] if off == 0 else xk[off + i])
                 for c in range(STATE_DIM):
-                    HP[i, c] = p[i, c]
+                    HP[i, c] = p[off + i, c]
         else:
             y[0] = z[0] - (xk[2] - own[2] + xk[6])
             for c in range(STATE_DIM):
                 HP[0, c] = p[2, c] + p[6, c]
         for r in range(STATE_DIM):
             if d == 3:
-                PHt[r, 0], PHt[r, 1], PHt[r, 2] = p[r, 0], p[r, 1], p[r, 2]
+                PHt[r, 0], PHt[r, 1], PHt[r, 2] = p[r, off], p[r, off + 1], p[r, off + 2]
             else:
                 PHt[r, 0] = p[r, 2] + p[r, 6]
         for a in range(d):
             for b in range(d):
-                S[a, b] = (PHt[2, b] + PHt[6, b] if d == 1 else PHt[a, b]) + R[a, b]
+                S[a, b] = (PHt[2, b] + PHt[6, b] if d == 1 else PHt[off + a, b]) + R[a, b]
         for a in range(d):
             for b in range(a + 1, d):
                 v = 0.5 * (S[a, b] + S[b, a])
@@ -600,7 +653,7 @@ def _linear_update(
                 v = 0.0
                 for b in range(d):
                     v += K[r, b] * R[b, a]
-                AHt[r, a] = (pn[r, 2] + pn[r, 6] if d == 1 else pn[r, a]) - v
+                AHt[r, a] = (pn[r, 2] + pn[r, 6] if d == 1 else pn[r, off + a]) - v
         _minus_mkt(pn, AHt, K, d)
     if not d2_min <= gate_d2:
         return 0
@@ -619,8 +672,9 @@ def _linear_update(
 
 
 @jit
-def _prune(lw: Float64Array, x: Float64Array, P: Float64Array, nc: int) -> int:
-    """``mixture.prune``: drop components below 1e-4 of weight (at least one stays)."""
+def _prune(lw: Float64Array, x: Float64Array, P: Float64Array, nc: int, lr: Float64Array) -> int:
+    """``mixture.prune``: drop components below 1e-4 of weight (at least one stays); the
+    range-evidence weights ``lr`` follow."""
     top = -math.inf
     kept = 0
     for k in range(nc):
@@ -636,9 +690,169 @@ def _prune(lw: Float64Array, x: Float64Array, P: Float64Array, nc: int) -> int:
                 x[m] = x[k]
                 P[m] = P[k]
                 lw[m] = lw[k]
+                lr[m] = lr[k]
             m += 1
     _normalise(lw, m)
+    _normalise(lr, m)
     return m
+
+
+@jit
+def _follow(
+    lr: Float64Array,
+    lw_before: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+    nc: int,
+    add: bool,
+) -> None:
+    """The range-evidence log weights ``lr`` after an update of ``nc`` components that kept
+    ``keep``: compacted alike, and (``add``: a range measurement) given the same likelihood
+    terms the update gave the weights (``lwn − lw_before``, up to a constant)."""
+    m = 0
+    for k in range(nc):
+        if keep[k]:
+            lr[m] = lr[k] + (lwn[k] - lw_before[k] if add else 0.0)
+            m += 1
+    _normalise(lr, m)
+
+
+@jit
+def _inverse_range_update(
+    x: Float64Array,
+    P: Float64Array,
+    lw: Float64Array,
+    nc: int,
+    own: Float64Array,
+    z: float,
+    var: float,
+    gate_d2: float,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
+) -> int:
+    """Equation 9: the packet's inverse range ``z`` (variance ``var``) against
+    ``h = 1/|p − o|``, ``H = −(p − o)ᵀ/|p − o|³`` (position block), 6-7 with
+    ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
+    oks = wb[0]
+    PHt, K, HP, AHt = wm[1], wm[2], wm[3], wm[4]
+    H = wv[8]
+    wmax = -math.inf
+    for k in range(nc):
+        wmax = max(wmax, lw[k])
+    d2_min = math.inf
+    for k in range(nc):
+        xk = x[k]
+        p = P[k]
+        r0, r1, r2 = xk[0] - own[0], xk[1] - own[1], xk[2] - own[2]
+        nn = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), _MIN_RANGE_M)
+        inv = 1.0 / nn
+        c3 = inv * inv * inv
+        H[0], H[1], H[2] = -r0 * c3, -r1 * c3, -r2 * c3
+        y = z - inv
+        for r in range(STATE_DIM):
+            PHt[r, 0] = p[r, 0] * H[0] + p[r, 1] * H[1] + p[r, 2] * H[2]
+        sv = H[0] * PHt[0, 0] + H[1] * PHt[1, 0] + H[2] * PHt[2, 0] + var
+        if not sv > 0.0 or not math.isfinite(sv):
+            oks[k] = False
+            continue
+        si = 1.0 / sv
+        d2 = y * y * si
+        ok = math.isfinite(d2)
+        oks[k] = ok
+        if ok and lw[k] >= wmax - _LOG_CONSIDER:
+            d2_min = min(d2_min, d2)
+        if not ok:
+            continue
+        lwn[k] = lw[k] - 0.5 * (d2 + math.log(sv))
+        for r in range(STATE_DIM):
+            K[r, 0] = PHt[r, 0] * si
+            xn[k, r] = xk[r] + K[r, 0] * y
+        for c in range(STATE_DIM):
+            HP[0, c] = H[0] * p[0, c] + H[1] * p[1, c] + H[2] * p[2, c]
+        pn = Pn[k]
+        _a_minus_khp(p, K, HP, 1, pn)  # pn = A
+        for r in range(STATE_DIM):  # M = A Hᵀ − K R
+            AHt[r, 0] = (pn[r, 0] * H[0] + pn[r, 1] * H[1] + pn[r, 2] * H[2]) - K[r, 0] * var
+        _minus_mkt(pn, AHt, K, 1)
+    if not d2_min <= gate_d2:
+        return 0
+    for k in range(nc):
+        if not oks[k]:
+            lwn[k] = -math.inf
+    _normalise(lwn, nc)
+    kept = 0
+    for k in range(nc):
+        keep[k] = oks[k] and math.isfinite(lwn[k]) and _finite_state(xn, Pn, k)
+        if keep[k]:
+            kept += 1
+    if kept == 0:
+        return 0
+    return _commit(x, P, lw, nc, xn, Pn, lwn, keep)
+
+
+@jit
+def _norm_cdf(v: float) -> float:
+    return 0.5 * math.erfc(-v * 0.7071067811865476)
+
+
+@jit
+def _lower_bound(
+    nr: Float64Array,
+    sd: Float64Array,
+    w: Float64Array,
+    nc: int,
+    alpha: float,
+    rho: Float64Array,
+    srho: Float64Array,
+    r_cap: float,
+) -> float:
+    """The one-sided lower confidence bound of the range at ``1 − alpha``: ``1/ρ*`` with
+    ``ρ*`` the upper ``alpha`` quantile of the inverse range, each component (range
+    ``N(nr_k, sd_k²)``, weight ``w_k``) taken as Gaussian in inverse range (``1/nr_k``,
+    ``sd_k/nr_k²``: the space where the packets' curvature is Gaussian, and a wide component
+    puts no mass at ranges ≤ 0). Safeguarded Newton on the CDF, bisection when a step leaves
+    the bracket; ``r_cap`` when ``ρ* ≤ 1/r_cap``. ``rho``, ``srho``: scratch (≥ nc)."""
+    lo = math.inf
+    hi = -math.inf
+    for k in range(nc):
+        n = max(nr[k], _MIN_RANGE_M)
+        rho[k] = 1.0 / n
+        srho[k] = max(sd[k], 1e-9) / (n * n)
+        if w[k] > 0.0:
+            lo = min(lo, rho[k] - 9.0 * srho[k])
+            hi = max(hi, rho[k] + 9.0 * srho[k])
+    if not lo < hi:
+        return 0.0
+    target = 1.0 - alpha
+    x = 0.5 * (lo + hi)
+    for _ in range(80):
+        c = 0.0
+        dens = 0.0
+        for k in range(nc):
+            if w[k] > 0.0:
+                v = (x - rho[k]) / srho[k]
+                c += w[k] * _norm_cdf(v)
+                dens += w[k] * math.exp(-0.5 * v * v) * 0.3989422804014327 / srho[k]
+        f = c - target
+        if f > 0.0:
+            hi = x
+        else:
+            lo = x
+        nxt = x - f / dens if dens > 0.0 else 0.5 * (lo + hi)
+        if not lo < nxt < hi:
+            nxt = 0.5 * (lo + hi)
+        done = abs(nxt - x) <= 1e-7 * max(abs(x), 1e-3) or hi - lo <= 1e-10
+        x = nxt
+        if done:
+            break
+    if x <= 1.0 / r_cap:
+        return r_cap
+    return 1.0 / x
 
 
 @jit
@@ -655,11 +869,12 @@ def _init_track(
     Z: Float64Array,
     cf: Float64Array,
     components: int,
+    bias_std: float,
 ) -> int:
     """``mixture.init_from_position`` / ``init_from_bearing``; returns the component count."""
     nc = 1 if has_pos else components
     speed2 = cf[F_SPEED_STD] ** 2
-    bias2 = cf[F_BIAS_STD] ** 2
+    bias2 = bias_std**2
     for k in range(nc):
         for i in range(STATE_DIM):
             x[k, i] = 0.0
@@ -706,6 +921,7 @@ def _moments(
     x: Float64Array,
     P: Float64Array,
     lw: Float64Array,
+    lr: Float64Array,
     nc: int,
     own: Float64Array,
     rel: Float64Array,  # out (3,)
@@ -713,14 +929,16 @@ def _moments(
     u: Float64Array,  # out (3,)
     e: Float64Array,  # out (3, 2)
     ang: Float64Array,  # out (2, 2)
-    sc: Float64Array,  # out: rng, ang_std, rng_std, prior rng, prior rng std
+    sc: Float64Array,  # out: rng, ang_std, rng_std, evidence rng, evidence rng std
     wv: Float64Array,
     wm: Float64Array,
 ) -> None:
     """What the outputs need of a mixture (position block only): the moment-matched mean and
     covariance (``mixture.moments``), range and direction, the angular covariance about it in
     its tangent basis (``mixture.angle_moments``) and its largest std, the range std
-    (``mixture.range_moments``), and the range and range std with equal (prior) weights."""
+    (``mixture.range_moments``), and the range and range std with the range-evidence weights
+    ``lr`` (the prior times the range measurements' likelihoods: no bearing-only drift).
+    Leaves each component's range in ``wv[1]`` and its variance along it in ``wv[3]``."""
     w, nr, n, var_k, dk0, dk1 = wv[0], wv[1], wv[2], wv[3], wv[4], wv[5]
     mean, hh = wv[6], wv[8]
     mean[:] = 0.0
@@ -790,14 +1008,17 @@ def _moments(
     sc[1] = min(math.sqrt(max(lam, 0.0)), math.pi)
     sc[2] = math.sqrt(max(var, 0.0))
     pr = 0.0
+    wsum = 0.0
     for k in range(nc):
-        pr += nr[k]
-    pr /= nc
+        wr = math.exp(lr[k])
+        pr += wr * nr[k]
+        wsum += wr
+    pr /= wsum
     pvar = 0.0
     for k in range(nc):
-        pvar += var_k[k] + (n[k] - pr) ** 2
+        pvar += math.exp(lr[k]) * (var_k[k] + (n[k] - pr) ** 2)
     sc[3] = pr
-    sc[4] = math.sqrt(max(pvar / nc, 0.0))
+    sc[4] = math.sqrt(max(pvar / wsum, 0.0))
 
 
 @jit
@@ -813,20 +1034,36 @@ def _evidence(
     cf: Float64Array,
     timeout_ns: int,
     wm: Float64Array,
-) -> float:
-    """The relative range std (σ_r / r) the measured sources alone can give; inf if none.
+) -> tuple[float, int]:
+    """The relative range std (σ_r / r) the measured sources alone can give (inf if none),
+    and the ``RangeSource`` bits of the sources that constrain the range.
 
     A valid solver range within the timeout: 0; an altitude fix within it:
-    ``σ_alt / (r |sin el|)``; the parallax of our positions at the fused packets across the line
-    of sight: ``r σ_θ / σ_baseline`` (docs/tracker.md, "While the range is unobservable")."""
+    ``σ_alt / (r |sin el|)``; the inverse ranges (curvature): ``r σ_ρ``; the parallax of our
+    positions at the fused packets across the line of sight (less the neighbour's reported
+    displacement, with velocity payloads): ``r σ_θ / σ_baseline`` (docs/tracker.md, "While
+    the range is unobservable"). CURVATURE is set once the inverse ranges alone bound ρ to a
+    third of the prior's largest one (they then move the lower bound), the others when their
+    evidence is < 1."""
     recent = t - timeout_ns
-    if IS[s, I_LP] >= recent:
-        return 0.0
+    bits = 0
     best = math.inf
-    if IS[s, I_LA] >= recent:
+    if IS[s, I_LP] >= recent:
+        best = 0.0
+        bits |= _SRC_SOLVER
+    if IS[s, I_LC] >= recent:
+        info = OS[s, O_CURV_INFO] * math.exp(-(t - IS[s, I_LC]) * 1e-9 / _CURVATURE_MEMORY_S)
+        if info > 0.0 and rng > 0.0:
+            best = min(best, rng / math.sqrt(info))
+            if info >= 9.0 * cf[F_RMIN] ** 2:
+                bits |= _SRC_CURVATURE
+    if IS[s, I_LA] >= recent or IS[s, I_LPA] >= recent:
         sin_el = abs(u[2])
         if sin_el > 0.0 and rng > 0.0:
-            best = cf[F_BIAS_STD] / (rng * sin_el)
+            ev_a = OS[s, O_BIAS_STD] / (rng * sin_el)
+            best = min(best, ev_a)
+            if ev_a < _EVIDENCE_FOR_WEIGHTS:
+                bits |= _SRC_ALTITUDE
     n_own = IS[s, I_OWN_N]
     if n_own >= 2:
         st = OS[s]
@@ -848,8 +1085,11 @@ def _evidence(
         half = 0.5 * (a_ - d_)
         base = math.sqrt(max(0.5 * (a_ + d_) + math.sqrt(half * half + b_ * b_), 0.0))
         if base > 0.0:
-            best = min(best, rng * ang_std / base)
-    return best
+            ev_b = rng * ang_std / base
+            best = min(best, ev_b)
+            if ev_b < _EVIDENCE_FOR_WEIGHTS:
+                bits |= _SRC_VELOCITY if IS[s, I_LV] >= recent else _SRC_PARALLAX
+    return best, bits
 
 
 @jit
@@ -857,6 +1097,7 @@ def _maybe_prune(
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     s: int,
@@ -880,22 +1121,77 @@ def _maybe_prune(
     if IS[s, I_LP] < t - timeout_ns:
         rel, cov, u = wv[9], wm[4], wv[10]
         e, ang, sc = wm[5], wm[6], wv[11]
-        _moments(X[s], P[s], LW[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
-        ev = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
+        _moments(X[s], P[s], LW[s], LR[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
+        ev, _ = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
         if not ev < _EVIDENCE_FOR_WEIGHTS:
             return
-    IS[s, I_NC] = _prune(LW[s], X[s], P[s], nc)
+    IS[s, I_NC] = _prune(LW[s], X[s], P[s], nc, LR[s])
     IS[s, I_VERSION] += 1
 
 
 @jit
 def _note_own(OS: Float64Array, IS: IntArray, s: int, own: Float64Array) -> None:
+    """Our position at a fused packet, less the neighbour's reported displacement (the
+    relative baseline: parallax, or the neighbour's known motion)."""
     IS[s, I_OWN_N] += 1
-    for i in range(3):
-        OS[s, i] += own[i]
+    b0 = own[0] - OS[s, O_DISP]
+    b1 = own[1] - OS[s, O_DISP + 1]
+    b2 = own[2] - OS[s, O_DISP + 2]
+    OS[s, 0] += b0
+    OS[s, 1] += b1
+    OS[s, 2] += b2
+    b = (b0, b1, b2)
     for i in range(3):
         for j in range(3):
-            OS[s, 3 + 3 * i + j] += own[i] * own[j]
+            OS[s, 3 + 3 * i + j] += b[i] * b[j]
+
+
+@jit
+def _reset_slot(
+    IS: IntArray, OS: Float64Array, s: int, t: int, bias_std: float, cf: Float64Array
+) -> None:
+    """A (re)started track's sums and times; its inverse-range filter at a weak prior (the
+    middle of ``[0, 1/range_prior_min_m]``, std its width)."""
+    IS[s, I_LP] = IS[s, I_LA] = IS[s, I_LC] = IS[s, I_LV] = IS[s, I_LPA] = NEVER
+    IS[s, I_OWN_N] = 0
+    IS[s, I_LRHO] = t
+    OS[s, :] = 0.0
+    OS[s, O_BIAS_STD] = bias_std
+    rho_max = 1.0 / cf[F_RMIN]
+    OS[s, O_RHO] = 0.5 * rho_max
+    OS[s, O_RHO_VAR] = rho_max * rho_max  # weak: the bound is clipped to the prior's support
+
+
+@jit
+def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
+    """The inverse-range filter's variance at ``t``: a random walk of rate ``v ρ²`` (a
+    neighbour closing or leaving at ``v`` = ``initial_speed_std_m_s`` moves ρ by ``v ρ²``)."""
+    dt = max(t - IS[s, I_LRHO], 0) * 1e-9
+    rho = max(OS[s, O_RHO], 0.0)
+    rate = cf[F_SPEED_STD] * rho * rho
+    return float(OS[s, O_RHO_VAR] + rate * rate * dt)
+
+
+@jit
+def _rho_update(
+    OS: Float64Array, IS: IntArray, s: int, t: int, z: float, vz: float, cf: Float64Array
+) -> None:
+    """Equation 10: the packet's inverse range into the track's 1-D inverse-range filter
+    (static ρ plus the random walk of ``_rho_predicted_var``), gated at the 1-dof gate. It
+    ignores the motion model's bearing-driven range drift, so its upper quantile of ρ bounds
+    the range from below while nothing else measures it."""
+    if t < IS[s, I_LRHO]:
+        return
+    var = _rho_predicted_var(OS, IS, s, t, cf)
+    y = z - OS[s, O_RHO]
+    sv = var + vz
+    IS[s, I_LRHO] = t
+    OS[s, O_RHO_VAR] = var
+    if y * y > cf[F_GATE1] * sv:
+        return
+    k = var / sv
+    OS[s, O_RHO] += k * y
+    OS[s, O_RHO_VAR] = var - k * var
 
 
 @jit
@@ -903,12 +1199,15 @@ def _fuse_altitude(
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     ALTN: Float64Array,
     s: int,
     t: int,
     own: Float64Array,
     alt_own: float,
+    alt_payload: float,
+    use_table: bool,
     cf: Float64Array,
     counts: IntArray,
     xn: Float64Array,
@@ -919,26 +1218,140 @@ def _fuse_altitude(
     wb: BoolArray,
     wm: Float64Array,
 ) -> bool:
-    """Equation 5: our altitude minus the neighbour's known one is its relative down (when
-    both are known); whether an altitude was fused (counted either way)."""
-    alt_n = ALTN[s]
+    """Equation 5: our altitude minus the neighbour's (its static table entry with
+    ``use_table``, else its payload's) is its relative down plus the bias; whether an altitude
+    was fused (counted either way)."""
+    alt_n = ALTN[s] if use_table else math.nan
+    table = not math.isnan(alt_n)
+    if not table:
+        alt_n = alt_payload
     if math.isnan(alt_n) or math.isnan(alt_own):
         return False
     z = wv[7]
     z[0] = alt_own - alt_n
     R = wm[0]
-    R[0, 0] = cf[F_ALT_NOISE] ** 2
+    R[0, 0] = cf[F_ALT_NOISE] ** 2 + (0.0 if table else cf[F_PAY_ALT_NOISE] ** 2)
+    nc0 = IS[s, I_NC]
+    lwb = wv[6]
+    for k in range(nc0):
+        lwb[k] = LW[s, k]
     nc = _linear_update(
-        X[s], P[s], LW[s], IS[s, I_NC], own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep, wv, wb, wm
+        X[s], P[s], LW[s], nc0, own, z, R, 1, cf[F_GATE1], xn, Pn, lwn, keep, wv, wb, wm
     )
     IS[s, I_VERSION] += 1
     if nc > 0:
+        _follow(LR[s], lwb, lwn, keep, nc0, True)
         IS[s, I_NC] = nc
-        IS[s, I_LA] = t
-        counts[C_FUSED_ALTITUDE] += 1
+        if table:
+            IS[s, I_LA] = t
+            counts[C_FUSED_ALTITUDE] += 1
+        else:
+            IS[s, I_LPA] = t
+            counts[C_FUSED_PAYLOAD_ALTITUDE] += 1
         return True
-    counts[C_GATED_ALTITUDE] += 1
+    counts[C_GATED_ALTITUDE if table else C_GATED_PAYLOAD_ALTITUDE] += 1
     return False
+
+
+@jit
+def _fuse_velocity(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    LR: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    own: Float64Array,
+    vel: Float64Array,
+    cf: Float64Array,
+    counts: IntArray,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
+) -> bool:
+    """Equation 8: the neighbour's reported velocity measures its velocity state, with the
+    noise of the report plus the heading misalignment between the two NED frames (a
+    rotation error ∝ speed); whether it was fused (counted either way)."""
+    sp2 = vel[0] * vel[0] + vel[1] * vel[1]
+    R = wm[0]
+    for a in range(3):
+        for b in range(3):
+            R[a, b] = 0.0
+    v2 = cf[F_PAY_VEL_NOISE] ** 2
+    mis2 = cf[F_PAY_MISALIGN] ** 2 * sp2
+    R[0, 0] = v2 + mis2
+    R[1, 1] = v2 + mis2
+    R[2, 2] = v2
+    nc0 = IS[s, I_NC]
+    lwb = wv[6]
+    for k in range(nc0):
+        lwb[k] = LW[s, k]
+    nc = _linear_update(
+        X[s], P[s], LW[s], nc0, own, vel, R, 3, cf[F_GATE3], xn, Pn, lwn, keep, wv, wb, wm, 3
+    )
+    IS[s, I_VERSION] += 1
+    if nc > 0:
+        _follow(LR[s], lwb, lwn, keep, nc0, True)
+        IS[s, I_NC] = nc
+        IS[s, I_LV] = t
+        for i in range(3):
+            OS[s, O_VEL + i] = vel[i]
+        counts[C_FUSED_PAYLOAD_VELOCITY] += 1
+        return True
+    counts[C_GATED_PAYLOAD_VELOCITY] += 1
+    return False
+
+
+@jit
+def _fuse_curvature(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    LR: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    own: Float64Array,
+    zw: float,
+    vw: float,
+    cf: Float64Array,
+    counts: IntArray,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
+) -> bool:
+    """Equation 9 on the track (gated, counted), its information noted for the evidence."""
+    nc0 = IS[s, I_NC]
+    lwb = wv[6]
+    for k in range(nc0):
+        lwb[k] = LW[s, k]
+    nc = _inverse_range_update(
+        X[s], P[s], LW[s], nc0, own, zw, vw, cf[F_GATE1], xn, Pn, lwn, keep, wv, wb, wm
+    )
+    IS[s, I_VERSION] += 1
+    if nc == 0:
+        counts[C_GATED_CURVATURE] += 1
+        return False
+    _follow(LR[s], lwb, lwn, keep, nc0, True)
+    IS[s, I_NC] = nc
+    info = OS[s, O_CURV_INFO]
+    if IS[s, I_LC] != NEVER:
+        info *= math.exp(-(t - IS[s, I_LC]) * 1e-9 / _CURVATURE_MEMORY_S)
+    OS[s, O_CURV_INFO] = info + 1.0 / vw
+    IS[s, I_LC] = t
+    counts[C_FUSED_CURVATURE] += 1
+    return True
 
 
 @jit
@@ -954,6 +1367,81 @@ def _workspace(kmax: int) -> tuple[Float64Array, BoolArray, Float64Array]:
 
 
 @jit
+def _measure(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    LR: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    ALTN: Float64Array,
+    s: int,
+    t: int,
+    o: Float64Array,
+    alt_own: float,
+    alt_pay: float,
+    vel: Float64Array,
+    zw: float,
+    vw: float,
+    cf: Float64Array,
+    ci: IntArray,
+    counts: IntArray,
+    xn: Float64Array,
+    Pn: Float64Array,
+    lwn: Float64Array,
+    keep: BoolArray,
+    wv: Float64Array,
+    wb: BoolArray,
+    wm: Float64Array,
+) -> None:
+    """After a row's direction or position: its inverse range, the neighbour's payload
+    velocity, then the altitude (table or payload), each gated, each followed by a prune."""
+    timeout = ci[P_TIMEOUT]
+    curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
+    if curv:
+        _rho_update(OS, IS, s, t, zw, vw, cf)
+    if curv and _fuse_curvature(
+        X, P, LW, LR, IS, OS, s, t, o, zw, vw, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
+    ):
+        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
+    use_pay = ci[P_USE_PAYLOAD] != 0
+    has_vel = math.isfinite(vel[0]) and math.isfinite(vel[1]) and math.isfinite(vel[2])
+    if (
+        use_pay
+        and has_vel
+        and _fuse_velocity(
+            X, P, LW, LR, IS, OS, s, t, o, vel, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
+        )
+    ):
+        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
+    use_table = ci[P_USE_ALT] != 0
+    if (use_table or use_pay) and _fuse_altitude(
+        X,
+        P,
+        LW,
+        LR,
+        IS,
+        ALTN,
+        s,
+        t,
+        o,
+        alt_own,
+        alt_pay if use_pay else math.nan,
+        use_table,
+        cf,
+        counts,
+        xn,
+        Pn,
+        lwn,
+        keep,
+        wv,
+        wb,
+        wm,
+    ):
+        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
+
+
+@jit
 def _fuse(
     slot: IntArray,  # (n,) track slot of each row, rows in time order
     tr: IntArray,  # (n,)
@@ -966,9 +1454,14 @@ def _fuse(
     zc: Float64Array,  # (n, 3, 3) its covariance
     recv: IntArray,  # (n,)
     alt_own: Float64Array,  # (n,) our altitude at the row (NaN: none)
+    zw: Float64Array,  # (n,) inverse range (NaN: none)
+    vw: Float64Array,  # (n,) its variance
+    alt_pay: Float64Array,  # (n,) the neighbour's payload altitude (NaN: none)
+    vel_pay: Float64Array,  # (n, 3) its payload velocity, local NED (NaN: none)
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     ALTN: Float64Array,
@@ -979,16 +1472,17 @@ def _fuse(
 ) -> None:
     """Fuse the rows one after the other: a silent track is dropped, a new one created from
     the row; else predicted and updated with the bearing or the position (gated; after
-    ``reinit_after_gated`` gated rows in a row, restarted from the row), then pruned, then the
-    altitude fused and pruned again. Marks the changed slots."""
+    ``reinit_after_gated`` gated rows in a row, restarted from the row), then pruned; then
+    the row's inverse range, payload velocity and altitude (``_measure``). Marks the changed
+    slots."""
     kmax = X.shape[1]
     xn = np.empty((kmax, STATE_DIM))
     Pn = np.empty((kmax, STATE_DIM, STATE_DIM))
     lwn = np.empty(kmax)
     keep = np.empty(kmax, dtype=np.bool_)
     wv, wb, wm = _workspace(kmax)
+    lwb = np.empty(kmax)
     timeout, reinit = ci[P_TIMEOUT], ci[P_REINIT]
-    use_alt = ci[P_USE_ALT] != 0
     for k in range(slot.shape[0]):
         s, t = slot[k], tr[k]
         o = own[k]
@@ -996,8 +1490,9 @@ def _fuse(
         if alive and t - IS[s, I_LU] > timeout:
             counts[C_DROPPED] += 1
             alive = False
+        bias_std = cf[F_BIAS_STD] if not math.isnan(ALTN[s]) else cf[F_PAY_BIAS_STD]
         if not alive:
-            IS[s, I_NC] = _init_track(
+            nc = _init_track(
                 X[s],
                 P[s],
                 LW[s],
@@ -1010,25 +1505,50 @@ def _fuse(
                 zc[k],
                 cf,
                 ci[P_COMPONENTS],
+                bias_std,
             )
+            IS[s, I_NC] = nc
+            for j in range(nc):
+                LR[s, j] = LW[s, j]
             IS[s, I_ALIVE] = 1
             IS[s, I_T] = IS[s, I_CREATED] = IS[s, I_LU] = t
             IS[s, I_PF] = 1
             IS[s, I_RECV] = recv[k]
             IS[s, I_GIR] = 0
+            _reset_slot(IS, OS, s, t, bias_std, cf)
             IS[s, I_LP] = t if has_pos[k] else NEVER
-            IS[s, I_LA] = NEVER
-            IS[s, I_OWN_N] = 0
             IS[s, I_VERSION] += 1
-            OS[s, :] = 0.0
             _note_own(OS, IS, s, o)
             counts[C_CREATED] += 1
             counts[C_FUSED] += 1
             changed[s] = True
-            if use_alt and _fuse_altitude(
-                X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep, wv, wb, wm
-            ):
-                _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
+            _measure(
+                X,
+                P,
+                LW,
+                LR,
+                IS,
+                OS,
+                ALTN,
+                s,
+                t,
+                o,
+                alt_own[k],
+                alt_pay[k],
+                vel_pay[k],
+                zw[k],
+                vw[k],
+                cf,
+                ci,
+                counts,
+                xn,
+                Pn,
+                lwn,
+                keep,
+                wv,
+                wb,
+                wm,
+            )
             continue
         dt = 0.0
         if t < IS[s, I_T]:
@@ -1041,7 +1561,12 @@ def _fuse(
         IS[s, I_VERSION] += 1
         nc = IS[s, I_NC]
         if dt > 0.0:
-            _predict(X[s], P[s], nc, dt, cf)
+            _predict(X[s], P[s], nc, dt, cf, OS[s, O_BIAS_STD])
+            if IS[s, I_LV] >= t - _PAYLOAD_RECENT_NS:  # the reported displacement
+                for i in range(3):
+                    OS[s, O_DISP + i] += dt * OS[s, O_VEL + i]
+        for j in range(nc):
+            lwb[j] = LW[s, j]
         if has_pos[k]:
             nn = _linear_update(
                 X[s],
@@ -1087,7 +1612,7 @@ def _fuse(
             IS[s, I_GIR] += 1
             if IS[s, I_GIR] < reinit:
                 continue
-            IS[s, I_NC] = _init_track(
+            nc = _init_track(
                 X[s],
                 P[s],
                 LW[s],
@@ -1100,15 +1625,18 @@ def _fuse(
                 zc[k],
                 cf,
                 ci[P_COMPONENTS],
+                bias_std,
             )
+            IS[s, I_NC] = nc
+            for j in range(nc):
+                LR[s, j] = LW[s, j]
             IS[s, I_CREATED] = t
             IS[s, I_PF] = 0
             IS[s, I_GIR] = 0
-            IS[s, I_LP] = IS[s, I_LA] = NEVER
-            IS[s, I_OWN_N] = 0
-            OS[s, :] = 0.0
+            _reset_slot(IS, OS, s, t, bias_std, cf)
             counts[C_REINITIALISED] += 1
         else:
+            _follow(LR[s], lwb, lwn, keep, nc, has_pos[k])
             IS[s, I_NC] = nn
             IS[s, I_GIR] = 0
             counts[kind] += 1
@@ -1120,11 +1648,34 @@ def _fuse(
         IS[s, I_RECV] = recv[k]
         counts[C_FUSED] += 1
         changed[s] = True
-        _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
-        if use_alt and _fuse_altitude(
-            X, P, LW, IS, ALTN, s, t, o, alt_own[k], cf, counts, xn, Pn, lwn, keep, wv, wb, wm
-        ):
-            _maybe_prune(X, P, LW, IS, OS, s, t, o, cf, timeout, wv, wm)
+        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
+        _measure(
+            X,
+            P,
+            LW,
+            LR,
+            IS,
+            OS,
+            ALTN,
+            s,
+            t,
+            o,
+            alt_own[k],
+            alt_pay[k],
+            vel_pay[k],
+            zw[k],
+            vw[k],
+            cf,
+            ci,
+            counts,
+            xn,
+            Pn,
+            lwn,
+            keep,
+            wv,
+            wb,
+            wm,
+        )
 
 
 @jit
@@ -1134,6 +1685,7 @@ def outputs(
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     att_t: IntArray,
@@ -1144,13 +1696,14 @@ def outputs(
     ci: IntArray,
 ) -> Outputs:
     """The ``Track`` values of ``slots`` at ``t_out``: while the range evidence is ≥ 1 the
-    range, its std and the range part of the covariance come from the prior weights
-    (docs/tracker.md, "While the range is unobservable").
+    range, its std, the range part of the covariance and the lower bound come from the
+    range-evidence weights (the prior times the range measurements' likelihoods; docs/
+    tracker.md, "While the range is unobservable"), else from the mixture's weights.
 
     Returns position body (m, 3), covariance body (m, 3, 3), position NED (m, 3), covariance
-    NED (m, 3, 3), scalars (m, 3: range, range std, angle std) and flags (m, 2: range valid,
-    coasting), after the integers (m, 5: emitter id, time, packets fused, receivers used, last
-    update).
+    NED (m, 3, 3), scalars (m, 4: range, range std, angle std, range lower bound) and flags
+    (m, 2: range valid, coasting), after the integers (m, 6: emitter id, time, packets fused,
+    receivers used, last update, range sources).
     """
     m = slots.shape[0]
     kmax = X.shape[1]
@@ -1158,9 +1711,13 @@ def outputs(
     cb = np.empty((m, 3, 3))
     rel = np.empty((m, 3))
     cov = np.empty((m, 3, 3))
-    sc_out = np.empty((m, 3))
+    sc_out = np.empty((m, 4))
     flags = np.empty((m, 2), dtype=np.bool_)
-    ints = np.empty((m, 5), dtype=np.int64)
+    ints = np.empty((m, 6), dtype=np.int64)
+    wts = np.empty(kmax)
+    sds = np.empty(kmax)
+    rhos = np.empty(kmax)
+    srhos = np.empty(kmax)
     xs = np.empty((kmax, STATE_DIM))
     ps = np.empty((kmax, STATE_DIM, STATE_DIM))
     own = np.empty(3)
@@ -1182,10 +1739,23 @@ def outputs(
             x, p = xs, ps
         _own_at(pos_t, pos_v, ci[P_USE_OWN] != 0, t, own)
         r_i, c_i = rel[i], cov[i]
-        _moments(x, p, LW[s], nc, own, r_i, c_i, u, e, ang, sc, wv, wm)
+        _moments(x, p, LW[s], LR[s], nc, own, r_i, c_i, u, e, ang, sc, wv, wm)
         rng, ang_std, rng_std = sc[0], sc[1], sc[2]
-        ev = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout, wm)
-        if ev >= _EVIDENCE_FOR_WEIGHTS and nc > 1:
+        ev, bits = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout, wm)
+        by_evidence = ev >= _EVIDENCE_FOR_WEIGHTS and nc > 1
+        for k in range(nc):
+            wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
+            sds[k] = math.sqrt(max(wv[3, k], 0.0))
+        if by_evidence or (bits & ~_SRC_CURVATURE) == 0:
+            # no source but the curvature measures the range: the inverse-range filter alone
+            # bounds it (the mixture's components drift outwards under bearings: the
+            # Cartesian bearings-only range bias), within the prior's support
+            rho_up = OS[s, O_RHO] + cf[F_DIST_Z] * math.sqrt(_rho_predicted_var(OS, IS, s, t, cf))
+            lower = cf[F_RMAX] if rho_up <= 1.0 / cf[F_RMAX] else 1.0 / rho_up
+            lower = max(lower, cf[F_RMIN])
+        else:
+            lower = _lower_bound(wv[1], sds, wts, nc, cf[F_DIST_ALPHA], rhos, srhos, cf[F_RMAX])
+        if by_evidence:
             rng, rng_std = sc[3], sc[4]
             for a in range(3):
                 r_i[a] = u[a] * rng
@@ -1206,10 +1776,12 @@ def outputs(
                 cb[i, a, b] = Rb[0, a] * tmp[0, b] + Rb[1, a] * tmp[1, b] + Rb[2, a] * tmp[2, b]
         _symmetrise(cb[i], 3)
         sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
+        sc_out[i, 3] = lower
         flags[i, 0] = ev < f and rng_std < f * rng
         flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
         ints[i, 0], ints[i, 1], ints[i, 2] = IS[s, I_EID], t, IS[s, I_PF]
         ints[i, 3], ints[i, 4] = IS[s, I_RECV], IS[s, I_LU]
+        ints[i, 5] = bits
     return ints, pb, cb, rel, cov, sc_out, flags
 
 
@@ -1219,6 +1791,7 @@ def _changed_outputs(
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     att_t: IntArray,
@@ -1235,7 +1808,7 @@ def _changed_outputs(
     t_out = np.empty(slots.shape[0], dtype=np.int64)
     for i in range(slots.shape[0]):
         t_out[i] = IS[slots[i], I_T]
-    return outputs(slots, t_out, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
+    return outputs(slots, t_out, X, P, LW, LR, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
 
 
 @jit
@@ -1251,9 +1824,14 @@ def fuse_rows(
     zc: Float64Array,
     recv: IntArray,
     alt_own: Float64Array,
+    zw: Float64Array,
+    vw: Float64Array,
+    alt_pay: Float64Array,
+    vel_pay: Float64Array,
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     ALTN: Float64Array,
@@ -1280,9 +1858,14 @@ def fuse_rows(
         zc,
         recv,
         alt_own,
+        zw,
+        vw,
+        alt_pay,
+        vel_pay,
         X,
         P,
         LW,
+        LR,
         IS,
         OS,
         ALTN,
@@ -1291,7 +1874,7 @@ def fuse_rows(
         counts,
         changed,
     )
-    return _changed_outputs(changed, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
+    return _changed_outputs(changed, X, P, LW, LR, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
 
 
 @jit
@@ -1331,9 +1914,14 @@ def update_iso(
     pos: Float64Array,  # (n, 3) solver position, body
     cov: Float64Array,  # (n, 3, 3)
     ru: IntArray,  # (<= n,) receivers used
+    w_in: Float64Array,  # (n,) inverse range (NaN: none)
+    ws_in: Float64Array,  # (n,) its std
+    alt_pay_in: Float64Array,  # (n,) the neighbours' payload altitudes (NaN: none)
+    vel_pay_in: Float64Array,  # (n, 3) their payload velocities, local NED (NaN: none)
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
+    LR: Float64Array,
     IS: IntArray,
     OS: Float64Array,
     ALTN: Float64Array,
@@ -1364,12 +1952,18 @@ def update_iso(
     zc = np.zeros((n, 3, 3))
     recv = np.empty(n, dtype=np.int64)
     alt_own = np.full(n, math.nan)
+    zw = np.full(n, math.nan)
+    vw = np.full(n, math.nan)
+    alt_pay = np.full(n, math.nan)
+    vel_pay = np.full((n, 3), math.nan)
     Rb = np.empty((3, 3))
     eb = np.empty((3, 2))
     c = np.empty((3, 3))
     use_own = ci[P_USE_OWN] != 0
-    use_alt = ci[P_USE_ALT] != 0
+    use_alt = ci[P_USE_ALT] != 0 or ci[P_USE_PAYLOAD] != 0
     rmin, rmax = cf[F_RMIN], cf[F_RMAX]
+    has_w = w_in.shape[0] == n and ws_in.shape[0] == n
+    has_pay = alt_pay_in.shape[0] == n and vel_pay_in.shape[0] == n
     m = 0
     for i in order:
         if not ok[i]:
@@ -1419,6 +2013,15 @@ def update_iso(
         _own_at(pos_t, pos_v, use_own, t, own[m])
         if use_alt:
             alt_own[m] = _altitude_at(alt_t, alt_v, ci[P_ALT_GAP], t)
+        if has_w:
+            wi, wsi = w_in[i], ws_in[i]
+            if math.isfinite(wi) and math.isfinite(wsi) and 0.0 < wsi < 1e6 and abs(wi) < 1e6:
+                zw[m] = wi
+                vw[m] = wsi * wsi
+        if has_pay:
+            alt_pay[m] = alt_pay_in[i]
+            for a in range(3):
+                vel_pay[m, a] = vel_pay_in[i, a]
         slot[m], tr[m] = slot_all[i], t
         m += 1
     changed = np.zeros(IS.shape[0], dtype=np.bool_)
@@ -1434,9 +2037,14 @@ def update_iso(
         zc[:m],
         recv[:m],
         alt_own[:m],
+        zw[:m],
+        vw[:m],
+        alt_pay[:m],
+        vel_pay[:m],
         X,
         P,
         LW,
+        LR,
         IS,
         OS,
         ALTN,
@@ -1445,4 +2053,4 @@ def update_iso(
         counts,
         changed,
     )
-    return _changed_outputs(changed, X, P, LW, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)
+    return _changed_outputs(changed, X, P, LW, LR, IS, OS, att_t, att_q, pos_t, pos_v, cf, ci)

@@ -42,7 +42,7 @@ from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from uwb_companion.config import TrackerConfig
 from uwb_companion.model import (
@@ -50,6 +50,7 @@ from uwb_companion.model import (
     AttitudeSample,
     Float64Array,
     IntArray,
+    NeighbourState,
     OwnPositionSample,
     Solutions,
     Track,
@@ -88,12 +89,25 @@ _COUNTERS: Final = (
     "bad_attitude",
     "bad_position",
     "bad_altitude",
+    "fused_curvature",
+    "gated_curvature",
+    "fused_payload_altitude",
+    "gated_payload_altitude",
+    "fused_payload_velocity",
+    "gated_payload_velocity",
+    "stale_payload",
+    "own_position_resets",
 )
 _C_PACKETS: Final = 0
 _C_DROPPED: Final = _COUNTERS.index("dropped")
 _C_BAD_ATTITUDE: Final = _COUNTERS.index("bad_attitude")
 _C_BAD_POSITION: Final = _COUNTERS.index("bad_position")
 _C_BAD_ALTITUDE: Final = _COUNTERS.index("bad_altitude")
+_C_STALE_PAYLOAD: Final = _COUNTERS.index("stale_payload")
+_C_OWN_RESETS: Final = _COUNTERS.index("own_position_resets")
+_OWN_JUMP_ACCEL_M_S2: Final = 10.0
+"""An own-position step beyond ``own_position_jump_m`` plus what this acceleration explains
+over the gap (from the previous sample's velocity) is a jump or reset of the local frame."""
 
 _AnyArray = npt.NDArray[Any]
 
@@ -148,6 +162,12 @@ class Tracker:
         cf[kn.F_GATE1], cf[kn.F_GATE2], cf[kn.F_GATE3] = (self._gate_d2[d] for d in (1, 2, 3))
         cf[kn.F_FLOOR2] = self._floor2
         cf[kn.F_VALID_FRACTION] = cfg.range_valid_fraction
+        cf[kn.F_DIST_ALPHA] = 1.0 - cfg.distance_probability
+        cf[kn.F_DIST_Z] = float(norm.ppf(cfg.distance_probability))
+        cf[kn.F_PAY_BIAS_STD] = cfg.payload_altitude_std_m
+        cf[kn.F_PAY_ALT_NOISE] = cfg.payload_altitude_noise_m
+        cf[kn.F_PAY_VEL_NOISE] = cfg.payload_velocity_noise_m_s
+        cf[kn.F_PAY_MISALIGN] = math.radians(cfg.payload_heading_misalignment_deg)
         ci = np.zeros(kn.CI_SIZE, dtype=np.int64)
         ci[kn.P_TIMEOUT] = self._timeout_ns
         ci[kn.P_COAST] = int(cfg.coast_after_s * 1e9)
@@ -156,15 +176,23 @@ class Tracker:
         ci[kn.P_USE_OWN] = int(cfg.use_own_motion)
         ci[kn.P_COMPONENTS] = cfg.range_components
         ci[kn.P_ALT_GAP] = _ALTITUDE_MAX_GAP_NS
+        ci[kn.P_USE_CURV] = int(cfg.use_curvature)
+        ci[kn.P_USE_PAYLOAD] = int(cfg.use_payloads)
         self._cf, self._ci = cf, ci
+        self._own_offset: Float64Array | None = None
+        """The local frame's position of our first sample (plus every detected jump): our
+        positions are relative to it (None: no sample yet)."""
+        self._own_last: tuple[int, Float64Array] | None = None
+        """The newest raw position sample: time, position and velocity."""
         # the store: one slot per track (kernels' module docstring)
         k = cfg.range_components
         n = _INITIAL_SLOTS
         self._X = np.zeros((n, k, mx.STATE_DIM))
         self._P = np.zeros((n, k, mx.STATE_DIM, mx.STATE_DIM))
         self._LW = np.zeros((n, k))
+        self._LR = np.zeros((n, k))
         self._IS = np.zeros((n, kn.I_SIZE), dtype=np.int64)
-        self._OS = np.zeros((n, 12))
+        self._OS = np.zeros((n, kn.O_SIZE))
         self._ALTN = np.full(n, math.nan)
         self._slot: dict[int, int] = {}
         self._free = list(range(n - 1, -1, -1))
@@ -183,9 +211,41 @@ class Tracker:
             self._counts[_C_BAD_ATTITUDE] += 1
 
     def push_position(self, s: OwnPositionSample) -> None:
-        """Our LOCAL_POSITION_NED at ``s.host_time_ns``."""
+        """Our LOCAL_POSITION_NED at ``s.host_time_ns``.
+
+        Positions are taken relative to the first sample (our position before it is unknown,
+        not the frame's origin), and a step of the local frame that our velocity does not
+        explain (an EKF reset, a restarted autopilot) is absorbed into that offset and counted
+        (``own_position_resets``): neither shows as parallax."""
         self._own_version += 1
-        if not self._position.push(s):
+        raw = np.array([*s.position_ned_m, *s.velocity_ned_m_s], dtype=np.float64)
+        if raw.shape != (6,) or not _bounded(raw[:3], 1e7):
+            self._counts[_C_BAD_POSITION] += 1
+            return
+        vel = np.where(np.isfinite(raw[3:]) & (np.abs(raw[3:]) < 1e4), raw[3:], 0.0)
+        t = s.host_time_ns
+        if self._own_offset is None:
+            self._own_offset = raw[:3].copy()
+        else:
+            last = self._own_last
+            if last is not None and t > last[0]:
+                dt = (t - last[0]) * 1e-9
+                lv = last[1]
+                pred = lv[:3] + 0.5 * dt * (lv[3:] + vel)
+                step = raw[:3] - pred
+                limit = self._cfg.own_position_jump_m + 0.5 * _OWN_JUMP_ACCEL_M_S2 * dt * dt
+                if float(np.linalg.norm(step)) > limit:
+                    self._own_offset = self._own_offset + step
+                    self._counts[_C_OWN_RESETS] += 1
+        if self._own_last is None or t > self._own_last[0]:
+            self._own_last = (t, np.concatenate((raw[:3], vel)))
+        rel = raw[:3] - self._own_offset
+        rs = OwnPositionSample(
+            host_time_ns=t,
+            position_ned_m=(float(rel[0]), float(rel[1]), float(rel[2])),
+            velocity_ned_m_s=(float(vel[0]), float(vel[1]), float(vel[2])),
+        )
+        if not self._position.push(rs):
             self._counts[_C_BAD_POSITION] += 1
 
     def push_altitude(self, s: AltitudeSample) -> None:
@@ -214,9 +274,17 @@ class Tracker:
     # -- packets --------------------------------------------------------------------------
 
     def update(
-        self, emitter_ids: Sequence[int], host_time_ns: Sequence[int], sol: Solutions
+        self,
+        emitter_ids: Sequence[int],
+        host_time_ns: Sequence[int],
+        sol: Solutions,
+        states: Sequence[NeighbourState | None] | None = None,
     ) -> list[Track]:
         """Fuse solver rows (row i: packet of ``emitter_ids[i]`` at ``host_time_ns[i]``).
+
+        ``states``: the neighbour state each packet carried (protocol 2 payload; ``None`` for a
+        packet without one). Its altitude (flag valid, ``age_ms`` ≤ ``payload_max_age_ms``) is
+        an altitude measurement, its velocity one of the neighbour's velocity; both gated.
 
         Rows are processed in time order. Rows with ``ok`` False or non-finite values are
         skipped (counted). Returns one ``Track`` per neighbour changed by this call, at the time
@@ -228,6 +296,8 @@ class Tracker:
                 f"update: {len(emitter_ids)} emitter ids and {len(host_time_ns)} times for "
                 f"{n} solutions; expected one each"
             )
+        if states is not None and len(states) != n:
+            raise ValueError(f"update: {len(states)} states for {n} solutions")
         self._counts[_C_PACKETS] += n
         if n == 0:
             return []
@@ -242,6 +312,7 @@ class Tracker:
                 self._new_slot(e)
             slots = np.array([slot[e] for e in ids], dtype=np.int64)
         t_all = _arr(host_time_ns, np.int64)
+        alt_pay, vel_pay = self._payload_arrays(states)
         att_t, att_q = self._attitude.arrays()
         pos_t, pos_v = self._position.arrays()
         if self._cfg.direction_noise == "isotropic" and (
@@ -264,9 +335,14 @@ class Tracker:
                 _arr(sol.position_m, np.float64),
                 _arr(sol.covariance_m2, np.float64),
                 _arr(sol.receivers_used, np.int64),
+                _rows_or_empty(sol.inverse_range_per_m, n),
+                _rows_or_empty(sol.inverse_range_std_per_m, n),
+                alt_pay,
+                vel_pay,
                 self._X,
                 self._P,
                 self._LW,
+                self._LR,
                 self._IS,
                 self._OS,
                 self._ALTN,
@@ -281,7 +357,7 @@ class Tracker:
                 self._counts,
             )
         else:
-            res = self._update_rowwise(slots, t_all, sol)
+            res = self._update_rowwise(slots, t_all, sol, alt_pay, vel_pay)
         for e in fresh:  # every row of a new neighbour skipped: no track
             s = slot[e]
             if self._IS[s, kn.I_ALIVE] == 0:
@@ -328,6 +404,7 @@ class Tracker:
                 self._X,
                 self._P,
                 self._LW,
+                self._LR,
                 IS,
                 self._OS,
                 att_t,
@@ -368,8 +445,10 @@ class Tracker:
                 packets_fused=pf,
                 receivers_used=ru,
                 last_update_ns=lu,
+                range_lower_m=lo,
+                range_sources=src,
             )
-            for (e, t, pf, ru, lu), a, b, c, d, (r, rs, an), (rv, co) in zip(
+            for (e, t, pf, ru, lu, src), a, b, c, d, (r, rs, an, lo), (rv, co) in zip(
                 ints.tolist(), pb, cb, rel, cov, sc.tolist(), flags.tolist(), strict=True
             )
         ]
@@ -405,6 +484,7 @@ class Tracker:
             return b
 
         self._X, self._P, self._LW = more(self._X), more(self._P), more(self._LW)
+        self._LR = more(self._LR)
         self._IS, self._OS = more(self._IS), more(self._OS)
         self._ALTN = more(self._ALTN, math.nan)
         self._free += list(range(2 * n - 1, n - 1, -1))
@@ -416,7 +496,42 @@ class Tracker:
                 return p
         return np.zeros(3)
 
-    def _update_rowwise(self, slots: IntArray, t_all: IntArray, sol: Solutions) -> kn.Outputs:
+    def _payload_arrays(
+        self, states: Sequence[NeighbourState | None] | None
+    ) -> tuple[Float64Array, Float64Array]:
+        """Per row: the payload's altitude (n,) and velocity (n, 3), NaN where absent, not
+        valid or older than ``payload_max_age_ms`` (counted ``stale_payload``); empty arrays
+        without states."""
+        if states is None or not self._cfg.use_payloads:
+            return np.empty(0), np.empty((0, 3))
+        n = len(states)
+        alt = np.full(n, math.nan)
+        vel = np.full((n, 3), math.nan)
+        max_age = self._cfg.payload_max_age_ms
+        stale = 0
+        for i, st in enumerate(states):
+            if st is None:
+                continue
+            if st.age_ms > max_age:
+                stale += 1
+                continue
+            if st.altitude_valid and math.isfinite(st.altitude_m) and abs(st.altitude_m) < 1e6:
+                alt[i] = st.altitude_m
+            if st.velocity_valid:
+                v = st.velocity_ned_m_s
+                if all(math.isfinite(c) and abs(c) < 1e3 for c in v):
+                    vel[i] = v
+        self._counts[_C_STALE_PAYLOAD] += stale
+        return alt, vel
+
+    def _update_rowwise(
+        self,
+        slots: IntArray,
+        t_all: IntArray,
+        sol: Solutions,
+        alt_pay: Float64Array,
+        vel_pay: Float64Array,
+    ) -> kn.Outputs:
         """``update`` with the rows checked and put in local NED here, one at a time
         (``direction_noise = "full"``, odd shapes); then the same fusion kernel."""
         order = np.argsort(t_all, kind="stable").tolist()
@@ -442,8 +557,19 @@ class Tracker:
                 has_pos[k] = True
                 zp[k], zc[k] = meas.position_ned_m, meas.cov_ned_m2
         tl = ts.tolist()
+        kk = np.array(keep, dtype=np.int64)
+        zw = np.full(m, math.nan)
+        vw = np.full(m, math.nan)
+        w_all = _rows_or_empty(sol.inverse_range_per_m, len(sol))
+        ws_all = _rows_or_empty(sol.inverse_range_std_per_m, len(sol))
+        if w_all.shape[0] and ws_all.shape[0]:
+            wk, wsk = w_all[kk], ws_all[kk]
+            good = np.isfinite(wk) & np.isfinite(wsk) & (wsk > 0) & (wsk < 1e6) & (abs(wk) < 1e6)
+            zw[good], vw[good] = wk[good], wsk[good] ** 2
+        ap = alt_pay[kk] if alt_pay.shape[0] else np.full(m, math.nan)
+        vp = vel_pay[kk] if vel_pay.shape[0] else np.full((m, 3), math.nan)
         alt = np.full(m, math.nan)
-        if self._cfg.use_altitude:
+        if self._cfg.use_altitude or self._cfg.use_payloads:
             for k, t in enumerate(tl):
                 a = self._altitude.altitude(t)
                 alt[k] = math.nan if a is None else a
@@ -461,9 +587,14 @@ class Tracker:
             zc,
             np.array([q.receivers_used for q in ms], dtype=np.int64).reshape(m),
             alt,
+            zw,
+            vw,
+            _arr(ap, np.float64),
+            _arr(vp.reshape(m, 3), np.float64),
             self._X,
             self._P,
             self._LW,
+            self._LR,
             self._IS,
             self._OS,
             self._ALTN,
@@ -553,6 +684,14 @@ class _Measurement:
     receivers_used: int
 
 
+def _rows_or_empty(a: Float64Array, n: int) -> Float64Array:
+    """``a`` as (n,) float64 (C-contiguous, writeable), or empty when not of that shape."""
+    if np.shape(a) != (n,):
+        out: Float64Array = np.empty(0)
+        return out
+    return _arr(a, np.float64)
+
+
 def _bounded(a: Float64Array, limit: float) -> bool:
     """Every element finite and within ``±limit`` (checked before any arithmetic)."""
     return bool(np.all(np.isfinite(a))) and float(np.max(np.abs(a))) <= limit
@@ -594,9 +733,14 @@ def warm_up() -> None:
                 ok=np.array([True, True]),
                 residual_s=np.zeros(2),
                 receivers_used=np.array([5, 5], dtype=np.int64),
+                inverse_range_per_m=np.array([0.3, 0.45]),
+                inverse_range_std_per_m=np.array([1.0, 1.0]),
             )
             t = 10_000_000 * (k + 1)
-            trk.update([1, 2], [t, t + 1], sol)
+            st = NeighbourState(
+                flags=3, altitude_m=1.0, velocity_ned_m_s=(0.0, 0.0, 0.0), heading_rad=0.0, age_ms=0
+            )
+            trk.update([1, 2], [t, t + 1], sol, [st, None])
             one = take_rows(sol, 0, 1)
             trk.update([1], [t + 2], one)
         trk.tracks(200_000_000)
