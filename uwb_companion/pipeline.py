@@ -13,11 +13,18 @@ Invariants:
 - a set's row in ``solutions`` depends only on that set (the solver is row-independent), so the
   batching of a replay does not change the solutions;
 - sets with fewer than 4 usable receivers are still solved (they come back ``ok=False``) so the
-  recording shows them; the tracker skips rows that are not ``ok``.
+  recording shows them; the tracker skips rows that are not ``ok``;
+- a set's payload (protocol 2) is decoded here into the neighbour's ``NeighbourState`` (payload
+  format 1) and handed to the tracker with its row; a payload of another format, or one that
+  does not decode, is counted (``pipeline.payload_unknown_format``, ``pipeline.payload_invalid``)
+  and the row is still fused from its timestamps;
+- our altitude reaches the tracker in ``[beacon].altitude_reference``, the swarm's common
+  reference in which the neighbours' payloads give theirs.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +34,9 @@ import numpy as np
 from uwb_companion import solver as _solver
 from uwb_companion import tracker as _tracker
 from uwb_companion.board import Assembler, to_solver_input
+from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
 from uwb_companion.config import Config
+from uwb_companion.errors import DecodeError
 from uwb_companion.geometry import offsets_from_config, receivers_from_config
 from uwb_companion.model import (
     AltitudeSample,
@@ -36,6 +45,7 @@ from uwb_companion.model import (
     BoardInfo,
     BoardStatus,
     Float64Array,
+    NeighbourState,
     OwnPositionSample,
     RawCanFrame,
     Solutions,
@@ -151,9 +161,13 @@ class Pipeline:
         self._counters["solve_failed"] += len(sets) - n_ok
         tracks: list[Track] = []
         if self._tracker is not None:
-            tracks = self._tracker.update(
-                [s.emitter_id for s in sets], [s.host_time_ns for s in sets], solutions
-            )
+            states = self.neighbour_states(sets)
+            ids = [s.emitter_id for s in sets]
+            times = [s.host_time_ns for s in sets]
+            if states is None:
+                tracks = self._tracker.update(ids, times, solutions)
+            else:
+                tracks = self._tracker.update(ids, times, solutions, states=states)
         return StepOutputs(
             frames=frames,
             board_events=board,
@@ -162,6 +176,26 @@ class Pipeline:
             solutions=solutions,
             tracks=tracks,
         )
+
+    def neighbour_states(self, sets: Sequence[ArrivalSet]) -> list[NeighbourState | None] | None:
+        """Each set's payload as a ``NeighbourState`` (``None`` where it has none or it does not
+        decode: counted); ``None`` for a batch without any payload (protocol 1)."""
+        states: list[NeighbourState | None] | None = None
+        for i, s in enumerate(sets):
+            payload = s.payload
+            if payload is None:
+                continue
+            if states is None:
+                states = [None] * len(sets)
+            self._counters["payloads"] += 1
+            if not payload or payload[0] != NEIGHBOUR_STATE_FORMAT:
+                self._counters["payload_unknown_format"] += 1
+                continue
+            try:
+                states[i] = decode_neighbour_state(payload)
+            except DecodeError:
+                self._counters["payload_invalid"] += 1
+        return states
 
     def solve(self, sets: Sequence[ArrivalSet]) -> Solutions:
         """Solve complete sets as one batch (chunks of ``max_batch``), rows in order."""
@@ -191,9 +225,17 @@ class Pipeline:
             self._tracker.push_position(sample)
 
     def push_altitude(self, sample: AltitudeSample) -> None:
-        """Our altitude, for the altitude-difference constraint."""
-        if self._tracker is not None:
-            self._tracker.push_altitude(sample)
+        """Our altitude, for the altitude-difference constraint, in the swarm's reference
+        (``[beacon].altitude_reference``; a sample without it is counted and dropped)."""
+        if self._tracker is None:
+            return
+        alt = sample.reference_m(self._cfg.beacon.altitude_reference)
+        if not math.isfinite(alt):
+            self._counters["altitude_reference_missing"] += 1
+            return
+        if alt != sample.altitude_m:
+            sample = AltitudeSample(host_time_ns=sample.host_time_ns, altitude_m=alt)
+        self._tracker.push_altitude(sample)
 
     def tracks(self, now_ns: int) -> list[Track]:
         """The tracks predicted to ``now_ns`` (empty when the tracker is disabled)."""
