@@ -1,7 +1,10 @@
 """``uwb-companion demo``: the whole daemon on its embedded default, in one process.
 
 - The board simulator (``[sim]``: 5 neighbours flying, our drone hovering) sends real CAN bytes,
-  encoded by the daemon's own codec, on a python-can ``virtual`` bus.
+  encoded by the daemon's own codec, on a python-can ``virtual`` bus. It speaks protocol 2 by
+  default: each neighbour's packets carry its state (altitude, velocity, heading, with a real
+  swarm's errors; one neighbour sends none), and it takes our own state (BEACON_PAYLOAD) from
+  the daemon. ``--protocol 1`` plays the old board (timestamps only).
 - A simulated autopilot (``uwb_companion.sim.autopilot``) on UDP loopback plays ArduPilot: it
   streams our simulated attitude and position and checks the proximity messages it receives.
 - The daemon is the real one: CanReader -> Pipeline -> AutopilotLink, recording to ``logs/``.
@@ -29,8 +32,9 @@ import numpy as np
 
 from uwb_companion.config import Config, load_config
 from uwb_companion.geometry import quaternion_to_matrix, receivers_from_config
-from uwb_companion.io.can_bus import open_bus
-from uwb_companion.model import AttitudeSample, OwnPositionSample
+from uwb_companion.io.can_bus import message_to_frame, open_bus
+from uwb_companion.model import AttitudeSample, OwnPositionSample, RangeSource, RawCanFrame
+from uwb_companion.outputs.messages import distance_sent_m
 from uwb_companion.pipeline import StepOutputs
 from uwb_companion.sim.autopilot import SimAutopilot
 from uwb_companion.sim.board import SimBoard
@@ -54,9 +58,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-table", action="store_true", help="no live table (a line per second instead)"
     )
     parser.add_argument(
-        "--no-altitude",
+        "--protocol",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="board protocol: 2 (default) carries each neighbour's state in its packets, "
+        "1 timestamps only",
+    )
+    parser.add_argument(
+        "--known-altitudes",
         action="store_true",
-        help="do not give the tracker the neighbours' altitudes (then ranges stay unobservable)",
+        help="also give the tracker the neighbours' true altitudes through the static "
+        "[tracker].neighbour_altitude_m table (what a swarm holding assigned altitudes could do)",
     )
 
 
@@ -67,6 +80,8 @@ def demo_config(base: Config, args: argparse.Namespace, autopilot_port: int) -> 
         sim = dataclasses.replace(sim, neighbours=args.neighbours)
     if args.seed is not None:
         sim = dataclasses.replace(sim, seed=args.seed)
+    if args.protocol is not None:
+        sim = dataclasses.replace(sim, protocol=args.protocol)
     fd = not args.classic
     sim = dataclasses.replace(sim, fd=fd)
     rec = base.recording
@@ -94,10 +109,17 @@ class DemoTruth:
         self.t0_ns = t0_ns
         self.solved: dict[int, deque[int]] = defaultdict(lambda: deque(maxlen=4096))
         self.packets: dict[int, int] = defaultdict(int)
+        self.payloads: dict[int, int] = defaultdict(int)
         self.angle_err_deg: dict[int, list[float]] = defaultdict(list)
         self.range_err_m: dict[int, list[float]] = defaultdict(list)
         self.link_up_ns: int | None = None
         self.range_outputs: dict[int, int] = defaultdict(int)
+        self.sent_ratio: dict[int, list[float]] = defaultdict(list)
+        self.sent_over: dict[int, int] = defaultdict(int)
+        self.sent_min_m: dict[int, float] = {}
+        self.sources: dict[int, int] = defaultdict(int)
+        self.board: SimBoard | None = None
+        self.min_distance_m = 0.2
 
     def steady(self, now_ns: int) -> bool:
         """The tracker has had our attitude for 2 s: the summary's errors count from then."""
@@ -127,6 +149,8 @@ class DemoTruth:
         for s in out.solved_sets:
             self.solved[s.emitter_id].append(now_ns)
             self.packets[s.emitter_id] += 1
+            if s.payload is not None:
+                self.payloads[s.emitter_id] += 1
 
 
 async def _simulate(
@@ -140,14 +164,19 @@ async def _simulate(
         own_id=cfg.board.own_id,
         rng=np.random.default_rng(cfg.sim.seed + 1),
         clock=swarm.clock,
+        protocol_version=cfg.sim.protocol,
     )
+    truth.board = board
     bus = open_bus(cfg.can)  # the daemon's own explicit constructor (no ~/.canrc merge)
     try:
         while not stop.is_set():
             now = time.monotonic_ns()
             sim_now = truth.sim_ns(now)
+            replies: list[RawCanFrame] = []
+            while (msg := bus.recv(0)) is not None:  # what the daemon sends the board
+                replies += board.handle_frame(message_to_frame(msg, sim_now), sim_now)
             packets: list[SimPacket] = swarm.advance(sim_now)
-            for f in board.frames(packets, sim_now):
+            for f in [*board.frames(packets, sim_now), *replies]:
                 bus.send(
                     can.Message(
                         arbitration_id=f.arbitration_id,
@@ -168,18 +197,15 @@ async def _simulate(
         bus.shutdown()
 
 
-_ALTITUDE_BASE_M = 100.0  # the simulated autopilot's AMSL origin (SimAutopilot's default)
-
-
 def _with_known_altitudes(cfg: Config, swarm: Swarm) -> Config:
-    """Give the tracker the altitudes of the neighbours that keep theirs (static, hover,
-    circle), as ``[tracker].neighbour_altitude_m`` would on a real swarm (e.g. each drone
-    holding an assigned altitude); with our own ALTITUDE from the autopilot, the altitude
-    difference makes their range observable (docs/tracker.md)."""
+    """``--known-altitudes``: give the tracker the altitudes of the neighbours that keep theirs
+    (static, hover, circle) through the static ``[tracker].neighbour_altitude_m`` table, as a
+    swarm holding assigned altitudes could (a real swarm's altitudes change in flight: with
+    protocol 2 each neighbour's packets say its own)."""
     own_down = swarm.own_position(0).position_ned_m[2]
     rel = swarm.neighbour_positions_ned(0)
     known = {
-        str(nid): _ALTITUDE_BASE_M - (own_down + float(rel[nid][2]))
+        str(nid): cfg.sim.altitude_base_m - (own_down + float(rel[nid][2]))
         for nid, motion in swarm.motions.items()
         if motion in ("static", "hover", "circle")
     }
@@ -198,28 +224,46 @@ def _on_host_clock(p: SimPacket, t0_ns: int) -> SimPacket:
     )
 
 
+_SOURCE_LETTERS: tuple[tuple[RangeSource, str], ...] = (
+    (RangeSource.SOLVER, "S"),
+    (RangeSource.CURVATURE, "C"),
+    (RangeSource.PARALLAX, "P"),
+    (RangeSource.ALTITUDE, "A"),
+    (RangeSource.VELOCITY, "V"),
+)
+
+
+def range_source_text(bits: int) -> str:
+    """``RangeSource`` bits as letters: S solver, C curvature, P parallax, A altitude,
+    V velocity; "-" when only the prior speaks."""
+    return "".join(ch for flag, ch in _SOURCE_LETTERS if bits & flag) or "-"
+
+
 def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool) -> None:
     tracks = {t.emitter_id: t for t in daemon.pipeline.tracks(now_ns)}
     if truth.link_up_ns is None and daemon.link is not None and daemon.link.alive:
         truth.link_up_ns = now_ns
     true_body = truth.truth_body_m(now_ns)
+    min_m = truth.min_distance_m
     lines = [
         f"uwb-companion demo  t={truth.sim_ns(now_ns) / 1e9:5.1f} s   "
         f"autopilot link: {'up' if daemon.link is not None and daemon.link.alive else 'down'}",
         "",
-        f"{'neighbour':>9} {'bearing':>8} {'elev':>6} {'range ± σ (m)':>16} "
-        f"{'err (deg)':>9} {'err (m)':>8} {'true (m)':>8} {'rate (Hz)':>9} {'packets':>7}",
+        f"{'neighbour':>9} {'bearing':>8} {'elev':>6} {'range ± σ (m)':>16} {'from':>5} "
+        f"{'sent (m)':>8} {'true (m)':>8} {'err (deg)':>9} {'rate (Hz)':>9} {'packets':>7} "
+        f"{'payload':>7}",
     ]
     for nid in truth.swarm.neighbour_ids:
         tb = true_body.get(nid)
         stamps = truth.solved.get(nid, deque())
         rate = sum(1 for s in stamps if now_ns - s < 1_000_000_000)
         tr = tracks.get(nid)
+        pay = f"{100.0 * truth.payloads.get(nid, 0) / max(truth.packets.get(nid, 0), 1):6.0f}%"
         if tr is None or tb is None:
             lines.append(
-                f"{nid:>9} {'-':>8} {'-':>6} {'-':>16} {'-':>9} {'-':>8} "
-                f"{np.linalg.norm(tb) if tb is not None else 0:8.2f} {rate:9d} "
-                f"{truth.packets.get(nid, 0):7d}"
+                f"{nid:>9} {'-':>8} {'-':>6} {'-':>16} {'-':>5} {'-':>8} "
+                f"{np.linalg.norm(tb) if tb is not None else 0:8.2f} {'-':>9} {rate:9d} "
+                f"{truth.packets.get(nid, 0):7d} {pay:>7}"
             )
             continue
         d = tr.direction_body
@@ -229,9 +273,14 @@ def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool)
         err_deg = math.degrees(math.acos(float(np.clip(np.dot(d, t_dir), -1.0, 1.0))))
         true_r = float(np.linalg.norm(tb))
         r_err = tr.range_m - true_r
+        sent = distance_sent_m(tr, min_m)
         if truth.steady(now_ns):
             truth.angle_err_deg[nid].append(err_deg)
             truth.range_outputs[nid] += 1
+            truth.sent_ratio[nid].append(sent / true_r)
+            truth.sent_over[nid] += sent > true_r
+            truth.sent_min_m[nid] = min(truth.sent_min_m.get(nid, math.inf), sent)
+            truth.sources[nid] |= tr.range_sources
             if tr.range_valid:
                 truth.range_err_m[nid].append(r_err)
         rng_txt = (
@@ -240,8 +289,9 @@ def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool)
             else f"({tr.range_m:5.1f} ± {min(tr.range_std_m, 99):4.1f})"
         )
         lines.append(
-            f"{nid:>9} {bearing:8.1f} {elev:6.1f} {rng_txt:>16} {err_deg:9.2f} "
-            f"{r_err:8.2f} {true_r:8.2f} {rate:9d} {truth.packets.get(nid, 0):7d}"
+            f"{nid:>9} {bearing:8.1f} {elev:6.1f} {rng_txt:>16} "
+            f"{range_source_text(tr.range_sources):>5} {sent:8.2f} {true_r:8.2f} {err_deg:9.2f} "
+            f"{rate:9d} {truth.packets.get(nid, 0):7d} {pay:>7}"
             + ("  coasting" if tr.coasting else "")
         )
     c = daemon.counters()
@@ -250,13 +300,18 @@ def _table(truth: DemoTruth, daemon: Any, now_ns: int, out: TextIO, clear: bool)
         f"frames {c.get('pipeline.frames', 0)}  sets {c.get('pipeline.arrival_sets', 0)}  "
         f"CAN drops {c.get('can.dropped_overflow', 0)}  "
         f"MAVLink sent {c.get('mavlink.tx_messages', c.get('mavlink.sent', 0))}  "
-        f"recording drops {c.get('recording.dropped', 0)}   (range in brackets: not yet observable)"
+        f"recording drops {c.get('recording.dropped', 0)}   "
+        "(range in brackets: not yet observable; from: S solver, C curvature, P parallax, "
+        "A altitude, V velocity; sent: the distance OBSTACLE_DISTANCE_3D carries)"
     )
     if clear:
         out.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
     else:
         rows = " ; ".join(" ".join(x.split()) for x in lines[3:-2])
-        out.write(f"{lines[0]} | id bearing elev range±σ err° err_m true_m Hz packets: {rows}\n")
+        out.write(
+            f"{lines[0]} | id bearing elev range±σ from sent_m true_m err° Hz packets payload: "
+            f"{rows}\n"
+        )
     out.flush()
 
 
@@ -274,15 +329,16 @@ async def _demo(args: argparse.Namespace) -> int:
     def pos(host_ns: int) -> OwnPositionSample:
         return swarm_box[0].position(host_ns)
 
-    autopilot = SimAutopilot(att, pos)
+    autopilot = SimAutopilot(att, pos, altitude_base_m=base.sim.altitude_base_m)
     await autopilot.start()
     autopilot_holder.append(autopilot)
     cfg = demo_config(base, args, autopilot.port)
     receivers = receivers_from_config(cfg.receivers)
     swarm = Swarm(cfg.sim, receivers, rng=np.random.default_rng(cfg.sim.seed))
-    if not args.no_altitude:
+    if args.known_altitudes:
         cfg = _with_known_altitudes(cfg, swarm)
     truth = DemoTruth(swarm, time.monotonic_ns())
+    truth.min_distance_m = cfg.mavlink.obstacle_distance_3d.min_distance_m
     swarm_box.append(truth)
     tty = sys.stdout.isatty() and not args.no_table
 
@@ -332,10 +388,14 @@ def _summary(truth: DemoTruth, daemon: Any, autopilot: SimAutopilot) -> None:
         f"OBSTACLE_DISTANCE_3D accepted, {autopilot.counts.get('proximity.rejected', 0)} rejected"
     )
     print("errors against the truth, once the autopilot's attitude had streamed for 2 s")
-    print("(range: RMS over the outputs whose range was observable, and how often it was):")
     print(
-        f"{'neighbour':>9} {'motion':>12} {'packets':>8} "
-        f"{'dir RMS (deg)':>14} {'range RMS (m)':>14} {'range valid':>12}"
+        "(range: RMS over the outputs whose range was observable, and how often it was; sent: "
+        "the distance OBSTACLE_DISTANCE_3D carried, against the true range):"
+    )
+    print(
+        f"{'neighbour':>9} {'motion':>12} {'payload':>8} {'packets':>8} {'dir RMS (deg)':>14} "
+        f"{'range RMS (m)':>14} {'range valid':>12} {'from':>5} {'sent/true':>10} "
+        f"{'sent > true':>12} {'min sent (m)':>13}"
     )
     motions = truth.swarm.motions
     for nid in truth.swarm.neighbour_ids:
@@ -345,9 +405,31 @@ def _summary(truth: DemoTruth, daemon: Any, autopilot: SimAutopilot) -> None:
         r_rms = math.sqrt(sum(x * x for x in r) / len(r)) if r else float("nan")
         n_out = truth.range_outputs.get(nid, 0)
         valid = f"{100.0 * len(r) / n_out:.0f} %" if n_out else "-"
+        ratios = truth.sent_ratio.get(nid, [])
+        med = f"{float(np.median(ratios)):.2f}" if ratios else "-"
+        over = f"{100.0 * truth.sent_over.get(nid, 0) / n_out:.1f} %" if n_out else "-"
+        n_pk = truth.packets.get(nid, 0)
+        pay = f"{100.0 * truth.payloads.get(nid, 0) / n_pk:.0f} %" if n_pk else "-"
         print(
-            f"{nid:>9} {motions.get(nid, '?'):>12} {truth.packets.get(nid, 0):8d} "
-            f"{a_rms:14.2f} {r_rms:14.2f} {valid:>12}"
+            f"{nid:>9} {motions.get(nid, '?'):>12} {pay:>8} {n_pk:8d} "
+            f"{a_rms:14.2f} {r_rms:14.2f} {valid:>12} "
+            f"{range_source_text(truth.sources.get(nid, 0)):>5} {med:>10} {over:>12} "
+            f"{truth.sent_min_m.get(nid, math.nan):13.2f}"
+        )
+    all_ratios = [x for v in truth.sent_ratio.values() for x in v]
+    if all_ratios:
+        n_over = sum(truth.sent_over.values())
+        print(
+            f"distance sent: median {float(np.median(all_ratios)):.2f} of the true range, above "
+            f"it in {100.0 * n_over / len(all_ratios):.2f} % of {len(all_ratios)} outputs "
+            "(the obstacle messages carry the range's 99 % lower bound)"
+        )
+    board = truth.board
+    if board is not None and board.protocol_version >= 2:
+        own = board.own_payload
+        print(
+            "our own state at the board (BEACON_PAYLOAD): "
+            + (f"{len(own)} bytes, in every beacon we emit" if own else "none received")
         )
     rec = daemon.recorder
     if rec is not None and rec.path is not None:

@@ -9,7 +9,10 @@ Shell: builds the swarm and the board from the config's ``[sim]``/``[can]``/``[r
   ``slcan pty: /dev/pts/N`` (flushed); a separate daemon connects with ``[can] interface =
   "slcan"``, ``channel`` = that path (or ``--slcan-link PATH``, a stable symlink to it).
 
-``--truth-csv FILE`` writes the ground truth of every packet. SIGTERM / SIGINT stop it cleanly
+``--protocol 2`` (the default, ``[sim].protocol``) reports each packet's payload (the
+neighbour's state, with a real swarm's errors) and takes the companion's BEACON_PAYLOAD;
+``--protocol 1`` is the timestamps-only board. ``--truth-csv FILE`` writes the ground truth of
+every packet. SIGTERM / SIGINT stop it cleanly
 (exit 0); a second signal cancels at once.
 """
 
@@ -89,6 +92,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = out.add_mutually_exclusive_group()
     mode.add_argument("--classic", action="store_true", help="classic CAN frames (HEAD + DELTA)")
     mode.add_argument("--fd", action="store_true", help="CAN FD frames (ARRIVAL_FD)")
+    out.add_argument(
+        "--protocol",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="board protocol ([sim].protocol, 2): 2 reports each packet's payload (the "
+        "neighbour's state) and takes our BEACON_PAYLOAD; 1 is the timestamps-only board",
+    )
     out.add_argument("--truth-csv", type=Path, default=None, help="write per-packet truth here")
     sim = parser.add_argument_group("swarm and noise (override [sim])")
     sim.add_argument("--neighbours", type=int, default=None)
@@ -129,6 +140,7 @@ def _config(args: argparse.Namespace) -> Config:
         "collisions",
         "motion",
         "own_motion",
+        "protocol",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -201,6 +213,7 @@ async def _run(args: argparse.Namespace, cfg: Config) -> int:
         np.random.default_rng([cfg.sim.seed, 1]),
         clock=swarm.clock,
         temperature_c=cfg.sim.temperature_c,
+        protocol_version=cfg.sim.protocol,
     )
     truth = _TruthWriter(args.truth_csv) if args.truth_csv is not None else None
 
@@ -225,11 +238,12 @@ async def _run(args: argparse.Namespace, cfg: Config) -> int:
         loop.add_signal_handler(sig, on_signal, sig.name)
     step_s = args.step_ms / 1e3
     _logger.info(
-        "simulate: %d neighbours at %g Hz, noise %s, %s frames, seed %d",
+        "simulate: %d neighbours at %g Hz, noise %s, %s frames, protocol %d, seed %d",
         cfg.sim.neighbours,
         cfg.sim.rate_hz,
         cfg.sim.noise,
         "FD" if cfg.sim.fd else "classic",
+        cfg.sim.protocol,
         cfg.sim.seed,
     )
     counts: dict[str, int] = {}
