@@ -1,0 +1,333 @@
+"""The distance the autopilot receives: issue 13's targets, measured end to end.
+
+    .venv/bin/python benchmarks/bench_distance.py               # 30 flights per row (~10 min)
+    .venv/bin/python benchmarks/bench_distance.py --flights 8   # quicker look
+    .venv/bin/python benchmarks/bench_distance.py --only static-no-payload,moving-payload
+
+Every flight is the production path with nothing mocked: the seeded swarm (``sim/swarm.py``,
+neighbour states with a real swarm's errors in protocol 2) -> the simulated board's CAN frames
+(``sim/board.py``, FD or classic, ARRIVAL_PAYLOAD after each packet) -> ``Pipeline.step``
+(codec, assembler, solver, tracker) every 10 ms, our own attitude (50 Hz), LOCAL_POSITION_NED
+and ALTITUDE (10 Hz) from the simulated own drone -> every 50 ms (20 Hz, the
+OBSTACLE_DISTANCE_3D rate) the message ``outputs.obstacle_distance_3d`` builds for each track,
+whose vector length is compared with the neighbour's true range at that instant.
+
+Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks):
+- ``over``: share of outputs whose distance exceeds the true range (target ≤ 1.5 % at the
+  default ``[tracker].distance_probability`` = 0.99);
+- ``block``: outputs after 2 s below 0.6 m (ArduPilot's pre-arm distance) for neighbours truly
+  beyond 1.5 m (target 0 for a static swarm);
+- ``sent/true`` median after 2 s and after 3 s;
+- ``rms@3s``: RMS of (range − truth)/truth after 3 s over the tracks (all of them: a range the
+  tracker does not call valid counts too), and the share with ``range_valid``;
+- for "in-flight": tracks present after 3 s, the worst direction error, and tracks with a valid
+  range beyond 1.5× the truth.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from uwb_companion.config import Config, ObstacleDistance3dConfig, load_config
+from uwb_companion.geometry import quaternion_to_matrix, receivers_from_config
+from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample
+from uwb_companion.outputs.messages import obstacle_distance_3d
+from uwb_companion.pipeline import Pipeline
+from uwb_companion.sim.board import SimBoard
+from uwb_companion.sim.swarm import Swarm
+
+STEP_NS = 10_000_000
+OUTPUT_NS = 50_000_000
+ATTITUDE_NS = 20_000_000
+POSITION_NS = 100_000_000
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """One row: a swarm, a board protocol, and how our own state starts."""
+
+    name: str
+    sim: dict[str, object]
+    protocol: int
+    seconds: float = 6.0
+    own_offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_from_s: float = 0.0
+    min_alt_diff_m: float = 0.0
+    """count only neighbours at least this far above or below us (the hover-altitude row)"""
+
+
+SCENARIOS: tuple[Scenario, ...] = (
+    Scenario(
+        name="static-no-payload",
+        sim={"motion": "static", "elevation_max_deg": 0.0, "distance_min_m": 1.5},
+        protocol=1,
+    ),
+    Scenario(
+        name="static-payload",
+        sim={"motion": "static", "elevation_max_deg": 0.0, "distance_min_m": 1.5},
+        protocol=2,
+    ),
+    Scenario(
+        name="hover-payload-10m",
+        sim={"motion": "hover", "distance_min_m": 10.0, "distance_max_m": 10.0},
+        protocol=2,
+        min_alt_diff_m=1.0,
+    ),
+    Scenario(
+        name="hover-no-payload",
+        sim={"motion": "hover", "distance_min_m": 1.5},
+        protocol=1,
+    ),
+    Scenario(
+        name="moving-payload",
+        sim={
+            "motion": "circle",
+            "circle_radius_m": 1.5,
+            "circle_period_s": 5.0,
+            "distance_min_m": 3.0,
+            "distance_max_m": 10.0,
+        },
+        protocol=2,
+    ),
+    Scenario(
+        name="moving-payload-10m",
+        sim={
+            "motion": "circle",
+            "circle_radius_m": 1.5,
+            "circle_period_s": 5.0,
+            "distance_min_m": 8.5,
+            "distance_max_m": 11.5,
+        },
+        protocol=2,
+    ),
+    Scenario(
+        name="moving-no-payload",
+        sim={
+            "motion": "circle",
+            "circle_radius_m": 1.5,
+            "circle_period_s": 5.0,
+            "distance_min_m": 3.0,
+            "distance_max_m": 10.0,
+        },
+        protocol=1,
+    ),
+    Scenario(
+        name="in-flight",
+        sim={
+            "motion": "static",
+            "neighbours": 20,
+            "distance_min_m": 2.0,
+            "distance_max_m": 9.0,
+            "own_motion": "hover",
+        },
+        protocol=2,
+        own_offset_ned_m=(0.0, 0.0, -10.0),
+        position_from_s=0.3,
+    ),
+)
+
+
+@dataclass
+class Tally:
+    outputs: int = 0
+    over: int = 0
+    block: int = 0
+    ratio_2s: list[float] = field(default_factory=list)
+    ratio_3s: list[float] = field(default_factory=list)
+    rel_err_3s: list[float] = field(default_factory=list)
+    valid_3s: int = 0
+    tracked_3s: int = 0
+    expected_3s: int = 0
+    worst_dir_deg: float = 0.0
+    valid_far: int = 0
+
+    def merge(self, o: Tally) -> None:
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(o, f.name)
+            if isinstance(a, list):
+                a.extend(b)
+            elif f.name == "worst_dir_deg":
+                self.worst_dir_deg = max(a, b)
+            else:
+                setattr(self, f.name, a + b)
+
+
+def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: int) -> Tally:
+    """One flight through the whole pipeline; see the module docstring."""
+    sim_over = {"neighbours": 5, "seed": seed, "own_motion": "hover", **sc.sim, **noise}
+    sim = dataclasses.replace(base.sim, **sim_over, fd=fd)  # type: ignore[arg-type]
+    cfg = dataclasses.replace(base, sim=sim, can=dataclasses.replace(base.can, fd=fd))
+    receivers = receivers_from_config(cfg.receivers)
+    swarm = Swarm(sim, receivers, rng=np.random.default_rng(seed))
+    board = SimBoard(
+        cfg.can.base_id,
+        fd,
+        receivers.shape[0],
+        0,
+        np.random.default_rng([seed, 1]),
+        clock=swarm.clock,
+        protocol_version=sc.protocol,
+        bus_limit=False,
+    )
+    pipe = Pipeline(cfg)
+    out_cfg = cfg.mavlink.obstacle_distance_3d
+    off = np.asarray(sc.own_offset_ned_m)
+    tally = Tally()
+    t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
+    end = int(sc.seconds * 1e9)
+    t = 0
+    next_att = next_pos = next_out = 0
+    while t <= end:
+        host = t0 + t
+        if t >= next_att:
+            a = swarm.own_attitude(t)
+            pipe.push_attitude(AttitudeSample(host_time_ns=host, q_body_to_ned=a.q_body_to_ned))
+            next_att += ATTITUDE_NS
+        if t >= next_pos:
+            next_pos += POSITION_NS
+            if t >= sc.position_from_s * 1e9:
+                p = swarm.own_position(t)
+                pos = np.asarray(p.position_ned_m) + off
+                pipe.push_position(
+                    OwnPositionSample(
+                        host_time_ns=host,
+                        position_ned_m=(float(pos[0]), float(pos[1]), float(pos[2])),
+                        velocity_ned_m_s=p.velocity_ned_m_s,
+                    )
+                )
+                alt = sim.altitude_base_m - float(p.position_ned_m[2])
+                pipe.push_altitude(AltitudeSample(host_time_ns=host, altitude_m=alt, amsl_m=alt))
+        packets = swarm.advance(t)
+        frames = [
+            dataclasses.replace(f, host_time_ns=f.host_time_ns + t0)
+            for f in board.frames(packets, t)
+        ]
+        pipe.step(frames, host)
+        if t >= next_out:
+            next_out += OUTPUT_NS
+            _score(pipe, swarm, sc, t, host, out_cfg, tally)
+        t += STEP_NS
+    return tally
+
+
+def _score(
+    pipe: Pipeline,
+    swarm: Swarm,
+    sc: Scenario,
+    t: int,
+    host: int,
+    out_cfg: ObstacleDistance3dConfig,
+    tally: Tally,
+) -> None:
+    truth_ned = swarm.neighbour_positions_ned(t)
+    q = np.asarray(swarm.own_attitude(t).q_body_to_ned)
+    r_body_to_ned = quaternion_to_matrix(q)
+    tracks = {tr.emitter_id: tr for tr in pipe.tracks(host)}
+    counted = {nid for nid, v in truth_ned.items() if abs(float(v[2])) >= sc.min_alt_diff_m}
+    if t >= 3_000_000_000:
+        tally.expected_3s += len(counted)
+    for nid, tr in tracks.items():
+        if nid not in counted:
+            continue
+        true_ned = truth_ned[nid]
+        true_r = float(np.linalg.norm(true_ned))
+        msg = obstacle_distance_3d(tr, time_boot_ms=host // 1_000_000, cfg=out_cfg)
+        if msg is None:
+            continue
+        d = math.sqrt(msg.x * msg.x + msg.y * msg.y + msg.z * msg.z)
+        tally.outputs += 1
+        tally.over += d > true_r
+        if t >= 2_000_000_000:
+            tally.ratio_2s.append(d / true_r)
+            if true_r > 1.5 and d < 0.6:
+                tally.block += 1
+        if t >= 3_000_000_000:
+            tally.ratio_3s.append(d / true_r)
+            tally.rel_err_3s.append((tr.range_m - true_r) / true_r)
+            tally.tracked_3s += 1
+            tally.valid_3s += tr.range_valid
+            true_body = r_body_to_ned.T @ true_ned
+            c = float(np.dot(tr.direction_body, true_body) / true_r)
+            tally.worst_dir_deg = max(tally.worst_dir_deg, math.degrees(math.acos(min(1.0, c))))
+            if tr.range_valid and tr.range_m > 1.5 * true_r:
+                tally.valid_far += 1
+
+
+def _fmt_row(name: str, tl: Tally, flights: int) -> str:
+    def med(x: list[float]) -> str:
+        return f"{float(np.median(x)):.2f}" if x else "-"
+
+    rms = math.sqrt(float(np.mean(np.square(tl.rel_err_3s)))) if tl.rel_err_3s else math.nan
+    over = 100.0 * tl.over / tl.outputs if tl.outputs else math.nan
+    valid = 100.0 * tl.valid_3s / tl.tracked_3s if tl.tracked_3s else math.nan
+    kept = 100.0 * tl.tracked_3s / tl.expected_3s if tl.expected_3s else math.nan
+    return (
+        f"| {name} | {flights} | {tl.outputs} | {over:.2f} % | {tl.block} | {med(tl.ratio_2s)} | "
+        f"{med(tl.ratio_3s)} | {100 * rms:.0f} % | {valid:.0f} % | {kept:.1f} % | "
+        f"{tl.worst_dir_deg:.1f}° | {tl.valid_far} |"
+    )
+
+
+NOISES: dict[str, dict[str, object]] = {
+    "dw1000": {"noise": "dw1000-measured"},
+    "gauss2": {"noise": "gaussian", "noise_ticks": 2.0},
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--flights", type=int, default=30)
+    ap.add_argument("--only", default="", help="comma-separated scenario names")
+    ap.add_argument("--noise", default="dw1000,gauss2", help="dw1000, gauss2 (comma-separated)")
+    ap.add_argument(
+        "--classic",
+        default="static-no-payload,moving-payload",
+        help="scenarios also run on classic CAN (comma-separated; 'all', 'none')",
+    )
+    ap.add_argument("--config", type=Path, default=None)
+    args = ap.parse_args(argv)
+    base = load_config(args.config)
+    Pipeline.warm_up()
+    only = {s for s in args.only.split(",") if s}
+    classic = {s for s in args.classic.split(",") if s}
+    print(
+        "| scenario | flights | outputs | sent > true | blocking (< 0.6 m, truth > 1.5 m, "
+        "after 2 s) | sent/true median 2 s | 3 s | range RMS 3 s | range_valid 3 s | "
+        "kept 3 s | worst direction 3 s | valid > 1.5× truth |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for noise_name in [n for n in args.noise.split(",") if n]:
+        for sc in SCENARIOS:
+            if only and sc.name not in only:
+                continue
+            buses = [True]
+            if "all" in classic or sc.name in classic:
+                buses.append(False)
+            for fd in buses:
+                t_start = time.perf_counter()
+                total = Tally()
+                for k in range(args.flights):
+                    total.merge(fly(base, sc, NOISES[noise_name], fd, seed=1000 + k))
+                label = f"{sc.name}, {noise_name}, {'FD' if fd else 'classic'}"
+                print(_fmt_row(label, total, args.flights), flush=True)
+                print(f"<!-- {time.perf_counter() - t_start:.0f} s -->", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
