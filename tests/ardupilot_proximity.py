@@ -358,8 +358,8 @@ class ProximityMav:
     def handle_obstacle_distance_3d(self, msg: Mapping[str, Any], now_ms: int) -> Verdict:
         """One OBSTACLE_DISTANCE_3D received at ``now_ms``; returns what happened to it.
 
-        "used": it is the closest of its face in the scan being assembled (it reaches the
-        boundary when the next scan starts).
+        "used": it is the closest of its face (or ties with it) in the scan being assembled;
+        it reaches the boundary when the next scan starts.
         """
         self._b.advance(now_ms)
         previous_sys_time = self.last_update_ms
@@ -393,10 +393,12 @@ class ProximityMav:
             return "ignored"
         key = self.face_of(pitch, yaw)
         existing = self._temp.get(key)
-        if existing is not None and existing[0] <= length:
+        if existing is not None and existing[0] < length:
             self._count("farther_in_face")
             return "farther_in_face"
-        self._temp[key] = (length, yaw, pitch)
+        if existing is None or length < existing[0]:  # add_distance keeps the first of a tie
+            self._temp[key] = (length, yaw, pitch)
+        # "used" for a tie too: the face holds this distance (another direction in the face)
         self._count("used")
         return "used"
 
