@@ -383,3 +383,66 @@ def test_warm_up_leaves_no_state_and_is_cheap_the_second_time() -> None:
     warm_up()
     trk = Tracker(TrackerConfig())
     assert trk.counters()["tracks"] == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> None:
+    """Equations 8-10 and the lower bound: the kernels against ``mixture``."""
+    rng = np.random.default_rng(100 + seed)
+    gate = 10.8
+    for k in (8, 3, 1):
+        m = _random_mixture(rng, k)
+        mx.predict(m, 0.3, 0.3, 0.3, 10.0)  # velocity covariance correlated with position
+        own = rng.normal(size=3)
+        n = np.linalg.norm(m.x[:, :3] - own, axis=1)
+        for z in (float(1.0 / np.median(n)) + rng.normal(0.0, 0.2), 40.0):
+            r = m.copy()
+            y, H = mx.inverse_range_model(r, own, z)
+            ok, _ = mx.update(r, y, H, np.array([[1.85**2]]), gate)
+            x, P, lw = m.x.copy(), m.P.copy(), m.log_w.copy()
+            xn, Pn, lwn = np.empty_like(x), np.empty_like(P), np.empty_like(lw)
+            keep = np.empty(k, dtype=np.bool_)
+            wv, wb, wm = kn._workspace(k)
+            nc = kn._inverse_range_update(
+                x, P, lw, k, own, z, 1.85**2, gate, xn, Pn, lwn, keep, wv, wb, wm
+            )
+            assert (nc > 0) == ok
+            got = mx.Mixture(x=x[: nc or k], P=P[: nc or k], log_w=lw[: nc or k])
+            _close(got, r if ok else m)
+        vel = rng.normal(0.0, 0.3, size=3)
+        r = m.copy()
+        y, H, R = mx.velocity_model(r, vel, 0.15, math.radians(5.0))
+        ok, _ = mx.update(r, y, H, R, 11.3)
+        x, P, lw = m.x.copy(), m.P.copy(), m.log_w.copy()
+        xn, Pn, lwn = np.empty_like(x), np.empty_like(P), np.empty_like(lw)
+        keep = np.empty(k, dtype=np.bool_)
+        wv, wb, wm = kn._workspace(k)
+        nc = kn._linear_update(x, P, lw, k, own, vel, R, 3, 11.3, xn, Pn, lwn, keep, wv, wb, wm, 3)
+        assert (nc > 0) == ok
+        _close(mx.Mixture(x=x[: nc or k], P=P[: nc or k], log_w=lw[: nc or k]), r if ok else m)
+        # the lower bound of the mixture's ranges
+        sd = np.sqrt(
+            np.einsum(
+                "ki,kij,kj->k",
+                (m.x[:, :3] - own) / n[:, None],
+                m.P[:, :3, :3],
+                (m.x[:, :3] - own) / n[:, None],
+            )
+        )
+        w = np.exp(m.log_w)
+        got_b = kn._lower_bound(n, sd, w, k, 0.01, np.empty(k), np.empty(k), 1e9)
+        assert got_b == pytest.approx(mx.lower_bound(n, sd, w, 0.01), rel=1e-6)
+    # the 1-D inverse-range filter
+    rho, var = 1.0, 4.0
+    OS = np.zeros((1, kn.O_SIZE))
+    IS = np.zeros((1, kn.I_SIZE), dtype=np.int64)
+    OS[0, kn.O_RHO], OS[0, kn.O_RHO_VAR] = rho, var
+    cf = _cf()
+    t = 0
+    for i in range(30):
+        z = 0.2 + float(rng.normal(0.0, 1.85)) if i != 7 else 50.0  # one gross outlier
+        t += 100_000_000
+        kn._rho_update(OS, IS, 0, t, z, 1.85**2, cf)
+        rho, var = mx.rho_filter_update(rho, var, 0.1, z, 1.85**2, 0.5, float(cf[kn.F_GATE1]))
+        assert OS[0, kn.O_RHO] == pytest.approx(rho, rel=1e-12)
+        assert OS[0, kn.O_RHO_VAR] == pytest.approx(var, rel=1e-12)

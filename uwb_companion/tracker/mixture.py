@@ -36,6 +36,8 @@ Measurements (each component k linearised at its own mean)::
              E: 3×2 orthonormal basis ⟂ the measured direction u; R: 2×2 angular covariance
     position (range valid):     y = z - (p - o),  H = [I 0 0],  R = solver covariance    (4)
     altitude:                   y = z - (p_z - o_z + b),  z = our altitude - its altitude  (5)
+    velocity (payload):         y = z - v,  H = [0 I 0],  R = σ_v² I + (σ_ψ |v_h|)² on N, E  (8)
+    inverse range (curvature):  y = z - 1/|r|,  H = -rᵀ/|r|³ (position block),  R = σ_ρ²     (9)
 
 Update (Joseph form keeps P symmetric positive semi-definite)::
 
@@ -71,11 +73,15 @@ __all__ = [
     "bearing_model",
     "init_from_bearing",
     "init_from_position",
+    "inverse_range_model",
+    "lower_bound",
     "moments",
     "predict",
     "prune",
+    "rho_filter_update",
     "tangent_basis",
     "update",
+    "velocity_model",
 ]
 
 STATE_DIM: Final = 7
@@ -323,3 +329,67 @@ def angle_moments(m: Mixture, own_ned_m: Float64Array, u: Float64Array) -> Float
     dd = d - dm
     out: Float64Array = np.einsum("k,kab->ab", w, a) + (dd.T * w) @ dd
     return out
+
+
+def inverse_range_model(
+    m: Mixture, own_ned_m: Float64Array, z_per_m: float
+) -> tuple[Float64Array, Float64Array]:
+    """Residuals (K, 1) and Jacobians (K, 1, 7) of equation 9 (a packet's inverse range)."""
+    r = m.x[:, :3] - own_ned_m
+    n = np.maximum(np.linalg.norm(r, axis=1), _MIN_RANGE_M)
+    y: Float64Array = (z_per_m - 1.0 / n)[:, None]
+    H = np.zeros((m.x.shape[0], 1, STATE_DIM))
+    H[:, 0, :3] = -r / (n**3)[:, None]
+    return y, H
+
+
+def velocity_model(
+    m: Mixture, z_m_s: Float64Array, noise_m_s: float, misalignment_rad: float
+) -> tuple[Float64Array, Float64Array, Float64Array]:
+    """Residuals (K, 3), Jacobians (K, 3, 7) and noise (3, 3) of equation 8 (a neighbour's
+    reported velocity: its heading misalignment a rotation error ∝ horizontal speed)."""
+    y: Float64Array = z_m_s[None, :] - m.x[:, 3:6]
+    H = np.zeros((m.x.shape[0], 3, STATE_DIM))
+    H[:, :, 3:6] = np.eye(3)
+    mis2 = misalignment_rad**2 * float(z_m_s[0] ** 2 + z_m_s[1] ** 2)
+    R: Float64Array = np.diag([noise_m_s**2 + mis2, noise_m_s**2 + mis2, noise_m_s**2])
+    return y, H, R
+
+
+def rho_filter_update(
+    rho: float, var: float, dt_s: float, z: float, vz: float, speed_m_s: float, gate_d2: float
+) -> tuple[float, float]:
+    """Equation 10: one step of the 1-D inverse-range filter (random walk of rate
+    ``speed · ρ²``, then the packet's inverse range, gated). Returns (mean, variance)."""
+    rate = speed_m_s * max(rho, 0.0) ** 2
+    var = var + rate * rate * max(dt_s, 0.0)
+    y = z - rho
+    if y * y > gate_d2 * (var + vz):
+        return rho, var
+    k = var / (var + vz)
+    return rho + k * y, var - k * var
+
+
+def lower_bound(
+    ranges_m: Float64Array, stds_m: Float64Array, weights: Float64Array, alpha: float
+) -> float:
+    """The one-sided lower confidence bound at ``1 − alpha`` of a mixture of ranges, each
+    component Gaussian in inverse range (``1/r_k``, ``σ_k/r_k²``): ``1/ρ*`` with ``ρ*`` its
+    upper ``alpha`` quantile (bisection on the CDF; the kernels' Newton gives the same)."""
+    rho = 1.0 / np.maximum(ranges_m, _MIN_RANGE_M)
+    s = np.maximum(stds_m, 1e-9) * rho**2
+    w = weights / np.sum(weights)
+
+    def cdf(x: float) -> float:
+        v = (x - rho) / s
+        return float(np.sum(w * 0.5 * np.vectorize(math.erfc)(-v / math.sqrt(2.0))))
+
+    lo, hi = float(np.min(rho - 9 * s)), float(np.max(rho + 9 * s))
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) > 1.0 - alpha:
+            hi = mid
+        else:
+            lo = mid
+    x = 0.5 * (lo + hi)
+    return math.inf if x <= 0 else 1.0 / x

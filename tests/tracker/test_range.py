@@ -1,0 +1,200 @@
+"""The conservative distance (``range_lower_m``), the payload sources, and our own state from
+the first position sample on (issue 13, items 4-6)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from uwb_companion.config import TrackerConfig
+from uwb_companion.model import (
+    AltitudeSample,
+    NeighbourState,
+    NeighbourStateFlag,
+    OwnPositionSample,
+    RangeSource,
+    Solutions,
+    Track,
+)
+from uwb_companion.tracker import Tracker
+
+from .synth import concat, solutions
+
+_SIGMA_RHO = 1.85  # the solver's per-packet inverse-range std at dw1000-measured noise, 5 rx
+
+
+def _with_rho(sol: Solutions, true_range_m: float, rng: np.random.Generator) -> Solutions:
+    n = len(sol)
+    return dataclasses.replace(
+        sol,
+        inverse_range_per_m=1.0 / true_range_m + rng.normal(0.0, _SIGMA_RHO, size=n),
+        inverse_range_std_per_m=np.full(n, _SIGMA_RHO),
+    )
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def test_far_static_neighbours_are_bounded_by_the_packets_curvature() -> None:
+    """No parallax, no payload: after 2 s of packets without curvature a neighbour at 3-10 m
+    is bounded well above 0.6 m, and never above its range."""
+    rng = np.random.default_rng(7)
+    for r in (3.0, 6.0, 10.0):
+        trk = Tracker(TrackerConfig())
+        p = np.array([[r * 0.8, r * 0.6, 0.0]])
+        lows = []
+        tr = None
+        for k in range(21):
+            sol = _with_rho(solutions(p, rng, angle_std_rad=0.1), r, rng)
+            (tr,) = trk.update([3], [k * 100_000_000], sol)
+            lows.append(tr.range_lower_m)
+        assert tr is not None
+        assert 0.6 < lows[-1] < r
+        assert all(lo <= r for lo in lows)
+        assert tr.range_sources & RangeSource.CURVATURE
+        assert not tr.range_valid
+        assert trk.counters()["fused_curvature"] == 21
+
+
+def test_without_curvature_the_bound_is_the_priors_minimum() -> None:
+    rng = np.random.default_rng(8)
+    trk = Tracker(TrackerConfig())
+    out = [
+        trk.update([3], [k * 100_000_000], solutions(np.array([[6.0, 0, 0]]), rng))
+        for k in range(21)
+    ]
+    (tr,) = out[-1]
+    assert tr.range_lower_m == 0.5  # range_prior_min_m: nothing measured the range
+    assert tr.range_sources == 0
+
+
+def test_near_neighbour_curvature_bound_stays_below_the_truth() -> None:
+    """Many flights at 1 m: the bound exceeds the truth in about 1 % of the outputs at most."""
+    rng = np.random.default_rng(9)
+    over = total = 0
+    for _ in range(40):
+        trk = Tracker(TrackerConfig())
+        for k in range(30):
+            sol = _with_rho(
+                solutions(np.array([[0.0, 1.0, 0.0]]), rng, angle_std_rad=0.1), 1.0, rng
+            )
+            (tr,) = trk.update([3], [k * 100_000_000], sol)
+            over += tr.range_lower_m > 1.0
+            total += 1
+    assert over / total <= 0.02
+
+
+def _hub_state(vel: tuple[float, float, float], alt: float, age_ms: int = 20) -> NeighbourState:
+    return NeighbourState(
+        flags=int(NeighbourStateFlag.ALTITUDE_VALID | NeighbourStateFlag.VELOCITY_VALID),
+        altitude_m=alt,
+        velocity_ned_m_s=vel,
+        heading_rad=0.0,
+        age_ms=age_ms,
+    )
+
+
+def test_a_moving_neighbours_reported_velocity_makes_its_range_observable() -> None:
+    """We hover; the neighbour crosses at 2 m/s and reports its velocity: the bearing rate
+    gives the range (VELOCITY), its bound is honest and useful."""
+    rng = np.random.default_rng(11)
+    trk = Tracker(TrackerConfig())
+    v = np.array([0.0, 2.0, 0.0])
+    p = np.zeros(3)
+    tr = None
+    for k in range(31):
+        t = k * 0.1
+        p = np.array([6.0, -3.0, 0.0]) + v * t
+        sol = solutions(p[None, :], rng, angle_std_rad=0.01)
+        (tr,) = trk.update([5], [int(t * 1e9)], sol, [_hub_state((0.0, 2.0, 0.0), 0.0)])
+    r = float(np.linalg.norm(p))
+    assert tr is not None
+    assert abs(tr.range_m - r) < 0.15 * r
+    assert 0.6 * r < tr.range_lower_m < r
+    assert tr.range_sources & RangeSource.VELOCITY
+    assert trk.counters()["fused_payload_velocity"] == 31
+
+
+def test_payload_altitude_gives_the_range_and_a_contradicting_payload_is_gated() -> None:
+    rng = np.random.default_rng(12)
+    cfg = TrackerConfig(payload_altitude_std_m=0.2)
+    good, wrong = Tracker(cfg), Tracker(cfg)
+    p = np.array([[5.0, 0.0, -3.0]])  # 3 m above us (NED down = -3)
+
+    for trk in (good, wrong):
+        for k in range(31):
+            trk.push_altitude(AltitudeSample(host_time_ns=k * 100_000_000, altitude_m=10.0))
+    g = b = None
+    for k in range(31):
+        t = k * 100_000_000
+        (g,) = good.update(
+            [4], [t], solutions(p, rng, angle_std_rad=0.03), [_hub_state((0, 0, 0), 13.0)]
+        )
+        (b,) = wrong.update(
+            [4], [t], solutions(p, rng, angle_std_rad=0.03), [_hub_state((0, 0, 0), 60.0)]
+        )
+    r = float(np.linalg.norm(p))
+    assert g is not None
+    assert b is not None
+    assert g.range_valid
+    assert abs(g.range_m - r) < 0.1 * r
+    assert g.range_sources & RangeSource.ALTITUDE
+    assert g.range_lower_m < r
+    assert wrong.counters()["gated_payload_altitude"] >= 25
+    assert not b.range_sources & RangeSource.ALTITUDE
+    # stale and invalid payloads are not used
+    stale = Tracker(cfg)
+    stale.update([4], [0], solutions(p, rng), [_hub_state((0, 0, 0), 13.0, age_ms=2000)])
+    assert stale.counters()["stale_payload"] == 1
+    assert stale.counters()["fused_payload_altitude"] == 0
+
+
+def _started_in_flight(jump_at_s: float | None) -> tuple[Tracker, list[Track], np.ndarray]:
+    """20 static neighbours at 2-9 m, packets from t = 0, our LOCAL_POSITION_NED (z = -10 m,
+    hovering) only from t = 0.5 s on, optionally jumping by 6 m (an EKF reset) later."""
+    rng = np.random.default_rng(13)
+    trk = Tracker(TrackerConfig())
+    dirs = rng.normal(size=(20, 3))
+    dirs[:, 2] *= 0.3
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    truth = dirs * rng.uniform(2.0, 9.0, size=(20, 1))
+    ids = list(range(100, 120))
+    out: list[Track] = []
+    for k in range(41):  # 4 s at 10 Hz
+        t = k * 100_000_000
+        if t >= 500_000_000:
+            z = -10.0 + (6.0 if jump_at_s is not None and t >= jump_at_s * 1e9 else 0.0)
+            trk.push_position(
+                OwnPositionSample(
+                    host_time_ns=t, position_ned_m=(0.0, 0.0, z), velocity_ned_m_s=(0.0, 0.0, 0.0)
+                )
+            )
+        sol = concat([solutions(truth[i : i + 1], rng, angle_std_rad=0.05) for i in range(20)])
+        trk.update(ids, [t + i for i in range(20)], sol)
+        out = trk.tracks(t + 20)
+    return trk, out, truth
+
+
+def test_started_in_flight_no_position_is_not_the_origin() -> None:
+    """Issue 13, item 5: the first LOCAL_POSITION_NED (z = -10 m) arriving after packets is
+    not a 10 m jump of ours (false parallax): every neighbour stays, in its direction, none
+    with a valid range beyond 1.5x its truth."""
+    trk, out, truth = _started_in_flight(None)
+    assert len(out) == 20
+    for tr, p in zip(out, truth, strict=True):
+        assert _angle_deg(tr.position_ned_m, p) < 3.0
+        assert not (tr.range_valid and tr.range_m > 1.5 * np.linalg.norm(p))
+    assert trk.counters()["own_position_resets"] == 0
+
+
+def test_a_reset_of_the_local_frame_is_detected_and_not_parallax() -> None:
+    trk, out, truth = _started_in_flight(2.0)
+    assert trk.counters()["own_position_resets"] == 1
+    assert len(out) == 20
+    for tr, p in zip(out, truth, strict=True):
+        assert _angle_deg(tr.position_ned_m, p) < 3.0
+        assert not (tr.range_valid and tr.range_m > 1.5 * np.linalg.norm(p))
