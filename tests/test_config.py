@@ -67,15 +67,67 @@ def test_nested_tables_and_int_as_float() -> None:
     assert isinstance(cfg.mavlink.obstacle_distance.rate_hz, float)
 
 
+_TETRA = [[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.3], [-0.1, -0.1, -0.1]]
+
+
 def test_positions_give_the_count() -> None:
-    pos = [[0.1 * i, 0.0, 0.0] for i in range(4)]
-    assert parse_config({"receivers": {"positions_m": pos}}).receivers.count == 4
+    assert parse_config({"receivers": {"positions_m": _TETRA}}).receivers.count == 4
 
 
 def test_positions_become_tuples() -> None:
-    pos = [[0.1 * i, 0.0, 0.0] for i in range(4)]
-    cfg = parse_config({"receivers": {"count": 4, "positions_m": pos}})
-    assert cfg.receivers.positions_m[3] == pytest.approx((0.3, 0.0, 0.0))
+    cfg = parse_config({"receivers": {"count": 4, "positions_m": _TETRA}})
+    assert cfg.receivers.positions_m[3] == pytest.approx((-0.1, -0.1, -0.1))
+
+
+@pytest.mark.parametrize(
+    ("positions", "pattern"),
+    [
+        ([[0.1 * i, 0.0, 0.0] for i in range(4)], r"receivers are collinear"),
+        ([[0.1, 0, 0], [0, 0.1, 0], [-0.1, 0, 0], [0, -0.1, 0]], r"receivers are coplanar"),
+        (
+            [[0.1, 0, 0], [0.1, 0, 0.0001], [0, 0.2, 0], [0, 0, 0.3]],
+            r"receivers 0 and 1 .*coincident",
+        ),
+        ([[0.0, 0.0, 0.0]] * 5, r"coincident"),
+    ],
+)
+def test_degenerate_receiver_layouts_fail_at_config_time(
+    positions: list[list[float]], pattern: str
+) -> None:
+    with pytest.raises(ConfigError, match=pattern):
+        parse_config({"receivers": {"positions_m": positions}}, "x.toml")
+
+
+@pytest.mark.parametrize(
+    ("table", "pattern"),
+    [
+        ({"receivers": {"radius_m": 1e308}}, r"\[receivers\]\.radius_m must be <= 10"),
+        ({"receivers": {"radius_m": 1e-300}}, r"\[receivers\]\.radius_m must be >= 0.01"),
+        ({"logging": {"file_max_mb": 1e308}}, r"\[logging\]\.file_max_mb must be <= "),
+        ({"mavlink": {"attitude_rate_hz": 1e-300}}, r"attitude_rate_hz must be >= 0.1"),
+        ({"mavlink": {"timesync_interval_s": 1e-6}}, r"timesync_interval_s must be >= 0.1"),
+        ({"mavlink": {"position_rate_hz": 1e-300}}, r"position_rate_hz must be 0 .* or >= 0.1"),
+        ({"tracker": {"accel_noise_m_s2": 1e-300}}, r"accel_noise_m_s2 must be >= 1e-09"),
+        ({"tracker": {"history_s": 1e300}}, r"history_s must be within \+-1e\+09"),
+        ({"sim": {"noise_ticks": 1e300}}, r"noise_ticks must be within"),
+        ({"recording": {"flush_interval_s": 1e-9}}, r"flush_interval_s must be >= 0.01"),
+    ],
+)
+def test_absurd_numbers_are_rejected(table: dict[str, object], pattern: str) -> None:
+    with pytest.raises(ConfigError, match=pattern):
+        parse_config(table, "x.toml")
+
+
+def test_binary_config_is_a_config_error_naming_the_file(tmp_path: Path) -> None:
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b'[can]\nchannel = "\xff\xfe"\n')
+    with pytest.raises(ConfigError, match=r"bin\.toml: not a UTF-8 text file \(byte 0xff"):
+        load_config(p)
+
+
+def test_endless_config_file_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match=r"/dev/zero: larger than 1 MiB"):
+        load_config("/dev/zero")
 
 
 def test_missing_file_is_a_config_error(tmp_path: Path) -> None:

@@ -71,8 +71,8 @@ class CanConfig:
     data_bitrate: int = _f(5_000_000, gt=0)
     base_id: int = _f(0x300, ge=0, le=0x7FF - 0x21)
     rx_queue_frames: int = _f(8192, ge=16)
-    reopen_backoff_s: float = _f(0.25, gt=0)
-    reopen_backoff_max_s: float = _f(5.0, gt=0)
+    reopen_backoff_s: float = _f(0.25, ge=0.01, le=60)
+    reopen_backoff_max_s: float = _f(5.0, ge=0.01, le=600)
     slcan_baudrate: int = _f(3_000_000, gt=0)
     slcan_sleep_after_open_s: float = _f(0.0, ge=0, le=10)
 
@@ -85,11 +85,11 @@ class BoardConfig:
     beacon_interval_ms: int = _f(100, ge=0, le=0xFFFF)
     own_id: int = _f(0, ge=0, le=0xFFFF)
     tx_power: int = _f(0, ge=0, le=33)
-    head_timeout_ms: float = _f(100.0, gt=0)
+    head_timeout_ms: float = _f(100.0, ge=1, le=60_000)
     protocol_versions: tuple[int, ...] = (1, 2)
     """BOARD_INFO protocol versions accepted: 1 (timestamps only), 2 (1 + payloads)."""
     payload_wait_ms: float = _f(2.0, gt=0, le=100)
-    lost_after_s: float = _f(3.0, gt=0)
+    lost_after_s: float = _f(3.0, ge=0.1, le=3600)
 
     def __post_init__(self) -> None:
         if not self.protocol_versions or not set(self.protocol_versions) <= {1, 2}:
@@ -105,10 +105,10 @@ class ReceiversConfig:
 
     layout: Literal["thomson"] = "thomson"
     count: int = _f(5, ge=4, le=8)
-    radius_m: float = _f(0.25, gt=0)
+    radius_m: float = _f(0.25, ge=0.01, le=10)  # a drone's array: centimetres to metres
     positions_m: tuple[tuple[float, float, float], ...] = ()
     offsets_ticks: tuple[float, ...] = ()
-    sigma_ticks: float = _f(10.0, gt=0)
+    sigma_ticks: float = _f(10.0, ge=0.01, le=10_000)
 
     def __post_init__(self) -> None:
         n = len(self.positions_m) if self.positions_m else self.count
@@ -124,6 +124,44 @@ class ReceiversConfig:
                 f"offsets_ticks must have {n} entries (one per receiver), "
                 f"got {len(self.offsets_ticks)}: {list(self.offsets_ticks)}"
             )
+        if self.positions_m:
+            _check_layout(self.positions_m)
+
+
+_LAYOUT_MIN_SPACING_M = 0.01
+_LAYOUT_MIN_EXTENT_RATIO = 0.05
+
+
+def _check_layout(positions_m: tuple[tuple[float, float, float], ...]) -> None:
+    """Receivers that can give a direction: no two within 1 cm, and a layout spread in all
+    three axes. TDoA resolves the direction from the baselines between receivers: collinear
+    receivers leave a cone, coplanar ones a mirror ambiguity (above/below their plane). The
+    check is the conditioning of the layout: the RMS extent along its thinnest principal axis
+    must be at least 5 % of that along its widest."""
+    import numpy as np
+
+    pos = np.array(positions_m, dtype=np.float64)
+    if not np.isfinite(pos).all():
+        raise ValueError(f"positions_m must be finite, got {[list(p) for p in positions_m]}")
+    gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+    gaps[np.diag_indices(len(pos))] = np.inf
+    i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+    if gaps[i, j] < _LAYOUT_MIN_SPACING_M:
+        raise ValueError(
+            f"positions_m: receivers {i} and {j} are {gaps[i, j]:.4f} m apart (coincident); "
+            f"expected at least {_LAYOUT_MIN_SPACING_M} m between any two"
+        )
+    extent = np.linalg.svd(pos - pos.mean(axis=0), compute_uv=False) / np.sqrt(len(pos))
+    ratio = float(extent[-1] / extent[0])
+    if ratio < _LAYOUT_MIN_EXTENT_RATIO:
+        shape = "collinear" if extent[1] / extent[0] < _LAYOUT_MIN_EXTENT_RATIO else "coplanar"
+        raise ValueError(
+            f"positions_m: the receivers are {shape} (RMS extent {extent[0]:.3f}, "
+            f"{extent[1]:.3f}, {extent[2]:.4f} m along the layout's principal axes; thinnest/"
+            f"widest = {ratio:.3f}, expected >= {_LAYOUT_MIN_EXTENT_RATIO}): TDoA cannot "
+            "resolve a direction from them; place at least one receiver off their "
+            + ("line" if shape == "collinear" else "plane")
+        )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -131,7 +169,7 @@ class SolverConfig:
     """``[solver]``: :func:`uwb_companion.solver.solve` options (see docs/solver.md)."""
 
     method: Literal["default", "nelder-mead"] = "default"
-    max_range_m: float = _f(50.0, gt=0)
+    max_range_m: float = _f(50.0, ge=0.1, le=10_000)
     max_batch: int = _f(512, ge=1)
     range_valid_max_rel_std: float = _f(0.3, gt=0, le=1)
     reject_outliers: bool = True
@@ -205,7 +243,7 @@ class ObstacleDistance3dConfig:
     """``[mavlink.obstacle_distance_3d]``: ArduPilot proximity (PRX1_TYPE=2)."""
 
     enabled: bool = True
-    rate_hz: float = _f(20.0, gt=0, le=200)
+    rate_hz: float = _f(20.0, ge=0.1, le=200)
     min_distance_m: float = _f(0.2, ge=0)
     max_distance_m: float = _f(50.0, gt=0)
 
@@ -218,7 +256,7 @@ class ObstacleDistanceConfig:
     """``[mavlink.obstacle_distance]``: 72 × 5° bins (PX4 collision prevention, ArduPilot)."""
 
     enabled: bool = False
-    rate_hz: float = _f(10.0, gt=0, le=200)
+    rate_hz: float = _f(10.0, ge=0.1, le=200)
     safety_radius_m: float = _f(0.5, ge=0)
     angle_k_sigma: float = _f(2.58, ge=0)
     min_distance_m: float = _f(0.2, ge=0)
@@ -237,7 +275,7 @@ class UwbNeighbourConfig:
     """
 
     enabled: bool = True
-    rate_hz: float = _f(10.0, gt=0, le=200)
+    rate_hz: float = _f(10.0, ge=0.1, le=200)
     url: str = ""
 
 
@@ -246,7 +284,7 @@ class StatustextConfig:
     """``[mavlink.statustext]``: important faults to the autopilot, rate-limited."""
 
     enabled: bool = True
-    min_interval_s: float = _f(5.0, ge=0)
+    min_interval_s: float = _f(5.0, ge=0, le=3600)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -260,18 +298,29 @@ class MavlinkConfig:
     allow_unsigned: tuple[str, ...] = ("HEARTBEAT", "RADIO_STATUS")
     signing_streams_max: int = _f(64, ge=1, le=65_536)
     allow_obstacle_distance_with_ardupilot: bool = False
-    link_budget_bytes_s: float = _f(46_080.0, gt=0)
-    heartbeat_timeout_s: float = _f(1.5, gt=0)
-    attitude_rate_hz: float = _f(50.0, gt=0)
-    position_rate_hz: float = _f(10.0, ge=0)
-    reconnect_backoff_s: float = _f(1.0, gt=0)
-    reconnect_backoff_max_s: float = _f(10.0, gt=0)
-    max_age_s: float = _f(0.5, gt=0)
-    timesync_interval_s: float = _f(1.0, gt=0)
+    link_budget_bytes_s: float = _f(46_080.0, ge=10, le=1e7)
+    heartbeat_timeout_s: float = _f(1.5, ge=0.1, le=60)
+    attitude_rate_hz: float = _f(50.0, ge=0.1, le=200)
+    position_rate_hz: float = _f(10.0, ge=0, le=100)
+    reconnect_backoff_s: float = _f(1.0, ge=0.01, le=60)
+    reconnect_backoff_max_s: float = _f(10.0, ge=0.01, le=600)
+    max_age_s: float = _f(0.5, ge=0.01, le=60)
+    timesync_interval_s: float = _f(1.0, ge=0.1, le=3600)
     obstacle_distance_3d: ObstacleDistance3dConfig = field(default_factory=ObstacleDistance3dConfig)
     obstacle_distance: ObstacleDistanceConfig = field(default_factory=ObstacleDistanceConfig)
     uwb_neighbour: UwbNeighbourConfig = field(default_factory=UwbNeighbourConfig)
     statustext: StatustextConfig = field(default_factory=StatustextConfig)
+
+    def __post_init__(self) -> None:
+        if 0 < self.position_rate_hz < 0.1:
+            raise ValueError(
+                f"position_rate_hz must be 0 (do not ask) or >= 0.1, got {self.position_rate_hz}"
+            )
+        if self.reconnect_backoff_max_s < self.reconnect_backoff_s:
+            raise ValueError(
+                f"reconnect_backoff_max_s ({self.reconnect_backoff_max_s}) must be >= "
+                f"reconnect_backoff_s ({self.reconnect_backoff_s})"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -280,11 +329,11 @@ class RecordingConfig:
 
     enabled: bool = True
     dir: str = "logs"
-    max_file_mb: float = _f(256.0, gt=0)
-    max_file_s: float = _f(900.0, gt=0)
-    keep_gb: float = _f(4.0, gt=0)
+    max_file_mb: float = _f(256.0, ge=0.01, le=1e6)
+    max_file_s: float = _f(900.0, ge=0.1, le=7 * 86_400)
+    keep_gb: float = _f(4.0, ge=0.001, le=1e6)
     chunk_kib: int = _f(64, ge=4, le=256)
-    flush_interval_s: float = _f(0.5, gt=0, le=1.0)
+    flush_interval_s: float = _f(0.5, ge=0.01, le=1.0)
     queue_messages: int = _f(200_000, ge=100)
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     fsync: bool = True
@@ -296,8 +345,8 @@ class LoggingConfig:
 
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     file: str = ""
-    file_max_mb: float = _f(10.0, gt=0)
-    file_backups: int = _f(3, ge=0)
+    file_max_mb: float = _f(10.0, ge=0.01, le=1e5)
+    file_backups: int = _f(3, ge=0, le=1000)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -376,9 +425,9 @@ class DaemonConfig:
 
     # the stop timeout follows: on stop the daemon asks systemd for grace + 5 s
     # (EXTEND_TIMEOUT_USEC), whatever the unit's TimeoutStopSec
-    shutdown_grace_s: float = _f(4.0, gt=0, le=30)
+    shutdown_grace_s: float = _f(4.0, ge=0.1, le=30)
     # /diagnostics and STATUS=; the watchdog has its own timer (half of $WATCHDOG_USEC)
-    stats_interval_s: float = _f(1.0, gt=0, le=60)
+    stats_interval_s: float = _f(1.0, ge=0.05, le=60)
     watchdog: bool = True
 
 
@@ -514,6 +563,26 @@ _REMOVED_KEYS: Final[Mapping[str, str]] = types.MappingProxyType(
 """Keys of older versions: a config that still has one gets this message, not "unknown"."""
 
 
+_FLOAT_MAX = 1e9
+_FLOAT_MIN_POSITIVE = 1e-9
+
+
+def _check_magnitude(value: float, bounds: Any, where: str, source: str, given: Any) -> None:
+    """Every number key without bounds of its own: within +-1e9, and a key that must be
+    > 0 at least 1e-9 (beyond these no setting means anything, and periods or sizes derived
+    from it overflow)."""
+    if "le" not in bounds and "lt" not in bounds and abs(value) > _FLOAT_MAX:
+        raise ConfigError(
+            f"{source}: {where} must be within +-{_FLOAT_MAX:g}, got {given!r} "
+            "(no sensible setting is this large)"
+        )
+    if bounds.get("gt") == 0 and "ge" not in bounds and value < _FLOAT_MIN_POSITIVE:
+        raise ConfigError(
+            f"{source}: {where} must be >= {_FLOAT_MIN_POSITIVE:g}, got {given!r} "
+            "(a positive value this small means nothing and overflows what derives from it)"
+        )
+
+
 def _build(cls: type[Any], table: dict[str, Any], prefix: str, source: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
@@ -539,6 +608,8 @@ def _build(cls: type[Any], table: dict[str, Any], prefix: str, source: str) -> A
             b = f.metadata.get(bound)
             if b is not None and not _within(bound, value, b):
                 raise ConfigError(f"{source}: {where} must be {word} {b}, got {table[name]!r}")
+        if tp is float:
+            _check_magnitude(value, f.metadata, where, source, table[name])
         kwargs[name] = value
     try:
         return cls(**kwargs)
@@ -552,15 +623,30 @@ def parse_config(table: dict[str, Any], source: str = "<memory>") -> Config:
     return dataclasses.replace(cfg, source=source)
 
 
+_CONFIG_MAX_BYTES = 1 << 20
+
+
 def load_config(path: str | Path | None) -> Config:
     """Read ``path`` (TOML); ``None`` gives the embedded defaults."""
     if path is None:
         return Config()
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            raw = f.read(_CONFIG_MAX_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the config file: {exc.strerror}") from exc
+    if len(raw) > _CONFIG_MAX_BYTES:
+        raise ConfigError(
+            f"{p}: larger than {_CONFIG_MAX_BYTES // (1 << 20)} MiB; expected a TOML config file"
+        )
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{p}: not a UTF-8 text file (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+            "expected a TOML config file"
+        ) from exc
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
