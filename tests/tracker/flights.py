@@ -9,7 +9,13 @@ Real arrival noise (:mod:`uwb_companion.sim.noise`) and the real solver
 - we hover at the origin with a little attitude wobble (a few degrees of roll / pitch, a random
   heading and a slow yaw), and optionally move sideways (perpendicular to the line of sight):
   ``y(t) = (lateral_m / 2) sin(2π t / lateral_period_s)``;
-- our altitude sample is ``-own_z + noise``; the neighbour's known altitude is its mean one.
+- our altitude sample is ``-own_z + noise``; the neighbour's known altitude is its mean one;
+- optionally the neighbour flies at a constant ``velocity_m_s``, and its packets carry its state
+  (``payload``): its altitude with a barometric offset against ours (N(0,
+  ``payload_offset_std_m``)), its velocity with white noise and yawed by a heading misalignment
+  of N(0, ``payload_misalignment_deg``) between the two NED frames;
+- ``own_origin_m``: the autopilot's local position of our start (a daemon started in flight);
+  positions then arrive only from ``position_start_s`` on.
 
 Packets at ``rate_hz``; the tracker gets the attitude at 50 Hz and the position and altitude at
 10 Hz, as the autopilot link would deliver them.
@@ -30,6 +36,8 @@ from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
     Float64Array,
+    NeighbourState,
+    NeighbourStateFlag,
     OwnPositionSample,
     Solutions,
     Track,
@@ -58,6 +66,13 @@ class Flight:
     use_altitude: bool = False
     noise: str = "dw1000-measured"
     noise_ticks: float = 5.0
+    velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    payload: bool = False
+    payload_offset_std_m: float = 0.5
+    payload_velocity_noise_m_s: float = 0.1
+    payload_misalignment_deg: float = 3.0
+    own_origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_start_s: float = 0.0
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
@@ -107,6 +122,11 @@ def fly(
     tilt = _Smooth(rng, math.radians(f.tilt_deg), 0.2, 1.0)
     yaw0 = rng.uniform(-math.pi, math.pi)
     alt_n = -float(p0[2])
+    vel_n = np.asarray(f.velocity_m_s, dtype=np.float64)
+    origin = np.asarray(f.own_origin_m, dtype=np.float64)
+    alt_offset = float(rng.normal(0.0, f.payload_offset_std_m))
+    mis = math.radians(float(rng.normal(0.0, f.payload_misalignment_deg)))
+    cm, sm = math.cos(mis), math.sin(mis)
     cfg = f.tracker
     if f.use_altitude:
         cfg = _replace(cfg, use_altitude=True)
@@ -139,22 +159,37 @@ def fly(
         while next_pos <= t:
             p, v = own_pos(next_pos)
             tn = int(next_pos * 1e9)
-            trk.push_position(
-                OwnPositionSample(
-                    host_time_ns=tn, position_ned_m=tuple(p), velocity_ned_m_s=tuple(v)
+            if next_pos >= f.position_start_s:
+                trk.push_position(
+                    OwnPositionSample(
+                        host_time_ns=tn,
+                        position_ned_m=tuple(p + origin),
+                        velocity_ned_m_s=tuple(v),
+                    )
                 )
-            )
             alt = -float(p[2]) + float(rng.normal(0.0, f.altitude_noise_m))
             trk.push_altitude(AltitudeSample(host_time_ns=tn, altitude_m=alt))
             next_pos += dt_pos
         p_own, _ = own_pos(t)
-        rel = p0 + wobble_n(t) - p_own
+        rel = p0 + vel_n * t + wobble_n(t) - p_own
         R = quaternion_to_matrix(own_q(t))
         body = R.T @ rel
         arr = simulate_arrivals_s(body[None, :], rec, model, rng)
         sol: Solutions = solve(arr, rec, sigma_s=sigma_s)
         tn = int(t * 1e9)
-        trk.update([EMITTER_ID], [tn], sol)
+        if f.payload:
+            vn = vel_n + rng.normal(0.0, f.payload_velocity_noise_m_s, size=3)
+            vr = (cm * vn[0] - sm * vn[1], sm * vn[0] + cm * vn[1], float(vn[2]))
+            state = NeighbourState(
+                flags=int(NeighbourStateFlag.ALTITUDE_VALID | NeighbourStateFlag.VELOCITY_VALID),
+                altitude_m=-float(p0[2] + vel_n[2] * t) + alt_offset,
+                velocity_ned_m_s=(float(vr[0]), float(vr[1]), vr[2]),
+                heading_rad=0.0,
+                age_ms=int(rng.integers(0, 100)),
+            )
+            trk.update([EMITTER_ID], [tn], sol, [state])
+        else:
+            trk.update([EMITTER_ID], [tn], sol)
         live = [tr for tr in trk.tracks(tn) if tr.emitter_id == EMITTER_ID]
         s = Sample(
             t_s=t,
