@@ -617,9 +617,29 @@ def _build(cls: type[Any], table: dict[str, Any], prefix: str, source: str) -> A
         raise ConfigError(f"{source}: [{prefix}]: {exc}") from exc
 
 
+_RENAMED_KEYS: dict[tuple[str, str], tuple[str, Any]] = {
+    # [board].expected_protocol_version = N (before protocol 2) means "accept N only"
+    ("board", "expected_protocol_version"): ("protocol_versions", lambda v: [v]),
+}
+"""Keys of earlier versions (configs, and the configs recordings carry) -> today's key."""
+
+
+def _migrate(table: dict[str, Any]) -> dict[str, Any]:
+    """``table`` with the renamed keys of earlier versions under today's names."""
+    out = dict(table)
+    for (section, old), (new, convert) in _RENAMED_KEYS.items():
+        sec = out.get(section)
+        if isinstance(sec, dict) and old in sec:
+            sec = dict(sec)
+            value = sec.pop(old)
+            sec.setdefault(new, convert(value))
+            out[section] = sec
+    return out
+
+
 def parse_config(table: dict[str, Any], source: str = "<memory>") -> Config:
     """Build a :class:`Config` from a parsed TOML table; missing keys take their defaults."""
-    cfg: Config = _build(Config, table, "", source)
+    cfg: Config = _build(Config, _migrate(table), "", source)
     return dataclasses.replace(cfg, source=source)
 
 
