@@ -13,7 +13,14 @@ from tests.ardupilot_proximity import ProximityMav
 from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig, ObstacleDistanceConfig, UwbNeighbourConfig
 from uwb_companion.model import Track
-from uwb_companion.outputs import OutputKind, OutputScheduler, ScheduledMessage, dialect
+from uwb_companion.outputs import (
+    OUTPUTS,
+    OutputKind,
+    OutputScheduler,
+    ScheduledMessage,
+    dialect,
+    enabled_rates_hz,
+)
 
 MS = 1_000_000
 
@@ -232,3 +239,26 @@ def test_every_planned_obstacle_is_used_by_ardupilot(
             assert verdict in ("used", "farther_in_face", "zero_vector")
             assert (verdict == "zero_vector") == (i.emitter_id is None)
         assert ap.status(t_ms) == "Good"
+
+
+def test_the_outputs_table_matches_the_config() -> None:
+    # every [mavlink.<section>] with a rate is an output of the table, and the other way round
+    cfg = MavlinkConfig()
+    sections = {
+        f.name
+        for f in dataclasses.fields(cfg)
+        if dataclasses.is_dataclass(v := getattr(cfg, f.name)) and hasattr(v, "rate_hz")
+    }
+    assert {o.section for o in OUTPUTS} == sections
+    assert [o.kind for o in OUTPUTS] == list(OutputKind)  # priority order: safety first
+    assert enabled_rates_hz(cfg) == {
+        OutputKind.OBSTACLE_DISTANCE_3D: 20.0,
+        OutputKind.UWB_NEIGHBOUR: 10.0,
+    }
+    for o in OUTPUTS:
+        assert o.message_type.unpacker.size > 0
+        assert (o.build_all is None) == (o.shape != "map")
+        assert (o.keepalive is None) == (o.shape != "scan")
+    separate = MavlinkConfig(uwb_neighbour=UwbNeighbourConfig(url="udpout:127.0.0.1:1"))
+    assert [o.route(separate) for o in OUTPUTS] == ["main", "main", "neighbour"]
+    assert [o.route(cfg) for o in OUTPUTS] == ["main", "main", "main"]

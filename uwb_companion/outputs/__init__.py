@@ -6,7 +6,8 @@ ardupilotmega.xml). Use its ``MAVLink(None, srcSystem, srcComponent)`` as a pure
 
 - :mod:`.messages`: message builders from tracks (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE,
   UWB_NEIGHBOUR), the distance sent (the track's lower confidence bound) and the 72-bin map;
-- :mod:`.scheduler`: output rates, the link budget in bytes/s, nearest first, drop counting;
+- :mod:`.scheduler`: the outputs table (``OUTPUTS``: message, config section, shape, builders),
+  output rates, the link budget in bytes/s, nearest first, drop counting;
 - :mod:`.timesync`: the offset to the autopilot's boot clock from TIMESYNC;
 - :mod:`.statustext`: STATUSTEXT rate limiting and chunking.
 """
@@ -28,7 +29,14 @@ from uwb_companion.outputs.messages import (
     threat_order,
     uwb_neighbour,
 )
-from uwb_companion.outputs.scheduler import OutputKind, OutputScheduler, ScheduledMessage
+from uwb_companion.outputs.scheduler import (
+    OUTPUTS,
+    OutputKind,
+    OutputScheduler,
+    OutputSpec,
+    ScheduledMessage,
+    enabled_rates_hz,
+)
 from uwb_companion.outputs.statustext import StatustextLimiter, statustext_messages
 from uwb_companion.outputs.timesync import TimesyncEstimator
 
@@ -37,14 +45,17 @@ __all__ = [
     "MIN_DISTANCE_MARGIN_M",
     "OBSTACLE_BINS",
     "OBSTACLE_BIN_DEG",
+    "OUTPUTS",
     "OutputKind",
     "OutputScheduler",
+    "OutputSpec",
     "ScheduledMessage",
     "StatustextLimiter",
     "TimesyncEstimator",
     "bin_half_width_rad",
     "dialect",
     "distance_sent_m",
+    "enabled_rates_hz",
     "obstacle_distance",
     "obstacle_distance_3d",
     "obstacle_distance_3d_keepalive",

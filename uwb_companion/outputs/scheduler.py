@@ -5,6 +5,12 @@ queued here), the autopilot-clock stamps for this poll, and the config. Output: 
 due now, in sending order, each tagged with its route ("main" = the autopilot link,
 "neighbour" = the separate UWB_NEIGHBOUR route when one is configured).
 
+The outputs are a table, :data:`OUTPUTS` (priority order): each :class:`OutputSpec` names its
+message type (the frame size derives from it), its ``[mavlink.<section>]`` (``enabled``,
+``rate_hz``, and for ``per_neighbour`` outputs an optional ``url``), its shape (``scan``, ``map``,
+``per_neighbour``) and its builders from :mod:`.messages`. A new output is an XML message, a
+builder, a config section and one entry here.
+
 Policy:
 
 - each output runs at its own ``rate_hz``; a late cycle is not caught up (no bursts);
@@ -23,17 +29,29 @@ Policy:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Final, Literal
+from typing import Any, Final, Literal, Protocol
 
 from uwb_companion.config import MavlinkConfig
 from uwb_companion.model import Track
 from uwb_companion.outputs import _dialect as dialect
 from uwb_companion.outputs import messages as m
 
-__all__ = ["BURST_S", "OutputKind", "OutputScheduler", "ScheduledMessage", "wire_size_max"]
+__all__ = [
+    "BURST_S",
+    "OUTPUTS",
+    "OutputKind",
+    "OutputScheduler",
+    "OutputSection",
+    "OutputSpec",
+    "ScheduledMessage",
+    "Stamps",
+    "enabled_rates_hz",
+    "wire_size_max",
+]
 
 BURST_S: Final = 0.25
 """Token bucket depth, seconds of budget."""
@@ -85,6 +103,127 @@ class _Rate:
         return True
 
 
+# -- the outputs table ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Stamps:
+    """One poll's times: ``now_ns`` (host) and the same instant in the autopilot's clock."""
+
+    now_ns: int
+    time_boot_ms: int
+    time_usec: int
+    autopilot_time: bool
+
+
+class OutputSection(Protocol):
+    """What every ``[mavlink.<output>]`` section has."""
+
+    @property
+    def enabled(self) -> bool: ...
+
+    @property
+    def rate_hz(self) -> float: ...
+
+
+Shape = Literal["scan", "map", "per_neighbour"]
+"""How an output's cycle is built:
+
+- ``scan``: one message per neighbour (nearest first; the nearest always goes, the rest while
+  the budget allows), all with one ``time_boot_ms`` that differs from the previous cycle's;
+  the keepalive when none is in range;
+- ``map``: one message from all the neighbours, skipped when the budget does not allow it;
+- ``per_neighbour``: one message per neighbour while the budget allows, on the section's own
+  ``url`` when it has one.
+"""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OutputSpec:
+    """One output: its message, config section, shape and builders (rate and size derive).
+
+    ``build_one(track, stamps, section)`` (``scan``, ``per_neighbour``) returns the message or
+    ``None`` when the neighbour is out of range; ``in_range(track, section)`` tells that without
+    building (a cycle out of budget counts the rest without building them); ``build_all(tracks,
+    stamps, section)`` (``map``); ``keepalive(stamps, section)`` (``scan``).
+    """
+
+    kind: OutputKind
+    message_type: type[dialect.MAVLink_message]
+    shape: Shape
+    build_one: Callable[[Track, Stamps, Any], dialect.MAVLink_message | None] | None = None
+    in_range: Callable[[Track, Any], bool] | None = None
+    build_all: Callable[[Sequence[Track], Stamps, Any], dialect.MAVLink_message] | None = None
+    keepalive: Callable[[Stamps, Any], dialect.MAVLink_message] | None = None
+
+    @property
+    def section(self) -> str:
+        """The ``[mavlink.<section>]`` table, also the :class:`MavlinkConfig` attribute."""
+        return self.kind.value
+
+    def config(self, cfg: MavlinkConfig) -> OutputSection:
+        """This output's section of ``cfg``."""
+        section: OutputSection = getattr(cfg, self.section)
+        return section
+
+    def route(self, cfg: MavlinkConfig) -> Literal["main", "neighbour"]:
+        """Where its messages go: its section's own ``url`` when it has one (per_neighbour)."""
+        url = getattr(self.config(cfg), "url", "")
+        return "neighbour" if self.shape == "per_neighbour" and url else "main"
+
+
+def _od3_in_range(t: Track, c: Any) -> bool:
+    return bool(m.distance_sent_m(t, c.min_distance_m) <= c.max_distance_m)
+
+
+def _od3_one(t: Track, s: Stamps, c: Any) -> dialect.MAVLink_message | None:
+    return m.obstacle_distance_3d(t, time_boot_ms=s.time_boot_ms, cfg=c)
+
+
+def _od3_keepalive(s: Stamps, c: Any) -> dialect.MAVLink_message:
+    return m.obstacle_distance_3d_keepalive(time_boot_ms=s.time_boot_ms, cfg=c)
+
+
+def _od_map(ts: Sequence[Track], s: Stamps, c: Any) -> dialect.MAVLink_message:
+    return m.obstacle_distance(ts, time_usec=s.time_usec, cfg=c)
+
+
+def _neighbour_one(t: Track, s: Stamps, _c: Any) -> dialect.MAVLink_message | None:
+    return m.uwb_neighbour(
+        t, time_usec=s.time_usec, now_ns=s.now_ns, autopilot_time=s.autopilot_time
+    )
+
+
+OUTPUTS: Final[tuple[OutputSpec, ...]] = (
+    OutputSpec(
+        kind=OutputKind.OBSTACLE_DISTANCE_3D,
+        message_type=dialect.MAVLink_obstacle_distance_3d_message,
+        shape="scan",
+        build_one=_od3_one,
+        in_range=_od3_in_range,
+        keepalive=_od3_keepalive,
+    ),
+    OutputSpec(
+        kind=OutputKind.OBSTACLE_DISTANCE,
+        message_type=dialect.MAVLink_obstacle_distance_message,
+        shape="map",
+        build_all=_od_map,
+    ),
+    OutputSpec(
+        kind=OutputKind.UWB_NEIGHBOUR,
+        message_type=dialect.MAVLink_uwb_neighbour_message,
+        shape="per_neighbour",
+        build_one=_neighbour_one,
+    ),
+)
+"""The outputs, in priority order on the main link (safety first)."""
+
+
+def enabled_rates_hz(cfg: MavlinkConfig) -> dict[OutputKind, float]:
+    """The rate of each enabled output (e.g. for the link's timer grace)."""
+    return {o.kind: o.config(cfg).rate_hz for o in OUTPUTS if o.config(cfg).enabled}
+
+
 class OutputScheduler:
     """Rates, budget and ordering of the track outputs. ``poll`` is called by the link."""
 
@@ -94,30 +233,11 @@ class OutputScheduler:
         self._depth_b = self._budget_b_s * BURST_S
         self._tokens_b = self._depth_b
         self._last_refill_ns = start_ns
-        self._separate_route = bool(cfg.uwb_neighbour.url)
         self._rates = {
-            OutputKind.OBSTACLE_DISTANCE_3D: _Rate(
-                cfg.obstacle_distance_3d.enabled, cfg.obstacle_distance_3d.rate_hz, start_ns
-            ),
-            OutputKind.OBSTACLE_DISTANCE: _Rate(
-                cfg.obstacle_distance.enabled, cfg.obstacle_distance.rate_hz, start_ns
-            ),
-            OutputKind.UWB_NEIGHBOUR: _Rate(
-                cfg.uwb_neighbour.enabled, cfg.uwb_neighbour.rate_hz, start_ns
-            ),
+            o.kind: _Rate(o.config(cfg).enabled, o.config(cfg).rate_hz, start_ns) for o in OUTPUTS
         }
-        self._size = {
-            OutputKind.OBSTACLE_DISTANCE_3D: wire_size_max(
-                dialect.MAVLink_obstacle_distance_3d_message, signed=signed
-            ),
-            OutputKind.OBSTACLE_DISTANCE: wire_size_max(
-                dialect.MAVLink_obstacle_distance_message, signed=signed
-            ),
-            OutputKind.UWB_NEIGHBOUR: wire_size_max(
-                dialect.MAVLink_uwb_neighbour_message, signed=signed
-            ),
-        }
-        self._last_boot_ms: int | None = None
+        self._size = {o.kind: wire_size_max(o.message_type, signed=signed) for o in OUTPUTS}
+        self._last_boot_ms: dict[OutputKind, int] = {}
         self._counters: dict[str, int] = {}
 
     # -- budget ---------------------------------------------------------------------------
@@ -176,7 +296,7 @@ class OutputScheduler:
         main link (counted as ``skipped_link_down``), the separate route still runs.
         """
         self._refill(now_ns)
-        due = [k for k, r in self._rates.items() if r.due(now_ns)]
+        due = [o for o in OUTPUTS if self._rates[o.kind].due(now_ns)]
         if not due:
             return []
         max_age_ns = round(self._cfg.max_age_s * 1e9)
@@ -190,32 +310,41 @@ class OutputScheduler:
             else:
                 fresh.append(t)
         ordered = m.threat_order(fresh)
+        stamps = Stamps(
+            now_ns=now_ns,
+            time_boot_ms=time_boot_ms,
+            time_usec=time_usec,
+            autopilot_time=autopilot_time,
+        )
         out: list[ScheduledMessage] = []
-        for kind in due:
-            route: Literal["main", "neighbour"] = (
-                "neighbour" if kind is OutputKind.UWB_NEIGHBOUR and self._separate_route else "main"
-            )
+        for spec in due:
+            route = spec.route(self._cfg)
             if route == "main" and not main_link_up:
                 self._count("skipped_link_down")
                 continue
-            self._count(f"cycles_{kind.value}")
-            if kind is OutputKind.OBSTACLE_DISTANCE_3D:
-                out += self._cycle_3d(ordered, time_boot_ms)
-            elif kind is OutputKind.OBSTACLE_DISTANCE:
-                out += self._cycle_bins(ordered, time_usec)
+            self._count(f"cycles_{spec.kind.value}")
+            if spec.shape == "scan":
+                out += self._cycle_scan(spec, ordered, stamps)
+            elif spec.shape == "map":
+                out += self._cycle_map(spec, ordered, stamps)
             else:
-                out += self._cycle_neighbour(ordered, route, time_usec, now_ns, autopilot_time)
+                out += self._cycle_per_neighbour(spec, ordered, route, stamps)
         return out
 
-    def _cycle_3d(self, ordered: Sequence[Track], time_boot_ms: int) -> list[ScheduledMessage]:
-        kind = OutputKind.OBSTACLE_DISTANCE_3D
-        cfg = self._cfg.obstacle_distance_3d
-        boot_ms = int(time_boot_ms) & 0xFFFFFFFF
-        if boot_ms == self._last_boot_ms:
+    def _cycle_scan(
+        self, spec: OutputSpec, ordered: Sequence[Track], stamps: Stamps
+    ) -> list[ScheduledMessage]:
+        kind = spec.kind
+        section = spec.config(self._cfg)
+        assert spec.build_one is not None
+        assert spec.keepalive is not None
+        boot_ms = int(stamps.time_boot_ms) & 0xFFFFFFFF
+        if boot_ms == self._last_boot_ms.get(kind):
             # ArduPilot starts a new scan only on a different time_boot_ms (it compares with
             # !=, so a clock that went back after a reboot is fine).
             boot_ms = (boot_ms + 1) & 0xFFFFFFFF
-        self._last_boot_ms = boot_ms
+        self._last_boot_ms[kind] = boot_ms
+        stamps = dataclasses.replace(stamps, time_boot_ms=boot_ms)
         out: list[ScheduledMessage] = []
         dropped = 0
         size = self._size[kind]
@@ -223,12 +352,12 @@ class OutputScheduler:
             if out and self._tokens_b < size:
                 # Out of budget: the rest are not built (the order is by distance, so those
                 # beyond max_distance are still told apart for the counters).
-                if m.distance_sent_m(t, cfg.min_distance_m) > cfg.max_distance_m:
+                if spec.in_range is not None and not spec.in_range(t, section):
                     self._count("dropped_out_of_range")
                 else:
                     dropped += 1
                 continue
-            msg = m.obstacle_distance_3d(t, time_boot_ms=boot_ms, cfg=cfg)
+            msg = spec.build_one(t, stamps, section)
             if msg is None:
                 self._count("dropped_out_of_range")
                 continue
@@ -238,39 +367,43 @@ class OutputScheduler:
             self._count(f"dropped_budget_{kind.value}", dropped)
         if not out:
             self._take(kind, force=True)
-            keep = m.obstacle_distance_3d_keepalive(time_boot_ms=boot_ms, cfg=cfg)
-            out.append(self._scheduled(kind, keep, "main", None))
-            self._count("keepalive_obstacle_distance_3d")
+            out.append(self._scheduled(kind, spec.keepalive(stamps, section), "main", None))
+            self._count(f"keepalive_{kind.value}")
         self._count(f"sent_{kind.value}", len(out))
         return out
 
-    def _cycle_bins(self, ordered: Sequence[Track], time_usec: int) -> list[ScheduledMessage]:
-        kind = OutputKind.OBSTACLE_DISTANCE
+    def _cycle_map(
+        self, spec: OutputSpec, ordered: Sequence[Track], stamps: Stamps
+    ) -> list[ScheduledMessage]:
+        kind = spec.kind
+        assert spec.build_all is not None
         if not self._take(kind, force=False):
             self._count(f"dropped_budget_{kind.value}")
             return []
-        msg = m.obstacle_distance(ordered, time_usec=time_usec, cfg=self._cfg.obstacle_distance)
+        msg = spec.build_all(ordered, stamps, spec.config(self._cfg))
         self._count(f"sent_{kind.value}")
         return [self._scheduled(kind, msg, "main", None)]
 
-    def _cycle_neighbour(
+    def _cycle_per_neighbour(
         self,
+        spec: OutputSpec,
         ordered: Sequence[Track],
         route: Literal["main", "neighbour"],
-        time_usec: int,
-        now_ns: int,
-        autopilot_time: bool,
+        stamps: Stamps,
     ) -> list[ScheduledMessage]:
-        kind = OutputKind.UWB_NEIGHBOUR
+        kind = spec.kind
+        section = spec.config(self._cfg)
+        assert spec.build_one is not None
         out: list[ScheduledMessage] = []
         dropped = 0
         for i, t in enumerate(ordered):
             if route == "main" and not self._take(kind, force=False):
                 dropped += len(ordered) - i  # the rest cannot fit either
                 break
-            msg = m.uwb_neighbour(
-                t, time_usec=time_usec, now_ns=now_ns, autopilot_time=autopilot_time
-            )
+            msg = spec.build_one(t, stamps, section)
+            if msg is None:
+                self._count("dropped_out_of_range")
+                continue
             out.append(self._scheduled(kind, msg, route, t.emitter_id))
         if dropped:
             self._count(f"dropped_budget_{kind.value}", dropped)
