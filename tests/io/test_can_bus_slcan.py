@@ -582,3 +582,21 @@ def test_reads_parse_as_the_line_parser_says(
     assert bus.bad_lines == bad
     assert all(type(f) is RawCanFrame for f in got)
     assert all(dataclasses.replace(f) == f for f in got)  # the validated constructor agrees
+
+
+def test_a_line_without_end_is_bounded_counted_and_dropped() -> None:
+    good = _fd64_line(0x300, fill=7)
+    junk = b"A" * 65536  # e.g. a serial console, not an slcan adapter: no \r for megabytes
+    chunks = [good, *([junk] * 160), b"AAAA\r" + good, good]  # 10 MiB without a \r
+    bus = _stand_in_bus(chunks)
+    got: list[RawCanFrame] = []
+    peak = 0
+    for _ in range(len(chunks) + 4):
+        got += bus.recv_frames(64, 0)
+        peak = max(peak, len(bus._rxbuf))
+    assert peak <= 160 + 65536  # never more than the bound and one read
+    assert len(bus._rxbuf) == 0
+    assert bus.long_lines == 1
+    assert bus.bad_lines == 1  # one overlong line: one drop
+    assert len(got) == 3  # the frames before and after it
+    assert got[0].data == got[1].data == got[2].data

@@ -87,6 +87,9 @@ _SLCAN_DATA_BITRATES: Final = frozenset((2_000_000, 5_000_000))
 # the dominant line: a 64-byte FD frame with a standard id, "b" (bit-rate switch) or "d",
 # 3 id digits, DLC "F", 128 hex digits: parsed by a shorter path (same result, same checks)
 _FD64_STD_LINE_LENGTH: Final = 1 + 3 + 1 + 2 * 64
+_SLCAN_LINE_MAX: Final = 160
+"""Longest slcan line we keep, bytes: the longest real one ("D", 8 id digits, DLC, 128 data
+digits, a 4-digit timestamp) is 142. A longer run without ``\r`` is dropped and counted."""
 _FD64_STD_KINDS: Final = frozenset((ord("b"), ord("d")))
 _DLC_64: Final = ord("F")
 _ID_CACHE_MAX: Final = 4096
@@ -209,6 +212,8 @@ class FastSlcanBus(slcanBus):
         """The line parser's state (also what a test needs to drive the parser without a
         port: ``FastSlcanBus.__new__``, this, and a ``_read_chunk`` of its own)."""
         self.bad_lines = 0
+        self.long_lines = 0  # of bad_lines: runs longer than _SLCAN_LINE_MAX, dropped
+        self._discarding = False  # inside such a run: drop up to its terminator
         self._lines: collections.deque[bytes] = collections.deque()
         self._rxbuf = bytearray()
         self._fill_time_ns = 0
@@ -237,6 +242,13 @@ class FastSlcanBus(slcanBus):
                 chunk = self._read_chunk(port, fd, deadline)
             except Exception as exc:
                 raise can.CanOperationError("Could not read from serial device") from exc
+            if chunk and self._discarding:
+                ends = [i for i in (chunk.find(b"\r"), chunk.find(b"\a")) if i >= 0]
+                if ends:  # the overlong line ends here: keep what follows
+                    chunk = chunk[min(ends) + 1 :]
+                    self._discarding = False
+                else:
+                    chunk = b""
             if chunk:
                 buf = self._rxbuf
                 if 7 in chunk:
@@ -260,6 +272,11 @@ class FastSlcanBus(slcanBus):
                     self._fill_frames(chunk, t_ns, frames, room)
                     return
                 buf += chunk
+                if len(buf) > _SLCAN_LINE_MAX:  # no slcan line is this long: drop it
+                    buf.clear()
+                    self.bad_lines += 1
+                    self.long_lines += 1
+                    self._discarding = True
             if deadline is not None and time.monotonic() >= deadline:
                 return
 
