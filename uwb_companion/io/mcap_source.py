@@ -5,10 +5,21 @@ Output: messages in file order, decoded with ``io/schemas.py``.
 
 The mcap library's indexed reader raises on a file without a summary, and its stream reader
 does not notice a record cut short (a short read is returned as data). This module frames the
-top-level records itself: a record whose length runs past the end of the file ends the read
-(``truncated``), a chunk whose CRC or decompression fails is skipped and counted
-(``bad_chunks``), and everything complete before is returned. That recovers every complete chunk
-of a file killed mid-write. ``recover_part`` rewrites such a file into a valid, indexed MCAP.
+top-level records itself and keeps every intact chunk:
+
+- a chunk whose CRC, size or decompression fails is skipped and counted (``bad_chunks``);
+- a record that cannot be where it is (an opcode MCAP does not define, a length running past
+  the end of the file) or a bad chunk loses the framing: the reader *resynchronises*
+  (``resyncs``, ``skipped_bytes``). In a closed file whose footer and summary are intact it
+  jumps to the next chunk of the summary's chunk index (the summary's schemas and channels are
+  read first, so a lost chunk does not hide the channels it defined); otherwise it scans forward
+  for the next record that checks out (a chunk whose header is consistent with its length, then
+  its CRC/decompression; a footer followed by the magic; a metadata, schema or channel record
+  followed by another plausible record);
+- a record cut by the end of the file, with nothing valid after it, ends the read
+  (``truncated``): the tail of a file killed mid-write.
+
+``recover_part`` rewrites such a file into a valid, indexed MCAP.
 
 File order is the order the recorder's writer thread received records, i.e. the order the
 daemon produced them; replay relies on it.
@@ -16,13 +27,15 @@ daemon produced them; replay relies on it.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import io
 import logging
 import os
+import re
 import struct
 import zlib
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final, NamedTuple
 
@@ -30,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Channel, Header, Metadata, Schema
+from mcap.records import Channel, ChunkIndex, Header, MessageIndex, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from uwb_companion._jit import jit
@@ -63,7 +76,22 @@ _OP_METADATA: Final = 0x0C
 _OP_DATA_END: Final = 0x0F
 _REC_HEAD: Final = struct.Struct("<BQ")
 _MSG_HEAD: Final = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
+_OP_CHUNK_INDEX: Final = 0x08
 _MAX_RECORD: Final = 1 << 31
+_KNOWN_OPS: Final = frozenset(range(0x01, 0x10))  # the MCAP spec's opcodes (0x80-0xFF: user)
+_RESYNC_OPS: Final = (_OP_CHUNK, _OP_METADATA, _OP_SCHEMA, _OP_CHANNEL, _OP_DATA_END, _OP_FOOTER)
+_SCAN_BLOCK: Final = 1 << 20
+_COMPRESSIONS: Final = ("", "zstd", "lz4")
+_FOOTER_LEN: Final = 9 + 20 + 8  # footer record + closing magic
+_OP_MESSAGE_INDEX: Final = 0x07
+_RECORD_READERS: Final[dict[int, Callable[[ReadDataStream], object]]] = {
+    _OP_HEADER: Header.read,
+    _OP_SCHEMA: Schema.read,
+    _OP_CHANNEL: Channel.read,
+    _OP_METADATA: Metadata.read,
+    _OP_MESSAGE_INDEX: MessageIndex.read,
+}
+_CANDIDATE: Final = re.compile(b"[" + re.escape(bytes(_RESYNC_OPS)) + b"]")
 
 
 class RecordedMessage(NamedTuple):
@@ -194,6 +222,10 @@ class McapFile:
         self.bad_chunks = 0
         self.chunks = 0
         self.valid_bytes = 0
+        self.resyncs = 0
+        self.skipped_bytes = 0
+        self.repaired_lengths = 0
+        self.used_chunk_index = False
         self.errors: list[str] = []
         self._wanted: set[str] | None = None
         self._mask = np.zeros(1 << 16, dtype=np.bool_)  # channel id -> wanted and known
@@ -318,38 +350,235 @@ class McapFile:
         try:
             if f.read(8) != MAGIC:
                 raise SourceError(f"{self.path}: not an MCAP file (bad magic)")
-            offset = 8
+            size = os.fstat(f.fileno()).st_size
+            index = self._read_summary(f, size)
+            pos = 8
             self.valid_bytes = 8
             while True:
+                f.seek(pos)
                 head = f.read(9)
-                if len(head) == 0:
+                if len(head) < 9:
                     self.truncated = True  # no footer: a .part or a cut file
                     return
-                if len(head) < 9:
-                    self.truncated = True
-                    return
                 op, length = _REC_HEAD.unpack(head)
-                if length > _MAX_RECORD:
-                    self.truncated = True
-                    self._error(f"record at byte {offset} claims {length} bytes; stopping")
-                    return
+                own = self._own_length(f, pos, op, length, size)
+                if own is not None and own != length:
+                    # The record's own fields say where it ends: its length field is damaged.
+                    self.repaired_lengths += 1
+                    self._error(
+                        f"record at byte {pos} (opcode 0x{op:02x}) claims {length} bytes, its "
+                        f"fields say {own}: read as {own}"
+                    )
+                    length = own
+                f.seek(pos + 9)
+                end = pos + 9 + length
+                if (op not in _KNOWN_OPS and op < 0x80) or length > _MAX_RECORD or end > size:
+                    nxt = self._resync(f, pos, size, index)
+                    if nxt is None:
+                        self.truncated = True
+                        if op not in _KNOWN_OPS or length > _MAX_RECORD:
+                            self._error(
+                                f"record at byte {pos} (opcode 0x{op:02x}, length {length}) is "
+                                "not valid and nothing valid follows; stopping"
+                            )
+                        return
+                    self._skip(
+                        pos,
+                        nxt,
+                        f"record at byte {pos} (opcode 0x{op:02x}, length {length}) is not valid",
+                    )
+                    pos = nxt
+                    continue
                 body = f.read(length)
-                if len(body) < length:
-                    self.truncated = True
-                    return
-                rec_offset = offset
-                offset += 9 + length
-                try:
-                    yield from self._top_record(op, body, wanted, rec_offset)
-                except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
-                    self._error(f"record 0x{op:02x} at byte {rec_offset} is malformed: {exc}")
-                self.valid_bytes = offset
+                if op == _OP_CHUNK:
+                    self.chunks += 1
+                    if wanted is None or wanted:
+                        data = self._chunk_records(body, pos)
+                        if data is None:  # the framing may be lost with it: resynchronise
+                            nxt = self._resync(f, pos, size, index)
+                            if nxt is not None and nxt != end:
+                                self._skip(pos, nxt, f"after the bad chunk at byte {pos}")
+                            pos = end if nxt is None else nxt
+                            continue
+                        yield from self._inner(data, pos)
+                else:
+                    try:
+                        yield from self._top_record(op, body, wanted, pos)
+                    except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
+                        self._error(f"record 0x{op:02x} at byte {pos} is malformed: {exc}")
+                pos = end
+                self.valid_bytes = pos
                 if op == _OP_FOOTER:
+                    f.seek(pos)
                     self.complete = f.read(8) == MAGIC
                     self.truncated = not self.complete
                     return
         finally:
             f.close()
+
+    def _own_length(self, f: BinaryIO, pos: int, op: int, length: int, size: int) -> int | None:
+        """The body length the record's own fields imply, when it differs from ``length`` and
+        the record parses and is followed by a plausible record (or the end of the file);
+        else ``None`` (trust ``length``). Leaves the file positioned anywhere."""
+        room = size - pos - 9
+        if op == _OP_CHUNK:
+            if room < 40:
+                return None
+            f.seek(pos + 9 + 28)
+            (n,) = struct.unpack("<I", f.read(4))
+            if n > 8 or room < 40 + n:
+                return None
+            f.seek(pos + 9 + 32 + n)
+            (records_len,) = struct.unpack("<Q", f.read(8))
+            own = 40 + n + int(records_len)
+        elif op == _OP_FOOTER:
+            own = 20
+        elif op == _OP_DATA_END:
+            own = 4
+        elif op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_MESSAGE_INDEX):
+            floor = 64 if op == _OP_MESSAGE_INDEX else 1 << 16  # many of those: read little
+            window = min(room, 16 << 20, max(length, floor))
+            f.seek(pos + 9)
+            stream = ReadDataStream(io.BytesIO(f.read(window)))
+            try:
+                _RECORD_READERS[op](stream)
+            except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
+                return None
+            own = int(stream.count)
+        else:
+            return None
+        own = int(own)
+        if own == length or own > room:
+            return None
+        if own == room:
+            return own
+        if own + 9 > room:
+            return None
+        f.seek(pos + 9 + own)
+        nop, nlen = _REC_HEAD.unpack(f.read(9))
+        plausible = (nop in _KNOWN_OPS or nop >= 0x80) and nlen <= _MAX_RECORD
+        return own if plausible else None
+
+    def _skip(self, pos: int, nxt: int, why: str) -> None:
+        self.resyncs += 1
+        self.skipped_bytes += max(nxt - pos, 0)
+        how = "the chunk index" if self.used_chunk_index else "a scan"
+        self._error(f"{why}; resynchronised at byte {nxt} ({how}, {nxt - pos} bytes skipped)")
+
+    def _read_summary(self, f: BinaryIO, size: int) -> tuple[list[int], int] | None:
+        """The chunk starts and the summary start of a closed file whose footer and summary
+        are intact (schemas and channels of the summary are defined now); else ``None``."""
+        if size < 8 + _FOOTER_LEN:
+            return None
+        footer_pos = size - _FOOTER_LEN
+        f.seek(footer_pos)
+        tail = f.read(_FOOTER_LEN)
+        if tail[-8:] != MAGIC or tail[0] != _OP_FOOTER or _REC_HEAD.unpack_from(tail)[1] != 20:
+            return None
+        summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
+        if summary_start == 0 or not 8 <= summary_start <= footer_pos:
+            return None
+        if footer_pos - summary_start > 64 * _SCAN_BLOCK:
+            return None  # not our recorder's summary: read in file order only
+        f.seek(summary_start)
+        summary = f.read(footer_pos - summary_start)
+        if summary_crc != 0 and zlib.crc32(tail[:25], zlib.crc32(summary)) != summary_crc:
+            self._error("the summary fails its CRC: not used")
+            return None
+        starts: list[int] = []
+        p = 0
+        try:
+            while p + 9 <= len(summary):
+                op, length = _REC_HEAD.unpack_from(summary, p)
+                body = summary[p + 9 : p + 9 + length]
+                if len(body) < length:
+                    return None
+                stream = ReadDataStream(io.BytesIO(body))
+                if op == _OP_SCHEMA:
+                    sch = Schema.read(stream)
+                    self.schemas.setdefault(sch.id, sch)
+                elif op == _OP_CHANNEL:
+                    ch = Channel.read(stream)
+                    self.channels.setdefault(ch.id, ch)
+                elif op == _OP_CHUNK_INDEX:
+                    starts.append(ChunkIndex.read(stream).chunk_start_offset)
+                p += 9 + length
+        except (McapError, struct.error, UnicodeDecodeError, ValueError):
+            return None
+        self._refresh()
+        return sorted(s for s in starts if 8 <= s < summary_start), summary_start
+
+    def _resync(
+        self, f: BinaryIO, pos: int, size: int, index: tuple[list[int], int] | None
+    ) -> int | None:
+        """Where the next valid record after ``pos`` starts (``None``: nothing valid)."""
+        if index is not None:
+            starts, summary_start = index
+            self.used_chunk_index = True
+            i = bisect.bisect_right(starts, pos)
+            if i < len(starts):
+                return starts[i]
+            return summary_start if summary_start > pos else None
+        return self._scan(f, pos + 1, size)
+
+    def _scan(self, f: BinaryIO, start: int, size: int) -> int | None:
+        """The first offset >= ``start`` where a record checks out (see the module docstring)."""
+        pos = start
+        while pos + 9 <= size:
+            f.seek(pos)
+            block = f.read(_SCAN_BLOCK + 8)
+            for hit in _CANDIDATE.finditer(block, 0, min(_SCAN_BLOCK, len(block) - 8)):
+                i = hit.start()
+                op, length = _REC_HEAD.unpack_from(block, i)
+                p = pos + i
+                fits = length <= _MAX_RECORD and p + 9 + length <= size
+                if fits and self._plausible(f, p, op, length, size):
+                    return p
+            pos += _SCAN_BLOCK
+        return None
+
+    def _plausible(self, f: BinaryIO, p: int, op: int, length: int, size: int) -> bool:
+        end = p + 9 + length
+        if op == _OP_FOOTER:
+            f.seek(end)
+            return length == 20 and f.read(8) == MAGIC
+        if op == _OP_CHUNK:
+            if length < 40:
+                return False
+            f.seek(p + 9)
+            t0, t1, usize, _, n = _CHUNK_FIXED.unpack(f.read(_CHUNK_FIXED.size))
+            if n > 8 or t0 > t1 or usize > _MAX_RECORD:
+                return False
+            f.seek(p + 9 + _CHUNK_FIXED.size)
+            rest = f.read(n + 8)
+            if len(rest) < n + 8 or bytes(rest[:n]).decode("latin-1") not in _COMPRESSIONS:
+                return False
+            (records_len,) = struct.unpack_from("<Q", rest, n)
+            return bool(int(records_len) == length - 40 - n)
+        if op == _OP_DATA_END and length != 4:
+            return False
+        if length > _SCAN_BLOCK:
+            return False
+        f.seek(p + 9)
+        body = f.read(length)
+        try:
+            stream = ReadDataStream(io.BytesIO(body))
+            if op == _OP_METADATA:
+                Metadata.read(stream)
+            elif op == _OP_SCHEMA:
+                Schema.read(stream)
+            elif op == _OP_CHANNEL:
+                Channel.read(stream)
+        except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
+            return False
+        if end == size:
+            return True
+        f.seek(end)
+        head = f.read(9)
+        if len(head) < 9:
+            return False
+        nop, nlen = _REC_HEAD.unpack(head)
+        return bool((nop in _KNOWN_OPS or nop >= 0x80) and nlen <= _MAX_RECORD)
 
     def _top_record(
         self, op: int, body: bytes, wanted: Collection[str] | None, offset: int
@@ -430,6 +659,8 @@ class RecoveryResult:
     messages: int
     bad_chunks: int
     lost_bytes: int  # bytes after the last complete record
+    skipped_bytes: int = 0  # bytes skipped inside the file to resynchronise (damage)
+    kept: Path | None = None  # the damaged original, kept beside the output (``NAME.mcap.damaged``)
 
 
 def _final_name(part: Path) -> Path:
@@ -450,15 +681,23 @@ def recover_part(
 ) -> RecoveryResult:
     """Rewrite a ``NAME.mcap.part`` (or any truncated MCAP) into a valid, indexed ``NAME.mcap``.
 
-    Every complete chunk is kept, with schemas, channels and metadata; a ``recovery`` metadata
-    record says what happened. The ``.part`` file is removed once the new file is on disk. A file
-    with nothing recoverable is renamed ``NAME.mcap.unrecoverable`` (kept for a human).
+    Every intact chunk is kept (the reader resynchronises after damage), with schemas, channels
+    and metadata; a ``recovery`` metadata record says what happened and what was lost. The
+    ``.part`` is removed once the new file is on disk when only its cut tail was lost (a crash
+    mid-write); when chunks inside it were damaged it is kept, renamed ``NAME.mcap.damaged``
+    (not recovered again at the next start). A file that is not MCAP at all is renamed
+    ``NAME.mcap.unrecoverable`` (kept for a human); an empty one (0 bytes, or no more than the
+    magic) is removed.
     """
     src = Path(part)
+    size = src.stat().st_size
+    if size <= len(MAGIC) and MAGIC.startswith(src.read_bytes()):
+        src.unlink()
+        _logger.info("%s: nothing recorded before the crash; removed", src)
+        return RecoveryResult(source=src, output=None, messages=0, bad_chunks=0, lost_bytes=size)
     mf = McapFile(src)
     out = _final_name(src)
     tmp = out.with_name(out.name + ".recovering")
-    size = src.stat().st_size
     count = 0
     try:
         with open(tmp, "wb") as fh:
@@ -496,6 +735,10 @@ def recover_part(
                     "messages": str(count),
                     "bad_chunks": str(mf.bad_chunks),
                     "lost_bytes": str(size - mf.valid_bytes),
+                    "skipped_bytes": str(mf.skipped_bytes),
+                    "resyncs": str(mf.resyncs),
+                    "repaired_lengths": str(mf.repaired_lengths),
+                    "errors": "; ".join(mf.errors[:20]),
                     "note": "recovered from a file not closed cleanly (crash or power cut)",
                 },
             )
@@ -514,18 +757,32 @@ def recover_part(
         _logger.info("%s: nothing recorded before the crash; removed", src)
         return RecoveryResult(source=src, output=None, messages=0, bad_chunks=0, lost_bytes=size)
     tmp.replace(out)
-    src.unlink()
+    kept: Path | None = None
+    if mf.bad_chunks or mf.skipped_bytes:
+        kept = src.with_name(src.name.removesuffix(".part") + ".damaged")
+        src.replace(kept)
+    else:
+        src.unlink()
     lost = size - mf.valid_bytes
     _logger.warning(
-        "recovered %s -> %s: %d messages, %d bad chunks, %d bytes lost at the end",
+        "recovered %s -> %s: %d messages, %d bad chunks, %d bytes skipped inside, "
+        "%d bytes lost at the end%s",
         src,
         out.name,
         count,
         mf.bad_chunks,
+        mf.skipped_bytes,
         lost,
+        f"; the damaged original is kept as {kept.name}" if kept is not None else "",
     )
     return RecoveryResult(
-        source=src, output=out, messages=count, bad_chunks=mf.bad_chunks, lost_bytes=lost
+        source=src,
+        output=out,
+        messages=count,
+        bad_chunks=mf.bad_chunks,
+        lost_bytes=lost,
+        skipped_bytes=mf.skipped_bytes,
+        kept=kept,
     )
 
 
