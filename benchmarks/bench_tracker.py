@@ -183,6 +183,8 @@ _SOL_FIELDS = (
     "ok",
     "residual_s",
     "receivers_used",
+    "inverse_range_per_m",
+    "inverse_range_std_per_m",
 )
 
 
@@ -224,6 +226,13 @@ def _load(
 
     p_body = np.array([quaternion_to_matrix(att(t)).T @ (p_ned[k] - own(t)) for t, k in ev])
     sol = solutions(p_body, rng, angle_std_rad=0.1)
+    # every packet's inverse range, as the solver gives it at dw1000-measured noise
+    n_ev = p_body.shape[0]
+    sol = dataclasses.replace(
+        sol,
+        inverse_range_per_m=1.0 / np.linalg.norm(p_body, axis=1) + rng.normal(0.0, 1.85, n_ev),
+        inverse_range_std_per_m=np.full(n_ev, 1.85),
+    )
     atts = [
         AttitudeSample(host_time_ns=t, q_body_to_ned=_q4(att(t)))
         for t in range(0, int(duration_s * 1e9) + 40_000_000, 20_000_000)

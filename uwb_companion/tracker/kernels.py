@@ -672,20 +672,23 @@ def _linear_update(
 
 
 @jit
-def _prune(lw: Float64Array, x: Float64Array, P: Float64Array, nc: int, lr: Float64Array) -> int:
-    """``mixture.prune``: drop components below 1e-4 of weight (at least one stays); the
-    range-evidence weights ``lr`` follow."""
+def _prune(
+    lw: Float64Array, x: Float64Array, P: Float64Array, nc: int, lr: Float64Array, both: bool
+) -> int:
+    """``mixture.prune``: drop components below 1e-4 of weight (at least one stays); with
+    ``both``, only those below it in the range-evidence weights ``lr`` too. ``lr`` follows."""
     top = -math.inf
     kept = 0
     for k in range(nc):
         top = max(top, lw[k])
-        if lw[k] >= _LOG_PRUNE:
+        if lw[k] >= _LOG_PRUNE or (both and lr[k] >= _LOG_PRUNE):
             kept += 1
     if kept == nc:
         return nc
     m = 0
     for k in range(nc):
-        if (lw[k] >= _LOG_PRUNE) if kept > 0 else (lw[k] == top):
+        alive = lw[k] >= _LOG_PRUNE or (both and lr[k] >= _LOG_PRUNE)
+        if alive if kept > 0 else (lw[k] == top):
             if m != k:
                 x[m] = x[k]
                 P[m] = P[k]
@@ -739,7 +742,7 @@ def _inverse_range_update(
     ``h = 1/|p − o|``, ``H = −(p − o)ᵀ/|p − o|³`` (position block), 6-7 with
     ``mixture.update``'s gate. Returns the new component count (0: rejected)."""
     oks = wb[0]
-    PHt, K, HP, AHt = wm[1], wm[2], wm[3], wm[4]
+    PHt, K = wm[1], wm[2]
     H = wv[8]
     wmax = -math.inf
     for k in range(nc):
@@ -772,13 +775,15 @@ def _inverse_range_update(
         for r in range(STATE_DIM):
             K[r, 0] = PHt[r, 0] * si
             xn[k, r] = xk[r] + K[r, 0] * y
-        for c in range(STATE_DIM):
-            HP[0, c] = H[0] * p[0, c] + H[1] * p[1, c] + H[2] * p[2, c]
+        # P⁺ = P − S K Kᵀ = P − (P Hᵀ)(P Hᵀ)ᵀ / S: the Joseph form's value with the optimal
+        # gain of a scalar measurement (equal up to rounding), symmetric by construction
         pn = Pn[k]
-        _a_minus_khp(p, K, HP, 1, pn)  # pn = A
-        for r in range(STATE_DIM):  # M = A Hᵀ − K R
-            AHt[r, 0] = (pn[r, 0] * H[0] + pn[r, 1] * H[1] + pn[r, 2] * H[2]) - K[r, 0] * var
-        _minus_mkt(pn, AHt, K, 1)
+        for r in range(STATE_DIM):
+            a = PHt[r, 0] * si
+            for c in range(r, STATE_DIM):
+                v = p[r, c] - a * PHt[c, 0]
+                pn[r, c] = v
+                pn[c, r] = v
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):
@@ -1108,25 +1113,34 @@ def _maybe_prune(
     wv: Float64Array,
     wm: Float64Array,
 ) -> None:
-    """Drop negligible components (``mixture.prune``), but only once a measured source tells
-    the range (evidence < 1): before that the weights moved on the motion model alone."""
+    """Drop negligible components (``mixture.prune``): those whose weight and range-evidence
+    weight are both negligible; those of negligible weight alone only once a measured source
+    tells the range (evidence < 1): before that the weights moved on the motion model
+    alone."""
     nc = IS[s, I_NC]
     if nc < 2:
         return
     low = False
+    only_lw = False
     for k in range(nc):
-        low |= LW[s, k] < _LOG_PRUNE
+        if LW[s, k] < _LOG_PRUNE:
+            low = True
+            only_lw |= LR[s, k] >= _LOG_PRUNE
     if not low:
         return
-    if IS[s, I_LP] < t - timeout_ns:
-        rel, cov, u = wv[9], wm[4], wv[10]
-        e, ang, sc = wm[5], wm[6], wv[11]
-        _moments(X[s], P[s], LW[s], LR[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
-        ev, _ = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
-        if not ev < _EVIDENCE_FOR_WEIGHTS:
-            return
-    IS[s, I_NC] = _prune(LW[s], X[s], P[s], nc, LR[s])
-    IS[s, I_VERSION] += 1
+    both = True
+    if only_lw:
+        both = False
+        if IS[s, I_LP] < t - timeout_ns:
+            rel, cov, u = wv[9], wm[4], wv[10]
+            e, ang, sc = wm[5], wm[6], wv[11]
+            _moments(X[s], P[s], LW[s], LR[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
+            ev, _ = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
+            both = not ev < _EVIDENCE_FOR_WEIGHTS
+    nn = _prune(LW[s], X[s], P[s], nc, LR[s], both)
+    if nn != nc:
+        IS[s, I_NC] = nn
+        IS[s, I_VERSION] += 1
 
 
 @jit
@@ -1394,16 +1408,17 @@ def _measure(
     wb: BoolArray,
     wm: Float64Array,
 ) -> None:
-    """After a row's direction or position: its inverse range, the neighbour's payload
-    velocity, then the altitude (table or payload), each gated, each followed by a prune."""
+    """After a row's direction or position: its inverse range (gated), then a prune, the
+    neighbour's payload velocity, then the altitude (table or payload), each gated and
+    followed by a prune."""
     timeout = ci[P_TIMEOUT]
     curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
     if curv:
         _rho_update(OS, IS, s, t, zw, vw, cf)
-    if curv and _fuse_curvature(
-        X, P, LW, LR, IS, OS, s, t, o, zw, vw, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
-    ):
-        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
+        _fuse_curvature(
+            X, P, LW, LR, IS, OS, s, t, o, zw, vw, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
+        )
+    _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
     use_pay = ci[P_USE_PAYLOAD] != 0
     has_vel = math.isfinite(vel[0]) and math.isfinite(vel[1]) and math.isfinite(vel[2])
     if (
@@ -1648,7 +1663,6 @@ def _fuse(
         IS[s, I_RECV] = recv[k]
         counts[C_FUSED] += 1
         changed[s] = True
-        _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
         _measure(
             X,
             P,
