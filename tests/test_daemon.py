@@ -81,6 +81,8 @@ async def test_systemd_notify_ready_watchdog_stopping(
     sock.bind(str(path))
     sock.setblocking(False)
     monkeypatch.setenv("NOTIFY_SOCKET", str(path))
+    monkeypatch.setenv("WATCHDOG_USEC", "1000000")  # WatchdogSec=1s: a ping every 0.5 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
 
     async def stopper(stop: asyncio.Event) -> None:
         await asyncio.sleep(0.6)
@@ -97,7 +99,7 @@ async def test_systemd_notify_ready_watchdog_stopping(
                 break
     finally:
         sock.close()
-    assert got[0].startswith("READY=1")
+    assert any(m.startswith("READY=1") for m in got)
     assert "WATCHDOG=1" in got
     assert "STOPPING=1" in got
 

@@ -17,8 +17,18 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: latest value per neighbour, older than ``[mavlink].max_age_s`` not sent.
 - **recorder**: ``Recorder`` (its own thread) behind a bounded queue. Policy: drop and count;
   recording never blocks control.
-- **stats**: 1 Hz ``/diagnostics``, the systemd watchdog, and the faults that reach the
-  autopilot as STATUSTEXT (board lost, clock unlocked, recording stopped).
+- **stats**: 1 Hz ``/diagnostics``, the unit's ``STATUS=`` line (bus, board heard or not,
+  tracks, autopilot link), and the faults that reach the autopilot as STATUSTEXT (board lost,
+  clock unlocked, recording stopped).
+- **ready**: ``READY=1`` only once the CAN bus is open. Until then the reader keeps retrying and
+  ``STATUS=`` and the log say why (``waiting for CAN can0: ... No such device``).
+
+systemd (``$NOTIFY_SOCKET``): a notifier task, from the first line of :meth:`Daemon.run` to the
+last, sends ``WATCHDOG=1`` every half of ``$WATCHDOG_USEC`` (the unit's ``WatchdogSec=``),
+whatever ``stats_interval_s``; until READY (kernels compiling, bus not open) it also sends
+``EXTEND_TIMEOUT_USEC`` so a live daemon is not killed by the start timeout, while a hung one
+still is. On stop it asks for ``shutdown_grace_s`` + 5 s (``EXTEND_TIMEOUT_USEC``), so the
+unit's ``TimeoutStopSec`` cannot cut the recording's finalisation short.
 - **our state out** (protocol 2): the autopilot's attitude, position and altitude also feed
   ``OwnStateBeacon``; once the board has said (BOARD_INFO) that it speaks protocol 2, the
   pipeline task hands it our state as BEACON_PAYLOAD every ``[beacon].interval_ms``, so every
@@ -50,11 +60,12 @@ from uwb_companion import __version__
 from uwb_companion.beacon import OwnStateBeacon
 from uwb_companion.board import codec
 from uwb_companion.board.payload import encode_neighbour_state
-from uwb_companion.config import Config, config_to_dict, notify_socket_path
+from uwb_companion.config import Config, config_to_dict, notify_socket_path, watchdog_usec
 from uwb_companion.errors import ConfigError
 from uwb_companion.io.can_bus import CanReader, check_can_config
 from uwb_companion.io.mavlink_link import AutopilotLink
 from uwb_companion.io.recorder import Recorder
+from uwb_companion.io.recorder import warm_up as _warm_up_recorder
 from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
@@ -69,19 +80,28 @@ __all__ = ["Daemon", "StepObserver", "sd_notify"]
 
 _logger = logging.getLogger(__name__)
 
+_NOTIFY_PERIOD_MAX_S = 5.0  # notifier period without a watchdog (start-timeout extensions)
+_STOP_MARGIN_S = 5.0  # beyond shutdown_grace_s: finalising the recording, closing the links
+
 StepObserver = Callable[[StepOutputs, int], None]
 """Called after every pipeline step with its outputs and the host time (demo, tests)."""
 
 
 def sd_notify(message: str, socket_path: str) -> bool:
-    """Send one datagram to systemd's notify socket (no dependency on python-systemd)."""
+    """Send one datagram to systemd's notify socket (no dependency on python-systemd).
+
+    Non-blocking: a notify socket whose queue is full (a stalled manager) drops the message
+    (False) rather than stalling the event loop.
+    """
     if not socket_path:
         return False
     addr = "\0" + socket_path[1:] if socket_path.startswith("@") else socket_path
     try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+        with socket.socket(
+            socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK
+        ) as s:
             s.connect(addr)
-            s.sendall(message.encode())
+            s.send(message.encode())
     except OSError:
         _logger.debug("sd_notify %r to %s failed", message, socket_path, exc_info=True)
         return False
@@ -162,6 +182,10 @@ class Daemon:
         self._fault_counts_seen: dict[str, int] = {}
         self._recording_fault_reported = False
         self._notify_socket = notify_socket_path()
+        self._watchdog_s = watchdog_usec() / 1e6 if cfg.daemon.watchdog else 0.0
+        self._ready = False
+        self._status = ""
+        self._waiting_logged = ("", 0)
         self._process = psutil.Process()
         self._started_ns = 0
         self.exit_reason = ""
@@ -278,6 +302,15 @@ class Daemon:
         Raises ``ConfigError`` before anything starts when the configuration cannot work.
         """
         link = self.check()  # the link is built (and validated) before anything starts
+        notifier = asyncio.create_task(self._notify_loop(), name="notify")
+        try:
+            return await self._run(link)
+        finally:
+            notifier.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await notifier
+
+    async def _run(self, link: AutopilotLink) -> int:
         loop = asyncio.get_running_loop()
         t0 = time.perf_counter()
         if self._install_signals:
@@ -285,7 +318,9 @@ class Daemon:
             # an install: tens of seconds) is a clean stop at once.
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(sig, self._exit_during_start, sig)
-        await asyncio.to_thread(Pipeline.warm_up)  # compiled kernels (cached after the first run)
+        self._set_status("loading the compiled kernels (compiling them after an install)")
+        # every kernel a packet meets, the recorder's too, so none waits on the compiler
+        await asyncio.to_thread(self._warm_up)
         _logger.debug("kernels ready in %.2f s", time.perf_counter() - t0)
         self._started_ns = time.monotonic_ns()
         cfg = self._cfg
@@ -329,21 +364,116 @@ class Daemon:
                 for t in self._extra_tasks
             )
             tg.create_task(self._deadline(tasks), name="deadline")
-            sd_notify("READY=1\nSTATUS=running", self._notify_socket)
-            _logger.info(
-                "uwb-companion %s running: CAN %s:%s (%s), MAVLink %s",
-                __version__,
-                self._cfg.can.interface,
-                self._cfg.can.channel,
-                "FD" if self._cfg.can.fd else "classic",
-                self._cfg.mavlink.url,
-            )
+            tg.create_task(self._ready_when_open(reader), name="ready")
         return 0
+
+    async def _ready_when_open(self, reader: CanReader) -> None:
+        """READY=1 once the bus is open; until then STATUS= and the log say why not."""
+        opened = asyncio.ensure_future(reader.wait_open())
+        stopped = asyncio.ensure_future(self.stop.wait())
+        try:
+            while not opened.done():
+                self._not_ready(reader.last_error or "opening")
+                await asyncio.wait(
+                    (opened, stopped),
+                    timeout=self._cfg.daemon.stats_interval_s,
+                    return_when=asyncio.FIRST_COMPLETED,
+                )
+                if stopped.done():
+                    return
+            opened.result()  # SourceError: the reader crashed or closed
+        finally:
+            for t in (opened, stopped):
+                t.cancel()
+        self._ready = True
+        self._status = self._status_line(time.monotonic_ns())
+        sd_notify(f"READY=1\nSTATUS={self._status}", self._notify_socket)
+        _logger.info(
+            "uwb-companion %s running: CAN %s:%s (%s), MAVLink %s",
+            __version__,
+            self._cfg.can.interface,
+            self._cfg.can.channel,
+            "FD" if self._cfg.can.fd else "classic",
+            self._cfg.mavlink.url,
+        )
+
+    def _not_ready(self, reason: str) -> None:
+        can_cfg = self._cfg.can
+        self._set_status(
+            f"not ready: waiting for CAN {can_cfg.interface} {can_cfg.channel}: {reason}; retrying"
+        )
+        # logged when the reason changes, else once a minute (the reader logs its attempts)
+        now_ns = time.monotonic_ns()
+        last_reason, last_ns = self._waiting_logged
+        if reason != last_reason or now_ns - last_ns > 60_000_000_000:
+            self._waiting_logged = (reason, now_ns)
+            _logger.warning(
+                "not ready: CAN %s %s is not open (%s); retrying, READY once it opens",
+                can_cfg.interface,
+                can_cfg.channel,
+                reason,
+            )
+
+    async def _notify_loop(self) -> None:
+        """systemd: WATCHDOG=1 every half of $WATCHDOG_USEC; until READY (and not stopping),
+        EXTEND_TIMEOUT_USEC of three periods, so the start timeout kills a hung start only."""
+        if not self._notify_socket:
+            return
+        watchdog_s = self._watchdog_s
+        period_s = min(watchdog_s / 2, _NOTIFY_PERIOD_MAX_S) if watchdog_s else _NOTIFY_PERIOD_MAX_S
+        while True:
+            lines = ["WATCHDOG=1"] if watchdog_s else []
+            if not self._ready and not self.stop.is_set():
+                lines.append(f"EXTEND_TIMEOUT_USEC={int(3 * period_s * 1e6)}")
+            if lines:
+                sd_notify("\n".join(lines), self._notify_socket)
+            await asyncio.sleep(period_s)
+
+    def _warm_up(self) -> None:
+        Pipeline.warm_up()
+        if self._cfg.recording.enabled:
+            _warm_up_recorder()
+
+    def _set_status(self, status: str) -> None:
+        if status != self._status:
+            self._status = status
+            sd_notify(f"STATUS={status}", self._notify_socket)
+
+    def _status_line(self, now_ns: int) -> str:
+        """The unit's one-line state: the bus, the board heard or not, tracks, the link."""
+        reader = self._reader
+        channel = self._cfg.can.channel
+        if reader is not None and reader.connected:
+            bus = f"CAN {channel} open"
+        else:
+            why = reader.last_error if reader is not None else ""
+            bus = f"CAN {channel} DOWN ({why or 'reopening'})"
+        if not self._last_frame_ns:
+            board = "board not heard yet"
+        elif self._board_lost:
+            board = f"board NOT heard for {(now_ns - self._last_frame_ns) // 1_000_000_000} s"
+        else:
+            board = "board heard"
+            info = self._board_info
+            if info is not None:
+                board += " (protocol {}, firmware {}.{}.{})".format(
+                    info.protocol_version, *info.firmware
+                )
+        link = self._link
+        ap = "autopilot link up" if link is not None and link.alive else "autopilot link down"
+        tracks = len(self._pipeline.tracks(now_ns))
+        head = "running" if self._ready else "not ready"
+        return f"{head}: {bus}, {board}, {tracks} tracks, {ap}"
 
     async def _deadline(self, tasks: list[asyncio.Task[None]]) -> None:
         """After stop, give the tasks ``shutdown_grace_s`` to drain, then cancel them."""
         await self.stop.wait()
-        sd_notify("STOPPING=1", self._notify_socket)
+        # the stop timeout follows shutdown_grace_s, whatever the unit's TimeoutStopSec
+        extend_us = int((self._cfg.daemon.shutdown_grace_s + _STOP_MARGIN_S) * 1e6)
+        sd_notify(
+            f"STOPPING=1\nSTATUS=stopping: {self.exit_reason}\nEXTEND_TIMEOUT_USEC={extend_us}",
+            self._notify_socket,
+        )
         pending = [t for t in tasks if not t.done()]
         if not pending:
             return
@@ -423,7 +553,6 @@ class Daemon:
 
     async def _stats_loop(self) -> None:
         interval = self._cfg.daemon.stats_interval_s
-        watchdog = self._cfg.daemon.watchdog and bool(self._notify_socket)
         next_log_ns = 0
         self._process.cpu_percent(None)
         while not self.stop.is_set():
@@ -435,8 +564,8 @@ class Daemon:
             self._check_faults(stats, now_ns)
             if self._recorder is not None:
                 self._recorder.record_diagnostics(stats, now_ns)
-            if watchdog:
-                sd_notify("WATCHDOG=1", self._notify_socket)
+            if self._ready:
+                self._set_status(self._status_line(now_ns))
             if now_ns >= next_log_ns:
                 next_log_ns = now_ns + 10_000_000_000
                 _logger.info(

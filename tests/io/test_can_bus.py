@@ -391,3 +391,37 @@ async def test_the_loop_is_woken_only_when_the_consumer_waits() -> None:
             assert wakes[0] == woken + 1
     finally:
         tx.shutdown()
+
+
+async def test_wait_open_returns_only_once_the_bus_is_open_and_says_why_not() -> None:
+    cfg = _cfg()
+    attempts = [0]
+
+    def factory(c: CanConfig) -> can.BusABC:
+        attempts[0] += 1
+        if attempts[0] < 4:
+            raise SourceError("CAN socketcan channel 'can0': cannot open the bus: No such device")
+        return open_bus(c)
+
+    async with CanReader(cfg, bus_factory=factory) as reader:
+        assert "No such device" in reader.last_error  # not open yet, and why
+        await asyncio.wait_for(reader.wait_open(), 5.0)
+        assert reader.connected
+        assert reader.last_error == ""
+        assert attempts[0] == 4
+        await reader.wait_open()  # at once while open
+
+
+async def test_wait_open_says_a_lost_bus_and_raises_once_closed() -> None:
+    cfg = _cfg(reopen_backoff_s=5.0, reopen_backoff_max_s=5.0)
+    lost = ScriptedBus([], error=can.CanOperationError("adapter unplugged"))
+    reader = CanReader(cfg, bus_factory=lambda _c: lost)
+    await reader.start()
+    await wait_until(lambda: not reader.connected)
+    assert "adapter unplugged" in reader.last_error
+    waiter = asyncio.create_task(reader.wait_open())
+    await asyncio.sleep(0.02)
+    assert not waiter.done()
+    await reader.aclose()
+    with pytest.raises(SourceError, match="closed"):
+        await waiter

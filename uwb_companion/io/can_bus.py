@@ -668,7 +668,8 @@ class CanReader:
     - Bus lost (``recv`` raises: adapter unplugged, pty closed, interface down) or bus not
       openable: logged, counted (``bus_lost``, ``open_failures``), and reopened with exponential
       backoff from ``reopen_backoff_s`` to ``reopen_backoff_max_s``; :attr:`connected` says
-      where it stands. The consumer keeps awaiting.
+      where it stands, :attr:`last_error` why the bus is not open, and :meth:`wait_open`
+      returns once it is (the daemon reports READY only then). The consumer keeps awaiting.
     - A crash of the thread itself (a bug) reaches the consumer: :meth:`get_batch` raises
       ``SourceError`` from it. :meth:`get_batch` also raises ``SourceError`` once closed.
     - :meth:`aclose` never blocks the loop (the join runs in a worker thread).
@@ -695,6 +696,8 @@ class CanReader:
         self._lock = threading.Lock()
         self._wake_pending = False
         self._event: asyncio.Event | None = None
+        self._opened: asyncio.Event | None = None
+        self._last_error = ""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._bus: can.BusABC | None = None
@@ -728,12 +731,15 @@ class CanReader:
         if self._loop is None:
             self._loop = asyncio.get_running_loop()
         self._event = asyncio.Event()
+        self._opened = asyncio.Event()
         try:
             self._bus = await asyncio.to_thread(self._factory, self._cfg)
             self._connected = True
+            self._opened.set()
             _logger.info("CAN bus open: %s %s", self._cfg.interface, self._cfg.channel)
         except SourceError as exc:
             self._c["open_failures"] += 1
+            self._last_error = str(exc)
             _logger.warning("%s; retrying with backoff", exc)
         self._thread = threading.Thread(target=self._run, name="can-reader", daemon=True)
         self._thread.start()
@@ -753,6 +759,8 @@ class CanReader:
             _safe_shutdown(self._bus)
         if self._event is not None:
             self._event.set()
+        if self._opened is not None:
+            self._opened.set()
 
     # ------------------------------------------------------------------------- consumer side
 
@@ -760,6 +768,31 @@ class CanReader:
     def connected(self) -> bool:
         """The bus is open and reading."""
         return self._connected
+
+    @property
+    def last_error(self) -> str:
+        """Why the bus is not open (the last open failure or loss); "" while it is open."""
+        return "" if self._connected else self._last_error
+
+    async def wait_open(self) -> None:
+        """Return once the bus is open (at once if it is).
+
+        Raises ``SourceError`` when the reader is closed, or from a crash of its thread.
+        """
+        opened = self._opened
+        if opened is None:
+            raise SourceError("CanReader.wait_open() before start()")
+        while True:
+            if self._failure is not None:
+                raise SourceError(f"CAN reader failed: {self._failure!r}") from self._failure
+            if self._closed:
+                raise SourceError("CAN reader closed")
+            if self._connected:
+                return
+            # the thread sets the event through the loop after it sets _connected: clearing
+            # here, before awaiting, cannot lose that wake-up
+            opened.clear()
+            await opened.wait()
 
     def counters(self) -> dict[str, int]:
         """A copy of the counters (:data:`READER_COUNTER_NAMES`), plus ``queued``: the frames
@@ -821,6 +854,20 @@ class CanReader:
         if self._event is not None:
             self._event.set()
 
+    def _wake_opened(self) -> None:
+        if self._opened is not None:
+            self._opened.set()
+
+    def _announce_open(self) -> None:
+        """Thread side: the bus is open; wake :meth:`wait_open`."""
+        self._connected = True
+        self._last_error = ""
+        if self._loop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._wake_opened)
+            except RuntimeError:  # loop closed: nobody is listening any more
+                self._stop.set()
+
     def _deliver(self, batch: list[RawCanFrame]) -> None:
         schedule = False
         with self._lock:
@@ -872,6 +919,7 @@ class CanReader:
             if self._loop is not None:
                 with contextlib.suppress(RuntimeError):
                     self._loop.call_soon_threadsafe(self._wake)
+                    self._loop.call_soon_threadsafe(self._wake_opened)
         finally:
             self._connected = False
             if self._bus is not None:
@@ -893,12 +941,13 @@ class CanReader:
                     bus = self._factory(cfg)
                 except SourceError as exc:
                     self._count("open_failures")
+                    self._last_error = str(exc)
                     log = _logger.warning if attempts in (1, 10) else _logger.debug
                     log("%s (attempt %d); retrying in %.2f s", exc, attempts, backoff)
                     backoff = min(backoff * 2, cfg.reopen_backoff_max_s)
                     continue
                 self._bus = bus
-                self._connected = True
+                self._announce_open()
                 self._count("reopens")
                 _logger.info(
                     "CAN bus reopened: %s %s (after %d attempts)",
@@ -914,6 +963,7 @@ class CanReader:
                 lost = self._read_generic(bus, batch_max)
             if lost is not None:
                 self._connected = False
+                self._last_error = f"bus lost: {lost}"
                 self._count("bus_lost")
                 _logger.warning(
                     "CAN bus lost (%s %s): %s; reopening with backoff from %.2f s",
