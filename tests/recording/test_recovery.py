@@ -12,7 +12,6 @@ from mcap.reader import make_reader
 from tests.recording import fakes
 from uwb_companion.config import RecordingConfig
 from uwb_companion.errors import SourceError
-from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_can_frames, recover_part, recover_parts
 from uwb_companion.io.recorder import Recorder
 
@@ -75,9 +74,9 @@ def test_corrupt_chunk_is_skipped_and_later_chunks_kept(multi_chunk: Path, tmp_p
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     mf = McapFile(bad)
-    n = sum(1 for m in mf.messages() if m.topic == sc.TOPIC_CAN)
+    n = sum(1 for _ in mf.messages())  # any topic: which ones a chunk holds is the writer's
     assert mf.bad_chunks == 1
-    assert 0 < n < _count_can(multi_chunk)
+    assert 0 < n < McapFile(multi_chunk).scan()
     assert mf.complete
 
 

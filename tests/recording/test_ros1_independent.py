@@ -25,7 +25,9 @@ def _same(ours: Any, theirs: Any) -> bool:
         return len(flat) == len(theirs) and all(
             _same(a, b) for a, b in zip(flat, theirs, strict=True)
         )
-    if ours is None:  # our decoder gives non-finite floats as None
+    if ours is None:  # our decoder gives non-finite floats, and an absent payload, as None
+        if isinstance(theirs, bytes | list):
+            return len(theirs) == 0
         return isinstance(theirs, float) and not math.isfinite(theirs)
     if isinstance(ours, str) and not isinstance(theirs, str):  # payloads: ours in hex
         return bytes(theirs) == bytes.fromhex(ours)
@@ -39,7 +41,9 @@ def test_ros1_records_decode_with_mcap_ros1_support(tmp_path: Path) -> None:
     theirs: dict[str, list[Any]] = {t: [] for t in _TOPICS}
     with path.open("rb") as fh:
         reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
-        for _schema, channel, _message, decoded in reader.iter_decoded_messages(topics=_TOPICS):
+        for _schema, channel, _message, decoded in reader.iter_decoded_messages(
+            topics=_TOPICS, log_time_order=False
+        ):
             theirs[channel.topic].append(decoded)
     for topic in _TOPICS:
         ours = [m for _t, m in read_topic(path, topic)]
@@ -49,3 +53,12 @@ def test_ros1_records_decode_with_mcap_ros1_support(tmp_path: Path) -> None:
         assert len(shared) >= 2, (topic, shared)  # the fields compared below
         for a, b in zip(ours, theirs[topic], strict=True):
             assert _same(a, b), (topic, a, b)
+    # protocol 2: the simulated board sends the neighbours' payloads; "no payload" is the
+    # present bit, not an empty field
+    arrivals = list(
+        zip(
+            [m for _t, m in read_topic(path, "/uwb/arrivals")], theirs["/uwb/arrivals"], strict=True
+        )
+    )
+    assert any(a["payload"] for a, _b in arrivals)
+    assert all((a["payload"] is not None) == bool(b.present & 8) for a, b in arrivals)

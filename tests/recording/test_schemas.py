@@ -90,6 +90,31 @@ def test_binary_records_decode_to_the_dicts_of_the_json_format() -> None:
     arrival = sc.decode_arrival(cases[0][1])
     assert arrival["rx_power_dbm"][2] is None  # NaN -> None
     assert arrival["fp_power_dbm"] is None  # not carried
+    assert arrival["payload"] is None
+
+
+def test_arrival_payload_round_trips_and_old_records_read() -> None:
+    """The payload (protocol 2) is part of /uwb/arrivals, in hex; an empty payload is not "no
+    payload"; records written before protocol 2 (no payload field) read with payload None."""
+    rng = np.random.default_rng(1)
+    a = fakes.step(0, 10, rng).arrival_sets[0]
+    for pay in (None, b"", bytes.fromhex("0107a599010000f0ff05000600870505")):
+        data = sc.encode_arrival(dataclasses.replace(a, payload=pay))
+        got = sc.decode_arrival(data)
+        assert got["payload"] == (None if pay is None else pay.hex())
+        assert {k: v for k, v in got.items() if k != "payload"} == {
+            k: v for k, v in sc.decode_arrival(sc.encode_arrival(a)).items() if k != "payload"
+        }
+    old = sc.encode_arrival(a)[:-4]  # format 2: the record ended after fp_power_dbm
+    assert sc.decode_arrival(old) == sc.decode_arrival(sc.encode_arrival(a))
+    with pytest.raises(DecodeError, match="expected"):
+        sc.decode_arrival(sc.encode_arrival(dataclasses.replace(a, payload=b"abc"))[:-1])
+
+
+@given(st.binary(max_size=300))
+def test_arrival_decoder_raises_only_decode_error(data: bytes) -> None:
+    with contextlib.suppress(DecodeError):
+        sc.decode_arrival(data)
 
 
 def test_every_topic_has_a_channel_spec() -> None:
@@ -239,14 +264,16 @@ def test_batched_record_encoders_match_the_row_encoders(
         legacy_t = json.loads(sc.encode_json(sc.track_to_dict(t)))
         assert sc.decode_track(sc.encode_tracks([t])[0][1]) == legacy_t
     powers = None if n_power is None else tuple(vals[:n_power])
+    payloads = (None, b"", bytes(range(16)), bytes(range(1, 19)))  # protocol 2's payload
     arrivals = [
         dataclasses.replace(
             a,
             rx_power_dbm=powers,
             fp_power_dbm=a.rx_power_dbm,
             board_seq=a.board_seq if board_seq else None,
+            payload=payloads[i % 4],
         )
-        for a in s.arrival_sets
+        for i, a in enumerate(s.arrival_sets)
     ]
     recs = sc.arrival_records(arrivals, 6, 2, [3 + i for i in range(len(arrivals))])
     assert recs == [

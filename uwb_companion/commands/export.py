@@ -5,7 +5,10 @@ exported message), then the message's fields flattened: nested objects join name
 arrays get ``_0``, ``_1``, ... (``position_m_0``; ``covariance_m2_1_2`` is row 1, column 2).
 Missing values and JSON ``null`` are empty cells. Binary topics are decoded (``/uwb/can``: id,
 flags, DLC, data as hex; ``/mavlink/*``: name, length, bytes as hex, and with
-``--mavlink-fields`` the decoded message fields). ``--csv -`` writes to stdout. Works on
+``--mavlink-fields`` the decoded message fields; ``/uwb/arrivals``: the packet's payload as hex,
+its format byte ``payload_format``, and for a neighbour state (format 1) its fields as
+``payload_state.altitude_m``, ``payload_state.velocity_ned_m_s_0`` ...). ``--csv -`` writes
+to stdout. Works on
 ``.part`` and truncated files. Read with ``pandas.read_csv(OUT)``.
 """
 
@@ -19,11 +22,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
+from uwb_companion.board.payload import decode_neighbour_state
 from uwb_companion.errors import DecodeError, SourceError
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile
 
-__all__ = ["add_arguments", "export_csv", "flatten", "run"]
+__all__ = ["add_arguments", "arrival_payload_fields", "export_csv", "flatten", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +57,32 @@ def flatten(value: Any, prefix: str = "", out: dict[str, Any] | None = None) -> 
             flatten(v, f"{prefix}_{i}" if prefix else str(i), out)
     else:
         out[prefix or "value"] = value
+    return out
+
+
+def arrival_payload_fields(payload_hex: str | None) -> dict[str, Any]:
+    """The columns a ``/uwb/arrivals`` payload adds: ``payload_format`` (byte 0) and, when it
+    decodes as a neighbour state (format 1), ``payload_state`` (its fields, SI units)."""
+    if payload_hex is None:
+        return {"payload_format": None, "payload_state": None}
+    raw = bytes.fromhex(payload_hex)
+    out: dict[str, Any] = {"payload_format": raw[0] if raw else None, "payload_state": None}
+    try:
+        st = decode_neighbour_state(raw)
+    except DecodeError:
+        return out
+    out["payload_state"] = {
+        "format": 1,
+        "flags": st.flags,
+        "altitude_valid": st.altitude_valid,
+        "velocity_valid": st.velocity_valid,
+        "heading_valid": st.heading_valid,
+        "landed": st.landed,
+        "altitude_m": st.altitude_m,
+        "velocity_ned_m_s": list(st.velocity_ned_m_s),
+        "heading_rad": st.heading_rad,
+        "age_ms": st.age_ms,
+    }
     return out
 
 
@@ -100,6 +130,8 @@ def _rows(path: Path, topic: str, mavlink_fields: bool) -> Iterator[dict[str, An
             "publish_time_ns": m.publish_time_ns,
             "log_time_s": (m.log_time_ns - t0) / 1e9,
         }
+        if topic == sc.TOPIC_ARRIVALS and isinstance(d, dict):
+            d.update(arrival_payload_fields(d.get("payload")))
         flatten(d, "", row)
         if mav is not None:
             row.update({f"field.{k}": v for k, v in mav.fields(bytes.fromhex(d["data"])).items()})

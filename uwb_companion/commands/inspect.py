@@ -2,9 +2,11 @@
 
 Channels (topic, schema, count, first/last time, rate, bytes), duration, metadata (software and
 dialect versions, config source, recovery notes), file health (complete, truncated, damaged
-chunks) and faults: nonzero fault counters of the last ``/diagnostics``, board status problems
-seen on ``/uwb/board`` and solver failures on ``/uwb/solutions``. Reads in file order, so
-``.part`` and truncated files work.
+chunks) and faults: nonzero fault counters of the last ``/diagnostics`` (the assembler's payload
+faults among them: ``board.payload_*``), board status problems seen on ``/uwb/board`` and solver
+failures on ``/uwb/solutions``; and, when the board carried payloads (protocol 2), how many
+arrival sets had one, by format, and how many format-1 payloads did not decode. Reads in file
+order, so ``.part`` and truncated files work.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
 from uwb_companion.commands.replay import is_fault_counter
 from uwb_companion.errors import DecodeError, SourceError
 from uwb_companion.io import schemas as sc
@@ -78,6 +81,11 @@ class RecordingReport:
     channels: dict[str, ChannelStats] = field(default_factory=dict)
     faults: dict[str, int] = field(default_factory=dict)
     last_diagnostics: dict[str, Any] | None = None
+    arrivals: int = 0
+    with_payload: int = 0
+    payload_formats: dict[int, int] = field(default_factory=dict)
+    payload_undecodable: int = 0
+    """Format-1 payloads that do not decode as a neighbour state."""
 
     @property
     def messages(self) -> int:
@@ -134,7 +142,18 @@ class RecordingReport:
                 for t, c in self.channels.items()
             },
             "faults": self.faults,
-        }
+        } | (
+            {
+                "payloads": {
+                    "arrivals": self.arrivals,
+                    "with_payload": self.with_payload,
+                    "formats": {str(k): v for k, v in sorted(self.payload_formats.items())},
+                    "format1_undecodable": self.payload_undecodable,
+                }
+            }
+            if self.with_payload
+            else {}
+        )
 
     def text(self) -> str:
         """Human report."""
@@ -166,6 +185,13 @@ class RecordingReport:
                 lines.append(
                     f"  {t:<{width}}  {c.count:>9}  {c.rate_hz:>9.1f}  {c.bytes:>11}  {c.schema}"
                 )
+        if self.with_payload:
+            share = self.with_payload / self.arrivals if self.arrivals else 0.0
+            formats = ", ".join(f"format {k}: {v}" for k, v in sorted(self.payload_formats.items()))
+            lines.append(
+                f"  payloads: {self.with_payload} of {self.arrivals} arrival sets "
+                f"({share:.1%}); {formats}; format 1 not decodable: {self.payload_undecodable}"
+            )
         if self.faults:
             lines.append("  faults:")
             lines.extend(f"    {k}: {v}" for k, v in sorted(self.faults.items()))
@@ -190,6 +216,7 @@ def inspect_file(path: Path) -> RecordingReport:
     rep = RecordingReport(path=str(path), size_bytes=path.stat().st_size)
     board: Counter[str] = Counter()
     solutions: Counter[str] = Counter()
+    formats: Counter[int] = Counter()
     last_healthy: int | None = None
     for m in mf.messages():
         c = rep.channels.get(m.topic)
@@ -200,6 +227,24 @@ def inspect_file(path: Path) -> RecordingReport:
         t = m.log_time_ns
         c.first_ns = t if c.first_ns is None else min(c.first_ns, t)
         c.last_ns = t if c.last_ns is None else max(c.last_ns, t)
+        if m.topic == sc.TOPIC_ARRIVALS:
+            try:
+                d = m.decode()
+            except DecodeError:
+                continue
+            rep.arrivals += 1
+            hexed = d.get("payload")
+            if hexed is not None:
+                raw = bytes.fromhex(hexed)
+                rep.with_payload += 1
+                fmt = raw[0] if raw else -1
+                formats[fmt] += 1
+                if fmt == NEIGHBOUR_STATE_FORMAT:
+                    try:
+                        decode_neighbour_state(raw)
+                    except DecodeError:
+                        rep.payload_undecodable += 1
+            continue
         if m.topic in (sc.TOPIC_DIAGNOSTICS, sc.TOPIC_BOARD, sc.TOPIC_SOLUTIONS):
             try:
                 d = m.decode()
@@ -221,6 +266,7 @@ def inspect_file(path: Path) -> RecordingReport:
                 last_healthy = healthy
             elif m.topic == sc.TOPIC_SOLUTIONS and not d.get("ok", True):
                 solutions["solutions.not_ok"] += 1
+    rep.payload_formats = dict(formats)
     rep.complete = mf.complete
     rep.truncated = mf.truncated
     rep.chunks = mf.chunks

@@ -48,7 +48,15 @@ from mcap.writer import CompressionType, Writer
 
 from uwb_companion._jit import jit
 from uwb_companion.errors import DecodeError, SourceError
-from uwb_companion.io.schemas import TOPIC_CAN, decode_can, decode_message
+from uwb_companion.io.schemas import (
+    CHANNELS,
+    TOPIC_ARRIVALS,
+    TOPIC_CAN,
+    TOPIC_SOLUTIONS,
+    TOPIC_TRACKS,
+    decode_can,
+    decode_message,
+)
 from uwb_companion.model import RawCanFrame
 
 __all__ = [
@@ -200,6 +208,16 @@ _CHUNK_FIXED: Final = struct.Struct("<QQQII")  # start, end, uncompressed size, 
 _make_tuple = tuple.__new__
 
 
+def _expected_encodings(topic: str) -> frozenset[str]:
+    """The message encodings our decoders take for one of our topics (empty: not ours)."""
+    spec = CHANNELS.get(topic)
+    if spec is None:
+        return frozenset()
+    if topic in (TOPIC_ARRIVALS, TOPIC_SOLUTIONS, TOPIC_TRACKS):
+        return frozenset((spec.message_encoding, "json"))  # format 1 recorded them as JSON
+    return frozenset((spec.message_encoding,))
+
+
 class McapFile:
     """A recording read in file order, tolerant of truncation.
 
@@ -225,6 +243,10 @@ class McapFile:
         self.resyncs = 0
         self.skipped_bytes = 0
         self.repaired_lengths = 0
+        self.wrong_encoding = 0  # messages read whose channel's encoding is not the topic's
+        self.decode_errors: dict[str, int] = {}  # topic -> messages that failed ``decode``
+        self._bad_encoding = np.zeros(0, dtype=np.int64)
+        self._bad_encoding_reported: set[int] = set()
         self.used_chunk_index = False
         self.errors: list[str] = []
         self._wanted: set[str] | None = None
@@ -241,10 +263,42 @@ class McapFile:
         self._mask[:] = False
         self._info.clear()
         wanted = self._wanted
+        bad = []
         for cid, ch in self.channels.items():
             schema = self.schemas.get(ch.schema_id)
             self._info[cid] = (ch.topic, ch.message_encoding, schema.name if schema else "")
             self._mask[cid] = wanted is None or ch.topic in wanted
+            expected = _expected_encodings(ch.topic)
+            if expected and ch.message_encoding not in expected:
+                bad.append(cid)
+                if cid not in self._bad_encoding_reported:
+                    self._bad_encoding_reported.add(cid)
+                    self._error(
+                        f"channel {cid} {ch.topic}: message encoding {ch.message_encoding!r}, "
+                        f"expected {' or '.join(repr(e) for e in sorted(expected))}: its "
+                        "messages cannot be decoded (counted in wrong_encoding)"
+                    )
+        self._bad_encoding = np.array(sorted(bad), dtype=np.int64)
+
+    def decode(self, m: RecordedMessage) -> Any:
+        """``m.decode()``, a failure counted in ``decode_errors`` (per topic) and re-raised."""
+        try:
+            return m.decode()
+        except DecodeError:
+            self.decode_errors[m.topic] = self.decode_errors.get(m.topic, 0) + 1
+            raise
+
+    def faults(self) -> dict[str, int]:
+        """The file's damage and undecodable content as nonzero counters (for reports)."""
+        out = {
+            "file.bad_chunks": self.bad_chunks,
+            "file.resyncs": self.resyncs,
+            "file.skipped_bytes": self.skipped_bytes,
+            "file.repaired_lengths": self.repaired_lengths,
+            "file.wrong_encoding": self.wrong_encoding,
+        }
+        out.update({f"file.decode_errors.{t}": n for t, n in self.decode_errors.items()})
+        return {k: v for k, v in out.items() if v}
 
     def _chunk_records(self, body: bytes, offset: int) -> bytes | None:
         start = 0
@@ -291,6 +345,8 @@ class McapFile:
         if not self._mask[cid]:
             return None
         topic, encoding, schema_name = self._info[cid]
+        if self._bad_encoding.size and cid in self._bad_encoding:
+            self.wrong_encoding += 1
         return RecordedMessage(
             topic, cid, encoding, schema_name, log_t, pub_t, seq, bytes(body[_MSG_HEAD.size :])
         )
@@ -311,6 +367,8 @@ class McapFile:
                     self.schemas[sch.id] = sch
             self._refresh()
             others, msgs, times, complete = _scan_chunk(buf, self._mask)
+        if self._bad_encoding.size and msgs.shape[0]:
+            self.wrong_encoding += int(np.isin(msgs[:, 2], self._bad_encoding).sum())
         info = self._info
         make = _make_tuple
         cls = RecordedMessage
@@ -619,22 +677,35 @@ class McapFile:
 def read_topic(path: str | os.PathLike[str], topic: str) -> Iterator[tuple[int, Any]]:
     """``(log_time_ns, decoded message)`` of one topic, in file order; tolerates truncation.
 
-    Messages that fail to decode are skipped and logged.
+    Messages that fail to decode are skipped, each logged at DEBUG, their count once at the
+    end (WARNING).
     """
-    for m in McapFile(path).messages([topic]):
+    mf = McapFile(path)
+    for m in mf.messages([topic]):
         try:
-            yield m.log_time_ns, m.decode()
+            yield m.log_time_ns, mf.decode(m)
         except DecodeError as exc:
             _logger.debug("%s: %s", path, exc)
+    _warn_undecodable(mf)
+
+
+def _warn_undecodable(mf: McapFile) -> None:
+    if mf.decode_errors:
+        _logger.warning(
+            "%s: messages that failed to decode, skipped: %s", mf.path, mf.decode_errors
+        )
 
 
 def read_can_frames(path: str | os.PathLike[str]) -> Iterator[RawCanFrame]:
     """Every ``/uwb/can`` frame of a recording, in file order (works on ``.part`` files)."""
-    for m in McapFile(path).messages([TOPIC_CAN]):
+    mf = McapFile(path)
+    for m in mf.messages([TOPIC_CAN]):
         try:
             yield decode_can(m.data, m.log_time_ns)
         except DecodeError as exc:
+            mf.decode_errors[m.topic] = mf.decode_errors.get(m.topic, 0) + 1
             _logger.debug("%s: %s", path, exc)
+    _warn_undecodable(mf)
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

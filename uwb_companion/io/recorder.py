@@ -612,6 +612,11 @@ class RecordingFile:
         frames = out.frames
         if frames:
             n = self.write_frames(frames, now_ns)
+        elif out.arrival_sets:
+            # a step that read nothing but released sets (waiting for a payload): replay needs
+            # to know it happened (written at once, in order with /uwb/can and /mavlink)
+            self.add(sc.TOPIC_STEPS, now_ns, sc.encode_step(len(out.arrival_sets)), now_ns)
+            n = 1
         sol = out.solutions
         rows = (
             len(out.board_events)

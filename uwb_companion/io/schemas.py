@@ -67,6 +67,7 @@ __all__ = [
     "TOPIC_MAVLINK_TX",
     "TOPIC_SCENE",
     "TOPIC_SOLUTIONS",
+    "TOPIC_STEPS",
     "TOPIC_TRACKS",
     "TOPIC_TRUTH",
     "ChannelSpec",
@@ -80,6 +81,7 @@ __all__ = [
     "decode_mavlink",
     "decode_message",
     "decode_solution",
+    "decode_step",
     "decode_track",
     "encode_arrival",
     "encode_arrivals",
@@ -89,6 +91,7 @@ __all__ = [
     "encode_mavlink",
     "encode_solution",
     "encode_solutions",
+    "encode_step",
     "encode_track",
     "encode_tracks",
     "mavlink_record",
@@ -111,6 +114,9 @@ TOPIC_MAVLINK_TX: Final = "/mavlink/tx"
 TOPIC_DIAGNOSTICS: Final = "/diagnostics"
 TOPIC_SCENE: Final = "/viz/scene"
 TOPIC_TRUTH: Final = "/sim/truth"
+TOPIC_STEPS: Final = "/uwb/steps"
+"""A pipeline step that consumed no CAN frame but released sets (protocol 2: a set that waited
+for its payload): replay runs an empty step at each (``publish_time``), so it stays exact."""
 
 ALL_TOPICS: Final = (
     TOPIC_CAN,
@@ -123,6 +129,7 @@ ALL_TOPICS: Final = (
     TOPIC_DIAGNOSTICS,
     TOPIC_SCENE,
     TOPIC_TRUTH,
+    TOPIC_STEPS,
 )
 
 # CAN flag bits of the /uwb/can record.
@@ -319,6 +326,7 @@ def arrival_to_dict(a: ArrivalSet) -> dict[str, Any]:
         "rx_power_dbm": a.rx_power_dbm,
         "fp_power_dbm": a.fp_power_dbm,
         "board_seq": a.board_seq,
+        "payload": None if a.payload is None else a.payload.hex(),
     }
 
 
@@ -443,7 +451,8 @@ def mavlink_record(
 _ARRIVAL_MSG: Final = """\
 # uwb_companion/ArrivalSet: the receive timestamps of one UWB packet (log_time = host_time_ns).
 # ticks: raw 40-bit RX timestamps per receiver, 0 = none. Powers in dBm, NaN = unknown.
-# present: bit 0 rx_power_dbm, bit 1 fp_power_dbm, bit 2 board_seq carried (else null).
+# present: bit 0 rx_power_dbm, bit 1 fp_power_dbm, bit 2 board_seq, bit 3 payload carried
+# (else null). payload: the UWB packet's payload (protocol 2's ARRIVAL_PAYLOAD), raw bytes.
 uint16 emitter_id
 uint8 seq
 int64 host_time_ns
@@ -454,21 +463,23 @@ uint32 board_seq
 uint64[8] ticks
 float64[] rx_power_dbm
 float64[] fp_power_dbm
+uint8[] payload
 """
 
 _ARRIVAL_HEAD: Final = struct.Struct("<HBqBBBI8Q")
-_ARRIVAL_STRUCTS: dict[tuple[int, int], tuple[struct.Struct, struct.Struct]] = {}
-# A cache of compiled formats (record, payload) per (len(rx_power_dbm), len(fp_power_dbm));
-# filled once per shape (in practice one: 8 and 8). Not state: the same for every caller.
+_ARRIVAL_STRUCTS: dict[tuple[int, int, int], tuple[struct.Struct, struct.Struct]] = {}
+# A cache of compiled formats (record, message) per (len(rx_power_dbm), len(fp_power_dbm),
+# len(payload)); filled once per shape (in practice a few: 8 and 8 powers or none, no payload or
+# 16 / 18 bytes). Not state: the same for every caller.
 
 
-def _arrival_structs(nrx: int, nfp: int) -> tuple[struct.Struct, struct.Struct]:
-    s = _ARRIVAL_STRUCTS.get((nrx, nfp))
+def _arrival_structs(nrx: int, nfp: int, npay: int = 0) -> tuple[struct.Struct, struct.Struct]:
+    s = _ARRIVAL_STRUCTS.get((nrx, nfp, npay))
     if s is None:
-        body = f"HBqBBBI8QI{nrx}dI{nfp}d"
+        body = f"HBqBBBI8QI{nrx}dI{nfp}dI{npay}s"
         s = (struct.Struct("<BQHIQQ" + body), struct.Struct("<" + body))
         if len(_ARRIVAL_STRUCTS) < _CACHE_LIMIT:
-            _ARRIVAL_STRUCTS[(nrx, nfp)] = s
+            _ARRIVAL_STRUCTS[(nrx, nfp, npay)] = s
     return s
 
 
@@ -478,8 +489,15 @@ def encode_arrival(a: ArrivalSet) -> bytes:
     fp = a.fp_power_dbm
     rx_v = () if rx is None else tuple(float(v) for v in rx)
     fp_v = () if fp is None else tuple(float(v) for v in fp)
-    present = (rx is not None) | (fp is not None) << 1 | (a.board_seq is not None) << 2
-    return _arrival_structs(len(rx_v), len(fp_v))[1].pack(
+    pay = a.payload
+    pay_v = b"" if pay is None else bytes(pay)
+    present = (
+        (rx is not None)
+        | (fp is not None) << 1
+        | (a.board_seq is not None) << 2
+        | (pay is not None) << 3
+    )
+    return _arrival_structs(len(rx_v), len(fp_v), len(pay_v))[1].pack(
         a.emitter_id,
         a.seq,
         a.host_time_ns,
@@ -492,6 +510,8 @@ def encode_arrival(a: ArrivalSet) -> bytes:
         *rx_v,
         len(fp_v),
         *fp_v,
+        len(pay_v),
+        pay_v,
     )
 
 
@@ -526,12 +546,18 @@ def arrival_records(
             fp = ()
         else:
             present |= 2
+        pay = a.payload
+        if pay is None:
+            pay = b""
+        else:
+            present |= 8
         nrx = len(rx)
         nfp = len(fp)
-        if nrx == 8 and nfp == 8:
+        npay = len(pay)
+        if nrx == 8 and nfp == 8 and not npay:
             rec_struct = full
         else:
-            rec_struct = (cache.get((nrx, nfp)) or _arrival_structs(nrx, nfp))[0]
+            rec_struct = (cache.get((nrx, nfp, npay)) or _arrival_structs(nrx, nfp, npay))[0]
         t = a.host_time_ns
         out.append(
             rec_struct.pack(
@@ -553,6 +579,8 @@ def arrival_records(
                 *rx,
                 nfp,
                 *fp,
+                npay,
+                pay,
             )
         )
         sequence += 1
@@ -576,7 +604,9 @@ def _fin(v: float) -> float | None:
 
 def decode_arrival(data: bytes) -> dict[str, Any]:
     """A ``/uwb/arrivals`` payload -> the message as a dict (keys as :func:`arrival_to_dict`,
-    non-finite powers ``None``); raises ``DecodeError`` if malformed."""
+    non-finite powers ``None``, the payload in hex or ``None``); raises ``DecodeError`` if
+    malformed. Records of recordings before protocol 2 end after ``fp_power_dbm`` (no payload
+    field): they decode with ``payload`` ``None``."""
     n = len(data)
     h = _ARRIVAL_HEAD.size
     try:
@@ -586,10 +616,16 @@ def decode_arrival(data: bytes) -> dict[str, Any]:
         o = h + 4 + 8 * nrx
         (nfp,) = _U32.unpack_from(data, o)
         fp = struct.unpack_from(f"<{nfp}d", data, o + 4)
+        o += 4 + 8 * nfp
+        payload: bytes | None = None
+        if o != n:  # the payload field (recordings since protocol 2)
+            (npay,) = _U32.unpack_from(data, o)
+            payload = data[o + 4 : o + 4 + npay]
+            o += 4 + npay
     except struct.error as exc:
         raise DecodeError(f"/uwb/arrivals record of {n} bytes is malformed: {exc}") from exc
-    if o + 4 + 8 * nfp != n:
-        raise DecodeError(f"/uwb/arrivals record of {n} bytes, expected {o + 4 + 8 * nfp}")
+    if o != n:
+        raise DecodeError(f"/uwb/arrivals record of {n} bytes, expected {o}")
     present = head[5]
     return {
         "emitter_id": head[0],
@@ -601,6 +637,7 @@ def decode_arrival(data: bytes) -> dict[str, Any]:
         "rx_power_dbm": _finite(rx) if present & 1 else None,
         "fp_power_dbm": _finite(fp) if present & 2 else None,
         "board_seq": head[6] if present & 4 else None,
+        "payload": bytes(payload).hex() if payload is not None and present & 8 else None,
     }
 
 
@@ -1295,6 +1332,26 @@ def _ros1_channel(topic: str, name: str, msg: str) -> ChannelSpec:
     )
 
 
+_STEP_MSG: Final = """\
+# uwb_companion/Step: a pipeline step that read no CAN frame but released arrival sets (a set
+# that waited for its payload, protocol 2). log_time = publish_time = the step's now_ns.
+uint32 arrival_sets
+"""
+_STEP: Final = struct.Struct("<I")
+
+
+def encode_step(arrival_sets: int) -> bytes:
+    """The ``/uwb/steps`` message of an empty step that released ``arrival_sets`` sets."""
+    return _STEP.pack(arrival_sets)
+
+
+def decode_step(data: bytes) -> dict[str, Any]:
+    """A ``/uwb/steps`` message -> dict; raises ``DecodeError`` if malformed."""
+    if len(data) != _STEP.size:
+        raise DecodeError(f"/uwb/steps record of {len(data)} bytes, expected {_STEP.size}")
+    return {"arrival_sets": _STEP.unpack(data)[0]}
+
+
 CHANNELS: Final[Mapping[str, ChannelSpec]] = {
     TOPIC_CAN: ChannelSpec(
         topic=TOPIC_CAN,
@@ -1324,6 +1381,7 @@ CHANNELS: Final[Mapping[str, ChannelSpec]] = {
     TOPIC_DIAGNOSTICS: _json_channel(TOPIC_DIAGNOSTICS, "uwb_companion.Diagnostics", _DIAG_SCHEMA),
     TOPIC_SCENE: _json_channel(TOPIC_SCENE, "foxglove.SceneUpdate", _SCENE_SCHEMA),
     TOPIC_TRUTH: _json_channel(TOPIC_TRUTH, "uwb_companion.SimTruth", _TRUTH_SCHEMA),
+    TOPIC_STEPS: _ros1_channel(TOPIC_STEPS, "uwb_companion/Step", _STEP_MSG),
 }
 
 
@@ -1331,6 +1389,7 @@ _ROS1_DECODERS: Final[Mapping[str, Callable[[bytes], dict[str, Any]]]] = {
     TOPIC_ARRIVALS: decode_arrival,
     TOPIC_SOLUTIONS: decode_solution,
     TOPIC_TRACKS: decode_track,
+    TOPIC_STEPS: decode_step,
 }
 
 
@@ -1343,9 +1402,12 @@ def decode_message(topic: str, message_encoding: str, data: bytes, log_time_ns: 
     """
     if message_encoding == "json":
         try:
-            return orjson.loads(data)
+            msg = orjson.loads(data)
         except orjson.JSONDecodeError as exc:
             raise DecodeError(f"{topic}: message is not valid JSON: {exc}") from exc
+        if topic == TOPIC_ARRIVALS and isinstance(msg, dict) and "payload" not in msg:
+            msg["payload"] = None  # format 1 predates protocol 2's payloads
+        return msg
     if message_encoding == "ros1" and topic == TOPIC_CAN:
         f = decode_can(data, log_time_ns)
         return {
