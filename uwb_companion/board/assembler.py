@@ -423,11 +423,14 @@ class Assembler:
         if p is not None and t - p.host_time_ns > self.head_timeout_ns:
             c["head_timeout"] += 1
             self._pending = None
-        out: list[BoardEvent] = []
         h = self._held
-        if h is not None and (off in self._releases or t - h.host_time_ns > self.payload_wait_ns):
+        if h is None:
+            out = handler(frame)
+        elif off in self._releases or t - h.host_time_ns > self.payload_wait_ns:
             out = self._release()
-        out += handler(frame)
+            out += handler(frame)
+        else:
+            out = handler(frame)
         self._last_frame_ns = t
         self._alive = True
         return out
@@ -600,7 +603,9 @@ class Assembler:
             emit_time.append(t)
             emit_unhealthy.append(unhealthy)
             emit_payload.append(None)
-            if carrier.get(data[0] | data[1] << 8, unknown) < _MISSES_BEFORE_NO_WAIT:
+            if (unknown < _MISSES_BEFORE_NO_WAIT or carrier) and carrier.get(
+                data[0] | data[1] << 8, unknown
+            ) < _MISSES_BEFORE_NO_WAIT:
                 n_held += 1
                 held = len(emit_pos) - 1
                 held_key = data[:3]
