@@ -34,9 +34,12 @@ unit's ``TimeoutStopSec`` cannot cut the recording's finalisation short.
   pipeline task hands it our state as BEACON_PAYLOAD every ``[beacon].interval_ms``, so every
   beacon we emit carries it (``beacon.*`` counters).
 
-Lifecycle: SIGTERM/SIGINT set ``stop``; sources stop, the tasks drain within
+Lifecycle: SIGTERM/SIGINT/SIGHUP set ``stop``; sources stop, the tasks drain within
 ``[daemon].shutdown_grace_s`` and are then cancelled; the recorder is finished in ``finally``;
-exit 0. A second signal exits at once (code 1). A task that crashes ends the TaskGroup and the
+exit 0. SIGHUP (a closed terminal, or ``systemctl reload`` mapped to it) is the same clean
+stop: the recording is finalised, and systemd's ``Restart=`` starts the service again with the
+config re-read (the log file needs no re-opening: it rotates itself). A second signal exits at
+once (code 1). A task that crashes ends the TaskGroup and the
 process exits 1, so systemd restarts it: no silent half-running state.
 """
 
@@ -79,6 +82,8 @@ from uwb_companion.pipeline import Pipeline, StepOutputs
 __all__ = ["Daemon", "StepObserver", "sd_notify"]
 
 _logger = logging.getLogger(__name__)
+
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)  # all a clean stop
 
 _NOTIFY_PERIOD_MAX_S = 5.0  # notifier period without a watchdog (start-timeout extensions)
 _STOP_MARGIN_S = 5.0  # beyond shutdown_grace_s: finalising the recording, closing the links
@@ -316,7 +321,7 @@ class Daemon:
         if self._install_signals:
             # Nothing is open yet, so a signal while the kernels compile (the first start after
             # an install: tens of seconds) is a clean stop at once.
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in _STOP_SIGNALS:
                 loop.add_signal_handler(sig, self._exit_during_start, sig)
         self._set_status("loading the compiled kernels (compiling them after an install)")
         # every kernel a packet meets, the recorder's too, so none waits on the compiler
@@ -326,7 +331,7 @@ class Daemon:
         cfg = self._cfg
         self._link = link
         if self._install_signals:
-            for sig in (signal.SIGTERM, signal.SIGINT):
+            for sig in _STOP_SIGNALS:
                 loop.add_signal_handler(sig, self._on_signal, sig)
         if cfg.recording.enabled:
             self._recorder = Recorder(cfg.recording, self._metadata())
@@ -344,7 +349,7 @@ class Daemon:
             code = 1
         finally:
             if self._install_signals:
-                for sig in (signal.SIGTERM, signal.SIGINT):
+                for sig in _STOP_SIGNALS:
                     loop.remove_signal_handler(sig)
             if self._recorder is not None:
                 await asyncio.to_thread(self._recorder.close)
