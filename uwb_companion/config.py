@@ -208,6 +208,7 @@ class TrackerConfig:
     payload_velocity_noise_m_s: float = _f(0.15, gt=0)
     payload_heading_misalignment_deg: float = _f(5.0, ge=0, le=90)
     own_position_jump_m: float = _f(1.0, gt=0)
+    range_rate_std_m_s: float = _f(1.0, gt=0)
 
     def __post_init__(self) -> None:
         if self.range_prior_max_m <= self.range_prior_min_m:
