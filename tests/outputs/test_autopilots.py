@@ -231,3 +231,18 @@ def test_px4_forgets_bins_after_half_a_second() -> None:
     assert px4.update_obstacle_data(1_400_000)
     assert not px4.update_obstacle_data(1_600_000)
     assert px4.distances_cm == [UINT16_MAX] * 72
+
+
+def test_ardupilot_keeps_the_last_run_of_bins_in_sector_0() -> None:
+    # Sector 0 spans bins 68-71 and 0-4; handle_obstacle_distance_msg stores a face at each
+    # change of face among the valid bins, so the 68-71 run overwrites the 0-4 one when a
+    # valid bin of another sector lies between them.
+    near = make_track(1, (2.0, 0.2, 0.0), range_lower_m=2.0, angle_std_rad=0.0)  # ~6 deg
+    far = make_track(2, (6.0, -1.0, 0.0), range_lower_m=6.0, angle_std_rad=0.0)  # ~351 deg
+    side = make_track(3, (0.0, 4.0, 0.0), range_lower_m=4.0, angle_std_rad=0.0)  # 90 deg
+    narrow = dataclasses.replace(CFG2, safety_radius_m=0.0)  # one bin each
+    for tracks, expected in (([near, far], 2.0), ([near, far, side], 6.0)):
+        ap = ProximityMav()
+        ap.handle_obstacle_distance(wire(m.obstacle_distance(tracks, time_usec=0, cfg=narrow)), 100)
+        (face,) = [f for f in ap.obstacles(100) if f.sector == 0]
+        assert face.distance_m == expected
