@@ -207,7 +207,8 @@ def slcan(total_mib: int = 200) -> None:
     hwm1 = rss_mb("VmHWM")
     print(
         f"slcan: {total_mib} MiB without \\r: RSS {rss0:.1f} -> {rss1:.1f} MB "
-        f"({rss1 - rss0:+.1f}), peak RSS {hwm0:.1f} -> {hwm1:.1f} MB, buffer peak {peak} B, bad_lines {bus.bad_lines}, "
+        f"({rss1 - rss0:+.1f}), peak RSS {hwm0:.1f} -> {hwm1:.1f} MB, buffer peak {peak} B, "
+        f"bad_lines {bus.bad_lines}, "
         f"long_lines {getattr(bus, 'long_lines', None)}, frames after it {got}"
     )
 
