@@ -13,19 +13,26 @@ Run: ``.venv/bin/python benchmarks/bench_payload.py`` (``--quick`` for a short r
    5 ms when nothing arrives (the daemon's ``flush_period_s``). The figure is, per set, the step
    time it came out minus its read time: 0 for protocol 1 (a set comes out in the step that
    reads its last frame), the extra latency for protocol 2.
+3. Assembler CPU with payloads: ``push`` and ``push_many`` (20 / 200 / 2,000 frames per call)
+   on FD and classic frames, every packet with a 16-byte payload, against the same packets
+   without (CPU µs per packet, medians).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import statistics
+import time
 from dataclasses import replace
 
 import numpy as np
 
-from uwb_companion.board import Assembler, bustime
+from uwb_companion.board import Assembler, bustime, codec
+from uwb_companion.board.payload import encode_neighbour_state
 from uwb_companion.config import SimConfig
 from uwb_companion.geometry import thomson_layout_m
-from uwb_companion.model import ArrivalSet, RawCanFrame
+from uwb_companion.model import ArrivalSet, BoardInfo, NeighbourState, RawCanFrame
 from uwb_companion.sim.board import SimBoard
 from uwb_companion.sim.swarm import Swarm
 
@@ -124,12 +131,84 @@ def latency(neighbours: int, rate_hz: float, fd: bool, seconds: float, read_ns: 
         )
 
 
+def _frame(off: int, data: bytes, t: int, fd: bool) -> RawCanFrame:
+    return RawCanFrame(
+        arbitration_id=BASE + off, data=data, host_time_ns=t, is_fd=fd, bitrate_switch=fd
+    )
+
+
+def _packets(n: int, fd: bool, payload: bytes | None) -> list[RawCanFrame]:
+    rng = np.random.default_rng(1)
+    info = BoardInfo(
+        host_time_ns=0, protocol_version=2, receiver_count=8, firmware=(1, 0, 0), own_id=0
+    )
+    out = [_frame(codec.BOARD_INFO_OFFSET, codec.encode_board_info(info), 0, False)]
+    for i in range(n):
+        mask = 0b11111 if i % 4 else 0xFF
+        ref = int(rng.integers(0, 1 << 40))
+        ticks = tuple(
+            (ref + int(rng.integers(0, 3000))) % (1 << 40) if mask >> k & 1 else 0 for k in range(8)
+        )
+        s = ArrivalSet(
+            emitter_id=1 + i % 20,
+            seq=i & 0xFF,
+            host_time_ns=i * 100_000,
+            rx_mask=mask,
+            ticks=ticks,
+            rx_power_dbm=(-80.0,) * 8,
+            fp_power_dbm=(-85.0,) * 8,
+            board_seq=i & 0xFF,
+        )
+        t = s.host_time_ns
+        if fd:
+            out.append(_frame(0, codec.encode_arrival_fd(s), t, True))
+        else:
+            out += [_frame(o, d, t, False) for o, d in codec.encode_arrival_classic(s)]
+        if payload is not None:
+            frames = codec.encode_arrival_payload(s.emitter_id, s.seq, payload, fd=fd)
+            out += [_frame(o, d, t, fd) for o, d in frames]
+    return out
+
+
+def assembler_cpu(n: int, repeats: int) -> None:
+    state = NeighbourState(
+        flags=7, altitude_m=10.0, velocity_ned_m_s=(1.0, 2.0, 0.0), heading_rad=1.0, age_ms=5
+    )
+    pay = encode_neighbour_state(state)
+    for fd in (True, False):
+        for payload in (None, pay):
+            frames = _packets(n, fd, payload)
+            for batch in (1, 20, 200, 2000) if fd else (1,):
+                cpu: list[float] = []
+                for _ in range(repeats):
+                    asm = Assembler(base_id=BASE)
+                    gc.collect()
+                    c0 = time.thread_time()
+                    if batch == 1:
+                        for f in frames:
+                            asm.push(f)
+                    else:
+                        for k in range(0, len(frames), batch):
+                            asm.push_many(frames[k : k + batch])
+                    asm.flush(1 << 60)
+                    cpu.append((time.thread_time() - c0) / n * 1e6)
+                    assert asm.counters()["sets"] == n
+                    assert asm.counters()["sets_with_payload"] == (n if payload else 0)
+                how = "push" if batch == 1 else f"push_many {batch:5,d} frames/call"
+                what = "16-byte payload" if payload else "no payload     "
+                print(
+                    f"assembler {'FD' if fd else 'classic':7s} {how:29s} {what}: "
+                    f"{statistics.median(cpu):5.2f} CPU µs/packet"
+                )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
     p.add_argument("--read-ms", type=float, default=1.0, help="host read interval (1 ms)")
     args = p.parse_args()
     bus_loads()
+    assembler_cpu(20_000 if args.quick else 50_000, 3 if args.quick else 5)
     seconds = 3.0 if args.quick else 10.0
     read_ns = round(args.read_ms * 1e6)
     for neighbours, rate, fd in ((5, 10.0, True), (5, 10.0, False), (60, 20.0, True),
