@@ -17,6 +17,10 @@ link's latency (a few ms on a 921,600-baud serial port) is not included.
 2. Leaving: a neighbour in view until ``t_leave``, then only keepalives; the time from the last
    cycle that carried it to its face's invalidation, over 150 departure times spread over the
    750 ms check cadence (min, median, max).
+3. PX4 for comparison (``tests/px4_collision.py``, OBSTACLE_DISTANCE at its default 10 Hz): the
+   bin's distance when the truth is 2 m, and the same less the data's age times the speed
+   (what ``_getVelocityCompensationAcceleration`` brakes for), over 25 phases (0-96 ms) of the
+   10 Hz cycle.
 """
 
 from __future__ import annotations
@@ -33,7 +37,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tests.ardupilot_proximity import ProximityMav, ProximityParams
 from tests.outputs.helpers import make_track
-from uwb_companion.config import MavlinkConfig, UwbNeighbourConfig
+from tests.px4_collision import CollisionPrevention
+from uwb_companion.config import MavlinkConfig, ObstacleDistanceConfig, UwbNeighbourConfig
 from uwb_companion.model import Track
 from uwb_companion.outputs import OutputKind, OutputScheduler
 
@@ -118,6 +123,34 @@ def leaving(leave_ms: int) -> float:
     return (gone[0] - last_sent[0]) * 1e-3
 
 
+def px4_closing(speed_m_s: float, phase_ms: int) -> tuple[float, float]:
+    """PX4: (bin distance when the truth is 2 m, the same less data age x speed)."""
+    cfg = dataclasses.replace(
+        _config(),
+        obstacle_distance_3d=dataclasses.replace(
+            MavlinkConfig().obstacle_distance_3d, enabled=False
+        ),
+        obstacle_distance=ObstacleDistanceConfig(enabled=True),
+    )
+    t0 = 1000
+    start_m = START_M + speed_m_s * phase_ms * 1e-3
+    t_truth_ms = t0 + round((start_m - THRESHOLD_M) / speed_m_s * 1000.0)
+    sched = OutputScheduler(cfg, start_ns=t0 * MS)
+    px4 = CollisionPrevention()
+    for t_ms in range(t0, t_truth_ms + 1):
+        t = t_ms * MS
+        if t < sched.next_due_ns():
+            continue
+        d = start_m - speed_m_s * (t_ms - t0) * 1e-3
+        live = [make_track(7, (d, 0.0, 0.0), range_lower_m=d, host_time_ns=t)]
+        for item in sched.poll(t, live, time_boot_ms=t_ms, time_usec=0, autopilot_time=True):
+            px4.handle_obstacle_distance(item.message.to_dict(), now_us=t_ms * 1000)
+    now_us = t_truth_ms * 1000
+    seen = px4.distances_cm[0] * 0.01
+    age_s = (now_us - px4.data_timestamps_us[0]) * 1e-6
+    return seen, seen - speed_m_s * age_s
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer phases and departures")
@@ -144,6 +177,18 @@ def main() -> None:
                 }
             )
     results["closing"] = rows
+    px4_rows = []
+    for speed in (1.0, 2.0, 3.0):
+        runs = [px4_closing(speed, p) for p in range(0, 100, 20 if args.quick else 4)]
+        px4_rows.append(
+            {
+                "speed_m_s": speed,
+                "seen_at_2m_median_m": round(statistics.median(r[0] for r in runs), 3),
+                "seen_at_2m_max_m": round(max(r[0] for r in runs), 3),
+                "braked_for_median_m": round(statistics.median(r[1] for r in runs), 3),
+            }
+        )
+    results["px4_closing"] = px4_rows
     linger = [leaving(t) for t in departures]
     results["linger_s"] = {
         "min": round(min(linger), 3),
@@ -161,6 +206,12 @@ def main() -> None:
             f"{r['speed_m_s']:4.1f}   {r['prx_filt_hz']:5.2f} Hz  {r['seen_at_2m_median_m']:6.2f} m"
             f"          {r['excess_median_m']:5.2f} m ({r['excess_max_m']:4.2f})"
             f"   {r['late_median_s']:5.3f} s ({r['late_max_s']:5.3f})"
+        )
+    print("PX4, OBSTACLE_DISTANCE 10 Hz: bin when true=2 m (max), less data age x speed")
+    for r in px4_rows:
+        print(
+            f"{r['speed_m_s']:4.1f}   {r['seen_at_2m_median_m']:6.2f} m"
+            f" ({r['seen_at_2m_max_m']:4.2f})   {r['braked_for_median_m']:6.2f} m"
         )
     li = results["linger_s"]
     assert isinstance(li, dict)
