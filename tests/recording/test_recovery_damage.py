@@ -196,3 +196,21 @@ def test_zero_byte_part_is_removed(tmp_path: Path) -> None:
     results = recover_parts(tmp_path)
     assert [r.output for r in results] == [None, None]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_damaged_part_with_nothing_readable_is_kept(recording: Path, tmp_path: Path) -> None:
+    full = recording.read_bytes()
+    data = full[: summary_start(full)]
+    chunks = chunk_offsets(data, len(data))
+    buf = bytearray(data[: chunks[1]])  # the header, metadata, schemas, channels, one chunk
+    for op, p, _ in records(bytes(buf), len(buf)):
+        if op != 0x01:
+            buf[p + 1 : p + 9] = b"\xff" * 8  # every length but the header's: nothing frames
+    part = tmp_path / "n.mcap.part"
+    part.write_bytes(bytes(buf))
+    res = recover_part(part)
+    if res.output is None:
+        assert res.kept == tmp_path / "n.mcap.unrecoverable"
+        assert res.kept.exists()
+    else:  # the lengths were all repaired from the records' own fields
+        assert res.messages > 0

@@ -243,6 +243,7 @@ class McapFile:
         self.resyncs = 0
         self.skipped_bytes = 0
         self.repaired_lengths = 0
+        self.damaged_tail_bytes = 0  # an unreadable end that is not a crash's cut record
         self.wrong_encoding = 0  # messages read whose channel's encoding is not the topic's
         self.decode_errors: dict[str, int] = {}  # topic -> messages that failed ``decode``
         self._bad_encoding = np.zeros(0, dtype=np.int64)
@@ -295,6 +296,7 @@ class McapFile:
             "file.resyncs": self.resyncs,
             "file.skipped_bytes": self.skipped_bytes,
             "file.repaired_lengths": self.repaired_lengths,
+            "file.damaged_tail_bytes": self.damaged_tail_bytes,
             "file.wrong_encoding": self.wrong_encoding,
         }
         out.update({f"file.decode_errors.{t}": n for t, n in self.decode_errors.items()})
@@ -434,10 +436,12 @@ class McapFile:
                     nxt = self._resync(f, pos, size, index)
                     if nxt is None:
                         self.truncated = True
-                        if op not in _KNOWN_OPS or length > _MAX_RECORD:
+                        if not self._cut_by_the_end(f, pos, op, length, size):
+                            self.damaged_tail_bytes = size - pos
                             self._error(
                                 f"record at byte {pos} (opcode 0x{op:02x}, length {length}) is "
-                                "not valid and nothing valid follows; stopping"
+                                f"not valid and nothing valid follows; {size - pos} bytes "
+                                "unreadable"
                             )
                         return
                     self._skip(
@@ -516,6 +520,29 @@ class McapFile:
         nop, nlen = _REC_HEAD.unpack(f.read(9))
         plausible = (nop in _KNOWN_OPS or nop >= 0x80) and nlen <= _MAX_RECORD
         return own if plausible else None
+
+    @staticmethod
+    def _cut_by_the_end(f: BinaryIO, pos: int, op: int, length: int, size: int) -> bool:
+        """True if the record at ``pos`` looks like a complete record cut by the end of the
+        file (a crash mid-write), not like damage."""
+        if op not in _KNOWN_OPS or length > _MAX_RECORD or pos + 9 + length <= size:
+            return False
+        if op != _OP_CHUNK:
+            return True
+        room = size - pos - 9
+        if room < 32:
+            return True
+        f.seek(pos + 9)
+        t0, t1, usize, _, n = _CHUNK_FIXED.unpack(f.read(_CHUNK_FIXED.size))
+        if n > 8 or t0 > t1 or usize > _MAX_RECORD:
+            return False
+        if room < 40 + n:
+            return True
+        rest = f.read(n + 8)
+        if bytes(rest[:n]).decode("latin-1") not in _COMPRESSIONS:
+            return False
+        (records_len,) = struct.unpack_from("<Q", rest, n)
+        return bool(int(records_len) == length - 40 - n)
 
     def _skip(self, pos: int, nxt: int, why: str) -> None:
         self.resyncs += 1
@@ -807,6 +834,7 @@ def recover_part(
                     "bad_chunks": str(mf.bad_chunks),
                     "lost_bytes": str(size - mf.valid_bytes),
                     "skipped_bytes": str(mf.skipped_bytes),
+                    "damaged_tail_bytes": str(mf.damaged_tail_bytes),
                     "resyncs": str(mf.resyncs),
                     "repaired_lengths": str(mf.repaired_lengths),
                     "errors": "; ".join(mf.errors[:20]),
@@ -824,12 +852,25 @@ def recover_part(
         return RecoveryResult(source=src, output=None, messages=0, bad_chunks=0, lost_bytes=size)
     if count == 0 and not mf.metadata:
         tmp.unlink(missing_ok=True)
+        if mf.bad_chunks or mf.skipped_bytes or mf.damaged_tail_bytes:  # keep it for a human
+            bad = src.with_name(src.name.removesuffix(".part") + ".unrecoverable")
+            src.replace(bad)
+            _logger.warning("%s: nothing readable (damaged); kept as %s", src, bad.name)
+            return RecoveryResult(
+                source=src,
+                output=None,
+                messages=0,
+                bad_chunks=mf.bad_chunks,
+                lost_bytes=size,
+                skipped_bytes=mf.skipped_bytes,
+                kept=bad,
+            )
         src.unlink()
         _logger.info("%s: nothing recorded before the crash; removed", src)
         return RecoveryResult(source=src, output=None, messages=0, bad_chunks=0, lost_bytes=size)
     tmp.replace(out)
     kept: Path | None = None
-    if mf.bad_chunks or mf.skipped_bytes:
+    if mf.bad_chunks or mf.skipped_bytes or mf.damaged_tail_bytes:
         kept = src.with_name(src.name.removesuffix(".part") + ".damaged")
         src.replace(kept)
     else:
