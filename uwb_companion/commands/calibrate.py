@@ -47,6 +47,7 @@ from uwb_companion.calibration.report import (
 )
 from uwb_companion.config import load_config
 from uwb_companion.errors import ConfigError, SourceError
+from uwb_companion.extras import require_analysis
 from uwb_companion.geometry import offsets_from_config, receivers_from_config
 from uwb_companion.model import ArrivalSet
 
@@ -182,6 +183,8 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the calibration; 0 = written, 1 = refused or input error."""
+    if args.plot:  # before any work: the plot needs matplotlib ([analysis] extra)
+        require_analysis("calibrate --plot", ("matplotlib",))
     paths = [Path(p) for p in args.inputs]
     for p in paths:
         if not p.is_file():

@@ -34,6 +34,7 @@ import numpy.typing as npt
 
 from uwb_companion import __version__
 from uwb_companion.errors import ConfigError
+from uwb_companion.extras import ANALYSIS_MODULES, require_analysis
 from uwb_companion.sim.campaign import (
     PAPER_CONFIGS,
     SCALES,
@@ -147,6 +148,11 @@ def run(args: argparse.Namespace) -> int:
     """Run the campaign and write the output folder."""
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    # before any work: the figures need matplotlib, the progress bar tqdm ([analysis] extra)
+    require_analysis(
+        "campaign (its figures and progress bar)",
+        ("matplotlib",) if args.no_progress else ANALYSIS_MODULES,
+    )
     archs = _architectures(args)
     try:
         plan = CampaignPlan(
@@ -211,6 +217,9 @@ class _Bar:
     """A tqdm bar on stderr counting estimated work (packets weighted by solver cost)."""
 
     def __init__(self, disabled: bool) -> None:
+        self._bar: Any = None
+        if disabled:  # --no-progress: tqdm ([analysis] extra) is not needed
+            return
         from tqdm import tqdm
 
         self._bar = tqdm(
@@ -218,21 +227,23 @@ class _Bar:
             unit="work",
             unit_scale=True,
             file=sys.stderr,
-            disable=disabled,
             desc="campaign",
             dynamic_ncols=True,
             bar_format="{l_bar}{bar}| {percentage:3.0f}% [{elapsed}<{remaining}]",
         )
 
     def extend(self, total: float) -> None:
-        self._bar.total = (self._bar.total or 0) + total
-        self._bar.refresh()
+        if self._bar is not None:
+            self._bar.total = (self._bar.total or 0) + total
+            self._bar.refresh()
 
     def advance(self, cost: float) -> None:
-        self._bar.update(cost)
+        if self._bar is not None:
+            self._bar.update(cost)
 
     def close(self) -> None:
-        self._bar.close()
+        if self._bar is not None:
+            self._bar.close()
 
 
 def _progress_bar(*, disabled: bool) -> _Bar:
