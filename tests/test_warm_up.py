@@ -1,4 +1,5 @@
-"""``uwb-companion warm-up`` (the setup scripts run it once after an install)."""
+"""``uwb-companion warm-up`` (the setup scripts run it once after an install): it says whether
+it compiled the kernels or loaded them from numba's cache."""
 
 from __future__ import annotations
 
@@ -7,10 +8,13 @@ import sys
 
 import pytest
 
+from uwb_companion.commands.warm_up import WarmUpReport
+
 
 @pytest.mark.slow
-def test_warm_up_command_exits_0() -> None:
-    # the session fixture has compiled the kernels: the command only loads the cache
+def test_warm_up_command_says_it_loaded_the_cache() -> None:
+    # the session fixture has compiled the kernels: the command only loads the cache (it used
+    # to say nothing then, and "compiled" whenever loading took over 10 s)
     r = subprocess.run(
         [sys.executable, "-m", "uwb_companion", "warm-up"],
         capture_output=True,
@@ -19,3 +23,16 @@ def test_warm_up_command_exits_0() -> None:
         check=False,
     )
     assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("uwb-companion: loaded "), r.stdout
+    assert "from the cache" in r.stdout
+    assert "nothing to compile" in r.stdout
+
+
+def test_the_report_tells_compiling_from_loading() -> None:
+    assert "compiled 9 kernels" in WarmUpReport(loaded=0, compiled=9, seconds=30.0).message()
+    loaded = WarmUpReport(loaded=9, compiled=0, seconds=0.4).message()
+    assert "loaded 9 compiled kernels from the cache" in loaded
+    assert "nothing to compile" in loaded
+    both = WarmUpReport(loaded=7, compiled=2, seconds=8.0).message()
+    assert "compiled 2 kernels" in both
+    assert "loaded 7 from the cache" in both

@@ -1,16 +1,83 @@
 """``uwb-companion warm-up``: compile (or load) the solver, tracker and MCAP kernels.
 
 numba caches the compiled kernels on disk (beside the sources, or in ``NUMBA_CACHE_DIR``); the
-first process after an install or an upgrade compiles them (25-40 s on a 2-core x86 VM; more on
-a Pi, not measured). The setup scripts run this once, so the demo, the tests and the service
-start at once; after installing the service, run it as the service user (README,
-"Deployment"). ``run`` warms up too before it reports READY.
+first process after an install or an upgrade compiles them (25-40 s on a 2-core x86 VM; 468 s
+on an emulated arm64 Pi OS root, not measured on a real Pi). The setup scripts run this once, so
+the demo, the tests and the service start at once; after installing the service, run it as the
+service user with the unit's ``NUMBA_CACHE_DIR`` (docs/deployment.md). ``run`` warms the same
+kernels before it reports READY.
+
+It says which it did, from numba's own per-kernel cache statistics (not from the time taken):
+``compiled N kernels`` (and that they are now cached, or that nothing could be cached),
+``loaded N kernels from the cache``, or both when an upgrade changed some of them.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WarmUpReport:
+    """What the warm-up did: kernels (signatures) loaded from numba's cache, compiled, and how
+    long it took."""
+
+    loaded: int
+    compiled: int
+    seconds: float
+
+    def message(self) -> str:
+        """One line for the user."""
+        if self.compiled and self.loaded:
+            return (
+                f"uwb-companion: compiled {self.compiled} kernels (changed since they were "
+                f"cached) and loaded {self.loaded} from the cache in {self.seconds:.1f} s"
+            )
+        if self.compiled:
+            return f"uwb-companion: compiled {self.compiled} kernels in {self.seconds:.1f} s"
+        if self.loaded:
+            return (
+                f"uwb-companion: loaded {self.loaded} compiled kernels from the cache in "
+                f"{self.seconds:.1f} s (nothing to compile)"
+            )
+        return f"uwb-companion: kernels ready in {self.seconds:.1f} s"
+
+
+def _cache_counts() -> tuple[int, int]:
+    """(cache hits, cache misses) summed over the package's numba kernels (signatures)."""
+    from numba.core.dispatcher import Dispatcher
+
+    kernels: dict[int, Dispatcher] = {}
+    for name, module in list(sys.modules.items()):
+        if name == "uwb_companion" or name.startswith("uwb_companion."):
+            for value in list(vars(module).values()):
+                if isinstance(value, Dispatcher):
+                    kernels[id(value)] = value
+    hits = misses = 0
+    for k in kernels.values():
+        stats = k.stats
+        hits += sum(stats.cache_hits.values())
+        misses += sum(stats.cache_misses.values())
+    return hits, misses
+
+
+def warm_up() -> WarmUpReport:
+    """Compile or load every kernel a packet or a recording meets; says which."""
+    t0 = time.perf_counter()
+    from uwb_companion.io import mcap_source, recorder
+    from uwb_companion.pipeline import Pipeline
+
+    hits0, misses0 = _cache_counts()
+    Pipeline.warm_up()
+    recorder.warm_up()
+    mcap_source.warm_up()
+    hits, misses = _cache_counts()
+    return WarmUpReport(
+        loaded=hits - hits0, compiled=misses - misses0, seconds=time.perf_counter() - t0
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,18 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Warm the kernels up; says how long it took when it had to compile."""
+    """Warm the kernels up; says whether it compiled them or loaded them from the cache."""
     del args
-    t0 = time.perf_counter()
-    from uwb_companion.io import mcap_source, recorder
-    from uwb_companion.pipeline import Pipeline
-
-    Pipeline.warm_up()
-    recorder.warm_up()
-    mcap_source.warm_up()
-    dt = time.perf_counter() - t0
-    if dt > 10.0:  # loading the cache takes 0.2-2 s
-        print(
-            f"uwb-companion: compiled the solver, tracker and MCAP kernels in {dt:.0f} s (cached)"
-        )
+    report = warm_up()
+    print(report.message())
     return 0
