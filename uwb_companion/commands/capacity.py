@@ -4,17 +4,25 @@ Without DW1000 options the frame time is the paper's 137.4 µs, so the table is 
 exactly. With any of ``--payload``, ``--prf``, ``--preamble``, ``--data-rate`` the frame time is
 computed for that configuration (DW1000 User Manual formula; see
 :mod:`uwb_companion.solver.capacity`); ``--frame-us`` sets it directly.
+
+``--can`` adds the board link: the CAN bus load of the packets heard at the UWB channel's pure
+ALOHA ceiling (and at ``--can-rate``), FD and classic, with ``--receivers`` receivers and a
+``--can-payload``-byte payload per packet (protocol 2; 0 = none), worst-case bit stuffing and
+none (:mod:`uwb_companion.board.bustime`).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+from dataclasses import dataclass
 
+from uwb_companion.board import bustime
 from uwb_companion.solver import capacity as cap
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["CanLoad", "add_arguments", "can_loads", "run"]
 
 
 def _positive_float(text: str) -> float:
@@ -74,6 +82,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="US",
         help="use this frame time in microseconds (overrides the DW1000 options)",
     )
+    parser.add_argument(
+        "--can",
+        action="store_true",
+        help="also the CAN bus load of the board's frames (FD and classic) at these rates",
+    )
+    parser.add_argument(
+        "--can-payload",
+        type=int,
+        default=16,
+        metavar="BYTES",
+        help="payload per packet on CAN (protocol 2), 0-24 bytes; 0 = none (default 16)",
+    )
+    parser.add_argument(
+        "--can-rate",
+        type=_positive_float,
+        default=5500.0,
+        metavar="PACKETS_S",
+        help="a second packet rate for the CAN figures (default 5500)",
+    )
+    parser.add_argument(
+        "--receivers", type=int, default=5, metavar="N", help="receivers on the board, 4-8"
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
 
@@ -92,6 +122,38 @@ def _frame_s(args: argparse.Namespace) -> tuple[float, str]:
     return frame, f"DW1000: {payload} B, PRF {prf} MHz, preamble {plen}, {rate} kb/s"
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CanLoad:
+    """The CAN bus load of a packet rate: worst-case bit stuffing and none."""
+
+    bus: str
+    packets_per_s: float
+    load_worst: float
+    load_no_stuffing: float
+    capacity_worst: float
+    capacity_no_stuffing: float
+
+
+def can_loads(rates: list[float], receivers: int, payload_bytes: int | None) -> list[CanLoad]:
+    """Bus load of ``rates`` packets/s on FD and classic CAN (``payload_bytes`` per packet)."""
+    out: list[CanLoad] = []
+    for fd in (True, False):
+        per = bustime.packet_bus_s(receivers, payload_bytes, fd=fd)
+        per_best = bustime.packet_bus_s(receivers, payload_bytes, fd=fd, worst=False)
+        out += [
+            CanLoad(
+                bus="fd" if fd else "classic",
+                packets_per_s=rate,
+                load_worst=rate * per,
+                load_no_stuffing=rate * per_best,
+                capacity_worst=1.0 / per,
+                capacity_no_stuffing=1.0 / per_best,
+            )
+            for rate in rates
+        ]
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Print the table (or JSON); 0 on success, 2 on a bad option value."""
     try:
@@ -99,7 +161,19 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"uwb-companion capacity: {exc}")
         return 2
+    if not 4 <= args.receivers <= 8 or not 0 <= args.can_payload <= 24:
+        print(
+            "uwb-companion capacity: --receivers must be 4-8 and --can-payload 0-24, got "
+            f"{args.receivers} and {args.can_payload}"
+        )
+        return 2
     rows = cap.table1(frame_s, args.control_frequency)
+    aloha_rate = cap.ALOHA_EFFICIENCY / frame_s
+    can = (
+        can_loads([aloha_rate, args.can_rate], args.receivers, args.can_payload or None)
+        if args.can
+        else None
+    )
     if args.json:
         print(
             json.dumps(
@@ -116,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
                     ],
                     "frame_s": frame_s,
                 }
+                | ({"can": [dataclasses.asdict(c) for c in can]} if can is not None else {})
             )
         )
         return 0
@@ -133,4 +208,18 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{r.method:<{width}}  {r.anchors:>7}  {r.transmissions:>13}  {r.aloha:>5}  {r.max:>5}"
         )
+    if can is not None:
+        pay = f"{args.can_payload}-byte payload" if args.can_payload else "no payload"
+        print()
+        print(
+            f"CAN bus load, {args.receivers} receivers, {pay} per packet "
+            "(worst-case bit stuffing / none):"
+        )
+        for c in can:
+            print(
+                f"  {'FD 1/5 Mbit/s' if c.bus == 'fd' else 'classic 1 Mbit/s':16s} "
+                f"{c.packets_per_s:>7,.0f} packets/s: {c.load_worst:6.1%} / "
+                f"{c.load_no_stuffing:6.1%} (bus capacity {c.capacity_worst:,.0f}-"
+                f"{c.capacity_no_stuffing:,.0f} packets/s)"
+            )
     return 0
