@@ -169,7 +169,7 @@ class SolverConfig:
     """``[solver]``: :func:`uwb_companion.solver.solve` options (see docs/solver.md)."""
 
     method: Literal["default", "nelder-mead"] = "default"
-    max_range_m: float = _f(50.0, ge=0.1, le=10_000)
+    max_range_m: float = _f(50.0, gt=0, le=10_000)
     max_batch: int = _f(512, ge=1)
     range_valid_max_rel_std: float = _f(0.3, gt=0, le=1)
     reject_outliers: bool = True
