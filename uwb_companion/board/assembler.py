@@ -536,6 +536,7 @@ class Assembler:
                     self._hold_from_batch(
                         out, emit_pos, emit_data, emit_time, emit_unhealthy, emit_payload
                     )
+                    n_sets -= 1  # counted when released
                     held = -1
                 self._last_board_seq = last
                 self._last_key = last_key
@@ -618,6 +619,7 @@ class Assembler:
                 self._hold_from_batch(
                     out, emit_pos, emit_data, emit_time, emit_unhealthy, emit_payload
                 )
+                n_sets -= 1  # counted when released
             self._last_board_seq = last
             self._last_key = last_key
             self._last_had_payload = last_had
@@ -833,11 +835,6 @@ class Assembler:
             if unhealthy:
                 c["sets_with_unhealthy"] += 1
                 c["unhealthy_receptions"] += unhealthy.bit_count()
-        c["sets"] += 1
-        if fd:
-            c["sets_fd"] += 1
-        else:
-            c["sets_classic"] += 1
         s = ArrivalSet(
             emitter_id=emitter_id,
             seq=seq,
@@ -855,6 +852,9 @@ class Assembler:
             self._held = s
             self._skip_seq = None
             return []
+        # sets, sets_fd, sets_classic count the sets emitted (a waiting set when released)
+        c["sets"] += 1
+        c["sets_fd" if fd else "sets_classic"] += 1
         self._last_key = _key(emitter_id, seq)
         self._last_had_payload = False
         return [s]
@@ -868,6 +868,8 @@ class Assembler:
             return []
         c = self._c
         self._held = None
+        c["sets"] += 1
+        c["sets_classic" if s.board_seq is None else "sets_fd"] += 1  # only FD sets have it
         self._seg_count = 0
         self._last_key = _key(s.emitter_id, s.seq)
         self._last_had_payload = payload is not None
