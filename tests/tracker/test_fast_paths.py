@@ -443,6 +443,15 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
         z = 0.2 + float(rng.normal(0.0, 1.85)) if i != 7 else 50.0  # one gross outlier
         t += 100_000_000
         kn._rho_update(OS, IS, 0, t, z, 1.85**2, cf)
-        rho, var = mx.rho_filter_update(rho, var, 0.1, z, 1.85**2, 0.5, float(cf[kn.F_GATE1]))
+        rho, var = mx.rho_filter_update(
+            rho,
+            var,
+            0.1,
+            z,
+            1.85**2,
+            float(cf[kn.F_RANGE_RATE]),
+            float(cf[kn.F_GATE1]),
+            1.0 / float(cf[kn.F_RMIN]),
+        )
         assert OS[0, kn.O_RHO] == pytest.approx(rho, rel=1e-12)
         assert OS[0, kn.O_RHO_VAR] == pytest.approx(var, rel=1e-12)

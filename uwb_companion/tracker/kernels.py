@@ -109,7 +109,9 @@ F_PAY_VEL_NOISE: Final = 15
 F_PAY_MISALIGN: Final = 16
 F_DIST_Z: Final = 17
 """the normal quantile of distance_probability"""
-CF_SIZE: Final = 18
+F_RANGE_RATE: Final = 18
+"""range_rate_std_m_s: how fast a neighbour may close or leave, unseen"""
+CF_SIZE: Final = 19
 
 # integer parameters (ci)
 P_TIMEOUT: Final = 0
@@ -153,6 +155,11 @@ _LOG_PRUNE: Final = math.log(1e-4)
 _EVIDENCE_FOR_WEIGHTS: Final = 1.0
 _CURVATURE_MEMORY_S: Final = 10.0
 """the inverse-range information fades with this time constant (the neighbour may move)"""
+_HUBER: Final = 2.0
+_MIXTURE_ALPHA: Final = 0.25
+"""The mixture's bound is taken at this share of ``1 − distance_probability``: its linearised
+range std is optimistic where altitude or velocity make the range observable (measured with
+``benchmarks/bench_range.py``: 3 % of outputs above the truth at α itself)."""
 _PAYLOAD_RECENT_NS: Final = 1_000_000_000
 """a reported velocity older than this is not integrated into the displacement"""
 _SRC_SOLVER: Final = 0x01
@@ -160,6 +167,7 @@ _SRC_CURVATURE: Final = 0x02
 _SRC_PARALLAX: Final = 0x04
 _SRC_ALTITUDE: Final = 0x08
 _SRC_VELOCITY: Final = 0x10
+_MIXTURE_SOURCES: Final = _SRC_SOLVER | _SRC_PARALLAX | _SRC_ALTITUDE | _SRC_VELOCITY
 _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 _MAX_VAR_M2: Final = 1e8
 _MAX_RANGE_M: Final = 1e6
@@ -1179,11 +1187,14 @@ def _reset_slot(
 @jit
 def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
     """The inverse-range filter's variance at ``t``: a random walk of rate ``v ρ²`` (a
-    neighbour closing or leaving at ``v`` = ``initial_speed_std_m_s`` moves ρ by ``v ρ²``)."""
+    neighbour closing or leaving at ``v`` = ``range_rate_std_m_s`` moves ρ by ``v ρ²``), ρ
+    within the prior's support. (Taking ρ at its upper 2σ there was measured worse: more
+    exceedances and lower bounds.)"""
     dt = max(t - IS[s, I_LRHO], 0) * 1e-9
-    rho = max(OS[s, O_RHO], 0.0)
-    rate = cf[F_SPEED_STD] * rho * rho
-    return float(OS[s, O_RHO_VAR] + rate * rate * dt)
+    var = OS[s, O_RHO_VAR]
+    rho = min(max(OS[s, O_RHO], 0.0), 1.0 / cf[F_RMIN])
+    rate = cf[F_RANGE_RATE] * rho * rho
+    return float(var + rate * rate * dt)
 
 
 @jit
@@ -1193,7 +1204,8 @@ def _rho_update(
     """Equation 10: the packet's inverse range into the track's 1-D inverse-range filter
     (static ρ plus the random walk of ``_rho_predicted_var``), gated at the 1-dof gate. It
     ignores the motion model's bearing-driven range drift, so its upper quantile of ρ bounds
-    the range from below while nothing else measures it."""
+    the range from below while nothing else measures it. Robust: the innovation is clipped
+    at ``_HUBER`` σ."""
     if t < IS[s, I_LRHO]:
         return
     var = _rho_predicted_var(OS, IS, s, t, cf)
@@ -1203,6 +1215,10 @@ def _rho_update(
     OS[s, O_RHO_VAR] = var
     if y * y > cf[F_GATE1] * sv:
         return
+    # Huber: the innovation clipped at 2σ (the solver's inverse ranges have a tail towards
+    # near ranges: 1.3-1.9 % beyond 3σ at dw1000-measured noise)
+    c = _HUBER * math.sqrt(sv)
+    y = max(-c, min(c, y))
     k = var / sv
     OS[s, O_RHO] += k * y
     OS[s, O_RHO_VAR] = var - k * var
@@ -1505,7 +1521,8 @@ def _fuse(
         if alive and t - IS[s, I_LU] > timeout:
             counts[C_DROPPED] += 1
             alive = False
-        bias_std = cf[F_BIAS_STD] if not math.isnan(ALTN[s]) else cf[F_PAY_BIAS_STD]
+        table = ci[P_USE_ALT] != 0 and not math.isnan(ALTN[s])
+        bias_std = cf[F_BIAS_STD] if table else cf[F_PAY_BIAS_STD]
         if not alive:
             nc = _init_track(
                 X[s],
@@ -1760,15 +1777,18 @@ def outputs(
         for k in range(nc):
             wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
             sds[k] = math.sqrt(max(wv[3, k], 0.0))
-        if by_evidence or (bits & ~_SRC_CURVATURE) == 0:
-            # no source but the curvature measures the range: the inverse-range filter alone
-            # bounds it (the mixture's components drift outwards under bearings: the
-            # Cartesian bearings-only range bias), within the prior's support
-            rho_up = OS[s, O_RHO] + cf[F_DIST_Z] * math.sqrt(_rho_predicted_var(OS, IS, s, t, cf))
-            lower = cf[F_RMAX] if rho_up <= 1.0 / cf[F_RMAX] else 1.0 / rho_up
-            lower = max(lower, cf[F_RMIN])
-        else:
-            lower = _lower_bound(wv[1], sds, wts, nc, cf[F_DIST_ALPHA], rhos, srhos, cf[F_RMAX])
+        # the inverse-range filter's bound (curvature alone), within the prior's support
+        rho_up = OS[s, O_RHO] + cf[F_DIST_Z] * math.sqrt(_rho_predicted_var(OS, IS, s, t, cf))
+        lower = cf[F_RMAX] if rho_up <= 1.0 / cf[F_RMAX] else 1.0 / rho_up
+        lower = max(lower, cf[F_RMIN])
+        if not by_evidence and (bits & _MIXTURE_SOURCES) != 0:
+            # a source beyond the curvature measures the range: the mixture's bound; taken
+            # alone only once the range is valid (before, the mixture's components drift
+            # outwards under bearings: the Cartesian bearings-only range bias)
+            mb = _lower_bound(
+                wv[1], sds, wts, nc, cf[F_DIST_ALPHA] * _MIXTURE_ALPHA, rhos, srhos, cf[F_RMAX]
+            )
+            lower = mb if (ev < f and rng_std < f * rng) else min(mb, lower)
         if by_evidence:
             rng, rng_std = sc[3], sc[4]
             for a in range(3):

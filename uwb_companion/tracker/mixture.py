@@ -357,15 +357,26 @@ def velocity_model(
 
 
 def rho_filter_update(
-    rho: float, var: float, dt_s: float, z: float, vz: float, speed_m_s: float, gate_d2: float
+    rho: float,
+    var: float,
+    dt_s: float,
+    z: float,
+    vz: float,
+    speed_m_s: float,
+    gate_d2: float,
+    rho_max_per_m: float,
 ) -> tuple[float, float]:
     """Equation 10: one step of the 1-D inverse-range filter (random walk of rate
-    ``speed · ρ²``, then the packet's inverse range, gated). Returns (mean, variance)."""
-    rate = speed_m_s * max(rho, 0.0) ** 2
+    ``speed · ρ²`` with ρ within ``[0, rho_max]``, then the packet's inverse range,
+    gated, its innovation clipped at 2σ).
+    Returns (mean, variance)."""
+    rate = speed_m_s * min(max(rho, 0.0), rho_max_per_m) ** 2
     var = var + rate * rate * max(dt_s, 0.0)
     y = z - rho
     if y * y > gate_d2 * (var + vz):
         return rho, var
+    c = 2.0 * math.sqrt(var + vz)  # Huber
+    y = max(-c, min(c, y))
     k = var / (var + vz)
     return rho + k * y, var - k * var
 

@@ -164,6 +164,7 @@ class Tracker:
         cf[kn.F_VALID_FRACTION] = cfg.range_valid_fraction
         cf[kn.F_DIST_ALPHA] = 1.0 - cfg.distance_probability
         cf[kn.F_DIST_Z] = float(norm.ppf(cfg.distance_probability))
+        cf[kn.F_RANGE_RATE] = cfg.range_rate_std_m_s
         cf[kn.F_PAY_BIAS_STD] = cfg.payload_altitude_std_m
         cf[kn.F_PAY_ALT_NOISE] = cfg.payload_altitude_noise_m
         cf[kn.F_PAY_VEL_NOISE] = cfg.payload_velocity_noise_m_s
