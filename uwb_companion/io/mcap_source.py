@@ -43,7 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Channel, ChunkIndex, Header, MessageIndex, Metadata, Schema
+from mcap.records import Channel, ChunkIndex, Header, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from uwb_companion._jit import jit
@@ -97,7 +97,6 @@ _RECORD_READERS: Final[dict[int, Callable[[ReadDataStream], object]]] = {
     _OP_SCHEMA: Schema.read,
     _OP_CHANNEL: Channel.read,
     _OP_METADATA: Metadata.read,
-    _OP_MESSAGE_INDEX: MessageIndex.read,
 }
 _CANDIDATE: Final = re.compile(b"[" + re.escape(bytes(_RESYNC_OPS)) + b"]")
 
@@ -497,9 +496,14 @@ class McapFile:
             own = 20
         elif op == _OP_DATA_END:
             own = 4
-        elif op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_MESSAGE_INDEX):
-            floor = 64 if op == _OP_MESSAGE_INDEX else 1 << 16  # many of those: read little
-            window = min(room, 16 << 20, max(length, floor))
+        elif op == _OP_MESSAGE_INDEX:  # channel id, then a byte-length-prefixed array
+            if room < 6:
+                return None
+            f.seek(pos + 9 + 2)
+            (entries_len,) = struct.unpack("<I", f.read(4))
+            own = 6 + int(entries_len)
+        elif op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA):
+            window = min(room, 16 << 20, max(length, 1 << 16))
             f.seek(pos + 9)
             stream = ReadDataStream(io.BytesIO(f.read(window)))
             try:
