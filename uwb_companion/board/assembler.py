@@ -201,9 +201,9 @@ def protocol_mismatch_message(
     )
 
 
-def _key(emitter_id: int, seq: int) -> bytes:
-    """A packet's (emitter, seq) as the first 3 bytes of ARRIVAL_FD / FD ARRIVAL_PAYLOAD."""
-    return bytes((emitter_id & 0xFF, emitter_id >> 8, seq))
+def _key(data: bytes) -> tuple[int, int]:
+    """(emitter, seq) from the first 3 bytes of an ARRIVAL_FD or FD ARRIVAL_PAYLOAD."""
+    return data[0] | data[1] << 8, data[2]
 
 
 def _with_payload(s: ArrivalSet, payload: bytes) -> ArrivalSet:
@@ -322,7 +322,7 @@ class Assembler:
         self._seg_chunks: list[bytes] = []
         self._seg_count = 0
         self._skip_seq: int | None = None  # the rest of a classic payload already counted
-        self._last_key: bytes | None = None  # (emitter, seq) of the last set released
+        self._last_key: tuple[int, int] | None = None  # (emitter, seq) of the last set out
         self._last_had_payload = False
         handlers: dict[str, Callable[[RawCanFrame], list[BoardEvent]]] = {
             "ARRIVAL_FD": self._arrival_fd,
@@ -482,7 +482,7 @@ class Assembler:
         reload = True
         held = -1  # index (in emit_*) of the FD set waiting for its payload, -1: none
         held_key = b""
-        last_key: bytes | None = None
+        last_src: bytes | None = None  # first bytes: (emitter, seq) of the last set out
         last_had = False
         for f in frames:
             if reload:
@@ -491,8 +491,8 @@ class Assembler:
                 # a set held by the slow path is released by the slow path
                 fast_ok = self._version_ok and self._held is None
                 unknown = self._unknown_misses
-                last_key = self._last_key
-                last_had = self._last_had_payload
+                last_src = None
+                last_had = False
                 st = self._status
                 if st is not None:
                     locked = bool(st.flags & 0x01)
@@ -521,7 +521,7 @@ class Assembler:
                 emit_payload[held] = data[4 : 4 + data[3]]
                 n_with_payload += 1
                 carrier[data[0] | data[1] << 8] = 0
-                last_key = held_key
+                last_src = held_key
                 last_had = True
                 held = -1
                 continue
@@ -539,8 +539,9 @@ class Assembler:
                     n_sets -= 1  # counted when released
                     held = -1
                 self._last_board_seq = last
-                self._last_key = last_key
-                self._last_had_payload = last_had
+                if last_src is not None:
+                    self._last_key = _key(last_src)
+                    self._last_had_payload = last_had
                 if last_t is not None:
                     self._last_frame_ns = last_t
                     self._alive = True
@@ -560,7 +561,7 @@ class Assembler:
                 misses = carrier.get(e, 0)
                 if misses < _MISSES_BEFORE_NO_WAIT:
                     carrier[e] = misses + 1
-                last_key = held_key
+                last_src = held_key
                 last_had = False
                 held = -1
             bseq = data[60]
@@ -612,7 +613,7 @@ class Assembler:
                 held_key = data[:3]
                 self._skip_seq = None
             else:
-                last_key = data[:3]
+                last_src = data
                 last_had = False
         if not reload:
             if held >= 0:
@@ -621,8 +622,9 @@ class Assembler:
                 )
                 n_sets -= 1  # counted when released
             self._last_board_seq = last
-            self._last_key = last_key
-            self._last_had_payload = last_had
+            if last_src is not None:
+                self._last_key = _key(last_src)
+                self._last_had_payload = last_had
             if last_t is not None:
                 self._last_frame_ns = last_t
                 self._alive = True
@@ -855,7 +857,7 @@ class Assembler:
         # sets, sets_fd, sets_classic count the sets emitted (a waiting set when released)
         c["sets"] += 1
         c["sets_fd" if fd else "sets_classic"] += 1
-        self._last_key = _key(emitter_id, seq)
+        self._last_key = (emitter_id, seq)
         self._last_had_payload = False
         return [s]
 
@@ -871,7 +873,7 @@ class Assembler:
         c["sets"] += 1
         c["sets_classic" if s.board_seq is None else "sets_fd"] += 1  # only FD sets have it
         self._seg_count = 0
-        self._last_key = _key(s.emitter_id, s.seq)
+        self._last_key = (s.emitter_id, s.seq)
         self._last_had_payload = payload is not None
         if payload is None:
             if self._seg_chunks:
@@ -911,15 +913,15 @@ class Assembler:
         except DecodeError:
             c["payload_bad_length"] += 1
             return []
-        key = data[:3]
+        key = (p.emitter_id, p.seq)
         h = self._held
-        if h is not None and _key(h.emitter_id, h.seq) == key:
+        if h is not None and (h.emitter_id, h.seq) == key:
             return self._release(p.payload)
         out = self._release() if h is not None else []
         self._unmatched(key, p.emitter_id)
         return out
 
-    def _unmatched(self, key: bytes, emitter_id: int) -> None:
+    def _unmatched(self, key: tuple[int, int], emitter_id: int) -> None:
         """A payload that joins no waiting set: a repeat, a late one, or an orphan."""
         c = self._c
         if key != self._last_key:
@@ -966,8 +968,8 @@ class Assembler:
         out = self._release() if h is not None else []
         self._skip_seq = seg.seq
         last = self._last_key
-        if seg.index == 0 and last is not None and last[2] == seg.seq:
-            self._unmatched(last, last[0] | last[1] << 8)
+        if seg.index == 0 and last is not None and last[1] == seg.seq:
+            self._unmatched(last, last[0])
         else:
             c["payload_orphan_dropped"] += 1
         return out
