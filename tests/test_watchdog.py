@@ -219,3 +219,31 @@ async def test_a_full_notify_socket_never_blocks_the_daemon(
     daemon = Daemon(cfg, install_signals=False, extra_tasks=(stopper,))
     holder.append(daemon)
     assert await asyncio.wait_for(daemon.run(), 15.0) == 0
+
+
+async def test_status_says_a_bus_lost_after_ready(tmp_path: Path, notify: NotifySocket) -> None:
+    with SlcanPtyPeer(link_path=tmp_path / "ttyUWB0", write_timeout_s=2.0) as peer:
+        base = _cfg(tmp_path, stats_interval_s=0.05)
+        cfg = dataclasses.replace(
+            base,
+            can=dataclasses.replace(
+                base.can,
+                interface="slcan",
+                channel=str(tmp_path / "ttyUWB0"),
+                reopen_backoff_s=0.05,
+                reopen_backoff_max_s=0.1,
+            ),
+        )
+        unplugged = [False]
+
+        def down_after_ready() -> bool:
+            lines = notify.lines()
+            if "READY=1" in lines and not unplugged[0]:
+                unplugged[0] = True
+                peer.unplug()  # the USB adapter pulled while running
+            return any("DOWN (bus lost" in line for line in lines)
+
+        _daemon, code = await _run_until(cfg, down_after_ready)
+    assert code == 0
+    down = [line for line in notify.lines() if "DOWN (bus lost" in line]
+    assert down[0].startswith("STATUS=running: CAN ")
