@@ -78,6 +78,12 @@ ARRIVAL_FD_FRAME_NS: Final = 181_000
 """Bus time of one 64-byte ARRIVAL_FD at 1/5 Mbit/s with bit-rate switch (the spec's figure)."""
 CLASSIC_FRAME_NS: Final = 125_000
 """Bus time of one 8-byte classic frame at 1 Mbit/s (111 bits + stuffing)."""
+_GARBAGE_OFFSETS: Final = tuple(
+    o for o, f in codec.FRAMES.items() if not f.to_board and f.length is not None
+)
+"""The board's fixed-length frames (0x00-0x04, 0x10, 0x11): garbage of the right kind."""
+_UNUSED_OFFSETS: Final = tuple(o for o in range(codec.MAX_OFFSET + 1) if o not in codec.FRAMES)
+"""Offsets in our range that the protocol does not use."""
 BEACON_PAYLOAD_TIMEOUT_NS: Final = 1_000_000_000
 """No BEACON_PAYLOAD for this long: the board's beacons go out without payload (the spec)."""
 
@@ -326,7 +332,7 @@ class SimBoard:
                 aid = int(g.integers(0, 0x800))
             n = int(g.integers(0, 9))
             return RawCanFrame(arbitration_id=aid, data=g.bytes(n), host_time_ns=now_ns)
-        offsets = (0x00, 0x01, 0x02, 0x03, 0x04, 0x10, 0x11)
+        offsets = _GARBAGE_OFFSETS
         off = offsets[int(g.integers(0, len(offsets)))]
         if kind == 1:  # our id, wrong length
             n = int(g.integers(0, 8)) if off else int(g.integers(0, 64))
@@ -335,7 +341,9 @@ class SimBoard:
             n = codec.ARRIVAL_FD_LENGTH if off == 0 else codec.CLASSIC_LENGTH
             return self._frame(off, g.bytes(n), now_ns, fd=off == 0)
         # an id inside our range that the protocol does not use
-        return self._frame(int(g.integers(0x06, 0x10)), g.bytes(8), now_ns)
+        return self._frame(
+            _UNUSED_OFFSETS[int(g.integers(0, len(_UNUSED_OFFSETS)))], g.bytes(8), now_ns
+        )
 
     def _arrival_frames(self, a: ArrivalSet, now_ns: int) -> list[RawCanFrame]:
         if self._shift_ticks:
