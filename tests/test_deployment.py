@@ -83,6 +83,8 @@ def test_the_service_is_ordered_after_the_can_bring_up_and_mavlink_router() -> N
     assert "mavlink-router.service" in after
     assert "mavlink-router.service" in wants  # weak: harmless where it is not installed
     assert "uwb-can@can0.service" in after
+    # ordering only: a Wants= would hold an slcan-only system 90 s for a can0 that never comes
+    assert "uwb-can@can0.service" not in wants
     assert "Requires" not in s  # nothing stops the daemon from starting and saying why
 
 
