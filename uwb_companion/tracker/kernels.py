@@ -12,9 +12,12 @@ innovation inverted by cofactors.
 Differences from ``mixture`` are rounding only.
 
 State (the arrays ``Tracker`` allocates and grows): track slot ``s`` owns ``X[s, :nc]``
-(K, 7), ``P[s, :nc]`` (K, 7, 7), ``LW[s, :nc]`` (log weights, normalised), its integers
-``IS[s]`` (columns ``I_*``), ``OS[s]`` (Σ own position, Σ its outer product at the fused
-packets) and ``ALTN[s]`` (the neighbour's known altitude, NaN if none). Components stay
+(K, 7), ``P[s, :nc]`` (K, 7, 7), ``LW[s, :nc]`` (log weights, normalised), ``LR[s, :nc]``
+(range-evidence log weights: the prior times the range measurements' likelihoods), its
+integers ``IS[s]`` (columns ``I_*``), ``OS[s]`` (columns ``O_*``: Σ relative baseline and Σ its
+outer product at the fused packets, the curvature information, the neighbour's reported
+displacement and velocity, the bias std, the inverse-range filter) and ``ALTN[s]`` (the
+neighbour's known altitude from the static table, NaN if none). Components stay
 packed at the front, in order. A kernel call allocates its outputs and a few scratch arrays
 (and one small array per new track), never raises on bad numbers (divisions are guarded: a
 degenerate component is dropped, a degenerate measurement rejected, as ``mixture.update``

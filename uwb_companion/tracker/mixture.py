@@ -39,6 +39,11 @@ Measurements (each component k linearised at its own mean)::
     velocity (payload):         y = z - v,  H = [0 I 0],  R = σ_v² I + (σ_ψ |v_h|)² on N, E  (8)
     inverse range (curvature):  y = z - 1/|r|,  H = -rᵀ/|r|³ (position block),  R = σ_ρ²     (9)
 
+The inverse-range filter (one per track, beside the mixture: the curvature alone, without the
+mixture's bearing-driven outward drift; its upper quantile bounds the range from below)::
+
+    ρ' = ρ,  var' = var + (v ρ²)² dt;  y = z - ρ (gated, clipped at 2σ: Huber)           (10)
+
 Update (Joseph form keeps P symmetric positive semi-definite)::
 
     S = H P Hᵀ + R,  K = P Hᵀ S⁻¹,  x += K y,  P = (I - K H) P (I - K H)ᵀ + K R Kᵀ       (6)

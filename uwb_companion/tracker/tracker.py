@@ -12,7 +12,8 @@ Inputs
     - ``push_attitude`` / ``push_position`` / ``push_altitude``: our attitude (body FRD -> local
       NED), LOCAL_POSITION_NED and altitude from the autopilot link, kept as short histories and
       interpolated at each packet's time.
-    - ``update(emitter_ids, host_time_ns, sol)``: solver rows, one per packet.
+    - ``update(emitter_ids, host_time_ns, sol, states=None)``: solver rows, one per packet,
+      with the neighbour state each packet carried (protocol 2) or ``None``.
 Outputs
     - ``update`` returns the tracks it changed (at their packet's time);
     - ``tracks(now_ns)`` predicts every live track to ``now_ns`` and drops those silent for
@@ -26,10 +27,13 @@ is the solver's ``angle_std_rad``, or with ``direction_noise = "full"`` the angu
 covariance; the solver's very elongated position covariance is never used as a 3-D
 measurement) or the position (range valid and not closer than ``range_prior_min_m``: with the
 solver's full covariance), then our
-altitude difference to a neighbour of known altitude when enabled. Every measurement is gated by
-its Mahalanobis distance. The track id is the emitter id. Without any attitude sample the
-attitude is the identity (level, facing north); without position samples (or with
-``use_own_motion`` off) our position is taken as fixed at the origin.
+altitude difference to a neighbour of known altitude (static table or payload), its payload
+velocity, and the packet's inverse range (curvature; also into a 1-D inverse-range filter whose
+upper quantile bounds the range from below: ``Track.range_lower_m``). Every measurement is
+gated by its Mahalanobis distance. The track id is the emitter id. Without any attitude sample
+the attitude is the identity (level, facing north); our position is relative to our first
+position sample (unknown before it: taken as that sample), and a jump of the local frame is
+re-based (``own_position_resets``); with ``use_own_motion`` off it is the origin.
 """
 
 from __future__ import annotations
