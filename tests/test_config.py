@@ -157,3 +157,16 @@ def test_tracker_neighbour_altitudes_table(tmp_path: Path) -> None:
 def test_tracker_validation(table: dict[str, object], pattern: str) -> None:
     with pytest.raises(ConfigError, match=pattern):
         parse_config({"tracker": table}, "x.toml")
+
+
+def test_a_recorded_config_with_removed_keys_still_loads() -> None:
+    """A recording made before [mavlink.*].k_sigma was removed replays: the key is dropped
+    (and named), while a user's own config still gets the message."""
+    from uwb_companion.config import parse_config, removed_keys_in
+
+    table = {"mavlink": {"obstacle_distance_3d": {"k_sigma": 2.0, "rate_hz": 15.0}}}
+    assert removed_keys_in(table) == ["mavlink.obstacle_distance_3d.k_sigma"]
+    cfg = parse_config(table, "rec.mcap (recorded config)", recorded=True)
+    assert cfg.mavlink.obstacle_distance_3d.rate_hz == 15.0
+    with pytest.raises(ConfigError, match="k_sigma was removed"):
+        parse_config(table, "my.toml")

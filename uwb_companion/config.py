@@ -16,7 +16,7 @@ import math
 import tomllib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal, get_args, get_origin
@@ -638,8 +638,39 @@ def _migrate(table: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def parse_config(table: dict[str, Any], source: str = "<memory>") -> Config:
-    """Build a :class:`Config` from a parsed TOML table; missing keys take their defaults."""
+def removed_keys_in(table: dict[str, Any], prefix: str = "") -> list[str]:
+    """The dotted names of the keys of ``table`` that an earlier version had (``_REMOVED_KEYS``)."""
+    out: list[str] = []
+    for key, value in table.items():
+        name = f"{prefix}.{key}" if prefix else key
+        if name in _REMOVED_KEYS:
+            out.append(name)
+        elif isinstance(value, dict):
+            out.extend(removed_keys_in(value, name))
+    return out
+
+
+def _without(table: dict[str, Any], names: Sequence[str], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        name = f"{prefix}.{key}" if prefix else key
+        if name in names:
+            continue
+        out[key] = _without(value, names, name) if isinstance(value, dict) else value
+    return out
+
+
+def parse_config(
+    table: dict[str, Any], source: str = "<memory>", *, recorded: bool = False
+) -> Config:
+    """Build a :class:`Config` from a parsed TOML table; missing keys take their defaults.
+
+    ``recorded``: the config a recording carries, written by an earlier version: keys that
+    version had and this one removed are dropped (``removed_keys_in`` names them) instead of
+    being an error, so old recordings replay. A user's own config still gets the message.
+    """
+    if recorded:
+        table = _without(table, removed_keys_in(table))
     cfg: Config = _build(Config, _migrate(table), "", source)
     return dataclasses.replace(cfg, source=source)
 
