@@ -37,7 +37,13 @@ from typing import Any
 import numpy as np
 
 from uwb_companion import __version__
-from uwb_companion.config import Config, config_to_dict, load_config, parse_config
+from uwb_companion.config import (
+    Config,
+    config_to_dict,
+    load_config,
+    parse_config,
+    removed_keys_in,
+)
 from uwb_companion.errors import ConfigError, DecodeError, SourceError
 from uwb_companion.geometry import euler_to_quaternion
 from uwb_companion.io import mcap_source
@@ -627,8 +633,15 @@ def _recorded_config(path: Path) -> Config | None:
         table = json.loads(text)
     except ValueError as exc:
         raise ConfigError(f"{path}: the recorded config is not valid JSON: {exc}") from exc
+    dropped = removed_keys_in(table)
+    if dropped:
+        _logger.info(
+            "%s: the recorded config has keys this version removed, ignored: %s",
+            path,
+            ", ".join(dropped),
+        )
     try:
-        return parse_config(table, f"{path} (recorded config)")
+        return parse_config(table, f"{path} (recorded config)", recorded=True)
     except ConfigError as exc:
         raise ConfigError(
             f"{exc} (the recording was made by uwb-companion "
@@ -773,7 +786,10 @@ def replay(
     try:
         for path in inputs:
             mf = McapFile(path)
-            topics = [sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_MAVLINK_TX, sc.TOPIC_TRUTH]
+            topics = [
+                sc.TOPIC_CAN, sc.TOPIC_MAVLINK_RX, sc.TOPIC_MAVLINK_TX, sc.TOPIC_TRUTH,
+                sc.TOPIC_STEPS,
+            ]  # fmt: skip
             for m in mf.messages(topics):
                 topic = m.topic
                 if topic == sc.TOPIC_MAVLINK_TX:
@@ -794,6 +810,12 @@ def replay(
                         run_step()
                     pending.append(frame)
                     pending_now = m.publish_time_ns
+                elif topic == sc.TOPIC_STEPS:
+                    # a live step that read no frame but released sets (a set that waited for
+                    # its payload, protocol 2): run it, empty, at its time
+                    run_step()
+                    pending_now = m.publish_time_ns
+                    run_step()
                 elif topic == sc.TOPIC_MAVLINK_RX:
                     run_step()
                     try:
