@@ -93,9 +93,7 @@ class Pipeline:
         self._max_range_m = cfg.solver.max_range_m
         self._max_batch = cfg.solver.max_batch
         self._configured_mask = (1 << len(self._receivers_m)) - 1
-        self._assembler = Assembler(
-            base_id=cfg.can.base_id, head_timeout_ns=int(cfg.board.head_timeout_ms * 1e6)
-        )
+        self._assembler = Assembler.from_config(cfg.can, cfg.board)
         self._tracker: Tracker | None = Tracker(cfg.tracker) if cfg.tracker.enabled else None
         self._counters: Counter[str] = Counter()
 
@@ -110,6 +108,12 @@ class Pipeline:
     def receivers_m(self) -> Float64Array:
         """Receiver positions in body FRD, metres (s, 3)."""
         return self._receivers_m
+
+    @property
+    def holding(self) -> bool:
+        """A complete set waits for its payload (protocol 2): the caller should step again
+        within ``[board].payload_wait_ms`` (an empty step releases it when the wait is over)."""
+        return self._assembler.held is not None
 
     @property
     def tracker(self) -> Tracker | None:
