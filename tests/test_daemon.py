@@ -210,7 +210,7 @@ async def test_beacon_config_at_start_and_protocol_mismatch_is_a_clear_error(
         # the board answers nothing but a BOARD_INFO of another protocol version
         info = codec.encode_board_info(
             BoardInfo(
-                host_time_ns=0, protocol_version=2, receiver_count=5, firmware=(2, 0, 0), own_id=1
+                host_time_ns=0, protocol_version=3, receiver_count=5, firmware=(2, 0, 0), own_id=1
             )
         )
         board.send(
@@ -235,4 +235,4 @@ async def test_beacon_config_at_start_and_protocol_mismatch_is_a_clear_error(
     assert len(beacons) == 1
     decoded = codec.decode_beacon_config(bytes(beacons[0].data))
     assert (decoded.interval_ms, decoded.own_id) == (250, 0x1234)
-    assert any("speaks protocol version 2" in r.getMessage() for r in caplog.records)
+    assert any("speaks protocol version 3" in r.getMessage() for r in caplog.records)
