@@ -391,7 +391,7 @@ class Daemon:
             for t in (opened, stopped):
                 t.cancel()
         self._ready = True
-        self._status = self._status_line(time.monotonic_ns())
+        self._status = self._status_line(time.monotonic_ns(), tracks=None)
         sd_notify(f"READY=1\nSTATUS={self._status}", self._notify_socket)
         _logger.info(
             "uwb-companion %s running: CAN %s:%s (%s), MAVLink %s",
@@ -444,8 +444,12 @@ class Daemon:
             self._status = status
             sd_notify(f"STATUS={status}", self._notify_socket)
 
-    def _status_line(self, now_ns: int) -> str:
-        """The unit's one-line state: the bus, the board heard or not, tracks, the link."""
+    def _status_line(self, now_ns: int, *, tracks: int | None) -> str:
+        """The unit's one-line state: the bus, the board heard or not, tracks, the link.
+
+        ``tracks`` comes from the stats (``Pipeline.tracks`` drops timed-out tracks: calling it
+        at other times would change what a replay of the recording must reproduce).
+        """
         reader = self._reader
         channel = self._cfg.can.channel
         if reader is not None and reader.connected:
@@ -466,9 +470,9 @@ class Daemon:
                 )
         link = self._link
         ap = "autopilot link up" if link is not None and link.alive else "autopilot link down"
-        tracks = len(self._pipeline.tracks(now_ns))
         head = "running" if self._ready else "not ready"
-        return f"{head}: {bus}, {board}, {tracks} tracks, {ap}"
+        n = "" if tracks is None else f", {tracks} tracks"
+        return f"{head}: {bus}, {board}{n}, {ap}"
 
     async def _deadline(self, tasks: list[asyncio.Task[None]]) -> None:
         """After stop, give the tasks ``shutdown_grace_s`` to drain, then cancel them."""
@@ -570,7 +574,7 @@ class Daemon:
             if self._recorder is not None:
                 self._recorder.record_diagnostics(stats, now_ns)
             if self._ready:
-                self._set_status(self._status_line(now_ns))
+                self._set_status(self._status_line(now_ns, tracks=int(stats.get("tracks", 0))))
             if now_ns >= next_log_ns:
                 next_log_ns = now_ns + 10_000_000_000
                 _logger.info(
