@@ -79,6 +79,14 @@ def test_positions_become_tuples() -> None:
     assert cfg.receivers.positions_m[3] == pytest.approx((-0.1, -0.1, -0.1))
 
 
+def test_a_flat_array_is_accepted_only_when_asked() -> None:
+    flat = [[0.1, 0, 0], [0, 0.1, 0], [-0.1, 0, 0], [0, -0.1, 0]]
+    cfg = parse_config({"receivers": {"positions_m": flat, "allow_coplanar": True}})
+    assert cfg.receivers.count == 4
+    with pytest.raises(ConfigError, match="allow_coplanar"):
+        parse_config({"receivers": {"positions_m": flat}}, "x.toml")
+
+
 @pytest.mark.parametrize(
     ("positions", "pattern"),
     [

@@ -109,6 +109,7 @@ class ReceiversConfig:
     positions_m: tuple[tuple[float, float, float], ...] = ()
     offsets_ticks: tuple[float, ...] = ()
     sigma_ticks: float = _f(10.0, ge=0.01, le=10_000)
+    allow_coplanar: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.positions_m) if self.positions_m else self.count
@@ -125,19 +126,23 @@ class ReceiversConfig:
                 f"got {len(self.offsets_ticks)}: {list(self.offsets_ticks)}"
             )
         if self.positions_m:
-            _check_layout(self.positions_m)
+            _check_layout(self.positions_m, allow_coplanar=self.allow_coplanar)
 
 
 _LAYOUT_MIN_SPACING_M = 0.01
 _LAYOUT_MIN_EXTENT_RATIO = 0.05
 
 
-def _check_layout(positions_m: tuple[tuple[float, float, float], ...]) -> None:
+def _check_layout(
+    positions_m: tuple[tuple[float, float, float], ...], *, allow_coplanar: bool = False
+) -> None:
     """Receivers that can give a direction: no two within 1 cm, and a layout spread in all
     three axes. TDoA resolves the direction from the baselines between receivers: collinear
     receivers leave a cone, coplanar ones a mirror ambiguity (above/below their plane). The
     check is the conditioning of the layout: the RMS extent along its thinnest principal axis
-    must be at least 5 % of that along its widest."""
+    must be at least 5 % of that along its widest. A flat array (receivers on a drone's arms)
+    is accepted with ``allow_coplanar``: every direction then has a mirror image through the
+    array's plane, and which of the two a packet gives is not known (docs/solver.md)."""
     import numpy as np
 
     pos = np.array(positions_m, dtype=np.float64)
@@ -155,12 +160,19 @@ def _check_layout(positions_m: tuple[tuple[float, float, float], ...]) -> None:
     ratio = float(extent[-1] / extent[0])
     if ratio < _LAYOUT_MIN_EXTENT_RATIO:
         shape = "collinear" if extent[1] / extent[0] < _LAYOUT_MIN_EXTENT_RATIO else "coplanar"
+        if shape == "coplanar" and allow_coplanar:
+            return
         raise ValueError(
             f"positions_m: the receivers are {shape} (RMS extent {extent[0]:.3f}, "
             f"{extent[1]:.3f}, {extent[2]:.4f} m along the layout's principal axes; thinnest/"
             f"widest = {ratio:.3f}, expected >= {_LAYOUT_MIN_EXTENT_RATIO}): TDoA cannot "
             "resolve a direction from them; place at least one receiver off their "
-            + ("line" if shape == "collinear" else "plane")
+            + (
+                "line"
+                if shape == "collinear"
+                else "plane (or set allow_coplanar = true and accept that a neighbour's "
+                "elevation sign is ambiguous: above and below the plane look the same)"
+            )
         )
 
 
