@@ -170,6 +170,7 @@ class Daemon:
         self._busy_step_s = busy_step_s
         self._busy_sets = busy_sets
         self._output_grace_s = output_grace_s
+        self._payload_wait_s = cfg.board.payload_wait_ms / 1e3
         self.stop = asyncio.Event()
         self._signals_seen = 0
         self._recorder: Recorder | None = None
@@ -521,8 +522,11 @@ class Daemon:
                 wait_s = (step_start_ns + busy_ns - time.monotonic_ns()) / 1e9
                 if wait_s > 0:
                     await asyncio.sleep(wait_s)
+            # a set waiting for its payload (protocol 2) is released at most
+            # [board].payload_wait_ms later, not at the next idle wake-up
+            wake_s = min(self._flush_period_s, self._payload_wait_s) if pipe.holding else None
             try:
-                async with asyncio.timeout(self._flush_period_s):
+                async with asyncio.timeout(wake_s or self._flush_period_s):
                     frames = await reader.get_batch(max_frames=self._max_step_frames)
             except TimeoutError:
                 frames = []
