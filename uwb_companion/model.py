@@ -404,7 +404,10 @@ class Track:
     last_update_ns: int
     range_lower_m: float = 0.0
     """One-sided lower confidence bound of the range at ``[tracker].distance_probability``
-    (0.99): the distance the obstacle outputs send. 0 when nothing bounds it."""
+    (0.99): the distance the obstacle outputs send. From the tracker, never below
+    ``[tracker].range_prior_min_m`` (0.5 m) while only the packets' curvature bounds it (the
+    prior's support), and tightening as packets show no curvature (docs/tracker.md,
+    "Conservative distance"); 0 in a Track built without it."""
     range_sources: int = 0
     """:class:`RangeSource` bits: what the range (and its bound) rests on."""
 
