@@ -20,8 +20,9 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
 - ``sent/true`` median after 2 s and after 3 s;
 - ``rms@3s``: RMS of (range − truth)/truth after 3 s over the tracks (all of them: a range the
   tracker does not call valid counts too), and the share with ``range_valid``;
-- for "in-flight": tracks present after 3 s, the worst direction error, and tracks with a valid
-  range beyond 1.5× the truth.
+- ``kept``: outputs after 3 s over the neighbours that should be out (the "in-flight" row:
+  none dropped); the direction error after 3 s (RMS and worst); outputs whose range is valid
+  but beyond 1.5× the truth.
 """
 
 from __future__ import annotations
@@ -97,8 +98,8 @@ SCENARIOS: tuple[Scenario, ...] = (
         name="moving-payload",
         sim={
             "motion": "circle",
-            "circle_radius_m": 1.5,
-            "circle_period_s": 5.0,
+            "circle_radius_m": 4.0,
+            "circle_period_s": 12.0,
             "distance_min_m": 3.0,
             "distance_max_m": 10.0,
         },
@@ -108,10 +109,10 @@ SCENARIOS: tuple[Scenario, ...] = (
         name="moving-payload-10m",
         sim={
             "motion": "circle",
-            "circle_radius_m": 1.5,
-            "circle_period_s": 5.0,
-            "distance_min_m": 8.5,
-            "distance_max_m": 11.5,
+            "circle_radius_m": 4.0,
+            "circle_period_s": 12.0,
+            "distance_min_m": 6.0,
+            "distance_max_m": 6.0,
         },
         protocol=2,
     ),
@@ -119,8 +120,8 @@ SCENARIOS: tuple[Scenario, ...] = (
         name="moving-no-payload",
         sim={
             "motion": "circle",
-            "circle_radius_m": 1.5,
-            "circle_period_s": 5.0,
+            "circle_radius_m": 4.0,
+            "circle_period_s": 12.0,
             "distance_min_m": 3.0,
             "distance_max_m": 10.0,
         },
@@ -154,6 +155,7 @@ class Tally:
     tracked_3s: int = 0
     expected_3s: int = 0
     worst_dir_deg: float = 0.0
+    dir_err_deg_3s: list[float] = field(default_factory=list)
     valid_far: int = 0
 
     def merge(self, o: Tally) -> None:
@@ -169,9 +171,18 @@ class Tally:
 
 def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: int) -> Tally:
     """One flight through the whole pipeline; see the module docstring."""
-    sim_over = {"neighbours": 5, "seed": seed, "own_motion": "hover", **sc.sim, **noise}
+    sim_noise = {k: v for k, v in noise.items() if k != "sigma_ticks"}
+    sim_over = {"neighbours": 5, "seed": seed, "own_motion": "hover", **sc.sim, **sim_noise}
     sim = dataclasses.replace(base.sim, **sim_over, fd=fd)  # type: ignore[arg-type]
-    cfg = dataclasses.replace(base, sim=sim, can=dataclasses.replace(base.can, fd=fd))
+    # the solver is told the timestamp noise a user would configure: the default 10 ticks for
+    # the dw1000-measured preset (7.19 fitted plus its tail), the true sigma for the Gaussian
+    sigma = float(noise.get("sigma_ticks", base.receivers.sigma_ticks))  # type: ignore[arg-type]
+    cfg = dataclasses.replace(
+        base,
+        sim=sim,
+        can=dataclasses.replace(base.can, fd=fd),
+        receivers=dataclasses.replace(base.receivers, sigma_ticks=sigma),
+    )
     receivers = receivers_from_config(cfg.receivers)
     swarm = Swarm(sim, receivers, rng=np.random.default_rng(seed))
     board = SimBoard(
@@ -263,7 +274,9 @@ def _score(
             tally.valid_3s += tr.range_valid
             true_body = r_body_to_ned.T @ true_ned
             c = float(np.dot(tr.direction_body, true_body) / true_r)
-            tally.worst_dir_deg = max(tally.worst_dir_deg, math.degrees(math.acos(min(1.0, c))))
+            err_deg = math.degrees(math.acos(min(1.0, c)))
+            tally.worst_dir_deg = max(tally.worst_dir_deg, err_deg)
+            tally.dir_err_deg_3s.append(err_deg)
             if tr.range_valid and tr.range_m > 1.5 * true_r:
                 tally.valid_far += 1
 
@@ -276,16 +289,19 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
     over = 100.0 * tl.over / tl.outputs if tl.outputs else math.nan
     valid = 100.0 * tl.valid_3s / tl.tracked_3s if tl.tracked_3s else math.nan
     kept = 100.0 * tl.tracked_3s / tl.expected_3s if tl.expected_3s else math.nan
+    dir_rms = (
+        math.sqrt(float(np.mean(np.square(tl.dir_err_deg_3s)))) if tl.dir_err_deg_3s else math.nan
+    )
     return (
         f"| {name} | {flights} | {tl.outputs} | {over:.2f} % | {tl.block} | {med(tl.ratio_2s)} | "
         f"{med(tl.ratio_3s)} | {100 * rms:.0f} % | {valid:.0f} % | {kept:.1f} % | "
-        f"{tl.worst_dir_deg:.1f}° | {tl.valid_far} |"
+        f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} |"
     )
 
 
 NOISES: dict[str, dict[str, object]] = {
     "dw1000": {"noise": "dw1000-measured"},
-    "gauss2": {"noise": "gaussian", "noise_ticks": 2.0},
+    "gauss2": {"noise": "gaussian", "noise_ticks": 2.0, "sigma_ticks": 2.0},
 }
 
 
@@ -308,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| scenario | flights | outputs | sent > true | blocking (< 0.6 m, truth > 1.5 m, "
         "after 2 s) | sent/true median 2 s | 3 s | range RMS 3 s | range_valid 3 s | "
-        "kept 3 s | worst direction 3 s | valid > 1.5× truth |"
+        "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise_name in [n for n in args.noise.split(",") if n]:
