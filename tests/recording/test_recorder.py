@@ -362,7 +362,8 @@ def test_switch_interval_lowered_while_recording_and_restored(tmp_path: Path) ->
 def test_batched_messages_write_the_same_file_as_one_call_per_message(compression: str) -> None:
     """``add_messages`` closes chunks where ``add_message`` does: the files are identical,
     and the batch spans chunk boundaries here (1 KiB chunks)."""
-    from uwb_companion.io.recorder import McapChunkWriter, _CountingFile
+    from uwb_companion.io.mcap_wire import McapChunkWriter
+    from uwb_companion.io.recorder import _CountingFile
 
     rng = np.random.default_rng(2)
     batches = [

@@ -40,14 +40,30 @@ from pathlib import Path
 from typing import Any, BinaryIO, Final, NamedTuple
 
 import numpy as np
-import numpy.typing as npt
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.records import Channel, ChunkIndex, Header, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from uwb_companion._jit import jit
 from uwb_companion.errors import DecodeError, SourceError
+from uwb_companion.io import mcap_wire
+from uwb_companion.io.mcap_wire import (
+    CHUNK_FIXED,
+    MAGIC,
+    MESSAGE_FIELDS,
+    OP_CHANNEL,
+    OP_CHUNK,
+    OP_CHUNK_INDEX,
+    OP_DATA_END,
+    OP_FOOTER,
+    OP_HEADER,
+    OP_MESSAGE,
+    OP_MESSAGE_INDEX,
+    OP_METADATA,
+    OP_SCHEMA,
+    RECORD_HEAD,
+    scan_chunk,
+)
 from uwb_companion.io.schemas import (
     CHANNELS,
     TOPIC_ARRIVALS,
@@ -73,30 +89,17 @@ __all__ = [
 
 _logger = logging.getLogger(__name__)
 
-MAGIC: Final = b"\x89MCAP0\r\n"
-_OP_HEADER: Final = 0x01
-_OP_FOOTER: Final = 0x02
-_OP_SCHEMA: Final = 0x03
-_OP_CHANNEL: Final = 0x04
-_OP_MESSAGE: Final = 0x05
-_OP_CHUNK: Final = 0x06
-_OP_METADATA: Final = 0x0C
-_OP_DATA_END: Final = 0x0F
-_REC_HEAD: Final = struct.Struct("<BQ")
-_MSG_HEAD: Final = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
-_OP_CHUNK_INDEX: Final = 0x08
 _MAX_RECORD: Final = 1 << 31
-_KNOWN_OPS: Final = frozenset(range(0x01, 0x10))  # the MCAP spec's opcodes (0x80-0xFF: user)
-_RESYNC_OPS: Final = (_OP_CHUNK, _OP_METADATA, _OP_SCHEMA, _OP_CHANNEL, _OP_DATA_END, _OP_FOOTER)
+_KNOWN_OPS: Final = frozenset(range(OP_HEADER, OP_DATA_END + 1))  # the spec's (0x80-0xFF: user)
+_RESYNC_OPS: Final = (OP_CHUNK, OP_METADATA, OP_SCHEMA, OP_CHANNEL, OP_DATA_END, OP_FOOTER)
 _SCAN_BLOCK: Final = 1 << 20
 _COMPRESSIONS: Final = ("", "zstd", "lz4")
 _FOOTER_LEN: Final = 9 + 20 + 8  # footer record + closing magic
-_OP_MESSAGE_INDEX: Final = 0x07
 _RECORD_READERS: Final[dict[int, Callable[[ReadDataStream], object]]] = {
-    _OP_HEADER: Header.read,
-    _OP_SCHEMA: Schema.read,
-    _OP_CHANNEL: Channel.read,
-    _OP_METADATA: Metadata.read,
+    OP_HEADER: Header.read,
+    OP_SCHEMA: Schema.read,
+    OP_CHANNEL: Channel.read,
+    OP_METADATA: Metadata.read,
 }
 _CANDIDATE: Final = re.compile(b"[" + re.escape(bytes(_RESYNC_OPS)) + b"]")
 
@@ -125,85 +128,11 @@ def _lz4_decompress(data: bytes) -> bytes:
     return out
 
 
-U8Array = npt.NDArray[np.uint8]
-BoolArray = npt.NDArray[np.bool_]
-U64Array = npt.NDArray[np.uint64]
-IntArray = npt.NDArray[np.int64]
-
-
-@jit
-def _le_u64(buf: U8Array, p: int | np.int64) -> np.uint64:
-    v = np.uint64(0)
-    for k in range(8):
-        v |= np.uint64(buf[p + k]) << np.uint64(8 * k)
-    return v
-
-
-@jit
-def _scan_chunk(buf: U8Array, wanted: BoolArray) -> tuple[IntArray, IntArray, U64Array, bool]:
-    """The records of a decompressed chunk, walked by their lengths.
-
-    Returns ``(others, messages, times, complete)``: ``others[i] = (opcode, offset, length)``
-    of every record that is not a Message; ``messages[i] = (offset, length, channel,
-    sequence)`` and ``times[i] = (log_time, publish_time)`` of the Messages whose channel is
-    ``wanted``, in file order; ``complete`` is False if a record runs past the end (or a
-    Message is too short), where the walk stops."""
-    n = buf.shape[0]
-    pos = np.int64(0)
-    n_other = 0
-    n_msg = 0
-    complete = True
-    while pos + 9 <= n:
-        length = np.int64(_le_u64(buf, pos + 1))
-        if length < 0 or length > n - pos - 9 or (buf[pos] == 0x05 and length < 22):
-            complete = False
-            break
-        if buf[pos] == 0x05:
-            if wanted[np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8]:
-                n_msg += 1
-        else:
-            n_other += 1
-        pos += 9 + length
-    stop = pos
-    others = np.empty((n_other, 3), np.int64)
-    messages = np.empty((n_msg, 4), np.int64)
-    times = np.empty((n_msg, 2), np.uint64)
-    pos = np.int64(0)
-    i = 0
-    j = 0
-    while pos < stop:
-        length = np.int64(_le_u64(buf, pos + 1))
-        if buf[pos] == 0x05:
-            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
-            if wanted[c]:
-                messages[j, 0] = pos
-                messages[j, 1] = length
-                messages[j, 2] = c
-                messages[j, 3] = np.int64(
-                    np.uint64(buf[pos + 11])
-                    | np.uint64(buf[pos + 12]) << np.uint64(8)
-                    | np.uint64(buf[pos + 13]) << np.uint64(16)
-                    | np.uint64(buf[pos + 14]) << np.uint64(24)
-                )
-                times[j, 0] = _le_u64(buf, pos + 15)
-                times[j, 1] = _le_u64(buf, pos + 23)
-                j += 1
-        else:
-            others[i, 0] = buf[pos]
-            others[i, 1] = pos
-            others[i, 2] = length
-            i += 1
-        pos += 9 + length
-    return others, messages, times, complete
-
-
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the reader's kernel on a tiny chunk."""
-    rec = struct.pack("<BQHIQQ", 0x05, 23, 1, 0, 5, 5) + b"x"
-    _scan_chunk(np.frombuffer(rec * 2, dtype=np.uint8), np.ones(65536, dtype=np.bool_))
+    """Compile (or load from numba's cache) the chunk kernels (``mcap_wire.warm_up``)."""
+    mcap_wire.warm_up()
 
 
-_CHUNK_FIXED: Final = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(comp)
 _make_tuple = tuple.__new__
 
 
@@ -304,7 +233,7 @@ class McapFile:
     def _chunk_records(self, body: bytes, offset: int) -> bytes | None:
         start = 0
         try:
-            _, _, size, crc, n = _CHUNK_FIXED.unpack_from(body, 0)
+            _, _, size, crc, n = CHUNK_FIXED.unpack_from(body, 0)
             compression = body[32 : 32 + n].decode()
             (length,) = struct.unpack_from("<Q", body, 32 + n)
             start = 40 + n
@@ -342,32 +271,32 @@ class McapFile:
         return data
 
     def _message(self, body: bytes) -> RecordedMessage | None:
-        cid, seq, log_t, pub_t = _MSG_HEAD.unpack_from(body, 0)
+        cid, seq, log_t, pub_t = MESSAGE_FIELDS.unpack_from(body, 0)
         if not self._mask[cid]:
             return None
         topic, encoding, schema_name = self._info[cid]
         if self._bad_encoding.size and cid in self._bad_encoding:
             self.wrong_encoding += 1
         return RecordedMessage(
-            topic, cid, encoding, schema_name, log_t, pub_t, seq, bytes(body[_MSG_HEAD.size :])
+            topic, cid, encoding, schema_name, log_t, pub_t, seq, bytes(body[MESSAGE_FIELDS.size :])
         )
 
     def _inner(self, data: bytes, offset: int) -> Iterator[RecordedMessage]:
         buf = np.frombuffer(data, dtype=np.uint8)
-        others, msgs, times, complete = _scan_chunk(buf, self._mask)
+        others, msgs, times, complete = scan_chunk(buf, self._mask)
         if others.shape[0]:
             # Schemas and channels inside the chunk (other writers put them there): define
             # them all, then pick the messages again.
             for op, p, length in others.tolist():
                 body = data[p + 9 : p + 9 + length]
-                if op == _OP_CHANNEL:
+                if op == OP_CHANNEL:
                     ch = Channel.read(ReadDataStream(io.BytesIO(body)))
                     self.channels[ch.id] = ch
-                elif op == _OP_SCHEMA:
+                elif op == OP_SCHEMA:
                     sch = Schema.read(ReadDataStream(io.BytesIO(body)))
                     self.schemas[sch.id] = sch
             self._refresh()
-            others, msgs, times, complete = _scan_chunk(buf, self._mask)
+            others, msgs, times, complete = scan_chunk(buf, self._mask)
         if self._bad_encoding.size and msgs.shape[0]:
             self.wrong_encoding += int(np.isin(msgs[:, 2], self._bad_encoding).sum())
         info = self._info
@@ -419,7 +348,7 @@ class McapFile:
                 if len(head) < 9:
                     self.truncated = True  # no footer: a .part or a cut file
                     return
-                op, length = _REC_HEAD.unpack(head)
+                op, length = RECORD_HEAD.unpack(head)
                 own = self._own_length(f, pos, op, length, size)
                 if own is not None and own != length:
                     # The record's own fields say where it ends: its length field is damaged.
@@ -451,7 +380,7 @@ class McapFile:
                     pos = nxt
                     continue
                 body = f.read(length)
-                if op == _OP_CHUNK:
+                if op == OP_CHUNK:
                     self.chunks += 1
                     if wanted is None or wanted:
                         data = self._chunk_records(body, pos)
@@ -469,7 +398,7 @@ class McapFile:
                         self._error(f"record 0x{op:02x} at byte {pos} is malformed: {exc}")
                 pos = end
                 self.valid_bytes = pos
-                if op == _OP_FOOTER:
+                if op == OP_FOOTER:
                     f.seek(pos)
                     self.complete = f.read(8) == MAGIC
                     self.truncated = not self.complete
@@ -482,7 +411,7 @@ class McapFile:
         the record parses and is followed by a plausible record (or the end of the file);
         else ``None`` (trust ``length``). Leaves the file positioned anywhere."""
         room = size - pos - 9
-        if op == _OP_CHUNK:
+        if op == OP_CHUNK:
             if room < 40:
                 return None
             f.seek(pos + 9 + 28)
@@ -492,17 +421,17 @@ class McapFile:
             f.seek(pos + 9 + 32 + n)
             (records_len,) = struct.unpack("<Q", f.read(8))
             own = 40 + n + int(records_len)
-        elif op == _OP_FOOTER:
+        elif op == OP_FOOTER:
             own = 20
-        elif op == _OP_DATA_END:
+        elif op == OP_DATA_END:
             own = 4
-        elif op == _OP_MESSAGE_INDEX:  # channel id, then a byte-length-prefixed array
+        elif op == OP_MESSAGE_INDEX:  # channel id, then a byte-length-prefixed array
             if room < 6:
                 return None
             f.seek(pos + 9 + 2)
             (entries_len,) = struct.unpack("<I", f.read(4))
             own = 6 + int(entries_len)
-        elif op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA):
+        elif op in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_METADATA):
             window = min(room, 16 << 20, max(length, 1 << 16))
             f.seek(pos + 9)
             stream = ReadDataStream(io.BytesIO(f.read(window)))
@@ -521,7 +450,7 @@ class McapFile:
         if own + 9 > room:
             return None
         f.seek(pos + 9 + own)
-        nop, nlen = _REC_HEAD.unpack(f.read(9))
+        nop, nlen = RECORD_HEAD.unpack(f.read(9))
         plausible = (nop in _KNOWN_OPS or nop >= 0x80) and nlen <= _MAX_RECORD
         return own if plausible else None
 
@@ -531,13 +460,13 @@ class McapFile:
         file (a crash mid-write), not like damage."""
         if op not in _KNOWN_OPS or length > _MAX_RECORD or pos + 9 + length <= size:
             return False
-        if op != _OP_CHUNK:
+        if op != OP_CHUNK:
             return True
         room = size - pos - 9
         if room < 32:
             return True
         f.seek(pos + 9)
-        t0, t1, usize, _, n = _CHUNK_FIXED.unpack(f.read(_CHUNK_FIXED.size))
+        t0, t1, usize, _, n = CHUNK_FIXED.unpack(f.read(CHUNK_FIXED.size))
         if n > 8 or t0 > t1 or usize > _MAX_RECORD:
             return False
         if room < 40 + n:
@@ -562,7 +491,7 @@ class McapFile:
         footer_pos = size - _FOOTER_LEN
         f.seek(footer_pos)
         tail = f.read(_FOOTER_LEN)
-        if tail[-8:] != MAGIC or tail[0] != _OP_FOOTER or _REC_HEAD.unpack_from(tail)[1] != 20:
+        if tail[-8:] != MAGIC or tail[0] != OP_FOOTER or RECORD_HEAD.unpack_from(tail)[1] != 20:
             return None
         summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
         if summary_start == 0 or not 8 <= summary_start <= footer_pos:
@@ -578,18 +507,18 @@ class McapFile:
         p = 0
         try:
             while p + 9 <= len(summary):
-                op, length = _REC_HEAD.unpack_from(summary, p)
+                op, length = RECORD_HEAD.unpack_from(summary, p)
                 body = summary[p + 9 : p + 9 + length]
                 if len(body) < length:
                     return None
                 stream = ReadDataStream(io.BytesIO(body))
-                if op == _OP_SCHEMA:
+                if op == OP_SCHEMA:
                     sch = Schema.read(stream)
                     self.schemas.setdefault(sch.id, sch)
-                elif op == _OP_CHANNEL:
+                elif op == OP_CHANNEL:
                     ch = Channel.read(stream)
                     self.channels.setdefault(ch.id, ch)
-                elif op == _OP_CHUNK_INDEX:
+                elif op == OP_CHUNK_INDEX:
                     starts.append(ChunkIndex.read(stream).chunk_start_offset)
                 p += 9 + length
         except (McapError, struct.error, UnicodeDecodeError, ValueError):
@@ -618,7 +547,7 @@ class McapFile:
             block = f.read(_SCAN_BLOCK + 8)
             for hit in _CANDIDATE.finditer(block, 0, min(_SCAN_BLOCK, len(block) - 8)):
                 i = hit.start()
-                op, length = _REC_HEAD.unpack_from(block, i)
+                op, length = RECORD_HEAD.unpack_from(block, i)
                 p = pos + i
                 fits = length <= _MAX_RECORD and p + 9 + length <= size
                 if fits and self._plausible(f, p, op, length, size):
@@ -628,23 +557,23 @@ class McapFile:
 
     def _plausible(self, f: BinaryIO, p: int, op: int, length: int, size: int) -> bool:
         end = p + 9 + length
-        if op == _OP_FOOTER:
+        if op == OP_FOOTER:
             f.seek(end)
             return length == 20 and f.read(8) == MAGIC
-        if op == _OP_CHUNK:
+        if op == OP_CHUNK:
             if length < 40:
                 return False
             f.seek(p + 9)
-            t0, t1, usize, _, n = _CHUNK_FIXED.unpack(f.read(_CHUNK_FIXED.size))
+            t0, t1, usize, _, n = CHUNK_FIXED.unpack(f.read(CHUNK_FIXED.size))
             if n > 8 or t0 > t1 or usize > _MAX_RECORD:
                 return False
-            f.seek(p + 9 + _CHUNK_FIXED.size)
+            f.seek(p + 9 + CHUNK_FIXED.size)
             rest = f.read(n + 8)
             if len(rest) < n + 8 or bytes(rest[:n]).decode("latin-1") not in _COMPRESSIONS:
                 return False
             (records_len,) = struct.unpack_from("<Q", rest, n)
             return bool(int(records_len) == length - 40 - n)
-        if op == _OP_DATA_END and length != 4:
+        if op == OP_DATA_END and length != 4:
             return False
         if length > _SCAN_BLOCK:
             return False
@@ -652,11 +581,11 @@ class McapFile:
         body = f.read(length)
         try:
             stream = ReadDataStream(io.BytesIO(body))
-            if op == _OP_METADATA:
+            if op == OP_METADATA:
                 Metadata.read(stream)
-            elif op == _OP_SCHEMA:
+            elif op == OP_SCHEMA:
                 Schema.read(stream)
-            elif op == _OP_CHANNEL:
+            elif op == OP_CHANNEL:
                 Channel.read(stream)
         except (McapError, struct.error, UnicodeDecodeError, ValueError, EOFError):
             return False
@@ -666,37 +595,37 @@ class McapFile:
         head = f.read(9)
         if len(head) < 9:
             return False
-        nop, nlen = _REC_HEAD.unpack(head)
+        nop, nlen = RECORD_HEAD.unpack(head)
         return bool((nop in _KNOWN_OPS or nop >= 0x80) and nlen <= _MAX_RECORD)
 
     def _top_record(
         self, op: int, body: bytes, wanted: Collection[str] | None, offset: int
     ) -> Iterator[RecordedMessage]:
-        if op == _OP_CHUNK:
+        if op == OP_CHUNK:
             self.chunks += 1
             if wanted is not None and not wanted:
                 return  # metadata only: no need to decompress
             data = self._chunk_records(body, offset)
             if data is not None:
                 yield from self._inner(data, offset)
-        elif op == _OP_MESSAGE:
+        elif op == OP_MESSAGE:
             m = self._message(body)
             if m is not None:
                 yield m
-        elif op == _OP_CHANNEL:
+        elif op == OP_CHANNEL:
             ch = Channel.read(ReadDataStream(io.BytesIO(body)))
             if ch.id not in self.channels:
                 self.channels[ch.id] = ch
                 self._refresh()
-        elif op == _OP_SCHEMA:
+        elif op == OP_SCHEMA:
             sch = Schema.read(ReadDataStream(io.BytesIO(body)))
             if sch.id not in self.schemas:
                 self.schemas[sch.id] = sch
                 self._refresh()
-        elif op == _OP_METADATA:
+        elif op == OP_METADATA:
             md = Metadata.read(ReadDataStream(io.BytesIO(body)))
             self.metadata[md.name] = dict(md.metadata)
-        elif op == _OP_HEADER:
+        elif op == OP_HEADER:
             self.header = Header.read(ReadDataStream(io.BytesIO(body)))
         # Footer, DataEnd, indexes, statistics, attachments: nothing to return.
 

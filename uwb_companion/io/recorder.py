@@ -24,7 +24,6 @@ a lock on the caller side and written only by the writer thread on the other.
 
 from __future__ import annotations
 
-import bisect
 import collections
 import contextlib
 import datetime
@@ -37,37 +36,20 @@ import struct
 import sys
 import threading
 import time
-import zlib
 from collections.abc import Callable, Mapping, Sequence
-from itertools import accumulate
 from pathlib import Path
 from typing import IO, Any, Final, Literal
 
 import numpy as np
-import numpy.typing as npt
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
-from mcap.records import (
-    Channel,
-    ChunkIndex,
-    DataEnd,
-    Footer,
-    Header,
-    Metadata,
-    MetadataIndex,
-    Schema,
-    Statistics,
-    SummaryOffset,
-)
 
 from uwb_companion import __version__
-from uwb_companion._jit import jit
 from uwb_companion.config import Config, RecordingConfig, config_to_dict
+from uwb_companion.io import mcap_wire
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import recover_parts
+from uwb_companion.io.mcap_wire import McapChunkWriter, message_record
 from uwb_companion.model import (
     Float64Array,
-    IntArray,
     Track,
     concat_solutions,
     take_rows,
@@ -97,13 +79,6 @@ _BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock
 _SLICE_S: Final = 300e-6  # the writer runs at most about this long (its CPU) between yields
 _YIELD_S: Final = 20e-6  # a real sleep (not sleep(0)): a waiting control thread takes the GIL
 
-_MAGIC: Final = b"\x89MCAP0\r\n"
-_MSG_RECORD: Final = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
-_CHUNK_HEAD: Final = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, len(comp)
-_MSG_INDEX_HEAD: Final = struct.Struct("<BQHI")  # opcode, length, channel, len(entries)
-_U64: Final = struct.Struct("<Q")
-_LITTLE: Final = sys.byteorder == "little"
-
 
 def _dialect_version() -> str:
     try:
@@ -130,90 +105,9 @@ def build_metadata(cfg: Config, **extra: str) -> dict[str, str]:
     return md
 
 
-U8Array = npt.NDArray[np.uint8]
-U64Array = npt.NDArray[np.uint64]
-
-
-@jit
-def _le_u64(buf: U8Array, p: int | np.int64) -> np.uint64:
-    v = np.uint64(0)
-    for k in range(8):
-        v |= np.uint64(buf[p + k]) << np.uint64(8 * k)
-    return v
-
-
-@jit
-def _chunk_index(buf: U8Array) -> tuple[IntArray, IntArray, U64Array, np.uint64, np.uint64]:
-    """The message index of a chunk's records (walked by their lengths, in one pass each).
-
-    Returns ``(channels, counts, entries, start, end)``: the channel ids present (ascending),
-    their message counts, ``entries[i] = (log_time, offset)`` grouped by channel (file order
-    within a channel), and the first and last log time."""
-    n = buf.shape[0]
-    pos = np.int64(0)
-    m = 0
-    top = np.int64(0)
-    while pos + 9 <= n:
-        length = np.int64(_le_u64(buf, pos + 1))
-        if length < 0 or length > n - pos - 9:  # (no int64 overflow on a huge length)
-            break
-        if buf[pos] == 0x05 and length >= 22:
-            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
-            if c > top:
-                top = c
-            m += 1
-        pos += 9 + length
-    per = np.zeros(top + 1, np.int64)
-    cids = np.empty(m, np.int64)
-    offs = np.empty(m, np.int64)
-    pos = np.int64(0)
-    i = 0
-    while i < m:
-        length = np.int64(_le_u64(buf, pos + 1))
-        if buf[pos] == 0x05 and length >= 22:
-            c = np.int64(buf[pos + 9]) | np.int64(buf[pos + 10]) << 8
-            per[c] += 1
-            cids[i] = c
-            offs[i] = pos
-            i += 1
-        pos += 9 + length
-    k = 0
-    for ch in range(top + 1):
-        if per[ch]:
-            k += 1
-    channels = np.empty(k, np.int64)
-    counts = np.empty(k, np.int64)
-    first = np.zeros(top + 1, np.int64)
-    j = 0
-    acc = 0
-    for ch in range(top + 1):
-        if per[ch]:
-            channels[j] = ch
-            counts[j] = per[ch]
-            first[ch] = acc
-            acc += per[ch]
-            j += 1
-    entries = np.empty((m, 2), np.uint64)
-    start = np.uint64(0xFFFFFFFFFFFFFFFF)
-    end = np.uint64(0)
-    for i in range(m):
-        t = _le_u64(buf, offs[i] + 15)  # opcode, length, channel, sequence, then log_time
-        start = min(start, t)
-        end = max(end, t)
-        c = cids[i]
-        entries[first[c], 0] = t
-        entries[first[c], 1] = np.uint64(offs[i])
-        first[c] += 1
-    if m == 0:
-        start = np.uint64(0)
-    return channels, counts, entries, start, end
-
-
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the recorder's kernel on a tiny chunk."""
-    rec = _MSG_RECORD.pack(0x05, 22 + 1, 1, 0, 5, 5) + b"x"
-    # writeable, as flush_chunk passes it (a read-only array would compile a second variant)
-    _chunk_index(np.frombuffer(bytearray(rec * 2), dtype=np.uint8))
+    """Compile (or load from numba's cache) the chunk kernels (``mcap_wire.warm_up``)."""
+    mcap_wire.warm_up()
 
 
 class _CountingFile:
@@ -239,263 +133,6 @@ class _CountingFile:
 
     def close(self) -> None:
         self.raw.close()
-
-
-class McapChunkWriter:
-    """A lean MCAP writer for the recorder's hot path.
-
-    The mcap library's ``Writer`` costs ~5 us per message (a record object per message) and has
-    no public "close the chunk now" for the periodic flush. This one packs each message with one
-    ``struct`` call into the open chunk, builds the message indexes with one ``struct.pack`` per
-    channel, and closes a chunk on demand (``flush_chunk``). Schemas, channels and metadata are
-    written outside chunks right after the header, so every later chunk is readable on its own
-    (a crash cannot lose the channel definitions). ``finish`` writes the summary (schemas,
-    channels, statistics, chunk and metadata indexes, summary offsets) with the library's record
-    classes. The output is standard MCAP (read back by ``mcap.reader.make_reader`` in tests).
-    """
-
-    def __init__(self, stream: _CountingFile, *, chunk_size: int, compression: str) -> None:
-        self._stream = stream
-        self._chunk_size = chunk_size
-        self._compression = "" if compression == "none" else compression
-        self._zstd: Any = None
-        if self._compression == "zstd":
-            import zstandard
-
-            self._zstd = zstandard.ZstdCompressor(level=1, write_checksum=True)
-        elif self._compression == "lz4":
-            import lz4.frame  # type: ignore[import-untyped]
-
-            self._lz4 = lz4.frame
-        self._buf = bytearray()
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._metadata_indexes: list[MetadataIndex] = []
-        self._counts: collections.Counter[int] = collections.Counter()
-        self._message_count = 0
-        self._start_time = 0
-        self._end_time = 0
-
-    def _write_record(self, record: Any) -> tuple[int, int]:
-        rb = RecordBuilder()
-        record.write(rb)
-        data: bytes = rb.end()  # type: ignore[no-untyped-call]
-        offset = self._stream.written
-        self._stream.write(data)
-        return offset, len(data)
-
-    def start(self, library: str) -> None:
-        self._stream.write(_MAGIC)
-        self._write_record(Header(profile="", library=library))
-
-    def add_schema(self, schema_id: int, name: str, encoding: str, data: bytes) -> None:
-        sch = Schema(id=schema_id, name=name, encoding=encoding, data=data)
-        self._schemas.append(sch)
-        self._write_record(sch)
-
-    def add_channel(self, channel_id: int, topic: str, encoding: str, schema_id: int) -> None:
-        ch = Channel(
-            id=channel_id,
-            topic=topic,
-            message_encoding=encoding,
-            schema_id=schema_id,
-            metadata={},
-        )
-        self._channels.append(ch)
-        self._write_record(ch)
-
-    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        offset, length = self._write_record(Metadata(name=name, metadata=dict(data)))
-        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
-
-    def add_record(self, record: bytes) -> None:
-        """One complete MCAP Message record (``schemas.*_record``)."""
-        buf = self._buf
-        buf += record
-        if len(buf) >= self._chunk_size:
-            self.flush_chunk()
-
-    def add_records(self, records: Sequence[bytes]) -> None:
-        """Complete MCAP Message records (``schemas.*_records``), in order (any channels).
-
-        The same file as ``add_record`` once per record: the chunk closes right after the
-        record that reaches ``chunk_size``. One ``join`` per call; the message indexes, time
-        range and counts are read off the records when the chunk closes."""
-        n = len(records)
-        if not n:
-            return
-        buf = self._buf
-        pos = len(buf)
-        buf += records[0] if n == 1 else b"".join(records)
-        limit = self._chunk_size
-        if len(buf) < limit:
-            return
-        if n > 1:
-            ends = list(accumulate(map(len, records), initial=pos))
-            k = bisect.bisect_left(ends, limit, 1)  # records[:k] fill the chunk
-            if k < n:
-                del buf[ends[k] :]
-                self.flush_chunk()
-                self.add_records(records[k:])
-                return
-        self.flush_chunk()
-
-    def add_message(
-        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
-    ) -> None:
-        """One message (payload ``data``)."""
-        self.add_record(
-            _MSG_RECORD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, publish_time)
-            + data
-        )
-
-    def add_messages(
-        self,
-        channel_id: int,
-        messages: Sequence[tuple[int, bytes]],
-        publish_time: int,
-        sequence: int,
-    ) -> None:
-        """Several ``(log_time, data)`` messages of one channel, sequences ``sequence, +1, ...``.
-
-        The same records as ``add_message`` called once per message (chunks close at the same
-        places)."""
-        pack = _MSG_RECORD.pack
-        self.add_records(
-            [
-                pack(0x05, 22 + len(data), channel_id, sequence + i, t, publish_time) + data
-                for i, (t, data) in enumerate(messages)
-            ]
-        )
-
-    def flush_chunk(self) -> None:
-        """Close the open chunk (if any) and write it with its message indexes."""
-        records = self._buf
-        if not records:
-            return
-        self._buf = bytearray()
-        channels, counts, entries, lo, hi = _chunk_index(np.frombuffer(records, dtype=np.uint8))
-        start, end = int(lo), int(hi)
-        if self._compression == "zstd":
-            payload = self._zstd.compress(records)  # releases the GIL
-            crc = 0  # the zstd frame carries its own checksum (xxh64), checked on read
-        elif self._compression == "lz4":
-            payload = self._lz4.compress(records)
-            crc = zlib.crc32(records)
-        else:
-            payload = records
-            crc = zlib.crc32(records)
-        comp = self._compression.encode()
-        head = _CHUNK_HEAD.pack(
-            0x06,
-            8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(payload),
-            start,
-            end,
-            len(records),
-            crc,
-            len(comp),
-        )
-        stream = self._stream
-        chunk_offset = stream.written
-        stream.write(head + comp + _U64.pack(len(payload)))
-        stream.write(payload)
-        chunk_length = stream.written - chunk_offset
-        if not _LITTLE:
-            entries = entries.astype("<u8")
-        parts: list[bytes] = []
-        offsets: dict[int, int] = {}
-        pos = stream.written
-        first = 0
-        tally = self._counts
-        for cid, m in zip(channels.tolist(), counts.tolist(), strict=True):
-            rec = (
-                _MSG_INDEX_HEAD.pack(0x07, 2 + 4 + 16 * m, cid, 16 * m)
-                + entries[first : first + m].tobytes()
-            )
-            first += m
-            offsets[cid] = pos
-            pos += len(rec)
-            parts.append(rec)
-            tally[cid] += m
-        blob = b"".join(parts)
-        stream.write(blob)
-        if self._message_count == 0:
-            self._start_time, self._end_time = start, end
-        else:
-            self._start_time = min(self._start_time, start)
-            self._end_time = max(self._end_time, end)
-        self._message_count += first
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=start,
-                message_end_time=end,
-                chunk_start_offset=chunk_offset,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(blob),
-                compression=self._compression,
-                compressed_size=len(payload),
-                uncompressed_size=len(records),
-            )
-        )
-
-    def finish(self) -> None:
-        """The last chunk, DataEnd, the summary and the footer."""
-        self.flush_chunk()
-        self._write_record(DataEnd(data_section_crc=0))
-        summary_start = self._stream.written
-        rb = RecordBuilder()
-        offsets: list[SummaryOffset] = []
-
-        def group(opcode: Opcode, records: Sequence[Any]) -> None:
-            if not records:
-                return
-            start = rb.count
-            for r in records:
-                r.write(rb)
-            offsets.append(
-                SummaryOffset(
-                    group_opcode=opcode,
-                    group_start=summary_start + start,
-                    group_length=rb.count - start,
-                )
-            )
-
-        group(Opcode.SCHEMA, self._schemas)
-        group(Opcode.CHANNEL, self._channels)
-        stats = Statistics(
-            message_count=self._message_count,
-            schema_count=len(self._schemas),
-            channel_count=len(self._channels),
-            attachment_count=0,
-            metadata_count=len(self._metadata_indexes),
-            chunk_count=len(self._chunk_indexes),
-            message_start_time=self._start_time,
-            message_end_time=self._end_time,
-            channel_message_counts=dict(self._counts),
-        )
-        group(Opcode.STATISTICS, [stats])
-        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + rb.count
-        for o in offsets:
-            o.write(rb)
-        summary: bytes = rb.end()  # type: ignore[no-untyped-call]
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(
-            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start),
-            crc,
-        )
-        self._stream.write(summary)
-        fb = RecordBuilder()
-        Footer(
-            summary_start=summary_start,
-            summary_offset_start=summary_offset_start,
-            summary_crc=crc,
-        ).write(fb)
-        self._stream.write(fb.end())  # type: ignore[no-untyped-call]
-        self._stream.write(_MAGIC)
 
 
 DEFER_ROWS: Final = 128
@@ -713,11 +350,11 @@ class RecordingFile:
         upstream must not lose the rest of the step)."""
         records: list[bytes] = []
         seq = self.sequence[cid]
-        pack = _MSG_RECORD.pack
+        record = message_record
         for encode, row, pub in rows:
             try:
                 t, payload = encode(row)
-                rec = pack(0x05, 22 + len(payload), cid, seq, t, pub) + payload
+                rec = record(cid, seq, t, pub, payload)
             except _ENCODE_ERRORS as exc:
                 self.encode_errors += 1
                 _logger.debug("cannot encode a record of channel %d: %s", cid, exc)

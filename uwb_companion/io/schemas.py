@@ -46,6 +46,9 @@ import numpy as np
 import orjson
 
 from uwb_companion.errors import DecodeError
+from uwb_companion.io.mcap_wire import MESSAGE_BODY as _MSG_BODY
+from uwb_companion.io.mcap_wire import MESSAGE_HEAD
+from uwb_companion.io.mcap_wire import OP_MESSAGE as _OP_MESSAGE
 from uwb_companion.model import (
     ArrivalSet,
     BoolArray,
@@ -374,12 +377,7 @@ def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
 # --------------------------------------------------------------------------------------------
 # MCAP Message records (head + payload), for McapChunkWriter.add_records
 
-MESSAGE_HEAD: Final = struct.Struct("<BQHIQQ")
-"""An MCAP Message record's head: opcode 0x05, record length (22 + payload length), channel id,
-sequence, log_time, publish_time (then the payload)."""
-_OP_MESSAGE: Final = 0x05
-_MSG_BODY: Final = 22  # channel id, sequence, log_time, publish_time
-_CAN_RECORD: Final = struct.Struct("<BQHIQQIBI")  # message head, then the /uwb/can head
+_CAN_RECORD: Final = struct.Struct(MESSAGE_HEAD.format + "IBI")  # then the /uwb/can head
 _LITTLE: Final = sys.byteorder == "little"  # ndarray.tobytes() is little-endian here
 
 
@@ -477,7 +475,7 @@ def _arrival_structs(nrx: int, nfp: int, npay: int = 0) -> tuple[struct.Struct, 
     s = _ARRIVAL_STRUCTS.get((nrx, nfp, npay))
     if s is None:
         body = f"HBqBBBI8QI{nrx}dI{nfp}dI{npay}s"
-        s = (struct.Struct("<BQHIQQ" + body), struct.Struct("<" + body))
+        s = (struct.Struct(MESSAGE_HEAD.format + body), struct.Struct("<" + body))
         if len(_ARRIVAL_STRUCTS) < _CACHE_LIMIT:
             _ARRIVAL_STRUCTS[(nrx, nfp, npay)] = s
     return s
@@ -662,7 +660,7 @@ float64[9] covariance_m2
 """
 
 _SOLUTION_HEAD: Final = struct.Struct("<HBq??i")
-_SOLUTION_RECORD_HEAD: Final = struct.Struct("<BQHIQQHBq??i")
+_SOLUTION_RECORD_HEAD: Final = struct.Struct(MESSAGE_HEAD.format + "HBq??i")
 _SOLUTION_FLOATS: Final = 19
 _SOLUTION_PAYLOAD: Final = struct.Struct(f"<HBq??i{_SOLUTION_FLOATS}d")
 _F64_LE: Final = np.dtype("<f8")
@@ -813,7 +811,7 @@ float64[9] covariance_ned_m2
 """
 
 _TRACK_HEAD: Final = struct.Struct("<Hqq??IIddd")
-_TRACK_RECORD_HEAD: Final = struct.Struct("<BQHIQQHqq??IIddd")
+_TRACK_RECORD_HEAD: Final = struct.Struct(MESSAGE_HEAD.format + "Hqq??IIddd")
 _TRACK_PAYLOAD: Final = struct.Struct("<Hqq??IIddd24d")
 _F64: Final = np.dtype(np.float64)
 
