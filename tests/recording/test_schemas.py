@@ -15,6 +15,7 @@ from uwb_companion.errors import DecodeError
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile
 from uwb_companion.io.recorder import open_recording
+from uwb_companion.io.scene import scene_update
 from uwb_companion.model import RawCanFrame
 
 frames = st.builds(
@@ -143,7 +144,7 @@ def test_scene_ellipsoid_follows_the_covariance() -> None:
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg about z
     cov = R @ np.diag([4.0, 1.0, 0.25]) @ R.T
     t = dataclasses.replace(t, covariance_body_m2=cov)
-    msg = sc.scene_update([t], np.eye(3), t.host_time_ns)
+    msg = scene_update([t], np.eye(3), t.host_time_ns)
     assert msg["deletions"][0]["type"] == 1
     [rx, nb] = msg["entities"]
     assert len(rx["spheres"]) == 3
@@ -168,7 +169,7 @@ def test_scene_ellipsoid_follows_the_covariance() -> None:
 
 def test_scene_matches_the_foxglove_sdk_schema() -> None:
     messages = pytest.importorskip("foxglove.messages")
-    msg = sc.scene_update([fakes.track(1, 5)], np.eye(3), 5)
+    msg = scene_update([fakes.track(1, 5)], np.eye(3), 5)
     ent = msg["entities"][1]
     sp = ent["spheres"][0]
     fg = messages.SceneUpdate(
@@ -315,7 +316,7 @@ def test_the_scene_of_many_tracks_is_the_scene_of_each_track() -> None:
         dataclasses.replace(fakes.track(99, 7), covariance_body_m2=np.full((3, 3), np.nan))
     )
     rx = np.eye(3)
-    whole = sc.scene_update(tracks, rx, 7)["entities"]
-    single = [e for t in tracks for e in sc.scene_update([t], rx, 7)["entities"][1:]]
+    whole = scene_update(tracks, rx, 7)["entities"]
+    single = [e for t in tracks for e in scene_update([t], rx, 7)["entities"][1:]]
     assert whole[1:] == single
     assert len(single) == 12

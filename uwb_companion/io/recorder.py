@@ -48,6 +48,7 @@ from uwb_companion.io import mcap_wire
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import recover_parts
 from uwb_companion.io.mcap_wire import McapChunkWriter, message_record
+from uwb_companion.io.scene import scene_update
 from uwb_companion.model import (
     Float64Array,
     Track,
@@ -424,7 +425,7 @@ class RecordingFile:
 
     def write_scene(self, tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int) -> int:
         """One ``foxglove.SceneUpdate``."""
-        msg = sc.scene_update(tracks, receivers_m, now_ns)
+        msg = scene_update(tracks, receivers_m, now_ns)
         self.add(sc.TOPIC_SCENE, now_ns, sc.encode_json(msg), now_ns)
         return 1
 

@@ -1,0 +1,296 @@
+"""``/viz/scene``: the Foxglove 3D scene of the recording, and its JSON Schema.
+
+Stage: pure helper of the recorder (no I/O, clocks or threads). Input: the current tracks
+(``Track``, body FRD, metres) and the receiver positions (``receivers_m``, (n, 3), body FRD);
+output: a ``foxglove.SceneUpdate`` message as a dict (JSON encoding of the well-known schema,
+written by ``schemas.encode_json``): our receivers as small spheres, each neighbour as the
+ellipsoid of its 1-sigma position uncertainty with a line from our origin and a text label.
+Every update first deletes all earlier entities. ``SCENE_SCHEMA`` is the channel's embedded
+schema (the subset of foxglove's we use, draft 2020-12).
+
+Times in the message are ``{sec, nsec}`` of the host monotonic ``now_ns``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Final
+
+import numpy as np
+
+from uwb_companion.model import BoolArray, Float64Array, Track
+
+__all__ = ["SCENE_FRAME_ID", "SCENE_SCHEMA", "scene_update"]
+
+
+SCENE_FRAME_ID: Final = "uwb_body_frd"
+
+
+def _stamp(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def _rotation_to_quaternion(R: Sequence[Sequence[float]]) -> dict[str, float]:
+    """Proper rotation matrix (3 rows of 3) -> ``{"x","y","z","w"}`` (Shepperd's method)."""
+    tr = float(R[0][0] + R[1][1] + R[2][2])
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        w, x = 0.25 * s, (R[2][1] - R[1][2]) / s
+        y, z = (R[0][2] - R[2][0]) / s, (R[1][0] - R[0][1]) / s
+    elif R[0][0] > R[1][1] and R[0][0] > R[2][2]:
+        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2.0
+        w, x = (R[2][1] - R[1][2]) / s, 0.25 * s
+        y, z = (R[0][1] + R[1][0]) / s, (R[0][2] + R[2][0]) / s
+    elif R[1][1] > R[2][2]:
+        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2.0
+        w, x = (R[0][2] - R[2][0]) / s, (R[0][1] + R[1][0]) / s
+        y, z = 0.25 * s, (R[1][2] + R[2][1]) / s
+    else:
+        s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2.0
+        w, x = (R[1][0] - R[0][1]) / s, (R[0][2] + R[2][0]) / s
+        y, z = (R[1][2] + R[2][1]) / s, 0.25 * s
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def _vec(v: Any) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _entity(t_ns: int, entity_id: str) -> dict[str, Any]:
+    return {
+        "timestamp": _stamp(t_ns),
+        "frame_id": SCENE_FRAME_ID,
+        "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": True,
+        "metadata": [],
+        "arrows": [],
+        "cubes": [],
+        "spheres": [],
+        "cylinders": [],
+        "lines": [],
+        "triangles": [],
+        "texts": [],
+        "models": [],
+    }
+
+
+_IDENTITY_Q: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def _neighbour(
+    t: Track, now_ns: int, pos: Any, size: Any, orientation: dict[str, float]
+) -> dict[str, Any]:
+    """The ``neighbour/<id>`` entity: its ellipsoid (``size``: full axes, ``orientation``: of
+    the eigenvectors), a line from our origin, a label."""
+    e = _entity(now_ns, f"neighbour/{t.emitter_id}")
+    colour = (
+        {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
+        if t.coasting
+        else {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
+    )
+    e["spheres"].append(
+        {
+            "pose": {"position": _vec(pos), "orientation": orientation},
+            "size": _vec(size),
+            "color": colour,
+        }
+    )
+    e["lines"].append(
+        {
+            "type": 0,
+            "pose": {"position": _vec((0.0, 0.0, 0.0)), "orientation": _IDENTITY_Q},
+            "thickness": 0.01,
+            "scale_invariant": False,
+            "points": [_vec((0.0, 0.0, 0.0)), _vec(pos)],
+            "color": {"r": colour["r"], "g": colour["g"], "b": colour["b"], "a": 0.8},
+            "colors": [],
+            "indices": [],
+        }
+    )
+    rng = "" if t.range_valid else " (range unobservable)"
+    e["texts"].append(
+        {
+            "pose": {"position": _vec(pos), "orientation": _IDENTITY_Q},
+            "billboard": True,
+            "font_size": 14.0,
+            "scale_invariant": True,
+            "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+            "text": f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
+        }
+    )
+    e["metadata"] = [
+        {"key": "emitter_id", "value": str(t.emitter_id)},
+        {"key": "coasting", "value": str(bool(t.coasting)).lower()},
+    ]
+    return e
+
+
+def scene_update(
+    tracks: Sequence[Track], receivers_m: Float64Array, now_ns: int, *, max_size_m: float = 100.0
+) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate``: receivers as small spheres, each neighbour as its 1-sigma
+    uncertainty ellipsoid (axes = 2·sqrt of the covariance eigenvalues, capped at
+    ``max_size_m``) with a text label. Every update first deletes all earlier entities."""
+    rx = _entity(now_ns, "receivers")
+    for i, p in enumerate(np.asarray(receivers_m, dtype=np.float64)):
+        rx["spheres"].append(
+            {
+                "pose": {"position": _vec(p), "orientation": _IDENTITY_Q},
+                "size": {"x": 0.05, "y": 0.05, "z": 0.05},
+                "color": {"r": 0.1, "g": 0.4, "b": 1.0, "a": 1.0},
+            }
+        )
+        rx["texts"].append(
+            {
+                "pose": {"position": _vec(p), "orientation": _IDENTITY_Q},
+                "billboard": True,
+                "font_size": 12.0,
+                "scale_invariant": True,
+                "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                "text": f"rx{i}",
+            }
+        )
+    entities = [rx]
+    if not tracks:
+        pass
+    elif all(
+        np.shape(t.position_body_m) == (3,) and np.shape(t.covariance_body_m2) == (3, 3)
+        for t in tracks
+    ):
+        # every ellipsoid at once: one eigh over the stack (LAPACK per matrix, as one by one)
+        pos_all = np.array([t.position_body_m for t in tracks], dtype=np.float64)
+        cov_all = np.array([t.covariance_body_m2 for t in tracks], dtype=np.float64)
+        keep: BoolArray = np.asarray(
+            np.isfinite(pos_all).all(axis=1) & np.isfinite(cov_all).all(axis=(1, 2))
+        )
+        sym = 0.5 * (cov_all[keep] + cov_all[keep].transpose(0, 2, 1))
+        sizes: list[list[float]] = []
+        rots: list[list[list[float]]] = []
+        if sym.shape[0]:
+            evals, evecs = np.linalg.eigh(sym)
+            flip = np.linalg.det(evecs) < 0
+            evecs[flip, :, 2] = -evecs[flip, :, 2]
+            sizes = np.minimum(2.0 * np.sqrt(np.maximum(evals, 0.0)), max_size_m).tolist()
+            rots = evecs.tolist()
+        kept_mask: list[bool] = keep.tolist()
+        kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
+        positions: list[list[float]] = pos_all[keep].tolist()
+        for t, p, size, rot in zip(kept, positions, sizes, rots, strict=True):
+            entities.append(_neighbour(t, now_ns, p, size, _rotation_to_quaternion(rot)))
+    else:
+        for t in tracks:
+            pos = np.asarray(t.position_body_m, dtype=np.float64)
+            cov = np.asarray(t.covariance_body_m2, dtype=np.float64)
+            if not (np.isfinite(pos).all() and np.isfinite(cov).all()):
+                continue
+            sym = 0.5 * (cov + cov.T)
+            ev, vecs = np.linalg.eigh(sym)
+            if np.linalg.det(vecs) < 0:
+                vecs[:, 2] = -vecs[:, 2]
+            size_1 = np.minimum(2.0 * np.sqrt(np.maximum(ev, 0.0)), max_size_m)
+            entities.append(
+                _neighbour(t, now_ns, pos, size_1, _rotation_to_quaternion(vecs.tolist()))
+            )
+    return {"deletions": [{"timestamp": _stamp(now_ns), "type": 1, "id": ""}], "entities": entities}
+
+
+# ----- the channel's JSON Schema
+
+
+def _fg(ref: str) -> dict[str, Any]:
+    return {"$ref": f"#/$defs/{ref}"}
+
+
+_FG_VEC3: Final = {
+    "type": "object",
+    "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+}
+_FG_DEFS: Final[dict[str, Any]] = {
+    "Time": {
+        "type": "object",
+        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+    },
+    "Vector3": _FG_VEC3,
+    "Point3": _FG_VEC3,
+    "Quaternion": {
+        "type": "object",
+        "properties": {k: {"type": "number"} for k in ("x", "y", "z", "w")},
+    },
+    "Color": {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}},
+    "Pose": {
+        "type": "object",
+        "properties": {"position": _fg("Vector3"), "orientation": _fg("Quaternion")},
+    },
+    "SpherePrimitive": {
+        "type": "object",
+        "properties": {"pose": _fg("Pose"), "size": _fg("Vector3"), "color": _fg("Color")},
+    },
+    "TextPrimitive": {
+        "type": "object",
+        "properties": {
+            "pose": _fg("Pose"),
+            "billboard": {"type": "boolean"},
+            "font_size": {"type": "number"},
+            "scale_invariant": {"type": "boolean"},
+            "color": _fg("Color"),
+            "text": {"type": "string"},
+        },
+    },
+    "LinePrimitive": {
+        "type": "object",
+        "properties": {
+            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+            "pose": _fg("Pose"),
+            "thickness": {"type": "number"},
+            "scale_invariant": {"type": "boolean"},
+            "points": {"type": "array", "items": _fg("Point3")},
+            "color": _fg("Color"),
+            "colors": {"type": "array", "items": _fg("Color")},
+            "indices": {"type": "array", "items": {"type": "integer"}},
+        },
+    },
+    "KeyValuePair": {
+        "type": "object",
+        "properties": {"key": {"type": "string"}, "value": {"type": "string"}},
+    },
+    "SceneEntityDeletion": {
+        "type": "object",
+        "properties": {
+            "timestamp": _fg("Time"),
+            "type": {"type": "integer", "description": "0 MATCHING_ID, 1 ALL"},
+            "id": {"type": "string"},
+        },
+    },
+    "SceneEntity": {
+        "type": "object",
+        "properties": {
+            "timestamp": _fg("Time"),
+            "frame_id": {"type": "string"},
+            "id": {"type": "string"},
+            "lifetime": _fg("Time"),
+            "frame_locked": {"type": "boolean"},
+            "metadata": {"type": "array", "items": _fg("KeyValuePair")},
+            "arrows": {"type": "array"},
+            "cubes": {"type": "array"},
+            "spheres": {"type": "array", "items": _fg("SpherePrimitive")},
+            "cylinders": {"type": "array"},
+            "lines": {"type": "array", "items": _fg("LinePrimitive")},
+            "triangles": {"type": "array"},
+            "texts": {"type": "array", "items": _fg("TextPrimitive")},
+            "models": {"type": "array"},
+        },
+    },
+}
+SCENE_SCHEMA: Final = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene (foxglove well-known schema)",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": _fg("SceneEntityDeletion")},
+        "entities": {"type": "array", "items": _fg("SceneEntity")},
+    },
+    "$defs": _FG_DEFS,
+}
