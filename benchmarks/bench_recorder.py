@@ -185,7 +185,7 @@ def bench_paced_and_stall(duration_s: float, rounds: int = 5) -> None:
 
 def bench_replay(quick: bool) -> None:
     from tests.recording.simrun import record_sim_run, sim_config
-    from uwb_companion.commands.replay import replay, resolve_config
+    from uwb_companion.replay import replay, resolve_config
 
     with tempfile.TemporaryDirectory() as d:
         dur = 2.0 if quick else 5.0

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from uwb_companion.commands.replay import MavlinkSampleDecoder
 from uwb_companion.config import Config, RecordingConfig
 from uwb_companion.io.recorder import Recorder, build_metadata
 from uwb_companion.model import AttitudeSample
 from uwb_companion.outputs import dialect
 from uwb_companion.pipeline import Pipeline
+from uwb_companion.replay import RecordedAutopilot
 from uwb_companion.sim.board import SimBoard
 from uwb_companion.sim.swarm import Swarm
 
@@ -51,7 +51,7 @@ def record_sim_run(
     swarm = Swarm(cfg.sim, pipe.receivers_m, rng=np.random.default_rng(seed))
     board = SimBoard(cfg.can.base_id, cfg.sim.fd, len(pipe.receivers_m), clock=swarm.clock)
     codec = dialect.MAVLink(None, 1, 1)
-    decoder = MavlinkSampleDecoder()
+    decoder = RecordedAutopilot()
     rec = Recorder(rcfg, build_metadata(cfg))
     rec.start()
     hb = codec.heartbeat_encode(
@@ -59,7 +59,7 @@ def record_sim_run(
     )
     hb_raw = bytes(hb.pack(codec))
     rec.record_mavlink("rx", hb_raw, "HEARTBEAT", 1)
-    assert decoder.decode(hb_raw, 1) == []
+    assert decoder.received("HEARTBEAT", hb_raw, 1) == []
     t = 0
     end = int(duration_s * 1e9)
     boot_ms = 0
@@ -73,7 +73,7 @@ def record_sim_run(
             raw = bytes(msg.pack(codec))
             rec.record_mavlink("rx", raw, "ATTITUDE_QUATERNION", t)
             # What the link pushes: the float32 wire values, normalised, stamped on receipt.
-            for sample in decoder.decode(raw, t):
+            for sample in decoder.received("ATTITUDE_QUATERNION", raw, t):
                 assert isinstance(sample, AttitudeSample)
                 pipe.push_attitude(sample)
         packets = swarm.advance(t)

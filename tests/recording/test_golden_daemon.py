@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from uwb_companion.commands.replay import replay, resolve_config
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile
+from uwb_companion.replay import replay, resolve_config
 
 
 def _raw(path: Path, topic: str) -> list[tuple[int, int, bytes]]:
@@ -48,4 +48,4 @@ def test_replay_of_a_real_daemon_recording_reproduces_solutions_and_tracks(
     assert summary.solved > 50
     for topic in (sc.TOPIC_SOLUTIONS, sc.TOPIC_ARRIVALS, sc.TOPIC_TRACKS):
         assert _raw(out, topic) == _raw(rec, topic), topic
-    assert summary.counters.get("replay.attitude_samples", 0) > 0
+    assert summary.counters.get("mavlink.rx_attitude_samples", 0) > 0

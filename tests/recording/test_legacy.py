@@ -15,9 +15,9 @@ import pytest
 from tests.recording.simrun import record_sim_run, sim_config
 from uwb_companion.commands.export import export_csv
 from uwb_companion.commands.inspect import inspect_file
-from uwb_companion.commands.replay import replay, resolve_config
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_can_frames, read_topic
+from uwb_companion.replay import replay, resolve_config
 
 LEGACY = Path(__file__).parent / "data" / "format1-json.mcap"
 PER_PACKET = (sc.TOPIC_ARRIVALS, sc.TOPIC_SOLUTIONS, sc.TOPIC_TRACKS)

@@ -16,11 +16,11 @@ from tests.recording.simrun import record_sim_run, sim_config
 from uwb_companion.board.payload import decode_neighbour_state
 from uwb_companion.commands.export import export_csv
 from uwb_companion.commands.inspect import inspect_file
-from uwb_companion.commands.replay import replay
 from uwb_companion.config import Config, RecordingConfig, parse_config
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_metadata, read_topic
 from uwb_companion.io.recorder import Recorder, build_metadata
+from uwb_companion.replay import replay
 
 FORMAT2 = Path(__file__).parent / "data" / "format2-ros1.mcap"
 """Written by the recorder before protocol 2 (3 simulated neighbours, 1.5 s, simrun.py):

@@ -8,9 +8,9 @@ import pytest
 
 from tests.recording.simrun import record_sim_run, sim_config
 from uwb_companion.cli import main
-from uwb_companion.commands.replay import replay, resolve_config
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_topic
+from uwb_companion.replay import replay, resolve_config
 
 
 def _raw(path: Path, topic: str) -> list[tuple[int, int, bytes]]:

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from uwb_companion.commands.replay import truth_errors
+from uwb_companion.replay import truth_errors
 
 
 def _sol(e: int, seq: int, t: int, d: list[float], *, ok: bool = True, r: float | None = None,

@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config or args.apply:
         cfg = load_config(args.config or args.apply)
     else:
-        from uwb_companion.commands.replay import resolve_config
+        from uwb_companion.replay import resolve_config
 
         cfg = resolve_config(paths, None)
     receivers = receivers_from_config(cfg.receivers)

@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
-from uwb_companion.commands.replay import is_fault_counter
 from uwb_companion.errors import DecodeError, SourceError
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile
+from uwb_companion.replay import is_fault_counter
 
 __all__ = ["ChannelStats", "RecordingReport", "add_arguments", "inspect_file", "run"]
 
