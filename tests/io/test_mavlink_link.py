@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import math
 import os
 import socket
 import time
@@ -697,10 +698,18 @@ def test_non_finite_inputs_are_counted_not_delivered() -> None:
     feed(dialect.MAVLink_attitude_quaternion_message(5, 0.0, 0.0, 0.0, 0.0, 0, 0, 0))
     feed(dialect.MAVLink_attitude_message(5, float("inf"), 0.0, 0.0, 0, 0, 0))
     feed(dialect.MAVLink_local_position_ned_message(5, nan, 0.0, 0.0, 0.0, 0.0, 0.0))
-    feed(dialect.MAVLink_altitude_message(5000, 0.0, nan, nan, 0.0, 0.0, 0.0))
+    feed(dialect.MAVLink_altitude_message(5000, 0.0, nan, nan, nan, 0.0, 0.0))
     assert events.attitude == []
     assert events.position == []
     assert events.altitude == []
+    assert link.counters()["rx_invalid_values"] == 5
+    # ALTITUDE with only the relative reference is a sample: the pipeline picks
+    # [beacon].altitude_reference from its three (altitude_m stays AMSL, else local).
+    feed(dialect.MAVLink_altitude_message(5000, 0.0, nan, nan, 7.5, 0.0, 0.0))
+    [alt] = events.altitude
+    assert (alt.relative_m, alt.reference_m("relative")) == (7.5, 7.5)
+    assert all(math.isnan(v) for v in (alt.altitude_m, alt.amsl_m, alt.local_m))
+    assert math.isnan(alt.reference_m("amsl"))
     assert link.counters()["rx_invalid_values"] == 5
     # A foreign system's attitude is not ours.
     other = dialect.MAVLink(None, 9, 1)

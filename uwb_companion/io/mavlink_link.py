@@ -59,8 +59,6 @@ import functools
 import hashlib
 import hmac
 import logging
-import math
-import struct
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
@@ -68,9 +66,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, Literal, Protocol
 
+from uwb_companion.autopilot_inbound import (
+    DEFAULT_SYSID_BEFORE_LEARNING,
+    AutopilotIdentity,
+    Heartbeat,
+    InboundDecoder,
+    bad_data_kind,
+    parse,
+)
 from uwb_companion.config import MavlinkConfig
 from uwb_companion.errors import ConfigError, SourceError
-from uwb_companion.geometry import euler_to_quaternion
 from uwb_companion.io.transports import Transport, UdpTransport, make_transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import _dialect as dialect
@@ -90,20 +95,13 @@ __all__ = [
 
 _logger = logging.getLogger(__name__)
 
-DEFAULT_SYSID_BEFORE_LEARNING: Final = 1
-"""sysid of our HEARTBEAT on ``udpout`` before the vehicle's is learned."""
-
-_GCS_SYSID: Final = 255
 _HEARTBEAT_PERIOD_NS: Final = 1_000_000_000
 _TICK_MAX_S: Final = 0.1
 _STREAM_RETRY_NS: Final = 1_000_000_000
 _STREAM_RETRY_MAX_NS: Final = 10_000_000_000
 _STREAM_DENIED_NS: Final = 30_000_000_000
 _ATTITUDE_FALLBACK_AFTER: Final = 3
-_QUATERNION_PREFERRED_NS: Final = 500_000_000
 _TIMESYNC_REPLY_MIN_NS: Final = 100_000_000
-_STAMP_MAX_AGE_NS: Final = 500_000_000
-_STAMP_FUTURE_TOLERANCE_NS: Final = 20_000_000
 _STATUS_QUEUE: Final = 8
 _LOOP_STALL_NS: Final = 500_000_000  # a tick this late means the loop was blocked
 _SIGNING_EPOCH_S: Final = 1_420_070_400  # 2015-01-01, MAVLink signing timestamps (10 µs units)
@@ -378,18 +376,17 @@ class AutopilotLink:
         self._udpout = parse_url(cfg.url).scheme == "udpout"
         now = clock()
         self._scheduler = OutputScheduler(cfg, signed=self._key is not None, start_ns=now)
-        self._timesync = TimesyncEstimator()
+        self._inbound = InboundDecoder()  # the pure decoder replay uses too
+        self._timesync = self._inbound.timesync
         self._statustext = StatustextLimiter(cfg.statustext.min_interval_s)
         self._status_queue: deque[tuple[str, str]] = deque()
         self._status_chunk_id = 0
-        self._target_system: int | None = cfg.system_id or None
-        self._target_component: int | None = None
+        self._identity = AutopilotIdentity(cfg.system_id)
         self._last_ap_rx_ns: int | None = None
         self._alive = False
         self._next_heartbeat_ns = now
         self._next_timesync_ns = now
         self._last_timesync_reply_ns: int | None = None
-        self._last_quaternion_ns: int | None = None
         self._streams: list[_Stream] = [
             _Stream(dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, cfg.attitude_rate_hz)
         ]
@@ -418,12 +415,12 @@ class AutopilotLink:
     @property
     def target_system(self) -> int | None:
         """The vehicle's sysid (configured or learned), ``None`` before it is known."""
-        return self._target_system
+        return self._identity.system
 
     @property
     def target_component(self) -> int | None:
         """The autopilot's component id, once heard."""
-        return self._target_component
+        return self._identity.component
 
     @property
     def autopilot_type(self) -> int | None:
@@ -455,6 +452,7 @@ class AutopilotLink:
                     merged[k] = merged.get(k, 0) + v
             out.update({f"{route.name}.{k}": v for k, v in merged.items()})
         out.update(self._scheduler.counters())
+        out.update(self._inbound.counters())
         out.update(self._timesync.counters())
         out.update(self._statustext.counters())
         sig = self._main.codec.signing
@@ -584,7 +582,7 @@ class AutopilotLink:
             now = self._clock()
             self._tick(now)
             wake = min(self._next_heartbeat_ns, self._scheduler_next())
-            if self._target_system is not None:  # TIMESYNC waits for the sysid
+            if self._identity.system is not None:  # TIMESYNC waits for the sysid
                 wake = min(wake, self._next_timesync_ns)
             delay_s = min(max((wake - self._clock()) * 1e-9, 0.001), _TICK_MAX_S)
             if await _stopped_within(stop, delay_s):
@@ -618,7 +616,7 @@ class AutopilotLink:
         if now >= self._next_heartbeat_ns:
             self._next_heartbeat_ns = now + _HEARTBEAT_PERIOD_NS
             self._send_heartbeat(now)
-        known = self._target_system is not None
+        known = self._identity.system is not None
         if known and now >= self._next_timesync_ns:
             interval_ns = round(self._cfg.timesync_interval_s * 1e9)
             if not self._timesync.synced:
@@ -637,10 +635,10 @@ class AutopilotLink:
 
     def _can_send_main(self) -> bool:
         tr = self._main.transport
-        return self._target_system is not None and tr is not None and tr.connected
+        return self._identity.system is not None and tr is not None and tr.connected
 
     def _send_heartbeat(self, now: int) -> None:
-        if self._target_system is None and not self._udpout:
+        if self._identity.system is None and not self._udpout:
             return  # we wait for the vehicle's sysid (documented in the module docstring)
         msg = dialect.MAVLink_heartbeat_message(
             type=dialect.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -650,7 +648,9 @@ class AutopilotLink:
             system_status=dialect.MAV_STATE_ACTIVE,
             mavlink_version=3,
         )
-        routes = (self._main, self._neighbour) if self._target_system is not None else (self._main,)
+        routes = (
+            (self._main, self._neighbour) if self._identity.system is not None else (self._main,)
+        )
         for route in routes:
             if route is not None and route.transport is not None:
                 self._send(route, msg, now)
@@ -677,13 +677,13 @@ class AutopilotLink:
             and now - stream.last_request_ns < stream.retry_cap_ns
         ):
             return
-        if not self._can_send_main() or self._target_component is None:
+        if not self._can_send_main() or self._identity.component is None:
             return
         interval_us = round(1e6 / stream.rate_hz)
         self._confirmation = (self._confirmation + 1) % 256
         msg = dialect.MAVLink_command_long_message(
-            target_system=self._target_system,
-            target_component=self._target_component,
+            target_system=self._identity.system,
+            target_component=self._identity.component,
             command=dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
             confirmation=min(stream.requests, 255),
             param1=float(stream.msg_id),
@@ -709,7 +709,7 @@ class AutopilotLink:
         neighbour_up = (
             self._neighbour is not None
             and self._neighbour.transport is not None
-            and self._target_system is not None  # never send under a sysid not the vehicle's
+            and self._identity.system is not None  # never send under a sysid not the vehicle's
         )
         if not main_up and not neighbour_up:
             self._scheduler.poll(
@@ -801,16 +801,11 @@ class AutopilotLink:
 
     def _on_data(self, route: _Route, data: bytes) -> None:
         now = self._clock()
-        codec = route.codec
-        try:
-            msgs = codec.parse_buffer(data) or []
-        except (dialect.MAVError, struct.error, ValueError, IndexError, TypeError) as exc:
+        msgs = parse(route.codec, data)
+        if msgs is None:
             # robust_parsing returns BAD_DATA for most faults; this is the remainder.
             self._count("rx_parser_errors")
-            _logger.debug("MAVLink %s: parser error %r: resetting the parser", route.name, exc)
-            codec.buf = bytearray()
-            codec.buf_index = 0
-            codec.expected_length = dialect.HEADER_LEN_V1 + 2
+            _logger.debug("MAVLink %s: parser error: parser reset", route.name)
             return
         for msg in msgs:
             self._on_message(route, msg, now)
@@ -841,7 +836,7 @@ class AutopilotLink:
             self._on_heartbeat(src_sys, src_comp, now)
         elif heartbeat and self._key is not None and msg.autopilot != dialect.MAV_AUTOPILOT_INVALID:
             self._count("rx_unsigned_autopilot_heartbeat")  # allowed unsigned, proves nothing
-        if src_sys != self._target_system or src_comp != self._target_component:
+        if not self._identity.is_target(src_sys, src_comp):
             self._count("rx_foreign")
             return
         if not self._from_pinned_peer(proves, now):
@@ -895,7 +890,7 @@ class AutopilotLink:
             now,
             "MAVLink: a message with the autopilot's ids (sysid %d) from %s:%s, not from the "
             "pinned %s:%s: dropped (a spoofer, or a second route to the autopilot)",
-            self._target_system,
+            self._identity.system,
             addr[0],
             addr[1],
             pinned[0],
@@ -905,12 +900,11 @@ class AutopilotLink:
         return False
 
     def _count_bad(self, msg: dialect.MAVLink_bad_data) -> None:
-        reason = str(msg.reason)
-        if "signature" in reason:
+        kind = bad_data_kind(msg)
+        self._count(kind)
+        if kind in ("rx_bad_signature", "rx_rejected_unsigned"):
             data = bytes(msg.data)
-            signed = len(data) > 2 and data[0] == 0xFD and bool(data[2] & 0x01)
-            kind = "rx_bad_signature" if signed else "rx_rejected_unsigned"
-            self._count(kind)
+            signed = kind == "rx_bad_signature"
             sysid = data[5] if len(data) > 6 else -1
             compid = data[6] if len(data) > 6 else -1
             self._rate_log.warning(
@@ -922,27 +916,21 @@ class AutopilotLink:
                 compid,
                 "bad signature or replayed timestamp" if signed else "signing is required",
             )
-        elif "CRC" in reason:
-            self._count("rx_bad_crc")
-        elif "prefix" in reason:
-            self._count("rx_bad_prefix")
-        else:
-            self._count("rx_malformed")
-        _logger.debug("MAVLink: dropped bad data: %s", reason)
+        _logger.debug("MAVLink: dropped bad data: %s", msg.reason)
 
     def _on_heartbeat(self, src_sys: int, src_comp: int, now: int) -> None:
         """An autopilot's HEARTBEAT (see ``_proves_autopilot``): learn the target from it."""
-        if src_sys == _GCS_SYSID:
+        known = self._identity.system is not None
+        seen = self._identity.heartbeat(src_sys, src_comp)
+        if seen is Heartbeat.GCS:
             if not self._warned_sysid_255:
                 _logger.error("an autopilot HEARTBEAT from sysid 255 (a GCS id): ignored")
                 self._warned_sysid_255 = True
             self._count("rx_autopilot_sysid_255")
             return
-        if self._target_system is None:
-            self._target_system = src_sys
+        if not known:
             _logger.info("autopilot learned: sysid %d component %d", src_sys, src_comp)
-        if src_sys == self._target_system and self._target_component is None:
-            self._target_component = src_comp
+        if seen is Heartbeat.LEARNED:
             for route in (self._main, self._neighbour):
                 if route is not None:
                     route.codec.srcSystem = src_sys
@@ -958,7 +946,7 @@ class AutopilotLink:
         self._alive = alive
         if alive:
             self._count("link_up")
-            _logger.info("autopilot link alive (sysid %s)", self._target_system)
+            _logger.info("autopilot link alive (sysid %s)", self._identity.system)
         else:
             self._count("link_lost")
             _logger.warning(
@@ -981,89 +969,23 @@ class AutopilotLink:
             if s is not None and s.msg_id == msg_id:
                 s.last_rx_ns = now
 
-    def _host_stamp(self, time_boot_ms: int, now: int) -> int:
-        ap_ns = int(time_boot_ms) * 1_000_000
-        host = self._timesync.to_host_ns(ap_ns) if self._timesync.synced else None
-        self._timesync.on_stamp(ap_ns, now)
-        if host is None:
-            return now
-        if host > now:
-            # The offset's error (asymmetric delays) may put it slightly in the future.
-            if host - now > _STAMP_FUTURE_TOLERANCE_NS:
-                self._count("rx_stamp_implausible")
-            return now
-        if now - host > _STAMP_MAX_AGE_NS:
-            self._count("rx_stamp_implausible")
-            return now
-        return host
-
-    def _on_attitude_quaternion(
-        self, msg: dialect.MAVLink_attitude_quaternion_message, now: int
-    ) -> None:
+    def _on_sample_message(self, msg: dialect.MAVLink_message, now: int) -> None:
+        """ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, ALTITUDE: the pure decoder's
+        samples (``autopilot_inbound.InboundDecoder``, which replay uses too) to ``events``."""
         self._stream_seen(msg.get_msgId(), now)
-        q = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
-        n = math.sqrt(sum(v * v for v in q))
-        if not math.isfinite(n) or n < 1e-6:
-            self._count("rx_invalid_values")
-            return
-        self._last_quaternion_ns = now
-        qn = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-        stamp = self._host_stamp(msg.time_boot_ms, now)
-        self._events.on_attitude(AttitudeSample(host_time_ns=stamp, q_body_to_ned=qn))
-
-    def _on_attitude(self, msg: dialect.MAVLink_attitude_message, now: int) -> None:
-        self._stream_seen(msg.get_msgId(), now)
-        if (
-            self._last_quaternion_ns is not None
-            and now - self._last_quaternion_ns < _QUATERNION_PREFERRED_NS
-        ):
-            return
-        angles = (float(msg.roll), float(msg.pitch), float(msg.yaw))
-        if not all(math.isfinite(a) for a in angles):
-            self._count("rx_invalid_values")
-            return
-        q = euler_to_quaternion(*angles)
-        stamp = self._host_stamp(msg.time_boot_ms, now)
-        self._events.on_attitude(
-            AttitudeSample(
-                host_time_ns=stamp,
-                q_body_to_ned=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-            )
-        )
-
-    def _on_local_position(self, msg: dialect.MAVLink_local_position_ned_message, now: int) -> None:
-        self._stream_seen(msg.get_msgId(), now)
-        values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-        if not all(math.isfinite(float(v)) for v in values):
-            self._count("rx_invalid_values")
-            return
-        stamp = self._host_stamp(msg.time_boot_ms, now)
-        self._events.on_local_position(
-            OwnPositionSample(
-                host_time_ns=stamp,
-                position_ned_m=(float(msg.x), float(msg.y), float(msg.z)),
-                velocity_ned_m_s=(float(msg.vx), float(msg.vy), float(msg.vz)),
-            )
-        )
-
-    def _on_altitude(self, msg: dialect.MAVLink_altitude_message, now: int) -> None:
-        self._stream_seen(msg.get_msgId(), now)
-        alt = float(msg.altitude_amsl)
-        if not math.isfinite(alt):
-            alt = float(msg.altitude_local)
-        if not math.isfinite(alt):
-            self._count("rx_invalid_values")
-            return
-        stamp = now
-        if msg.time_usec:
-            stamp = self._host_stamp(int(msg.time_usec) // 1000, now)
-        self._events.on_altitude(AltitudeSample(host_time_ns=stamp, altitude_m=alt))
+        ev = self._events
+        for s in self._inbound.feed(msg, now):
+            if isinstance(s, AttitudeSample):
+                ev.on_attitude(s)
+            elif isinstance(s, OwnPositionSample):
+                ev.on_local_position(s)
+            else:
+                ev.on_altitude(s)
 
     def _on_timesync(self, msg: dialect.MAVLink_timesync_message, now: int) -> None:
         tc1, ts1 = int(msg.tc1), int(msg.ts1)
-        if tc1 != 0:
-            if not self._timesync.on_reply(tc1, ts1, now):
-                self._count("rx_timesync_ignored")
+        if tc1 != 0:  # a reply to our request: the decoder's estimator
+            self._inbound.feed(msg, now)
             return
         last = self._last_timesync_reply_ns
         if last is not None and now - last < _TIMESYNC_REPLY_MIN_NS:
@@ -1084,10 +1006,10 @@ class AutopilotLink:
             stream.hold_until_ns = now + _STREAM_DENIED_NS
 
     _handlers: Final[dict[str, Callable[[AutopilotLink, dialect.MAVLink_message, int], None]]] = {
-        "ATTITUDE_QUATERNION": _on_attitude_quaternion,
-        "ATTITUDE": _on_attitude,
-        "LOCAL_POSITION_NED": _on_local_position,
-        "ALTITUDE": _on_altitude,
+        "ATTITUDE_QUATERNION": _on_sample_message,
+        "ATTITUDE": _on_sample_message,
+        "LOCAL_POSITION_NED": _on_sample_message,
+        "ALTITUDE": _on_sample_message,
         "TIMESYNC": _on_timesync,
         "COMMAND_ACK": _on_command_ack,
     }
