@@ -8,6 +8,8 @@ plays an autopilot on loopback (``ComponentType.AUTOPILOT``, sysid 1 by default,
   ATTITUDE, streams through ``publish_attitude``; ATTITUDE_QUATERNION and LOCAL_POSITION_NED
   (which the telemetry server does not publish as such) the mock streams itself through
   mavlink_direct once asked;
+- ALTITUDE (once asked): ``altitude_amsl_m`` (100 m: the simulator's default base), local and
+  relative from the position's down;
 - TIMESYNC: mavsdk does not answer a companion's TIMESYNC requests, so the mock answers them
   through mavlink_direct (tc1 = its boot clock in ns, ts1 echoed), as ArduPilot and PX4 do;
 - it receives our messages through mavlink_direct (``load_custom_xml`` with our dialect, so
@@ -71,6 +73,10 @@ class MockAutopilot:
     _aq_interval_s: float | None = None
     _att_interval_s: float | None = None
     _pos_interval_s: float | None = None
+    _alt_interval_s: float | None = None
+    altitude_amsl_m: float = 100.0
+    """ALTITUDE.altitude_amsl (the simulator's ``[sim].altitude_base_m`` with our drone at its
+    start); altitude_local/relative follow the position's down."""
     position_ned_m: tuple[float, float, float] = (1.0, 2.0, -3.0)
     timesync_replies: int = 0
 
@@ -157,6 +163,8 @@ class MockAutopilot:
                 self._att_interval_s = interval_s
             if msg_id == dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                 self._pos_interval_s = interval_s
+            if msg_id == dialect.MAVLINK_MSG_ID_ALTITUDE:
+                self._alt_interval_s = interval_s
 
     async def send(self, name: str, **fields: Any) -> None:
         """Send one message to the companion through mavlink_direct (fields validated)."""
@@ -170,7 +178,7 @@ class MockAutopilot:
         await self._direct.send_message(message)
 
     async def _stream(self) -> None:
-        next_aq = next_att = next_pos = time.monotonic()
+        next_aq = next_att = next_pos = next_alt = time.monotonic()
         while True:
             await asyncio.sleep(0.005)
             now = time.monotonic()
@@ -200,6 +208,19 @@ class MockAutopilot:
                     vx=0.0,
                     vy=0.0,
                     vz=0.0,
+                )
+            if self._alt_interval_s is not None and now >= next_alt:
+                next_alt = now + self._alt_interval_s
+                down = self.position_ned_m[2]
+                await self.send(
+                    "ALTITUDE",
+                    time_usec=self.boot_ms() * 1000,
+                    altitude_monotonic=self.altitude_amsl_m,
+                    altitude_amsl=self.altitude_amsl_m,
+                    altitude_local=-down,
+                    altitude_relative=-down,
+                    altitude_terrain=0.0,
+                    bottom_clearance=0.0,
                 )
             if self._att_interval_s is not None and now >= next_att:
                 next_att = now + self._att_interval_s

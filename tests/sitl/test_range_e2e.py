@@ -48,13 +48,14 @@ async def test_moving_neighbours_get_ranges_and_distances_never_block(
     link = tmp_path / "uwb-tty"
     truth_csv = tmp_path / "truth.csv"
     sim_cfg = tmp_path / "sim.toml"
-    # circling neighbours at 1.5-2.5 m/s, 4-8 m away, every one with a payload
+    # neighbours circling at 1.7-2.6 m/s (4 m circles around points 8 m away: 4-12 m from
+    # us), every one with a payload
     sim_cfg.write_text(
         """
 [sim]
 motion = "circle"
-circle_radius_m = 1.5
-circle_period_s = 5.0
+circle_radius_m = 4.0
+circle_period_s = 12.0
 distance_min_m = 4.0
 distance_max_m = 8.0
 payload_absent_neighbours = 0
@@ -86,9 +87,10 @@ own_motion = "static"
             except AssertionError:
                 raise AssertionError(daemon.log()[-4000:]) from None
             t0 = mock.boot_ms()
-            await asyncio.sleep(8.0)
-            obstacles = [r for r in mock.of("OBSTACLE_DISTANCE_3D") if r.boot_ms >= t0]
-            neighbours = [r for r in mock.of("UWB_NEIGHBOUR") if r.boot_ms >= t0 + 4000]
+            await asyncio.sleep(10.0)
+            # from 4 s after the first output on: what a swarm that has flown for a moment gets
+            obstacles = [r for r in mock.of("OBSTACLE_DISTANCE_3D") if r.boot_ms >= t0 + 4000]
+            neighbours = [r for r in mock.of("UWB_NEIGHBOUR") if r.boot_ms >= t0 + 5000]
         daemon.signal(signal.SIGTERM)
         assert await asyncio.to_thread(daemon.wait, 10.0) == 0, daemon.log()[-3000:]
         sim.signal(signal.SIGTERM)
@@ -96,8 +98,9 @@ own_motion = "static"
     truth = _truth_ranges(truth_csv)
     assert set(truth) == set(range(1, NEIGHBOURS + 1))
     # Distances that never block: every neighbour is > 2.5 m away all the time, and no
-    # OBSTACLE_DISTANCE_3D after the first seconds says closer than ArduPilot's 0.6 m pre-arm
-    # distance; and none says farther than the neighbour ever was (the lower bound holds).
+    # OBSTACLE_DISTANCE_3D from 4 s on says closer than ArduPilot's 0.6 m pre-arm distance
+    # (before, with curvature only, the bound may sit at 0.5 m: docs/tracker.md); and none says
+    # farther than the neighbour ever was (the lower bound holds).
     sent: dict[int, list[float]] = defaultdict(list)
     for r in obstacles:
         f = r.fields
@@ -126,8 +129,9 @@ own_motion = "static"
     files = sorted(record_dir.glob("*.mcap"))
     assert len(files) == 1
     diag = [m for _t, m in read_topic(files[0], "/diagnostics")]
-    last = diag[-1]
+    last = diag[-1]["stats"]
     assert last["pipeline.payloads"] > 100
     assert last.get("pipeline.payload_invalid", 0) == 0
     assert last["beacon.frames_sent"] > 0
-    assert "beacon payload" in sim.log().lower() or last["beacon.sent"] > 0
+    assert last["beacon.sent"] > 0
+    assert "first BEACON_PAYLOAD taken" in sim.log()  # the board got our state

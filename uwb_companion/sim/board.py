@@ -503,6 +503,8 @@ class SimBoard:
 
     def _take_beacon_payload(self, payload: bytes, now_ns: int) -> None:
         self._counts["beacon_payload"] += 1
+        if self._counts["beacon_payload"] == 1:
+            _logger.info("sim board: first BEACON_PAYLOAD taken (%d bytes)", len(payload))
         self._own_payload = payload or None  # an empty payload: beacons without one
         self._own_payload_ns = now_ns
 
