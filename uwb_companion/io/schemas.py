@@ -50,6 +50,7 @@ from uwb_companion.errors import DecodeError
 from uwb_companion.io.mcap_wire import MESSAGE_BODY as _MSG_BODY
 from uwb_companion.io.mcap_wire import MESSAGE_HEAD
 from uwb_companion.io.mcap_wire import OP_MESSAGE as _OP_MESSAGE
+from uwb_companion.io.ros1_topics import Ros1Codec, Ros1Field, Ros1Spec
 from uwb_companion.io.scene import SCENE_SCHEMA
 from uwb_companion.model import (
     ArrivalSet,
@@ -141,7 +142,6 @@ FLAG_ERROR: Final = 0x04
 FLAG_REMOTE: Final = 0x08
 FLAG_BRS: Final = 0x10
 
-_CAN_HEAD = struct.Struct("<IBI")  # arbitration_id, flags, len(data); then data
 _U32 = struct.Struct("<I")
 
 
@@ -176,19 +176,37 @@ class ChannelSpec:
 # --------------------------------------------------------------------------------------------
 # Binary topics (ros1 encoding)
 
-_CAN_MSG: Final = """\
-# uwb_companion/CanFrame: one CAN frame as received (log_time = host monotonic ns).
-# flags: 1 = CAN FD, 2 = extended id, 4 = error frame, 8 = remote frame, 16 = bit-rate switch
-uint32 arbitration_id
-uint8 flags
-uint8[] data
-"""
+_F = Ros1Field
 
-_MAVLINK_MSG: Final = """\
-# uwb_companion/MavlinkRaw: one MAVLink packet as sent or received, with its message name.
-string name
-uint8[] data
-"""
+_CAN: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_CAN,
+        schema_name="uwb_companion/CanFrame",
+        comment=(
+            "uwb_companion/CanFrame: one CAN frame as received (log_time = host monotonic ns).",
+            "flags: 1 = CAN FD, 2 = extended id, 4 = error frame, 8 = remote frame, 16 = bit-rate"
+            " switch",
+        ),
+        fields=(
+            _F(name="arbitration_id", type="uint32"),
+            _F(name="flags", type="uint8"),
+            _F(name="data", type="uint8", variable=True),
+        ),
+    )
+)
+_CAN_HEAD: Final = struct.Struct("<" + _CAN.spec.prefix_format() + "I")  # then the data
+
+_MAVLINK: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_MAVLINK_TX,  # and /mavlink/rx
+        schema_name="uwb_companion/MavlinkRaw",
+        comment=(
+            "uwb_companion/MavlinkRaw: one MAVLink packet as sent or received, with its message"
+            " name.",
+        ),
+        fields=(_F(name="name", type="string"), _F(name="data", type="uint8", variable=True)),
+    )
+)
 
 
 def encode_can(frame: RawCanFrame) -> bytes:
@@ -376,7 +394,7 @@ def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
 # --------------------------------------------------------------------------------------------
 # MCAP Message records (head + payload), for McapChunkWriter.add_records
 
-_CAN_RECORD: Final = struct.Struct(MESSAGE_HEAD.format + "IBI")  # then the /uwb/can head
+_CAN_RECORD: Final = struct.Struct(MESSAGE_HEAD.format + _CAN_HEAD.format[1:])  # then data
 _LITTLE: Final = sys.byteorder == "little"  # ndarray.tobytes() is little-endian here
 
 
@@ -445,70 +463,67 @@ def mavlink_record(
 
 # ---- /uwb/arrivals
 
-_ARRIVAL_MSG: Final = """\
-# uwb_companion/ArrivalSet: the receive timestamps of one UWB packet (log_time = host_time_ns).
-# ticks: raw 40-bit RX timestamps per receiver, 0 = none. Powers in dBm, NaN = unknown.
-# present: bit 0 rx_power_dbm, bit 1 fp_power_dbm, bit 2 board_seq, bit 3 payload carried
-# (else null). payload: the UWB packet's payload (protocol 2's ARRIVAL_PAYLOAD), raw bytes.
-uint16 emitter_id
-uint8 seq
-int64 host_time_ns
-uint8 rx_mask
-uint8 unhealthy_mask
-uint8 present
-uint32 board_seq
-uint64[8] ticks
-float64[] rx_power_dbm
-float64[] fp_power_dbm
-uint8[] payload
-"""
-
-_ARRIVAL_HEAD: Final = struct.Struct("<HBqBBBI8Q")
-_ARRIVAL_STRUCTS: dict[tuple[int, int, int], tuple[struct.Struct, struct.Struct]] = {}
-# A cache of compiled formats (record, message) per (len(rx_power_dbm), len(fp_power_dbm),
-# len(payload)); filled once per shape (in practice a few: 8 and 8 powers or none, no payload or
-# 16 / 18 bytes). Not state: the same for every caller.
-
-
-def _arrival_structs(nrx: int, nfp: int, npay: int = 0) -> tuple[struct.Struct, struct.Struct]:
-    s = _ARRIVAL_STRUCTS.get((nrx, nfp, npay))
-    if s is None:
-        body = f"HBqBBBI8QI{nrx}dI{nfp}dI{npay}s"
-        s = (struct.Struct(MESSAGE_HEAD.format + body), struct.Struct("<" + body))
-        if len(_ARRIVAL_STRUCTS) < _CACHE_LIMIT:
-            _ARRIVAL_STRUCTS[(nrx, nfp, npay)] = s
-    return s
+_ARRIVALS: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_ARRIVALS,
+        schema_name="uwb_companion/ArrivalSet",
+        comment=(
+            "uwb_companion/ArrivalSet: the receive timestamps of one UWB packet (log_time ="
+            " host_time_ns).",
+            "ticks: raw 40-bit RX timestamps per receiver, 0 = none. Powers in dBm, NaN = unknown.",
+            "present: bit 0 rx_power_dbm, bit 1 fp_power_dbm, bit 2 board_seq, bit 3 payload"
+            " carried",
+            "(else null). payload: the UWB packet's payload (protocol 2's ARRIVAL_PAYLOAD), raw"
+            " bytes.",
+        ),
+        fields=(
+            _F(name="emitter_id", type="uint16"),
+            _F(name="seq", type="uint8"),
+            _F(name="host_time_ns", type="int64"),
+            _F(name="rx_mask", type="uint8"),
+            _F(name="unhealthy_mask", type="uint8"),
+            _F(name="present", type="uint8"),
+            _F(name="board_seq", type="uint32", present_bit=2),
+            _F(name="ticks", type="uint64", shape=(8,)),
+            _F(name="rx_power_dbm", type="float64", variable=True, present_bit=0),
+            _F(name="fp_power_dbm", type="float64", variable=True, present_bit=1),
+            # format 3 (protocol 2): the records of format 2 end after fp_power_dbm
+            _F(name="payload", type="uint8", variable=True, present_bit=3, since_format=3),
+        ),
+        keys=(
+            "emitter_id",
+            "seq",
+            "host_time_ns",
+            "rx_mask",
+            "unhealthy_mask",
+            "ticks",
+            "rx_power_dbm",
+            "fp_power_dbm",
+            "board_seq",
+            "payload",
+        ),
+    )
+)
+_arrival_structs: Final = _ARRIVALS.structs
+"""``(record, payload)`` structs per (len(rx_power_dbm), len(fp_power_dbm), len(payload)); in
+practice a few shapes: 8 and 8 powers or none, no payload or 16 / 18 bytes."""
 
 
 def encode_arrival(a: ArrivalSet) -> bytes:
     """The ``/uwb/arrivals`` payload of one arrival set (the per-row reference encoder)."""
-    rx = a.rx_power_dbm
-    fp = a.fp_power_dbm
-    rx_v = () if rx is None else tuple(float(v) for v in rx)
-    fp_v = () if fp is None else tuple(float(v) for v in fp)
-    pay = a.payload
-    pay_v = b"" if pay is None else bytes(pay)
-    present = (
-        (rx is not None)
-        | (fp is not None) << 1
-        | (a.board_seq is not None) << 2
-        | (pay is not None) << 3
-    )
-    return _arrival_structs(len(rx_v), len(fp_v), len(pay_v))[1].pack(
-        a.emitter_id,
-        a.seq,
-        a.host_time_ns,
-        a.rx_mask,
-        a.unhealthy_mask,
-        present,
-        0 if a.board_seq is None else a.board_seq,
-        *a.ticks,
-        len(rx_v),
-        *rx_v,
-        len(fp_v),
-        *fp_v,
-        len(pay_v),
-        pay_v,
+    return _ARRIVALS.encode(
+        {
+            "emitter_id": a.emitter_id,
+            "seq": a.seq,
+            "host_time_ns": a.host_time_ns,
+            "rx_mask": a.rx_mask,
+            "unhealthy_mask": a.unhealthy_mask,
+            "board_seq": a.board_seq,
+            "ticks": a.ticks,
+            "rx_power_dbm": a.rx_power_dbm,
+            "fp_power_dbm": a.fp_power_dbm,
+            "payload": a.payload,
+        }
     )
 
 
@@ -528,8 +543,8 @@ def arrival_records(
     """The MCAP Message records of arrival sets; payloads as
     :func:`encode_arrival`. ``publish_time_ns``: one for all, or one per set."""
     out: list[bytes] = []
-    cache = _ARRIVAL_STRUCTS
-    full = _arrival_structs(8, 8)[0]  # the FD board's: every power carried
+    structs = _arrival_structs
+    full = structs(8, 8, 0)[0]  # the FD board's: every power carried
     for a, pub in zip(sets, _publish_times(publish_time_ns), strict=False):
         rx = a.rx_power_dbm
         fp = a.fp_power_dbm
@@ -551,10 +566,7 @@ def arrival_records(
         nrx = len(rx)
         nfp = len(fp)
         npay = len(pay)
-        if nrx == 8 and nfp == 8 and not npay:
-            rec_struct = full
-        else:
-            rec_struct = (cache.get((nrx, nfp, npay)) or _arrival_structs(nrx, nfp, npay))[0]
+        rec_struct = full if nrx == 8 and nfp == 8 and not npay else structs(nrx, nfp, npay)[0]
         t = a.host_time_ns
         out.append(
             rec_struct.pack(
@@ -590,99 +602,83 @@ def encode_arrivals(sets: Sequence[ArrivalSet]) -> list[tuple[int, bytes]]:
     return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=True)]
 
 
-def _finite(values: Sequence[float]) -> list[float | None]:
-    """Non-finite -> ``None`` (JSON's ``null``; ``x - x`` is 0 only for finite ``x``)."""
-    return [v if v - v == 0.0 else None for v in values]
-
-
-def _fin(v: float) -> float | None:
-    return v if v - v == 0.0 else None
-
-
 def decode_arrival(data: bytes) -> dict[str, Any]:
     """A ``/uwb/arrivals`` payload -> the message as a dict (keys as :func:`arrival_to_dict`,
     non-finite powers ``None``, the payload in hex or ``None``); raises ``DecodeError`` if
     malformed. Records of recordings before protocol 2 end after ``fp_power_dbm`` (no payload
     field): they decode with ``payload`` ``None``."""
-    n = len(data)
-    h = _ARRIVAL_HEAD.size
-    try:
-        head = _ARRIVAL_HEAD.unpack_from(data)
-        (nrx,) = _U32.unpack_from(data, h)
-        rx = struct.unpack_from(f"<{nrx}d", data, h + 4)
-        o = h + 4 + 8 * nrx
-        (nfp,) = _U32.unpack_from(data, o)
-        fp = struct.unpack_from(f"<{nfp}d", data, o + 4)
-        o += 4 + 8 * nfp
-        payload: bytes | None = None
-        if o != n:  # the payload field (recordings since protocol 2)
-            (npay,) = _U32.unpack_from(data, o)
-            payload = data[o + 4 : o + 4 + npay]
-            o += 4 + npay
-    except struct.error as exc:
-        raise DecodeError(f"/uwb/arrivals record of {n} bytes is malformed: {exc}") from exc
-    if o != n:
-        raise DecodeError(f"/uwb/arrivals record of {n} bytes, expected {o}")
-    present = head[5]
-    return {
-        "emitter_id": head[0],
-        "seq": head[1],
-        "host_time_ns": head[2],
-        "rx_mask": head[3],
-        "unhealthy_mask": head[4],
-        "ticks": list(head[7:]),
-        "rx_power_dbm": _finite(rx) if present & 1 else None,
-        "fp_power_dbm": _finite(fp) if present & 2 else None,
-        "board_seq": head[6] if present & 4 else None,
-        "payload": bytes(payload).hex() if payload is not None and present & 8 else None,
-    }
+    return _ARRIVALS.decode(data)
 
 
 # ---- /uwb/solutions
 
-_SOLUTION_MSG: Final = """\
-# uwb_companion/Solution: the solver's answer for one packet (log_time = host_time_ns).
-# Body FRD, metres; NaN where undefined. covariance_m2: 3x3, row-major.
-uint16 emitter_id
-uint8 seq
-int64 host_time_ns
-bool ok
-bool range_valid
-int32 receivers_used
-float64[3] position_m
-float64[3] direction
-float64 range_m
-float64 range_std_m
-float64 angle_std_rad
-float64 residual_s
-float64[9] covariance_m2
-"""
-
-_SOLUTION_HEAD: Final = struct.Struct("<HBq??i")
-_SOLUTION_RECORD_HEAD: Final = struct.Struct(MESSAGE_HEAD.format + "HBq??i")
-_SOLUTION_FLOATS: Final = 19
-_SOLUTION_PAYLOAD: Final = struct.Struct(f"<HBq??i{_SOLUTION_FLOATS}d")
+_SOLUTIONS: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_SOLUTIONS,
+        schema_name="uwb_companion/Solution",
+        comment=(
+            "uwb_companion/Solution: the solver's answer for one packet (log_time = host_time_ns).",
+            "Body FRD, metres; NaN where undefined. covariance_m2: 3x3, row-major.",
+        ),
+        fields=(
+            _F(name="emitter_id", type="uint16"),
+            _F(name="seq", type="uint8"),
+            _F(name="host_time_ns", type="int64"),
+            _F(name="ok", type="bool"),
+            _F(name="range_valid", type="bool"),
+            _F(name="receivers_used", type="int32"),
+            _F(name="position_m", type="float64", shape=(3,)),
+            _F(name="direction", type="float64", shape=(3,)),
+            _F(name="range_m", type="float64"),
+            _F(name="range_std_m", type="float64"),
+            _F(name="angle_std_rad", type="float64"),
+            _F(name="residual_s", type="float64"),
+            _F(name="covariance_m2", type="float64", shape=(3, 3)),
+        ),
+        keys=(
+            "emitter_id",
+            "seq",
+            "host_time_ns",
+            "ok",
+            "position_m",
+            "direction",
+            "range_m",
+            "range_std_m",
+            "range_valid",
+            "angle_std_rad",
+            "residual_s",
+            "receivers_used",
+            "covariance_m2",
+        ),
+    )
+)
+_SOLUTION_RECORD_HEAD: Final = _SOLUTIONS.record_head()  # the scalars before position_m
+_SOLUTION_FLOATS: Final = 19  # position_m .. covariance_m2: one float64 block per row
+_SOLUTION_PAYLOAD: Final = _SOLUTIONS.head
 _F64_LE: Final = np.dtype("<f8")
+if _SOLUTION_PAYLOAD.size != _SOLUTION_RECORD_HEAD.size - MESSAGE_HEAD.size + 8 * _SOLUTION_FLOATS:
+    raise ImportError("schemas: /uwb/solutions' float block is not the spec's")
 
 
 def encode_solution(a: ArrivalSet, sol: Solutions, i: int) -> bytes:
     """The ``/uwb/solutions`` payload of row ``i`` of ``sol`` (answering ``a``): the per-row
     reference encoder."""
-    f64 = np.float64
-    return _SOLUTION_PAYLOAD.pack(
-        a.emitter_id,
-        a.seq,
-        a.host_time_ns,
-        bool(sol.ok[i]),
-        bool(sol.range_valid[i]),
-        int(sol.receivers_used[i]),
-        *np.asarray(sol.position_m[i], dtype=f64).reshape(3).tolist(),
-        *np.asarray(sol.direction[i], dtype=f64).reshape(3).tolist(),
-        float(sol.range_m[i]),
-        float(sol.range_std_m[i]),
-        float(sol.angle_std_rad[i]),
-        float(sol.residual_s[i]),
-        *np.asarray(sol.covariance_m2[i], dtype=f64).reshape(9).tolist(),
+    return _SOLUTIONS.encode(
+        {
+            "emitter_id": a.emitter_id,
+            "seq": a.seq,
+            "host_time_ns": a.host_time_ns,
+            "ok": sol.ok[i],
+            "range_valid": sol.range_valid[i],
+            "receivers_used": int(sol.receivers_used[i]),
+            "position_m": sol.position_m[i],
+            "direction": sol.direction[i],
+            "range_m": sol.range_m[i],
+            "range_std_m": sol.range_std_m[i],
+            "angle_std_rad": sol.angle_std_rad[i],
+            "residual_s": sol.residual_s[i],
+            "covariance_m2": sol.covariance_m2[i],
+        }
     )
 
 
@@ -758,61 +754,64 @@ def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[i
     return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=False)]
 
 
-def _mat(v: Sequence[float]) -> list[list[float | None]]:
-    return [_finite(v[0:3]), _finite(v[3:6]), _finite(v[6:9])]
-
-
 def decode_solution(data: bytes) -> dict[str, Any]:
     """A ``/uwb/solutions`` payload -> the message as a dict (keys as :func:`solution_rows`,
     non-finite values ``None``); raises ``DecodeError`` if malformed."""
-    if len(data) != _SOLUTION_PAYLOAD.size:
-        raise DecodeError(
-            f"/uwb/solutions record of {len(data)} bytes, expected {_SOLUTION_PAYLOAD.size}"
-        )
-    v = _SOLUTION_PAYLOAD.unpack(data)
-    return {
-        "emitter_id": v[0],
-        "seq": v[1],
-        "host_time_ns": v[2],
-        "ok": v[3],
-        "position_m": _finite(v[6:9]),
-        "direction": _finite(v[9:12]),
-        "range_m": _fin(v[12]),
-        "range_std_m": _fin(v[13]),
-        "range_valid": v[4],
-        "angle_std_rad": _fin(v[14]),
-        "residual_s": _fin(v[15]),
-        "receivers_used": v[5],
-        "covariance_m2": _mat(v[16:25]),
-    }
+    return _SOLUTIONS.decode(data)
 
 
 # ---- /uwb/tracks
 
-_TRACK_MSG: Final = """\
-# uwb_companion/Track: the fused estimate of one neighbour (log_time = host_time_ns).
-# Positions in metres (body FRD, and relative local NED); covariances 3x3, row-major, m^2.
-# NaN where undefined.
-uint16 emitter_id
-int64 host_time_ns
-int64 last_update_ns
-bool range_valid
-bool coasting
-uint32 packets_fused
-uint32 receivers_used
-float64 range_m
-float64 range_std_m
-float64 angle_std_rad
-float64[3] position_body_m
-float64[9] covariance_body_m2
-float64[3] position_ned_m
-float64[9] covariance_ned_m2
-"""
-
-_TRACK_HEAD: Final = struct.Struct("<Hqq??IIddd")
-_TRACK_RECORD_HEAD: Final = struct.Struct(MESSAGE_HEAD.format + "Hqq??IIddd")
-_TRACK_PAYLOAD: Final = struct.Struct("<Hqq??IIddd24d")
+_TRACKS: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_TRACKS,
+        schema_name="uwb_companion/Track",
+        comment=(
+            "uwb_companion/Track: the fused estimate of one neighbour (log_time = host_time_ns).",
+            "Positions in metres (body FRD, and relative local NED); covariances 3x3, row-major,"
+            " m^2.",
+            "NaN where undefined.",
+        ),
+        fields=(
+            _F(name="emitter_id", type="uint16"),
+            _F(name="host_time_ns", type="int64"),
+            _F(name="last_update_ns", type="int64"),
+            _F(name="range_valid", type="bool"),
+            _F(name="coasting", type="bool"),
+            _F(name="packets_fused", type="uint32"),
+            _F(name="receivers_used", type="uint32"),
+            _F(name="range_m", type="float64"),
+            _F(name="range_std_m", type="float64"),
+            _F(name="angle_std_rad", type="float64"),
+            _F(name="position_body_m", type="float64", shape=(3,)),
+            _F(name="covariance_body_m2", type="float64", shape=(3, 3)),
+            _F(name="position_ned_m", type="float64", shape=(3,)),
+            _F(name="covariance_ned_m2", type="float64", shape=(3, 3)),
+        ),
+        keys=(
+            "emitter_id",
+            "host_time_ns",
+            "position_body_m",
+            "covariance_body_m2",
+            "position_ned_m",
+            "covariance_ned_m2",
+            "range_m",
+            "range_std_m",
+            "angle_std_rad",
+            "range_valid",
+            "coasting",
+            "packets_fused",
+            "receivers_used",
+            "last_update_ns",
+        ),
+    )
+)
+_TRACK_RECORD_HEAD: Final = _TRACKS.record_head()  # the scalars before position_body_m
+_TRACK_PAYLOAD: Final = _TRACKS.head
+_TRACK_ARRAYS: Final = struct.Struct("<24d")  # the 4 arrays, when not float64 ndarrays
 _F64: Final = np.dtype(np.float64)
+if _TRACK_PAYLOAD.size != _TRACK_RECORD_HEAD.size - MESSAGE_HEAD.size + _TRACK_ARRAYS.size:
+    raise ImportError("schemas: /uwb/tracks' arrays are not the spec's")
 
 
 def _track_arrays(t: Track) -> list[float]:
@@ -827,19 +826,7 @@ def _track_arrays(t: Track) -> list[float]:
 
 def encode_track(t: Track) -> bytes:
     """The ``/uwb/tracks`` payload of one track (the per-row reference encoder)."""
-    return _TRACK_PAYLOAD.pack(
-        t.emitter_id,
-        t.host_time_ns,
-        t.last_update_ns,
-        bool(t.range_valid),
-        bool(t.coasting),
-        t.packets_fused,
-        t.receivers_used,
-        float(t.range_m),
-        float(t.range_std_m),
-        float(t.angle_std_rad),
-        *_track_arrays(t),
-    )
+    return _TRACKS.encode({name: getattr(t, name) for name in _TRACKS.names})
 
 
 def track_records(
@@ -897,7 +884,7 @@ def track_records(
         except AttributeError:  # not an ndarray
             pass
         if len(rec) != size:
-            rec = head + struct.pack("<24d", *_track_arrays(t))
+            rec = head + _TRACK_ARRAYS.pack(*_track_arrays(t))
         out.append(rec)
         sequence += 1
     return out
@@ -912,27 +899,7 @@ def encode_tracks(tracks: Sequence[Track]) -> list[tuple[int, bytes]]:
 def decode_track(data: bytes) -> dict[str, Any]:
     """A ``/uwb/tracks`` payload -> the message as a dict (keys as :func:`track_to_dict`,
     non-finite values ``None``); raises ``DecodeError`` if malformed."""
-    if len(data) != _TRACK_PAYLOAD.size:
-        raise DecodeError(
-            f"/uwb/tracks record of {len(data)} bytes, expected {_TRACK_PAYLOAD.size}"
-        )
-    v = _TRACK_PAYLOAD.unpack(data)
-    return {
-        "emitter_id": v[0],
-        "host_time_ns": v[1],
-        "position_body_m": _finite(v[10:13]),
-        "covariance_body_m2": _mat(v[13:22]),
-        "position_ned_m": _finite(v[22:25]),
-        "covariance_ned_m2": _mat(v[25:34]),
-        "range_m": _fin(v[7]),
-        "range_std_m": _fin(v[8]),
-        "angle_std_rad": _fin(v[9]),
-        "range_valid": v[3],
-        "coasting": v[4],
-        "packets_fused": v[5],
-        "receivers_used": v[6],
-        "last_update_ns": v[2],
-    }
+    return _TRACKS.decode(data)
 
 
 def _arr(a: Any) -> Any:
@@ -1047,66 +1014,53 @@ def _json_channel(topic: str, name: str, schema: Mapping[str, Any]) -> ChannelSp
     )
 
 
-def _ros1_channel(topic: str, name: str, msg: str) -> ChannelSpec:
+def _ros1_channel(topic: str, codec: Ros1Codec) -> ChannelSpec:
     return ChannelSpec(
         topic=topic,
         message_encoding="ros1",
-        schema_name=name,
+        schema_name=codec.spec.schema_name,
         schema_encoding="ros1msg",
-        schema_data=msg.encode("utf-8"),
+        schema_data=codec.msg_text.encode("utf-8"),
     )
 
 
-_STEP_MSG: Final = """\
-# uwb_companion/Step: a pipeline step that read no CAN frame but released arrival sets (a set
-# that waited for its payload, protocol 2). log_time = publish_time = the step's now_ns.
-uint32 arrival_sets
-"""
-_STEP: Final = struct.Struct("<I")
+_STEPS: Final = Ros1Codec(
+    Ros1Spec(
+        topic=TOPIC_STEPS,
+        schema_name="uwb_companion/Step",
+        comment=(
+            "uwb_companion/Step: a pipeline step that read no CAN frame but released arrival sets"
+            " (a set",
+            "that waited for its payload, protocol 2). log_time = publish_time = the step's"
+            " now_ns.",
+        ),
+        fields=(_F(name="arrival_sets", type="uint32"),),
+    )
+)
 
 
 def encode_step(arrival_sets: int) -> bytes:
     """The ``/uwb/steps`` message of an empty step that released ``arrival_sets`` sets."""
-    return _STEP.pack(arrival_sets)
+    return _STEPS.encode({"arrival_sets": arrival_sets})
 
 
 def decode_step(data: bytes) -> dict[str, Any]:
     """A ``/uwb/steps`` message -> dict; raises ``DecodeError`` if malformed."""
-    if len(data) != _STEP.size:
-        raise DecodeError(f"/uwb/steps record of {len(data)} bytes, expected {_STEP.size}")
-    return {"arrival_sets": _STEP.unpack(data)[0]}
+    return _STEPS.decode(data)
 
 
 CHANNELS: Final[Mapping[str, ChannelSpec]] = {
-    TOPIC_CAN: ChannelSpec(
-        topic=TOPIC_CAN,
-        message_encoding="ros1",
-        schema_name="uwb_companion/CanFrame",
-        schema_encoding="ros1msg",
-        schema_data=_CAN_MSG.encode("utf-8"),
-    ),
+    TOPIC_CAN: _ros1_channel(TOPIC_CAN, _CAN),
     TOPIC_BOARD: _json_channel(TOPIC_BOARD, "uwb_companion.BoardEvent", _BOARD_SCHEMA),
-    TOPIC_ARRIVALS: _ros1_channel(TOPIC_ARRIVALS, "uwb_companion/ArrivalSet", _ARRIVAL_MSG),
-    TOPIC_SOLUTIONS: _ros1_channel(TOPIC_SOLUTIONS, "uwb_companion/Solution", _SOLUTION_MSG),
-    TOPIC_TRACKS: _ros1_channel(TOPIC_TRACKS, "uwb_companion/Track", _TRACK_MSG),
-    TOPIC_MAVLINK_RX: ChannelSpec(
-        topic=TOPIC_MAVLINK_RX,
-        message_encoding="ros1",
-        schema_name="uwb_companion/MavlinkRaw",
-        schema_encoding="ros1msg",
-        schema_data=_MAVLINK_MSG.encode("utf-8"),
-    ),
-    TOPIC_MAVLINK_TX: ChannelSpec(
-        topic=TOPIC_MAVLINK_TX,
-        message_encoding="ros1",
-        schema_name="uwb_companion/MavlinkRaw",
-        schema_encoding="ros1msg",
-        schema_data=_MAVLINK_MSG.encode("utf-8"),
-    ),
+    TOPIC_ARRIVALS: _ros1_channel(TOPIC_ARRIVALS, _ARRIVALS),
+    TOPIC_SOLUTIONS: _ros1_channel(TOPIC_SOLUTIONS, _SOLUTIONS),
+    TOPIC_TRACKS: _ros1_channel(TOPIC_TRACKS, _TRACKS),
+    TOPIC_MAVLINK_RX: _ros1_channel(TOPIC_MAVLINK_RX, _MAVLINK),
+    TOPIC_MAVLINK_TX: _ros1_channel(TOPIC_MAVLINK_TX, _MAVLINK),
     TOPIC_DIAGNOSTICS: _json_channel(TOPIC_DIAGNOSTICS, "uwb_companion.Diagnostics", _DIAG_SCHEMA),
     TOPIC_SCENE: _json_channel(TOPIC_SCENE, "foxglove.SceneUpdate", SCENE_SCHEMA),
     TOPIC_TRUTH: _json_channel(TOPIC_TRUTH, "uwb_companion.SimTruth", _TRUTH_SCHEMA),
-    TOPIC_STEPS: _ros1_channel(TOPIC_STEPS, "uwb_companion/Step", _STEP_MSG),
+    TOPIC_STEPS: _ros1_channel(TOPIC_STEPS, _STEPS),
 }
 
 
