@@ -24,6 +24,9 @@ What it does, once ``await run(stop)`` is called (and until ``stop`` is set):
   10 s; 30 s after a DENIED/UNSUPPORTED ack). Samples go to ``events`` stamped in host time:
   the message's time_boot_ms mapped through the TIMESYNC offset (removing transport latency),
   or the receive time before the offset is known (or when the mapped time is implausible);
+- the inbound decoding (samples, stamps, TIMESYNC replies, the autopilot's identity, parser
+  resets, BAD_DATA kinds) is the pure :mod:`uwb_companion.autopilot_inbound`, which replay uses
+  too; this module adds what only a live link has (signing, the pinned peer, liveness, streams);
 - TIMESYNC: requests every ``timesync_interval_s`` (4x faster until synced), replies to the
   autopilot's requests (rate-limited); outputs are stamped in the autopilot's clock;
 - outputs: :class:`uwb_companion.outputs.OutputScheduler` (rates, budget, nearest first);
