@@ -79,6 +79,18 @@ def _entity(t_ns: int, entity_id: str) -> dict[str, Any]:
 _IDENTITY_Q: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 
 
+def _label(position: Any, font_size: float, text: str) -> dict[str, Any]:
+    """A white billboard text at ``position``."""
+    return {
+        "pose": {"position": _vec(position), "orientation": _IDENTITY_Q},
+        "billboard": True,
+        "font_size": font_size,
+        "scale_invariant": True,
+        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+        "text": text,
+    }
+
+
 def _neighbour(
     t: Track, now_ns: int, pos: Any, size: Any, orientation: dict[str, float]
 ) -> dict[str, Any]:
@@ -111,14 +123,7 @@ def _neighbour(
     )
     rng = "" if t.range_valid else " (range unobservable)"
     e["texts"].append(
-        {
-            "pose": {"position": _vec(pos), "orientation": _IDENTITY_Q},
-            "billboard": True,
-            "font_size": 14.0,
-            "scale_invariant": True,
-            "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-            "text": f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
-        }
+        _label(pos, 14.0, f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}")
     )
     e["metadata"] = [
         {"key": "emitter_id", "value": str(t.emitter_id)},
@@ -142,16 +147,7 @@ def scene_update(
                 "color": {"r": 0.1, "g": 0.4, "b": 1.0, "a": 1.0},
             }
         )
-        rx["texts"].append(
-            {
-                "pose": {"position": _vec(p), "orientation": _IDENTITY_Q},
-                "billboard": True,
-                "font_size": 12.0,
-                "scale_invariant": True,
-                "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
-                "text": f"rx{i}",
-            }
-        )
+        rx["texts"].append(_label(p, 12.0, f"rx{i}"))
     entities = [rx]
     if not tracks:
         pass

@@ -385,10 +385,16 @@ def solution_rows(sets: Sequence[ArrivalSet], sol: Solutions) -> list[dict[str, 
     ]
 
 
+def _payloads(rows: Sequence[Any], records: Sequence[bytes]) -> list[tuple[int, bytes]]:
+    """``(row.host_time_ns, payload)`` of each record (its Message head cut off); rows beyond
+    the records (sets without a solution row) are left out."""
+    head = MESSAGE_HEAD.size
+    return [(x.host_time_ns, r[head:]) for x, r in zip(rows, records, strict=False)]
+
+
 def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_can(frame))`` of each frame (the same bytes, less overhead)."""
-    records = can_records(frames, 0, 0, 0)
-    return [(f.host_time_ns, r[MESSAGE_HEAD.size :]) for f, r in zip(frames, records, strict=True)]
+    return _payloads(frames, can_records(frames, 0, 0, 0))
 
 
 # --------------------------------------------------------------------------------------------
@@ -598,8 +604,7 @@ def arrival_records(
 
 def encode_arrivals(sets: Sequence[ArrivalSet]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_arrival(a))`` of each arrival set."""
-    records = arrival_records(sets, 0, 0, 0)
-    return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=True)]
+    return _payloads(sets, arrival_records(sets, 0, 0, 0))
 
 
 def decode_arrival(data: bytes) -> dict[str, Any]:
@@ -750,8 +755,7 @@ def solution_records(
 
 def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_solution(sets[i], sol, i))`` of each solved packet."""
-    records = solution_records(sets, sol, 0, 0, 0)
-    return [(a.host_time_ns, r[MESSAGE_HEAD.size :]) for a, r in zip(sets, records, strict=False)]
+    return _payloads(sets, solution_records(sets, sol, 0, 0, 0))
 
 
 def decode_solution(data: bytes) -> dict[str, Any]:
@@ -892,8 +896,7 @@ def track_records(
 
 def encode_tracks(tracks: Sequence[Track]) -> list[tuple[int, bytes]]:
     """``(host_time_ns, encode_track(t))`` of each track."""
-    records = track_records(tracks, 0, 0, 0)
-    return [(t.host_time_ns, r[MESSAGE_HEAD.size :]) for t, r in zip(tracks, records, strict=True)]
+    return _payloads(tracks, track_records(tracks, 0, 0, 0))
 
 
 def decode_track(data: bytes) -> dict[str, Any]:
