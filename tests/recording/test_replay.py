@@ -10,7 +10,8 @@ from tests.recording.simrun import record_sim_run, sim_config
 from uwb_companion.cli import main
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_topic
-from uwb_companion.replay import replay, resolve_config
+from uwb_companion.io.recorder import open_recording
+from uwb_companion.replay import Replayer, replay, resolve_config
 
 
 def _raw(path: Path, topic: str) -> list[tuple[int, int, bytes]]:
@@ -145,3 +146,24 @@ def test_recorded_config_this_version_rejects_names_the_fix(
     err = capsys.readouterr().err
     assert "unknown key [can].bogus" in err
     assert "--config FILE" in err
+
+
+def test_the_solve_window_does_not_change_what_replay_writes(
+    recorded: tuple[Path, dict[str, int]], tmp_path: Path
+) -> None:
+    """Sets are solved in windows of steps (rows are batch-independent): one set per batch,
+    step by step through ``Replayer``, gives the bytes of the default window."""
+    path, _ = recorded
+    cfg = resolve_config([path], None)
+    fast = tmp_path / "fast.mcap"
+    replay([path], cfg, out=fast)
+    slow = tmp_path / "slow.mcap"
+    r = Replayer(cfg, writer=open_recording(slow, {}, cfg.recording), window_sets=1)
+    r.read(path)
+    summary = r.finish()
+    assert summary.inputs == [str(path)]
+    assert summary.solved > 100
+    for topic in (sc.TOPIC_SOLUTIONS, sc.TOPIC_TRACKS, sc.TOPIC_SCENE, sc.TOPIC_MAVLINK_TX):
+        assert _raw(slow, topic) == _raw(fast, topic), topic
+    with pytest.raises(ValueError, match="window_sets"):
+        Replayer(cfg, window_sets=0)

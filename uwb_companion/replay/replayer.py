@@ -109,7 +109,8 @@ class Replayer:
     ``read(path)`` each input in order, then ``finish()``. ``writer``: OUT, opened by the
     caller (``replay`` opens it with the input's metadata); ``finish`` closes it.
     With ``mavlink_outputs`` the track outputs the link would have sent go to OUT's
-    ``/mavlink/tx`` (:class:`OutputsReplay`).
+    ``/mavlink/tx`` (:class:`OutputsReplay`). ``window_sets``: the sets solved as one batch
+    (any size gives the same bytes; the default is the fast one).
     """
 
     def __init__(
@@ -119,8 +120,11 @@ class Replayer:
         solver: str | None = None,
         writer: RecordingFile | None = None,
         mavlink_outputs: bool = True,
-        inputs: Sequence[str] = (),
+        window_sets: int = WINDOW_SETS,
     ) -> None:
+        if window_sets < 1:
+            raise ValueError(f"window_sets must be >= 1, got {window_sets}")
+        self._window_max = window_sets
         method = solver or cfg.solver.method
         self._pipe = Pipeline(cfg, solver_method=method)
         self._writer = writer
@@ -129,7 +133,7 @@ class Replayer:
             m.system_id, m.component_id, signed=bool(m.signing_key_file)
         )
         self._outputs = OutputsReplay(cfg) if mavlink_outputs else None
-        self.summary = ReplaySummary(inputs=list(inputs), config_source=cfg.source, solver=method)
+        self.summary = ReplaySummary(inputs=[], config_source=cfg.source, solver=method)
         self._solutions = SolutionLog()
         self._truths: list[dict[str, object]] = []
         self._pending: list[RawCanFrame] = []
@@ -151,6 +155,7 @@ class Replayer:
     def read(self, path: Path) -> None:
         """Replay one recording (``.part`` and truncated files: every complete chunk)."""
         t0 = time.perf_counter()
+        self.summary.inputs.append(str(path))
         mf = McapFile(path)
         writer = self._writer
         for m in mf.messages(list(_TOPICS)):
@@ -259,7 +264,7 @@ class Replayer:
         sets, board = self._pipe.assemble(frames, now)
         self._window.append(AssembledStep(frames=frames, now_ns=now, sets=sets, board=board))
         self._window_sets += len(sets)
-        if self._window_sets >= WINDOW_SETS:
+        if self._window_sets >= self._window_max:
             self._flush_window()
 
     def _flush_window(self) -> None:
@@ -399,13 +404,7 @@ def replay(
         md = _out_metadata(inputs, cfg, method)
         out.parent.mkdir(parents=True, exist_ok=True)
         writer = open_recording(out, md, cfg.recording)
-    r = Replayer(
-        cfg,
-        solver=method,
-        writer=writer,
-        mavlink_outputs=mavlink_outputs,
-        inputs=[str(p) for p in inputs],
-    )
+    r = Replayer(cfg, solver=method, writer=writer, mavlink_outputs=mavlink_outputs)
     try:
         for path in inputs:
             r.read(path)
