@@ -29,7 +29,7 @@ _SPEC = Ros1Spec(
     schema_name="uwb_companion/EveryKind",
     comment=("every kind of field the codecs derive", ""),
     fields=(
-        F(name="id", type="uint16"),
+        F(name="ident", type="uint16"),
         F(name="flag", type="bool"),
         F(name="present", type="uint8"),
         F(name="level", type="int32", present_bit=1),
@@ -46,7 +46,7 @@ _CODEC = Ros1Codec(_SPEC)
 _f64 = st.floats(allow_nan=True, allow_infinity=True)
 _values = st.fixed_dictionaries(
     {
-        "id": st.integers(0, 2**16 - 1),
+        "ident": st.integers(0, 2**16 - 1),
         "flag": st.booleans(),
         "level": st.none() | st.integers(-(2**31), 2**31 - 1),
         "gain": st.sampled_from([0.0, 1.5, -2.25, math.inf]),  # exact in float32
@@ -66,18 +66,18 @@ def _fin(x: float) -> float | None:
 def test_the_schema_text_is_derived_from_the_fields() -> None:
     assert _CODEC.msg_text == (
         "# every kind of field the codecs derive\n#\n"
-        "uint16 id\nbool flag\nuint8 present\nint32 level\nfloat32 gain\nuint64[3] ticks\n"
+        "uint16 ident\nbool flag\nuint8 present\nint32 level\nfloat32 gain\nuint64[3] ticks\n"
         "float64[4] m\nstring label\nint16[] counts\nuint8[] blob\n"
     )
 
 
 @given(_values)
 def test_encode_then_decode_and_an_independent_ros1_decoder_agree(values: dict[str, Any]) -> None:
-    data = _CODEC.encode(values)
+    data = _CODEC.encode(**values)
     got = _CODEC.decode(data)
     m = values["m"]
     assert got == {
-        "id": values["id"],
+        "ident": values["ident"],
         "flag": values["flag"],
         "level": values["level"],
         "gain": _fin(values["gain"]),
@@ -102,7 +102,7 @@ def test_encode_then_decode_and_an_independent_ros1_decoder_agree(values: dict[s
 
 def test_a_record_of_an_older_format_decodes_without_its_newer_field() -> None:
     values = {
-        "id": 1,
+        "ident": 1,
         "flag": True,
         "level": None,
         "gain": 0.0,
@@ -112,7 +112,7 @@ def test_a_record_of_an_older_format_decodes_without_its_newer_field() -> None:
         "counts": [],
         "blob": None,
     }
-    data = _CODEC.encode(values)
+    data = _CODEC.encode(**values)
     assert _CODEC.decode(data[:-4]) == _CODEC.decode(data)  # no blob field at all
     with pytest.raises(DecodeError, match="/test/every_kind"):
         _CODEC.decode(data[:-5])
@@ -172,6 +172,9 @@ def test_an_inconsistent_specification_is_refused(
         Ros1Spec(topic="/t", schema_name="t/T", comment=(), fields=fields)
 
 
-def test_an_unknown_type_is_refused() -> None:
+def test_an_unknown_type_or_a_name_the_generated_code_cannot_take_is_refused() -> None:
     with pytest.raises(ValueError, match="primitive"):
         F(name="a", type="float16")
+    for name in ("len", "_head", "class", "a-b"):
+        with pytest.raises(ValueError, match="identifier"):
+            F(name=name, type="uint8")

@@ -9,7 +9,8 @@ it ``Ros1Codec`` derives, once when it is built (at import of ``io/schemas.py``)
 * the ``struct`` formats (little-endian, no padding, as ros1 lays them out): the payload of a
   fixed-size topic, the fixed prefix, and per shape of the variable-length fields the payload
   and the whole MCAP Message record (``mcap_wire.MESSAGE_HEAD`` then the payload);
-* the reference encoder ``encode(values)`` (a mapping field name -> value) and the decoder
+* the reference encoder ``encode(*fields)`` (parameters: the fields in wire order, by position
+  or name; ``present`` is computed from which fields are ``None``) and the decoder
   ``decode(data) -> dict``, generated as Python source once per topic and compiled, so a
   message costs one ``struct`` call and one dict display, as hand-written code would.
 
@@ -26,10 +27,12 @@ the items; ``string`` a ``uint32`` byte length then UTF-8. Variable-length field
 
 from __future__ import annotations
 
+import builtins
 import dataclasses
+import keyword
 import math
 import struct
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, Final
 
 import numpy as np
@@ -74,6 +77,13 @@ class Ros1Field:
     since_format: int | None = None
 
     def __post_init__(self) -> None:
+        if (
+            not self.name.isidentifier()
+            or keyword.iskeyword(self.name)
+            or self.name.startswith("_")
+            or hasattr(builtins, self.name)
+        ):
+            raise ValueError(f"ros1 field {self.name!r}: not a plain identifier (nor a builtin)")
         if self.type not in _PRIMITIVES and self.type != "string":
             raise ValueError(f"ros1 field {self.name}: type {self.type!r} is not a primitive")
         if self.variable and self.shape:
@@ -193,6 +203,10 @@ class Ros1Codec:
         self.spec = spec
         self.msg_text: Final = spec.msg_text()
         self.names: Final = tuple(f.name for f in spec.fields)
+        has_bits = any(f.present_bit is not None for f in spec.fields)
+        self.params: Final = tuple(n for n in self.names if not (has_bits and n == "present"))
+        """The encoder's parameters: the fields in wire order (but a ``present`` field of
+        presence bits, which it computes)."""
         self.head: Final = struct.Struct("<" + spec.prefix_format())
         self.variable: Final = tuple(f for f in spec.fields if not f.sized)
         self.payload: Final = None if self.variable else self.head
@@ -212,7 +226,7 @@ class Ros1Codec:
         source = self._decoder_source() + "\n" + self._encoder_source()
         exec(compile(source, f"<ros1 codec {spec.topic}>", "exec"), namespace)
         self.decode: Callable[[bytes], dict[str, Any]] = namespace["decode"]
-        self.encode: Callable[[Mapping[str, Any]], bytes] = namespace["encode"]
+        self.encode: Callable[..., bytes] = namespace["encode"]
         self.source: Final = source  # what was compiled (for a reader of a traceback)
 
     def structs(self, *counts: int) -> tuple[struct.Struct, struct.Struct]:
@@ -310,15 +324,14 @@ class Ros1Codec:
 
     def _encoder_source(self) -> str:
         spec = self.spec
-        lines = ["def encode(m):"]
+        lines = [f"def encode({', '.join(self.params)}):"]
         args: list[str] = []
         has_bits = False
-        for k, f in enumerate(spec.fields):
+        for f in spec.fields:
             if f.name == "present" and any(g.present_bit is not None for g in spec.fields):
                 args.append("present")
                 continue
-            x = f"x{k}"
-            lines.append(f"    {x} = m[{f.name!r}]")
+            x = f.name
             if f.present_bit is not None:
                 has_bits = True
                 lines.append(f"    if {x} is not None:")
@@ -347,7 +360,7 @@ class Ros1Codec:
         if has_bits:
             lines.insert(1, "    present = 0")
         if self.variable:
-            ks = ", ".join(f"len(x{spec.fields.index(f)})" for f in self.variable)
+            ks = ", ".join(f"len({f.name})" for f in self.variable)
             lines.append(f"    return _structs({ks})[1].pack({', '.join(args)})")
         else:
             lines.append(f"    return _head.pack({', '.join(args)})")

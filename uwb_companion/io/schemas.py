@@ -37,6 +37,7 @@ import dataclasses
 import enum
 import json
 import math
+import operator
 import struct
 import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -518,18 +519,16 @@ practice a few shapes: 8 and 8 powers or none, no payload or 16 / 18 bytes."""
 def encode_arrival(a: ArrivalSet) -> bytes:
     """The ``/uwb/arrivals`` payload of one arrival set (the per-row reference encoder)."""
     return _ARRIVALS.encode(
-        {
-            "emitter_id": a.emitter_id,
-            "seq": a.seq,
-            "host_time_ns": a.host_time_ns,
-            "rx_mask": a.rx_mask,
-            "unhealthy_mask": a.unhealthy_mask,
-            "board_seq": a.board_seq,
-            "ticks": a.ticks,
-            "rx_power_dbm": a.rx_power_dbm,
-            "fp_power_dbm": a.fp_power_dbm,
-            "payload": a.payload,
-        }
+        a.emitter_id,
+        a.seq,
+        a.host_time_ns,
+        a.rx_mask,
+        a.unhealthy_mask,
+        a.board_seq,
+        a.ticks,
+        a.rx_power_dbm,
+        a.fp_power_dbm,
+        a.payload,
     )
 
 
@@ -669,21 +668,19 @@ def encode_solution(a: ArrivalSet, sol: Solutions, i: int) -> bytes:
     """The ``/uwb/solutions`` payload of row ``i`` of ``sol`` (answering ``a``): the per-row
     reference encoder."""
     return _SOLUTIONS.encode(
-        {
-            "emitter_id": a.emitter_id,
-            "seq": a.seq,
-            "host_time_ns": a.host_time_ns,
-            "ok": sol.ok[i],
-            "range_valid": sol.range_valid[i],
-            "receivers_used": int(sol.receivers_used[i]),
-            "position_m": sol.position_m[i],
-            "direction": sol.direction[i],
-            "range_m": sol.range_m[i],
-            "range_std_m": sol.range_std_m[i],
-            "angle_std_rad": sol.angle_std_rad[i],
-            "residual_s": sol.residual_s[i],
-            "covariance_m2": sol.covariance_m2[i],
-        }
+        a.emitter_id,
+        a.seq,
+        a.host_time_ns,
+        sol.ok[i],
+        sol.range_valid[i],
+        int(sol.receivers_used[i]),
+        sol.position_m[i],
+        sol.direction[i],
+        sol.range_m[i],
+        sol.range_std_m[i],
+        sol.angle_std_rad[i],
+        sol.residual_s[i],
+        sol.covariance_m2[i],
     )
 
 
@@ -810,6 +807,7 @@ _TRACKS: Final = Ros1Codec(
         ),
     )
 )
+_track_fields: Final = operator.attrgetter(*_TRACKS.params)  # a Track's fields, in wire order
 _TRACK_RECORD_HEAD: Final = _TRACKS.record_head()  # the scalars before position_body_m
 _TRACK_PAYLOAD: Final = _TRACKS.head
 _TRACK_ARRAYS: Final = struct.Struct("<24d")  # the 4 arrays, when not float64 ndarrays
@@ -830,7 +828,7 @@ def _track_arrays(t: Track) -> list[float]:
 
 def encode_track(t: Track) -> bytes:
     """The ``/uwb/tracks`` payload of one track (the per-row reference encoder)."""
-    return _TRACKS.encode({name: getattr(t, name) for name in _TRACKS.names})
+    return _TRACKS.encode(*_track_fields(t))
 
 
 def track_records(
@@ -1044,7 +1042,7 @@ _STEPS: Final = Ros1Codec(
 
 def encode_step(arrival_sets: int) -> bytes:
     """The ``/uwb/steps`` message of an empty step that released ``arrival_sets`` sets."""
-    return _STEPS.encode({"arrival_sets": arrival_sets})
+    return _STEPS.encode(arrival_sets)
 
 
 def decode_step(data: bytes) -> dict[str, Any]:
