@@ -117,7 +117,12 @@ def _udp_sink(*, autopilot: bool = True) -> tuple[socket.socket, list[int]]:
 
 
 def run_rate(
-    rate: float, seconds: float, work: Path, profile: Path | None = None, one_core: bool = False
+    rate: float,
+    seconds: float,
+    work: Path,
+    profile: Path | None = None,
+    one_core: bool = False,
+    protocol: int | None = None,
 ) -> dict[str, float]:
     link = work / f"tty-{int(rate)}"
     logs = work / f"logs-{int(rate)}"
@@ -141,7 +146,8 @@ dir = "{logs}"
     sim = subprocess.Popen(
         [sys.executable, "-m", "uwb_companion", "simulate", "--slcan-pty", "--slcan-link",
          str(link), "--neighbours", "20", "--rate-hz", f"{rate / 20:g}", "--fd",
-         "--duration-s", f"{seconds + 90:g}"],
+         "--duration-s", f"{seconds + 90:g}",
+         *(() if protocol is None else ("--protocol", str(protocol)))],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert sim.stdout is not None
@@ -252,6 +258,14 @@ def main() -> None:
     p.add_argument(
         "--profile", type=Path, help="py-spy the daemon at each rate; collapsed stacks go here"
     )
+    p.add_argument(
+        "--protocol",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="the simulated board's protocol (default: simulate's, 2: each packet's payload "
+        "is one more frame, and an FD bus carries ~4,000 packets/s with them)",
+    )
     args = p.parse_args()
     rates = [500.0, 5500.0] if args.quick else [float(r) for r in args.rates.split(",")]
     seconds = 4.0 if args.quick else args.seconds
@@ -270,7 +284,7 @@ def main() -> None:
             if args.profile is not None:
                 args.profile.mkdir(parents=True, exist_ok=True)
                 prof = args.profile / f"daemon-{int(rate)}.txt"
-            r = run_rate(rate, seconds, Path(tmp), prof, args.one_core)
+            r = run_rate(rate, seconds, Path(tmp), prof, args.one_core, args.protocol)
             print(
                 f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
                 f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "

@@ -299,8 +299,12 @@ async def test_overload_5000_packets_per_second(tmp_path: Path) -> None:
     link = tmp_path / "uwb-tty"
     port = free_udp_port()
     record_dir = tmp_path / "logs"
+    # protocol 1: 5,000 packets/s is the daemon's load to prove; with payloads (protocol 2) an
+    # FD bus carries at most ~4,000 packets/s (docs/protocol.md, "Bus load")
     sim, _ = start_simulate(
-        link, tmp_path / "sim.log", "--neighbours", "20", "--rate-hz", "250", "--duration-s", "14"
+        link,
+        tmp_path / "sim.log",
+        *("--neighbours", "20", "--rate-hz", "250", "--duration-s", "14", "--protocol", "1"),
     )
     cfg = write_config(
         tmp_path / "cfg.toml", link=link, fd=True, mavlink_port=port, record_dir=record_dir
@@ -342,6 +346,9 @@ async def test_overload_5000_packets_per_second(tmp_path: Path) -> None:
     counters = diags[-1].get("stats", diags[-1])
     solved = int(counters.get("pipeline.solved", 0))
     # Frames lost before the daemon (the adapter's buffer) show as board_seq gaps.
-    drops = int(counters.get("can.dropped_overflow", 0)) + int(counters.get("board.frames_lost", 0))
+    drops = sum(
+        int(counters.get(k, 0))
+        for k in ("can.dropped_overflow", "board.frames_lost", "board.board_rx_overflows")
+    )
     # Either it kept up (>= 80 % of 10 s at 5,000/s solved) or what it dropped is counted.
     assert solved >= 40_000 or drops > 0, counters
