@@ -78,6 +78,7 @@ from uwb_companion.model import (
     Track,
 )
 from uwb_companion.pipeline import Pipeline, StepOutputs
+from uwb_companion.replay import SCENE_INTERVAL_NS
 
 __all__ = ["Daemon", "StepObserver", "sd_notify"]
 
@@ -548,7 +549,7 @@ class Daemon:
                     rec.record_step(out, now_ns)
                 if now_ns >= next_scene_ns:
                     # /viz/scene at 10 Hz: our receivers and each neighbour's uncertainty
-                    next_scene_ns = now_ns + 100_000_000
+                    next_scene_ns = now_ns + SCENE_INTERVAL_NS
                     rec.record_scene(pipe.tracks(now_ns), pipe.receivers_m, now_ns)
             if observer is not None:
                 observer(out, now_ns)
