@@ -220,8 +220,8 @@ class Ros1Codec:
             "_structs": self.structs,
             "_fin": _fin,
             "_finite": _finite,
-            "_f64": _f64_items,
-            "_np": np,
+            "_asarray": np.asarray,
+            "_f8": np.float64,
         }
         source = self._decoder_source() + "\n" + self._encoder_source()
         exec(compile(source, f"<ros1 codec {spec.topic}>", "exec"), namespace)
@@ -346,7 +346,12 @@ class Ros1Codec:
                     lines.append(f"    {x} = {val}")
                 args.append(x)
             elif f.sized:
-                args.append(f"*_f64({x}, {f.count})" if f.type in _FLOATS else f"*{x}")
+                # C order, as the batch encoders' tobytes (inline: no helper call per field)
+                args.append(
+                    f"*_asarray({x}, dtype=_f8).reshape({f.count}).tolist()"
+                    if f.type in _FLOATS
+                    else f"*{x}"
+                )
             elif f.type == "string":
                 lines.append(f"    {x} = ({x} or '').encode('utf-8')")
                 args += [f"len({x})", x]
@@ -374,9 +379,3 @@ def _fin(v: float) -> float | None:
 def _finite(values: Any) -> list[float | None]:
     """Non-finite -> ``None`` (JSON's ``null``; ``x - x`` is 0 only for finite ``x``)."""
     return [v if v - v == 0.0 else None for v in values]
-
-
-def _f64_items(value: Any, n: int) -> list[float]:
-    """An array-like of ``n`` floats (any shape) -> its items in C order."""
-    out: list[float] = np.asarray(value, dtype=np.float64).reshape(n).tolist()
-    return out

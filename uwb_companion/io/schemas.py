@@ -512,13 +512,14 @@ _ARRIVALS: Final = Ros1Codec(
     )
 )
 _arrival_structs: Final = _ARRIVALS.structs
+_encode_arrival: Final = _ARRIVALS.encode
 """``(record, payload)`` structs per (len(rx_power_dbm), len(fp_power_dbm), len(payload)); in
 practice a few shapes: 8 and 8 powers or none, no payload or 16 / 18 bytes."""
 
 
 def encode_arrival(a: ArrivalSet) -> bytes:
     """The ``/uwb/arrivals`` payload of one arrival set (the per-row reference encoder)."""
-    return _ARRIVALS.encode(
+    return _encode_arrival(
         a.emitter_id,
         a.seq,
         a.host_time_ns,
@@ -659,6 +660,7 @@ _SOLUTIONS: Final = Ros1Codec(
 _SOLUTION_RECORD_HEAD: Final = _SOLUTIONS.record_head()  # the scalars before position_m
 _SOLUTION_FLOATS: Final = 19  # position_m .. covariance_m2: one float64 block per row
 _SOLUTION_PAYLOAD: Final = _SOLUTIONS.head
+_encode_solution: Final = _SOLUTIONS.encode
 _F64_LE: Final = np.dtype("<f8")
 if _SOLUTION_PAYLOAD.size != _SOLUTION_RECORD_HEAD.size - MESSAGE_HEAD.size + 8 * _SOLUTION_FLOATS:
     raise ImportError("schemas: /uwb/solutions' float block is not the spec's")
@@ -667,7 +669,7 @@ if _SOLUTION_PAYLOAD.size != _SOLUTION_RECORD_HEAD.size - MESSAGE_HEAD.size + 8 
 def encode_solution(a: ArrivalSet, sol: Solutions, i: int) -> bytes:
     """The ``/uwb/solutions`` payload of row ``i`` of ``sol`` (answering ``a``): the per-row
     reference encoder."""
-    return _SOLUTIONS.encode(
+    return _encode_solution(
         a.emitter_id,
         a.seq,
         a.host_time_ns,
@@ -810,6 +812,7 @@ _TRACKS: Final = Ros1Codec(
 _track_fields: Final = operator.attrgetter(*_TRACKS.params)  # a Track's fields, in wire order
 _TRACK_RECORD_HEAD: Final = _TRACKS.record_head()  # the scalars before position_body_m
 _TRACK_PAYLOAD: Final = _TRACKS.head
+_encode_track: Final = _TRACKS.encode
 _TRACK_ARRAYS: Final = struct.Struct("<24d")  # the 4 arrays, when not float64 ndarrays
 _F64: Final = np.dtype(np.float64)
 if _TRACK_PAYLOAD.size != _TRACK_RECORD_HEAD.size - MESSAGE_HEAD.size + _TRACK_ARRAYS.size:
@@ -828,7 +831,7 @@ def _track_arrays(t: Track) -> list[float]:
 
 def encode_track(t: Track) -> bytes:
     """The ``/uwb/tracks`` payload of one track (the per-row reference encoder)."""
-    return _TRACKS.encode(*_track_fields(t))
+    return _encode_track(*_track_fields(t))
 
 
 def track_records(
