@@ -58,3 +58,16 @@ def test_a_good_file_has_no_faults() -> None:
     mf.scan()
     assert mf.faults() == {}
     assert mf.errors == []
+
+
+def test_inspect_reports_records_it_could_not_read(tmp_path: Path) -> None:
+    """A recording whose records have the wrong encoding is not "faults: none" in inspect."""
+    from uwb_companion.commands.inspect import inspect_file
+
+    p = tmp_path / "w.mcap"
+    write(p, sc.TOPIC_CAN, "json", [b'{"arbitration_id": 768}'] * 100)
+    rep = inspect_file(p)
+    assert rep.faults.get("file.wrong_encoding") == 100
+    q = tmp_path / "d.mcap"
+    write(q, sc.TOPIC_DIAGNOSTICS, "json", [b"{}", b"not json", b"{]"])
+    assert inspect_file(q).faults == {f"file.decode_errors.{sc.TOPIC_DIAGNOSTICS}": 2}

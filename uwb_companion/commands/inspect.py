@@ -229,7 +229,7 @@ def inspect_file(path: Path) -> RecordingReport:
         c.last_ns = t if c.last_ns is None else max(c.last_ns, t)
         if m.topic == sc.TOPIC_ARRIVALS:
             try:
-                d = m.decode()
+                d = mf.decode(m)
             except DecodeError:
                 continue
             rep.arrivals += 1
@@ -247,7 +247,7 @@ def inspect_file(path: Path) -> RecordingReport:
             continue
         if m.topic in (sc.TOPIC_DIAGNOSTICS, sc.TOPIC_BOARD, sc.TOPIC_SOLUTIONS):
             try:
-                d = m.decode()
+                d = mf.decode(m)
             except DecodeError:
                 continue
             if m.topic == sc.TOPIC_DIAGNOSTICS:
@@ -286,6 +286,9 @@ def inspect_file(path: Path) -> RecordingReport:
         faults.update({k: v for k, v in flat.items() if v and is_fault_counter(k)})
     faults.update(board)
     faults.update(solutions)
+    # the file's own damage and undecodable content (a wrong encoding, records that do not
+    # decode): never "faults: none" for a file whose records were dropped
+    faults.update(mf.faults())
     if rep.bad_chunks:
         faults["file.bad_chunks"] = rep.bad_chunks
     rep.faults = faults
