@@ -71,3 +71,13 @@ def test_inspect_reports_records_it_could_not_read(tmp_path: Path) -> None:
     q = tmp_path / "d.mcap"
     write(q, sc.TOPIC_DIAGNOSTICS, "json", [b"{}", b"not json", b"{]"])
     assert inspect_file(q).faults == {f"file.decode_errors.{sc.TOPIC_DIAGNOSTICS}": 2}
+
+
+def test_replay_reports_records_it_could_not_read(tmp_path: Path) -> None:
+    from uwb_companion.config import Config
+    from uwb_companion.replay import replay
+
+    p = tmp_path / "w.mcap"
+    write(p, sc.TOPIC_CAN, "json", [b'{"arbitration_id": 768}'] * 100)
+    summary = replay([p], Config())
+    assert summary.faults.get("file.wrong_encoding") == 100

@@ -183,6 +183,8 @@ class Replayer:
         if mf.truncated:
             self.summary.truncated_inputs.append(str(path))
         self.summary.bad_chunks += mf.bad_chunks
+        for k, v in mf.faults().items():
+            self.summary.file_faults[k] = self.summary.file_faults.get(k, 0) + v
         self._wall_s += time.perf_counter() - t0
 
     def finish(self) -> ReplaySummary:

@@ -58,6 +58,8 @@ class ReplaySummary:
     solver: str
     truncated_inputs: list[str] = field(default_factory=list)
     bad_chunks: int = 0
+    file_faults: dict[str, int] = field(default_factory=dict)
+    """the inputs' own damage and undecodable content (``McapFile.faults``), summed"""
     frames: int = 0
     steps: int = 0
     arrival_sets: int = 0
@@ -76,8 +78,11 @@ class ReplaySummary:
 
     @property
     def faults(self) -> dict[str, int]:
-        """Nonzero fault counters of the pipeline, assembler, tracker and MAVLink decoding."""
-        return {k: v for k, v in sorted(self.counters.items()) if v and is_fault_counter(k)}
+        """Nonzero fault counters of the inputs (``file.*``), the pipeline, assembler, tracker
+        and MAVLink decoding."""
+        out = {k: v for k, v in sorted(self.counters.items()) if v and is_fault_counter(k)}
+        out.update(sorted(self.file_faults.items()))
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible form (``--json``)."""
