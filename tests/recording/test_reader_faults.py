@@ -81,3 +81,15 @@ def test_replay_reports_records_it_could_not_read(tmp_path: Path) -> None:
     write(p, sc.TOPIC_CAN, "json", [b'{"arbitration_id": 768}'] * 100)
     summary = replay([p], Config())
     assert summary.faults.get("file.wrong_encoding") == 100
+
+
+def test_export_says_what_it_left_out(tmp_path: Path) -> None:
+    import io
+
+    from uwb_companion.commands.export import export_csv
+
+    q = tmp_path / "d.mcap"
+    write(q, sc.TOPIC_DIAGNOSTICS, "json", [b"{}", b"not json", b"{]"])
+    faults: dict[str, int] = {}
+    assert export_csv(q, sc.TOPIC_DIAGNOSTICS, io.StringIO(), faults=faults) == 1
+    assert faults == {f"file.decode_errors.{sc.TOPIC_DIAGNOSTICS}": 2}

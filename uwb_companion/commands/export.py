@@ -115,12 +115,15 @@ class _MavlinkFields:
         return {}
 
 
-def _rows(path: Path, topic: str, mavlink_fields: bool) -> Iterator[dict[str, Any]]:
+def _rows(
+    path: Path, topic: str, mavlink_fields: bool, faults: dict[str, int] | None = None
+) -> Iterator[dict[str, Any]]:
     mav = _MavlinkFields() if mavlink_fields and topic.startswith("/mavlink/") else None
     t0: int | None = None
-    for m in McapFile(path).messages([topic]):
+    mf = McapFile(path)
+    for m in mf.messages([topic]):
         try:
-            d = m.decode()
+            d = mf.decode(m)
         except DecodeError:
             continue
         if t0 is None:
@@ -136,12 +139,23 @@ def _rows(path: Path, topic: str, mavlink_fields: bool) -> Iterator[dict[str, An
         if mav is not None:
             row.update({f"field.{k}": v for k, v in mav.fields(bytes.fromhex(d["data"])).items()})
         yield row
+    if faults is not None:
+        faults.update(mf.faults())
 
 
-def export_csv(path: Path, topic: str, out: TextIO, *, mavlink_fields: bool = False) -> int:
+def export_csv(
+    path: Path,
+    topic: str,
+    out: TextIO,
+    *,
+    mavlink_fields: bool = False,
+    faults: dict[str, int] | None = None,
+) -> int:
     """Write ``topic`` of ``path`` as CSV to ``out``; returns the row count.
 
     Two passes: the first collects the columns (in first-seen order), the second writes.
+    ``faults`` (optional) receives the file's damage and the records that could not be read
+    (``McapFile.faults``): they are left out of the CSV, and said.
     """
     columns: dict[str, None] = {}
     n = 0
@@ -151,7 +165,7 @@ def export_csv(path: Path, topic: str, out: TextIO, *, mavlink_fields: bool = Fa
         n += 1
     w = csv.DictWriter(out, fieldnames=list(columns), restval="", extrasaction="ignore")
     w.writeheader()
-    for row in _rows(path, topic, mavlink_fields):
+    for row in _rows(path, topic, mavlink_fields, faults):
         w.writerow({k: ("" if v is None else v) for k, v in row.items()})
     return n
 
@@ -170,10 +184,13 @@ def run(args: argparse.Namespace) -> int:
             f"uwb-companion export: no topic {topic!r} in {path}; topics: {known}", file=sys.stderr
         )
         return 1
+    faults: dict[str, int] = {}
     try:
         if args.csv == "-":
             try:
-                n = export_csv(path, topic, sys.stdout, mavlink_fields=args.mavlink_fields)
+                n = export_csv(
+                    path, topic, sys.stdout, mavlink_fields=args.mavlink_fields, faults=faults
+                )
                 sys.stdout.flush()
             except BrokenPipeError:  # `| head`: the reader has seen enough
                 devnull = os.open(os.devnull, os.O_WRONLY)
@@ -183,11 +200,17 @@ def run(args: argparse.Namespace) -> int:
             out = Path(args.csv)
             out.parent.mkdir(parents=True, exist_ok=True)
             with open(out, "w", newline="", encoding="utf-8") as f:
-                n = export_csv(path, topic, f, mavlink_fields=args.mavlink_fields)
+                n = export_csv(path, topic, f, mavlink_fields=args.mavlink_fields, faults=faults)
             print(f"wrote {n} rows of {topic} to {out}", file=sys.stderr)
     except SourceError as exc:
         print(f"uwb-companion export: {exc}", file=sys.stderr)
         return 1
+    if faults:
+        print(
+            f"uwb-companion export: {path}: not all of it could be read, left out of the CSV: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(faults.items())),
+            file=sys.stderr,
+        )
     if n == 0:
         print(f"uwb-companion export: {path} has no {topic} messages", file=sys.stderr)
     return 0
