@@ -88,6 +88,63 @@ def test_near_neighbour_curvature_bound_stays_below_the_truth() -> None:
     assert over / total <= 0.02
 
 
+def _rho_flights(
+    start_m: np.ndarray, vel_m_s: np.ndarray, sigma_rho: float, flights: int, seed: int
+) -> tuple[int, int, list[float]]:
+    """Seeded 3 s flights of packets with Gaussian inverse-range noise ``sigma_rho`` (no
+    parallax, no payload): (outputs above the truth, outputs, the bounds at the end)."""
+    rng = np.random.default_rng(seed)
+    over = total = 0
+    last: list[float] = []
+    for _ in range(flights):
+        trk = Tracker(TrackerConfig())
+        tr = None
+        for k in range(31):
+            p = start_m + vel_m_s * (k * 0.1)
+            r = float(np.linalg.norm(p))
+            sol = dataclasses.replace(
+                solutions(p[None, :], rng, angle_std_rad=0.02),
+                inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, sigma_rho)]),
+                inverse_range_std_per_m=np.array([sigma_rho]),
+            )
+            trk.update([3], [k * 100_000_000], sol)
+            (tr,) = trk.tracks(k * 100_000_000)
+            over += tr.range_lower_m > r
+            total += 1
+        assert tr is not None
+        last.append(tr.range_lower_m)
+    return over, total, last
+
+
+def test_packets_that_say_farther_than_the_prior_do_not_send_its_far_end() -> None:
+    """A neighbour at 30 m whose inverse ranges average just below zero (σ_ρ 0.5 /m at 2-tick
+    noise, and a bias of −0.06 /m: the solver has up to that in some directions, measured):
+    the bound stays far below the truth (it used to jump to range_prior_max_m, 50 m, once the
+    filter's upper quantile of ρ fell below 1/50 m)."""
+    rng = np.random.default_rng(21)
+    for _ in range(5):
+        trk = Tracker(TrackerConfig())
+        for k in range(31):
+            sol = dataclasses.replace(
+                solutions(np.array([[18.0, 24.0, 0.0]]), rng, angle_std_rad=0.02),
+                inverse_range_per_m=np.array([1.0 / 30.0 - 0.06 + rng.normal(0.0, 0.5)]),
+                inverse_range_std_per_m=np.array([0.5]),
+            )
+            trk.update([3], [k * 100_000_000], sol)
+            (tr,) = trk.tracks(k * 100_000_000)
+            assert tr.range_lower_m < 10.0
+
+
+def test_a_closing_neighbour_without_payload_stays_bounded_below_its_range() -> None:
+    """A neighbour closing from 6 m to 1.5 m at 1.5 m/s, curvature only (σ_ρ 0.5 /m): the
+    inverse-range filter's estimate lags, and its random walk's rate, taken at that (far)
+    estimate, used to let it lock on a far range (≈ 10 % of outputs above the truth)."""
+    over, total, _ = _rho_flights(
+        np.array([6.0, 0.0, 0.0]), np.array([-1.5, 0.0, 0.0]), 0.5, 40, 22
+    )
+    assert over / total <= 0.015
+
+
 def _hub_state(vel: tuple[float, float, float], alt: float, age_ms: int = 20) -> NeighbourState:
     return NeighbourState(
         flags=int(NeighbourStateFlag.ALTITUDE_VALID | NeighbourStateFlag.VELOCITY_VALID),

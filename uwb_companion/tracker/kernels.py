@@ -159,10 +159,19 @@ _EVIDENCE_FOR_WEIGHTS: Final = 1.0
 _CURVATURE_MEMORY_S: Final = 10.0
 """the inverse-range information fades with this time constant (the neighbour may move)"""
 _HUBER: Final = 2.0
-_MIXTURE_ALPHA: Final = 0.25
+_RHO_RATE_FLOOR_PER_M: Final = 0.5
+"""The inverse-range filter's random walk has at least the rate of a neighbour this near
+(1/ρ = 2 m) closing at ``range_rate_std_m_s``. Taken at the estimate alone, the rate is the
+smallest exactly where the estimate lags a closing neighbour (far) and shrinks further as the
+packets' noise pulls ρ down: the filter locked on a far range (measured with
+``benchmarks/bench_range.py``: 10 % of outputs above the truth for neighbours closing at
+1-3 m/s, 2-tick noise; 0 % with the floor). Keep equal to
+``mixture.RHO_RATE_FLOOR_PER_M``."""
+_MIXTURE_ALPHA: Final = 0.1
 """The mixture's bound is taken at this share of ``1 − distance_probability``: its linearised
 range std is optimistic where altitude or velocity make the range observable (measured with
-``benchmarks/bench_range.py``: 3 % of outputs above the truth at α itself)."""
+``benchmarks/bench_range.py``: 3 % of outputs above the truth at α itself; at α/4 0.65-0.97 %
+in the Gaussian 2-tick payload rows, at α/10 0.11-0.22 %, the medians 1-2 % lower)."""
 _PAYLOAD_RECENT_NS: Final = 1_000_000_000
 """a reported velocity older than this is not integrated into the displacement"""
 _SRC_SOLVER: Final = 0x01
@@ -1191,11 +1200,12 @@ def _reset_slot(
 def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
     """The inverse-range filter's variance at ``t``: a random walk of rate ``v ρ²`` (a
     neighbour closing or leaving at ``v`` = ``range_rate_std_m_s`` moves ρ by ``v ρ²``), ρ
-    within the prior's support. (Taking ρ at its upper 2σ there was measured worse: more
-    exceedances and lower bounds.)"""
+    within ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]``. (Taking ρ at its upper 2σ there
+    was measured worse: the rate feeds its own σ, and at dw1000 noise the bound runs to
+    range_prior_min_m.)"""
     dt = max(t - IS[s, I_LRHO], 0) * 1e-9
     var = OS[s, O_RHO_VAR]
-    rho = min(max(OS[s, O_RHO], 0.0), 1.0 / cf[F_RMIN])
+    rho = min(max(OS[s, O_RHO], _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
     rate = cf[F_RANGE_RATE] * rho * rho
     return float(var + rate * rate * dt)
 
@@ -1780,8 +1790,12 @@ def outputs(
         for k in range(nc):
             wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
             sds[k] = math.sqrt(max(wv[3, k], 0.0))
-        # the inverse-range filter's bound (curvature alone), within the prior's support
-        rho_up = OS[s, O_RHO] + cf[F_DIST_Z] * math.sqrt(_rho_predicted_var(OS, IS, s, t, cf))
+        # the inverse-range filter's bound (curvature alone), within the prior's support: ρ
+        # taken at least 1/range_prior_max_m (packets whose ρ averages below it say "far",
+        # not "beyond the prior's far end": without this the bound jumped to 50 m)
+        rho_up = max(OS[s, O_RHO], 1.0 / cf[F_RMAX]) + cf[F_DIST_Z] * math.sqrt(
+            _rho_predicted_var(OS, IS, s, t, cf)
+        )
         lower = cf[F_RMAX] if rho_up <= 1.0 / cf[F_RMAX] else 1.0 / rho_up
         lower = max(lower, cf[F_RMIN])
         if not by_evidence and (bits & _MIXTURE_SOURCES) != 0:

@@ -42,7 +42,8 @@ Measurements (each component k linearised at its own mean)::
 The inverse-range filter (one per track, beside the mixture: the curvature alone, without the
 mixture's bearing-driven outward drift; its upper quantile bounds the range from below)::
 
-    ρ' = ρ,  var' = var + (v ρ²)² dt;  y = z - ρ (gated, clipped at 2σ: Huber)           (10)
+    ρ' = ρ,  var' = var + (v max(ρ, ρ_f)²)² dt;  y = z - ρ (gated, clipped at 2σ: Huber)  (10)
+    bound: r ≥ 1/(max(ρ, 1/r_max) + z_p σ),  ρ_f = RHO_RATE_FLOOR_PER_M (0.5 /m)
 
 Update (Joseph form keeps P symmetric positive semi-definite)::
 
@@ -72,6 +73,7 @@ import numpy as np
 from uwb_companion.model import BoolArray, Float64Array
 
 __all__ = [
+    "RHO_RATE_FLOOR_PER_M",
     "STATE_DIM",
     "Mixture",
     "angle_moments",
@@ -84,12 +86,16 @@ __all__ = [
     "predict",
     "prune",
     "rho_filter_update",
+    "rho_lower_bound",
     "tangent_basis",
     "update",
     "velocity_model",
 ]
 
 STATE_DIM: Final = 7
+RHO_RATE_FLOOR_PER_M: Final = 0.5
+"""Equation 10's random walk has at least the rate of a neighbour at 1/ρ = 2 m (the kernels'
+``_RHO_RATE_FLOOR_PER_M``; why: docs/tracker.md, "Conservative distance")."""
 _MIN_RANGE_M: Final = 0.05
 _PRUNE_WEIGHT: Final = 1e-4
 _I7: Final = np.eye(STATE_DIM)
@@ -372,10 +378,10 @@ def rho_filter_update(
     rho_max_per_m: float,
 ) -> tuple[float, float]:
     """Equation 10: one step of the 1-D inverse-range filter (random walk of rate
-    ``speed · ρ²`` with ρ within ``[0, rho_max]``, then the packet's inverse range,
-    gated, its innovation clipped at 2σ).
+    ``speed · ρ²`` with ρ within ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then the packet's
+    inverse range, gated, its innovation clipped at 2σ).
     Returns (mean, variance)."""
-    rate = speed_m_s * min(max(rho, 0.0), rho_max_per_m) ** 2
+    rate = speed_m_s * min(max(rho, RHO_RATE_FLOOR_PER_M), rho_max_per_m) ** 2
     var = var + rate * rate * max(dt_s, 0.0)
     y = z - rho
     if y * y > gate_d2 * (var + vz):
@@ -384,6 +390,16 @@ def rho_filter_update(
     y = max(-c, min(c, y))
     k = var / (var + vz)
     return rho + k * y, var - k * var
+
+
+def rho_lower_bound(
+    rho: float, var: float, z: float, range_min_m: float, range_max_m: float
+) -> float:
+    """The inverse-range filter's bound: ``1/(max(ρ, 1/range_max) + z σ)`` within
+    ``[range_min, range_max]`` (ρ averaging below ``1/range_max`` says "far", not "beyond the
+    prior's far end")."""
+    up = max(rho, 1.0 / range_max_m) + z * math.sqrt(max(var, 0.0))
+    return max(min(1.0 / up, range_max_m), range_min_m)
 
 
 def lower_bound(
