@@ -455,3 +455,12 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
         )
         assert OS[0, kn.O_RHO] == pytest.approx(rho, rel=1e-12)
         assert OS[0, kn.O_RHO_VAR] == pytest.approx(var, rel=1e-12)
+        assert kn._rho_bound(OS, IS, 0, t, cf) == pytest.approx(
+            mx.rho_lower_bound(
+                rho, var, float(cf[kn.F_DIST_Z]), float(cf[kn.F_RMIN]), float(cf[kn.F_RMAX])
+            ),
+            rel=1e-12,
+        )
+    # the bound of a filter whose ρ ran below 1/range_prior_max_m is not the prior's far end
+    OS[0, kn.O_RHO], OS[0, kn.O_RHO_VAR] = -0.3, 0.01
+    assert kn._rho_bound(OS, IS, 0, t, cf) < 0.5 * float(cf[kn.F_RMAX])

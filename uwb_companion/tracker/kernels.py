@@ -1211,6 +1211,18 @@ def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float
 
 
 @jit
+def _rho_bound(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
+    """The inverse-range filter's bound (curvature alone) at ``t``, within the prior's support
+    (``mixture.rho_lower_bound``): ρ taken at least ``1/range_prior_max_m`` (packets whose ρ
+    averages below it say "far", not "beyond the prior's far end": without this the bound
+    jumped to range_prior_max_m, 50 m)."""
+    rho_up = max(OS[s, O_RHO], 1.0 / cf[F_RMAX]) + cf[F_DIST_Z] * math.sqrt(
+        max(_rho_predicted_var(OS, IS, s, t, cf), 0.0)
+    )
+    return float(max(min(1.0 / rho_up, cf[F_RMAX]), cf[F_RMIN]))
+
+
+@jit
 def _rho_update(
     OS: Float64Array, IS: IntArray, s: int, t: int, z: float, vz: float, cf: Float64Array
 ) -> None:
@@ -1790,14 +1802,7 @@ def outputs(
         for k in range(nc):
             wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
             sds[k] = math.sqrt(max(wv[3, k], 0.0))
-        # the inverse-range filter's bound (curvature alone), within the prior's support: ρ
-        # taken at least 1/range_prior_max_m (packets whose ρ averages below it say "far",
-        # not "beyond the prior's far end": without this the bound jumped to 50 m)
-        rho_up = max(OS[s, O_RHO], 1.0 / cf[F_RMAX]) + cf[F_DIST_Z] * math.sqrt(
-            _rho_predicted_var(OS, IS, s, t, cf)
-        )
-        lower = cf[F_RMAX] if rho_up <= 1.0 / cf[F_RMAX] else 1.0 / rho_up
-        lower = max(lower, cf[F_RMIN])
+        lower = _rho_bound(OS, IS, s, t, cf)
         if not by_evidence and (bits & _MIXTURE_SOURCES) != 0:
             # a source beyond the curvature measures the range: the mixture's bound; taken
             # alone only once the range is valid (before, the mixture's components drift
