@@ -52,9 +52,7 @@ def test_altitude_is_the_truth_plus_a_per_drone_offset_and_drift() -> None:
     for rows in errs.values():
         t, e = np.array(rows).T
         slope, icept = np.polyfit(t, e, 1)
-        assert (
-            np.max(np.abs(e - (slope * t + icept))) < 1e-3
-        )  # offset + drift only
+        assert np.max(np.abs(e - (slope * t + icept))) < 1e-3  # offset + drift only
         offsets.append(icept)
     assert np.std(offsets) > 0.01  # the offsets differ between drones
 
