@@ -23,7 +23,6 @@ import math
 from typing import Final
 
 import numpy as np
-from scipy.optimize import minimize
 
 from uwb_companion.model import Float64Array, Solutions
 from uwb_companion.solver._kernel import Geometry, ScalarOps
@@ -51,6 +50,10 @@ def solve_nelder_mead(
     range_valid_max_rel_std: float = 0.3,
 ) -> Solutions:
     """Solve N packets one by one with Nelder-Mead (see the module docstring)."""
+    # imported here: scipy.optimize is ~46 MB of resident memory, and the daemon's default
+    # method does not need it (docs/deployment.md, memory)
+    from scipy.optimize import minimize
+
     c = SPEED_OF_LIGHT_M_S
     n_rows, s = arrivals_s.shape
     finite = np.isfinite(arrivals_s)

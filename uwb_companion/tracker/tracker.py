@@ -42,11 +42,11 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
-from scipy.stats import chi2, norm
 
 from uwb_companion.config import TrackerConfig
 from uwb_companion.model import (
@@ -122,6 +122,38 @@ def _arr(a: object, dtype: type) -> _AnyArray:
     return out if out.flags.writeable else out.copy()
 
 
+def chi2_quantile(p: float, dof: int) -> float:
+    """The ``p`` quantile of χ² with 1, 2 or 3 degrees of freedom (the gates), in closed form or
+    by bisection on the closed-form CDF: scipy.stats would cost ~68 MB of resident memory for
+    three numbers (tested against it)."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"chi2_quantile: p must be in (0, 1), got {p}")
+    q = 1.0 - p  # the tail, where the precision is needed (p = 0.999 and beyond)
+    if dof == 1:
+        z = NormalDist().inv_cdf(0.5 * q)
+        return z * z
+    if dof == 2:
+        return -2.0 * math.log(q)
+    if dof != 3:
+        raise ValueError(f"chi2_quantile: dof must be 1, 2 or 3, got {dof}")
+
+    def sf3(x: float) -> float:  # survival function of chi2 with 3 dof
+        return math.erfc(math.sqrt(0.5 * x)) + math.sqrt(2.0 * x / math.pi) * math.exp(-0.5 * x)
+
+    lo, hi = 0.0, 1.0
+    while sf3(hi) > q:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if sf3(mid) > q:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-14 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
 class Tracker:
     """Per-neighbour fusion of solver outputs; see the module docstring.
 
@@ -151,7 +183,7 @@ class Tracker:
         self._altitude = AltitudeHistory(history_ns, _ALTITUDE_MAX_GAP_NS)
         self._counts = np.zeros(len(_COUNTERS), dtype=np.int64)
         p = cfg.gate_probability
-        self._gate_d2 = {d: float(chi2.ppf(p, d)) for d in (1, 2, 3)}
+        self._gate_d2 = {d: chi2_quantile(p, d) for d in (1, 2, 3)}
         self._timeout_ns = int(cfg.timeout_s * 1e9)
         self._floor2 = cfg.angle_noise_floor_rad**2
         self._own_version = 0
@@ -167,7 +199,7 @@ class Tracker:
         cf[kn.F_FLOOR2] = self._floor2
         cf[kn.F_VALID_FRACTION] = cfg.range_valid_fraction
         cf[kn.F_DIST_ALPHA] = 1.0 - cfg.distance_probability
-        cf[kn.F_DIST_Z] = float(norm.ppf(cfg.distance_probability))
+        cf[kn.F_DIST_Z] = NormalDist().inv_cdf(cfg.distance_probability)
         cf[kn.F_RANGE_RATE] = cfg.range_rate_std_m_s
         cf[kn.F_PAY_BIAS_STD] = cfg.payload_altitude_std_m
         cf[kn.F_PAY_ALT_NOISE] = cfg.payload_altitude_noise_m
