@@ -1,4 +1,5 @@
-"""The ``uwb-companion`` command line: the only place with ``sys.exit`` and logging setup.
+"""The ``uwb-companion`` command line: the only place with ``sys.exit``; it sets up logging
+(``logging_setup``) before a subcommand runs.
 
 Each subcommand lives in ``uwb_companion/commands/<name>.py`` with ``add_arguments(parser)`` and
 ``run(args) -> int``; modules are imported only for the subcommand that runs, so ``capacity``
@@ -10,18 +11,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import logging.config
 import sys
-from pathlib import Path
-from typing import Any, Final
+from typing import Final
 
 from uwb_companion import __version__
 from uwb_companion.errors import ConfigError, UwbCompanionError
+from uwb_companion.logging_setup import setup_logging
 
-__all__ = ["main", "setup_logging"]
+__all__ = ["main"]
 
 _logger = logging.getLogger(__name__)
-_LOG_FORMAT: Final = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 
 # name -> (module under uwb_companion.commands, one-line help)
 _COMMANDS: Final = {
@@ -39,48 +38,6 @@ _COMMANDS: Final = {
         "compile the numba kernels once after an install",
     ),
 }
-
-
-def setup_logging(
-    level: str = "INFO", file: str = "", max_mb: float = 10.0, backups: int = 3
-) -> None:
-    """Logs to stderr (journald picks it up); optionally also a rotating file."""
-    handlers: dict[str, Any] = {
-        "stderr": {
-            "class": "logging.StreamHandler",
-            "stream": "ext://sys.stderr",
-            "formatter": "plain",
-        }
-    }
-    if file:
-        try:
-            Path(file).parent.mkdir(parents=True, exist_ok=True)
-            with open(file, "a", encoding="utf-8"):
-                pass
-        except OSError as exc:
-            raise ConfigError(
-                f"[logging].file {file!r} cannot be written ({exc.strerror}); expected a "
-                'writable path, or "" for stderr only'
-            ) from exc
-        handlers["file"] = {
-            "class": "logging.handlers.RotatingFileHandler",
-            "filename": file,
-            "maxBytes": int(max_mb * 1024 * 1024),
-            "backupCount": backups,
-            "formatter": "plain",
-            "encoding": "utf-8",
-        }
-    logging.config.dictConfig(
-        {
-            "version": 1,
-            "disable_existing_loggers": False,
-            "formatters": {
-                "plain": {"format": "%(asctime)s %(levelname)-7s %(name)s: %(message)s"}
-            },
-            "handlers": handlers,
-            "root": {"level": level.upper(), "handlers": list(handlers)},
-        }
-    )
 
 
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:

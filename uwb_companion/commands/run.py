@@ -70,7 +70,7 @@ def apply_overrides(cfg: Config, args: argparse.Namespace) -> Config:
 
 def run(args: argparse.Namespace) -> int:
     """Run the daemon; returns its exit code."""
-    from uwb_companion.cli import setup_logging
+    from uwb_companion.logging_setup import setup_logging
 
     cfg = apply_overrides(load_config(args.config), args)
     try:
