@@ -214,28 +214,23 @@ def slcan(total_mib: int = 200) -> None:
 
 
 def recovery() -> None:
-    import numpy as np
-
     from tests.recording import fakes
-    from uwb_companion.config import RecordingConfig
     from uwb_companion.io.mcap_source import McapFile, recover_part
-    from uwb_companion.io.recorder import Recorder
 
     logging.getLogger("uwb_companion").setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as d:
         dd = Path(d)
-        cfg = RecordingConfig(dir=str(dd), fsync=False, flush_interval_s=0.02, chunk_kib=16)
-        rec = Recorder(cfg, {"bench": "hostile"})
-        rec.start()
-        rng = np.random.default_rng(3)
-        for k in range(150):
-            rec.record_step(fakes.step(k, k * 1_000_000, rng), k * 1_000_000)
-            if k % 5 == 4:
-                time.sleep(0.02)
-        rec.close()
-        assert rec.path is not None
-        full = rec.path.read_bytes()
-        total = McapFile(rec.path).scan()
+        path = fakes.multi_chunk_recording(
+            dd,
+            steps=150,
+            seed=3,
+            chunk_kib=16,
+            pause_every=5,
+            pause_s=0.02,
+            metadata={"bench": "hostile"},
+        )
+        full = path.read_bytes()
+        total = McapFile(path).scan()
         start = struct.unpack_from("<Q", full, len(full) - 28)[0]
         data = full[:start]
         chunks = []

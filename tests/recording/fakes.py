@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -96,3 +97,37 @@ def step(k: int, t_ns: int, rng: np.random.Generator, packets: int = 4) -> FakeS
         solutions=solutions(packets, rng),
         tracks=[track(0x100, t_ns)],
     )
+
+
+def multi_chunk_recording(
+    directory: Path,
+    *,
+    steps: int,
+    seed: int,
+    chunk_kib: int,
+    pause_every: int,
+    pause_s: float,
+    metadata: dict[str, str],
+) -> Path:
+    """A closed recording of ``steps`` fake steps in many small chunks: the recorder writes
+    small chunks (``chunk_kib``) and flushes often, and a pause every ``pause_every`` steps lets
+    its writer cut a chunk there (the recovery tests damage one chunk of many)."""
+    import time
+
+    from uwb_companion.config import RecordingConfig
+    from uwb_companion.io.recorder import Recorder
+
+    cfg = RecordingConfig(
+        dir=str(directory), fsync=False, flush_interval_s=0.02, chunk_kib=chunk_kib
+    )
+    rec = Recorder(cfg, metadata)
+    rec.start()
+    rng = np.random.default_rng(seed)
+    for k in range(steps):
+        rec.record_step(step(k, k * 1_000_000, rng), k * 1_000_000)
+        if k % pause_every == pause_every - 1:
+            time.sleep(pause_s)
+    rec.close()
+    if rec.path is None:
+        raise RuntimeError("the recorder wrote no file")
+    return rec.path

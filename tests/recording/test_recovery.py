@@ -1,35 +1,28 @@
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from tests.recording import fakes
-from uwb_companion.config import RecordingConfig
 from uwb_companion.errors import SourceError
 from uwb_companion.io.mcap_source import McapFile, read_can_frames, recover_part, recover_parts
-from uwb_companion.io.recorder import Recorder
 
 
 @pytest.fixture(scope="module")
 def multi_chunk(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("mc")
-    cfg = RecordingConfig(dir=str(d), fsync=False, flush_interval_s=0.02, chunk_kib=8)
-    rec = Recorder(cfg, {"a": "b"})
-    rec.start()
-    rng = np.random.default_rng(5)
-    for k in range(60):
-        rec.record_step(fakes.step(k, k * 1_000_000, rng), k * 1_000_000)
-        if k % 6 == 5:
-            time.sleep(0.03)
-    rec.close()
-    assert rec.path is not None
-    return rec.path
+    return fakes.multi_chunk_recording(
+        tmp_path_factory.mktemp("mc"),
+        steps=60,
+        seed=5,
+        chunk_kib=8,
+        pause_every=6,
+        pause_s=0.03,
+        metadata={"a": "b"},
+    )
 
 
 def _count_can(p: Path) -> int:

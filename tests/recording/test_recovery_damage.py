@@ -4,35 +4,28 @@ intact chunks after it, in a ``.part`` (recovery) nor in a closed file (the read
 from __future__ import annotations
 
 import struct
-import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from tests.recording import fakes
-from uwb_companion.config import RecordingConfig
 from uwb_companion.io.mcap_source import McapFile, read_metadata, recover_part, recover_parts
-from uwb_companion.io.recorder import Recorder
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    d = tmp_path_factory.mktemp("dmg")
-    cfg = RecordingConfig(dir=str(d), fsync=False, flush_interval_s=0.02, chunk_kib=8)
-    rec = Recorder(cfg, {"a": "b"})
-    rec.start()
-    rng = np.random.default_rng(7)
-    for k in range(160):
-        rec.record_step(fakes.step(k, k * 1_000_000, rng), k * 1_000_000)
-        if k % 8 == 7:
-            time.sleep(0.03)
-    rec.close()
-    assert rec.path is not None
-    return rec.path
+    return fakes.multi_chunk_recording(
+        tmp_path_factory.mktemp("dmg"),
+        steps=160,
+        seed=7,
+        chunk_kib=8,
+        pause_every=8,
+        pause_s=0.03,
+        metadata={"a": "b"},
+    )
 
 
 def records(data: bytes, end: int) -> list[tuple[int, int, int]]:
