@@ -56,8 +56,9 @@ class OwnStateBeacon:
         self._velocity: tuple[int, tuple[float, float, float]] | None = None
         self._altitude: tuple[int, float] | None = None
         self._next_due_ns: int | None = None
-        self._counts = {"sent": 0, "bad_samples": 0, "altitude_stale": 0, "velocity_stale": 0}
-        self._counts["heading_stale"] = 0
+        self._counts = dict.fromkeys(
+            ("sent", "bad_samples", "altitude_stale", "velocity_stale", "heading_stale"), 0
+        )
 
     def push_attitude(self, s: AttitudeSample) -> None:
         """Our attitude -> heading."""
