@@ -267,10 +267,16 @@ def take_rows(sol: Solutions, start: int, stop: int) -> Solutions:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class AttitudeSample:
-    """Our attitude at host time ``host_time_ns``: body FRD -> local NED, ``(w, x, y, z)``."""
+    """Our attitude at host time ``host_time_ns``: body FRD -> local NED, ``(w, x, y, z)``.
+
+    ``landed``: the autopilot's landed state when the sample was decoded (EXTENDED_SYS_STATE's
+    ``landed_state``, else its HEARTBEAT; ``autopilot_inbound``), ``None`` when unknown. It rides
+    on the attitude, the one stream every autopilot sends, so the link, replay and the pipeline
+    carry it without a sample type of its own (the tracker and our beacon read it)."""
 
     host_time_ns: int
     q_body_to_ned: tuple[float, float, float, float]
+    landed: bool | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
