@@ -28,7 +28,7 @@ from uwb_companion.sim.campaign.jobs import (
 from uwb_companion.sim.campaign.plan import CampaignPlan
 from uwb_companion.sim.campaign.runners import PLANES, slice_grid_offsets
 
-__all__ = ["CampaignTables", "Table", "aggregate"]
+__all__ = ["CampaignTables", "Table", "aggregate", "select"]
 
 Table = dict[str, npt.NDArray[Any]]
 
@@ -327,3 +327,15 @@ def aggregate(
         jobs=len(jobs) + len(slice_jobs),
         packets=packets,
     )
+
+
+def select(table: Table, **where: Any) -> npt.NDArray[np.intp]:
+    """Row indices of ``table`` where every column named in ``where`` equals the value."""
+    if not table:
+        return np.zeros(0, dtype=np.intp)
+    n = len(next(iter(table.values())))
+    mask = np.ones(n, dtype=bool)
+    for k, v in where.items():
+        mask &= table[k] == v
+    idx: npt.NDArray[np.intp] = np.flatnonzero(mask)
+    return idx
