@@ -221,8 +221,15 @@ class TrackerConfig:
     payload_heading_misalignment_deg: float = _f(5.0, ge=0, le=90)
     own_position_jump_m: float = _f(1.0, gt=0)
     range_rate_std_m_s: float = _f(1.0, gt=0)
+    landed_range_rate_std_m_s: float = _f(0.1, gt=0)
 
     def __post_init__(self) -> None:
+        if self.landed_range_rate_std_m_s > self.range_rate_std_m_s:
+            raise ValueError(
+                f"landed_range_rate_std_m_s ({self.landed_range_rate_std_m_s}) must be <= "
+                f"range_rate_std_m_s ({self.range_rate_std_m_s}): on the ground the range "
+                "changes no faster than in flight"
+            )
         if self.range_prior_max_m <= self.range_prior_min_m:
             raise ValueError(
                 f"range_prior_max_m ({self.range_prior_max_m}) must be > range_prior_min_m "
@@ -408,8 +415,14 @@ class SimConfig:
     payload_stale_fraction: float = _f(0.05, ge=0, le=1)
     payload_missing_fraction: float = _f(0.05, ge=0, le=1)
     payload_absent_neighbours: int = _f(1, ge=0, le=1000)
+    landed: bool = False
 
     def __post_init__(self) -> None:
+        if self.landed and (self.motion != "static" or self.own_motion != "static"):
+            raise ValueError(
+                f'landed = true needs motion = "static" and own_motion = "static" (a swarm on '
+                f"the ground), got motion {self.motion!r}, own_motion {self.own_motion!r}"
+            )
         if self.distance_min_m > self.distance_max_m:
             raise ValueError(
                 f"distance_min_m ({self.distance_min_m}) must be <= distance_max_m "
