@@ -22,8 +22,17 @@ windows):
 
 Targets: 5,500 packets/s from 20 neighbours on one core, p99 <= 10 ms frame in -> MAVLink out,
 no drops. Run: ``.venv/bin/python benchmarks/bench_daemon.py [--rates 500,2000,5500]
-[--seconds 8] [--one-core] [--profile DIR]``; ``--one-core`` pins the daemon (all its
-threads) to core 0 and the simulator to the other cores.
+[--seconds 8] [--one-core] [--profile DIR [--gil]] [--threads] [--repos OLD,NEW --repeat 3]``;
+``--one-core`` pins the daemon (all its threads) to core 0 and the simulator to the other
+cores. ``--repos`` runs the daemon of each source tree back to back at each rate (old code
+beside new in one run, medians of ``--repeat``; the simulator is always this tree's: give
+``--protocol 1`` for a tree whose daemon predates protocol 2). ``--threads`` splits the CPU by
+daemon thread. The daemon's sources are compiled to bytecode first (checked-hash ``.pyc``, as
+a pip install writes them): without it, under ``PYTHONDONTWRITEBYTECODE=1`` every start
+compiles them and the RSS is ~45-65 MB higher (``--no-bytecode`` measures that).
+
+CPU % is the daemon's CPU time (user + system, all threads) over the wall time of the window:
+robust to other load on the machine, as long as core 0 is not saturated.
 """
 
 from __future__ import annotations
@@ -123,6 +132,9 @@ def run_rate(
     profile: Path | None = None,
     one_core: bool = False,
     protocol: int | None = None,
+    threads: bool = False,
+    daemon_repo: Path = REPO,
+    gil: bool = False,
 ) -> dict[str, float]:
     link = work / f"tty-{int(rate)}"
     logs = work / f"logs-{int(rate)}"
@@ -154,7 +166,7 @@ dir = "{logs}"
     sim.stdout.readline()  # "slcan pty: ..."
     daemon = subprocess.Popen(
         [sys.executable, "-m", "uwb_companion", "run", "--config", str(cfg)],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        cwd=daemon_repo, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     ps = psutil.Process(daemon.pid)
     if one_core:
@@ -173,9 +185,12 @@ dir = "{logs}"
         spy = subprocess.Popen(
             [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(daemon.pid),
              "--duration", f"{seconds:g}", "--rate", "200", "--threads", "--nonblocking",
-             "--format", "raw", "--output", str(profile)],
+             "--format", "raw", "--output", str(profile), *(("--gil",) if gil else ())],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
+    names = _thread_names(daemon.pid) if threads else {}
+    th0 = {t.id: t for t in ps.threads()} if threads else {}
+    ctx0 = ps.num_ctx_switches()
     cpu0 = ps.cpu_times()
     t0 = time.monotonic()
     rss: list[float] = []
@@ -183,10 +198,20 @@ dir = "{logs}"
         time.sleep(0.5)
         rss.append(ps.memory_info().rss / 2**20)
     cpu1 = ps.cpu_times()
+    ctx1 = ps.num_ctx_switches()
+    th1 = {t.id: t for t in ps.threads()} if threads else {}
     wall = time.monotonic() - t0
     if spy is not None:
         spy.wait(timeout=30)
     cpu_pct = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall
+    per_thread: dict[str, float] = {}
+    for tid, t in th1.items():
+        b = th0.get(tid)
+        user = t.user_time - (b.user_time if b else 0.0)
+        system = t.system_time - (b.system_time if b else 0.0)
+        name = names.get(tid, "other threads")
+        for key, v in ((f"{name} user", user), (f"{name} sys", system)):
+            per_thread[key] = per_thread.get(key, 0.0) + 100.0 * v / wall
     daemon.send_signal(signal.SIGTERM)
     _, daemon_err = daemon.communicate(timeout=15)
     sim.send_signal(signal.SIGTERM)
@@ -221,7 +246,29 @@ dir = "{logs}"
         "cpu_pct": cpu_pct,
         "rss_mb": max(rss),
         "mavlink_datagrams": float(counts[0]),
+        "ctx_switches_per_s": (
+            (ctx1.voluntary - ctx0.voluntary) + (ctx1.involuntary - ctx0.involuntary)
+        )
+        / wall,
+        **{f"thread {k}": v for k, v in per_thread.items()},
     }
+
+
+def _thread_names(pid: int) -> dict[int, str]:
+    """Native thread id -> Python thread name, from one ``py-spy dump`` (empty without it)."""
+    exe = Path(sys.executable).parent / "py-spy"
+    try:
+        out = subprocess.run(
+            [str(exe), "dump", "--pid", str(pid), "--nonblocking"],
+            capture_output=True, text=True, timeout=20, check=False,
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return {}
+    names: dict[int, str] = {}
+    for m in re.finditer(r"^Thread (0x[0-9A-Fa-f]+|\d+) \([^)]*\): \"([^\"]*)\"", out, re.M):
+        tid = int(m.group(1), 0)
+        names[tid] = m.group(2)
+    return names
 
 
 def _top_functions(collapsed: Path, n: int = 30) -> str:
@@ -266,37 +313,115 @@ def main() -> None:
         help="the simulated board's protocol (default: simulate's, 2: each packet's payload "
         "is one more frame, and an FD bus carries ~4,000 packets/s with them)",
     )
+    p.add_argument(
+        "--threads",
+        action="store_true",
+        help="CPU % of one core per daemon thread (user and system time; names from py-spy "
+        "dump) and context switches/s",
+    )
+    p.add_argument(
+        "--gil",
+        action="store_true",
+        help="with --profile: sample only the thread holding the GIL (py-spy --gil); on one "
+        "core a runnable thread waiting for the core otherwise counts as busy",
+    )
+    p.add_argument(
+        "--repos",
+        default="",
+        help="comma-separated source trees whose daemon to run, back to back at each rate "
+        "(old code beside new in one run; the simulator is always this tree's); default: "
+        "this tree",
+    )
+    p.add_argument("--repeat", type=int, default=1, help="runs per rate and tree; medians")
+    p.add_argument(
+        "--no-bytecode",
+        action="store_true",
+        help="do not compile the daemon's sources to bytecode first (with "
+        "PYTHONDONTWRITEBYTECODE=1 every start then compiles them: ~45 MB more RSS; a pip "
+        "install writes the bytecode)",
+    )
     args = p.parse_args()
     rates = [500.0, 5500.0] if args.quick else [float(r) for r in args.rates.split(",")]
     seconds = 4.0 if args.quick else args.seconds
+    repos = [Path(r).resolve() for r in args.repos.split(",") if r] or [REPO]
+    if not args.no_bytecode:
+        for repo in repos:  # as pip does; checked-hash: a stale .pyc is never used
+            subprocess.run(
+                [sys.executable, "-m", "compileall", "-q", "--invalidation-mode",
+                 "checked-hash", "uwb_companion"],
+                cwd=repo, check=True, stdout=subprocess.DEVNULL,
+            )  # fmt: skip
     print(
         f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
         + (", daemon pinned to core 0" if args.one_core else "")
     )
+    labels = {repo: _label(repo) for repo in repos}
+    width = max(len(v) for v in labels.values())
     header = (
-        f"{'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} {'adapter':>7} "
-        f"{'lat p99 ms':>10} {'out p99 ms':>10} {'age p99 ms':>10} {'CPU %':>6} {'RSS MB':>7}"
+        f"{'tree':<{width}} {'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} "
+        f"{'adapter':>7} {'lat p99 ms':>10} {'out p99 ms':>10} {'age p99 ms':>10} "
+        f"{'CPU %':>6} {'RSS MB':>7}"
     )
     print(header)
+    results: dict[tuple[Path, float], list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for rate in rates:
-            prof = None
-            if args.profile is not None:
-                args.profile.mkdir(parents=True, exist_ok=True)
-                prof = args.profile / f"daemon-{int(rate)}.txt"
-            r = run_rate(rate, seconds, Path(tmp), prof, args.one_core, args.protocol)
-            print(
-                f"{r['rate']:9.0f} {r['solved_per_s']:9.0f} {r['lost_board_seq']:6.0f} "
-                f"{r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
-                f"{r['latency_p99_ms']:10.2f} {r['output_latency_p99_ms']:10.2f} "
-                f"{r['output_age_p99_ms']:10.2f} "
-                f"{r['cpu_pct']:6.0f} {r['rss_mb']:7.0f}",
-                flush=True,
-            )
-            if prof is not None and prof.exists():
-                print(_top_functions(prof), flush=True)
-            with contextlib.suppress(OSError):
-                (Path(tmp) / f"tty-{int(rate)}").unlink()
+            for k in range(args.repeat):
+                for repo in repos:
+                    prof = None
+                    if args.profile is not None:
+                        args.profile.mkdir(parents=True, exist_ok=True)
+                        prof = args.profile / f"daemon-{labels[repo]}-{int(rate)}-{k}.txt"
+                    r = run_rate(
+                        rate, seconds, Path(tmp), prof, args.one_core, args.protocol,
+                        args.threads, repo, args.gil,
+                    )  # fmt: skip
+                    results.setdefault((repo, rate), []).append(r)
+                    print(_row(labels[repo], width, r), flush=True)
+                    if args.threads:
+                        _print_threads(r)
+                    if prof is not None and prof.exists():
+                        print(_top_functions(prof), flush=True)
+                    with contextlib.suppress(OSError):
+                        (Path(tmp) / f"tty-{int(rate)}").unlink()
+    if args.repeat > 1 or len(repos) > 1:
+        print(f"medians of {args.repeat}:")
+        print(header)
+        for (repo, _rate), runs in results.items():
+            keys = {key for r in runs for key in r}
+            med = {key: statistics.median(r.get(key, 0.0) for r in runs) for key in keys}
+            print(_row(labels[repo], width, med))
+            if args.threads:
+                _print_threads(med)
+
+
+def _label(repo: Path) -> str:
+    sha = subprocess.run(
+        ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+        capture_output=True, text=True, check=False,
+    ).stdout.strip()  # fmt: skip
+    dirty = subprocess.run(
+        ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "--",
+         "uwb_companion"],
+        capture_output=True, text=True, check=False,
+    ).stdout.strip()  # fmt: skip
+    return f"{repo.name}@{sha or '?'}{'+' if dirty else ''}"
+
+
+def _row(label: str, width: int, r: dict[str, float]) -> str:
+    return (
+        f"{label:<{width}} {r['rate']:9.0f} {r['solved_per_s']:9.0f} "
+        f"{r['lost_board_seq']:6.0f} {r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
+        f"{r['latency_p99_ms']:10.2f} {r['output_latency_p99_ms']:10.2f} "
+        f"{r['output_age_p99_ms']:10.2f} {r['cpu_pct']:6.1f} {r['rss_mb']:7.0f}"
+    )
+
+
+def _print_threads(r: dict[str, float]) -> None:
+    print(f"  context switches/s {r['ctx_switches_per_s']:.0f}")
+    for k, v in sorted(r.items()):
+        if k.startswith("thread "):
+            print(f"  {k[7:]:<32} {v:5.1f} %")
 
 
 if __name__ == "__main__":
