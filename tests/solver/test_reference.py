@@ -174,6 +174,25 @@ def test_four_receivers_ambiguity_is_reported() -> None:
     assert not sol.range_valid[wrong].any()
 
 
+def test_order_offset_and_translation_do_not_matter() -> None:
+    """Noisy rows: a permutation of the receivers, a common time offset per row and a shift of
+    the whole scene (receivers and emitter) give the same answer (shifted)."""
+    rng = np.random.default_rng(14)
+    x = rng.uniform([0.5, 0.5, 0.3], [5.5, 5.5, 2.7], (20, 3))
+    t = _arrivals(rng, ROOM_M, x) + rng.normal(size=(20, 8)) * 0.05 / C
+    base = solve_scan_lm(t, ROOM_M, sigma_s=0.05 / C)
+    perm = rng.permutation(8)
+    permuted = solve_scan_lm(t[:, perm], ROOM_M[perm], sigma_s=0.05 / C)
+    np.testing.assert_allclose(permuted.position_m, base.position_m, atol=1e-7)
+    np.testing.assert_allclose(permuted.covariance_m2, base.covariance_m2, atol=1e-9)
+    offset = solve_scan_lm(t + rng.uniform(0.0, 1.0, (20, 1)), ROOM_M, sigma_s=0.05 / C)
+    np.testing.assert_allclose(offset.position_m, base.position_m, atol=1e-6)
+    shift = np.array([-2.0, 1.0, 0.5])
+    moved = solve_scan_lm(t, ROOM_M + shift, sigma_s=0.05 / C)
+    np.testing.assert_allclose(moved.position_m, base.position_m + shift, atol=1e-6)
+    np.testing.assert_allclose(moved.covariance_m2, base.covariance_m2, rtol=1e-4, atol=1e-9)
+
+
 def test_candidates_cover_the_hull_and_the_far_field() -> None:
     grid, shell = candidates_m(CUBE_M, 50.0)
     assert (grid.min(axis=0) < -0.2).all()
