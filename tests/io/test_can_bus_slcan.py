@@ -20,8 +20,10 @@ from hypothesis import strategies as st
 from tests.board.slcan_board_peer import expected_sets, frames_for
 from uwb_companion.board import Assembler, codec
 from uwb_companion.config import CanConfig
-from uwb_companion.errors import SourceError
-from uwb_companion.io.can_bus import CanReader, FastSlcanBus, open_bus
+from uwb_companion.errors import ConfigError, SourceError
+from uwb_companion.io import can_bus, slcan
+from uwb_companion.io.can_bus import CanReader, open_bus
+from uwb_companion.io.slcan import FastSlcanBus
 from uwb_companion.model import ArrivalSet, RawCanFrame
 from uwb_companion.sim.slcan_pty import SlcanPtyPeer, format_slcan_frame, parse_slcan_line
 
@@ -600,3 +602,13 @@ def test_a_line_without_end_is_bounded_counted_and_dropped() -> None:
     assert bus.bad_lines == 1  # one overlong line: one drop
     assert len(got) == 3  # the frames before and after it
     assert got[0].data == got[1].data == got[2].data
+
+
+def test_the_slcan_bus_lives_in_its_own_module_and_keeps_its_old_name() -> None:
+    """issue 17: the slcan bus is ``io/slcan.py``; ``can_bus.FastSlcanBus`` still imports, and
+    ``open_bus`` builds it for ``interface = "slcan"``."""
+    assert can_bus.FastSlcanBus is slcan.FastSlcanBus
+    assert FastSlcanBus.__module__ == "uwb_companion.io.slcan"
+    assert "FastSlcanBus" in can_bus.__all__
+    with pytest.raises(ConfigError, match="not an slcan rate"):
+        can_bus.check_can_config(CanConfig(interface="slcan", channel="/dev/null", bitrate=42))
