@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Final, Literal, get_args, get_origin
 
 from uwb_companion.errors import ConfigError
+from uwb_companion.solver import FlightMethod
 
 __all__ = [
     "BoardConfig",
@@ -180,7 +181,7 @@ def _check_layout(
 class SolverConfig:
     """``[solver]``: :func:`uwb_companion.solver.solve` options (see docs/solver.md)."""
 
-    method: Literal["default", "nelder-mead"] = "default"
+    method: FlightMethod = "default"  # uwb_companion.solver.METHODS (its flight methods)
     max_range_m: float = _f(50.0, gt=0, le=10_000)
     max_batch: int = _f(512, ge=1)
     range_valid_max_rel_std: float = _f(0.3, gt=0, le=1)

@@ -1,8 +1,20 @@
-"""The compiled per-row kernel gives, to the bit, what the Python reference gives."""
+"""The compiled kernel against its own code interpreted, and against the independent oracle.
+
+The default method's maths is written once (``solver/_compiled.py``). Its oracles: the same
+code run by the Python interpreter (``NUMBA_DISABLE_JIT=1``, in a subprocess: numba reads the
+variable at import) must give the compiled results to the bit, and the small independent
+textbook solver ``solver/reference.py`` (range scan + Levenberg-Marquardt) must agree within
+a tolerance where the solution is unique.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
@@ -14,9 +26,39 @@ from tests.solver.simdata import simulate
 from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.model import Solutions
 from uwb_companion.solver import solve, warm_up
-from uwb_companion.solver._compiled import solve_rows
-from uwb_companion.solver.default import solve_default, solve_reference
+from uwb_companion.solver._compiled import CONSISTENT_SIGMA2, solve_rows
+from uwb_companion.solver.bounds import angle_error_rad
+from uwb_companion.solver.reference import solve_scan_lm
 from uwb_companion.timebase import TICK_S
+
+_INTERPRETED = """
+import pickle, sys
+import numpy as np
+from uwb_companion.solver import solve
+jobs = pickle.loads(sys.stdin.buffer.read())
+out = []
+for t, rec, kw in jobs:
+    with np.errstate(all="ignore"):
+        out.append(solve(t, rec, **kw))
+sys.stdout.buffer.write(pickle.dumps(out))
+"""
+
+
+def _interpreted(jobs: list[tuple[np.ndarray, np.ndarray, dict[str, Any]]]) -> list[Solutions]:
+    """``solve`` of each job with the kernel's code run by the Python interpreter."""
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    root = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    proc = subprocess.run(
+        [sys.executable, "-c", _INTERPRETED],
+        input=pickle.dumps(jobs),
+        capture_output=True,
+        env=env,
+        timeout=600,
+        check=True,
+    )
+    out: list[Solutions] = pickle.loads(proc.stdout)
+    return out
 
 
 def _assert_same(a: Solutions, b: Solutions) -> None:
@@ -41,7 +83,7 @@ def _messy(s: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         rng,
         rec,
         n,
-        range_m=(0.3, 15.0),
+        range_m=(0.03, 15.0),
         noise_ticks=6.0,
         miss_probability=0.1,
         nlos_fraction=0.06,
@@ -55,29 +97,84 @@ def _messy(s: int, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([p.arrivals_s, garbage]), rec
 
 
-@pytest.mark.parametrize("s", [4, 5, 6, 7, 8, 12])
+def test_compiled_is_its_own_code_interpreted() -> None:
+    """Noisy, NLOS, missing, inside-the-hull and garbage rows, 4-12 receivers, both outlier
+    settings and two range limits: compiled = interpreted, to the bit, on every field."""
+    jobs: list[tuple[np.ndarray, np.ndarray, dict[str, Any]]] = []
+    for s in (4, 5, 6, 7, 8, 12):
+        for reject, max_range_m, sigma_ticks in ((True, 50.0, 6.0), (False, 5.0, 1.0)):
+            t, rec = _messy(s, 25, 40 + s)
+            kw: dict[str, Any] = {
+                "sigma_s": sigma_ticks * TICK_S,
+                "max_range_m": max_range_m,
+                "reject_outliers": reject,
+            }
+            jobs.append((t, rec, kw))
+    room = _room()
+    rng = np.random.default_rng(3)
+    room_kw: dict[str, Any] = {"sigma_s": 0.05 / 299_792_458.0}
+    jobs.append((_room_arrivals(rng, room, 25), room, room_kw))
+    for (t, rec, kw), interpreted in zip(jobs, _interpreted(jobs), strict=True):
+        _assert_same(solve(t, rec, **kw), interpreted)
+
+
+def _room() -> np.ndarray:
+    """Eight anchors at the corners of a 8 m × 7 m × 3 m room (the UTIL / Loco geometry)."""
+    corners = [[x, y, z] for x in (-4.0, 4.0) for y in (-3.5, 3.5) for z in (0.2, 3.0)]
+    out: np.ndarray = np.array(corners) + np.array([0.1, -0.05, 0.0])
+    return out
+
+
+def _room_arrivals(rng: np.random.Generator, room: np.ndarray, n: int) -> np.ndarray:
+    x = rng.uniform([-3.5, -3.0, 0.3], [3.5, 3.0, 2.7], size=(n, 3))
+    d = np.linalg.norm(x[:, None, :] - room[None], axis=2)
+    out: np.ndarray = (d + rng.normal(size=d.shape) * 0.05) / 299_792_458.0
+    return out
+
+
 @pytest.mark.parametrize(
-    ("reject", "max_range_m", "sigma_ticks"), [(True, 50.0, 6.0), (False, 5.0, 1.0)]
+    ("s", "radius_m", "range_m"),
+    [(5, 0.4, (0.04, 0.4)), (6, 0.25, (0.03, 0.25)), (8, 0.25, (0.25, 1.0)), (6, 0.25, (1, 5))],
 )
-def test_compiled_matches_reference(
-    s: int, reject: bool, max_range_m: float, sigma_ticks: float
+def test_agrees_with_the_independent_reference(
+    s: int, radius_m: float, range_m: tuple[float, float]
 ) -> None:
-    """Noisy, NLOS, missing and garbage rows; both reference back-ends (one by one, batched)."""
-    t, rec = _messy(s, 300, 40 + s)
-    kw = {
-        "sigma_s": sigma_ticks * TICK_S,
-        "max_range_m": max_range_m,
-        "reject_outliers": reject,
-    }
-    compiled = solve_default(t, rec, **kw)  # type: ignore[arg-type]
-    with np.errstate(all="ignore"):
-        batched = solve_reference(t, rec, **kw)  # type: ignore[arg-type]
-    _assert_same(compiled, batched)
-    for i in range(0, t.shape[0], 23):
-        _assert_same(
-            solve_default(t[i : i + 1], rec, **kw),  # type: ignore[arg-type]
-            solve_reference(t[i : i + 1], rec, **kw),  # type: ignore[arg-type]
-        )
+    """Inside the hull, near and far: the kernel and the textbook scan + LM reach the same
+    solution (to a fifth of its std) on almost every packet, and the kernel's fit is never
+    worse beyond the LM's stopping tolerance, or the consistency margin where it prefers the
+    exterior solution."""
+    rng = np.random.default_rng(s)
+    rec = thomson_layout_m(s, radius_m)
+    p = simulate(rng, rec, 60, range_m=range_m, noise_ticks=2.0)
+    sigma = 2.0 * TICK_S
+    ours = solve(p.arrivals_s, rec, sigma_s=sigma)
+    ref = solve_scan_lm(p.arrivals_s, rec, sigma_s=sigma)
+    assert ours.ok.all()
+    assert ref.ok.all()
+    same = angle_error_rad(ours.direction, ref.direction) < 0.2 * ours.angle_std_rad
+    assert same.mean() > 0.9
+    # χ² = n (residual / σ)²: ours within the LM's stopping tolerance of the reference's, or,
+    # where it keeps an exterior solution that fits as well (Δχ² ≤ 4: the farthest
+    # consistent solution wins), within that; it then widens its covariance by the other
+    chi2_ours = ours.receivers_used * (ours.residual_s / sigma) ** 2
+    chi2_ref = ref.receivers_used * (ref.residual_s / sigma) ** 2
+    assert np.all(chi2_ours <= chi2_ref + CONSISTENT_SIGMA2 + 0.1)
+    assert np.mean(chi2_ours <= chi2_ref + 0.1) > 0.8
+
+
+def test_room_array_agrees_with_the_reference() -> None:
+    """Anchors fixed around a room, the tag inside: positions within a few cm of the
+    reference's and of the truth's noise level."""
+    room = _room()
+    rng = np.random.default_rng(9)
+    t = _room_arrivals(rng, room, 80)
+    sigma = 0.05 / 299_792_458.0
+    ours = solve(t, room, sigma_s=sigma)
+    ref = solve_scan_lm(t, room, sigma_s=sigma)
+    assert ours.ok.all()
+    gap = np.linalg.norm(ours.position_m - ref.position_m, axis=1)
+    assert np.median(gap) < 0.005
+    assert np.mean(gap < 0.05) > 0.95
 
 
 def test_layout_of_inputs_does_not_matter() -> None:

@@ -16,7 +16,6 @@ from uwb_companion.solver.bounds import (
     direction_crlb_known_range_rad2,
     direction_nees,
 )
-from uwb_companion.solver.default import SCALAR_ROWS
 from uwb_companion.timebase import (
     SPEED_OF_LIGHT_M_S,
     TICK_S,
@@ -34,7 +33,7 @@ def _assert_rows_equal(a: Solutions, b: Solutions, rows: np.ndarray) -> None:
 
 @pytest.mark.parametrize(("s", "shift_m"), [(4, 0.0), (5, 0.0), (6, 0.05), (8, 0.0)])
 def test_rows_do_not_depend_on_their_batch(s: int, shift_m: float) -> None:
-    """Bit-identical per row: alone (Python-float path), in small and large batches."""
+    """Bit-identical per row: alone, in small and large batches, in any order."""
     rng = np.random.default_rng(11)
     rec = thomson_layout_m(s, 0.25) + shift_m
     p = simulate(
@@ -52,7 +51,7 @@ def test_rows_do_not_depend_on_their_batch(s: int, shift_m: float) -> None:
     full = solve(t, rec, sigma_s=8 * TICK_S)
     for i in range(0, 300, 7):
         _assert_rows_equal(full, solve(t[i : i + 1], rec, sigma_s=8 * TICK_S), np.array([i]))
-    for sl in (slice(3, 3 + SCALAR_ROWS), slice(10, 10 + SCALAR_ROWS + 1), slice(50, 173)):
+    for sl in (slice(3, 11), slice(10, 19), slice(50, 173)):
         rows = np.arange(300)[sl]
         _assert_rows_equal(full, solve(t[sl], rec, sigma_s=8 * TICK_S), rows)
     perm = rng.permutation(300)

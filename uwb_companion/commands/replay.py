@@ -18,6 +18,7 @@ from pathlib import Path
 
 from uwb_companion.errors import SourceError
 from uwb_companion.replay import replay, resolve_config
+from uwb_companion.solver import FLIGHT_METHODS
 
 __all__ = ["add_arguments", "run"]
 
@@ -36,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--solver",
-        choices=["default", "nelder-mead"],
+        choices=FLIGHT_METHODS,
         default=None,
         help="solver method (default: the config's [solver].method)",
     )

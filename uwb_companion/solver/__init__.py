@@ -7,11 +7,12 @@ returns :class:`uwb_companion.model.Solutions`, one row per input row.
   any non-finite value) = that receiver did not hear the packet. Per-receiver delay offsets
   are the caller's business: subtract them *before* calling, converted to seconds
   (``offsets_ticks * TICK_S``; reported = true + offset, see ``[receivers].offsets_ticks``).
-- ``receivers_m`` (s, 3): receiver positions, body FRD, metres.
+- ``receivers_m`` (s, 3): receiver positions, body FRD (or any fixed frame: a room), metres.
 - ``sigma_s``: std of one timestamp's error, seconds (> 0); it scales every covariance.
-- Methods: ``"default"`` (:mod:`.default`, compiled per row, robust), ``"nelder-mead"``
-  (:mod:`.nelder_mead`, the paper's baseline, one packet at a time), ``"toa"`` (:mod:`.toa`,
-  arrivals are absolute times of flight; simulation only).
+- Methods: the table :data:`METHODS` (name -> implementation), from which the config type
+  (``[solver].method``: the flight methods), the command-line choices and the campaign derive.
+  Adding a method is one module and one row here (and its name in :data:`Method`, checked at
+  import).
 
 Bad rows never raise: fewer than 4 usable receivers gives ``ok = False`` and NaN fields.
 Bad *arguments* (shapes, sigma, method) raise ``ValueError``.
@@ -24,7 +25,10 @@ daemon should call it before READY. Without it the first ``solve`` does the same
 from __future__ import annotations
 
 import math
-from typing import Literal
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Final, Literal, get_args
 
 import numpy as np
 
@@ -33,12 +37,85 @@ from uwb_companion.solver import bounds, capacity
 from uwb_companion.solver._compiled import warm_up
 from uwb_companion.solver.default import solve_default
 from uwb_companion.solver.nelder_mead import solve_nelder_mead
+from uwb_companion.solver.reference import solve_scan_lm
 from uwb_companion.solver.toa import solve_toa
 
-__all__ = ["METHODS", "Method", "bounds", "capacity", "solve", "warm_up"]
+__all__ = [
+    "FLIGHT_METHODS",
+    "METHODS",
+    "FlightMethod",
+    "Method",
+    "SolverMethod",
+    "bounds",
+    "capacity",
+    "solve",
+    "warm_up",
+]
 
-Method = Literal["default", "nelder-mead", "toa"]
-METHODS: tuple[Method, ...] = ("default", "nelder-mead", "toa")
+FlightMethod = Literal["default", "nelder-mead", "scan-lm"]
+"""The methods a flight can use (``[solver].method``): arrivals are TDoA receive times."""
+Method = Literal[FlightMethod, "toa"]
+"""Every method of :data:`METHODS` (``toa``: arrivals are times of flight, simulation only)."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SolverMethod:
+    """One row of the methods table.
+
+    ``solve(arrivals_s, receivers_m, *, sigma_s, max_range_m, range_valid_max_rel_std,
+    **options) -> Solutions``; ``options`` names the extra keyword arguments of :func:`solve`
+    it takes (the others are not passed); ``flight``: it takes TDoA receive times (else times
+    of flight: simulation only); ``summary``: one line for help texts.
+    """
+
+    solve: Callable[..., Solutions]
+    summary: str
+    flight: bool = True
+    options: tuple[str, ...] = ()
+    infinite_range: bool = True
+
+
+METHODS: Final[Mapping[Method, SolverMethod]] = MappingProxyType(
+    {
+        "default": SolverMethod(
+            solve=solve_default,
+            summary="compiled, any geometry, robust (NLOS rejection), usable covariance",
+            options=("reject_outliers",),
+            infinite_range=False,
+        ),
+        "nelder-mead": SolverMethod(
+            solve=solve_nelder_mead,
+            summary="the paper's baseline: scipy Nelder-Mead from the array centre, slow",
+        ),
+        "scan-lm": SolverMethod(
+            solve=solve_scan_lm,
+            summary="textbook range scan + Levenberg-Marquardt (numpy, the tests' oracle), slow",
+        ),
+        "toa": SolverMethod(
+            solve=solve_toa,
+            summary="arrivals are times of flight (simulation only): closed form + Gauss-Newton",
+            flight=False,
+        ),
+    }
+)
+"""The methods table: name -> implementation."""
+
+FLIGHT_METHODS: Final[tuple[FlightMethod, ...]] = get_args(FlightMethod)
+
+
+def _check_table() -> None:
+    """The Literal types name exactly the table's methods (a static type cannot be computed
+    from a table, so the two are checked against each other at import)."""
+    names = {a for arg in get_args(Method) for a in (get_args(arg) or (arg,))}
+    flight = {name for name, spec in METHODS.items() if spec.flight}
+    if names != set(METHODS) or flight != set(FLIGHT_METHODS):
+        raise RuntimeError(
+            f"solver.Method {sorted(names)} / FlightMethod {sorted(FLIGHT_METHODS)} do not"
+            f" match the METHODS table {sorted(METHODS)} (flight: {sorted(flight)})"
+        )
+
+
+_check_table()
 
 
 def solve(
@@ -58,11 +135,11 @@ def solve(
     arrivals_s : array (N, s) or (s,)
         Receive times, seconds, any origin per row; NaN = missed. A 1-D array is one packet.
     receivers_m : array (s, 3)
-        Receiver positions in body FRD, metres.
+        Receiver positions in body FRD (or any fixed frame), metres.
     sigma_s : float
         Standard deviation of one timestamp's error, seconds (> 0).
-    method : {"default", "nelder-mead", "toa"}
-        Solver; see the module docstring.
+    method : str
+        A name of :data:`METHODS`; see the module docstring.
     max_range_m : float
         Ranges are clamped to this (> 0). ``inf`` is allowed for the baselines only, to show
         their raw ranges.
@@ -76,6 +153,9 @@ def solve(
     Solutions
         One row per packet.
     """
+    spec = METHODS.get(method)
+    if spec is None:
+        raise ValueError(f"unknown solver method {method!r}, expected one of {tuple(METHODS)}")
     arr = np.asarray(arrivals_s, dtype=np.float64)
     if arr.ndim == 1:
         arr = arr[None, :]
@@ -94,33 +174,16 @@ def solve(
     r_max = float(max_range_m)
     if not r_max > 0.0 or math.isnan(r_max):
         raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
+    if not (spec.infinite_range or math.isfinite(r_max)):
+        raise ValueError(f"max_range_m must be finite for the {method} method")
     if not range_valid_max_rel_std > 0.0:
         raise ValueError(f"range_valid_max_rel_std must be > 0, got {range_valid_max_rel_std!r}")
-    if method == "default":
-        if not math.isfinite(r_max):
-            raise ValueError("max_range_m must be finite for the default method")
-        return solve_default(
-            arr,
-            rec,
-            sigma_s=sigma,
-            max_range_m=r_max,
-            range_valid_max_rel_std=range_valid_max_rel_std,
-            reject_outliers=reject_outliers,
-        )
-    if method == "nelder-mead":
-        return solve_nelder_mead(
-            arr,
-            rec,
-            sigma_s=sigma,
-            max_range_m=r_max,
-            range_valid_max_rel_std=range_valid_max_rel_std,
-        )
-    if method == "toa":
-        return solve_toa(
-            arr,
-            rec,
-            sigma_s=sigma,
-            max_range_m=r_max,
-            range_valid_max_rel_std=range_valid_max_rel_std,
-        )
-    raise ValueError(f"unknown solver method {method!r}, expected one of {METHODS}")
+    options = {"reject_outliers": reject_outliers}
+    return spec.solve(
+        arr,
+        rec,
+        sigma_s=sigma,
+        max_range_m=r_max,
+        range_valid_max_rel_std=range_valid_max_rel_std,
+        **{k: v for k, v in options.items() if k in spec.options},
+    )

@@ -1,22 +1,58 @@
-"""The default TDoA solver compiled per row (numba): the whole pipeline of one packet.
+"""The default TDoA solver (numba, one compiled function per row): the method's only source.
 
-Stage: pure core, private to :mod:`uwb_companion.solver.default`.
+Stage: pure core, behind :func:`uwb_companion.solver.solve` (``method="default"``, through
+:mod:`uwb_companion.solver.default`). :func:`solve_rows` takes arrivals ``(N, s)`` and returns
+every field of :class:`~uwb_companion.model.Solutions`; :func:`describe_rows` gives the same
+fields for solutions found elsewhere (the Nelder-Mead baseline). Each row runs the same code
+on its own (no batch-level state), so a row's result cannot depend on the batch it is in or
+its position there (the replay golden test relies on it). The tests run this same code
+interpreted (``NUMBA_DISABLE_JIT=1``) and hold it against the independent textbook solver
+:mod:`uwb_companion.solver.reference` to a tolerance.
 
-:func:`solve_rows` takes arrivals ``(N, s)`` and returns every field of
-:class:`~uwb_companion.model.Solutions`. Each row runs the same compiled function on its own
-(no batch-level state), so a row's result cannot depend on the batch it is in or its position
-there. The arithmetic is that of the Python reference (:mod:`uwb_companion.solver._kernel`
-with ``ScalarOps``, orchestrated by :mod:`uwb_companion.solver.default`), transcribed
-operation by operation in the same order: only IEEE-754 ``+ - * /`` and ``sqrt`` (correctly
-rounded, no fast-math, so no contraction into FMA and no reassociation), and every
-``where(c, a, b)`` of the reference is ``a if c else b`` here, with the same comparison. The
-results therefore equal the reference's to the bit (``tests/solver/test_compiled.py`` checks
-it on messy and garbage rows). Two differences, both on garbage rows only: a division by zero
-gives IEEE-754 ``±inf``/NaN (the numpy reference's behaviour; the Python-float one raised),
-and ``ok`` also asks for a unit direction and finite spreads (see :func:`_row_ok`).
-The model and the pipeline are documented in :mod:`uwb_companion.solver._kernel` and
-:mod:`uwb_companion.solver.default`.
+Model (lengths in metres, ``y_i = c·t_i``). The emitter is at ``x = u / w`` (unit direction
+``u``, inverse range ``w``) in body FRD; receiver ``i`` at ``p_i`` hears it at
 
+    y_i = k + |x - p_i| = k' + f_i(u, w),     f_i = (S_i - 1) / w = (w b_i - 2 a_i) / (S_i + 1)
+    a_i = u·p_i,  b_i = |p_i|²,  S_i = sqrt(1 - 2 w a_i + w² b_i) = |u - w p_i|       (1)
+
+with the unknown emission time in ``k'``. ``f_i`` is smooth through ``w = 0`` (the plane wave,
+``f_i = -a_i``), so a range the data do not determine never breaks the direction. ``k'`` is
+removed by centring over the receivers used (the projection ``P``): the residual of a row is
+``r = P(y - f)``, its information over (two tangent-plane direction steps δ1, δ2, w) is
+``Jᵀ P J / (c σ_s)²`` with
+
+    ∂f_i/∂a_i = -1 / S_i,   ∂f_i/∂w = (b_i + a_i f_i) / (S_i (S_i + 1))                    (2)
+
+Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
+
+1. **Starts.** A plane-wave least-squares direction with a linear inverse-range guess from the
+   wavefront curvature, and the two closed-form (Chan-style) roots. ``n ≥ 5``: LM from the
+   cheapest; if its χ² is above half the outlier test's threshold (a wrong basin: inside the
+   hull, the near field), LM again from the best point of a **range scan** along the
+   plane-wave direction (and its opposite, within the array), the better one kept.
+2. **Bounded Levenberg-Marquardt** on (δ1, δ2, w), Nielsen's damping; ``w ∈ [0, 1/MIN_RANGE_M]``
+   (any geometry: outside, near and inside the receivers' hull, room-size fixed arrays); at a
+   bound the direction steps alone.
+3. **Four receivers** (exactly determined: two roots). Candidates: the refined plane-wave
+   start, each real closed-form root that fits exactly, without real roots the refined better
+   vertex candidate (and, where that fits poorly, the refined range-scan start). Candidates
+   within χ² 4 of the best are *consistent*; the farthest consistent one wins, and the
+   consistent one most unlike it widens the covariance (6): the row says it is ambiguous.
+4. **NLOS outlier** (``n ≥ 5``). If χ² fails the test at p = 0.001, every single-receiver
+   removal is solved again; ``n ≥ 6``: ranked by χ², the farthest consistent one wins (the
+   most unlike consistent one widens); ``n = 5``: the removed receiver most *delayed*
+   relative to the others' solution. Kept if its χ² passes or improves by more than the
+   threshold.
+5. **Near-field aliases.** Where the range looks observable, a bounded LM looks for a
+   solution at least twice as far; if it fits as well (Δχ² ≤ 4) it widens the covariance, so
+   an ambiguous range is not reported as valid.
+6. **Covariance** (:func:`_describe_base`, :func:`_describe`): the exact inverse of the
+   information as a sum of PSD terms over (δ1, δ2, w), mapped to (δ1, δ2, r), widened by an
+   alternative as an equal-weight mixture, the range variance bounded by the prior
+   ``[0, max_range_m]`` (std ≤ max_range_m / 2) without touching the angular block; position
+   ``Σ = J C Jᵀ``; ``angle_std_rad`` = the angular block's largest axis.
+
+Only IEEE-754 ``+ - * /`` and ``sqrt`` (no fast-math), sums over receivers in receiver order.
 Per-receiver values live in rows of small scratch arrays allocated once per call; the
 receiver positions are the rows of ``geo`` (4, s): x, y, z and ``b = |p|²``.
 """
@@ -33,18 +69,16 @@ from uwb_companion._jit import jit_numpy_errors
 from uwb_companion.model import BoolArray, Float64Array, IntArray
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
-__all__ = ["solve_rows", "warm_up"]
+__all__ = ["describe_rows", "solve_rows", "warm_up"]
 
-# -- constants of the default method (shared with the reference in ``_kernel``) -------------
+# -- constants of the default method ---------------------------------------------------------
 # Defined here, not imported: numba bakes globals into the cached machine code and invalidates
 # its cache only when this file changes.
 TINY: Final = 1e-300
 _S2_MIN: Final = 1e-12  # S² floor: the emitter sitting on a receiver
 
-# -- constants of the default method (shared by the reference and the compiled kernel) ---
 MIN_RANGE_M: Final = 0.02
-"""Floor of the range bound during refinement; the bound is the farthest receiver's distance
-from the body origin (the emitter is outside our array), at least this."""
+"""The nearest an emitter may be to the frame's origin (the inverse range's upper bound)."""
 MAX_ITER: Final = 40
 """LM iteration cap (most packets stop after 1-3 steps)."""
 MAX_ITER_RESOLVE: Final = 20
@@ -72,12 +106,25 @@ CHI2_999: Final = (
     37.697,
     39.252,
 )  # scipy.stats.chi2.ppf(0.999, dof), dof = 0..16 (up to 20 receivers)
+SCAN_FRACTIONS: Final = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 3.0, 5.0, 10.0)
+"""The range scan's points, in units of the array's extent (the farthest receiver from the
+body origin); the opposite direction is scanned up to ``SCAN_BACK_MAX`` of it."""
+SCAN_BACK_MAX: Final = 1.0
+SCAN_CHI2_FOUR: Final = 1.0
+"""Four receivers without real roots: the scan runs where the best candidate's χ² is above
+this (the exact solutions fit to rounding)."""
+SCAN_CHI2_FRACTION: Final = 0.5
+"""The range scan runs where the first fit's χ² is above this fraction of the outlier test's
+threshold (p = 0.001): a fit that good is in the right basin."""
 CONSISTENT_SIGMA2: Final = 4.0
 """Candidates whose χ² is within this of the best are *consistent* (the two-root and
 outlier rules)."""
 
 _C: Final = SPEED_OF_LIGHT_M_S
 _CHI2_999: Final = np.array(CHI2_999)
+_SCAN: Final = np.array(SCAN_FRACTIONS)
+# table slot of position covariance entry (a, b), a <= b (row-major 3×3 index)
+_COV_SLOT: Final = np.array([8, 9, 10, 0, 11, 12, 0, 0, 13])
 F = TypeVar("F", bound=Callable[..., object])
 
 
@@ -87,7 +134,7 @@ def jit(fn: F) -> F:
     numba's default error model raises ``ZeroDivisionError`` for ``x / 0.0`` (as Python
     floats do); garbage rows (arrival times so large that their squares overflow) reach such
     divisions, and a bad row must never raise. ``error_model="numpy"`` gives IEEE-754 results
-    (``±inf``, NaN), as the batched numpy reference does, and such a row comes out
+    (``±inf``, NaN), and such a row comes out
     ``ok = False``. Same flags otherwise (no fast-math: the arithmetic stays exact IEEE).
     """
     return jit_numpy_errors(fn)
@@ -303,8 +350,8 @@ def _levenberg_marquardt(
     tol_m2: float,
     wk: Float64Array,
 ) -> tuple[float, float, float, float, float]:
-    """Bounded LM from (ux, uy, uz, w): (ux, uy, uz, w, cost); ``_kernel.levenberg_marquardt``
-    and ``_kernel._lm_step`` with ``ScalarOps``."""
+    """Bounded LM (step 2) from (ux, uy, uz, w): (ux, uy, uz, w, cost). Stops once a step
+    gains less than ``tol_m2`` (or after ``max_iter`` steps, or when λ runs away)."""
     s = geo.shape[1]
     r, ss, aa = wk[_R], wk[_SS], wk[_AA]
     tr, tss, taa = wk[_TR], wk[_TSS], wk[_TAA]
@@ -396,7 +443,8 @@ def _chan_roots(
     geo: Float64Array, y: Float64Array, m: Float64Array, inv_n: float, w_max: float
 ) -> tuple[float, float, float, float, float, float, float, float, bool]:
     """The two closed-form candidates (ux, uy, uz, w) ×2 and ``real``
-    (``_kernel.chan_roots``)."""
+    (squared ranges are linear in ``(x, k, |x|² - k²)``: centring, then a quadratic in ``k``;
+    ``real``: the quadratic has real roots)."""
     s = geo.shape[1]
     px, py, pz, pb = geo[0], geo[1], geo[2], geo[3]
     mx = my = mz = ybar = c0 = 0.0 * inv_n
@@ -479,22 +527,65 @@ def _chan_start(
 
 
 @jit
+def _scan_start(
+    geo: Float64Array,
+    y: Float64Array,
+    m: Float64Array,
+    inv_n: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    scale_m: float,
+    wk: Float64Array,
+) -> tuple[float, float, float, float, float]:
+    """A coarse range scan along the plane-wave direction ``u`` and its opposite: the cheapest
+    of the points ``±u · f · scale_m`` (``f`` in ``SCAN_FRACTIONS``), as (ux, uy, uz, w, cost).
+    Inside the receivers' hull and in the near field the wavefront is far from plane and the
+    plane-wave start sits in the wrong basin; one of these points does not."""
+    bx, by, bz, bw = ux, uy, uz, 1.0 / (SCAN_FRACTIONS[0] * scale_m)
+    best = _cost(geo, y, m, inv_n, bx, by, bz, bw, wk)
+    for k in range(_SCAN.shape[0]):
+        wk_ = 1.0 / (_SCAN[k] * scale_m)
+        c = _cost(geo, y, m, inv_n, ux, uy, uz, wk_, wk)
+        if c < best:
+            bx, by, bz, bw, best = ux, uy, uz, wk_, c
+        if _SCAN[k] <= SCAN_BACK_MAX:
+            c = _cost(geo, y, m, inv_n, -ux, -uy, -uz, wk_, wk)
+            if c < best:
+                bx, by, bz, bw, best = -ux, -uy, -uz, wk_, c
+    return bx, by, bz, bw, best
+
+
+@jit
 def _refine_best_start(
     geo: Float64Array,
     y: Float64Array,
     m: Float64Array,
     inv_n: float,
-    w_max: float,
+    w_out: float,
+    w_full: float,
+    scale_m: float,
     extra: tuple[float, float, float, float],
     use_extra: bool,
     max_iter: int | np.int64,
     tol: float,
+    scan_above_m2: float,
+    sigma2: float,
     wk: Float64Array,
-) -> tuple[float, float, float, float, float]:
-    """LM from the lowest-cost start among the plane wave, the two roots (and ``extra``):
-    ``default._best_start`` then ``levenberg_marquardt``."""
-    bx, by, bz, bw = _plane_wave(geo, y, m, inv_n, w_max)
-    x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(geo, y, m, inv_n, w_max)
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """Step 1-2 for ``n ≥ 5``: (ux, uy, uz, w, cost) and an alternative (ax, ay, az, aw + 1;
+    ``aw = 0``: none).
+
+    First outside the array: LM with ``w ≤ w_out`` from the lowest-cost start among the plane
+    wave, the two roots (and ``extra``). If that solution is pinned on the bound (the
+    receivers' sphere) or its cost is above ``scan_above_m2`` (a wrong basin), the whole
+    domain ``w ≤ w_full``: LM from the best point of the range scan and from the first
+    solution; the better of the two is taken only if it fits clearly better (Δχ² >
+    CONSISTENT_SIGMA2), else it is the alternative (the farthest consistent solution wins, as
+    with four receivers: our neighbours are outside our array more often than in it)."""
+    bx, by, bz, bw = _plane_wave(geo, y, m, inv_n, w_out)
+    px, py, pz = bx, by, bz
+    x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(geo, y, m, inv_n, w_out)
     best_cost = _cost(geo, y, m, inv_n, bx, by, bz, bw, wk)
     c = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
     if c < best_cost:
@@ -506,7 +597,25 @@ def _refine_best_start(
         c = _cost(geo, y, m, inv_n, extra[0], extra[1], extra[2], extra[3], wk)
         if c < best_cost:
             bx, by, bz, bw, best_cost = extra[0], extra[1], extra[2], extra[3], c
-    return _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_max, max_iter, tol, wk)
+    res = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
+    zero = 0.0 * res[4]
+    pinned = (res[3] >= w_out) and (w_out < w_full)
+    if (not pinned) and (res[4] <= scan_above_m2):
+        return res[0], res[1], res[2], res[3], res[4], zero, zero, zero, zero
+    # the whole domain: inside the hull, the near field
+    inner = _levenberg_marquardt(
+        geo, y, m, inv_n, res[0], res[1], res[2], res[3], w_full, max_iter, tol, wk
+    )
+    sx, sy, sz, sw, c = _scan_start(geo, y, m, inv_n, px, py, pz, scale_m, wk)
+    if c < inner[4]:
+        scan = _levenberg_marquardt(geo, y, m, inv_n, sx, sy, sz, sw, w_full, max_iter, tol, wk)
+        if scan[4] < inner[4]:
+            inner = scan
+    if inner[4] < res[4] - CONSISTENT_SIGMA2 * sigma2:
+        return inner[0], inner[1], inner[2], inner[3], inner[4], zero, zero, zero, zero
+    if inner[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2:
+        return res[0], res[1], res[2], res[3], res[4], inner[0], inner[1], inner[2], inner[3] + 1.0
+    return res[0], res[1], res[2], res[3], res[4], zero, zero, zero, zero
 
 
 @jit
@@ -521,8 +630,9 @@ def _chi2_threshold(dof: float, g_max_dof: int) -> float:
 def _choose(
     cands: Float64Array, keys: Float64Array, farthest: bool
 ) -> tuple[int, float, float, float, float, float]:
-    """``default._choose`` over candidate rows (ux, uy, uz, w, cost): the pick's row, its
-    index as the reference computes it (``0 × best`` when the first stays), and the
+    """Pick among candidate rows (ux, uy, uz, w, cost) by ``keys`` (lower = better; where
+    ``farthest``, the consistent candidate with the smallest ``w``): the pick's row, its
+    index (``0 × best`` when the first stays), and the
     alternative (ux, uy, uz, w + 1)."""
     nc = cands.shape[0]
     best = keys[0]
@@ -562,13 +672,15 @@ def _pipeline(
     m: Float64Array,
     n: float,
     sigma_m: float,
+    w_out: float,
     w_max: float,
+    scale_m: float,
     outliers: bool,
     wk: Float64Array,
     cands: Float64Array,
     keys: Float64Array,
 ) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-    """``default._pipeline`` for one row: (ux, uy, uz, w, cost, n, ax, ay, az, aw); the final
+    """Steps 1-4 for one row: (ux, uy, uz, w, cost, n, ax, ay, az, aw); the final
     receiver mask is left in ``wk[_MF]``."""
     s = geo.shape[1]
     mf = wk[_MF]
@@ -588,18 +700,32 @@ def _pipeline(
     # n >= 4 here: one of the two branches sets the solution
     ux = uy = uz = w = cost = zero
     if n >= 5.0:
-        ux, uy, uz, w, cost = _refine_best_start(
-            geo, y, m, inv_n, w_max, (0.0, 0.0, 0.0, 0.0), n < 0.0, max_iter, tol, wk
+        ux, uy, uz, w, cost, wx, wy, wz, wa = _refine_best_start(
+            geo,
+            y,
+            m,
+            inv_n,
+            w_out,
+            w_max,
+            scale_m,
+            (0.0, 0.0, 0.0, 0.0),
+            n < 0.0,
+            max_iter,
+            tol,
+            _chi2_threshold(n - 4.0, s - 4) * sigma2 * SCAN_CHI2_FRACTION,
+            sigma2,
+            wk,
         )
     if n == 4.0:
-        pwx, pwy, pwz, pww = _plane_wave(geo, y, m, inv_n, w_max)
-        # the two roots: see default._pipeline
-        x1, y1, z1, w1, x2, y2, z2, w2, real4 = _chan_roots(geo, y, m, inv_n, w_max)
+        pwx, pwy, pwz, pww = _plane_wave(geo, y, m, inv_n, w_out)
+        # the two roots (step 3): a real root that fits exactly is one of the two solutions;
+        # a real one that does not is a spurious root of the squared equations
+        x1, y1, z1, w1, x2, y2, z2, w2, real4 = _chan_roots(geo, y, m, inv_n, w_out)
         c1 = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
         c2 = _cost(geo, y, m, inv_n, x2, y2, z2, w2, wk)
         exact1 = c1 < 1e-6 * sigma2
         exact2 = c2 < 1e-6 * sigma2
-        r0 = _levenberg_marquardt(geo, y, m, inv_n, pwx, pwy, pwz, pww, w_max, max_iter, tol, wk)
+        r0 = _levenberg_marquardt(geo, y, m, inv_n, pwx, pwy, pwz, pww, w_out, max_iter, tol, wk)
         for q in range(5):
             cands[0, q] = r0[q]
         cands[1, 0], cands[1, 1], cands[1, 2], cands[1, 3], cands[1, 4] = x1, y1, z1, w1, c1
@@ -607,11 +733,11 @@ def _pipeline(
         if not real4:
             if c1 <= c2:
                 rv = _levenberg_marquardt(
-                    geo, y, m, inv_n, x1, y1, z1, w1, w_max, max_iter, tol, wk
+                    geo, y, m, inv_n, x1, y1, z1, w1, w_out, max_iter, tol, wk
                 )
             else:
                 rv = _levenberg_marquardt(
-                    geo, y, m, inv_n, x2, y2, z2, w2, w_max, max_iter, tol, wk
+                    geo, y, m, inv_n, x2, y2, z2, w2, w_out, max_iter, tol, wk
                 )
             for q in range(5):
                 cands[1, q] = rv[q]
@@ -619,7 +745,44 @@ def _pipeline(
             keys[j] = cands[j, 4] / sigma2
         keys[1] = keys[1] if (exact1 or (not real4)) else 1e300
         keys[2] = keys[2] if exact2 else 1e300
-        p, _, wx, wy, wz, wa = _choose(cands[:3], keys[:3], n == 4.0)  # true here
+        # inside the receivers' sphere: the roots unclipped (exact ones are candidates), and
+        # without real roots, where the fit is poor, the refined range-scan start
+        for j in range(3, 6):
+            for q in range(5):
+                cands[j, q] = cands[0, q]
+            keys[j] = 1e300
+        if w_out < w_max:
+            i1, j1_, k1_, l1, i2, j2_, k2_, l2, _ = _chan_roots(geo, y, m, inv_n, w_max)
+            if real4 and (l1 > w_out):
+                c = _cost(geo, y, m, inv_n, i1, j1_, k1_, l1, wk)
+                cands[3, 0], cands[3, 1], cands[3, 2], cands[3, 3], cands[3, 4] = (
+                    i1,
+                    j1_,
+                    k1_,
+                    l1,
+                    c,
+                )
+                keys[3] = c / sigma2 if c < 1e-6 * sigma2 else 1e300
+            if real4 and (l2 > w_out):
+                c = _cost(geo, y, m, inv_n, i2, j2_, k2_, l2, wk)
+                cands[4, 0], cands[4, 1], cands[4, 2], cands[4, 3], cands[4, 4] = (
+                    i2,
+                    j2_,
+                    k2_,
+                    l2,
+                    c,
+                )
+                keys[4] = c / sigma2 if c < 1e-6 * sigma2 else 1e300
+            c_min = cands[0, 4] if cands[0, 4] < cands[1, 4] else cands[1, 4]
+            if (not real4) and (c_min > SCAN_CHI2_FOUR * sigma2):
+                sx, sy, sz, sw, _ = _scan_start(geo, y, m, inv_n, pwx, pwy, pwz, scale_m, wk)
+                r5 = _levenberg_marquardt(
+                    geo, y, m, inv_n, sx, sy, sz, sw, w_max, max_iter, tol, wk
+                )
+                for q in range(5):
+                    cands[5, q] = r5[q]
+                keys[5] = r5[4] / sigma2
+        p, _, wx, wy, wz, wa = _choose(cands[:6], keys[:6], n == 4.0)  # true here
         ux, uy, uz, w, cost = cands[p, 0], cands[p, 1], cands[p, 2], cands[p, 3], cands[p, 4]
 
     # -- outliers: one NLOS receiver ----------------------------------------------------------
@@ -634,12 +797,27 @@ def _pipeline(
             c_old = cost
             thr_n = _chi2_threshold(ns - 4.0, s - 4)
             five = ns == 4.0
+            # re-solves outside the array, unless the solution is inside it
+            w_in = w_max if w > w_out else w_out
             mj = wk[_MJ]
             for j in range(s):
                 for i in range(s):
                     mj[i] = 0.0 * m[i] if i == j else m[i]
                 cj = _refine_best_start(
-                    geo, y, mj, ins, w_max, (ux, uy, uz, w), n >= 5.0, max_resolve, tol, wk
+                    geo,
+                    y,
+                    mj,
+                    ins,
+                    w_in,
+                    w_max,
+                    scale_m,
+                    (ux, uy, uz, w),
+                    n >= 5.0,
+                    max_resolve,
+                    tol,
+                    thr_n * sigma2 * SCAN_CHI2_FRACTION,
+                    sigma2,
+                    wk,
                 )
                 for q in range(5):
                     cands[j, q] = cj[q]
@@ -660,7 +838,7 @@ def _pipeline(
                 )
                 key = -wk[_TR, j] / sigma_m if five else cj[4] / sigma2
                 # an emitter pinned on our own receiver sphere is an alias, not a fix
-                key = key + 1e6 if cj[3] >= w_max else key
+                key = key + 1e6 if cj[3] >= w_in else key
                 key = key if m[j] > 0.0 else 1e300
                 keys[j] = key
             p, best_j, ax, ay, az, aw = _choose(cands[:s], keys[:s], not five)
@@ -675,8 +853,8 @@ def _pipeline(
                     cands[p, 4],
                 )
                 nn = ns
-                if not five:
-                    wx, wy, wz, wa = ax, ay, az, aw
+                # the alternative of the solution before the removal no longer applies
+                wx, wy, wz, wa = (ax, ay, az, aw) if not five else (zero, zero, zero, zero)
                 for i in range(s):
                     if best_j == float(i):
                         mf[i] = 0.0 * m[i]
@@ -697,10 +875,42 @@ def _describe_base(
     w: float,
     sigma_m: float,
     w_min: float,
+    w_max: float,
     wk: Float64Array,
-) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float]:
-    """``default._describe_base``: (r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est,
-    w_var), then ``w``."""
+) -> tuple[
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+    float,
+]:
+    """The covariance at a solution, before any widening, over θ' = (δ1, δ2, r): (r, e1, e2,
+    C_aa (3 entries), C_ar (2), C_rr, C_ww, w + δw, w).
+
+    With the information ``H = JᵀPJ / σ²`` over (δ1, δ2, w) split into the angular block
+    ``A``, the cross column ``b`` and ``h_ww``: ``g = A⁻¹ b``, the Schur complement
+    ``s_w = h_ww - bᵀg``, and (eq. 3)
+
+        C_ww = σ² / s_w,   C_aa = σ² A⁻¹ + g gᵀ C_ww,   C_aw = -g C_ww,
+
+    the exact inverse written as a sum of two PSD terms, so it stays PSD and its angular
+    block exact however weakly the data fix the range (``s_w → 0``). ``C_ww`` is bounded by
+    the inverse range's own support ``[0, w_max]`` (std ≤ w_max / 2). With ``r = 1 / max(w,
+    w_min)`` (the clamped range) and ``∂r/∂w = -r²``: ``C_ar = r² g C_ww``, ``C_rr = r⁴ C_ww``.
+    ``δw``: the inverse-range part of one unbounded Gauss-Newton step from the solution
+    (``H⁻¹ Jᵀ r``; 0 at an interior minimum), so ``w + δw`` is uncensored at the bound w = 0.
+    """
     inv_n = 1.0 / n
     _residuals(geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], wk[_TSS], wk[_TAA], wk[_Z])
     e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
@@ -718,47 +928,48 @@ def _describe_base(
         g1 = g1 + j1[i] * res[i]
         g2 = g2 + j2[i] * res[i]
         g3 = g3 + j3[i] * res[i]
-    i11, i12, i13, i22, i23, i33 = _sym3_inverse(h11, h12, h13, h22, h23, h33)
     v = sigma_m * sigma_m
-    dw = i13 * g1 + i23 * g2 + i33 * g3
-    t11, t12, t13, t22, t23, t33 = i11 * v, i12 * v, i13 * v, i22 * v, i23 * v, i33 * v
+    tr_a = h11 + h22
+    det_a = h11 * h22 - h12 * h12
+    floor_a = tr_a * tr_a * 1e-24 + TINY
+    det_a = det_a if det_a > floor_a else floor_a
+    a11, a12, a22 = h22 / det_a, -h12 / det_a, h11 / det_a  # A⁻¹
+    k1 = a11 * h13 + a12 * h23  # g = A⁻¹ b
+    k2 = a12 * h13 + a22 * h23
+    s_w = h33 - (h13 * k1 + h23 * k2)
+    floor_w = h33 * 1e-12 + TINY
+    s_w = s_w if s_w > floor_w else floor_w
+    c_ww = v / s_w
+    cap_ww = 0.25 * w_max * w_max
+    c_ww = c_ww if c_ww < cap_ww else cap_ww
+    # δw = [H⁻¹ Jᵀr]_w = (g3 - gᵀ(g1, g2)) C_ww / σ²
+    dw = (g3 - (k1 * g1 + k2 * g2)) * (c_ww / v)
     we = w if w > w_min else w_min
     r = 1.0 / we
-    # columns of ∂x/∂θ: r e1, r e2, -r² u
-    ja0, ja1, ja2 = r * e1x, r * e1y, r * e1z
-    jb0, jb1, jb2 = r * e2x, r * e2y, r * e2z
     r2 = r * r
-    jc0, jc1, jc2 = -r2 * ux, -r2 * uy, -r2 * uz
-    c11 = _cov(ja0, jb0, jc0, ja0, jb0, jc0, t11, t12, t13, t22, t23, t33)
-    c12 = _cov(ja0, jb0, jc0, ja1, jb1, jc1, t11, t12, t13, t22, t23, t33)
-    c13 = _cov(ja0, jb0, jc0, ja2, jb2, jc2, t11, t12, t13, t22, t23, t33)
-    c22 = _cov(ja1, jb1, jc1, ja1, jb1, jc1, t11, t12, t13, t22, t23, t33)
-    c23 = _cov(ja1, jb1, jc1, ja2, jb2, jc2, t11, t12, t13, t22, t23, t33)
-    c33 = _cov(ja2, jb2, jc2, ja2, jb2, jc2, t11, t12, t13, t22, t23, t33)
-    r_var = r2 * r2 * t33
-    a_var = 0.5 * (t11 + t22)
-    return r, c11, c12, c13, c22, c23, c33, r_var, a_var, w + dw, t33, w
-
-
-@jit
-def _cov(
-    jap: float,
-    jbp: float,
-    jcp: float,
-    jaq: float,
-    jbq: float,
-    jcq: float,
-    t11: float,
-    t12: float,
-    t13: float,
-    t22: float,
-    t23: float,
-    t33: float,
-) -> float:
+    caa11 = v * a11 + k1 * k1 * c_ww
+    caa12 = v * a12 + k1 * k2 * c_ww
+    caa22 = v * a22 + k2 * k2 * c_ww
+    car1 = r2 * k1 * c_ww
+    car2 = r2 * k2 * c_ww
+    crr = r2 * r2 * c_ww
     return (
-        jap * (t11 * jaq + t12 * jbq + t13 * jcq)
-        + jbp * (t12 * jaq + t22 * jbq + t23 * jcq)
-        + jcp * (t13 * jaq + t23 * jbq + t33 * jcq)
+        r,
+        e1x,
+        e1y,
+        e1z,
+        e2x,
+        e2y,
+        e2z,
+        caa11,
+        caa12,
+        caa22,
+        car1,
+        car2,
+        crr,
+        c_ww,
+        w + dw,
+        w,
     )
 
 
@@ -770,44 +981,90 @@ def _describe(
     uz: float,
     cost: float,
     n: float,
-    base: tuple[float, float, float, float, float, float, float, float, float, float, float, float],
+    base: tuple[
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+        float,
+    ],
     ax: float,
     ay: float,
     az: float,
     aw: float,
     w_min: float,
+    max_range_m: float,
 ) -> None:
-    """``default.describe`` with an alternative: the 16 table entries
-    (ux, uy, uz, r, r_std, a_std, cost, n, C×6, w_est, w_std) into ``out``."""
-    r, c11, c12, c13, c22, c23, c33, r_var, a_var, w_est, w_var, w = base
-    has_alt = aw > 0.0
-    alt_w = aw - 1.0
-    alt_we = alt_w if alt_w > w_min else w_min
-    alt_r = 1.0 / alt_we
-    cos_a = ax * ux + ay * uy + az * uz
-    dr = alt_r - r if has_alt else 0.0 * r
-    dx = r * (ax - cos_a * ux) + dr * ux if has_alt else 0.0 * r
-    dy = r * (ay - cos_a * uy) + dr * uy if has_alt else 0.0 * r
-    dz = r * (az - cos_a * uz) + dr * uz if has_alt else 0.0 * r
-    ddx, ddy, ddz = ax - ux, ay - uy, az - uz
-    dang2 = ddx * ddx + ddy * ddy + ddz * ddz if has_alt else 0.0 * r
+    """The table row (ux, uy, uz, r, r_std, a_std, cost, n, C×6, w_est, w_std) into ``out``,
+    widened by an alternative solution (ax, ay, az, aw + 1; ``aw = 0``: none).
+
+    The alternative, seen from the reported solution in θ' = (δ1, δ2, r) — its tangential
+    offset ``Δδ_k = e_k · u_alt`` and range offset ``Δr`` — widens the covariance as an
+    equal-weight mixture: ``C' += ½ Δθ' Δθ'ᵀ`` (and ``C_ww += ½ Δw²``). Then the range
+    variance is bounded by what the prior ``[0, max_range_m]`` allows (no distribution on it
+    has a std beyond ``max_range_m / 2``): the range row and column are scaled, the angular
+    block untouched, so it stays PSD. Position: ``Σ = J C' Jᵀ`` with ``J = [r e1, r e2, u]``;
+    ``angle_std_rad`` is the angular block's largest axis, ``range_std_m = √C'_rr``.
+    """
+    r, e1x, e1y, e1z, e2x, e2y, e2z, c11, c12, c22, c1r, c2r, crr, cww, w_est, w = base
+    if aw > 0.0:
+        alt_w = aw - 1.0
+        alt_we = alt_w if alt_w > w_min else w_min
+        d1 = e1x * ax + e1y * ay + e1z * az
+        d2 = e2x * ax + e2y * ay + e2z * az
+        dr = 1.0 / alt_we - r
+        c11 = c11 + 0.5 * d1 * d1
+        c12 = c12 + 0.5 * d1 * d2
+        c22 = c22 + 0.5 * d2 * d2
+        c1r = c1r + 0.5 * d1 * dr
+        c2r = c2r + 0.5 * d2 * dr
+        crr = crr + 0.5 * dr * dr
+        dw = alt_w - w
+        cww = cww + 0.5 * dw * dw
+    cap = 0.25 * max_range_m * max_range_m
+    if crr > cap:
+        k = math.sqrt(cap / crr)
+        c1r = c1r * k
+        c2r = c2r * k
+        crr = cap
+    # Σ = J C' Jᵀ, J = [r e1, r e2, u]
+    q11, q12, q22 = r * r * c11, r * r * c12, r * r * c22
+    q1r, q2r = r * c1r, r * c2r
+    es = ((e1x, e2x, ux), (e1y, e2y, uy), (e1z, e2z, uz))
+    for a_ in range(3):
+        for b_ in range(a_, 3):
+            pa1, pa2, pau = es[a_]
+            pb1, pb2, pbu = es[b_]
+            val = (
+                pa1 * (q11 * pb1 + q12 * pb2 + q1r * pbu)
+                + pa2 * (q12 * pb1 + q22 * pb2 + q2r * pbu)
+                + pau * (q1r * pb1 + q2r * pb2 + crr * pbu)
+            )
+            out[_COV_SLOT[a_ * 3 + b_]] = val
+    half_tr = 0.5 * (c11 + c22)
+    half_df = 0.5 * (c11 - c22)
+    lam = half_tr + math.sqrt(half_df * half_df + c12 * c12)
     out[0] = ux
     out[1] = uy
     out[2] = uz
     out[3] = r
-    out[4] = math.sqrt(r_var + 0.5 * dr * dr)
-    out[5] = math.sqrt(a_var + 0.25 * dang2)
+    out[4] = math.sqrt(crr)
+    out[5] = math.sqrt(lam)
     out[6] = cost
     out[7] = n
-    out[8] = c11 + 0.5 * dx * dx
-    out[9] = c12 + 0.5 * dx * dy
-    out[10] = c13 + 0.5 * dx * dz
-    out[11] = c22 + 0.5 * dy * dy
-    out[12] = c23 + 0.5 * dy * dz
-    out[13] = c33 + 0.5 * dz * dz
-    dw = alt_w - w if has_alt else 0.0 * r
     out[14] = w_est
-    out[15] = math.sqrt(w_var + 0.5 * dw * dw)
+    out[15] = math.sqrt(cww)
 
 
 @jit
@@ -817,8 +1074,11 @@ def _finish(
     m: Float64Array,
     n: float,
     sigma_m: float,
+    w_out: float,
     w_max: float,
     w_min: float,
+    scale_m: float,
+    max_range_m: float,
     outliers: bool,
     rel_std: float,
     wk: Float64Array,
@@ -826,14 +1086,14 @@ def _finish(
     keys: Float64Array,
     out: Float64Array,
 ) -> None:
-    """``default._finish``: pipeline, covariance, near-field aliases; the table row into
+    """Steps 1-6: pipeline, covariance, near-field aliases; the table row into
     ``out``."""
     ux, uy, uz, w, cost, nn, ax, ay, az, aw = _pipeline(
-        geo, y, m, n, sigma_m, w_max, outliers, wk, cands, keys
+        geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, wk, cands, keys
     )
     mf = wk[_MF]
-    base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, wk)
-    _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, w_min)
+    base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
+    _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, w_min, max_range_m)
     # near-field aliases: where the range looks observable, is a far solution just as good?
     if (out[4] < rel_std * out[3]) and (aw == 0.0):
         ins = 1.0 / nn
@@ -854,13 +1114,27 @@ def _finish(
             wk,
         )
         if far[4] <= cost + CONSISTENT_SIGMA2 * sigma_m * sigma_m:
-            _describe(out, ux, uy, uz, cost, nn, base, far[0], far[1], far[2], far[3] + 1.0, w_min)
+            _describe(
+                out,
+                ux,
+                uy,
+                uz,
+                cost,
+                nn,
+                base,
+                far[0],
+                far[1],
+                far[2],
+                far[3] + 1.0,
+                w_min,
+                max_range_m,
+            )
 
 
 @jit
 def _row_ok(row: Float64Array) -> bool:
-    """A finite direction and range > 0 (the reference's test), and, for rows whose arrival
-    times overflow the arithmetic (their squares reach inf; the reference raised
+    """A finite direction and range > 0, and, for rows whose arrival
+    times overflow the arithmetic (their squares reach inf; a Python-float solver would raise
     ``ZeroDivisionError`` there): a unit direction and finite spreads and covariance. Always
     true together for real data (the covariance is floored finite)."""
     for q in range(14):
@@ -871,15 +1145,7 @@ def _row_ok(row: Float64Array) -> bool:
     return r > 0.0 and abs(unit - 1.0) < 1e-6
 
 
-@jit
-def solve_rows(
-    arrivals_s: Float64Array,
-    receivers_m: Float64Array,
-    sigma_m: float,
-    max_range_m: float,
-    rel_std: float,
-    outliers: bool,
-) -> tuple[
+_Outputs = tuple[
     Float64Array,
     Float64Array,
     Float64Array,
@@ -892,11 +1158,14 @@ def solve_rows(
     IntArray,
     Float64Array,
     Float64Array,
-]:
-    """Solve every row of ``arrivals_s`` (N, s) (C-contiguous float64; validated by the
-    caller): the fields of Solutions, in its order (position, covariance, direction, range,
-    range std, angle std, range_valid, ok, residual, receivers used, inverse range, its std)."""
-    n_rows, s = arrivals_s.shape
+]
+
+
+@jit
+def _geometry(receivers_m: Float64Array) -> tuple[Float64Array, float]:
+    """``geo`` (4, s): x, y, z, b = |p|²; and the array's extent (the farthest receiver from
+    the origin, at least MIN_RANGE_M): the range scan's unit."""
+    s = receivers_m.shape[0]
     geo = np.empty((4, s))
     for i in range(s):
         geo[0, i] = receivers_m[i, 0]
@@ -911,74 +1180,53 @@ def solve_rows(
     for i in range(1, s):
         if geo[3, i] > b_max:
             b_max = geo[3, i]
-    # the emitter is outside our receiver sphere: no interior aliases
-    w_max = 1.0 / max(MIN_RANGE_M, math.sqrt(b_max))
-    w_min = 1.0 / max_range_m
-    wk = np.empty((_NW, s))
-    cands = np.empty((max(s, 3), 5))
-    keys = np.empty(max(s, 3))
-    y = np.empty(s)
-    m = np.empty(s)
-    row = np.empty(16)
-    position = np.full((n_rows, 3), np.nan)
-    covariance = np.full((n_rows, 3, 3), np.nan)
-    direction = np.full((n_rows, 3), np.nan)
-    range_m = np.full(n_rows, np.nan)
-    range_std = np.full(n_rows, np.nan)
-    angle_std = np.full(n_rows, np.nan)
-    valid = np.zeros(n_rows, dtype=np.bool_)
-    ok = np.zeros(n_rows, dtype=np.bool_)
-    residual = np.full(n_rows, np.nan)
-    used = np.zeros(n_rows, dtype=np.int64)
-    inv_range = np.full(n_rows, np.nan)
-    inv_range_std = np.full(n_rows, np.nan)
-    for k in range(n_rows):
-        t = arrivals_s[k]
-        k_used = 0
-        t_ref = np.inf
-        for i in range(s):
-            if math.isfinite(t[i]):
-                k_used += 1
-                if t[i] < t_ref:
-                    t_ref = t[i]
-        used[k] = k_used
-        if k_used < 4:
-            continue
-        for i in range(s):
-            if math.isfinite(t[i]):
-                y[i] = (t[i] - t_ref) * _C
-                m[i] = 1.0
-            else:
-                y[i] = 0.0
-                m[i] = 0.0
-        _finish(
-            geo, y, m, float(k_used), sigma_m, w_max, w_min, outliers, rel_std, wk, cands, keys, row
-        )
-        used[k] = int(row[7])
-        if not _row_ok(row):
-            continue
-        ok[k] = True
-        r = row[3]
-        for q in range(3):
-            direction[k, q] = row[q]
-            position[k, q] = row[q] * r
-        range_m[k] = r
-        range_std[k] = row[4]
-        angle_std[k] = row[5]
-        residual[k] = math.sqrt(row[6] / row[7]) / _C
-        covariance[k, 0, 0] = row[8]
-        covariance[k, 0, 1] = row[9]
-        covariance[k, 0, 2] = row[10]
-        covariance[k, 1, 0] = row[9]
-        covariance[k, 1, 1] = row[11]
-        covariance[k, 1, 2] = row[12]
-        covariance[k, 2, 0] = row[10]
-        covariance[k, 2, 1] = row[12]
-        covariance[k, 2, 2] = row[13]
-        valid[k] = r < max_range_m and row[4] < rel_std * r
-        inv_range[k] = row[14]
-        inv_range_std[k] = row[15]
+    return geo, max(MIN_RANGE_M, math.sqrt(b_max))
+
+
+@jit
+def _outputs(n_rows: int) -> _Outputs:
     return (
+        np.full((n_rows, 3), np.nan),
+        np.full((n_rows, 3, 3), np.nan),
+        np.full((n_rows, 3), np.nan),
+        np.full(n_rows, np.nan),
+        np.full(n_rows, np.nan),
+        np.full(n_rows, np.nan),
+        np.zeros(n_rows, dtype=np.bool_),
+        np.zeros(n_rows, dtype=np.bool_),
+        np.full(n_rows, np.nan),
+        np.zeros(n_rows, dtype=np.int64),
+        np.full(n_rows, np.nan),
+        np.full(n_rows, np.nan),
+    )
+
+
+@jit
+def _prepare(t: Float64Array, y: Float64Array, m: Float64Array) -> int:
+    """Arrivals of one row -> ``y`` (metres from the earliest finite arrival, 0 where
+    missed) and the 0/1 mask ``m``; returns the count of finite arrivals."""
+    s = t.shape[0]
+    k_used = 0
+    t_ref = np.inf
+    for i in range(s):
+        if math.isfinite(t[i]):
+            k_used += 1
+            if t[i] < t_ref:
+                t_ref = t[i]
+    for i in range(s):
+        if math.isfinite(t[i]):
+            y[i] = (t[i] - t_ref) * _C
+            m[i] = 1.0
+        else:
+            y[i] = 0.0
+            m[i] = 0.0
+    return k_used
+
+
+@jit
+def _write(out: _Outputs, k: int, row: Float64Array, max_range_m: float, rel_std: float) -> None:
+    """Table row ``row`` into row ``k`` of the outputs, if it is ok (else it stays NaN)."""
+    (
         position,
         covariance,
         direction,
@@ -991,7 +1239,121 @@ def solve_rows(
         used,
         inv_range,
         inv_range_std,
-    )
+    ) = out
+    used[k] = int(row[7])
+    if not _row_ok(row):
+        return
+    ok[k] = True
+    r = row[3]
+    for q in range(3):
+        direction[k, q] = row[q]
+        position[k, q] = row[q] * r
+    range_m[k] = r
+    range_std[k] = row[4]
+    angle_std[k] = row[5]
+    residual[k] = math.sqrt(row[6] / row[7]) / _C
+    covariance[k, 0, 0] = row[8]
+    covariance[k, 0, 1] = row[9]
+    covariance[k, 0, 2] = row[10]
+    covariance[k, 1, 0] = row[9]
+    covariance[k, 1, 1] = row[11]
+    covariance[k, 1, 2] = row[12]
+    covariance[k, 2, 0] = row[10]
+    covariance[k, 2, 1] = row[12]
+    covariance[k, 2, 2] = row[13]
+    valid[k] = r < max_range_m and row[4] < rel_std * r
+    inv_range[k] = row[14]
+    inv_range_std[k] = row[15]
+
+
+@jit
+def solve_rows(
+    arrivals_s: Float64Array,
+    receivers_m: Float64Array,
+    sigma_m: float,
+    max_range_m: float,
+    rel_std: float,
+    outliers: bool,
+) -> _Outputs:
+    """Solve every row of ``arrivals_s`` (N, s) (C-contiguous float64; validated by the
+    caller): the fields of Solutions, in its order (position, covariance, direction, range,
+    range std, angle std, range_valid, ok, residual, receivers used, inverse range, its std)."""
+    n_rows, s = arrivals_s.shape
+    geo, scale_m = _geometry(receivers_m)
+    w_max = 1.0 / MIN_RANGE_M
+    w_min = 1.0 / max_range_m
+    wk = np.empty((_NW, s))
+    cands = np.empty((max(s, 6), 5))
+    keys = np.empty(max(s, 6))
+    y = np.empty(s)
+    m = np.empty(s)
+    row = np.empty(16)
+    out = _outputs(n_rows)
+    used = out[9]
+    for k in range(n_rows):
+        k_used = _prepare(arrivals_s[k], y, m)
+        used[k] = k_used
+        if k_used < 4:
+            continue
+        _finish(
+            geo,
+            y,
+            m,
+            float(k_used),
+            sigma_m,
+            1.0 / scale_m,
+            w_max,
+            w_min,
+            scale_m,
+            max_range_m,
+            outliers,
+            rel_std,
+            wk,
+            cands,
+            keys,
+            row,
+        )
+        _write(out, k, row, max_range_m, rel_std)
+    return out
+
+
+@jit
+def describe_rows(
+    arrivals_s: Float64Array,
+    receivers_m: Float64Array,
+    positions_m: Float64Array,
+    sigma_m: float,
+    max_range_m: float,
+    rel_std: float,
+) -> _Outputs:
+    """The Solutions fields of given solutions ``positions_m`` (N, 3) of ``arrivals_s``
+    (N, s): the covariance of step 6 at each (no widening), the range clamped to
+    ``max_range_m`` (``inf``: none). Rows with < 4 arrivals or a non-finite or zero position
+    are not ok."""
+    n_rows, s = arrivals_s.shape
+    geo, _ = _geometry(receivers_m)
+    w_max = 1.0 / MIN_RANGE_M
+    w_min = 1.0 / max_range_m
+    wk = np.empty((_NW, s))
+    y = np.empty(s)
+    m = np.empty(s)
+    row = np.empty(16)
+    out = _outputs(n_rows)
+    used = out[9]
+    for k in range(n_rows):
+        k_used = _prepare(arrivals_s[k], y, m)
+        used[k] = k_used
+        px, py, pz = positions_m[k, 0], positions_m[k, 1], positions_m[k, 2]
+        r = math.sqrt(px * px + py * py + pz * pz)
+        if k_used < 4 or not (math.isfinite(r) and r > 0.0):
+            continue
+        n = float(k_used)
+        ux, uy, uz, w = px / r, py / r, pz / r, 1.0 / r
+        cost = _residuals(geo, y, m, 1.0 / n, ux, uy, uz, w, wk[_R], wk[_SS], wk[_AA], wk[_Z])
+        base = _describe_base(geo, y, m, n, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
+        _describe(row, ux, uy, uz, cost, n, base, ux, uy, uz, 0.0, w_min, max_range_m)
+        _write(out, k, row, max_range_m, rel_std)
+    return out
 
 
 def warm_up() -> None:

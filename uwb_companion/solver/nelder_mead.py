@@ -14,19 +14,19 @@ fixed start: the centre of the array (our drone), which knows nothing about the 
 iteration budget is "non-converging" as in the paper's Figure 11. A converged run may still
 sit at an absurd range (the paper's "distance only" failures): the range is clamped to
 ``max_range_m`` (pass ``inf`` to see the raw value) and ``range_valid`` is judged by the same
-covariance as the default method, evaluated at the Nelder-Mead solution.
+covariance as the default method, evaluated at the Nelder-Mead solution
+(:func:`uwb_companion.solver._compiled.describe_rows`).
 """
 
 from __future__ import annotations
 
-import math
 from typing import Final
 
 import numpy as np
 
 from uwb_companion.model import Float64Array, Solutions
-from uwb_companion.solver._kernel import Geometry, ScalarOps
-from uwb_companion.solver.default import Row, build_solutions, describe
+from uwb_companion.solver._compiled import describe_rows
+from uwb_companion.solver.default import c_array, solutions_from
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
 __all__ = ["START_M", "solve_nelder_mead"]
@@ -55,47 +55,25 @@ def solve_nelder_mead(
     from scipy.optimize import minimize
 
     c = SPEED_OF_LIGHT_M_S
-    n_rows, s = arrivals_s.shape
+    n_rows = arrivals_s.shape[0]
     finite = np.isfinite(arrivals_s)
-    used = finite.sum(axis=1)
-    rows = np.flatnonzero(used >= 4)
-    g = Geometry(receivers_m)
-    sigma_m = c * sigma_s
-    w_min = 0.0 if math.isinf(max_range_m) else 1.0 / max_range_m
-    results: list[tuple[float, ...]] = []
-    converged = np.zeros(rows.size, dtype=bool)
-    for k, row in enumerate(rows):
-        f = finite[row]
-        idx = np.flatnonzero(f)
+    positions = np.full((n_rows, 3), np.nan)
+    for row in np.flatnonzero(finite.sum(axis=1) >= 4):
+        idx = np.flatnonzero(finite[row])
         t = arrivals_s[row, idx]
-        p = receivers_m[idx]
         dy = (t[1:] - t[0]) * c
-        res = minimize(_objective, np.array(START_M), args=(p, dy), method="Nelder-Mead")
-        x = np.asarray(res.x, dtype=np.float64)
-        r_raw = float(np.linalg.norm(x))
-        converged[k] = bool(res.success) and math.isfinite(r_raw) and r_raw > 0.0
-        u = x / r_raw if r_raw > 0.0 and math.isfinite(r_raw) else np.array([1.0, 0.0, 0.0])
-        st = Row(
-            float(u[0]),
-            float(u[1]),
-            float(u[2]),
-            1.0 / r_raw if r_raw > 0.0 else 0.0,
-            float(res.fun),
-            [1.0 if f[i] else 0.0 for i in range(s)],
-            float(idx.size),
+        res = minimize(
+            _objective, np.array(START_M), args=(receivers_m[idx], dy), method="Nelder-Mead"
         )
-        t_ref = float(np.min(t))
-        y = [(float(arrivals_s[row, i]) - t_ref) * c if f[i] else 0.0 for i in range(s)]
-        out = describe(ScalarOps, g, y, st, sigma_m, w_min)
-        r_out = min(r_raw, max_range_m) if math.isfinite(r_raw) else max_range_m
-        results.append((*out[:3], r_out, *out[4:]))
-    cols = np.array(results, dtype=np.float64) if results else None
-    return build_solutions(
-        n_rows,
-        rows,
-        cols,
-        used,
-        max_range_m=max_range_m,
-        rel_std=range_valid_max_rel_std,
-        ok_rows=converged,
+        if res.success:
+            positions[row] = np.asarray(res.x, dtype=np.float64)
+    return solutions_from(
+        describe_rows(
+            c_array(arrivals_s),
+            c_array(receivers_m),
+            positions,
+            float(c * sigma_s),
+            float(max_range_m),
+            float(range_valid_max_rel_std),
+        )
     )

@@ -7,15 +7,17 @@ Per row, with ranges ``d_i = c t_i`` from the ``n ≥ 4`` receivers that heard t
 1. Closed form: ``d_i² = |x|² - 2 x·p_i + |p_i|²``; centring over receivers removes ``|x|²``
    and leaves the linear least squares ``-2 P p x = P (d² - |p|²)``.
 2. Gauss-Newton on ``x`` (fixed 8 iterations, vectorised over rows) on ``d_i - |x - p_i|``.
-3. Covariance ``(c σ_s)² (Jᵀ J)⁻¹`` with ``J_i = (x - p_i)ᵀ / |x - p_i|`` (no nuisance time).
+3. Covariance ``(c σ_s)² (Jᵀ J)⁻¹`` with ``J_i = (x - p_i)ᵀ / |x - p_i|`` (no nuisance time);
+   ``angle_std_rad`` is its angular block's largest axis.
 """
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 
-from uwb_companion.model import Float64Array, Solutions
-from uwb_companion.solver.default import build_solutions
+from uwb_companion.model import BoolArray, Float64Array, IntArray, Solutions
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
 __all__ = ["solve_toa"]
@@ -76,7 +78,8 @@ def solve_toa(
         r_std = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", u, cov, u), 0.0))
         proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
         tang = np.einsum("nij,njk,nkl->nil", proj, cov, proj)
-        a_std = np.sqrt(np.trace(tang, axis1=1, axis2=2) / 2.0) / safe
+        # the angular block's largest axis (as every method reports it)
+        a_std = np.sqrt(np.maximum(np.linalg.eigvalsh(tang)[:, -1], 0.0)) / safe
         cols = np.stack(
             [
                 u[:, 0],
@@ -98,6 +101,43 @@ def solve_toa(
             ],
             axis=1,
         )
-    return build_solutions(
-        n_rows, rows, cols, used, max_range_m=max_range_m, rel_std=range_valid_max_rel_std
+    return _scatter(n_rows, rows, cols, used, max_range_m, range_valid_max_rel_std)
+
+
+_COV_INDEX: Final = np.array([[8, 9, 10], [9, 11, 12], [10, 12, 13]])
+
+
+def _scatter(
+    n_rows: int,
+    rows: IntArray,
+    table: Float64Array | None,
+    used: IntArray,
+    max_range_m: float,
+    rel_std: float,
+) -> Solutions:
+    """A per-row table (R, 16) = (ux, uy, uz, r, r_std, a_std, cost_m2, n, C×6, inverse
+    range, its std) of the input rows ``rows`` as Solutions; other rows ``ok = False``, NaN."""
+    full = np.full((n_rows, 16), np.nan)
+    out_ok: BoolArray = np.zeros(n_rows, dtype=bool)
+    if table is not None and rows.size:
+        ok = np.isfinite(table[:, :4]).all(axis=1) & (table[:, 3] > 0.0)
+        full[rows[ok]] = table[ok]
+        out_ok[rows[ok]] = True
+    rng = full[:, 3].copy()
+    rstd = full[:, 4].copy()
+    with np.errstate(invalid="ignore"):
+        valid: BoolArray = out_ok & (rng < max_range_m) & (rstd < rel_std * rng)
+    return Solutions(
+        position_m=full[:, 0:3] * rng[:, None],
+        covariance_m2=full[:, _COV_INDEX],
+        direction=full[:, 0:3].copy(),
+        range_m=rng,
+        range_std_m=rstd,
+        angle_std_rad=full[:, 5].copy(),
+        range_valid=valid,
+        ok=out_ok,
+        residual_s=np.sqrt(full[:, 6] / full[:, 7]) / SPEED_OF_LIGHT_M_S,
+        receivers_used=np.asarray(used, dtype=np.int64).copy(),
+        inverse_range_per_m=full[:, 14].copy(),
+        inverse_range_std_per_m=full[:, 15].copy(),
     )

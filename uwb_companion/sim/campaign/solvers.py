@@ -6,18 +6,22 @@ are checked against; :func:`solve_arch` solves a batch of arrivals for one archi
 
 from __future__ import annotations
 
-from typing import Final, Literal
+from typing import Final
 
 from uwb_companion.model import Solutions
 from uwb_companion.sim.campaign.architecture import Architecture, Float64Array
-from uwb_companion.solver import solve
+from uwb_companion.solver import METHODS, Method, solve
 
 __all__ = ["MAX_RANGE_M", "SOLVERS", "SolverName", "solve_arch", "solver_weight"]
 
-SolverName = Literal["default", "nelder-mead", "toa"]
+SolverName = Method
+"""A name of the solver methods table ``uwb_companion.solver.METHODS``."""
 
-SOLVERS: Final[tuple[SolverName, ...]] = ("nelder-mead", "default", "toa")
-"""The solvers of Figure 11: the paper's, ours, and the paper's ToA baseline (Figure 8)."""
+SOLVERS: Final[tuple[SolverName, ...]] = tuple(
+    m for m in ("nelder-mead", "default", "toa") if m in METHODS
+)
+"""The solvers of Figure 11 (the paper's, ours, and the paper's ToA baseline, Figure 8): rows
+of the methods table."""
 MAX_RANGE_M: Final = 50.0
 """Solver range clamp used in the campaign (the solver's default)."""
 
