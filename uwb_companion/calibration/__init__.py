@@ -1,10 +1,12 @@
 """Receiver delay calibration (``uwb-companion calibrate``).
 
-Stage: pure core. :mod:`.estimate` holds the model and the estimator (surveyed weighted least
-squares; self-calibration jointly with the emitter directions; IRLS Huber/Tukey; the
-conditioning guard), :mod:`.inputs` the arrival arrays and the survey (CSV or ``/sim/truth``),
-:mod:`.report` the report, the ``[receivers]`` lines and the config editor, :mod:`.plot` the
-residual plot. Offsets are in the gauge receiver 0 = 0 (only differences are observable).
+Stage: pure core. :mod:`.estimate` holds the model and the estimator's entry points (surveyed
+weighted least squares; self-calibration jointly with the emitter directions; the conditioning
+guard), :mod:`.problem` the residuals and Jacobians, :mod:`.gauss_newton` the Schur-complement
+Gauss-Newton with IRLS Huber/Tukey, :mod:`.types` the options, result and error,
+:mod:`.inputs` the arrival arrays and the survey (CSV or ``/sim/truth``), :mod:`.report` the
+report, the ``[receivers]`` lines and the config editor, :mod:`.plot` the residual plot.
+Offsets are in the gauge receiver 0 = 0 (only differences are observable).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Receiver delay calibration: the estimator.
+"""Receiver delay calibration: the estimator (its model, and the entry points).
 
 Stage: pure core (numpy only; no I/O, clocks or randomness).
 
@@ -35,20 +35,41 @@ leverage-standardised residuals, Huber first (convex, from the start), then Tuke
 Uncertainties are ``sigma^2 S^-1`` (S: the reduced normal matrix at the solution). The
 condition number reported is that of S after Jacobi (diagonal) scaling, i.e. of the correlation
 structure: it does not depend on units.
+
+This module: the input checks, the starting point (plane-wave directions, the mirror
+ambiguity), the conditioning guard, the result and the two entry points. The problem
+(residuals, Jacobians) is in :mod:`.problem`, the solver in :mod:`.gauss_newton`, the values
+in :mod:`.types`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
-from typing import Any, Final, Literal
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from scipy import sparse
 
-from uwb_companion.errors import UwbCompanionError
+from uwb_companion.calibration.gauss_newton import (
+    MAD_TO_SIGMA,
+    Fit,
+    batched_inverse,
+    fit,
+    normal_equations,
+)
+from uwb_companion.calibration.problem import Problem, State
+from uwb_companion.calibration.types import (
+    BoolArray,
+    CalibrationError,
+    CalibrationOptions,
+    CalibrationResult,
+    Float64Array,
+    IntArray,
+    Mode,
+    RangeModel,
+    RobustLoss,
+)
 from uwb_companion.timebase import TICK_M
 
 __all__ = [
@@ -62,137 +83,7 @@ __all__ = [
     "calibrate_surveyed",
 ]
 
-Float64Array = npt.NDArray[np.float64]
-BoolArray = npt.NDArray[np.bool_]
-IntArray = npt.NDArray[np.int64]
-
-Mode = Literal["surveyed", "self"]
-RangeModel = Literal["far", "known", "per-emitter"]
-RobustLoss = Literal["none", "huber", "tukey"]
-
-_MAD_TO_SIGMA: Final = 1.482602218505602
-_MIN_SCALE_TICKS: Final = 0.3  # about the quantisation floor (1/sqrt(12) tick)
-_SERIES_KAPPA: Final = 1e-4  # below this curvature (1/m) the series form of f is used
-_MIN_RANGE_M: Final = 1.0  # per-emitter ranges are kept at or beyond this (and 4 radii)
 _AMBIGUOUS: Final = 0.01  # mirrored solutions whose scales differ less than this: refuse
-
-
-class CalibrationError(UwbCompanionError):
-    """The data cannot determine the offsets (too few packets, directions too narrow, ...).
-
-    ``condition_number`` is the Jacobi-scaled condition number of the reduced normal matrix
-    when it could be computed (``inf`` when singular, ``nan`` when not reached).
-    """
-
-    def __init__(self, message: str, *, condition_number: float = math.nan) -> None:
-        super().__init__(message)
-        self.condition_number = condition_number
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CalibrationOptions:
-    """Estimator settings and the guard's thresholds.
-
-    ``min_packets``: usable packets needed (surveyed: ≥ 2 receivers; self: ≥ 4 receivers).
-    ``min_receptions``: receptions each receiver needs. ``max_condition``: Jacobi-scaled
-    condition number above which the data are refused. ``max_offset_std_ticks``: refuse when any
-    offset's standard deviation exceeds it (the directions were too narrow to pin it down).
-    ``position_prior_m``: std of the prior on the given receiver positions with
-    ``refine_positions`` (it also fixes the positions' own gauge: a common translation and, in
-    self-calibration, a common rotation are not observable).
-    """
-
-    robust: RobustLoss = "tukey"
-    huber_k: float = 1.345
-    tukey_c: float = 4.685
-    refine_positions: bool = False
-    position_prior_m: float = 0.02
-    max_iterations: int = 100
-    min_packets: int = 50
-    min_receptions: int = 20
-    max_condition: float = 1e6
-    max_offset_std_ticks: float = 2.0
-
-    def __post_init__(self) -> None:
-        for name in ("huber_k", "tukey_c", "position_prior_m", "max_condition"):
-            v = getattr(self, name)
-            if not v > 0:
-                raise ValueError(f"CalibrationOptions.{name} must be > 0, got {v}")
-        if self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
-        if self.min_packets < 1 or self.min_receptions < 1:
-            raise ValueError("min_packets and min_receptions must be >= 1")
-        if not self.max_offset_std_ticks > 0:
-            raise ValueError(f"max_offset_std_ticks must be > 0, got {self.max_offset_std_ticks}")
-
-
-@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class CalibrationResult:
-    """What the calibration found. Offsets are in the gauge ``offsets_ticks[0] == 0``.
-
-    Residuals are in ticks, leverage-standardised per packet fit; "before" uses the initial
-    offsets (the config's) and positions with per-packet parameters re-fitted, "after" the
-    estimate. The RMS figures are over the receptions kept (weight > 0 after the fit) for
-    ``*_inlier_*`` and over every usable reception otherwise. Per-packet arrays have one row per
-    input row (NaN where a row was not used).
-    """
-
-    mode: Mode
-    range_model: RangeModel
-    offsets_ticks: Float64Array  # (s,)
-    offsets_std_ticks: Float64Array  # (s,), 0 for receiver 0 (the gauge)
-    covariance_ticks2: Float64Array  # (s, s)
-    initial_offsets_ticks: Float64Array  # (s,)
-    receivers_m: Float64Array  # (s, 3) refined (or as given)
-    initial_receivers_m: Float64Array  # (s, 3)
-    receivers_std_m: Float64Array | None  # (s, 3) with refine_positions
-    emitter_ranges_m: dict[int, float]  # per-emitter range model: estimated range per emitter
-    sigma_ticks: float  # robust scale of one timestamp's error after calibration
-    residual_before_rms_ticks: float
-    residual_after_rms_ticks: float
-    residual_before_inlier_rms_ticks: float
-    residual_after_inlier_rms_ticks: float
-    residual_before_per_receiver_ticks: Float64Array  # (s,) RMS over inliers
-    residual_after_per_receiver_ticks: Float64Array  # (s,)
-    condition_number: float
-    direction_spread: Float64Array  # (3,) eigenvalues of the mean of u u^T, ascending
-    packets_total: int
-    packets_used: int
-    receptions_used: int
-    receptions_rejected: int  # weight 0 (Tukey) or below 0.01
-    iterations: int
-    converged: bool
-    used: BoolArray  # (N,)
-    directions_body: Float64Array  # (N, 3) estimated (self) or from the survey (surveyed)
-    residuals_before_ticks: Float64Array  # (N, s)
-    residuals_after_ticks: Float64Array  # (N, s)
-    weights: Float64Array  # (N, s) robust weights after the fit (0 = rejected)
-    notes: tuple[str, ...] = field(default=())
-
-
-# ---------------------------------------------------------------------------------------------
-# small helpers
-
-
-def _tangent_basis(u: Float64Array) -> tuple[Float64Array, Float64Array]:
-    """Two unit vectors orthogonal to each row of ``u`` (N, 3) and to each other."""
-    ref = np.zeros_like(u)
-    use_y = np.abs(u[:, 0]) > 0.9
-    ref[~use_y, 0] = 1.0
-    ref[use_y, 1] = 1.0
-    e1 = np.cross(u, ref)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2: Float64Array = np.cross(u, e1)
-    return e1, e2
-
-
-def _batched_inverse(a: Float64Array) -> Float64Array:
-    """Inverse of (N, k, k) SPD blocks with a small relative ridge (degenerate packets)."""
-    k = a.shape[-1]
-    tr = np.trace(a, axis1=1, axis2=2)[:, None, None] / k
-    eye = np.eye(k)[None, :, :]
-    out: Float64Array = np.linalg.inv(a + eye * (1e-10 * tr + 1e-12))
-    return out
 
 
 def _jacobi_condition(s: Float64Array) -> float:
@@ -219,432 +110,6 @@ def _per_receiver_rms(r: Float64Array, mask: BoolArray) -> Float64Array:
         if np.any(m):
             out[j] = float(np.sqrt(np.mean(r[m, j] ** 2)))
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# the problem
-
-
-@dataclass(slots=True)
-class _State:
-    tau: Float64Array  # (N,)
-    ub: Float64Array  # (B, 3) unit direction of each direction block at its reference time
-    wb: Float64Array  # (B, 3) angular rate of each block (tangent to ub), 1/s
-    offsets: Float64Array  # (s,) with offsets[0] == 0
-    receivers: Float64Array  # (s, 3)
-    kappa_emitter: Float64Array  # (E,) per-emitter curvature (1/m)
-
-    def copy(self) -> _State:
-        return _State(
-            self.tau.copy(),
-            self.ub.copy(),
-            self.wb.copy(),
-            self.offsets.copy(),
-            self.receivers.copy(),
-            self.kappa_emitter.copy(),
-        )
-
-
-@dataclass(slots=True)
-class _Problem:
-    """The estimation problem. Direction blocks: one per packet (``kd = 2``: two tangent angles)
-    or one per time window (``kd = 4``: angles and angular rates); surveyed: ``kd = 0``."""
-
-    mode: Mode
-    range_model: RangeModel
-    meas: Float64Array  # (N, s) ticks, 0 where missing
-    valid: BoolArray  # (N, s)
-    emitters_m: Float64Array | None  # (N, 3) surveyed
-    kappa_known: Float64Array  # (N,) known curvature (0 = far)
-    emitter_index: IntArray  # (N,) index into kappa_emitter
-    n_emitters: int
-    block: IntArray  # (N,) direction block of each packet
-    dt_s: Float64Array  # (N,) time from the block's reference time
-    n_blocks: int
-    kd: int
-    refine_positions: bool
-    prior_receivers: Float64Array  # (s, 3)
-    position_prior_m: float
-    fit_globals: bool = True
-    noise_scale: float = 10.0  # ticks: the prior is weighted against residuals in these units
-    block_matrix: Any = None  # scipy.sparse (B, N) indicator, built in __post_init__
-    block_is_identity: bool = False
-
-    def __post_init__(self) -> None:
-        n = self.meas.shape[0]
-        self.block_is_identity = self.n_blocks == n and bool(
-            np.array_equal(self.block, np.arange(n))
-        )
-        self.block_matrix = sparse.csr_matrix(
-            (np.ones(n), (self.block, np.arange(n))), shape=(self.n_blocks, n)
-        )
-
-    @property
-    def s(self) -> int:
-        return int(self.meas.shape[1])
-
-    def global_layout(self) -> tuple[int, int, int, int]:
-        """(g, start of the positions block or -1, start of the kappa block or -1, offsets)."""
-        n_off = self.s - 1
-        g = n_off
-        pos0 = -1
-        kap0 = -1
-        if self.refine_positions:
-            pos0 = g
-            g += 3 * self.s
-        if self.mode == "self" and self.range_model == "per-emitter":
-            kap0 = g
-            g += self.n_emitters
-        if not self.fit_globals:
-            return 0, -1, -1, 0
-        return g, pos0, kap0, n_off
-
-    def kappa(self, st: _State) -> Float64Array:
-        if self.mode == "self" and self.range_model == "per-emitter":
-            out: Float64Array = st.kappa_emitter[self.emitter_index]
-            return out
-        return self.kappa_known
-
-    def directions(self, st: _State) -> tuple[Float64Array, Float64Array]:
-        """Per-packet unit directions (N, 3) and the norm of the unnormalised vector (N,)."""
-        v = st.ub[self.block] + self.dt_s[:, None] * st.wb[self.block]
-        nv = np.linalg.norm(v, axis=1)
-        u: Float64Array = v / nv[:, None]
-        return u, nv
-
-    def evaluate(
-        self, st: _State, jacobian: bool
-    ) -> tuple[Float64Array, Float64Array | None, Float64Array | None]:
-        """Residuals (N, s) = meas - prediction (without tau's Jacobian, which is 1) and the
-        Jacobians of the prediction: direction block (N, s, kd) and globals (N, s, g)."""
-        n, s = self.meas.shape
-        g, pos0, kap0, n_off = self.global_layout()
-        rec = st.receivers
-        jd: Float64Array | None = None
-        jg: Float64Array | None = None
-        if jacobian:
-            jd = np.zeros((n, s, self.kd))
-            jg = np.zeros((n, s, g))
-        if self.mode == "surveyed":
-            if self.emitters_m is None:
-                raise RuntimeError("surveyed problem without emitter positions")
-            diff = self.emitters_m[:, None, :] - rec[None, :, :]  # (N, s, 3)
-            d = np.linalg.norm(diff, axis=2)
-            geo = d / TICK_M
-            if jg is not None and pos0 >= 0:
-                dd = -diff / np.clip(d, 1e-9, None)[:, :, None] / TICK_M
-                for j in range(s):
-                    jg[:, j, pos0 + 3 * j : pos0 + 3 * j + 3] = dd[:, j, :]
-        else:
-            kap = self.kappa(st)  # (N,)
-            u, nv = self.directions(st)
-            a = u @ rec.T  # (N, s)
-            q = np.sum(rec * rec, axis=1)[None, :]  # (1, s)
-            kk = kap[:, None]
-            gg = np.clip(1.0 - 2.0 * kk * a + kk * kk * q, 1e-6, None)
-            sg = np.sqrt(gg)
-            small = np.abs(kk) < _SERIES_KAPPA
-            safe_k = np.where(small, 1.0, kk)
-            f_exact = (sg - 1.0) / safe_k
-            f_series = -a + kk * (q - a * a) / 2 + kk * kk * a * (q - a * a) / 2
-            geo = np.where(small, f_series, f_exact) / TICK_M
-            if jd is not None and jg is not None:
-                # d f / d u = -s_j / sqrt(g); d u / d v = (I - u u^T) / |v|
-                e1, e2 = _tangent_basis(st.ub)
-                e1p, e2p = e1[self.block], e2[self.block]
-                pe1 = (e1p - np.sum(u * e1p, axis=1, keepdims=True) * u) / nv[:, None]
-                pe2 = (e2p - np.sum(u * e2p, axis=1, keepdims=True) * u) / nv[:, None]
-                df_da = -1.0 / sg / TICK_M  # (N, s)
-                jd[:, :, 0] = df_da * (pe1 @ rec.T)
-                jd[:, :, 1] = df_da * (pe2 @ rec.T)
-                if self.kd == 4:
-                    jd[:, :, 2] = jd[:, :, 0] * self.dt_s[:, None]
-                    jd[:, :, 3] = jd[:, :, 1] * self.dt_s[:, None]
-                if pos0 >= 0:
-                    # d f / d s_j = (kappa s_j - u) / sqrt(g)
-                    dfs = (kk[:, :, None] * rec[None, :, :] - u[:, None, :]) / sg[:, :, None]
-                    for j in range(s):
-                        jg[:, j, pos0 + 3 * j : pos0 + 3 * j + 3] = dfs[:, j, :] / TICK_M
-                if kap0 >= 0:
-                    gprime = -2.0 * a + 2.0 * kk * q
-                    dk_exact = (safe_k * gprime / (2.0 * sg) - (sg - 1.0)) / (safe_k * safe_k)
-                    dk_series = (q - a * a) / 2 + kk * a * (q - a * a)
-                    dk = np.where(small, dk_series, dk_exact) / TICK_M
-                    for e in range(self.n_emitters):
-                        rows = self.emitter_index == e
-                        jg[rows, :, kap0 + e] = dk[rows, :]
-        pred = st.tau[:, None] + st.offsets[None, :] + geo
-        r: Float64Array = np.where(self.valid, self.meas - pred, 0.0)
-        if jg is not None:
-            for j in range(1, n_off + 1):
-                jg[:, j, j - 1] = 1.0
-        return r, jd, jg
-
-    def apply_step(
-        self, st: _State, dtau: Float64Array, dd: Float64Array, dg: Float64Array, t: float
-    ) -> _State:
-        new = st.copy()
-        new.tau = st.tau + t * dtau
-        if self.kd:
-            e1, e2 = _tangent_basis(st.ub)
-            ub = st.ub + t * (dd[:, 0:1] * e1 + dd[:, 1:2] * e2)
-            new.ub = ub / np.linalg.norm(ub, axis=1, keepdims=True)
-            if self.kd == 4:
-                wb = st.wb + t * (dd[:, 2:3] * e1 + dd[:, 3:4] * e2)
-                new.wb = wb - np.sum(wb * new.ub, axis=1, keepdims=True) * new.ub
-        g, pos0, kap0, n_off = self.global_layout()
-        if g:
-            new.offsets = st.offsets.copy()
-            new.offsets[1:] = st.offsets[1:] + t * dg[:n_off]
-            if pos0 >= 0:
-                new.receivers = st.receivers + t * dg[pos0 : pos0 + 3 * self.s].reshape(-1, 3)
-            if kap0 >= 0:
-                kmax = 1.0 / max(
-                    _MIN_RANGE_M, 4.0 * float(np.max(np.linalg.norm(st.receivers, axis=1)))
-                )
-                new.kappa_emitter = np.clip(
-                    st.kappa_emitter + t * dg[kap0 : kap0 + self.n_emitters], 0.0, kmax
-                )
-        return new
-
-    def prior_terms(self, st: _State) -> tuple[Float64Array, Float64Array]:
-        """Information matrix (g, g) and gradient (g,) of the receiver-position prior."""
-        g, pos0, _, _ = self.global_layout()
-        info: Float64Array = np.zeros((g, g))
-        grad: Float64Array = np.zeros(g)
-        if pos0 >= 0:
-            # the data term is sum w r^2 (ticks^2, robust weights without 1/sigma^2), so the
-            # prior enters as sigma^2 / prior^2 to keep the posterior in proportion
-            w = self.noise_scale**2 / self.position_prior_m**2
-            idx = np.arange(pos0, pos0 + 3 * self.s)
-            info[idx, idx] = w
-            grad[idx] = -w * (st.receivers - self.prior_receivers).ravel()
-        return info, grad
-
-
-@dataclass(slots=True)
-class _Fit:
-    state: _State
-    residuals: Float64Array  # (N, s) raw residuals
-    standardized: Float64Array  # (N, s)
-    weights: Float64Array  # (N, s)
-    scale: float
-    reduced: Float64Array  # (g, g) reduced normal matrix with robust weights
-    iterations: int
-    converged: bool
-
-
-def _robust_weights(
-    t: Float64Array, valid: BoolArray, scale: float, loss: RobustLoss, opts: CalibrationOptions
-) -> Float64Array:
-    z = np.abs(t) / scale
-    if loss == "none":
-        w = np.ones_like(z)
-    elif loss == "huber":
-        w = np.minimum(1.0, opts.huber_k / np.clip(z, 1e-12, None))
-    else:
-        w = np.where(z < opts.tukey_c, (1.0 - (z / opts.tukey_c) ** 2) ** 2, 0.0)
-    out: Float64Array = np.where(valid, w, 0.0)
-    return out
-
-
-@dataclass(slots=True)
-class _Normal:
-    r: Float64Array  # (N, s) residuals
-    h: Float64Array  # (N, s) hat diagonal of the nuisance fit (validity weights)
-    s_red: Float64Array  # (g, g) reduced normal matrix
-    rhs: Float64Array  # (g,)
-    ainv: Float64Array  # (B, kd, kd)
-    ainv_b: Float64Array  # (B, kd, g)
-    bd: Float64Array  # (B, kd)
-    # for the tau back-substitution: weighted means per packet
-    wsum: Float64Array  # (N,)
-    rbar: Float64Array  # (N,)
-    jdbar: Float64Array  # (N, kd)
-    jgbar: Float64Array  # (N, g)
-    jd: Float64Array  # (N, s, kd)
-
-
-def _project_tau(
-    w: Float64Array, r: Float64Array, jd: Float64Array, jg: Float64Array
-) -> tuple[Float64Array, ...]:
-    """Eliminate tau (Jacobian 1 on every receiver) by removing weighted per-packet means."""
-    wsum = np.sum(w, axis=1)
-    ws = np.where(wsum > 0, wsum, 1.0)
-    rbar = np.sum(w * r, axis=1) / ws
-    jdbar = np.sum(w[:, :, None] * jd, axis=1) / ws[:, None]
-    jgbar = np.sum(w[:, :, None] * jg, axis=1) / ws[:, None]
-    return (
-        wsum,
-        rbar,
-        jdbar,
-        jgbar,
-        r - rbar[:, None],
-        jd - jdbar[:, None, :],
-        jg - jgbar[:, None, :],
-    )
-
-
-def _block_sum(prob: _Problem, x: Float64Array) -> Float64Array:
-    """Sum per-packet arrays (N, ...) into their direction blocks (B, ...)."""
-    n = x.shape[0]
-    flat = x.reshape(n, -1)
-    if prob.n_blocks == n and prob.block_is_identity:
-        return x.copy()
-    out: Float64Array = np.asarray(prob.block_matrix @ flat, dtype=np.float64)
-    return out.reshape((prob.n_blocks, *x.shape[1:]))
-
-
-def _normal_equations(
-    prob: _Problem, st: _State, w: Float64Array, *, leverage: bool = False
-) -> _Normal:
-    """Gauss-Newton normal equations: tau projected out, direction blocks eliminated (Schur)."""
-    r, jd, jg = prob.evaluate(st, jacobian=True)
-    if jd is None or jg is None:
-        raise RuntimeError("evaluate(jacobian=True) returned no Jacobian")
-    n, s = r.shape
-    wsum, rbar, jdbar, jgbar, rt, jdt, jgt = _project_tau(w, r, jd, jg)
-    nb, kd = prob.n_blocks, prob.kd
-    g = jg.shape[2]
-    wjd = w[:, :, None] * jdt  # (N, s, kd)
-    wjdT = wjd.transpose(0, 2, 1)  # (N, kd, s)
-    a = _block_sum(prob, np.matmul(wjdT, jdt))
-    b = _block_sum(prob, np.matmul(wjdT, jgt))
-    bd = _block_sum(prob, np.matmul(wjdT, rt[:, :, None])[:, :, 0])
-    wjg = (w[:, :, None] * jgt).reshape(n * s, g)
-    c = jgt.reshape(n * s, g).T @ wjg
-    bg = wjg.T @ rt.reshape(n * s)
-    pinfo, pgrad = prob.prior_terms(st)
-    ainv = _batched_inverse(a) if kd else a
-    ainv_b = np.matmul(ainv, b)
-    s_red = c + pinfo - b.reshape(nb * kd, g).T @ ainv_b.reshape(nb * kd, g)
-    rhs = bg + pgrad - ainv_b.reshape(nb * kd, g).T @ bd.reshape(nb * kd)
-    h: Float64Array = np.zeros((n, s))
-    if leverage:
-        # hat diagonal with validity weights: tau's share plus the direction block's share
-        wv = prob.valid.astype(np.float64)
-        cnt = np.maximum(wv.sum(axis=1, keepdims=True), 1.0)
-        h = wv / cnt
-        if kd:
-            cntv = np.maximum(wv.sum(axis=1), 1.0)
-            jdv = jd - (np.sum(wv[:, :, None] * jd, axis=1) / cntv[:, None])[:, None, :]
-            av = _block_sum(prob, np.matmul((wv[:, :, None] * jdv).transpose(0, 2, 1), jdv))
-            avinv = _batched_inverse(av)[prob.block]
-            h = h + np.einsum("nsk,nsk->ns", np.matmul(jdv, avinv), jdv) * wv
-    return _Normal(
-        rt, h, (s_red + s_red.T) / 2, rhs, ainv, ainv_b, bd, wsum, rbar, jdbar, jgbar, jd
-    )
-
-
-def _standardize(prob: _Problem, ne: _Normal) -> Float64Array:
-    """Residuals (tau at its optimum) divided by sqrt(1 - leverage)."""
-    out: Float64Array = np.where(prob.valid, ne.r / np.sqrt(np.clip(1.0 - ne.h, 0.05, None)), 0.0)
-    return out
-
-
-def _solve_step(prob: _Problem, ne: _Normal) -> tuple[Float64Array, Float64Array, Float64Array]:
-    g = ne.s_red.shape[0]
-    dg: Float64Array
-    if g:
-        try:
-            dg = np.asarray(np.linalg.solve(ne.s_red, ne.rhs), dtype=np.float64)
-        except np.linalg.LinAlgError:
-            dg = np.asarray(np.linalg.lstsq(ne.s_red, ne.rhs, rcond=None)[0], np.float64)
-    else:
-        dg = np.zeros(0)
-    if prob.kd:
-        dd: Float64Array = np.einsum("bkl,bl->bk", ne.ainv, ne.bd) - np.einsum(
-            "bkg,g->bk", ne.ainv_b, dg
-        )
-    else:
-        dd = np.zeros((prob.n_blocks, 0))
-    # tau_i = weighted mean over receivers of (r - J_d dd - J_g dg)
-    dtau: Float64Array = ne.rbar - np.einsum("nk,nk->n", ne.jdbar, dd[prob.block])
-    if g:
-        dtau = dtau - ne.jgbar @ dg
-    return dtau, dd, dg
-
-
-def _fit(prob: _Problem, st0: _State, opts: CalibrationOptions) -> _Fit:
-    """Gauss-Newton with IRLS (Huber, then Tukey) from ``st0``."""
-    s = prob.s
-    g = prob.global_layout()[0]
-    st = st0
-    valid = prob.valid
-    w: Float64Array = valid.astype(np.float64)
-    phases: list[RobustLoss]
-    if opts.robust == "none":
-        phases = ["none"]
-    elif opts.robust == "huber":
-        phases = ["huber"]
-    else:
-        phases = ["huber", "tukey"]
-    phase = 0
-    scale = 1.0
-    iterations = 0
-    converged = False
-    calm = 0
-    prev_o = st.offsets.copy()
-    for it in range(opts.max_iterations):
-        iterations = it + 1
-        # tau first (exact in one step for the current weights), then standardise
-        ne = _normal_equations(prob, st, w, leverage=True)
-        st.tau = st.tau + ne.rbar
-        t_std = _standardize(prob, ne)
-        loss = phases[phase]
-        if loss != "tukey":  # the scale is frozen in the redescending phase
-            med = float(np.median(np.abs(t_std[valid]))) if np.any(valid) else 1.0
-            scale = max(_MAD_TO_SIGMA * med, _MIN_SCALE_TICKS)
-            prob.noise_scale = scale
-        w = _robust_weights(t_std, valid, scale, loss, opts)
-        ne = _normal_equations(prob, st, w)
-        dtau, dd, dg = _solve_step(prob, ne)
-        cost0 = _cost(prob, st, w)
-        t = 1.0
-        new = prob.apply_step(st, dtau, dd, dg, t)
-        for _half in range(8):
-            if _cost(prob, new, w) <= cost0 * (1 + 1e-9) + 1e-9:
-                break
-            t /= 2
-            new = prob.apply_step(st, dtau, dd, dg, t)
-        st = new
-        step_o = float(np.max(np.abs(st.offsets - prev_o))) if s > 1 else 0.0
-        prev_o = st.offsets.copy()
-        # converged: offsets still (when estimated) and the weighted cost no longer falling;
-        # per-block direction steps are not tested (a block with little weight may wander
-        # along a flat direction without changing anything)
-        cost1 = _cost(prob, st, w)
-        quiet = (step_o < 1e-2 or not g) and (cost0 - cost1) <= 1e-6 * max(cost0, 1e-12)
-        calm = calm + 1 if quiet else 0
-        if calm >= 2:
-            if phase + 1 < len(phases):
-                phase += 1
-                calm = 0
-                continue
-            converged = True
-            break
-    # final residuals, weights and normal matrix at the solution
-    ne = _normal_equations(prob, st, w, leverage=True)
-    st.tau = st.tau + ne.rbar
-    t_std = _standardize(prob, ne)
-    w = _robust_weights(t_std, valid, scale, phases[phase], opts)
-    ne = _normal_equations(prob, st, w)
-    return _Fit(st, ne.r, t_std, w, scale, ne.s_red, iterations, converged)
-
-
-def _cost(prob: _Problem, st: _State, w: Float64Array) -> float:
-    r, _, _ = prob.evaluate(st, jacobian=False)
-    wsum = np.sum(w, axis=1)
-    rbar = np.sum(w * r, axis=1) / np.where(wsum > 0, wsum, 1.0)
-    rt = r - rbar[:, None]  # tau at its optimum for these weights
-    c = float(np.sum(w * rt * rt))
-    if prob.refine_positions and prob.fit_globals:
-        c += (
-            prob.noise_scale**2
-            * float(np.sum((st.receivers - prob.prior_receivers) ** 2))
-            / prob.position_prior_m**2
-        )
-    return c
 
 
 # ---------------------------------------------------------------------------------------------
@@ -715,18 +180,18 @@ def _plane_wave_directions(
     a = np.einsum("sk,ns,sl->nkl", x, wv, x)
     y = np.where(valid, meas - offsets[None, :], 0.0)
     b = np.einsum("sk,ns,ns->nk", x, wv, y)
-    sol = np.einsum("nkl,nl->nk", _batched_inverse(a), b)
+    sol = np.einsum("nkl,nl->nk", batched_inverse(a), b)
     v = sol[:, 1:]
     nv = np.linalg.norm(v, axis=1, keepdims=True)
     u: Float64Array = np.where(nv > 1e-9, v / np.where(nv > 1e-9, nv, 1.0), [[1.0, 0.0, 0.0]])
     return u
 
 
-def _fit_scale(prob: _Problem, fit: _Fit) -> float:
+def _fit_scale(prob: Problem, fit: Fit) -> float:
     """Robust scale of a fit's standardised residuals (1.4826 MAD): the yardstick between
     candidate solutions."""
     v = np.abs(fit.standardized[prob.valid])
-    return float(_MAD_TO_SIGMA * np.median(v)) if v.size else math.inf
+    return float(MAD_TO_SIGMA * np.median(v)) if v.size else math.inf
 
 
 def _mirror_shifts(u: Float64Array, emitter: IntArray) -> list[Float64Array]:
@@ -756,8 +221,8 @@ def _mirror_shifts(u: Float64Array, emitter: IntArray) -> list[Float64Array]:
 
 
 def _best_of_mirrors(
-    prob: _Problem, first: _Fit, used: BoolArray, opts: CalibrationOptions, notes: list[str]
-) -> _Fit:
+    prob: Problem, first: Fit, used: BoolArray, opts: CalibrationOptions, notes: list[str]
+) -> Fit:
     """Fit from each mirrored start too; keep the best; refuse when they tie."""
     u, _ = prob.directions(first.state)
     best, best_scale = first, _fit_scale(prob, first)
@@ -772,10 +237,10 @@ def _best_of_mirrors(
         o = st.offsets - (st.receivers @ b) / TICK_M
         st.offsets = o - o[0]
         # a short fit first: a start that falls back into the first basin is dropped cheaply
-        cand = _fit(prob, st, short)
+        cand = fit(prob, st, short)
         if float(np.max(np.abs(cand.state.offsets - first.state.offsets))) < same_basin:
             continue
-        cand = _fit(prob, cand.state, opts)
+        cand = fit(prob, cand.state, opts)
         if float(np.max(np.abs(cand.state.offsets - first.state.offsets))) < same_basin:
             continue
         sc = _fit_scale(prob, cand)
@@ -852,9 +317,9 @@ def _init_blocks(
 
 
 def _result(
-    prob: _Problem,
-    before: _Fit,
-    after: _Fit,
+    prob: Problem,
+    before: Fit,
+    after: Fit,
     used: BoolArray,
     initial_offsets: Float64Array,
     initial_receivers: Float64Array,
@@ -968,9 +433,9 @@ def _result(
     )
 
 
-def _guard_start(prob: _Problem, st: _State, opts: CalibrationOptions) -> None:
+def _guard_start(prob: Problem, st: State, opts: CalibrationOptions) -> None:
     """Refuse before iterating when the problem is singular at the starting point."""
-    ne = _normal_equations(prob, st, prob.valid.astype(np.float64))
+    ne = normal_equations(prob, st, prob.valid.astype(np.float64))
     cond = _jacobi_condition(ne.s_red)
     if not math.isfinite(cond) or cond > opts.max_condition:
         raise CalibrationError(
@@ -1036,7 +501,7 @@ def calibrate_surveyed(
     n, s = arr.shape
     valid, used = _usable_rows(arr, 1, opts, "surveyed")
     o0 = _initial_offsets(initial_offsets_ticks, s)
-    prob = _Problem(
+    prob = Problem(
         mode="surveyed",
         range_model="known",
         meas=_relative(arr, valid),
@@ -1053,12 +518,12 @@ def calibrate_surveyed(
         prior_receivers=rec.copy(),
         position_prior_m=opts.position_prior_m,
     )
-    st = _State(np.zeros(n), np.zeros((1, 3)), np.zeros((1, 3)), o0.copy(), rec.copy(), np.zeros(1))
+    st = State(np.zeros(n), np.zeros((1, 3)), np.zeros((1, 3)), o0.copy(), rec.copy(), np.zeros(1))
     prob.fit_globals = False
-    before = _fit(prob, st.copy(), opts)
+    before = fit(prob, st.copy(), opts)
     prob.fit_globals = True
     _guard_start(prob, st, opts)
-    after = _fit(prob, st.copy(), opts)
+    after = fit(prob, st.copy(), opts)
     return _result(prob, before, after, used, o0, rec.copy(), [0], opts, [])
 
 
@@ -1147,7 +612,7 @@ def calibrate_self(
     meas = _relative(arr, valid)
     block, dt, nb = _direction_blocks(used, ids, tt, window_s)
     kd = 4 if nb < n else 2
-    prob = _Problem(
+    prob = Problem(
         mode="self",
         range_model=range_model,
         meas=meas,
@@ -1168,12 +633,12 @@ def calibrate_self(
     ub, wb = _init_blocks(u_pkt, used, block, dt, nb)
     if kd == 2:
         ub, wb = u_pkt, np.zeros_like(u_pkt)
-    st = _State(np.zeros(n), ub, wb, o0.copy(), rec.copy(), np.zeros(len(keys)))
+    st = State(np.zeros(n), ub, wb, o0.copy(), rec.copy(), np.zeros(len(keys)))
     prob.fit_globals = False
-    before = _fit(prob, st.copy(), opts)
+    before = fit(prob, st.copy(), opts)
     prob.fit_globals = True
     _guard_start(prob, before.state, opts)
-    after = _fit(prob, before.state.copy(), opts)
+    after = fit(prob, before.state.copy(), opts)
     notes: list[str] = []
     after = _best_of_mirrors(prob, after, used, opts, notes)
     if kd == 2:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uwb_companion.calibration.estimate import CalibrationResult
+from uwb_companion.calibration.types import CalibrationResult
 from uwb_companion.geometry import azimuth_elevation_rad
 
 __all__ = ["plot_residuals"]

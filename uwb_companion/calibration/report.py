@@ -18,7 +18,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from uwb_companion.calibration.estimate import CalibrationResult
+from uwb_companion.calibration.types import CalibrationResult
 from uwb_companion.errors import ConfigError
 from uwb_companion.timebase import TICK_M
 
