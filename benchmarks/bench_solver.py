@@ -1,19 +1,31 @@
-"""Solver benchmark: accuracy against the Cramér-Rao bound, convergence, speed.
+"""Solver benchmark: accuracy against the Cramér-Rao bound, covariance checks, UTIL flights,
+convergence, speed.
 
-Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short run).
+Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short run; ``--old
+/tmp/base-clone`` also measures the speed of the solver in that tree, in the same run).
 
 - Accuracy: RMS direction error of the default method against the bound of a genie that
-  knows the range (``uwb_companion.solver.bounds``), in range bands < 1 m, 1-3 m, 3-10 m, for
-  the paper's configurations aXsYSZ (timestamp error uniform integer in ±X ticks on top of
-  whole-tick quantisation, Y receivers, receivers at Z cm from the centre: the paper's table
-  gives wingspan 50 cm for S25) and Gaussian noise of 3 and 10 ticks with 6 and 8 receivers.
-  Targets: ratio ≤ 1.2 (1-3 m, 3-10 m), ≤ 2 below 1 m. Emitters are uniform in direction and
-  in range from just outside the array (1.2 R) to 10 m. The bound uses the noise's σ
-  (Gaussian-equivalent for the uniform cases).
+  knows the range (``uwb_companion.solver.bounds``), in range bands: inside the receivers'
+  sphere (0.1 R-R), the near field (R-1 m), 1-3 m and 3-10 m, for the paper's
+  configurations aXsYSZ (timestamp error uniform integer in ±X ticks on top of whole-tick
+  quantisation, Y receivers, receivers at Z cm from the centre: the paper's table gives
+  wingspan 50 cm for S25) and Gaussian noise of 3 and 10 ticks with 6 and 8 receivers.
+  Target: ratio ≤ 1.2 in every band (issue 15). Emitters are uniform in direction and in
+  range from 1.2 R to 10 m, plus a quarter as many from 0.1 R to 1.2 R. The bound uses the
+  noise's σ (Gaussian-equivalent for the uniform cases).
+- Covariance: on every configuration above and 4-8 receivers with and without 10 % missing
+  receptions (Gaussian 2 ticks, 0.05-10 m): the rows whose covariance is not finite,
+  symmetric PSD, whose ``angle_std_rad`` is not > 0 and the angular block's largest axis, or
+  whose range std exceeds ``max_range_m / 2`` (target: none), and the tangent-plane NEES
+  (target: mean 2 ± 0.3, ≤ 0.2 % of rows beyond 13.8, the χ²₂ 99.9 % quantile).
+- UTIL: the TDoA2 flights of ``../shared/data/util`` as a fixed-anchor user would solve them
+  (``benchmarks/util_data.py``; skipped with the reason where absent): median / p90 3-D error
+  on the all-8-anchor and the ≥ 5-anchor sets for default, nelder-mead, toa and scan-lm
+  (targets: all-8 median ≤ 0.23 m const3, ≤ 0.34 m 0425).
 - Convergence: the share of packets heard by ≥ 4 receivers with a finite direction (target
-  100 %), including a case with 10 % missing receivers; Nelder-Mead's share for comparison.
+  100 %), including a case with 10 % missing receivers.
 - Speed on one core (BLAS/OpenMP threads forced to 1 before numpy loads): batched solves/s at
-  N = 20,000 (target ≥ 100,000), one-packet p50/p99 latency (target p99 ≤ 500 µs), and the
+  N = 20,000 (target ≥ 400,000), one-packet p50/p99 latency (target p99 ≤ 100 µs), and the
   Nelder-Mead baseline on a sample, as a speed ratio; and the CPU cost of one call by batch
   size N = 1 … 20,000 (targets: N = 1 ≤ 30 µs, N = 32 ≤ 300 µs, N = 256 ≤ 1.5 ms per call;
   the daemon solves ~20-40 packets every ~4 ms). The compiled kernel is loaded by
@@ -32,18 +44,24 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402 - the thread variables must be set before numpy loads
 import math  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+_REPO = Path(__file__).resolve().parent.parent
+# --repo PATH: solve with the package of another tree (the old code, for the speed section)
+if "--repo" in sys.argv:
+    sys.path.insert(0, sys.argv[sys.argv.index("--repo") + 1])
+sys.path.insert(1 if "--repo" in sys.argv else 0, str(_REPO))
 
 from tests.solver.simdata import Packets, simulate  # noqa: E402
 from uwb_companion.geometry import thomson_layout_m  # noqa: E402
-from uwb_companion.model import Float64Array  # noqa: E402
+from uwb_companion.model import Float64Array, Solutions  # noqa: E402
 from uwb_companion.solver import solve, warm_up  # noqa: E402
 from uwb_companion.solver.bounds import (  # noqa: E402
     QUANTISATION_SIGMA_TICKS,
@@ -55,7 +73,20 @@ from uwb_companion.solver.bounds import (  # noqa: E402
 )
 from uwb_companion.timebase import TICK_S  # noqa: E402
 
-BANDS = ((0.0, 1.0, 2.0), (1.0, 3.0, 1.2), (3.0, 10.0, 1.2))  # (lo, hi, target ratio)
+# (lo, hi, target ratio); lo/hi < 0: units of the array radius R (inside: 0.1 R - R)
+BANDS = ((-0.1, -1.0, 1.2), (-1.0, 1.0, 1.2), (1.0, 3.0, 1.2), (3.0, 10.0, 1.2))
+
+
+def _band_m(case: Case, v: float) -> float:
+    return -v * case.radius_m if v < 0 else v
+
+
+def _band_name(lo: float, hi: float) -> str:
+    if hi < 0:
+        return "in " + f"{-lo:g}-{-hi:g}R"
+    if lo < 0:
+        return "R-" + f"{hi:g} m"
+    return f"{lo:g}-{hi:g} m"
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,18 +118,32 @@ CASES = (
 
 
 def _packets(
-    case: Case, n: int, rng: np.random.Generator, miss: float = 0.0
+    case: Case, n: int, rng: np.random.Generator, miss: float = 0.0, inner: float = 0.0
 ) -> tuple[Float64Array, Packets]:
+    """``n`` packets from 1.2 R to 10 m, and ``inner × n`` more from 0.1 R to 1.2 R."""
     rec = thomson_layout_m(case.receivers, case.radius_m)
-    p = simulate(
-        rng,
-        rec,
-        n,
-        range_m=(1.2 * case.radius_m, 10.0),
-        noise=case.noise,
-        noise_ticks=case.ticks,
-        quantise=case.noise == "uniform",
-        miss_probability=miss,
+    parts = [
+        simulate(
+            rng,
+            rec,
+            k,
+            range_m=span,
+            noise=case.noise,
+            noise_ticks=case.ticks,
+            quantise=case.noise == "uniform",
+            miss_probability=miss,
+        )
+        for k, span in (
+            (n, (1.2 * case.radius_m, 10.0)),
+            (int(inner * n), (0.1 * case.radius_m, 1.2 * case.radius_m)),
+        )
+        if k > 0
+    ]
+    p = Packets(
+        emitters_m=np.concatenate([q.emitters_m for q in parts]),
+        arrivals_s=np.concatenate([q.arrivals_s for q in parts]),
+        directions=np.concatenate([q.directions for q in parts]),
+        ranges_m=np.concatenate([q.ranges_m for q in parts]),
     )
     return rec, p
 
@@ -107,11 +152,11 @@ def accuracy(n: int, rng: np.random.Generator) -> list[str]:
     misses: list[str] = []
     print("\n## Direction accuracy vs the genie (known-range) Cramér-Rao bound")
     print(
-        f"{'config':<11} {'band':>8} {'N':>6} {'RMS deg':>8} {'CRLB deg':>8} {'ratio':>6}"
+        f"{'config':<11} {'band':>11} {'N':>6} {'RMS deg':>8} {'CRLB deg':>8} {'ratio':>6}"
         f" {'target':>6} {'NEES':>5} {'range ok %':>10} {'vs full CRLB':>12}"
     )
     for case in CASES:
-        rec, p = _packets(case, n, rng)
+        rec, p = _packets(case, n, rng, inner=0.25)
         sigma_s = case.sigma_ticks * TICK_S
         sol = solve(p.arrivals_s, rec, sigma_s=sigma_s)
         err = angle_error_rad(sol.direction, p.directions)
@@ -123,7 +168,8 @@ def accuracy(n: int, rng: np.random.Generator) -> list[str]:
         proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
         bound_full = np.trace(proj @ full @ proj, axis1=1, axis2=2) / p.ranges_m**2
         nees = direction_nees(sol, p.directions)
-        for lo, hi, target in BANDS:
+        for lo_b, hi_b, target in BANDS:
+            lo, hi = _band_m(case, lo_b), _band_m(case, hi_b)
             sel = (p.ranges_m >= lo) & (p.ranges_m < hi)
             if not sel.any():
                 continue
@@ -139,13 +185,129 @@ def accuracy(n: int, rng: np.random.Generator) -> list[str]:
                     if ratio_full <= 1.05
                     else ""
                 )
-                misses.append(f"{case.name} {lo:g}-{hi:g} m: ratio {ratio:.2f} > {target}{why}")
+                misses.append(
+                    f"{case.name} {_band_name(lo_b, hi_b)}: ratio {ratio:.2f} > {target}{why}"
+                )
             print(
-                f"{case.name:<11} {f'{lo:g}-{hi:g} m':>8} {int(sel.sum()):>6}"
+                f"{case.name:<11} {_band_name(lo_b, hi_b):>11} {int(sel.sum()):>6}"
                 f" {math.degrees(rms):>8.3f} {math.degrees(crlb):>8.3f} {ratio:>6.2f}"
                 f" {target:>6.1f} {float(np.mean(nees[sel])):>5.2f}"
                 f" {100 * float(np.mean(sol.range_valid[sel])):>10.1f} {ratio_full:>12.2f}{flag}"
             )
+    return misses
+
+
+def _broken_rows(sol: Solutions, max_range_m: float) -> dict[str, int]:
+    """Rows (``ok`` ones) whose covariance fails a check, by check."""
+    ok = sol.ok
+    cov = sol.covariance_m2[ok]
+    u = sol.direction[ok]
+    r = sol.range_m[ok]
+    finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(cov).all(axis=(1, 2)), dtype=bool)
+    safe = np.where(finite[:, None, None], cov, 0.0)
+    symmetric = np.all(cov == np.swapaxes(cov, 1, 2), axis=(1, 2))
+    eig = np.linalg.eigvalsh(safe)
+    psd = eig[:, 0] >= -1e-9 * np.abs(eig[:, -1])
+    proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
+    block = proj @ safe @ proj / (r * r)[:, None, None]
+    largest = np.sqrt(np.maximum(np.linalg.eigvalsh(block)[:, -1], 0.0))
+    a = sol.angle_std_rad[ok]
+    agrees = (a > 0.0) & (np.abs(largest - a) <= 1e-6 * a + 1e-12)
+    bounded = sol.range_std_m[ok] <= 0.5 * max_range_m * (1.0 + 1e-9)
+    return {
+        "not finite": int((~finite).sum()),
+        "not symmetric": int((~symmetric).sum()),
+        "not PSD": int((~psd).sum()),
+        "angle_std": int((~agrees).sum()),
+        "range_std > R/2": int((~bounded).sum()),
+    }
+
+
+def covariance(n: int, rng: np.random.Generator) -> list[str]:
+    """Broken rows and the tangent-plane NEES (see the module docstring)."""
+    misses: list[str] = []
+    print("\n## Covariance: broken rows (finite, symmetric PSD, angle_std = largest axis > 0,")
+    print("##   range std <= max_range_m / 2) and the tangent-plane NEES (chi2, 2 dof)")
+    print(
+        f"{'configuration':<26} {'ok rows':>7} {'broken':>6} {'NEES mean':>9} {'> 13.8':>7}"
+        "  targets: 0 broken; NEES 2 +- 0.3, <= 0.2 % > 13.8"
+    )
+    max_range_m = 50.0
+    configs: list[tuple[Case, float, tuple[float, float] | None]] = [(c, 0.0, None) for c in CASES]
+    configs += [
+        (Case(f"gauss2 s{s}", s, 0.25, "gaussian", 2.0), miss, (0.05, 10.0))
+        for s in (4, 5, 6, 8)
+        for miss in (0.0, 0.1)
+    ]
+    for case, miss, span in configs:
+        if span is None:
+            rec, p = _packets(case, n, rng, inner=0.25)
+            nees_checked = False
+        else:
+            rec = thomson_layout_m(case.receivers, case.radius_m)
+            p = simulate(rng, rec, n, range_m=span, noise_ticks=case.ticks, miss_probability=miss)
+            nees_checked = True
+        sol = solve(p.arrivals_s, rec, sigma_s=case.sigma_ticks * TICK_S, max_range_m=max_range_m)
+        broken = _broken_rows(sol, max_range_m)
+        n_broken = sum(broken.values())
+        nees = direction_nees(sol, p.directions)[sol.ok]
+        mean = float(np.mean(nees))
+        tail = 100.0 * float(np.mean(nees > 13.8))
+        name = case.name + (f" {100 * miss:.0f}% missing" if miss else "")
+        flags = []
+        if n_broken:
+            flags.append("broken: " + ", ".join(f"{k} {v}" for k, v in broken.items() if v))
+        if nees_checked and not (1.7 <= mean <= 2.3):
+            flags.append(f"NEES mean {mean:.2f}")
+        if nees_checked and tail > 0.2:
+            flags.append(f"{tail:.2f} % > 13.8")
+        misses += [f"{name}: {f}" for f in flags]
+        print(
+            f"{name:<26} {int(sol.ok.sum()):>7} {n_broken:>6} {mean:>9.2f} {tail:>6.2f}%"
+            + ("" if nees_checked else "  (NEES: accuracy sample, not a target row)")
+            + ("  MISS" if flags else "")
+        )
+    return misses
+
+
+def util_flights(stride: int) -> list[str]:
+    """The UTIL TDoA2 flights (benchmarks/util_data.py), as a fixed-anchor user would."""
+    from benchmarks import util_data  # only this section needs it
+
+    misses: list[str] = []
+    print("\n## UTIL TDoA2 flights (anchors fixed around a room; sets chained as issue 15 says)")
+    reason = util_data.absent_reason()
+    if reason is not None:
+        print(reason)
+        return misses
+    print(
+        f"{'flight':<16} {'method':<12} {'n8':>5} {'med8 m':>7} {'p90_8 m':>7} {'n>=5':>5}"
+        f" {'med5 m':>7} {'p90_5 m':>7} {'ok %':>6} {'us/set':>7}"
+    )
+    methods = ("default", "scan-lm", "nelder-mead", "toa")
+    fns = util_data.solvers(methods)
+    for flight in util_data.FLIGHTS:
+        sets = util_data.load_flight(flight.name)
+        for name, fn in fns.items():
+            # the slow methods on every STRIDE-th set
+            step = 1 if name in ("default", "toa") else stride
+            sub = sets.take(np.arange(0, len(sets), step, dtype=np.int64))
+            r = util_data.evaluate(fn, sub)
+            flag = ""
+            if name == "default" and not r["median_all8_m"] <= flight.target_median_all8_m:
+                flag = "  MISS"
+                misses.append(
+                    f"UTIL {flight.name}: all-8 median {r['median_all8_m']:.3f} m"
+                    f" > {flight.target_median_all8_m} m"
+                )
+            print(
+                f"{flight.name:<16} {name + ('' if step == 1 else f'/{step}'):<12}"
+                f" {r['n_all8']:>5.0f} {r['median_all8_m']:>7.3f} {r['p90_all8_m']:>7.3f}"
+                f" {r['n_ge5']:>5.0f} {r['median_ge5_m']:>7.3f} {r['p90_ge5_m']:>7.3f}"
+                f" {100 * r['ok_fraction']:>6.1f} {r['us_per_set']:>7.0f}{flag}"
+            )
+        print(f"{'':<16} target: default all-8 median <= {flight.target_median_all8_m} m")
+    print("(toa takes times of flight: on TDoA sets it is no estimator, shown as the issue asks)")
     return misses
 
 
@@ -202,12 +364,12 @@ def speed(n_batch: int, n_single: int, n_nm: int, rng: np.random.Generator) -> l
         nm_rate = n_nm / (time.process_time() - t0)
         nm_conv = float(np.mean(nm.ok))
         flags = []
-        if cpu_rate < 100_000:
+        if cpu_rate < 400_000:
             flags.append("batch")
-            misses.append(f"{case.name}: {cpu_rate:,.0f} solves/s (CPU time) < 100,000")
-        if p99 > 500:
+            misses.append(f"{case.name}: {cpu_rate:,.0f} solves/s (CPU time) < 400,000")
+        if p99 > 100:
             flags.append("p99")
-            misses.append(f"{case.name}: one-packet p99 {p99:.0f} us > 500")
+            misses.append(f"{case.name}: one-packet p99 {p99:.0f} us > 100")
         print(
             f"{case.name:<11} batched N={n_batch}: {cpu_rate:>9,.0f} solves/s CPU time"
             f" ({rate:,.0f}/s wall), median of 3 | one packet (CPU): p50 {p50:4.0f} us"
@@ -254,16 +416,35 @@ def per_call(quick: bool, rng: np.random.Generator) -> list[str]:
     return misses
 
 
+def _old(args: argparse.Namespace, part: str) -> None:
+    """The same part with the solver of ``args.old``, in a subprocess (its output inline)."""
+    print(f"\n### the same, with the solver of {args.old} (its own process, same seed)")
+    cmd = [sys.executable, __file__, "--only", part, "--repo", str(args.old)]
+    cmd += ["--seed", str(args.seed)] + (["--quick"] if args.quick else [])
+    sys.stdout.flush()
+    subprocess.run(cmd, check=False)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer packets (a rough run)")
     ap.add_argument("--seed", type=int, default=2023)
     ap.add_argument(
         "--only",
-        choices=("accuracy", "convergence", "speed", "per-call"),
+        choices=("accuracy", "covariance", "util", "convergence", "speed", "per-call"),
         default=None,
         help="one part",
     )
+    ap.add_argument(
+        "--old",
+        type=Path,
+        default=None,
+        metavar="TREE",
+        help="also measure the speed (and per-call cost) of the solver in TREE (e.g. a clone of"
+        " an older commit), in a subprocess of this run",
+    )
+    ap.add_argument("--repo", type=Path, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--util-stride", type=int, default=10, help="slow methods: every n-th set")
     args = ap.parse_args()
     warm_up()
     rng = np.random.default_rng(args.seed)
@@ -272,12 +453,20 @@ def main() -> int:
     misses: list[str] = []
     if args.only in (None, "accuracy"):
         misses += accuracy(n_acc, rng)
+    if args.only in (None, "covariance"):
+        misses += covariance(n_conv, rng)
+    if args.only in (None, "util"):
+        misses += util_flights(args.util_stride)
     if args.only in (None, "convergence"):
         misses += convergence(n_conv, rng)
     if args.only in (None, "speed"):
         misses += speed(20_000, 300 if args.quick else 3000, 30 if args.quick else 200, rng)
+        if args.old is not None:
+            _old(args, "speed")
     if args.only in (None, "per-call"):
         misses += per_call(args.quick, rng)
+        if args.old is not None:
+            _old(args, "per-call")
     print("\n## Targets missed" if misses else "\n## All targets met")
     for m in misses:
         print(" -", m)
