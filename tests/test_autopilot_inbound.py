@@ -255,3 +255,61 @@ def test_any_sample_message_gives_finite_samples_or_a_count(
     c = d.counters()
     kinds = ("rx_attitude_samples", "rx_position_samples", "rx_altitude_samples")
     assert sum(c.get(k, 0) for k in kinds) == n
+
+
+def _landed_after(d: InboundDecoder, msg: dialect.MAVLink_message, t_ns: int) -> bool | None:
+    """Feed ``msg`` at ``t_ns``, then a quaternion 1 ms later: the landed state it carries."""
+    assert d.feed(msg, t_ns) == []
+    q = dialect.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
+    [a] = d.feed(q, t_ns + _MS)
+    assert isinstance(a, AttitudeSample)
+    return a.landed
+
+
+def test_landed_state_from_extended_sys_state_else_heartbeat() -> None:
+    """EXTENDED_SYS_STATE's landed_state wins while fresh; HEARTBEAT (disarmed, or STANDBY as
+    ArduCopter sends on the ground even armed) is the fallback; both go stale after 3 s."""
+    d = InboundDecoder(landed_state=True)
+    hb = dialect.MAVLink_heartbeat_message
+    ess = dialect.MAVLink_extended_sys_state_message
+    armed = dialect.MAV_MODE_FLAG_SAFETY_ARMED | dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    q = dialect.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
+    [a] = d.feed(q, 0)
+    assert isinstance(a, AttitudeSample)
+    assert a.landed is None  # nothing known yet
+    assert _landed_after(d, hb(2, 3, armed, 0, dialect.MAV_STATE_ACTIVE, 3), 10 * _MS) is False
+    assert _landed_after(d, hb(2, 3, armed, 0, dialect.MAV_STATE_STANDBY, 3), 20 * _MS) is True
+    assert _landed_after(d, hb(2, 3, 0, 0, dialect.MAV_STATE_ACTIVE, 3), 30 * _MS) is True
+    assert _landed_after(d, hb(2, 3, armed, 0, dialect.MAV_STATE_ACTIVE, 3), 40 * _MS) is False
+    on_ground = ess(0, dialect.MAV_LANDED_STATE_ON_GROUND)
+    assert _landed_after(d, on_ground, 50 * _MS) is True  # over the armed, active HEARTBEAT
+    undefined = ess(0, dialect.MAV_LANDED_STATE_UNDEFINED)
+    assert _landed_after(d, undefined, 60 * _MS) is True  # no information: kept
+    for state in (
+        dialect.MAV_LANDED_STATE_TAKEOFF,
+        dialect.MAV_LANDED_STATE_IN_AIR,
+        dialect.MAV_LANDED_STATE_LANDING,
+    ):
+        assert _landed_after(d, ess(0, state), 70 * _MS) is False
+    # the HEARTBEAT stale (> 3 s), the EXTENDED_SYS_STATE refreshed: still used
+    assert _landed_after(d, on_ground, 3_100 * _MS) is True
+    # both stale: unknown
+    [a] = d.feed(q, 7_000 * _MS)
+    assert isinstance(a, AttitudeSample)
+    assert a.landed is None
+    # a GCS-type HEARTBEAT (MAV_AUTOPILOT_INVALID) says nothing
+    gcs = hb(6, dialect.MAV_AUTOPILOT_INVALID, 0, 0, dialect.MAV_STATE_STANDBY, 3)
+    assert _landed_after(d, gcs, 7_100 * _MS) is None
+    assert d.counters()["rx_landed_states"] == 4 + 2 + 3 + 1
+
+
+def test_landed_state_is_off_by_default() -> None:
+    """Without ``landed_state`` the decoder ignores HEARTBEAT and EXTENDED_SYS_STATE: the link
+    does not hand them to it, so replay (which feeds every target message) must not use them
+    either, or it would see a landed state the live daemon did not."""
+    d = InboundDecoder()
+    hb = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, dialect.MAV_STATE_STANDBY, 3)
+    ess = dialect.MAVLink_extended_sys_state_message(0, dialect.MAV_LANDED_STATE_ON_GROUND)
+    assert _landed_after(d, hb, 0) is None
+    assert _landed_after(d, ess, 10 * _MS) is None
+    assert "rx_landed_states" not in d.counters()

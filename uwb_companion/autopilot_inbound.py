@@ -17,6 +17,17 @@ the recorded receive time), so a replay stamps and filters exactly as the link d
   ``time_boot_ms`` mapped to host time through the TIMESYNC offset once known, else the
   receive time (also when the mapped time is implausible: more than 20 ms ahead or 0.5 s
   behind, counted). Non-finite values are counted and dropped, never raised.
+  With ``landed_state``, also the autopilot's landed state, on every attitude sample
+  (``AttitudeSample.landed``): EXTENDED_SYS_STATE's ``landed_state`` (ON_GROUND: landed;
+  IN_AIR, TAKEOFF, LANDING: not; UNDEFINED: no information), else its HEARTBEAT (disarmed, or
+  ``system_status`` STANDBY: landed; else not), each for ``LANDED_STATE_STALE_NS``; else
+  ``None``. What the autopilots send (their sources): ArduCopter's
+  ``GCS_MAVLINK_Copter::landed_state()`` is ON_GROUND exactly when ``ap.land_complete``, and its
+  ``system_status()`` STANDBY then too (CRITICAL on a failsafe, else ACTIVE); PX4 streams
+  EXTENDED_SYS_STATE at 1 Hz by default (``configure_stream_local("EXTENDED_SYS_STATE", 1.0f)``)
+  and its HEARTBEAT is STANDBY while disarmed. Off by default: the link must hand the decoder
+  HEARTBEAT and EXTENDED_SYS_STATE (and request the latter) before replay may use them, or a
+  replay would see a landed state the live daemon did not.
 
 Units: host monotonic ns; metres, m/s, quaternions ``(w, x, y, z)`` body FRD -> local NED.
 Counter names are the link's (``rx_*``): the daemon shows them as ``mavlink.rx_*``, replay too.
@@ -38,6 +49,7 @@ from uwb_companion.outputs.timesync import TimesyncEstimator
 __all__ = [
     "DEFAULT_SYSID_BEFORE_LEARNING",
     "GCS_SYSID",
+    "LANDED_STATE_STALE_NS",
     "PARSE_ERRORS",
     "QUATERNION_PREFERRED_NS",
     "STAMP_FUTURE_TOLERANCE_NS",
@@ -76,6 +88,8 @@ PARSE_ERRORS: Final = (
 most faults; these are the remainder)."""
 
 _NORM_MIN: Final = 1e-6
+LANDED_STATE_STALE_NS: Final = 3_000_000_000
+"""A landed state (EXTENDED_SYS_STATE, HEARTBEAT) older than this is no longer used."""
 
 
 def parse(codec: dialect.MAVLink, data: bytes) -> list[dialect.MAVLink_message] | None:
@@ -158,6 +172,15 @@ class AutopilotIdentity:
         return src_sys == self._system and src_comp == self._component
 
 
+_AIRBORNE_STATES: Final = frozenset(
+    (
+        dialect.MAV_LANDED_STATE_IN_AIR,
+        dialect.MAV_LANDED_STATE_TAKEOFF,
+        dialect.MAV_LANDED_STATE_LANDING,
+    )
+)
+
+
 class InboundDecoder:
     """The target autopilot's messages -> stamped samples (see the module docstring).
 
@@ -167,16 +190,30 @@ class InboundDecoder:
     ours go to ``timesync``.
     """
 
-    __slots__ = ("_counts", "_last_quaternion_ns", "timesync")
+    __slots__ = (
+        "_counts",
+        "_heartbeat_landed",
+        "_landed_state",
+        "_last_quaternion_ns",
+        "_sys_state_landed",
+        "timesync",
+    )
 
-    def __init__(self, timesync: TimesyncEstimator | None = None) -> None:
+    def __init__(
+        self, timesync: TimesyncEstimator | None = None, *, landed_state: bool = False
+    ) -> None:
         self.timesync = timesync if timesync is not None else TimesyncEstimator()
         self._last_quaternion_ns: int | None = None
         self._counts: Counter[str] = Counter()
+        self._landed_state = landed_state
+        self._sys_state_landed: tuple[int, bool] | None = None
+        self._heartbeat_landed: tuple[int, bool] | None = None
 
     def counters(self) -> dict[str, int]:
         """``rx_attitude_samples``, ``rx_position_samples``, ``rx_altitude_samples``,
-        ``rx_invalid_values``, ``rx_stamp_implausible``, ``rx_timesync_ignored`` (nonzero)."""
+        ``rx_invalid_values``, ``rx_stamp_implausible``, ``rx_timesync_ignored``,
+        ``rx_landed_states`` (HEARTBEATs and EXTENDED_SYS_STATEs read for the landed state)
+        (nonzero)."""
         return dict(self._counts)
 
     def feed(self, msg: dialect.MAVLink_message, now_ns: int) -> list[Sample]:
@@ -194,7 +231,30 @@ class InboundDecoder:
             tc1, ts1 = int(msg.tc1), int(msg.ts1)
             if tc1 != 0 and not self.timesync.on_reply(tc1, ts1, now_ns):
                 self._counts["rx_timesync_ignored"] += 1
+        elif self._landed_state and name == "EXTENDED_SYS_STATE":
+            state = int(msg.landed_state)
+            if state == dialect.MAV_LANDED_STATE_ON_GROUND:
+                self._sys_state_landed = (now_ns, True)
+            elif state in _AIRBORNE_STATES:
+                self._sys_state_landed = (now_ns, False)
+            self._counts["rx_landed_states"] += 1
+        elif (
+            self._landed_state
+            and name == "HEARTBEAT"
+            and msg.autopilot != dialect.MAV_AUTOPILOT_INVALID
+        ):
+            armed = bool(int(msg.base_mode) & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
+            standby = int(msg.system_status) == dialect.MAV_STATE_STANDBY
+            self._heartbeat_landed = (now_ns, not armed or standby)
+            self._counts["rx_landed_states"] += 1
         return []
+
+    def landed(self, now_ns: int) -> bool | None:
+        """The autopilot's landed state at ``now_ns`` (module docstring), ``None``: unknown."""
+        for st in (self._sys_state_landed, self._heartbeat_landed):
+            if st is not None and 0 <= now_ns - st[0] <= LANDED_STATE_STALE_NS:
+                return st[1]
+        return None
 
     def host_stamp(self, time_boot_ms: int, now_ns: int) -> int:
         """An autopilot ``time_boot_ms`` -> host ns (the receive time until TIMESYNC knows the
@@ -227,7 +287,11 @@ class InboundDecoder:
         self._counts["rx_attitude_samples"] += 1
         qn = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
         return [
-            AttitudeSample(host_time_ns=self.host_stamp(msg.time_boot_ms, now), q_body_to_ned=qn)
+            AttitudeSample(
+                host_time_ns=self.host_stamp(msg.time_boot_ms, now),
+                q_body_to_ned=qn,
+                landed=self.landed(now),
+            )
         ]
 
     def _attitude(self, msg: dialect.MAVLink_message, now: int) -> list[Sample]:
@@ -243,6 +307,7 @@ class InboundDecoder:
             AttitudeSample(
                 host_time_ns=self.host_stamp(msg.time_boot_ms, now),
                 q_body_to_ned=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                landed=self.landed(now),
             )
         ]
 
