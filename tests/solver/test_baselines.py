@@ -64,3 +64,34 @@ def test_toa_baseline_is_efficient() -> None:
     assert 0.8 < float(np.mean(z**2)) < 1.25
     nees = direction_nees(sol, p.directions)[1:]
     assert 1.7 < float(np.mean(nees)) < 2.4
+
+
+def test_the_methods_table_is_the_one_list_of_methods() -> None:
+    """The config type, the replay and campaign choices name the table's methods."""
+    import argparse
+    import typing
+
+    from uwb_companion.commands import replay as replay_cmd
+    from uwb_companion.config import SolverConfig
+    from uwb_companion.sim.campaign import solvers as campaign_solvers
+    from uwb_companion.solver import FLIGHT_METHODS, METHODS, Method
+
+    hints = typing.get_type_hints(SolverConfig)
+    assert typing.get_args(hints["method"]) == FLIGHT_METHODS
+    assert set(FLIGHT_METHODS) == {m for m, spec in METHODS.items() if spec.flight}
+    assert "scan-lm" in METHODS
+    assert set(campaign_solvers.SOLVERS) <= set(METHODS)
+    assert campaign_solvers.SolverName is Method
+    parser = argparse.ArgumentParser()
+    replay_cmd.add_arguments(parser)
+    action = next(a for a in parser._actions if a.dest == "solver")
+    assert tuple(action.choices or ()) == FLIGHT_METHODS
+
+
+def test_scan_lm_is_a_method() -> None:
+    rec = thomson_layout_m(5, 0.4)
+    x = np.array([[0.1, -0.05, 0.08], [2.0, 1.0, -0.5]])
+    t = np.linalg.norm(x[:, None, :] - rec[None], axis=2) / SPEED_OF_LIGHT_M_S
+    sol = solve(t, rec, sigma_s=0.1 * TICK_S, method="scan-lm")
+    assert sol.ok.all()
+    np.testing.assert_allclose(sol.position_m, x, atol=1e-3)

@@ -250,3 +250,73 @@ def test_empty_batch() -> None:
     sol = solve(np.zeros((0, 5)), rec, sigma_s=TICK_S)
     assert len(sol) == 0
     assert sol.covariance_m2.shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize(("s", "radius_m"), [(5, 0.4), (6, 0.25), (8, 0.25)])
+def test_inside_the_hull_and_near_field_near_cramer_rao(s: int, radius_m: float) -> None:
+    """Emitters inside the receivers' sphere and just outside it: the direction error within
+    1.25x the known-range bound (the solver before issue 15 capped the range at the sphere:
+    41 deg RMS at a5s5S40 0.05-0.4 m, 5x the bound)."""
+    rng = np.random.default_rng(20 + s)
+    rec = thomson_layout_m(s, radius_m)
+    sigma = 2.0 * TICK_S
+    for band in ((0.1 * radius_m, radius_m), (radius_m, 1.0)):
+        p = simulate(rng, rec, 1500, range_m=band, noise_ticks=2.0)
+        sol = solve(p.arrivals_s, rec, sigma_s=sigma)
+        assert sol.ok.all()
+        rms = np.sqrt(np.mean(angle_error_rad(sol.direction, p.directions) ** 2))
+        crlb = np.sqrt(np.mean(direction_crlb_known_range_rad2(p.emitters_m, rec, sigma)))
+        assert rms < 1.25 * crlb, (band, rms / crlb)
+        nees = direction_nees(sol, p.directions)
+        assert 1.6 < float(np.mean(nees)) < 2.4, band
+
+
+def test_room_size_array_tag_inside() -> None:
+    """Eight anchors fixed around a room, the tag anywhere inside (the UTIL / Loco
+    Positioning geometry): 3-D error at the noise's level, every row ok, the covariance
+    honest (position NEES ~ chi2 with 3 dof)."""
+    room = np.array(
+        [[x, y, z] for x in (-4.0, 4.0) for y in (-3.5, 3.5) for z in (0.2, 3.0)], dtype=float
+    )
+    rng = np.random.default_rng(31)
+    x = rng.uniform([-3.5, -3.0, 0.3], [3.5, 3.0, 2.7], size=(2000, 3))
+    d = np.linalg.norm(x[:, None, :] - room[None], axis=2)
+    sigma_m = 0.05
+    t = (d + rng.normal(size=d.shape) * sigma_m) / SPEED_OF_LIGHT_M_S
+    sol = solve(t, room, sigma_s=sigma_m / SPEED_OF_LIGHT_M_S)
+    assert sol.ok.all()
+    err = sol.position_m - x
+    assert np.median(np.linalg.norm(err, axis=1)) < 0.1
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(sol.covariance_m2), err)
+    assert 2.6 < float(np.mean(nees)) < 3.4
+    assert sol.range_valid.mean() > 0.99
+
+
+@pytest.mark.parametrize(("s", "miss"), [(4, 0.0), (5, 0.1), (6, 0.1), (8, 0.0)])
+def test_covariance_is_usable_on_every_row(s: int, miss: float) -> None:
+    """Finite, symmetric PSD; angle_std_rad > 0 and the angular block's largest axis; the
+    range std within what the prior [0, max_range_m] allows (before issue 15: range stds up
+    to 1e13 m, tangential eigenvalues of ±1e10, angle_std_rad = sqrt(trace / 2))."""
+    rng = np.random.default_rng(50 + s)
+    rec = thomson_layout_m(s, 0.25)
+    p = simulate(rng, rec, 3000, range_m=(0.05, 30.0), noise_ticks=4.0, miss_probability=miss)
+    max_range_m = 20.0
+    sol = solve(p.arrivals_s, rec, sigma_s=4.0 * TICK_S, max_range_m=max_range_m)
+    ok = sol.ok
+    cov = sol.covariance_m2[ok]
+    assert np.isfinite(cov).all()
+    np.testing.assert_array_equal(cov, np.swapaxes(cov, 1, 2))
+    eig = np.linalg.eigvalsh(cov)
+    assert np.all(eig[:, 0] >= -1e-9 * eig[:, -1])
+    u = sol.direction[ok]
+    r = sol.range_m[ok]
+    proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
+    block = proj @ cov @ proj / (r * r)[:, None, None]
+    largest = np.sqrt(np.linalg.eigvalsh(block)[:, -1])
+    a = sol.angle_std_rad[ok]
+    assert np.all(a > 0.0)
+    np.testing.assert_allclose(a, largest, rtol=1e-6)
+    assert np.all(sol.range_std_m[ok] <= 0.5 * max_range_m * (1 + 1e-12))
+    assert np.all(np.isfinite(sol.inverse_range_per_m[ok]))
+    assert np.all(np.isfinite(sol.inverse_range_std_per_m[ok]))
+    assert np.all(sol.inverse_range_std_per_m[ok] > 0.0)
