@@ -14,7 +14,7 @@ import math
 import os
 import socket
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
 from typing import Literal
 
@@ -94,7 +94,7 @@ class Peer:
                 c.signing.allow_unsigned_callback = lambda _m, _i: False
             self.codec.signing.sign_outgoing = True
         self.received: list[dialect.MAVLink_message] = []
-        self.boot_ns = time.monotonic_ns()
+        self.boot_ns = time.monotonic_ns() - 10_000_000_000  # an autopilot up for 10 s
 
     def send(self, msg: dialect.MAVLink_message) -> None:
         buf = msg.pack(self.codec)
@@ -151,6 +151,8 @@ async def running(link: AutopilotLink) -> AsyncIterator[asyncio.Event]:
 
 
 async def pump(peer: Peer, seconds: float, *, heartbeat: bool = True) -> None:
+    """Play the autopilot for ``seconds``: only where a test needs a window (nothing may arrive
+    in it, or a rate is measured over it). To wait for something, use :func:`pump_until`."""
     end = time.monotonic() + seconds
     next_hb = 0.0
     while time.monotonic() < end:
@@ -160,6 +162,30 @@ async def pump(peer: Peer, seconds: float, *, heartbeat: bool = True) -> None:
         peer.drain(reply=heartbeat)  # a silent autopilot answers nothing
         await asyncio.sleep(0.01)
     peer.drain(reply=heartbeat)
+
+
+async def pump_until(
+    peer: Peer, done: Callable[[], object], *, heartbeat: bool = True, timeout_s: float = 5.0
+) -> None:
+    """Play the autopilot (heartbeats at 2 Hz, TIMESYNC answered) until ``done()`` is true;
+    ``TimeoutError`` after ``timeout_s`` (a deadline, not a wait: it returns as soon as done)."""
+    next_hb = 0.0
+    async with asyncio.timeout(timeout_s):
+        while True:
+            if heartbeat and time.monotonic() >= next_hb:
+                peer.heartbeat()
+                next_hb = time.monotonic() + 0.5
+            peer.drain(reply=heartbeat)
+            if done():
+                return
+            await asyncio.sleep(0.01)
+
+
+async def until(done: Callable[[], object], *, timeout_s: float = 5.0) -> None:
+    """Wait for ``done()`` (checked every 5 ms); ``TimeoutError`` after ``timeout_s``."""
+    async with asyncio.timeout(timeout_s):
+        while not done():  # noqa: ASYNC110 - the link's counters have no event to wait on
+            await asyncio.sleep(0.005)
 
 
 def is_alive(link: AutopilotLink) -> bool:
@@ -178,7 +204,18 @@ async def test_learns_sysid_heartbeat_timesync_and_outputs() -> None:
     peer = Peer(port, sysid=7)
     try:
         async with running(link):
-            await pump(peer, 1.6)
+            await pump_until(
+                peer,
+                lambda: (
+                    link.target_system == 7
+                    and link.alive
+                    and link.timesync.synced
+                    and {int(c.param1) for c in peer.of("COMMAND_LONG") if c.command == 511}
+                    >= {31, 32, 141}
+                    and peer.of("OBSTACLE_DISTANCE_3D")
+                    and peer.of("UWB_NEIGHBOUR")
+                ),
+            )
             assert link.target_system == 7
             assert link.alive
             hb = peer.of("HEARTBEAT")
@@ -210,8 +247,7 @@ async def test_inputs_delivered_and_stamped() -> None:
     peer = Peer(port, sysid=1)
     try:
         async with running(link):
-            await pump(peer, 0.8)
-            assert link.timesync.synced
+            await pump_until(peer, lambda: link.timesync.synced)
             sent_ns = time.monotonic_ns()
             boot_ms = (sent_ns - peer.boot_ns) // 1_000_000
             peer.send(
@@ -242,7 +278,7 @@ async def test_inputs_delivered_and_stamped() -> None:
                     bottom_clearance=0.0,
                 )
             )
-            await pump(peer, 0.3)
+            await pump_until(peer, lambda: events.attitude and events.position and events.altitude)
     finally:
         peer.close()
     assert len(events.attitude) == 1
@@ -261,8 +297,7 @@ async def test_link_loss_and_return_noticed_within_2_s() -> None:
     peer = Peer(port)
     try:
         async with running(link):
-            await pump(peer, 0.6)
-            assert is_alive(link)
+            await pump_until(peer, lambda: is_alive(link))
             t0 = time.monotonic()
             while is_alive(link) and time.monotonic() - t0 < 3:
                 await pump(peer, 0.05, heartbeat=False)
@@ -276,8 +311,7 @@ async def test_link_loss_and_return_noticed_within_2_s() -> None:
             assert time.monotonic() - t1 < 2.0
             # Outputs keep flowing after the return.
             n = len(peer.of("OBSTACLE_DISTANCE_3D"))
-            await pump(peer, 0.3)
-            assert len(peer.of("OBSTACLE_DISTANCE_3D")) > n
+            await pump_until(peer, lambda: len(peer.of("OBSTACLE_DISTANCE_3D")) > n)
     finally:
         peer.close()
     assert events.states == [True, False, True, False]  # the last: run() returned
@@ -304,11 +338,12 @@ async def test_never_learns_sysid_255() -> None:
     peer = Peer(port, sysid=255)
     try:
         async with running(link):
-            await pump(peer, 1.2)
+            # three heartbeats of sysid 255 refused (the link answers nothing meanwhile)
+            await pump_until(peer, lambda: link.counters().get("rx_autopilot_sysid_255", 0) >= 3)
+            assert link.target_system is None
     finally:
         peer.close()
     assert link.target_system is None
-    assert link.counters()["rx_autopilot_sysid_255"] >= 1
 
 
 async def test_udpout_announces_with_default_sysid_then_learns() -> None:
@@ -320,10 +355,11 @@ async def test_udpout_announces_with_default_sysid_then_learns() -> None:
         codec = dialect.MAVLink(None, 0, 0)
         ap = dialect.MAVLink(None, 9, 1)
         got: list[dialect.MAVLink_message] = []
-        async with running(link):
-            end = time.monotonic() + 1.5
+        async with running(link), asyncio.timeout(5):
             peer_addr = None
-            while time.monotonic() < end:
+            while link.target_system != 9 or not any(
+                m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 9 for m in got
+            ):
                 with contextlib.suppress(BlockingIOError):
                     data, peer_addr = srv.recvfrom(4096)
                     got += codec.parse_buffer(data) or []
@@ -365,8 +401,7 @@ async def test_signing_signs_and_rejects_unsigned(tmp_path: Path) -> None:
     unsigned = dialect.MAVLink(None, 4, 1)
     try:
         async with running(link):
-            await pump(signed_peer, 0.8)
-            assert link.target_system == 4
+            await pump_until(signed_peer, lambda: link.target_system == 4 and signed_peer.received)
             # Unsigned HEARTBEAT is allowed; unsigned attitude is not.
             q = dialect.MAVLink_attitude_quaternion_message(1, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
             signed_peer.send_raw(q.pack(unsigned))
@@ -375,7 +410,13 @@ async def test_signing_signs_and_rejects_unsigned(tmp_path: Path) -> None:
             wrong.signing.sign_outgoing = True
             wrong.signing.timestamp = signed_peer.codec.signing.timestamp
             signed_peer.send_raw(q.pack(wrong))
-            await pump(signed_peer, 0.3)
+            await pump_until(
+                signed_peer,
+                lambda: (
+                    link.counters().get("rx_rejected_unsigned", 0) >= 1
+                    and link.counters().get("rx_bad_signature", 0) >= 1
+                ),
+            )
     finally:
         signed_peer.close()
     assert signed_peer.received
@@ -393,14 +434,20 @@ async def test_malformed_bytes_counted_never_raised() -> None:
     peer = Peer(port)
     try:
         async with running(link):
-            await pump(peer, 0.3)
+            await pump_until(peer, lambda: is_alive(link))
             good = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(peer.codec)
             corrupt = bytearray(good)
             corrupt[-1] ^= 0xFF
             peer.send_raw(bytes(corrupt))
             peer.send_raw(b"\x55" * 40)
             peer.send_raw(os.urandom(300))
-            await pump(peer, 0.5)
+            await pump_until(
+                peer,
+                lambda: (
+                    link.counters().get("rx_bad_crc", 0) >= 1
+                    and link.counters().get("rx_bad_prefix", 0) >= 1
+                ),
+            )
             assert link.alive
     finally:
         peer.close()
@@ -434,11 +481,11 @@ async def test_statustext_rate_limited_per_kind() -> None:
     try:
         link.report_fault("board_lost", "UWB: board lost (queued before the link is up)")
         async with running(link):
-            await pump(peer, 0.8)
+            await pump_until(peer, lambda: peer.of("STATUSTEXT"))
             for _ in range(5):
                 link.report_fault("board_lost", "UWB: board lost")
             link.report_fault("clock_unlocked", "UWB: clock unlocked")
-            await pump(peer, 0.3)
+            await pump_until(peer, lambda: len(peer.of("STATUSTEXT")) >= 2)
     finally:
         peer.close()
     texts = [m.text for m in peer.of("STATUSTEXT")]
@@ -464,9 +511,12 @@ async def test_uwb_neighbour_on_its_own_route() -> None:
         codec = dialect.MAVLink(None, 0, 0)
         got: list[dialect.MAVLink_message] = []
         try:
-            async with running(link):
-                end = time.monotonic() + 1.2
-                while time.monotonic() < end:
+            async with running(link), asyncio.timeout(5):
+                # until the neighbour message came on its route and the scans on the main one
+                while not (
+                    any(m.get_type() == "UWB_NEIGHBOUR" for m in got)
+                    and peer.of("OBSTACLE_DISTANCE_3D")
+                ):
                     await pump(peer, 0.05)
                     with contextlib.suppress(BlockingIOError):
                         while True:
@@ -525,13 +575,17 @@ async def test_open_failures_are_retried_with_backoff() -> None:
     )
     link = AutopilotLink(cfg, Tracks(), Events())
     stop = asyncio.Event()
+    start = time.monotonic()
     task = asyncio.create_task(link.run(stop))
-    await asyncio.sleep(0.6)
-    stop.set()
-    async with asyncio.timeout(3):
-        await task  # returns only because stop was set
-    n = link.counters()["main.open_failures"]
-    assert 3 <= n <= 15  # 20, 40, 80, 100, 100 ... ms
+    try:
+        await until(lambda: link.counters().get("main.open_failures", 0) >= 5)
+        elapsed_s = time.monotonic() - start
+    finally:
+        stop.set()
+        async with asyncio.timeout(3):
+            await task  # returns only because stop was set
+    # 5 failures wait 20 + 40 + 80 + 100 ms in between (doubling, capped): not a hot loop
+    assert elapsed_s >= 0.9 * 0.24
 
 
 async def test_udpin_keeps_answering_the_autopilot_when_a_gcs_talks() -> None:
@@ -541,7 +595,7 @@ async def test_udpin_keeps_answering_the_autopilot_when_a_gcs_talks() -> None:
     gcs = Peer(port, sysid=255)
     try:
         async with running(link):
-            await pump(peer, 0.6)
+            await pump_until(peer, lambda: peer.of("OBSTACLE_DISTANCE_3D"))
             n_gcs = len(gcs.received)
             for _ in range(20):
                 gcs.send(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # a GCS
@@ -566,10 +620,11 @@ async def test_serial_link_on_a_pty() -> None:
     rx = dialect.MAVLink(None, 0, 0)
     got: list[dialect.MAVLink_message] = []
     try:
-        async with running(link):
-            end = time.monotonic() + 1.0
+        async with running(link), asyncio.timeout(5):
             next_hb = 0.0
-            while time.monotonic() < end:
+            while link.target_system != 2 or not {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= {
+                m.get_type() for m in got
+            }:
                 if time.monotonic() >= next_hb:
                     os.write(master, dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(ap))
                     next_hb = time.monotonic() + 0.3
@@ -590,11 +645,17 @@ async def test_timesync_request_flood_is_rate_limited() -> None:
     peer = Peer(port)
     try:
         async with running(link):
-            await pump(peer, 0.5)
+            await pump_until(peer, lambda: link.timesync.synced)
             before = len([m for m in peer.of("TIMESYNC") if m.tc1 != 0 and m.ts1 == 42])
             for _ in range(200):
                 peer.send(dialect.MAVLink_timesync_message(tc1=0, ts1=42))
-            await pump(peer, 0.3)
+            await pump_until(
+                peer,
+                lambda: (
+                    link.counters().get("timesync_replies_suppressed", 0) >= 190
+                    and any(m.tc1 != 0 and m.ts1 == 42 for m in peer.of("TIMESYNC"))
+                ),
+            )
     finally:
         peer.close()
     replies = [m for m in peer.of("TIMESYNC") if m.tc1 != 0 and m.ts1 == 42]
@@ -612,8 +673,8 @@ async def test_port_in_use_is_retried_until_free() -> None:
     stop = asyncio.Event()
     task = asyncio.create_task(link.run(stop))
     try:
-        await asyncio.sleep(0.3)
-        assert link.counters()["main.open_failures"] >= 2
+        await until(lambda: link.counters().get("main.open_failures", 0) >= 2)
+        assert link.counters().get("main.opens", 0) == 0
         blocker.close()
         async with asyncio.timeout(2):
             while link._main.transport is None:  # noqa: ASYNC110 - polling the link's state
@@ -636,20 +697,30 @@ def test_parse_url_raises_only_config_error(url: str) -> None:
 
 async def test_idle_link_does_not_spin() -> None:
     calls = 0
+    reached = asyncio.Event()
 
     def clock() -> int:
         nonlocal calls
         calls += 1
+        if calls == 30:
+            reached.set()
         return time.monotonic_ns()
 
     link = AutopilotLink(MavlinkConfig(url="udpin:127.0.0.1:0"), Tracks(), Events(), clock=clock)
     stop = asyncio.Event()
+    start = time.monotonic()
     task = asyncio.create_task(link.run(stop))
-    await asyncio.sleep(1.0)
-    stop.set()
-    async with asyncio.timeout(5):
-        await task
-    assert calls < 150  # about 20 wake-ups a second (the output cadence), two reads each
+    try:
+        async with asyncio.timeout(5):
+            await reached.wait()
+        elapsed_s = time.monotonic() - start
+    finally:
+        stop.set()
+        async with asyncio.timeout(5):
+            await task
+    # about 20 wake-ups a second (the output cadence), two reads each: 30 reads take ~0.75 s;
+    # at most 150 reads a second allowed (a spinning loop makes them in microseconds)
+    assert elapsed_s >= 30 / 150
 
 
 async def test_a_blocked_event_loop_is_not_a_link_loss() -> None:
@@ -659,14 +730,13 @@ async def test_a_blocked_event_loop_is_not_a_link_loss() -> None:
     peer = Peer(port)
     try:
         async with running(link):
-            await pump(peer, 0.6)
-            assert is_alive(link)
+            await pump_until(peer, lambda: is_alive(link))
             # The autopilot keeps talking while something blocks our loop for 2 s.
             loop = asyncio.get_running_loop()
             sender = loop.run_in_executor(None, _heartbeats_for, peer, 2.2)
             time.sleep(2.0)  # noqa: ASYNC251 - the point: a blocked event loop
             await sender
-            await pump(peer, 0.3)
+            await pump_until(peer, lambda: link.counters().get("loop_stalls", 0) >= 1)
             assert is_alive(link)
     finally:
         peer.close()
@@ -737,13 +807,15 @@ async def test_tcpin_link_serves_a_client_autopilot() -> None:
     async with running(link):
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         try:
-            end = time.monotonic() + 1.0
-            while time.monotonic() < end:
-                writer.write(dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(ap))
-                await writer.drain()
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(0.2):
-                        got += rx.parse_buffer(await reader.read(4096)) or []
+            async with asyncio.timeout(5):
+                while link.target_system != 6 or not {"HEARTBEAT", "OBSTACLE_DISTANCE_3D"} <= {
+                    m.get_type() for m in got
+                }:
+                    writer.write(dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3).pack(ap))
+                    await writer.drain()
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(0.2):
+                            got += rx.parse_buffer(await reader.read(4096)) or []
         finally:
             writer.close()
             await writer.wait_closed()
@@ -763,7 +835,7 @@ async def test_data_aligned_outputs_leave_at_once_and_keep_the_rate() -> None:
     peer = Peer(port, sysid=7)
     try:
         async with running(link):
-            await pump(peer, 0.5)  # sysid learnt, link alive
+            await pump_until(peer, lambda: link.target_system == 7 and is_alive(link))
             peer.received.clear()
             sent = 0
             calls = 0
