@@ -66,6 +66,23 @@ def test_a_stale_source_has_its_flag_cleared_and_no_longer_sets_the_age() -> Non
     assert st_.age_ms == 60
 
 
+def test_landed_follows_the_autopilot_and_goes_stale_with_the_attitude() -> None:
+    """LANDED only on a positive, fresh report (unknown is not landed); it travels on the wire."""
+    b = _fed(BeaconConfig(stale_after_s=0.5))
+    t = 10 * S + 100_000_000
+    b.push_attitude(AttitudeSample(host_time_ns=t, q_body_to_ned=_q(0.0), landed=True))
+    st_ = b.state(t + 100_000_000)
+    assert st_.landed
+    assert decode_neighbour_state(encode_neighbour_state(st_)).landed
+    assert not b.state(t + 600_000_000).landed  # the attitude stale: not landed either
+    for landed in (False, None):
+        b.push_attitude(AttitudeSample(host_time_ns=t + S, q_body_to_ned=_q(0.0), landed=landed))
+        assert not b.state(t + S).landed
+    # an older sample does not overwrite the newest state
+    b.push_attitude(AttitudeSample(host_time_ns=t, q_body_to_ned=_q(0.0), landed=True))
+    assert not b.state(t + S).landed
+
+
 def test_nothing_known_says_so() -> None:
     st_ = OwnStateBeacon(BeaconConfig()).state(5 * S)
     assert st_.flags == 0

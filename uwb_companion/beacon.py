@@ -7,7 +7,8 @@ puts it in every beacon it emits, so each neighbour's tracker gets our altitude 
 
 Inputs
     - ``push_attitude``: ATTITUDE_QUATERNION (or ATTITUDE) -> our heading (yaw, clockwise from
-      north, in our local NED);
+      north, in our local NED), and the autopilot's landed state it carries
+      (``AttitudeSample.landed``) -> the LANDED bit;
     - ``push_position``: LOCAL_POSITION_NED -> our velocity (local NED);
     - ``push_altitude``: ALTITUDE -> our altitude in ``[beacon].altitude_reference`` (the swarm's
       common reference: barometric AMSL by default; every drone must use the same one).
@@ -15,6 +16,8 @@ Output
     ``state(now_ns)``: a field's valid flag is set only when its newest sample is at most
     ``stale_after_s`` old (and finite); ``age_ms`` is the age at ``now_ns`` of the oldest field
     marked valid (0 when none is: nothing in the payload is then usable, its age says nothing).
+    LANDED is set only while the newest attitude sample is that fresh and says landed (unknown
+    is not landed: a neighbour slows its curvature filter for us only on a positive report).
 Invariants: never raises on a sample (non-finite values are counted and ignored); the payload
 says what it does not know rather than sending an old value as new.
 """
@@ -53,6 +56,7 @@ class OwnStateBeacon:
         self._stale_ns = int(cfg.stale_after_s * 1e9)
         self._interval_ns = int(cfg.interval_ms * 1_000_000)
         self._heading: tuple[int, float] | None = None
+        self._landed = False
         self._velocity: tuple[int, tuple[float, float, float]] | None = None
         self._altitude: tuple[int, float] | None = None
         self._next_due_ns: int | None = None
@@ -68,6 +72,7 @@ class OwnStateBeacon:
             return
         if self._heading is None or s.host_time_ns >= self._heading[0]:
             self._heading = (s.host_time_ns, yaw_from_quaternion_rad(q))
+            self._landed = s.landed is True
 
     def push_position(self, s: OwnPositionSample) -> None:
         """Our LOCAL_POSITION_NED -> velocity."""
@@ -128,6 +133,8 @@ class OwnStateBeacon:
             flags |= NeighbourStateFlag.HEADING_VALID
             heading = self._heading[1]
             oldest.append(self._heading[0])
+            if self._landed:
+                flags |= NeighbourStateFlag.LANDED
         age_ms = (now_ns - min(oldest)) // 1_000_000 if oldest else 0
         return NeighbourState(
             flags=int(flags),
