@@ -117,3 +117,23 @@ def test_states_are_deterministic_and_do_not_move_the_trajectories() -> None:
         isinstance(x.state, NeighbourState) and x.state != y.state
         for x, y in zip(a, c, strict=True)
     )
+
+
+def test_a_landed_swarm_says_so_and_flies_the_same() -> None:
+    """``[sim].landed``: every fresh state carries LANDED (none does otherwise); the packets,
+    their times and the other fields are those of the same swarm not landed."""
+    base = SimConfig(neighbours=3, motion="static", own_motion="static")
+    _, flying = _fly(base, seconds=5.0)
+    _, landed = _fly(dataclasses.replace(base, landed=True), seconds=5.0)
+    assert len(flying) == len(landed)
+    n_states = 0
+    for a, b in zip(flying, landed, strict=True):
+        assert (a.emitter_id, a.time_ns, a.seq) == (b.emitter_id, b.time_ns, b.seq)
+        assert (a.state is None) == (b.state is None)
+        if a.state is None or b.state is None:
+            continue
+        assert not a.state.landed
+        assert b.state.landed == bool(b.state.flags)  # stale states have no flags at all
+        assert dataclasses.replace(b.state, flags=a.state.flags) == a.state
+        n_states += 1
+    assert n_states > 50

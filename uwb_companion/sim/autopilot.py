@@ -3,7 +3,9 @@
 Shell (asyncio). It plays the ArduPilot side of the link with our generated dialect as a pure
 codec:
 
-- HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, sysid 1, compid 1);
+- HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, sysid 1, compid 1):
+  armed and ACTIVE, or with ``landed`` disarmed and STANDBY plus EXTENDED_SYS_STATE ON_GROUND
+  (as ArduCopter on the ground);
 - ATTITUDE_QUATERNION, LOCAL_POSITION_NED and ALTITUDE (AMSL = ``altitude_base_m`` − down)
   from the simulated own drone, at the rates asked
   with MAV_CMD_SET_MESSAGE_INTERVAL (nothing streams until asked, as on a real autopilot with
@@ -71,10 +73,12 @@ class SimAutopilot:
         port: int = 0,
         system_id: int = 1,
         altitude_base_m: float = 100.0,
+        landed: bool = False,
     ) -> None:
         self._attitude = attitude
         self._position = position
         self._altitude_base_m = altitude_base_m
+        self._landed = landed
         self._host = host
         self._port = port
         self._mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=1)
@@ -148,12 +152,19 @@ class SimAutopilot:
         if self._transport is None:
             await self.start()
         next_hb = next_att = next_pos = next_alt = 0
+        # as ArduCopter: on the ground disarmed and STANDBY (land_complete), EXTENDED_SYS_STATE
+        # ON_GROUND; in flight armed and ACTIVE
+        base_mode = 0x01 if self._landed else 0x81
+        status = 3 if self._landed else 4  # MAV_STATE_STANDBY, MAV_STATE_ACTIVE
+        landed_state = 1  # MAV_LANDED_STATE_ON_GROUND (sent only with ``landed``)
         try:
             while not stop.is_set():
                 now_ns = time.monotonic_ns()
                 if now_ns >= next_hb:
                     next_hb = now_ns + 1_000_000_000
-                    self._send(self._mav.heartbeat_encode(2, 3, 0x81, 0, 4))
+                    self._send(self._mav.heartbeat_encode(2, 3, base_mode, 0, status))
+                    if self._landed:
+                        self._send(self._mav.extended_sys_state_encode(0, landed_state))
                 att_us = self._intervals_us.get(_MSG_ATTITUDE_QUATERNION, 0)
                 if att_us > 0 and now_ns >= next_att:
                     next_att = now_ns + att_us * 1000

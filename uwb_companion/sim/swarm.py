@@ -305,7 +305,8 @@ class _Neighbour:
         What the emitter's autopilot knows, in its own frames: altitude ``base − down`` plus its
         barometric offset and drift against us; velocity in its local NED, which is yawed by
         ``misalign_rad`` from ours, plus white noise; heading (along its path when it moves
-        fast, else a fixed yaw) in the same frame. A stale state is the state ``age`` ago.
+        fast, else a fixed yaw) in the same frame; LANDED with ``[sim].landed`` (a swarm on the
+        ground). A stale state is the state ``age`` ago.
         """
         n = t_ns.shape[0]
         if not self.has_payload or n == 0:
@@ -334,6 +335,7 @@ class _Neighbour:
             NeighbourStateFlag.ALTITUDE_VALID
             | NeighbourStateFlag.VELOCITY_VALID
             | NeighbourStateFlag.HEADING_VALID
+            | (NeighbourStateFlag.LANDED if cfg.landed else 0)
         )
         out: list[NeighbourState | None] = []
         rows = np.stack(
