@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import re
+import tomllib
 from pathlib import Path
+
+import pytest
 
 from uwb_companion.outputs import DIALECT_VERSION, dialect
 from uwb_companion.outputs.regenerate import DIALECT_PY, DIALECT_XML, generate
@@ -21,11 +25,33 @@ ALLOCATED = [
 ]
 
 
+PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
+
+
 def test_committed_module_matches_regeneration(tmp_path: Path) -> None:
+    # mavgen's output differs between pymavlink releases: the module is checked against the
+    # release it records (the test extra installs it), never against whatever is installed
+    installed = importlib.metadata.version("pymavlink")
+    if installed != dialect.PYMAVLINK_VERSION:
+        pytest.skip(
+            f"outputs/_dialect.py was generated with pymavlink {dialect.PYMAVLINK_VERSION}, "
+            f"{installed} is installed: pip install 'pymavlink=={dialect.PYMAVLINK_VERSION}' to "
+            "check it for drift (or regenerate: python -m uwb_companion.outputs.regenerate)"
+        )
     out = tmp_path / "dialect.py"
     text = generate(out)
     committed = DIALECT_PY.read_text(encoding="utf-8")
     assert text == committed, "run: python -m uwb_companion.outputs.regenerate"
+
+
+def test_the_test_extra_pins_the_pymavlink_that_generated_the_module() -> None:
+    extras = tomllib.loads(PYPROJECT.read_text(encoding="utf-8"))["project"][
+        "optional-dependencies"
+    ]
+    pins = [r for r in extras["test"] if re.match(r"pymavlink\s*==", r)]
+    assert pins == [f"pymavlink=={dialect.PYMAVLINK_VERSION}"], (
+        "pyproject.toml's test extra must pin the pymavlink recorded in outputs/_dialect.py"
+    )
 
 
 def test_module_reads_no_environment() -> None:

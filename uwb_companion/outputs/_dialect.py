@@ -17,6 +17,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 
 WIRE_PROTOCOL_VERSION = "2.0"
 DIALECT = "dialect"
+PYMAVLINK_VERSION = "2.4.50"  # uwb-companion: the mavgen that generated this module
 
 PROTOCOL_MARKER_V1 = 0xFE
 PROTOCOL_MARKER_V2 = 0xFD
