@@ -33,7 +33,7 @@ import numpy as np
 
 from uwb_companion import solver as _solver
 from uwb_companion import tracker as _tracker
-from uwb_companion.board import Assembler, to_solver_input
+from uwb_companion.board import Assembler, BoardEvent, to_solver_input
 from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
 from uwb_companion.config import Config
 from uwb_companion.errors import DecodeError
@@ -57,7 +57,11 @@ from uwb_companion.solver import solve
 from uwb_companion.timebase import TICK_S
 from uwb_companion.tracker import Tracker
 
-__all__ = ["Pipeline", "StepOutputs", "concat_solutions", "take_rows"]
+__all__ = ["BoardReport", "Pipeline", "StepOutputs", "concat_solutions", "take_rows"]
+
+BoardReport = BoardStatus | BoardInfo
+"""A :data:`~uwb_companion.board.BoardEvent` other than an ``ArrivalSet``: what the board says of
+itself (``StepOutputs.board_events``)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -65,7 +69,7 @@ class StepOutputs:
     """Every stage's products of one ``Pipeline.step`` (what the recorder taps)."""
 
     frames: Sequence[RawCanFrame] = ()
-    board_events: Sequence[BoardStatus | BoardInfo] = ()
+    board_events: Sequence[BoardReport] = ()
     arrival_sets: Sequence[ArrivalSet] = ()
     solved_sets: Sequence[ArrivalSet] = ()
     solutions: Solutions | None = None
@@ -127,16 +131,16 @@ class Pipeline:
 
     def assemble(
         self, frames: Sequence[RawCanFrame], now_ns: int
-    ) -> tuple[list[ArrivalSet], list[BoardStatus | BoardInfo]]:
+    ) -> tuple[list[ArrivalSet], list[BoardReport]]:
         """The first half of :meth:`step`: frames -> complete sets and board events.
 
         ``replay`` assembles a window of steps, solves all their sets as one large batch
         (rows do not depend on the batch), then calls :meth:`finish` step by step.
         """
-        events: list[ArrivalSet | BoardStatus | BoardInfo] = self._assembler.push_many(frames)
+        events: list[BoardEvent] = self._assembler.push_many(frames)
         events.extend(self._assembler.flush(now_ns))
         sets: list[ArrivalSet] = []
-        board: list[BoardStatus | BoardInfo] = []
+        board: list[BoardReport] = []
         for ev in events:
             if isinstance(ev, ArrivalSet):
                 sets.append(ev)
@@ -148,7 +152,7 @@ class Pipeline:
         self,
         frames: Sequence[RawCanFrame],
         sets: Sequence[ArrivalSet],
-        board: Sequence[BoardStatus | BoardInfo],
+        board: Sequence[BoardReport],
         solutions: Solutions | None,
     ) -> StepOutputs:
         """The second half of :meth:`step`: count, then track ``solutions`` (rows of ``sets``)."""
