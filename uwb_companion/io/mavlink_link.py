@@ -82,7 +82,7 @@ from uwb_companion.errors import ConfigError, SourceError
 from uwb_companion.io.transports import Transport, UdpTransport, make_transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import _dialect as dialect
-from uwb_companion.outputs.scheduler import OutputScheduler
+from uwb_companion.outputs.scheduler import OutputScheduler, enabled_rates_hz
 from uwb_companion.outputs.statustext import StatustextLimiter, statustext_messages
 from uwb_companion.outputs.timesync import TimesyncEstimator
 
@@ -356,11 +356,7 @@ class AutopilotLink:
         # pipeline step that brought fresh tracks, so it carries them at once.
         # At most half the shortest enabled period, or a fast output would fall behind its
         # cadence each timer-driven cycle (the scheduler restarts a late cadence).
-        periods = [
-            1.0 / o.rate_hz
-            for o in (cfg.obstacle_distance_3d, cfg.obstacle_distance, cfg.uwb_neighbour)
-            if o.enabled
-        ]
+        periods = [1.0 / rate_hz for rate_hz in enabled_rates_hz(cfg).values()]
         self._output_grace_ns = round(min([output_grace_s, *(0.5 * p for p in periods)]) * 1e9)
         self._events = events
         self._clock = clock
