@@ -11,10 +11,13 @@ import dataclasses
 import enum
 import math
 from collections.abc import Mapping
-from typing import Any, Final
+from typing import Any, Final, get_args
 
 import numpy as np
 import orjson
+
+from uwb_companion.board import BoardEvent
+from uwb_companion.model import ArrivalSet
 
 __all__ = [
     "BOARD_SCHEMA",
@@ -111,12 +114,16 @@ def _vec_schema(n: int) -> dict[str, Any]:
     return {"type": "array", "items": _NUM, "minItems": n, "maxItems": n}
 
 
+_BOARD_TYPES: Final = [t.__name__ for t in get_args(BoardEvent) if t is not ArrivalSet]
+"""The board's reports of itself (``BoardStatus``, ``BoardInfo``): from the assembler's own
+list, so a new report type needs no edit here."""
+
 BOARD_SCHEMA: Final = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "uwb_companion.BoardEvent",
     "description": "BOARD_STATUS or BOARD_INFO as decoded (fields as in the CAN protocol spec)",
     "type": "object",
-    "properties": {"type": {"enum": ["BoardStatus", "BoardInfo"]}, "host_time_ns": _INT},
+    "properties": {"type": {"enum": _BOARD_TYPES}, "host_time_ns": _INT},
     "required": ["type"],
     "additionalProperties": True,
 }
