@@ -207,6 +207,41 @@ async def test_get_batch_max_frames() -> None:
         tx.shutdown()
 
 
+async def test_take_batch_takes_what_waits_without_waiting() -> None:
+    """The daemon's output cycle takes the frames queued since its last step, never waits,
+    and leaves the rest (beyond ``max_frames``) in order for the next taker."""
+    cfg = _cfg()
+    tx = VirtualBus(channel=cfg.channel, protocol=can.CanProtocol.CAN_FD)
+    try:
+        async with CanReader(cfg) as reader:
+            assert reader.take_batch() == []  # nothing waits: at once, empty
+            for i in range(10):
+                tx.send(_msg(i))
+            await wait_until(lambda: reader.counters()["frames"] >= 10)
+            first = reader.take_batch(max_frames=3)
+            rest = await reader.get_batch()
+            assert [int.from_bytes(f.data[:4], "little") for f in first + rest] == list(range(10))
+            assert len(first) == 3
+            assert reader.take_batch() == []
+            assert reader.counters()["queued"] == 0
+    finally:
+        tx.shutdown()
+
+
+async def test_take_batch_raises_a_crash_of_the_thread() -> None:
+    bus = ScriptedBus([], error=RuntimeError("driver bug"))
+    async with CanReader(_cfg(), bus_factory=lambda _cfg: bus) as reader:
+
+        def crashed() -> bool:
+            try:
+                reader.take_batch()
+            except SourceError as exc:
+                return "driver bug" in str(exc)
+            return False
+
+        await wait_until(crashed)
+
+
 async def test_a_crash_of_the_thread_reaches_the_consumer() -> None:
     bus = ScriptedBus([_msg(1)], error=RuntimeError("driver bug"))
     async with CanReader(_cfg(), bus_factory=lambda _cfg: bus) as reader:

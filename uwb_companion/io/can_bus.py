@@ -311,6 +311,21 @@ class CanReader:
             out["queued"] = len(self._buf)
             return out
 
+    def take_batch(self, max_frames: int | None = None) -> list[RawCanFrame]:
+        """The frames waiting now (at most ``max_frames``), oldest first, without waiting:
+        ``[]`` when none waits (the daemon's output cycle takes what arrived since its last
+        step). Raises ``SourceError`` from a crash of the reader's thread."""
+        if self._failure is not None:
+            raise SourceError(f"CAN reader failed: {self._failure!r}") from self._failure
+        with self._lock:
+            buf = self._buf
+            if max_frames is None or max_frames >= len(buf):
+                out = list(buf)
+                buf.clear()
+            else:
+                out = [buf.popleft() for _ in range(max_frames)]
+            return out
+
     async def get_batch(self, max_frames: int | None = None) -> list[RawCanFrame]:
         """Wait for frames and return every waiting one (at most ``max_frames``), oldest first.
 
