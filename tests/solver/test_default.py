@@ -320,3 +320,24 @@ def test_covariance_is_usable_on_every_row(s: int, miss: float) -> None:
     assert np.all(np.isfinite(sol.inverse_range_per_m[ok]))
     assert np.all(np.isfinite(sol.inverse_range_std_per_m[ok]))
     assert np.all(sol.inverse_range_std_per_m[ok] > 0.0)
+
+
+def test_four_coplanar_receivers_report_the_mirror_ambiguity() -> None:
+    """The octahedron's square (its two poles missed): the emitter and its mirror image in
+    the square's plane fit alike, so the row says so (the covariance covers both; before,
+    11 % of such rows were > 20 deg off with NEES ~ 9)."""
+    rng = np.random.default_rng(61)
+    rec = thomson_layout_m(6, 0.25)
+    normal = np.cross(rec[2] - rec[0], rec[3] - rec[0])
+    in_plane = np.abs((rec - rec.mean(axis=0)) @ normal) < 1e-9
+    assert in_plane.sum() == 4
+    p = simulate(rng, rec, 2000, range_m=(0.5, 10.0), noise_ticks=2.0)
+    t = p.arrivals_s.copy()
+    t[:, ~in_plane] = np.nan
+    sol = solve(t, rec, sigma_s=2.0 * TICK_S)
+    assert sol.ok.all()
+    nees = direction_nees(sol, p.directions)
+    assert float(np.mean(nees)) < 2.3
+    assert float(np.mean(nees > 13.8)) < 0.005
+    err = angle_error_rad(sol.direction, p.directions)
+    assert np.mean(err < 3.0 * sol.angle_std_rad) > 0.99

@@ -116,6 +116,9 @@ this (the exact solutions fit to rounding)."""
 SCAN_CHI2_FRACTION: Final = 0.5
 """The range scan runs where the first fit's χ² is above this fraction of the outlier test's
 threshold (p = 0.001): a fit that good is in the right basin."""
+COPLANAR_REL: Final = 1e-6
+"""Four receivers are in one plane where the smallest axis of their spread (variance) is
+below this fraction of the largest: the mirror image is then an alternative."""
 CONSISTENT_SIGMA2: Final = 4.0
 """Candidates whose χ² is within this of the best are *consistent* (the two-root and
 outlier rules)."""
@@ -123,6 +126,8 @@ outlier rules)."""
 _C: Final = SPEED_OF_LIGHT_M_S
 _CHI2_999: Final = np.array(CHI2_999)
 _SCAN: Final = np.array(SCAN_FRACTIONS)
+_SQRT_HALF: Final = math.sqrt(0.5)
+_SQRT_HALF_PI: Final = math.sqrt(0.5 * math.pi)
 # table slot of position covariance entry (a, b), a <= b (row-major 3×3 index)
 _COV_SLOT: Final = np.array([8, 9, 10, 0, 11, 12, 0, 0, 13])
 F = TypeVar("F", bound=Callable[..., object])
@@ -864,6 +869,34 @@ def _pipeline(
 
 
 @jit
+def _bounded_spread(mu: float, var: float, w: float) -> float:
+    """``E[(W - w)²]`` for ``W`` the inverse range given the data, ``N(mu, var)`` (``mu`` the
+    unbounded estimate), restricted to ``W ≥ 0`` (a flat prior on the physical inverse
+    range), about the reported (bounded) ``w``: the spread the bound leaves. ``var`` far from
+    the bound; much less where the data point beyond the plane wave (``mu < 0``): the
+    direction, fitted at ``w = 0``, is then off by ``g (W - 0)`` only (eq. 3 with ``C_ww``
+    replaced by this). Truncated normal: with ``a = -mu/σ`` and the inverse Mills ratio
+    ``λ = φ(a) / (1 - Φ(a))``, ``E[W] = mu + σλ``, ``Var W = σ² (1 + aλ - λ²)``."""
+    if not (var > 0.0 and math.isfinite(var) and math.isfinite(mu)):
+        return var
+    sd = math.sqrt(var)
+    a = -mu / sd
+    if a < -8.0:
+        return var  # far from the bound: λ ≈ 0
+    if a > 8.0:
+        ia = 1.0 / a
+        lam = a + ia - 2.0 * ia * ia * ia
+    else:
+        lam = math.exp(-0.5 * a * a) / (_SQRT_HALF_PI * math.erfc(a * _SQRT_HALF))
+    mean = mu + sd * lam
+    spread = var * (1.0 + a * lam - lam * lam)
+    spread = spread if spread > 0.0 else 0.0
+    d = mean - w
+    out = spread + d * d
+    return out if out < var else var
+
+
+@jit
 def _describe_base(
     geo: Float64Array,
     y: Float64Array,
@@ -906,8 +939,10 @@ def _describe_base(
 
     the exact inverse written as a sum of two PSD terms, so it stays PSD and its angular
     block exact however weakly the data fix the range (``s_w → 0``). ``C_ww`` is bounded by
-    the inverse range's own support ``[0, w_max]`` (std ≤ w_max / 2). With ``r = 1 / max(w,
-    w_min)`` (the clamped range) and ``∂r/∂w = -r²``: ``C_ar = r² g C_ww``, ``C_rr = r⁴ C_ww``.
+    the inverse range's own support ``[0, w_max]`` (std ≤ w_max / 2), and where the data
+    point beyond the plane wave (the estimate censored at ``w = 0``) it is the spread the
+    bound leaves (:func:`_bounded_spread`). With ``r = 1 / max(w, w_min)`` (the clamped range)
+    and ``∂r/∂w = -r²``: ``C_ar = r² g C_ww``, ``C_rr = r⁴ C_ww``.
     ``δw``: the inverse-range part of one unbounded Gauss-Newton step from the solution
     (``H⁻¹ Jᵀ r``; 0 at an interior minimum), so ``w + δw`` is uncensored at the bound w = 0.
     """
@@ -944,15 +979,16 @@ def _describe_base(
     c_ww = c_ww if c_ww < cap_ww else cap_ww
     # δw = [H⁻¹ Jᵀr]_w = (g3 - gᵀ(g1, g2)) C_ww / σ²
     dw = (g3 - (k1 * g1 + k2 * g2)) * (c_ww / v)
+    c_eff = _bounded_spread(w + dw, c_ww, w)
     we = w if w > w_min else w_min
     r = 1.0 / we
     r2 = r * r
-    caa11 = v * a11 + k1 * k1 * c_ww
-    caa12 = v * a12 + k1 * k2 * c_ww
-    caa22 = v * a22 + k2 * k2 * c_ww
-    car1 = r2 * k1 * c_ww
-    car2 = r2 * k2 * c_ww
-    crr = r2 * r2 * c_ww
+    caa11 = v * a11 + k1 * k1 * c_eff
+    caa12 = v * a12 + k1 * k2 * c_eff
+    caa22 = v * a22 + k2 * k2 * c_eff
+    car1 = r2 * k1 * c_eff
+    car2 = r2 * k2 * c_eff
+    crr = r2 * r2 * c_eff
     return (
         r,
         e1x,
@@ -1068,6 +1104,66 @@ def _describe(
 
 
 @jit
+def _mirror(
+    geo: Float64Array, m: Float64Array, ux: float, uy: float, uz: float, w: float
+) -> tuple[float, float, float, float]:
+    """Where the receivers used lie in one plane (the smallest axis of their spread below
+    ``COPLANAR_REL`` of the largest), the solution's mirror image in it as an alternative
+    (ux, uy, uz, w + 1); else ``w + 1 = 0``. The plane's normal is a column of the spread's
+    adjugate (rank one for a rank-two spread); the image of ``x = u / w`` is
+    ``x - 2 ((x - p̄)·n) n``, computed scaled by ``w`` so the plane wave (``w = 0``) works."""
+    s = geo.shape[1]
+    px, py, pz = geo[0], geo[1], geo[2]
+    n = cx = cy = cz = 0.0 * w
+    for i in range(s):
+        n = n + m[i]
+        cx = cx + m[i] * px[i]
+        cy = cy + m[i] * py[i]
+        cz = cz + m[i] * pz[i]
+    cx, cy, cz = cx / n, cy / n, cz / n
+    a11 = a12 = a13 = a22 = a23 = a33 = 0.0 * w
+    for i in range(s):
+        dx = m[i] * (px[i] - cx)
+        dy = m[i] * (py[i] - cy)
+        dz = m[i] * (pz[i] - cz)
+        a11 = a11 + dx * dx
+        a12 = a12 + dx * dy
+        a13 = a13 + dx * dz
+        a22 = a22 + dy * dy
+        a23 = a23 + dy * dz
+        a33 = a33 + dz * dz
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    tr = a11 + a22 + a33
+    # det = λ1 λ2 λ3 and c11 + c22 + c33 = λ1λ2 + λ1λ3 + λ2λ3 ≈ λ1 λ2: λ3 ≈ det / that
+    pairs = c11 + c22 + c33
+    zero = 0.0 * w
+    if not (pairs > 0.0 and det < COPLANAR_REL * tr * pairs):
+        return zero, zero, zero, zero
+    # the adjugate's largest column ∝ n
+    if c11 >= c22 and c11 >= c33:
+        nx, ny, nz = c11, c12, c13
+    elif c22 >= c33:
+        nx, ny, nz = c12, c22, c23
+    else:
+        nx, ny, nz = c13, c23, c33
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    nx, ny, nz = nx / nn, ny / nn, nz / nn
+    # w x' = u - 2 ((u - w p̄)·n) n
+    h = (ux - w * cx) * nx + (uy - w * cy) * ny + (uz - w * cz) * nz
+    vx, vy, vz = ux - 2.0 * h * nx, uy - 2.0 * h * ny, uz - 2.0 * h * nz
+    vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if not vn > 0.0:
+        return zero, zero, zero, zero
+    return vx / vn, vy / vn, vz / vn, w / vn + 1.0
+
+
+@jit
 def _finish(
     geo: Float64Array,
     y: Float64Array,
@@ -1092,6 +1188,11 @@ def _finish(
         geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, wk, cands, keys
     )
     mf = wk[_MF]
+    if nn == 4.0:
+        # four receivers in one plane: the emitter and its mirror image fit alike
+        mx, my, mz, mw = _mirror(geo, mf, ux, uy, uz, w)
+        if mw > 0.0:
+            ax, ay, az, aw = mx, my, mz, mw
     base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
     _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, w_min, max_range_m)
     # near-field aliases: where the range looks observable, is a far solution just as good?
