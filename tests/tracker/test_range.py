@@ -11,6 +11,7 @@ import numpy as np
 from uwb_companion.config import TrackerConfig
 from uwb_companion.model import (
     AltitudeSample,
+    AttitudeSample,
     NeighbourState,
     NeighbourStateFlag,
     OwnPositionSample,
@@ -255,3 +256,81 @@ def test_a_reset_of_the_local_frame_is_detected_and_not_parallax() -> None:
     for tr, p in zip(out, truth, strict=True):
         assert _angle_deg(tr.position_ned_m, p) < 3.0
         assert not (tr.range_valid and tr.range_m > 1.5 * np.linalg.norm(p))
+
+
+def _ground_flight(
+    own_landed: bool | None, neighbour_landed: bool, seconds: float, seed: int
+) -> tuple[Tracker, list[float]]:
+    """A static neighbour at 1.8 m at our altitude, curvature only (σ_ρ 1.85 /m, dw1000), 10 Hz,
+    its payload saying LANDED or not (no altitude or velocity in it), our attitude saying
+    ``own_landed``: the bounds at every packet."""
+    rng = np.random.default_rng(seed)
+    trk = Tracker(TrackerConfig())
+    p = np.array([[1.08, 1.44, 0.0]])
+    flags = int(NeighbourStateFlag.LANDED) if neighbour_landed else 0
+    st = NeighbourState(
+        flags=flags, altitude_m=0.0, velocity_ned_m_s=(0, 0, 0), heading_rad=0.0, age_ms=20
+    )
+    lows = []
+    for k in range(int(seconds * 10) + 1):
+        t = k * 100_000_000
+        trk.push_attitude(
+            AttitudeSample(host_time_ns=t, q_body_to_ned=(1.0, 0.0, 0.0, 0.0), landed=own_landed)
+        )
+        sol = _with_rho(solutions(p, rng, angle_std_rad=0.1), 1.8, rng)
+        trk.update([3], [t], sol, [st])
+        (tr,) = trk.tracks(t)
+        lows.append(tr.range_lower_m)
+    return trk, lows
+
+
+def test_on_the_ground_with_a_landed_neighbour_the_curvature_bound_accumulates() -> None:
+    """Both landed: the inverse-range walk at landed_range_rate_std_m_s, so 30 s of packets
+    bound a neighbour at 1.8 m above ArduPilot's 0.6 m pre-arm line (in flight the walk keeps
+    the bound near 0.6 m at dw1000 noise), never above the truth; only both drones' landed
+    states slow it (ours alone, or the neighbour's alone, give the flight bound exactly)."""
+    flying = [_ground_flight(None, False, 30.0, s)[1] for s in range(100, 120)]
+    ground = []
+    for s in range(100, 120):
+        trk, lows = _ground_flight(True, True, 30.0, s)
+        ground.append(lows)
+        assert trk.counters()["landed_packets"] == len(lows)
+    assert float(np.median([f[-1] for f in flying])) < 0.8
+    assert float(np.median([g[-1] for g in ground])) > 1.0
+    assert min(g[-1] for g in ground) > 0.8
+    over = sum(lo > 1.8 for g in ground for lo in g)
+    assert over <= 0.015 * sum(len(g) for g in ground)
+    for own, theirs in ((True, False), (False, True), (None, True)):
+        trk, lows = _ground_flight(own, theirs, 5.0, 3)
+        assert lows == _ground_flight(None, False, 5.0, 3)[1]
+        assert trk.counters()["landed_packets"] == 0
+
+
+def test_an_altitude_range_in_the_offsets_tail_is_not_over_reported_nor_valid() -> None:
+    """A neighbour 10 m away, 1.4 m below us (elevation −8°), whose barometer reads 1.4 m low
+    against ours (2.8σ of payload_altitude_std_m): the altitude says 2.8 m below, so ≈ 20 m.
+    The mixture's narrow components had the truth's component at weight < 1e-3 and sent ≈ 10.7
+    m; the altitude-only bound (Fieller, the offset's prior std) stays below the truth, and the
+    range (≈ 1.9× the truth) is not called valid."""
+    rng = np.random.default_rng(31)
+    trk = Tracker(TrackerConfig())
+    p = np.array([[9.9, 0.0, 1.4]])
+    r = float(np.linalg.norm(p))
+    tr = None
+    for k in range(61):
+        t = k * 100_000_000
+        trk.push_altitude(AltitudeSample(host_time_ns=t, altitude_m=100.0))
+        st = _hub_state((0.0, 0.0, 0.0), 100.0 - 1.4 - 1.4)
+        sol = dataclasses.replace(
+            solutions(p, rng, angle_std_rad=0.03),
+            inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, 0.5)]),
+            inverse_range_std_per_m=np.array([0.5]),
+        )
+        trk.update([4], [t], sol, [st])
+        (tr,) = trk.tracks(t)
+        assert tr.range_lower_m < r
+        if k >= 10:
+            assert not (tr.range_valid and tr.range_m > 1.5 * r)
+    assert tr is not None
+    assert tr.range_sources & RangeSource.ALTITUDE
+    assert tr.range_m > 1.5 * r  # the altitude does say ≈ 2× (the offset is unobservable)

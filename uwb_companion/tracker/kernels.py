@@ -89,7 +89,10 @@ O_RHO: Final = 20
 """the inverse-range filter (curvature alone): mean, 1/m, ..."""
 O_RHO_VAR: Final = 21
 """... and variance"""
-O_SIZE: Final = 22
+O_RHO_RATE: Final = 22
+"""... and its random walk's rate (m/s) since its last packet: ``range_rate_std_m_s``, or
+``landed_range_rate_std_m_s`` while we and the neighbour were both landed"""
+O_SIZE: Final = 23
 
 # float parameters (cf)
 F_ACCEL: Final = 0
@@ -114,7 +117,13 @@ F_DIST_Z: Final = 17
 """the normal quantile of distance_probability"""
 F_RANGE_RATE: Final = 18
 """range_rate_std_m_s: how fast a neighbour may close or leave, unseen"""
-CF_SIZE: Final = 19
+F_ALT_Z: Final = 19
+"""the normal quantile of 1 − (1 − distance_probability)·MIXTURE_ALPHA: the altitude bound's
+two factors (altitude difference, elevation) are each taken at it"""
+F_VALID_SCALE: Final = 20
+"""F_DIST_Z / F_ALT_Z: the lower bound's margin (range − bound) scaled from the bounds'
+quantile to ``distance_probability``'s, for the ``range_valid`` band test"""
+CF_SIZE: Final = 21
 
 # integer parameters (ci)
 P_TIMEOUT: Final = 0
@@ -167,11 +176,18 @@ packets' noise pulls ρ down: the filter locked on a far range (measured with
 ``benchmarks/bench_range.py``: 10 % of outputs above the truth for neighbours closing at
 1-3 m/s, 2-tick noise; 0 % with the floor). Keep equal to
 ``mixture.RHO_RATE_FLOOR_PER_M``."""
-_MIXTURE_ALPHA: Final = 0.1
+MIXTURE_ALPHA: Final = 0.1
 """The mixture's bound is taken at this share of ``1 − distance_probability``: its linearised
 range std is optimistic where altitude or velocity make the range observable (measured with
 ``benchmarks/bench_range.py``: 3 % of outputs above the truth at α itself; at α/4 0.65-0.97 %
 in the Gaussian 2-tick payload rows, at α/10 0.11-0.22 %, the medians 1-2 % lower)."""
+_VALID_BAND: Final = 1.5
+"""``range_valid`` needs the range within this factor of the truth at ``distance_probability``:
+``range − (range − range_lower_m)·F_VALID_SCALE ≥ range / _VALID_BAND`` (the bound's margin
+scaled from its quantile to the distance probability's; issue 13: no valid range beyond 1.5×
+the truth). The std test alone (``range_valid_fraction`` 0.25, a 1σ test) passed ranges
+1.5× too long at 1.3σ: measured, altitude ranges with a 2-3σ barometric offset between the
+drones (docs/tracker.md, "Altitude ranges and the barometric offset")."""
 _PAYLOAD_RECENT_NS: Final = 1_000_000_000
 """a reported velocity older than this is not integrated into the displacement"""
 _SRC_SOLVER: Final = 0x01
@@ -881,6 +897,43 @@ def _lower_bound(
 
 
 @jit
+def _altitude_bound(
+    rel: Float64Array,
+    cov: Float64Array,
+    u: Float64Array,
+    e: Float64Array,
+    ang: Float64Array,
+    bias_std: float,
+    z: float,
+) -> float:
+    """The range's lower bound from the altitude difference alone, ``r = Δh / sin el``: ``Δh``
+    the mixture's relative down ``rel[2]`` with its std at least the barometric offset's prior
+    ``bias_std`` (the packets do not tell the offset), ``sin el = |u_down|`` with its std from
+    the angular covariance ``ang`` in the tangent basis ``e`` (``σ_el / tan el`` relative: it
+    dominates at low elevation with dw1000 noise). Fieller's one-sided bound of a ratio of two
+    Gaussians at the quantile ``z``: the smaller root of ``(Δh − r s)² = z² (σ_Δh² + r² σ_s²)``,
+    i.e. the smallest ``r`` the linear statistic ``Δh − r s`` does not reject; 0 when ``Δh`` is
+    not known to be nonzero at ``z``."""
+    d = abs(rel[2])
+    vd = max(cov[2, 2], bias_std * bias_std)
+    z2 = z * z
+    c = d * d - z2 * vd
+    if not c > 0.0:
+        return 0.0
+    e0, e1 = e[2, 0], e[2, 1]
+    vs = max(e0 * (ang[0, 0] * e0 + ang[0, 1] * e1) + e1 * (ang[1, 0] * e0 + ang[1, 1] * e1), 0.0)
+    sn = abs(u[2])
+    a = sn * sn - z2 * vs
+    b = d * sn
+    disc = b * b - a * c
+    den = b + math.sqrt(max(disc, 0.0))
+    if not den > 0.0:
+        return 0.0
+    out: float = c / den
+    return out
+
+
+@jit
 def _init_track(
     x: Float64Array,
     P: Float64Array,
@@ -1194,19 +1247,21 @@ def _reset_slot(
     rho_max = 1.0 / cf[F_RMIN]
     OS[s, O_RHO] = 0.5 * rho_max
     OS[s, O_RHO_VAR] = rho_max * rho_max  # weak: the bound is clipped to the prior's support
+    OS[s, O_RHO_RATE] = cf[F_RANGE_RATE]
 
 
 @jit
 def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
     """The inverse-range filter's variance at ``t``: a random walk of rate ``v ρ²`` (a
-    neighbour closing or leaving at ``v`` = ``range_rate_std_m_s`` moves ρ by ``v ρ²``), ρ
+    neighbour closing or leaving at ``v`` = ``O_RHO_RATE``, ``range_rate_std_m_s`` unless both
+    drones are landed, moves ρ by ``v ρ²``), ρ
     within ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]``. (Taking ρ at its upper 2σ there
     was measured worse: the rate feeds its own σ, and at dw1000 noise the bound runs to
     range_prior_min_m.)"""
     dt = max(t - IS[s, I_LRHO], 0) * 1e-9
     var = OS[s, O_RHO_VAR]
     rho = min(max(OS[s, O_RHO], _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
-    rate = cf[F_RANGE_RATE] * rho * rho
+    rate = OS[s, O_RHO_RATE] * rho * rho
     return float(var + rate * rate * dt)
 
 
@@ -1224,16 +1279,27 @@ def _rho_bound(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array)
 
 @jit
 def _rho_update(
-    OS: Float64Array, IS: IntArray, s: int, t: int, z: float, vz: float, cf: Float64Array
+    OS: Float64Array,
+    IS: IntArray,
+    s: int,
+    t: int,
+    z: float,
+    vz: float,
+    rate: float,
+    cf: Float64Array,
 ) -> None:
     """Equation 10: the packet's inverse range into the track's 1-D inverse-range filter
     (static ρ plus the random walk of ``_rho_predicted_var``), gated at the 1-dof gate. It
     ignores the motion model's bearing-driven range drift, so its upper quantile of ρ bounds
     the range from below while nothing else measures it. Robust: the innovation is clipped
-    at ``_HUBER`` σ."""
+    at ``_HUBER`` σ. ``rate``: the random walk's rate at this packet (m/s); the interval since
+    the previous packet takes the larger of it and the previous one (a neighbour that takes off
+    is at the flight rate from its first packet that no longer says landed)."""
     if t < IS[s, I_LRHO]:
         return
+    OS[s, O_RHO_RATE] = max(OS[s, O_RHO_RATE], rate)
     var = _rho_predicted_var(OS, IS, s, t, cf)
+    OS[s, O_RHO_RATE] = rate
     y = z - OS[s, O_RHO]
     sv = var + vz
     IS[s, I_LRHO] = t
@@ -1438,6 +1504,7 @@ def _measure(
     vel: Float64Array,
     zw: float,
     vw: float,
+    rate: float,
     cf: Float64Array,
     ci: IntArray,
     counts: IntArray,
@@ -1455,7 +1522,7 @@ def _measure(
     timeout = ci[P_TIMEOUT]
     curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
     if curv:
-        _rho_update(OS, IS, s, t, zw, vw, cf)
+        _rho_update(OS, IS, s, t, zw, vw, rate, cf)
         _fuse_curvature(
             X, P, LW, LR, IS, OS, s, t, o, zw, vw, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
         )
@@ -1514,6 +1581,7 @@ def _fuse(
     vw: Float64Array,  # (n,) its variance
     alt_pay: Float64Array,  # (n,) the neighbour's payload altitude (NaN: none)
     vel_pay: Float64Array,  # (n, 3) its payload velocity, local NED (NaN: none)
+    rate: Float64Array,  # (n,) the inverse-range random walk's rate at the row, m/s
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
@@ -1595,6 +1663,7 @@ def _fuse(
                 vel_pay[k],
                 zw[k],
                 vw[k],
+                rate[k],
                 cf,
                 ci,
                 counts,
@@ -1721,6 +1790,7 @@ def _fuse(
             vel_pay[k],
             zw[k],
             vw[k],
+            rate[k],
             cf,
             ci,
             counts,
@@ -1802,15 +1872,21 @@ def outputs(
         for k in range(nc):
             wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
             sds[k] = math.sqrt(max(wv[3, k], 0.0))
-        lower = _rho_bound(OS, IS, s, t, cf)
+        rb = _rho_bound(OS, IS, s, t, cf)
+        lower = rb
         if not by_evidence and (bits & _MIXTURE_SOURCES) != 0:
             # a source beyond the curvature measures the range: the mixture's bound; taken
             # alone only once the range is valid (before, the mixture's components drift
             # outwards under bearings: the Cartesian bearings-only range bias)
             mb = _lower_bound(
-                wv[1], sds, wts, nc, cf[F_DIST_ALPHA] * _MIXTURE_ALPHA, rhos, srhos, cf[F_RMAX]
+                wv[1], sds, wts, nc, cf[F_DIST_ALPHA] * MIXTURE_ALPHA, rhos, srhos, cf[F_RMAX]
             )
-            lower = mb if (ev < f and rng_std < f * rng) else min(mb, lower)
+            lower = mb if (ev < f and rng_std < f * rng) else min(mb, rb)
+            if (bits & _MIXTURE_SOURCES) == _SRC_ALTITUDE:
+                # the altitude alone: its tail is the barometric offset's, which the mixture's
+                # pruned, narrow components under-represent (a 2.8σ offset had weight < 1e-3)
+                ab = _altitude_bound(r_i, c_i, u, e, ang, OS[s, O_BIAS_STD], cf[F_ALT_Z])
+                lower = min(lower, max(ab, rb))
         if by_evidence:
             rng, rng_std = sc[3], sc[4]
             for a in range(3):
@@ -1833,7 +1909,10 @@ def outputs(
         _symmetrise(cb[i], 3)
         sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
         sc_out[i, 3] = lower
-        flags[i, 0] = ev < f and rng_std < f * rng
+        # within the 1.5× band at distance_probability: the bound's margin, taken at the
+        # mixture's and the altitude's quantile (α/10), scaled to α's
+        band = (rng - lower) * cf[F_VALID_SCALE] <= rng * (1.0 - 1.0 / _VALID_BAND)
+        flags[i, 0] = ev < f and rng_std < f * rng and band
         flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
         ints[i, 0], ints[i, 1], ints[i, 2] = IS[s, I_EID], t, IS[s, I_PF]
         ints[i, 3], ints[i, 4] = IS[s, I_RECV], IS[s, I_LU]
@@ -1884,6 +1963,7 @@ def fuse_rows(
     vw: Float64Array,
     alt_pay: Float64Array,
     vel_pay: Float64Array,
+    rate: Float64Array,
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
@@ -1918,6 +1998,7 @@ def fuse_rows(
         vw,
         alt_pay,
         vel_pay,
+        rate,
         X,
         P,
         LW,
@@ -1974,6 +2055,7 @@ def update_iso(
     ws_in: Float64Array,  # (n,) its std
     alt_pay_in: Float64Array,  # (n,) the neighbours' payload altitudes (NaN: none)
     vel_pay_in: Float64Array,  # (n, 3) their payload velocities, local NED (NaN: none)
+    rate_in: Float64Array,  # (n,) inverse-range random-walk rate per row, m/s (empty: flight)
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
@@ -2012,6 +2094,8 @@ def update_iso(
     vw = np.full(n, math.nan)
     alt_pay = np.full(n, math.nan)
     vel_pay = np.full((n, 3), math.nan)
+    rate = np.full(n, cf[F_RANGE_RATE])
+    has_rate = rate_in.shape[0] == n
     Rb = np.empty((3, 3))
     eb = np.empty((3, 2))
     c = np.empty((3, 3))
@@ -2078,6 +2162,8 @@ def update_iso(
             alt_pay[m] = alt_pay_in[i]
             for a in range(3):
                 vel_pay[m, a] = vel_pay_in[i, a]
+        if has_rate and rate_in[i] > 0.0:
+            rate[m] = min(rate_in[i], cf[F_RANGE_RATE])
         slot[m], tr[m] = slot_all[i], t
         m += 1
     changed = np.zeros(IS.shape[0], dtype=np.bool_)
@@ -2097,6 +2183,7 @@ def update_iso(
         vw[:m],
         alt_pay[:m],
         vel_pay[:m],
+        rate[:m],
         X,
         P,
         LW,

@@ -101,6 +101,7 @@ _COUNTERS: Final = (
     "gated_payload_velocity",
     "stale_payload",
     "own_position_resets",
+    "landed_packets",
 )
 _C_PACKETS: Final = 0
 _C_DROPPED: Final = _COUNTERS.index("dropped")
@@ -109,6 +110,9 @@ _C_BAD_POSITION: Final = _COUNTERS.index("bad_position")
 _C_BAD_ALTITUDE: Final = _COUNTERS.index("bad_altitude")
 _C_STALE_PAYLOAD: Final = _COUNTERS.index("stale_payload")
 _C_OWN_RESETS: Final = _COUNTERS.index("own_position_resets")
+_C_LANDED: Final = _COUNTERS.index("landed_packets")
+_LANDED_MAX_AGE_NS: Final = 1_000_000_000
+"""Our landed state (``AttitudeSample.landed``) applies to packets within this of its sample."""
 _OWN_JUMP_ACCEL_M_S2: Final = 10.0
 """An own-position step beyond ``own_position_jump_m`` plus what this acceleration explains
 over the gap (from the previous sample's velocity) is a jump or reset of the local frame."""
@@ -201,6 +205,10 @@ class Tracker:
         cf[kn.F_DIST_ALPHA] = 1.0 - cfg.distance_probability
         cf[kn.F_DIST_Z] = NormalDist().inv_cdf(cfg.distance_probability)
         cf[kn.F_RANGE_RATE] = cfg.range_rate_std_m_s
+        cf[kn.F_ALT_Z] = NormalDist().inv_cdf(
+            1.0 - (1.0 - cfg.distance_probability) * kn.MIXTURE_ALPHA
+        )
+        cf[kn.F_VALID_SCALE] = cf[kn.F_DIST_Z] / cf[kn.F_ALT_Z]
         cf[kn.F_PAY_BIAS_STD] = cfg.payload_altitude_std_m
         cf[kn.F_PAY_ALT_NOISE] = cfg.payload_altitude_noise_m
         cf[kn.F_PAY_VEL_NOISE] = cfg.payload_velocity_noise_m_s
@@ -221,6 +229,8 @@ class Tracker:
         positions are relative to it (None: no sample yet)."""
         self._own_last: tuple[int, Float64Array] | None = None
         """The newest raw position sample: time, position and velocity."""
+        self._landed: tuple[int, bool] | None = None
+        """Our newest landed state from the autopilot (``AttitudeSample.landed``): time, state."""
         # the store: one slot per track (kernels' module docstring)
         k = cfg.range_components
         n = _INITIAL_SLOTS
@@ -242,8 +252,11 @@ class Tracker:
     # -- own state ------------------------------------------------------------------------
 
     def push_attitude(self, s: AttitudeSample) -> None:
-        """Our attitude (body FRD -> local NED) at ``s.host_time_ns``."""
+        """Our attitude (body FRD -> local NED) at ``s.host_time_ns``, and the autopilot's landed
+        state it carries (``None``: unknown)."""
         self._own_version += 1
+        if self._landed is None or s.host_time_ns >= self._landed[0]:
+            self._landed = (s.host_time_ns, s.landed is True)
         if not self._attitude.push(s):
             self._counts[_C_BAD_ATTITUDE] += 1
 
@@ -350,6 +363,7 @@ class Tracker:
             slots = np.array([slot[e] for e in ids], dtype=np.int64)
         t_all = _arr(host_time_ns, np.int64)
         alt_pay, vel_pay = self._payload_arrays(states)
+        rate = self._rate_array(states, t_all)
         att_t, att_q = self._attitude.arrays()
         pos_t, pos_v = self._position.arrays()
         if self._cfg.direction_noise == "isotropic" and (
@@ -376,6 +390,7 @@ class Tracker:
                 _rows_or_empty(sol.inverse_range_std_per_m, n),
                 alt_pay,
                 vel_pay,
+                rate,
                 self._X,
                 self._P,
                 self._LW,
@@ -394,7 +409,7 @@ class Tracker:
                 self._counts,
             )
         else:
-            res = self._update_rowwise(slots, t_all, sol, alt_pay, vel_pay)
+            res = self._update_rowwise(slots, t_all, sol, alt_pay, vel_pay, rate)
         for e in fresh:  # every row of a new neighbour skipped: no track
             s = slot[e]
             if self._IS[s, kn.I_ALIVE] == 0:
@@ -561,6 +576,37 @@ class Tracker:
         self._counts[_C_STALE_PAYLOAD] += stale
         return alt, vel
 
+    def _rate_array(
+        self, states: Sequence[NeighbourState | None] | None, t_all: IntArray
+    ) -> Float64Array:
+        """Per row: the inverse-range random walk's rate, ``landed_range_rate_std_m_s`` where we
+        (our autopilot's landed state within ``_LANDED_MAX_AGE_NS`` of the packet) and the
+        neighbour (its fresh payload's LANDED bit) are both on the ground, else
+        ``range_rate_std_m_s``; empty when no row is landed (the kernel's default). Our landed
+        state alone does not slow it: a neighbour of unknown state may be flying at us, and
+        a constant bearing is exactly what a collision course looks like."""
+        own = self._landed
+        if states is None or own is None or not own[1]:
+            return np.empty(0)
+        n = len(states)
+        rate = np.full(n, self._cfg.range_rate_std_m_s)
+        max_age = self._cfg.payload_max_age_ms
+        t_own = own[0]
+        landed = 0
+        for i, st in enumerate(states):
+            if (
+                st is not None
+                and st.landed
+                and st.age_ms <= max_age
+                and abs(int(t_all[i]) - t_own) <= _LANDED_MAX_AGE_NS
+            ):
+                rate[i] = self._cfg.landed_range_rate_std_m_s
+                landed += 1
+        if landed == 0:
+            return np.empty(0)
+        self._counts[_C_LANDED] += landed
+        return rate
+
     def _update_rowwise(
         self,
         slots: IntArray,
@@ -568,6 +614,7 @@ class Tracker:
         sol: Solutions,
         alt_pay: Float64Array,
         vel_pay: Float64Array,
+        rate_all: Float64Array,
     ) -> kn.Outputs:
         """``update`` with the rows checked and put in local NED here, one at a time
         (``direction_noise = "full"``, odd shapes); then the same fusion kernel."""
@@ -604,6 +651,7 @@ class Tracker:
             good = np.isfinite(wk) & np.isfinite(wsk) & (wsk > 0) & (wsk < 1e6) & (abs(wk) < 1e6)
             zw[good], vw[good] = wk[good], wsk[good] ** 2
         ap = alt_pay[kk] if alt_pay.shape[0] else np.full(m, math.nan)
+        rk = rate_all[kk] if rate_all.shape[0] else np.full(m, self._cfg.range_rate_std_m_s)
         vp = vel_pay[kk] if vel_pay.shape[0] else np.full((m, 3), math.nan)
         alt = np.full(m, math.nan)
         if self._cfg.use_altitude or self._cfg.use_payloads:
@@ -628,6 +676,7 @@ class Tracker:
             vw,
             _arr(ap, np.float64),
             _arr(vp.reshape(m, 3), np.float64),
+            _arr(rk, np.float64),
             self._X,
             self._P,
             self._LW,
