@@ -50,12 +50,12 @@ from uwb_companion.sim.campaign import (
     measure_solver_cost,
     run_campaign,
 )
+from uwb_companion.sim.noise import NOISE_KINDS
 from uwb_companion.solver import capacity
 from uwb_companion.timebase import TICK_S
 
 __all__ = ["add_arguments", "run", "swarm_size_table", "write_outputs"]
 
-_NOISES: Final = ("uniform", "dw1000-measured", "gaussian", "none")
 CONTROL_HZ: Final = (1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 """Control frequencies of the swarm-size figure (the paper's Table 1 is at 10 Hz)."""
 
@@ -87,7 +87,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--noise",
-        choices=_NOISES,
+        choices=NOISE_KINDS,
         default=None,
         help="timestamping error model: 'uniform' (the paper's ±a ticks, default for aXsYSZ), "
         "'dw1000-measured' (our preset fitted on real DW1000 data; a is then ignored), ...",
@@ -136,11 +136,10 @@ def _solvers(text: str) -> tuple[SolverName, ...]:
     for s in (x.strip() for x in text.split(",")):
         if not s:
             continue
-        match s:
-            case "default" | "nelder-mead" | "toa":
-                out.append(s)
-            case _:
-                raise ConfigError(f"--solvers: unknown solver {s!r}, expected some of {SOLVERS}")
+        known = next((name for name in SOLVERS if name == s), None)
+        if known is None:
+            raise ConfigError(f"--solvers: unknown solver {s!r}, expected some of {SOLVERS}")
+        out.append(known)
     if not out:
         raise ConfigError("--solvers: at least one solver is needed")
     return tuple(out)

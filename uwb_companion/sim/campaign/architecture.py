@@ -12,14 +12,14 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final, Literal
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
 
 from uwb_companion.config import load_config
 from uwb_companion.geometry import receivers_from_config, thomson_layout_m
-from uwb_companion.sim.noise import NoiseModel, noise_model
+from uwb_companion.sim.noise import NoiseKind, NoiseModel, noise_model
 from uwb_companion.timebase import TICK_S
 
 __all__ = [
@@ -39,7 +39,8 @@ __all__ = [
 Float64Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-NoiseName = Literal["uniform", "dw1000-measured", "gaussian", "none"]
+NoiseName = NoiseKind
+"""The timestamp error models (:data:`uwb_companion.sim.noise.NOISE_KINDS`)."""
 
 PAPER_CONFIGS: Final = ("a0s5S25", "a4s4S25", "a2s6S25", "a5s5S40")
 """The configurations the paper reports (section 4, 'Architecture parameters')."""
