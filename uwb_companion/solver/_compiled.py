@@ -116,6 +116,13 @@ this (the exact solutions fit to rounding)."""
 SCAN_CHI2_FRACTION: Final = 0.5
 """The range scan runs where the first fit's χ² is above this fraction of the outlier test's
 threshold (p = 0.001): a fit that good is in the right basin."""
+EXTERIOR_PRIOR_MAX_M: Final = 1.5
+"""Arrays whose farthest receiver is at most this far from the origin are on a drone: the
+emitter is outside them unless the data clearly say otherwise (the exterior prior: the
+exterior fit first, the farthest consistent solution wins). Larger arrays are fixed around
+the emitter (a room): the best fit wins."""
+FIXED_REJECT_MIN_RECEIVERS: Final = 7.0
+"""A fixed array (no exterior prior) rejects an NLOS receiver only with this many heard."""
 COPLANAR_REL: Final = 1e-6
 """Four receivers are in one plane where the smallest axis of their spread (variance) is
 below this fraction of the largest: the mirror image is then an alternative."""
@@ -576,6 +583,7 @@ def _refine_best_start(
     tol: float,
     scan_above_m2: float,
     sigma2: float,
+    farthest_first: bool,
     wk: Float64Array,
 ) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Step 1-2 for ``n ≥ 5``: (ux, uy, uz, w, cost) and an alternative (ax, ay, az, aw + 1;
@@ -616,6 +624,21 @@ def _refine_best_start(
         scan = _levenberg_marquardt(geo, y, m, inv_n, sx, sy, sz, sw, w_full, max_iter, tol, wk)
         if scan[4] < inner[4]:
             inner = scan
+    if (not farthest_first) and (inner[4] < res[4]):
+        # no exterior prior (a fixed array around the emitter): the better fit wins
+        if inner[4] >= res[4] - CONSISTENT_SIGMA2 * sigma2:
+            return (
+                inner[0],
+                inner[1],
+                inner[2],
+                inner[3],
+                inner[4],
+                res[0],
+                res[1],
+                res[2],
+                res[3] + 1.0,
+            )
+        return inner[0], inner[1], inner[2], inner[3], inner[4], zero, zero, zero, zero
     if inner[4] < res[4] - CONSISTENT_SIGMA2 * sigma2:
         return inner[0], inner[1], inner[2], inner[3], inner[4], zero, zero, zero, zero
     if inner[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2:
@@ -681,6 +704,7 @@ def _pipeline(
     w_max: float,
     scale_m: float,
     outliers: bool,
+    farthest_first: bool,
     wk: Float64Array,
     cands: Float64Array,
     keys: Float64Array,
@@ -719,6 +743,7 @@ def _pipeline(
             tol,
             _chi2_threshold(n - 4.0, s - 4) * sigma2 * SCAN_CHI2_FRACTION,
             sigma2,
+            farthest_first,
             wk,
         )
     if n == 4.0:
@@ -778,16 +803,14 @@ def _pipeline(
                     c,
                 )
                 keys[4] = c / sigma2 if c < 1e-6 * sigma2 else 1e300
-            c_min = cands[0, 4] if cands[0, 4] < cands[1, 4] else cands[1, 4]
-            if (not real4) and (c_min > SCAN_CHI2_FOUR * sigma2):
-                sx, sy, sz, sw, _ = _scan_start(geo, y, m, inv_n, pwx, pwy, pwz, scale_m, wk)
-                r5 = _levenberg_marquardt(
-                    geo, y, m, inv_n, sx, sy, sz, sw, w_max, max_iter, tol, wk
-                )
-                for q in range(5):
-                    cands[5, q] = r5[q]
-                keys[5] = r5[4] / sigma2
-        p, _, wx, wy, wz, wa = _choose(cands[:6], keys[:6], n == 4.0)  # true here
+        c_min = cands[0, 4] if cands[0, 4] < cands[1, 4] else cands[1, 4]
+        if (not real4) and (c_min > SCAN_CHI2_FOUR * sigma2):
+            sx, sy, sz, sw, _ = _scan_start(geo, y, m, inv_n, pwx, pwy, pwz, scale_m, wk)
+            r5 = _levenberg_marquardt(geo, y, m, inv_n, sx, sy, sz, sw, w_max, max_iter, tol, wk)
+            for q in range(5):
+                cands[5, q] = r5[q]
+            keys[5] = r5[4] / sigma2
+        p, _, wx, wy, wz, wa = _choose(cands[:6], keys[:6], farthest_first)
         ux, uy, uz, w, cost = cands[p, 0], cands[p, 1], cands[p, 2], cands[p, 3], cands[p, 4]
 
     # -- outliers: one NLOS receiver ----------------------------------------------------------
@@ -796,7 +819,10 @@ def _pipeline(
         dof = n - 4.0
         chi2 = cost / sigma2
         thr_old = _chi2_threshold(dof, s - 4)
-        if (n >= 5.0) and (chi2 > thr_old):
+        # a fixed array around the emitter: a four- or five-receiver fit after a removal is
+        # too often another root (UTIL rooms: p90 10-27 m with 5 anchors); at least 7
+        n_reject = 5.0 if farthest_first else FIXED_REJECT_MIN_RECEIVERS
+        if (n >= n_reject) and (chi2 > thr_old):
             ns = n - 1.0
             ins = 1.0 / ns
             c_old = cost
@@ -822,6 +848,7 @@ def _pipeline(
                     tol,
                     thr_n * sigma2 * SCAN_CHI2_FRACTION,
                     sigma2,
+                    farthest_first,
                     wk,
                 )
                 for q in range(5):
@@ -846,7 +873,7 @@ def _pipeline(
                 key = key + 1e6 if cj[3] >= w_in else key
                 key = key if m[j] > 0.0 else 1e300
                 keys[j] = key
-            p, best_j, ax, ay, az, aw = _choose(cands[:s], keys[:s], not five)
+            p, best_j, ax, ay, az, aw = _choose(cands[:s], keys[:s], farthest_first and not five)
             chi2_new = cands[p, 4] / sigma2
             accept = five or (chi2_new <= thr_n) or (c_old / sigma2 - chi2_new > thr_old)
             if accept:
@@ -1185,7 +1212,7 @@ def _finish(
     """Steps 1-6: pipeline, covariance, near-field aliases; the table row into
     ``out``."""
     ux, uy, uz, w, cost, nn, ax, ay, az, aw = _pipeline(
-        geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, wk, cands, keys
+        geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, w_out < w_max, wk, cands, keys
     )
     mf = wk[_MF]
     if nn == 4.0:
@@ -1383,6 +1410,9 @@ def solve_rows(
     geo, scale_m = _geometry(receivers_m)
     w_max = 1.0 / MIN_RANGE_M
     w_min = 1.0 / max_range_m
+    # an on-body array: our neighbours are outside it (the exterior prior); a fixed array
+    # larger than any drone (a room) surrounds its emitter: no such prior
+    w_out = 1.0 / scale_m if scale_m <= EXTERIOR_PRIOR_MAX_M else w_max
     wk = np.empty((_NW, s))
     cands = np.empty((max(s, 6), 5))
     keys = np.empty(max(s, 6))
@@ -1402,7 +1432,7 @@ def solve_rows(
             m,
             float(k_used),
             sigma_m,
-            1.0 / scale_m,
+            w_out,
             w_max,
             w_min,
             scale_m,
