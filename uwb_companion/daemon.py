@@ -6,14 +6,18 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets. Under load (a step solved
-  ``busy_sets`` or more) steps start at most every ``busy_step_s``, so batches grow with the
-  rate instead of the per-call cost growing with it.
+  ``flush_period_s`` to expire incomplete classic sets. Under load (``busy_sets`` or more
+  frames waiting) packets gather until a MAVLink output is due or the oldest has waited
+  ``busy_step_s`` (10 ms): a step costs ~0.5 ms whatever its size at 5,000 packets/s (the
+  solver's and tracker's calls, the records per track), so steps follow the outputs (~30/s)
+  instead of every read (~200/s). The outputs' freshness is kept: an output cycle steps every
+  packet read until then first (``tracks``).
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
-  data-aligned: the pipeline task sends a due scan right after the step that updated the
-  tracks (``send_due_outputs``), so the freshest packet is on the wire within one step; the
-  link's timer sends it ``output_grace_s`` late when no packet comes (keepalive).
+  data-aligned: when frames arrive and a scan is due, the pipeline task has it sent at once
+  (``send_due_outputs``; its cycle steps the waiting packets first), so the freshest packet is
+  on the wire within one step; the link's timer sends it ``output_grace_s`` late when no
+  packet comes (keepalive).
   Policy: latest value per neighbour, older than ``[mavlink].max_age_s`` not sent.
 - **recorder**: ``Recorder`` (its own thread) behind a bounded queue. Policy: drop and count;
   recording never blocks control.
@@ -75,6 +79,7 @@ from uwb_companion.model import (
     BoardInfo,
     BoardStatus,
     OwnPositionSample,
+    RawCanFrame,
     Track,
 )
 from uwb_companion.pipeline import Pipeline, StepOutputs
@@ -157,7 +162,7 @@ class Daemon:
         install_signals: bool = True,
         flush_period_s: float = 0.005,
         max_step_frames: int = 2048,
-        busy_step_s: float = 0.004,
+        busy_step_s: float = 0.010,
         busy_sets: int = 8,
         output_grace_s: float = 0.01,
     ) -> None:
@@ -181,6 +186,8 @@ class Daemon:
         self._output_age = _LatencyWindow()
         self._output_latency = _LatencyWindow()
         self._last_frame_ns = 0
+        self._next_scene_ns = 0
+        self._waiting: list[RawCanFrame] = []  # read, not stepped yet (gathering under load)
         self._frames_read_seen = 0
         self._board_lost = False
         self._board_info: BoardInfo | None = None
@@ -240,19 +247,33 @@ class Daemon:
     def tracks(self, now_ns: int) -> Sequence[Track]:
         """Latest tracks, predicted to ``now_ns`` (the link asks when it sends).
 
+        The output cycle steps the pipeline first with every packet read and not stepped yet
+        (under load the pipeline task lets them gather, see ``busy_step_s``), so the cycle
+        carries every packet read until now.
+
         Two figures per output cycle go to /diagnostics: ``output_latency`` is the age of the
         newest packet the cycle carries (CAN frame read -> MAVLink out: with data-aligned
         outputs, the step's processing time); ``output_age`` is the age of each neighbour's
         newest fused packet, which also holds that neighbour's own packet interval.
         """
+        reader = self._reader
+        measured_ns = now_ns
+        if reader is not None and not self.stop.is_set():
+            # the cycle first steps every packet read so far (those the pipeline task let
+            # gather under load, and those still in the reader's queue), so it carries them
+            frames, self._waiting = self._waiting, []
+            frames += reader.take_batch(max(self._max_step_frames - len(frames), 0))
+            if frames:
+                self._step(frames, now_ns)
+                measured_ns = max(now_ns, time.monotonic_ns())  # that step's time counts
         tracks = self._pipeline.tracks(now_ns)
         newest = 0
         for t in tracks:
             if not t.coasting:
-                self._output_age.add(now_ns - t.last_update_ns)
+                self._output_age.add(measured_ns - t.last_update_ns)
                 newest = max(newest, t.last_update_ns)
         if newest:
-            self._output_latency.add(now_ns - newest)
+            self._output_latency.add(measured_ns - newest)
         return tracks
 
     # LinkEvents (from AutopilotLink)
@@ -510,19 +531,8 @@ class Daemon:
 
     async def _pipeline_loop(self, reader: CanReader, link: AutopilotLink) -> None:
         pipe = self._pipeline
-        rec = self._recorder
-        observer = self._observer
-        latency = self._latency
         busy_ns = int(self._busy_step_s * 1e9)
-        step_start_ns = 0
-        next_scene_ns = 0
         while not self.stop.is_set():
-            if busy_ns and step_start_ns:
-                # Under load, let packets gather for a few ms so they are solved as one
-                # vectorised batch (the solver's cost per call is mostly fixed).
-                wait_s = (step_start_ns + busy_ns - time.monotonic_ns()) / 1e9
-                if wait_s > 0:
-                    await asyncio.sleep(wait_s)
             # a set waiting for its payload (protocol 2) is released at most
             # [board].payload_wait_ms later, not at the next idle wake-up
             wake_s = min(self._flush_period_s, self._payload_wait_s) if pipe.holding else None
@@ -532,38 +542,65 @@ class Daemon:
             except TimeoutError:
                 frames = []
             now_ns = time.monotonic_ns()
-            out = pipe.step(frames, now_ns)
-            step_start_ns = now_ns if len(out.solved_sets) >= self._busy_sets else 0
-            if out.solved_sets:
-                done_ns = time.monotonic_ns()
-                for s in out.solved_sets:
-                    latency.add(done_ns - s.host_time_ns)
-                # a due MAVLink scan leaves now, with these tracks (data-aligned outputs)
-                link.send_due_outputs(done_ns)
-            for ev in out.board_events:
-                self._on_board_event(ev)
-            if self._sends_payload() and self._beacon.due(now_ns):
-                self._send_beacon_payload(reader, now_ns)
-            if rec is not None:
-                if frames or out.arrival_sets:
-                    rec.record_step(out, now_ns)
-                if now_ns >= next_scene_ns:
-                    # /viz/scene at 10 Hz: our receivers and each neighbour's uncertainty
-                    next_scene_ns = now_ns + SCENE_INTERVAL_NS
-                    rec.record_scene(pipe.tracks(now_ns), pipe.receivers_m, now_ns)
-            if observer is not None:
-                observer(out, now_ns)
+            waiting = self._waiting
+            waiting += frames
+            if frames and link.send_due_outputs(now_ns):
+                # An output was due: its cycle stepped what was waiting (tracks()) and left
+                # with it (data-aligned outputs: the freshest packet is on the wire at once).
+                await asyncio.sleep(0)
+                continue
+            if (
+                frames
+                and len(waiting) >= self._busy_sets
+                and now_ns - waiting[0].host_time_ns < busy_ns
+                and len(waiting) < self._max_step_frames
+            ):
+                # Under load, packets gather until an output is due or the oldest has waited
+                # busy_step_s: they are then solved and tracked as one batch (the cost of a
+                # step is mostly fixed: ~0.5 ms at 5,000 packets/s, more than its packets').
+                await asyncio.sleep(0)
+                continue
+            self._waiting = []
+            self._step(waiting, now_ns)
             # get_batch returns at once while frames wait: yield, so the MAVLink outputs and
             # the stats keep their rates under overload.
             await asyncio.sleep(0)
         # Drain what already queued, so a clean stop loses nothing that arrived.
+        frames, self._waiting = self._waiting, []
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(0.05):
-                frames = await reader.get_batch()
-                now_ns = time.monotonic_ns()
-                out = pipe.step(frames, now_ns)
-                if rec is not None:
-                    rec.record_step(out, now_ns)
+                frames += await reader.get_batch()
+        now_ns = time.monotonic_ns()
+        out = pipe.step(frames, now_ns)
+        if self._recorder is not None and (frames or out.arrival_sets):
+            self._recorder.record_step(out, now_ns)
+
+    def _step(self, frames: list[RawCanFrame], now_ns: int) -> StepOutputs:
+        """One pipeline step and what follows it: latencies, board events, our payload, the
+        recording (and /viz/scene at 10 Hz), the observer."""
+        pipe = self._pipeline
+        rec = self._recorder
+        out = pipe.step(frames, now_ns)
+        if out.solved_sets:
+            done_ns = time.monotonic_ns()
+            latency = self._latency
+            for s in out.solved_sets:
+                latency.add(done_ns - s.host_time_ns)
+        for ev in out.board_events:
+            self._on_board_event(ev)
+        reader = self._reader
+        if reader is not None and self._sends_payload() and self._beacon.due(now_ns):
+            self._send_beacon_payload(reader, now_ns)
+        if rec is not None:
+            if frames or out.arrival_sets:
+                rec.record_step(out, now_ns)
+            if now_ns >= self._next_scene_ns:
+                # /viz/scene at 10 Hz: our receivers and each neighbour's uncertainty
+                self._next_scene_ns = now_ns + SCENE_INTERVAL_NS
+                rec.record_scene(pipe.tracks(now_ns), pipe.receivers_m, now_ns)
+        if self._observer is not None:
+            self._observer(out, now_ns)
+        return out
 
     async def _stats_loop(self) -> None:
         interval = self._cfg.daemon.stats_interval_s
