@@ -1,0 +1,76 @@
+"""The CAN reader -> daemon handoff under load: packets gather, an output cycle steps them.
+
+The daemon steps the pipeline once per MAVLink output cycle (and when the oldest waiting frame
+has waited ``busy_step_s``) instead of once per read, and the output cycle (``Daemon.tracks``,
+which the link calls) first steps every frame read so far, so the cycle carries them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+from pathlib import Path
+
+import can
+from can.interfaces.virtual import VirtualBus
+
+from tests.sitl.harness import free_udp_port
+from uwb_companion.config import Config
+from uwb_companion.daemon import Daemon
+from uwb_companion.pipeline import StepOutputs
+
+
+def _cfg(tmp_path: Path) -> Config:
+    base = Config()
+    return dataclasses.replace(
+        base,
+        can=dataclasses.replace(base.can, interface="virtual", channel=f"handoff-{tmp_path.name}"),
+        mavlink=dataclasses.replace(base.mavlink, url=f"udpout:127.0.0.1:{free_udp_port()}"),
+        recording=dataclasses.replace(base.recording, enabled=False),
+        daemon=dataclasses.replace(base.daemon, stats_interval_s=0.1, shutdown_grace_s=1.0),
+    )
+
+
+async def test_frames_gather_under_load_and_the_output_cycle_steps_them(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path)
+    board = VirtualBus(channel=cfg.can.channel)
+    steps: list[int] = []
+    seen: dict[str, int] = {}
+
+    def observer(out: StepOutputs, _now_ns: int) -> None:
+        steps.append(len(out.frames))
+
+    async def board_side(stop: asyncio.Event) -> None:
+        # 50 frames the assembler counts and ignores (an id it does not handle): "load"
+        for i in range(50):
+            board.send(can.Message(arbitration_id=0x7F0, data=bytes([i]), is_extended_id=False))
+        for _ in range(500):  # up to 5 s for the reader thread to read them all
+            if daemon.counters().get("can.frames", 0) >= 50:
+                break
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.05)  # the pipeline task had every chance to step them
+        seen["steps_before"] = len(steps)
+        seen["frames_before"] = daemon.pipeline.counters().get("pipeline.frames", 0)
+        daemon.tracks(time.monotonic_ns())  # what the link calls at each output cycle
+        seen["frames_after"] = daemon.pipeline.counters().get("pipeline.frames", 0)
+        daemon.request_stop("test")
+
+    # a long busy_step_s and flush period: nothing but an output cycle steps waiting frames
+    daemon = Daemon(
+        cfg,
+        install_signals=False,
+        extra_tasks=(board_side,),
+        observer=observer,
+        busy_step_s=60.0,
+        busy_sets=8,
+        flush_period_s=60.0,
+    )
+    try:
+        assert await asyncio.wait_for(daemon.run(), 15.0) == 0
+    finally:
+        board.shutdown()
+    assert seen["steps_before"] == 0  # gathered: no step per read
+    assert seen["frames_before"] == 0
+    assert seen["frames_after"] == 50  # the output cycle stepped every frame read
+    assert steps[0] == 50
