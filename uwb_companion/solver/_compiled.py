@@ -877,6 +877,9 @@ def _pipeline(
             chi2_new = cands[p, 4] / sigma2
             accept = five or (chi2_new <= thr_n) or (c_old / sigma2 - chi2_new > thr_old)
             if accept:
+                # five receivers: the removal rests on the delay prior alone (the four left fit
+                # exactly), so the solution before it stays the alternative
+                wx, wy, wz, wa = (ax, ay, az, aw) if not five else (ux, uy, uz, w + 1.0)
                 ux, uy, uz, w, cost = (
                     cands[p, 0],
                     cands[p, 1],
@@ -885,8 +888,6 @@ def _pipeline(
                     cands[p, 4],
                 )
                 nn = ns
-                # the alternative of the solution before the removal no longer applies
-                wx, wy, wz, wa = (ax, ay, az, aw) if not five else (zero, zero, zero, zero)
                 for i in range(s):
                     if best_j == float(i):
                         mf[i] = 0.0 * m[i]
