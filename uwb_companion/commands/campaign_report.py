@@ -81,6 +81,54 @@ def _nearest_delta(plan: CampaignPlan, target_m: float) -> float:
     return min(plan.scale.deltas_m, key=lambda d: abs(d - target_m))
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class _MeanColumn:
+    """A report column: the mean of a table column over the rows at ``lo_m``..``hi_m``."""
+
+    header: str
+    column: str
+    lo_m: float
+    hi_m: float
+    digits: int = 2
+
+
+_FIG11_COLUMNS: Final = (
+    _MeanColumn(header="angle ≤ 1 m (°)", column="angle_mean_deg", lo_m=0.0, hi_m=1.0),
+    _MeanColumn(header="angle 5-10 m (°)", column="angle_mean_deg", lo_m=5.0, hi_m=10.0),
+    _MeanColumn(header="distance ≤ 1 m (m)", column="distance_mean_m", lo_m=0.0, hi_m=1.0),
+    _MeanColumn(header="distance 5-10 m (m)", column="distance_mean_m", lo_m=5.0, hi_m=10.0),
+    _MeanColumn(
+        header="no solution (%)", column="nonconvergence_pct", lo_m=0.0, hi_m=10.0, digits=1
+    ),
+    _MeanColumn(header="range_valid (%)", column="range_valid_pct", lo_m=0.0, hi_m=10.0, digits=1),
+)
+_TRACKER_COLUMNS: Final = (
+    _MeanColumn(header="angle ≤ 2 m (°)", column="angle_mean_deg", lo_m=0, hi_m=2, digits=3),
+    _MeanColumn(header="angle 5-10 m (°)", column="angle_mean_deg", lo_m=5, hi_m=10, digits=3),
+    _MeanColumn(
+        header="median distance error ≤ 2 m (m)", column="distance_median_m", lo_m=0, hi_m=2
+    ),
+    _MeanColumn(
+        header="median distance error 5-10 m (m)", column="distance_median_m", lo_m=5, hi_m=10
+    ),
+    _MeanColumn(
+        header="range_valid 5-10 m (%)", column="range_valid_pct", lo_m=5, hi_m=10, digits=1
+    ),
+    _MeanColumn(
+        header="distance error where range_valid, 5-10 m (m)",
+        column="distance_mean_valid_m",
+        lo_m=5,
+        hi_m=10,
+    ),
+)
+
+
+def _mean_cells(
+    table: dict[str, npt.NDArray[Any]], columns: Sequence[_MeanColumn], **where: Any
+) -> list[str]:
+    return [_f(_mean_over(table, c.column, c.lo_m, c.hi_m, **where), c.digits) for c in columns]
+
+
 def _header(r: _Report) -> list[str]:
     """The title, the command, the seed and the run's size and machine."""
     plan = r.plan
@@ -234,38 +282,12 @@ def _figure11(r: _Report) -> list[str]:
     s: list[str] = []
     s.append("## Figure 11: average errors\n")
     s.append("![Figure 11](fig11_average_error.png)\n")
-
-    def row(name: str, solver: str) -> list[str]:
-        def mean(col: str, lo_m: float, hi_m: float) -> float:
-            return _mean_over(avg, col, lo_m, hi_m, config=name, solver=solver)
-
-        return [
-            name,
-            solver,
-            _f(mean("angle_mean_deg", 0.0, 1.0), 2),
-            _f(mean("angle_mean_deg", 5.0, 10.0), 2),
-            _f(mean("distance_mean_m", 0.0, 1.0), 2),
-            _f(mean("distance_mean_m", 5.0, 10.0), 2),
-            _f(mean("nonconvergence_pct", 0.0, 10.0), 1),
-            _f(mean("range_valid_pct", 0.0, 10.0), 1),
-        ]
-
-    rows = [row(name, solver) for name in names for solver in plan.solvers]
-    s.append(
-        _md_table(
-            [
-                "config",
-                "solver",
-                "angle ≤ 1 m (°)",
-                "angle 5-10 m (°)",
-                "distance ≤ 1 m (m)",
-                "distance 5-10 m (m)",
-                "no solution (%)",
-                "range_valid (%)",
-            ],
-            rows,
-        )
-    )
+    rows = [
+        [name, solver, *_mean_cells(avg, _FIG11_COLUMNS, config=name, solver=solver)]
+        for name in names
+        for solver in plan.solvers
+    ]
+    s.append(_md_table(["config", "solver", *(c.header for c in _FIG11_COLUMNS)], rows))
     s.append(
         f"\n{plan.scale.average_packets:,} packets per distance for default/toa and "
         f"{plan.scale.average_packets_nm:,} for nelder-mead, at {len(plan.scale.distances_m)} "
@@ -425,23 +447,12 @@ def _tracker(r: _Report) -> list[str]:
     if tr:
         s.append("![tracker](fig_tracker.png)\n")
 
-        def row(name: str, n_pk: int) -> list[str]:
-            def mean(col: str, lo_m: float, hi_m: float) -> float:
-                return _mean_over(tr, col, lo_m, hi_m, config=name, packets=n_pk)
-
-            return [
+        rows = [
+            [
                 name,
                 "1 packet" if n_pk == 1 else f"tracker, {n_pk} packets",
-                _f(mean("angle_mean_deg", 0, 2), 3),
-                _f(mean("angle_mean_deg", 5, 10), 3),
-                _f(mean("distance_median_m", 0, 2)),
-                _f(mean("distance_median_m", 5, 10)),
-                _f(mean("range_valid_pct", 5, 10), 1),
-                _f(mean("distance_mean_valid_m", 5, 10)),
+                *_mean_cells(tr, _TRACKER_COLUMNS, config=name, packets=n_pk),
             ]
-
-        rows = [
-            row(name, n_pk)
             for name in names
             for n_pk in sorted({int(x) for x in tr["packets"][select(tr, config=name)]})
         ]
@@ -453,21 +464,7 @@ def _tracker(r: _Report) -> list[str]:
             f"static and level). {plan.scale.tracker_positions} positions per distance; errors "
             "of the fused track against the neighbour's true position at that packet.\n"
         )
-        s.append(
-            _md_table(
-                [
-                    "config",
-                    "estimate",
-                    "angle ≤ 2 m (°)",
-                    "angle 5-10 m (°)",
-                    "median distance error ≤ 2 m (m)",
-                    "median distance error 5-10 m (m)",
-                    "range_valid 5-10 m (%)",
-                    "distance error where range_valid, 5-10 m (m)",
-                ],
-                rows,
-            )
-        )
+        s.append(_md_table(["config", "estimate", *(c.header for c in _TRACKER_COLUMNS)], rows))
     else:
         s.append("Not run (`--no-tracker`).\n")
     return s
