@@ -71,7 +71,7 @@ class SolverMethod:
     solve: Callable[..., Solutions]
     summary: str
     flight: bool = True
-    options: tuple[str, ...] = ()
+    options: tuple[Literal["reject_outliers"], ...] = ()
     infinite_range: bool = True
 
 
@@ -178,12 +178,19 @@ def solve(
         raise ValueError(f"max_range_m must be finite for the {method} method")
     if not range_valid_max_rel_std > 0.0:
         raise ValueError(f"range_valid_max_rel_std must be > 0, got {range_valid_max_rel_std!r}")
-    options = {"reject_outliers": reject_outliers}
+    if spec.options:  # the default method's (a call per packet: no dict built here)
+        return spec.solve(
+            arr,
+            rec,
+            sigma_s=sigma,
+            max_range_m=r_max,
+            range_valid_max_rel_std=range_valid_max_rel_std,
+            reject_outliers=reject_outliers,
+        )
     return spec.solve(
         arr,
         rec,
         sigma_s=sigma,
         max_range_m=r_max,
         range_valid_max_rel_std=range_valid_max_rel_std,
-        **{k: v for k, v in options.items() if k in spec.options},
     )

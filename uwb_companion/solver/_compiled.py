@@ -110,9 +110,10 @@ SCAN_FRACTIONS: Final = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 3.0, 5.0, 10.0
 """The range scan's points, in units of the array's extent (the farthest receiver from the
 body origin); the opposite direction is scanned up to ``SCAN_BACK_MAX`` of it."""
 SCAN_BACK_MAX: Final = 1.0
-SCAN_CHI2_FOUR: Final = 1.0
+SCAN_CHI2_FOUR: Final = 4.0
 """Four receivers without real roots: the scan runs where the best candidate's χ² is above
-this (the exact solutions fit to rounding)."""
+this (the exact solutions fit to rounding; a χ² of a few is the noise near a fold, where the
+scan finds nothing better: measured, 1 and 16 give the same accuracy inside and out)."""
 SCAN_CHI2_FRACTION: Final = 0.5
 """The range scan runs where the first fit's χ² is above this fraction of the outlier test's
 threshold (p = 0.001): a fit that good is in the right basin."""
@@ -750,7 +751,10 @@ def _pipeline(
         pwx, pwy, pwz, pww = _plane_wave(geo, y, m, inv_n, w_out)
         # the two roots (step 3): a real root that fits exactly is one of the two solutions;
         # a real one that does not is a spurious root of the squared equations
-        x1, y1, z1, w1, x2, y2, z2, w2, real4 = _chan_roots(geo, y, m, inv_n, w_out)
+        i1, j1_, k1_, l1, i2, j2_, k2_, l2, real4 = _chan_roots(geo, y, m, inv_n, w_max)
+        # the roots outside the array: the same, w clipped at w_out (as _chan_start clips)
+        x1, y1, z1, w1 = i1, j1_, k1_, (l1 if l1 < w_out else w_out)
+        x2, y2, z2, w2 = i2, j2_, k2_, (l2 if l2 < w_out else w_out)
         c1 = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
         c2 = _cost(geo, y, m, inv_n, x2, y2, z2, w2, wk)
         exact1 = c1 < 1e-6 * sigma2
@@ -782,7 +786,6 @@ def _pipeline(
                 cands[j, q] = cands[0, q]
             keys[j] = 1e300
         if w_out < w_max:
-            i1, j1_, k1_, l1, i2, j2_, k2_, l2, _ = _chan_roots(geo, y, m, inv_n, w_max)
             if real4 and (l1 > w_out):
                 c = _cost(geo, y, m, inv_n, i1, j1_, k1_, l1, wk)
                 cands[3, 0], cands[3, 1], cands[3, 2], cands[3, 3], cands[3, 4] = (
