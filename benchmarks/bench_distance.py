@@ -22,7 +22,11 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   tracker does not call valid counts too), and the share with ``range_valid``;
 - ``kept``: outputs after 3 s over the neighbours that should be out (the "in-flight" row:
   none dropped); the direction error after 3 s (RMS and worst); outputs whose range is valid
-  but beyond 1.5× the truth.
+  but beyond 1.5× the truth;
+- ``block 10 s``: as ``block``, after 10 s (the 20 s "ground" rows: a swarm on the ground,
+  ``[sim].landed``, our attitude saying landed; "ground-payload" neighbours say LANDED in their
+  payloads (all of them send payloads there: one without is a "ground-no-payload" neighbour),
+  "ground-no-payload" ones cannot).
 """
 
 from __future__ import annotations
@@ -70,6 +74,8 @@ class Scenario:
     position_from_s: float = 0.0
     min_alt_diff_m: float = 0.0
     """count only neighbours at least this far above or below us (the hover-altitude row)"""
+    landed: bool = False
+    """we are on the ground (our attitude samples say so; ``[sim].landed`` for the swarm)"""
 
 
 SCENARIOS: tuple[Scenario, ...] = (
@@ -128,6 +134,33 @@ SCENARIOS: tuple[Scenario, ...] = (
         protocol=1,
     ),
     Scenario(
+        name="ground-no-payload",
+        sim={
+            "motion": "static",
+            "elevation_max_deg": 0.0,
+            "distance_min_m": 1.5,
+            "own_motion": "static",
+            "landed": True,
+        },
+        protocol=1,
+        seconds=20.0,
+        landed=True,
+    ),
+    Scenario(
+        name="ground-payload",
+        sim={
+            "motion": "static",
+            "elevation_max_deg": 0.0,
+            "distance_min_m": 1.5,
+            "own_motion": "static",
+            "landed": True,
+            "payload_absent_neighbours": 0,
+        },
+        protocol=2,
+        seconds=20.0,
+        landed=True,
+    ),
+    Scenario(
         name="in-flight",
         sim={
             "motion": "static",
@@ -148,6 +181,7 @@ class Tally:
     outputs: int = 0
     over: int = 0
     block: int = 0
+    block_10s: int = 0
     ratio_2s: list[float] = field(default_factory=list)
     ratio_3s: list[float] = field(default_factory=list)
     rel_err_3s: list[float] = field(default_factory=list)
@@ -207,7 +241,13 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
         host = t0 + t
         if t >= next_att:
             a = swarm.own_attitude(t)
-            pipe.push_attitude(AttitudeSample(host_time_ns=host, q_body_to_ned=a.q_body_to_ned))
+            pipe.push_attitude(
+                AttitudeSample(
+                    host_time_ns=host,
+                    q_body_to_ned=a.q_body_to_ned,
+                    landed=True if sc.landed else None,
+                )
+            )
             next_att += ATTITUDE_NS
         if t >= next_pos:
             next_pos += POSITION_NS
@@ -267,6 +307,7 @@ def _score(
             tally.ratio_2s.append(d / true_r)
             if true_r > 1.5 and d < 0.6:
                 tally.block += 1
+                tally.block_10s += t >= 10_000_000_000
         if t >= 3_000_000_000:
             tally.ratio_3s.append(d / true_r)
             tally.rel_err_3s.append((tr.range_m - true_r) / true_r)
@@ -295,7 +336,7 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
     return (
         f"| {name} | {flights} | {tl.outputs} | {over:.2f} % | {tl.block} | {med(tl.ratio_2s)} | "
         f"{med(tl.ratio_3s)} | {100 * rms:.0f} % | {valid:.0f} % | {kept:.1f} % | "
-        f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} |"
+        f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} | {tl.block_10s} |"
     )
 
 
@@ -324,9 +365,9 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| scenario | flights | outputs | sent > true | blocking (< 0.6 m, truth > 1.5 m, "
         "after 2 s) | sent/true median 2 s | 3 s | range RMS 3 s | range_valid 3 s | "
-        "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth |"
+        "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth | blocking after 10 s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise_name in [n for n in args.noise.split(",") if n]:
         for sc in SCENARIOS:
             if only and sc.name not in only:

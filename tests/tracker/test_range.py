@@ -334,3 +334,36 @@ def test_an_altitude_range_in_the_offsets_tail_is_not_over_reported_nor_valid() 
     assert tr is not None
     assert tr.range_sources & RangeSource.ALTITUDE
     assert tr.range_m > 1.5 * r  # the altitude does say ≈ 2× (the offset is unobservable)
+
+
+def test_a_neighbours_landed_report_holds_through_missing_payloads_for_a_second() -> None:
+    """Packets without a (usable) payload within 1 s of a LANDED one are still landed; a
+    payload with flags but without LANDED ends it at once; nothing is landed without our own
+    landed state."""
+    rng = np.random.default_rng(5)
+    p = np.array([[2.0, 0.0, 0.0]])
+    landed = NeighbourState(
+        flags=int(NeighbourStateFlag.LANDED),
+        altitude_m=0.0,
+        velocity_ned_m_s=(0, 0, 0),
+        heading_rad=0.0,
+        age_ms=20,
+    )
+    flying = dataclasses.replace(landed, flags=int(NeighbourStateFlag.ALTITUDE_VALID))
+    empty = dataclasses.replace(landed, flags=0)
+    plan = [landed] * 5 + [None, empty] * 3 + [None] * 8 + [landed, flying, None, None]
+    # the last LANDED at 0.4 s: landed up to 1.4 s (index 14), then not
+    expect = [True] * 15 + [False] * 4 + [True, False, False, False]
+    for own in (True, None):
+        trk = Tracker(TrackerConfig())
+        got = []
+        for k, st in enumerate(plan):
+            t = k * 100_000_000
+            trk.push_attitude(
+                AttitudeSample(host_time_ns=t, q_body_to_ned=(1.0, 0, 0, 0), landed=own)
+            )
+            before = trk.counters()["landed_packets"]
+            sol = _with_rho(solutions(p, rng, angle_std_rad=0.05), 2.0, rng)
+            trk.update([3], [t], sol, [st])
+            got.append(trk.counters()["landed_packets"] > before)
+        assert got == (expect if own else [False] * len(plan))

@@ -183,8 +183,9 @@ range std is optimistic where altitude or velocity make the range observable (me
 in the Gaussian 2-tick payload rows, at α/10 0.11-0.22 %, the medians 1-2 % lower)."""
 _VALID_BAND: Final = 1.5
 """``range_valid`` needs the range within this factor of the truth at ``distance_probability``:
-``range − (range − range_lower_m)·F_VALID_SCALE ≥ range / _VALID_BAND`` (the bound's margin
-scaled from its quantile to the distance probability's; issue 13: no valid range beyond 1.5×
+``range − (range − range_lower_m)·F_VALID_SCALE ≥ range / _VALID_BAND`` (the mixture's and
+the altitude's bound margin scaled from their quantile, α/10, to the distance probability's;
+the curvature's, at α, as it is; issue 13: no valid range beyond 1.5×
 the truth). The std test alone (``range_valid_fraction`` 0.25, a 1σ test) passed ranges
 1.5× too long at 1.3σ: measured, altitude ranges with a 2-3σ barometric offset between the
 drones (docs/tracker.md, "Altitude ranges and the barometric offset")."""
@@ -1909,9 +1910,10 @@ def outputs(
         _symmetrise(cb[i], 3)
         sc_out[i, 0], sc_out[i, 1], sc_out[i, 2] = rng, rng_std, ang_std
         sc_out[i, 3] = lower
-        # within the 1.5× band at distance_probability: the bound's margin, taken at the
-        # mixture's and the altitude's quantile (α/10), scaled to α's
-        band = (rng - lower) * cf[F_VALID_SCALE] <= rng * (1.0 - 1.0 / _VALID_BAND)
+        # within the 1.5× band at distance_probability: the bound's margin, the mixture's and
+        # the altitude's taken at α/10 scaled to α (the curvature's is at α already)
+        vscale = 1.0 if lower == rb else cf[F_VALID_SCALE]
+        band = (rng - lower) * vscale <= rng * (1.0 - 1.0 / _VALID_BAND)
         flags[i, 0] = ev < f and rng_std < f * rng and band
         flags[i, 1] = t - IS[s, I_LU] > ci[P_COAST]
         ints[i, 0], ints[i, 1], ints[i, 2] = IS[s, I_EID], t, IS[s, I_PF]

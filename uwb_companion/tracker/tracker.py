@@ -231,6 +231,9 @@ class Tracker:
         """The newest raw position sample: time, position and velocity."""
         self._landed: tuple[int, bool] | None = None
         """Our newest landed state from the autopilot (``AttitudeSample.landed``): time, state."""
+        self._neighbour_landed: dict[int, int] = {}
+        """Per emitter: the time of its newest payload saying LANDED (dropped with its track, or
+        by a payload with flags but not LANDED)."""
         # the store: one slot per track (kernels' module docstring)
         k = cfg.range_components
         n = _INITIAL_SLOTS
@@ -363,7 +366,7 @@ class Tracker:
             slots = np.array([slot[e] for e in ids], dtype=np.int64)
         t_all = _arr(host_time_ns, np.int64)
         alt_pay, vel_pay = self._payload_arrays(states)
-        rate = self._rate_array(states, t_all)
+        rate = self._rate_array(emitter_ids, states, t_all)
         att_t, att_q = self._attitude.arrays()
         pos_t, pos_v = self._position.arrays()
         if self._cfg.direction_noise == "isotropic" and (
@@ -522,6 +525,7 @@ class Tracker:
         self._sorted = None
 
     def _release(self, eid: int) -> None:
+        self._neighbour_landed.pop(eid, None)
         s = self._slot.pop(eid)
         self._IS[s, kn.I_ALIVE] = 0
         self._free.append(s)
@@ -577,28 +581,41 @@ class Tracker:
         return alt, vel
 
     def _rate_array(
-        self, states: Sequence[NeighbourState | None] | None, t_all: IntArray
+        self,
+        emitter_ids: Sequence[int],
+        states: Sequence[NeighbourState | None] | None,
+        t_all: IntArray,
     ) -> Float64Array:
         """Per row: the inverse-range random walk's rate, ``landed_range_rate_std_m_s`` where we
         (our autopilot's landed state within ``_LANDED_MAX_AGE_NS`` of the packet) and the
-        neighbour (its fresh payload's LANDED bit) are both on the ground, else
-        ``range_rate_std_m_s``; empty when no row is landed (the kernel's default). Our landed
-        state alone does not slow it: a neighbour of unknown state may be flying at us, and
-        a constant bearing is exactly what a collision course looks like."""
+        neighbour are both on the ground, else ``range_rate_std_m_s``; empty when no row is
+        landed (the kernel's default). The neighbour is on the ground when its payload says
+        LANDED, or says nothing (none, stale, or no flag set at all) within
+        ``_LANDED_MAX_AGE_NS`` of one that did; a payload with flags but not LANDED ends it.
+        Our landed state alone does not slow the walk: a neighbour of unknown state may be
+        flying at us, and a constant bearing is exactly what a collision course looks like."""
         own = self._landed
         if states is None or own is None or not own[1]:
-            return np.empty(0)
+            return np.empty(0)  # in flight: nothing to do per row (a landing neighbour's next
+            # LANDED payload, within 0.1 s, fills its memory again)
         n = len(states)
         rate = np.full(n, self._cfg.range_rate_std_m_s)
         max_age = self._cfg.payload_max_age_ms
-        t_own = own[0]
+        memory = self._neighbour_landed
         landed = 0
         for i, st in enumerate(states):
+            eid = int(emitter_ids[i])
+            t = int(t_all[i])
+            if st is not None and st.flags != 0 and st.age_ms <= max_age:
+                if st.landed:
+                    memory[eid] = t
+                else:
+                    memory.pop(eid, None)
+            last = memory.get(eid)
             if (
-                st is not None
-                and st.landed
-                and st.age_ms <= max_age
-                and abs(int(t_all[i]) - t_own) <= _LANDED_MAX_AGE_NS
+                abs(t - own[0]) <= _LANDED_MAX_AGE_NS
+                and last is not None
+                and 0 <= t - last <= _LANDED_MAX_AGE_NS
             ):
                 rate[i] = self._cfg.landed_range_rate_std_m_s
                 landed += 1
