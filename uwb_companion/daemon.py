@@ -77,12 +77,11 @@ from uwb_companion.model import (
     AltitudeSample,
     AttitudeSample,
     BoardInfo,
-    BoardStatus,
     OwnPositionSample,
     RawCanFrame,
     Track,
 )
-from uwb_companion.pipeline import Pipeline, StepOutputs
+from uwb_companion.pipeline import BoardReport, Pipeline, StepOutputs
 from uwb_companion.replay import SCENE_INTERVAL_NS
 
 __all__ = ["Daemon", "StepObserver", "sd_notify"]
@@ -677,7 +676,7 @@ class Daemon:
             if link is not None:
                 link.report_fault("recording_stopped", "UWB: recording stopped")
 
-    def _on_board_event(self, ev: BoardStatus | BoardInfo) -> None:
+    def _on_board_event(self, ev: BoardReport) -> None:
         if not isinstance(ev, BoardInfo):
             return
         prev, self._board_info = self._board_info, ev
