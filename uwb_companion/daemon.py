@@ -6,12 +6,12 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets. Under load (``busy_sets`` or more
-  frames waiting) packets gather until a MAVLink output is due or the oldest has waited
-  ``busy_step_s`` (10 ms): a step costs ~0.5 ms whatever its size at 5,000 packets/s (the
-  solver's and tracker's calls, the records per track), so steps follow the outputs (~30/s)
-  instead of every read (~200/s). The outputs' freshness is kept: an output cycle steps every
-  packet read until then first (``tracks``).
+  ``flush_period_s`` to expire incomplete classic sets. Packets gather (once ``busy_sets``
+  frames wait: 1, at any rate) until a MAVLink output is due or the oldest has waited
+  ``busy_step_s`` (10 ms): a step costs ~0.5 ms whatever its size (the solver's and tracker's
+  calls, the records per track), so steps follow the outputs (~30/s) and that bound instead of
+  every read (~130-250/s). The outputs' freshness is kept: an output cycle steps every packet
+  read until then first (``tracks``); a packet's read -> tracks latency is up to ~10 ms more.
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
   data-aligned: when frames arrive and a scan is due, the pipeline task has it sent at once
@@ -162,7 +162,7 @@ class Daemon:
         flush_period_s: float = 0.005,
         max_step_frames: int = 2048,
         busy_step_s: float = 0.010,
-        busy_sets: int = 8,
+        busy_sets: int = 1,
         output_grace_s: float = 0.01,
     ) -> None:
         self._cfg = cfg
@@ -554,9 +554,9 @@ class Daemon:
                 and now_ns - waiting[0].host_time_ns < busy_ns
                 and len(waiting) < self._max_step_frames
             ):
-                # Under load, packets gather until an output is due or the oldest has waited
-                # busy_step_s: they are then solved and tracked as one batch (the cost of a
-                # step is mostly fixed: ~0.5 ms at 5,000 packets/s, more than its packets').
+                # Packets gather until an output is due or the oldest has waited busy_step_s:
+                # they are then solved and tracked as one batch (the cost of a step is mostly
+                # fixed, ~0.5 ms: at 500 packets/s, one step per read was ~12 % of a core).
                 await asyncio.sleep(0)
                 continue
             self._waiting = []
