@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -316,22 +316,17 @@ def _init_blocks(
     return ub, wb
 
 
-def _result(
-    prob: Problem,
-    before: Fit,
-    after: Fit,
-    used: BoolArray,
-    initial_offsets: Float64Array,
-    initial_receivers: Float64Array,
-    emitter_keys: list[int],
-    opts: CalibrationOptions,
-    notes: list[str],
-) -> CalibrationResult:
-    n, s = prob.meas.shape
-    g, pos0, _, n_off = prob.global_layout()
+def _offsets_covariance(
+    prob: Problem, after: Fit, opts: CalibrationOptions
+) -> tuple[Float64Array, Float64Array, Float64Array, float]:
+    """The globals' covariance (g, g), the offsets' (s, s) and std (s,) in the gauge, and the
+    condition number; raises ``CalibrationError`` when the guard refuses them."""
+    s = prob.s
+    g, _, _, n_off = prob.global_layout()
     cond = _jacobi_condition(after.reduced)
+    cov_g: Float64Array
     try:
-        cov_g = after.scale**2 * np.linalg.inv(after.reduced)
+        cov_g = np.asarray(after.scale**2 * np.linalg.inv(after.reduced), dtype=np.float64)
     except np.linalg.LinAlgError:
         cov_g = np.full((g, g), np.inf)
     cov: Float64Array = np.zeros((s, s))
@@ -362,6 +357,36 @@ def _result(
             ),
             condition_number=cond,
         )
+    return cov_g, cov, std, cond
+
+
+def _directions(prob: Problem, after: Fit) -> Float64Array:
+    """Each packet's direction (N, 3): estimated (self) or from the survey (surveyed)."""
+    if prob.mode == "self":
+        out: Float64Array = prob.directions(after.state)[0]
+        return out
+    if prob.emitters_m is None:
+        raise RuntimeError("surveyed problem without emitter positions")
+    survey: Float64Array = prob.emitters_m / np.clip(
+        np.linalg.norm(prob.emitters_m, axis=1, keepdims=True), 1e-12, None
+    )
+    return survey
+
+
+def _result(
+    prob: Problem,
+    before: Fit,
+    after: Fit,
+    used: BoolArray,
+    initial_offsets: Float64Array,
+    initial_receivers: Float64Array,
+    emitter_keys: list[int],
+    opts: CalibrationOptions,
+    notes: list[str],
+) -> CalibrationResult:
+    n, s = prob.meas.shape
+    pos0 = prob.global_layout()[1]
+    cov_g, cov, std, cond = _offsets_covariance(prob, after, opts)
     rec_std: Float64Array | None = None
     if pos0 >= 0:
         rec_std = np.sqrt(np.clip(np.diag(cov_g)[pos0 : pos0 + 3 * s], 0.0, None)).reshape(s, 3)
@@ -370,14 +395,7 @@ def _result(
         for e, key in enumerate(emitter_keys):
             kap = float(after.state.kappa_emitter[e])
             ranges[key] = 1.0 / kap if kap > 0 else math.inf
-    if prob.mode == "self":
-        dirs = prob.directions(after.state)[0]
-    else:
-        if prob.emitters_m is None:
-            raise RuntimeError("surveyed problem without emitter positions")
-        dirs = prob.emitters_m / np.clip(
-            np.linalg.norm(prob.emitters_m, axis=1, keepdims=True), 1e-12, None
-        )
+    dirs = _directions(prob, after)
     du = dirs[used]
     spread: Float64Array = np.asarray(
         np.linalg.eigvalsh(du.T @ du / max(len(du), 1)), dtype=np.float64
@@ -527,6 +545,43 @@ def calibrate_surveyed(
     return _result(prob, before, after, used, o0, rec.copy(), [0], opts, [])
 
 
+def _known_curvatures(
+    arr: Float64Array, rec: Float64Array, range_model: RangeModel, ranges_m: npt.ArrayLike | None
+) -> tuple[Float64Array, Float64Array]:
+    """The arrivals (rows without a finite range dropped, ``"known"``) and each packet's
+    known curvature 1/r (0 = far; at most 1/(1.5 x the receivers' radius))."""
+    n = arr.shape[0]
+    kappa_known: Float64Array = np.zeros(n)
+    if range_model == "known":
+        if ranges_m is None:
+            raise ValueError('range_model="known" needs ranges_m')
+        rr = np.broadcast_to(np.asarray(ranges_m, dtype=np.float64), (n,))
+        arr = np.where(np.isfinite(rr)[:, None], arr, np.nan)
+        kappa_known = np.where(np.isfinite(rr) & (rr > 0), 1.0 / np.where(rr > 0, rr, 1.0), 0.0)
+        rmax = float(np.max(np.linalg.norm(rec, axis=1)))
+        kappa_known = np.clip(kappa_known, 0.0, 1.0 / (1.5 * rmax))
+    elif range_model not in ("far", "per-emitter"):
+        raise ValueError(
+            f"range_model must be 'far', 'known' or 'per-emitter', got {range_model!r}"
+        )
+    return arr, kappa_known
+
+
+def _packet_ids_and_times(
+    n: int, emitter_ids: npt.ArrayLike | None, times_s: npt.ArrayLike | None
+) -> tuple[npt.NDArray[Any], Float64Array | None]:
+    """Each packet's emitter (all 0 when not given) and time (``None`` when not given)."""
+    ids = np.zeros(n, dtype=np.int64) if emitter_ids is None else np.asarray(emitter_ids)
+    if ids.shape != (n,):
+        raise ValueError(f"emitter_ids must be ({n},), got {ids.shape}")
+    tt: Float64Array | None = None
+    if times_s is not None:
+        tt = np.asarray(times_s, dtype=np.float64)
+        if tt.shape != (n,) or not np.all(np.isfinite(tt)):
+            raise ValueError(f"times_s must be ({n},) finite values")
+    return ids, tt
+
+
 def calibrate_self(
     arrivals_ticks: Float64Array,
     receivers_m: Float64Array,
@@ -584,27 +639,8 @@ def calibrate_self(
     opts = options or CalibrationOptions()
     arr, rec = _check_inputs(arrivals_ticks, receivers_m, 4)
     n, s = arr.shape
-    kappa_known = np.zeros(n)
-    if range_model == "known":
-        if ranges_m is None:
-            raise ValueError('range_model="known" needs ranges_m')
-        rr = np.broadcast_to(np.asarray(ranges_m, dtype=np.float64), (n,))
-        arr = np.where(np.isfinite(rr)[:, None], arr, np.nan)
-        kappa_known = np.where(np.isfinite(rr) & (rr > 0), 1.0 / np.where(rr > 0, rr, 1.0), 0.0)
-        rmax = float(np.max(np.linalg.norm(rec, axis=1)))
-        kappa_known = np.clip(kappa_known, 0.0, 1.0 / (1.5 * rmax))
-    elif range_model not in ("far", "per-emitter"):
-        raise ValueError(
-            f"range_model must be 'far', 'known' or 'per-emitter', got {range_model!r}"
-        )
-    ids = np.zeros(n, dtype=np.int64) if emitter_ids is None else np.asarray(emitter_ids)
-    if ids.shape != (n,):
-        raise ValueError(f"emitter_ids must be ({n},), got {ids.shape}")
-    tt: Float64Array | None = None
-    if times_s is not None:
-        tt = np.asarray(times_s, dtype=np.float64)
-        if tt.shape != (n,) or not np.all(np.isfinite(tt)):
-            raise ValueError(f"times_s must be ({n},) finite values")
+    arr, kappa_known = _known_curvatures(arr, rec, range_model, ranges_m)
+    ids, tt = _packet_ids_and_times(n, emitter_ids, times_s)
     keys = sorted({int(x) for x in ids})
     index = np.searchsorted(np.asarray(keys), ids).astype(np.int64)
     valid, used = _usable_rows(arr, 3, opts, "self")
