@@ -6,12 +6,14 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets. Packets gather (once ``busy_sets``
-  frames wait: 1, at any rate) until a MAVLink output is due or the oldest has waited
-  ``busy_step_s`` (10 ms): a step costs ~0.5 ms whatever its size (the solver's and tracker's
-  calls, the records per track), so steps follow the outputs (~30/s) and that bound instead of
-  every read (~130-250/s). The outputs' freshness is kept: an output cycle steps every packet
-  read until then first (``tracks``); a packet's read -> tracks latency is up to ~10 ms more.
+  ``flush_period_s`` to expire incomplete classic sets. Under load (``busy_sets`` or more
+  frames waiting) packets gather until a MAVLink output is due or the oldest has waited
+  ``busy_step_s`` (10 ms): each step pays the solver's and tracker's calls and a track (and
+  its record) per neighbour it updates, so at 5,000 packets/s steps follow the outputs and
+  that bound (~90/s) instead of every read (~130-170/s). The outputs' freshness is kept: an
+  output cycle steps every packet read until then first (``tracks``); a packet's read ->
+  tracks latency is up to ~10 ms more. At low rates (a few frames a read) nothing gathers:
+  one step per read there updates each neighbour once anyway (measured: no CPU to gain).
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
   data-aligned: when frames arrive and a scan is due, the pipeline task has it sent at once
@@ -162,7 +164,7 @@ class Daemon:
         flush_period_s: float = 0.005,
         max_step_frames: int = 2048,
         busy_step_s: float = 0.010,
-        busy_sets: int = 1,
+        busy_sets: int = 8,
         output_grace_s: float = 0.01,
     ) -> None:
         self._cfg = cfg
@@ -554,9 +556,9 @@ class Daemon:
                 and now_ns - waiting[0].host_time_ns < busy_ns
                 and len(waiting) < self._max_step_frames
             ):
-                # Packets gather until an output is due or the oldest has waited busy_step_s:
-                # they are then solved and tracked as one batch (the cost of a step is mostly
-                # fixed, ~0.5 ms: at 500 packets/s, one step per read was ~12 % of a core).
+                # Under load, packets gather until an output is due or the oldest has waited
+                # busy_step_s: they are then solved and tracked as one batch (a step costs its
+                # calls and a track per neighbour it updates, whatever their packets).
                 await asyncio.sleep(0)
                 continue
             self._waiting = []
