@@ -92,7 +92,9 @@ O_RHO_VAR: Final = 21
 O_RHO_RATE: Final = 22
 """... and its random walk's rate (m/s) since its last packet: ``range_rate_std_m_s``, or
 ``landed_range_rate_std_m_s`` while we and the neighbour were both landed"""
-O_SIZE: Final = 23
+O_DISP_VAR: Final = 23
+"""the variance (per axis, m²) the reported velocities' noise put into ``O_DISP``"""
+O_SIZE: Final = 24
 
 # float parameters (cf)
 F_ACCEL: Final = 0
@@ -1162,7 +1164,13 @@ def _evidence(
                 m[a, b] = v
         a_, b_, d_ = m[0, 0], m[1, 0], m[1, 1]
         half = 0.5 * (a_ - d_)
-        base = math.sqrt(max(0.5 * (a_ + d_) + math.sqrt(half * half + b_ * b_), 0.0))
+        # the spread across the line of sight, less what the reported velocities' noise alone
+        # puts there (their integrated variance, ≈ 6× the spread a random walk of it has about
+        # its mean: noise is not parallax; a static neighbour reporting a noisy zero velocity
+        # was taken for a measured baseline, and the mixture's outward-drifting range for a
+        # measured one: 1.3-1.5 % of outputs above the truth on the ground at 2 ticks)
+        base2 = 0.5 * (a_ + d_) + math.sqrt(half * half + b_ * b_) - OS[s, O_DISP_VAR]
+        base = math.sqrt(max(base2, 0.0))
         if base > 0.0:
             ev_b = rng * ang_std / base
             best = min(best, ev_b)
@@ -1692,6 +1700,11 @@ def _fuse(
             if IS[s, I_LV] >= t - _PAYLOAD_RECENT_NS:  # the reported displacement
                 for i in range(3):
                     OS[s, O_DISP + i] += dt * OS[s, O_VEL + i]
+                # ... and its noise: each report's (velocity noise, heading misalignment × the
+                # horizontal speed, as equation 8) integrated over dt
+                sp2 = OS[s, O_VEL] ** 2 + OS[s, O_VEL + 1] ** 2
+                v2 = cf[F_PAY_VEL_NOISE] ** 2 + cf[F_PAY_MISALIGN] ** 2 * sp2
+                OS[s, O_DISP_VAR] += dt * dt * v2
         for j in range(nc):
             lwb[j] = LW[s, j]
         if has_pos[k]:
