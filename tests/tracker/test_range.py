@@ -367,3 +367,36 @@ def test_a_neighbours_landed_report_holds_through_missing_payloads_for_a_second(
             trk.update([3], [t], sol, [st])
             got.append(trk.counters()["landed_packets"] > before)
         assert got == (expect if own else [False] * len(plan))
+
+
+def test_noisy_zero_velocity_reports_are_not_parallax() -> None:
+    """A static neighbour at 2 m reporting its (zero) velocity with 0.1 m/s of noise, we static:
+    the integrated noise is no baseline, so VELOCITY never claims the range (it did: the
+    mixture's outward-drifting bound was then sent, above the truth)."""
+    rng = np.random.default_rng(17)
+    p = np.array([[1.2, 1.6, 0.0]])
+    r = 2.0
+    over = total = 0
+    for _ in range(6):
+        trk = Tracker(TrackerConfig())
+        for k in range(201):
+            t = k * 100_000_000
+            v = rng.normal(0.0, 0.1, 3)
+            st = NeighbourState(
+                flags=int(NeighbourStateFlag.VELOCITY_VALID),
+                altitude_m=0.0,
+                velocity_ned_m_s=(float(v[0]), float(v[1]), float(v[2])),
+                heading_rad=0.0,
+                age_ms=20,
+            )
+            sol = dataclasses.replace(
+                solutions(p, rng, angle_std_rad=0.02),
+                inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, 0.5)]),
+                inverse_range_std_per_m=np.array([0.5]),
+            )
+            trk.update([3], [t], sol, [st])
+            (tr,) = trk.tracks(t)
+            assert not tr.range_sources & RangeSource.VELOCITY
+            over += tr.range_lower_m > r
+            total += 1
+    assert over <= 0.015 * total
