@@ -341,3 +341,19 @@ def test_four_coplanar_receivers_report_the_mirror_ambiguity() -> None:
     assert float(np.mean(nees > 13.8)) < 0.005
     err = angle_error_rad(sol.direction, p.directions)
     assert np.mean(err < 3.0 * sol.angle_std_rad) > 0.99
+
+
+def test_four_receivers_far_emitters_reported_near_are_covered() -> None:
+    """Four receivers, emitters 4-10 m: ~9 % of rows take the near root (the data favour it,
+    the far one censored at the plane wave by Δχ² 6-14). The far root widens the covariance by
+    its posterior weight under the range prior, so these rows' direction errors are covered:
+    ≤ 0.2 % of rows beyond χ²₂ 13.8 (before: 0.5 %, NEES up to 39)."""
+    rng = np.random.default_rng(5)
+    rec = thomson_layout_m(4, 0.25)
+    p = simulate(rng, rec, 4000, range_m=(4.0, 10.0), noise_ticks=2.0)
+    sol = solve(p.arrivals_s, rec, sigma_s=2.0 * TICK_S, max_range_m=50.0)
+    nees = direction_nees(sol, p.directions)
+    assert sol.ok.all()
+    assert np.mean(sol.range_m < 1.0) > 0.05  # the near root is still reported on these rows
+    assert np.mean(nees > 13.8) <= 0.002
+    assert float(np.max(nees)) < 20.0

@@ -130,6 +130,9 @@ below this fraction of the largest: the mirror image is then an alternative."""
 CONSISTENT_SIGMA2: Final = 4.0
 """Candidates whose χ² is within this of the best are *consistent* (the two-root and
 outlier rules)."""
+ALTERNATIVE_SIGMA2_FOUR: Final = 25.0
+"""Four receivers: a candidate within this χ² of the best widens the covariance, weighted by
+its posterior weight under the range prior (:func:`_alternative_weight`)."""
 
 _C: Final = SPEED_OF_LIGHT_M_S
 _CHI2_999: Final = np.array(CHI2_999)
@@ -657,12 +660,13 @@ def _chi2_threshold(dof: float, g_max_dof: int) -> float:
 
 @jit
 def _choose(
-    cands: Float64Array, keys: Float64Array, farthest: bool
+    cands: Float64Array, keys: Float64Array, farthest: bool, alt_sigma2: float
 ) -> tuple[int, float, float, float, float, float]:
     """Pick among candidate rows (ux, uy, uz, w, cost) by ``keys`` (lower = better; where
     ``farthest``, the consistent candidate with the smallest ``w``): the pick's row, its
     index (``0 × best`` when the first stays), and the
-    alternative (ux, uy, uz, w + 1)."""
+    alternative (ux, uy, uz, w + 1): the candidate most unlike the pick within ``alt_sigma2``
+    of the best."""
     nc = cands.shape[0]
     best = keys[0]
     for j in range(1, nc):
@@ -688,7 +692,7 @@ def _choose(
         ddz = cands[j, 2] - cands[p, 2]
         ddw = cands[j, 3] - cands[p, 3]
         d2 = ddx * ddx + ddy * ddy + ddz * ddz + ddw * ddw
-        if (keys[j] <= thr) and (d2 > alt_d) and (d2 > 1e-18):
+        if (keys[j] <= best + alt_sigma2) and (d2 > alt_d) and (d2 > 1e-18):
             ax, ay, az, aw = cands[j, 0], cands[j, 1], cands[j, 2], cands[j, 3] + 1.0
             alt_d = d2
     return p, idx, ax, ay, az, aw
@@ -813,7 +817,9 @@ def _pipeline(
             for q in range(5):
                 cands[5, q] = r5[q]
             keys[5] = r5[4] / sigma2
-        p, _, wx, wy, wz, wa = _choose(cands[:6], keys[:6], farthest_first)
+        p, _, wx, wy, wz, wa = _choose(
+            cands[:6], keys[:6], farthest_first, ALTERNATIVE_SIGMA2_FOUR + 0.0 * n
+        )
         ux, uy, uz, w, cost = cands[p, 0], cands[p, 1], cands[p, 2], cands[p, 3], cands[p, 4]
 
     # -- outliers: one NLOS receiver ----------------------------------------------------------
@@ -876,7 +882,9 @@ def _pipeline(
                 key = key + 1e6 if cj[3] >= w_in else key
                 key = key if m[j] > 0.0 else 1e300
                 keys[j] = key
-            p, best_j, ax, ay, az, aw = _choose(cands[:s], keys[:s], farthest_first and not five)
+            p, best_j, ax, ay, az, aw = _choose(
+                cands[:s], keys[:s], farthest_first and not five, CONSISTENT_SIGMA2 + 0.0 * n
+            )
             chi2_new = cands[p, 4] / sigma2
             accept = five or (chi2_new <= thr_n) or (c_old / sigma2 - chi2_new > thr_old)
             if accept:
@@ -1070,6 +1078,7 @@ def _describe(
     ay: float,
     az: float,
     aw: float,
+    alt_weight: float,
     w_min: float,
     max_range_m: float,
 ) -> None:
@@ -1077,12 +1086,14 @@ def _describe(
     widened by an alternative solution (ax, ay, az, aw + 1; ``aw = 0``: none).
 
     The alternative, seen from the reported solution in θ' = (δ1, δ2, r) — its tangential
-    offset ``Δδ_k = e_k · u_alt`` and range offset ``Δr`` — widens the covariance as an
-    equal-weight mixture: ``C' += ½ Δθ' Δθ'ᵀ`` (and ``C_ww += ½ Δw²``). Then the range
-    variance is bounded by what the prior ``[0, max_range_m]`` allows (no distribution on it
-    has a std beyond ``max_range_m / 2``): the range row and column are scaled, the angular
-    block untouched, so it stays PSD. Position: ``Σ = J C' Jᵀ`` with ``J = [r e1, r e2, u]``;
-    ``angle_std_rad`` is the angular block's largest axis, ``range_std_m = √C'_rr``.
+    offset ``Δδ_k = e_k · u_alt`` and range offset ``Δr`` — widens the covariance as a
+    mixture's second moment about the reported solution, the alternative's weight
+    ``alt_weight`` (½: equal weights): ``C' += alt_weight Δθ' Δθ'ᵀ`` (and
+    ``C_ww += alt_weight Δw²``). Then the range variance is bounded by what the prior
+    ``[0, max_range_m]`` allows (no distribution on it has a std beyond ``max_range_m / 2``):
+    the range row and column are scaled, the angular block untouched, so it stays PSD.
+    Position: ``Σ = J C' Jᵀ`` with ``J = [r e1, r e2, u]``; ``angle_std_rad`` is the angular
+    block's largest axis, ``range_std_m = √C'_rr``.
     """
     r, e1x, e1y, e1z, e2x, e2y, e2z, c11, c12, c22, c1r, c2r, crr, cww, w_est, w = base
     if aw > 0.0:
@@ -1091,14 +1102,14 @@ def _describe(
         d1 = e1x * ax + e1y * ay + e1z * az
         d2 = e2x * ax + e2y * ay + e2z * az
         dr = 1.0 / alt_we - r
-        c11 = c11 + 0.5 * d1 * d1
-        c12 = c12 + 0.5 * d1 * d2
-        c22 = c22 + 0.5 * d2 * d2
-        c1r = c1r + 0.5 * d1 * dr
-        c2r = c2r + 0.5 * d2 * dr
-        crr = crr + 0.5 * dr * dr
+        c11 = c11 + alt_weight * d1 * d1
+        c12 = c12 + alt_weight * d1 * d2
+        c22 = c22 + alt_weight * d2 * d2
+        c1r = c1r + alt_weight * d1 * dr
+        c2r = c2r + alt_weight * d2 * dr
+        crr = crr + alt_weight * dr * dr
         dw = alt_w - w
-        cww = cww + 0.5 * dw * dw
+        cww = cww + alt_weight * dw * dw
     cap = 0.25 * max_range_m * max_range_m
     if crr > cap:
         k = math.sqrt(cap / crr)
@@ -1195,6 +1206,41 @@ def _mirror(
 
 
 @jit
+def _alternative_weight(
+    geo: Float64Array,
+    y: Float64Array,
+    m: Float64Array,
+    chi2: float,
+    ax: float,
+    ay: float,
+    az: float,
+    a_w: float,
+    w: float,
+    w_min: float,
+    sigma_m: float,
+    wk: Float64Array,
+) -> float:
+    """Four receivers: the posterior weight of the alternative root (ax, ay, az, a_w) against
+    the reported one (χ² ``chi2``, inverse range ``w``), with the likelihood ``exp(-χ²/2)`` and
+    the range prior uniform on ``[0, max_range_m]`` (density in ``w`` ∝ ``1/w²``, i.e. ∝ r²,
+    both ranges clamped at ``1/w_min``): ``1 / (1 + exp(Δχ²/2) (r / r_alt)²)``. A far
+    emitter whose data favour the near root by Δχ² 6-14 is then covered by the far one; a
+    near root beside a reported far one barely widens."""
+    n = 0.0 * w
+    for i in range(geo.shape[1]):
+        n = n + m[i]
+    chi2_alt = _cost(geo, y, m, 1.0 / n, ax, ay, az, a_w, wk) / (sigma_m * sigma_m)
+    we = w if w > w_min else w_min
+    ae = a_w if a_w > w_min else w_min
+    if not (ae < we):
+        return 0.5 + 0.0 * w
+    e = 0.5 * (chi2_alt - chi2) + 2.0 * math.log(ae / we)
+    e = e if e < 700.0 else 700.0
+    e = e if e > -700.0 else -700.0
+    return 1.0 / (1.0 + math.exp(e))
+
+
+@jit
 def _finish(
     geo: Float64Array,
     y: Float64Array,
@@ -1219,13 +1265,20 @@ def _finish(
         geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, w_out < w_max, wk, cands, keys
     )
     mf = wk[_MF]
+    mirrored = False
     if nn == 4.0:
         # four receivers in one plane: the emitter and its mirror image fit alike
         mx, my, mz, mw = _mirror(geo, mf, ux, uy, uz, w)
         if mw > 0.0:
             ax, ay, az, aw = mx, my, mz, mw
+            mirrored = True
     base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
-    _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, w_min, max_range_m)
+    alt_weight = 0.5 + 0.0 * w
+    if (nn == 4.0) and (aw > 0.0) and not mirrored:
+        alt_weight = _alternative_weight(
+            geo, y, mf, cost / (sigma_m * sigma_m), ax, ay, az, aw - 1.0, w, w_min, sigma_m, wk
+        )
+    _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, alt_weight, w_min, max_range_m)
     # near-field aliases: where the range looks observable, is a far solution just as good?
     if (out[4] < rel_std * out[3]) and (aw == 0.0):
         ins = 1.0 / nn
@@ -1258,6 +1311,7 @@ def _finish(
                 far[1],
                 far[2],
                 far[3] + 1.0,
+                0.5 + 0.0 * w,
                 w_min,
                 max_range_m,
             )
@@ -1486,7 +1540,7 @@ def describe_rows(
         ux, uy, uz, w = px / r, py / r, pz / r, 1.0 / r
         cost = _residuals(geo, y, m, 1.0 / n, ux, uy, uz, w, wk[_R], wk[_SS], wk[_AA], wk[_Z])
         base = _describe_base(geo, y, m, n, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
-        _describe(row, ux, uy, uz, cost, n, base, ux, uy, uz, 0.0, w_min, max_range_m)
+        _describe(row, ux, uy, uz, cost, n, base, ux, uy, uz, 0.0, 0.5, w_min, max_range_m)
         _write(out, k, row, max_range_m, rel_std)
     return out
 
