@@ -80,6 +80,28 @@ def test_job_seed_depends_on_key_and_seed_only() -> None:
     assert not np.array_equal(a, job_seed(7, "average|x|2").generate_state(4))
 
 
+def test_plan_takes_any_method_of_the_table() -> None:
+    """Any row of ``solver.METHODS`` runs in a campaign (scan-lm was refused: the plan checked
+    Figure 11's list); the slow ones get the slow packet counts; Figure 11's stay the default."""
+    arch = (parse_architecture("a4s4S25"),)
+    scale = SCALES["smoke"]
+    assert CampaignPlan(architectures=arch, scale=scale, seed=1).solvers == (
+        "nelder-mead",
+        "default",
+        "toa",
+    )
+    plan = CampaignPlan(architectures=arch, scale=scale, seed=1, solvers=("scan-lm", "default"))
+    jobs = [j for j in plan_campaign(plan) if isinstance(j, AverageJob)]
+    per_solver = {s: sum(j.packets for j in jobs if j.solver == s) for s in plan.solvers}
+    n_d = len(scale.distances_m)
+    assert per_solver == {
+        "scan-lm": n_d * scale.average_packets_nm,
+        "default": n_d * scale.average_packets,
+    }
+    with pytest.raises(ValueError, match="unknown solver"):
+        CampaignPlan(architectures=arch, scale=scale, seed=1, solvers=("simplex",))  # type: ignore[arg-type]
+
+
 def _sample_jobs() -> list[Job]:
     """A few jobs of every first-phase kind from the smoke plan (small, seconds in all)."""
     plan = CampaignPlan(

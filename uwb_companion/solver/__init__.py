@@ -65,7 +65,8 @@ class SolverMethod:
     ``solve(arrivals_s, receivers_m, *, sigma_s, max_range_m, range_valid_max_rel_std,
     **options) -> Solutions``; ``options`` names the extra keyword arguments of :func:`solve`
     it takes (the others are not passed); ``flight``: it takes TDoA receive times (else times
-    of flight: simulation only); ``summary``: one line for help texts.
+    of flight: simulation only); ``summary``: one line for help texts; ``slow``: milliseconds
+    per packet (a campaign gives it the slow methods' packet counts).
     """
 
     solve: Callable[..., Solutions]
@@ -73,6 +74,7 @@ class SolverMethod:
     flight: bool = True
     options: tuple[Literal["reject_outliers"], ...] = ()
     infinite_range: bool = True
+    slow: bool = False
 
 
 METHODS: Final[Mapping[Method, SolverMethod]] = MappingProxyType(
@@ -86,10 +88,12 @@ METHODS: Final[Mapping[Method, SolverMethod]] = MappingProxyType(
         "nelder-mead": SolverMethod(
             solve=solve_nelder_mead,
             summary="the paper's baseline: scipy Nelder-Mead from the array centre, slow",
+            slow=True,
         ),
         "scan-lm": SolverMethod(
             solve=solve_scan_lm,
             summary="textbook range scan + Levenberg-Marquardt (numpy, the tests' oracle), slow",
+            slow=True,
         ),
         "toa": SolverMethod(
             solve=solve_toa,

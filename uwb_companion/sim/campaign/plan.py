@@ -24,6 +24,7 @@ from uwb_companion.sim.campaign.jobs import (
 )
 from uwb_companion.sim.campaign.scales import CampaignScale
 from uwb_companion.sim.campaign.solvers import SOLVERS, SolverName
+from uwb_companion.solver import METHODS
 
 __all__ = ["CampaignPlan", "plan_campaign", "plan_slices"]
 
@@ -36,6 +37,7 @@ class CampaignPlan:
     scale: CampaignScale
     seed: int
     solvers: tuple[SolverName, ...] = SOLVERS
+    """Any methods of the table ``uwb_companion.solver.METHODS`` (default: Figure 11's)."""
     slice_arch: str = ""
     """Configuration explored for Figure 10 (default: a0s5S25 if present, else the first)."""
     tracker: bool = True
@@ -46,9 +48,9 @@ class CampaignPlan:
         names = [a.name for a in self.architectures]
         if len(set(names)) != len(names):
             raise ValueError(f"configuration names must be unique, got {names}")
-        bad = [s for s in self.solvers if s not in SOLVERS]
+        bad = [s for s in self.solvers if s not in METHODS]
         if bad:
-            raise ValueError(f"unknown solver(s) {bad}; expected some of {SOLVERS}")
+            raise ValueError(f"unknown solver(s) {bad}; expected some of {tuple(METHODS)}")
 
     @property
     def fig10_arch(self) -> Architecture:
@@ -74,7 +76,7 @@ def plan_campaign(plan: CampaignPlan) -> list[Job]:
     jobs: list[Job] = []
     for arch in plan.architectures:
         for solver in plan.solvers:
-            nm = solver == "nelder-mead"
+            nm = METHODS[solver].slow  # the slow methods' packet counts
             per_d = sc.average_packets_nm if nm else sc.average_packets
             chunk = sc.chunk_packets_nm if nm else sc.chunk_packets
             for di, d in enumerate(sc.distances_m):
