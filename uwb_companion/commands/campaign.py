@@ -51,7 +51,7 @@ from uwb_companion.sim.campaign import (
     run_campaign,
 )
 from uwb_companion.sim.noise import NOISE_KINDS
-from uwb_companion.solver import capacity
+from uwb_companion.solver import METHODS, capacity
 from uwb_companion.timebase import TICK_S
 
 __all__ = ["add_arguments", "run", "swarm_size_table", "write_outputs"]
@@ -102,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--solvers",
         default=",".join(SOLVERS),
-        help=f"comma-separated subset of {','.join(SOLVERS)}",
+        help=f"comma-separated solver methods, of {','.join(METHODS)} (default: Figure 11's)",
     )
     parser.add_argument(
         "--no-tracker", action="store_true", help="skip the tracker figure (beyond the paper)"
@@ -136,9 +136,11 @@ def _solvers(text: str) -> tuple[SolverName, ...]:
     for s in (x.strip() for x in text.split(",")):
         if not s:
             continue
-        known = next((name for name in SOLVERS if name == s), None)
+        known = next((name for name in METHODS if name == s), None)
         if known is None:
-            raise ConfigError(f"--solvers: unknown solver {s!r}, expected some of {SOLVERS}")
+            raise ConfigError(
+                f"--solvers: unknown solver {s!r}, expected some of {', '.join(METHODS)}"
+            )
         out.append(known)
     if not out:
         raise ConfigError("--solvers: at least one solver is needed")
