@@ -661,12 +661,12 @@ def _chi2_threshold(dof: float, g_max_dof: int) -> float:
 @jit
 def _choose(
     cands: Float64Array, keys: Float64Array, farthest: bool, alt_sigma2: float
-) -> tuple[int, float, float, float, float, float]:
+) -> tuple[int, float, float, float, float, float, float]:
     """Pick among candidate rows (ux, uy, uz, w, cost) by ``keys`` (lower = better; where
     ``farthest``, the consistent candidate with the smallest ``w``): the pick's row, its
     index (``0 × best`` when the first stays), and the
     alternative (ux, uy, uz, w + 1): the candidate most unlike the pick within ``alt_sigma2``
-    of the best."""
+    of the best, and its key."""
     nc = cands.shape[0]
     best = keys[0]
     for j in range(1, nc):
@@ -685,6 +685,7 @@ def _choose(
             pick_key = kk
             idx = float(j)
     ax, ay, az, aw = cands[p, 0], cands[p, 1], cands[p, 2], 0.0 * best
+    ak = keys[p]
     alt_d = 0.0 * best
     for j in range(nc):
         ddx = cands[j, 0] - cands[p, 0]
@@ -694,8 +695,9 @@ def _choose(
         d2 = ddx * ddx + ddy * ddy + ddz * ddz + ddw * ddw
         if (keys[j] <= best + alt_sigma2) and (d2 > alt_d) and (d2 > 1e-18):
             ax, ay, az, aw = cands[j, 0], cands[j, 1], cands[j, 2], cands[j, 3] + 1.0
+            ak = keys[j]
             alt_d = d2
-    return p, idx, ax, ay, az, aw
+    return p, idx, ax, ay, az, aw, ak
 
 
 @jit
@@ -713,9 +715,10 @@ def _pipeline(
     wk: Float64Array,
     cands: Float64Array,
     keys: Float64Array,
-) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-    """Steps 1-4 for one row: (ux, uy, uz, w, cost, n, ax, ay, az, aw); the final
-    receiver mask is left in ``wk[_MF]``."""
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
+    """Steps 1-4 for one row: (ux, uy, uz, w, cost, n, ax, ay, az, aw, the alternative's χ²
+    where the four-receiver rule gave it, else -1); the final receiver mask is left in
+    ``wk[_MF]``."""
     s = geo.shape[1]
     mf = wk[_MF]
     for i in range(s):
@@ -731,6 +734,7 @@ def _pipeline(
     max_resolve = np.int64(MAX_ITER_RESOLVE)
     zero = 0.0 * n
     wx = wy = wz = wa = zero
+    achi2 = zero - 1.0
     # n >= 4 here: one of the two branches sets the solution
     ux = uy = uz = w = cost = zero
     if n >= 5.0:
@@ -817,7 +821,7 @@ def _pipeline(
             for q in range(5):
                 cands[5, q] = r5[q]
             keys[5] = r5[4] / sigma2
-        p, _, wx, wy, wz, wa = _choose(
+        p, _, wx, wy, wz, wa, achi2 = _choose(
             cands[:6], keys[:6], farthest_first, ALTERNATIVE_SIGMA2_FOUR + 0.0 * n
         )
         ux, uy, uz, w, cost = cands[p, 0], cands[p, 1], cands[p, 2], cands[p, 3], cands[p, 4]
@@ -882,7 +886,7 @@ def _pipeline(
                 key = key + 1e6 if cj[3] >= w_in else key
                 key = key if m[j] > 0.0 else 1e300
                 keys[j] = key
-            p, best_j, ax, ay, az, aw = _choose(
+            p, best_j, ax, ay, az, aw, _ = _choose(
                 cands[:s], keys[:s], farthest_first and not five, CONSISTENT_SIGMA2 + 0.0 * n
             )
             chi2_new = cands[p, 4] / sigma2
@@ -891,6 +895,7 @@ def _pipeline(
                 # five receivers: the removal rests on the delay prior alone (the four left fit
                 # exactly), so the solution before it stays the alternative
                 wx, wy, wz, wa = (ax, ay, az, aw) if not five else (ux, uy, uz, w + 1.0)
+                achi2 = -1.0 + 0.0 * n
                 ux, uy, uz, w, cost = (
                     cands[p, 0],
                     cands[p, 1],
@@ -904,7 +909,7 @@ def _pipeline(
                         mf[i] = 0.0 * m[i]
             else:
                 nn = ns + 1.0
-    return ux, uy, uz, w, cost, nn, wx, wy, wz, wa
+    return ux, uy, uz, w, cost, nn, wx, wy, wz, wa, achi2
 
 
 @jit
@@ -1211,6 +1216,7 @@ def _alternative_weight(
     y: Float64Array,
     m: Float64Array,
     chi2: float,
+    chi2_alt: float,
     ax: float,
     ay: float,
     az: float,
@@ -1223,21 +1229,24 @@ def _alternative_weight(
     """Four receivers: the posterior weight of the alternative root (ax, ay, az, a_w) against
     the reported one (χ² ``chi2``, inverse range ``w``), with the likelihood ``exp(-χ²/2)`` and
     the range prior uniform on ``[0, max_range_m]`` (density in ``w`` ∝ ``1/w²``, i.e. ∝ r²,
-    both ranges clamped at ``1/w_min``): ``1 / (1 + exp(Δχ²/2) (r / r_alt)²)``. A far
-    emitter whose data favour the near root by Δχ² 6-14 is then covered by the far one; a
-    near root beside a reported far one barely widens."""
-    n = 0.0 * w
-    for i in range(geo.shape[1]):
-        n = n + m[i]
-    chi2_alt = _cost(geo, y, m, 1.0 / n, ax, ay, az, a_w, wk) / (sigma_m * sigma_m)
+    both ranges clamped at ``1/w_min``): ``1 / (1 + exp(Δχ²/2) (r / r_alt)²)``, for an
+    alternative farther than the reported root (a far emitter whose data favour the near root
+    by Δχ² 6-14 is then covered by the far one); a nearer one keeps ½ (weighed by the prior
+    too, truly near emitters whose far root was reported were left uncovered). ``chi2_alt``
+    < 0: not known, computed here (the five-receiver removal's solution before it)."""
     we = w if w > w_min else w_min
     ae = a_w if a_w > w_min else w_min
     if not (ae < we):
         return 0.5 + 0.0 * w
-    e = 0.5 * (chi2_alt - chi2) + 2.0 * math.log(ae / we)
+    if chi2_alt < 0.0:
+        n = 0.0 * w
+        for i in range(geo.shape[1]):
+            n = n + m[i]
+        chi2_alt = _cost(geo, y, m, 1.0 / n, ax, ay, az, a_w, wk) / (sigma_m * sigma_m)
+    e = 0.5 * (chi2_alt - chi2)
     e = e if e < 700.0 else 700.0
-    e = e if e > -700.0 else -700.0
-    return 1.0 / (1.0 + math.exp(e))
+    q = ae / we
+    return 1.0 / (1.0 + math.exp(e) * q * q)
 
 
 @jit
@@ -1261,7 +1270,7 @@ def _finish(
 ) -> None:
     """Steps 1-6: pipeline, covariance, near-field aliases; the table row into
     ``out``."""
-    ux, uy, uz, w, cost, nn, ax, ay, az, aw = _pipeline(
+    ux, uy, uz, w, cost, nn, ax, ay, az, aw, achi2 = _pipeline(
         geo, y, m, n, sigma_m, w_out, w_max, scale_m, outliers, w_out < w_max, wk, cands, keys
     )
     mf = wk[_MF]
@@ -1276,7 +1285,19 @@ def _finish(
     alt_weight = 0.5 + 0.0 * w
     if (nn == 4.0) and (aw > 0.0) and not mirrored:
         alt_weight = _alternative_weight(
-            geo, y, mf, cost / (sigma_m * sigma_m), ax, ay, az, aw - 1.0, w, w_min, sigma_m, wk
+            geo,
+            y,
+            mf,
+            cost / (sigma_m * sigma_m),
+            achi2,
+            ax,
+            ay,
+            az,
+            aw - 1.0,
+            w,
+            w_min,
+            sigma_m,
+            wk,
         )
     _describe(out, ux, uy, uz, cost, nn, base, ax, ay, az, aw, alt_weight, w_min, max_range_m)
     # near-field aliases: where the range looks observable, is a far solution just as good?
