@@ -182,8 +182,13 @@ def accuracy(n: int, rng: np.random.Generator) -> list[str]:
                 why = (
                     f"; {ratio_full:.2f}x the bound without the genie, which no unbiased"
                     " estimator beats: range and direction are coupled in this geometry"
-                    if ratio_full <= 1.05
-                    else ""
+                    if 0.5 <= ratio_full <= 1.05
+                    else (
+                        f"; {ratio_full:.2f}x the bound without the genie (range unobservable:"
+                        " that bound says nothing here)"
+                        if ratio_full < 0.5
+                        else ""
+                    )
                 )
                 misses.append(
                     f"{case.name} {_band_name(lo_b, hi_b)}: ratio {ratio:.2f} > {target}{why}"
