@@ -152,6 +152,36 @@ def test_link_and_replay_make_the_same_samples_and_counters() -> None:
     assert [a.host_time_ns for a in atts[40:]] == [2_000 * _MS, 2_100 * _MS]  # stale: receipt
 
 
+def test_the_link_and_replay_carry_the_autopilots_landed_state() -> None:
+    """Live, the link hands HEARTBEAT and EXTENDED_SYS_STATE to the decoder, so the attitude
+    samples (beacon's LANDED bit, the tracker's landed walk) carry the landed state; replay of
+    the same bytes gives the same. Fails while the link did not decode the landed state."""
+    clock = [0]
+    events = _Recording()
+    link = AutopilotLink(
+        MavlinkConfig(url="udpin:127.0.0.1:0"), _NoTracks(), events, clock=lambda: clock[0]
+    )
+    assert dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in {s.msg_id for s in link._streams}
+    replayed = RecordedAutopilot(0, 191)
+    ap = dialect.MAVLink(None, 1, 1)
+    q = dialect.MAVLink_attitude_quaternion_message
+    armed = dialect.MAV_MODE_FLAG_SAFETY_ARMED
+
+    def at(t_ms: int, msg: dialect.MAVLink_message) -> None:
+        clock[0] = t_ms * _MS
+        link._on_data(link._main, _pack(ap, msg))
+
+    at(1, dialect.MAVLink_heartbeat_message(2, 3, armed, 0, dialect.MAV_STATE_ACTIVE, 3))
+    at(2, q(2, 1.0, 0.0, 0.0, 0.0, 0, 0, 0))
+    at(3, dialect.MAVLink_extended_sys_state_message(0, dialect.MAV_LANDED_STATE_ON_GROUND))
+    at(4, q(4, 1.0, 0.0, 0.0, 0.0, 0, 0, 0))
+    assert [s.landed for s in events.samples if isinstance(s, AttitudeSample)] == [False, True]
+    samples: list[Sample] = []
+    for name, data, t_ns in events.rx:
+        samples.extend(replayed.received(name, data, t_ns))
+    assert [_key(s) for s in samples] == [_key(s) for s in events.samples]
+
+
 def test_altitude_keeps_the_three_references() -> None:
     d = InboundDecoder()
     alt = dialect.MAVLink_altitude_message

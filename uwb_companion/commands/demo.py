@@ -329,7 +329,9 @@ async def _demo(args: argparse.Namespace) -> int:
     def pos(host_ns: int) -> OwnPositionSample:
         return swarm_box[0].position(host_ns)
 
-    autopilot = SimAutopilot(att, pos, altitude_base_m=base.sim.altitude_base_m)
+    autopilot = SimAutopilot(
+        att, pos, altitude_base_m=base.sim.altitude_base_m, landed=base.sim.landed
+    )
     await autopilot.start()
     autopilot_holder.append(autopilot)
     cfg = demo_config(base, args, autopilot.port)

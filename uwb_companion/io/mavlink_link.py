@@ -375,7 +375,7 @@ class AutopilotLink:
         self._udpout = parse_url(cfg.url).scheme == "udpout"
         now = clock()
         self._scheduler = OutputScheduler(cfg, signed=self._key is not None, start_ns=now)
-        self._inbound = InboundDecoder()  # the pure decoder replay uses too
+        self._inbound = InboundDecoder(landed_state=True)  # the pure decoder replay uses too
         self._timesync = self._inbound.timesync
         self._statustext = StatustextLimiter(cfg.statustext.min_interval_s)
         self._status_queue: deque[tuple[str, str]] = deque()
@@ -394,6 +394,9 @@ class AutopilotLink:
                 _Stream(dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, cfg.position_rate_hz)
             )
             self._streams.append(_Stream(dialect.MAVLINK_MSG_ID_ALTITUDE, cfg.position_rate_hz))
+        # the landed state (tracker: landed_range_rate_std_m_s; beacon: LANDED); PX4 streams it
+        # at 1 Hz by default, ArduPilot when asked
+        self._streams.append(_Stream(dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1.0))
         self._attitude_fallback: _Stream | None = None
         self._last_stream_requested: _Stream | None = None
         self._confirmation = 0
@@ -1009,6 +1012,8 @@ class AutopilotLink:
         "ATTITUDE": _on_sample_message,
         "LOCAL_POSITION_NED": _on_sample_message,
         "ALTITUDE": _on_sample_message,
+        "HEARTBEAT": _on_sample_message,  # the landed state's fallback (after _on_heartbeat)
+        "EXTENDED_SYS_STATE": _on_sample_message,
         "TIMESYNC": _on_timesync,
         "COMMAND_ACK": _on_command_ack,
     }

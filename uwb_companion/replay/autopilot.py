@@ -49,7 +49,7 @@ class RecordedAutopilot:
         self._own_component_id = component_id
         self._signed = signed
         self.identity = AutopilotIdentity(system_id)
-        self.decoder = InboundDecoder()
+        self.decoder = InboundDecoder(landed_state=True)
         self._counts: Counter[str] = Counter()
 
     @property
