@@ -23,9 +23,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-import bench_daemon
-
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))  # run as a script: benchmarks/ is a namespace package of the repo
+
+from benchmarks import bench_daemon  # noqa: E402
 
 
 def _replay(path: Path, out: Path) -> tuple[float, int, int]:

@@ -20,6 +20,12 @@ from mcap_ros1.decoder import DecoderFactory
 from uwb_companion.errors import DecodeError
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.ros1_topics import Ros1Codec, Ros1Field, Ros1Spec
+from uwb_companion.io.topics.arrivals import ARRIVALS_CODEC
+from uwb_companion.io.topics.can_frames import CAN_CODEC
+from uwb_companion.io.topics.mavlink_packets import MAVLINK_CODEC
+from uwb_companion.io.topics.solutions import SOLUTIONS_CODEC
+from uwb_companion.io.topics.steps import STEPS_CODEC
+from uwb_companion.io.topics.tracks import TRACKS_CODEC
 
 _DATA = Path(__file__).parent / "data"
 F = Ros1Field
@@ -119,13 +125,13 @@ def test_a_record_of_an_older_format_decodes_without_its_newer_field() -> None:
 
 
 _OURS = {
-    sc.TOPIC_CAN: sc._CAN,
-    sc.TOPIC_ARRIVALS: sc._ARRIVALS,
-    sc.TOPIC_SOLUTIONS: sc._SOLUTIONS,
-    sc.TOPIC_TRACKS: sc._TRACKS,
-    sc.TOPIC_MAVLINK_RX: sc._MAVLINK,
-    sc.TOPIC_MAVLINK_TX: sc._MAVLINK,
-    sc.TOPIC_STEPS: sc._STEPS,
+    sc.TOPIC_CAN: CAN_CODEC,
+    sc.TOPIC_ARRIVALS: ARRIVALS_CODEC,
+    sc.TOPIC_SOLUTIONS: SOLUTIONS_CODEC,
+    sc.TOPIC_TRACKS: TRACKS_CODEC,
+    sc.TOPIC_MAVLINK_RX: MAVLINK_CODEC,
+    sc.TOPIC_MAVLINK_TX: MAVLINK_CODEC,
+    sc.TOPIC_STEPS: STEPS_CODEC,
 }
 
 
