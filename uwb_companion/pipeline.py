@@ -33,7 +33,7 @@ import numpy as np
 
 from uwb_companion import solver as _solver
 from uwb_companion import tracker as _tracker
-from uwb_companion.board import Assembler, BoardEvent, to_solver_input
+from uwb_companion.board import Assembler, BoardEvent, BoardReport, to_solver_input
 from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
 from uwb_companion.config import Config
 from uwb_companion.errors import DecodeError
@@ -42,8 +42,6 @@ from uwb_companion.model import (
     AltitudeSample,
     ArrivalSet,
     AttitudeSample,
-    BoardInfo,
-    BoardStatus,
     Float64Array,
     NeighbourState,
     OwnPositionSample,
@@ -58,10 +56,6 @@ from uwb_companion.timebase import TICK_S
 from uwb_companion.tracker import Tracker
 
 __all__ = ["BoardReport", "Pipeline", "StepOutputs", "concat_solutions", "take_rows"]
-
-BoardReport = BoardStatus | BoardInfo
-"""A :data:`~uwb_companion.board.BoardEvent` other than an ``ArrivalSet``: what the board says of
-itself (``StepOutputs.board_events``)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)

@@ -16,6 +16,7 @@ from uwb_companion.board.assembler import (
     COUNTER_NAMES,
     Assembler,
     BoardEvent,
+    BoardReport,
     protocol_mismatch_message,
 )
 from uwb_companion.board.solver_input import to_solver_input
@@ -26,6 +27,7 @@ __all__ = [
     "Assembler",
     "BoardEvent",
     "BoardInfo",
+    "BoardReport",
     "BoardStatus",
     "BoardStatusFlag",
     "bustime",

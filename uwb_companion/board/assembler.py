@@ -48,11 +48,15 @@ from uwb_companion.errors import DecodeError
 from uwb_companion.model import MAX_RECEIVERS, ArrivalSet, BoardInfo, BoardStatus, RawCanFrame
 from uwb_companion.timebase import TICKS_PER_S, WRAP_TICKS, wrap_diff_ticks
 
-__all__ = ["COUNTER_NAMES", "Assembler", "BoardEvent", "protocol_mismatch_message"]
+__all__ = ["COUNTER_NAMES", "Assembler", "BoardEvent", "BoardReport", "protocol_mismatch_message"]
 
 _logger = logging.getLogger(__name__)
 
-BoardEvent = ArrivalSet | BoardStatus | BoardInfo
+BoardReport = BoardStatus | BoardInfo
+"""A :data:`BoardEvent` other than an ``ArrivalSet``: what the board says of itself (a new
+report type joins here, and the pipeline, replay and the ``/uwb/board`` schema follow)."""
+
+BoardEvent = ArrivalSet | BoardReport
 """What :meth:`Assembler.push` and :meth:`Assembler.flush` return."""
 
 COUNTER_NAMES: Final = (

@@ -42,13 +42,11 @@ from uwb_companion.io.recorder import RecordingFile, open_recording
 from uwb_companion.model import (
     ArrivalSet,
     AttitudeSample,
-    BoardInfo,
-    BoardStatus,
     OwnPositionSample,
     RawCanFrame,
     Solutions,
 )
-from uwb_companion.pipeline import Pipeline, take_rows
+from uwb_companion.pipeline import BoardReport, Pipeline, take_rows
 from uwb_companion.replay.autopilot import RecordedAutopilot
 from uwb_companion.replay.outputs import OutputsReplay
 from uwb_companion.replay.summary import ReplaySummary
@@ -90,7 +88,7 @@ class AssembledStep:
     frames: list[RawCanFrame]
     now_ns: int
     sets: list[ArrivalSet]
-    board: list[BoardStatus | BoardInfo]
+    board: list[BoardReport]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
