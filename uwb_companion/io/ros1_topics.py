@@ -1,8 +1,9 @@
 """ros1 topics from one field specification each: schema text, struct formats, codecs.
 
-Stage: pure helper of the topic modules in ``io/topics/`` (no I/O, clocks or threads). A ``Ros1Spec`` lists a
-topic's fields in wire order (ros1 primitive type, shape, variable length, presence bit); from
-it ``Ros1Codec`` derives, once when it is built (at import of the topic's module):
+Stage: pure helper of the topic modules in ``io/topics/`` (no I/O, clocks or threads). A
+``Ros1Spec`` lists a topic's fields in wire order (ros1 primitive type, shape, variable length,
+presence bit); from it ``Ros1Codec`` derives, once when it is built (at import of the topic's
+module):
 
 * the ``ros1msg`` schema text embedded in the recording (the comment, then one line a field:
   ``float64[9] covariance_m2``, ``uint8[] payload``);
