@@ -10,14 +10,22 @@ kernels before it reports READY.
 It says which it did, from numba's own per-kernel cache statistics (not from the time taken):
 ``compiled N kernels`` (and that they are now cached, or that nothing could be cached),
 ``loaded N kernels from the cache``, or both when an upgrade changed some of them.
+
+It also writes the package's bytecode (``.pyc``) where it is missing or stale, whatever
+``PYTHONDONTWRITEBYTECODE`` says: a process that finds no bytecode compiles every source it
+imports, which costs the daemon 45-66 MB of RSS on every start (docs/deployment.md §7; an
+editable install, ``pip install --no-compile`` or a read-only tree under the hardened unit
+never writes it otherwise). Where the tree is not writable it is skipped silently.
 """
 
 from __future__ import annotations
 
 import argparse
+import compileall
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -64,9 +72,25 @@ def _cache_counts() -> tuple[int, int]:
     return hits, misses
 
 
+def write_bytecode(root: Path) -> bool:
+    """Byte-compile every module under ``root`` whose ``.pyc`` is missing or stale (as
+    ``python -m compileall``, at this interpreter's optimisation level); True if all could be
+    written. Never raises for an unwritable tree."""
+    if not root.is_dir():
+        return False
+    try:
+        return bool(compileall.compile_dir(root, quiet=2, optimize=sys.flags.optimize))
+    except OSError:
+        return False
+
+
 def warm_up() -> WarmUpReport:
-    """Compile or load every kernel a packet or a recording meets; says which."""
+    """Compile or load every kernel a packet or a recording meets (says which), and write the
+    package's bytecode."""
     t0 = time.perf_counter()
+    import uwb_companion
+
+    write_bytecode(Path(uwb_companion.__file__).parent)
     from uwb_companion.io import mcap_source, recorder
     from uwb_companion.pipeline import Pipeline
 
