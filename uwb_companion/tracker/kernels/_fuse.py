@@ -145,6 +145,58 @@ def _measure(
 
 
 @jit
+def _start_track(
+    X: Float64Array,
+    P: Float64Array,
+    LW: Float64Array,
+    LR: Float64Array,
+    IS: IntArray,
+    s: int,
+    o: Float64Array,
+    u: Float64Array,
+    e: Float64Array,
+    A: Float64Array,
+    has_pos: bool,
+    zp: Float64Array,
+    zc: Float64Array,
+    cf: Float64Array,
+    components: int,
+    bias_std: float,
+) -> None:
+    """Slot ``s``'s mixture (re)started from the row (``_init_track``), its range-evidence log
+    weights at the prior's."""
+    nc = _init_track(X[s], P[s], LW[s], o, u, e, A, has_pos, zp, zc, cf, components, bias_std)
+    IS[s, I_NC] = nc
+    for j in range(nc):
+        LR[s, j] = LW[s, j]
+
+
+@jit
+def _predict_track(
+    X: Float64Array,
+    P: Float64Array,
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    nc: int,
+    dt: float,
+    cf: Float64Array,
+) -> None:
+    """Slot ``s`` predicted over ``dt`` > 0 (equations 1-2); while the neighbour's velocity
+    report is recent, its reported displacement integrated, with the noise."""
+    _predict(X[s], P[s], nc, dt, cf, OS[s, O_BIAS_STD])
+    if IS[s, I_LV] >= t - _PAYLOAD_RECENT_NS:  # the reported displacement
+        for i in range(3):
+            OS[s, O_DISP + i] += dt * OS[s, O_VEL + i]
+        # ... and its noise: each report's (velocity noise, heading misalignment × the
+        # horizontal speed, as equation 8) integrated over dt
+        sp2 = OS[s, O_VEL] ** 2 + OS[s, O_VEL + 1] ** 2
+        v2 = cf[F_PAY_VEL_NOISE] ** 2 + cf[F_PAY_MISALIGN] ** 2 * sp2
+        OS[s, O_DISP_VAR] += dt * dt * v2
+
+
+@jit
 def _fuse(
     slot: IntArray,  # (n,) track slot of each row, rows in time order
     tr: IntArray,  # (n,)
@@ -197,10 +249,13 @@ def _fuse(
         table = ci[P_USE_ALT] != 0 and not math.isnan(ALTN[s])
         bias_std = cf[F_BIAS_STD] if table else cf[F_PAY_BIAS_STD]
         if not alive:
-            nc = _init_track(
-                X[s],
-                P[s],
-                LW[s],
+            _start_track(
+                X,
+                P,
+                LW,
+                LR,
+                IS,
+                s,
                 o,
                 u[k],
                 e[k],
@@ -212,9 +267,6 @@ def _fuse(
                 ci[P_COMPONENTS],
                 bias_std,
             )
-            IS[s, I_NC] = nc
-            for j in range(nc):
-                LR[s, j] = LW[s, j]
             IS[s, I_ALIVE] = 1
             IS[s, I_T] = IS[s, I_CREATED] = IS[s, I_LU] = t
             IS[s, I_PF] = 1
@@ -267,15 +319,7 @@ def _fuse(
         IS[s, I_VERSION] += 1
         nc = IS[s, I_NC]
         if dt > 0.0:
-            _predict(X[s], P[s], nc, dt, cf, OS[s, O_BIAS_STD])
-            if IS[s, I_LV] >= t - _PAYLOAD_RECENT_NS:  # the reported displacement
-                for i in range(3):
-                    OS[s, O_DISP + i] += dt * OS[s, O_VEL + i]
-                # ... and its noise: each report's (velocity noise, heading misalignment × the
-                # horizontal speed, as equation 8) integrated over dt
-                sp2 = OS[s, O_VEL] ** 2 + OS[s, O_VEL + 1] ** 2
-                v2 = cf[F_PAY_VEL_NOISE] ** 2 + cf[F_PAY_MISALIGN] ** 2 * sp2
-                OS[s, O_DISP_VAR] += dt * dt * v2
+            _predict_track(X, P, IS, OS, s, t, nc, dt, cf)
         for j in range(nc):
             lwb[j] = LW[s, j]
         if has_pos[k]:
@@ -323,10 +367,13 @@ def _fuse(
             IS[s, I_GIR] += 1
             if IS[s, I_GIR] < reinit:
                 continue
-            nc = _init_track(
-                X[s],
-                P[s],
-                LW[s],
+            _start_track(
+                X,
+                P,
+                LW,
+                LR,
+                IS,
+                s,
                 o,
                 u[k],
                 e[k],
@@ -338,9 +385,6 @@ def _fuse(
                 ci[P_COMPONENTS],
                 bias_std,
             )
-            IS[s, I_NC] = nc
-            for j in range(nc):
-                LR[s, j] = LW[s, j]
             IS[s, I_CREATED] = t
             IS[s, I_PF] = 0
             IS[s, I_GIR] = 0
