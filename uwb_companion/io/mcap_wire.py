@@ -1,6 +1,6 @@
 """The MCAP wire format as the recorder writes it and the reader walks it: one place.
 
-Stage: pure helper of ``io/recorder.py`` and ``io/mcap_source.py`` (no clocks or threads; the
+Stage: pure helper of ``io/recording_file.py`` and ``io/mcap_source.py`` (no clocks or threads; the
 writer below writes to the stream it is given).
 
 * The opcodes of the MCAP spec (``OP_*``), the magic, and the fixed-layout heads this project
