@@ -316,7 +316,7 @@ def main() -> None:
     p.add_argument(
         "--threads",
         action="store_true",
-        help="CPU % of one core per daemon thread (user and system time; names from py-spy "
+        help="CPU %% of one core per daemon thread (user and system time; names from py-spy "
         "dump) and context switches/s",
     )
     p.add_argument(
