@@ -33,6 +33,9 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   Rates and latencies are measured in
   process CPU time (the wall rate is printed too): the development machine is shared by
   several jobs, and wall time there measures the neighbours.
+- Inverse range (``--only inverse-range``; no target): ``inverse_range_per_m − 1/r`` and its
+  z-score by direction sector, 3-10 m, Gaussian 2 ticks and DW1000 measured, default and the
+  scan-lm oracle, and at fixed directions against Box's second-order bias (docs/solver.md).
 """
 
 from __future__ import annotations
@@ -71,7 +74,7 @@ from uwb_companion.solver.bounds import (  # noqa: E402
     position_crlb_m2,
     uniform_sigma_ticks,
 )
-from uwb_companion.timebase import TICK_S  # noqa: E402
+from uwb_companion.timebase import TICK_M, TICK_S  # noqa: E402
 
 # (lo, hi, target ratio); lo/hi < 0: units of the array radius R (inside: 0.1 R - R)
 BANDS = ((-0.1, -1.0, 1.2), (-1.0, 1.0, 1.2), (1.0, 3.0, 1.2), (3.0, 10.0, 1.2))
@@ -421,6 +424,114 @@ def per_call(quick: bool, rng: np.random.Generator) -> list[str]:
     return misses
 
 
+def _box_bias_w(rx: Float64Array, u: Float64Array, w: float, var_m2: float) -> float:
+    """Box's (1971) second-order bias of the least-squares inverse range at (u, w):
+    ``b = −(σ²/2) C Jᵀ h``, ``h_i = tr(C ∇²f_i)``, ``C = (JᵀJ)⁻¹``, with ``f`` the centred
+    model of eq. 1 (docs/solver.md) over (δ1, δ2, w), by finite differences."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(u, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(u, e1)
+
+    def f(th: Float64Array) -> Float64Array:
+        v = u + th[0] * e1 + th[1] * e2
+        v = v / np.linalg.norm(v)
+        s_i = np.linalg.norm(v[None, :] - th[2] * rx, axis=1)
+        d: Float64Array = (s_i - 1.0) / th[2] if abs(th[2]) > 1e-9 else -(rx @ v)
+        out: Float64Array = d - d.mean()
+        return out
+
+    th0 = np.array([0.0, 0.0, w])
+    eye = np.eye(3)
+    h = 1e-4
+    jac = np.stack([(f(th0 + h * eye[k]) - f(th0 - h * eye[k])) / (2 * h) for k in range(3)], 1)
+    c = np.linalg.inv(jac.T @ jac)
+    hh = 1e-3
+    hess = np.zeros((rx.shape[0], 3, 3))
+    for k in range(3):
+        for j in range(3):
+            ek, ej = hh * eye[k], hh * eye[j]
+            hess[:, k, j] = (
+                f(th0 + ek + ej) - f(th0 + ek - ej) - f(th0 - ek + ej) + f(th0 - ek - ej)
+            ) / (4 * hh * hh)
+    b = -0.5 * var_m2 * c @ jac.T @ np.einsum("kl,ikl->i", c, hess)
+    return float(b[2])
+
+
+def inverse_range(n: int, rng: np.random.Generator) -> list[str]:
+    """The inverse range's bias and z-score by direction sector (3-10 m, the default array).
+
+    No target (a measurement, issue 13): per sector, ``inverse_range_per_m - 1/r`` (mean,
+    median) and ``z = (ρ̂ - 1/r) / σ_w`` (mean, std), for the default method and the
+    scan+LM oracle (its ``1/r`` of a range bounded by ``max_range_m``: censored at 0.02 /m,
+    and its std the delta method of a prior-bounded range std, so its z is not comparable).
+    Sectors: the receiver whose direction is nearest the emitter's (the 5-receiver
+    bipyramid: rx0/rx1 the poles -z/+z, rx2-4 the ring). Emitters uniform in direction, range
+    uniform 3-10 m; Gaussian 2 ticks and the measured DW1000 model (σ 7.19 + 2.5 % late tail,
+    solved with σ = 10 ticks, config/default.toml [receivers] sigma_ticks).
+    """
+    from uwb_companion.sim.noise import noise_model, simulate_arrivals_s
+    from uwb_companion.solver.reference import solve_scan_lm
+
+    rx = thomson_layout_m(5, 0.25)
+    ux = rx / np.linalg.norm(rx, axis=1)[:, None]
+    print("\n## Inverse range by direction sector (5 receivers, 0.25 m, 3-10 m; no target)")
+    for label, model, sigma_ticks in (
+        ("gaussian 2 ticks", noise_model("gaussian", 2.0), 2.0),
+        ("dw1000-measured", noise_model("dw1000-measured"), 10.0),
+    ):
+        u = rng.normal(size=(n, 3))
+        u /= np.linalg.norm(u, axis=1)[:, None]
+        r_m = rng.uniform(3.0, 10.0, n)
+        arr = simulate_arrivals_s(u * r_m[:, None], rx, model, rng)
+        sector = np.argmax(u @ ux.T, axis=1)
+        n_ref = max(n // 10, 1)  # the oracle is pure Python: a tenth of the packets
+        sols = (
+            ("default", solve(arr, rx, sigma_s=sigma_ticks * TICK_S), n),
+            ("scan-lm", solve_scan_lm(arr[:n_ref], rx, sigma_s=sigma_ticks * TICK_S), n_ref),
+        )
+        print(f"\n{label} (σ_s {sigma_ticks:g} ticks)")
+        print(
+            f"{'sector':<8} {'method':<8} {'rows':>6} {'mean':>7} {'median':>7} {'z mean':>7}"
+            f" {'z std':>6} {'σ_w med':>8}"
+        )
+        for k in range(rx.shape[0]):
+            for name, sol, m in sols:
+                sel = (sector[:m] == k) & sol.ok & np.isfinite(sol.inverse_range_per_m)
+                d = sol.inverse_range_per_m[sel] - 1.0 / r_m[:m][sel]
+                z = d / sol.inverse_range_std_per_m[sel]
+                sw = float(np.median(sol.inverse_range_std_per_m[sel]))
+                print(
+                    f"{'rx' + str(k):<8} {name:<8} {d.size:>6} {d.mean():>+7.3f}"
+                    f" {np.median(d):>+7.3f} {z.mean():>+7.2f} {z.std():>6.2f} {sw:>8.3f}"
+                )
+        # fixed directions at 9 m: the measured bias against Box's second-order bias at the
+        # truth, and what subtracting it at each packet's estimate (a plug-in) would leave
+        print("fixed directions, 9 m (default): ρ̂ − 1/r mean / median; Box b at the truth;")
+        print("  after subtracting b at each estimate (w clipped to [0, 1/R]): mean / median")
+        var_m2 = (model.sigma_ticks * TICK_M) ** 2
+        n_fix = max(n // 40, 50)
+        for dname, v in (("rx0", rx[0]), ("rx2", rx[2]), ("rx3+rx4", rx[3] + rx[4])):
+            v = v / np.linalg.norm(v)
+            a_fix = simulate_arrivals_s(np.repeat(9.0 * v[None, :], n_fix, 0), rx, model, rng)
+            sol = solve(a_fix, rx, sigma_s=sigma_ticks * TICK_S)
+            sel = sol.ok & np.isfinite(sol.inverse_range_per_m)
+            w_hat = sol.inverse_range_per_m[sel]
+            b_hat = np.array(
+                [
+                    _box_bias_w(rx, du, float(np.clip(wk, 0.0, 4.0)), var_m2)
+                    for du, wk in zip(sol.direction[sel], w_hat, strict=True)
+                ]
+            )
+            d, dc = w_hat - 1.0 / 9.0, w_hat - b_hat - 1.0 / 9.0
+            b_true = _box_bias_w(rx, v, 1.0 / 9.0, var_m2)
+            print(
+                f"  {dname:<8} {d.mean():+.3f} / {np.median(d):+.3f}   b {b_true:+.3f}"
+                f"   after {dc.mean():+.3f} / {np.median(dc):+.3f}   ({d.size} rows)"
+            )
+    return []
+
+
 def _old(args: argparse.Namespace, part: str) -> None:
     """The same part with the solver of ``args.old``, in a subprocess (its output inline)."""
     print(f"\n### the same, with the solver of {args.old} (its own process, same seed)")
@@ -436,7 +547,15 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=2023)
     ap.add_argument(
         "--only",
-        choices=("accuracy", "covariance", "util", "convergence", "speed", "per-call"),
+        choices=(
+            "accuracy",
+            "covariance",
+            "util",
+            "convergence",
+            "speed",
+            "per-call",
+            "inverse-range",
+        ),
         default=None,
         help="one part",
     )
@@ -472,6 +591,8 @@ def main() -> int:
         misses += per_call(args.quick, rng)
         if args.old is not None:
             _old(args, "per-call")
+    if args.only in (None, "inverse-range"):
+        misses += inverse_range(3000 if args.quick else 30_000, rng)
     print("\n## Targets missed" if misses else "\n## All targets met")
     for m in misses:
         print(" -", m)
