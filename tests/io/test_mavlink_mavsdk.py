@@ -112,7 +112,10 @@ async def test_mock_autopilot_accepts_our_outputs() -> None:
         assert await wait_for(lambda: link.alive and link.timesync.synced, 6.0)
         assert await wait_for(lambda: len(events.attitude) >= 5, 4.0)
         assert await wait_for(lambda: len(events.position) >= 2, 4.0)
-        await asyncio.sleep(1.0)
+        # the outputs accumulate (a condition, not a fixed window)
+        assert await wait_for(
+            lambda: len(mock.of("OBSTACLE_DISTANCE_3D")) >= 20 and mock.of("UWB_NEIGHBOUR"), 6.0
+        )
     assert link.target_system == 1
     hb = [r for r in mock.of("HEARTBEAT") if r.component_id == 191]
     assert hb
@@ -147,7 +150,7 @@ async def test_mock_autopilot_accepts_our_outputs() -> None:
 async def test_keepalive_keeps_ardupilot_healthy_without_neighbours() -> None:
     async with session([]) as (link, mock, _events):
         assert await wait_for(lambda: link.alive, 6.0)
-        await asyncio.sleep(1.5)
+        assert await wait_for(lambda: len(mock.of("OBSTACLE_DISTANCE_3D")) >= 20, 6.0)
     od3 = mock.of("OBSTACLE_DISTANCE_3D")
     assert len(od3) >= 20
     ap = ProximityMav()
