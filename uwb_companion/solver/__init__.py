@@ -24,16 +24,14 @@ daemon should call it before READY. Without it the first ``solve`` does the same
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Final, Literal, get_args
 
-import numpy as np
-
 from uwb_companion.model import Float64Array, Solutions
 from uwb_companion.solver import bounds, capacity
+from uwb_companion.solver._arguments import checked_arguments
 from uwb_companion.solver._compiled import warm_up
 from uwb_companion.solver.default import solve_default
 from uwb_companion.solver.nelder_mead import solve_nelder_mead
@@ -160,28 +158,14 @@ def solve(
     spec = METHODS.get(method)
     if spec is None:
         raise ValueError(f"unknown solver method {method!r}, expected one of {tuple(METHODS)}")
-    arr = np.asarray(arrivals_s, dtype=np.float64)
-    if arr.ndim == 1:
-        arr = arr[None, :]
-    rec = np.asarray(receivers_m, dtype=np.float64)
-    if rec.ndim != 2 or rec.shape[1] != 3 or rec.shape[0] < 4:
-        raise ValueError(f"receivers_m must have shape (s, 3) with s >= 4, got {rec.shape}")
-    if not np.isfinite(rec).all():
-        raise ValueError("receivers_m must be finite")
-    if arr.ndim != 2 or arr.shape[1] != rec.shape[0]:
-        raise ValueError(
-            f"arrivals_s must have shape (N, {rec.shape[0]}) to match receivers_m, got {arr.shape}"
-        )
-    sigma = float(sigma_s)
-    if not (math.isfinite(sigma) and sigma > 0.0):
-        raise ValueError(f"sigma_s must be a finite number > 0 seconds, got {sigma_s!r}")
-    r_max = float(max_range_m)
-    if not r_max > 0.0 or math.isnan(r_max):
-        raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
-    if not (spec.infinite_range or math.isfinite(r_max)):
-        raise ValueError(f"max_range_m must be finite for the {method} method")
-    if not range_valid_max_rel_std > 0.0:
-        raise ValueError(f"range_valid_max_rel_std must be > 0, got {range_valid_max_rel_std!r}")
+    arr, rec, sigma, r_max = checked_arguments(
+        arrivals_s,
+        receivers_m,
+        sigma_s=sigma_s,
+        max_range_m=max_range_m,
+        range_valid_max_rel_std=range_valid_max_rel_std,
+        finite_range_for=None if spec.infinite_range else method,
+    )
     if spec.options:  # the default method's (a call per packet: no dict built here)
         return spec.solve(
             arr,

@@ -64,6 +64,7 @@ import numpy as np
 import numpy.typing as npt
 
 from uwb_companion.model import Float64Array, Solutions
+from uwb_companion.solver._arguments import checked_arguments
 from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
 __all__ = ["candidates_m", "solve_scan_lm"]
@@ -318,26 +319,13 @@ def solve_scan_lm(
     ValueError
         On bad arguments (shapes, non-finite receivers, ``sigma_s``, ``max_range_m``).
     """
-    arr = np.asarray(arrivals_s, dtype=np.float64)
-    if arr.ndim == 1:
-        arr = arr[None, :]
-    rec = np.asarray(receivers_m, dtype=np.float64)
-    if rec.ndim != 2 or rec.shape[1] != 3 or rec.shape[0] < 4:
-        raise ValueError(f"receivers_m must have shape (s, 3) with s >= 4, got {rec.shape}")
-    if not np.isfinite(rec).all():
-        raise ValueError("receivers_m must be finite")
-    if arr.ndim != 2 or arr.shape[1] != rec.shape[0]:
-        raise ValueError(
-            f"arrivals_s must have shape (N, {rec.shape[0]}) to match receivers_m, got {arr.shape}"
-        )
-    sigma = float(sigma_s)
-    if not (math.isfinite(sigma) and sigma > 0.0):
-        raise ValueError(f"sigma_s must be a finite number > 0 seconds, got {sigma_s!r}")
-    r_max = float(max_range_m)
-    if not r_max > 0.0:
-        raise ValueError(f"max_range_m must be > 0, got {max_range_m!r}")
-    if not range_valid_max_rel_std > 0.0:
-        raise ValueError(f"range_valid_max_rel_std must be > 0, got {range_valid_max_rel_std!r}")
+    arr, rec, sigma, r_max = checked_arguments(
+        arrivals_s,
+        receivers_m,
+        sigma_s=sigma_s,
+        max_range_m=max_range_m,
+        range_valid_max_rel_std=range_valid_max_rel_std,
+    )
 
     c = SPEED_OF_LIGHT_M_S
     sigma_m = c * sigma
