@@ -74,3 +74,33 @@ def test_matches_a_scalar_reference(s: ArrivalSet, offsets: list[float]) -> None
         else:
             assert np.isnan(got[0, i])
     np.testing.assert_array_equal(got[0], got[1])
+
+
+def _reference_row(s: ArrivalSet, offsets: list[float]) -> list[float]:
+    """One row by the module docstring's formula, Python ints and floats."""
+    n = len(offsets)
+    usable = [i for i in range(n) if s.usable_mask >> i & 1]
+    if not usable:
+        return [float("nan")] * n
+    r = usable[0]
+    row = []
+    for i in range(n):
+        d = (s.ticks[i] - s.ticks[r] + WRAP_TICKS // 2) % WRAP_TICKS - WRAP_TICKS // 2
+        row.append((d - (offsets[i] - offsets[r])) * TICK_S if i in usable else float("nan"))
+    return row
+
+
+@given(
+    st.lists(arrival_sets(near_wrap=True), min_size=1, max_size=30),
+    st.lists(st.floats(-500, 500), min_size=1, max_size=8),
+)
+def test_small_and_large_batches_give_the_reference_bits(
+    sets: list[ArrivalSet], offsets: list[float]
+) -> None:
+    # batches of up to 12 rows take the per-row loop, larger ones numpy: both must give the
+    # reference's values exactly (the same float64 operations), whatever the batch
+    want = np.array([_reference_row(s, offsets) for s in sets])
+    for batch in (sets, sets * (13 // len(sets) + 1)):
+        got = to_solver_input(batch, np.array(offsets))
+        assert got.shape == (len(batch), len(offsets))
+        np.testing.assert_array_equal(got[: len(sets)], want)

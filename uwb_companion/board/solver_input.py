@@ -13,11 +13,17 @@ with ``wrap_diff`` modulo 2^40 sign-extended at 2^39, computed on integers befor
 so a set straddling the 40-bit wrap is exact and no precision is lost to the 2^40 magnitude.
 The reference is 0; missing and unhealthy receivers are NaN; a row without a usable receiver is
 all NaN. Slots at or beyond ``s`` (receivers the board has but the config does not) are ignored.
+
+Cost: a daemon step brings a few sets at low rates and ~50 at 5,000 packets/s; the numpy form
+costs ~30 µs whatever N, so batches of at most ``_SMALL_BATCH`` rows take a per-row Python
+loop (~3 µs a row) of the same float64 operations, in the same order: the same bits.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from math import nan
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -27,7 +33,28 @@ from uwb_companion.timebase import TICK_S, WRAP_TICKS
 
 __all__ = ["to_solver_input"]
 
-_HALF: int = WRAP_TICKS // 2
+_HALF: Final = WRAP_TICKS // 2
+_WRAP_MASK: Final = WRAP_TICKS - 1  # x & _WRAP_MASK is x mod 2^40 (two's complement)
+_SMALL_BATCH: Final = 12  # rows up to which the Python loop is cheaper than numpy's calls
+
+
+def _first_usable() -> npt.NDArray[np.intp]:
+    """Index of the lowest set bit of each 8-bit mask (0 for 0: such rows are all NaN)."""
+    first = np.array([(m & -m).bit_length() - 1 if m else 0 for m in range(256)], dtype=np.intp)
+    first.setflags(write=False)
+    return first
+
+
+def _mask_bits() -> npt.NDArray[np.bool_]:
+    """``(256, 8)``: bit i of each 8-bit mask."""
+    masks = np.arange(256, dtype=np.intp)[:, None]
+    bits: npt.NDArray[np.bool_] = ((masks >> np.arange(MAX_RECEIVERS)[None, :]) & 1).astype(bool)
+    bits.setflags(write=False)
+    return bits
+
+
+_FIRST_USABLE: Final = _first_usable()  # read-only tables
+_MASK_BITS: Final = _mask_bits()
 
 
 def to_solver_input(sets: Sequence[ArrivalSet], offsets_ticks: npt.ArrayLike) -> Float64Array:
@@ -45,20 +72,41 @@ def to_solver_input(sets: Sequence[ArrivalSet], offsets_ticks: npt.ArrayLike) ->
     if not 1 <= s <= MAX_RECEIVERS:
         raise ValueError(f"offsets_ticks must have 1 to {MAX_RECEIVERS} entries, got {s}")
     n = len(sets)
-    if n == 0:
-        empty: Float64Array = np.empty((0, s), dtype=np.float64)
-        return empty
-    ticks = np.array([a.ticks[:s] for a in sets], dtype=np.int64).reshape(n, s)
-    usable = np.array([a.usable_mask for a in sets], dtype=np.int64)
-    bits = (usable[:, None] >> np.arange(s, dtype=np.int64)[None, :]) & 1
-    ok = bits.astype(bool)
-    any_ok = ok.any(axis=1)
-    ref = np.argmax(ok, axis=1)  # first usable receiver (0 where none: masked below)
-    rows = np.arange(n)
-    ref_ticks = ticks[rows, ref]
-    d_ticks = (ticks - ref_ticks[:, None] + _HALF) % WRAP_TICKS - _HALF  # int64, exact
+    configured = (1 << s) - 1
+    if n <= _SMALL_BATCH:
+        return _rows(sets, off.tolist(), s, configured)
+    usable = np.array([a.rx_mask & ~a.unhealthy_mask & configured for a in sets], dtype=np.intp)
+    ticks = np.array([a.ticks for a in sets], dtype=np.int64)[:, :s]
+    ref = _FIRST_USABLE[usable]  # first usable receiver (0 where none: all NaN below)
+    ref_ticks = ticks[np.arange(n), ref]
+    d_ticks = ((ticks - ref_ticks[:, None] + _HALF) & _WRAP_MASK) - _HALF  # int64, exact
     d_off = off[None, :] - off[ref][:, None]
     out: Float64Array = (d_ticks.astype(np.float64) - d_off) * TICK_S
-    out[~ok] = np.nan
-    out[~any_ok, :] = np.nan
+    out[~_MASK_BITS[usable, :s]] = np.nan
+    return out
+
+
+def _rows(sets: Sequence[ArrivalSet], off: list[float], s: int, configured: int) -> Float64Array:
+    """:func:`to_solver_input` row by row (small batches): the same operations on Python ints
+    and floats (IEEE float64, as numpy's), so the same values."""
+    values: list[float] = []
+    extend = values.extend
+    for a in sets:
+        usable = a.rx_mask & ~a.unhealthy_mask & configured
+        if not usable:
+            extend([nan] * s)
+            continue
+        r = (usable & -usable).bit_length() - 1
+        ticks = a.ticks
+        t_r = ticks[r]
+        off_r = off[r]
+        extend(
+            [
+                ((((ticks[i] - t_r + _HALF) & _WRAP_MASK) - _HALF) - (off[i] - off_r)) * TICK_S
+                if usable >> i & 1
+                else nan
+                for i in range(s)
+            ]
+        )
+    out: Float64Array = np.array(values, dtype=np.float64).reshape(len(sets), s)
     return out
