@@ -65,7 +65,7 @@ from typing import Any, Literal
 import numpy as np
 import psutil
 
-from uwb_companion import __version__
+from uwb_companion import __version__, _jit
 from uwb_companion.beacon import OwnStateBeacon
 from uwb_companion.board import codec
 from uwb_companion.board.payload import encode_neighbour_state
@@ -459,9 +459,19 @@ class Daemon:
             await asyncio.sleep(period_s)
 
     def _warm_up(self) -> None:
+        _jit.init_target()  # before the first kernel: numba's target without scipy.linalg
         Pipeline.warm_up()
         if self._cfg.recording.enabled:
             _warm_up_recorder()
+        # nothing compiles from here on: release what only compiling needs (~90 MB of RSS)
+        rss0 = psutil.Process().memory_info().rss
+        released = _jit.release_compile_memory()
+        _logger.info(
+            "kernels loaded; compile-time memory released: RSS %.0f -> %.0f MB (%s)",
+            rss0 / 2**20,
+            psutil.Process().memory_info().rss / 2**20,
+            released,
+        )
 
     def _set_status(self, status: str) -> None:
         if status != self._status:
