@@ -519,11 +519,48 @@ def _odd_lines() -> list[bytes]:
     ]
 
 
+def _fd_line(aid: int = 0x305, size: int = 24, *, brs: bool = True, fill: int = 0) -> bytes:
+    """A standard-id FD line of ``size`` bytes (protocol 2's ARRIVAL_PAYLOAD is 24 or 20)."""
+    frame = RawCanFrame(
+        arbitration_id=aid,
+        data=bytes((fill + k) & 0xFF for k in range(size)),
+        host_time_ns=0,
+        is_fd=True,
+        bitrate_switch=brs,
+    )
+    return format_slcan_frame(frame)
+
+
+def _odd_short_fd_lines() -> list[bytes]:
+    """Lines next to the shorter FD shapes: each must parse as :meth:`_parse_frame` says."""
+    ok = _fd_line()  # "b305C" + 48 digits
+    return [
+        _fd_line(0x305, 0),
+        _fd_line(0x7FF, 8, brs=False),
+        _fd_line(0x10, 12).lower(),
+        ok[:4] + b"B" + ok[5:],  # DLC 11 (20 bytes): the line is too long
+        ok[:4] + b"D" + ok[5:],  # DLC 13 (32 bytes): too short
+        ok[:4] + b"c" + ok[5:],
+        ok[:1] + b"+30" + ok[4:],
+        ok[:20] + b"x" + ok[21:],  # not hex
+        ok[:-1] + b"1234\r",  # a timestamp
+        ok[:-2] + b"\a",
+    ]
+
+
 _LINE = st.one_of(
     st.builds(
         _fd64_line, st.sampled_from([0x300, 0x300, 0x300, 0x301, 0x0]), fill=st.integers(0, 255)
     ),
+    st.builds(
+        _fd_line,
+        st.sampled_from([0x305, 0x305, 0x7FF]),
+        st.sampled_from([24, 20, 0, 8, 48]),
+        brs=st.booleans(),
+        fill=st.integers(0, 255),
+    ),
     st.sampled_from(_odd_lines()),
+    st.sampled_from(_odd_short_fd_lines()),
 )
 
 

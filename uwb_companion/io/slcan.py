@@ -67,7 +67,12 @@ _SLCAN_LINE_MAX: Final = 160
 """Longest slcan line we keep, bytes: the longest real one ("D", 8 id digits, DLC, 128 data
 digits, a 4-digit timestamp) is 142. A longer run without ``\r`` is dropped and counted."""
 _FD64_STD_KINDS: Final = frozenset((ord("b"), ord("d")))
-_DLC_64: Final = ord("F")
+_FD_STD_LINE_LENGTHS: Final = {
+    digit: 1 + 3 + 1 + 2 * _FD_LENGTHS[value] for digit, value in _HEX_DIGITS.items()
+}
+"""DLC digit -> the length of a standard-id FD line (``b``/``d``) without a timestamp: the
+lines :meth:`FastSlcanBus._parse_lines` takes by its shorter path (ARRIVAL_FD's 64 bytes, and
+protocol 2's ARRIVAL_PAYLOAD after each one)."""
 _ID_CACHE_MAX: Final = 4096
 _DLC_F_BYTES: Final = bytes(range(0x0F, 256, 16))
 """The bytes whose low digit is F (id digit 3 + DLC F, in :meth:`FastSlcanBus._fd64_chunk`)."""
@@ -405,16 +410,15 @@ class FastSlcanBus(slcanBus):
         self, lines: collections.deque[bytes], host_time_ns: int, out: list[RawCanFrame]
     ) -> None:
         """:meth:`_parse_frame` of every line, appended to ``out``; a shorter path for the
-        64-byte standard-id FD lines (the board's ARRIVAL_FD), same results and counts."""
+        standard-id FD lines without a timestamp (the board's ARRIVAL_FD and ARRIVAL_PAYLOAD),
+        same results and counts."""
         ids = self._std_ids
         append = out.append
         unhexlify = binascii.unhexlify
+        std_length = _FD_STD_LINE_LENGTHS.get
         for line in lines:
-            if (
-                len(line) == _FD64_STD_LINE_LENGTH
-                and line[4] == _DLC_64
-                and line[0] in _FD64_STD_KINDS
-            ):
+            n = len(line)
+            if n > 4 and line[0] in _FD64_STD_KINDS and std_length(line[4]) == n:
                 aid = ids.get(line[1:4])
                 if aid is not None:
                     try:
