@@ -56,16 +56,10 @@ class WarmUpReport:
 
 def _cache_counts() -> tuple[int, int]:
     """(cache hits, cache misses) summed over the package's numba kernels (signatures)."""
-    from numba.core.dispatcher import Dispatcher
+    from uwb_companion._jit import dispatchers
 
-    kernels: dict[int, Dispatcher] = {}
-    for name, module in list(sys.modules.items()):
-        if name == "uwb_companion" or name.startswith("uwb_companion."):
-            for value in list(vars(module).values()):
-                if isinstance(value, Dispatcher):
-                    kernels[id(value)] = value
     hits = misses = 0
-    for k in kernels.values():
+    for k in dispatchers():
         stats = k.stats
         hits += sum(stats.cache_hits.values())
         misses += sum(stats.cache_misses.values())
@@ -91,9 +85,13 @@ def warm_up() -> WarmUpReport:
     import uwb_companion
 
     write_bytecode(Path(uwb_companion.__file__).parent)
+    from uwb_companion import _jit
     from uwb_companion.io import mcap_source, recorder
     from uwb_companion.pipeline import Pipeline
 
+    # numba's target as the daemon initialises it (no scipy BLAS): a kernel that needed one
+    # fails here, compiling, as it would in the daemon
+    _jit.init_target()
     hits0, misses0 = _cache_counts()
     Pipeline.warm_up()
     recorder.warm_up()
