@@ -57,79 +57,104 @@ def _vec(v: Any) -> dict[str, float]:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
 
-def _entity(t_ns: int, entity_id: str) -> dict[str, Any]:
+def _entity(
+    stamp: dict[str, int],
+    entity_id: str,
+    *,
+    metadata: list[dict[str, str]],
+    spheres: list[dict[str, Any]],
+    lines: list[dict[str, Any]],
+    texts: list[dict[str, Any]],
+) -> dict[str, Any]:
     return {
-        "timestamp": _stamp(t_ns),
+        "timestamp": stamp,
         "frame_id": SCENE_FRAME_ID,
         "id": entity_id,
         "lifetime": {"sec": 0, "nsec": 0},
         "frame_locked": True,
-        "metadata": [],
+        "metadata": metadata,
         "arrows": [],
         "cubes": [],
-        "spheres": [],
+        "spheres": spheres,
         "cylinders": [],
-        "lines": [],
+        "lines": lines,
         "triangles": [],
-        "texts": [],
+        "texts": texts,
         "models": [],
     }
 
 
+# Shared read-only parts of every update (the message is only encoded; never mutated).
 _IDENTITY_Q: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+_ORIGIN: Final = {"x": 0.0, "y": 0.0, "z": 0.0}
+_ORIGIN_POSE: Final = {"position": _ORIGIN, "orientation": _IDENTITY_Q}
+_WHITE: Final = {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0}
+_RECEIVER_SIZE: Final = {"x": 0.05, "y": 0.05, "z": 0.05}
+_RECEIVER_COLOUR: Final = {"r": 0.1, "g": 0.4, "b": 1.0, "a": 1.0}
+_COASTING: Final = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
+_COASTING_LINE: Final = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.8}
+_FUSED: Final = {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
+_FUSED_LINE: Final = {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.8}
 
 
-def _label(position: Any, font_size: float, text: str) -> dict[str, Any]:
+def _label(position: dict[str, float], font_size: float, text: str) -> dict[str, Any]:
     """A white billboard text at ``position``."""
     return {
-        "pose": {"position": _vec(position), "orientation": _IDENTITY_Q},
+        "pose": {"position": position, "orientation": _IDENTITY_Q},
         "billboard": True,
         "font_size": font_size,
         "scale_invariant": True,
-        "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+        "color": _WHITE,
         "text": text,
     }
 
 
 def _neighbour(
-    t: Track, now_ns: int, pos: Any, size: Any, orientation: dict[str, float]
+    t: Track,
+    stamp: dict[str, int],
+    pos: Any,
+    size: Any,
+    orientation: dict[str, float],
 ) -> dict[str, Any]:
     """The ``neighbour/<id>`` entity: its ellipsoid (``size``: full axes, ``orientation``: of
     the eigenvectors), a line from our origin, a label."""
-    e = _entity(now_ns, f"neighbour/{t.emitter_id}")
-    colour = (
-        {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
-        if t.coasting
-        else {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
-    )
-    e["spheres"].append(
-        {
-            "pose": {"position": _vec(pos), "orientation": orientation},
-            "size": _vec(size),
-            "color": colour,
-        }
-    )
-    e["lines"].append(
-        {
-            "type": 0,
-            "pose": {"position": _vec((0.0, 0.0, 0.0)), "orientation": _IDENTITY_Q},
-            "thickness": 0.01,
-            "scale_invariant": False,
-            "points": [_vec((0.0, 0.0, 0.0)), _vec(pos)],
-            "color": {"r": colour["r"], "g": colour["g"], "b": colour["b"], "a": 0.8},
-            "colors": [],
-            "indices": [],
-        }
-    )
+    coasting = bool(t.coasting)
+    position = _vec(pos)
     rng = "" if t.range_valid else " (range unobservable)"
-    e["texts"].append(
-        _label(pos, 14.0, f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}")
+    return _entity(
+        stamp,
+        f"neighbour/{t.emitter_id}",
+        metadata=[
+            {"key": "emitter_id", "value": str(t.emitter_id)},
+            {"key": "coasting", "value": "true" if coasting else "false"},
+        ],
+        spheres=[
+            {
+                "pose": {"position": position, "orientation": orientation},
+                "size": _vec(size),
+                "color": _COASTING if coasting else _FUSED,
+            }
+        ],
+        lines=[
+            {
+                "type": 0,
+                "pose": _ORIGIN_POSE,
+                "thickness": 0.01,
+                "scale_invariant": False,
+                "points": [_ORIGIN, position],
+                "color": _COASTING_LINE if coasting else _FUSED_LINE,
+                "colors": [],
+                "indices": [],
+            }
+        ],
+        texts=[
+            _label(
+                position,
+                14.0,
+                f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
+            )
+        ],
     )
-    e["metadata"] = [
-        {"key": "emitter_id", "value": str(t.emitter_id)},
-        {"key": "coasting", "value": str(bool(t.coasting)).lower()},
-    ]
-    return e
 
 
 def scene_update(
@@ -138,17 +163,20 @@ def scene_update(
     """A ``foxglove.SceneUpdate``: receivers as small spheres, each neighbour as its 1-sigma
     uncertainty ellipsoid (axes = 2·sqrt of the covariance eigenvalues, capped at
     ``max_size_m``) with a text label. Every update first deletes all earlier entities."""
-    rx = _entity(now_ns, "receivers")
-    for i, p in enumerate(np.asarray(receivers_m, dtype=np.float64)):
-        rx["spheres"].append(
+    stamp = _stamp(now_ns)
+    spheres: list[dict[str, Any]] = []
+    texts: list[dict[str, Any]] = []
+    for i, p in enumerate(np.asarray(receivers_m, dtype=np.float64).tolist()):
+        position = _vec(p)
+        spheres.append(
             {
-                "pose": {"position": _vec(p), "orientation": _IDENTITY_Q},
-                "size": {"x": 0.05, "y": 0.05, "z": 0.05},
-                "color": {"r": 0.1, "g": 0.4, "b": 1.0, "a": 1.0},
+                "pose": {"position": position, "orientation": _IDENTITY_Q},
+                "size": _RECEIVER_SIZE,
+                "color": _RECEIVER_COLOUR,
             }
         )
-        rx["texts"].append(_label(p, 12.0, f"rx{i}"))
-    entities = [rx]
+        texts.append(_label(position, 12.0, f"rx{i}"))
+    entities = [_entity(stamp, "receivers", metadata=[], spheres=spheres, lines=[], texts=texts)]
     if not tracks:
         pass
     elif all(
@@ -174,7 +202,7 @@ def scene_update(
         kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
         positions: list[list[float]] = pos_all[keep].tolist()
         for t, p, size, rot in zip(kept, positions, sizes, rots, strict=True):
-            entities.append(_neighbour(t, now_ns, p, size, _rotation_to_quaternion(rot)))
+            entities.append(_neighbour(t, stamp, p, size, _rotation_to_quaternion(rot)))
     else:
         for t in tracks:
             pos = np.asarray(t.position_body_m, dtype=np.float64)
@@ -187,9 +215,9 @@ def scene_update(
                 vecs[:, 2] = -vecs[:, 2]
             size_1 = np.minimum(2.0 * np.sqrt(np.maximum(ev, 0.0)), max_size_m)
             entities.append(
-                _neighbour(t, now_ns, pos, size_1, _rotation_to_quaternion(vecs.tolist()))
+                _neighbour(t, stamp, pos, size_1, _rotation_to_quaternion(vecs.tolist()))
             )
-    return {"deletions": [{"timestamp": _stamp(now_ns), "type": 1, "id": ""}], "entities": entities}
+    return {"deletions": [{"timestamp": stamp, "type": 1, "id": ""}], "entities": entities}
 
 
 # ----- the channel's JSON Schema
