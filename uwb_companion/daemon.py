@@ -7,13 +7,15 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
   ``flush_period_s`` to expire incomplete classic sets. Under load (``busy_sets`` or more
-  frames waiting) packets gather until a MAVLink output is due or the oldest has waited
-  ``busy_step_s`` (10 ms): each step pays the solver's and tracker's calls and a track (and
-  its record) per neighbour it updates, so at 5,000 packets/s steps follow the outputs and
-  that bound (~90/s) instead of every read (~130-170/s). The outputs' freshness is kept: an
-  output cycle steps every packet read until then first (``tracks``); a packet's read ->
-  tracks latency is up to ~10 ms more. At low rates (a few frames a read) nothing gathers:
-  one step per read there updates each neighbour once anyway (measured: no CPU to gain).
+  frames waiting) packets gather for the next MAVLink output (:class:`_Gathering`): each step
+  pays the solver's and tracker's calls and a track (and its record) per neighbour it
+  updates, so steps follow the outputs (two per 20 Hz scan at 5,000 packets/s, ~40/s) instead
+  of every read (~130-170/s). ``pre_step_s`` (10 ms) before an output is due what gathered is
+  stepped once, so the output cycle, which first steps every packet read until then
+  (``tracks``), carries at most ``pre_step_s`` of packets: the scans are as fresh as with a
+  step every 10 ms. No packet waits more than ``busy_step_s`` (50 ms): its read -> tracks
+  latency is up to that. At low rates (a few frames a read) nothing gathers: one step per read
+  there updates each neighbour once anyway (measured: no CPU to gain).
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
   data-aligned: when frames arrive and a scan is due, the pipeline task has it sent at once
@@ -138,6 +140,32 @@ class _LatencyWindow:
         return {"p50_ms": p50 / 1e6, "p99_ms": p99 / 1e6, "max_ms": pmax / 1e6}
 
 
+class _Gathering:
+    """Under load, whether the packets waiting keep gathering or are stepped now (pure).
+
+    They gather for the next output cycle (which steps them), except once per output:
+    ``pre_step_ns`` before it is due, what waits is stepped, so the cycle's own step is small
+    (its packets' read -> MAVLink out latency). No packet waits more than ``busy_ns``.
+    """
+
+    def __init__(self, *, busy_ns: int, pre_step_ns: int) -> None:
+        self._busy_ns = busy_ns
+        self._pre_step_ns = pre_step_ns
+        self._pre_stepped_due_ns: int | None = None  # the output whose pre-step was made
+
+    def gathers(self, due_ns: int | None, oldest_ns: int, now_ns: int) -> bool:
+        """``due_ns``: when the next output is due (None: no output will come); ``oldest_ns``:
+        when the oldest packet waiting was read. False: step them now."""
+        if now_ns - oldest_ns >= self._busy_ns:
+            return False
+        if due_ns is None or now_ns < due_ns - self._pre_step_ns:
+            return True
+        if self._pre_stepped_due_ns == due_ns:
+            return True  # pre-stepped: the rest waits for the cycle
+        self._pre_stepped_due_ns = due_ns
+        return False
+
+
 class Daemon:
     """The uwb-companion service.
 
@@ -163,7 +191,8 @@ class Daemon:
         install_signals: bool = True,
         flush_period_s: float = 0.005,
         max_step_frames: int = 2048,
-        busy_step_s: float = 0.010,
+        busy_step_s: float = 0.050,
+        pre_step_s: float = 0.010,
         busy_sets: int = 8,
         output_grace_s: float = 0.01,
     ) -> None:
@@ -174,7 +203,9 @@ class Daemon:
         self._install_signals = install_signals
         self._flush_period_s = flush_period_s
         self._max_step_frames = max_step_frames
-        self._busy_step_s = busy_step_s
+        self._gathering = _Gathering(
+            busy_ns=round(busy_step_s * 1e9), pre_step_ns=round(pre_step_s * 1e9)
+        )
         self._busy_sets = busy_sets
         self._output_grace_s = output_grace_s
         self._payload_wait_s = cfg.board.payload_wait_ms / 1e3
@@ -542,7 +573,7 @@ class Daemon:
 
     async def _pipeline_loop(self, reader: CanReader, link: AutopilotLink) -> None:
         pipe = self._pipeline
-        busy_ns = int(self._busy_step_s * 1e9)
+        gathering = self._gathering
         while not self.stop.is_set():
             # a set waiting for its payload (protocol 2) is released at most
             # [board].payload_wait_ms later, not at the next idle wake-up
@@ -563,12 +594,12 @@ class Daemon:
             if (
                 frames
                 and len(waiting) >= self._busy_sets
-                and now_ns - waiting[0].host_time_ns < busy_ns
                 and len(waiting) < self._max_step_frames
+                and gathering.gathers(link.next_output_due_ns(), waiting[0].host_time_ns, now_ns)
             ):
-                # Under load, packets gather until an output is due or the oldest has waited
-                # busy_step_s: they are then solved and tracked as one batch (a step costs its
-                # calls and a track per neighbour it updates, whatever their packets).
+                # Under load, packets gather for the next output: they are then solved and
+                # tracked as one batch (a step costs its calls and a track per neighbour it
+                # updates, whatever their packets).
                 await asyncio.sleep(0)
                 continue
             self._waiting = []

@@ -1,8 +1,9 @@
 """The CAN reader -> daemon handoff under load: packets gather, an output cycle steps them.
 
-The daemon steps the pipeline once per MAVLink output cycle (and when the oldest waiting frame
-has waited ``busy_step_s``) instead of once per read, and the output cycle (``Daemon.tracks``,
-which the link calls) first steps every frame read so far, so the cycle carries them.
+The daemon steps the pipeline once per MAVLink output cycle (plus once ``pre_step_s`` before
+it, and when the oldest waiting frame has waited ``busy_step_s``) instead of once per read, and
+the output cycle (``Daemon.tracks``, which the link calls) first steps every frame read so far,
+so the cycle carries them.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from can.interfaces.virtual import VirtualBus
 
 from tests.sitl.harness import free_udp_port
 from uwb_companion.config import Config
-from uwb_companion.daemon import Daemon
+from uwb_companion.daemon import Daemon, _Gathering
 from uwb_companion.pipeline import StepOutputs
 
 
@@ -56,13 +57,15 @@ async def test_frames_gather_under_load_and_the_output_cycle_steps_them(tmp_path
         seen["frames_after"] = daemon.pipeline.counters().get("pipeline.frames", 0)
         daemon.request_stop("test")
 
-    # a long busy_step_s and flush period: nothing but an output cycle steps waiting frames
+    # a long busy_step_s and flush period, no pre-step: nothing but an output cycle steps
+    # waiting frames
     daemon = Daemon(
         cfg,
         install_signals=False,
         extra_tasks=(board_side,),
         observer=observer,
         busy_step_s=60.0,
+        pre_step_s=0.0,
         busy_sets=8,
         flush_period_s=60.0,
     )
@@ -74,3 +77,27 @@ async def test_frames_gather_under_load_and_the_output_cycle_steps_them(tmp_path
     assert seen["frames_before"] == 0
     assert seen["frames_after"] == 50  # the output cycle stepped every frame read
     assert steps[0] == 50
+
+
+def test_gathering_steps_once_just_before_each_output_and_bounds_the_wait() -> None:
+    ms = 1_000_000
+    g = _Gathering(busy_ns=50 * ms, pre_step_ns=10 * ms)
+    due = 100 * ms
+    # far from the output: gather (the oldest read at 60 ms)
+    assert g.gathers(due, 60 * ms, 85 * ms)
+    # within pre_step of it: step once (the cycle's own step is then small) ...
+    assert not g.gathers(due, 60 * ms, 91 * ms)
+    # ... and what comes next waits for the cycle, which steps it
+    assert g.gathers(due, 92 * ms, 95 * ms)
+    assert g.gathers(due, 92 * ms, 99 * ms)
+    # the next output has its own pre-step
+    assert g.gathers(150 * ms, 101 * ms, 139 * ms)
+    assert not g.gathers(150 * ms, 101 * ms, 141 * ms)
+    # no packet waits more than busy_step_s, whatever the output
+    assert not g.gathers(400 * ms, 101 * ms, 151 * ms)
+    # no output coming (the link is not running): gather up to busy_step_s
+    assert g.gathers(None, 0, 49 * ms)
+    assert not g.gathers(None, 0, 50 * ms)
+    # pre_step 0: only the output cycle steps them (and busy_step_s)
+    g0 = _Gathering(busy_ns=60_000 * ms, pre_step_ns=0)
+    assert all(g0.gathers(due, 0, t * ms) for t in range(100))

@@ -593,6 +593,14 @@ class AutopilotLink:
     def _scheduler_next(self) -> int:
         return self._scheduler.next_due_ns() + self._output_grace_ns
 
+    def next_output_due_ns(self) -> int | None:
+        """When the next track output is due (host ns; in the past while one is due), for a
+        data source that steps what it gathered before the cycle; ``None`` while the link is
+        not running (no cycle will come)."""
+        if not self._running:
+            return None
+        return self._scheduler.next_due_ns()
+
     def send_due_outputs(self, now_ns: int) -> bool:
         """Send the track outputs now if one is due; returns whether it ran.
 
