@@ -26,7 +26,7 @@ from tests.solver.simdata import simulate
 from uwb_companion.geometry import thomson_layout_m
 from uwb_companion.model import Solutions
 from uwb_companion.solver import solve, warm_up
-from uwb_companion.solver._compiled import CONSISTENT_SIGMA2, solve_rows
+from uwb_companion.solver._compiled import CONSISTENT_SIGMA2, _prior_spread, solve_rows
 from uwb_companion.solver.bounds import angle_error_rad
 from uwb_companion.solver.reference import solve_scan_lm
 from uwb_companion.timebase import TICK_S
@@ -251,3 +251,34 @@ def _assert_ok_rows_sane(sol: Solutions) -> None:
 def test_warm_up_is_idempotent() -> None:
     warm_up()
     warm_up()
+
+
+@pytest.mark.parametrize(
+    ("mu", "sd", "w", "hi"),
+    [
+        (0.3, 0.9, 0.3, 4.0),  # a far emitter, four receivers: the prior dominates
+        (-1.5, 2.0, 0.0, 4.0),  # censored at the plane wave
+        (2.8, 0.38, 2.8, 4.0),  # near field: the likelihood dominates
+        (1.0, 10.0, 0.6, 4.0),  # the data say nothing: the prior on [lo, hi]
+        (12.0, 3.0, 12.0, 50.0),  # inside the array
+        (0.5, 0.05, 0.52, 4.0),  # narrow
+    ],
+)
+def test_prior_spread_is_the_posterior_second_moment(
+    mu: float, sd: float, w: float, hi: float
+) -> None:
+    """``_prior_spread``: E[(W - w)²] under N(mu, sd²) × the range prior (∝ 1/W² on
+    [1/50, hi]), against adaptive quadrature (scipy), to 1 % (or 1e-4 sd²)."""
+    from scipy.integrate import quad
+
+    lo = 1.0 / 50.0
+
+    def dens(x: float) -> float:
+        return float(np.exp(-0.5 * ((x - mu) / sd) ** 2) / (x * x))
+
+    pts = [p for p in (mu, w) if lo < p < hi]
+    z = quad(dens, lo, hi, points=pts or None, limit=200)[0]
+    m2 = quad(lambda x: dens(x) * (x - w) ** 2, lo, hi, points=pts or None, limit=200)[0]
+    want = min(m2 / z, sd * sd)
+    got = _prior_spread(mu, sd * sd, w, lo, hi)
+    assert abs(got - want) <= 0.01 * want + 1e-4 * sd * sd

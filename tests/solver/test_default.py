@@ -112,6 +112,25 @@ def test_four_receivers_widen_the_covariance() -> None:
     assert rms < 1.3 * crlb
 
 
+def test_four_receivers_covariance_is_not_conservative() -> None:
+    """Four receivers fit exactly, so the inverse range ``w`` is the data's noisiest
+    coordinate (σ_w 0.5-25 /m); its spread couples into the direction (``g gᵀ C_ww``). Under
+    a flat prior on ``w`` the direction's covariance was too large on far emitters (NEES mean
+    1.5); with the range prior (uniform in range) in ``C_ww`` it is honest: mean 2 ± 0.3,
+    by band too, and the tail still covered."""
+    rng = np.random.default_rng(41)
+    rec = thomson_layout_m(4, 0.25)
+    p = simulate(rng, rec, 6000, range_m=(0.05, 10.0), noise_ticks=2.0)
+    sol = solve(p.arrivals_s, rec, sigma_s=2.0 * TICK_S, max_range_m=50.0)
+    nees = direction_nees(sol, p.directions)
+    assert sol.ok.all()
+    assert 1.7 < float(np.mean(nees)) < 2.3
+    assert float(np.mean(nees > 13.8)) <= 0.003
+    for lo, hi in ((0.25, 1.0), (1.0, 3.0), (3.0, 10.0)):
+        band = (p.ranges_m >= lo) & (p.ranges_m < hi)
+        assert 1.65 < float(np.mean(nees[band])) < 2.35, (lo, hi)
+
+
 def test_four_receivers_noise_free_pick_the_far_root() -> None:
     rng = np.random.default_rng(44)
     rec = thomson_layout_m(4, 0.25)

@@ -133,6 +133,10 @@ outlier rules)."""
 ALTERNATIVE_SIGMA2_FOUR: Final = 25.0
 """Four receivers: a candidate within this χ² of the best widens the covariance, weighted by
 its posterior weight under the range prior (:func:`_alternative_weight`)."""
+PRIOR_INTERVALS: Final = 6
+"""Simpson's rule of the four-receiver posterior spread of the inverse range under the range
+prior (:func:`_prior_spread`): ``2 ×`` this many steps over ``±PRIOR_SIGMAS σ_w``."""
+PRIOR_SIGMAS: Final = 7.0
 
 _C: Final = SPEED_OF_LIGHT_M_S
 _CHI2_999: Final = np.array(CHI2_999)
@@ -941,6 +945,77 @@ def _bounded_spread(mu: float, var: float, w: float) -> float:
 
 
 @jit
+def _prior_spread(mu: float, var: float, w: float, lo: float, hi: float) -> float:
+    """Four receivers: ``E[(W - w)²]`` for ``W`` the inverse range given the data,
+    ``N(mu, var)``, and the range prior, uniform in range on ``[0, max_range_m]`` (density in
+    ``W`` ∝ ``1/W²``: the prior the four-receiver alternative is weighed by), restricted to
+    the domain of the reported solution ``[lo, hi]`` (``lo = 1/max_range_m``; ``hi``: the
+    exterior bound ``1/R`` for a solution outside the array, else ``1/MIN_RANGE_M``), about
+    the reported ``w``; at most ``var``. Four receivers fit exactly and ``W`` is the data's
+    noisiest coordinate (``σ_w`` 0.5-25 /m against true ``1/r`` of 0.1-1 /m); the flat prior
+    of :func:`_bounded_spread`, even bounded by ``hi``, spreads as much mass over 0.25-0.5 m
+    as beyond, and ``g gᵀ C_ww`` made the direction's covariance too large (NEES mean 1.5).
+
+    With ``L(W) = exp(-(W - mu)² / 2σ²)`` on ``[a, b] = [lo, hi] ∩ [mu ± 7σ]``:
+    ``E[(W - w)²] = (I₀ - 2w J + w² Z) / Z``, ``I₀ = ∫L``, ``J = ∫L/W``, ``Z = ∫L/W²``. The
+    prior's steep part is integrated exactly (product integration): ``L = L(a) + L'(a)(W - a)
+    + R``, the two first terms against ``1/W`` and ``1/W²`` in closed form, ``R`` (and
+    ``I₀``) by Simpson's rule on ``PRIOR_INTERVALS`` equal steps, ``L`` at the nodes by the
+    recurrence ``L(W + h) = L(W) ρ``, ``ρ ← ρ exp(-h²/σ²)`` (three ``exp`` a row, none a
+    node). ``lo ≤ 0`` (no finite range limit: the prior is improper): :func:`_bounded_spread`.
+    """
+    if not (lo > 0.0 and var > 0.0 and math.isfinite(var) and math.isfinite(mu)):
+        return _bounded_spread(mu, var, w)
+    sd = math.sqrt(var)
+    a = mu - PRIOR_SIGMAS * sd
+    b = mu + PRIOR_SIGMAS * sd
+    a = a if a > lo else lo
+    b = b if b < hi else hi
+    if not (a < b):
+        # the likelihood lies beyond a bound by > PRIOR_SIGMAS σ: the posterior is about
+        # exponential from it, W = bound ∓ X, X ~ Exp(λ), λ = |d ln posterior / dW| there:
+        # E[(W - w)²] = e² ± 2e/λ + 2/λ², e = bound - w
+        below = mu < lo
+        bound = lo if below else hi
+        lam = (bound - mu) / var + 2.0 / bound if below else (mu - bound) / var - 2.0 / bound
+        e = bound - w
+        out = e * e + (2.0 * e / lam if below else -2.0 * e / lam) + 2.0 / (lam * lam)
+        out = out if out > 0.0 else 0.0
+        return out if out < var else var
+    inv_v = 1.0 / var
+    h = (b - a) / (2.0 * PRIOR_INTERVALS)
+    da = a - mu
+    la = math.exp(-0.5 * da * da * inv_v)
+    slope = -da * inv_v * la  # L'(a)
+    rho = math.exp(-(2.0 * da * h + h * h) * (0.5 * inv_v))
+    beta = math.exp(-h * h * inv_v)
+    # closed forms: ∫1/W², ∫(W - a)/W², ∫1/W, ∫(W - a)/W over [a, b]
+    log_ba = math.log(b / a)
+    z0 = 1.0 / a - 1.0 / b
+    z1 = log_ba - a * z0
+    j1 = (b - a) - a * log_ba
+    i0 = rz = rj = 0.0 * mu
+    lk = la
+    for k in range(2 * PRIOR_INTERVALS + 1):
+        wk_ = a + k * h
+        wgt = 1.0 if (k == 0 or k == 2 * PRIOR_INTERVALS) else (4.0 if k % 2 == 1 else 2.0)
+        rk = lk - la - slope * (k * h)
+        iw = 1.0 / wk_
+        i0 = i0 + wgt * lk
+        rj = rj + wgt * rk * iw
+        rz = rz + wgt * rk * iw * iw
+        lk = lk * rho
+        rho = rho * beta
+    third = h / 3.0
+    i0 = i0 * third
+    z = la * z0 + slope * z1 + rz * third
+    j = la * log_ba + slope * j1 + rj * third
+    out = (i0 - 2.0 * w * j + w * w * z) / z
+    out = out if out > 0.0 else 0.0
+    return out if out < var else var
+
+
+@jit
 def _describe_base(
     geo: Float64Array,
     y: Float64Array,
@@ -953,6 +1028,7 @@ def _describe_base(
     sigma_m: float,
     w_min: float,
     w_max: float,
+    w_hi: float,
     wk: Float64Array,
 ) -> tuple[
     float,
@@ -985,7 +1061,9 @@ def _describe_base(
     block exact however weakly the data fix the range (``s_w → 0``). ``C_ww`` is bounded by
     the inverse range's own support ``[0, w_max]`` (std ≤ w_max / 2), and where the data
     point beyond the plane wave (the estimate censored at ``w = 0``) it is the spread the
-    bound leaves (:func:`_bounded_spread`). With ``r = 1 / max(w, w_min)`` (the clamped range)
+    bound leaves (:func:`_bounded_spread`); with four receivers (no redundancy) it is the
+    posterior spread under the range prior on the reported solution's domain
+    ``[w_min, w_hi]`` (:func:`_prior_spread`). With ``r = 1 / max(w, w_min)`` (the clamped range)
     and ``∂r/∂w = -r²``: ``C_ar = r² g C_ww``, ``C_rr = r⁴ C_ww``.
     ``δw``: the inverse-range part of one unbounded Gauss-Newton step from the solution
     (``H⁻¹ Jᵀ r``; 0 at an interior minimum), so ``w + δw`` is uncensored at the bound w = 0.
@@ -1023,7 +1101,10 @@ def _describe_base(
     c_ww = c_ww if c_ww < cap_ww else cap_ww
     # δw = [H⁻¹ Jᵀr]_w = (g3 - gᵀ(g1, g2)) C_ww / σ²
     dw = (g3 - (k1 * g1 + k2 * g2)) * (c_ww / v)
-    c_eff = _bounded_spread(w + dw, c_ww, w)
+    if n == 4.0:
+        c_eff = _prior_spread(w + dw, c_ww, w, w_min, w_hi)
+    else:
+        c_eff = _bounded_spread(w + dw, c_ww, w)
     we = w if w > w_min else w_min
     r = 1.0 / we
     r2 = r * r
@@ -1281,7 +1362,8 @@ def _finish(
         if mw > 0.0:
             ax, ay, az, aw = mx, my, mz, mw
             mirrored = True
-    base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
+    w_hi = w_out if w <= w_out else w_max  # the domain of the reported solution
+    base = _describe_base(geo, y, mf, nn, ux, uy, uz, w, sigma_m, w_min, w_max, w_hi, wk)
     alt_weight = 0.5 + 0.0 * w
     if (nn == 4.0) and (aw > 0.0) and not mirrored:
         alt_weight = _alternative_weight(
@@ -1560,7 +1642,7 @@ def describe_rows(
         n = float(k_used)
         ux, uy, uz, w = px / r, py / r, pz / r, 1.0 / r
         cost = _residuals(geo, y, m, 1.0 / n, ux, uy, uz, w, wk[_R], wk[_SS], wk[_AA], wk[_Z])
-        base = _describe_base(geo, y, m, n, ux, uy, uz, w, sigma_m, w_min, w_max, wk)
+        base = _describe_base(geo, y, m, n, ux, uy, uz, w, sigma_m, w_min, w_max, w_max, wk)
         _describe(row, ux, uy, uz, cost, n, base, ux, uy, uz, 0.0, 0.5, w_min, max_range_m)
         _write(out, k, row, max_range_m, rel_std)
     return out
