@@ -6,7 +6,8 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets. Under load (``busy_sets`` or more
+  ``flush_period_s`` to expire incomplete classic sets (while packets gather, at their step:
+  a wake-up then steps nothing). Under load (``busy_sets`` or more
   frames waiting) packets gather for the next MAVLink output (:class:`_Gathering`): each step
   pays the solver's and tracker's calls and a track (and its record) per neighbour it
   updates, so steps follow the outputs (two per 20 Hz scan at 5,000 packets/s, ~40/s) instead
@@ -586,14 +587,15 @@ class Daemon:
             now_ns = time.monotonic_ns()
             waiting = self._waiting
             waiting += frames
-            if frames and link.send_due_outputs(now_ns):
+            if waiting and link.send_due_outputs(now_ns):
                 # An output was due: its cycle stepped what was waiting (tracks()) and left
                 # with it (data-aligned outputs: the freshest packet is on the wire at once).
                 await asyncio.sleep(0)
                 continue
             if (
-                frames
-                and len(waiting) >= self._busy_sets
+                # also on a wake-up without frames (flush_period_s): under load reads come
+                # every few ms, and stepping at each such wake-up was most of the steps
+                len(waiting) >= self._busy_sets
                 and len(waiting) < self._max_step_frames
                 and gathering.gathers(link.next_output_due_ns(), waiting[0].host_time_ns, now_ns)
             ):
