@@ -10,7 +10,8 @@ Each step runs three processes, as on the drone:
 
 Figures per rate, from the daemon's own 1 Hz /diagnostics (read back from its recording) and
 psutil on its PID: packets/s solved, loss (board_seq gaps + reader overflow + what the adapter
-could not deliver), CPU % of one core, peak RSS, and three latencies (p99, median of the 1 s
+could not deliver), CPU % of one core, peak RSS, pipeline steps/s (from the recording: the
+distinct publish times of ``/uwb/can``), and three latencies (p99, median of the 1 s
 windows):
 
 - ``lat``: CAN frame read -> tracks updated (every packet);
@@ -54,7 +55,8 @@ from pathlib import Path
 
 import psutil
 
-from uwb_companion.io.mcap_source import read_topic
+from uwb_companion.io import schemas as sc
+from uwb_companion.io.mcap_source import McapFile, read_topic
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -220,7 +222,7 @@ dir = "{logs}"
     files = sorted(logs.glob("*.mcap"))
     if not files:
         raise SystemExit(f"no recording in {logs}; daemon stderr:\n{daemon_err[-3000:]}")
-    diags = [m["stats"] for _t, m in read_topic(files[-1], "/diagnostics")]
+    diags = [{**m["stats"], "_log_ns": t} for t, m in read_topic(files[-1], "/diagnostics")]
     # steady state: the diagnostics inside the measured window
     window = diags[3:-1] if len(diags) > 5 else diags
     solved_rate = (window[-1]["pipeline.solved"] - window[0]["pipeline.solved"]) / max(
@@ -230,6 +232,14 @@ dir = "{logs}"
     age99 = [d["output_age.p99_ms"] for d in window if "output_age.p99_ms" in d]
     out99 = [d["output_latency.p99_ms"] for d in window if "output_latency.p99_ms" in d]
     last = diags[-1]
+    # pipeline steps/s in the window: /uwb/can's publish time is its step's
+    lo_ns, hi_ns = window[0]["_log_ns"], window[-1]["_log_ns"]
+    step_times = {
+        m.publish_time_ns
+        for m in McapFile(files[-1]).messages([sc.TOPIC_CAN])
+        if lo_ns <= m.publish_time_ns < hi_ns
+    }
+    steps_per_s = len(step_times) / max((hi_ns - lo_ns) / 1e9, 1e-9)
     # what the simulated adapter could not deliver while the daemon's end was open
     adapter_drops = sum(
         int(n) for n in re.findall(r"pty\.frames_dropped_(?!closed)\w* (\d+)", sim_err)
@@ -244,6 +254,7 @@ dir = "{logs}"
         "output_age_p99_ms": statistics.median(age99) if age99 else float("nan"),
         "output_latency_p99_ms": statistics.median(out99) if out99 else float("nan"),
         "cpu_pct": cpu_pct,
+        "steps_per_s": steps_per_s,
         "rss_mb": max(rss),
         "mavlink_datagrams": float(counts[0]),
         "ctx_switches_per_s": (
@@ -360,7 +371,7 @@ def main() -> None:
     header = (
         f"{'tree':<{width}} {'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} "
         f"{'adapter':>7} {'lat p99 ms':>10} {'out p99 ms':>10} {'age p99 ms':>10} "
-        f"{'CPU %':>6} {'RSS MB':>7}"
+        f"{'CPU %':>6} {'RSS MB':>7} {'steps/s':>7}"
     )
     print(header)
     results: dict[tuple[Path, float], list[dict[str, float]]] = {}
@@ -413,7 +424,8 @@ def _row(label: str, width: int, r: dict[str, float]) -> str:
         f"{label:<{width}} {r['rate']:9.0f} {r['solved_per_s']:9.0f} "
         f"{r['lost_board_seq']:6.0f} {r['dropped_reader']:6.0f} {r['adapter_drops']:7.0f} "
         f"{r['latency_p99_ms']:10.2f} {r['output_latency_p99_ms']:10.2f} "
-        f"{r['output_age_p99_ms']:10.2f} {r['cpu_pct']:6.1f} {r['rss_mb']:7.0f}"
+        f"{r['output_age_p99_ms']:10.2f} {r['cpu_pct']:6.1f} {r['rss_mb']:7.0f} "
+        f"{r.get('steps_per_s', float('nan')):7.0f}"
     )
 
 
