@@ -131,6 +131,23 @@ def test_four_receivers_covariance_is_not_conservative() -> None:
         assert 1.65 < float(np.mean(nees[band])) < 2.35, (lo, hi)
 
 
+def test_five_of_six_receivers_far_emitters_are_not_left_on_the_sphere() -> None:
+    """The octahedron with one receiver missed (a square pyramid): where the cheapest start
+    (a root) leads the exterior fit onto the receivers' sphere, the plane wave's fit is taken
+    if it fits as well. Before, 0.44 % of these 2-10 m rows were reported on the sphere,
+    6-10° off, and 0.43 % were beyond χ²₂ 13.8."""
+    rng = np.random.default_rng(61)
+    rec = thomson_layout_m(6, 0.25)
+    p = simulate(rng, rec, 20000, range_m=(2.0, 10.0), noise_ticks=2.0)
+    t = p.arrivals_s.copy()
+    t[np.arange(len(t)), rng.integers(0, 6, len(t))] = np.nan
+    sol = solve(t, rec, sigma_s=2.0 * TICK_S, max_range_m=50.0)
+    nees = direction_nees(sol, p.directions)
+    assert sol.ok.all()
+    assert float(np.mean(sol.range_m < 0.26)) < 0.003
+    assert float(np.mean(nees > 13.8)) < 0.003
+
+
 def test_four_receivers_noise_free_pick_the_far_root() -> None:
     rng = np.random.default_rng(44)
     rec = thomson_layout_m(4, 0.25)

@@ -598,14 +598,16 @@ def _refine_best_start(
     ``aw = 0``: none).
 
     First outside the array: LM with ``w ≤ w_out`` from the lowest-cost start among the plane
-    wave, the two roots (and ``extra``). If that solution is pinned on the bound (the
-    receivers' sphere) or its cost is above ``scan_above_m2`` (a wrong basin), the whole
+    wave, the two roots (and ``extra``); if that solution is pinned on the bound (the
+    receivers' sphere) from a root, LM from the plane wave too, taken where it is not pinned
+    and fits within CONSISTENT_SIGMA2. If the solution is still pinned on the bound
+    or its cost is above ``scan_above_m2`` (a wrong basin), the whole
     domain ``w ≤ w_full``: LM from the best point of the range scan and from the first
     solution; the better of the two is taken only if it fits clearly better (Δχ² >
     CONSISTENT_SIGMA2), else it is the alternative (the farthest consistent solution wins, as
     with four receivers: our neighbours are outside our array more often than in it)."""
     bx, by, bz, bw = _plane_wave(geo, y, m, inv_n, w_out)
-    px, py, pz = bx, by, bz
+    px, py, pz, pw = bx, by, bz, bw
     x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(geo, y, m, inv_n, w_out)
     best_cost = _cost(geo, y, m, inv_n, bx, by, bz, bw, wk)
     c = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
@@ -621,6 +623,15 @@ def _refine_best_start(
     res = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
     zero = 0.0 * res[4]
     pinned = (res[3] >= w_out) and (w_out < w_full)
+    if pinned and not (bx == px and by == py and bz == pz and bw == pw):
+        # a root led onto the receivers' sphere (an alias): the far field from the plane wave,
+        # taken if it fits as well (the farthest consistent solution wins); six receivers
+        # with one missed (the octahedron's square pyramid) were left on the sphere on 0.4 %
+        # of 2-10 m rows, their direction 6-10° off
+        far = _levenberg_marquardt(geo, y, m, inv_n, px, py, pz, pw, w_out, max_iter, tol, wk)
+        if (far[3] < w_out) and (far[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2):
+            res = far
+            pinned = False
     if (not pinned) and (res[4] <= scan_above_m2):
         return res[0], res[1], res[2], res[3], res[4], zero, zero, zero, zero
     # the whole domain: inside the hull, the near field
