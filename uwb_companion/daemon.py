@@ -154,6 +154,16 @@ class _Gathering:
         self._pre_step_ns = pre_step_ns
         self._pre_stepped_due_ns: int | None = None  # the output whose pre-step was made
 
+    def next_ns(self, due_ns: int | None, oldest_ns: int) -> int:
+        """When :meth:`gathers` next turns False or the output is due: until then the waiting
+        packets need nothing (the daemon sleeps)."""
+        cap_ns = oldest_ns + self._busy_ns
+        if due_ns is None:
+            return cap_ns
+        if self._pre_stepped_due_ns != due_ns:
+            return min(cap_ns, due_ns - self._pre_step_ns)
+        return min(cap_ns, due_ns)
+
     def gathers(self, due_ns: int | None, oldest_ns: int, now_ns: int) -> bool:
         """``due_ns``: when the next output is due (None: no output will come); ``oldest_ns``:
         when the oldest packet waiting was read. False: step them now."""
@@ -579,13 +589,22 @@ class Daemon:
             # a set waiting for its payload (protocol 2) is released at most
             # [board].payload_wait_ms later, not at the next idle wake-up
             wake_s = min(self._flush_period_s, self._payload_wait_s) if pipe.holding else None
-            try:
-                async with asyncio.timeout(wake_s or self._flush_period_s):
-                    frames = await reader.get_batch(max_frames=self._max_step_frames)
-            except TimeoutError:
-                frames = []
-            now_ns = time.monotonic_ns()
             waiting = self._waiting
+            if self._busy_sets <= len(waiting) < self._max_step_frames:
+                # Gathering: nothing is due before its next deadline (the reader buffers what
+                # comes meanwhile), so the loop sleeps until then instead of waking per read.
+                due_ns = link.next_output_due_ns()
+                sleep_ns = gathering.next_ns(due_ns, waiting[0].host_time_ns) - time.monotonic_ns()
+                if sleep_ns > 0:
+                    await asyncio.sleep(sleep_ns * 1e-9)
+                frames = reader.take_batch(self._max_step_frames - len(waiting))
+            else:
+                try:
+                    async with asyncio.timeout(wake_s or self._flush_period_s):
+                        frames = await reader.get_batch(max_frames=self._max_step_frames)
+                except TimeoutError:
+                    frames = []
+            now_ns = time.monotonic_ns()
             waiting += frames
             if waiting and link.send_due_outputs(now_ns):
                 # An output was due: its cycle stepped what was waiting (tracks()) and left

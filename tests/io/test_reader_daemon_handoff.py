@@ -101,3 +101,16 @@ def test_gathering_steps_once_just_before_each_output_and_bounds_the_wait() -> N
     # pre_step 0: only the output cycle steps them (and busy_step_s)
     g0 = _Gathering(busy_ns=60_000 * ms, pre_step_ns=0)
     assert all(g0.gathers(due, 0, t * ms) for t in range(100))
+
+
+def test_gathering_sleeps_until_its_next_deadline() -> None:
+    ms = 1_000_000
+    g = _Gathering(busy_ns=50 * ms, pre_step_ns=10 * ms)
+    # the pre-step, unless the oldest reaches busy_step_s first
+    assert g.next_ns(100 * ms, 60 * ms) == 90 * ms
+    assert g.next_ns(100 * ms, 30 * ms) == 80 * ms
+    assert not g.gathers(100 * ms, 60 * ms, 90 * ms)  # the pre-step
+    # then the output itself (its cycle steps what came since)
+    assert g.next_ns(100 * ms, 91 * ms) == 100 * ms
+    # no output coming: busy_step_s
+    assert g.next_ns(None, 7 * ms) == 57 * ms
