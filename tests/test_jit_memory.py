@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -124,3 +125,32 @@ def test_release_after_loading_from_the_cache(tmp_path: Path) -> None:
     assert isinstance(r["llvm_after_kb"], int)
     assert r["llvm_before_kb"] > 20_000  # LLVM's library, mapped while it loaded the kernels
     assert r["llvm_after_kb"] < 2_000
+
+
+_DAEMON_SCRIPT = r"""
+import logging, sys
+logging.basicConfig(level=logging.INFO, stream=sys.stderr)
+from uwb_companion.config import Config
+from uwb_companion.daemon import Daemon
+Daemon(Config(), install_signals=False)._warm_up()
+print("scipy.linalg" in sys.modules)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="Linux /proc")
+def test_the_daemon_releases_the_compile_memory_after_its_warm_up() -> None:
+    # the session fixture has cached the kernels: the daemon's warm-up loads them
+    r = subprocess.run(
+        [sys.executable, "-c", _DAEMON_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip() == "False"  # numba's target came up without scipy.linalg
+    m = re.search(r"compile-time memory released: RSS (\d+) -> (\d+) MB", r.stderr)
+    assert m is not None, r.stderr[-3000:]
+    before_mb, after_mb = int(m.group(1)), int(m.group(2))
+    assert after_mb < before_mb - 40  # ~180 -> ~100 MB measured
