@@ -128,18 +128,18 @@ def test_release_after_loading_from_the_cache(tmp_path: Path) -> None:
 
 
 _DAEMON_SCRIPT = r"""
-import logging, sys
+import gc, logging, sys
 logging.basicConfig(level=logging.INFO, stream=sys.stderr)
 from uwb_companion.config import Config
 from uwb_companion.daemon import Daemon
 Daemon(Config(), install_signals=False)._warm_up()
-print("scipy.linalg" in sys.modules)
+print("scipy.linalg" in sys.modules, gc.get_freeze_count() > 50_000)
 """
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="Linux /proc")
-def test_the_daemon_releases_the_compile_memory_after_its_warm_up() -> None:
+def test_the_daemon_releases_the_compile_memory_and_freezes_after_its_warm_up() -> None:
     # the session fixture has cached the kernels: the daemon's warm-up loads them
     r = subprocess.run(
         [sys.executable, "-c", _DAEMON_SCRIPT],
@@ -149,7 +149,9 @@ def test_the_daemon_releases_the_compile_memory_after_its_warm_up() -> None:
         check=False,
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stdout.strip() == "False"  # numba's target came up without scipy.linalg
+    # numba's target came up without scipy.linalg; the objects of the imports and of numba's
+    # registries are frozen out of the collector's full passes
+    assert r.stdout.strip() == "False True"
     m = re.search(r"compile-time memory released: RSS (\d+) -> (\d+) MB", r.stderr)
     assert m is not None, r.stderr[-3000:]
     before_mb, after_mb = int(m.group(1)), int(m.group(2))

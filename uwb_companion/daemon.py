@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -380,6 +381,7 @@ class Daemon:
             notifier.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await notifier
+            gc.unfreeze()  # the warm-up's gc.freeze, for a process that goes on (tests, demo)
 
     async def _run(self, link: AutopilotLink) -> int:
         loop = asyncio.get_running_loop()
@@ -514,6 +516,11 @@ class Daemon:
             psutil.Process().memory_info().rss / 2**20,
             released,
         )
+        # The ~130 k objects of the imports and numba's registries live as long as the process:
+        # out of the collector's sight, a full (generation 2) collection no longer walks them,
+        # which held the GIL ~65 ms about every 30 s at 5,000 packets/s on this x86 (a Pi is
+        # slower). release_compile_memory has just collected: no garbage is frozen with them.
+        gc.freeze()
 
     def _set_status(self, status: str) -> None:
         if status != self._status:

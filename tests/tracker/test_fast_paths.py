@@ -439,20 +439,23 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
     OS[0, kn.O_RHO], OS[0, kn.O_RHO_VAR] = rho, var
     cf = _cf()
     t = 0
+    vz_mean, n_vz = 0.0, 0.0
     for i in range(30):
         z = 0.2 + float(rng.normal(0.0, 1.85)) if i != 7 else 50.0  # one gross outlier
+        vz = float(rng.uniform(1.0, 2.5)) ** 2
+        vz_w, vz_mean, n_vz = mx.packet_weight_variance(vz_mean, n_vz, vz, kn.RHO_VZ_MEMORY)
         t += 100_000_000
         # rows 10-19 landed (both drones): a slower walk; row 10's interval still at the flight
         # rate (the larger of the two), row 20's at the flight rate again
         rate = 0.1 if 10 <= i < 20 else float(cf[kn.F_RANGE_RATE])
         speed = float(cf[kn.F_RANGE_RATE]) if i in (10, 20) else rate
-        kn._rho_update(OS, IS, 0, t, z, 1.85**2, rate, cf)
+        kn._rho_update(OS, IS, 0, t, z, vz, rate, cf)
         rho, var = mx.rho_filter_update(
             rho,
             var,
             0.1,
             z,
-            1.85**2,
+            vz_w,
             speed,
             float(cf[kn.F_GATE1]),
             1.0 / float(cf[kn.F_RMIN]),

@@ -20,6 +20,7 @@ from uwb_companion.model import (
     Track,
 )
 from uwb_companion.tracker import Tracker
+from uwb_companion.tracker import kernels as kn
 
 from .synth import concat, solutions
 
@@ -400,3 +401,68 @@ def test_noisy_zero_velocity_reports_are_not_parallax() -> None:
             over += tr.range_lower_m > r
             total += 1
     assert over <= 0.015 * total
+
+
+def test_rows_whose_std_tracks_their_error_do_not_bias_the_curvature_bound() -> None:
+    """The solver's inverse ranges at dw1000 noise come in two populations: rows its LM ends
+    inside (smaller σ_w, ρ̂ too high) and rows at the w = 0 bound (larger σ_w, ρ̂ too low),
+    unbiased together. Weighted each by its own σ_w, the filter leaned on the high ones
+    (measured: +0.7-0.95 /m for static neighbours at 9 m, the bound at a fraction of the
+    truth); at equal weights it averages to the truth."""
+    rng = np.random.default_rng(11)
+    r = 9.0
+    trk = Tracker(TrackerConfig())
+    p = np.array([[r * 0.8, r * 0.6, 0.0]])
+    rhos = []
+    tr = None
+    for k in range(200):
+        inner = rng.random() < 0.575
+        # the measured means, +1.36 and -2.19 /m about the truth, σ_w 2.16 and 2.76 /m
+        err = rng.normal(1.36, 1.5) if inner else rng.normal(-2.19, 1.4)
+        sw = 2.16 if inner else 2.76
+        sol = dataclasses.replace(
+            solutions(p, rng, angle_std_rad=0.05),
+            inverse_range_per_m=np.array([1.0 / r + err]),
+            inverse_range_std_per_m=np.array([sw]),
+        )
+        (tr,) = trk.update([3], [k * 100_000_000], sol)
+        if k >= 100:
+            s = trk._slot[3]
+            rhos.append(float(trk._OS[s, kn.O_RHO]))
+    assert tr is not None
+    # the mean error of these rows: 0.575·1.36 − 0.425·2.19 = −0.15 /m (weighted: +0.25)
+    assert abs(float(np.mean(rhos)) - 1.0 / r) < 0.2
+    assert tr.range_lower_m < r
+
+
+def test_a_valid_row_with_a_loose_range_is_fused_as_its_inverse_range_not_a_position() -> None:
+    """A row at 1.5 m whose inverse range came out 2.4σ high is 'valid' at σ_r/r 0.24 with
+    its range at 0.67 ± 0.16 m, 5σ from the truth in range: fused as a position it pulled the
+    track to 0.7 m and its bound below ArduPilot's 0.6 m. Taken as its direction and inverse
+    range (Gaussian in ρ), the track stays near its range."""
+    rng = np.random.default_rng(12)
+    r, sw = 1.54, 0.36
+    trk = Tracker(TrackerConfig())
+    u = np.array([0.8, 0.6, 0.0])
+    for k in range(40):
+        sol = dataclasses.replace(
+            solutions(u[None, :] * r, rng, angle_std_rad=0.02),
+            inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, sw)]),
+            inverse_range_std_per_m=np.array([sw]),
+        )
+        trk.update([3], [k * 100_000_000], sol)
+    bad_rho = 1.0 / r + 2.4 * sw
+    bad_r = 1.0 / bad_rho
+    sol = solutions(u[None, :] * bad_r, rng, angle_std_rad=0.02, range_std_m=sw / bad_rho**2)
+    sol = dataclasses.replace(
+        sol,
+        position_m=u[None, :] * bad_r,
+        range_m=np.array([bad_r]),
+        range_valid=np.array([True]),
+        inverse_range_per_m=np.array([bad_rho]),
+        inverse_range_std_per_m=np.array([sw]),
+    )
+    (tr,) = trk.update([3], [40 * 100_000_000], sol)
+    assert tr.range_m > 1.2
+    assert tr.range_lower_m > 0.6
+    assert trk.counters()["fused_position"] == 0

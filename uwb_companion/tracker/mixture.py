@@ -83,6 +83,7 @@ __all__ = [
     "inverse_range_model",
     "lower_bound",
     "moments",
+    "packet_weight_variance",
     "predict",
     "prune",
     "rho_filter_update",
@@ -379,7 +380,9 @@ def rho_filter_update(
 ) -> tuple[float, float]:
     """Equation 10: one step of the 1-D inverse-range filter (random walk of rate
     ``speed · ρ²`` with ρ within ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then the packet's
-    inverse range, gated, its innovation clipped at 2σ).
+    inverse range, gated, its innovation clipped at 2σ). ``vz``: the variance the packet is
+    weighted with; the tracker passes :func:`packet_weight_variance`'s, not the packet's own
+    (docs/tracker.md, "Equal weights").
     Returns (mean, variance)."""
     rate = speed_m_s * min(max(rho, RHO_RATE_FLOOR_PER_M), rho_max_per_m) ** 2
     var = var + rate * rate * max(dt_s, 0.0)
@@ -390,6 +393,17 @@ def rho_filter_update(
     y = max(-c, min(c, y))
     k = var / (var + vz)
     return rho + k * y, var - k * var
+
+
+def packet_weight_variance(
+    log_mean: float, n: float, vz: float, memory: int
+) -> tuple[float, float, float]:
+    """The variance a packet of variance ``vz`` is weighted with in the inverse-range filter:
+    the larger of ``vz`` and the running geometric mean of the packets' variances over at most
+    ``memory`` packets (this one included). Returns (that variance, the new log-mean, count)."""
+    n = min(n + 1.0, float(memory))
+    log_mean = log_mean + (math.log(vz) - log_mean) / n
+    return max(vz, math.exp(log_mean)), log_mean, n
 
 
 def rho_lower_bound(

@@ -772,6 +772,9 @@ class Tracker:
         if r_pos > 2.0 * self._cfg.range_prior_max_m or np.trace(c) > _MAX_VAR_M2:
             self._counts[kn.C_RANGE_TOO_LONG] += 1
             return None, None
+        var_r = float(pos @ c @ pos) / (r_pos * r_pos)
+        if _has_inverse_range(sol, i) and not var_r <= (kn.POSITION_MAX_REL_STD * r_pos) ** 2:
+            return None, None  # its direction and inverse range carry it (equation 9)
         pos_ned: Float64Array = Rb @ pos
         cov_ned: Float64Array = Rb @ c @ Rb.T
         return pos_ned, cov_ned
@@ -785,6 +788,15 @@ class _Measurement:
     position_ned_m: Float64Array | None  # (3,) when the range is valid
     cov_ned_m2: Float64Array | None  # (3, 3)
     receivers_used: int
+
+
+def _has_inverse_range(sol: Solutions, i: int) -> bool:
+    """Row ``i`` carries an inverse range the tracker fuses (as ``_update_rowwise`` takes it)."""
+    w, ws = sol.inverse_range_per_m, sol.inverse_range_std_per_m
+    if np.shape(w) != (len(sol),) or np.shape(ws) != (len(sol),):
+        return False
+    wi, wsi = float(w[i]), float(ws[i])
+    return math.isfinite(wi) and math.isfinite(wsi) and 0.0 < wsi < 1e6 and abs(wi) < 1e6
 
 
 def _rows_or_empty(a: Float64Array, n: int) -> Float64Array:

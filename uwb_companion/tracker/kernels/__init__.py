@@ -124,8 +124,10 @@ from uwb_companion.tracker.kernels._layout import O_CURV_INFO as O_CURV_INFO
 from uwb_companion.tracker.kernels._layout import O_DISP as O_DISP
 from uwb_companion.tracker.kernels._layout import O_DISP_VAR as O_DISP_VAR
 from uwb_companion.tracker.kernels._layout import O_RHO as O_RHO
+from uwb_companion.tracker.kernels._layout import O_RHO_N as O_RHO_N
 from uwb_companion.tracker.kernels._layout import O_RHO_RATE as O_RHO_RATE
 from uwb_companion.tracker.kernels._layout import O_RHO_VAR as O_RHO_VAR
+from uwb_companion.tracker.kernels._layout import O_RHO_VZ as O_RHO_VZ
 from uwb_companion.tracker.kernels._layout import O_SIZE as O_SIZE
 from uwb_companion.tracker.kernels._layout import O_VEL as O_VEL
 from uwb_companion.tracker.kernels._layout import P_ALT_GAP as P_ALT_GAP
@@ -137,6 +139,8 @@ from uwb_companion.tracker.kernels._layout import P_USE_ALT as P_USE_ALT
 from uwb_companion.tracker.kernels._layout import P_USE_CURV as P_USE_CURV
 from uwb_companion.tracker.kernels._layout import P_USE_OWN as P_USE_OWN
 from uwb_companion.tracker.kernels._layout import P_USE_PAYLOAD as P_USE_PAYLOAD
+from uwb_companion.tracker.kernels._layout import POSITION_MAX_REL_STD as POSITION_MAX_REL_STD
+from uwb_companion.tracker.kernels._layout import RHO_VZ_MEMORY as RHO_VZ_MEMORY
 from uwb_companion.tracker.kernels._layout import STATE_DIM as STATE_DIM
 from uwb_companion.tracker.kernels._layout import Outputs as Outputs
 from uwb_companion.tracker.kernels._outputs import outputs as outputs

@@ -46,6 +46,8 @@ from uwb_companion.tracker.kernels._layout import (
     O_BIAS_STD,
     O_DISP,
     O_DISP_VAR,
+    O_RHO_N,
+    O_RHO_VZ,
     O_VEL,
     P_COMPONENTS,
     P_REINIT,
@@ -85,6 +87,7 @@ def _measure(
     zw: float,
     vw: float,
     rate: float,
+    fused_position: bool,
     cf: Float64Array,
     ci: IntArray,
     counts: IntArray,
@@ -103,8 +106,31 @@ def _measure(
     curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
     if curv:
         _rho_update(OS, IS, s, t, zw, vw, rate, cf)
+    vz_equal = max(vw, math.exp(OS[s, O_RHO_VZ])) if OS[s, O_RHO_N] > 0.0 else vw
+    if curv and not fused_position:
+        # a row fused as a position has given its range already; weighted as in the
+        # inverse-range filter (``_rho_update``: a packet's own σ_w tracks its error)
         _fuse_curvature(
-            X, P, LW, LR, IS, OS, s, t, o, zw, vw, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
+            X,
+            P,
+            LW,
+            LR,
+            IS,
+            OS,
+            s,
+            t,
+            o,
+            zw,
+            vz_equal,
+            cf,
+            counts,
+            xn,
+            Pn,
+            lwn,
+            keep,
+            wv,
+            wb,
+            wm,
         )
     _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)
     use_pay = ci[P_USE_PAYLOAD] != 0
@@ -296,6 +322,7 @@ def _fuse(
                 zw[k],
                 vw[k],
                 rate[k],
+                bool(has_pos[k]),
                 cf,
                 ci,
                 counts,
@@ -420,6 +447,7 @@ def _fuse(
             zw[k],
             vw[k],
             rate[k],
+            bool(has_pos[k]),
             cf,
             ci,
             counts,

@@ -29,8 +29,11 @@ from uwb_companion.tracker.kernels._layout import (
     NEVER,
     O_CURV_INFO,
     O_RHO,
+    O_RHO_N,
     O_RHO_RATE,
     O_RHO_VAR,
+    O_RHO_VZ,
+    RHO_VZ_MEMORY,
     STATE_DIM,
 )
 
@@ -165,10 +168,20 @@ def _rho_update(
     OS[s, O_RHO_RATE] = max(OS[s, O_RHO_RATE], rate)
     var = _rho_predicted_var(OS, IS, s, t, cf)
     OS[s, O_RHO_RATE] = rate
-    y = z - OS[s, O_RHO]
-    sv = var + vz
     IS[s, I_LRHO] = t
     OS[s, O_RHO_VAR] = var
+    # each packet weighted by the larger of its own σ_w² and the packets' typical one (the
+    # running geometric mean: one row of σ_w 12 /m does not blind the filter for seconds).
+    # Weighted by its own σ_w alone, the filter leaned on the rows whose inverse range is the
+    # most biased (measured at dw1000: the rows the solver's LM ends inside w > 0 have the
+    # smaller σ_w, 2.16 against 2.76 /m, and ρ̂ − 1/r +1.36 against −2.19 /m for the rows at
+    # the w = 0 bound; so weighted they averaged +0.25 /m above the truth, their plain mean
+    # −0.15 /m; docs/tracker.md, "Equal weights")
+    n = min(OS[s, O_RHO_N] + 1.0, float(RHO_VZ_MEMORY))
+    OS[s, O_RHO_N] = n
+    OS[s, O_RHO_VZ] += (math.log(vz) - OS[s, O_RHO_VZ]) / n
+    sv = var + max(vz, math.exp(OS[s, O_RHO_VZ]))
+    y = z - OS[s, O_RHO]
     if y * y > cf[F_GATE1] * sv:
         return
     # Huber: the innovation clipped at 2σ (the solver's inverse ranges have a tail towards

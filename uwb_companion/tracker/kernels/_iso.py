@@ -27,6 +27,7 @@ from uwb_companion.tracker.kernels._layout import (
     P_USE_ALT,
     P_USE_OWN,
     P_USE_PAYLOAD,
+    POSITION_MAX_REL_STD,
     Outputs,
 )
 from uwb_companion.tracker.kernels._outputs import _changed_outputs
@@ -39,6 +40,15 @@ def _bounded(a: Float64Array, limit: float) -> bool:
     for v in a.ravel():
         ok = ok and math.isfinite(v) and bool(abs(v) <= limit)
     return ok
+
+
+@jit
+def _range_var(p: Float64Array, c: Float64Array) -> float:
+    """The variance of ``c`` along ``p`` (the range's, m²)."""
+    v = 0.0
+    for a in range(3):
+        v += p[a] * (c[a, 0] * p[0] + c[a, 1] * p[1] + c[a, 2] * p[2])
+    return float(v / (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]))
 
 
 @jit
@@ -146,6 +156,10 @@ def update_iso(
             u[m, r] = Rb[r, 0] * ux + Rb[r, 1] * uy + Rb[r, 2] * uz
             for a in range(2):
                 e[m, r, a] = Rb[r, 0] * eb[0, a] + Rb[r, 1] * eb[1, a] + Rb[r, 2] * eb[2, a]
+        w_ok = False
+        if has_w:
+            wi, wsi = w_in[i], ws_in[i]
+            w_ok = math.isfinite(wi) and math.isfinite(wsi) and 0.0 < wsi < 1e6 and abs(wi) < 1e6
         if rv[i] and _bounded(cov[i], _MAX_VAR_M2):  # as Tracker._position_part
             p = pos[i]
             for a in range(3):
@@ -157,7 +171,7 @@ def update_iso(
                     counts[C_RANGE_TOO_SHORT] += 1
                 elif r_pos > 2.0 * rmax or c[0, 0] + c[1, 1] + c[2, 2] > _MAX_VAR_M2:
                     counts[C_RANGE_TOO_LONG] += 1
-                else:
+                elif not w_ok or _range_var(p, c) <= (POSITION_MAX_REL_STD * r_pos) ** 2:
                     has_pos[m] = True
                     for a in range(3):
                         zp[m, a] = Rb[a, 0] * p[0] + Rb[a, 1] * p[1] + Rb[a, 2] * p[2]
@@ -172,11 +186,9 @@ def update_iso(
         _own_at(pos_t, pos_v, use_own, t, own[m])
         if use_alt:
             alt_own[m] = _altitude_at(alt_t, alt_v, ci[P_ALT_GAP], t)
-        if has_w:
-            wi, wsi = w_in[i], ws_in[i]
-            if math.isfinite(wi) and math.isfinite(wsi) and 0.0 < wsi < 1e6 and abs(wi) < 1e6:
-                zw[m] = wi
-                vw[m] = wsi * wsi
+        if w_ok:
+            zw[m] = w_in[i]
+            vw[m] = ws_in[i] * ws_in[i]
         if has_pay:
             alt_pay[m] = alt_pay_in[i]
             for a in range(3):

@@ -56,7 +56,13 @@ O_RHO_RATE: Final = 22
 ``landed_range_rate_std_m_s`` while we and the neighbour were both landed"""
 O_DISP_VAR: Final = 23
 """the variance (per axis, m²) the reported velocities' noise put into ``O_DISP``"""
-O_SIZE: Final = 24
+O_RHO_VZ: Final = 24
+"""the running mean of the log of the fused packets' inverse-range variances (log 1/m²): each
+packet is weighted with the larger of its own σ_w² and this mean's exponential (see
+``_rho_update``) ..."""
+O_RHO_N: Final = 25
+"""... and how many packets it averages (capped at ``RHO_VZ_MEMORY``)"""
+O_SIZE: Final = 26
 
 # float parameters (cf)
 F_ACCEL: Final = 0
@@ -132,6 +138,8 @@ _EVIDENCE_FOR_WEIGHTS: Final = 1.0
 _CURVATURE_MEMORY_S: Final = 10.0
 """the inverse-range information fades with this time constant (the neighbour may move)"""
 _HUBER: Final = 2.0
+RHO_VZ_MEMORY: Final = 50
+"""the packets' variance is averaged over at most this many packets (5 s at 10 Hz)"""
 _RHO_RATE_FLOOR_PER_M: Final = 0.5
 """The inverse-range filter's random walk has at least the rate of a neighbour this near
 (1/ρ = 2 m) closing at ``range_rate_std_m_s``. Taken at the estimate alone, the rate is the
@@ -153,6 +161,16 @@ the curvature's, at α, as it is; issue 13: no valid range beyond 1.5×
 the truth). The std test alone (``range_valid_fraction`` 0.25, a 1σ test) passed ranges
 1.5× too long at 1.3σ: measured, altitude ranges with a 2-3σ barometric offset between the
 drones (docs/tracker.md, "Altitude ranges and the barometric offset")."""
+POSITION_MAX_REL_STD: Final = 0.1
+"""A valid row is fused as a position only where its range std is within this share of its
+range; beyond, as its direction and inverse range (equation 9), which are Gaussian where the
+range is not. Measured (``benchmarks/bench_distance.py``, static neighbours at 1.5 m, Gaussian
+2 ticks): the solver calls a row's range valid at σ_r/r < ``range_valid_fraction`` (0.25), so
+at 1.5 m only the rows whose inverse range came out 2-2.5σ high are valid (0.67 m, std
+0.16 m: 5σ from the truth in range); fused as positions they pulled the track to 0.7 m and
+its bound below 0.6 m. At σ_r/r ≤ 0.1 the range's Gaussian and the inverse range's agree.
+A valid row without an inverse range (a method or a source that gives none) is fused as a
+position whatever its std: nothing else carries its range."""
 _PAYLOAD_RECENT_NS: Final = 1_000_000_000
 """a reported velocity older than this is not integrated into the displacement"""
 _SRC_SOLVER: Final = 0x01
