@@ -19,7 +19,7 @@ _SMAPS = """\
 7f0000000000-7f0000100000 r--p 00000000 08:01 42    /venv/llvmlite/binding/libllvmlite.so
 Rss:                 400 kB
 Anonymous:             0 kB
-7f0000100000-7f0004000000 r-xp 00100000 08:01 42    /venv/llvmlite/binding/libllvmlite.so
+7f0000100000-7f0004000000 r-xp 00100000 08:01 42    /my venv/llvmlite/binding/libllvmlite.so
 Rss:               60000 kB
 Anonymous:             0 kB
 7f0004000000-7f0004400000 r--p 04000000 08:01 42    /venv/llvmlite/binding/libllvmlite.so

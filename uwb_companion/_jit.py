@@ -24,7 +24,6 @@ compiling needs is released, and comes back (slower) if something compiles after
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import functools
 import gc
 import logging
@@ -187,13 +186,16 @@ def _relink_lazily(library: Any) -> int:
     return len(data)
 
 
+def _libc() -> ctypes.CDLL:
+    """The C library the interpreter runs on: the process's own symbols (``dlopen(NULL)``),
+    not ``ctypes.util.find_library``, which runs ``ldconfig`` in a subprocess."""
+    return ctypes.CDLL(None)
+
+
 def _malloc_trim() -> bool:
     """glibc's ``malloc_trim(0)``: free heap pages back to the system (False elsewhere)."""
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
     try:
-        trim = ctypes.CDLL(name).malloc_trim
+        trim = _libc().malloc_trim
     except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
         return False
     trim.argtypes = [ctypes.c_size_t]
@@ -207,12 +209,13 @@ def _llvm_read_only_mappings(smaps: Iterable[str]) -> list[tuple[int, int]]:
     found: list[tuple[int, int]] = []
     current: tuple[int, int] | None = None
     for line in smaps:
-        fields = line.split()
+        fields = line.split(maxsplit=5)  # a header's path may hold spaces
         if not fields:
             continue
         if "-" in fields[0] and not fields[0].endswith(":"):  # a mapping's header line
             current = None
-            if len(fields) >= 6 and os.path.basename(fields[5]).startswith(_LLVM_LIBRARY_PREFIX):
+            path = fields[5].strip() if len(fields) == 6 else ""
+            if os.path.basename(path).startswith(_LLVM_LIBRARY_PREFIX):
                 perms = fields[1]
                 if "w" not in perms:
                     lo, hi = (int(x, 16) for x in fields[0].split("-"))
@@ -232,10 +235,12 @@ def _drop_llvm_pages() -> int:
             mappings = _llvm_read_only_mappings(f)  # line by line: ~1 MB of text
     except OSError:
         return 0
-    name = ctypes.util.find_library("c")
-    if name is None or not mappings:
+    if not mappings:
         return 0
-    madvise = ctypes.CDLL(name, use_errno=True).madvise
+    try:
+        madvise = _libc().madvise
+    except (OSError, AttributeError):
+        return 0
     madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     madvise.restype = ctypes.c_int
     done = 0
