@@ -6,17 +6,17 @@ Shell. One ``asyncio.TaskGroup`` holds a task per source, sink and the pipeline:
   Policy: drop the oldest frames and count them (``can.dropped_overflow``).
 - **pipeline**: takes whatever queued since the last step and runs ``Pipeline.step`` on it, so
   packets that queue up are solved as one vectorised batch. It wakes at least every
-  ``flush_period_s`` to expire incomplete classic sets (while packets gather, at their step:
-  a wake-up then steps nothing). Under load (``busy_sets`` or more
-  frames waiting) packets gather for the next MAVLink output (:class:`_Gathering`): each step
-  pays the solver's and tracker's calls and a track (and its record) per neighbour it
-  updates, so steps follow the outputs (two per 20 Hz scan at 5,000 packets/s, ~40/s) instead
-  of every read (~130-170/s). ``pre_step_s`` (10 ms) before an output is due what gathered is
+  ``flush_period_s`` to expire incomplete classic sets; while packets gather it sleeps until
+  their next step instead (the reader buffers what comes meanwhile). Under load (``busy_sets``
+  or more frames waiting) packets gather for the next MAVLink output (:class:`_Gathering`): each
+  step pays the solver's and tracker's calls and a track (and its record) per neighbour it
+  updates, so steps follow the outputs (two per 20 Hz scan at 5,000 packets/s, ~40/s) instead of
+  every read (~130-170/s). ``pre_step_s`` (10 ms) before an output is due what gathered is
   stepped once, so the output cycle, which first steps every packet read until then
-  (``tracks``), carries at most ``pre_step_s`` of packets: the scans are as fresh as with a
-  step every 10 ms. No packet waits more than ``busy_step_s`` (50 ms): its read -> tracks
-  latency is up to that. At low rates (a few frames a read) nothing gathers: one step per read
-  there updates each neighbour once anyway (measured: no CPU to gain).
+  (``tracks``), carries at most ``pre_step_s`` of packets: the scans are as fresh as with a step
+  every 10 ms. No packet waits more than ``busy_step_s`` (50 ms): its read -> tracks latency is
+  up to that. At low rates (a few frames a read) nothing gathers: one step per read there
+  updates each neighbour once anyway (measured: no CPU to gain).
 - **mavlink**: ``AutopilotLink.run`` reads the autopilot's attitude/position (forwarded to the
   tracker) and sends the outputs at their own rates from the latest tracks. Outputs are
   data-aligned: when frames arrive and a scan is due, the pipeline task has it sent at once
