@@ -620,18 +620,30 @@ def _refine_best_start(
         c = _cost(geo, y, m, inv_n, extra[0], extra[1], extra[2], extra[3], wk)
         if c < best_cost:
             bx, by, bz, bw, best_cost = extra[0], extra[1], extra[2], extra[3], c
-    res = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
-    zero = 0.0 * res[4]
-    pinned = (res[3] >= w_out) and (w_out < w_full)
-    if pinned and not (bx == px and by == py and bz == pz and bw == pw):
-        # a root led onto the receivers' sphere (an alias): the far field from the plane wave,
-        # taken if it fits as well (the farthest consistent solution wins); six receivers
-        # with one missed (the octahedron's square pyramid) were left on the sphere on 0.4 %
-        # of 2-10 m rows, their direction 6-10° off
-        far = _levenberg_marquardt(geo, y, m, inv_n, px, py, pz, pw, w_out, max_iter, tol, wk)
-        if (far[3] < w_out) and (far[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2):
-            res = far
+    # a root may lead onto the receivers' sphere (an alias): then the far field from the plane
+    # wave, taken if it fits as well (the farthest consistent solution wins); six receivers
+    # with one missed (the octahedron's square pyramid) were left on the sphere on 0.4 % of
+    # 2-10 m rows, their direction 6-10° off. One LM call site for both: a second one made
+    # every row 2-5 % slower (code size; same-process A/B, noisy)
+    from_root = not (bx == px and by == py and bz == pz and bw == pw)
+    res = (bx, by, bz, bw, 0.0 * bw)
+    pinned = False
+    attempts = 1
+    k = 0
+    while k < attempts:
+        fit = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
+        fit_pinned = (fit[3] >= w_out) and (w_out < w_full)
+        if k == 0:
+            res = fit
+            pinned = fit_pinned
+            if pinned and from_root:
+                attempts = 2
+                bx, by, bz, bw = px, py, pz, pw
+        elif (not fit_pinned) and (fit[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2):
+            res = fit
             pinned = False
+        k += 1
+    zero = 0.0 * res[4]
     if (not pinned) and (res[4] <= scan_above_m2):
         return res[0], res[1], res[2], res[3], res[4], zero, zero, zero, zero
     # the whole domain: inside the hull, the near field
