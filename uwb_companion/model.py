@@ -18,7 +18,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
-from typing import NewType
+from typing import Final, NewType
 
 import numpy as np
 import numpy.typing as npt
@@ -162,22 +162,22 @@ class BoardStatus:
     @property
     def clock_locked(self) -> bool:
         """Bit 0: the receivers are locked to the shared clock."""
-        return bool(self.flags & BoardStatusFlag.CLOCK_LOCKED)
+        return bool(self.flags & _BOARDSTATUSFLAG_CLOCK_LOCKED)
 
     @property
     def rx_overflow(self) -> bool:
         """Bit 1: the board dropped receptions since the last status."""
-        return bool(self.flags & BoardStatusFlag.RX_OVERFLOW)
+        return bool(self.flags & _BOARDSTATUSFLAG_RX_OVERFLOW)
 
     @property
     def first_after_boot(self) -> bool:
         """Bit 2: the first status after the board booted."""
-        return bool(self.flags & BoardStatusFlag.FIRST_AFTER_BOOT)
+        return bool(self.flags & _BOARDSTATUSFLAG_FIRST_AFTER_BOOT)
 
     @property
     def calibration_mode(self) -> bool:
         """Bit 3: the board is in calibration mode."""
-        return bool(self.flags & BoardStatusFlag.CALIBRATION_MODE)
+        return bool(self.flags & _BOARDSTATUSFLAG_CALIBRATION_MODE)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -326,6 +326,18 @@ class NeighbourStateFlag(IntFlag):
     LANDED = 0x08
 
 
+# The bits as plain ints for the properties above and below: ``int & IntFlag`` goes through
+# Flag.__rand__ and builds an enum member (~1.5 us; the tracker asks these per packet).
+_BOARDSTATUSFLAG_CLOCK_LOCKED: Final = int(BoardStatusFlag.CLOCK_LOCKED)
+_BOARDSTATUSFLAG_RX_OVERFLOW: Final = int(BoardStatusFlag.RX_OVERFLOW)
+_BOARDSTATUSFLAG_FIRST_AFTER_BOOT: Final = int(BoardStatusFlag.FIRST_AFTER_BOOT)
+_BOARDSTATUSFLAG_CALIBRATION_MODE: Final = int(BoardStatusFlag.CALIBRATION_MODE)
+_NEIGHBOURSTATEFLAG_ALTITUDE_VALID: Final = int(NeighbourStateFlag.ALTITUDE_VALID)
+_NEIGHBOURSTATEFLAG_VELOCITY_VALID: Final = int(NeighbourStateFlag.VELOCITY_VALID)
+_NEIGHBOURSTATEFLAG_HEADING_VALID: Final = int(NeighbourStateFlag.HEADING_VALID)
+_NEIGHBOURSTATEFLAG_LANDED: Final = int(NeighbourStateFlag.LANDED)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class NeighbourState:
     """A drone's own state as its autopilot knows it: payload format 1 (16 bytes on the wire).
@@ -352,22 +364,22 @@ class NeighbourState:
     @property
     def altitude_valid(self) -> bool:
         """Bit 0: ``altitude_m`` holds a fresh altitude."""
-        return bool(self.flags & NeighbourStateFlag.ALTITUDE_VALID)
+        return bool(self.flags & _NEIGHBOURSTATEFLAG_ALTITUDE_VALID)
 
     @property
     def velocity_valid(self) -> bool:
         """Bit 1: ``velocity_ned_m_s`` holds a fresh velocity."""
-        return bool(self.flags & NeighbourStateFlag.VELOCITY_VALID)
+        return bool(self.flags & _NEIGHBOURSTATEFLAG_VELOCITY_VALID)
 
     @property
     def heading_valid(self) -> bool:
         """Bit 2: ``heading_rad`` holds a fresh heading."""
-        return bool(self.flags & NeighbourStateFlag.HEADING_VALID)
+        return bool(self.flags & _NEIGHBOURSTATEFLAG_HEADING_VALID)
 
     @property
     def landed(self) -> bool:
         """Bit 3: the emitter reports it is on the ground."""
-        return bool(self.flags & NeighbourStateFlag.LANDED)
+        return bool(self.flags & _NEIGHBOURSTATEFLAG_LANDED)
 
 
 class RangeSource(IntFlag):
