@@ -27,6 +27,9 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   ``[sim].landed``, our attitude saying landed; "ground-payload" neighbours say LANDED in their
   payloads (all of them send payloads there: one without is a "ground-no-payload" neighbour),
   "ground-no-payload" ones cannot).
+- ``ideal``: static rows only: the outputs an ideal curvature-only estimator (told that the
+  neighbours are static: no random walk; equal weights over every packet) would send below
+  0.6 m for neighbours beyond 1.5 m after 2 s: the floor the packets themselves set.
 """
 
 from __future__ import annotations
@@ -191,6 +194,9 @@ class Tally:
     worst_dir_deg: float = 0.0
     dir_err_deg_3s: list[float] = field(default_factory=list)
     valid_far: int = 0
+    ideal_block: int = 0
+    """static rows: outputs an ideal curvature-only estimator would send below 0.6 m (see
+    ``_ideal_block``)"""
 
     def merge(self, o: Tally) -> None:
         for f in dataclasses.fields(self):
@@ -233,6 +239,9 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
     out_cfg = cfg.mavlink.obstacle_distance_3d
     off = np.asarray(sc.own_offset_ned_m)
     tally = Tally()
+    static = sc.sim.get("motion") == "static"
+    ideal: dict[int, list[float]] = {}
+    z_dist = _z_one_sided(cfg.tracker.distance_probability)
     t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
     end = int(sc.seconds * 1e9)
     t = 0
@@ -268,12 +277,53 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
             dataclasses.replace(f, host_time_ns=f.host_time_ns + t0)
             for f in board.frames(packets, t)
         ]
-        pipe.step(frames, host)
+        out = pipe.step(frames, host)
+        if static and out.solutions is not None:
+            for k, st in enumerate(out.arrival_sets):
+                w, sw = (
+                    out.solutions.inverse_range_per_m[k],
+                    out.solutions.inverse_range_std_per_m[k],
+                )
+                if out.solutions.ok[k] and math.isfinite(w) and math.isfinite(sw):
+                    acc = ideal.setdefault(st.emitter_id, [0, 0.0, 0.0])
+                    acc[0] += 1
+                    acc[1] += float(w)
+                    acc[2] += float(sw) ** 2
         if t >= next_out:
             next_out += OUTPUT_NS
             _score(pipe, swarm, sc, t, host, out_cfg, tally)
+            if static and t >= 2_000_000_000:
+                tally.ideal_block += _ideal_block(swarm, t, ideal, float(z_dist))
         t += STEP_NS
     return tally
+
+
+def _z_one_sided(p: float) -> float:
+    """The standard normal quantile at ``p`` (bisection: no scipy in the core install)."""
+    lo, hi = -10.0, 10.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _ideal_block(swarm: Swarm, t: int, ideal: dict[int, list[float]], z: float) -> int:
+    """The floor of a curvature-only bound for static neighbours: an estimator told they are
+    static (no random walk), at equal weights over every packet since the first, its variance
+    the packets' mean σ_w² over their count: ``1/(max(ρ̄, 1/50) + z σ̄_w/√n)``. Returns how many
+    neighbours truly beyond 1.5 m it would send below 0.6 m at ``t``."""
+    n_block = 0
+    for nid, v in swarm.neighbour_positions_ned(t).items():
+        acc = ideal.get(nid)
+        if acc is None or acc[0] == 0:
+            continue
+        n, s_w, s_v = acc
+        bound = 1.0 / (max(s_w / n, 1.0 / 50.0) + z * math.sqrt(s_v / n / n))
+        n_block += float(np.linalg.norm(v)) > 1.5 and bound < 0.6
+    return n_block
 
 
 def _score(
@@ -336,7 +386,8 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
     return (
         f"| {name} | {flights} | {tl.outputs} | {over:.2f} % | {tl.block} | {med(tl.ratio_2s)} | "
         f"{med(tl.ratio_3s)} | {100 * rms:.0f} % | {valid:.0f} % | {kept:.1f} % | "
-        f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} | {tl.block_10s} |"
+        f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} | {tl.block_10s} | "
+        f"{tl.ideal_block if tl.ideal_block or 'static' in name else '-'} |"
     )
 
 
@@ -365,9 +416,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| scenario | flights | outputs | sent > true | blocking (< 0.6 m, truth > 1.5 m, "
         "after 2 s) | sent/true median 2 s | 3 s | range RMS 3 s | range_valid 3 s | "
-        "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth | blocking after 10 s |"
+        "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth | blocking after 10 s | "
+        "ideal static estimator: blocking after 2 s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise_name in [n for n in args.noise.split(",") if n]:
         for sc in SCENARIOS:
             if only and sc.name not in only:
