@@ -27,9 +27,11 @@ Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
 
 1. **Starts.** A plane-wave least-squares direction with a linear inverse-range guess from the
    wavefront curvature, and the two closed-form (Chan-style) roots. ``n ≥ 5``: LM from the
-   cheapest; if its χ² is above half the outlier test's threshold (a wrong basin: inside the
-   hull, the near field), LM again from the best point of a **range scan** along the
-   plane-wave direction (and its opposite, within the array), the better one kept.
+   cheapest (where that, from a root, is pinned on the receivers' sphere: LM from the plane
+   wave too, taken if it fits as well); if its χ² is above half the outlier test's threshold
+   (a wrong basin: inside the hull, the near field), LM again from the best point of a
+   **range scan** along the plane-wave direction (and its opposite, within the array), the
+   better one kept.
 2. **Bounded Levenberg-Marquardt** on (δ1, δ2, w), Nielsen's damping; ``w ∈ [0, 1/MIN_RANGE_M]``
    (any geometry: outside, near and inside the receivers' hull, room-size fixed arrays); at a
    bound the direction steps alone.
@@ -47,13 +49,16 @@ Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
    solution at least twice as far; if it fits as well (Δχ² ≤ 4) it widens the covariance, so
    an ambiguous range is not reported as valid.
 6. **Covariance** (:func:`_describe_base`, :func:`_describe`): the exact inverse of the
-   information as a sum of PSD terms over (δ1, δ2, w), mapped to (δ1, δ2, r), widened by an
-   alternative as an equal-weight mixture, the range variance bounded by the prior
-   ``[0, max_range_m]`` (std ≤ max_range_m / 2) without touching the angular block; position
-   ``Σ = J C Jᵀ``; ``angle_std_rad`` = the angular block's largest axis.
+   information as a sum of PSD terms over (δ1, δ2, w) (four receivers: the inverse range's
+   spread in the coupling under the range prior, :func:`_prior_spread`), mapped to
+   (δ1, δ2, r), widened by an alternative as an equal-weight mixture, the range variance
+   bounded by the prior ``[0, max_range_m]`` (std ≤ max_range_m / 2) without touching the
+   angular block; position ``Σ = J C Jᵀ``; ``angle_std_rad`` = the angular block's largest
+   axis.
 
-Only IEEE-754 ``+ - * /`` and ``sqrt`` (no fast-math), sums over receivers in receiver order.
-Per-receiver values live in rows of small scratch arrays allocated once per call; the
+Only IEEE-754 ``+ - * /`` and ``sqrt`` (with ``exp``, ``log``, ``erfc`` in the spreads; no
+fast-math), sums over receivers in receiver order. Per-receiver values live in rows of small
+scratch arrays allocated once per call; the
 receiver positions are the rows of ``geo`` (4, s): x, y, z and ``b = |p|²``.
 """
 
