@@ -17,7 +17,8 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   receptions (Gaussian 2 ticks, 0.05-10 m): the rows whose covariance is not finite,
   symmetric PSD, whose ``angle_std_rad`` is not > 0 and the angular block's largest axis, or
   whose range std exceeds ``max_range_m / 2`` (target: none), and the tangent-plane NEES
-  (target: mean 2 ± 0.3, ≤ 0.2 % of rows beyond 13.8, the χ²₂ 99.9 % quantile).
+  (target: mean 2 ± 0.3, ≤ 0.2 % of rows beyond 13.8, the χ²₂ 99.9 % quantile); with missing
+  receptions also by the number of receivers that heard the packet (where the tail is).
 - UTIL: the TDoA2 flights of ``../shared/data/util`` as a fixed-anchor user would solve them
   (``benchmarks/util_data.py``; skipped with the reason where absent): median / p90 3-D error
   on the all-8-anchor and the ≥ 5-anchor sets for default, nelder-mead, toa and scan-lm
@@ -275,6 +276,17 @@ def covariance(n: int, rng: np.random.Generator) -> list[str]:
             + ("" if nees_checked else "  (NEES: accuracy sample, not a target row)")
             + ("  MISS" if flags else "")
         )
+        if miss:
+            # where the tail is: by the receivers that heard the packet (no target per line)
+            heard = np.isfinite(p.arrivals_s).sum(axis=1)[sol.ok]
+            for h in range(4, case.receivers + 1):
+                sel = heard == h
+                if sel.any():
+                    print(
+                        f"{'  heard by ' + str(h):<26} {int(sel.sum()):>7} {'':>6}"
+                        f" {float(np.mean(nees[sel])):>9.2f}"
+                        f" {100.0 * float(np.mean(nees[sel] > 13.8)):>6.2f}%"
+                    )
     return misses
 
 
