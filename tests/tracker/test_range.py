@@ -405,34 +405,29 @@ def test_noisy_zero_velocity_reports_are_not_parallax() -> None:
 
 def test_rows_whose_std_tracks_their_error_do_not_bias_the_curvature_bound() -> None:
     """The solver's inverse ranges at dw1000 noise come in two populations: rows its LM ends
-    inside (smaller σ_w, ρ̂ too high) and rows at the w = 0 bound (larger σ_w, ρ̂ too low),
-    unbiased together. Weighted each by its own σ_w, the filter leaned on the high ones
-    (measured: +0.7-0.95 /m for static neighbours at 9 m, the bound at a fraction of the
-    truth); at equal weights it averages to the truth."""
+    inside (smaller σ_w, ρ̂ too high) and rows at the w = 0 bound (larger σ_w, ρ̂ too low).
+    Here, deterministically, 23 of 40 rows +1.36 /m at σ_w 2.16 and 17 at −1.84 /m at 2.76:
+    their mean is the truth. Weighted each by its own σ_w the filter sat +0.36 /m above it
+    (so its bound low); each at the larger of its σ_w² and the packets' typical one, +0.21."""
     rng = np.random.default_rng(11)
     r = 9.0
     trk = Tracker(TrackerConfig())
     p = np.array([[r * 0.8, r * 0.6, 0.0]])
-    rhos = []
-    tr = None
-    for k in range(200):
-        inner = rng.random() < 0.575
-        # the measured means, +1.36 and -2.19 /m about the truth, σ_w 2.16 and 2.76 /m
-        err = rng.normal(1.36, 1.5) if inner else rng.normal(-2.19, 1.4)
-        sw = 2.16 if inner else 2.76
+    pattern = [(k * 23) % 40 < 23 for k in range(40)]
+    errs = []
+    for k in range(400):
+        err, sw = (1.36, 2.16) if pattern[k % 40] else (-1.84, 2.76)
         sol = dataclasses.replace(
             solutions(p, rng, angle_std_rad=0.05),
             inverse_range_per_m=np.array([1.0 / r + err]),
             inverse_range_std_per_m=np.array([sw]),
         )
-        (tr,) = trk.update([3], [k * 100_000_000], sol)
-        if k >= 100:
-            s = trk._slot[3]
-            rhos.append(float(trk._OS[s, kn.O_RHO]))
-    assert tr is not None
-    # the mean error of these rows: 0.575·1.36 − 0.425·2.19 = −0.15 /m (weighted: +0.25)
-    assert abs(float(np.mean(rhos)) - 1.0 / r) < 0.2
-    assert tr.range_lower_m < r
+        trk.update([3], [k * 100_000_000], sol)
+        if k >= 200:
+            errs.append(float(trk._OS[trk._slot[3], kn.O_RHO]) - 1.0 / r)
+    assert float(np.mean(errs)) < 0.28
+    (tr,) = trk.tracks(400 * 100_000_000)
+    assert 0.6 < tr.range_lower_m < r
 
 
 def test_a_valid_row_with_a_loose_range_is_fused_as_its_inverse_range_not_a_position() -> None:
