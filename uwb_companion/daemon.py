@@ -596,15 +596,24 @@ class Daemon:
             # a set waiting for its payload (protocol 2) is released at most
             # [board].payload_wait_ms later, not at the next idle wake-up
             wake_s = min(self._flush_period_s, self._payload_wait_s) if pipe.holding else None
-            waiting = self._waiting
-            if self._busy_sets <= len(waiting) < self._max_step_frames:
+            if self._waiting and self._busy_sets <= len(self._waiting) < self._max_step_frames:
                 # Gathering: nothing is due before its next deadline (the reader buffers what
                 # comes meanwhile), so the loop sleeps until then instead of waking per read.
                 due_ns = link.next_output_due_ns()
-                sleep_ns = gathering.next_ns(due_ns, waiting[0].host_time_ns) - time.monotonic_ns()
+                oldest_ns = self._waiting[0].host_time_ns
+                sleep_ns = gathering.next_ns(due_ns, oldest_ns) - time.monotonic_ns()
                 if sleep_ns > 0:
                     await asyncio.sleep(sleep_ns * 1e-9)
-                frames = reader.take_batch(self._max_step_frames - len(waiting))
+                frames = reader.take_batch(max(self._max_step_frames - len(self._waiting), 0))
+                if due_ns is not None and time.monotonic_ns() >= due_ns:
+                    # The output is due: it leaves with the next read, as without gathering
+                    # (the freshest packet on the wire at once), or flush_period_s later.
+                    self._waiting += frames
+                    try:
+                        async with asyncio.timeout(self._flush_period_s):
+                            frames = await reader.get_batch(max_frames=self._max_step_frames)
+                    except TimeoutError:
+                        frames = []
             else:
                 try:
                     async with asyncio.timeout(wake_s or self._flush_period_s):
@@ -612,6 +621,8 @@ class Daemon:
                 except TimeoutError:
                     frames = []
             now_ns = time.monotonic_ns()
+            # read after the awaits: an output cycle meanwhile (tracks()) stepped and replaced it
+            waiting = self._waiting
             waiting += frames
             if waiting and link.send_due_outputs(now_ns):
                 # An output was due: its cycle stepped what was waiting (tracks()) and left

@@ -114,3 +114,49 @@ def test_gathering_sleeps_until_its_next_deadline() -> None:
     assert g.next_ns(100 * ms, 91 * ms) == 100 * ms
     # no output coming: busy_step_s
     assert g.next_ns(None, 7 * ms) == 57 * ms
+
+
+async def test_an_output_cycle_while_packets_gather_loses_and_repeats_nothing(
+    tmp_path: Path,
+) -> None:
+    # The pipeline task sleeps while packets gather; an output cycle (Daemon.tracks, which the
+    # link calls) may step them meanwhile. What the reader reads after that cycle must be
+    # stepped once, not lost with the list the cycle took (nor stepped twice).
+    cfg = _cfg(tmp_path)
+    board = VirtualBus(channel=cfg.can.channel)
+    seen: dict[str, int] = {}
+
+    async def read_all(n: int) -> None:
+        for _ in range(500):  # up to 5 s for the reader thread to read them all
+            if daemon.counters().get("can.frames", 0) >= n:
+                return
+            await asyncio.sleep(0.01)
+
+    async def board_side(stop: asyncio.Event) -> None:
+        for i in range(50):
+            board.send(can.Message(arbitration_id=0x7F0, data=bytes([i]), is_extended_id=False))
+        await read_all(50)
+        await asyncio.sleep(0.02)  # the pipeline task is gathering (asleep) now
+        daemon.tracks(time.monotonic_ns())  # an output cycle: it steps the 50
+        for i in range(50):
+            board.send(can.Message(arbitration_id=0x7F1, data=bytes([i]), is_extended_id=False))
+        await read_all(100)
+        await asyncio.sleep(0.3)  # several wake-ups of the pipeline task
+        daemon.tracks(time.monotonic_ns())  # and one more cycle takes what still waits
+        seen["frames"] = daemon.pipeline.counters().get("pipeline.frames", 0)
+        daemon.request_stop("test")
+
+    daemon = Daemon(
+        cfg,
+        install_signals=False,
+        extra_tasks=(board_side,),
+        busy_step_s=60.0,
+        pre_step_s=0.0,
+        busy_sets=8,
+        flush_period_s=0.005,
+    )
+    try:
+        assert await asyncio.wait_for(daemon.run(), 15.0) == 0
+    finally:
+        board.shutdown()
+    assert seen["frames"] == 100
