@@ -29,7 +29,9 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   "ground-no-payload" ones cannot).
 - ``ideal``: static rows only: the outputs an ideal curvature-only estimator (told that the
   neighbours are static: no random walk; equal weights over every packet) would send below
-  0.6 m for neighbours beyond 1.5 m after 2 s: the floor the packets themselves set.
+  0.6 m for neighbours beyond 1.5 m after 2 s. A reference, not a floor: it has no gate nor
+  clip, and the solver's occasional wild rows move its mean (at 2 ticks it blocks more than
+  the tracker).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 
@@ -241,7 +244,7 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
     tally = Tally()
     static = sc.sim.get("motion") == "static"
     ideal: dict[int, list[float]] = {}
-    z_dist = _z_one_sided(cfg.tracker.distance_probability)
+    z_dist = NormalDist().inv_cdf(cfg.tracker.distance_probability)  # as the tracker
     t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
     end = int(sc.seconds * 1e9)
     t = 0
@@ -298,20 +301,8 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
     return tally
 
 
-def _z_one_sided(p: float) -> float:
-    """The standard normal quantile at ``p`` (bisection: no scipy in the core install)."""
-    lo, hi = -10.0, 10.0
-    for _ in range(100):
-        mid = 0.5 * (lo + hi)
-        if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
 def _ideal_block(swarm: Swarm, t: int, ideal: dict[int, list[float]], z: float) -> int:
-    """The floor of a curvature-only bound for static neighbours: an estimator told they are
+    """A reference curvature-only bound for static neighbours: an estimator told they are
     static (no random walk), at equal weights over every packet since the first, its variance
     the packets' mean σ_w² over their count: ``1/(max(ρ̄, 1/50) + z σ̄_w/√n)``. Returns how many
     neighbours truly beyond 1.5 m it would send below 0.6 m at ``t``."""

@@ -636,13 +636,25 @@ class Tracker:
         """``update`` with the rows checked and put in local NED here, one at a time
         (``direction_noise = "full"``, odd shapes); then the same fusion kernel."""
         order = np.argsort(t_all, kind="stable").tolist()
+        n = len(sol)
+        w_all = _rows_or_empty(sol.inverse_range_per_m, n)
+        ws_all = _rows_or_empty(sol.inverse_range_std_per_m, n)
+        w_good = np.zeros(n, dtype=np.bool_)
+        if w_all.shape[0] and ws_all.shape[0]:
+            w_good = (
+                np.isfinite(w_all)
+                & np.isfinite(ws_all)
+                & (ws_all > 0)
+                & (ws_all < 1e6)
+                & (abs(w_all) < 1e6)
+            )
         keep: list[int] = []
         ms: list[_Measurement] = []
         for i in order:
             if not bool(sol.ok[i]):
                 self._counts[kn.C_SKIPPED_NOT_OK] += 1
                 continue
-            meas = self._measurement(sol, i, int(t_all[i]))
+            meas = self._measurement(sol, i, int(t_all[i]), bool(w_good[i]))
             if meas is None:
                 self._counts[kn.C_SKIPPED_INVALID] += 1
                 continue
@@ -661,12 +673,9 @@ class Tracker:
         kk = np.array(keep, dtype=np.int64)
         zw = np.full(m, math.nan)
         vw = np.full(m, math.nan)
-        w_all = _rows_or_empty(sol.inverse_range_per_m, len(sol))
-        ws_all = _rows_or_empty(sol.inverse_range_std_per_m, len(sol))
-        if w_all.shape[0] and ws_all.shape[0]:
-            wk, wsk = w_all[kk], ws_all[kk]
-            good = np.isfinite(wk) & np.isfinite(wsk) & (wsk > 0) & (wsk < 1e6) & (abs(wk) < 1e6)
-            zw[good], vw[good] = wk[good], wsk[good] ** 2
+        good = w_good[kk]
+        if bool(np.any(good)):
+            zw[good], vw[good] = w_all[kk][good], ws_all[kk][good] ** 2
         ap = alt_pay[kk] if alt_pay.shape[0] else np.full(m, math.nan)
         rk = rate_all[kk] if rate_all.shape[0] else np.full(m, self._cfg.range_rate_std_m_s)
         vp = vel_pay[kk] if vel_pay.shape[0] else np.full((m, 3), math.nan)
@@ -710,8 +719,11 @@ class Tracker:
             self._counts,
         )
 
-    def _measurement(self, sol: Solutions, i: int, t_ns: int) -> _Measurement | None:
-        """The packet's measurement in local NED, or ``None`` when its values are unusable."""
+    def _measurement(
+        self, sol: Solutions, i: int, t_ns: int, has_inverse_range: bool
+    ) -> _Measurement | None:
+        """The packet's measurement in local NED, or ``None`` when its values are unusable
+        (``has_inverse_range``: the row's inverse range is fused, see ``_position_part``)."""
         d = np.asarray(sol.direction[i], dtype=np.float64)
         if d.shape != (3,) or not _bounded(d, 2.0):
             return None
@@ -741,7 +753,7 @@ class Tracker:
         pos_ned: Float64Array | None = None
         cov_ned: Float64Array | None = None
         if bool(sol.range_valid[i]) and cov_ok:
-            pos_ned, cov_ned = self._position_part(sol, i, Rb)
+            pos_ned, cov_ned = self._position_part(sol, i, Rb, has_inverse_range)
         used = int(sol.receivers_used[i]) if len(sol.receivers_used) > i else 0
         return _Measurement(
             u_ned=Rb @ u_body,
@@ -753,7 +765,7 @@ class Tracker:
         )
 
     def _position_part(
-        self, sol: Solutions, i: int, Rb: Float64Array
+        self, sol: Solutions, i: int, Rb: Float64Array, has_inverse_range: bool
     ) -> tuple[Float64Array | None, Float64Array | None]:
         """A valid row's position and covariance in local NED, or ``(None, None)`` (counted)."""
         cov = np.asarray(sol.covariance_m2[i], dtype=np.float64)
@@ -773,7 +785,7 @@ class Tracker:
             self._counts[kn.C_RANGE_TOO_LONG] += 1
             return None, None
         var_r = float(pos @ c @ pos) / (r_pos * r_pos)
-        if _has_inverse_range(sol, i) and not var_r <= (kn.POSITION_MAX_REL_STD * r_pos) ** 2:
+        if has_inverse_range and not var_r <= (kn.POSITION_MAX_REL_STD * r_pos) ** 2:
             return None, None  # its direction and inverse range carry it (equation 9)
         pos_ned: Float64Array = Rb @ pos
         cov_ned: Float64Array = Rb @ c @ Rb.T
@@ -788,15 +800,6 @@ class _Measurement:
     position_ned_m: Float64Array | None  # (3,) when the range is valid
     cov_ned_m2: Float64Array | None  # (3, 3)
     receivers_used: int
-
-
-def _has_inverse_range(sol: Solutions, i: int) -> bool:
-    """Row ``i`` carries an inverse range the tracker fuses (as ``_update_rowwise`` takes it)."""
-    w, ws = sol.inverse_range_per_m, sol.inverse_range_std_per_m
-    if np.shape(w) != (len(sol),) or np.shape(ws) != (len(sol),):
-        return False
-    wi, wsi = float(w[i]), float(ws[i])
-    return math.isfinite(wi) and math.isfinite(wsi) and 0.0 < wsi < 1e6 and abs(wi) < 1e6
 
 
 def _rows_or_empty(a: Float64Array, n: int) -> Float64Array:

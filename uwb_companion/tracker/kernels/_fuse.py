@@ -46,8 +46,6 @@ from uwb_companion.tracker.kernels._layout import (
     O_BIAS_STD,
     O_DISP,
     O_DISP_VAR,
-    O_RHO_N,
-    O_RHO_VZ,
     O_VEL,
     P_COMPONENTS,
     P_REINIT,
@@ -104,9 +102,7 @@ def _measure(
     followed by a prune."""
     timeout = ci[P_TIMEOUT]
     curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
-    if curv:
-        _rho_update(OS, IS, s, t, zw, vw, rate, cf)
-    vz_equal = max(vw, math.exp(OS[s, O_RHO_VZ])) if OS[s, O_RHO_N] > 0.0 else vw
+    vz_w = _rho_update(OS, IS, s, t, zw, vw, rate, cf) if curv else vw
     if curv and not fused_position:
         # a row fused as a position has given its range already; weighted as in the
         # inverse-range filter (``_rho_update``: a packet's own σ_w tracks its error)
@@ -121,7 +117,7 @@ def _measure(
             t,
             o,
             zw,
-            vz_equal,
+            vz_w,
             cf,
             counts,
             xn,

@@ -155,16 +155,18 @@ def _rho_update(
     vz: float,
     rate: float,
     cf: Float64Array,
-) -> None:
+) -> float:
     """Equation 10: the packet's inverse range into the track's 1-D inverse-range filter
     (static ρ plus the random walk of ``_rho_predicted_var``), gated at the 1-dof gate. It
     ignores the motion model's bearing-driven range drift, so its upper quantile of ρ bounds
     the range from below while nothing else measures it. Robust: the innovation is clipped
     at ``_HUBER`` σ. ``rate``: the random walk's rate at this packet (m/s); the interval since
     the previous packet takes the larger of it and the previous one (a neighbour that takes off
-    is at the flight rate from its first packet that no longer says landed)."""
+    is at the flight rate from its first packet that no longer says landed). Returns the
+    variance the packet was weighted with (for a packet older than the filter's state, which
+    it skips, the one it would have been), for the mixture's equation 9 to weigh it alike."""
     if t < IS[s, I_LRHO]:
-        return
+        return max(vz, math.exp(OS[s, O_RHO_VZ])) if OS[s, O_RHO_N] > 0.0 else vz
     OS[s, O_RHO_RATE] = max(OS[s, O_RHO_RATE], rate)
     var = _rho_predicted_var(OS, IS, s, t, cf)
     OS[s, O_RHO_RATE] = rate
@@ -180,10 +182,11 @@ def _rho_update(
     n = min(OS[s, O_RHO_N] + 1.0, float(RHO_VZ_MEMORY))
     OS[s, O_RHO_N] = n
     OS[s, O_RHO_VZ] += (math.log(vz) - OS[s, O_RHO_VZ]) / n
-    sv = var + max(vz, math.exp(OS[s, O_RHO_VZ]))
+    vz_w = max(vz, math.exp(OS[s, O_RHO_VZ]))
+    sv = var + vz_w
     y = z - OS[s, O_RHO]
     if y * y > cf[F_GATE1] * sv:
-        return
+        return vz_w
     # Huber: the innovation clipped at 2σ (the solver's inverse ranges have a tail towards
     # near ranges: 1.3-1.9 % beyond 3σ at dw1000-measured noise)
     c = _HUBER * math.sqrt(sv)
@@ -191,6 +194,7 @@ def _rho_update(
     k = var / sv
     OS[s, O_RHO] += k * y
     OS[s, O_RHO_VAR] = var - k * var
+    return vz_w
 
 
 @jit
