@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import pytest
 from tests.recording.simrun import record_sim_run, sim_config
 from uwb_companion.commands.export import export_csv
 from uwb_companion.commands.inspect import inspect_file
+from uwb_companion.geometry import receivers_from_config
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_source import McapFile, read_can_frames, read_topic
 from uwb_companion.replay import replay, resolve_config
@@ -64,10 +66,18 @@ def test_replay_inspect_and_export_take_a_legacy_recording(tmp_path: Path) -> No
     new = [d for _, d in read_topic(out, sc.TOPIC_SOLUTIONS)]
     key = ("emitter_id", "seq", "host_time_ns", "ok")
     assert [tuple(d[k] for k in key) for d in new] == [tuple(d[k] for k in key) for d in old]
-    # the same packets solved again (the solver may have moved in the last digits since)
-    np.testing.assert_allclose(
-        [d["direction"] for d in new], [d["direction"] for d in old], rtol=0, atol=1e-6
-    )
+    # the same packets solved again (the solver may have moved in the last digits since),
+    # except rows the old solver left pinned on the receivers' sphere (an alias): those may
+    # move, off the sphere and nearer the recorded truth (the plane-wave retry of a pinned
+    # exterior fit, docs/solver.md)
+    moved = [
+        i
+        for i, (a, b) in enumerate(zip(new, old, strict=True))
+        if np.max(np.abs(np.subtract(a["direction"], b["direction"]))) > 1e-6
+    ]
+    assert len(moved) <= 2, moved
+    for i in moved:
+        _assert_left_the_sphere(new[i], old[i])
     mf = McapFile(out)
     mf.scan()
     assert mf.complete
@@ -82,3 +92,24 @@ def test_replay_inspect_and_export_take_a_legacy_recording(tmp_path: Path) -> No
         header = next(csv.reader(io.StringIO(buf.getvalue())))
         assert "covariance_m2_2_2" in header
         assert "direction_0" in header
+
+
+def _assert_left_the_sphere(new: dict[str, Any], old: dict[str, Any]) -> None:
+    """A row whose direction changed was recorded on the receivers' sphere (range = the
+    farthest receiver's distance, not valid), is no longer there, and is nearer the truth."""
+    cfg = resolve_config([LEGACY], None)
+    sphere_m = float(np.max(np.linalg.norm(receivers_from_config(cfg.receivers), axis=1)))
+    assert abs(old["range_m"] - sphere_m) < 1e-9, old
+    assert not old["range_valid"], old
+    assert new["range_m"] > 1.01 * sphere_m, new
+    truth = {
+        (d["emitter_id"], d["seq"]): np.asarray(d["position_body_m"])
+        for _, d in read_topic(LEGACY, "/sim/truth")
+    }
+    u = truth[(old["emitter_id"], old["seq"])]
+    u = u / np.linalg.norm(u)
+
+    def off_rad(d: dict[str, Any]) -> float:
+        return float(np.arccos(np.clip(np.dot(d["direction"], u), -1.0, 1.0)))
+
+    assert off_rad(new) < off_rad(old), (off_rad(new), off_rad(old))

@@ -131,17 +131,11 @@ def test_four_receivers_covariance_is_not_conservative() -> None:
         assert 1.65 < float(np.mean(nees[band])) < 2.35, (lo, hi)
 
 
-@pytest.mark.xfail(
-    reason="known miss (docs/solver.md, 'This session', item 3): the plane-wave retry of a"
-    " pinned exterior fit (659e6b8) fixes it but changes a row of the legacy recording"
-    " tests/recording/test_legacy.py compares; withdrawn until that test allows it",
-    strict=True,
-)
 def test_five_of_six_receivers_far_emitters_are_not_left_on_the_sphere() -> None:
     """The octahedron with one receiver missed (a square pyramid): where the cheapest start
-    (a root) leads the exterior fit onto the receivers' sphere, the plane wave's fit should
-    be taken if it fits as well. Now 0.44 % of these 2-10 m rows are reported on the sphere,
-    6-10° off, and 0.43 % are beyond χ²₂ 13.8 (with the retry: 0.19 % and 0.23 %)."""
+    (a root) leads the exterior fit onto the receivers' sphere, the plane wave's fit is taken
+    if it fits as well. Without that retry 0.44 % of these 2-10 m rows were reported on the
+    sphere, 6-10° off, and 0.43 % were beyond χ²₂ 13.8 (with it: 0.19 % and 0.23 %)."""
     rng = np.random.default_rng(61)
     rec = thomson_layout_m(6, 0.25)
     p = simulate(rng, rec, 20000, range_m=(2.0, 10.0), noise_ticks=2.0)

@@ -27,9 +27,11 @@ Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
 
 1. **Starts.** A plane-wave least-squares direction with a linear inverse-range guess from the
    wavefront curvature, and the two closed-form (Chan-style) roots. ``n ≥ 5``: LM from the
-   cheapest; if its χ² is above half the outlier test's threshold (a wrong basin: inside the
-   hull, the near field), LM again from the best point of a **range scan** along the
-   plane-wave direction (and its opposite, within the array), the better one kept.
+   cheapest (where that, from a root, is pinned on the receivers' sphere: LM from the plane
+   wave too, taken if it fits as well); if its χ² is above half the outlier test's threshold
+   (a wrong basin: inside the hull, the near field), LM again from the best point of a
+   **range scan** along the plane-wave direction (and its opposite, within the array), the
+   better one kept.
 2. **Bounded Levenberg-Marquardt** on (δ1, δ2, w), Nielsen's damping; ``w ∈ [0, 1/MIN_RANGE_M]``
    (any geometry: outside, near and inside the receivers' hull, room-size fixed arrays); at a
    bound the direction steps alone.
@@ -601,14 +603,16 @@ def _refine_best_start(
     ``aw = 0``: none).
 
     First outside the array: LM with ``w ≤ w_out`` from the lowest-cost start among the plane
-    wave, the two roots (and ``extra``). If that solution is pinned on the bound (the
-    receivers' sphere) or its cost is above ``scan_above_m2`` (a wrong basin), the whole
+    wave, the two roots (and ``extra``); if that solution is pinned on the bound (the
+    receivers' sphere) from a root, LM from the plane wave too, taken where it is not pinned
+    and fits within CONSISTENT_SIGMA2. If the solution is still pinned on the bound
+    or its cost is above ``scan_above_m2`` (a wrong basin), the whole
     domain ``w ≤ w_full``: LM from the best point of the range scan and from the first
     solution; the better of the two is taken only if it fits clearly better (Δχ² >
     CONSISTENT_SIGMA2), else it is the alternative (the farthest consistent solution wins, as
     with four receivers: our neighbours are outside our array more often than in it)."""
     bx, by, bz, bw = _plane_wave(geo, y, m, inv_n, w_out)
-    px, py, pz = bx, by, bz
+    px, py, pz, pw = bx, by, bz, bw
     x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(geo, y, m, inv_n, w_out)
     best_cost = _cost(geo, y, m, inv_n, bx, by, bz, bw, wk)
     c = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
@@ -621,9 +625,30 @@ def _refine_best_start(
         c = _cost(geo, y, m, inv_n, extra[0], extra[1], extra[2], extra[3], wk)
         if c < best_cost:
             bx, by, bz, bw, best_cost = extra[0], extra[1], extra[2], extra[3], c
-    res = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
+    # a root may lead onto the receivers' sphere (an alias): then the far field from the plane
+    # wave, taken if it fits as well (the farthest consistent solution wins); six receivers
+    # with one missed (the octahedron's square pyramid) were left on the sphere on 0.4 % of
+    # 2-10 m rows, their direction 6-10° off. One LM call site for both: a second one made
+    # every row 2-5 % slower (code size; same-process A/B, noisy)
+    from_root = not (bx == px and by == py and bz == pz and bw == pw)
+    res = (bx, by, bz, bw, 0.0 * bw)
+    pinned = False
+    attempts = 1
+    k = 0
+    while k < attempts:
+        fit = _levenberg_marquardt(geo, y, m, inv_n, bx, by, bz, bw, w_out, max_iter, tol, wk)
+        fit_pinned = (fit[3] >= w_out) and (w_out < w_full)
+        if k == 0:
+            res = fit
+            pinned = fit_pinned
+            if pinned and from_root:
+                attempts = 2
+                bx, by, bz, bw = px, py, pz, pw
+        elif (not fit_pinned) and (fit[4] <= res[4] + CONSISTENT_SIGMA2 * sigma2):
+            res = fit
+            pinned = False
+        k += 1
     zero = 0.0 * res[4]
-    pinned = (res[3] >= w_out) and (w_out < w_full)
     if (not pinned) and (res[4] <= scan_above_m2):
         return res[0], res[1], res[2], res[3], res[4], zero, zero, zero, zero
     # the whole domain: inside the hull, the near field
