@@ -35,6 +35,7 @@ __all__ = [
     "Float64Array",
     "NeighbourState",
     "NeighbourStateFlag",
+    "NeighbourStates",
     "OwnPositionSample",
     "RangeSource",
     "RawCanFrame",
@@ -380,6 +381,71 @@ class NeighbourState:
     def landed(self) -> bool:
         """Bit 3: the emitter reports it is on the ground."""
         return bool(self.flags & _NEIGHBOURSTATEFLAG_LANDED)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class NeighbourStates:
+    """The neighbour states of n packets as columns (``board.payload.decode_neighbour_states``):
+    row i is packet i's :class:`NeighbourState` where ``present[i]``, else it carried none (or
+    one that did not decode); the other columns hold 0 there. Same units as ``NeighbourState``.
+    """
+
+    present: BoolArray  # (n,)
+    flags: IntArray  # (n,) u8
+    altitude_m: Float64Array  # (n,)
+    velocity_ned_m_s: Float64Array  # (n, 3)
+    heading_rad: Float64Array  # (n,)
+    age_ms: IntArray  # (n,) u16
+
+    def __post_init__(self) -> None:
+        n = self.present.shape[0]
+        for name in ("flags", "altitude_m", "heading_rad", "age_ms"):
+            if getattr(self, name).shape != (n,):
+                raise ValueError(f"{name} must have shape ({n},), got {getattr(self, name).shape}")
+        if self.velocity_ned_m_s.shape != (n, 3):
+            raise ValueError(
+                f"velocity_ned_m_s must have shape ({n}, 3), got {self.velocity_ned_m_s.shape}"
+            )
+
+    def __len__(self) -> int:
+        return int(self.present.shape[0])
+
+    @staticmethod
+    def from_rows(states: Sequence[NeighbourState | None]) -> NeighbourStates:
+        """The columns of ``states`` (``None``: a packet without one)."""
+        n = len(states)
+        present = np.zeros(n, dtype=np.bool_)
+        flags = np.zeros(n, dtype=np.int64)
+        alt = np.zeros(n)
+        vel = np.zeros((n, 3))
+        hdg = np.zeros(n)
+        age = np.zeros(n, dtype=np.int64)
+        for i, st in enumerate(states):
+            if st is None:
+                continue
+            present[i] = True
+            flags[i] = st.flags
+            alt[i] = st.altitude_m
+            vel[i] = st.velocity_ned_m_s
+            hdg[i] = st.heading_rad
+            age[i] = st.age_ms
+        return NeighbourStates(
+            present=present, flags=flags, altitude_m=alt, velocity_ned_m_s=vel, heading_rad=hdg,
+            age_ms=age,
+        )  # fmt: skip
+
+    def row(self, i: int) -> NeighbourState | None:
+        """Packet ``i``'s state, ``None`` where it carried none."""
+        if not self.present[i]:
+            return None
+        vn, ve, vd = self.velocity_ned_m_s[i].tolist()
+        return NeighbourState(
+            flags=int(self.flags[i]),
+            altitude_m=float(self.altitude_m[i]),
+            velocity_ned_m_s=(vn, ve, vd),
+            heading_rad=float(self.heading_rad[i]),
+            age_ms=int(self.age_ms[i]),
+        )
 
 
 class RangeSource(IntFlag):
