@@ -55,6 +55,8 @@ from uwb_companion.model import (
     Float64Array,
     IntArray,
     NeighbourState,
+    NeighbourStateFlag,
+    NeighbourStates,
     OwnPositionSample,
     Solutions,
     Track,
@@ -68,6 +70,9 @@ __all__ = ["Tracker", "warm_up"]
 
 _logger = logging.getLogger(__name__)
 
+_ALTITUDE_VALID: Final = int(NeighbourStateFlag.ALTITUDE_VALID)
+_VELOCITY_VALID: Final = int(NeighbourStateFlag.VELOCITY_VALID)
+_LANDED: Final = int(NeighbourStateFlag.LANDED)
 _ALTITUDE_MAX_GAP_NS: Final = 1_000_000_000
 _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
 """A larger angular std is clipped to this: such a direction says almost nothing."""
@@ -124,6 +129,12 @@ def _arr(a: object, dtype: type) -> _AnyArray:
     """``a`` as a C-contiguous, writeable array of ``dtype`` (one numba signature for all)."""
     out: _AnyArray = np.ascontiguousarray(a, dtype=dtype)
     return out if out.flags.writeable else out.copy()
+
+
+def _shape(a: object) -> tuple[int, ...]:
+    """``np.shape(a)``, without its dispatch for an array (~1 µs a call)."""
+    out: tuple[int, ...] = a.shape if isinstance(a, np.ndarray) else np.shape(a)  # type: ignore[call-overload]
+    return out
 
 
 def chi2_quantile(p: float, dof: int) -> float:
@@ -331,13 +342,14 @@ class Tracker:
         emitter_ids: Sequence[int],
         host_time_ns: Sequence[int],
         sol: Solutions,
-        states: Sequence[NeighbourState | None] | None = None,
+        states: NeighbourStates | Sequence[NeighbourState | None] | None = None,
     ) -> list[Track]:
         """Fuse solver rows (row i: packet of ``emitter_ids[i]`` at ``host_time_ns[i]``).
 
         ``states``: the neighbour state each packet carried (protocol 2 payload; ``None`` for a
-        packet without one). Its altitude (flag valid, ``age_ms`` ≤ ``payload_max_age_ms``) is
-        an altitude measurement, its velocity one of the neighbour's velocity; both gated.
+        packet without one), or the same as columns (``NeighbourStates``, the pipeline's). Its
+        altitude (flag valid, ``age_ms`` ≤ ``payload_max_age_ms``) is an altitude measurement,
+        its velocity one of the neighbour's velocity; both gated.
 
         Rows are processed in time order. Rows with ``ok`` False or non-finite values are
         skipped (counted). Returns one ``Track`` per neighbour changed by this call, at the time
@@ -354,6 +366,8 @@ class Tracker:
         self._counts[_C_PACKETS] += n
         if n == 0:
             return []
+        if states is not None and not isinstance(states, NeighbourStates):
+            states = NeighbourStates.from_rows(states)
         slot = self._slot
         fresh: list[int] = []
         try:  # every neighbour known (the steady state)
@@ -370,13 +384,13 @@ class Tracker:
         att_t, att_q = self._attitude.arrays()
         pos_t, pos_v = self._position.arrays()
         if self._cfg.direction_noise == "isotropic" and (
-            np.shape(sol.ok) == (n,)
-            and np.shape(sol.direction) == (n, 3)
-            and np.shape(sol.angle_std_rad) == (n,)
-            and np.shape(sol.range_valid) == (n,)
-            and np.shape(sol.position_m) == (n, 3)
-            and np.shape(sol.covariance_m2) == (n, 3, 3)
-            and np.ndim(sol.receivers_used) == 1
+            _shape(sol.ok) == (n,)
+            and _shape(sol.direction) == (n, 3)
+            and _shape(sol.angle_std_rad) == (n,)
+            and _shape(sol.range_valid) == (n,)
+            and _shape(sol.position_m) == (n, 3)
+            and _shape(sol.covariance_m2) == (n, 3, 3)
+            and len(_shape(sol.receivers_used)) == 1
         ):
             alt_t, alt_v = self._altitude.arrays()
             res = kn.update_iso(
@@ -552,38 +566,34 @@ class Tracker:
                 return p
         return np.zeros(3)
 
-    def _payload_arrays(
-        self, states: Sequence[NeighbourState | None] | None
-    ) -> tuple[Float64Array, Float64Array]:
+    def _payload_arrays(self, states: NeighbourStates | None) -> tuple[Float64Array, Float64Array]:
         """Per row: the payload's altitude (n,) and velocity (n, 3), NaN where absent, not
         valid or older than ``payload_max_age_ms`` (counted ``stale_payload``); empty arrays
         without states."""
         if states is None or not self._cfg.use_payloads:
             return np.empty(0), np.empty((0, 3))
-        n = len(states)
-        alt = np.full(n, math.nan)
-        vel = np.full((n, 3), math.nan)
-        max_age = self._cfg.payload_max_age_ms
-        stale = 0
-        for i, st in enumerate(states):
-            if st is None:
-                continue
-            if st.age_ms > max_age:
-                stale += 1
-                continue
-            if st.altitude_valid and math.isfinite(st.altitude_m) and abs(st.altitude_m) < 1e6:
-                alt[i] = st.altitude_m
-            if st.velocity_valid:
-                v = st.velocity_ned_m_s
-                if all(math.isfinite(c) and abs(c) < 1e3 for c in v):
-                    vel[i] = v
-        self._counts[_C_STALE_PAYLOAD] += stale
+        present = states.present
+        fresh = present & (states.age_ms <= self._cfg.payload_max_age_ms)
+        self._counts[_C_STALE_PAYLOAD] += int(np.count_nonzero(present)) - int(
+            np.count_nonzero(fresh)
+        )
+        flags = states.flags
+        a = states.altitude_m
+        alt_ok = fresh & ((flags & _ALTITUDE_VALID) != 0) & np.isfinite(a) & (np.abs(a) < 1e6)
+        alt: Float64Array = np.where(alt_ok, a, math.nan)
+        v = states.velocity_ned_m_s
+        vel_ok = (
+            fresh
+            & ((flags & _VELOCITY_VALID) != 0)
+            & np.all(np.isfinite(v) & (np.abs(v) < 1e3), axis=1)
+        )
+        vel: Float64Array = np.where(vel_ok[:, None], v, math.nan)
         return alt, vel
 
     def _rate_array(
         self,
         emitter_ids: Sequence[int],
-        states: Sequence[NeighbourState | None] | None,
+        states: NeighbourStates | None,
         t_all: IntArray,
     ) -> Float64Array:
         """Per row: the inverse-range random walk's rate, ``landed_range_rate_std_m_s`` where we
@@ -603,11 +613,18 @@ class Tracker:
         max_age = self._cfg.payload_max_age_ms
         memory = self._neighbour_landed
         landed = 0
-        for i, st in enumerate(states):
+        for i, (has, flags, age_ms) in enumerate(
+            zip(
+                states.present.tolist(),
+                states.flags.tolist(),
+                states.age_ms.tolist(),
+                strict=True,
+            )
+        ):
             eid = int(emitter_ids[i])
             t = int(t_all[i])
-            if st is not None and st.flags != 0 and st.age_ms <= max_age:
-                if st.landed:
+            if has and flags != 0 and age_ms <= max_age:
+                if flags & _LANDED:
                     memory[eid] = t
                 else:
                     memory.pop(eid, None)
