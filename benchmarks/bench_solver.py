@@ -19,6 +19,9 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   whose range std exceeds ``max_range_m / 2`` (target: none), and the tangent-plane NEES
   (target: mean 2 ± 0.3, ≤ 0.2 % of rows beyond 13.8, the χ²₂ 99.9 % quantile); with missing
   receptions also by the number of receivers that heard the packet (where the tail is).
+  ``--only tails``: the Gaussian 2-tick rows on 4 × 40,000 packets (seeds 100-103, whatever
+  ``--seed``), with the share of rows whose range is valid, by band (what a tight range
+  costs); with ``--old`` the same for that tree.
 - UTIL: the TDoA2 flights of ``../shared/data/util`` as a fixed-anchor user would solve them
   (``benchmarks/util_data.py``; skipped with the reason where absent): median / p90 3-D error
   on the all-8-anchor and the ≥ 5-anchor sets for default, nelder-mead, toa and scan-lm
@@ -53,6 +56,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Final  # noqa: E402
 
 import numpy as np  # noqa: E402
 import numpy.typing as npt  # noqa: E402
@@ -269,10 +273,10 @@ def covariance(n: int, rng: np.random.Generator) -> list[str]:
         if nees_checked and not (1.7 <= mean <= 2.3):
             flags.append(f"NEES mean {mean:.2f}")
         if nees_checked and tail > 0.2:
-            flags.append(f"{tail:.2f} % > 13.8")
+            flags.append(f"{tail:.3f} % > 13.8")
         misses += [f"{name}: {f}" for f in flags]
         print(
-            f"{name:<26} {int(sol.ok.sum()):>7} {n_broken:>6} {mean:>9.2f} {tail:>6.2f}%"
+            f"{name:<26} {int(sol.ok.sum()):>7} {n_broken:>6} {mean:>9.2f} {tail:>6.3f}%"
             + ("" if nees_checked else "  (NEES: accuracy sample, not a target row)")
             + ("  MISS" if flags else "")
         )
@@ -285,8 +289,65 @@ def covariance(n: int, rng: np.random.Generator) -> list[str]:
                     print(
                         f"{'  heard by ' + str(h):<26} {int(sel.sum()):>7} {'':>6}"
                         f" {float(np.mean(nees[sel])):>9.2f}"
-                        f" {100.0 * float(np.mean(nees[sel] > 13.8)):>6.2f}%"
+                        f" {100.0 * float(np.mean(nees[sel] > 13.8)):>6.3f}%"
                     )
+    return misses
+
+
+TAIL_SEEDS: Final = (100, 101, 102, 103)
+TAIL_BANDS_M: Final = ((0.05, 0.3), (0.3, 1.0), (1.0, 3.0), (3.0, 10.0))
+
+
+def tails(n: int) -> list[str]:
+    """The covariance section's Gaussian 2-tick rows on a larger sample (``n`` packets for
+    each of TAIL_SEEDS, their own generators: the same packets whatever the solver or the
+    other parts): the NEES mean and the tail beyond 13.8 (target ≤ 0.2 %), and by range band
+    the share of rows with ``range_valid`` (what a tight range costs: no target) and of
+    valid rows below half the true range."""
+    misses: list[str] = []
+    print(f"\n## NEES tails, Gaussian 2 ticks, 0.05-10 m, {len(TAIL_SEEDS)} x {n} packets")
+    bands = " ".join(f"{f'{lo:g}-{hi:g} m':>9}" for lo, hi in TAIL_BANDS_M)
+    print(f"{'configuration':<22} {'rows':>7} {'NEES':>5} {'> 13.8':>13}   valid %: {bands}")
+    for s in (4, 5, 6, 8):
+        for miss in (0.0, 0.1):
+            rec = thomson_layout_m(s, 0.25)
+            rows = over = 0
+            nees_sum = 0.0
+            valid = np.zeros((3, len(TAIL_BANDS_M)))  # rows, valid, valid below half
+            for seed in TAIL_SEEDS:
+                p = simulate(
+                    np.random.default_rng(seed),
+                    rec,
+                    n,
+                    range_m=(0.05, 10.0),
+                    noise_ticks=2.0,
+                    miss_probability=miss,
+                )
+                sol = solve(p.arrivals_s, rec, sigma_s=2.0 * TICK_S, max_range_m=50.0)
+                nees = direction_nees(sol, p.directions)[sol.ok]
+                rows += int(sol.ok.sum())
+                over += int((nees > 13.8).sum())
+                nees_sum += float(nees.sum())
+                for k, (lo, hi) in enumerate(TAIL_BANDS_M):
+                    sel = sol.ok & (p.ranges_m >= lo) & (p.ranges_m < hi)
+                    good = sel & sol.range_valid
+                    valid[0, k] += sel.sum()
+                    valid[1, k] += good.sum()
+                    valid[2, k] += (good & (sol.range_m < 0.5 * p.ranges_m)).sum()
+            name = f"gauss2 s{s}" + (f" {100 * miss:.0f}% missing" if miss else "")
+            tail = 100.0 * over / rows
+            share = " ".join(
+                f"{100 * v / t:>9.1f}" for v, t in zip(valid[1], valid[0], strict=True)
+            )
+            half = " ".join(f"{100 * v / t:>9.2f}" for v, t in zip(valid[2], valid[0], strict=True))
+            flag = "  MISS" if tail > 0.2 else ""
+            print(
+                f"{name:<22} {rows:>7} {nees_sum / rows:>5.2f} {over:>5} {tail:>6.3f}%"
+                f"   valid %: {share}{flag}"
+            )
+            print(f"{'':<22} {'':>7} {'':>5} {'':>13}   < r/2 %: {half}")
+            if flag:
+                misses.append(f"{name}: {tail:.3f} % > 13.8 ({len(TAIL_SEEDS)} x {n} packets)")
     return misses
 
 
@@ -567,6 +628,7 @@ def main() -> int:
             "speed",
             "per-call",
             "inverse-range",
+            "tails",
         ),
         default=None,
         help="one part",
@@ -605,6 +667,10 @@ def main() -> int:
             _old(args, "per-call")
     if args.only in (None, "inverse-range"):
         misses += inverse_range(3000 if args.quick else 30_000, rng)
+    if args.only in (None, "tails"):
+        misses += tails(10_000 if args.quick else 40_000)
+        if args.old is not None:
+            _old(args, "tails")
     print("\n## Targets missed" if misses else "\n## All targets met")
     for m in misses:
         print(" -", m)
