@@ -140,6 +140,32 @@ SCENARIOS: tuple[Scenario, ...] = (
         protocol=1,
     ),
     Scenario(
+        name="approach-no-payload",
+        sim={
+            "motion": "approach",
+            "elevation_max_deg": 0.0,
+            "distance_min_m": 6.0,
+            "distance_max_m": 10.0,
+            "approach_speed_m_s": 2.0,
+            "approach_start_s": 1.0,
+            "approach_stop_m": 1.0,
+        },
+        protocol=1,
+    ),
+    Scenario(
+        name="approach-payload",
+        sim={
+            "motion": "approach",
+            "elevation_max_deg": 0.0,
+            "distance_min_m": 6.0,
+            "distance_max_m": 10.0,
+            "approach_speed_m_s": 2.0,
+            "approach_start_s": 1.0,
+            "approach_stop_m": 1.0,
+        },
+        protocol=2,
+    ),
+    Scenario(
         name="ground-no-payload",
         sim={
             "motion": "static",

@@ -376,7 +376,7 @@ class SimConfig:
 
     seed: int = _f(1, ge=0)
     neighbours: int = _f(5, ge=0, le=1000)
-    motion: Literal["static", "hover", "circle", "random-walk", "mixed"] = "mixed"
+    motion: Literal["static", "hover", "circle", "random-walk", "approach", "mixed"] = "mixed"
     rate_hz: float = _f(10.0, gt=0)
     distance_min_m: float = _f(1.0, gt=0)
     distance_max_m: float = _f(10.0, gt=0)
@@ -393,6 +393,12 @@ class SimConfig:
     circle_radius_m: float = _f(2.0, ge=0)
     circle_period_s: float = _f(20.0, gt=0)
     walk_speed_m_s: float = _f(0.5, ge=0)
+    approach_speed_m_s: float = _f(2.0, gt=0)
+    """``approach``: the speed at which a neighbour flies straight at our start position"""
+    approach_start_s: float = _f(2.0, ge=0)
+    """``approach``: when it sets off (static before)"""
+    approach_stop_m: float = _f(1.0, gt=0)
+    """``approach``: where it stops, from our start position"""
     rate_jitter: float = _f(0.1, ge=0, lt=1)
     rate_spread: float = _f(0.0, ge=0, lt=1)
     first_emitter_id: int = _f(1, ge=0, le=0xFFFF)

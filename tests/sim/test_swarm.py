@@ -123,6 +123,38 @@ def test_motions_hover_stays_within_delta_circle_keeps_radius() -> None:
     assert np.all(np.linalg.norm(w, axis=1) >= base.distance_min_m - 0.05)
 
 
+def test_approach_flies_straight_at_us_at_its_speed_and_stops() -> None:
+    cfg = SimConfig(
+        neighbours=3,
+        rate_hz=50,
+        motion="approach",
+        own_motion="static",
+        distance_min_m=6.0,
+        distance_max_m=8.0,
+        approach_speed_m_s=2.0,
+        approach_start_s=1.0,
+        approach_stop_m=1.5,
+    )
+    sw = Swarm(cfg, RX, rng=np.random.default_rng(5))
+    by_id: dict[int, list[tuple[float, np.ndarray]]] = {}
+    for p in sw.advance(6 * S):
+        by_id.setdefault(p.emitter_id, []).append((p.time_ns / S, np.array(p.position_ned_m)))
+    assert len(by_id) == 3
+    for rows in by_id.values():
+        t = np.array([r[0] for r in rows])
+        pos = np.array([r[1] for r in rows])
+        rng_m = np.linalg.norm(pos, axis=1)
+        u = pos / rng_m[:, None]
+        assert np.abs(u - u[0]).max() < 1e-9  # a constant bearing: a collision course
+        before = t < 1.0
+        assert np.ptp(rng_m[before]) == 0.0
+        r0 = rng_m[0]
+        moving = (t > 1.05) & (rng_m > 1.5 + 1e-6)
+        assert rng_m[moving] == pytest.approx(r0 - 2.0 * (t[moving] - 1.0), abs=1e-6)
+        assert rng_m.min() == pytest.approx(1.5)
+        assert t[-1] > 1.0 + (r0 - 1.5) / 2.0  # stopped before the end, and stays
+
+
 def test_neighbours_start_within_the_distance_band_and_elevation() -> None:
     cfg = SimConfig(neighbours=200, motion="static", own_motion="static", elevation_max_deg=30)
     sw = Swarm(cfg, RX, rng=np.random.default_rng(5))

@@ -16,7 +16,10 @@ Frames and time:
 
 Motions (neighbours): ``static``; ``hover``: bounded smooth motion within ``hover_radius_m``
 (the paper's δ exploration: a hovering drone keeps moving a little); ``circle``: a horizontal
-circle; ``random-walk``: a mean-reverting random walk; ``mixed``: the four in turn.
+circle; ``random-walk``: a mean-reverting random walk; ``mixed``: the four in turn;
+``approach``: static until ``approach_start_s``, then straight at our start position at
+``approach_speed_m_s`` up to ``approach_stop_m`` from it (a collision course: constant bearing,
+only the curvature and the payloads say it closes).
 Our drone: ``static`` (level, facing north), ``hover`` (a few cm and a few degrees of wobble),
 ``yaw-sweep`` (360° per ``yaw_sweep_period_s`` with a little pitch: the calibration manoeuvre),
 ``circle`` (heading along the path, banked).
@@ -278,6 +281,9 @@ class _Neighbour:
         )
         self.circle_phi = g.uniform(0, 2 * math.pi)
         self.walk = _Walk(np.random.default_rng(walk_ss), self.p0, cfg.walk_speed_m_s, lo)
+        self.approach_speed = cfg.approach_speed_m_s
+        self.approach_start = cfg.approach_start_s
+        self.approach_stop = cfg.approach_stop_m
         # emission schedule
         sched_rng = np.random.default_rng(sched_ss)
         spread = cfg.rate_spread
@@ -370,6 +376,12 @@ class _Neighbour:
             c = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
             circ: Float64Array = self.p0[None, :] + self.circle_r * c
             return circ
+        if self.motion == "approach":
+            r0 = float(np.linalg.norm(self.p0))
+            gone = self.approach_speed * np.maximum(t_s - self.approach_start, 0.0)
+            r = np.maximum(r0 - gone, min(self.approach_stop, r0))
+            line: Float64Array = self.p0[None, :] * (r / max(r0, 1e-9))[:, None]
+            return line
         return self.walk(t_s)
 
 
