@@ -1,0 +1,133 @@
+"""A scalar model of the tracker's 1-D inverse-range filter (docs/tracker.md, "A collision
+course"): which rate its random walk should be taken at.
+
+Per packet (10 Hz) a Gaussian inverse range of std ``--sigma`` (1/m) around the truth; the
+filter as ``kernels._rho_update``: a static ρ plus a random walk of rate ``v ρ_rate²`` (ρ_rate
+clamped to [0.5, 5] /m, v = 1 m/s), the 1-dof gate, the innovation clipped at 2σ, the bound
+``1/(ρ + z σ)`` at p = 0.99 at each packet and half-way to the next. Variants of ``ρ_rate``
+(today's ``rho``, an oracle ``true``, ``rho+sd``, ``no-clip``, ``ema1``: a 1 s moving average)
+and ``singer``: a range-rate state (stationary std 1.5 m/s × ρ², correlation 1 s). Rows:
+static neighbours (share of outputs after 2 s below 0.6 m, the truth beyond 1.5 m) and
+collision courses, stopping at 1 m as bench_distance's approach rows (share of outputs
+above the truth).
+
+    python benchmarks/model_rho_filter.py [--runs 1500] [--sigma 0.36]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+Z = 2.3263478740408408
+GATE = 10.827566170662733
+HUBER = 2.0
+FLOOR, RHO_MAX, R_MAX = 0.5, 5.0, 50.0
+V = 1.0
+
+
+def _closing(r0: float, start_s: float, speed: float) -> Callable[[float], float]:
+    return lambda t: r0 if t < start_s else max(r0 - speed * (t - start_s), 1.0)
+
+
+ROWS: dict[str, Callable[[float], float]] = {
+    "static 1.54 m": lambda _t: 1.54,
+    "static 1.8 m": lambda _t: 1.8,
+    "closing 2 m/s from 8 m at 2 s": _closing(8.0, 2.0, 2.0),
+    "closing 3 m/s from 9 m at 3 s": _closing(9.0, 3.0, 3.0),
+    "closing 1 m/s from 5 m": _closing(5.0, 0.0, 1.0),
+}
+VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer")
+
+
+def run(
+    variant: str, truth: Callable[[float], float], sigma: float, runs: int, seed: int
+) -> tuple[float, float]:
+    """(blocking %, above %) of one row and variant."""
+    g = np.random.default_rng(seed)
+    dt, T = 0.1, 8.0
+    ts = np.arange(0.0, T, dt)
+    rt = np.array([truth(t) for t in ts])
+    z = 1.0 / rt[None, :] + g.normal(0.0, sigma, (runs, ts.shape[0]))
+    rho = z[:, 0].copy()
+    var = np.full(runs, sigma * sigma)
+    ema = rho.copy()
+    vel = np.zeros(runs)  # singer: the range-rate state (1/m/s) and its covariance
+    pvv = (1.5 * np.clip(rho, FLOOR, RHO_MAX) ** 2) ** 2
+    prv = np.zeros(runs)
+    blk = tot = above = tot_all = 0
+    for k in range(1, ts.shape[0]):
+        if variant == "singer":
+            s2 = (1.5 * np.clip(rho, FLOOR, RHO_MAX) ** 2) ** 2
+            tau = 1.0
+            phi = math.exp(-dt / tau)
+            a = tau * (1 - phi)
+            q_rr = s2 * tau * tau * (2 * dt / tau - 3 + 4 * phi - phi * phi)
+            q_rv = s2 * tau * (1 - phi) ** 2
+            q_vv = s2 * (1 - phi * phi)
+            rho = rho + a * vel
+            vel = phi * vel
+            var, prv, pvv = (
+                var + 2 * a * prv + a * a * pvv + q_rr,
+                phi * (prv + a * pvv) + q_rv,
+                phi * phi * pvv + q_vv,
+            )
+            rate2 = np.zeros(runs)
+        else:
+            base = {
+                "rho": rho,
+                "no-clip": rho,
+                "true": np.full(runs, 1.0 / rt[k]),
+                "rho+sd": rho + np.sqrt(var),
+                "ema1": ema,
+            }[variant]
+            rate2 = (V * np.clip(base, FLOOR, RHO_MAX) ** 2) ** 2
+            var = var + rate2 * dt
+        sv = var + sigma * sigma
+        y = z[:, k] - rho
+        ok = y * y <= GATE * sv
+        c = HUBER * np.sqrt(sv) * (1e9 if variant == "no-clip" else 1.0)
+        y = np.clip(y, -c, c)
+        kr = np.where(ok, var / sv, 0.0)
+        if variant == "singer":
+            kv = np.where(ok, prv / sv, 0.0)
+            vel = vel + kv * y
+            pvv = pvv - kv * prv
+            prv = prv - kv * var
+        rho = rho + kr * y
+        var = var - kr * var
+        ema = ema + (1 - math.exp(-dt)) * (rho - ema)
+        for h in (0.0, 0.05):
+            vb = var + rate2 * h
+            rh = rho + (vel * h if variant == "singer" else 0.0)
+            bound = 1.0 / np.maximum(rh + Z * np.sqrt(vb), 1.0 / R_MAX)
+            r_now = truth(float(ts[k]) + h)
+            tot_all += runs
+            above += int(np.sum(bound > r_now))
+            if ts[k] >= 2.0:
+                tot += runs
+                blk += int(np.sum((bound < 0.6) & (r_now > 1.5)))
+    return 100.0 * blk / max(tot, 1), 100.0 * above / tot_all
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=1500)
+    ap.add_argument("--sigma", type=float, default=0.36, help="per-packet std of ρ̂, 1/m")
+    args = ap.parse_args(argv)
+    print(f"σ_w {args.sigma} /m, {args.runs} runs per cell: blocking % / above %")
+    print("| row | " + " | ".join(VARIANTS) + " |")
+    print("|---|" + "---|" * len(VARIANTS))
+    for name, truth in ROWS.items():
+        cells = [run(v, truth, args.sigma, args.runs, seed=7) for v in VARIANTS]
+        print(
+            f"| {name} | " + " | ".join(f"{b:.2f} / {a:.2f}" for b, a in cells) + " |", flush=True
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
