@@ -34,16 +34,15 @@ import numpy as np
 from uwb_companion import solver as _solver
 from uwb_companion import tracker as _tracker
 from uwb_companion.board import Assembler, BoardEvent, BoardReport, to_solver_input
-from uwb_companion.board.payload import NEIGHBOUR_STATE_FORMAT, decode_neighbour_state
+from uwb_companion.board.payload import decode_neighbour_states
 from uwb_companion.config import Config
-from uwb_companion.errors import DecodeError
 from uwb_companion.geometry import offsets_from_config, receivers_from_config
 from uwb_companion.model import (
     AltitudeSample,
     ArrivalSet,
     AttitudeSample,
     Float64Array,
-    NeighbourState,
+    NeighbourStates,
     OwnPositionSample,
     RawCanFrame,
     Solutions,
@@ -179,25 +178,18 @@ class Pipeline:
             tracks=tracks,
         )
 
-    def neighbour_states(self, sets: Sequence[ArrivalSet]) -> list[NeighbourState | None] | None:
-        """Each set's payload as a ``NeighbourState`` (``None`` where it has none or it does not
-        decode: counted); ``None`` for a batch without any payload (protocol 1)."""
-        states: list[NeighbourState | None] | None = None
-        for i, s in enumerate(sets):
-            payload = s.payload
-            if payload is None:
-                continue
-            if states is None:
-                states = [None] * len(sets)
-            self._counters["payloads"] += 1
-            if not payload or payload[0] != NEIGHBOUR_STATE_FORMAT:
-                self._counters["payload_unknown_format"] += 1
-                continue
-            try:
-                states[i] = decode_neighbour_state(payload)
-            except DecodeError:
-                self._counters["payload_invalid"] += 1
-        return states
+    def neighbour_states(self, sets: Sequence[ArrivalSet]) -> NeighbourStates | None:
+        """Each set's payload as a neighbour state, as columns (absent where it has none or it
+        does not decode: counted); ``None`` for a batch without any payload (protocol 1)."""
+        got = decode_neighbour_states([s.payload for s in sets])
+        if got.payloads:
+            c = self._counters
+            c["payloads"] += got.payloads
+            if got.unknown_format:
+                c["payload_unknown_format"] += got.unknown_format
+            if got.invalid:
+                c["payload_invalid"] += got.invalid
+        return got.states
 
     def solve(self, sets: Sequence[ArrivalSet]) -> Solutions:
         """Solve complete sets as one batch (chunks of ``max_batch``), rows in order."""

@@ -15,6 +15,7 @@ from uwb_companion.board import codec
 from uwb_companion.board.payload import (
     NEIGHBOUR_STATE_LENGTH,
     decode_neighbour_state,
+    decode_neighbour_states,
     encode_neighbour_state,
 )
 from uwb_companion.errors import DecodeError
@@ -139,6 +140,45 @@ def test_state_decode_raises_only_decode_error(data: bytes) -> None:
 
 
 # ---------------------------------------------------------------------------- payload frames
+
+
+# a batch: mostly valid payloads (format 1, any heading, classic padding), some odd ones
+_batch_payloads = st.lists(
+    st.one_of(
+        st.none(),
+        st.binary(max_size=20),
+        st.builds(lambda b, pad: b"\x01" + b + pad, st.binary(min_size=15, max_size=15),
+                  st.sampled_from((b"", b"\x00\x00"))),
+        states(wire=True).map(encode_neighbour_state),
+    ),
+    max_size=12,
+)  # fmt: skip
+
+
+@given(_batch_payloads)
+def test_batch_decode_is_the_per_payload_decode(payloads: list[bytes | None]) -> None:
+    """decode_neighbour_states: row i is decode_neighbour_state(payloads[i]) exactly (floats
+    bit for bit) where that decodes; the others absent and counted as the pipeline counts."""
+    got = decode_neighbour_states(payloads)
+    carried = [p for p in payloads if p is not None]
+    assert got.payloads == len(carried)
+    unknown = [p for p in carried if not p or p[0] != 1]
+    assert got.unknown_format == len(unknown)
+    if not carried:
+        assert got.states is None
+        return
+    assert got.states is not None
+    assert len(got.states) == len(payloads)
+    invalid = 0
+    for i, p in enumerate(payloads):
+        want = None
+        if p is not None and p and p[0] == 1:
+            try:
+                want = decode_neighbour_state(p)
+            except DecodeError:
+                invalid += 1
+        assert got.states.row(i) == want
+    assert got.invalid == invalid
 
 
 @given(st.integers(0, 0xFFFF), st.integers(0, 255), st.binary(max_size=60))

@@ -21,21 +21,30 @@ from our autopilot) and reads from a neighbour's ARRIVAL_PAYLOAD. The wire forma
   than 16 bytes, an unknown format byte, a heading beyond 35999. Bytes after the 16th are ignored
   (classic CAN carries payloads in 6-byte segments, so a 16-byte payload arrives as 18 bytes,
   zero-padded). The caller counts the error and keeps the packet's timestamps.
+- :func:`decode_neighbour_states` decodes a batch of packets' payloads at once into columns
+  (:class:`~uwb_companion.model.NeighbourStates`): the same values and the same errors as
+  :func:`decode_neighbour_state` payload by payload, counted instead of raised (the pipeline's
+  path: one numpy pass instead of a record per packet).
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from typing import Final
+from collections.abc import Sequence
+from typing import Final, NamedTuple
+
+import numpy as np
 
 from uwb_companion.errors import DecodeError
-from uwb_companion.model import NeighbourState, NeighbourStateFlag
+from uwb_companion.model import NeighbourState, NeighbourStateFlag, NeighbourStates
 
 __all__ = [
     "NEIGHBOUR_STATE_FORMAT",
     "NEIGHBOUR_STATE_LENGTH",
+    "DecodedStates",
     "decode_neighbour_state",
+    "decode_neighbour_states",
     "encode_neighbour_state",
     "payload_format",
 ]
@@ -47,6 +56,17 @@ NEIGHBOUR_STATE_LENGTH: Final = 16
 # format u8, flags u8, altitude_mm i32, velocity_ned_cm_s 3 x i16, heading_cdeg u16, age_ms u16
 _STATE: Final = struct.Struct("<BBi3hHH")
 assert _STATE.size == NEIGHBOUR_STATE_LENGTH
+_STATE_DTYPE: Final = np.dtype(
+    [
+        ("format", "u1"),
+        ("flags", "u1"),
+        ("altitude_mm", "<i4"),
+        ("velocity_ned_cm_s", "<i2", (3,)),
+        ("heading_cdeg", "<u2"),
+        ("age_ms", "<u2"),
+    ]
+)
+assert _STATE_DTYPE.itemsize == NEIGHBOUR_STATE_LENGTH
 
 _I32_MIN: Final = -(1 << 31)
 _I32_MAX: Final = (1 << 31) - 1
@@ -131,3 +151,66 @@ def decode_neighbour_state(payload: bytes) -> NeighbourState:
         heading_rad=hdg_cdeg / _CDEG_PER_RAD,
         age_ms=age_ms,
     )
+
+
+class DecodedStates(NamedTuple):
+    """What :func:`decode_neighbour_states` found in a batch of packets' payloads."""
+
+    states: NeighbourStates | None
+    """The columns (``None`` when no packet carried a payload: protocol 1)."""
+    payloads: int
+    """Packets that carried a payload."""
+    unknown_format: int
+    """Payloads empty or of a format other than 1 (not decoded)."""
+    invalid: int
+    """Format-1 payloads that do not decode (:func:`decode_neighbour_state` raises)."""
+
+
+def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
+    """:func:`decode_neighbour_state` of each packet's payload (``None``: none) at once.
+
+    Row i of the columns is ``decode_neighbour_state(payloads[i])`` where that is a format-1
+    payload that decodes (the same floats: the same divisions of the same integers), else
+    absent; the payloads of another format and those that do not decode are counted, never
+    raised. Never raises.
+    """
+    rows: list[int] = []
+    chunks: list[bytes] = []
+    carried = unknown = invalid = 0
+    for i, p in enumerate(payloads):
+        if p is None:
+            continue
+        carried += 1
+        if not p or p[0] != NEIGHBOUR_STATE_FORMAT:
+            unknown += 1
+        elif len(p) < NEIGHBOUR_STATE_LENGTH:
+            invalid += 1
+        else:
+            rows.append(i)
+            chunks.append(p[:NEIGHBOUR_STATE_LENGTH])
+    if not carried:
+        return DecodedStates(None, 0, 0, 0)
+    n = len(payloads)
+    present = np.zeros(n, dtype=np.bool_)
+    flags = np.zeros(n, dtype=np.int64)
+    alt = np.zeros(n)
+    vel = np.zeros((n, 3))
+    hdg = np.zeros(n)
+    age = np.zeros(n, dtype=np.int64)
+    if chunks:
+        rec = np.frombuffer(b"".join(chunks), dtype=_STATE_DTYPE)
+        good = rec["heading_cdeg"] < _CDEG_PER_TURN
+        invalid += len(chunks) - int(np.count_nonzero(good))
+        idx = np.array(rows, dtype=np.int64)[good]
+        rec = rec[good]
+        present[idx] = True
+        flags[idx] = rec["flags"]
+        alt[idx] = rec["altitude_mm"] / 1000.0
+        vel[idx] = rec["velocity_ned_cm_s"] / 100.0
+        hdg[idx] = rec["heading_cdeg"] / _CDEG_PER_RAD
+        age[idx] = rec["age_ms"]
+    states = NeighbourStates(
+        present=present, flags=flags, altitude_m=alt, velocity_ned_m_s=vel, heading_rad=hdg,
+        age_ms=age,
+    )  # fmt: skip
+    return DecodedStates(states, carried, unknown, invalid)
