@@ -393,3 +393,16 @@ def test_four_receivers_far_emitters_reported_near_are_covered() -> None:
     assert np.mean(sol.range_m < 1.0) > 0.05  # the near root is still reported on these rows
     assert np.mean(nees > 13.8) <= 0.002
     assert float(np.max(nees)) < 20.0
+
+
+def test_five_receivers_far_emitters_reported_near_do_not_claim_their_range() -> None:
+    """Five receivers, emitters 3-10 m: some rows are reported near (0.3-1.2 m) with a small
+    range std, the far solution found by the near-field alias search at Δχ² 4-25. That alias
+    widens the covariance by its likelihood, so those rows' range is not called valid: valid
+    ranges below half the truth 0.375 % of rows before, 0.065 % now."""
+    rng = np.random.default_rng(71)
+    rec = thomson_layout_m(5, 0.25)
+    p = simulate(rng, rec, 20000, range_m=(3.0, 10.0), noise_ticks=2.0)
+    sol = solve(p.arrivals_s, rec, sigma_s=2.0 * TICK_S, max_range_m=50.0)
+    assert sol.ok.all()
+    assert float(np.mean(sol.range_valid & (sol.range_m < 0.5 * p.ranges_m))) < 0.0015

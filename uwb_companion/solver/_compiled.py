@@ -47,7 +47,8 @@ Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
    threshold.
 5. **Near-field aliases.** Where the range looks observable, a bounded LM looks for a
    solution at least twice as far; if it fits as well (Δχ² ≤ 4) it widens the covariance, so
-   an ambiguous range is not reported as valid.
+   an ambiguous range is not reported as valid; with at most five receivers also up to Δχ²
+   25, weighed by its likelihood (far emitters reported near: the NEES tail).
 6. **Covariance** (:func:`_describe_base`, :func:`_describe`): the exact inverse of the
    information as a sum of PSD terms over (δ1, δ2, w) (four receivers: the inverse range's
    spread in the coupling under the range prior, :func:`_prior_spread`), mapped to
@@ -138,6 +139,10 @@ outlier rules)."""
 ALTERNATIVE_SIGMA2_FOUR: Final = 25.0
 """Four receivers: a candidate within this χ² of the best widens the covariance, weighted by
 its posterior weight under the range prior (:func:`_alternative_weight`)."""
+ALIAS_SIGMA2: Final = 25.0
+"""Step 5, rows fitted with at most five receivers: a far near-field alias within this χ² of
+the reported solution widens the covariance, weighed by its likelihood beyond
+CONSISTENT_SIGMA2 (:func:`_alias_weight`); six or more: within CONSISTENT_SIGMA2 only."""
 PRIOR_INTERVALS: Final = 6
 """Simpson's rule of the four-receiver posterior spread of the inverse range under the range
 prior (:func:`_prior_spread`): ``2 ×`` this many steps over ``±PRIOR_SIGMAS σ_w``."""
@@ -1359,6 +1364,17 @@ def _alternative_weight(
 
 
 @jit
+def _alias_weight(d_chi2: float) -> float:
+    """The near-field alias's weight in the widening: ½ where it fits as well (Δχ² ≤
+    CONSISTENT_SIGMA2), beyond that its likelihood against the reported solution,
+    ``1 / (1 + exp(Δχ²/2))`` (no prior: under the range prior the far alias would outweigh
+    most near rows)."""
+    if d_chi2 <= CONSISTENT_SIGMA2:
+        return 0.5
+    return 1.0 / (1.0 + math.exp(0.5 * d_chi2))
+
+
+@jit
 def _finish(
     geo: Float64Array,
     y: Float64Array,
@@ -1429,7 +1445,11 @@ def _finish(
             LM_TOLERANCE * sigma_m * sigma_m,
             wk,
         )
-        if far[4] <= cost + CONSISTENT_SIGMA2 * sigma_m * sigma_m:
+        d_chi2 = (far[4] - cost) / (sigma_m * sigma_m)
+        # five receivers or fewer: beyond Δχ² 4 too, by its likelihood (their far emitters
+        # reported near, the tail); six or more meet the tail without it and would lose a
+        # quarter of their valid near-field ranges (docs/solver.md)
+        if (d_chi2 <= CONSISTENT_SIGMA2) or ((nn <= 5.0) and (d_chi2 <= ALIAS_SIGMA2)):
             _describe(
                 out,
                 ux,
@@ -1442,7 +1462,7 @@ def _finish(
                 far[1],
                 far[2],
                 far[3] + 1.0,
-                0.5 + 0.0 * w,
+                _alias_weight(d_chi2),
                 w_min,
                 max_range_m,
             )
