@@ -7,6 +7,7 @@ Stage: pure codec. :func:`arrival_records` builds whole MCAP Message records,
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Sequence
 from typing import Any, Final
 
@@ -102,6 +103,9 @@ def arrival_records(
     out: list[bytes] = []
     structs = _arrival_structs
     full = structs(8, 8, 0)[0]  # the FD board's: every power carried
+    # the record structs of this call's shapes, by (powers, powers, payload length): protocol 2
+    # gives every set a payload, so the FD shortcut above alone misses them all
+    shapes: dict[tuple[int, int, int], struct.Struct] = {}
     for a, pub in zip(sets, _publish_times(publish_time_ns), strict=False):
         rx = a.rx_power_dbm
         fp = a.fp_power_dbm
@@ -123,7 +127,14 @@ def arrival_records(
         nrx = len(rx)
         nfp = len(fp)
         npay = len(pay)
-        rec_struct = full if nrx == 8 and nfp == 8 and not npay else structs(nrx, nfp, npay)[0]
+        if nrx == 8 and nfp == 8 and not npay:
+            rec_struct = full
+        else:
+            shape = (nrx, nfp, npay)
+            cached = shapes.get(shape)
+            if cached is None:
+                cached = shapes[shape] = structs(nrx, nfp, npay)[0]
+            rec_struct = cached
         t = a.host_time_ns
         out.append(
             rec_struct.pack(
