@@ -232,6 +232,11 @@ dir = "{logs}"
     age99 = [d["output_age.p99_ms"] for d in window if "output_age.p99_ms" in d]
     out99 = [d["output_latency.p99_ms"] for d in window if "output_latency.p99_ms" in d]
     last = diags[-1]
+    span_s = max((window[-1]["_log_ns"] - window[0]["_log_ns"]) / 1e9, 1e-9)
+
+    def rate_of(key: str) -> float:
+        return float(window[-1].get(key, 0) - window[0].get(key, 0)) / span_s
+
     # pipeline steps/s in the window: /uwb/can's publish time is its step's
     lo_ns, hi_ns = window[0]["_log_ns"], window[-1]["_log_ns"]
     step_times = {
@@ -257,6 +262,8 @@ dir = "{logs}"
         "steps_per_s": steps_per_s,
         "rss_mb": max(rss),
         "mavlink_datagrams": float(counts[0]),
+        "can_reads_per_s": rate_of("can.batches"),
+        "outputs_per_s": rate_of("mavlink.outputs_data_aligned"),
         "ctx_switches_per_s": (
             (ctx1.voluntary - ctx0.voluntary) + (ctx1.involuntary - ctx0.involuntary)
         )
@@ -430,7 +437,11 @@ def _row(label: str, width: int, r: dict[str, float]) -> str:
 
 
 def _print_threads(r: dict[str, float]) -> None:
-    print(f"  context switches/s {r['ctx_switches_per_s']:.0f}")
+    print(
+        f"  context switches/s {r['ctx_switches_per_s']:.0f}, CAN reads/s "
+        f"{r.get('can_reads_per_s', 0.0):.0f}, data-aligned output cycles/s "
+        f"{r.get('outputs_per_s', 0.0):.0f}"
+    )
     for k, v in sorted(r.items()):
         if k.startswith("thread "):
             print(f"  {k[7:]:<32} {v:5.1f} %")
