@@ -235,7 +235,8 @@ dir = "{logs}"
     span_s = max((window[-1]["_log_ns"] - window[0]["_log_ns"]) / 1e9, 1e-9)
 
     def rate_of(key: str) -> float:
-        return float(window[-1].get(key, 0) - window[0].get(key, 0)) / span_s
+        delta: float = window[-1].get(key, 0) - window[0].get(key, 0)
+        return delta / span_s
 
     # pipeline steps/s in the window: /uwb/can's publish time is its step's
     lo_ns, hi_ns = window[0]["_log_ns"], window[-1]["_log_ns"]
