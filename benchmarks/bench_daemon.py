@@ -232,7 +232,7 @@ dir = "{logs}"
     age99 = [d["output_age.p99_ms"] for d in window if "output_age.p99_ms" in d]
     out99 = [d["output_latency.p99_ms"] for d in window if "output_latency.p99_ms" in d]
     last = diags[-1]
-    span_s = max((window[-1]["_log_ns"] - window[0]["_log_ns"]) / 1e9, 1e-9)
+    span_s: float = max((window[-1]["_log_ns"] - window[0]["_log_ns"]) / 1e9, 1e-9)
 
     def rate_of(key: str) -> float:
         delta: float = window[-1].get(key, 0) - window[0].get(key, 0)
