@@ -22,6 +22,9 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   ``--only tails``: the Gaussian 2-tick rows on 4 × 40,000 packets (seeds 100-103, whatever
   ``--seed``), with the share of rows whose range is valid, by band (what a tight range
   costs); with ``--old`` the same for that tree.
+- ``--only speed-ab --old TREE``: this tree's kernel and TREE's in one process, alternating on
+  the same batches: their speed ratio (the rates of two processes on a shared machine differ
+  by ±15 % from one run to the next).
 - UTIL: the TDoA2 flights of ``../shared/data/util`` as a fixed-anchor user would solve them
   (``benchmarks/util_data.py``; skipped with the reason where absent): median / p90 3-D error
   on the all-8-anchor and the ≥ 5-anchor sets for default, nelder-mead, toa and scan-lm
@@ -605,6 +608,45 @@ def inverse_range(n: int, rng: np.random.Generator) -> list[str]:
     return []
 
 
+def speed_ab(old: Path, rounds: int, rng: np.random.Generator) -> list[str]:
+    """This tree's compiled kernel and ``old``'s in one process, alternating on the same
+    batches (N = 20,000, ``rounds`` rounds, the order rotated): the CPU-time ratio, which the
+    machine's load and clock move far less than the rates of two processes (no target)."""
+    import importlib.util
+
+    from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
+
+    kernels = []
+    for k, tree in enumerate((_REPO, old)):
+        spec = importlib.util.spec_from_file_location(
+            f"_bench_kernel{k}", tree / "uwb_companion" / "solver" / "_compiled.py"
+        )
+        if spec is None or spec.loader is None:
+            raise SystemExit(f"{tree}: no uwb_companion/solver/_compiled.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        kernels.append(module.solve_rows)
+    print(f"\n## Speed, one process: this tree and {old} alternating ({rounds} rounds)")
+    for case in (CASES[0], CASES[4], CASES[6], CASES[1]):
+        rec, p = _packets(case, 20_000, rng)
+        arr, rec = np.ascontiguousarray(p.arrivals_s), np.ascontiguousarray(rec)
+        sigma_m = SPEED_OF_LIGHT_M_S * case.sigma_ticks * TICK_S
+        for kernel in kernels:
+            kernel(arr[:2000], rec, sigma_m, 50.0, 0.3, True)  # warm-up
+        cpu: list[list[float]] = [[], []]
+        for r in range(rounds):
+            for i in (0, 1) if r % 2 == 0 else (1, 0):
+                c0 = time.process_time()
+                kernels[i](arr, rec, sigma_m, 50.0, 0.3, True)
+                cpu[i].append(time.process_time() - c0)
+        new_s, old_s = float(np.median(cpu[0])), float(np.median(cpu[1]))
+        print(
+            f"{case.name:<11} this tree {20_000 / new_s:>9,.0f} solves/s,"
+            f" old {20_000 / old_s:>9,.0f} solves/s: new/old speed {old_s / new_s:.3f}"
+        )
+    return []
+
+
 def _old(args: argparse.Namespace, part: str) -> None:
     """The same part with the solver of ``args.old``, in a subprocess (its output inline)."""
     print(f"\n### the same, with the solver of {args.old} (its own process, same seed)")
@@ -629,6 +671,7 @@ def main() -> int:
             "per-call",
             "inverse-range",
             "tails",
+            "speed-ab",
         ),
         default=None,
         help="one part",
@@ -667,6 +710,10 @@ def main() -> int:
             _old(args, "per-call")
     if args.only in (None, "inverse-range"):
         misses += inverse_range(3000 if args.quick else 30_000, rng)
+    if args.only == "speed-ab":
+        if args.old is None:
+            ap.error("--only speed-ab needs --old TREE")
+        misses += speed_ab(args.old, 30 if args.quick else 60, rng)
     if args.only in (None, "tails"):
         misses += tails(10_000 if args.quick else 40_000)
         if args.old is not None:
