@@ -27,10 +27,13 @@ no drops. Run: ``.venv/bin/python benchmarks/bench_daemon.py [--rates 500,2000,5
 ``--one-core`` pins the daemon (all its threads) to core 0 and the simulator to the other
 cores. ``--repos`` runs the daemon of each source tree back to back at each rate (old code
 beside new in one run, medians of ``--repeat``; the simulator is always this tree's: give
-``--protocol 1`` for a tree whose daemon predates protocol 2). ``--threads`` splits the CPU by
-daemon thread. The daemon's sources are compiled to bytecode first (checked-hash ``.pyc``, as
-a pip install writes them): without it, under ``PYTHONDONTWRITEBYTECODE=1`` every start
-compiles them and the RSS is ~45-65 MB higher (``--no-bytecode`` measures that).
+``--protocol 1`` for a tree whose daemon predates protocol 2; with two or more trees the CPU of
+each run is also paired with the first tree's run of the same round, back to back, so under
+about the same load: the paired differences' median and range are printed). ``--threads``
+splits the CPU by daemon thread. The daemon's sources are compiled to bytecode first
+(checked-hash ``.pyc``, as a pip install writes them): without it, under
+``PYTHONDONTWRITEBYTECODE=1`` every start compiles them and the RSS is ~45-65 MB higher
+(``--no-bytecode`` measures that).
 
 CPU % is the daemon's CPU time (user + system, all threads) over the wall time of the window:
 robust to other load on the machine, as long as core 0 is not saturated.
@@ -412,6 +415,32 @@ def main() -> None:
             print(_row(labels[repo], width, med))
             if args.threads:
                 _print_threads(med)
+        if len(repos) > 1:
+            _print_paired(rates, repos, labels, results)
+
+
+def _print_paired(
+    rates: list[float],
+    repos: list[Path],
+    labels: dict[Path, str],
+    results: dict[tuple[Path, float], list[dict[str, float]]],
+) -> None:
+    """Each tree's CPU beside the first tree's run of the same round (back to back, so under
+    about the same load from the machine's other jobs): the median and range of the paired
+    differences, and each tree's lowest CPU (its quietest run)."""
+    base = repos[0]
+    for rate in rates:
+        ref = [r["cpu_pct"] for r in results[(base, rate)]]
+        print(f"CPU % at {rate:.0f}/s, lowest run: {labels[base]} {min(ref):.1f}", end="")
+        for repo in repos[1:]:
+            cpu = [r["cpu_pct"] for r in results[(repo, rate)]]
+            diffs = [b - a for a, b in zip(ref, cpu, strict=True)]
+            print(
+                f"; {labels[repo]} {min(cpu):.1f}, paired difference median "
+                f"{statistics.median(diffs):+.1f} (range {min(diffs):+.1f} to {max(diffs):+.1f})",
+                end="",
+            )
+        print()
 
 
 def _label(repo: Path) -> str:
