@@ -440,6 +440,7 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
     cf = _cf()
     t = 0
     vz_mean, n_vz = 0.0, 0.0
+    prev_rdot = 0.0
     for i in range(30):
         z = 0.2 + float(rng.normal(0.0, 1.85)) if i != 7 else 50.0  # one gross outlier
         vz = float(rng.uniform(1.0, 2.5)) ** 2
@@ -449,7 +450,10 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
         # rate (the larger of the two), row 20's at the flight rate again
         rate = 0.1 if 10 <= i < 20 else float(cf[kn.F_RANGE_RATE])
         speed = float(cf[kn.F_RANGE_RATE]) if i in (10, 20) else rate
-        kn._rho_update(OS, IS, 0, t, z, vz, rate, cf)
+        # rows 20-29 carry a known range rate (payloads), closing fast at the end (the drift
+        # clamped at the prior's near end); it moves the interval after its packet
+        rdot = 0.0 if i < 20 else (float(rng.uniform(-3.0, 3.0)) if i < 27 else -40.0)
+        kn._rho_update(OS, IS, 0, t, z, vz, rate, rdot, cf)
         rho, var = mx.rho_filter_update(
             rho,
             var,
@@ -459,12 +463,34 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
             speed,
             float(cf[kn.F_GATE1]),
             1.0 / float(cf[kn.F_RMIN]),
+            drift_m_s=prev_rdot,
+            range_max_m=float(cf[kn.F_RMAX]),
         )
+        prev_rdot = rdot
         assert OS[0, kn.O_RHO] == pytest.approx(rho, rel=1e-12)
         assert OS[0, kn.O_RHO_VAR] == pytest.approx(var, rel=1e-12)
         assert kn._rho_bound(OS, IS, 0, t, cf) == pytest.approx(
             mx.rho_lower_bound(
                 rho, var, float(cf[kn.F_DIST_Z]), float(cf[kn.F_RMIN]), float(cf[kn.F_RMAX])
+            ),
+            rel=1e-12,
+        )
+        # half-way to the next packet: the drift and the walk of that half interval
+        r_h, v_h = mx.rho_filter_update(
+            rho,
+            var,
+            0.05,
+            1e9,  # gated: the prediction alone
+            1.0,
+            rate,
+            float(cf[kn.F_GATE1]),
+            1.0 / float(cf[kn.F_RMIN]),
+            drift_m_s=rdot,
+            range_max_m=float(cf[kn.F_RMAX]),
+        )
+        assert kn._rho_bound(OS, IS, 0, t + 50_000_000, cf) == pytest.approx(
+            mx.rho_lower_bound(
+                r_h, v_h, float(cf[kn.F_DIST_Z]), float(cf[kn.F_RMIN]), float(cf[kn.F_RMAX])
             ),
             rel=1e-12,
         )

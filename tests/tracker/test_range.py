@@ -461,3 +461,45 @@ def test_a_valid_row_with_a_loose_range_is_fused_as_its_inverse_range_not_a_posi
     assert tr.range_m > 1.2
     assert tr.range_lower_m > 0.6
     assert trk.counters()["fused_position"] == 0
+
+
+def _collision_course(flights: int, seed: int) -> tuple[int, int]:
+    """Seeded flights of a neighbour flying straight at us (we hover, our LOCAL_POSITION_NED
+    says so) from 8 m at 2 m/s to 1.2 m, reporting its velocity (0.1 m/s of noise); packets at
+    10 Hz with Gaussian inverse-range noise 0.36 /m (2 ticks at 1.5 m). Outputs half-way between
+    packets too. Returns (outputs above the truth, outputs)."""
+    rng = np.random.default_rng(seed)
+    u = np.array([0.6, -0.8, 0.0])
+    over = total = 0
+    for _ in range(flights):
+        trk = Tracker(TrackerConfig())
+        for k in range(35):
+            t_ns = k * 100_000_000
+            trk.push_position(
+                OwnPositionSample(
+                    host_time_ns=t_ns, position_ned_m=(0.0, 0.0, 0.0), velocity_ned_m_s=(0, 0, 0)
+                )
+            )
+            r = 8.0 - 2.0 * k * 0.1
+            v = -2.0 * u + rng.normal(0.0, 0.1, 3)
+            sol = dataclasses.replace(
+                solutions((u * r)[None, :], rng, angle_std_rad=0.02),
+                inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, 0.36)]),
+                inverse_range_std_per_m=np.array([0.36]),
+            )
+            trk.update([3], [t_ns], sol, [_hub_state((float(v[0]), float(v[1]), 0.0), 0.0)])
+            for h_ns, r_h in ((0, r), (50_000_000, r - 0.1)):
+                (tr,) = trk.tracks(t_ns + h_ns)
+                over += tr.range_lower_m > r_h
+                total += 1
+    return over, total
+
+
+def test_a_neighbour_on_a_collision_course_reporting_its_velocity_stays_bounded() -> None:
+    """Its reported velocity less ours, along the bearing, is the range rate: the curvature
+    filter drifts with it. Without it the filter lagged the closing neighbour (its walk's rate
+    at its own lagging ρ̂), and the bound went above the truth in the last metres: 33 of 2,800
+    outputs here before (1.2 %; 3.2 % in bench_distance's approach-payload row at 2 ticks,
+    which also stops at 1 m), 4 with the drift."""
+    over, total = _collision_course(40, 31)
+    assert over <= 0.005 * total

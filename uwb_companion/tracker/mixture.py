@@ -377,15 +377,24 @@ def rho_filter_update(
     speed_m_s: float,
     gate_d2: float,
     rho_max_per_m: float,
+    drift_m_s: float = 0.0,
+    range_max_m: float = math.inf,
 ) -> tuple[float, float]:
-    """Equation 10: one step of the 1-D inverse-range filter (random walk of rate
-    ``speed · ρ²`` with ρ within ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then the packet's
-    inverse range, gated, its innovation clipped at 2σ). ``vz``: the variance the packet is
-    weighted with; the tracker passes :func:`packet_weight_variance`'s, not the packet's own
-    (docs/tracker.md, "Equal weights").
+    """Equation 10: one step of the 1-D inverse-range filter (the range moved by the known
+    range rate ``drift_m_s`` over ``dt_s``, ``r → r + ṙ dt``, the density carried along: not
+    nearer than ``1/rho_max``, and a mean at or below ``1/range_max_m`` left alone; then a
+    random walk of rate ``speed · ρ²`` with ρ within ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then
+    the packet's inverse range, gated, its innovation clipped at 2σ). ``vz``: the variance the
+    packet is weighted with; the tracker passes :func:`packet_weight_variance`'s, not the
+    packet's own (docs/tracker.md, "Equal weights").
     Returns (mean, variance)."""
+    dt = max(dt_s, 0.0)
+    if drift_m_s != 0.0 and dt > 0.0 and rho > 1.0 / range_max_m:
+        r_new = max(1.0 / rho + drift_m_s * dt, 1.0 / rho_max_per_m)
+        slope = (rho * r_new) ** -2  # dρ'/dρ of ρ' = 1/(1/ρ + ṙ dt)
+        rho, var = 1.0 / r_new, var * slope * slope
     rate = speed_m_s * min(max(rho, RHO_RATE_FLOOR_PER_M), rho_max_per_m) ** 2
-    var = var + rate * rate * max(dt_s, 0.0)
+    var = var + rate * rate * dt
     y = z - rho
     if y * y > gate_d2 * (var + vz):
         return rho, var

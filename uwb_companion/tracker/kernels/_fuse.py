@@ -52,11 +52,13 @@ from uwb_companion.tracker.kernels._layout import (
     P_TIMEOUT,
     P_USE_ALT,
     P_USE_CURV,
+    P_USE_OWN,
     P_USE_PAYLOAD,
     STATE_DIM,
     Outputs,
 )
 from uwb_companion.tracker.kernels._outputs import _changed_outputs
+from uwb_companion.tracker.kernels._own import _own_velocity_at
 from uwb_companion.tracker.kernels._payload import _fuse_velocity
 from uwb_companion.tracker.kernels._track import (
     _init_track,
@@ -65,6 +67,42 @@ from uwb_companion.tracker.kernels._track import (
     _reset_slot,
     _workspace,
 )
+
+
+@jit
+def _known_range_rate(
+    IS: IntArray,
+    OS: Float64Array,
+    s: int,
+    t: int,
+    u: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
+    cf: Float64Array,
+    ci: IntArray,
+    vo: Float64Array,
+) -> float:
+    """The range rate the payloads give (m/s): ``u · (v − v_own)``, the neighbour's last
+    velocity report that equation 8 accepted (within ``_PAYLOAD_RECENT_NS``) less ours
+    (LOCAL_POSITION_NED's) along the row's bearing ``u`` (local NED); 0 without either, and 0
+    within twice the reports' noise (``payload_velocity_noise_m_s``): a static neighbour's
+    noisy zero reports would otherwise walk the filter by a drift its variance does not hold
+    (measured: on the ground, after 10 s, 123 → 251 outputs below 0.6 m at dw1000 noise).
+    ``vo``: scratch (≥ 3)."""
+    if (
+        ci[P_USE_PAYLOAD] == 0
+        or IS[s, I_LV] == NEVER
+        or not 0 <= t - IS[s, I_LV] <= (_PAYLOAD_RECENT_NS)
+    ):
+        return 0.0
+    if not _own_velocity_at(pos_t, pos_v, ci[P_USE_OWN] != 0, t, vo):
+        return 0.0
+    r = 0.0
+    for a in range(3):
+        r += u[a] * (OS[s, O_VEL + a] - vo[a])
+    if not math.isfinite(r) or abs(r) <= 2.0 * cf[F_PAY_VEL_NOISE]:
+        return 0.0
+    return r
 
 
 @jit
@@ -82,6 +120,9 @@ def _measure(
     alt_own: float,
     alt_pay: float,
     vel: Float64Array,
+    u_row: Float64Array,
+    pos_t: IntArray,
+    pos_v: Float64Array,
     zw: float,
     vw: float,
     rate: float,
@@ -102,7 +143,10 @@ def _measure(
     followed by a prune."""
     timeout = ci[P_TIMEOUT]
     curv = ci[P_USE_CURV] != 0 and math.isfinite(zw) and vw > 0.0 and math.isfinite(vw)
-    vz_w = _rho_update(OS, IS, s, t, zw, vw, rate, cf) if curv else vw
+    rdot = 0.0
+    if curv:
+        rdot = _known_range_rate(IS, OS, s, t, u_row, pos_t, pos_v, cf, ci, wv[7])
+    vz_w = _rho_update(OS, IS, s, t, zw, vw, rate, rdot, cf) if curv else vw
     if curv and not fused_position:
         # a row fused as a position has given its range already; weighted as in the
         # inverse-range filter (``_rho_update``: a packet's own σ_w tracks its error)
@@ -236,6 +280,8 @@ def _fuse(
     alt_pay: Float64Array,  # (n,) the neighbour's payload altitude (NaN: none)
     vel_pay: Float64Array,  # (n, 3) its payload velocity, local NED (NaN: none)
     rate: Float64Array,  # (n,) the inverse-range random walk's rate at the row, m/s
+    pos_t: IntArray,  # our LOCAL_POSITION_NED samples: times
+    pos_v: Float64Array,  # ... position and velocity (m, 6)
     X: Float64Array,
     P: Float64Array,
     LW: Float64Array,
@@ -315,6 +361,9 @@ def _fuse(
                 alt_own[k],
                 alt_pay[k],
                 vel_pay[k],
+                u[k],
+                pos_t,
+                pos_v,
                 zw[k],
                 vw[k],
                 rate[k],
@@ -440,6 +489,9 @@ def _fuse(
             alt_own[k],
             alt_pay[k],
             vel_pay[k],
+            u[k],
+            pos_t,
+            pos_v,
             zw[k],
             vw[k],
             rate[k],
@@ -510,6 +562,8 @@ def fuse_rows(
         alt_pay,
         vel_pay,
         rate,
+        pos_t,
+        pos_v,
         X,
         P,
         LW,

@@ -29,6 +29,7 @@ from uwb_companion.tracker.kernels._layout import (
     NEVER,
     O_CURV_INFO,
     O_RHO,
+    O_RHO_DRIFT,
     O_RHO_N,
     O_RHO_RATE,
     O_RHO_VAR,
@@ -119,18 +120,41 @@ def _inverse_range_update(
 
 
 @jit
-def _rho_predicted_var(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array) -> float:
-    """The inverse-range filter's variance at ``t``: a random walk of rate ``v ρ²`` (a
-    neighbour closing or leaving at ``v`` = ``O_RHO_RATE``, ``range_rate_std_m_s`` unless both
-    drones are landed, moves ρ by ``v ρ²``), ρ
-    within ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]``. (Taking ρ at its upper 2σ there
-    was measured worse: the rate feeds its own σ, and at dw1000 noise the bound runs to
-    range_prior_min_m.)"""
+def _rho_drifted(
+    rho: float, var: float, rdot: float, dt: float, rmin: float, rmax: float
+) -> tuple[float, float]:
+    """The inverse-range filter's mean and variance moved by a known range rate ``rdot`` (m/s)
+    over ``dt`` (s): ``r ← r + ṙ dt`` is ``ρ ← ρ / (1 + ρ ṙ dt)``, its derivative
+    ``1/(1 + ρ ṙ dt)²`` scaling the std; not nearer than ``rmin``; a ρ at or below ``1/rmax``
+    (the prior's far end, or a negative mean) is left alone."""
+    if rdot == 0.0 or dt <= 0.0 or not rho > 1.0 / rmax:
+        return rho, var
+    den = max(1.0 + rho * rdot * dt, rho * rmin)
+    d2 = den * den
+    return rho / den, var / (d2 * d2)
+
+
+@jit
+def _rho_predicted(
+    OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array
+) -> tuple[float, float]:
+    """The inverse-range filter's mean and variance at ``t``: moved by the known range rate
+    ``O_RHO_DRIFT`` (``_rho_drifted``; 0 without payloads), then a random walk of rate ``v ρ²``
+    (a neighbour closing or leaving at ``v`` = ``O_RHO_RATE``, ``range_rate_std_m_s`` unless
+    both drones are landed, moves ρ by ``v ρ²``), ρ within
+    ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]``. (Taking ρ at its upper 2σ there was
+    measured worse: the rate feeds its own σ, and at dw1000 noise the bound runs to
+    range_prior_min_m.) The walk's rate is kept whole with a known drift: the payload's
+    velocity passed only the mixture's gate, which a bearing-only track's wide velocity
+    passes easily; a neighbour reporting the wrong velocity is then no worse off than one
+    reporting none, save the drift."""
     dt = max(t - IS[s, I_LRHO], 0) * 1e-9
-    var = OS[s, O_RHO_VAR]
-    rho = min(max(OS[s, O_RHO], _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
-    rate = OS[s, O_RHO_RATE] * rho * rho
-    return float(var + rate * rate * dt)
+    rho, var = _rho_drifted(
+        OS[s, O_RHO], OS[s, O_RHO_VAR], OS[s, O_RHO_DRIFT], dt, cf[F_RMIN], cf[F_RMAX]
+    )
+    rc = min(max(rho, _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
+    rate = OS[s, O_RHO_RATE] * rc * rc
+    return rho, float(var + rate * rate * dt)
 
 
 @jit
@@ -139,9 +163,8 @@ def _rho_bound(OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array)
     (``mixture.rho_lower_bound``): ρ taken at least ``1/range_prior_max_m`` (packets whose ρ
     averages below it say "far", not "beyond the prior's far end": without this the bound
     jumped to range_prior_max_m, 50 m)."""
-    rho_up = max(OS[s, O_RHO], 1.0 / cf[F_RMAX]) + cf[F_DIST_Z] * math.sqrt(
-        max(_rho_predicted_var(OS, IS, s, t, cf), 0.0)
-    )
+    rho, var = _rho_predicted(OS, IS, s, t, cf)
+    rho_up = max(rho, 1.0 / cf[F_RMAX]) + cf[F_DIST_Z] * math.sqrt(max(var, 0.0))
     return float(max(min(1.0 / rho_up, cf[F_RMAX]), cf[F_RMIN]))
 
 
@@ -154,10 +177,13 @@ def _rho_update(
     z: float,
     vz: float,
     rate: float,
+    rdot: float,
     cf: Float64Array,
 ) -> float:
     """Equation 10: the packet's inverse range into the track's 1-D inverse-range filter
-    (static ρ plus the random walk of ``_rho_predicted_var``), gated at the 1-dof gate. It
+    (ρ moved by the known range rate, plus the random walk: ``_rho_predicted``), gated at the
+    1-dof gate. ``rdot``: the range rate known at this packet (m/s, 0: none), the drift of
+    the interval to the next packet (this interval's is the previous packet's). It
     ignores the motion model's bearing-driven range drift, so its upper quantile of ρ bounds
     the range from below while nothing else measures it. Robust: the innovation is clipped
     at ``_HUBER`` σ. ``rate``: the random walk's rate at this packet (m/s); the interval since
@@ -168,9 +194,11 @@ def _rho_update(
     if t < IS[s, I_LRHO]:
         return max(vz, math.exp(OS[s, O_RHO_VZ])) if OS[s, O_RHO_N] > 0.0 else vz
     OS[s, O_RHO_RATE] = max(OS[s, O_RHO_RATE], rate)
-    var = _rho_predicted_var(OS, IS, s, t, cf)
+    rho, var = _rho_predicted(OS, IS, s, t, cf)
     OS[s, O_RHO_RATE] = rate
+    OS[s, O_RHO_DRIFT] = rdot
     IS[s, I_LRHO] = t
+    OS[s, O_RHO] = rho
     OS[s, O_RHO_VAR] = var
     # each packet weighted by the larger of its own σ_w² and the packets' typical one (the
     # running geometric mean: one row of σ_w 12 /m does not blind the filter for seconds).

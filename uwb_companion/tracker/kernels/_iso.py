@@ -215,6 +215,8 @@ def update_iso(
         alt_pay[:m],
         vel_pay[:m],
         rate[:m],
+        pos_t,
+        pos_v,
         X,
         P,
         LW,

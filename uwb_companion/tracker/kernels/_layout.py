@@ -62,7 +62,11 @@ packet is weighted with the larger of its own σ_w² and this mean's exponential
 ``_rho_update``) ..."""
 O_RHO_N: Final = 25
 """... and how many packets it averages (capped at ``RHO_VZ_MEMORY``)"""
-O_SIZE: Final = 26
+O_RHO_DRIFT: Final = 26
+"""the range rate (m/s) the inverse-range filter drifts with since its last packet: ``u · (v −
+v_own)``, the neighbour's last accepted payload velocity less ours along the bearing, or 0
+(no payload velocity within ``_PAYLOAD_RECENT_NS``, or no own velocity); see ``_rho_update``"""
+O_SIZE: Final = 27
 
 # float parameters (cf)
 F_ACCEL: Final = 0

@@ -49,6 +49,28 @@ def _own_at(pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Fl
 
 
 @jit
+def _own_velocity_at(
+    pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Float64Array
+) -> bool:
+    """Our velocity at ``t`` (LOCAL_POSITION_NED's, interpolated between its samples, the
+    last one held for ``_MAX_EXTRAPOLATION_NS``); False (``out`` zeros) without a sample near
+    ``t`` or with ``use_own_motion`` off."""
+    out[0] = out[1] = out[2] = 0.0
+    if not use_own or pos_t.shape[0] == 0:
+        return False
+    i, j, f = _bracket(pos_t, t)
+    if i != j:
+        for c in range(3):
+            out[c] = pos_v[i, 3 + c] + f * (pos_v[j, 3 + c] - pos_v[i, 3 + c])
+        return True
+    if abs(t - pos_t[i]) > _MAX_EXTRAPOLATION_NS:
+        return False
+    for c in range(3):
+        out[c] = pos_v[i, 3 + c]
+    return True
+
+
+@jit
 def _altitude_at(alt_t: IntArray, alt_v: Float64Array, max_gap_ns: int, t: int) -> float:
     """``AltitudeHistory.altitude`` (NaN for ``None``)."""
     if alt_t.shape[0] == 0:
