@@ -6,7 +6,12 @@ filter as ``kernels._rho_update``: a static ρ plus a random walk of rate ``v ρ
 clamped to [0.5, 5] /m, v = 1 m/s), the 1-dof gate, the innovation clipped at 2σ, the bound
 ``1/(ρ + z σ)`` at p = 0.99 at each packet and half-way to the next. Variants of ``ρ_rate``
 (today's ``rho``, an oracle ``true``, ``rho+sd``, ``no-clip``, ``ema1``: a 1 s moving average)
-and ``singer``: a range-rate state (stationary std 1.5 m/s × ρ², correlation 1 s). Rows:
+``singer``: a range-rate state (stationary std 1.5 m/s × ρ², correlation 1 s); ``drift``:
+the range rate known (the payloads', with 0.15 m/s of noise), the filter moved by it; and
+``exact``: the model's own posterior on a grid (160 cells log-spaced over 0.2-50 m, flat in ρ
+at the start, range a Brownian motion of variance V² t: implicit diffusion in r, the packets'
+Gaussian likelihood in ρ, its upper 1 % quantile of ρ), what the Kalman filter approximates.
+Rows:
 static neighbours (share of outputs after 2 s below 0.6 m, the truth beyond 1.5 m) and
 collision courses, stopping at 1 m as bench_distance's approach rows (share of outputs
 above the truth).
@@ -40,13 +45,99 @@ ROWS: dict[str, Callable[[float], float]] = {
     "closing 3 m/s from 9 m at 3 s": _closing(9.0, 3.0, 3.0),
     "closing 1 m/s from 5 m": _closing(5.0, 0.0, 1.0),
 }
-VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer")
+VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer", "drift", "exact")
+
+
+_EDGES = np.geomspace(0.2, R_MAX, 161)
+_RC = np.sqrt(_EDGES[:-1] * _EDGES[1:])
+_W = np.diff(_EDGES)
+
+
+def _diffuse(p: np.ndarray, d_m2: float, substeps: int = 20) -> np.ndarray:
+    """Range diffusion (``d_m2`` = D dt: the variance grows by 2 D dt) of the grid's cell
+    masses ``p`` (runs, cells), zero flux at both ends: ``substeps`` implicit Euler steps
+    (one step's kernel is a Laplace distribution: tails that put the 1 % quantile too near)."""
+    for _ in range(substeps):
+        p = _implicit_step(p, d_m2 / substeps)
+    return p
+
+
+def _implicit_step(p: np.ndarray, d_m2: float) -> np.ndarray:
+    """One implicit Euler step of ``_diffuse`` (Thomas algorithm, vectorised over runs)."""
+    n = _RC.shape[0]
+    c = d_m2 / np.diff(_RC)
+    lo = np.zeros(n)
+    di = np.ones(n)
+    up = np.zeros(n)
+    di[:-1] += c / _W[:-1]
+    up[:-1] = -c / _W[1:]
+    di[1:] += c / _W[1:]
+    lo[1:] = -c / _W[:-1]
+    cp = np.zeros(n)
+    dp = np.empty_like(p)
+    cp[0] = up[0] / di[0]
+    dp[:, 0] = p[:, 0] / di[0]
+    for i in range(1, n):
+        m = di[i] - lo[i] * cp[i - 1]
+        cp[i] = up[i] / m
+        dp[:, i] = (p[:, i] - lo[i] * dp[:, i - 1]) / m
+    x = np.empty_like(p)
+    x[:, -1] = dp[:, -1]
+    for i in range(n - 2, -1, -1):
+        x[:, i] = dp[:, i] - cp[i] * x[:, i + 1]
+    return x
+
+
+def _grid_bound(p: np.ndarray, alpha: float = 0.01) -> np.ndarray:
+    """The range below which the grid holds ``alpha`` of the mass (the upper ρ quantile)."""
+    c = np.cumsum(p, axis=1)
+    k = np.argmax(c >= alpha, axis=1)
+    rows = np.arange(k.shape[0])
+    prev = np.where(k > 0, c[rows, np.maximum(k - 1, 0)], 0.0)
+    frac = np.clip((alpha - prev) / np.maximum(p[rows, k], 1e-300), 0.0, 1.0)
+    out: np.ndarray = _EDGES[k] * (_EDGES[k + 1] / _EDGES[k]) ** frac
+    return out
+
+
+def run_exact(
+    truth: Callable[[float], float], sigma: float, runs: int, seed: int
+) -> tuple[float, float]:
+    """(blocking %, above %) of the grid posterior (``exact``)."""
+    g = np.random.default_rng(seed)
+    dt, T = 0.1, 8.0
+    ts = np.arange(0.0, T, dt)
+    rt = np.array([truth(t) for t in ts])
+    z = 1.0 / rt[None, :] + g.normal(0.0, sigma, (runs, ts.shape[0]))
+    rho_c = 1.0 / _RC
+    p = np.tile(_W * rho_c**2, (runs, 1))
+
+    def weigh(p: np.ndarray, zk: np.ndarray) -> np.ndarray:
+        d = (zk[:, None] - rho_c[None, :]) / sigma
+        q = p * np.exp(-0.5 * d * d)
+        out: np.ndarray = q / q.sum(axis=1, keepdims=True)
+        return out
+
+    p = weigh(p, z[:, 0])
+    blk = tot = above = tot_all = 0
+    for k in range(1, ts.shape[0]):
+        p = weigh(_diffuse(p, 0.5 * V * V * dt), z[:, k])  # variance V² dt
+        for h in (0.0, 0.05):
+            bound = _grid_bound(_diffuse(p, 0.5 * V * V * h) if h > 0 else p)
+            r_now = truth(float(ts[k]) + h)
+            tot_all += runs
+            above += int(np.sum(bound > r_now))
+            if ts[k] >= 2.0:
+                tot += runs
+                blk += int(np.sum((bound < 0.6) & (r_now > 1.5)))
+    return 100.0 * blk / max(tot, 1), 100.0 * above / tot_all
 
 
 def run(
     variant: str, truth: Callable[[float], float], sigma: float, runs: int, seed: int
 ) -> tuple[float, float]:
     """(blocking %, above %) of one row and variant."""
+    if variant == "exact":
+        return run_exact(truth, sigma, runs, seed)
     g = np.random.default_rng(seed)
     dt, T = 0.1, 8.0
     ts = np.arange(0.0, T, dt)
@@ -77,7 +168,16 @@ def run(
             )
             rate2 = np.zeros(runs)
         else:
+            if variant == "drift":  # the range rate known (payloads), 0.15 m/s of noise
+                rdot = (truth(float(ts[k])) - truth(float(ts[k - 1]))) / dt
+                rdot += float(g.normal(0.0, 0.15))
+                ok_r = rho > 1.0 / R_MAX
+                den = np.maximum(1.0 + np.where(ok_r, rho, 0.0) * rdot * dt, rho * 0.2)
+                den = np.where(ok_r, den, 1.0)
+                rho = rho / den
+                var = var / den**4
             base = {
+                "drift": rho,
                 "rho": rho,
                 "no-clip": rho,
                 "true": np.full(runs, 1.0 / rt[k]),
