@@ -14,10 +14,11 @@ Invariants:
   batching of a replay does not change the solutions;
 - sets with fewer than 4 usable receivers are still solved (they come back ``ok=False``) so the
   recording shows them; the tracker skips rows that are not ``ok``;
-- a set's payload (protocol 2) is decoded here into the neighbour's ``NeighbourState`` (payload
-  format 1) and handed to the tracker with its row; a payload of another format, or one that
-  does not decode, is counted (``pipeline.payload_unknown_format``, ``pipeline.payload_invalid``)
-  and the row is still fused from its timestamps;
+- a set's payload (protocol 2) is decoded here into the neighbour's state (payload format 1;
+  a step's payloads at once, as ``NeighbourStates`` columns) and handed to the tracker with its
+  row; a payload of another format, or one that does not decode, is counted
+  (``pipeline.payload_unknown_format``, ``pipeline.payload_invalid``) and the row is still fused
+  from its timestamps;
 - our altitude reaches the tracker in ``[beacon].altitude_reference``, the swarm's common
   reference in which the neighbours' payloads give theirs.
 """
