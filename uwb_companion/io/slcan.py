@@ -416,6 +416,15 @@ class FastSlcanBus(slcanBus):
         append = out.append
         unhexlify = binascii.unhexlify
         std_length = _FD_STD_LINE_LENGTHS.get
+        # _new_std_fd_frame inlined (its call was a fifth of a line's cost)
+        new, set_id, set_data, set_time = _NEW, _SET_ID, _SET_DATA, _SET_TIME
+        set_fd, set_ext, set_err, set_rem, set_brs = (
+            _SET_FD,
+            _SET_EXTENDED,
+            _SET_ERROR,
+            _SET_REMOTE,
+            _SET_BRS,
+        )
         for line in lines:
             n = len(line)
             if n > 4 and line[0] in _FD64_STD_KINDS and std_length(line[4]) == n:
@@ -426,7 +435,16 @@ class FastSlcanBus(slcanBus):
                     except ValueError:  # binascii.Error: not hex (garbage, or a NACK's bell)
                         pass
                     else:
-                        append(_new_std_fd_frame(aid, data, host_time_ns, line[0] == 98))
+                        f = new(RawCanFrame)
+                        set_id(f, aid)
+                        set_data(f, data)
+                        set_time(f, host_time_ns)
+                        set_fd(f, True)
+                        set_ext(f, False)
+                        set_err(f, False)
+                        set_rem(f, False)
+                        set_brs(f, line[0] == 98)
+                        append(f)
                         continue
                 frame = self._parse_frame(line, host_time_ns)
                 if frame is not None:
