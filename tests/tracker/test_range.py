@@ -503,3 +503,29 @@ def test_a_neighbour_on_a_collision_course_reporting_its_velocity_stays_bounded(
     which also stops at 1 m), 4 with the drift."""
     over, total = _collision_course(40, 31)
     assert over <= 0.005 * total
+
+
+def test_a_neighbour_that_sets_off_has_its_velocity_reports_accepted_again() -> None:
+    """Static 2 s at 8 m, then straight at us at 2 m/s at once, reporting its velocity: the
+    bearing does not change, and the motion model (0.3 m/s² of acceleration noise) cannot
+    follow the start, so the track's narrow velocity gated every later report, true as they
+    were (20 of 20 in the last second). After ``reinit_after_gated`` gated reports in a row
+    the velocity is the report's, and the later reports are fused."""
+    rng = np.random.default_rng(41)
+    trk = Tracker(TrackerConfig())
+    u = np.array([0.8, 0.6, 0.0])
+    gated_late = fused_late = 0
+    for k in range(40):
+        t = k * 0.1
+        v = -2.0 * u if t >= 2.0 else np.zeros(3)
+        p = u * (8.0 - 2.0 * max(t - 2.0, 0.0))
+        sol = solutions(p[None, :], rng, angle_std_rad=0.01)
+        before = trk.counters()
+        trk.update([5], [int(t * 1e9)], sol, [_hub_state((float(v[0]), float(v[1]), 0.0), 0.0)])
+        after = trk.counters()
+        if t >= 3.0:
+            gated_late += after["gated_payload_velocity"] - before["gated_payload_velocity"]
+            fused_late += after["fused_payload_velocity"] - before["fused_payload_velocity"]
+    assert trk.counters()["reinitialised_velocity"] >= 1
+    assert fused_late >= 8
+    assert gated_late <= 2

@@ -108,6 +108,7 @@ _COUNTERS: Final = (
     "stale_payload",
     "own_position_resets",
     "landed_packets",
+    "reinitialised_velocity",
 )
 _C_PACKETS: Final = 0
 _C_DROPPED: Final = _COUNTERS.index("dropped")

@@ -179,7 +179,26 @@ def _measure(
         use_pay
         and has_vel
         and _fuse_velocity(
-            X, P, LW, LR, IS, OS, s, t, o, vel, cf, counts, xn, Pn, lwn, keep, wv, wb, wm
+            X,
+            P,
+            LW,
+            LR,
+            IS,
+            OS,
+            s,
+            t,
+            o,
+            vel,
+            ci[P_REINIT],
+            cf,
+            counts,
+            xn,
+            Pn,
+            lwn,
+            keep,
+            wv,
+            wb,
+            wm,
         )
     ):
         _maybe_prune(X, P, LW, LR, IS, OS, s, t, o, cf, timeout, wv, wm)

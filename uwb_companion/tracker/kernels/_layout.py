@@ -36,7 +36,9 @@ I_LPA: Final = 15
 """time of the last fused payload altitude"""
 I_LRHO: Final = 16
 """time of the inverse-range filter's state"""
-I_SIZE: Final = 17
+I_GVR: Final = 17
+"""payload velocities gated in a row (``reinit_after_gated`` of them re-initialise the velocity)"""
+I_SIZE: Final = 18
 
 # OS columns beyond the own-position sums (0-11)
 O_CURV_INFO: Final = 12
@@ -132,6 +134,7 @@ C_FUSED_PAYLOAD_ALTITUDE: Final = 20
 C_GATED_PAYLOAD_ALTITUDE: Final = 21
 C_FUSED_PAYLOAD_VELOCITY: Final = 22
 C_GATED_PAYLOAD_VELOCITY: Final = 23
+C_REINITIALISED_VELOCITY: Final = 27
 
 _OUT_OF_ORDER_NS: Final = 100_000_000
 _MAX_EXTRAPOLATION_NS: Final = 250_000_000

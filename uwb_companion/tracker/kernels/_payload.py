@@ -10,13 +10,16 @@ from uwb_companion.tracker.kernels._ekf import _follow, _linear_update
 from uwb_companion.tracker.kernels._layout import (
     C_FUSED_PAYLOAD_VELOCITY,
     C_GATED_PAYLOAD_VELOCITY,
+    C_REINITIALISED_VELOCITY,
     F_GATE3,
     F_PAY_MISALIGN,
     F_PAY_VEL_NOISE,
+    I_GVR,
     I_LV,
     I_NC,
     I_VERSION,
     O_VEL,
+    STATE_DIM,
 )
 
 
@@ -32,6 +35,7 @@ def _fuse_velocity(
     t: int,
     own: Float64Array,
     vel: Float64Array,
+    reinit: int,
     cf: Float64Array,
     counts: IntArray,
     xn: Float64Array,
@@ -44,7 +48,10 @@ def _fuse_velocity(
 ) -> bool:
     """Equation 8: the neighbour's reported velocity measures its velocity state, with the
     noise of the report plus the heading misalignment between the two NED frames (a
-    rotation error ∝ speed); whether it was fused (counted either way)."""
+    rotation error ∝ speed); whether it was fused (counted either way). After ``reinit``
+    reports gated in a row the velocity is the report's (``_reset_velocity``): the motion
+    model's acceleration noise cannot follow a neighbour that starts, stops or turns hard,
+    and its track's narrow velocity would then gate every later report, true or not."""
     sp2 = vel[0] * vel[0] + vel[1] * vel[1]
     R = wm[0]
     for a in range(3):
@@ -67,9 +74,38 @@ def _fuse_velocity(
         _follow(LR[s], lwb, lwn, keep, nc0, True)
         IS[s, I_NC] = nc
         IS[s, I_LV] = t
+        IS[s, I_GVR] = 0
         for i in range(3):
             OS[s, O_VEL + i] = vel[i]
         counts[C_FUSED_PAYLOAD_VELOCITY] += 1
         return True
     counts[C_GATED_PAYLOAD_VELOCITY] += 1
-    return False
+    IS[s, I_GVR] += 1
+    if IS[s, I_GVR] < reinit:
+        return False
+    _reset_velocity(X[s], P[s], nc0, vel, R)
+    IS[s, I_LV] = t
+    IS[s, I_GVR] = 0
+    for i in range(3):
+        OS[s, O_VEL + i] = vel[i]
+    counts[C_REINITIALISED_VELOCITY] += 1
+    return True
+
+
+@jit
+def _reset_velocity(
+    x: Float64Array, P: Float64Array, nc: int, vel: Float64Array, R: Float64Array
+) -> None:
+    """Every component's velocity set to the report, its covariance the report's ``R``, its
+    correlations with the position and the altitude bias dropped (the rest of ``P`` is a
+    principal block of a PSD matrix, so ``P`` stays PSD)."""
+    for k in range(nc):
+        p = P[k]
+        for i in range(3):
+            x[k, 3 + i] = vel[i]
+            for c in range(STATE_DIM):
+                p[3 + i, c] = 0.0
+                p[c, 3 + i] = 0.0
+        for i in range(3):
+            for j in range(3):
+                p[3 + i, 3 + j] = R[i, j]

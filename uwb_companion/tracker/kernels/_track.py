@@ -26,6 +26,7 @@ from uwb_companion.tracker.kernels._layout import (
     F_RMAX,
     F_RMIN,
     F_SPEED_STD,
+    I_GVR,
     I_LA,
     I_LC,
     I_LP,
@@ -374,6 +375,7 @@ def _reset_slot(
     middle of ``[0, 1/range_prior_min_m]``, std its width)."""
     IS[s, I_LP] = IS[s, I_LA] = IS[s, I_LC] = IS[s, I_LV] = IS[s, I_LPA] = NEVER
     IS[s, I_OWN_N] = 0
+    IS[s, I_GVR] = 0
     IS[s, I_LRHO] = t
     OS[s, :] = 0.0
     OS[s, O_BIAS_STD] = bias_std
