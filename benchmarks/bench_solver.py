@@ -57,6 +57,7 @@ import math  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Final  # noqa: E402
@@ -126,6 +127,9 @@ CASES = (
     Case("gauss3 s8", 8, 0.25, "gaussian", 3.0),
     Case("gauss10 s8", 8, 0.25, "gaussian", 10.0),
 )
+# the default configuration (config/default.toml: 5 receivers at 0.25 m, sigma_ticks 10), in
+# the accuracy section's run with missing receptions (a third of its rows are heard by four)
+DEFAULT_CASE: Final = Case("gauss10 s5", 5, 0.25, "gaussian", 10.0)
 
 
 def _packets(
@@ -159,57 +163,82 @@ def _packets(
     return rec, p
 
 
-def accuracy(n: int, rng: np.random.Generator) -> list[str]:
+def accuracy(
+    n: int, rng: np.random.Generator, miss: float = 0.0, names: tuple[str, ...] = ()
+) -> list[str]:
+    """RMS direction error / the genie bound by band (``names``: only those cases; ``miss``:
+    that share of receptions missing, the bound then of the receivers that heard each row,
+    and each band also on the rows heard by exactly four, where the four-receiver rule
+    applies). ``±``: the ratio's standard error (delta method on the mean squared error)."""
     misses: list[str] = []
-    print("\n## Direction accuracy vs the genie (known-range) Cramér-Rao bound")
+    label = f", {100 * miss:.0f} % of receptions missing" if miss else ""
+    print(f"\n## Direction accuracy vs the genie (known-range) Cramér-Rao bound{label}")
     print(
         f"{'config':<11} {'band':>11} {'N':>6} {'RMS deg':>8} {'CRLB deg':>8} {'ratio':>6}"
-        f" {'target':>6} {'NEES':>5} {'range ok %':>10} {'vs full CRLB':>12}"
+        f" {'+-':>5} {'target':>6} {'NEES':>5} {'range ok %':>10} {'vs full CRLB':>12}"
     )
-    for case in CASES:
-        rec, p = _packets(case, n, rng, inner=0.25)
+    for case in CASES + ((DEFAULT_CASE,) if miss else ()):
+        if names and case.name not in names:
+            continue
+        rec, p = _packets(case, n, rng, miss=miss, inner=0.25)
         sigma_s = case.sigma_ticks * TICK_S
         sol = solve(p.arrivals_s, rec, sigma_s=sigma_s)
+        heard_mask = np.isfinite(p.arrivals_s)
+        heard = heard_mask.sum(axis=1)
+        keep = heard >= 4  # fewer: not ok, and no bound
         err = angle_error_rad(sol.direction, p.directions)
-        bound = direction_crlb_known_range_rad2(p.emitters_m, rec, sigma_s)
+        bound = np.full(err.shape, np.nan)
+        bound_full = np.full(err.shape, np.nan)
+        bound[keep] = direction_crlb_known_range_rad2(
+            p.emitters_m[keep], rec, sigma_s, heard_mask[keep]
+        )
         # the bound without the genie (range unknown too): the tangential part of the
         # position bound, over r²; an unbiased estimator cannot beat it
-        full = position_crlb_m2(p.emitters_m, rec, sigma_s)
-        u = p.directions
+        full = position_crlb_m2(p.emitters_m[keep], rec, sigma_s, heard_mask[keep])
+        u = p.directions[keep]
         proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
-        bound_full = np.trace(proj @ full @ proj, axis1=1, axis2=2) / p.ranges_m**2
+        bound_full[keep] = np.trace(proj @ full @ proj, axis1=1, axis2=2) / p.ranges_m[keep] ** 2
         nees = direction_nees(sol, p.directions)
+        subsets = [("", keep)]
+        if miss and case.receivers > 4:
+            subsets.append(("  heard by 4", heard == 4))
         for lo_b, hi_b, target in BANDS:
             lo, hi = _band_m(case, lo_b), _band_m(case, hi_b)
-            sel = (p.ranges_m >= lo) & (p.ranges_m < hi)
-            if not sel.any():
-                continue
-            rms = math.sqrt(float(np.mean(err[sel] ** 2)))
-            crlb = math.sqrt(float(np.mean(bound[sel])))
-            ratio = rms / crlb
-            ratio_full = rms / math.sqrt(float(np.mean(bound_full[sel])))
-            flag = "" if ratio <= target else "  MISS"
-            if flag:
-                why = (
-                    f"; {ratio_full:.2f}x the bound without the genie, which no unbiased"
-                    " estimator beats: range and direction are coupled in this geometry"
-                    if 0.5 <= ratio_full <= 1.05
-                    else (
-                        f"; {ratio_full:.2f}x the bound without the genie (range unobservable:"
-                        " that bound says nothing here)"
-                        if ratio_full < 0.5
-                        else ""
+            for sub_name, sub in subsets:
+                sel = sub & (p.ranges_m >= lo) & (p.ranges_m < hi)
+                if not sel.any():
+                    continue
+                e2 = err[sel] ** 2
+                rms = math.sqrt(float(np.mean(e2)))
+                crlb = math.sqrt(float(np.mean(bound[sel])))
+                ratio = rms / crlb
+                # se(√m) = se(m) / (2√m), se(m) = std(e²)/√N; the bound's mean is exact
+                se = float(np.std(e2)) / math.sqrt(e2.size) / (2.0 * rms) / crlb
+                ratio_full = rms / math.sqrt(float(np.mean(bound_full[sel])))
+                flag = "" if (ratio <= target or sub_name) else "  MISS"
+                if flag:
+                    why = (
+                        f"; {ratio_full:.2f}x the bound without the genie, which no unbiased"
+                        " estimator beats: range and direction are coupled in this geometry"
+                        if 0.5 <= ratio_full <= 1.05
+                        else (
+                            f"; {ratio_full:.2f}x the bound without the genie (range"
+                            " unobservable: that bound says nothing here)"
+                            if ratio_full < 0.5
+                            else ""
+                        )
                     )
+                    misses.append(
+                        f"{case.name}{label} {_band_name(lo_b, hi_b)}: ratio {ratio:.3f}"
+                        f" > {target}{why}"
+                    )
+                print(
+                    f"{case.name:<11} {_band_name(lo_b, hi_b):>11} {int(sel.sum()):>6}"
+                    f" {math.degrees(rms):>8.3f} {math.degrees(crlb):>8.3f} {ratio:>6.3f}"
+                    f" {se:>5.3f} {target:>6.1f} {float(np.mean(nees[sel])):>5.2f}"
+                    f" {100 * float(np.mean(sol.range_valid[sel])):>10.1f}"
+                    f" {ratio_full:>12.2f}{flag}{sub_name}"
                 )
-                misses.append(
-                    f"{case.name} {_band_name(lo_b, hi_b)}: ratio {ratio:.2f} > {target}{why}"
-                )
-            print(
-                f"{case.name:<11} {_band_name(lo_b, hi_b):>11} {int(sel.sum()):>6}"
-                f" {math.degrees(rms):>8.3f} {math.degrees(crlb):>8.3f} {ratio:>6.2f}"
-                f" {target:>6.1f} {float(np.mean(nees[sel])):>5.2f}"
-                f" {100 * float(np.mean(sol.range_valid[sel])):>10.1f} {ratio_full:>12.2f}{flag}"
-            )
     return misses
 
 
@@ -608,24 +637,52 @@ def inverse_range(n: int, rng: np.random.Generator) -> list[str]:
     return []
 
 
+def tree_kernel(tree: Path) -> Callable[..., object]:
+    """``solve_rows`` of the tree ``tree`` (this one: the kernel already imported).
+
+    Another tree's ``_compiled.py`` is copied to ``/tmp/uwb-bench-kernels/<digest>/`` and
+    loaded from there under a module name of its own (its callees from this tree's package,
+    as before: ``_jit``, ``model``, ``timebase``), with numba's cache beside the copy. Loaded
+    under its own package name beside this tree's, the two kernels' cached symbols clash
+    (a segfault); loaded from the tree itself under another name, numba writes, where its
+    cache misses, entries naming that module into the tree's cache, and the tree's normal
+    import then fails (``No module named '<dynamic>'``)."""
+    import hashlib
+    import importlib.util
+    import shutil
+
+    from uwb_companion.solver import _compiled
+
+    if tree.resolve() == _REPO.resolve():
+        return _compiled.solve_rows
+    source = tree / "uwb_companion" / "solver" / "_compiled.py"
+    if not source.is_file():
+        raise SystemExit(f"{tree}: no uwb_companion/solver/_compiled.py")
+    digest = hashlib.sha1(source.read_bytes()).hexdigest()[:12]
+    name = f"_bench_kernel_{digest}"
+    where = Path("/tmp/uwb-bench-kernels") / digest
+    where.mkdir(parents=True, exist_ok=True)
+    copy = where / f"{name}.py"
+    if not copy.is_file():
+        shutil.copyfile(source, copy)
+    spec = importlib.util.spec_from_file_location(name, copy)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"{copy}: cannot load")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # numba's cache names the module: keep it importable
+    spec.loader.exec_module(module)
+    print(f"(kernel of {tree}: {source} as {copy}; compiled on first use, then cached)")
+    kernel: Callable[..., object] = module.solve_rows
+    return kernel
+
+
 def speed_ab(old: Path, rounds: int, rng: np.random.Generator) -> list[str]:
     """This tree's compiled kernel and ``old``'s in one process, alternating on the same
     batches (N = 20,000, ``rounds`` rounds, the order rotated): the CPU-time ratio, which the
     machine's load and clock move far less than the rates of two processes (no target)."""
-    import importlib.util
-
     from uwb_companion.timebase import SPEED_OF_LIGHT_M_S
 
-    kernels = []
-    for k, tree in enumerate((_REPO, old)):
-        spec = importlib.util.spec_from_file_location(
-            f"_bench_kernel{k}", tree / "uwb_companion" / "solver" / "_compiled.py"
-        )
-        if spec is None or spec.loader is None:
-            raise SystemExit(f"{tree}: no uwb_companion/solver/_compiled.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        kernels.append(module.solve_rows)
+    kernels = [tree_kernel(_REPO), tree_kernel(old)]
     print(f"\n## Speed, one process: this tree and {old} alternating ({rounds} rounds)")
     for case in (CASES[0], CASES[4], CASES[6], CASES[1]):
         rec, p = _packets(case, 20_000, rng)
@@ -686,14 +743,31 @@ def main() -> int:
     )
     ap.add_argument("--repo", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--util-stride", type=int, default=10, help="slow methods: every n-th set")
+    ap.add_argument(
+        "--accuracy-n", type=int, default=None, help="accuracy: packets per case (40,000)"
+    )
+    ap.add_argument(
+        "--accuracy-miss",
+        type=float,
+        default=None,
+        help="accuracy: also with this share of receptions missing (e.g. 0.1)",
+    )
+    ap.add_argument(
+        "--cases", default="", help="accuracy: only these cases (comma-separated names)"
+    )
     args = ap.parse_args()
     warm_up()
     rng = np.random.default_rng(args.seed)
     n_acc = 4000 if args.quick else 40_000
     n_conv = 2000 if args.quick else 20_000
     misses: list[str] = []
+    if args.accuracy_n is not None:
+        n_acc = args.accuracy_n
     if args.only in (None, "accuracy"):
-        misses += accuracy(n_acc, rng)
+        names = tuple(c for c in args.cases.split(",") if c)
+        misses += accuracy(n_acc, rng, 0.0, names)
+        if args.accuracy_miss:
+            misses += accuracy(n_acc, rng, args.accuracy_miss, names)
     if args.only in (None, "covariance"):
         misses += covariance(n_conv, rng)
     if args.only in (None, "util"):
