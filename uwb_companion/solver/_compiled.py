@@ -171,8 +171,8 @@ def jit(fn: F) -> F:
 
 
 # scratch rows of the (_NW, s) work array
-_R, _SS, _AA, _TR, _TSS, _TAA, _J1, _J2, _J3, _Z, _MJ, _MF = range(12)
-_NW: Final = 12
+_R, _SS, _AA, _TR, _TSS, _TAA, _J1, _J2, _J3, _Z, _MJ, _MF, _FF, _TFF = range(14)
+_NW: Final = 14
 
 
 @jit
@@ -212,6 +212,16 @@ def _tangent_basis(
 def _plane_wave(
     geo: Float64Array, y: Float64Array, m: Float64Array, inv_n: float, w_max: float
 ) -> tuple[float, float, float, float]:
+    ux, uy, uz, w, _, _, _, _, _, _ = _plane_wave_spread(geo, y, m, inv_n, w_max)
+    return ux, uy, uz, w
+
+
+@jit
+def _plane_wave_spread(
+    geo: Float64Array, y: Float64Array, m: Float64Array, inv_n: float, w_max: float
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """The plane-wave start (ux, uy, uz, w) and the inverse of the receivers' centred spread
+    (i11, i12, i13, i22, i23, i33), which :func:`_chan_roots` needs too."""
     s = geo.shape[1]
     px, py, pz, pb = geo[0], geo[1], geo[2], geo[3]
     mx = my = mz = my_ = 0.0 * inv_n
@@ -265,7 +275,7 @@ def _plane_wave(
     w = num / (den + TINY)
     w = w if w > 0.0 else 0.0
     w = w if w < w_max else w_max
-    return ux, uy, uz, w
+    return ux, uy, uz, w, i11, i12, i13, i22, i23, i33
 
 
 @jit
@@ -281,9 +291,11 @@ def _residuals(
     r: Float64Array,
     ss: Float64Array,
     aa: Float64Array,
+    ff: Float64Array,
     z: Float64Array,
 ) -> float:
-    """Fills ``r``, ``ss``, ``aa`` (``z`` is scratch); returns the cost."""
+    """Fills ``r``, ``ss``, ``aa`` and ``ff`` (``f_i``, eq. 1; ``z`` is scratch); returns
+    the cost."""
     s = geo.shape[1]
     px, py, pz, pb = geo[0], geo[1], geo[2], geo[3]
     zbar = 0.0 * inv_n
@@ -299,6 +311,7 @@ def _residuals(
         z[i] = zi
         ss[i] = si
         aa[i] = a
+        ff[i] = f
         zbar = zbar + m[i] * zi
     zbar = zbar * inv_n
     cost = 0.0 * inv_n
@@ -321,7 +334,9 @@ def _cost(
     w: float,
     wk: Float64Array,
 ) -> float:
-    return _residuals(geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], wk[_TSS], wk[_TAA], wk[_Z])
+    return _residuals(
+        geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], wk[_TSS], wk[_TAA], wk[_TFF], wk[_Z]
+    )
 
 
 @jit
@@ -335,9 +350,9 @@ def _jacobian(
     e2x: float,
     e2y: float,
     e2z: float,
-    w: float,
     ss: Float64Array,
     aa: Float64Array,
+    ff: Float64Array,
     j1: Float64Array,
     j2: Float64Array,
     j3: Float64Array,
@@ -348,7 +363,7 @@ def _jacobian(
     for i in range(s):
         si = ss[i]
         a = aa[i]
-        f = (w * pb[i] - 2.0 * a) / (si + 1.0)
+        f = ff[i]  # as _residuals computed it at this point
         d1 = -(px[i] * e1x + py[i] * e1y + pz[i] * e1z) / si
         d2 = -(px[i] * e2x + py[i] * e2y + pz[i] * e2z) / si
         d3 = (pb[i] + a * f) / (si * (si + 1.0))
@@ -386,23 +401,30 @@ def _levenberg_marquardt(
     r, ss, aa = wk[_R], wk[_SS], wk[_AA]
     tr, tss, taa = wk[_TR], wk[_TSS], wk[_TAA]
     j1, j2, j3, zs = wk[_J1], wk[_J2], wk[_J3], wk[_Z]
-    cost = _residuals(geo, y, m, inv_n, ux, uy, uz, w, r, ss, aa, zs)
+    ff, tff = wk[_FF], wk[_TFF]
+    cost = _residuals(geo, y, m, inv_n, ux, uy, uz, w, r, ss, aa, ff, zs)
     lam = 1e-3
     nu = 2.0
+    # after a rejected step the point, and so its basis, Jacobian and normal equations, are
+    # unchanged: only λ moves (the same values as recomputing them, without the work)
+    fresh = True
+    e1x = e1y = e1z = e2x = e2y = e2z = 0.0 * cost
+    h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * cost
     for _ in range(max_iter):
-        e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
-        _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, w, ss, aa, j1, j2, j3)
-        h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
-        for i in range(s):
-            h11 = h11 + j1[i] * j1[i]
-            h12 = h12 + j1[i] * j2[i]
-            h13 = h13 + j1[i] * j3[i]
-            h22 = h22 + j2[i] * j2[i]
-            h23 = h23 + j2[i] * j3[i]
-            h33 = h33 + j3[i] * j3[i]
-            g1 = g1 + j1[i] * r[i]
-            g2 = g2 + j2[i] * r[i]
-            g3 = g3 + j3[i] * r[i]
+        if fresh:
+            e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
+            _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, ss, aa, ff, j1, j2, j3)
+            h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
+            for i in range(s):
+                h11 = h11 + j1[i] * j1[i]
+                h12 = h12 + j1[i] * j2[i]
+                h13 = h13 + j1[i] * j3[i]
+                h22 = h22 + j2[i] * j2[i]
+                h23 = h23 + j2[i] * j3[i]
+                h33 = h33 + j3[i] * j3[i]
+                g1 = g1 + j1[i] * r[i]
+                g2 = g2 + j2[i] * r[i]
+                g3 = g3 + j3[i] * r[i]
         d11 = h11 + lam * (h11 + 1e-18)
         d22 = h22 + lam * (h22 + 1e-18)
         d33 = h33 + lam * (h33 + 1e-18)
@@ -426,16 +448,18 @@ def _levenberg_marquardt(
         tw = w + s3
         tw = tw if tw > 0.0 else 0.0
         tw = tw if tw < w_max else w_max
-        tcost = _residuals(geo, y, m, inv_n, tx, ty, tz, tw, tr, tss, taa, zs)
+        tcost = _residuals(geo, y, m, inv_n, tx, ty, tz, tw, tr, tss, taa, tff, zs)
         keep = tcost < cost
         gain = cost - tcost
         predicted = s1 * g1 + s2 * g2 + s3 * g3
+        fresh = keep
         if keep:
             ux, uy, uz, w, cost = tx, ty, tz, tw, tcost
             for i in range(s):
                 r[i] = tr[i]
                 ss[i] = tss[i]
                 aa[i] = taa[i]
+                ff[i] = tff[i]
         # Nielsen's damping update from the gain ratio ρ = actual / predicted decrease
         pred2 = 2.0 * predicted - (
             s1 * (h11 * s1 + h12 * s2 + h13 * s3)
@@ -470,11 +494,17 @@ def _levenberg_marquardt(
 
 @jit
 def _chan_roots(
-    geo: Float64Array, y: Float64Array, m: Float64Array, inv_n: float, w_max: float
+    geo: Float64Array,
+    y: Float64Array,
+    m: Float64Array,
+    inv_n: float,
+    w_max: float,
+    spread_inv: tuple[float, float, float, float, float, float],
 ) -> tuple[float, float, float, float, float, float, float, float, bool]:
     """The two closed-form candidates (ux, uy, uz, w) ×2 and ``real``
     (squared ranges are linear in ``(x, k, |x|² - k²)``: centring, then a quadratic in ``k``;
-    ``real``: the quadratic has real roots)."""
+    ``real``: the quadratic has real roots). ``spread_inv``: the inverse of the receivers'
+    centred spread, from :func:`_plane_wave_spread` (the same sums)."""
     s = geo.shape[1]
     px, py, pz, pb = geo[0], geo[1], geo[2], geo[3]
     mx = my = mz = ybar = c0 = 0.0 * inv_n
@@ -485,7 +515,6 @@ def _chan_roots(
         ybar = ybar + m[i] * y[i]
         c0 = c0 + m[i] * (pb[i] - y[i] * y[i])
     mx, my, mz, ybar, c0 = mx * inv_n, my * inv_n, mz * inv_n, ybar * inv_n, c0 * inv_n
-    a11 = a12 = a13 = a22 = a23 = a33 = 0.0 * inv_n
     hx = hy = hz = gx = gy = gz = 0.0 * inv_n
     for i in range(s):
         cx = m[i] * (px[i] - mx)
@@ -493,19 +522,13 @@ def _chan_roots(
         cz = m[i] * (pz[i] - mz)
         yc = m[i] * (y[i] - ybar)
         hc = m[i] * ((pb[i] - y[i] * y[i]) - c0)
-        a11 = a11 + cx * cx
-        a12 = a12 + cx * cy
-        a13 = a13 + cx * cz
-        a22 = a22 + cy * cy
-        a23 = a23 + cy * cz
-        a33 = a33 + cz * cz
         hx = hx + cx * hc
         hy = hy + cy * hc
         hz = hz + cz * hc
         gx = gx + cx * yc
         gy = gy + cy * yc
         gz = gz + cz * yc
-    i11, i12, i13, i22, i23, i33 = _sym3_inverse(a11, a12, a13, a22, a23, a33)
+    i11, i12, i13, i22, i23, i33 = spread_inv
     hx, hy, hz = 0.5 * hx, 0.5 * hy, 0.5 * hz
     alx = i11 * hx + i12 * hy + i13 * hz
     aly = i12 * hx + i22 * hy + i23 * hz
@@ -616,9 +639,11 @@ def _refine_best_start(
     solution; the better of the two is taken only if it fits clearly better (Δχ² >
     CONSISTENT_SIGMA2), else it is the alternative (the farthest consistent solution wins, as
     with four receivers: our neighbours are outside our array more often than in it)."""
-    bx, by, bz, bw = _plane_wave(geo, y, m, inv_n, w_out)
+    bx, by, bz, bw, i11, i12, i13, i22, i23, i33 = _plane_wave_spread(geo, y, m, inv_n, w_out)
     px, py, pz, pw = bx, by, bz, bw
-    x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(geo, y, m, inv_n, w_out)
+    x1, y1, z1, w1, x2, y2, z2, w2, _ = _chan_roots(
+        geo, y, m, inv_n, w_out, (i11, i12, i13, i22, i23, i33)
+    )
     best_cost = _cost(geo, y, m, inv_n, bx, by, bz, bw, wk)
     c = _cost(geo, y, m, inv_n, x1, y1, z1, w1, wk)
     if c < best_cost:
@@ -793,10 +818,14 @@ def _pipeline(
             wk,
         )
     if n == 4.0:
-        pwx, pwy, pwz, pww = _plane_wave(geo, y, m, inv_n, w_out)
+        pwx, pwy, pwz, pww, i11, i12, i13, i22, i23, i33 = _plane_wave_spread(
+            geo, y, m, inv_n, w_out
+        )
         # the two roots (step 3): a real root that fits exactly is one of the two solutions;
         # a real one that does not is a spurious root of the squared equations
-        i1, j1_, k1_, l1, i2, j2_, k2_, l2, real4 = _chan_roots(geo, y, m, inv_n, w_max)
+        i1, j1_, k1_, l1, i2, j2_, k2_, l2, real4 = _chan_roots(
+            geo, y, m, inv_n, w_max, (i11, i12, i13, i22, i23, i33)
+        )
         # the roots outside the array: the same, w clipped at w_out (as _chan_start clips)
         x1, y1, z1, w1 = i1, j1_, k1_, (l1 if l1 < w_out else w_out)
         x2, y2, z2, w2 = i2, j2_, k2_, (l2 if l2 < w_out else w_out)
@@ -916,6 +945,7 @@ def _pipeline(
                     wk[_TR],
                     wk[_TSS],
                     wk[_TAA],
+                    wk[_TFF],
                     wk[_Z],
                 )
                 key = -wk[_TR, j] / sigma_m if five else cj[4] / sigma2
@@ -1102,10 +1132,11 @@ def _describe_base(
     (``H⁻¹ Jᵀ r``; 0 at an interior minimum), so ``w + δw`` is uncensored at the bound w = 0.
     """
     inv_n = 1.0 / n
-    _residuals(geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], wk[_TSS], wk[_TAA], wk[_Z])
+    tss, taa, tff = wk[_TSS], wk[_TAA], wk[_TFF]
+    _residuals(geo, y, m, inv_n, ux, uy, uz, w, wk[_TR], tss, taa, tff, wk[_Z])
     e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
     j1, j2, j3 = wk[_J1], wk[_J2], wk[_J3]
-    _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, w, wk[_TSS], wk[_TAA], j1, j2, j3)
+    _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, tss, taa, tff, j1, j2, j3)
     res = wk[_TR]
     h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
     for i in range(geo.shape[1]):
@@ -1689,7 +1720,9 @@ def describe_rows(
             continue
         n = float(k_used)
         ux, uy, uz, w = px / r, py / r, pz / r, 1.0 / r
-        cost = _residuals(geo, y, m, 1.0 / n, ux, uy, uz, w, wk[_R], wk[_SS], wk[_AA], wk[_Z])
+        cost = _residuals(
+            geo, y, m, 1.0 / n, ux, uy, uz, w, wk[_R], wk[_SS], wk[_AA], wk[_FF], wk[_Z]
+        )
         base = _describe_base(geo, y, m, n, ux, uy, uz, w, sigma_m, w_min, w_max, w_max, wk)
         _describe(row, ux, uy, uz, cost, n, base, ux, uy, uz, 0.0, 0.5, w_min, max_range_m)
         _write(out, k, row, max_range_m, rel_std)
