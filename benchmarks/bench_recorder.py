@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import math
 import os
 import select
 import signal
@@ -263,6 +264,10 @@ def sigkill_child(directory: str, rate_msgs_s: float) -> None:
             next_report = now + 0.05
 
 
+START_TIMEOUT_S = 120.0
+"""``bench_sigkill``: how long the child may take to report for the first time"""
+
+
 def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int, int, float]:
     """Returns (recovered, enqueued up to 1 s before the kill, ratio)."""
     with tempfile.TemporaryDirectory() as d:
@@ -274,16 +279,20 @@ def bench_sigkill(run_s: float, rate_msgs_s: float = TARGET_MSGS_S) -> tuple[int
         assert proc.stdout is not None
         reports: list[tuple[int, int]] = []
         try:
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < run_s:
+            # run_s from the child's first report: its start (imports, the recorder's file)
+            # took more than run_s on a loaded machine, and the kill then found no .part file
+            t0 = math.inf
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while time.monotonic() - t0 < run_s and time.monotonic() < deadline + run_s:
                 ready, _, _ = select.select([proc.stdout], [], [], 1.0)
                 if not ready:
-                    continue  # the child is slow to start: keep waiting until run_s
+                    continue  # the child is slow to start: keep waiting
                 line = proc.stdout.readline()
                 if not line:
                     break
                 t, n, _ = line.split()
                 reports.append((int(t), int(n)))
+                t0 = min(t0, time.monotonic())
             kill_ns = time.monotonic_ns()
             os.kill(proc.pid, signal.SIGKILL)
         finally:
