@@ -9,8 +9,9 @@
   streams our simulated attitude and position and checks the proximity messages it receives.
 - The daemon is the real one: CanReader -> Pipeline -> AutopilotLink, recording to ``logs/``.
 
-It runs for ``--duration-s`` (20 s) or until Ctrl-C, shows a live table, then a summary and the
-``inspect`` and ``replay`` commands to try next. No hardware, no root, loopback only.
+It runs for ``--duration-s`` (20 s, from the daemon's start) or until Ctrl-C, shows a live
+table, then a summary and the ``inspect`` and ``replay`` commands to try next. No hardware, no
+root, loopback only.
 """
 
 from __future__ import annotations
@@ -45,7 +46,12 @@ __all__ = ["DemoTruth", "add_arguments", "demo_config", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``demo``."""
-    parser.add_argument("--duration-s", type=float, default=20.0, help="run time (default 20 s)")
+    parser.add_argument(
+        "--duration-s",
+        type=float,
+        default=20.0,
+        help="run time once the daemon is up (default 20 s)",
+    )
     parser.add_argument(
         "--config", type=Path, default=None, help="start from this config instead of the defaults"
     )
@@ -354,7 +360,10 @@ async def _demo(args: argparse.Namespace) -> int:
         await autopilot.run(stop)
 
     async def display(stop: asyncio.Event) -> None:
-        end_ns = truth.t0_ns + int(args.duration_s * 1e9)
+        # from the daemon's start (its kernels warmed, this task started), not the swarm's: a
+        # slow machine's warm-up no longer eats the demo (a 4 s demo then ended before the
+        # autopilot's attitude had streamed)
+        end_ns = time.monotonic_ns() + int(args.duration_s * 1e9)
         while not stop.is_set():
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(1.0):
