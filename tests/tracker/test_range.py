@@ -529,3 +529,21 @@ def test_a_neighbour_that_sets_off_has_its_velocity_reports_accepted_again() -> 
     assert trk.counters()["reinitialised_velocity"] >= 1
     assert fused_late >= 8
     assert gated_late <= 2
+
+
+def test_a_static_neighbour_reporting_a_sideways_velocity_keeps_its_direction() -> None:
+    """A static neighbour reporting 5 m/s across the line of sight (a broken or lying payload):
+    the reports are gated, and the velocity re-initialisation after gated reports takes only
+    their component along the line of sight, so the direction the bearings give stays."""
+    rng = np.random.default_rng(43)
+    trk = Tracker(TrackerConfig())
+    p = np.array([[4.8, 3.6, 0.0]])
+    worst = 0.0
+    for k in range(60):
+        t_ns = k * 100_000_000
+        sol = solutions(p, rng, angle_std_rad=0.01)
+        (tr,) = trk.update([5], [t_ns], sol, [_hub_state((-3.0, 4.0, 0.0), 0.0)])
+        if k >= 10:
+            worst = max(worst, _angle_deg(tr.direction_body, p[0]))
+    assert trk.counters()["reinitialised_velocity"] >= 1
+    assert worst < 3.0

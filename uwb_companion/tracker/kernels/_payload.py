@@ -4,6 +4,8 @@ Part of :mod:`uwb_companion.tracker.kernels` (see there for the state layout).""
 
 from __future__ import annotations
 
+import math
+
 from uwb_companion._jit import jit
 from uwb_companion.model import BoolArray, Float64Array, IntArray
 from uwb_companion.tracker.kernels._ekf import _follow, _linear_update
@@ -49,9 +51,10 @@ def _fuse_velocity(
     """Equation 8: the neighbour's reported velocity measures its velocity state, with the
     noise of the report plus the heading misalignment between the two NED frames (a
     rotation error ∝ speed); whether it was fused (counted either way). After ``reinit``
-    reports gated in a row the velocity is the report's (``_reset_velocity``): the motion
-    model's acceleration noise cannot follow a neighbour that starts, stops or turns hard,
-    and its track's narrow velocity would then gate every later report, true or not."""
+    reports gated in a row the velocity along the line of sight is the report's
+    (``_reset_velocity``): the motion model's acceleration noise cannot follow a neighbour
+    that starts or stops hard at a constant bearing, which nothing else restarts, and its
+    track's narrow velocity would then gate every later report, true or not."""
     sp2 = vel[0] * vel[0] + vel[1] * vel[1]
     R = wm[0]
     for a in range(3):
@@ -83,7 +86,7 @@ def _fuse_velocity(
     IS[s, I_GVR] += 1
     if IS[s, I_GVR] < reinit:
         return False
-    _reset_velocity(X[s], P[s], nc0, vel, R)
+    _reset_velocity(X[s], P[s], nc0, own, vel, R, wm[5][0], wm[5][1])
     IS[s, I_LV] = t
     IS[s, I_GVR] = 0
     for i in range(3):
@@ -94,18 +97,55 @@ def _fuse_velocity(
 
 @jit
 def _reset_velocity(
-    x: Float64Array, P: Float64Array, nc: int, vel: Float64Array, R: Float64Array
+    x: Float64Array,
+    P: Float64Array,
+    nc: int,
+    own: Float64Array,
+    vel: Float64Array,
+    R: Float64Array,
+    h: Float64Array,
+    ph: Float64Array,
 ) -> None:
-    """Every component's velocity set to the report, its covariance the report's ``R``, its
-    correlations with the position and the altitude bias dropped (the rest of ``P`` is a
-    principal block of a PSD matrix, so ``P`` stays PSD)."""
+    """The report's velocity along each component's line of sight taken, its tangential part
+    left to the bearings: the motion model's process noise grown by the radial difference
+    ``Δv`` (``Δv² u uᵀ`` added to the velocity block, the manoeuvre it did not allow), then the
+    report's radial component fused without a gate (``h = [0, uᵀ, 0]``, noise ``uᵀ R u``). A
+    neighbour closing or stopping at a constant bearing is followed; one reporting a sideways
+    velocity the bearings deny cannot move the direction this way. ``h``, ``ph``: scratch
+    (≥ STATE_DIM)."""
     for k in range(nc):
+        xk = x[k]
         p = P[k]
-        for i in range(3):
-            x[k, 3 + i] = vel[i]
-            for c in range(STATE_DIM):
-                p[3 + i, c] = 0.0
-                p[c, 3 + i] = 0.0
+        r0, r1, r2 = xk[0] - own[0], xk[1] - own[1], xk[2] - own[2]
+        n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if not n > 0.0:
+            continue
+        u0, u1, u2 = r0 / n, r1 / n, r2 / n
+        dv = u0 * (vel[0] - xk[3]) + u1 * (vel[1] - xk[4]) + u2 * (vel[2] - xk[5])
+        uu = (u0, u1, u2)
         for i in range(3):
             for j in range(3):
-                p[3 + i, 3 + j] = R[i, j]
+                p[3 + i, 3 + j] += dv * dv * uu[i] * uu[j]
+        for c in range(STATE_DIM):
+            h[c] = 0.0
+        h[3], h[4], h[5] = u0, u1, u2
+        r = 0.0
+        for i in range(3):
+            for j in range(3):
+                r += uu[i] * R[i, j] * uu[j]
+        for c in range(STATE_DIM):
+            acc = 0.0
+            for j in range(STATE_DIM):
+                acc += p[c, j] * h[j]
+            ph[c] = acc
+        sv = h[3] * ph[3] + h[4] * ph[4] + h[5] * ph[5] + r
+        if not sv > 0.0:
+            continue
+        y = u0 * vel[0] + u1 * vel[1] + u2 * vel[2] - (u0 * xk[3] + u1 * xk[4] + u2 * xk[5])
+        for c in range(STATE_DIM):
+            xk[c] += ph[c] / sv * y
+        for c in range(STATE_DIM):
+            for j in range(c, STATE_DIM):
+                v = p[c, j] - ph[c] * ph[j] / sv
+                p[c, j] = v
+                p[j, c] = v
