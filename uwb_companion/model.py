@@ -411,28 +411,28 @@ class NeighbourStates:
         return int(self.present.shape[0])
 
     @staticmethod
+    def empty(n: int) -> NeighbourStates:
+        """``n`` packets without a state: every column zero, to be filled in place."""
+        return NeighbourStates(
+            present=np.zeros(n, dtype=np.bool_), flags=np.zeros(n, dtype=np.int64),
+            altitude_m=np.zeros(n), velocity_ned_m_s=np.zeros((n, 3)), heading_rad=np.zeros(n),
+            age_ms=np.zeros(n, dtype=np.int64),
+        )  # fmt: skip
+
+    @staticmethod
     def from_rows(states: Sequence[NeighbourState | None]) -> NeighbourStates:
         """The columns of ``states`` (``None``: a packet without one)."""
-        n = len(states)
-        present = np.zeros(n, dtype=np.bool_)
-        flags = np.zeros(n, dtype=np.int64)
-        alt = np.zeros(n)
-        vel = np.zeros((n, 3))
-        hdg = np.zeros(n)
-        age = np.zeros(n, dtype=np.int64)
+        out = NeighbourStates.empty(len(states))
         for i, st in enumerate(states):
             if st is None:
                 continue
-            present[i] = True
-            flags[i] = st.flags
-            alt[i] = st.altitude_m
-            vel[i] = st.velocity_ned_m_s
-            hdg[i] = st.heading_rad
-            age[i] = st.age_ms
-        return NeighbourStates(
-            present=present, flags=flags, altitude_m=alt, velocity_ned_m_s=vel, heading_rad=hdg,
-            age_ms=age,
-        )  # fmt: skip
+            out.present[i] = True
+            out.flags[i] = st.flags
+            out.altitude_m[i] = st.altitude_m
+            out.velocity_ned_m_s[i] = st.velocity_ned_m_s
+            out.heading_rad[i] = st.heading_rad
+            out.age_ms[i] = st.age_ms
+        return out
 
     def row(self, i: int) -> NeighbourState | None:
         """Packet ``i``'s state, ``None`` where it carried none."""

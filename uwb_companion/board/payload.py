@@ -190,27 +190,17 @@ def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
             chunks.append(p[:NEIGHBOUR_STATE_LENGTH])
     if not carried:
         return DecodedStates(None, 0, 0, 0)
-    n = len(payloads)
-    present = np.zeros(n, dtype=np.bool_)
-    flags = np.zeros(n, dtype=np.int64)
-    alt = np.zeros(n)
-    vel = np.zeros((n, 3))
-    hdg = np.zeros(n)
-    age = np.zeros(n, dtype=np.int64)
+    states = NeighbourStates.empty(len(payloads))
     if chunks:
         rec = np.frombuffer(b"".join(chunks), dtype=_STATE_DTYPE)
         good = rec["heading_cdeg"] < _CDEG_PER_TURN
         invalid += len(chunks) - int(np.count_nonzero(good))
         idx = np.array(rows, dtype=np.int64)[good]
         rec = rec[good]
-        present[idx] = True
-        flags[idx] = rec["flags"]
-        alt[idx] = rec["altitude_mm"] / 1000.0
-        vel[idx] = rec["velocity_ned_cm_s"] / 100.0
-        hdg[idx] = rec["heading_cdeg"] / _CDEG_PER_RAD
-        age[idx] = rec["age_ms"]
-    states = NeighbourStates(
-        present=present, flags=flags, altitude_m=alt, velocity_ned_m_s=vel, heading_rad=hdg,
-        age_ms=age,
-    )  # fmt: skip
+        states.present[idx] = True
+        states.flags[idx] = rec["flags"]
+        states.altitude_m[idx] = rec["altitude_mm"] / 1000.0
+        states.velocity_ned_m_s[idx] = rec["velocity_ned_cm_s"] / 100.0
+        states.heading_rad[idx] = rec["heading_cdeg"] / _CDEG_PER_RAD
+        states.age_ms[idx] = rec["age_ms"]
     return DecodedStates(states, carried, unknown, invalid)
