@@ -84,6 +84,17 @@ class Scenario:
     """we are on the ground (our attitude samples say so; ``[sim].landed`` for the swarm)"""
 
 
+_APPROACH: dict[str, object] = {
+    "motion": "approach",
+    "elevation_max_deg": 0.0,
+    "distance_min_m": 6.0,
+    "distance_max_m": 10.0,
+    "approach_speed_m_s": 2.0,
+    "approach_start_s": 1.0,
+    "approach_stop_m": 1.0,
+}
+"""the approach rows' swarm: 6-10 m away, straight at us at 2 m/s from 1 s, stopping at 1 m"""
+
 SCENARIOS: tuple[Scenario, ...] = (
     Scenario(
         name="static-no-payload",
@@ -141,28 +152,12 @@ SCENARIOS: tuple[Scenario, ...] = (
     ),
     Scenario(
         name="approach-no-payload",
-        sim={
-            "motion": "approach",
-            "elevation_max_deg": 0.0,
-            "distance_min_m": 6.0,
-            "distance_max_m": 10.0,
-            "approach_speed_m_s": 2.0,
-            "approach_start_s": 1.0,
-            "approach_stop_m": 1.0,
-        },
+        sim=_APPROACH,
         protocol=1,
     ),
     Scenario(
         name="approach-payload",
-        sim={
-            "motion": "approach",
-            "elevation_max_deg": 0.0,
-            "distance_min_m": 6.0,
-            "distance_max_m": 10.0,
-            "approach_speed_m_s": 2.0,
-            "approach_start_s": 1.0,
-            "approach_stop_m": 1.0,
-        },
+        sim=_APPROACH,
         protocol=2,
     ),
     Scenario(

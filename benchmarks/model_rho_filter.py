@@ -48,6 +48,25 @@ ROWS: dict[str, Callable[[float], float]] = {
 VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer", "drift", "exact")
 
 
+class _Tally:
+    """Blocking (after 2 s, below 0.6 m, the truth beyond 1.5 m) and above-the-truth counts."""
+
+    def __init__(self) -> None:
+        self.blk = self.tot = self.above = self.tot_all = 0
+
+    def add(self, bound: np.ndarray, r_now: float, t_s: float) -> None:
+        """The bounds of every run at one output time ``t_s``, the truth ``r_now``."""
+        self.tot_all += bound.shape[0]
+        self.above += int(np.sum(bound > r_now))
+        if t_s >= 2.0:
+            self.tot += bound.shape[0]
+            self.blk += int(np.sum((bound < 0.6) & (r_now > 1.5)))
+
+    def result(self) -> tuple[float, float]:
+        """(blocking %, above %)."""
+        return 100.0 * self.blk / max(self.tot, 1), 100.0 * self.above / self.tot_all
+
+
 _EDGES = np.geomspace(0.2, R_MAX, 161)
 _RC = np.sqrt(_EDGES[:-1] * _EDGES[1:])
 _W = np.diff(_EDGES)
@@ -118,18 +137,13 @@ def run_exact(
         return out
 
     p = weigh(p, z[:, 0])
-    blk = tot = above = tot_all = 0
+    tally = _Tally()
     for k in range(1, ts.shape[0]):
         p = weigh(_diffuse(p, 0.5 * V * V * dt), z[:, k])  # variance V² dt
         for h in (0.0, 0.05):
             bound = _grid_bound(_diffuse(p, 0.5 * V * V * h) if h > 0 else p)
-            r_now = truth(float(ts[k]) + h)
-            tot_all += runs
-            above += int(np.sum(bound > r_now))
-            if ts[k] >= 2.0:
-                tot += runs
-                blk += int(np.sum((bound < 0.6) & (r_now > 1.5)))
-    return 100.0 * blk / max(tot, 1), 100.0 * above / tot_all
+            tally.add(bound, truth(float(ts[k]) + h), float(ts[k]))
+    return tally.result()
 
 
 def run(
@@ -149,7 +163,7 @@ def run(
     vel = np.zeros(runs)  # singer: the range-rate state (1/m/s) and its covariance
     pvv = (1.5 * np.clip(rho, FLOOR, RHO_MAX) ** 2) ** 2
     prv = np.zeros(runs)
-    blk = tot = above = tot_all = 0
+    tally = _Tally()
     for k in range(1, ts.shape[0]):
         if variant == "singer":
             s2 = (1.5 * np.clip(rho, FLOOR, RHO_MAX) ** 2) ** 2
@@ -204,13 +218,8 @@ def run(
             vb = var + rate2 * h
             rh = rho + (vel * h if variant == "singer" else 0.0)
             bound = 1.0 / np.maximum(rh + Z * np.sqrt(vb), 1.0 / R_MAX)
-            r_now = truth(float(ts[k]) + h)
-            tot_all += runs
-            above += int(np.sum(bound > r_now))
-            if ts[k] >= 2.0:
-                tot += runs
-                blk += int(np.sum((bound < 0.6) & (r_now > 1.5)))
-    return 100.0 * blk / max(tot, 1), 100.0 * above / tot_all
+            tally.add(bound, truth(float(ts[k]) + h), float(ts[k]))
+    return tally.result()
 
 
 def main(argv: list[str] | None = None) -> int:
