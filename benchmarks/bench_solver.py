@@ -22,6 +22,10 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   ``--only tails``: the Gaussian 2-tick rows on 4 × 40,000 packets (seeds 100-103, whatever
   ``--seed``), with the share of rows whose range is valid, by band (what a tight range
   costs); with ``--old`` the same for that tree.
+- ``--only four-sweep`` (no target): the accuracy bands on the rows heard by exactly four for
+  lone tetrahedra from low to high (radius / timing noise)² and five receivers with 10 %
+  missing (its own seed): where the four-receiver root rule's threshold trades the near band
+  against the far ones (docs/solver.md).
 - ``--only speed-ab --old TREE``: this tree's kernel and TREE's in one process, alternating on
   the same batches: their speed ratio (the rates of two processes on a shared machine differ
   by ±15 % from one run to the next).
@@ -383,6 +387,60 @@ def tails(n: int) -> list[str]:
     return misses
 
 
+# the four-receiver root rule across geometries and noise (no target; docs/solver.md): lone
+# tetrahedra from low to high aperture / noise, and five receivers with 10 % missing
+FOUR_SWEEP: Final = (
+    (Case("gauss6 s4", 4, 0.25, "gaussian", 6.0), 0.0),
+    (Case("a4s4S25", 4, 0.25, "uniform", 4), 0.0),
+    (Case("gauss2 s4", 4, 0.25, "gaussian", 2.0), 0.0),
+    (Case("a5s4S40", 4, 0.40, "uniform", 5), 0.0),
+    (Case("a2s4S25", 4, 0.25, "uniform", 2), 0.0),
+    (DEFAULT_CASE, 0.1),
+    (Case("a8s5S40", 5, 0.40, "uniform", 8), 0.1),
+    (Case("a5s5S40", 5, 0.40, "uniform", 5), 0.1),
+)
+FOUR_SWEEP_SEED: Final = 15
+
+
+def four_sweep(n: int) -> list[str]:
+    """RMS direction error / the genie bound by band on the rows heard by exactly four (the
+    four-receiver rule's rows), for FOUR_SWEEP (its own generator, seed FOUR_SWEEP_SEED:
+    the same packets whatever the solver or ``--seed``). ``(R/σ)²``: the array's radius over
+    the timing noise (metres), squared: the scale of the plane wave's χ² against an emitter on
+    the receivers' sphere."""
+    rng = np.random.default_rng(FOUR_SWEEP_SEED)
+    print(f"\n## The four-receiver rule across geometries: rows heard by 4, {n} packets a case")
+    print(
+        f"{'config':<11} {'miss':>4} {'(R/s)^2':>7} {'rows':>6}"
+        + "".join(f" {_band_name(lo, hi):>15}" for lo, hi, _ in BANDS)
+    )
+    for case, miss in FOUR_SWEEP:
+        rec, p = _packets(case, n, rng, miss=miss, inner=0.25)
+        sigma_s = case.sigma_ticks * TICK_S
+        sol = solve(p.arrivals_s, rec, sigma_s=sigma_s)
+        heard_mask = np.isfinite(p.arrivals_s)
+        four = heard_mask.sum(axis=1) == 4
+        err = angle_error_rad(sol.direction, p.directions)
+        bound = np.full(err.shape, np.nan)
+        bound[four] = direction_crlb_known_range_rad2(
+            p.emitters_m[four], rec, sigma_s, heard_mask[four]
+        )
+        cells = []
+        for lo_b, hi_b, _ in BANDS:
+            lo, hi = _band_m(case, lo_b), _band_m(case, hi_b)
+            sel = four & (p.ranges_m >= lo) & (p.ranges_m < hi)
+            e2 = err[sel] ** 2
+            rms = math.sqrt(float(np.mean(e2)))
+            crlb = math.sqrt(float(np.mean(bound[sel])))
+            se = float(np.std(e2)) / math.sqrt(e2.size) / (2.0 * rms) / crlb
+            cells.append(f" {rms / crlb:>8.3f} +-{se:.3f}")
+        aperture = (case.radius_m / (case.sigma_ticks * TICK_M)) ** 2
+        print(
+            f"{case.name:<11} {miss:>4.2f} {aperture:>7.0f} {int(four.sum()):>6}" + "".join(cells)
+        )
+    return []
+
+
 def util_flights(stride: int) -> list[str]:
     """The UTIL TDoA2 flights (benchmarks/util_data.py), as a fixed-anchor user would."""
     from benchmarks import util_data  # only this section needs it
@@ -729,6 +787,7 @@ def main() -> int:
             "inverse-range",
             "tails",
             "speed-ab",
+            "four-sweep",
         ),
         default=None,
         help="one part",
@@ -784,6 +843,8 @@ def main() -> int:
             _old(args, "per-call")
     if args.only in (None, "inverse-range"):
         misses += inverse_range(3000 if args.quick else 30_000, rng)
+    if args.only == "four-sweep":
+        misses += four_sweep(n_acc)
     if args.only == "speed-ab":
         if args.old is None:
             ap.error("--only speed-ab needs --old TREE")
