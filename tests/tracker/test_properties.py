@@ -19,6 +19,7 @@ from uwb_companion.model import (
     Track,
 )
 from uwb_companion.tracker import Tracker
+from uwb_companion.tracker.mixture import _MIN_RANGE_M
 
 from .synth import solutions
 
@@ -128,6 +129,15 @@ def _not_ok(sol: Solutions) -> Solutions:
     gaps_ns=[1, 322],
     seed=0,
 )
+# found by hypothesis: a track closing to 1.4 mm, below the angular std's range floor, where
+# angle x range shrank by 2.6e-6 (relative) over 1 ns while angle x 0.05 m did not
+@example(
+    points=[(0.0, 0.0, 97.0)] + [(0.0, 0.0, 0.0)] * 3,
+    ang=0.00390625,
+    valid=True,
+    gaps_ns=[1, 1],
+    seed=0,
+)
 def test_uncertainty_grows_without_updates(
     points: list[tuple[float, float, float]],
     ang: float,
@@ -154,10 +164,14 @@ def test_uncertainty_grows_without_updates(
             # spread between range components can shrink a little as their velocities move
             # them together.)
             assert _logdet(tr.covariance_ned_m2) >= _logdet(prev.covariance_ned_m2) - 1e-6
-            # The angular std is a cross-range std over the range: when the predicted range
-            # grows (a component's velocity carries it outward) the angle may shrink while the
-            # cross-range std in metres does not (hypothesis found one such case, pinned above).
-            assert tr.angle_std_rad * tr.range_m >= prev.angle_std_rad * prev.range_m * (1 - 1e-6)
+            # The angular std is a cross-range std over the range, floored at _MIN_RANGE_M
+            # (0.05 m): when the predicted range grows (a component's velocity carries it
+            # outward) the angle may shrink while the cross-range std in metres does not
+            # (hypothesis found one such case, pinned above); below the floor the range may
+            # shrink while the angle does not (a track closing on us, the second example).
+            assert tr.angle_std_rad * max(tr.range_m, _MIN_RANGE_M) >= (
+                prev.angle_std_rad * max(prev.range_m, _MIN_RANGE_M) * (1 - 1e-6)
+            )
         prev = tr
 
 
