@@ -32,6 +32,16 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   0.6 m for neighbours beyond 1.5 m after 2 s. A reference, not a floor: it has no gate nor
   clip, and the solver's occasional wild rows move its mean (at 2 ticks it blocks more than
   the tracker).
+- ``payload senders``: protocol 2 rows, the "usable" target's population: sent/true median and
+  range RMS after 3 s over the neighbours that send payloads (``[sim]
+  payload_absent_neighbours`` = 1 of the 5 never does; the columns above count it too, and
+  its curvature-only range dominates their RMS).
+- ``bound``: moving and hover rows, over the payload senders after 3 s: the RMS of the
+  Cramér-Rao bound on the range's relative std from the flight's own packets (direction,
+  inverse range, and the altitude difference with the barometric offset as its error), with
+  the relative velocity known exactly / known up to the heading misalignment
+  (``_RangeBound``). No estimator does better on average; a real one also has the payloads'
+  white velocity noise.
 """
 
 from __future__ import annotations
@@ -221,6 +231,15 @@ class Tally:
     ideal_block: int = 0
     """static rows: outputs an ideal curvature-only estimator would send below 0.6 m (see
     ``_ideal_block``)"""
+    bound_rel_3s: list[float] = field(default_factory=list)
+    """moving rows: per output after 3 s, the Cramér-Rao bound on the range's relative std
+    given the packets so far and the true relative velocity (see ``_RangeBound``)"""
+    bound_heading_rel_3s: list[float] = field(default_factory=list)
+    """the same bound with the velocity known up to the heading misalignment"""
+    sender_ratio_3s: list[float] = field(default_factory=list)
+    """protocol 2: sent/true after 3 s over the neighbours that send payloads (the "usable"
+    target's population; ``[sim] payload_absent_neighbours`` never do)"""
+    sender_rel_err_3s: list[float] = field(default_factory=list)
 
     def merge(self, o: Tally) -> None:
         for f in dataclasses.fields(self):
@@ -231,6 +250,114 @@ class Tally:
                 self.worst_dir_deg = max(a, b)
             else:
                 setattr(self, f.name, a + b)
+
+
+class _RangeBound:
+    """The best range any estimator could have from one flight's packets, with the neighbours'
+    relative velocities known: exactly (``known``), or up to the heading misalignment between
+    the drones' NED frames, a constant unknown yaw of prior σ ``[sim]
+    payload_heading_misalignment_deg`` (``heading``). Both are lower bounds for a real
+    tracker: its payloads also carry white velocity noise (``payload_velocity_noise_m_s``),
+    and our own hover's few centimetres count as known.
+
+    The velocity known up to the yaw ψ, every packet measures the same unknowns, the relative
+    trajectory's offset ``p₀`` and ψ, through the position at its own time, ``p₀ + R(ψ) Δₖ``
+    (``Δₖ`` the true relative displacement since the neighbour's first packet; its derivative
+    in ψ at 0 is ``e_z × Δₖ``): its direction (isotropic angular noise σ_θ: information
+    ``(I − u uᵀ) / (r² σ_θ²)`` in the position) and its inverse range (σ_w: ``u uᵀ / (r⁴
+    σ_w²)``), at the true ``u`` and ``r``; protocol 2 adds the altitude difference once, its
+    error the barometric offset between the drones (a constant: ``e_z e_zᵀ / σ_off²``). The
+    bound on the range at ``t`` is ``aᵀ J⁻¹ a``, ``a = ∂r(t)/∂(p₀, ψ)``. ``σ_θ`` is each
+    packet's reported ``angle_std_rad`` (its largest axis) scaled by the flight's own
+    calibration: the median of ``angle error / angle_std_rad`` over ``√(2 ln 2)`` (a
+    Rayleigh's median: the Gaussian core; the solver's rare wild rows only hurt a real
+    estimator more)."""
+
+    def __init__(self, altitude_std_m: float | None, heading_std_rad: float) -> None:
+        self._alt = altitude_std_m
+        self._heading = heading_std_rad
+        self._j_ang: dict[int, np.ndarray] = {}  # (4, 4): p₀ and ψ
+        self._j_w: dict[int, np.ndarray] = {}
+        self._first: dict[int, np.ndarray] = {}
+        self._ratios: list[float] = []
+        self._snapshots: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    @staticmethod
+    def _lift(m: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Information ``m`` (3, 3) on a position whose derivative in ψ is ``g``: (4, 4)."""
+        out = np.empty((4, 4))
+        out[:3, :3] = m
+        mg = m @ g
+        out[:3, 3] = mg
+        out[3, :3] = mg
+        out[3, 3] = g @ mg
+        return out
+
+    def _g(self, nid: int, v: np.ndarray) -> np.ndarray:
+        d = v - self._first.setdefault(nid, v.copy())
+        return np.array([-d[1], d[0], 0.0])  # e_z × Δ (NED, z down)
+
+    def packets(
+        self, out: object, truth_ned: dict[int, np.ndarray], r_body_to_ned: np.ndarray
+    ) -> None:
+        sol = out.solutions  # type: ignore[attr-defined]
+        if sol is None:
+            return
+        for k, st in enumerate(out.arrival_sets):  # type: ignore[attr-defined]
+            v = truth_ned.get(st.emitter_id)
+            a_std, w_std = float(sol.angle_std_rad[k]), float(sol.inverse_range_std_per_m[k])
+            if v is None or not sol.ok[k] or not (a_std > 0 and math.isfinite(a_std)):
+                continue
+            v = np.asarray(v, dtype=np.float64)
+            r = float(np.linalg.norm(v))
+            u = v / r
+            d = r_body_to_ned @ sol.direction[k]
+            c = float(np.dot(d, u) / max(float(np.linalg.norm(d)), 1e-12))
+            self._ratios.append(math.acos(max(-1.0, min(1.0, c))) / a_std)
+            uu = np.outer(u, u)
+            g = self._g(st.emitter_id, v)
+            j = self._j_ang.setdefault(st.emitter_id, np.zeros((4, 4)))
+            j += self._lift((np.eye(3) - uu) / (r * r * a_std * a_std), g)
+            if w_std > 0 and math.isfinite(w_std):
+                jw = self._j_w.setdefault(st.emitter_id, np.zeros((4, 4)))
+                jw += self._lift(uu / (r**4 * w_std * w_std), g)
+
+    def output(self, nid: int, true_ned: np.ndarray) -> None:
+        """Remember the information at an output after 3 s (the bound needs the flight's
+        calibration: see ``finish``)."""
+        ja = self._j_ang.get(nid)
+        if ja is None:
+            return
+        jw = self._j_w.get(nid, np.zeros((4, 4)))
+        v = np.asarray(true_ned, dtype=np.float64)
+        u = v / float(np.linalg.norm(v))
+        a = np.append(u, u @ self._g(nid, v)) / float(np.linalg.norm(v))  # relative std
+        self._snapshots.append((ja.copy(), jw.copy(), a))
+
+    def finish(self) -> tuple[list[float], list[float]]:
+        """Per output: the relative range std bound with the velocity known, and known up to
+        the heading misalignment."""
+        if not self._ratios:
+            return [], []
+        cal = (float(np.median(self._ratios)) / math.sqrt(2.0 * math.log(2.0))) ** 2
+        prior = np.zeros((4, 4))
+        if self._alt is not None:
+            prior[2, 2] = 1.0 / self._alt**2
+        known: list[float] = []
+        heading: list[float] = []
+        for ja, jw, a in self._snapshots:
+            j = ja / cal + jw + prior
+            try:
+                var_k = float(a[:3] @ np.linalg.solve(j[:3, :3], a[:3]))
+                jh = j.copy()
+                jh[3, 3] += 1.0 / self._heading**2
+                var_h = float(a @ np.linalg.solve(jh, a))
+            except np.linalg.LinAlgError:
+                continue
+            if var_k >= 0 and var_h >= 0 and math.isfinite(var_h):
+                known.append(math.sqrt(var_k))
+                heading.append(math.sqrt(var_h))
+        return known, heading
 
 
 def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: int) -> Tally:
@@ -266,6 +393,13 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
     static = sc.sim.get("motion") == "static"
     ideal: dict[int, list[float]] = {}
     z_dist = NormalDist().inv_cdf(cfg.tracker.distance_probability)  # as the tracker
+    moving = sc.sim.get("motion") in ("circle", "approach", "hover")
+    ids = swarm.neighbour_ids
+    senders = set(ids[: len(ids) - sim.payload_absent_neighbours]) if sc.protocol == 2 else set()
+    bound = _RangeBound(
+        sim.payload_altitude_offset_std_m if sc.protocol == 2 else None,
+        math.radians(max(sim.payload_heading_misalignment_deg, 1e-3)),
+    )
     t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
     end = int(sc.seconds * 1e9)
     t = 0
@@ -302,6 +436,9 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
             for f in board.frames(packets, t)
         ]
         out = pipe.step(frames, host)
+        if moving:
+            q = np.asarray(swarm.own_attitude(t).q_body_to_ned)
+            bound.packets(out, swarm.neighbour_positions_ned(t), quaternion_to_matrix(q))
         if static and out.solutions is not None:
             for k, st in enumerate(out.arrival_sets):
                 w, sw = (
@@ -315,10 +452,11 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
                     acc[2] += float(sw) ** 2
         if t >= next_out:
             next_out += OUTPUT_NS
-            _score(pipe, swarm, sc, t, host, out_cfg, tally)
+            _score(pipe, swarm, sc, t, host, out_cfg, tally, bound if moving else None, senders)
             if static and t >= 2_000_000_000:
                 tally.ideal_block += _ideal_block(swarm, t, ideal, float(z_dist))
         t += STEP_NS
+    tally.bound_rel_3s, tally.bound_heading_rel_3s = bound.finish()
     return tally
 
 
@@ -346,6 +484,8 @@ def _score(
     host: int,
     out_cfg: ObstacleDistance3dConfig,
     tally: Tally,
+    bound: _RangeBound | None = None,
+    senders: set[int] | frozenset[int] = frozenset(),
 ) -> None:
     truth_ned = swarm.neighbour_positions_ned(t)
     q = np.asarray(swarm.own_attitude(t).q_body_to_ned)
@@ -373,6 +513,11 @@ def _score(
         if t >= 3_000_000_000:
             tally.ratio_3s.append(d / true_r)
             tally.rel_err_3s.append((tr.range_m - true_r) / true_r)
+            if nid in senders:
+                tally.sender_ratio_3s.append(d / true_r)
+                tally.sender_rel_err_3s.append((tr.range_m - true_r) / true_r)
+                if bound is not None:
+                    bound.output(nid, true_ned)
             tally.tracked_3s += 1
             tally.valid_3s += tr.range_valid
             true_body = r_body_to_ned.T @ true_ned
@@ -389,6 +534,12 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
         return f"{float(np.median(x)):.2f}" if x else "-"
 
     rms = math.sqrt(float(np.mean(np.square(tl.rel_err_3s)))) if tl.rel_err_3s else math.nan
+
+    def pct_rms(x: list[float]) -> str:
+        return f"{100 * math.sqrt(float(np.mean(np.square(x)))):.0f} %" if x else "-"
+
+    bound = f"{pct_rms(tl.bound_rel_3s)} / {pct_rms(tl.bound_heading_rel_3s)}"
+    senders = f"{med(tl.sender_ratio_3s)} / {pct_rms(tl.sender_rel_err_3s)}"
     over = 100.0 * tl.over / tl.outputs if tl.outputs else math.nan
     valid = 100.0 * tl.valid_3s / tl.tracked_3s if tl.tracked_3s else math.nan
     kept = 100.0 * tl.tracked_3s / tl.expected_3s if tl.expected_3s else math.nan
@@ -399,7 +550,7 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
         f"| {name} | {flights} | {tl.outputs} | {over:.2f} % | {tl.block} | {med(tl.ratio_2s)} | "
         f"{med(tl.ratio_3s)} | {100 * rms:.0f} % | {valid:.0f} % | {kept:.1f} % | "
         f"{dir_rms:.1f}° / {tl.worst_dir_deg:.1f}° | {tl.valid_far} | {tl.block_10s} | "
-        f"{tl.ideal_block if tl.ideal_block or 'static' in name else '-'} |"
+        f"{tl.ideal_block if tl.ideal_block or 'static' in name else '-'} | {senders} | {bound} |"
     )
 
 
@@ -429,9 +580,11 @@ def main(argv: list[str] | None = None) -> int:
         "| scenario | flights | outputs | sent > true | blocking (< 0.6 m, truth > 1.5 m, "
         "after 2 s) | sent/true median 2 s | 3 s | range RMS 3 s | range_valid 3 s | "
         "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth | blocking after 10 s | "
-        "ideal static estimator: blocking after 2 s |"
+        "ideal static estimator: blocking after 2 s | "
+        "payload senders: sent/true median / range RMS 3 s | "
+        "their range RMS bound 3 s: velocity known / up to heading |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise_name in [n for n in args.noise.split(",") if n]:
         for sc in SCENARIOS:
             if only and sc.name not in only:
