@@ -41,7 +41,9 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   inverse range, and the altitude difference with the barometric offset as its error), with
   the relative velocity known exactly / known up to the heading misalignment
   (``_RangeBound``). No estimator does better on average; a real one also has the payloads'
-  white velocity noise.
+  white velocity noise. The third figure (``_RangeBound.linear``) is a linear estimator's:
+  the angle noise at its mean square instead of its Gaussian core, and the reports' white
+  velocity noise (a random walk of the relative position), with the heading and the offset.
 """
 
 from __future__ import annotations
@@ -236,6 +238,9 @@ class Tally:
     given the packets so far and the true relative velocity (see ``_RangeBound``)"""
     bound_heading_rel_3s: list[float] = field(default_factory=list)
     """the same bound with the velocity known up to the heading misalignment"""
+    bound_linear_rel_3s: list[float] = field(default_factory=list)
+    """a linear estimator's: the angle noise at its mean square, the reports' white velocity
+    noise too (``_RangeBound.linear``)"""
     sender_ratio_3s: list[float] = field(default_factory=list)
     """protocol 2: sent/true after 3 s over the neighbours that send payloads (the "usable"
     target's population; ``[sim] payload_absent_neighbours`` never do)"""
@@ -273,7 +278,9 @@ class _RangeBound:
     Rayleigh's median: the Gaussian core; the solver's rare wild rows only hurt a real
     estimator more)."""
 
-    def __init__(self, altitude_std_m: float | None, heading_std_rad: float) -> None:
+    def __init__(
+        self, altitude_std_m: float | None, heading_std_rad: float, velocity_std_m_s: float = 0.0
+    ) -> None:
         self._alt = altitude_std_m
         self._heading = heading_std_rad
         self._j_ang: dict[int, np.ndarray] = {}  # (4, 4): p₀ and ψ
@@ -281,6 +288,11 @@ class _RangeBound:
         self._first: dict[int, np.ndarray] = {}
         self._ratios: list[float] = []
         self._snapshots: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._vel_std = velocity_std_m_s
+        self._rows: dict[int, list[tuple[int, np.ndarray, float, np.ndarray, float, float]]] = {}
+        """per neighbour, its packets: time, u, r, g, reported angle std, inverse-range std"""
+        self._outs: list[tuple[int, int, int, np.ndarray]] = []
+        """outputs after 3 s: neighbour, its packets so far, time, ``a`` (as ``_snapshots``)"""
 
     @staticmethod
     def _lift(m: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -321,8 +333,11 @@ class _RangeBound:
             if w_std > 0 and math.isfinite(w_std):
                 jw = self._j_w.setdefault(st.emitter_id, np.zeros((4, 4)))
                 jw += self._lift(uu / (r**4 * w_std * w_std), g)
+            self._rows.setdefault(st.emitter_id, []).append(
+                (int(st.host_time_ns), u, r, g, a_std, w_std)
+            )
 
-    def output(self, nid: int, true_ned: np.ndarray) -> None:
+    def output(self, nid: int, true_ned: np.ndarray, t_ns: int = 0) -> None:
         """Remember the information at an output after 3 s (the bound needs the flight's
         calibration: see ``finish``)."""
         ja = self._j_ang.get(nid)
@@ -333,6 +348,61 @@ class _RangeBound:
         u = v / float(np.linalg.norm(v))
         a = np.append(u, u @ self._g(nid, v)) / float(np.linalg.norm(v))  # relative std
         self._snapshots.append((ja.copy(), jw.copy(), a))
+        self._outs.append((nid, len(self._rows.get(nid, ())), t_ns, a))
+
+    def linear(self) -> list[float]:
+        """Per output: the relative range std of the best *linear* estimator given what the
+        bound of ``finish`` leaves out: the angle noise at its mean square (``E[(error /
+        angle_std)²] / 2`` over the flight; a linear estimator's error follows the noise's
+        variance, and the solver's heavy tail at dw1000 noise puts it 1.1× above the Gaussian
+        core's), and the reports' white velocity noise (σ_v per axis per report: the relative
+        position a random walk of ``σ_v² dt²`` per axis between packets), with the heading
+        misalignment (``ψ``) and the barometric offset (``b``) as in ``finish``, the altitude
+        difference then measured at every packet (2 cm: the simulator's is the offset and its
+        drift). The linearised model is linear-Gaussian in (relative position, ψ, b), so a
+        Kalman filter at the true geometry gives its posterior covariance exactly. Still
+        optimistic: stale and missing payloads (5 % each) count as fresh."""
+        if not self._ratios:
+            return []
+        rr = np.asarray(self._ratios)
+        cal = float(np.mean(rr * rr)) / 2.0
+        post: dict[int, list[np.ndarray]] = {}
+        for nid, rows in self._rows.items():
+            c = np.zeros((5, 5))
+            c[:3, :3] = np.eye(3) * 1e8
+            c[3, 3] = self._heading**2
+            c[4, 4] = self._alt**2 if self._alt is not None else 1e8
+            covs: list[np.ndarray] = []
+            t_prev = rows[0][0]
+            for t_ns, u, r, g, a_std, w_std in rows:
+                dt = (t_ns - t_prev) * 1e-9
+                t_prev = t_ns
+                c[:3, :3] += np.eye(3) * (self._vel_std * dt) ** 2
+                h = np.zeros((3, 5))
+                h[:, :3] = np.eye(3)
+                h[:, 3] = g
+                uu = np.outer(u, u)
+                info = (np.eye(3) - uu) / (r * r * a_std * a_std * cal)
+                if w_std > 0 and math.isfinite(w_std):
+                    info += uu / (r**4 * w_std * w_std)
+                j = np.linalg.inv(c) + h.T @ info @ h
+                if self._alt is not None:
+                    ha = np.array([0.0, 0.0, 1.0, g[2], 1.0])
+                    j += np.outer(ha, ha) / 0.02**2
+                c_new: np.ndarray = np.linalg.inv(j)
+                c = 0.5 * (c_new + c_new.T)
+                covs.append(c.copy())
+            post[nid] = covs
+        out: list[float] = []
+        for nid, k, _t, a in self._outs:
+            covs = post.get(nid, [])
+            if k == 0 or k > len(covs):
+                continue
+            a5 = np.append(a, 0.0)
+            var = float(a5 @ covs[k - 1] @ a5)
+            if var >= 0 and math.isfinite(var):
+                out.append(math.sqrt(var))
+        return out
 
     def finish(self) -> tuple[list[float], list[float]]:
         """Per output: the relative range std bound with the velocity known, and known up to
@@ -399,6 +469,7 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
     bound = _RangeBound(
         sim.payload_altitude_offset_std_m if sc.protocol == 2 else None,
         math.radians(max(sim.payload_heading_misalignment_deg, 1e-3)),
+        sim.payload_velocity_noise_m_s if sc.protocol == 2 else 0.0,
     )
     t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
     end = int(sc.seconds * 1e9)
@@ -457,6 +528,7 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
                 tally.ideal_block += _ideal_block(swarm, t, ideal, float(z_dist))
         t += STEP_NS
     tally.bound_rel_3s, tally.bound_heading_rel_3s = bound.finish()
+    tally.bound_linear_rel_3s = bound.linear()
     return tally
 
 
@@ -517,7 +589,7 @@ def _score(
                 tally.sender_ratio_3s.append(d / true_r)
                 tally.sender_rel_err_3s.append((tr.range_m - true_r) / true_r)
                 if bound is not None:
-                    bound.output(nid, true_ned)
+                    bound.output(nid, true_ned, host)
             tally.tracked_3s += 1
             tally.valid_3s += tr.range_valid
             true_body = r_body_to_ned.T @ true_ned
@@ -538,7 +610,10 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
     def pct_rms(x: list[float]) -> str:
         return f"{100 * math.sqrt(float(np.mean(np.square(x)))):.0f} %" if x else "-"
 
-    bound = f"{pct_rms(tl.bound_rel_3s)} / {pct_rms(tl.bound_heading_rel_3s)}"
+    bound = (
+        f"{pct_rms(tl.bound_rel_3s)} / {pct_rms(tl.bound_heading_rel_3s)} / "
+        f"{pct_rms(tl.bound_linear_rel_3s)}"
+    )
     senders = f"{med(tl.sender_ratio_3s)} / {pct_rms(tl.sender_rel_err_3s)}"
     over = 100.0 * tl.over / tl.outputs if tl.outputs else math.nan
     valid = 100.0 * tl.valid_3s / tl.tracked_3s if tl.tracked_3s else math.nan
@@ -582,7 +657,7 @@ def main(argv: list[str] | None = None) -> int:
         "kept 3 s | direction RMS / worst 3 s | valid > 1.5× truth | blocking after 10 s | "
         "ideal static estimator: blocking after 2 s | "
         "payload senders: sent/true median / range RMS 3 s | "
-        "their range RMS bound 3 s: velocity known / up to heading |"
+        "their range RMS bound 3 s: velocity known / up to heading / linear, velocity noise |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise_name in [n for n in args.noise.split(",") if n]:
