@@ -361,7 +361,12 @@ def test_covariance_is_usable_on_every_row(s: int, miss: float) -> None:
 def test_four_coplanar_receivers_report_the_mirror_ambiguity() -> None:
     """The octahedron's square (its two poles missed): the emitter and its mirror image in
     the square's plane fit alike, so the row says so (the covariance covers both; before,
-    11 % of such rows were > 20 deg off with NEES ~ 9)."""
+    11 % of such rows were > 20 deg off with NEES ~ 9). Until the seventh session the start
+    for a singular receiver spread fell back to (1, 0, 0): this square's fits were in no
+    basin and their covariance said nothing (NEES mean 5e-22, every error "covered"). A
+    mirror image more than 90° away (an emitter near the square's normal) is beyond what a
+    tangent-plane covariance can hold, so coverage is counted against the nearer of the
+    emitter and its mirror, and the NEES (tangent-plane projection) on every row."""
     rng = np.random.default_rng(61)
     rec = thomson_layout_m(6, 0.25)
     normal = np.cross(rec[2] - rec[0], rec[3] - rec[0])
@@ -373,10 +378,14 @@ def test_four_coplanar_receivers_report_the_mirror_ambiguity() -> None:
     sol = solve(t, rec, sigma_s=2.0 * TICK_S)
     assert sol.ok.all()
     nees = direction_nees(sol, p.directions)
-    assert float(np.mean(nees)) < 2.3
+    assert 1.5 < float(np.mean(nees)) < 2.3
     assert float(np.mean(nees > 13.8)) < 0.005
-    err = angle_error_rad(sol.direction, p.directions)
+    mirror = p.directions - 2.0 * (p.directions @ normal)[:, None] * normal / (normal @ normal)
+    err = np.minimum(
+        angle_error_rad(sol.direction, p.directions), angle_error_rad(sol.direction, mirror)
+    )
     assert np.mean(err < 3.0 * sol.angle_std_rad) > 0.99
+    assert float(np.median(sol.angle_std_rad)) < 1.0  # the covariance says something
 
 
 def test_four_receivers_far_emitters_reported_near_are_covered() -> None:

@@ -250,6 +250,35 @@ def _plane_wave_spread(
     vx = i11 * g1 + i12 * g2 + i13 * g3
     vy = i12 * g1 + i22 * g2 + i23 * g3
     vz = i13 * g1 + i23 * g2 + i33 * g3
+    # receivers in one plane (e.g. the octahedron's square, its poles missed): the spread is
+    # singular and v above is garbage (it was (0, 0, 0): every start fell back to (1, 0, 0)).
+    # g = A u there gives only the in-plane part of u, A⁺g = (tr A · g - A g) / (λ1 λ2)
+    # (Cayley-Hamilton on the plane); the normal part follows from |u| = 1, its sign being
+    # the mirror ambiguity that the covariance carries (_mirror). The normal n: a column of
+    # adj(A) = λ1 λ2 n nᵀ.
+    c11 = a22 * a33 - a23 * a23
+    c22 = a11 * a33 - a13 * a13
+    c33 = a11 * a22 - a12 * a12
+    pm = c11 + c22 + c33
+    tr = a11 + a22 + a33
+    det = a11 * c11 + a12 * (a13 * a23 - a12 * a33) + a13 * (a12 * a23 - a13 * a22)
+    if (pm > TINY) and (det <= COPLANAR_REL * tr * pm):
+        if (c11 >= c22) and (c11 >= c33):
+            nx, ny, nz = c11, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+        elif c22 >= c33:
+            nx, ny, nz = a13 * a23 - a12 * a33, c22, a12 * a13 - a11 * a23
+        else:
+            nx, ny, nz = a12 * a23 - a13 * a22, a12 * a13 - a11 * a23, c33
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz) + TINY
+        nx, ny, nz = nx / nn, ny / nn, nz / nn
+        vx = (tr * g1 - (a11 * g1 + a12 * g2 + a13 * g3)) / pm
+        vy = (tr * g2 - (a12 * g1 + a22 * g2 + a23 * g3)) / pm
+        vz = (tr * g3 - (a13 * g1 + a23 * g2 + a33 * g3)) / pm
+        vd = vx * nx + vy * ny + vz * nz
+        vx, vy, vz = vx - vd * nx, vy - vd * ny, vz - vd * nz
+        vp2 = vx * vx + vy * vy + vz * vz
+        h = math.sqrt(1.0 - vp2) if vp2 < 1.0 else 0.0 * vp2
+        vx, vy, vz = vx + h * nx, vy + h * ny, vz + h * nz
     vn = math.sqrt(vx * vx + vy * vy + vz * vz)
     bad = vn < 1e-12
     vn = 1.0 if bad else vn
