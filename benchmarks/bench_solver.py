@@ -77,12 +77,13 @@ sys.path.insert(1 if "--repo" in sys.argv else 0, str(_REPO))
 
 from tests.solver.simdata import Packets, simulate  # noqa: E402
 from uwb_companion.geometry import thomson_layout_m  # noqa: E402
-from uwb_companion.model import Float64Array, Solutions  # noqa: E402
+from uwb_companion.model import BoolArray, Float64Array, Solutions  # noqa: E402
 from uwb_companion.solver import solve, warm_up  # noqa: E402
 from uwb_companion.solver.bounds import (  # noqa: E402
     QUANTISATION_SIGMA_TICKS,
     angle_error_rad,
     direction_crlb_known_range_rad2,
+    direction_genie_nees,
     direction_nees,
     position_crlb_m2,
     uniform_sigma_ticks,
@@ -167,19 +168,41 @@ def _packets(
     return rec, p
 
 
+def _heard_coplanar(receivers_m: Float64Array, heard: npt.NDArray[np.bool_]) -> BoolArray:
+    """Rows heard by four or more receivers that lie in one plane: the smallest axis of
+    their centred spread below 1e-6 of the largest (the kernel's ``COPLANAR_REL``)."""
+    out = np.zeros(heard.shape[0], dtype=bool)
+    for pattern in np.unique(heard, axis=0):
+        if pattern.sum() < 4:
+            continue
+        q = receivers_m[pattern] - receivers_m[pattern].mean(axis=0)
+        ev = np.linalg.eigvalsh(q.T @ q)
+        if ev[0] < 1e-6 * ev[-1]:
+            out[(heard == pattern).all(axis=1)] = True
+    return out
+
+
 def accuracy(
     n: int, rng: np.random.Generator, miss: float = 0.0, names: tuple[str, ...] = ()
 ) -> list[str]:
     """RMS direction error / the genie bound by band (``names``: only those cases; ``miss``:
     that share of receptions missing, the bound then of the receivers that heard each row,
     and each band also on the rows heard by exactly four, where the four-receiver rule
-    applies). ``±``: the ratio's standard error (delta method on the mean squared error)."""
+    applies). ``±``: the ratio's standard error (delta method on the mean squared error).
+
+    Beside the ratio (no target of their own; docs/solver.md, "The seventh session"):
+    ``med``, the median ratio ``sqrt(median(eᵀFe) / (2 ln 2))`` (``F`` the genie's 2×2
+    information: 1 for an efficient estimator, whatever the bound's conditioning), and
+    ``no-copl``, the ratio over the rows not heard by four receivers in one plane (their
+    bound is near-singular and ignores the mirror ambiguity: a few of them dominate the
+    band's mean bound and squared error alike); ``copl`` their count."""
     misses: list[str] = []
     label = f", {100 * miss:.0f} % of receptions missing" if miss else ""
     print(f"\n## Direction accuracy vs the genie (known-range) Cramér-Rao bound{label}")
     print(
         f"{'config':<11} {'band':>11} {'N':>6} {'RMS deg':>8} {'CRLB deg':>8} {'ratio':>6}"
         f" {'+-':>5} {'target':>6} {'NEES':>5} {'range ok %':>10} {'vs full CRLB':>12}"
+        f" {'med':>5} {'no-copl':>7} {'copl':>5}"
     )
     for case in CASES + ((DEFAULT_CASE,) if miss else ()):
         if names and case.name not in names:
@@ -203,6 +226,11 @@ def accuracy(
         proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
         bound_full[keep] = np.trace(proj @ full @ proj, axis1=1, axis2=2) / p.ranges_m[keep] ** 2
         nees = direction_nees(sol, p.directions)
+        genie = np.full(err.shape, np.nan)
+        genie[keep] = direction_genie_nees(
+            sol.direction[keep], p.emitters_m[keep], rec, sigma_s, heard_mask[keep]
+        )
+        coplanar = _heard_coplanar(rec, heard_mask) & keep
         subsets = [("", keep)]
         if miss and case.receivers > 4:
             subsets.append(("  heard by 4", heard == 4))
@@ -219,6 +247,13 @@ def accuracy(
                 # se(√m) = se(m) / (2√m), se(m) = std(e²)/√N; the bound's mean is exact
                 se = float(np.std(e2)) / math.sqrt(e2.size) / (2.0 * rms) / crlb
                 ratio_full = rms / math.sqrt(float(np.mean(bound_full[sel])))
+                med = math.sqrt(float(np.median(genie[sel])) / (2.0 * math.log(2.0)))
+                nc = sel & ~coplanar
+                ratio_nc = (
+                    math.sqrt(float(np.mean(err[nc] ** 2)) / float(np.mean(bound[nc])))
+                    if nc.any()
+                    else math.nan
+                )
                 flag = "" if (ratio <= target or sub_name) else "  MISS"
                 if flag:
                     why = (
@@ -241,7 +276,8 @@ def accuracy(
                     f" {math.degrees(rms):>8.3f} {math.degrees(crlb):>8.3f} {ratio:>6.3f}"
                     f" {se:>5.3f} {target:>6.1f} {float(np.mean(nees[sel])):>5.2f}"
                     f" {100 * float(np.mean(sol.range_valid[sel])):>10.1f}"
-                    f" {ratio_full:>12.2f}{flag}{sub_name}"
+                    f" {ratio_full:>12.2f} {med:>5.2f} {ratio_nc:>7.3f}"
+                    f" {int(np.sum(sel & coplanar)):>5}{flag}{sub_name}"
                 )
     return misses
 

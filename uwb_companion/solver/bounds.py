@@ -8,6 +8,9 @@ centring projection over the receivers that heard the packet and ``J_i = ∂|x -
 
 - :func:`direction_crlb_known_range_rad2`: the bound on the total squared angle error of a
   "genie" that knows the range (2 parameters: the direction). The issue's accuracy target.
+- :func:`direction_genie_nees`: a direction estimate's squared error against that bound's
+  2×2 information (χ²₂ for an efficient estimator: median 2 ln 2), a per-row statistic that
+  stays meaningful where the band's mean bound is dominated by a few near-singular rows.
 - :func:`position_crlb_m2`: the 3×3 position bound (range unknown too).
 - :func:`uniform_sigma_ticks`: σ of the paper's timestamp error, a uniform integer in [-a, a].
 """
@@ -27,6 +30,7 @@ __all__ = [
     "QUANTISATION_SIGMA_TICKS",
     "angle_error_rad",
     "direction_crlb_known_range_rad2",
+    "direction_genie_nees",
     "direction_nees",
     "position_crlb_m2",
     "uniform_sigma_ticks",
@@ -76,6 +80,28 @@ def position_crlb_m2(
     return out
 
 
+def _direction_fim(
+    emitters_m: Float64Array,
+    receivers_m: Float64Array,
+    sigma_s: float,
+    mask: npt.NDArray[np.bool_] | None,
+) -> tuple[Float64Array, Float64Array, Float64Array]:
+    """The genie's 2×2 direction information (N, 2, 2), rad⁻², and the tangent basis e1, e2
+    (N, 3) at the true direction it is expressed in."""
+    x, g = _units(emitters_m, receivers_m)
+    r = np.linalg.norm(x, axis=1)
+    u = x / r[:, None]
+    helper = np.where(np.abs(u[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(u, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(u, e1)
+    j = np.stack([(g * e1[:, None, :]).sum(2), (g * e2[:, None, :]).sum(2)], axis=2)
+    j *= r[:, None, None]
+    jc = _centre(j, mask)
+    fim: Float64Array = np.einsum("nsi,nsj->nij", jc, jc) / (SPEED_OF_LIGHT_M_S * sigma_s) ** 2
+    return fim, e1, e2
+
+
 def direction_crlb_known_range_rad2(
     emitters_m: Float64Array,
     receivers_m: Float64Array,
@@ -87,18 +113,31 @@ def direction_crlb_known_range_rad2(
 
     ``∂|x - p_i|/∂δ_k = r ĝ_i·e_k`` for the two tangent directions ``e_k`` at ``u = x/r``.
     """
-    x, g = _units(emitters_m, receivers_m)
-    r = np.linalg.norm(x, axis=1)
-    u = x / r[:, None]
-    helper = np.where(np.abs(u[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-    e1 = np.cross(u, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(u, e1)
-    j = np.stack([(g * e1[:, None, :]).sum(2), (g * e2[:, None, :]).sum(2)], axis=2)
-    j *= r[:, None, None]
-    jc = _centre(j, mask)
-    fim = np.einsum("nsi,nsj->nij", jc, jc) / (SPEED_OF_LIGHT_M_S * sigma_s) ** 2
+    fim, _, _ = _direction_fim(emitters_m, receivers_m, sigma_s, mask)
     out: Float64Array = np.trace(np.linalg.inv(fim), axis1=1, axis2=2)
+    return out
+
+
+def direction_genie_nees(
+    est_direction: Float64Array,
+    emitters_m: Float64Array,
+    receivers_m: Float64Array,
+    sigma_s: float,
+    mask: npt.NDArray[np.bool_] | None = None,
+) -> Float64Array:  # (N,)
+    """``eᵀ F e``: the estimate's error ``e`` in the true direction's tangent plane against
+    the genie's 2×2 direction information ``F`` (:func:`direction_crlb_known_range_rad2`'s).
+
+    An efficient unbiased estimator gives χ²₂ (mean 2, median 2 ln 2), whatever the bound's
+    conditioning; its median over a band is not dominated by the rows whose bound is
+    near-singular (four receivers heard in one plane), as the band's mean bound is.
+    """
+    fim, e1, e2 = _direction_fim(emitters_m, receivers_m, sigma_s, mask)
+    u = np.asarray(est_direction, dtype=np.float64)
+    x = np.asarray(emitters_m, dtype=np.float64).reshape(-1, 3)
+    d = u - x / np.linalg.norm(x, axis=1, keepdims=True)
+    e = np.stack([(d * e1).sum(1), (d * e2).sum(1)], axis=1)
+    out: Float64Array = np.einsum("ni,nij,nj->n", e, fim, e)
     return out
 
 
