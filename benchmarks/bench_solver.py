@@ -26,6 +26,10 @@ Run: ``.venv/bin/python benchmarks/bench_solver.py`` (``--quick`` for a short ru
   lone tetrahedra from low to high (radius / timing noise)² and five receivers with 10 %
   missing (its own seed): where the four-receiver root rule's threshold trades the near band
   against the far ones (docs/solver.md).
+- ``--only miss-split`` (no target; slow: scan-lm on ~150 rows a class): the accuracy
+  section's bands with 10 % missing, split by what heard the row (every receiver, one
+  missed, four in one plane, four otherwise), the default beside the scan-lm oracle on the
+  same rows: which part of a band's miss is the bound's and which the solver's.
 - ``--only speed-ab --old TREE``: this tree's kernel and TREE's in one process, alternating on
   the same batches: their speed ratio (the rates of two processes on a shared machine differ
   by ±15 % from one run to the next).
@@ -438,6 +442,87 @@ FOUR_SWEEP: Final = (
 FOUR_SWEEP_SEED: Final = 15
 
 
+def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str]:
+    """The accuracy section's bands with missing receptions (the same packets as
+    ``--only accuracy --accuracy-miss 0.1`` with this seed: the full run's packets are drawn
+    first), split by what heard each row: every receiver, one missed, four in one plane, four
+    otherwise, other counts. Per class: its share of the band's squared error, the ratio and
+    the median ratio; then on up to ``k_lm`` of its rows (a seeded sample) the default and
+    the ``scan-lm`` oracle side by side: ratio, median ratio, rows beyond 3 × the bound's
+    std, rows where one is beyond 3 and the other within 2 (docs/solver.md, "The seventh
+    session"). No target."""
+    rng = np.random.default_rng(seed)
+    pick = np.random.default_rng(7)
+    for case in CASES:
+        _packets(case, n, rng, miss=0.0, inner=0.25)
+    print(f"\n## Missing receptions (10 %) by what heard the row; default vs scan-lm on {k_lm}")
+    print(
+        f"{'config':<11} {'band':>11} {'class':>9} {'N':>6} {'e2 %':>5} {'ratio':>6} {'med':>5} |"
+        f" {'k':>4} {'def':>6} {'lm':>6} {'def med':>7} {'lm med':>6} {'def>3':>5}"
+        f" {'lm>3':>5} {'def worse':>9} {'lm worse':>8}"
+    )
+    ln4 = 2.0 * math.log(2.0)
+    for case in (*CASES, DEFAULT_CASE):
+        rec, p = _packets(case, n, rng, miss=0.1, inner=0.25)
+        if (names and case.name not in names) or case.receivers == 4:
+            continue
+        sigma_s = case.sigma_ticks * TICK_S
+        sol = solve(p.arrivals_s, rec, sigma_s=sigma_s)
+        hm = np.isfinite(p.arrivals_s)
+        heard = hm.sum(axis=1)
+        keep = heard >= 4
+        err = angle_error_rad(sol.direction, p.directions)
+        bound = np.full(err.shape, np.nan)
+        genie = np.full(err.shape, np.nan)
+        bound[keep] = direction_crlb_known_range_rad2(p.emitters_m[keep], rec, sigma_s, hm[keep])
+        genie[keep] = direction_genie_nees(
+            sol.direction[keep], p.emitters_m[keep], rec, sigma_s, hm[keep]
+        )
+        copl = _heard_coplanar(rec, hm) & keep
+        s = case.receivers
+        classes = [("all", heard == s), (f"{s - 1}", heard == s - 1)]
+        classes += [(f"{h}", heard == h) for h in range(s - 2, 4, -1)]
+        classes += [("4", (heard == 4) & ~copl), ("4 plane", copl)]
+        for lo_b, hi_b, _target in BANDS:
+            lo, hi = _band_m(case, lo_b), _band_m(case, hi_b)
+            band = keep & (p.ranges_m >= lo) & (p.ranges_m < hi)
+            total = float(np.sum(err[band] ** 2))
+            for cname, cmask in classes:
+                sel = band & cmask
+                if not sel.any():
+                    continue
+                e2 = err[sel] ** 2
+                line = (
+                    f"{case.name:<11} {_band_name(lo_b, hi_b):>11} {cname:>9} {int(sel.sum()):>6}"
+                    f" {100 * float(e2.sum()) / total:>5.1f}"
+                    f" {math.sqrt(float(e2.mean()) / float(np.mean(bound[sel]))):>6.2f}"
+                    f" {math.sqrt(float(np.median(genie[sel])) / ln4):>5.2f} |"
+                )
+                if cname != "all" and k_lm > 0:
+                    idx = np.nonzero(sel)[0]
+                    if idx.size > k_lm:
+                        idx = np.sort(pick.choice(idx, k_lm, replace=False))
+                    lm = solve(p.arrivals_s[idx], rec, sigma_s=sigma_s, method="scan-lm")
+                    el = angle_error_rad(lm.direction, p.directions[idx])
+                    gl = direction_genie_nees(
+                        lm.direction, p.emitters_m[idx], rec, sigma_s, hm[idx]
+                    )
+                    ed, bb = err[idx], bound[idx]
+                    sb = np.sqrt(bb)
+                    mb = float(bb.mean())
+                    line += (
+                        f" {idx.size:>4} {math.sqrt(float(np.mean(ed**2)) / mb):>6.2f}"
+                        f" {math.sqrt(float(np.mean(el**2)) / mb):>6.2f}"
+                        f" {math.sqrt(float(np.median(genie[idx])) / ln4):>7.2f}"
+                        f" {math.sqrt(float(np.median(gl)) / ln4):>6.2f}"
+                        f" {int(np.sum(ed > 3 * sb)):>5} {int(np.sum(el > 3 * sb)):>5}"
+                        f" {int(np.sum((ed > 3 * sb) & (el < 2 * sb))):>9}"
+                        f" {int(np.sum((el > 3 * sb) & (ed < 2 * sb))):>8}"
+                    )
+                print(line, flush=True)
+    return []
+
+
 def four_sweep(n: int) -> list[str]:
     """RMS direction error / the genie bound by band on the rows heard by exactly four (the
     four-receiver rule's rows), for FOUR_SWEEP (its own generator, seed FOUR_SWEEP_SEED:
@@ -824,6 +909,7 @@ def main() -> int:
             "tails",
             "speed-ab",
             "four-sweep",
+            "miss-split",
         ),
         default=None,
         help="one part",
@@ -881,6 +967,9 @@ def main() -> int:
         misses += inverse_range(3000 if args.quick else 30_000, rng)
     if args.only == "four-sweep":
         misses += four_sweep(n_acc)
+    if args.only == "miss-split":
+        names = tuple(c for c in args.cases.split(",") if c)
+        misses += miss_split(n_acc, args.seed, 30 if args.quick else 150, names)
     if args.only == "speed-ab":
         if args.old is None:
             ap.error("--only speed-ab needs --old TREE")
