@@ -452,7 +452,6 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
     std, rows where one is beyond 3 and the other within 2 (docs/solver.md, "The seventh
     session"). No target."""
     rng = np.random.default_rng(seed)
-    pick = np.random.default_rng(7)
     for case in CASES:
         _packets(case, n, rng, miss=0.0, inner=0.25)
     print(f"\n## Missing receptions (10 %) by what heard the row; default vs scan-lm on {k_lm}")
@@ -462,7 +461,7 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
         f" {'lm>3':>5} {'def worse':>9} {'lm worse':>8}"
     )
     ln4 = 2.0 * math.log(2.0)
-    for case in (*CASES, DEFAULT_CASE):
+    for ci, case in enumerate((*CASES, DEFAULT_CASE)):
         rec, p = _packets(case, n, rng, miss=0.1, inner=0.25)
         if (names and case.name not in names) or case.receivers == 4:
             continue
@@ -480,14 +479,13 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
         )
         copl = _heard_coplanar(rec, hm) & keep
         s = case.receivers
-        classes = [("all", heard == s), (f"{s - 1}", heard == s - 1)]
-        classes += [(f"{h}", heard == h) for h in range(s - 2, 4, -1)]
+        classes = [("all", heard == s)] + [(f"{h}", heard == h) for h in range(s - 1, 4, -1)]
         classes += [("4", (heard == 4) & ~copl), ("4 plane", copl)]
-        for lo_b, hi_b, _target in BANDS:
+        for bi, (lo_b, hi_b, _target) in enumerate(BANDS):
             lo, hi = _band_m(case, lo_b), _band_m(case, hi_b)
             band = keep & (p.ranges_m >= lo) & (p.ranges_m < hi)
             total = float(np.sum(err[band] ** 2))
-            for cname, cmask in classes:
+            for ki, (cname, cmask) in enumerate(classes):
                 sel = band & cmask
                 if not sel.any():
                     continue
@@ -501,6 +499,8 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
                 if cname != "all" and k_lm > 0:
                     idx = np.nonzero(sel)[0]
                     if idx.size > k_lm:
+                        # a sample of its own per (case, band, class): independent of the others
+                        pick = np.random.default_rng([7, ci, bi, ki])
                         idx = np.sort(pick.choice(idx, k_lm, replace=False))
                     lm = solve(p.arrivals_s[idx], rec, sigma_s=sigma_s, method="scan-lm")
                     el = angle_error_rad(lm.direction, p.directions[idx])
