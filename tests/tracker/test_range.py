@@ -547,3 +547,38 @@ def test_a_static_neighbour_reporting_a_sideways_velocity_keeps_its_direction() 
             worst = max(worst, _angle_deg(tr.direction_body, p[0]))
     assert trk.counters()["reinitialised_velocity"] >= 1
     assert worst < 3.0
+
+
+def test_an_altitude_fix_at_a_low_elevation_does_not_report_the_drifted_mixture() -> None:
+    """A static neighbour 6 m away, 0.2 m below us (elevation 1.9°), its barometer 0.5 m off
+    (1σ of payload_altitude_std_m: the altitude says 0.7 m below, ≈ 21 m), bearings of 0.08 rad
+    per packet (dw1000-like). The altitude's `σ_alt / (r sin el)`, taken at the mixture's
+    range drifted outwards under bearings, said "measured", and the track reported that
+    mixture's range: 2.95× the truth (median over 1-2.5 s, 5 flights). The elevation is not
+    known to within itself, so the range reported is the range-evidence weights' (1.5×); the
+    bound sent is the same either way."""
+    down_m, off_m = 0.2, 0.5
+    p = np.array([[6.0, 0.0, down_m]])
+    r = float(np.linalg.norm(p))
+    ratios: list[float] = []
+    for seed in range(5):
+        rng = np.random.default_rng(40 + seed)
+        trk = Tracker(TrackerConfig())
+        st = dataclasses.replace(
+            _hub_state((0.0, 0.0, 0.0), 100.0 - down_m - off_m),
+            flags=int(NeighbourStateFlag.ALTITUDE_VALID),
+        )
+        for k in range(26):
+            t = k * 100_000_000
+            trk.push_altitude(AltitudeSample(host_time_ns=t, altitude_m=100.0))
+            sol = dataclasses.replace(
+                solutions(p, rng, angle_std_rad=0.08),
+                inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, _SIGMA_RHO)]),
+                inverse_range_std_per_m=np.array([_SIGMA_RHO]),
+            )
+            trk.update([4], [t], sol, [st])
+            (tr,) = trk.tracks(t)
+            assert tr.range_lower_m < r
+            if k >= 10:
+                ratios.append(tr.range_m / r)
+    assert float(np.median(ratios)) < 2.0

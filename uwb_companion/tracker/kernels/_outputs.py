@@ -105,8 +105,11 @@ def outputs(
         r_i, c_i = rel[i], cov[i]
         _moments(x, p, LW[s], LR[s], nc, own, r_i, c_i, u, e, ang, sc, wv, wm)
         rng, ang_std, rng_std = sc[0], sc[1], sc[2]
-        ev, bits = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout, wm)
+        ev, bits, ev_range = _evidence(IS, OS, s, t, u, rng, ang_std, e, cf, timeout, wm)
         by_evidence = ev >= _EVIDENCE_FOR_WEIGHTS and nc > 1
+        # the range reported: from the range-evidence weights also while only an altitude
+        # fix at an elevation not known to itself claims to measure it (``_evidence``)
+        range_by_evidence = ev_range >= _EVIDENCE_FOR_WEIGHTS and nc > 1
         for k in range(nc):
             wts[k] = math.exp(LR[s, k] if by_evidence else LW[s, k])
             sds[k] = math.sqrt(max(wv[3, k], 0.0))
@@ -125,7 +128,7 @@ def outputs(
                 # pruned, narrow components under-represent (a 2.8σ offset had weight < 1e-3)
                 ab = _altitude_bound(r_i, c_i, u, e, ang, OS[s, O_BIAS_STD], cf[F_ALT_Z])
                 lower = min(lower, max(ab, rb))
-        if by_evidence:
+        if range_by_evidence:
             rng, rng_std = sc[3], sc[4]
             for a in range(3):
                 r_i[a] = u[a] * rng

@@ -240,9 +240,10 @@ def _evidence(
     cf: Float64Array,
     timeout_ns: int,
     wm: Float64Array,
-) -> tuple[float, int]:
+) -> tuple[float, int, float]:
     """The relative range std (σ_r / r) the measured sources alone can give (inf if none),
-    and the ``RangeSource`` bits of the sources that constrain the range.
+    the ``RangeSource`` bits of the sources that constrain the range, and that std again with
+    the altitude's taking the direction's own uncertainty too (below).
 
     A valid solver range within the timeout: 0; an altitude fix within it:
     ``σ_alt / (r |sin el|)``; the inverse ranges (curvature): ``r σ_ρ``; the parallax of our
@@ -250,17 +251,30 @@ def _evidence(
     displacement, with velocity payloads): ``r σ_θ / σ_baseline`` (docs/tracker.md, "While
     the range is unobservable"). CURVATURE is set once the inverse ranges alone bound ρ to a
     third of the prior's largest one (they then move the lower bound), the others when their
-    evidence is < 1."""
+    evidence is < 1.
+
+    The third value: the altitude's range ``r_down / sin el`` is known no better than the
+    elevation, ``σ_r / r ≥ σ_θ cos el / |sin el|`` (``ang_std``: the track's direction std),
+    which ``σ_alt / (r |sin el|)`` leaves out, so at a low elevation an altitude fix looked
+    like a measured range; worse, ``r`` is the mixture's own, so a mixture drifted outwards
+    under bearings made it look better still (traced, dw1000, a neighbour 0.36 m below us at
+    6 m: from 2.95 s the output took the drifted mixture's 15.2 m). ``outputs`` chooses the
+    weights of the range it reports by this one, and everything else (the bits, the bound,
+    the valid flag, pruning) by the first (docs/tracker.md, "Where the tracker loses against
+    the bound")."""
     recent = t - timeout_ns
     bits = 0
     best = math.inf
+    best_r = math.inf
     if IS[s, I_LP] >= recent:
         best = 0.0
+        best_r = 0.0
         bits |= _SRC_SOLVER
     if IS[s, I_LC] >= recent:
         info = OS[s, O_CURV_INFO] * math.exp(-(t - IS[s, I_LC]) * 1e-9 / _CURVATURE_MEMORY_S)
         if info > 0.0 and rng > 0.0:
             best = min(best, rng / math.sqrt(info))
+            best_r = min(best_r, rng / math.sqrt(info))
             if info >= 9.0 * cf[F_RMIN] ** 2:
                 bits |= _SRC_CURVATURE
     if IS[s, I_LA] >= recent or IS[s, I_LPA] >= recent:
@@ -268,6 +282,8 @@ def _evidence(
         if sin_el > 0.0 and rng > 0.0:
             ev_a = OS[s, O_BIAS_STD] / (rng * sin_el)
             best = min(best, ev_a)
+            cos_el = math.sqrt(max(1.0 - sin_el * sin_el, 0.0))
+            best_r = min(best_r, math.hypot(ev_a, ang_std * cos_el / sin_el))
             if ev_a < _EVIDENCE_FOR_WEIGHTS:
                 bits |= _SRC_ALTITUDE
     n_own = IS[s, I_OWN_N]
@@ -299,9 +315,10 @@ def _evidence(
         if base > 0.0:
             ev_b = rng * ang_std / base
             best = min(best, ev_b)
+            best_r = min(best_r, ev_b)
             if ev_b < _EVIDENCE_FOR_WEIGHTS:
                 bits |= _SRC_VELOCITY if IS[s, I_LV] >= recent else _SRC_PARALLAX
-    return best, bits
+    return best, bits, best_r
 
 
 @jit
@@ -342,7 +359,7 @@ def _maybe_prune(
             rel, cov, u = wv[9], wm[4], wv[10]
             e, ang, sc = wm[5], wm[6], wv[11]
             _moments(X[s], P[s], LW[s], LR[s], nc, own, rel, cov, u, e, ang, sc, wv, wm)
-            ev, _ = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
+            ev, _, _ = _evidence(IS, OS, s, t, u, sc[0], sc[1], e, cf, timeout_ns, wm)
             both = not ev < _EVIDENCE_FOR_WEIGHTS
     nn = _prune(LW[s], X[s], P[s], nc, LR[s], both)
     if nn != nc:
