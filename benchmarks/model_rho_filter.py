@@ -8,6 +8,8 @@ clamped to [0.5, 5] /m, v = 1 m/s), the 1-dof gate, the innovation clipped at 2�
 (today's ``rho``, an oracle ``true``, ``rho+sd``, ``no-clip``, ``ema1``: a 1 s moving average)
 ``singer``: a range-rate state (stationary std 1.5 m/s × ρ², correlation 1 s); ``drift``:
 the range rate known (the payloads', with 0.15 m/s of noise), the filter moved by it; and
+``min``: the nearer of today's bound and singer's, per output (two filters side by side, the
+union of a static and a closing hypothesis: a neighbour is sent as near as either says); and
 ``exact``: the model's own posterior on a grid (160 cells log-spaced over 0.2-50 m, flat in ρ
 at the start, range a Brownian motion of variance V² t: implicit diffusion in r, the packets'
 Gaussian likelihood in ρ, its upper 1 % quantile of ρ), what the Kalman filter approximates.
@@ -45,7 +47,7 @@ ROWS: dict[str, Callable[[float], float]] = {
     "closing 3 m/s from 9 m at 3 s": _closing(9.0, 3.0, 3.0),
     "closing 1 m/s from 5 m": _closing(5.0, 0.0, 1.0),
 }
-VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer", "drift", "exact")
+VARIANTS = ("rho", "true", "rho+sd", "no-clip", "ema1", "singer", "drift", "exact", "min")
 
 
 class _Tally:
@@ -147,11 +149,31 @@ def run_exact(
 
 
 def run(
-    variant: str, truth: Callable[[float], float], sigma: float, runs: int, seed: int
+    variant: str,
+    truth: Callable[[float], float],
+    sigma: float,
+    runs: int,
+    seed: int,
+    bounds: list[np.ndarray] | None = None,
 ) -> tuple[float, float]:
-    """(blocking %, above %) of one row and variant."""
+    """(blocking %, above %) of one row and variant; ``bounds``: gets every output's bounds
+    (runs,), in order."""
     if variant == "exact":
         return run_exact(truth, sigma, runs, seed)
+    if variant == "min":  # the same packets (the seed) through both filters
+        b_rho: list[np.ndarray] = []
+        b_singer: list[np.ndarray] = []
+        run("rho", truth, sigma, runs, seed, b_rho)
+        run("singer", truth, sigma, runs, seed, b_singer)
+        tally = _Tally()
+        ts_m = np.arange(0.0, 8.0, 0.1)  # as below
+        j = 0
+        for step in range(1, ts_m.shape[0]):
+            for h in (0.0, 0.05):
+                both = np.minimum(b_rho[j], b_singer[j])
+                tally.add(both, truth(float(ts_m[step]) + h), float(ts_m[step]))
+                j += 1
+        return tally.result()
     g = np.random.default_rng(seed)
     dt, T = 0.1, 8.0
     ts = np.arange(0.0, T, dt)
@@ -219,6 +241,8 @@ def run(
             rh = rho + (vel * h if variant == "singer" else 0.0)
             bound = 1.0 / np.maximum(rh + Z * np.sqrt(vb), 1.0 / R_MAX)
             tally.add(bound, truth(float(ts[k]) + h), float(ts[k]))
+            if bounds is not None:
+                bounds.append(bound)
     return tally.result()
 
 
