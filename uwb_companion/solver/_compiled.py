@@ -26,7 +26,9 @@ removed by centring over the receivers used (the projection ``P``): the residual
 Per packet (``n`` receivers heard; ``n < 4``: ``ok = False``):
 
 1. **Starts.** A plane-wave least-squares direction with a linear inverse-range guess from the
-   wavefront curvature, and the two closed-form (Chan-style) roots. ``n ≥ 5``: LM from the
+   wavefront curvature (receivers heard in one plane: the in-plane part from their spread's
+   pseudo-inverse, the normal part from ``|u| = 1``), and the two closed-form (Chan-style)
+   roots. ``n ≥ 5``: LM from the
    cheapest (where that, from a root, is pinned on the receivers' sphere: LM from the plane
    wave too, taken if it fits as well); if its χ² is above half the outlier test's threshold
    (a wrong basin: inside the hull, the near field), LM again from the best point of a
