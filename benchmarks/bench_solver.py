@@ -87,6 +87,7 @@ from uwb_companion.solver.bounds import (  # noqa: E402
     QUANTISATION_SIGMA_TICKS,
     angle_error_rad,
     direction_crlb_known_range_rad2,
+    direction_fim_known_range,
     direction_genie_nees,
     direction_nees,
     position_crlb_m2,
@@ -456,7 +457,8 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
         _packets(case, n, rng, miss=0.0, inner=0.25)
     print(f"\n## Missing receptions (10 %) by what heard the row; default vs scan-lm on {k_lm}")
     print(
-        f"{'config':<11} {'band':>11} {'class':>9} {'N':>6} {'e2 %':>5} {'ratio':>6} {'med':>5} |"
+        f"{'config':<11} {'band':>11} {'class':>9} {'N':>6} {'e2 %':>5} {'ratio':>6} {'med':>5}"
+        f" {'cond':>5} {'>100':>5} |"
         f" {'k':>4} {'def':>6} {'lm':>6} {'def med':>7} {'lm med':>6} {'def>3':>5}"
         f" {'lm>3':>5} {'def worse':>9} {'lm worse':>8}"
     )
@@ -478,6 +480,12 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
             sol.direction[keep], p.emitters_m[keep], rec, sigma_s, hm[keep]
         )
         copl = _heard_coplanar(rec, hm) & keep
+        # the bound's conditioning: the genie information's eigenvalue ratio
+        cond = np.full(err.shape, np.nan)
+        ev = np.linalg.eigvalsh(
+            direction_fim_known_range(p.emitters_m[keep], rec, sigma_s, hm[keep])
+        )
+        cond[keep] = ev[:, 1] / np.maximum(ev[:, 0], 1e-300)
         s = case.receivers
         classes = [("all", heard == s)] + [(f"{h}", heard == h) for h in range(s - 1, 4, -1)]
         classes += [("4", (heard == 4) & ~copl), ("4 plane", copl)]
@@ -494,7 +502,9 @@ def miss_split(n: int, seed: int, k_lm: int, names: tuple[str, ...]) -> list[str
                     f"{case.name:<11} {_band_name(lo_b, hi_b):>11} {cname:>9} {int(sel.sum()):>6}"
                     f" {100 * float(e2.sum()) / total:>5.1f}"
                     f" {math.sqrt(float(e2.mean()) / float(np.mean(bound[sel]))):>6.2f}"
-                    f" {math.sqrt(float(np.median(genie[sel])) / ln4):>5.2f} |"
+                    f" {math.sqrt(float(np.median(genie[sel])) / ln4):>5.2f}"
+                    f" {float(np.median(cond[sel])):>5.1f}"
+                    f" {100 * float(np.mean(cond[sel] > 100)):>4.0f}% |"
                 )
                 if cname != "all" and k_lm > 0:
                     idx = np.nonzero(sel)[0]

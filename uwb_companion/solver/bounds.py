@@ -30,6 +30,7 @@ __all__ = [
     "QUANTISATION_SIGMA_TICKS",
     "angle_error_rad",
     "direction_crlb_known_range_rad2",
+    "direction_fim_known_range",
     "direction_genie_nees",
     "direction_nees",
     "position_crlb_m2",
@@ -116,6 +117,18 @@ def direction_crlb_known_range_rad2(
     fim, _, _ = _direction_fim(emitters_m, receivers_m, sigma_s, mask)
     out: Float64Array = np.trace(np.linalg.inv(fim), axis1=1, axis2=2)
     return out
+
+
+def direction_fim_known_range(
+    emitters_m: Float64Array,
+    receivers_m: Float64Array,
+    sigma_s: float,
+    mask: npt.NDArray[np.bool_] | None = None,
+) -> Float64Array:  # (N, 2, 2)
+    """The genie's 2×2 direction information, rad⁻², in a tangent basis at the true direction
+    (its eigenvalue ratio is the bound's conditioning)."""
+    fim, _, _ = _direction_fim(emitters_m, receivers_m, sigma_s, mask)
+    return fim
 
 
 def direction_genie_nees(
