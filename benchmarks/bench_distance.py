@@ -283,16 +283,13 @@ class _RangeBound:
     ) -> None:
         self._alt = altitude_std_m
         self._heading = heading_std_rad
-        self._j_ang: dict[int, np.ndarray] = {}  # (4, 4): p₀ and ψ
-        self._j_w: dict[int, np.ndarray] = {}
         self._first: dict[int, np.ndarray] = {}
         self._ratios: list[float] = []
-        self._snapshots: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self._vel_std = velocity_std_m_s
         self._rows: dict[int, list[tuple[int, np.ndarray, float, np.ndarray, float, float]]] = {}
         """per neighbour, its packets: time, u, r, g, reported angle std, inverse-range std"""
-        self._outs: list[tuple[int, int, int, np.ndarray]] = []
-        """outputs after 3 s: neighbour, its packets so far, time, ``a`` (as ``_snapshots``)"""
+        self._outs: list[tuple[int, int, np.ndarray]] = []
+        """outputs after 3 s: neighbour, its packets so far, ``a = ∂r(t)/∂(p₀, ψ) / r``"""
 
     @staticmethod
     def _lift(m: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -326,29 +323,21 @@ class _RangeBound:
             d = r_body_to_ned @ sol.direction[k]
             c = float(np.dot(d, u) / max(float(np.linalg.norm(d)), 1e-12))
             self._ratios.append(math.acos(max(-1.0, min(1.0, c))) / a_std)
-            uu = np.outer(u, u)
             g = self._g(st.emitter_id, v)
-            j = self._j_ang.setdefault(st.emitter_id, np.zeros((4, 4)))
-            j += self._lift((np.eye(3) - uu) / (r * r * a_std * a_std), g)
-            if w_std > 0 and math.isfinite(w_std):
-                jw = self._j_w.setdefault(st.emitter_id, np.zeros((4, 4)))
-                jw += self._lift(uu / (r**4 * w_std * w_std), g)
             self._rows.setdefault(st.emitter_id, []).append(
                 (int(st.host_time_ns), u, r, g, a_std, w_std)
             )
 
-    def output(self, nid: int, true_ned: np.ndarray, t_ns: int = 0) -> None:
-        """Remember the information at an output after 3 s (the bound needs the flight's
-        calibration: see ``finish``)."""
-        ja = self._j_ang.get(nid)
-        if ja is None:
+    def output(self, nid: int, true_ned: np.ndarray) -> None:
+        """Remember an output after 3 s: the neighbour's packets so far and the range's
+        derivative (the bound needs the flight's calibration: see ``finish``)."""
+        rows = self._rows.get(nid)
+        if not rows:
             return
-        jw = self._j_w.get(nid, np.zeros((4, 4)))
         v = np.asarray(true_ned, dtype=np.float64)
         u = v / float(np.linalg.norm(v))
         a = np.append(u, u @ self._g(nid, v)) / float(np.linalg.norm(v))  # relative std
-        self._snapshots.append((ja.copy(), jw.copy(), a))
-        self._outs.append((nid, len(self._rows.get(nid, ())), t_ns, a))
+        self._outs.append((nid, len(rows), a))
 
     def linear(self) -> list[float]:
         """Per output: the relative range std of the best *linear* estimator given what the
@@ -394,7 +383,7 @@ class _RangeBound:
                 covs.append(c.copy())
             post[nid] = covs
         out: list[float] = []
-        for nid, k, _t, a in self._outs:
+        for nid, k, a in self._outs:
             covs = post.get(nid, [])
             if k == 0 or k > len(covs):
                 continue
@@ -413,9 +402,21 @@ class _RangeBound:
         prior = np.zeros((4, 4))
         if self._alt is not None:
             prior[2, 2] = 1.0 / self._alt**2
+        # per neighbour, the direction's and the inverse range's information after each packet
+        cum: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for nid, rows in self._rows.items():
+            ja, jw = np.zeros((4, 4)), np.zeros((4, 4))
+            after = cum[nid] = []
+            for _t, u, r, g, a_std, w_std in rows:
+                uu = np.outer(u, u)
+                ja = ja + self._lift((np.eye(3) - uu) / (r * r * a_std * a_std), g)
+                if w_std > 0 and math.isfinite(w_std):
+                    jw = jw + self._lift(uu / (r**4 * w_std * w_std), g)
+                after.append((ja, jw))
         known: list[float] = []
         heading: list[float] = []
-        for ja, jw, a in self._snapshots:
+        for nid, k, a in self._outs:
+            ja, jw = cum[nid][k - 1]
             j = ja / cal + jw + prior
             try:
                 var_k = float(a[:3] @ np.linalg.solve(j[:3, :3], a[:3]))
@@ -589,7 +590,7 @@ def _score(
                 tally.sender_ratio_3s.append(d / true_r)
                 tally.sender_rel_err_3s.append((tr.range_m - true_r) / true_r)
                 if bound is not None:
-                    bound.output(nid, true_ned, host)
+                    bound.output(nid, true_ned)
             tally.tracked_3s += 1
             tally.valid_3s += tr.range_valid
             true_body = r_body_to_ned.T @ true_ned
