@@ -412,6 +412,29 @@ def _jacobian(
 
 
 @jit
+def _normal_equations(
+    j1: Float64Array, j2: Float64Array, j3: Float64Array, r: Float64Array, s: int
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """``JᵀJ`` (its upper triangle: 11, 12, 13, 22, 23, 33) and ``Jᵀr`` of the first ``s``
+    rows of the Jacobian's columns ``j1, j2, j3`` (the two tangent-plane axes and the inverse
+    range, :func:`_jacobian`) and the residuals ``r``: what the Levenberg-Marquardt steps and
+    the covariance (:func:`_describe_base`) both solve with, summed in one order so that the
+    two agree to the bit. A NaN in ``j1[0]`` makes every sum NaN (the row then fails)."""
+    h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
+    for i in range(s):
+        h11 = h11 + j1[i] * j1[i]
+        h12 = h12 + j1[i] * j2[i]
+        h13 = h13 + j1[i] * j3[i]
+        h22 = h22 + j2[i] * j2[i]
+        h23 = h23 + j2[i] * j3[i]
+        h33 = h33 + j3[i] * j3[i]
+        g1 = g1 + j1[i] * r[i]
+        g2 = g2 + j2[i] * r[i]
+        g3 = g3 + j3[i] * r[i]
+    return h11, h12, h13, h22, h23, h33, g1, g2, g3
+
+
+@jit
 def _levenberg_marquardt(
     geo: Float64Array,
     y: Float64Array,
@@ -445,17 +468,7 @@ def _levenberg_marquardt(
         if fresh:
             e1x, e1y, e1z, e2x, e2y, e2z = _tangent_basis(ux, uy, uz)
             _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, ss, aa, ff, j1, j2, j3)
-            h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
-            for i in range(s):
-                h11 = h11 + j1[i] * j1[i]
-                h12 = h12 + j1[i] * j2[i]
-                h13 = h13 + j1[i] * j3[i]
-                h22 = h22 + j2[i] * j2[i]
-                h23 = h23 + j2[i] * j3[i]
-                h33 = h33 + j3[i] * j3[i]
-                g1 = g1 + j1[i] * r[i]
-                g2 = g2 + j2[i] * r[i]
-                g3 = g3 + j3[i] * r[i]
+            h11, h12, h13, h22, h23, h33, g1, g2, g3 = _normal_equations(j1, j2, j3, r, s)
         d11 = h11 + lam * (h11 + 1e-18)
         d22 = h22 + lam * (h22 + 1e-18)
         d33 = h33 + lam * (h33 + 1e-18)
@@ -1169,17 +1182,7 @@ def _describe_base(
     j1, j2, j3 = wk[_J1], wk[_J2], wk[_J3]
     _jacobian(geo, m, inv_n, e1x, e1y, e1z, e2x, e2y, e2z, tss, taa, tff, j1, j2, j3)
     res = wk[_TR]
-    h11 = h12 = h13 = h22 = h23 = h33 = g1 = g2 = g3 = 0.0 * j1[0]
-    for i in range(geo.shape[1]):
-        h11 = h11 + j1[i] * j1[i]
-        h12 = h12 + j1[i] * j2[i]
-        h13 = h13 + j1[i] * j3[i]
-        h22 = h22 + j2[i] * j2[i]
-        h23 = h23 + j2[i] * j3[i]
-        h33 = h33 + j3[i] * j3[i]
-        g1 = g1 + j1[i] * res[i]
-        g2 = g2 + j2[i] * res[i]
-        g3 = g3 + j3[i] * res[i]
+    h11, h12, h13, h22, h23, h33, g1, g2, g3 = _normal_equations(j1, j2, j3, res, geo.shape[1])
     v = sigma_m * sigma_m
     tr_a = h11 + h22
     det_a = h11 * h22 - h12 * h12
