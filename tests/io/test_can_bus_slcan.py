@@ -561,6 +561,10 @@ _LINE = st.one_of(
     ),
     st.sampled_from(_odd_lines()),
     st.sampled_from(_odd_short_fd_lines()),
+    # a line cut in two by a \r: the two pieces are lines of their own
+    st.builds(
+        lambda line, i: line[:i] + b"\r" + line[i + 1 :], st.just(_fd64_line()), st.integers(1, 132)
+    ),
 )
 
 
@@ -649,3 +653,16 @@ def test_the_slcan_bus_lives_in_its_own_module_and_keeps_its_old_name() -> None:
     assert "FastSlcanBus" in can_bus.__all__
     with pytest.raises(ConfigError, match="not an slcan rate"):
         can_bus.check_can_config(CanConfig(interface="slcan", channel="/dev/null", bitrate=42))
+
+
+def test_a_read_of_fd64_sized_lines_with_an_inner_cr_goes_line_by_line() -> None:
+    """A read of 134 bytes ending in \\r looks like one 64-byte FD line, but a \\r inside it
+    makes two garbage lines: the batch path must not decode it as one frame."""
+    line = _fd64_line(0x300, fill=3)
+    broken = line[:70] + b"\r" + line[71:]
+    for chunks in ([broken], [line + broken + line]):
+        bus = _stand_in_bus(chunks)
+        got = bus.recv_frames(64, 0) + bus.recv_frames(64, 0)
+        want, bad = _reference(b"".join(chunks))
+        assert [dataclasses.replace(f, host_time_ns=0) for f in got] == want
+        assert bus.bad_lines == bad == 2

@@ -283,6 +283,8 @@ class FastSlcanBus(slcanBus):
         n, extra = divmod(len(chunk), size)
         if extra or not n or n > room or chunk[size - 1 :: size] != b"\r" * n:
             return False
+        if chunk.count(13) != n:
+            return False  # a \r inside a line: two lines (garbage), the line path counts them
         kinds = chunk[::size]
         if kinds.translate(None, b"bd"):
             return False  # another kind of line ("B"/"D" are extended: other layout)
