@@ -319,3 +319,23 @@ def test_push_many_equals_push_with_payloads(
         assert repr(many.held) == repr(one.held)
     assert repr(many.flush(1 << 50)) == repr(one.flush(1 << 50))
     assert many.counters() == one.counters()
+
+
+def test_a_large_batch_with_payloads_gives_ordinary_records() -> None:
+    """40 FD packets and their payloads in one push_many (the sets are then filled field by
+    field): the records push gives, one by one, and the validated constructor accepts."""
+    pk: list[tuple[ArrivalSet, bytes | None, bool]] = [
+        (dataclasses.replace(make_set(i), board_seq=i), bytes([i, 1, 2, i]) * 4, True)
+        for i in range(40)
+    ]
+    frames = _frames(pk)
+    many, one = v2(), v2()
+    got = sets_of(many.push_many(frames) + many.flush(1 << 50))
+    want = sets_of([e for f in frames for e in one.push(f)] + one.flush(1 << 50))
+    assert len(got) == 40
+    assert repr(got) == repr(want)
+    assert many.counters() == one.counters()
+    for g in got:
+        assert type(g) is ArrivalSet
+        assert dataclasses.replace(g) == g
+        assert g.payload is not None

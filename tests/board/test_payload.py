@@ -19,7 +19,7 @@ from uwb_companion.board.payload import (
     encode_neighbour_state,
 )
 from uwb_companion.errors import DecodeError
-from uwb_companion.model import NeighbourState, NeighbourStateFlag
+from uwb_companion.model import NeighbourState, NeighbourStateFlag, NeighbourStates
 
 # ---------------------------------------------------------------------------- neighbour state
 
@@ -179,6 +179,39 @@ def test_batch_decode_is_the_per_payload_decode(payloads: list[bytes | None]) ->
                 invalid += 1
         assert got.states.row(i) == want
     assert got.invalid == invalid
+
+
+@given(
+    st.lists(
+        st.builds(lambda b: b"\x01" + b, st.binary(min_size=15, max_size=15))
+        | states(wire=True).map(encode_neighbour_state),
+        min_size=1,
+        max_size=40,
+    ),
+    st.sampled_from([None, b"", b"\x02" + bytes(15), b"\x01" + bytes(14), b"\x01" + bytes(17)]),
+    st.integers(0, 40),
+)
+def test_a_batch_of_fd_states_gives_the_rows_columns(
+    payloads: list[bytes], odd: bytes | None, where: int
+) -> None:
+    """The batch of 16-byte format-1 payloads (the FD stream: a shorter path) and the same
+    batch with one odd payload: the columns of the per-payload decode, dtypes and bits."""
+    for batch in (payloads, [*payloads[:where], odd, *payloads[where:]]):
+        got = decode_neighbour_states(batch)
+        rows: list[NeighbourState | None] = []
+        for p in batch:
+            try:
+                rows.append(None if p is None else decode_neighbour_state(p))
+            except DecodeError:
+                rows.append(None)
+        want = NeighbourStates.from_rows(rows)
+        assert got.states is not None
+        for name in ("present", "flags", "altitude_m", "velocity_ned_m_s", "heading_rad", "age_ms"):
+            a, b = getattr(got.states, name), getattr(want, name)
+            assert a.dtype == b.dtype
+            assert a.shape == b.shape
+            assert a.tobytes() == b.tobytes()
+        assert got.payloads == sum(p is not None for p in batch)
 
 
 @given(st.integers(0, 0xFFFF), st.integers(0, 255), st.binary(max_size=60))

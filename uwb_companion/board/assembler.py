@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable, Collection, Sequence
+from itertools import repeat
 from typing import Final, cast
 
 from uwb_companion.board import codec
@@ -161,7 +162,7 @@ _NEW = object.__new__
     _SET_BSEQ,
     _SET_UNHEALTHY,
     _SET_PAYLOAD,
-) = (getattr(ArrivalSet, name).__set__ for name in _ARRIVAL_FIELDS)
+) = _SETTERS = tuple(getattr(ArrivalSet, name).__set__ for name in _ARRIVAL_FIELDS)
 
 
 def _new_arrival_set(
@@ -189,6 +190,24 @@ def _new_arrival_set(
     _SET_UNHEALTHY(s, unhealthy_mask)
     _SET_PAYLOAD(s, payload)
     return s
+
+
+_MAP_MIN: Final = 16
+"""From this many sets, :func:`_new_arrival_sets` fills them field by field (one C-level
+``map`` per field: ~0.4 µs a set, against ~0.9 µs for a call per set; the maps' fixed cost,
+~5 µs, pays from about this many)."""
+
+
+def _new_arrival_sets(*columns: Sequence[object]) -> list[ArrivalSet]:
+    """:func:`_new_arrival_set` of each row of ``columns`` (one sequence per field, in
+    :data:`_ARRIVAL_FIELDS` order, all of one length)."""
+    n = len(columns[0])
+    if n < _MAP_MIN:
+        return list(map(_new_arrival_set, *columns))
+    sets = list(map(_NEW, repeat(ArrivalSet, n)))
+    for setter, column in zip(_SETTERS, columns, strict=True):
+        any(map(setter, sets, column))  # each __set__ returns None: any() runs them all
+    return sets
 
 
 def protocol_mismatch_message(
@@ -654,20 +673,17 @@ class Assembler:
         if not emit_pos:
             return cast(list[BoardEvent], out)
         cols = codec.unpack_arrival_fd_many(emit_data)
-        sets = list(
-            map(
-                _new_arrival_set,
-                cols.emitter_id,
-                cols.seq,
-                emit_time,
-                cols.rx_mask,
-                cols.ticks,
-                cols.rx_power_dbm,
-                cols.fp_power_dbm,
-                cols.board_seq,
-                emit_unhealthy,
-                emit_payload,
-            )
+        sets = _new_arrival_sets(
+            cols.emitter_id,
+            cols.seq,
+            emit_time,
+            cols.rx_mask,
+            cols.ticks,
+            cols.rx_power_dbm,
+            cols.fp_power_dbm,
+            cols.board_seq,
+            emit_unhealthy,
+            emit_payload,
         )
         if len(emit_pos) == len(out):
             return cast(list[BoardEvent], sets)

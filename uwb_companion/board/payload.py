@@ -68,6 +68,8 @@ _STATE_DTYPE: Final = np.dtype(
 )
 assert _STATE_DTYPE.itemsize == NEIGHBOUR_STATE_LENGTH
 
+_ONE_LENGTH: Final = frozenset((NEIGHBOUR_STATE_LENGTH,))
+_FORMAT_BYTE: Final = bytes((NEIGHBOUR_STATE_FORMAT,))
 _I32_MIN: Final = -(1 << 31)
 _I32_MAX: Final = (1 << 31) - 1
 _I16_MIN: Final = -(1 << 15)
@@ -174,6 +176,23 @@ def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
     absent; the payloads of another format and those that do not decode are counted, never
     raised. Never raises.
     """
+    n = len(payloads)
+    if n and None not in payloads and set(map(len, payloads)) == _ONE_LENGTH:  # type: ignore[arg-type]
+        # the common batch: every packet carried a 16-byte payload (FD); format 1 throughout
+        buf = b"".join(payloads)  # type: ignore[arg-type]
+        if buf[::NEIGHBOUR_STATE_LENGTH] == _FORMAT_BYTE * n:
+            rec = np.frombuffer(buf, dtype=_STATE_DTYPE)
+            if bool((rec["heading_cdeg"] < _CDEG_PER_TURN).all()):
+                # the columns NeighbourStates.empty(n) holds, filled as below: same values
+                states = NeighbourStates(
+                    present=np.ones(n, dtype=np.bool_),
+                    flags=rec["flags"].astype(np.int64),
+                    altitude_m=rec["altitude_mm"] / 1000.0,
+                    velocity_ned_m_s=rec["velocity_ned_cm_s"] / 100.0,
+                    heading_rad=rec["heading_cdeg"] / _CDEG_PER_RAD,
+                    age_ms=rec["age_ms"].astype(np.int64),
+                )
+                return DecodedStates(states, n, 0, 0)
     rows: list[int] = []
     chunks: list[bytes] = []
     carried = unknown = invalid = 0

@@ -22,7 +22,9 @@ loop (~3 µs a row) of the same float64 operations, in the same order: the same 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import chain
 from math import nan
+from operator import attrgetter
 from typing import Final
 
 import numpy as np
@@ -54,7 +56,9 @@ def _mask_bits() -> npt.NDArray[np.bool_]:
 
 
 _FIRST_USABLE: Final = _first_usable()  # read-only tables
-_MASK_BITS: Final = _mask_bits()
+_MASK_UNUSED: Final = ~_mask_bits()  # (256, 8): receiver i is not in the mask
+_MASK_UNUSED.setflags(write=False)
+_TICKS: Final = attrgetter("ticks")
 
 
 def to_solver_input(sets: Sequence[ArrivalSet], offsets_ticks: npt.ArrayLike) -> Float64Array:
@@ -75,14 +79,24 @@ def to_solver_input(sets: Sequence[ArrivalSet], offsets_ticks: npt.ArrayLike) ->
     configured = (1 << s) - 1
     if n <= _SMALL_BATCH:
         return _rows(sets, off.tolist(), s, configured)
-    usable = np.array([a.rx_mask & ~a.unhealthy_mask & configured for a in sets], dtype=np.intp)
-    ticks = np.array([a.ticks for a in sets], dtype=np.int64)[:, :s]
+    usable = np.fromiter(
+        [a.rx_mask & ~a.unhealthy_mask & configured for a in sets], dtype=np.intp, count=n
+    )
+    # every ticks tuple has MAX_RECEIVERS entries: one flat pass (no per-row sequence checks)
+    flat = np.fromiter(
+        chain.from_iterable(map(_TICKS, sets)), dtype=np.int64, count=n * MAX_RECEIVERS
+    )
+    ticks = flat.reshape(n, MAX_RECEIVERS)[:, :s]
     ref = _FIRST_USABLE[usable]  # first usable receiver (0 where none: all NaN below)
-    ref_ticks = ticks[np.arange(n), ref]
-    d_ticks = ((ticks - ref_ticks[:, None] + _HALF) & _WRAP_MASK) - _HALF  # int64, exact
-    d_off = off[None, :] - off[ref][:, None]
-    out: Float64Array = (d_ticks.astype(np.float64) - d_off) * TICK_S
-    out[~_MASK_BITS[usable, :s]] = np.nan
+    d_ticks = ticks - ticks[np.arange(n), ref][:, None]
+    d_ticks += _HALF
+    d_ticks &= _WRAP_MASK
+    d_ticks -= _HALF  # int64, exact
+    # d_off[k, i] = off[i] - off[ref[k]]: a row of the (s, s) table per reference
+    out: Float64Array = d_ticks.astype(np.float64)
+    out -= (off[None, :] - off[:, None])[ref]
+    out *= TICK_S
+    out[_MASK_UNUSED[usable, :s]] = np.nan
     return out
 
 
