@@ -26,12 +26,7 @@ from uwb_companion.io import mcap_wire
 from uwb_companion.io import schemas as sc
 from uwb_companion.io.mcap_wire import McapChunkWriter, message_record
 from uwb_companion.io.scene import scene_update
-from uwb_companion.model import (
-    Float64Array,
-    Track,
-    concat_solutions,
-    take_rows,
-)
+from uwb_companion.model import Float64Array, Track
 
 __all__ = ["DEFER_ROWS", "RecordingFile", "open_recording", "warm_up"]
 
@@ -257,21 +252,14 @@ class RecordingFile:
     def _solution_records(
         self, cid: int, solved: Sequence[tuple[Sequence[Any], Any, int]]
     ) -> list[bytes]:
-        """The solutions of several steps as one batch (their rows stacked)."""
-        parts = []
-        for sets, sol, now in solved:
-            n = min(len(sets), len(sol))
-            if n < len(sol):  # rows without a set: not recorded (solution_records does the same)
-                sol = take_rows(sol, 0, n)
-            parts.append((sets if n == len(sets) else sets[:n], sol, now))
-        sets = [a for s, _, _ in parts for a in s]
-        pubs = [now for s, _, now in parts for _ in s]
+        """The solutions of several steps as one batch (``step_solution_records``)."""
         try:
-            sol = concat_solutions([p[1] for p in parts])
-            return sc.solution_records(sets, sol, cid, self.sequence[cid], pubs)
+            return sc.step_solution_records(solved, cid, self.sequence[cid])
         except _ENCODE_ERRORS:
             rows = [
-                (_solution_row, (a, sol, i), now) for s, sol, now in parts for i, a in enumerate(s)
+                (_solution_row, (a, sol, i), now)
+                for sets, sol, now in solved
+                for i, a in enumerate(sets[: min(len(sets), len(sol))])
             ]
             return self._rows(cid, rows)
 

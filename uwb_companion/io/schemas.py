@@ -95,6 +95,7 @@ from uwb_companion.io.topics.solutions import (
     encode_solutions,
     solution_records,
     solution_rows,
+    step_solution_records,
 )
 from uwb_companion.io.topics.steps import STEPS_CODEC as _STEPS
 from uwb_companion.io.topics.steps import decode_step, encode_step
@@ -151,6 +152,7 @@ __all__ = [
     "plain",
     "solution_records",
     "solution_rows",
+    "step_solution_records",
     "track_records",
     "track_to_dict",
     "truth_to_dict",

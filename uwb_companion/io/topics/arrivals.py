@@ -7,8 +7,7 @@ Stage: pure codec. :func:`arrival_records` builds whole MCAP Message records,
 
 from __future__ import annotations
 
-import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Final
 
 from uwb_companion.io.mcap_wire import OP_MESSAGE as _OP_MESSAGE
@@ -101,45 +100,52 @@ def arrival_records(
     """The MCAP Message records of arrival sets; payloads as
     :func:`encode_arrival`. ``publish_time_ns``: one for all, or one per set."""
     out: list[bytes] = []
+    append = out.append
     structs = _arrival_structs
-    full = structs(8, 8, 0)[0]  # the FD board's: every power carried
-    # the record structs of this call's shapes, by (powers, powers, payload length): protocol 2
-    # gives every set a payload, so the FD shortcut above alone misses them all
-    shapes: dict[tuple[int, int, int], struct.Struct] = {}
+    # the record structs of this call's shapes, by (powers, powers, payload length): the FD
+    # board's sets carry 8 and 8 powers, with protocol 2 a payload of 16 or 18 bytes too
+    shapes: dict[tuple[int, int, int], tuple[Callable[..., bytes], int]] = {}
+    get = shapes.get
+    op = _OP_MESSAGE
     for a, pub in zip(sets, _publish_times(publish_time_ns), strict=False):
         rx = a.rx_power_dbm
         fp = a.fp_power_dbm
         bs = a.board_seq
-        present = 0 if bs is None else 4
-        if rx is None:
-            rx = ()
-        else:
-            present |= 1
-        if fp is None:
-            fp = ()
-        else:
-            present |= 2
         pay = a.payload
-        if pay is None:
-            pay = b""
+        if rx is not None and fp is not None and bs is not None and pay is not None:
+            present = 15
         else:
-            present |= 8
+            present = 0
+            if bs is None:
+                bs = 0
+            else:
+                present = 4
+            if rx is None:
+                rx = ()
+            else:
+                present |= 1
+            if fp is None:
+                fp = ()
+            else:
+                present |= 2
+            if pay is None:
+                pay = b""
+            else:
+                present |= 8
         nrx = len(rx)
         nfp = len(fp)
         npay = len(pay)
-        if nrx == 8 and nfp == 8 and not npay:
-            rec_struct = full
-        else:
-            shape = (nrx, nfp, npay)
-            cached = shapes.get(shape)
-            if cached is None:
-                cached = shapes[shape] = structs(nrx, nfp, npay)[0]
-            rec_struct = cached
+        shape = (nrx, nfp, npay)
+        known = get(shape)
+        if known is None:
+            rec_struct = structs(nrx, nfp, npay)[0]
+            known = shapes[shape] = (rec_struct.pack, rec_struct.size - 9)
+        pack, length = known
         t = a.host_time_ns
-        out.append(
-            rec_struct.pack(
-                _OP_MESSAGE,
-                rec_struct.size - 9,
+        append(
+            pack(
+                op,
+                length,
                 channel_id,
                 sequence,
                 t,
@@ -150,7 +156,7 @@ def arrival_records(
                 a.rx_mask,
                 a.unhealthy_mask,
                 present,
-                0 if bs is None else bs,
+                bs,
                 *a.ticks,
                 nrx,
                 *rx,

@@ -59,6 +59,7 @@ CAN_CODEC: Final = Ros1Codec(
     )
 )
 _CAN_HEAD: Final = struct.Struct("<" + CAN_CODEC.spec.prefix_format() + "I")  # then the data
+_MAX_DATA: Final = 64  # bytes of a CAN FD frame (RawCanFrame checks it)
 
 
 def encode_can(frame: RawCanFrame) -> bytes:
@@ -117,23 +118,32 @@ def encode_can_frames(frames: Sequence[RawCanFrame]) -> list[tuple[int, bytes]]:
 
 
 _CAN_RECORD: Final = struct.Struct(MESSAGE_HEAD.format + _CAN_HEAD.format[1:])  # then data
+_CAN_PACKS: Final = tuple(
+    struct.Struct(f"{_CAN_RECORD.format}{n}s").pack for n in range(_MAX_DATA + 1)
+)
+"""The whole record's ``pack`` by data length (a CAN FD frame carries at most 64 bytes)."""
 
 
 def can_records(
     frames: Sequence[RawCanFrame], channel_id: int, sequence: int, publish_time_ns: int
 ) -> list[bytes]:
     """The MCAP Message records of ``/uwb/can`` frames, sequences from
-    ``sequence``; the payload is exactly :func:`encode_can`."""
-    pack = _CAN_RECORD.pack
+    ``sequence``; the payload is exactly :func:`encode_can`. One ``struct`` call a frame
+    (the data's length picks the format); data that is not ``bytes`` raises (the per-row
+    path takes any buffer)."""
+    packs = _CAN_PACKS
+    op = _OP_MESSAGE
+    length = _MSG_BODY + 9
     out: list[bytes] = []
+    append = out.append
     for fr in frames:
         data = fr.data
         n = len(data)
         t = fr.host_time_ns
-        out.append(
-            pack(
-                _OP_MESSAGE,
-                _MSG_BODY + 9 + n,
+        append(
+            packs[n](
+                op,
+                length + n,
                 channel_id,
                 sequence,
                 t,
@@ -145,8 +155,8 @@ def can_records(
                 | (FLAG_REMOTE if fr.is_remote_frame else 0)
                 | (FLAG_BRS if fr.bitrate_switch else 0),
                 n,
+                data,
             )
-            + data
         )
         sequence += 1
     return out

@@ -83,6 +83,13 @@ def encode_json(message: Mapping[str, Any]) -> bytes:
 
 def board_event_to_dict(event: Any) -> dict[str, Any]:
     """``/uwb/board`` message: ``{"type": "BoardStatus"|"BoardInfo", ...its fields}``."""
+    names = _REPORT_FIELDS.get(type(event))
+    if names is not None:  # a board report: ``plain`` of each field, as below, its names known
+        report: dict[str, Any] = {"type": type(event).__name__}
+        for name in names:
+            v = getattr(event, name)
+            report[name] = v if type(v) is int else plain(v)
+        return report
     body = plain(event)
     out: dict[str, Any] = {"type": type(event).__name__}
     if isinstance(body, dict):
@@ -117,6 +124,12 @@ def _vec_schema(n: int) -> dict[str, Any]:
 _BOARD_TYPES: Final = [t.__name__ for t in get_args(BoardEvent) if t is not ArrivalSet]
 """The board's reports of itself (``BoardStatus``, ``BoardInfo``): from the assembler's own
 list, so a new report type needs no edit here."""
+_REPORT_FIELDS: Final = {
+    t: tuple(f.name for f in dataclasses.fields(t))
+    for t in get_args(BoardEvent)
+    if t is not ArrivalSet and dataclasses.is_dataclass(t)
+}
+"""The field names of each board report type (``board_event_to_dict``'s fast path)."""
 
 BOARD_SCHEMA: Final = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",

@@ -7,7 +7,9 @@ all rows laid out by one numpy call), :func:`encode_solution` is the per-row ref
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import struct
+from collections.abc import Iterable, Sequence
+from itertools import repeat
 from typing import Any, Final
 
 import numpy as np
@@ -28,6 +30,7 @@ __all__ = [
     "encode_solutions",
     "solution_records",
     "solution_rows",
+    "step_solution_records",
 ]
 
 _F = Ros1Field
@@ -75,6 +78,8 @@ SOLUTIONS_CODEC: Final = Ros1Codec(
 _SOLUTION_RECORD_HEAD: Final = SOLUTIONS_CODEC.record_head()  # the scalars before position_m
 _SOLUTION_FLOATS: Final = 19  # position_m .. covariance_m2: one float64 block per row
 _SOLUTION_PAYLOAD: Final = SOLUTIONS_CODEC.head
+_SOLUTION_RECORD: Final = struct.Struct(f"{_SOLUTION_RECORD_HEAD.format}{8 * _SOLUTION_FLOATS}s")
+"""The whole record: the head, then the row's float block as bytes."""
 _encode_solution: Final = SOLUTIONS_CODEC.encode
 _F64_LE: Final = np.dtype("<f8")
 if _SOLUTION_PAYLOAD.size != _SOLUTION_RECORD_HEAD.size - MESSAGE_HEAD.size + 8 * _SOLUTION_FLOATS:
@@ -111,43 +116,89 @@ def solution_records(
     """The MCAP Message records of the solved packets (row i of ``sol`` answers
     ``sets[i]``); payloads as :func:`encode_solution`. ``publish_time_ns``: one for all, or
     one per row. The floats of all rows are laid out by one numpy call; each record is one
-    ``struct`` call plus its row of floats."""
+    ``struct`` call (its row of floats as bytes)."""
+    out: list[bytes] = []
+    _append_records(out, sets, sol, channel_id, sequence, _publish_times(publish_time_ns))
+    return out
+
+
+def step_solution_records(
+    steps: Sequence[tuple[Sequence[ArrivalSet], Solutions, int]], channel_id: int, sequence: int
+) -> list[bytes]:
+    """The records of several steps' solutions ``(sets, sol, publish_time_ns)``, in order:
+    those of :func:`solution_records` called once per step (no rows stacked first: one
+    numpy layout per step, and nothing else of the steps' arrays copied)."""
+    out: list[bytes] = []
+    for sets, sol, pub in steps:
+        sequence += _append_records(out, sets, sol, channel_id, sequence, repeat(pub))
+    return out
+
+
+def _append_records(
+    out: list[bytes],
+    sets: Sequence[ArrivalSet],
+    sol: Solutions,
+    channel_id: int,
+    sequence: int,
+    pubs: Iterable[int],
+) -> int:
+    """Append the records of ``min(len(sets), len(sol))`` rows to ``out``; returns the count."""
     n = min(len(sets), len(sol))
     if n == 0:
-        return []
-    floats = np.concatenate(
-        (
-            sol.position_m[:n],
-            sol.direction[:n],
-            sol.range_m[:n, None],
-            sol.range_std_m[:n, None],
-            sol.angle_std_rad[:n, None],
-            sol.residual_s[:n, None],
-            sol.covariance_m2[:n].reshape(n, 9),
-        ),
-        axis=1,
-        dtype=_F64_LE,
-    )
+        return 0
+    if n == len(sol):
+        floats = np.concatenate(
+            (
+                sol.position_m,
+                sol.direction,
+                sol.range_m[:, None],
+                sol.range_std_m[:, None],
+                sol.angle_std_rad[:, None],
+                sol.residual_s[:, None],
+                sol.covariance_m2.reshape(n, 9),
+            ),
+            axis=1,
+            dtype=_F64_LE,
+        )
+        ok, valid, used = sol.ok.tolist(), sol.range_valid.tolist(), sol.receivers_used.tolist()
+    else:  # rows without a set: not recorded
+        floats = np.concatenate(
+            (
+                sol.position_m[:n],
+                sol.direction[:n],
+                sol.range_m[:n, None],
+                sol.range_std_m[:n, None],
+                sol.angle_std_rad[:n, None],
+                sol.residual_s[:n, None],
+                sol.covariance_m2[:n].reshape(n, 9),
+            ),
+            axis=1,
+            dtype=_F64_LE,
+        )
+        ok = sol.ok[:n].tolist()
+        valid = sol.range_valid[:n].tolist()
+        used = sol.receivers_used[:n].tolist()
     if floats.shape != (n, _SOLUTION_FLOATS):
         raise ValueError(f"solution rows of {floats.shape[1]} floats, expected {_SOLUTION_FLOATS}")
     block = floats.tobytes()
-    pack = _SOLUTION_RECORD_HEAD.pack
+    pack = _SOLUTION_RECORD.pack
     length = _MSG_BODY + _SOLUTION_PAYLOAD.size
     width = 8 * _SOLUTION_FLOATS
-    out: list[bytes] = []
+    append = out.append
+    op = _OP_MESSAGE
     o = 0
-    for a, ok, valid, used, pub in zip(
-        sets[:n] if len(sets) != n else sets,
-        sol.ok[:n].tolist(),
-        sol.range_valid[:n].tolist(),
-        sol.receivers_used[:n].tolist(),
-        _publish_times(publish_time_ns),
+    for a, k, v, u, pub in zip(
+        sets if len(sets) == n else sets[:n],
+        ok,
+        valid,
+        used,
+        pubs,
         strict=False,  # the publish times may be an endless repeat
     ):
         t = a.host_time_ns
-        out.append(
+        append(
             pack(
-                _OP_MESSAGE,
+                op,
                 length,
                 channel_id,
                 sequence,
@@ -156,15 +207,15 @@ def solution_records(
                 a.emitter_id,
                 a.seq,
                 t,
-                ok,
-                valid,
-                used,
+                k,
+                v,
+                u,
+                block[o : o + width],
             )
-            + block[o : o + width]
         )
         o += width
         sequence += 1
-    return out
+    return n
 
 
 def encode_solutions(sets: Sequence[ArrivalSet], sol: Solutions) -> list[tuple[int, bytes]]:

@@ -1,7 +1,7 @@
 """``/uwb/tracks``: the fused estimate of one neighbour (ros1 encoding).
 
 Stage: pure codec. :func:`track_records` builds whole MCAP Message records (float64 arrays
-copied with ``tobytes``), :func:`encode_track` is the per-track reference;
+copied through the buffer protocol), :func:`encode_track` is the per-track reference;
 :func:`track_to_dict` is the message as JSON (format-1 recordings, export).
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import operator
 import struct
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Final
 
 import numpy as np
@@ -113,14 +113,22 @@ def track_records(
     publish_time_ns: int | Sequence[int],
 ) -> list[bytes]:
     """The MCAP Message records of track updates; payloads as
-    :func:`encode_track`. float64 arrays of the right sizes are copied with ``tobytes`` (C
-    order, as ``tolist``; the record length checks the last one); anything else goes through
-    the reference conversion. ``publish_time_ns``: one for all, or one per track."""
+    :func:`encode_track`. ``publish_time_ns``: one for all, or one per track.
+
+    Native float64 arrays (on a little-endian machine; the four of a track of one ``dtype``
+    object) of the right sizes are copied by ``bytes.join`` through the buffer protocol
+    (C-contiguous ones: C order, as ``tolist``; the record length checks the last one);
+    anything else (another dtype, a strided view, a tuple) goes through the reference
+    conversion."""
     pack = _TRACK_RECORD_HEAD.pack
     size = MESSAGE_HEAD.size + _TRACK_PAYLOAD.size
     length = _MSG_BODY + _TRACK_PAYLOAD.size
     f64 = _F64
+    known: Any = f64 if _LITTLE else None  # a dtype object seen equal to float64 (big-endian:
+    # none, always the reference conversion); arrays made by a numba kernel carry their own
+    join: Callable[[Iterable[Any]], bytes] = b"".join  # ndarrays too (the buffer protocol)
     out: list[bytes] = []
+    append = out.append
     for t, pub in zip(tracks, _publish_times(publish_time_ns), strict=False):
         h = t.host_time_ns
         head = pack(
@@ -147,22 +155,24 @@ def track_records(
         cn = t.covariance_ned_m2
         rec = b""
         try:
+            d = pb.dtype
+            if d is not known and _LITTLE and d == f64:
+                known = d
             if (
-                _LITTLE
-                and pb.dtype == f64
-                and cb.dtype == f64
-                and pn.dtype == f64
-                and cn.dtype == f64
+                d is known
+                and cb.dtype is d
+                and pn.dtype is d
+                and cn.dtype is d
                 and pb.size == 3
                 and pn.size == 3
                 and cb.size == 9
             ):
-                rec = b"".join((head, pb.tobytes(), cb.tobytes(), pn.tobytes(), cn.tobytes()))
-        except AttributeError:  # not an ndarray
+                rec = join((head, pb, cb, pn, cn))  # TypeError if not C-contiguous
+        except (AttributeError, BufferError, TypeError, ValueError):  # not a plain ndarray
             pass
         if len(rec) != size:
             rec = head + _TRACK_ARRAYS.pack(*_track_arrays(t))
-        out.append(rec)
+        append(rec)
         sequence += 1
     return out
 
