@@ -75,11 +75,20 @@ FileOpener = Callable[[Path], IO[bytes]]
 """Opens a new recording file for binary writing (a test hook: a file that raises ENOSPC)."""
 
 _FILE_GLOB: Final = "*.mcap"
-_WAKE_MESSAGES: Final = 4096  # wake the writer early once this many messages wait
-_IDLE_WAIT_S: Final = 0.05  # writer drains at least this often (group commit)
+_WAKE_MESSAGES: Final = 16384  # wake the writer early once this many messages wait
+_IDLE_WAIT_S: Final = 0.2
+"""The writer drains at least this often (group commit; a flush due sooner wakes it sooner).
+Few long bursts, not many short ones: on this VM a burst after a sleep runs at about half
+speed for its first milliseconds (cold caches and core), so 0.05 s cost the writer ~20 % more
+CPU at 5,000 packets/s (docs/recording.md, "CPU"). At that rate ~0.2 s is ~4,000 messages
+queued (~1-2 MB of step outputs held), and ``_WAKE_MESSAGES`` about the same time."""
 _BATCH_ITEMS: Final = 256  # items per drain batch before checking the clock
 _SLICE_S: Final = 300e-6  # the writer runs at most about this long (its CPU) between yields
 _YIELD_S: Final = 20e-6  # a real sleep (not sleep(0)): a waiting control thread takes the GIL
+_CLOCK_MESSAGES: Final = 24
+"""Messages written between looks at the writer's CPU clock (``thread_time`` is a system call,
+~1 us on a VM): after every step (more messages than this), after a MAVLink run only every
+so many (a few us each), after any other item (a scene: ~300 us) always."""
 
 
 def _dialect_version() -> str:
@@ -393,6 +402,7 @@ class Recorder:
         depth = self._enqueued - self._dequeued
         self._max_queue = max(self._max_queue, depth)
         slice_end = clock() + _SLICE_S
+        unclocked = 0  # messages written since the clock was read
         for _ in range(_BATCH_ITEMS):
             try:
                 item = q.popleft()
@@ -405,9 +415,14 @@ class Recorder:
                     run.append(q.popleft())
                 self._write_mavlink_items(f, run)
                 n = len(run)
+                unclocked += n
             else:
                 n = self._write_item(f, item)
+                unclocked = _CLOCK_MESSAGES
             self._dequeued += n
+            if unclocked < _CLOCK_MESSAGES:
+                continue
+            unclocked = 0
             if clock() >= slice_end:
                 # Encoding is pure Python and holds the GIL: hand it to the control thread
                 # every ~300 us. sleep(0) is not enough (this thread would take it back first).
