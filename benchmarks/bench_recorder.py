@@ -426,11 +426,15 @@ def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
     """CPU microseconds per recorded UWB packet: writer (encode, chunk, compress, on this
     thread's CPU clock) and caller (``record_step``, ``record_mavlink``), on real pipeline
     outputs of 20 neighbours: 2,000 packets/s in 2 ms steps (~4 packets a step), and the
-    daemon's case at 5,500 packets/s, ~4 ms steps (~22 packets a step); and the CPU per frame
-    of reading ``/uwb/can`` back."""
+    daemon's case at 5,500 packets/s, ~4 ms steps (~22 packets a step); 5,000 packets/s in
+    25 ms steps (~125 packets a step, one track update per neighbour a step: the daemon's
+    steps since it reads the slcan adapter in batches, ~40 steps/s in ``bench_daemon.py``);
+    and the CPU per frame of reading ``/uwb/can`` back."""
     _per_packet(_pipeline_steps(seconds), rounds, "2,000 packets/s, 2 ms steps")
     daemon = _pipeline_steps(seconds, rate_hz=275.0, step_ns=4_000_000)
     _per_packet(daemon, rounds, "5,500 packets/s, 4 ms steps (the daemon's)")
+    batched = _pipeline_steps(2 * seconds, rate_hz=250.0, step_ns=25_000_000)
+    _per_packet(batched, rounds, "5,000 packets/s, 25 ms steps (bench_daemon's ~40 steps/s)")
 
 
 def main() -> None:
