@@ -608,14 +608,14 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
 
     rms = math.sqrt(float(np.mean(np.square(tl.rel_err_3s)))) if tl.rel_err_3s else math.nan
 
-    def pct_rms(x: list[float]) -> str:
-        return f"{100 * math.sqrt(float(np.mean(np.square(x)))):.0f} %" if x else "-"
+    def pct_rms(x: list[float], digits: int = 0) -> str:
+        return f"{100 * math.sqrt(float(np.mean(np.square(x)))):.{digits}f} %" if x else "-"
 
     bound = (
         f"{pct_rms(tl.bound_rel_3s)} / {pct_rms(tl.bound_heading_rel_3s)} / "
         f"{pct_rms(tl.bound_linear_rel_3s)}"
     )
-    senders = f"{med(tl.sender_ratio_3s)} / {pct_rms(tl.sender_rel_err_3s)}"
+    senders = f"{med(tl.sender_ratio_3s)} / {pct_rms(tl.sender_rel_err_3s, 1)}"
     over = 100.0 * tl.over / tl.outputs if tl.outputs else math.nan
     valid = 100.0 * tl.valid_3s / tl.tracked_3s if tl.tracked_3s else math.nan
     kept = 100.0 * tl.tracked_3s / tl.expected_3s if tl.expected_3s else math.nan
