@@ -666,3 +666,82 @@ def test_a_read_of_fd64_sized_lines_with_an_inner_cr_goes_line_by_line() -> None
         want, bad = _reference(b"".join(chunks))
         assert [dataclasses.replace(f, host_time_ns=0) for f in got] == want
         assert bus.bad_lines == bad == 2
+
+
+def _mutations(line: bytes) -> list[bytes]:
+    """A good line, and lines one byte away from it (each a line of its own: ``\\r`` kept)."""
+    body = line[:-1]
+    out = [line, body[:5] + b"\r" + body[6:] + b"\r", body[:-3] + b"\r" + body[-2:] + b"\r"]
+    out += [
+        body[:i] + b + body[i + 1 :] + b"\r"
+        for i in (0, 1, 3, 4, 5, len(body) - 1)
+        for b in (b"B", b"D", b"t", b"8", b"F", b"0", b"x", b"\r")
+    ]
+    out.append(body + b"0\r")  # one digit too many
+    out.append(body[:-1] + b"\r")  # one too few
+    return out
+
+
+_BOARD_STREAM = st.sampled_from([20, 24, 0]).flatmap(
+    lambda size: st.lists(
+        st.tuples(
+            st.builds(_fd64_line, st.sampled_from([0x300, 0x300, 0x7FF]), fill=st.integers(0, 255)),
+            st.builds(
+                _fd_line,
+                st.sampled_from([0x305, 0x305, 0x123]),
+                st.just(size),
+                brs=st.booleans(),
+                fill=st.integers(0, 255),
+            ),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+"""The board's stream: each ARRIVAL_FD line, then its ARRIVAL_PAYLOAD (one size a stream)."""
+
+
+@given(
+    _BOARD_STREAM,
+    st.booleans(),
+    st.booleans(),
+    st.lists(st.tuples(st.integers(0, 80), st.integers(0, 2) | st.integers(0, 400)), max_size=3),
+)
+def test_the_read_fast_path_is_the_line_parser(
+    pairs: list[tuple[bytes, bytes]],
+    start_with_payload: bool,
+    end_with_fd: bool,
+    faults: list[tuple[int, int]],
+) -> None:
+    """The batch path (_fd64_chunk) on whole-line reads like the board's (ARRIVAL_FD +
+    ARRIVAL_PAYLOAD, or one kind alone), some with a line replaced by a near miss: either it
+    declines (nothing appended), or its frames are the line parser's and that parser finds no
+    bad line."""
+    lines = [x for pair in pairs for x in pair]
+    if start_with_payload:
+        lines = lines[1:]
+    if end_with_fd and len(lines) > 1:
+        lines = lines[:-1]
+    for where, which in faults:  # a near miss instead of a line
+        if lines:
+            j = where % len(lines)
+            near = _mutations(lines[j])
+            lines[j] = near[which % len(near)]
+    for read in (b"".join(lines), b"".join(lines[::2]), b"".join(lines[1::2])):
+        if not read:
+            continue
+        want, bad = _reference(read)
+        for room in (len(want), 4096, max(len(want) - 1, 0)):
+            got = [RawCanFrame(arbitration_id=1, data=b"", host_time_ns=0)]  # stays first
+            took = FastSlcanBus._fd64_chunk(read, 7, got, room)
+            if not took:
+                assert len(got) == 1
+                continue
+            assert bad == 0
+            assert len(want) <= room
+            assert [dataclasses.replace(f, host_time_ns=0) for f in got[1:]] == want
+            assert all(f.host_time_ns == 7 and type(f) is RawCanFrame for f in got[1:])
+            assert all(dataclasses.replace(f) == f for f in got[1:])
+    fd64 = [x for x in lines if len(x) == 134]
+    if not faults and fd64:  # the board's protocol-1 stream: the fast path takes it
+        assert FastSlcanBus._fd64_chunk(b"".join(fd64), 7, [], 4096)
