@@ -352,10 +352,12 @@ _FD_DTYPE: Final = np.dtype(
 assert _FD_DTYPE.itemsize == ARRIVAL_FD_LENGTH == _FD.size
 _ON_TABLE: Final[npt.NDArray[np.intp]] = np.array(_SLOT_ON, dtype=np.intp)
 """mask -> 0/1 per slot (256, 8)."""
-_POWER_TABLE: Final[npt.NDArray[np.float64]] = np.array(
-    [[_NAN] * 256, [_POWER_DBM[(u ^ 0x80)] for u in range(256)]], dtype=np.float64
+_POWER_OBJECTS: Final[npt.NDArray[np.object_]] = np.array(
+    [_POWER_DBM[u ^ 0x80] for u in range(256)] + [_NAN], dtype=object
 )
-"""[slot on, i8 wire value as u8] -> dBm: NaN for a slot outside the mask or -128 (unknown)."""
+"""i8 wire value as u8 -> dBm, 256 -> NaN (a slot outside the mask): the float objects of
+:data:`_POWER_DBM`, so a batch's powers are taken, not allocated (a float64 table and
+``tolist`` made 16 new floats a payload: ~40 % of the powers' cost)."""
 _BATCH_MIN: Final = 8
 """Below this many payloads, :func:`unpack_arrival_fd_many` decodes one by one (numpy's fixed
 cost per call is larger than the per-payload saving)."""
@@ -391,8 +393,8 @@ def unpack_arrival_fd_many(payloads: Sequence[bytes]) -> FdColumns:
         seq=rec["seq"].tolist(),
         rx_mask=masks.tolist(),
         ticks=_rows(ticks),
-        rx_power_dbm=_rows(_POWER_TABLE[on, slot["rxp"]]),
-        fp_power_dbm=_rows(_POWER_TABLE[on, slot["fpp"]]),
+        rx_power_dbm=_rows(_POWER_OBJECTS[np.where(on, slot["rxp"].astype(np.intp), 256)]),
+        fp_power_dbm=_rows(_POWER_OBJECTS[np.where(on, slot["fpp"].astype(np.intp), 256)]),
         board_seq=rec["board_seq"].tolist(),
     )
 
