@@ -1,6 +1,7 @@
 """Board link benchmarks: decode + assemble, the reader through the virtual bus, slcan over a pty.
 
-Run: ``.venv/bin/python benchmarks/bench_board.py`` (``--quick`` for a short run).
+Run: ``.venv/bin/python benchmarks/bench_board.py`` (``--quick`` for a short run; ``--stages``
+for the per-stage CPU µs per packet of protocol 2 alone, the figures old vs new trees compare).
 
 Targets (issue 3):
 
@@ -20,7 +21,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import gc
+import itertools
 import os
 import statistics
 import subprocess
@@ -39,6 +42,7 @@ from can.interfaces.virtual import VirtualBus
 from uwb_companion.board import Assembler, codec
 from uwb_companion.config import CanConfig
 from uwb_companion.io.can_bus import CanReader
+from uwb_companion.io.slcan import FastSlcanBus
 from uwb_companion.model import ArrivalSet, RawCanFrame
 from uwb_companion.sim.slcan_pty import SlcanPtyPeer
 
@@ -316,6 +320,135 @@ def bench_slcan(n: int, n_stock: int, repeats: int) -> None:
         print(f"slcan pty stock 4.6.1   : {stock:10,.0f} FD frames/s (for comparison)")
 
 
+def _protocol2_frames(n_packets: int, seed: int = 2) -> list[RawCanFrame]:
+    """The daemon's stream at 5,000 packets/s (protocol 2): BOARD_INFO v2, BOARD_STATUS, then
+    per packet one ARRIVAL_FD (5 receivers) and its FD ARRIVAL_PAYLOAD (a neighbour state)."""
+    from uwb_companion.board import payload as pl
+    from uwb_companion.model import BoardInfo, BoardStatus, NeighbourState
+
+    info = BoardInfo(
+        host_time_ns=0, protocol_version=2, receiver_count=5, firmware=(1, 2, 3), own_id=99
+    )
+    status = BoardStatus(
+        host_time_ns=0, board_time_ticks=1, rx_healthy=0x1F, flags=1, temperature_c=30
+    )
+    out = [
+        RawCanFrame(
+            arbitration_id=BASE + codec.BOARD_INFO_OFFSET,
+            data=codec.encode_board_info(info),
+            host_time_ns=0,
+        ),
+        RawCanFrame(
+            arbitration_id=BASE + codec.BOARD_STATUS_OFFSET,
+            data=codec.encode_board_status(status),
+            host_time_ns=0,
+        ),
+    ]
+    rng = np.random.default_rng(seed)
+    for s in _sets(n_packets, seed):
+        five = dataclasses.replace(s, rx_mask=0b11111, ticks=(*s.ticks[:5], 0, 0, 0))
+        state = NeighbourState(
+            flags=7,
+            altitude_m=float(rng.uniform(0, 100)),
+            velocity_ned_m_s=(1.0, -2.0, 0.5),
+            heading_rad=float(rng.uniform(0, 6)),
+            age_ms=20,
+        )
+        payload = codec.encode_arrival_payload_fd(
+            s.emitter_id, s.seq, pl.encode_neighbour_state(state)
+        )
+        for aid, data in ((BASE, codec.encode_arrival_fd(five)), (BASE + 5, payload)):
+            out.append(
+                RawCanFrame(
+                    arbitration_id=aid,
+                    data=data,
+                    host_time_ns=s.host_time_ns,
+                    is_fd=True,
+                    bitrate_switch=True,
+                )
+            )
+    return out
+
+
+def _stand_in_bus(chunks: list[bytes]) -> FastSlcanBus:
+    """A FastSlcanBus without a port: its reads return ``chunks``, then nothing (as
+    tests/io/test_can_bus_slcan.py drives the parser)."""
+    bus = FastSlcanBus.__new__(FastSlcanBus)
+    bus._init_parser()  # noqa: SLF001
+    bus.serialPortOrig = None
+    it = iter(chunks)
+
+    def read_chunk(_port: object, _fd: object, _deadline: object) -> bytes:
+        return next(it, b"")
+
+    bus._read_chunk = read_chunk  # type: ignore[method-assign,assignment]  # noqa: SLF001
+    return bus
+
+
+def bench_stages(n_packets: int, repeats: int, step_packets: int = 50) -> None:
+    """Per-stage CPU µs per packet (protocol 2, offline, medians): the slcan parser on reads of
+    ~33 frames cut anywhere (as the pty delivers them at 5,000 packets/s), ``push_many`` and
+    ``flush`` in steps of ``step_packets`` packets, ``to_solver_input`` and
+    ``decode_neighbour_states`` of each step's sets. Outputs are kept through each timing, as
+    the daemon's records live on (their deallocation is another stage's cost). Run it from an
+    old tree too (``cd OLD && PYTHONPATH=. python /this/file --stages``): it uses only APIs
+    both have."""
+    from uwb_companion.board import to_solver_input
+    from uwb_companion.board.payload import decode_neighbour_states
+    from uwb_companion.sim.slcan_pty import format_slcan_frame
+
+    frames = _protocol2_frames(n_packets)
+    stream = b"".join(format_slcan_frame(f) for f in frames)
+    rng = np.random.default_rng(3)
+    cuts = np.cumsum(rng.integers(1500, 4400, size=len(stream) // 1500 + 2))
+    bounds = [0, *[int(c) for c in cuts if c < len(stream)], len(stream)]
+    chunks = [stream[a:b] for a, b in itertools.pairwise(bounds)]
+    step = 2 * step_packets
+    steps = [frames[i : i + step] for i in range(0, len(frames), step)]
+    offsets = np.zeros(5)
+    figures: dict[str, list[float]] = {}
+
+    def add(name: str, cpu_s: float) -> None:
+        figures.setdefault(name, []).append(cpu_s / n_packets * 1e6)
+
+    for _ in range(repeats):
+        bus = _stand_in_bus(chunks)
+        gc.collect()
+        c0 = time.thread_time()
+        read = [bus.recv_frames(4096, 0) for _ in chunks]  # kept: the records live on
+        add("slcan parse (2 frames)", time.thread_time() - c0)
+        got = sum(map(len, read))
+        assert got == len(frames), (got, len(frames))
+        assert bus.bad_lines == 0, bus.bad_lines
+        del read
+        asm = Assembler()
+        all_sets: list[list[ArrivalSet]] = []
+        gc.collect()
+        c0 = time.thread_time()
+        for chunk in steps:
+            events = asm.push_many(chunk)
+            events.extend(asm.flush(chunk[-1].host_time_ns + 10_000_000))
+            all_sets.append([e for e in events if isinstance(e, ArrivalSet)])
+        add("push_many + flush", time.thread_time() - c0)
+        assert sum(map(len, all_sets)) == n_packets, asm.counters()
+        assert asm.counters()["sets_with_payload"] == n_packets, asm.counters()
+        gc.collect()
+        c0 = time.thread_time()
+        inputs = [to_solver_input(sets, offsets) for sets in all_sets]
+        add("to_solver_input", time.thread_time() - c0)
+        gc.collect()
+        c0 = time.thread_time()
+        states = [decode_neighbour_states([s.payload for s in sets]) for sets in all_sets]
+        add("decode_neighbour_states", time.thread_time() - c0)
+        del inputs, states
+    total = 0.0
+    for name, us in figures.items():
+        med = statistics.median(us)
+        total += med
+        print(f"stage {name:25s}: {med:5.2f} CPU µs/packet (median of {repeats})")
+    print(f"stage {'total':25s}: {total:5.2f} CPU µs/packet ({step_packets} packets a step)")
+
+
 def _thread_cpu_s(native_id: int) -> float:
     """utime + stime of one thread of this process (Linux ``/proc``)."""
     with open(f"/proc/self/task/{native_id}/stat") as f:
@@ -370,7 +503,11 @@ def bench_slcan_live(rate_hz: float, seconds: float) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
+    p.add_argument("--stages", action="store_true", help="only the per-stage CPU (protocol 2)")
     args = p.parse_args()
+    if args.stages:
+        bench_stages(20_000, 7)
+        return
     if args.quick:
         bench_assemble(20_000, 3)
         bench_reader(20_000, 1)

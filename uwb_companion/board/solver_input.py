@@ -15,8 +15,9 @@ The reference is 0; missing and unhealthy receivers are NaN; a row without a usa
 all NaN. Slots at or beyond ``s`` (receivers the board has but the config does not) are ignored.
 
 Cost: a daemon step brings a few sets at low rates and ~50 at 5,000 packets/s; the numpy form
-costs ~30 µs whatever N, so batches of at most ``_SMALL_BATCH`` rows take a per-row Python
-loop (~3 µs a row) of the same float64 operations, in the same order: the same bits.
+costs ~25 µs plus ~0.4 µs a row (reading the rows' ticks back from their tuples: one flat
+``fromiter``), so batches of at most ``_SMALL_BATCH`` rows take a per-row Python loop (~3 µs a
+row) of the same float64 operations, in the same order: the same bits.
 """
 
 from __future__ import annotations
