@@ -4,6 +4,7 @@ processes."""
 from __future__ import annotations
 
 import asyncio
+import collections
 import csv
 import dataclasses
 import itertools
@@ -745,3 +746,28 @@ def test_the_read_fast_path_is_the_line_parser(
     fd64 = [x for x in lines if len(x) == 134]
     if not faults and fd64:  # the board's protocol-1 stream: the fast path takes it
         assert FastSlcanBus._fd64_chunk(b"".join(fd64), 7, [], 4096)
+
+
+@given(
+    _BOARD_STREAM,
+    st.lists(st.tuples(st.integers(0, 80), st.integers(0, 2) | st.integers(0, 400)), max_size=6),
+)
+def test_the_line_fast_path_is_the_line_parser(
+    pairs: list[tuple[bytes, bytes]], faults: list[tuple[int, int]]
+) -> None:
+    """_parse_lines (its heads memo warm: the stream twice) on the board's lines with near
+    misses of the same heads: the line parser's frames and bad-line count, line by line."""
+    lines = [x for pair in pairs for x in pair]
+    for where, which in faults:
+        j = where % len(lines)
+        near = _mutations(lines[j])
+        lines[j] = near[which % len(near)]
+    stream = b"".join(lines) * 2
+    bus = _stand_in_bus([])
+    parts = stream.split(b"\r")[:-1]
+    got: list[RawCanFrame] = []
+    bus._parse_lines(collections.deque(parts), 0, got)
+    want, bad = _reference(stream)
+    assert got == want
+    assert bus.bad_lines == bad
+    assert all(type(f) is RawCanFrame and dataclasses.replace(f) == f for f in got)

@@ -66,14 +66,8 @@ _FD64_STD_LINE_LENGTH: Final = 1 + 3 + 1 + 2 * 64
 _SLCAN_LINE_MAX: Final = 160
 """Longest slcan line we keep, bytes: the longest real one ("D", 8 id digits, DLC, 128 data
 digits, a 4-digit timestamp) is 142. A longer run without ``\r`` is dropped and counted."""
-_FD64_STD_KINDS: Final = frozenset((ord("b"), ord("d")))
-_FD_STD_LINE_LENGTHS: Final = {
-    digit: 1 + 3 + 1 + 2 * _FD_LENGTHS[value] for digit, value in _HEX_DIGITS.items()
-}
-"""DLC digit -> the length of a standard-id FD line (``b``/``d``) without a timestamp: the
-lines :meth:`FastSlcanBus._parse_lines` takes by its shorter path (ARRIVAL_FD's 64 bytes, and
-protocol 2's ARRIVAL_PAYLOAD after each one)."""
 _ID_CACHE_MAX: Final = 4096
+"""Line heads :meth:`FastSlcanBus._parse_lines` remembers at most (a board uses a few)."""
 _DLC_F_BYTES: Final = bytes(range(0x0F, 256, 16))
 """The bytes whose low digit is F (id digit 3 + DLC F, in :meth:`FastSlcanBus._fd64_chunk`)."""
 
@@ -174,7 +168,8 @@ class FastSlcanBus(slcanBus):
         self._lines: collections.deque[bytes] = collections.deque()
         self._rxbuf = bytearray()
         self._fill_time_ns = 0
-        self._std_ids: dict[bytes, int] = {}  # id digits of FD64 lines -> id (a memo)
+        # the first 5 bytes of standard-id FD lines -> (id, bit-rate switch, line length)
+        self._std_heads: dict[bytes, tuple[int, bool, int]] = {}
 
     def _fill(
         self, timeout: float | None, frames: list[RawCanFrame] | None = None, room: int = 0
@@ -413,11 +408,16 @@ class FastSlcanBus(slcanBus):
     ) -> None:
         """:meth:`_parse_frame` of every line, appended to ``out``; a shorter path for the
         standard-id FD lines without a timestamp (the board's ARRIVAL_FD and ARRIVAL_PAYLOAD),
-        same results and counts."""
-        ids = self._std_ids
+        same results and counts.
+
+        The shorter path knows a line by its first 5 bytes (kind, id digits, DLC digit): a
+        head :meth:`_parse_frame` once took as a standard-id FD line without timestamp gives
+        the id, the bit-rate switch and the line's length (a bounded memo); a line of that
+        head and length whose data digits are hex is that frame, anything else goes through
+        :meth:`_parse_frame` (which counts it)."""
+        heads = self._std_heads
         append = out.append
         unhexlify = binascii.unhexlify
-        std_length = _FD_STD_LINE_LENGTHS.get
         # _new_std_fd_frame inlined (its call was a fifth of a line's cost)
         new, set_id, set_data, set_time = _NEW, _SET_ID, _SET_DATA, _SET_TIME
         set_fd, set_ext, set_err, set_rem, set_brs = (
@@ -428,36 +428,36 @@ class FastSlcanBus(slcanBus):
             _SET_BRS,
         )
         for line in lines:
-            n = len(line)
-            if n > 4 and line[0] in _FD64_STD_KINDS and std_length(line[4]) == n:
-                aid = ids.get(line[1:4])
-                if aid is not None:
-                    try:
-                        data = unhexlify(line[5:])
-                    except ValueError:  # binascii.Error: not hex (garbage, or a NACK's bell)
-                        pass
-                    else:
-                        f = new(RawCanFrame)
-                        set_id(f, aid)
-                        set_data(f, data)
-                        set_time(f, host_time_ns)
-                        set_fd(f, True)
-                        set_ext(f, False)
-                        set_err(f, False)
-                        set_rem(f, False)
-                        set_brs(f, line[0] == 98)
-                        append(f)
-                        continue
-                frame = self._parse_frame(line, host_time_ns)
-                if frame is not None:
-                    # the id digits parsed to a valid id: remember them (a bounded memo)
-                    if len(ids) < _ID_CACHE_MAX:
-                        ids[line[1:4]] = frame.arbitration_id
-                    append(frame)
-                continue
+            head = heads.get(line[:5])
+            if head is not None and len(line) == head[2]:
+                try:
+                    data = unhexlify(line[5:])
+                except ValueError:  # binascii.Error: not hex (garbage, or a NACK's bell)
+                    pass
+                else:
+                    f = new(RawCanFrame)
+                    set_id(f, head[0])
+                    set_data(f, data)
+                    set_time(f, host_time_ns)
+                    set_fd(f, True)
+                    set_ext(f, False)
+                    set_err(f, False)
+                    set_rem(f, False)
+                    set_brs(f, head[1])
+                    append(f)
+                    continue
             frame = self._parse_frame(line, host_time_ns)
-            if frame is not None:
-                append(frame)
+            if frame is None:
+                continue
+            if (
+                frame.is_fd
+                and not frame.is_extended_id
+                and len(line) == 5 + 2 * len(frame.data)
+                and len(heads) < _ID_CACHE_MAX
+            ):
+                # a standard-id FD line without timestamp: remember its head
+                heads[line[:5]] = (frame.arbitration_id, frame.bitrate_switch, len(line))
+            append(frame)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
