@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_distance.py               # 30 flights per row (~10 min)
     .venv/bin/python benchmarks/bench_distance.py --flights 8   # quicker look
     .venv/bin/python benchmarks/bench_distance.py --only static-no-payload,moving-payload
+    .venv/bin/python benchmarks/bench_distance.py --flights 300 --only moving-payload-10m --tail
 
 Every flight is the production path with nothing mocked: the seeded swarm (``sim/swarm.py``,
 neighbour states with a real swarm's errors in protocol 2) -> the simulated board's CAN frames
@@ -44,6 +45,10 @@ Per row (≥ 30 seeded flights; dw1000-measured noise, and Gaussian σ = 2 ticks
   white velocity noise. The third figure (``_RangeBound.linear``) is a linear estimator's:
   the angle noise at its mean square instead of its Gaussian core, and the reports' white
   velocity noise (a random walk of the relative position), with the heading and the offset.
+- ``--tail`` (opt-in; the table above is unchanged): a second table, per moving or hover row,
+  of the payload senders' error per track (one neighbour in one flight) against its own linear
+  bound: the RMS is a tail statistic (docs/tracker.md, "The 300-flight tail"), and this says
+  how much of it the worst tracks carry.
 """
 
 from __future__ import annotations
@@ -245,6 +250,9 @@ class Tally:
     """protocol 2: sent/true after 3 s over the neighbours that send payloads (the "usable"
     target's population; ``[sim] payload_absent_neighbours`` never do)"""
     sender_rel_err_3s: list[float] = field(default_factory=list)
+    sender_tracks: list[tuple[int, int, float, int, float, int]] = field(default_factory=list)
+    """per payload sender of each flight (``--tail``): seed, neighbour, the sum of its squared
+    relative range errors after 3 s and their count, the same of its linear bound"""
 
     def merge(self, o: Tally) -> None:
         for f in dataclasses.fields(self):
@@ -290,6 +298,8 @@ class _RangeBound:
         """per neighbour, its packets: time, u, r, g, reported angle std, inverse-range std"""
         self._outs: list[tuple[int, int, np.ndarray]] = []
         """outputs after 3 s: neighbour, its packets so far, ``a = ∂r(t)/∂(p₀, ψ) / r``"""
+        self.linear_ids: list[int] = []
+        """the neighbour of each figure ``linear`` returned (``--tail``)"""
 
     @staticmethod
     def _lift(m: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -383,6 +393,7 @@ class _RangeBound:
                 covs.append(c.copy())
             post[nid] = covs
         out: list[float] = []
+        self.linear_ids = []
         for nid, k, a in self._outs:
             covs = post.get(nid, [])
             if k == 0 or k > len(covs):
@@ -391,6 +402,7 @@ class _RangeBound:
             var = float(a5 @ covs[k - 1] @ a5)
             if var >= 0 and math.isfinite(var):
                 out.append(math.sqrt(var))
+                self.linear_ids.append(nid)
         return out
 
     def finish(self) -> tuple[list[float], list[float]]:
@@ -472,6 +484,8 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
         math.radians(max(sim.payload_heading_misalignment_deg, 1e-3)),
         sim.payload_velocity_noise_m_s if sc.protocol == 2 else 0.0,
     )
+    sender_ids_3s: list[int] = []
+    """the neighbour of each ``tally.sender_rel_err_3s`` (the per-track figures of ``--tail``)"""
     t0 = 1_000_000_000  # host time of sim time 0 (> 0, like a monotonic clock)
     end = int(sc.seconds * 1e9)
     t = 0
@@ -524,12 +538,35 @@ def fly(base: Config, sc: Scenario, noise: dict[str, object], fd: bool, seed: in
                     acc[2] += float(sw) ** 2
         if t >= next_out:
             next_out += OUTPUT_NS
-            _score(pipe, swarm, sc, t, host, out_cfg, tally, bound if moving else None, senders)
+            _score(
+                pipe,
+                swarm,
+                sc,
+                t,
+                host,
+                out_cfg,
+                tally,
+                bound if moving else None,
+                senders,
+                sender_ids_3s,
+            )
             if static and t >= 2_000_000_000:
                 tally.ideal_block += _ideal_block(swarm, t, ideal, float(z_dist))
         t += STEP_NS
     tally.bound_rel_3s, tally.bound_heading_rel_3s = bound.finish()
     tally.bound_linear_rel_3s = bound.linear()
+    per: dict[int, list[float]] = {}
+    for nid, e in zip(sender_ids_3s, tally.sender_rel_err_3s, strict=True):
+        acc = per.setdefault(nid, [0.0, 0, 0.0, 0])
+        acc[0] += e * e
+        acc[1] += 1
+    for nid, b in zip(bound.linear_ids, tally.bound_linear_rel_3s, strict=True):
+        if nid in per:
+            per[nid][2] += b * b
+            per[nid][3] += 1
+    tally.sender_tracks = [
+        (seed, nid, acc[0], int(acc[1]), acc[2], int(acc[3])) for nid, acc in sorted(per.items())
+    ]
     return tally
 
 
@@ -559,6 +596,7 @@ def _score(
     tally: Tally,
     bound: _RangeBound | None = None,
     senders: set[int] | frozenset[int] = frozenset(),
+    sender_ids: list[int] | None = None,
 ) -> None:
     truth_ned = swarm.neighbour_positions_ned(t)
     q = np.asarray(swarm.own_attitude(t).q_body_to_ned)
@@ -589,6 +627,8 @@ def _score(
             if nid in senders:
                 tally.sender_ratio_3s.append(d / true_r)
                 tally.sender_rel_err_3s.append((tr.range_m - true_r) / true_r)
+                if sender_ids is not None:
+                    sender_ids.append(nid)
                 if bound is not None:
                     bound.output(nid, true_ned)
             tally.tracked_3s += 1
@@ -630,6 +670,44 @@ def _fmt_row(name: str, tl: Tally, flights: int) -> str:
     )
 
 
+def _fmt_tail(name: str, tl: Tally) -> str | None:
+    """``--tail``: where a row's payload senders' squared range error after 3 s comes from, per
+    track (one neighbour in one flight): the median and mean of its RMS over the RMS of its
+    linear bound, the tracks beyond 2× their bound, the share of the row's squared error the
+    worst 1 / 5 / 10 % of tracks (by squared error) carry and the RMS without them, the worst
+    three (seed/neighbour: RMS / bound)."""
+    tr = [x for x in tl.sender_tracks if x[3] > 0 and x[5] > 0]
+    if not tr:
+        return None
+    sq = np.array([x[2] for x in tr])
+    n = np.array([x[3] for x in tr], dtype=np.float64)
+    rms = np.sqrt(sq / n)
+    brms = np.sqrt(np.array([x[4] / x[5] for x in tr]))
+    ratio = rms / brms
+    total = float(sq.sum())
+    order = np.argsort(-sq, kind="stable")
+
+    def share(frac: float) -> str:
+        m = max(1, round(frac * len(tr)))
+        top, rest = order[:m], order[m:]
+        without = math.sqrt(float(sq[rest].sum() / n[rest].sum())) if len(rest) else math.nan
+        return f"{100 * float(sq[top].sum()) / total:.0f} % / {100 * without:.1f} %"
+
+    far = ratio > 2.0
+    rest = ~far
+    without_far = math.sqrt(float(sq[rest].sum() / n[rest].sum())) if rest.any() else math.nan
+    worst = ", ".join(
+        f"{tr[i][0]}/{tr[i][1]}: {100 * rms[i]:.0f} / {100 * brms[i]:.0f} %" for i in order[:3]
+    )
+    return (
+        f"| {name} | {len(tr)} | {100 * math.sqrt(total / float(n.sum())):.1f} % | "
+        f"{float(np.median(ratio)):.2f} / {float(np.mean(ratio)):.2f} | "
+        f"{int(far.sum())}: {100 * float(sq[far].sum()) / total:.0f} % / "
+        f"{100 * without_far:.1f} % | "
+        f"{share(0.01)} | {share(0.05)} | {share(0.10)} | {worst} |"
+    )
+
+
 NOISES: dict[str, dict[str, object]] = {
     "dw1000": {"noise": "dw1000-measured"},
     "gauss2": {"noise": "gaussian", "noise_ticks": 2.0, "sigma_ticks": 2.0},
@@ -647,6 +725,11 @@ def main(argv: list[str] | None = None) -> int:
         help="scenarios also run on classic CAN (comma-separated; 'all', 'none')",
     )
     ap.add_argument("--config", type=Path, default=None)
+    ap.add_argument(
+        "--tail",
+        action="store_true",
+        help="after the table, the payload senders' range error per track (see _fmt_tail)",
+    )
     args = ap.parse_args(argv)
     base = load_config(args.config)
     Pipeline.warm_up()
@@ -661,6 +744,7 @@ def main(argv: list[str] | None = None) -> int:
         "their range RMS bound 3 s: velocity known / up to heading / linear, velocity noise |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    tails: list[str] = []
     for noise_name in [n for n in args.noise.split(",") if n]:
         for sc in SCENARIOS:
             if only and sc.name not in only:
@@ -675,7 +759,20 @@ def main(argv: list[str] | None = None) -> int:
                     total.merge(fly(base, sc, NOISES[noise_name], fd, seed=1000 + k))
                 label = f"{sc.name}, {noise_name}, {'FD' if fd else 'classic'}"
                 print(_fmt_row(label, total, args.flights), flush=True)
+                tail = _fmt_tail(label, total) if args.tail else None
+                if tail is not None:
+                    tails.append(tail)
                 print(f"<!-- {time.perf_counter() - t_start:.0f} s -->", file=sys.stderr)
+    if tails:
+        print()
+        print(
+            "| payload senders per track (after 3 s) | tracks | range RMS | "
+            "RMS / linear bound: median / mean | beyond 2× the bound: tracks: share of the "
+            "squared error / RMS without them | worst 1 %: share / RMS without | worst 5 % | "
+            "worst 10 % | worst three: RMS / bound |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|")
+        print("\n".join(tails))
     return 0
 
 
