@@ -146,38 +146,23 @@ def _append_records(
     n = min(len(sets), len(sol))
     if n == 0:
         return 0
-    if n == len(sol):
-        floats = np.concatenate(
-            (
-                sol.position_m,
-                sol.direction,
-                sol.range_m[:, None],
-                sol.range_std_m[:, None],
-                sol.angle_std_rad[:, None],
-                sol.residual_s[:, None],
-                sol.covariance_m2.reshape(n, 9),
-            ),
-            axis=1,
-            dtype=_F64_LE,
-        )
-        ok, valid, used = sol.ok.tolist(), sol.range_valid.tolist(), sol.receivers_used.tolist()
-    else:  # rows without a set: not recorded
-        floats = np.concatenate(
-            (
-                sol.position_m[:n],
-                sol.direction[:n],
-                sol.range_m[:n, None],
-                sol.range_std_m[:n, None],
-                sol.angle_std_rad[:n, None],
-                sol.residual_s[:n, None],
-                sol.covariance_m2[:n].reshape(n, 9),
-            ),
-            axis=1,
-            dtype=_F64_LE,
-        )
-        ok = sol.ok[:n].tolist()
-        valid = sol.range_valid[:n].tolist()
-        used = sol.receivers_used[:n].tolist()
+    # rows without a set are not recorded (a slice of all rows is a view: no copy)
+    floats = np.concatenate(
+        (
+            sol.position_m[:n],
+            sol.direction[:n],
+            sol.range_m[:n, None],
+            sol.range_std_m[:n, None],
+            sol.angle_std_rad[:n, None],
+            sol.residual_s[:n, None],
+            sol.covariance_m2[:n].reshape(n, 9),
+        ),
+        axis=1,
+        dtype=_F64_LE,
+    )
+    ok = sol.ok[:n].tolist()
+    valid = sol.range_valid[:n].tolist()
+    used = sol.receivers_used[:n].tolist()
     if floats.shape != (n, _SOLUTION_FLOATS):
         raise ValueError(f"solution rows of {floats.shape[1]} floats, expected {_SOLUTION_FLOATS}")
     block = floats.tobytes()
