@@ -32,12 +32,13 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Sequence
-from typing import Final, NamedTuple
+from typing import Any, Final, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from uwb_companion.errors import DecodeError
-from uwb_companion.model import NeighbourState, NeighbourStateFlag, NeighbourStates
+from uwb_companion.model import Float64Array, NeighbourState, NeighbourStateFlag, NeighbourStates
 
 __all__ = [
     "NEIGHBOUR_STATE_FORMAT",
@@ -168,6 +169,20 @@ class DecodedStates(NamedTuple):
     """Format-1 payloads that do not decode (:func:`decode_neighbour_state` raises)."""
 
 
+def _state_columns(
+    rec: npt.NDArray[np.void],
+) -> tuple[npt.NDArray[Any], Float64Array, Float64Array, Float64Array, npt.NDArray[Any]]:
+    """Format-1 records (``_STATE_DTYPE``) in the model's units: flags, altitude (m), NED
+    velocity (m/s), heading (rad), age (ms); the divisions of :func:`decode_neighbour_state`."""
+    return (
+        rec["flags"],
+        rec["altitude_mm"] / 1000.0,
+        rec["velocity_ned_cm_s"] / 100.0,
+        rec["heading_cdeg"] / _CDEG_PER_RAD,
+        rec["age_ms"],
+    )
+
+
 def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
     """:func:`decode_neighbour_state` of each packet's payload (``None``: none) at once.
 
@@ -183,14 +198,15 @@ def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
         if buf[::NEIGHBOUR_STATE_LENGTH] == _FORMAT_BYTE * n:
             rec = np.frombuffer(buf, dtype=_STATE_DTYPE)
             if bool((rec["heading_cdeg"] < _CDEG_PER_TURN).all()):
-                # the columns NeighbourStates.empty(n) holds, filled as below: same values
+                # the columns NeighbourStates.empty(n) holds (int64 flags and ages)
+                flags, alt, vel, hdg, age = _state_columns(rec)
                 states = NeighbourStates(
                     present=np.ones(n, dtype=np.bool_),
-                    flags=rec["flags"].astype(np.int64),
-                    altitude_m=rec["altitude_mm"] / 1000.0,
-                    velocity_ned_m_s=rec["velocity_ned_cm_s"] / 100.0,
-                    heading_rad=rec["heading_cdeg"] / _CDEG_PER_RAD,
-                    age_ms=rec["age_ms"].astype(np.int64),
+                    flags=flags.astype(np.int64),
+                    altitude_m=alt,
+                    velocity_ned_m_s=vel,
+                    heading_rad=hdg,
+                    age_ms=age.astype(np.int64),
                 )
                 return DecodedStates(states, n, 0, 0)
     rows: list[int] = []
@@ -217,9 +233,11 @@ def decode_neighbour_states(payloads: Sequence[bytes | None]) -> DecodedStates:
         idx = np.array(rows, dtype=np.int64)[good]
         rec = rec[good]
         states.present[idx] = True
-        states.flags[idx] = rec["flags"]
-        states.altitude_m[idx] = rec["altitude_mm"] / 1000.0
-        states.velocity_ned_m_s[idx] = rec["velocity_ned_cm_s"] / 100.0
-        states.heading_rad[idx] = rec["heading_cdeg"] / _CDEG_PER_RAD
-        states.age_ms[idx] = rec["age_ms"]
+        (
+            states.flags[idx],
+            states.altitude_m[idx],
+            states.velocity_ned_m_s[idx],
+            states.heading_rad[idx],
+            states.age_ms[idx],
+        ) = _state_columns(rec)
     return DecodedStates(states, carried, unknown, invalid)
