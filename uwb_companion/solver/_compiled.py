@@ -178,15 +178,42 @@ _NW: Final = 14
 
 
 @jit
+def _cofactors(
+    a11: float, a12: float, a13: float, a22: float, a23: float, a33: float
+) -> tuple[float, float, float, float, float, float]:
+    """The cofactors of a symmetric 3×3 (its adjugate: 11, 12, 13, 22, 23, 33); the
+    determinant is ``a11 c11 + a12 c12 + a13 c13``."""
+    return (
+        a22 * a33 - a23 * a23,
+        a13 * a23 - a12 * a33,
+        a12 * a23 - a13 * a22,
+        a11 * a33 - a13 * a13,
+        a12 * a13 - a11 * a23,
+        a11 * a22 - a12 * a12,
+    )
+
+
+@jit
+def _adjugate_normal(
+    c11: float, c12: float, c13: float, c22: float, c23: float, c33: float, nn_floor: float
+) -> tuple[float, float, float]:
+    """The unit normal of a rank-two spread from its cofactors: ``adj(A) = λ1 λ2 n nᵀ``, so
+    its largest column (by the diagonal) is ∝ n; normalised by its length plus ``nn_floor``."""
+    if c11 >= c22 and c11 >= c33:
+        nx, ny, nz = c11, c12, c13
+    elif c22 >= c33:
+        nx, ny, nz = c12, c22, c23
+    else:
+        nx, ny, nz = c13, c23, c33
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz) + nn_floor
+    return nx / nn, ny / nn, nz / nn
+
+
+@jit
 def _sym3_inverse(
     a11: float, a12: float, a13: float, a22: float, a23: float, a33: float
 ) -> tuple[float, float, float, float, float, float]:
-    c11 = a22 * a33 - a23 * a23
-    c12 = a13 * a23 - a12 * a33
-    c13 = a12 * a23 - a13 * a22
-    c22 = a11 * a33 - a13 * a13
-    c23 = a12 * a13 - a11 * a23
-    c33 = a11 * a22 - a12 * a12
+    c11, c12, c13, c22, c23, c33 = _cofactors(a11, a12, a13, a22, a23, a33)
     det = a11 * c11 + a12 * c12 + a13 * c13
     scale = a11 + a22 + a33
     floor = scale * scale * scale * 1e-24 + TINY
@@ -258,21 +285,12 @@ def _plane_wave_spread(
     # (Cayley-Hamilton on the plane); the normal part follows from |u| = 1, its sign being
     # the mirror ambiguity that the covariance carries (_mirror). The normal n: a column of
     # adj(A) = λ1 λ2 n nᵀ.
-    c11 = a22 * a33 - a23 * a23
-    c22 = a11 * a33 - a13 * a13
-    c33 = a11 * a22 - a12 * a12
+    c11, c12, c13, c22, c23, c33 = _cofactors(a11, a12, a13, a22, a23, a33)
     pm = c11 + c22 + c33
     tr = a11 + a22 + a33
-    det = a11 * c11 + a12 * (a13 * a23 - a12 * a33) + a13 * (a12 * a23 - a13 * a22)
+    det = a11 * c11 + a12 * c12 + a13 * c13
     if (pm > TINY) and (det <= COPLANAR_REL * tr * pm):
-        if (c11 >= c22) and (c11 >= c33):
-            nx, ny, nz = c11, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
-        elif c22 >= c33:
-            nx, ny, nz = a13 * a23 - a12 * a33, c22, a12 * a13 - a11 * a23
-        else:
-            nx, ny, nz = a12 * a23 - a13 * a22, a12 * a13 - a11 * a23, c33
-        nn = math.sqrt(nx * nx + ny * ny + nz * nz) + TINY
-        nx, ny, nz = nx / nn, ny / nn, nz / nn
+        nx, ny, nz = _adjugate_normal(c11, c12, c13, c22, c23, c33, TINY)
         vx = (tr * g1 - (a11 * g1 + a12 * g2 + a13 * g3)) / pm
         vy = (tr * g2 - (a12 * g1 + a22 * g2 + a23 * g3)) / pm
         vz = (tr * g3 - (a13 * g1 + a23 * g2 + a33 * g3)) / pm
@@ -1358,12 +1376,7 @@ def _mirror(
         a22 = a22 + dy * dy
         a23 = a23 + dy * dz
         a33 = a33 + dz * dz
-    c11 = a22 * a33 - a23 * a23
-    c12 = a13 * a23 - a12 * a33
-    c13 = a12 * a23 - a13 * a22
-    c22 = a11 * a33 - a13 * a13
-    c23 = a12 * a13 - a11 * a23
-    c33 = a11 * a22 - a12 * a12
+    c11, c12, c13, c22, c23, c33 = _cofactors(a11, a12, a13, a22, a23, a33)
     det = a11 * c11 + a12 * c12 + a13 * c13
     tr = a11 + a22 + a33
     # det = λ1 λ2 λ3 and c11 + c22 + c33 = λ1λ2 + λ1λ3 + λ2λ3 ≈ λ1 λ2: λ3 ≈ det / that
@@ -1371,15 +1384,7 @@ def _mirror(
     zero = 0.0 * w
     if not (pairs > 0.0 and det < COPLANAR_REL * tr * pairs):
         return zero, zero, zero, zero
-    # the adjugate's largest column ∝ n
-    if c11 >= c22 and c11 >= c33:
-        nx, ny, nz = c11, c12, c13
-    elif c22 >= c33:
-        nx, ny, nz = c12, c22, c23
-    else:
-        nx, ny, nz = c13, c23, c33
-    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-    nx, ny, nz = nx / nn, ny / nn, nz / nn
+    nx, ny, nz = _adjugate_normal(c11, c12, c13, c22, c23, c33, 0.0)
     # w x' = u - 2 ((u - w p̄)·n) n
     h = (ux - w * cx) * nx + (uy - w * cy) * ny + (uz - w * cz) * nz
     vx, vy, vz = ux - 2.0 * h * nx, uy - 2.0 * h * ny, uz - 2.0 * h * nz
