@@ -28,6 +28,7 @@ import logging
 import os
 import select
 import time
+from collections.abc import Callable
 from typing import Any, Final
 
 import can
@@ -71,12 +72,17 @@ _ID_CACHE_MAX: Final = 4096
 _DLC_F_BYTES: Final = bytes(range(0x0F, 256, 16))
 """The bytes whose low digit is F (id digit 3 + DLC F, in :meth:`FastSlcanBus._fd64_chunk`)."""
 
-# A trusted constructor for that path: RawCanFrame's generated __init__ (frozen: one
-# object.__setattr__ per field, then __post_init__'s checks) costs ~1.4 µs, as much as parsing
-# the line. The values are checked by the parser (id <= 0x7FF, 64 bytes), so the slots are
-# filled directly (~0.5 µs). The field list is checked here, so a field added to RawCanFrame
-# fails at import instead of being left unset; tests/io/test_can_bus_slcan.py checks the
-# records equal the validated parser's.
+# A trusted constructor for the parser's shorter paths: RawCanFrame's generated __init__
+# (frozen: one object.__setattr__ per field, then __post_init__'s checks) costs ~1.8 µs, more
+# than parsing the line; filling its slots with the descriptors' __set__ (object.__new__, then
+# eight C calls) ~0.7 µs. Cheaper still (~0.3 µs): fill the slots of a plain class of the same
+# layout (_FrameSlots: RawCanFrame's __slots__, no frozen __setattr__; eight plain attribute
+# stores), then make it a RawCanFrame (CPython allows __class__ assignment between two classes
+# of the same slots: the object is then exactly what the generated __init__ makes). The values
+# are checked by the parser (id <= 0x7FF, at most 64 bytes). The field list is checked here,
+# and one frame is made at import and compared with the validated constructor's, so a field
+# added to RawCanFrame fails at import instead of being left unset;
+# tests/io/test_can_bus_slcan.py checks the records equal the validated parser's.
 _FRAME_FIELDS: Final = (
     "arbitration_id",
     "data",
@@ -88,34 +94,55 @@ _FRAME_FIELDS: Final = (
     "bitrate_switch",
 )
 if tuple(f.name for f in dataclasses.fields(RawCanFrame)) != _FRAME_FIELDS:  # pragma: no cover
-    raise ImportError("RawCanFrame's fields changed: update slcan._new_std_fd_frame")
-_NEW = object.__new__
-(
-    _SET_ID,
-    _SET_DATA,
-    _SET_TIME,
-    _SET_FD,
-    _SET_EXTENDED,
-    _SET_ERROR,
-    _SET_REMOTE,
-    _SET_BRS,
-) = (getattr(RawCanFrame, name).__set__ for name in _FRAME_FIELDS)
+    raise ImportError("RawCanFrame's fields changed: update slcan._FrameSlots")
+
+
+class _FrameSlots:
+    """RawCanFrame's slots on a mutable class: filled, then turned into a RawCanFrame."""
+
+    __slots__ = _FRAME_FIELDS
+    arbitration_id: int
+    data: bytes
+    host_time_ns: int
+    is_fd: bool
+    is_extended_id: bool
+    is_error_frame: bool
+    is_remote_frame: bool
+    bitrate_switch: bool
+
+
+_FRAME_SLOTS: Final[Callable[[], Any]] = _FrameSlots  # Any: it becomes a RawCanFrame
 
 
 def _new_std_fd_frame(
     arbitration_id: int, data: bytes, host_time_ns: int, bitrate_switch: bool
 ) -> RawCanFrame:
     """``RawCanFrame(...)`` of an FD data frame with a standard id, without the checks."""
-    f: RawCanFrame = _NEW(RawCanFrame)
-    _SET_ID(f, arbitration_id)
-    _SET_DATA(f, data)
-    _SET_TIME(f, host_time_ns)
-    _SET_FD(f, True)
-    _SET_EXTENDED(f, False)
-    _SET_ERROR(f, False)
-    _SET_REMOTE(f, False)
-    _SET_BRS(f, bitrate_switch)
-    return f
+    f = _FRAME_SLOTS()
+    f.arbitration_id = arbitration_id
+    f.data = data
+    f.host_time_ns = host_time_ns
+    f.is_fd = True
+    f.is_extended_id = False
+    f.is_error_frame = False
+    f.is_remote_frame = False
+    f.bitrate_switch = bitrate_switch
+    f.__class__ = RawCanFrame
+    frame: RawCanFrame = f
+    return frame
+
+
+def _check_new_std_fd_frame() -> None:
+    """At import: the trusted constructor makes the validated constructor's records."""
+    want = RawCanFrame(
+        arbitration_id=0x123, data=b"\x01", host_time_ns=5, is_fd=True, bitrate_switch=True
+    )
+    got = _new_std_fd_frame(0x123, b"\x01", 5, True)
+    if type(got) is not RawCanFrame or got != want:  # pragma: no cover
+        raise ImportError("slcan._new_std_fd_frame does not make RawCanFrame's records")
+
+
+_check_new_std_fd_frame()
 
 
 class FastSlcanBus(slcanBus):
@@ -297,24 +324,18 @@ class FastSlcanBus(slcanBus):
             # one id, one kind (the board's ARRIVAL_FD stream): the constructor inlined
             aid = id_hi[0] << 4 | id_lo[0] >> 4
             brs = kinds[0] == 98
-            new, set_id, set_data, set_time = _NEW, _SET_ID, _SET_DATA, _SET_TIME
-            set_fd, set_ext, set_err, set_rem, set_brs = (
-                _SET_FD,
-                _SET_EXTENDED,
-                _SET_ERROR,
-                _SET_REMOTE,
-                _SET_BRS,
-            )
+            slots, frame_class = _FRAME_SLOTS, RawCanFrame
             for i in range(3, step * n, step):
-                f = new(RawCanFrame)
-                set_id(f, aid)
-                set_data(f, raw[i : i + 64])
-                set_time(f, host_time_ns)
-                set_fd(f, True)
-                set_ext(f, False)
-                set_err(f, False)
-                set_rem(f, False)
-                set_brs(f, brs)
+                f = slots()
+                f.arbitration_id = aid
+                f.data = raw[i : i + 64]
+                f.host_time_ns = host_time_ns
+                f.is_fd = True
+                f.is_extended_id = False
+                f.is_error_frame = False
+                f.is_remote_frame = False
+                f.bitrate_switch = brs
+                f.__class__ = frame_class
                 append(f)
             return True
         for k in range(n):
@@ -419,14 +440,7 @@ class FastSlcanBus(slcanBus):
         append = out.append
         unhexlify = binascii.unhexlify
         # _new_std_fd_frame inlined (its call was a fifth of a line's cost)
-        new, set_id, set_data, set_time = _NEW, _SET_ID, _SET_DATA, _SET_TIME
-        set_fd, set_ext, set_err, set_rem, set_brs = (
-            _SET_FD,
-            _SET_EXTENDED,
-            _SET_ERROR,
-            _SET_REMOTE,
-            _SET_BRS,
-        )
+        slots, frame_class = _FRAME_SLOTS, RawCanFrame
         for line in lines:
             head = heads.get(line[:5])
             if head is not None and len(line) == head[2]:
@@ -435,15 +449,16 @@ class FastSlcanBus(slcanBus):
                 except ValueError:  # binascii.Error: not hex (garbage, or a NACK's bell)
                     pass
                 else:
-                    f = new(RawCanFrame)
-                    set_id(f, head[0])
-                    set_data(f, data)
-                    set_time(f, host_time_ns)
-                    set_fd(f, True)
-                    set_ext(f, False)
-                    set_err(f, False)
-                    set_rem(f, False)
-                    set_brs(f, head[1])
+                    f = slots()
+                    f.arbitration_id = head[0]
+                    f.data = data
+                    f.host_time_ns = host_time_ns
+                    f.is_fd = True
+                    f.is_extended_id = False
+                    f.is_error_frame = False
+                    f.is_remote_frame = False
+                    f.bitrate_switch = head[1]
+                    f.__class__ = frame_class
                     append(f)
                     continue
             frame = self._parse_frame(line, host_time_ns)
