@@ -40,8 +40,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable, Collection, Sequence
-from itertools import repeat
-from typing import Final, cast
+from typing import Any, Final, cast
 
 from uwb_companion.board import codec
 from uwb_companion.config import BoardConfig, CanConfig
@@ -133,8 +132,13 @@ _U40_MASK: Final = WRAP_TICKS - 1
 # A trusted constructor for the batch path: ArrivalSet's generated __init__ (frozen: one
 # object.__setattr__ per field, then __post_init__'s range checks) costs ~1.5 µs, as much as
 # decoding the frame. The batch path's values are in range by construction (u16 / u8 fields of
-# the wire format, 8-slot tuples), so it fills the slots directly (~0.5 µs). The field list is
-# checked here, so a field added to ArrivalSet fails at import instead of being left unset;
+# the wire format, 8-slot tuples), so it fills the slots directly: on a plain class of the same
+# layout (_ArrivalSlots: ArrivalSet's __slots__, no frozen __setattr__; ten plain attribute
+# stores), then made an ArrivalSet (CPython allows __class__ assignment between two classes of
+# the same slots: the object is then exactly what the generated __init__ makes), ~0.5 µs a set
+# (object.__new__ and the slot descriptors' __set__, mapped column by column, ~0.85 µs). The
+# field list is checked here, and one set is made at import and compared with the validated
+# constructor's, so a field added to ArrivalSet fails at import instead of being left unset;
 # tests/board/test_assembler.py checks the records equal the validated constructor's.
 _ARRIVAL_FIELDS: Final = (
     "emitter_id",
@@ -149,20 +153,26 @@ _ARRIVAL_FIELDS: Final = (
     "payload",
 )
 if tuple(f.name for f in dataclasses.fields(ArrivalSet)) != _ARRIVAL_FIELDS:  # pragma: no cover
-    raise ImportError("ArrivalSet's fields changed: update assembler._new_arrival_set")
-_NEW = object.__new__
-(
-    _SET_EMITTER,
-    _SET_SEQ,
-    _SET_TIME,
-    _SET_MASK,
-    _SET_TICKS,
-    _SET_RXP,
-    _SET_FPP,
-    _SET_BSEQ,
-    _SET_UNHEALTHY,
-    _SET_PAYLOAD,
-) = _SETTERS = tuple(getattr(ArrivalSet, name).__set__ for name in _ARRIVAL_FIELDS)
+    raise ImportError("ArrivalSet's fields changed: update assembler._ArrivalSlots")
+
+
+class _ArrivalSlots:
+    """ArrivalSet's slots on a mutable class: filled, then turned into an ArrivalSet."""
+
+    __slots__ = _ARRIVAL_FIELDS
+    emitter_id: int
+    seq: int
+    host_time_ns: int
+    rx_mask: int
+    ticks: tuple[int, ...]
+    rx_power_dbm: tuple[float, ...] | None
+    fp_power_dbm: tuple[float, ...] | None
+    board_seq: int | None
+    unhealthy_mask: int
+    payload: bytes | None
+
+
+_ARRIVAL_SLOTS: Final[Callable[[], Any]] = _ArrivalSlots  # Any: it becomes an ArrivalSet
 
 
 def _new_arrival_set(
@@ -178,36 +188,57 @@ def _new_arrival_set(
     payload: bytes | None = None,
 ) -> ArrivalSet:
     """``ArrivalSet(...)`` without the range checks, for values already in range."""
-    s: ArrivalSet = _NEW(ArrivalSet)
-    _SET_EMITTER(s, emitter_id)
-    _SET_SEQ(s, seq)
-    _SET_TIME(s, host_time_ns)
-    _SET_MASK(s, rx_mask)
-    _SET_TICKS(s, ticks)
-    _SET_RXP(s, rx_power_dbm)
-    _SET_FPP(s, fp_power_dbm)
-    _SET_BSEQ(s, board_seq)
-    _SET_UNHEALTHY(s, unhealthy_mask)
-    _SET_PAYLOAD(s, payload)
-    return s
+    s = _ARRIVAL_SLOTS()
+    s.emitter_id = emitter_id
+    s.seq = seq
+    s.host_time_ns = host_time_ns
+    s.rx_mask = rx_mask
+    s.ticks = ticks
+    s.rx_power_dbm = rx_power_dbm
+    s.fp_power_dbm = fp_power_dbm
+    s.board_seq = board_seq
+    s.unhealthy_mask = unhealthy_mask
+    s.payload = payload
+    s.__class__ = ArrivalSet
+    out: ArrivalSet = s
+    return out
 
 
-_MAP_MIN: Final = 16
-"""From this many sets, :func:`_new_arrival_sets` fills them field by field (one C-level
-``map`` per field: ~0.4 µs a set, against ~0.9 µs for a call per set; the maps' fixed cost,
-~5 µs, pays from about this many)."""
-
-
-def _new_arrival_sets(*columns: Sequence[object]) -> list[ArrivalSet]:
+def _new_arrival_sets(*columns: Sequence[Any]) -> list[ArrivalSet]:
     """:func:`_new_arrival_set` of each row of ``columns`` (one sequence per field, in
     :data:`_ARRIVAL_FIELDS` order, all of one length)."""
-    n = len(columns[0])
-    if n < _MAP_MIN:
-        return list(map(_new_arrival_set, *columns))
-    sets = list(map(_NEW, repeat(ArrivalSet, n)))
-    for setter, column in zip(_SETTERS, columns, strict=True):
-        any(map(setter, sets, column))  # each __set__ returns None: any() runs them all
+    sets: list[ArrivalSet] = []
+    append = sets.append
+    slots, set_class = _ARRIVAL_SLOTS, ArrivalSet
+    for emitter_id, seq, t_ns, mask, ticks, rxp, fpp, bseq, unhealthy, payload in zip(
+        *columns, strict=True
+    ):
+        s = slots()
+        s.emitter_id = emitter_id
+        s.seq = seq
+        s.host_time_ns = t_ns
+        s.rx_mask = mask
+        s.ticks = ticks
+        s.rx_power_dbm = rxp
+        s.fp_power_dbm = fpp
+        s.board_seq = bseq
+        s.unhealthy_mask = unhealthy
+        s.payload = payload
+        s.__class__ = set_class
+        append(s)
     return sets
+
+
+def _check_new_arrival_set() -> None:
+    """At import: the trusted constructor makes the validated constructor's records."""
+    ticks = (1, 2, 0, 0, 0, 0, 0, 0)
+    want = ArrivalSet(emitter_id=3, seq=4, host_time_ns=5, rx_mask=3, ticks=ticks, payload=b"p")
+    got = _new_arrival_set(3, 4, 5, 3, ticks, None, None, None, 0, b"p")
+    if type(got) is not ArrivalSet or got != want:  # pragma: no cover
+        raise ImportError("assembler._new_arrival_set does not make ArrivalSet's records")
+
+
+_check_new_arrival_set()
 
 
 def protocol_mismatch_message(
