@@ -1,0 +1,130 @@
+"""Known answer: the recorder's data section, byte for byte, on a fixed mix of inputs.
+
+The chunks (compressed or not) and their message indexes of a recording written through
+``RecordingFile`` -- step outputs of many shapes (powers or none, protocol-2 payloads, board
+reports, steps that released sets without reading a frame), MAVLink runs, flushes in between,
+small chunks so that records split across them -- hashed, against the hashes the recorder
+of commit fe13dc7 (before the ninth session's CPU work) wrote for the same inputs. A faster
+encoder or writer must keep these bytes (replay exactness and the golden recordings rely on
+them); a deliberate format change updates the hashes and says so in docs/recording.md.
+
+Only the data section is hashed: the header carries the software version, and the summary
+the absolute offsets that follow from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.recording import fakes
+from uwb_companion.config import RecordingConfig
+from uwb_companion.io import mcap_wire
+from uwb_companion.io.recording_file import RecordingFile
+from uwb_companion.model import BoardInfo, BoardStatus
+
+_EXPECTED = {
+    "zstd": "dca925f8723e5fe434914901943e31d05ec4296d0c0ef9dff0319a58bcb2bca4",
+    "none": "6228b2391a0ebfc16241c7cfe58b1ae9ada51b86cc70c89b4116cea3c68d2cf5",
+}
+
+
+def _steps() -> list[tuple[Any, int]]:
+    rng = np.random.default_rng(16)
+    out: list[tuple[Any, int]] = []
+    t = 1_000_000_000
+    for k in range(120):
+        t += int(rng.integers(1, 30_000_000))
+        s = fakes.step(k, t, rng, packets=int(rng.integers(0, 40)))
+        sets = list(s.arrival_sets)
+        for i, a in enumerate(sets):  # the FD board's shapes: powers both, a payload or none
+            if i % 3 == 0:
+                sets[i] = dataclasses.replace(
+                    a, fp_power_dbm=(-90.0, float("nan"), -91.5, -92.0, 0.0, 0.0, 0.0, 0.0)
+                )
+            if i % 3 == 1:
+                sets[i] = dataclasses.replace(
+                    a,
+                    rx_power_dbm=None,
+                    board_seq=None,
+                    payload=bytes(range(16 + i % 3)),
+                    unhealthy_mask=i & 0xFF,
+                )
+        board: list[Any] = []
+        if k % 17 == 0:
+            board.append(
+                BoardStatus(
+                    host_time_ns=t,
+                    board_time_ticks=k * 977,
+                    rx_healthy=0x1F,
+                    flags=k & 3,
+                    temperature_c=40,
+                )
+            )
+        if k == 3:
+            board.append(
+                BoardInfo(
+                    host_time_ns=t,
+                    protocol_version=2,
+                    receiver_count=5,
+                    firmware=(1, 2, 3),
+                    own_id=7,
+                )
+            )
+        if k % 11 == 5:  # a step that read nothing but released sets (/uwb/steps)
+            s = dataclasses.replace(s, frames=())
+        tracks = list(s.tracks) + [fakes.track(0x200 + j, t + j) for j in range(k % 4)]
+        s = dataclasses.replace(
+            s, arrival_sets=sets, solved_sets=sets, board_events=board, tracks=tracks
+        )
+        out.append((s, t + 100_000))
+    return out
+
+
+def _data_section(path: Path) -> bytes:
+    """The file's Chunk and Message Index records, in file order."""
+    buf = path.read_bytes()
+    pos = len(mcap_wire.MAGIC)
+    parts: list[bytes] = []
+    while pos + 9 <= len(buf):
+        op, length = mcap_wire.RECORD_HEAD.unpack_from(buf, pos)
+        end = pos + 9 + length
+        if op in (mcap_wire.OP_CHUNK, mcap_wire.OP_MESSAGE_INDEX):
+            parts.append(buf[pos:end])
+        if op == mcap_wire.OP_DATA_END:
+            break
+        pos = end
+    return b"".join(parts)
+
+
+def _record(path: Path, compression: str) -> bytes:
+    cfg = RecordingConfig(dir=str(path.parent), chunk_kib=4, compression=compression)  # type: ignore[arg-type]
+    f = RecordingFile(path, open(path, "wb"), cfg)  # noqa: SIM115 - finish() closes
+    f.final = path
+    f.start({"run": "known-bytes"})
+    mav = bytes(range(40))
+    for k, (s, now) in enumerate(_steps()):
+        f.write_step(s, now)
+        n = len(s.solved_sets)
+        if k % 2:
+            f.write_mavlinks([("tx", mav[: 10 + j], "OBSTACLE_DISTANCE_3D", now) for j in range(n)])
+        else:
+            for j in range(n):
+                f.write_mavlink("rx" if j % 4 == 0 else "tx", mav[j:], "HEARTBEAT", now + j)
+        if k % 25 == 24:
+            f.flush(fsync=False)
+    f.finish(fsync=False)
+    assert f.encode_errors == 0
+    return _data_section(path)
+
+
+@pytest.mark.parametrize("compression", sorted(_EXPECTED))
+def test_the_data_section_is_the_known_bytes(tmp_path: Path, compression: str) -> None:
+    data = _record(tmp_path / "known.mcap", compression)
+    assert len(data) > 100_000  # many chunks
+    assert hashlib.sha256(data).hexdigest() == _EXPECTED[compression]
