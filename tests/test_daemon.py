@@ -7,7 +7,9 @@ import dataclasses
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -236,3 +238,109 @@ async def test_beacon_config_at_start_and_protocol_mismatch_is_a_clear_error(
     decoded = codec.decode_beacon_config(bytes(beacons[0].data))
     assert (decoded.interval_ms, decoded.own_id) == (250, 0x1234)
     assert any("speaks protocol version 3" in r.getMessage() for r in caplog.records)
+
+
+async def test_a_due_output_waits_for_the_next_read_as_long_as_the_links_timer(
+    tmp_path: Path,
+) -> None:
+    """Under load, an output that falls due waits for the next CAN read up to
+    ``output_grace_s`` (the link's own timer), so it carries that read's packets; it used to
+    give up after ``flush_period_s`` (5 ms) and send only what had been read before the gap."""
+    import can
+    from can.interfaces.virtual import VirtualBus
+
+    from uwb_companion.outputs import _dialect as dialect
+
+    port = free_udp_port()
+    cfg = _cfg(tmp_path, record=False)
+    m = cfg.mavlink
+    # outputs at 2 Hz: a cycle is 500 ms away once one has gone, the link's timer 40 ms late
+    m = dataclasses.replace(
+        m,
+        url=f"udpout:127.0.0.1:{port}",
+        obstacle_distance_3d=dataclasses.replace(m.obstacle_distance_3d, rate_hz=2.0),
+        uwb_neighbour=dataclasses.replace(m.uwb_neighbour, rate_hz=2.0),
+    )
+    cfg = dataclasses.replace(cfg, mavlink=m)
+    board = VirtualBus(channel=cfg.can.channel)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.setblocking(False)
+    mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    heartbeat = mav.heartbeat_encode(
+        dialect.MAV_TYPE_QUADROTOR,
+        dialect.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        0,
+        0,
+        dialect.MAV_STATE_STANDBY,
+    ).pack(mav)
+    steps: list[list[int]] = []
+
+    def observer(out: Any, _now_ns: int) -> None:
+        steps.append([f.arbitration_id for f in out.frames])
+
+    async def autopilot(stop: asyncio.Event) -> None:
+        # answers the daemon's datagrams with a HEARTBEAT, so the link knows its autopilot
+        while not stop.is_set():
+            try:
+                while True:
+                    _data, addr = sock.recvfrom(4096)
+                    sock.sendto(heartbeat, addr)
+            except BlockingIOError:
+                pass
+            await asyncio.sleep(0.01)
+
+    async def read_all(n: int) -> None:
+        for _ in range(500):
+            if daemon.counters().get("can.frames", 0) >= n:
+                return
+            await asyncio.sleep(0.005)
+
+    async def board_side(stop: asyncio.Event) -> None:
+        link = daemon.link
+        for _ in range(500):  # up to 5 s for the link to hear its autopilot
+            if link is not None and link.target_system is not None:
+                break
+            await asyncio.sleep(0.01)
+            link = daemon.link
+        assert link is not None
+        assert link.target_system is not None
+        loop_ns = time.monotonic_ns
+        # right after a cycle: the next output is a whole period away
+        due = link.next_output_due_ns()
+        assert due is not None
+        for _ in range(2000):  # up to 2 s for that cycle to go
+            if link.next_output_due_ns() != due:
+                break
+            await asyncio.sleep(0.001)
+        due = link.next_output_due_ns()
+        assert due is not None
+        for i in range(50):  # load: frames the assembler counts and ignores
+            board.send(can.Message(arbitration_id=0x7F0, data=bytes([i]), is_extended_id=False))
+        await read_all(50)
+        await asyncio.sleep(max(due + 8_000_000 - loop_ns(), 0) * 1e-9)
+        # 8 ms after the output fell due (the link's timer waits 40 ms)
+        board.send(can.Message(arbitration_id=0x7F1, data=b"\x01", is_extended_id=False))
+        await read_all(51)
+        await asyncio.sleep(0.2)
+        daemon.request_stop("test")
+
+    daemon = Daemon(
+        cfg,
+        install_signals=False,
+        extra_tasks=(autopilot, board_side),
+        observer=observer,
+        busy_step_s=60.0,
+        pre_step_s=0.0,
+        busy_sets=8,
+        flush_period_s=0.005,
+        output_grace_s=0.04,
+    )
+    try:
+        assert await asyncio.wait_for(daemon.run(), 20.0) == 0
+    finally:
+        board.shutdown()
+        sock.close()
+    late = [s for s in steps if 0x7F1 in s]
+    assert len(late) == 1
+    assert late[0].count(0x7F0) == 50  # the cycle waited for the late read and carried it

@@ -220,6 +220,7 @@ class Daemon:
         )
         self._busy_sets = busy_sets
         self._output_grace_s = output_grace_s
+        self._output_grace_ns = round(output_grace_s * 1e9)
         self._payload_wait_s = cfg.board.payload_wait_ms / 1e3
         self.stop = asyncio.Event()
         self._signals_seen = 0
@@ -607,10 +608,15 @@ class Daemon:
                 frames = reader.take_batch(max(self._max_step_frames - len(self._waiting), 0))
                 if due_ns is not None and time.monotonic_ns() >= due_ns:
                     # The output is due: it leaves with the next read, as without gathering
-                    # (the freshest packet on the wire at once), or flush_period_s later.
+                    # (the freshest packet on the wire at once). It waits for that read as
+                    # long as the link's own timer would (output_grace_s past due), so a gap
+                    # between two reads does not send what was read before it: waiting only
+                    # flush_period_s (5 ms) sent 10 % of the cycles at 5,000 packets/s with
+                    # packets ~9 ms old (the simulator's 5 ms writes, one late).
                     self._waiting += frames
+                    wait_ns = due_ns + self._output_grace_ns - time.monotonic_ns()
                     try:
-                        async with asyncio.timeout(self._flush_period_s):
+                        async with asyncio.timeout(max(wait_ns * 1e-9, self._flush_period_s)):
                             frames = await reader.get_batch(max_frames=self._max_step_frames)
                     except TimeoutError:
                         frames = []
