@@ -1,6 +1,11 @@
 """Recorder and replay benchmarks (issue 5 targets).
 
     .venv/bin/python benchmarks/bench_recorder.py [--quick] [--only per-packet]
+    .venv/bin/python benchmarks/bench_recorder.py --only per-packet --repos OLD,NEW [--repeat 3]
+
+``--repos`` runs the per-packet benchmark of this script on the code of each checkout (a
+clone of another commit: its ``uwb_companion`` and ``tests``), alternating, ``--repeat``
+times each, and prints the medians side by side (old against new in one run).
 
 Prints:
 0. (``--only per-packet``) CPU microseconds per recorded packet on real pipeline outputs,
@@ -24,6 +29,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import json
 import math
 import os
 import select
@@ -39,7 +45,17 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+
+
+def _code_root() -> Path:
+    """``--code-root DIR`` (a ``--repos`` child): import the package and the test fakes from
+    DIR instead of this checkout (read before the imports below)."""
+    if "--code-root" in sys.argv:
+        return Path(sys.argv[sys.argv.index("--code-root") + 1]).resolve()
+    return ROOT
+
+
+sys.path.insert(0, str(_code_root()))
 
 from tests.recording import fakes  # noqa: E402
 from uwb_companion.config import RecordingConfig  # noqa: E402
@@ -353,7 +369,7 @@ def _write_reference(f: Any, s: Any, now_ns: int) -> None:
         f.add(sc.TOPIC_TRACKS, trk.host_time_ns, sc.encode_track(trk), now_ns)
 
 
-def _per_packet(steps: list[Any], rounds: int, label: str) -> None:
+def _per_packet(steps: list[Any], rounds: int, label: str) -> dict[str, float]:
     packets = sum(len(s.arrival_sets) for s, _ in steps)
     frames = sum(len(s.frames) for s, _ in steps)
     mav = bytes(range(40))
@@ -420,9 +436,10 @@ def _per_packet(steps: list[Any], rounds: int, label: str) -> None:
         f" = {mav_total * 5500 / 1e4:.1f} % of a core at 5,500 packets/s"
     )
     print(f"  reading /uwb/can back (read_can_frames): {m['read']:.2f} us CPU per frame")
+    return m
 
 
-def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
+def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> dict[str, dict[str, float]]:
     """CPU microseconds per recorded UWB packet: writer (encode, chunk, compress, on this
     thread's CPU clock) and caller (``record_step``, ``record_mavlink``), on real pipeline
     outputs of 20 neighbours: 2,000 packets/s in 2 ms steps (~4 packets a step), and the
@@ -430,11 +447,57 @@ def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> None:
     25 ms steps (~125 packets a step, one track update per neighbour a step: the daemon's
     steps since it reads the slcan adapter in batches, ~40 steps/s in ``bench_daemon.py``);
     and the CPU per frame of reading ``/uwb/can`` back."""
-    _per_packet(_pipeline_steps(seconds), rounds, "2,000 packets/s, 2 ms steps")
+    out = {}
+    out["2 ms steps"] = _per_packet(_pipeline_steps(seconds), rounds, "2,000 packets/s, 2 ms steps")
     daemon = _pipeline_steps(seconds, rate_hz=275.0, step_ns=4_000_000)
-    _per_packet(daemon, rounds, "5,500 packets/s, 4 ms steps (the daemon's)")
+    out["4 ms steps"] = _per_packet(daemon, rounds, "5,500 packets/s, 4 ms steps (the daemon's)")
     batched = _pipeline_steps(2 * seconds, rate_hz=250.0, step_ns=25_000_000)
-    _per_packet(batched, rounds, "5,000 packets/s, 25 ms steps (bench_daemon's ~40 steps/s)")
+    out["25 ms steps"] = _per_packet(
+        batched, rounds, "5,000 packets/s, 25 ms steps (bench_daemon's ~40 steps/s)"
+    )
+    return out
+
+
+_JSON_TAG = "per-packet-json "
+
+
+def bench_repos(repos: list[str], repeat: int) -> None:
+    """The per-packet benchmark on each checkout's code, alternating (old against new in one
+    run); the medians of ``repeat`` runs each (each run a median of 5 rounds)."""
+    runs: dict[str, list[dict[str, dict[str, float]]]] = {r: [] for r in repos}
+    for k in range(repeat):
+        for repo in repos:
+            proc = subprocess.run(
+                [sys.executable, __file__, "--only", "per-packet", "--code-root", repo],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            [line] = [x for x in proc.stdout.splitlines() if x.startswith(_JSON_TAG)]
+            runs[repo].append(json.loads(line.removeprefix(_JSON_TAG)))
+            print(f"  run {k + 1}/{repeat}: {repo} done", flush=True)
+    cols = [
+        ("steps", "writer"),
+        ("steps_caller", "caller"),
+        ("mav", "writer+mav"),
+        ("mav_caller", "caller+mav"),
+        ("none", "writer,none"),
+    ]
+    print(f"per packet, us CPU, median of {repeat} runs (each a median of 5 rounds):")
+    for label in runs[repos[0]][0]:
+        print(f"  {label}:")
+        med: dict[str, dict[str, float]] = {}
+        for repo in repos:
+            med[repo] = {
+                key: statistics.median(r[label][key] for r in runs[repo]) for key, _ in cols
+            }
+            cells = "  ".join(f"{name} {med[repo][key]:6.2f}" for key, name in cols)
+            total = med[repo]["mav"] + med[repo]["mav_caller"]
+            print(f"    {repo:28s} {cells}  total+mav {total:6.2f}")
+        if len(repos) == 2:
+            a, b = (med[r] for r in repos)
+            ratio = (b["mav"] + b["mav_caller"]) / (a["mav"] + a["mav_caller"])
+            print(f"    new/old total+mav {ratio:.2f}, writer {b['steps'] / a['steps']:.2f}")
 
 
 def main() -> None:
@@ -445,14 +508,25 @@ def main() -> None:
         choices=["per-packet", "replay"],
         help="run one benchmark only (per-packet CPU cost, or replay speed)",
     )
+    ap.add_argument(
+        "--repos",
+        help="per-packet only: comma-separated checkouts (old,new) whose code to compare",
+    )
+    ap.add_argument("--repeat", type=int, default=3, help="--repos: runs per checkout")
+    ap.add_argument("--code-root", help=argparse.SUPPRESS)
     ap.add_argument("--sigkill-child", nargs=2, metavar=("DIR", "RATE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.sigkill_child:
         sigkill_child(args.sigkill_child[0], float(args.sigkill_child[1]))
         return
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    if args.only == "per-packet" and args.repos:
+        bench_repos([str(Path(r).resolve()) for r in args.repos.split(",")], args.repeat)
+        return
     if args.only == "per-packet":
-        bench_per_packet()
+        res = bench_per_packet()
+        if args.code_root:
+            print(_JSON_TAG + json.dumps(res))
         return
     if args.only == "replay":
         bench_replay(args.quick)
