@@ -10,14 +10,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hashlib
 import math
 import os
 import socket
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Final, Literal
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -26,6 +28,7 @@ from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig
 from uwb_companion.errors import ConfigError
 from uwb_companion.io.mavlink_link import AutopilotLink, load_signing_key
+from uwb_companion.io.transports import Transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import dialect
 
@@ -866,3 +869,131 @@ def test_output_grace_is_capped_at_half_the_fastest_period() -> None:
     assert link._output_grace_ns == 5_000_000  # 100 Hz: half of 10 ms
     slow = AutopilotLink(cfg, Tracks(), Events(), output_grace_s=0.01)
     assert slow._output_grace_ns == 10_000_000  # 20 Hz: the 10 ms asked
+
+
+class _Capture(Transport):
+    """A connected transport that keeps what is written (the link's wire, in order)."""
+
+    def __init__(self) -> None:
+        super().__init__(parse_url("udpout:127.0.0.1:9"), lambda _b: None)
+        self.sent: list[bytes] = []
+
+    @property
+    def connected(self) -> bool:
+        return True
+
+    def _write(self, data: bytes) -> bool:
+        self.sent.append(bytes(data))
+        return True
+
+    def _close(self) -> None:
+        pass
+
+
+def _golden_tracks(now_ns: int) -> list[Track]:
+    """40 neighbours: near and far (beyond max_distance), NaN, stale, coasting, unobservable."""
+    out = []
+    for i in range(40):
+        a = 0.37 * i
+        r = 1.0 + 1.6 * i  # up to 63 m: beyond max_distance_m (50 m)
+        t = make_track(
+            i + 1,
+            (r * math.cos(a), r * math.sin(a), -0.3 + 0.05 * i),
+            host_time_ns=now_ns,
+            range_std_m=0.1 + 0.02 * i,
+            angle_std_rad=0.01 + 0.003 * i,
+            range_valid=i % 7 != 3,
+            coasting=i % 5 == 4,
+            last_update_ns=now_ns - (10_000_000 * (i % 9)) - (3_000_000_000 if i == 11 else 0),
+            range_lower_m=None if i % 4 else 0.5 * r,
+        )
+        if i == 17:
+            t = dataclasses.replace(t, position_body_m=np.array([math.nan, 0.0, 0.0]))
+        out.append(t)
+    return out
+
+
+def _golden_wire(tmp_path: Path, *, signed: bool) -> tuple[str, dict[str, int]]:
+    """Everything the link writes over 2 s of ticks with a PX4 autopilot talking to it."""
+    clock = [10_000_000_000]
+
+    class Source:
+        def tracks(self, now_ns: int) -> Sequence[Track]:
+            return _golden_tracks(now_ns)
+
+    kw: dict[str, object] = {}
+    key = bytes(range(32))
+    if signed:
+        kw["signing_key_file"] = str(write_key(tmp_path, key, hex_form=True))
+        kw["allow_unsigned"] = ("HEARTBEAT", "TIMESYNC", "ATTITUDE_QUATERNION")
+    cfg = dataclasses.replace(
+        MavlinkConfig(url="udpout:127.0.0.1:9", system_id=1, link_budget_bytes_s=20_000.0),
+        obstacle_distance=dataclasses.replace(MavlinkConfig().obstacle_distance, enabled=True),
+        **kw,  # type: ignore[arg-type]
+    )
+    link = AutopilotLink(cfg, Source(), Events(), clock=lambda: clock[0])
+    cap = _Capture()
+    link._main.transport = cap
+    link._main.codec.signing.timestamp = 123_456_789  # set from the wall clock otherwise
+    ap = dialect.MAVLink(None, 1, 1)
+    if signed:  # the autopilot signs with the same key (its stream is 0.5 s behind ours)
+        ap.signing.secret_key = key
+        ap.signing.sign_outgoing = True
+        ap.signing.timestamp = 123_406_789
+
+    def from_autopilot(msg: dialect.MAVLink_message) -> None:
+        buf = msg.pack(ap)
+        ap.seq = (ap.seq + 1) % 256
+        link._on_data(link._main, buf)
+
+    for k in range(200):  # 10 ms ticks
+        now = clock[0]
+        if k % 100 == 0:
+            from_autopilot(
+                dialect.MAVLink_heartbeat_message(
+                    type=dialect.MAV_TYPE_QUADROTOR,
+                    autopilot=dialect.MAV_AUTOPILOT_PX4,
+                    base_mode=0,
+                    custom_mode=0,
+                    system_status=dialect.MAV_STATE_ACTIVE,
+                    mavlink_version=3,
+                )
+            )
+        if k % 2 == 0:
+            from_autopilot(
+                dialect.MAVLink_attitude_quaternion_message(
+                    k * 10, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0] * 4
+                )
+            )
+        if k % 50 == 7:
+            from_autopilot(dialect.MAVLink_timesync_message(tc1=0, ts1=now // 1000 + 5))
+        link._tick(now)
+        clock[0] += 10_000_000
+    return hashlib.sha256(b"".join(cap.sent)).hexdigest(), link.counters()
+
+
+# From fe13dc7 (the generated encoder, before the ninth session's frame packer and scheduler
+# cuts): any change to a field, the order, a sequence number or a signature of what the link
+# writes changes the first; any change to a counter, the second (the sorted counters' repr).
+GOLDEN_WIRE_SHA256: Final = {
+    False: (
+        "8801c4cd335a74279280f705735a13e1d9a6442f30c903c0e592f9808fad792c",
+        "19b27822378a54fe010bff6eb007f50f3f7079aea85351983ebd76bae0117d90",
+    ),
+    True: (
+        "9bc280674d607d291a168988e4e3d59b73f4e9a3f477b7d001c6de2af61eec59",
+        "7e4551b8dc487ceed40cb112e4572a0c8529257d7d26186df6b8756c05dc3d1d",
+    ),
+}
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_wire_bytes_are_those_of_the_old_encoder(tmp_path: Path, signed: bool) -> None:
+    digest, counters = _golden_wire(tmp_path, signed=signed)
+    counted = hashlib.sha256(repr(sorted(counters.items())).encode()).hexdigest()
+    assert counters["tx_messages"] > 500
+    assert counters["dropped_budget_obstacle_distance_3d"] > 0  # the budget path runs too
+    assert counters["dropped_invalid"] > 0
+    assert counters["dropped_stale"] > 0
+    assert counters["dropped_out_of_range"] > 0
+    assert (digest, counted) == GOLDEN_WIRE_SHA256[signed]

@@ -82,6 +82,7 @@ from uwb_companion.errors import ConfigError, SourceError
 from uwb_companion.io.transports import Transport, UdpTransport, make_transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import _dialect as dialect
+from uwb_companion.outputs.messages import pack
 from uwb_companion.outputs.scheduler import OutputScheduler, enabled_rates_hz
 from uwb_companion.outputs.statustext import StatustextLimiter, statustext_messages
 from uwb_companion.outputs.timesync import TimesyncEstimator
@@ -787,7 +788,7 @@ class AutopilotLink:
             self._count("tx_dropped_no_transport")
             return 0
         codec = route.codec
-        buf = msg.pack(codec)
+        buf = pack(msg, codec)  # msg.pack(codec)'s bytes, without its per-message objects
         codec.seq = (codec.seq + 1) % 256
         name = msg.get_type()
         if not tr.write(buf):

@@ -211,6 +211,10 @@ class _UdpProtocol(asyncio.DatagramProtocol):
             self._owner.mark_lost(str(exc))
 
 
+def _nothing_buffered() -> int:
+    return 0
+
+
 class UdpTransport(Transport):
     """``udpin`` (listen, answer the pinned or last peer) and ``udpout`` (a fixed address)."""
 
@@ -228,6 +232,7 @@ class UdpTransport(Transport):
         self._pinned: tuple[str | Any, int] | None = None
         self._require_pin = require_pin
         self._last_addr: tuple[str | Any, int] | None = None
+        self._buffered: Callable[[], int] = _nothing_buffered
 
     async def _open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -243,6 +248,8 @@ class UdpTransport(Transport):
             )
             self._peer = (ep.host, ep.port)
         self._transport = transport
+        # asyncio.DatagramTransport does not declare it; the selector loop's has it
+        self._buffered = getattr(transport, "get_write_buffer_size", _nothing_buffered)
 
     @property
     def local_port(self) -> int:
@@ -293,8 +300,7 @@ class UdpTransport(Transport):
             self.counters["tx_no_peer"] += 1
             self._drop(data)
             return False
-        buffered = getattr(tr, "get_write_buffer_size", lambda: 0)()
-        if buffered + len(data) > self._max_buffer:
+        if self._buffered() + len(data) > self._max_buffer:
             self._drop(data)
             return False
         if self.endpoint.scheme == "udpin":

@@ -30,13 +30,24 @@ What the autopilots do with them (read from their sources; docs/mavlink.md, and 
 Invariants: every distance sent lies in ``(min, max]`` (strictly above the minimum, in float32
 metres and in integer centimetres); no NaN reaches the wire (a track with a non-finite position
 is skipped).
+
+**The frame** of a built message is :func:`pack`: the bytes ``msg.pack(mav)`` returns (MAVLink 2,
+signed when ``mav`` signs), made from the generated class's own tables (``ordered_fieldnames``,
+``array_lengths``, ``unpacker``, ``crc_extra``, ``id``) without the generated ``_pack``'s
+per-message header, CRC and buffer objects. Messages with character fields go through the
+generated ``pack``. ``tests/outputs/test_pack.py`` holds it byte-equal to the generated one for
+every message of the dialect.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
-from collections.abc import Iterable, Sequence
-from typing import Final
+import operator
+import struct
+import types
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, Final
 
 import numpy as np
 
@@ -59,6 +70,7 @@ __all__ = [
     "obstacle_distance_3d",
     "obstacle_distance_3d_keepalive",
     "obstacle_distance_bins_cm",
+    "pack",
     "threat_order",
     "track_is_finite",
     "uwb_neighbour",
@@ -296,3 +308,113 @@ def uwb_neighbour(
         age_ms=int(age_ms),
         dialect_version=DIALECT_VERSION,
     )
+
+
+# -- the frame ----------------------------------------------------------------------------
+
+# the generated MAVLink_header.pack (v2) after its magic byte
+_HEADER: Final = struct.Struct("<BBBBBBHB")
+_CRC: Final = struct.Struct("<H")
+_SIGN_LINK_TIMESTAMP: Final = struct.Struct("<BQ")  # 7 of its 9 bytes are sent
+_MAGIC_V2: Final = bytes((dialect.PROTOCOL_MARKER_V2,))
+_IFLAG_SIGNED: Final = int(dialect.MAVLINK_IFLAG_SIGNED)
+_CRC_EXTRA: Final = tuple(bytes((i,)) for i in range(256))
+
+
+def _payload_packer(
+    cls: type[dialect.MAVLink_message],
+) -> Callable[[dialect.MAVLink_message], bytes] | None:
+    """The generated ``pack``'s payload (untrimmed) for ``cls``, from its tables; ``None`` for
+    a class with character fields (the generated code packs their ``_<name>_raw`` bytes)."""
+    if any(t.startswith("char") for t in cls.fieldtypes):
+        return None
+    names: list[str] = list(cls.ordered_fieldnames)
+    lengths: list[int] = list(cls.array_lengths)
+    to_bytes: Callable[..., bytes] = cls.unpacker.pack
+    if not names:
+        return lambda _msg: to_bytes()
+    if len(names) == 1:
+        name, n = names[0], lengths[0]
+        if n:
+            return lambda msg: to_bytes(*[getattr(msg, name)[i] for i in range(n)])
+        return lambda msg: to_bytes(getattr(msg, name))
+    values = operator.attrgetter(*names)  # a tuple for two names or more
+    if not any(lengths):
+        return lambda msg: to_bytes(*values(msg))
+
+    arrays = [(i, n) for i, n in enumerate(lengths) if n]
+    # the generated code passes v[0] .. v[n-1] of each array field (a shorter one raises
+    # there, IndexError, and here, struct.error)
+    if len(arrays) == 1:
+        (a, na), b = arrays[0], arrays[0][0] + 1
+        return lambda msg: to_bytes(*(v := values(msg))[:a], *v[a][:na], *v[b:])
+
+    def flat(msg: dialect.MAVLink_message) -> bytes:
+        vals = values(msg)
+        out: list[Any] = []
+        start = 0
+        for i, n in arrays:
+            out += vals[start:i]
+            out += vals[i][:n]
+            start = i + 1
+        out += vals[start:]
+        return to_bytes(*out)
+
+    return flat
+
+
+_PAYLOAD: Final[Mapping[type[dialect.MAVLink_message], Callable[[Any], bytes] | None]] = (
+    types.MappingProxyType({cls: _payload_packer(cls) for cls in dialect.mavlink_map.values()})
+)
+
+
+def _crc(body: bytes) -> int:
+    """The generated ``x25crc(frame[1:])`` then ``accumulate(crc_extra)``, over ``body``: the
+    frame after its magic byte, with ``crc_extra`` appended."""
+    fast = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX, None without fastcrc
+    if fast is not None:
+        v: int = fast(body, 0xFFFF)
+        return v
+    slow: int = dialect.x25crc(body).crc
+    return slow
+
+
+def pack(msg: dialect.MAVLink_message, mav: dialect.MAVLink) -> bytes:
+    """``msg``'s MAVLink 2 frame under ``mav`` (its seq, ids, signing): ``msg.pack(mav)``'s bytes.
+
+    As the generated ``pack``: the payload's trailing zeros are trimmed (one byte kept), the
+    CRC covers header and payload and ``crc_extra``; when ``mav`` signs, link id, timestamp
+    and the first 6 bytes of SHA-256(key + frame) follow and ``mav.signing.timestamp`` moves
+    on by one. ``mav.seq`` is left to the caller (as ``msg.pack`` leaves it). Unlike
+    ``msg.pack``, ``msg`` itself is not changed (its ``get_msgbuf()`` etc. stay unset).
+    """
+    cls = type(msg)
+    payload_of = _PAYLOAD.get(cls)
+    if payload_of is None:
+        out: bytes = msg.pack(mav)
+        return out
+    payload = payload_of(msg)
+    payload = payload.rstrip(b"\0") or payload[:1]
+    signing = mav.signing
+    signed = bool(signing.sign_outgoing)
+    msg_id = int(cls.id)
+    body = _HEADER.pack(
+        len(payload),
+        _IFLAG_SIGNED if signed else 0,
+        0,
+        mav.seq,
+        mav.srcSystem,
+        mav.srcComponent,
+        msg_id & 0xFFFF,
+        msg_id >> 16,
+    )
+    body += payload
+    frame = _MAGIC_V2 + body + _CRC.pack(_crc(body + _CRC_EXTRA[cls.crc_extra]))
+    if signed:
+        key = signing.secret_key
+        if key is None:
+            raise ValueError("MAVLink signing: sign_outgoing is set but secret_key is None")
+        frame += _SIGN_LINK_TIMESTAMP.pack(signing.link_id, signing.timestamp)[:7]
+        frame += hashlib.sha256(key + frame).digest()[:6]
+        signing.timestamp += 1
+    return frame
