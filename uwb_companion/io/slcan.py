@@ -28,7 +28,7 @@ import logging
 import os
 import select
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, Final
 
 import can
@@ -114,22 +114,36 @@ class _FrameSlots:
 _FRAME_SLOTS: Final[Callable[[], Any]] = _FrameSlots  # Any: it becomes a RawCanFrame
 
 
-def _new_std_fd_frame(
-    arbitration_id: int, data: bytes, host_time_ns: int, bitrate_switch: bool
+def _new_frame(
+    arbitration_id: int,
+    data: bytes,
+    host_time_ns: int,
+    is_fd: bool,
+    is_extended_id: bool,
+    is_remote_frame: bool,
+    bitrate_switch: bool,
 ) -> RawCanFrame:
-    """``RawCanFrame(...)`` of an FD data frame with a standard id, without the checks."""
+    """``RawCanFrame(...)`` of a data or remote frame, without the checks (the parser's
+    values: an id within its kind's range, at most 64 bytes)."""
     f = _FRAME_SLOTS()
     f.arbitration_id = arbitration_id
     f.data = data
     f.host_time_ns = host_time_ns
-    f.is_fd = True
-    f.is_extended_id = False
+    f.is_fd = is_fd
+    f.is_extended_id = is_extended_id
     f.is_error_frame = False
-    f.is_remote_frame = False
+    f.is_remote_frame = is_remote_frame
     f.bitrate_switch = bitrate_switch
     f.__class__ = RawCanFrame
     frame: RawCanFrame = f
     return frame
+
+
+def _new_std_fd_frame(
+    arbitration_id: int, data: bytes, host_time_ns: int, bitrate_switch: bool
+) -> RawCanFrame:
+    """``RawCanFrame(...)`` of an FD data frame with a standard id, without the checks."""
+    return _new_frame(arbitration_id, data, host_time_ns, True, False, False, bitrate_switch)
 
 
 def _check_new_std_fd_frame() -> None:
@@ -139,7 +153,7 @@ def _check_new_std_fd_frame() -> None:
     )
     got = _new_std_fd_frame(0x123, b"\x01", 5, True)
     if type(got) is not RawCanFrame or got != want:  # pragma: no cover
-        raise ImportError("slcan._new_std_fd_frame does not make RawCanFrame's records")
+        raise ImportError("slcan._new_frame does not make RawCanFrame's records")
 
 
 _check_new_std_fd_frame()
@@ -266,9 +280,10 @@ class FastSlcanBus(slcanBus):
 
         A line begun by the previous read is parsed first, into ``frames``; then the whole
         lines of this read, straight into ``frames`` when :meth:`_fd64_chunk` takes them,
-        else queued as lines; a line this read leaves unfinished waits in :attr:`_rxbuf`.
-        (Reads of a pty stop at 4095 bytes, mid-line: without this, every other read of the
-        board's stream would go line by line.)
+        else by :meth:`_parse_lines` (queued as lines when there are more than ``room``); a
+        line this read leaves unfinished waits in :attr:`_rxbuf`. (Reads of a pty stop at
+        4095 bytes, mid-line: without this, every other read of the board's stream would go
+        line by line.)
         """
         buf = self._rxbuf
         start = 0
@@ -277,17 +292,19 @@ class FastSlcanBus(slcanBus):
             buf += chunk[: start - 1]
             line = bytes(buf)
             buf.clear()
-            frame = self._parse_frame(line, host_time_ns)
-            if frame is not None:
-                frames.append(frame)
-                room -= 1
+            before = len(frames)
+            self._parse_lines((line,), host_time_ns, frames)
+            room -= len(frames) - before
         end = chunk.rindex(b"\r") + 1
         if end > start:
             body = chunk[start:end] if start or end < len(chunk) else chunk
             if not self._fd64_chunk(body, host_time_ns, frames, room):
                 parts = body.split(b"\r")
                 parts.pop()  # b"": the body ends with its last line's \r
-                self._lines.extend(parts)
+                if len(parts) <= room:  # a line gives at most one frame: parse them now
+                    self._parse_lines(parts, host_time_ns, frames)
+                else:
+                    self._lines.extend(parts)
         if end < len(chunk):
             buf += chunk[end:]
 
@@ -425,7 +442,7 @@ class FastSlcanBus(slcanBus):
                 return out
 
     def _parse_lines(
-        self, lines: collections.deque[bytes], host_time_ns: int, out: list[RawCanFrame]
+        self, lines: Iterable[bytes], host_time_ns: int, out: list[RawCanFrame]
     ) -> None:
         """:meth:`_parse_frame` of every line, appended to ``out``; a shorter path for the
         standard-id FD lines without a timestamp (the board's ARRIVAL_FD and ARRIVAL_PAYLOAD),
@@ -529,15 +546,7 @@ class FastSlcanBus(slcanBus):
         if (length > 8 and not fd) or not 0 <= aid <= max_id or len(data) != length:
             self.bad_lines += 1
             return None
-        return RawCanFrame(
-            arbitration_id=aid,
-            data=data,
-            host_time_ns=host_time_ns,
-            is_fd=fd,
-            is_extended_id=ext,
-            is_remote_frame=remote,
-            bitrate_switch=brs,
-        )
+        return _new_frame(aid, data, host_time_ns, fd, ext, remote, brs)
 
     def open(self) -> None:
         if not self._defer_open:
