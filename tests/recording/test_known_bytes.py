@@ -25,7 +25,9 @@ import pytest
 from tests.recording import fakes
 from uwb_companion.config import RecordingConfig
 from uwb_companion.io import mcap_wire
+from uwb_companion.io import schemas as sc
 from uwb_companion.io.recording_file import RecordingFile
+from uwb_companion.io.scene import scene_update
 from uwb_companion.model import BoardInfo, BoardStatus
 
 _EXPECTED = {
@@ -128,3 +130,40 @@ def test_the_data_section_is_the_known_bytes(tmp_path: Path, compression: str) -
     data = _record(tmp_path / "known.mcap", compression)
     assert len(data) > 100_000  # many chunks
     assert hashlib.sha256(data).hexdigest() == _EXPECTED[compression]
+
+
+_SCENE_EXPECTED = "06eb3bde15f6fb9c344f8e2013837c1fb5ab562cd700af4576c938e91c9cb7fb"
+
+
+def _scene_tracks(rng: np.random.Generator, n: int) -> list[Any]:
+    """Tracks whose covariances are diagonal (their eigen-decomposition exact whatever the
+    LAPACK), in every state the scene draws; one not finite, one with a list position."""
+    out: list[Any] = []
+    for i in range(n):
+        t = dataclasses.replace(
+            fakes.track(0x100 + i, 7),
+            position_body_m=rng.normal(size=3) * 5,
+            covariance_body_m2=np.diag(rng.permutation([0.25, 1.0, 4.0]) * (i + 1)),
+            coasting=bool(i % 3 == 1),
+            range_valid=bool(i % 4),
+            range_m=float(rng.normal() * 10),
+            range_std_m=float(abs(rng.normal())),
+        )
+        if i == 5:
+            t = dataclasses.replace(t, covariance_body_m2=np.full((3, 3), np.nan))
+        if i == 6:
+            t = dataclasses.replace(t, position_body_m=[1.5, -2.0, 0.25])  # type: ignore[arg-type]
+        out.append(t)
+    return out
+
+
+def test_the_scene_is_the_known_bytes() -> None:
+    """``/viz/scene`` messages (``scene_update`` then ``encode_json``), as fe13dc7 wrote them."""
+    rng = np.random.default_rng(9)
+    data = b"".join(
+        sc.encode_json(
+            scene_update(_scene_tracks(rng, n), rng.normal(size=(k % 9, 3)), 10**9 * k + 7)
+        )
+        for k, n in enumerate((0, 1, 2, 8, 20))
+    )
+    assert hashlib.sha256(data).hexdigest() == _SCENE_EXPECTED

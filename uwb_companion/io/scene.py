@@ -117,25 +117,33 @@ def _neighbour(
     orientation: dict[str, float],
 ) -> dict[str, Any]:
     """The ``neighbour/<id>`` entity: its ellipsoid (``size``: full axes, ``orientation``: of
-    the eigenvectors), a line from our origin, a label."""
+    the eigenvectors), a line from our origin, a label. (The dicts are written out here, not
+    through ``_entity`` and ``_label``: the same message, fewer calls; 20 neighbours at 10 Hz.)"""
     coasting = bool(t.coasting)
-    position = _vec(pos)
+    position = {"x": float(pos[0]), "y": float(pos[1]), "z": float(pos[2])}
     rng = "" if t.range_valid else " (range unobservable)"
-    return _entity(
-        stamp,
-        f"neighbour/{t.emitter_id}",
-        metadata=[
-            {"key": "emitter_id", "value": str(t.emitter_id)},
+    eid = t.emitter_id
+    return {
+        "timestamp": stamp,
+        "frame_id": SCENE_FRAME_ID,
+        "id": f"neighbour/{eid}",
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": True,
+        "metadata": [
+            {"key": "emitter_id", "value": str(eid)},
             {"key": "coasting", "value": "true" if coasting else "false"},
         ],
-        spheres=[
+        "arrows": [],
+        "cubes": [],
+        "spheres": [
             {
                 "pose": {"position": position, "orientation": orientation},
-                "size": _vec(size),
+                "size": {"x": float(size[0]), "y": float(size[1]), "z": float(size[2])},
                 "color": _COASTING if coasting else _FUSED,
             }
         ],
-        lines=[
+        "cylinders": [],
+        "lines": [
             {
                 "type": 0,
                 "pose": _ORIGIN_POSE,
@@ -147,14 +155,34 @@ def _neighbour(
                 "indices": [],
             }
         ],
-        texts=[
-            _label(
-                position,
-                14.0,
-                f"{t.emitter_id:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
-            )
+        "triangles": [],
+        "texts": [
+            {
+                "pose": {"position": position, "orientation": _IDENTITY_Q},
+                "billboard": True,
+                "font_size": 14.0,
+                "scale_invariant": True,
+                "color": _WHITE,
+                "text": f"{eid:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
+            }
         ],
-    )
+        "models": [],
+    }
+
+
+def _stackable(tracks: Sequence[Track]) -> bool:
+    """Every track's position is of shape (3,) and its covariance (3, 3) (``np.shape``; an
+    ndarray's own ``shape`` read directly, without the call)."""
+    ndarray = np.ndarray
+    for t in tracks:
+        p = t.position_body_m
+        c = t.covariance_body_m2
+        if type(p) is ndarray and type(c) is ndarray:
+            if p.shape != (3,) or c.shape != (3, 3):
+                return False
+        elif np.shape(p) != (3,) or np.shape(c) != (3, 3):
+            return False
+    return True
 
 
 def scene_update(
@@ -179,17 +207,23 @@ def scene_update(
     entities = [_entity(stamp, "receivers", metadata=[], spheres=spheres, lines=[], texts=texts)]
     if not tracks:
         pass
-    elif all(
-        np.shape(t.position_body_m) == (3,) and np.shape(t.covariance_body_m2) == (3, 3)
-        for t in tracks
-    ):
+    elif _stackable(tracks):
         # every ellipsoid at once: one eigh over the stack (LAPACK per matrix, as one by one)
         pos_all = np.array([t.position_body_m for t in tracks], dtype=np.float64)
         cov_all = np.array([t.covariance_body_m2 for t in tracks], dtype=np.float64)
         keep: BoolArray = np.asarray(
             np.isfinite(pos_all).all(axis=1) & np.isfinite(cov_all).all(axis=(1, 2))
         )
-        sym = 0.5 * (cov_all[keep] + cov_all[keep].transpose(0, 2, 1))
+        kept_mask: list[bool] = keep.tolist()
+        if all(kept_mask):  # the usual case: no copies of the stacks
+            kept: Sequence[Track] = tracks
+            cov = cov_all
+            positions: list[list[float]] = pos_all.tolist()
+        else:
+            kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
+            cov = cov_all[keep]
+            positions = pos_all[keep].tolist()
+        sym = 0.5 * (cov + cov.transpose(0, 2, 1))
         sizes: list[list[float]] = []
         rots: list[list[list[float]]] = []
         if sym.shape[0]:
@@ -198,19 +232,17 @@ def scene_update(
             evecs[flip, :, 2] = -evecs[flip, :, 2]
             sizes = np.minimum(2.0 * np.sqrt(np.maximum(evals, 0.0)), max_size_m).tolist()
             rots = evecs.tolist()
-        kept_mask: list[bool] = keep.tolist()
-        kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
-        positions: list[list[float]] = pos_all[keep].tolist()
+        append = entities.append
         for t, p, size, rot in zip(kept, positions, sizes, rots, strict=True):
-            entities.append(_neighbour(t, stamp, p, size, _rotation_to_quaternion(rot)))
+            append(_neighbour(t, stamp, p, size, _rotation_to_quaternion(rot)))
     else:
         for t in tracks:
             pos = np.asarray(t.position_body_m, dtype=np.float64)
-            cov = np.asarray(t.covariance_body_m2, dtype=np.float64)
-            if not (np.isfinite(pos).all() and np.isfinite(cov).all()):
+            cov1 = np.asarray(t.covariance_body_m2, dtype=np.float64)
+            if not (np.isfinite(pos).all() and np.isfinite(cov1).all()):
                 continue
-            sym = 0.5 * (cov + cov.T)
-            ev, vecs = np.linalg.eigh(sym)
+            sym1 = 0.5 * (cov1 + cov1.T)
+            ev, vecs = np.linalg.eigh(sym1)
             if np.linalg.det(vecs) < 0:
                 vecs[:, 2] = -vecs[:, 2]
             size_1 = np.minimum(2.0 * np.sqrt(np.maximum(ev, 0.0)), max_size_m)
