@@ -177,3 +177,33 @@ def test_board_reports_are_their_plain_fields(
         got = sc.board_event_to_dict(ev)
         assert list(got.items()) == list(generic.items())
         assert sc.encode_json(got) == sc.encode_json(generic)
+
+
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["rx", "tx"]),
+            st.binary(max_size=300),
+            st.sampled_from(["HEARTBEAT", "OBSTACLE_DISTANCE_3D", ""]) | st.text(max_size=30),
+            st.integers(0, 2**64 - 1),
+        ),
+        max_size=12,
+    ),
+    st.integers(0, 2**32 - 13),
+    st.integers(0, 2**32 - 13),
+)
+def test_mavlink_records_are_the_row_encoder_packet_by_packet(
+    packets: list[tuple[str, bytes, str, int]], n_rx: int, n_tx: int
+) -> None:
+    """``mavlink_records``: each packet's record is ``encode_mavlink`` under its Message head
+    (rx and tx each on its channel with its own running sequence), as ``mavlink_record``."""
+    expected = []
+    seq = {"rx": n_rx, "tx": n_tx}
+    cid = {"rx": 7, "tx": 8}
+    for direction, data, name, t in packets:
+        payload = sc.encode_mavlink(name, data)
+        expected.append(_record(payload, cid[direction], seq[direction], t, t))
+        assert sc.mavlink_record(name, data, cid[direction], seq[direction], t, t) == expected[-1]
+        seq[direction] += 1
+    got = sc.mavlink_records(packets, 7, 8, n_rx, n_tx)
+    assert got == (expected, seq["rx"], seq["tx"])

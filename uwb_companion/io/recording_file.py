@@ -302,17 +302,7 @@ class RecordingFile:
         (all or nothing: an exception writes none)."""
         rx, tx = self._mav_cids
         seq = self.sequence
-        n_rx, n_tx = seq[rx], seq[tx]
-        record = sc.mavlink_record
-        records = []
-        for direction, data, name, t in packets:
-            if direction == "rx":
-                records.append(record(name, data, rx, n_rx, t, t))
-                n_rx += 1
-            else:
-                records.append(record(name, data, tx, n_tx, t, t))
-                n_tx += 1
-        seq[rx], seq[tx] = n_rx, n_tx
+        records, seq[rx], seq[tx] = sc.mavlink_records(packets, rx, tx, seq[rx], seq[tx])
         self.writer.add_records(records)
         self.messages += len(records)
         return len(records)

@@ -87,6 +87,7 @@ from uwb_companion.io.topics.mavlink_packets import (
     decode_mavlink,
     encode_mavlink,
     mavlink_record,
+    mavlink_records,
 )
 from uwb_companion.io.topics.solutions import SOLUTIONS_CODEC as _SOLUTIONS
 from uwb_companion.io.topics.solutions import (
@@ -149,6 +150,7 @@ __all__ = [
     "encode_track",
     "encode_tracks",
     "mavlink_record",
+    "mavlink_records",
     "plain",
     "solution_records",
     "solution_rows",
