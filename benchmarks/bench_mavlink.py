@@ -12,6 +12,15 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
 4. memory of the scheduler with 500 neighbours in view over many cycles (tracemalloc);
 5. link loss and return: how long the link takes to notice a silent autopilot, and its return
    (target: within 2 s each), against a pymavlink-codec peer on UDP loopback.
+6. the daemon's load (issue 16): 20 neighbours in view, the default outputs (OBSTACLE_DISTANCE_3D
+   20 Hz, UWB_NEIGHBOUR 10 Hz: 600 messages/s) through ``send_due_outputs`` to UDP loopback, and
+   60 ATTITUDE_QUATERNION/s in through the receive path: CPU ms per second of link time.
+   ``--repos OLD,NEW [--repeat 5]`` runs only this, each tree's own code in a child process,
+   alternating, and prints the medians and new/old.
+
+Old against new, one run (the ninth session's figures in docs/mavlink.md):
+  git clone -q . /tmp/mav-old && git -C /tmp/mav-old checkout -q fe13dc7
+  nice -n 10 .venv/bin/python benchmarks/bench_mavlink.py --repos /tmp/mav-old,. --repeat 5
 """
 
 from __future__ import annotations
@@ -20,15 +29,23 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import json
 import os
 import socket
 import statistics
+import subprocess
 import sys
 import time
 import tracemalloc
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+# The tree whose code is measured: --repo DIR (the children of --repos), else this one.
+sys.path.insert(
+    0,
+    sys.argv[sys.argv.index("--repo") + 1]
+    if "--repo" in sys.argv
+    else str(Path(__file__).resolve().parent.parent),
+)
 
 from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig, ObstacleDistance3dConfig
@@ -197,10 +214,143 @@ async def loss_and_return() -> tuple[float, float]:
     return lost_s, back_s
 
 
+async def daemon_load(seconds: float) -> dict[str, float]:
+    """Section 6 with this tree's code: CPU ms per second of link time, out and in."""
+    from uwb_companion.io.mavlink_link import AutopilotLink, NullEvents
+    from uwb_companion.outputs import dialect as d
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    url = f"udpout:127.0.0.1:{rx.getsockname()[1]}"
+    cfg = dataclasses.replace(MavlinkConfig(url=url, system_id=1), max_age_s=1e9)
+    base = [make_track(i + 1, (3.0 + 0.7 * i, 1.0 - 0.1 * i, -0.5)) for i in range(20)]
+    clock = [time.monotonic_ns()]
+    current = [base]
+
+    class Source:
+        def tracks(self, now_ns: int) -> list[Track]:
+            del now_ns
+            return current[0]
+
+    link = AutopilotLink(cfg, Source(), NullEvents(), clock=lambda: clock[0])
+    tr = UdpTransport(parse_url(url), lambda _b: None)
+    await tr.open()
+    link._main.transport = tr  # noqa: SLF001 - the output path without the tick loop
+    link._running = True  # noqa: SLF001 - send_due_outputs runs only while running
+    ap = d.MAVLink(None, 1, 1)
+
+    def packed(msg: d.MAVLink_message) -> bytes:
+        buf = msg.pack(ap)
+        ap.seq = (ap.seq + 1) % 256
+        return bytes(buf)
+
+    link._on_data(link._main, packed(d.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)))  # noqa: SLF001
+    inbound = [
+        packed(d.MAVLink_attitude_quaternion_message(20 * k, 1.0, 0, 0, 0, 0, 0, 0, [0.0] * 4))
+        for k in range(50)
+    ]
+    out_s = in_s = 0.0
+    cycles = round(seconds * 20)
+    for c in range(cycles):
+        clock[0] += 50 * MS  # one OBSTACLE_DISTANCE_3D cycle each time, UWB_NEIGHBOUR every other
+        now = clock[0]
+        current[0] = [dataclasses.replace(t, host_time_ns=now, last_update_ns=now) for t in base]
+        t0 = time.perf_counter()
+        link.send_due_outputs(now)
+        t1 = time.perf_counter()
+        for k in range(3):  # 60 messages/s in
+            link._on_data(link._main, inbound[(3 * c + k) % 50])  # noqa: SLF001
+        t2 = time.perf_counter()
+        out_s += t1 - t0
+        in_s += t2 - t1
+        with contextlib.suppress(BlockingIOError):
+            while rx.recv(512):
+                pass
+    sent = link.counters()["tx_messages"]
+    tr.close()
+    rx.close()
+    return {
+        "out_ms_s": out_s / seconds * 1e3,
+        "in_ms_s": in_s / seconds * 1e3,
+        "us_per_message_out": out_s / sent * 1e6,
+        "messages_out_s": sent / seconds,
+    }
+
+
+def compare_trees(repos: list[Path], repeat: int, seconds: float) -> None:
+    """Section 6 for each tree in a child process, alternating; medians and new/old."""
+    runs: dict[Path, list[dict[str, float]]] = {r: [] for r in repos}
+    for _ in range(repeat):
+        for repo in repos:
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--load-only",
+                    "--seconds",
+                    str(seconds),
+                    "--repo",
+                    str(repo),
+                ],
+                cwd=repo,
+                check=True,
+                capture_output=True,
+                text=True,
+            )
+            runs[repo].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    base = repos[0]
+    print(f"6. daemon load, {repeat} runs of {seconds:.0f} s each, medians:")
+    for repo in repos:
+        med = {k: statistics.median(r[k] for r in runs[repo]) for k in runs[repo][0]}
+        base_med = {k: statistics.median(r[k] for r in runs[base]) for k in med}
+        ratio = (
+            ""
+            if repo == base
+            else (
+                f"  (new/old: out {med['out_ms_s'] / base_med['out_ms_s']:.2f}, "
+                f"in {med['in_ms_s'] / base_med['in_ms_s']:.2f})"
+            )
+        )
+        print(
+            f"  {_label(repo)}: out {med['out_ms_s']:.2f} ms/s "
+            f"({med['us_per_message_out']:.1f} us/message, {med['messages_out_s']:.0f}/s), "
+            f"in {med['in_ms_s']:.2f} ms/s{ratio}"
+        )
+
+
+def _label(repo: Path) -> str:
+    sha = subprocess.run(
+        ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
+        capture_output=True,
+        text=True,
+        check=False,
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+        check=False,
+    ).stdout.strip()
+    return f"{repo}@{sha}{'+dirty' if dirty else ''}"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
+    p.add_argument("--repos", default="", help="OLD,NEW: section 6 only, each tree's code")
+    p.add_argument("--repeat", type=int, default=5, help="runs per tree with --repos")
+    p.add_argument("--seconds", type=float, default=10.0, help="section 6: link time per run")
+    p.add_argument("--load-only", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--repo", default="", help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.load_only:
+        print(json.dumps(asyncio.run(daemon_load(args.seconds))))
+        return 0
+    if args.repos:
+        repos = [Path(r).resolve() for r in args.repos.split(",") if r]
+        compare_trees(repos, args.repeat, args.seconds)
+        return 0
     n = 20_000 if args.quick else 200_000
     print("1. encode + send OBSTACLE_DISTANCE_3D (one core, UDP loopback)")
     for signed in (False, True):
@@ -227,6 +377,11 @@ def main() -> int:
     print(
         f"5. link loss noticed {lost_s:.2f} s after the autopilot's last message, its return "
         f"after {back_s:.2f} s (target <= 2 s each)"
+    )
+    load = asyncio.run(daemon_load(2.0 if args.quick else args.seconds))
+    print(
+        f"6. daemon load: out {load['out_ms_s']:.2f} ms/s ({load['us_per_message_out']:.1f} "
+        f"us/message, {load['messages_out_s']:.0f}/s), in {load['in_ms_s']:.2f} ms/s"
     )
     return 0
 

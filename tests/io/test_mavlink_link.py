@@ -974,15 +974,16 @@ def _golden_wire(tmp_path: Path, *, signed: bool) -> tuple[str, dict[str, int]]:
 
 # From fe13dc7 (the generated encoder, before the ninth session's frame packer and scheduler
 # cuts): any change to a field, the order, a sequence number or a signature of what the link
-# writes changes the first; any change to a counter, the second (the sorted counters' repr).
+# writes changes the first; any change to a counter or to their order (/diagnostics keeps it),
+# the second (the repr of the counters' items).
 GOLDEN_WIRE_SHA256: Final = {
     False: (
         "8801c4cd335a74279280f705735a13e1d9a6442f30c903c0e592f9808fad792c",
-        "19b27822378a54fe010bff6eb007f50f3f7079aea85351983ebd76bae0117d90",
+        "e5fe08359550a65b7c72e1b38136c5525436466551b0a38d981e17e839576070",
     ),
     True: (
         "9bc280674d607d291a168988e4e3d59b73f4e9a3f477b7d001c6de2af61eec59",
-        "7e4551b8dc487ceed40cb112e4572a0c8529257d7d26186df6b8756c05dc3d1d",
+        "aa6f728d87e7c6a9040f68a6c33372cee8c5aed046a321ba7e051dc24171790c",
     ),
 }
 
@@ -990,7 +991,7 @@ GOLDEN_WIRE_SHA256: Final = {
 @pytest.mark.parametrize("signed", [False, True])
 def test_wire_bytes_are_those_of_the_old_encoder(tmp_path: Path, signed: bool) -> None:
     digest, counters = _golden_wire(tmp_path, signed=signed)
-    counted = hashlib.sha256(repr(sorted(counters.items())).encode()).hexdigest()
+    counted = hashlib.sha256(repr(list(counters.items())).encode()).hexdigest()
     assert counters["tx_messages"] > 500
     assert counters["dropped_budget_obstacle_distance_3d"] > 0  # the budget path runs too
     assert counters["dropped_invalid"] > 0

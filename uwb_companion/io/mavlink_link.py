@@ -738,18 +738,21 @@ class AutopilotLink:
             main_link_up=main_up,
         )
         refuse_od = self._refuse_obstacle_distance()
+        main = self._main
+        neighbour = self._neighbour
+        scheduler = self._scheduler
         for item in planned:
-            route = self._main if item.route == "main" else self._neighbour
+            route = main if item.route == "main" else neighbour
             if route is None or route.transport is None:
                 self._count("dropped_route_down")
                 continue
             if refuse_od and isinstance(item.message, dialect.MAVLink_obstacle_distance_message):
                 self._count("obstacle_distance_refused")
-                self._scheduler.refund(item.size_max)
+                scheduler.refund(item.size_max)
                 continue
             n = self._send(route, item.message, now, charge=False)
-            if route is self._main and n:
-                self._scheduler.refund(max(item.size_max - n, 0))
+            if route is main and n:
+                scheduler.refund(max(item.size_max - n, 0))
 
     def _refuse_obstacle_distance(self) -> bool:
         """True while OBSTACLE_DISTANCE must not go out (ArduPilot with both scans enabled)."""
@@ -794,8 +797,10 @@ class AutopilotLink:
         if not tr.write(buf):
             self._count("tx_dropped")
             return 0
-        self._count("tx_messages")
-        self._count(f"tx.{name}")
+        counters = self._counters  # _count twice, inline (every message sent)
+        counters["tx_messages"] = counters.get("tx_messages", 0) + 1
+        key = "tx." + name
+        counters[key] = counters.get(key, 0) + 1
         if charge and route is self._main:
             self._scheduler.charge(len(buf), now)
         self._events.on_raw("tx", buf, name, now)

@@ -47,7 +47,7 @@ import operator
 import struct
 import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 
@@ -92,6 +92,10 @@ FLAG_COASTING: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_COASTING)
 FLAG_AUTOPILOT_TIME: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_AUTOPILOT_TIME)
 
 _U16_UNKNOWN: Final = 65535
+_SENSOR_UNKNOWN: Final = int(dialect.MAV_DISTANCE_SENSOR_UNKNOWN)
+_FRAME_BODY_FRD: Final = int(dialect.MAV_FRAME_BODY_FRD)
+_OBSTACLE_DISTANCE_3D: Final = dialect.MAVLink_obstacle_distance_3d_message
+_UWB_NEIGHBOUR: Final = dialect.MAVLink_uwb_neighbour_message
 # Float32 on the wire: keep a margin so the vector's length, recomputed in float32 by the
 # autopilot, still lies below max.
 _REL_MARGIN: Final = 1e-5
@@ -104,10 +108,9 @@ def _xyz(track: Track) -> tuple[float, float, float]:
 
 def track_is_finite(track: Track) -> bool:
     """True when the position and range can be sent (no NaN or inf)."""
-    x, y, z = _xyz(track)
-    return (
-        math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(track.range_m)
-    )
+    x, y, z = track.position_body_m.tolist()
+    isfinite = math.isfinite
+    return isfinite(x) and isfinite(y) and isfinite(z) and isfinite(track.range_m)
 
 
 def _lower_m(track: Track) -> float:
@@ -134,7 +137,12 @@ def threat_order(tracks: Iterable[Track]) -> list[Track]:
     Tracks carry no relative velocity (the tracker's state stays internal), so threat is the
     distance the neighbour is surely beyond: the one that may be closest goes first.
     """
-    return sorted(tracks, key=lambda t: (_lower_m(t), t.emitter_id))
+    return sorted(tracks, key=_threat_key)
+
+
+def _threat_key(t: Track) -> tuple[float, int]:
+    lower = t.range_lower_m  # _lower_m, inline (called for every track of every cycle)
+    return (lower if math.isfinite(lower) and lower > 0.0 else 0.0, t.emitter_id)
 
 
 def obstacle_distance_3d(
@@ -149,25 +157,27 @@ def obstacle_distance_3d(
     n = math.sqrt(x * x + y * y + z * z)
     if not (math.isfinite(n) and math.isfinite(track.range_m)):
         return None
-    d = distance_sent_m(track, cfg.min_distance_m)
-    if d > cfg.max_distance_m:
+    min_m = cfg.min_distance_m
+    max_m = cfg.max_distance_m
+    d = distance_sent_m(track, min_m)
+    if d > max_m:
         return None
-    d = min(d, cfg.max_distance_m * (1.0 - _REL_MARGIN))
+    d = min(d, max_m * (1.0 - _REL_MARGIN))
     if n > 0.0:
         scale = d / n
         ux, uy, uz = x * scale, y * scale, z * scale
     else:  # no direction: straight ahead, as Track.direction_body does
         ux, uy, uz = d, 0.0, 0.0
-    return dialect.MAVLink_obstacle_distance_3d_message(
+    return _OBSTACLE_DISTANCE_3D(
         time_boot_ms=int(time_boot_ms) & 0xFFFFFFFF,
-        sensor_type=dialect.MAV_DISTANCE_SENSOR_UNKNOWN,
-        frame=dialect.MAV_FRAME_BODY_FRD,
+        sensor_type=_SENSOR_UNKNOWN,
+        frame=_FRAME_BODY_FRD,
         obstacle_id=int(track.emitter_id) & 0xFFFF,
         x=ux,
         y=uy,
         z=uz,
-        min_distance=float(cfg.min_distance_m),
-        max_distance=float(cfg.max_distance_m),
+        min_distance=float(min_m),
+        max_distance=float(max_m),
     )
 
 
@@ -280,8 +290,7 @@ def uwb_neighbour(
 ) -> dialect.MAVLink_uwb_neighbour_message:
     """UWB_NEIGHBOUR: the full estimate (body FRD) with the covariance's upper triangle."""
     x, y, z = _xyz(track)
-    c = track.covariance_body_m2.tolist()
-    cov = [c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2]]
+    (c00, c01, c02), (_, c11, c12), (_, _, c22) = track.covariance_body_m2.tolist()
     flags = FLAG_TRACKED
     if track.range_valid:
         flags |= FLAG_RANGE_VALID
@@ -290,18 +299,19 @@ def uwb_neighbour(
     if autopilot_time:
         flags |= FLAG_AUTOPILOT_TIME
     age_ms = min(max((now_ns - track.last_update_ns) // 1_000_000, 0), 0xFFFF)
-    return dialect.MAVLink_uwb_neighbour_message(
+    f32 = _f32
+    return _UWB_NEIGHBOUR(
         time_usec=int(time_usec) & 0xFFFFFFFFFFFFFFFF,
         neighbour_id=int(track.emitter_id) & 0xFFFF,
-        x=_f32(x),
-        y=_f32(y),
-        z=_f32(z),
-        covariance=[_f32(v) for v in cov],
-        azimuth=_f32(math.atan2(y, x)),
-        elevation=_f32(math.atan2(-z, math.hypot(x, y))),
-        range=_f32(track.range_m),
-        range_std=_f32(track.range_std_m),
-        angle_std=_f32(track.angle_std_rad),
+        x=f32(x),
+        y=f32(y),
+        z=f32(z),
+        covariance=[f32(c00), f32(c01), f32(c02), f32(c11), f32(c12), f32(c22)],
+        azimuth=f32(math.atan2(y, x)),
+        elevation=f32(math.atan2(-z, math.hypot(x, y))),
+        range=f32(track.range_m),
+        range_std=f32(track.range_std_m),
+        angle_std=f32(track.angle_std_rad),
         flags=flags,
         receivers_used=min(max(int(track.receivers_used), 0), 0xFF),
         packets_fused=min(max(int(track.packets_fused), 0), 0xFFFFFFFF),
@@ -318,7 +328,6 @@ _CRC: Final = struct.Struct("<H")
 _SIGN_LINK_TIMESTAMP: Final = struct.Struct("<BQ")  # 7 of its 9 bytes are sent
 _MAGIC_V2: Final = bytes((dialect.PROTOCOL_MARKER_V2,))
 _IFLAG_SIGNED: Final = int(dialect.MAVLINK_IFLAG_SIGNED)
-_CRC_EXTRA: Final = tuple(bytes((i,)) for i in range(256))
 
 
 def _payload_packer(
@@ -363,8 +372,25 @@ def _payload_packer(
     return flat
 
 
-_PAYLOAD: Final[Mapping[type[dialect.MAVLink_message], Callable[[Any], bytes] | None]] = (
-    types.MappingProxyType({cls: _payload_packer(cls) for cls in dialect.mavlink_map.values()})
+class _Frame(NamedTuple):
+    """What the frame of one message class needs besides its payload."""
+
+    payload: Callable[[Any], bytes]
+    crc_extra: bytes
+    id_low: int  # msgid & 0xFFFF
+    id_high: int  # msgid >> 16
+
+
+def _frame_of(cls: type[dialect.MAVLink_message]) -> _Frame | None:
+    payload = _payload_packer(cls)
+    if payload is None:
+        return None
+    msg_id = int(cls.id)
+    return _Frame(payload, bytes((int(cls.crc_extra),)), msg_id & 0xFFFF, msg_id >> 16)
+
+
+_FRAMES: Final[Mapping[type[dialect.MAVLink_message], _Frame | None]] = types.MappingProxyType(
+    {cls: _frame_of(cls) for cls in dialect.mavlink_map.values()}
 )
 
 
@@ -388,16 +414,14 @@ def pack(msg: dialect.MAVLink_message, mav: dialect.MAVLink) -> bytes:
     on by one. ``mav.seq`` is left to the caller (as ``msg.pack`` leaves it). Unlike
     ``msg.pack``, ``msg`` itself is not changed (its ``get_msgbuf()`` etc. stay unset).
     """
-    cls = type(msg)
-    payload_of = _PAYLOAD.get(cls)
-    if payload_of is None:
+    frame_of = _FRAMES.get(type(msg))
+    if frame_of is None:
         out: bytes = msg.pack(mav)
         return out
-    payload = payload_of(msg)
+    payload = frame_of.payload(msg)
     payload = payload.rstrip(b"\0") or payload[:1]
     signing = mav.signing
     signed = bool(signing.sign_outgoing)
-    msg_id = int(cls.id)
     body = _HEADER.pack(
         len(payload),
         _IFLAG_SIGNED if signed else 0,
@@ -405,11 +429,11 @@ def pack(msg: dialect.MAVLink_message, mav: dialect.MAVLink) -> bytes:
         mav.seq,
         mav.srcSystem,
         mav.srcComponent,
-        msg_id & 0xFFFF,
-        msg_id >> 16,
+        frame_of.id_low,
+        frame_of.id_high,
     )
     body += payload
-    frame = _MAGIC_V2 + body + _CRC.pack(_crc(body + _CRC_EXTRA[cls.crc_extra]))
+    frame = _MAGIC_V2 + body + _CRC.pack(_crc(body + frame_of.crc_extra))
     if signed:
         key = signing.secret_key
         if key is None:

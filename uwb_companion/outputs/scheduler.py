@@ -69,9 +69,13 @@ class OutputKind(enum.Enum):
     UWB_NEIGHBOUR = "uwb_neighbour"
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
+@dataclass(slots=True, kw_only=True)
 class ScheduledMessage:
-    """One message due now; ``emitter_id`` is ``None`` for keepalives and the 72-bin map."""
+    """One message due now; ``emitter_id`` is ``None`` for keepalives and the 72-bin map.
+
+    Not frozen: a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) cost 1 us
+    more per message, ~600 messages per second; nothing keeps or changes one after the cycle.
+    """
 
     kind: OutputKind
     message: dialect.MAVLink_message
@@ -237,6 +241,10 @@ class OutputScheduler:
             o.kind: _Rate(o.config(cfg).enabled, o.config(cfg).rate_hz, start_ns) for o in OUTPUTS
         }
         self._size = {o.kind: wire_size_max(o.message_type, signed=signed) for o in OUTPUTS}
+        # per output, looked up once (the config is frozen): its section and route
+        self._section = {o.kind: o.config(cfg) for o in OUTPUTS}
+        self._route = {o.kind: o.route(cfg) for o in OUTPUTS}
+        self._max_age_ns = round(cfg.max_age_s * 1e9)
         self._last_boot_ms: dict[OutputKind, int] = {}
         self._counters: dict[str, int] = {}
 
@@ -296,16 +304,18 @@ class OutputScheduler:
         main link (counted as ``skipped_link_down``), the separate route still runs.
         """
         self._refill(now_ns)
-        due = [o for o in OUTPUTS if self._rates[o.kind].due(now_ns)]
+        rates = self._rates
+        due = [o for o in OUTPUTS if rates[o.kind].due(now_ns)]
         if not due:
             return []
-        max_age_ns = round(self._cfg.max_age_s * 1e9)
+        oldest_ns = now_ns - self._max_age_ns
         fresh: list[Track] = []
+        is_finite = m.track_is_finite
         for t in tracks:
             # age of the newest packet fused (a track predicted to now is not fresh data)
-            if now_ns - t.last_update_ns > max_age_ns:
+            if t.last_update_ns < oldest_ns:
                 self._count("dropped_stale")
-            elif not m.track_is_finite(t):
+            elif not is_finite(t):
                 self._count("dropped_invalid")
             else:
                 fresh.append(t)
@@ -318,7 +328,7 @@ class OutputScheduler:
         )
         out: list[ScheduledMessage] = []
         for spec in due:
-            route = spec.route(self._cfg)
+            route = self._route[spec.kind]
             if route == "main" and not main_link_up:
                 self._count("skipped_link_down")
                 continue
@@ -335,8 +345,9 @@ class OutputScheduler:
         self, spec: OutputSpec, ordered: Sequence[Track], stamps: Stamps
     ) -> list[ScheduledMessage]:
         kind = spec.kind
-        section = spec.config(self._cfg)
-        assert spec.build_one is not None
+        section = self._section[kind]
+        build_one = spec.build_one
+        assert build_one is not None
         assert spec.keepalive is not None
         boot_ms = int(stamps.time_boot_ms) & 0xFFFFFFFF
         if boot_ms == self._last_boot_ms.get(kind):
@@ -357,12 +368,16 @@ class OutputScheduler:
                 else:
                     dropped += 1
                 continue
-            msg = spec.build_one(t, stamps, section)
+            msg = build_one(t, stamps, section)
             if msg is None:
                 self._count("dropped_out_of_range")
                 continue
-            self._take(kind, force=not out)
-            out.append(self._scheduled(kind, msg, "main", t.emitter_id))
+            self._tokens_b -= size  # _take(kind, force=True) for the first, the budget allowed
+            out.append(
+                ScheduledMessage(
+                    kind=kind, message=msg, route="main", emitter_id=t.emitter_id, size_max=size
+                )
+            )
         if dropped:
             self._count(f"dropped_budget_{kind.value}", dropped)
         if not out:
@@ -380,7 +395,7 @@ class OutputScheduler:
         if not self._take(kind, force=False):
             self._count(f"dropped_budget_{kind.value}")
             return []
-        msg = spec.build_all(ordered, stamps, spec.config(self._cfg))
+        msg = spec.build_all(ordered, stamps, self._section[kind])
         self._count(f"sent_{kind.value}")
         return [self._scheduled(kind, msg, "main", None)]
 
@@ -392,19 +407,28 @@ class OutputScheduler:
         stamps: Stamps,
     ) -> list[ScheduledMessage]:
         kind = spec.kind
-        section = spec.config(self._cfg)
-        assert spec.build_one is not None
+        section = self._section[kind]
+        build_one = spec.build_one
+        assert build_one is not None
+        size = self._size[kind]
+        main = route == "main"
         out: list[ScheduledMessage] = []
         dropped = 0
         for i, t in enumerate(ordered):
-            if route == "main" and not self._take(kind, force=False):
-                dropped += len(ordered) - i  # the rest cannot fit either
-                break
-            msg = spec.build_one(t, stamps, section)
+            if main:  # _take(kind, force=False)
+                if self._tokens_b < size:
+                    dropped += len(ordered) - i  # the rest cannot fit either
+                    break
+                self._tokens_b -= size
+            msg = build_one(t, stamps, section)
             if msg is None:
                 self._count("dropped_out_of_range")
                 continue
-            out.append(self._scheduled(kind, msg, route, t.emitter_id))
+            out.append(
+                ScheduledMessage(
+                    kind=kind, message=msg, route=route, emitter_id=t.emitter_id, size_max=size
+                )
+            )
         if dropped:
             self._count(f"dropped_budget_{kind.value}", dropped)
         self._count(f"sent_{kind.value}", len(out))
