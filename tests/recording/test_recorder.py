@@ -458,3 +458,26 @@ def test_derived_topics_keep_their_step_publish_time_across_deferred_batches(
         assert [(m.log_time_ns, m.publish_time_ns) for m in got] == times, topic
         assert [m.sequence for m in got] == list(range(len(times)))
     assert f.messages == sum(len(v) for v in expected.values()) + len(expected[sc.TOPIC_ARRIVALS])
+
+
+def test_mavlink_records_are_counted_as_every_record(tmp_path: Path) -> None:
+    """``record_mavlink`` (its own copy of the queue's rules): nothing counted while disabled,
+    dropped and counted as stopped before ``start``, dropped and counted when the queue is
+    full, the rest queued in order."""
+    off = Recorder(_cfg(tmp_path, enabled=False), {})
+    off.record_mavlink("tx", b"x", "HEARTBEAT", 1)
+    assert off.counters()["dropped_stopped"] == 0
+    assert off.counters()["enqueued"] == 0
+    release = threading.Event()
+    rec = Recorder(_cfg(tmp_path, queue_messages=100), {}, open_file=lambda p: _stuck(p, release))
+    rec.record_mavlink("tx", b"x", "HEARTBEAT", 1)
+    assert rec.counters()["dropped_stopped"] == 1
+    rec.start()  # the writer hangs on the file's first write: nothing leaves the queue
+    for k in range(150):
+        rec.record_mavlink("rx" if k % 2 else "tx", bytearray([k]), "HEARTBEAT", k)  # type: ignore[arg-type]
+    c = rec.counters()
+    assert (c["enqueued"], c["queue_depth"], c["dropped_queue_full"]) == (100, 100, 50)
+    assert [it[3] for it in rec._queue] == [bytes([k]) for k in range(100)]
+    release.set()
+    rec.close(timeout_s=30)
+    assert rec.counters()["written"] == 100

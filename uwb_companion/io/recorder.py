@@ -347,7 +347,21 @@ class Recorder:
         """One MAVLink packet sent (``tx``) or received (``rx``), raw bytes and its name."""
         if type(data) is not bytes:
             data = bytes(data)  # a bytearray may be reused by the caller
-        self._put(("mav", 1, direction, data, name, host_time_ns), 1)
+        item = ("mav", 1, direction, data, name, host_time_ns)
+        # ``_put(item, 1)`` written out: one call fewer on the control path, per packet sent
+        with self._lock:
+            pending = self._enqueued - self._dequeued
+            if not self._accepting or pending + 1 > self._capacity:
+                if not self._accepting:
+                    if self._state != "disabled":
+                        self._dropped_stopped += 1
+                else:
+                    self._dropped_queue += 1
+                return
+            self._queue.append(item)
+            self._enqueued += 1
+        if pending + 1 >= _WAKE_MESSAGES and not self._wake.is_set():
+            self._wake.set()
 
     def record_diagnostics(self, stats: Mapping[str, Any], now_ns: int) -> None:
         """1 Hz statistics (every counter, drops, queue depths, CPU); the recorder adds its own."""
