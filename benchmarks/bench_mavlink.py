@@ -15,6 +15,7 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
 6. the daemon's load (issue 16): 20 neighbours in view, the default outputs (OBSTACLE_DISTANCE_3D
    20 Hz, UWB_NEIGHBOUR 10 Hz: 600 messages/s) through ``send_due_outputs`` to UDP loopback, and
    60 ATTITUDE_QUATERNION/s in through the receive path: CPU ms per second of link time.
+   ``--serial``: on a pty at 921600 baud instead (a flight controller's UART).
    ``--repos OLD,NEW [--repeat 5]`` runs only this, each tree's own code in a child process,
    alternating, and prints the medians and new/old.
 
@@ -214,15 +215,25 @@ async def loss_and_return() -> tuple[float, float]:
     return lost_s, back_s
 
 
-async def daemon_load(seconds: float) -> dict[str, float]:
-    """Section 6 with this tree's code: CPU ms per second of link time, out and in."""
+async def daemon_load(seconds: float, *, serial: bool = False) -> dict[str, float]:
+    """Section 6 with this tree's code: CPU ms per second of link time, out and in; on UDP
+    loopback, or with ``serial`` on a pty (``DEVICE:921600``, as a flight controller's UART)."""
+    import tty
+
     from uwb_companion.io.mavlink_link import AutopilotLink, NullEvents
+    from uwb_companion.io.transports import make_transport
     from uwb_companion.outputs import dialect as d
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.setblocking(False)
     url = f"udpout:127.0.0.1:{rx.getsockname()[1]}"
+    master = slave = -1
+    if serial:
+        master, slave = os.openpty()
+        tty.setraw(master)
+        os.set_blocking(master, False)
+        url = f"{os.ttyname(slave)}:921600"
     cfg = dataclasses.replace(MavlinkConfig(url=url, system_id=1), max_age_s=1e9)
     base = [make_track(i + 1, (3.0 + 0.7 * i, 1.0 - 0.1 * i, -0.5)) for i in range(20)]
     clock = [time.monotonic_ns()]
@@ -234,7 +245,7 @@ async def daemon_load(seconds: float) -> dict[str, float]:
             return current[0]
 
     link = AutopilotLink(cfg, Source(), NullEvents(), clock=lambda: clock[0])
-    tr = UdpTransport(parse_url(url), lambda _b: None)
+    tr = make_transport(url, lambda _b: None)
     await tr.open()
     link._main.transport = tr  # noqa: SLF001 - the output path without the tick loop
     link._running = True  # noqa: SLF001 - send_due_outputs runs only while running
@@ -258,6 +269,7 @@ async def daemon_load(seconds: float) -> dict[str, float]:
         current[0] = [dataclasses.replace(t, host_time_ns=now, last_update_ns=now) for t in base]
         t0 = time.perf_counter()
         link.send_due_outputs(now)
+        await asyncio.sleep(0)  # a write the transport queued for this loop pass goes too
         t1 = time.perf_counter()
         for k in range(3):  # 60 messages/s in
             link._on_data(link._main, inbound[(3 * c + k) % 50])  # noqa: SLF001
@@ -267,9 +279,15 @@ async def daemon_load(seconds: float) -> dict[str, float]:
         with contextlib.suppress(BlockingIOError):
             while rx.recv(512):
                 pass
+        with contextlib.suppress(BlockingIOError, OSError):
+            while serial and os.read(master, 65536):
+                pass
     sent = link.counters()["tx_messages"]
     tr.close()
     rx.close()
+    if serial:
+        os.close(master)
+        os.close(slave)
     return {
         "out_ms_s": out_s / seconds * 1e3,
         "in_ms_s": in_s / seconds * 1e3,
@@ -278,7 +296,7 @@ async def daemon_load(seconds: float) -> dict[str, float]:
     }
 
 
-def compare_trees(repos: list[Path], repeat: int, seconds: float) -> None:
+def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: bool) -> None:
     """Section 6 for each tree in a child process, alternating; medians and new/old."""
     runs: dict[Path, list[dict[str, float]]] = {r: [] for r in repos}
     for _ in range(repeat):
@@ -292,6 +310,7 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float) -> None:
                     str(seconds),
                     "--repo",
                     str(repo),
+                    *(["--serial"] if serial else []),
                 ],
                 cwd=repo,
                 check=True,
@@ -300,7 +319,8 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float) -> None:
             )
             runs[repo].append(json.loads(out.stdout.strip().splitlines()[-1]))
     base = repos[0]
-    print(f"6. daemon load, {repeat} runs of {seconds:.0f} s each, medians:")
+    on = "a pty at 921600 baud" if serial else "UDP loopback"
+    print(f"6. daemon load on {on}, {repeat} runs of {seconds:.0f} s each, medians:")
     for repo in repos:
         med = {k: statistics.median(r[k] for r in runs[repo]) for k in runs[repo][0]}
         base_med = {k: statistics.median(r[k] for r in runs[base]) for k in med}
@@ -341,15 +361,16 @@ def main() -> int:
     p.add_argument("--repos", default="", help="OLD,NEW: section 6 only, each tree's code")
     p.add_argument("--repeat", type=int, default=5, help="runs per tree with --repos")
     p.add_argument("--seconds", type=float, default=10.0, help="section 6: link time per run")
+    p.add_argument("--serial", action="store_true", help="section 6 on a pty, not UDP")
     p.add_argument("--load-only", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--repo", default="", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.load_only:
-        print(json.dumps(asyncio.run(daemon_load(args.seconds))))
+        print(json.dumps(asyncio.run(daemon_load(args.seconds, serial=args.serial))))
         return 0
     if args.repos:
         repos = [Path(r).resolve() for r in args.repos.split(",") if r]
-        compare_trees(repos, args.repeat, args.seconds)
+        compare_trees(repos, args.repeat, args.seconds, serial=args.serial)
         return 0
     n = 20_000 if args.quick else 200_000
     print("1. encode + send OBSTACLE_DISTANCE_3D (one core, UDP loopback)")
@@ -378,11 +399,13 @@ def main() -> int:
         f"5. link loss noticed {lost_s:.2f} s after the autopilot's last message, its return "
         f"after {back_s:.2f} s (target <= 2 s each)"
     )
-    load = asyncio.run(daemon_load(2.0 if args.quick else args.seconds))
-    print(
-        f"6. daemon load: out {load['out_ms_s']:.2f} ms/s ({load['us_per_message_out']:.1f} "
-        f"us/message, {load['messages_out_s']:.0f}/s), in {load['in_ms_s']:.2f} ms/s"
-    )
+    for serial in (False, True):
+        load = asyncio.run(daemon_load(2.0 if args.quick else args.seconds, serial=serial))
+        print(
+            f"6. daemon load on {'a pty' if serial else 'UDP'}: out {load['out_ms_s']:.2f} ms/s "
+            f"({load['us_per_message_out']:.1f} us/message, {load['messages_out_s']:.0f}/s), "
+            f"in {load['in_ms_s']:.2f} ms/s"
+        )
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import tty
 
@@ -93,6 +94,39 @@ async def test_serial_on_a_pty() -> None:
         tr.close()
         os.close(master)
         os.close(slave)
+
+
+async def test_serial_writes_of_one_pass_arrive_whole_and_in_order() -> None:
+    # The writes of one event-loop pass leave in one system call: the same bytes, in order,
+    # also when the transport closes in that pass.
+    master, slave = os.openpty()
+    tty.setraw(master)
+    os.set_blocking(master, False)
+    frames = [bytes([0xFD, i]) + bytes(range(i % 40)) for i in range(60)]
+    tr = make_transport(f"{os.ttyname(slave)}:921600", lambda _b: None)
+    await tr.open()
+    data = b""
+    try:
+        assert all(tr.write(f) for f in frames[:30])
+        async with asyncio.timeout(2):
+            while len(data) < len(b"".join(frames[:30])):
+                await asyncio.sleep(0.01)
+                with contextlib.suppress(BlockingIOError):
+                    data += os.read(master, 4096)
+        assert all(tr.write(f) for f in frames[30:])
+        tr.close()  # in the same pass as the writes
+        async with asyncio.timeout(2):
+            while len(data) < len(b"".join(frames)):
+                await asyncio.sleep(0.01)
+                with contextlib.suppress(BlockingIOError):
+                    data += os.read(master, 4096)
+    finally:
+        tr.close()
+        os.close(master)
+        os.close(slave)
+    assert data == b"".join(frames)
+    assert tr.counters["tx_bytes"] == len(data)
+    assert tr.counters["tx_dropped"] == 0
 
 
 async def test_serial_missing_device_is_source_error() -> None:

@@ -442,6 +442,7 @@ class SerialTransport(Transport):
         self._fd = -1
         self._out = bytearray()
         self._writer_on = False
+        self._flush_queued = False
         self._loop: asyncio.AbstractEventLoop | None = None
 
     async def _open(self) -> None:
@@ -492,8 +493,18 @@ class SerialTransport(Transport):
             return False
         self._out += data
         self.counters["tx_bytes"] += len(data)
-        self._flush()
+        # One write(2) per event-loop pass, not per message: an output cycle's messages (~40
+        # with 20 neighbours) leave together, the same bytes in the same order, for one
+        # system call instead of 40 (3-7 us each on a pty).
+        if not self._flush_queued and not self._writer_on and self._loop is not None:
+            self._flush_queued = True
+            self._loop.call_soon(self._flush_queued_bytes)
         return True
+
+    def _flush_queued_bytes(self) -> None:
+        self._flush_queued = False
+        if self._fd >= 0 and not self._writer_on:
+            self._flush()
 
     def _flush(self) -> None:
         while self._out:
@@ -535,6 +546,8 @@ class SerialTransport(Transport):
             self._serial = None
 
     def _close(self) -> None:
+        if self._fd >= 0 and self._out and not self._writer_on:
+            self._flush()  # what this pass queued still goes, as it did written at once
         self._release()
 
 
