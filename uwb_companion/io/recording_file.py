@@ -212,9 +212,15 @@ class RecordingFile:
             r = self._rows(board_cid, board)
             records += r
             seq[board_cid] += len(r)
-        sets = [a for out, _ in steps for a in out.arrival_sets]
-        if sets:
+        one = len(steps) == 1  # (a step of many packets: its rows as they are, one publish time)
+        sets: Sequence[Any]
+        pubs: int | list[int]
+        if one:
+            sets, pubs = steps[0][0].arrival_sets, steps[0][1]
+        else:
+            sets = [a for out, _ in steps for a in out.arrival_sets]
             pubs = [now for out, now in steps for _ in out.arrival_sets]
+        if sets:
             r = self._batch(arr_cid, sets, pubs, sc.arrival_records, _arrival_row)
             records += r
             seq[arr_cid] += len(r)
@@ -225,9 +231,13 @@ class RecordingFile:
             r = self._solution_records(sol_cid, solved)
             records += r
             seq[sol_cid] += len(r)
-        tracks = [trk for out, _ in steps for trk in out.tracks]
-        if tracks:
+        tracks: Sequence[Any]
+        if one:
+            tracks, pubs = steps[0][0].tracks, steps[0][1]
+        else:
+            tracks = [trk for out, _ in steps for trk in out.tracks]
             pubs = [now for out, now in steps for _ in out.tracks]
+        if tracks:
             r = self._batch(trk_cid, tracks, pubs, sc.track_records, _track_row)
             records += r
             seq[trk_cid] += len(r)
@@ -239,15 +249,17 @@ class RecordingFile:
         self,
         cid: int,
         items: Sequence[Any],
-        pubs: Sequence[int],
-        encode: Callable[[Sequence[Any], int, int, Sequence[int]], list[bytes]],
+        pubs: int | Sequence[int],
+        encode: Callable[[Sequence[Any], int, int, int | Sequence[int]], list[bytes]],
         row: Callable[[Any], tuple[int, bytes]],
     ) -> list[bytes]:
-        """``items`` encoded as one batch; if that fails, row by row (bad rows counted)."""
+        """``items`` encoded as one batch; if that fails, row by row (bad rows counted).
+        ``pubs``: one publish time for all, or one per item."""
         try:
             return encode(items, cid, self.sequence[cid], pubs)
         except _ENCODE_ERRORS:
-            return self._rows(cid, [(row, x, p) for x, p in zip(items, pubs, strict=True)])
+            each = [pubs] * len(items) if isinstance(pubs, int) else pubs
+            return self._rows(cid, [(row, x, p) for x, p in zip(items, each, strict=True)])
 
     def _solution_records(
         self, cid: int, solved: Sequence[tuple[Sequence[Any], Any, int]]
