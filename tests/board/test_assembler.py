@@ -19,6 +19,7 @@ from uwb_companion.board import (
     codec,
     protocol_mismatch_message,
 )
+from uwb_companion.board.assembler import _new_arrival_set, _new_arrival_sets
 from uwb_companion.model import (
     ArrivalSet,
     BoardInfo,
@@ -701,3 +702,36 @@ def test_arbitrary_frames_through_push_many_give_only_counted_drops(
         "frames_beacon_payload",
     )  # fmt: skip
     assert sum(c[k] for k in buckets) == len(frames)
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(ArrivalSet))
+
+
+@given(
+    st.lists(
+        st.tuples(
+            arrival_sets() | arrival_sets(with_powers=False),
+            st.integers(0, 0xFF),
+            st.none() | st.binary(max_size=60),
+        ),
+        max_size=40,
+    )
+)
+def test_the_batch_constructor_makes_the_validated_records(
+    rows: list[tuple[ArrivalSet, int, bytes | None]],
+) -> None:
+    """_new_arrival_set / _new_arrival_sets (ArrivalSet's slots filled on a plain class, then
+    its class set) give what ArrivalSet(...) gives: equal, same repr and hash, the exact type,
+    frozen."""
+    want = [dataclasses.replace(s, unhealthy_mask=u & s.rx_mask, payload=p) for s, u, p in rows]
+    columns = [[getattr(w, name) for w in want] for name in _FIELDS]
+    one = [_new_arrival_set(*(getattr(w, name) for name in _FIELDS)) for w in want]
+    for got in (one, _new_arrival_sets(*columns)):
+        assert repr(got) == repr(want)  # repr: a NaN power is unequal to itself
+        for g, w in zip(got, want, strict=True):
+            assert type(g) is ArrivalSet
+            assert dataclasses.replace(g) == g
+            assert dataclasses.astuple(g)[:5] == dataclasses.astuple(w)[:5]
+            assert hash(g) == hash(w)
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                g.seq = 1  # type: ignore[misc]

@@ -432,6 +432,53 @@ def test_lines_parse_straight_into_records() -> None:
         assert _parse(bad) == (None, 1), bad
 
 
+@st.composite
+def _line_frames(draw: st.DrawFn) -> RawCanFrame:
+    """A data or remote frame of any slcan kind (FD data at a valid FD length)."""
+    ext = draw(st.booleans())
+    fd = draw(st.booleans())
+    remote = not fd and draw(st.booleans())
+    if remote:
+        data = b""
+    elif fd:
+        data = draw(st.binary(min_size=8, max_size=8)) * 8
+        data = data[: draw(st.sampled_from(codec.FD_LENGTHS))]
+    else:
+        data = draw(st.binary(max_size=8))
+    return RawCanFrame(
+        arbitration_id=draw(st.integers(0, 0x1FFFFFFF if ext else 0x7FF)),
+        data=data,
+        host_time_ns=5,
+        is_fd=fd,
+        is_extended_id=ext,
+        is_remote_frame=remote,
+        bitrate_switch=fd and draw(st.booleans()),
+    )
+
+
+@given(st.lists(_line_frames(), min_size=1, max_size=30), st.booleans())
+def test_every_kind_of_line_parses_into_validated_records(
+    frames: list[RawCanFrame], twice: bool
+) -> None:
+    """The parser's records (made without RawCanFrame's checks: its slots filled on a plain
+    class, then its class set) are the validated constructor's: equal, same hash, the exact
+    type, frozen; line by line (_parse_frame) and through the heads memo (_parse_lines)."""
+    lines = [format_slcan_frame(f)[:-1] for f in frames]
+    bus = _stand_in_bus([])
+    got: list[RawCanFrame] = []
+    bus._parse_lines(lines * 2 if twice else lines, 5, got)
+    one = [_parse(line)[0] for line in lines]
+    assert bus.bad_lines == 0
+    assert got == (frames * 2 if twice else frames)
+    assert one == frames
+    for g, w in zip(got + one, (frames * 2 if twice else frames) + frames, strict=True):
+        assert type(g) is RawCanFrame
+        assert dataclasses.replace(g) == g
+        assert hash(g) == hash(w)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            g.data = b""  # type: ignore[misc]
+
+
 def test_frames_of_one_read_share_its_host_time(peer: SlcanPtyPeer) -> None:
     bus = open_bus(_cfg(peer.path))
     assert isinstance(bus, FastSlcanBus)
