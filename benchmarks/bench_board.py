@@ -504,9 +504,19 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short run")
     p.add_argument("--stages", action="store_true", help="only the per-stage CPU (protocol 2)")
+    p.add_argument(
+        "--live",
+        type=int,
+        metavar="N",
+        help="only the slcan live figure (5,000 packets/s, protocol 2), N runs of 8 s",
+    )
     args = p.parse_args()
     if args.stages:
         bench_stages(20_000, 7)
+        return
+    if args.live:
+        for _ in range(args.live):
+            bench_slcan_live(5_000, 8.0)
         return
     if args.quick:
         bench_assemble(20_000, 3)
