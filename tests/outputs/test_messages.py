@@ -263,3 +263,45 @@ def test_threat_order_by_the_bound() -> None:
 def test_an_old_config_with_k_sigma_gets_a_clear_message(section: str, hint: str) -> None:
     with pytest.raises(ConfigError, match=rf"\[mavlink\.{section}\]\.k_sigma was removed.*{hint}"):
         parse_config({"mavlink": {section: {"k_sigma": 2.0}}}, "old.toml")
+
+
+def test_builder_fields_land_in_their_named_fields() -> None:
+    # the builders return positional Fields (the constructor's order): each value by name
+    t = make_track(0x1234, (3.0, 4.0, -1.0), range_lower_m=2.0, coasting=True)
+    od3 = m.obstacle_distance_3d_fields(t, time_boot_ms=77, cfg=CFG3)
+    assert od3 is not None
+    f = dict(zip(dialect.MAVLink_obstacle_distance_3d_message.fieldnames, od3, strict=True))
+    assert (f["time_boot_ms"], f["obstacle_id"]) == (77, 0x1234)
+    assert f["frame"] == dialect.MAV_FRAME_BODY_FRD
+    assert f["sensor_type"] == dialect.MAV_DISTANCE_SENSOR_UNKNOWN
+    assert (f["min_distance"], f["max_distance"]) == (CFG3.min_distance_m, CFG3.max_distance_m)
+    assert math.hypot(f["x"], f["y"], f["z"]) == pytest.approx(2.0)
+    assert (f["x"] > 0, f["y"] > 0, f["z"] < 0) == (True, True, True)
+    keep = m.obstacle_distance_3d_keepalive_fields(time_boot_ms=78, cfg=CFG3)
+    f = dict(zip(dialect.MAVLink_obstacle_distance_3d_message.fieldnames, keep, strict=True))
+    assert (f["time_boot_ms"], f["obstacle_id"], f["x"], f["y"], f["z"]) == (78, 65535, 0, 0, 0)
+    od = m.obstacle_distance_fields([t], time_usec=99, cfg=CFG2)
+    f = dict(zip(dialect.MAVLink_obstacle_distance_message.fieldnames, od, strict=True))
+    assert f["time_usec"] == 99
+    assert f["distances"] == m.obstacle_distance_bins_cm([t], CFG2)
+    assert (f["increment"], f["increment_f"], f["angle_offset"]) == (5, 5.0, 0.0)
+    assert (f["min_distance"], f["max_distance"]) == (20, 5000)
+    assert f["frame"] == dialect.MAV_FRAME_BODY_FRD
+    un = m.uwb_neighbour_fields(t, time_usec=5, now_ns=3_000_000, autopilot_time=True)
+    f = dict(zip(dialect.MAVLink_uwb_neighbour_message.fieldnames, un, strict=True))
+    assert (f["time_usec"], f["neighbour_id"], f["age_ms"]) == (5, 0x1234, 3)
+    assert (f["x"], f["y"], f["z"]) == (3.0, 4.0, -1.0)
+    c = t.covariance_body_m2
+    assert f["covariance"] == [c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2]]
+    assert f["azimuth"] == pytest.approx(math.atan2(4.0, 3.0))
+    assert f["elevation"] == pytest.approx(math.atan2(1.0, 5.0))
+    assert (f["range"], f["range_std"], f["angle_std"]) == (
+        t.range_m,
+        t.range_std_m,
+        t.angle_std_rad,
+    )
+    assert f["flags"] == m.FLAG_TRACKED | m.FLAG_RANGE_VALID | m.FLAG_COASTING | (
+        m.FLAG_AUTOPILOT_TIME
+    )
+    assert (f["receivers_used"], f["packets_fused"]) == (5, 10)
+    assert f["dialect_version"] == m.DIALECT_VERSION

@@ -28,12 +28,20 @@ def codec(*, signed: bool, seq: int = 42, timestamp: int = 123_456, link_id: int
     return mav
 
 
-def assert_same_frame(msg: dialect.MAVLink_message, **kw: Any) -> None:
+def assert_same_frame(
+    msg: dialect.MAVLink_message, fields: tuple[Any, ...] | None = None, **kw: Any
+) -> None:
+    """pack(msg) and, with ``fields`` (``type(msg)(*fields)`` is ``msg``), pack_fields: the
+    generated ``msg.pack``'s bytes."""
     a, b = codec(**kw), codec(**kw)
-    ours = m.pack(msg, b)
-    assert ours == msg.pack(a)
+    expected = msg.pack(a)
+    assert m.pack(msg, b) == expected
     assert b.signing.timestamp == a.signing.timestamp  # signing moved on alike
     assert b.seq == a.seq  # left to the caller, as msg.pack leaves it
+    if fields is not None:
+        c = codec(**kw)
+        assert m.pack_fields(type(msg), fields, c) == expected
+        assert c.signing.timestamp == a.signing.timestamp
 
 
 def _value(base: str, rng: random.Random) -> Any:
@@ -47,7 +55,8 @@ def _value(base: str, rng: random.Random) -> Any:
     return rng.randrange(-(1 << (bits - 1)), 1 << (bits - 1))
 
 
-def random_message(cls: type[dialect.MAVLink_message], rng: random.Random) -> Any:
+def random_fields(cls: type[dialect.MAVLink_message], rng: random.Random) -> tuple[Any, ...]:
+    """Random values for ``cls(*fields)`` (its constructor's order)."""
     kw: dict[str, Any] = {}
     for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
         n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
@@ -57,7 +66,7 @@ def random_message(cls: type[dialect.MAVLink_message], rng: random.Random) -> An
             kw[name] = [_value(ftype, rng) for _ in range(n)]
         else:
             kw[name] = _value(ftype, rng)
-    return cls(**kw)
+    return tuple(kw[name] for name in cls.fieldnames)
 
 
 @pytest.mark.parametrize("signed", [False, True])
@@ -66,16 +75,18 @@ def test_every_message_of_the_dialect(signed: bool) -> None:
     classes = list(dialect.mavlink_map.values())
     assert len(classes) > 250
     for cls in classes:
+        text = any(t.startswith("char") for t in cls.fieldtypes)
         for _ in range(3):
-            assert_same_frame(random_message(cls, rng), signed=signed)
-        zero = random_message(cls, random.Random(0))
-        for name in cls.fieldnames:  # an all-zero payload keeps one byte
-            v = getattr(zero, name)
-            if isinstance(v, list):
-                setattr(zero, name, [0] * len(v))
-            elif not isinstance(v, (str, bytes)):
-                setattr(zero, name, 0)
-        assert_same_frame(zero, signed=signed)
+            fields = random_fields(cls, rng)
+            assert_same_frame(cls(*fields), None if text else fields, signed=signed)
+        zeros = tuple(  # an all-zero payload keeps one byte
+            v if isinstance(v, bytes) else [0] * len(v) if isinstance(v, list) else 0
+            for v in random_fields(cls, random.Random(0))
+        )
+        assert_same_frame(cls(*zeros), None if text else zeros, signed=signed)
+        if text:  # pack() falls back to the generated pack; pack_fields refuses
+            with pytest.raises(ValueError, match="character fields"):
+                m.pack_fields(cls, zeros, codec(signed=signed))
 
 
 def test_sequence_ids_and_link_id_go_into_the_frame() -> None:
@@ -119,12 +130,28 @@ def test_the_messages_we_send(
     seq: int,
 ) -> None:
     t = make_track(emitter, xyz, range_lower_m=lower, coasting=coasting, range_valid=range_valid)
-    out: list[dialect.MAVLink_message | None] = [
-        m.obstacle_distance_3d(t, time_boot_ms=boot_ms, cfg=ObstacleDistance3dConfig()),
-        m.obstacle_distance_3d_keepalive(time_boot_ms=boot_ms, cfg=ObstacleDistance3dConfig()),
-        m.obstacle_distance([t], time_usec=boot_ms * 1000, cfg=ObstacleDistanceConfig()),
-        m.uwb_neighbour(t, time_usec=boot_ms * 1000, now_ns=now_ns, autopilot_time=coasting),
+    c3, c2 = ObstacleDistance3dConfig(), ObstacleDistanceConfig()
+    out: list[tuple[Any, tuple[Any, ...] | None]] = [
+        (
+            m.obstacle_distance_3d(t, time_boot_ms=boot_ms, cfg=c3),
+            m.obstacle_distance_3d_fields(t, time_boot_ms=boot_ms, cfg=c3),
+        ),
+        (
+            m.obstacle_distance_3d_keepalive(time_boot_ms=boot_ms, cfg=c3),
+            m.obstacle_distance_3d_keepalive_fields(time_boot_ms=boot_ms, cfg=c3),
+        ),
+        (
+            m.obstacle_distance([t], time_usec=boot_ms * 1000, cfg=c2),
+            m.obstacle_distance_fields([t], time_usec=boot_ms * 1000, cfg=c2),
+        ),
+        (
+            m.uwb_neighbour(t, time_usec=boot_ms * 1000, now_ns=now_ns, autopilot_time=coasting),
+            m.uwb_neighbour_fields(
+                t, time_usec=boot_ms * 1000, now_ns=now_ns, autopilot_time=coasting
+            ),
+        ),
     ]
-    for msg in out:
+    for msg, fields in out:
+        assert (msg is None) == (fields is None)
         if msg is not None:
-            assert_same_frame(msg, signed=signed, seq=seq)
+            assert_same_frame(msg, fields, signed=signed, seq=seq)

@@ -82,7 +82,7 @@ from uwb_companion.errors import ConfigError, SourceError
 from uwb_companion.io.transports import Transport, UdpTransport, make_transport, parse_url
 from uwb_companion.model import AltitudeSample, AttitudeSample, OwnPositionSample, Track
 from uwb_companion.outputs import _dialect as dialect
-from uwb_companion.outputs.messages import pack
+from uwb_companion.outputs.messages import pack, pack_fields
 from uwb_companion.outputs.scheduler import OutputScheduler, enabled_rates_hz
 from uwb_companion.outputs.statustext import StatustextLimiter, statustext_messages
 from uwb_companion.outputs.timesync import TimesyncEstimator
@@ -743,14 +743,20 @@ class AutopilotLink:
         scheduler = self._scheduler
         for item in planned:
             route = main if item.route == "main" else neighbour
-            if route is None or route.transport is None:
+            tr = route.transport if route is not None else None
+            if route is None or tr is None:
                 self._count("dropped_route_down")
                 continue
-            if refuse_od and isinstance(item.message, dialect.MAVLink_obstacle_distance_message):
+            message_type = item.message_type
+            if refuse_od and message_type is dialect.MAVLink_obstacle_distance_message:
                 self._count("obstacle_distance_refused")
                 scheduler.refund(item.size_max)
                 continue
-            n = self._send(route, item.message, now, charge=False)
+            codec = route.codec
+            # item.message.pack(codec)'s bytes, without building the message
+            buf = pack_fields(message_type, item.fields, codec)
+            codec.seq = (codec.seq + 1) % 256
+            n = self._sent(route, tr, buf, message_type.msgname, now, charge=False)
             if route is main and n:
                 scheduler.refund(max(item.size_max - n, 0))
 
@@ -793,7 +799,12 @@ class AutopilotLink:
         codec = route.codec
         buf = pack(msg, codec)  # msg.pack(codec)'s bytes, without its per-message objects
         codec.seq = (codec.seq + 1) % 256
-        name = msg.get_type()
+        return self._sent(route, tr, buf, msg.get_type(), now, charge=charge)
+
+    def _sent(
+        self, route: _Route, tr: Transport, buf: bytes, name: str, now: int, *, charge: bool
+    ) -> int:
+        """Write and report one packed message; returns the bytes written (0 if dropped)."""
         if not tr.write(buf):
             self._count("tx_dropped")
             return 0

@@ -64,16 +64,22 @@ __all__ = [
     "MIN_DISTANCE_MARGIN_M",
     "OBSTACLE_BINS",
     "OBSTACLE_BIN_DEG",
+    "Fields",
     "bin_half_width_rad",
     "distance_sent_m",
     "obstacle_distance",
     "obstacle_distance_3d",
+    "obstacle_distance_3d_fields",
     "obstacle_distance_3d_keepalive",
+    "obstacle_distance_3d_keepalive_fields",
     "obstacle_distance_bins_cm",
+    "obstacle_distance_fields",
     "pack",
+    "pack_fields",
     "threat_order",
     "track_is_finite",
     "uwb_neighbour",
+    "uwb_neighbour_fields",
 ]
 
 DIALECT_VERSION: Final = int(dialect.UWB_COMPANION_DIALECT_VERSION_CURRENT)
@@ -91,10 +97,17 @@ FLAG_TRACKED: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_TRACKED)
 FLAG_COASTING: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_COASTING)
 FLAG_AUTOPILOT_TIME: Final = int(dialect.UWB_NEIGHBOUR_FLAGS_AUTOPILOT_TIME)
 
+Fields = tuple[Any, ...]
+"""A message's field values in the order of its class's constructor (``fieldnames``):
+``cls(*fields)`` is the message, :func:`pack_fields` its frame without building it. The
+builders return them with the field names beside; ``tests/outputs/test_messages.py`` checks
+each builder's message against its fields by name."""
+
 _U16_UNKNOWN: Final = 65535
 _SENSOR_UNKNOWN: Final = int(dialect.MAV_DISTANCE_SENSOR_UNKNOWN)
 _FRAME_BODY_FRD: Final = int(dialect.MAV_FRAME_BODY_FRD)
 _OBSTACLE_DISTANCE_3D: Final = dialect.MAVLink_obstacle_distance_3d_message
+_OBSTACLE_DISTANCE: Final = dialect.MAVLink_obstacle_distance_message
 _UWB_NEIGHBOUR: Final = dialect.MAVLink_uwb_neighbour_message
 # Float32 on the wire: keep a margin so the vector's length, recomputed in float32 by the
 # autopilot, still lies below max.
@@ -153,6 +166,14 @@ def obstacle_distance_3d(
     The vector points at the neighbour (body FRD) with length :func:`distance_sent_m`;
     ``obstacle_id`` is the neighbour id. ``None`` also for a non-finite track.
     """
+    f = obstacle_distance_3d_fields(track, time_boot_ms=time_boot_ms, cfg=cfg)
+    return None if f is None else _OBSTACLE_DISTANCE_3D(*f)
+
+
+def obstacle_distance_3d_fields(
+    track: Track, *, time_boot_ms: int, cfg: ObstacleDistance3dConfig
+) -> Fields | None:
+    """:func:`obstacle_distance_3d`'s :data:`Fields` (what the scheduler plans and sends)."""
     x, y, z = _xyz(track)
     n = math.sqrt(x * x + y * y + z * z)
     if not (math.isfinite(n) and math.isfinite(track.range_m)):
@@ -168,16 +189,16 @@ def obstacle_distance_3d(
         ux, uy, uz = x * scale, y * scale, z * scale
     else:  # no direction: straight ahead, as Track.direction_body does
         ux, uy, uz = d, 0.0, 0.0
-    return _OBSTACLE_DISTANCE_3D(
-        time_boot_ms=int(time_boot_ms) & 0xFFFFFFFF,
-        sensor_type=_SENSOR_UNKNOWN,
-        frame=_FRAME_BODY_FRD,
-        obstacle_id=int(track.emitter_id) & 0xFFFF,
-        x=ux,
-        y=uy,
-        z=uz,
-        min_distance=float(min_m),
-        max_distance=float(max_m),
+    return (
+        int(time_boot_ms) & 0xFFFFFFFF,  # time_boot_ms
+        _SENSOR_UNKNOWN,  # sensor_type
+        _FRAME_BODY_FRD,  # frame
+        int(track.emitter_id) & 0xFFFF,  # obstacle_id
+        ux,  # x
+        uy,  # y
+        uz,  # z
+        float(min_m),  # min_distance
+        float(max_m),  # max_distance
     )
 
 
@@ -192,16 +213,25 @@ def obstacle_distance_3d_keepalive(
     nothing false enters the boundary. obstacle_id 65535. Faces of neighbours that left are
     not cleared by it: ArduPilot times them out (1 s, checked every 750 ms).
     """
-    return dialect.MAVLink_obstacle_distance_3d_message(
-        time_boot_ms=int(time_boot_ms) & 0xFFFFFFFF,
-        sensor_type=dialect.MAV_DISTANCE_SENSOR_UNKNOWN,
-        frame=dialect.MAV_FRAME_BODY_FRD,
-        obstacle_id=_U16_UNKNOWN,
-        x=0.0,
-        y=0.0,
-        z=0.0,
-        min_distance=float(cfg.min_distance_m),
-        max_distance=float(cfg.max_distance_m),
+    return _OBSTACLE_DISTANCE_3D(
+        *obstacle_distance_3d_keepalive_fields(time_boot_ms=time_boot_ms, cfg=cfg)
+    )
+
+
+def obstacle_distance_3d_keepalive_fields(
+    *, time_boot_ms: int, cfg: ObstacleDistance3dConfig
+) -> Fields:
+    """:func:`obstacle_distance_3d_keepalive`'s :data:`Fields`."""
+    return (
+        int(time_boot_ms) & 0xFFFFFFFF,  # time_boot_ms
+        _SENSOR_UNKNOWN,  # sensor_type
+        _FRAME_BODY_FRD,  # frame
+        _U16_UNKNOWN,  # obstacle_id
+        0.0,  # x
+        0.0,  # y
+        0.0,  # z
+        float(cfg.min_distance_m),  # min_distance
+        float(cfg.max_distance_m),  # max_distance
     )
 
 
@@ -268,16 +298,23 @@ def obstacle_distance(
     tracks: Sequence[Track], *, time_usec: int, cfg: ObstacleDistanceConfig
 ) -> dialect.MAVLink_obstacle_distance_message:
     """OBSTACLE_DISTANCE (72 × 5°, MAV_FRAME_BODY_FRD, cm) from the tracks."""
-    return dialect.MAVLink_obstacle_distance_message(
-        time_usec=int(time_usec) & 0xFFFFFFFFFFFFFFFF,
-        sensor_type=dialect.MAV_DISTANCE_SENSOR_UNKNOWN,
-        distances=obstacle_distance_bins_cm(tracks, cfg),
-        increment=int(OBSTACLE_BIN_DEG),
-        min_distance=_cm(cfg.min_distance_m),
-        max_distance=_cm(cfg.max_distance_m),
-        increment_f=float(OBSTACLE_BIN_DEG),
-        angle_offset=0.0,
-        frame=dialect.MAV_FRAME_BODY_FRD,
+    return _OBSTACLE_DISTANCE(*obstacle_distance_fields(tracks, time_usec=time_usec, cfg=cfg))
+
+
+def obstacle_distance_fields(
+    tracks: Sequence[Track], *, time_usec: int, cfg: ObstacleDistanceConfig
+) -> Fields:
+    """:func:`obstacle_distance`'s :data:`Fields`."""
+    return (
+        int(time_usec) & 0xFFFFFFFFFFFFFFFF,  # time_usec
+        _SENSOR_UNKNOWN,  # sensor_type
+        obstacle_distance_bins_cm(tracks, cfg),  # distances
+        int(OBSTACLE_BIN_DEG),  # increment
+        _cm(cfg.min_distance_m),  # min_distance
+        _cm(cfg.max_distance_m),  # max_distance
+        float(OBSTACLE_BIN_DEG),  # increment_f
+        0.0,  # angle_offset
+        _FRAME_BODY_FRD,  # frame
     )
 
 
@@ -289,6 +326,17 @@ def uwb_neighbour(
     track: Track, *, time_usec: int, now_ns: int, autopilot_time: bool
 ) -> dialect.MAVLink_uwb_neighbour_message:
     """UWB_NEIGHBOUR: the full estimate (body FRD) with the covariance's upper triangle."""
+    return _UWB_NEIGHBOUR(
+        *uwb_neighbour_fields(
+            track, time_usec=time_usec, now_ns=now_ns, autopilot_time=autopilot_time
+        )
+    )
+
+
+def uwb_neighbour_fields(
+    track: Track, *, time_usec: int, now_ns: int, autopilot_time: bool
+) -> Fields:
+    """:func:`uwb_neighbour`'s :data:`Fields`."""
     x, y, z = _xyz(track)
     (c00, c01, c02), (_, c11, c12), (_, _, c22) = track.covariance_body_m2.tolist()
     flags = FLAG_TRACKED
@@ -300,23 +348,23 @@ def uwb_neighbour(
         flags |= FLAG_AUTOPILOT_TIME
     age_ms = min(max((now_ns - track.last_update_ns) // 1_000_000, 0), 0xFFFF)
     f32 = _f32
-    return _UWB_NEIGHBOUR(
-        time_usec=int(time_usec) & 0xFFFFFFFFFFFFFFFF,
-        neighbour_id=int(track.emitter_id) & 0xFFFF,
-        x=f32(x),
-        y=f32(y),
-        z=f32(z),
-        covariance=[f32(c00), f32(c01), f32(c02), f32(c11), f32(c12), f32(c22)],
-        azimuth=f32(math.atan2(y, x)),
-        elevation=f32(math.atan2(-z, math.hypot(x, y))),
-        range=f32(track.range_m),
-        range_std=f32(track.range_std_m),
-        angle_std=f32(track.angle_std_rad),
-        flags=flags,
-        receivers_used=min(max(int(track.receivers_used), 0), 0xFF),
-        packets_fused=min(max(int(track.packets_fused), 0), 0xFFFFFFFF),
-        age_ms=int(age_ms),
-        dialect_version=DIALECT_VERSION,
+    return (
+        int(time_usec) & 0xFFFFFFFFFFFFFFFF,  # time_usec
+        int(track.emitter_id) & 0xFFFF,  # neighbour_id
+        f32(x),  # x
+        f32(y),  # y
+        f32(z),  # z
+        [f32(c00), f32(c01), f32(c02), f32(c11), f32(c12), f32(c22)],  # covariance
+        f32(math.atan2(y, x)),  # azimuth
+        f32(math.atan2(-z, math.hypot(x, y))),  # elevation
+        f32(track.range_m),  # range
+        f32(track.range_std_m),  # range_std
+        f32(track.angle_std_rad),  # angle_std
+        flags,  # flags
+        min(max(int(track.receivers_used), 0), 0xFF),  # receivers_used
+        min(max(int(track.packets_fused), 0), 0xFFFFFFFF),  # packets_fused
+        int(age_ms),  # age_ms
+        DIALECT_VERSION,  # dialect_version
     )
 
 
@@ -330,36 +378,31 @@ _MAGIC_V2: Final = bytes((dialect.PROTOCOL_MARKER_V2,))
 _IFLAG_SIGNED: Final = int(dialect.MAVLINK_IFLAG_SIGNED)
 
 
-def _payload_packer(
-    cls: type[dialect.MAVLink_message],
-) -> Callable[[dialect.MAVLink_message], bytes] | None:
-    """The generated ``pack``'s payload (untrimmed) for ``cls``, from its tables; ``None`` for
-    a class with character fields (the generated code packs their ``_<name>_raw`` bytes)."""
+def _payload_packer(cls: type[dialect.MAVLink_message]) -> Callable[[Fields], bytes] | None:
+    """The generated ``pack``'s payload (untrimmed) for ``cls`` from its :data:`Fields`, made
+    from its tables; ``None`` for a class with character fields (the generated code packs
+    their ``_<name>_raw`` bytes)."""
     if any(t.startswith("char") for t in cls.fieldtypes):
         return None
-    names: list[str] = list(cls.ordered_fieldnames)
-    lengths: list[int] = list(cls.array_lengths)
+    names: list[str] = list(cls.fieldnames)
+    wire: list[int] = [names.index(n) for n in cls.ordered_fieldnames]  # fields -> wire order
+    lengths: list[int] = list(cls.array_lengths)  # in wire order
     to_bytes: Callable[..., bytes] = cls.unpacker.pack
-    if not names:
-        return lambda _msg: to_bytes()
-    if len(names) == 1:
-        name, n = names[0], lengths[0]
-        if n:
-            return lambda msg: to_bytes(*[getattr(msg, name)[i] for i in range(n)])
-        return lambda msg: to_bytes(getattr(msg, name))
-    values = operator.attrgetter(*names)  # a tuple for two names or more
     if not any(lengths):
-        return lambda msg: to_bytes(*values(msg))
-
+        if len(wire) == 1:
+            return lambda f: to_bytes(f[0])
+        in_wire_order = operator.itemgetter(*wire)
+        return lambda f: to_bytes(*in_wire_order(f))
     arrays = [(i, n) for i, n in enumerate(lengths) if n]
     # the generated code passes v[0] .. v[n-1] of each array field (a shorter one raises
     # there, IndexError, and here, struct.error)
-    if len(arrays) == 1:
+    if len(wire) > 1 and len(arrays) == 1:
+        in_wire_order = operator.itemgetter(*wire)
         (a, na), b = arrays[0], arrays[0][0] + 1
-        return lambda msg: to_bytes(*(v := values(msg))[:a], *v[a][:na], *v[b:])
+        return lambda f: to_bytes(*(v := in_wire_order(f))[:a], *v[a][:na], *v[b:])
 
-    def flat(msg: dialect.MAVLink_message) -> bytes:
-        vals = values(msg)
+    def flat(f: Fields) -> bytes:
+        vals = [f[i] for i in wire]
         out: list[Any] = []
         start = 0
         for i, n in arrays:
@@ -373,9 +416,10 @@ def _payload_packer(
 
 
 class _Frame(NamedTuple):
-    """What the frame of one message class needs besides its payload."""
+    """What the frame of one message class needs besides the codec."""
 
-    payload: Callable[[Any], bytes]
+    fields_of: Callable[[dialect.MAVLink_message], Fields]  # a message's Fields
+    payload: Callable[[Fields], bytes]
     crc_extra: bytes
     id_low: int  # msgid & 0xFFFF
     id_high: int  # msgid >> 16
@@ -385,8 +429,16 @@ def _frame_of(cls: type[dialect.MAVLink_message]) -> _Frame | None:
     payload = _payload_packer(cls)
     if payload is None:
         return None
+    names = list(cls.fieldnames)
+    if not names:
+        fields_of: Callable[[dialect.MAVLink_message], Fields] = lambda _m: ()  # noqa: E731
+    elif len(names) == 1:
+        name = names[0]
+        fields_of = lambda m: (getattr(m, name),)  # noqa: E731
+    else:
+        fields_of = operator.attrgetter(*names)
     msg_id = int(cls.id)
-    return _Frame(payload, bytes((int(cls.crc_extra),)), msg_id & 0xFFFF, msg_id >> 16)
+    return _Frame(fields_of, payload, bytes((int(cls.crc_extra),)), msg_id & 0xFFFF, msg_id >> 16)
 
 
 _FRAMES: Final[Mapping[type[dialect.MAVLink_message], _Frame | None]] = types.MappingProxyType(
@@ -414,11 +466,28 @@ def pack(msg: dialect.MAVLink_message, mav: dialect.MAVLink) -> bytes:
     on by one. ``mav.seq`` is left to the caller (as ``msg.pack`` leaves it). Unlike
     ``msg.pack``, ``msg`` itself is not changed (its ``get_msgbuf()`` etc. stay unset).
     """
-    frame_of = _FRAMES.get(type(msg))
-    if frame_of is None:
+    frame = _FRAMES.get(type(msg))
+    if frame is None:  # character fields, or not a class of the dialect
         out: bytes = msg.pack(mav)
         return out
-    payload = frame_of.payload(msg)
+    return _framed(frame, frame.payload(frame.fields_of(msg)), mav)
+
+
+def pack_fields(
+    message_type: type[dialect.MAVLink_message], fields: Fields, mav: dialect.MAVLink
+) -> bytes:
+    """``message_type(*fields).pack(mav)``'s bytes, without building the message (see
+    :func:`pack`). ``ValueError`` for a class with character fields or not of the dialect."""
+    frame = _FRAMES.get(message_type)
+    if frame is None:
+        raise ValueError(
+            f"pack_fields: {message_type.__name__} has character fields or is not "
+            "a message of the dialect; build it and use pack()"
+        )
+    return _framed(frame, frame.payload(fields), mav)
+
+
+def _framed(frame_of: _Frame, payload: bytes, mav: dialect.MAVLink) -> bytes:
     payload = payload.rstrip(b"\0") or payload[:1]
     signing = mav.signing
     signed = bool(signing.sign_outgoing)

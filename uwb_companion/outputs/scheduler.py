@@ -29,7 +29,6 @@ Policy:
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -71,17 +70,25 @@ class OutputKind(enum.Enum):
 
 @dataclass(slots=True, kw_only=True)
 class ScheduledMessage:
-    """One message due now; ``emitter_id`` is ``None`` for keepalives and the 72-bin map.
+    """One message due now, as its class and :data:`~.messages.Fields`: ``message`` builds it,
+    :func:`~.messages.pack_fields` frames it without building it (what the link does);
+    ``emitter_id`` is ``None`` for keepalives and the 72-bin map.
 
     Not frozen: a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) cost 1 us
     more per message, ~600 messages per second; nothing keeps or changes one after the cycle.
     """
 
     kind: OutputKind
-    message: dialect.MAVLink_message
+    message_type: type[dialect.MAVLink_message]
+    fields: m.Fields
     route: Literal["main", "neighbour"]
     emitter_id: int | None
     size_max: int
+
+    @property
+    def message(self) -> dialect.MAVLink_message:
+        """The message (built on each call)."""
+        return self.message_type(*self.fields)
 
 
 def wire_size_max(msg_type: type[dialect.MAVLink_message], *, signed: bool) -> int:
@@ -146,19 +153,20 @@ Shape = Literal["scan", "map", "per_neighbour"]
 class OutputSpec:
     """One output: its message, config section, shape and builders (rate and size derive).
 
-    ``build_one(track, stamps, section)`` (``scan``, ``per_neighbour``) returns the message or
-    ``None`` when the neighbour is out of range; ``in_range(track, section)`` tells that without
-    building (a cycle out of budget counts the rest without building them); ``build_all(tracks,
-    stamps, section)`` (``map``); ``keepalive(stamps, section)`` (``scan``).
+    ``build_one(track, stamps, section)`` (``scan``, ``per_neighbour``) returns the message's
+    :data:`~.messages.Fields` or ``None`` when the neighbour is out of range; ``in_range(track,
+    section)`` tells that without building (a cycle out of budget counts the rest without
+    building them); ``build_all(tracks, stamps, section)`` (``map``); ``keepalive(stamps,
+    section)`` (``scan``). ``message_type(*fields)`` is the message.
     """
 
     kind: OutputKind
     message_type: type[dialect.MAVLink_message]
     shape: Shape
-    build_one: Callable[[Track, Stamps, Any], dialect.MAVLink_message | None] | None = None
+    build_one: Callable[[Track, Stamps, Any], m.Fields | None] | None = None
     in_range: Callable[[Track, Any], bool] | None = None
-    build_all: Callable[[Sequence[Track], Stamps, Any], dialect.MAVLink_message] | None = None
-    keepalive: Callable[[Stamps, Any], dialect.MAVLink_message] | None = None
+    build_all: Callable[[Sequence[Track], Stamps, Any], m.Fields] | None = None
+    keepalive: Callable[[Stamps, Any], m.Fields] | None = None
 
     @property
     def section(self) -> str:
@@ -180,20 +188,20 @@ def _od3_in_range(t: Track, c: Any) -> bool:
     return bool(m.distance_sent_m(t, c.min_distance_m) <= c.max_distance_m)
 
 
-def _od3_one(t: Track, s: Stamps, c: Any) -> dialect.MAVLink_message | None:
-    return m.obstacle_distance_3d(t, time_boot_ms=s.time_boot_ms, cfg=c)
+def _od3_one(t: Track, s: Stamps, c: Any) -> m.Fields | None:
+    return m.obstacle_distance_3d_fields(t, time_boot_ms=s.time_boot_ms, cfg=c)
 
 
-def _od3_keepalive(s: Stamps, c: Any) -> dialect.MAVLink_message:
-    return m.obstacle_distance_3d_keepalive(time_boot_ms=s.time_boot_ms, cfg=c)
+def _od3_keepalive(s: Stamps, c: Any) -> m.Fields:
+    return m.obstacle_distance_3d_keepalive_fields(time_boot_ms=s.time_boot_ms, cfg=c)
 
 
-def _od_map(ts: Sequence[Track], s: Stamps, c: Any) -> dialect.MAVLink_message:
-    return m.obstacle_distance(ts, time_usec=s.time_usec, cfg=c)
+def _od_map(ts: Sequence[Track], s: Stamps, c: Any) -> m.Fields:
+    return m.obstacle_distance_fields(ts, time_usec=s.time_usec, cfg=c)
 
 
-def _neighbour_one(t: Track, s: Stamps, _c: Any) -> dialect.MAVLink_message | None:
-    return m.uwb_neighbour(
+def _neighbour_one(t: Track, s: Stamps, _c: Any) -> m.Fields | None:
+    return m.uwb_neighbour_fields(
         t, time_usec=s.time_usec, now_ns=s.now_ns, autopilot_time=s.autopilot_time
     )
 
@@ -346,6 +354,7 @@ class OutputScheduler:
     ) -> list[ScheduledMessage]:
         kind = spec.kind
         section = self._section[kind]
+        message_type = spec.message_type
         build_one = spec.build_one
         assert build_one is not None
         assert spec.keepalive is not None
@@ -355,7 +364,12 @@ class OutputScheduler:
             # !=, so a clock that went back after a reboot is fine).
             boot_ms = (boot_ms + 1) & 0xFFFFFFFF
         self._last_boot_ms[kind] = boot_ms
-        stamps = dataclasses.replace(stamps, time_boot_ms=boot_ms)
+        stamps = Stamps(
+            now_ns=stamps.now_ns,
+            time_boot_ms=boot_ms,
+            time_usec=stamps.time_usec,
+            autopilot_time=stamps.autopilot_time,
+        )
         out: list[ScheduledMessage] = []
         dropped = 0
         size = self._size[kind]
@@ -368,21 +382,26 @@ class OutputScheduler:
                 else:
                     dropped += 1
                 continue
-            msg = build_one(t, stamps, section)
-            if msg is None:
+            fields = build_one(t, stamps, section)
+            if fields is None:
                 self._count("dropped_out_of_range")
                 continue
             self._tokens_b -= size  # _take(kind, force=True) for the first, the budget allowed
             out.append(
                 ScheduledMessage(
-                    kind=kind, message=msg, route="main", emitter_id=t.emitter_id, size_max=size
+                    kind=kind,
+                    message_type=message_type,
+                    fields=fields,
+                    route="main",
+                    emitter_id=t.emitter_id,
+                    size_max=size,
                 )
             )
         if dropped:
             self._count(f"dropped_budget_{kind.value}", dropped)
         if not out:
             self._take(kind, force=True)
-            out.append(self._scheduled(kind, spec.keepalive(stamps, section), "main", None))
+            out.append(self._scheduled(spec, spec.keepalive(stamps, section), "main", None))
             self._count(f"keepalive_{kind.value}")
         self._count(f"sent_{kind.value}", len(out))
         return out
@@ -395,9 +414,9 @@ class OutputScheduler:
         if not self._take(kind, force=False):
             self._count(f"dropped_budget_{kind.value}")
             return []
-        msg = spec.build_all(ordered, stamps, self._section[kind])
+        fields = spec.build_all(ordered, stamps, self._section[kind])
         self._count(f"sent_{kind.value}")
-        return [self._scheduled(kind, msg, "main", None)]
+        return [self._scheduled(spec, fields, "main", None)]
 
     def _cycle_per_neighbour(
         self,
@@ -408,6 +427,7 @@ class OutputScheduler:
     ) -> list[ScheduledMessage]:
         kind = spec.kind
         section = self._section[kind]
+        message_type = spec.message_type
         build_one = spec.build_one
         assert build_one is not None
         size = self._size[kind]
@@ -420,13 +440,18 @@ class OutputScheduler:
                     dropped += len(ordered) - i  # the rest cannot fit either
                     break
                 self._tokens_b -= size
-            msg = build_one(t, stamps, section)
-            if msg is None:
+            fields = build_one(t, stamps, section)
+            if fields is None:
                 self._count("dropped_out_of_range")
                 continue
             out.append(
                 ScheduledMessage(
-                    kind=kind, message=msg, route=route, emitter_id=t.emitter_id, size_max=size
+                    kind=kind,
+                    message_type=message_type,
+                    fields=fields,
+                    route=route,
+                    emitter_id=t.emitter_id,
+                    size_max=size,
                 )
             )
         if dropped:
@@ -436,13 +461,18 @@ class OutputScheduler:
 
     def _scheduled(
         self,
-        kind: OutputKind,
-        msg: dialect.MAVLink_message,
+        spec: OutputSpec,
+        fields: m.Fields,
         route: Literal["main", "neighbour"],
         emitter_id: int | None,
     ) -> ScheduledMessage:
         return ScheduledMessage(
-            kind=kind, message=msg, route=route, emitter_id=emitter_id, size_max=self._size[kind]
+            kind=spec.kind,
+            message_type=spec.message_type,
+            fields=fields,
+            route=route,
+            emitter_id=emitter_id,
+            size_max=self._size[spec.kind],
         )
 
     def counters(self) -> dict[str, int]:
