@@ -449,11 +449,12 @@ def bench_stages(n_packets: int, repeats: int, step_packets: int = 50) -> None:
     print(f"stage {'total':25s}: {total:5.2f} CPU µs/packet ({step_packets} packets a step)")
 
 
-def _thread_cpu_s(native_id: int) -> float:
-    """utime + stime of one thread of this process (Linux ``/proc``)."""
+def _thread_cpu_s(native_id: int) -> tuple[float, float]:
+    """(utime, stime) of one thread of this process, seconds (Linux ``/proc``)."""
     with open(f"/proc/self/task/{native_id}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    tick = os.sysconf("SC_CLK_TCK")
+    return int(fields[11]) / tick, int(fields[12]) / tick
 
 
 async def _slcan_live(sim: subprocess.Popen[str], link: Path, seconds: float) -> str:
@@ -473,10 +474,12 @@ async def _slcan_live(sim: subprocess.Popen[str], link: Path, seconds: float) ->
         c1, cpu1, dt = reader.counters(), _thread_cpu_s(tid), time.monotonic() - t0
     n = c1["frames"] - c0["frames"]
     reads = c1["batches"] - c0["batches"]
-    cpu = cpu1 - cpu0
+    user, system = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
+    cpu = user + system
     return (
         f"{n / dt:,.0f} frames/s in {reads / dt:,.0f} reads/s, reader thread "
-        f"{cpu / dt:.1%} of a core ({cpu / max(n, 1) * 1e6:.1f} µs/frame), dropped "
+        f"{cpu / dt:.1%} of a core ({cpu / max(n, 1) * 1e6:.1f} µs/frame; user "
+        f"{user / dt:.1%}, system {system / dt:.1%}), dropped "
         f"{c1['dropped_overflow'] - c0['dropped_overflow']}"
     )
 

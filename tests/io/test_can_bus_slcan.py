@@ -818,3 +818,38 @@ def test_the_line_fast_path_is_the_line_parser(
     assert got == want
     assert bus.bad_lines == bad
     assert all(type(f) is RawCanFrame and dataclasses.replace(f) == f for f in got)
+
+
+@given(
+    _BOARD_STREAM,
+    st.lists(st.tuples(st.integers(0, 1 << 16), st.booleans()), max_size=5),
+    st.lists(st.integers(0, 1 << 16), max_size=40),
+    st.sampled_from([1, 2, 7, 33, 4096]),
+)
+def test_a_board_stream_with_a_cr_anywhere_reads_as_the_line_parser_says(
+    pairs: list[tuple[bytes, bytes]],
+    crs: list[tuple[int, bool]],
+    cuts: list[int],
+    max_frames: int,
+) -> None:
+    """The board's protocol-2 stream (ARRIVAL_FD, ARRIVAL_PAYLOAD, ...) with a \\r put in, or
+    written over a byte, at any position, read in pieces cut anywhere, at most ``max_frames``
+    a call: the frames and the bad-line count of the line parser, whatever path each read
+    takes (the heads memo, a line straddling two reads, lines queued beyond ``max_frames``)."""
+    stream = bytearray(b"".join(x for pair in pairs for x in pair))
+    for where, over in crs:
+        i = where % (len(stream) + 1)
+        stream[i : i + over] = b"\r"
+    data = bytes(stream)
+    ends = sorted({c % (len(data) + 1) for c in cuts})
+    chunks = [data[a:b] for a, b in itertools.pairwise([0, *ends, len(data)]) if b > a]
+    bus = _stand_in_bus(chunks)
+    got: list[RawCanFrame] = []
+    for _ in range(len(chunks) + len(pairs) * 2 + 2):
+        batch = bus.recv_frames(max_frames, 0)
+        assert len(batch) <= max_frames
+        got += batch
+    want, bad = _reference(data)
+    assert [dataclasses.replace(f, host_time_ns=0) for f in got] == want
+    assert bus.bad_lines == bad
+    assert all(type(f) is RawCanFrame for f in got)
