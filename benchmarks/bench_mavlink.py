@@ -16,8 +16,8 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
    20 Hz, UWB_NEIGHBOUR 10 Hz: 600 messages/s) through ``send_due_outputs`` to UDP loopback, and
    60 ATTITUDE_QUATERNION/s in through the receive path: CPU ms per second of link time.
    ``--serial``: on a pty at 921600 baud instead (a flight controller's UART).
-   ``--repos OLD,NEW [--repeat 5]`` runs only this, each tree's own code in a child process,
-   alternating, and prints the medians and new/old.
+   ``--repos OLD,NEW [--repeat 5]`` runs only this (with sections 1's link path and 2), each
+   tree's own code in a child process, alternating, and prints the medians and new/old.
 
 Old against new, one run (the ninth session's figures in docs/mavlink.md):
   git clone -q . /tmp/mav-old && git -C /tmp/mav-old checkout -q fe13dc7
@@ -38,6 +38,7 @@ import subprocess
 import sys
 import time
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
 
 # The tree whose code is measured: --repo DIR (the children of --repos), else this one.
@@ -117,6 +118,10 @@ async def link_path_rate(cycles: int) -> float:
 
 
 async def latency(n: int) -> tuple[float, float]:
+    from uwb_companion.outputs import messages
+
+    # the link's own encoder: pack_fields since the ninth session, msg.pack before (--repos)
+    pack_fields: Callable[..., bytes] | None = getattr(messages, "pack_fields", None)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     port = rx.getsockname()[1]
@@ -136,7 +141,11 @@ async def latency(n: int) -> tuple[float, float]:
             t_sched, [live], time_boot_ms=t_sched // MS, time_usec=0, autopilot_time=True
         )
         for it in items:
-            buf = it.message.pack(mav)
+            buf = (
+                it.message.pack(mav)
+                if pack_fields is None
+                else pack_fields(it.message_type, it.fields, mav)
+            )
             mav.seq = (mav.seq + 1) % 256
             tr.write(buf)
         for _it in items:
@@ -296,6 +305,15 @@ async def daemon_load(seconds: float, *, serial: bool = False) -> dict[str, floa
     }
 
 
+async def child(seconds: float, *, serial: bool) -> dict[str, float]:
+    """What a ``--repos`` child measures with its tree's code: section 6, the link output
+    path with 500 neighbours (section 1) and Track -> wire latency (section 2)."""
+    out = await daemon_load(seconds, serial=serial)
+    out["path_500_messages_s"] = await link_path_rate(10)
+    out["latency_median_us"], out["latency_p99_us"] = await latency(2000)
+    return out
+
+
 def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: bool) -> None:
     """Section 6 for each tree in a child process, alternating; medians and new/old."""
     runs: dict[Path, list[dict[str, float]]] = {r: [] for r in repos}
@@ -335,7 +353,10 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: boo
         print(
             f"  {_label(repo)}: out {med['out_ms_s']:.2f} ms/s "
             f"({med['us_per_message_out']:.1f} us/message, {med['messages_out_s']:.0f}/s), "
-            f"in {med['in_ms_s']:.2f} ms/s{ratio}"
+            f"in {med['in_ms_s']:.2f} ms/s{ratio}\n"
+            f"    link output path, 500 neighbours: {med['path_500_messages_s']:,.0f} messages/s;"
+            f" Track -> wire (UDP): median {med['latency_median_us']:.0f} us, "
+            f"p99 {med['latency_p99_us']:.0f} us"
         )
 
 
@@ -366,7 +387,7 @@ def main() -> int:
     p.add_argument("--repo", default="", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.load_only:
-        print(json.dumps(asyncio.run(daemon_load(args.seconds, serial=args.serial))))
+        print(json.dumps(asyncio.run(child(args.seconds, serial=args.serial))))
         return 0
     if args.repos:
         repos = [Path(r).resolve() for r in args.repos.split(",") if r]
