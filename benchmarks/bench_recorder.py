@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import dataclasses
 import json
 import math
@@ -38,6 +39,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -458,17 +460,100 @@ def bench_per_packet(seconds: float = 1.0, rounds: int = 5) -> dict[str, dict[st
     return out
 
 
+def _fed_steps(seconds: float) -> list[tuple[Any, int, list[Any]]]:
+    """Real 25 ms steps at 5,000 packets/s (20 neighbours), with the tracks of the scene due
+    at each (10 Hz, as the daemon's ``record_scene``), else an empty list."""
+    from tests.recording.simrun import sim_config
+    from uwb_companion.pipeline import Pipeline
+    from uwb_companion.sim.board import SimBoard
+    from uwb_companion.sim.swarm import Swarm
+
+    cfg = sim_config(neighbours=20, rate_hz=250.0)
+    pipe = Pipeline(cfg)
+    swarm = Swarm(cfg.sim, pipe.receivers_m, rng=np.random.default_rng(1))
+    board = SimBoard(cfg.can.base_id, cfg.sim.fd, len(pipe.receivers_m), clock=swarm.clock)
+    out: list[tuple[Any, int, list[Any]]] = []
+    t = 0
+    step_ns = 25_000_000
+    while t < seconds * 1e9:
+        t += step_ns
+        now = t + 100_000
+        s = pipe.step(board.frames(swarm.advance(t), t), now)
+        out.append((s, now, pipe.tracks(now) if (t // step_ns) % 4 == 0 else []))
+    return out
+
+
+def bench_fed(seconds: float = 3.0, rounds: int = 3) -> dict[str, dict[str, float]]:
+    """A ``Recorder`` fed like the daemon, on one core: every 25 ms a step of 5,000
+    packets/s (``record_step``), one ``record_mavlink`` a packet, the scene at 10 Hz, the
+    feeding thread busy 20 % of each period (a Python loop holding the GIL) and asleep the
+    rest. Measured: the writer thread's CPU (``pthread_getcpuclockid``) and the feeding
+    thread's ``record_*`` calls per packet, and how late each period's work starts (p50/p99,
+    the GIL held by the writer)."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})  # threads inherit it
+    steps = _fed_steps(seconds)
+    packets = sum(len(s.arrival_sets) for s, _, _ in steps)
+    mav = bytes(range(40))
+    period_s = 0.025
+    busy_s = 0.2 * period_s
+    res: dict[str, list[float]] = collections.defaultdict(list)
+    for _ in range(rounds):
+        with tempfile.TemporaryDirectory() as d:
+            rec = Recorder(_cfg(Path(d), fsync=False), {})
+            rec.start()
+            time.sleep(0.5)  # the writer's warm-up (numba cache) before the clock starts
+            [writer] = [t for t in threading.enumerate() if t.name == "mcap-writer"]
+            assert writer.ident is not None
+            wclock = time.pthread_getcpuclockid(writer.ident)
+            w0 = time.clock_gettime(wclock)
+            calls = 0.0
+            late: list[float] = []
+            t_next = time.perf_counter()
+            for s, now, tracks in steps:
+                t_next += period_s
+                start = time.perf_counter()
+                late.append(start - (t_next - period_s))
+                while time.perf_counter() - start < busy_s:
+                    pass
+                c0 = time.thread_time()
+                rec.record_step(s, now)
+                for _ in s.solved_sets:
+                    rec.record_mavlink("tx", mav, "OBSTACLE_DISTANCE_3D", now)
+                if tracks:
+                    rec.record_scene(tracks, np.eye(3), now)
+                calls += time.thread_time() - c0
+                time.sleep(max(0.0, t_next - time.perf_counter()))
+            while rec.queue_depth() > 0:
+                time.sleep(0.005)
+            w = time.clock_gettime(wclock) - w0
+            res["queue_max"].append(rec.counters()["queue_max"])
+            rec.close()
+            res["writer"].append(w / packets * 1e6)
+            res["caller"].append(calls / packets * 1e6)
+            res["late_p50"].append(_pct(late, 50) * 1e6)
+            res["late_p99"].append(_pct(late, 99) * 1e6)
+    m = {k: statistics.median(v) for k, v in res.items()}
+    print(
+        f"fed like the daemon (one core, {packets:,} packets in {len(steps)} steps of 25 ms,"
+        f" median of {rounds}): writer {m['writer']:.1f} us a packet, caller {m['caller']:.2f};"
+        f" a period's work starts late by p50 {m['late_p50']:.0f} us, p99 {m['late_p99']:.0f} us;"
+        f" queue at most {m['queue_max']:,.0f} messages"
+    )
+    return {"fed": m}
+
+
 _JSON_TAG = "per-packet-json "
 
 
-def bench_repos(repos: list[str], repeat: int) -> None:
-    """The per-packet benchmark on each checkout's code, alternating (old against new in one
-    run); the medians of ``repeat`` runs each (each run a median of 5 rounds)."""
+def bench_repos(repos: list[str], repeat: int, only: str = "per-packet") -> None:
+    """The per-packet (or fed) benchmark on each checkout's code, alternating (old against
+    new in one run); the medians of ``repeat`` runs each (each run a median of its rounds)."""
     runs: dict[str, list[dict[str, dict[str, float]]]] = {r: [] for r in repos}
     for k in range(repeat):
         for repo in repos:
             proc = subprocess.run(
-                [sys.executable, __file__, "--only", "per-packet", "--code-root", repo],
+                [sys.executable, __file__, "--only", only, "--code-root", repo],
                 capture_output=True,
                 text=True,
                 check=True,
@@ -476,6 +561,18 @@ def bench_repos(repos: list[str], repeat: int) -> None:
             [line] = [x for x in proc.stdout.splitlines() if x.startswith(_JSON_TAG)]
             runs[repo].append(json.loads(line.removeprefix(_JSON_TAG)))
             print(f"  run {k + 1}/{repeat}: {repo} done", flush=True)
+    if only == "fed":
+        print(f"fed like the daemon, us CPU a packet, median of {repeat} runs:")
+        for repo in repos:
+            fm = {
+                k: statistics.median(r["fed"][k] for r in runs[repo]) for k in runs[repo][0]["fed"]
+            }
+            print(
+                f"  {repo:28s} writer {fm['writer']:6.2f}  caller {fm['caller']:5.2f}  late p50"
+                f" {fm['late_p50']:5.0f} us  p99 {fm['late_p99']:5.0f} us  queue max"
+                f" {fm['queue_max']:7,.0f}"
+            )
+        return
     cols = [
         ("steps", "writer"),
         ("steps_caller", "caller"),
@@ -505,12 +602,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs")
     ap.add_argument(
         "--only",
-        choices=["per-packet", "replay"],
-        help="run one benchmark only (per-packet CPU cost, or replay speed)",
+        choices=["per-packet", "fed", "replay"],
+        help="run one benchmark only (per-packet CPU cost, fed like the daemon, replay speed)",
     )
     ap.add_argument(
         "--repos",
-        help="per-packet only: comma-separated checkouts (old,new) whose code to compare",
+        help="per-packet or fed: comma-separated checkouts (old,new) whose code to compare",
     )
     ap.add_argument("--repeat", type=int, default=3, help="--repos: runs per checkout")
     ap.add_argument("--code-root", help=argparse.SUPPRESS)
@@ -520,8 +617,14 @@ def main() -> None:
         sigkill_child(args.sigkill_child[0], float(args.sigkill_child[1]))
         return
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-    if args.only == "per-packet" and args.repos:
-        bench_repos([str(Path(r).resolve()) for r in args.repos.split(",")], args.repeat)
+    if args.only in ("per-packet", "fed") and args.repos:
+        repos = [str(Path(r).resolve()) for r in args.repos.split(",")]
+        bench_repos(repos, args.repeat, args.only)
+        return
+    if args.only == "fed":
+        fed = bench_fed()
+        if args.code_root:
+            print(_JSON_TAG + json.dumps(fed))
         return
     if args.only == "per-packet":
         res = bench_per_packet()
