@@ -430,7 +430,7 @@ class FastSlcanBus(slcanBus):
                 left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
                 self._fill(left, out, max_frames - len(out))
             t_ns = self._fill_time_ns
-            if len(lines) <= max_frames - len(out):
+            if lines and len(lines) <= max_frames - len(out):
                 # every waiting line fits (a line gives at most one frame): one pass
                 self._parse_lines(lines, t_ns, out)
                 lines.clear()
