@@ -2,7 +2,8 @@
 
 Inputs are tracks in body FRD (metres) and times already in the autopilot's clock
 (``time_boot_ms``/``time_usec``, the caller converts with TIMESYNC). Outputs are message objects
-of :mod:`uwb_companion.outputs._dialect`, ready for ``msg.pack(mav)``.
+of :mod:`uwb_companion.outputs._dialect`, ready for ``msg.pack(mav)``, or (``*_fields``, what the
+scheduler plans) their :data:`Fields`, framed by :func:`pack_fields` without building them.
 
 **The distance sent** (both obstacle messages) is :func:`distance_sent_m`: the track's
 ``range_lower_m``, the one-sided lower confidence bound of its range at
@@ -31,11 +32,12 @@ Invariants: every distance sent lies in ``(min, max]`` (strictly above the minim
 metres and in integer centimetres); no NaN reaches the wire (a track with a non-finite position
 is skipped).
 
-**The frame** of a built message is :func:`pack`: the bytes ``msg.pack(mav)`` returns (MAVLink 2,
-signed when ``mav`` signs), made from the generated class's own tables (``ordered_fieldnames``,
-``array_lengths``, ``unpacker``, ``crc_extra``, ``id``) without the generated ``_pack``'s
-per-message header, CRC and buffer objects. Messages with character fields go through the
-generated ``pack``. ``tests/outputs/test_pack.py`` holds it byte-equal to the generated one for
+**The frame** of a built message is :func:`pack`, of its fields :func:`pack_fields`: the bytes
+``msg.pack(mav)`` returns (MAVLink 2, signed when ``mav`` signs), made from the generated class's
+own tables (``fieldnames``, ``ordered_fieldnames``, ``array_lengths``, ``unpacker``,
+``crc_extra``, ``id``) without the generated ``_pack``'s per-message header, CRC and buffer
+objects. Messages with character fields go through the generated ``pack`` (``pack_fields``
+refuses them). ``tests/outputs/test_pack.py`` holds both byte-equal to the generated one for
 every message of the dialect.
 """
 
