@@ -1,7 +1,8 @@
 """Board link benchmarks: decode + assemble, the reader through the virtual bus, slcan over a pty.
 
 Run: ``.venv/bin/python benchmarks/bench_board.py`` (``--quick`` for a short run; ``--stages``
-for the per-stage CPU µs per packet of protocol 2 alone, the figures old vs new trees compare).
+for the per-stage CPU µs per packet of protocol 2 alone, the figures old vs new trees compare;
+``--live N`` for N runs of the reader thread's CPU fed by ``simulate --slcan-pty`` alone).
 
 Targets (issue 3):
 

@@ -9,9 +9,10 @@ one read shares it), or python-can ``Message``s through the stock ``recv``.
 Stock slcan (python-can 4.6) reads one byte per syscall (~0.7 k FD frames/s). :class:`FastSlcanBus`
 reads what is waiting (one ``os.read`` of up to 64 KiB), parses the lines straight into records
 (no python-can ``Message``; a read of whole 64-byte FD lines, the board's ARRIVAL_FD stream, in
-one ``unhexlify``: ~2 µs of CPU per FD frame with the event loop's share, > 100 k frames/s;
-~3 % of a core at 5,000 frames/s live, wake-ups included) and survives garbage lines (counted
-in :attr:`FastSlcanBus.bad_lines`, never raised).
+one ``unhexlify``; the protocol-2 stream's lines through a memo of their first 5 bytes: ~1 µs
+of CPU a frame offline, ~2.4 % of a core for the reader thread at 7,600 frames/s live, wake-ups
+and syscalls included) and survives garbage lines (counted in :attr:`FastSlcanBus.bad_lines`,
+never raised).
 
 Invariants: a line longer than any slcan line (:data:`_SLCAN_LINE_MAX`) is dropped up to its
 terminator and counted; the fast paths give the same records and counts as the line-by-line
