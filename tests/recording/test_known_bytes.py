@@ -8,8 +8,8 @@ of commit fe13dc7 (before the ninth session's CPU work) wrote for the same input
 encoder or writer must keep these bytes (replay exactness and the golden recordings rely on
 them); a deliberate format change updates the hashes and says so in docs/recording.md.
 
-Only the data section is hashed: the header carries the software version, and the summary
-the absolute offsets that follow from it.
+The data section is hashed as it is; the summary's chunk indexes and statistics with their
+offsets taken from the first chunk's (the header before it carries the software version).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from tests.recording import fakes
 from uwb_companion.config import RecordingConfig
@@ -33,6 +34,10 @@ from uwb_companion.model import BoardInfo, BoardStatus
 _EXPECTED = {
     "zstd": "dca925f8723e5fe434914901943e31d05ec4296d0c0ef9dff0319a58bcb2bca4",
     "none": "6228b2391a0ebfc16241c7cfe58b1ae9ada51b86cc70c89b4116cea3c68d2cf5",
+}
+_SUMMARY_EXPECTED = {
+    "zstd": "09f4346e7e29a776efdf624432d507129657524e00867adc7980369180894eab",
+    "none": "3bcbd11c6eb7efda510d51b3ea8c6170edea7bab01497fc771b2c29bf8660a0b",
 }
 
 
@@ -125,11 +130,46 @@ def _record(path: Path, compression: str) -> bytes:
     return _data_section(path)
 
 
+def _summary(path: Path) -> str:
+    """The summary's chunk indexes and statistics, offsets from the first chunk's (the
+    header before it carries the software version)."""
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert summary.statistics is not None
+    base = summary.chunk_indexes[0].chunk_start_offset
+    chunks = [
+        (
+            c.message_start_time,
+            c.message_end_time,
+            c.chunk_start_offset - base,
+            c.chunk_length,
+            sorted((k, v - base) for k, v in c.message_index_offsets.items()),
+            c.message_index_length,
+            c.compression,
+            c.compressed_size,
+            c.uncompressed_size,
+        )
+        for c in summary.chunk_indexes
+    ]
+    st = summary.statistics
+    stats = (
+        st.message_count,
+        st.chunk_count,
+        st.message_start_time,
+        st.message_end_time,
+        sorted(st.channel_message_counts.items()),
+    )
+    return repr((chunks, stats))
+
+
 @pytest.mark.parametrize("compression", sorted(_EXPECTED))
 def test_the_data_section_is_the_known_bytes(tmp_path: Path, compression: str) -> None:
     data = _record(tmp_path / "known.mcap", compression)
     assert len(data) > 100_000  # many chunks
     assert hashlib.sha256(data).hexdigest() == _EXPECTED[compression]
+    summary = hashlib.sha256(_summary(tmp_path / "known.mcap").encode()).hexdigest()
+    assert summary == _SUMMARY_EXPECTED[compression]
 
 
 _SCENE_EXPECTED = "06eb3bde15f6fb9c344f8e2013837c1fb5ab562cd700af4576c938e91c9cb7fb"
