@@ -485,28 +485,25 @@ class McapChunkWriter:
         )
         stream = self._stream
         chunk_offset = stream.written
-        stream.write(head + comp + _U64.pack(len(payload)))
-        stream.write(payload)
-        chunk_length = stream.written - chunk_offset
+        parts: list[Any] = [head, comp, _U64.pack(len(payload)), payload]
+        chunk_length = len(head) + len(comp) + 8 + len(payload)
         if not _LITTLE:
             entries = entries.astype("<u8")
-        parts: list[bytes] = []
         offsets: dict[int, int] = {}
-        pos = stream.written
+        pos = chunk_offset + chunk_length
         first = 0
         tally = self._counts
+        index_head = MESSAGE_INDEX_HEAD.pack
         for cid, m in zip(channels.tolist(), counts.tolist(), strict=True):
-            rec = (
-                MESSAGE_INDEX_HEAD.pack(OP_MESSAGE_INDEX, 2 + 4 + 16 * m, cid, 16 * m)
-                + entries[first : first + m].tobytes()
-            )
-            first += m
             offsets[cid] = pos
-            pos += len(rec)
-            parts.append(rec)
+            parts.append(index_head(OP_MESSAGE_INDEX, 2 + 4 + 16 * m, cid, 16 * m))
+            parts.append(entries[first : first + m])  # (C-contiguous rows: their bytes)
+            first += m
+            pos += MESSAGE_INDEX_HEAD.size + 16 * m
             tally[cid] += m
-        blob = b"".join(parts)
-        stream.write(blob)
+        # the chunk and its message indexes in one write (one system call, not three)
+        stream.write(b"".join(parts))
+        index_length = pos - chunk_offset - chunk_length
         if self._message_count == 0:
             self._start_time, self._end_time = start, end
         else:
@@ -520,7 +517,7 @@ class McapChunkWriter:
                 chunk_start_offset=chunk_offset,
                 chunk_length=chunk_length,
                 message_index_offsets=offsets,
-                message_index_length=len(blob),
+                message_index_length=index_length,
                 compression=self._compression,
                 compressed_size=len(payload),
                 uncompressed_size=len(records),
