@@ -2,8 +2,9 @@
 
 Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
 
-1. encode + send: OBSTACLE_DISTANCE_3D built from a Track, packed by the generated dialect and
-   written to a UDP loopback socket, one core (target >= 20,000 messages/s), unsigned and signed;
+1. encode + send: OBSTACLE_DISTANCE_3D built from a Track, framed as the link does
+   (``messages.pack_fields``: the generated ``pack``'s bytes) and written to a UDP loopback
+   socket, one core (target >= 20,000 messages/s), unsigned and signed;
    and through the whole AutopilotLink output path (scheduler, builders, pack, counters, UDP)
    with 500 neighbours in view and an unlimited budget;
 2. latency from a Track handed to the scheduler to its bytes read back from loopback (median,
@@ -16,8 +17,8 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
    20 Hz, UWB_NEIGHBOUR 10 Hz: 600 messages/s) through ``send_due_outputs`` to UDP loopback, and
    60 ATTITUDE_QUATERNION/s in through the receive path: CPU ms per second of link time.
    ``--serial``: on a pty at 921600 baud instead (a flight controller's UART).
-   ``--repos OLD,NEW [--repeat 5]`` runs only this (with sections 1's link path and 2), each
-   tree's own code in a child process, alternating, and prints the medians and new/old.
+   ``--repos OLD,NEW [--repeat 5]`` runs only this (with sections 1 and 2), each tree's own
+   code in a child process, alternating, and prints the medians and new/old.
 
 Old against new, one run (the ninth session's figures in docs/mavlink.md):
   git clone -q . /tmp/mav-old && git -C /tmp/mav-old checkout -q fe13dc7
@@ -53,7 +54,7 @@ from tests.outputs.helpers import make_track
 from uwb_companion.config import MavlinkConfig, ObstacleDistance3dConfig
 from uwb_companion.io.transports import UdpTransport, parse_url
 from uwb_companion.model import Track
-from uwb_companion.outputs import OutputScheduler, dialect, obstacle_distance_3d
+from uwb_companion.outputs import OutputScheduler, dialect, messages, obstacle_distance_3d
 from uwb_companion.outputs.scheduler import wire_size_max
 
 MS = 1_000_000
@@ -71,11 +72,21 @@ def encode_send_rate(n: int, *, signed: bool) -> float:
         mav.signing.timestamp = 1
     cfg = ObstacleDistance3dConfig()
     tracks = [make_track(i, (2.0 + 0.01 * i, 1.0, -0.5)) for i in range(100)]
+    # the link's own encoder: the builder's fields framed by pack_fields since the ninth
+    # session, the built message's generated pack before (a --repos tree without it)
+    fields_of = getattr(messages, "obstacle_distance_3d_fields", None)
+    pack_fields = getattr(messages, "pack_fields", None)
+    od3 = dialect.MAVLink_obstacle_distance_3d_message
     t0 = time.perf_counter()
     for k in range(n):
-        msg = obstacle_distance_3d(tracks[k % 100], time_boot_ms=k, cfg=cfg)
-        assert msg is not None
-        buf = msg.pack(mav)
+        if fields_of is None or pack_fields is None:
+            msg = obstacle_distance_3d(tracks[k % 100], time_boot_ms=k, cfg=cfg)
+            assert msg is not None
+            buf = msg.pack(mav)
+        else:
+            fields = fields_of(tracks[k % 100], time_boot_ms=k, cfg=cfg)
+            assert fields is not None
+            buf = pack_fields(od3, fields, mav)
         mav.seq = (mav.seq + 1) % 256
         with contextlib.suppress(BlockingIOError):  # receiver buffer full
             tx.send(buf)
@@ -118,8 +129,6 @@ async def link_path_rate(cycles: int) -> float:
 
 
 async def latency(n: int) -> tuple[float, float]:
-    from uwb_companion.outputs import messages
-
     # the link's own encoder: pack_fields since the ninth session, msg.pack before (--repos)
     pack_fields: Callable[..., bytes] | None = getattr(messages, "pack_fields", None)
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -309,6 +318,8 @@ async def child(seconds: float, *, serial: bool) -> dict[str, float]:
     """What a ``--repos`` child measures with its tree's code: section 6, the link output
     path with 500 neighbours (section 1) and Track -> wire latency (section 2)."""
     out = await daemon_load(seconds, serial=serial)
+    out["encode_send_unsigned_s"] = encode_send_rate(50_000, signed=False)
+    out["encode_send_signed_s"] = encode_send_rate(50_000, signed=True)
     out["path_500_messages_s"] = await link_path_rate(10)
     out["latency_median_us"], out["latency_p99_us"] = await latency(2000)
     return out
@@ -354,7 +365,9 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: boo
             f"  {_label(repo)}: out {med['out_ms_s']:.2f} ms/s "
             f"({med['us_per_message_out']:.1f} us/message, {med['messages_out_s']:.0f}/s), "
             f"in {med['in_ms_s']:.2f} ms/s{ratio}\n"
-            f"    link output path, 500 neighbours: {med['path_500_messages_s']:,.0f} messages/s;"
+            f"    encode + send OBSTACLE_DISTANCE_3D {med['encode_send_unsigned_s']:,.0f} "
+            f"messages/s unsigned, {med['encode_send_signed_s']:,.0f} signed; "
+            f"link output path, 500 neighbours: {med['path_500_messages_s']:,.0f} messages/s;"
             f" Track -> wire (UDP): median {med['latency_median_us']:.0f} us, "
             f"p99 {med['latency_p99_us']:.0f} us"
         )
