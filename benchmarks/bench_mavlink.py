@@ -17,6 +17,8 @@ Run:  .venv/bin/python benchmarks/bench_mavlink.py [--quick]
    20 Hz, UWB_NEIGHBOUR 10 Hz: 600 messages/s) through ``send_due_outputs`` to UDP loopback, and
    60 ATTITUDE_QUATERNION/s in through the receive path: CPU ms per second of link time.
    ``--serial``: on a pty at 921600 baud instead (a flight controller's UART).
+7. the link running in real time (its timer, HEARTBEAT, TIMESYNC) with a data source stepping
+   every 4 ms and calling ``send_due_outputs``: the process's CPU % over 2-5 s.
    ``--repos OLD,NEW [--repeat 5]`` runs only this (with sections 1 and 2), each tree's own
    code in a child process, alternating, and prints the medians and new/old.
 
@@ -314,6 +316,45 @@ async def daemon_load(seconds: float, *, serial: bool = False) -> dict[str, floa
     }
 
 
+async def realtime_cpu(seconds: float) -> float:
+    """Section 7: the link running (its timer, HEARTBEAT, TIMESYNC) with a data source that
+    steps every 4 ms and calls ``send_due_outputs`` (the daemon's data-aligned outputs), 20
+    neighbours, UDP loopback: the process's CPU % of one core over ``seconds`` of wall time
+    (the 4 ms driver included, the same for every tree)."""
+    from uwb_companion.io.mavlink_link import AutopilotLink, NullEvents
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    cfg = MavlinkConfig(url=f"udpout:127.0.0.1:{rx.getsockname()[1]}", system_id=1)
+    base = [make_track(i + 1, (3.0 + 0.7 * i, 1.0 - 0.1 * i, -0.5)) for i in range(20)]
+    current = [base]
+
+    class Source:
+        def tracks(self, now_ns: int) -> list[Track]:
+            del now_ns
+            return current[0]
+
+    link = AutopilotLink(cfg, Source(), NullEvents(), output_grace_s=0.01)
+    stop = asyncio.Event()
+    task = asyncio.create_task(link.run(stop))
+    await asyncio.sleep(0.3)
+    t0, c0 = time.monotonic(), time.process_time()
+    while time.monotonic() - t0 < seconds:
+        await asyncio.sleep(0.004)
+        now = time.monotonic_ns()
+        current[0] = [dataclasses.replace(t, host_time_ns=now, last_update_ns=now) for t in base]
+        link.send_due_outputs(now)
+        with contextlib.suppress(BlockingIOError):
+            while rx.recv(512):
+                pass
+    cpu = 100.0 * (time.process_time() - c0) / (time.monotonic() - t0)
+    stop.set()
+    await task
+    rx.close()
+    return cpu
+
+
 async def child(seconds: float, *, serial: bool) -> dict[str, float]:
     """What a ``--repos`` child measures with its tree's code: section 6, the link output
     path with 500 neighbours (section 1) and Track -> wire latency (section 2)."""
@@ -322,6 +363,7 @@ async def child(seconds: float, *, serial: bool) -> dict[str, float]:
     out["encode_send_signed_s"] = encode_send_rate(50_000, signed=True)
     out["path_500_messages_s"] = await link_path_rate(10)
     out["latency_median_us"], out["latency_p99_us"] = await latency(2000)
+    out["realtime_cpu_percent"] = await realtime_cpu(2.0)
     return out
 
 
@@ -369,7 +411,9 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: boo
             f"messages/s unsigned, {med['encode_send_signed_s']:,.0f} signed; "
             f"link output path, 500 neighbours: {med['path_500_messages_s']:,.0f} messages/s;"
             f" Track -> wire (UDP): median {med['latency_median_us']:.0f} us, "
-            f"p99 {med['latency_p99_us']:.0f} us"
+            f"p99 {med['latency_p99_us']:.0f} us\n"
+            f"    7. the link running, data-aligned outputs every 4 ms: "
+            f"{med['realtime_cpu_percent']:.2f} % CPU"
         )
 
 
@@ -440,6 +484,8 @@ def main() -> int:
             f"({load['us_per_message_out']:.1f} us/message, {load['messages_out_s']:.0f}/s), "
             f"in {load['in_ms_s']:.2f} ms/s"
         )
+    cpu = asyncio.run(realtime_cpu(2.0 if args.quick else 5.0))
+    print(f"7. the link running, data-aligned outputs every 4 ms: {cpu:.2f} % CPU")
     return 0
 
 

@@ -407,6 +407,7 @@ class AutopilotLink:
         self._rate_log = _RateLimitedLog(_REJECT_LOG_INTERVAL_NS)
         self._running = False
         self._last_tick_ns: int | None = None
+        self._tick_sleep: asyncio.Timeout | None = None  # the tick loop's, while it sleeps
 
     # ------------------------------------------------------------------ public API
 
@@ -584,12 +585,28 @@ class AutopilotLink:
         while not stop.is_set():
             now = self._clock()
             self._tick(now)
-            wake = min(self._next_heartbeat_ns, self._scheduler_next())
-            if self._identity.system is not None:  # TIMESYNC waits for the sysid
-                wake = min(wake, self._next_timesync_ns)
-            delay_s = min(max((wake - self._clock()) * 1e-9, 0.001), _TICK_MAX_S)
-            if await _stopped_within(stop, delay_s):
+            if stop.is_set():
                 return
+            # The sleep is kept so that send_due_outputs can move it past the cycle it sent:
+            # with data-aligned outputs the timer then does not wake up (~50 us of the loop's
+            # CPU) each period only to find that cycle gone.
+            try:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(self._tick_delay_s(now)) as sleep:
+                        self._tick_sleep = sleep
+                        await stop.wait()
+            finally:
+                self._tick_sleep = None
+
+    def _tick_delay_s(self, tick_ns: int) -> float:
+        """From now to the next tick: the next HEARTBEAT, TIMESYNC or output (with its grace),
+        at most ``_TICK_MAX_S`` after the tick at ``tick_ns`` (liveness, stream requests), at
+        least 1 ms."""
+        wake = min(self._next_heartbeat_ns, self._scheduler_next())
+        if self._identity.system is not None:  # TIMESYNC waits for the sysid
+            wake = min(wake, self._next_timesync_ns)
+        now = self._clock()
+        return max(min((wake - now) * 1e-9, (tick_ns - now) * 1e-9 + _TICK_MAX_S), 0.001)
 
     def _scheduler_next(self) -> int:
         return self._scheduler.next_due_ns() + self._output_grace_ns
@@ -613,6 +630,11 @@ class AutopilotLink:
             return False
         self._run_outputs(now_ns)
         self._count("outputs_data_aligned")
+        sleep = self._tick_sleep
+        if sleep is not None and not sleep.expired() and self._last_tick_ns is not None:
+            # the timer's wake-up for this cycle is not needed: on to the next one
+            loop_now_s = asyncio.get_running_loop().time()
+            sleep.reschedule(loop_now_s + self._tick_delay_s(self._last_tick_ns))
         return True
 
     def _tick(self, now: int) -> None:
