@@ -211,27 +211,34 @@ def scene_update(
         # every ellipsoid at once: one eigh over the stack (LAPACK per matrix, as one by one)
         pos_all = np.array([t.position_body_m for t in tracks], dtype=np.float64)
         cov_all = np.array([t.covariance_body_m2 for t in tracks], dtype=np.float64)
-        keep: BoolArray = np.asarray(
-            np.isfinite(pos_all).all(axis=1) & np.isfinite(cov_all).all(axis=(1, 2))
-        )
-        kept_mask: list[bool] = keep.tolist()
-        if all(kept_mask):  # the usual case: no copies of the stacks
-            kept: Sequence[Track] = tracks
-            cov = cov_all
-            positions: list[list[float]] = pos_all.tolist()
-        else:
+        kept: Sequence[Track] = tracks
+        cov = cov_all
+        if not (np.isfinite(pos_all).all() and np.isfinite(cov_all).all()):
+            keep: BoolArray = np.asarray(
+                np.isfinite(pos_all).all(axis=1) & np.isfinite(cov_all).all(axis=(1, 2))
+            )
+            kept_mask: list[bool] = keep.tolist()
             kept = [t for t, k in zip(tracks, kept_mask, strict=True) if k]
             cov = cov_all[keep]
-            positions = pos_all[keep].tolist()
+            pos_all = pos_all[keep]
+        positions: list[list[float]] = pos_all.tolist()
         sym = 0.5 * (cov + cov.transpose(0, 2, 1))
         sizes: list[list[float]] = []
         rots: list[list[list[float]]] = []
         if sym.shape[0]:
             evals, evecs = np.linalg.eigh(sym)
-            flip = np.linalg.det(evecs) < 0
-            evecs[flip, :, 2] = -evecs[flip, :, 2]
             sizes = np.minimum(2.0 * np.sqrt(np.maximum(evals, 0.0)), max_size_m).tolist()
             rots = evecs.tolist()
+            for r0, r1, r2 in rots:
+                # a proper rotation: the third eigenvector negated where the determinant is < 0
+                # (the eigenvectors are orthonormal, |det| = 1: its sign from the triple product
+                # is the sign np.linalg.det gives; negation is exact)
+                if (
+                    r0[0] * (r1[1] * r2[2] - r1[2] * r2[1])
+                    - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+                    + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0])
+                ) < 0:
+                    r0[2], r1[2], r2[2] = -r0[2], -r1[2], -r2[2]
         append = entities.append
         for t, p, size, rot in zip(kept, positions, sizes, rots, strict=True):
             append(_neighbour(t, stamp, p, size, _rotation_to_quaternion(rot)))
