@@ -494,6 +494,21 @@ def test_kernel_inverse_range_velocity_and_bound_match_mixture(seed: int) -> Non
             ),
             rel=1e-12,
         )
+    # near and precise (2 ticks at 1 m): the walk's rate at ρ − σ, between the floor and the cap
+    OS[0, kn.O_RHO], OS[0, kn.O_RHO_VAR], OS[0, kn.O_RHO_DRIFT] = 1.0, 0.04, 0.0
+    rho, var = 1.0, 0.04
+    speed = float(cf[kn.F_RANGE_RATE])
+    for _ in range(10):
+        z = 1.0 + float(rng.normal(0.0, 0.36))
+        vz = 0.36**2
+        vz_w, vz_mean, n_vz = mx.packet_weight_variance(vz_mean, n_vz, vz, kn.RHO_VZ_MEMORY)
+        t += 100_000_000
+        kn._rho_update(OS, IS, 0, t, z, vz, speed, 0.0, cf)
+        rho, var = mx.rho_filter_update(
+            rho, var, 0.1, z, vz_w, speed, float(cf[kn.F_GATE1]), 1.0 / float(cf[kn.F_RMIN])
+        )
+        assert OS[0, kn.O_RHO] == pytest.approx(rho, rel=1e-12)
+        assert OS[0, kn.O_RHO_VAR] == pytest.approx(var, rel=1e-12)
     # the bound of a filter whose ρ ran below 1/range_prior_max_m is not the prior's far end
     OS[0, kn.O_RHO], OS[0, kn.O_RHO_VAR] = -0.3, 0.01
     assert kn._rho_bound(OS, IS, 0, t, cf) < 0.5 * float(cf[kn.F_RMAX])

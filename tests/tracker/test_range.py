@@ -582,3 +582,54 @@ def test_an_altitude_fix_at_a_low_elevation_does_not_report_the_drifted_mixture(
             if k >= 10:
                 ratios.append(tr.range_m / r)
     assert float(np.median(ratios)) < 2.0
+
+
+def _curvature_only(
+    r_of_k: list[float], flights: int, seed: int, sw: float, after_k: int = 0
+) -> list[tuple[float, float]]:
+    """Seeded flights of a neighbour without payloads at ``r_of_k[k]`` (packet k at 10 Hz;
+    a constant bearing, Gaussian inverse-range noise ``sw`` /m): the curvature alone. Returns
+    (sent bound, truth) at every packet from ``after_k`` on and half-way to the next (the truth
+    there linear between the packets')."""
+    rng = np.random.default_rng(seed)
+    u = np.array([0.6, -0.8, 0.0])
+    out: list[tuple[float, float]] = []
+    for _ in range(flights):
+        trk = Tracker(TrackerConfig())
+        for k, r in enumerate(r_of_k):
+            t_ns = k * 100_000_000
+            sol = dataclasses.replace(
+                solutions((u * r)[None, :], rng, angle_std_rad=0.02),
+                inverse_range_per_m=np.array([1.0 / r + rng.normal(0.0, sw)]),
+                inverse_range_std_per_m=np.array([sw]),
+            )
+            trk.update([3], [t_ns], sol)
+            if k < after_k:
+                continue
+            r_next = r_of_k[min(k + 1, len(r_of_k) - 1)]
+            for h_ns, r_h in ((0, r), (50_000_000, 0.5 * (r + r_next))):
+                (tr,) = trk.tracks(t_ns + h_ns)
+                out.append((tr.range_lower_m, r_h))
+    return out
+
+
+def test_a_neighbour_on_a_collision_course_without_payloads_stays_bounded() -> None:
+    """Static 1 s at 8 m, then straight at us at 2 m/s (twice ``range_rate_std_m_s``), stopping
+    at 1 m; no payloads, 0.45 /m of inverse-range noise (bench_distance's approach rows at 2
+    ticks). The filter's walk at its own lagging ρ̂ (at least 0.5 /m) let the bound run above
+    the truth in the last metre and at the stop: 95 of 4,800 outputs here (2.0 %; 3.2 % in
+    bench_distance's approach-no-payload row). Its rate at ``max(ρ̂, 0.8 /m) − σ``: 35."""
+    course = [min(8.0, max(8.0 - 2.0 * (k * 0.1 - 1.0), 1.0)) for k in range(60)]
+    out = _curvature_only(course, 40, 31, 0.45)
+    over = sum(b > r for b, r in out)
+    assert over <= 0.01 * len(out)
+
+
+def test_a_static_neighbour_near_us_is_not_blocked_by_its_own_excursions() -> None:
+    """Static at 1.54 m, no payloads, 0.36 /m of noise (2 ticks): after 2 s its bound below
+    ArduPilot's 0.6 m in 62 of 3,200 outputs with the walk's rate at ρ̂ (a noise excursion
+    towards near ranges widened its own bound: rate ∝ ρ̂²), 9 at ``max(ρ̂, 0.8 /m) − σ``."""
+    out = _curvature_only([1.54] * 60, 40, 31, 0.36, after_k=20)
+    blocked = sum(b < 0.6 for b, _ in out)
+    assert blocked <= 0.01 * len(out)
+    assert sum(b > r for b, r in out) <= 0.005 * len(out)

@@ -97,6 +97,9 @@ STATE_DIM: Final = 7
 RHO_RATE_FLOOR_PER_M: Final = 0.5
 """Equation 10's random walk has at least the rate of a neighbour at 1/ρ = 2 m (the kernels'
 ``_RHO_RATE_FLOOR_PER_M``; why: docs/tracker.md, "Conservative distance")."""
+RHO_RATE_FAR_PER_M: Final = 0.8
+"""... taken at ``max(ρ, 0.8 /m) − σ``, σ the filter's std (the kernels'
+``_RHO_RATE_FAR_PER_M``; why: docs/tracker.md, "issue 13, ninth session")."""
 _MIN_RANGE_M: Final = 0.05
 _PRUNE_WEIGHT: Final = 1e-4
 _I7: Final = np.eye(STATE_DIM)
@@ -383,7 +386,8 @@ def rho_filter_update(
     """Equation 10: one step of the 1-D inverse-range filter (the range moved by the known
     range rate ``drift_m_s`` over ``dt_s``, ``r → r + ṙ dt``, the density carried along: not
     nearer than ``1/rho_max``, and a mean at or below ``1/range_max_m`` left alone; then a
-    random walk of rate ``speed · ρ²`` with ρ within ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then
+    random walk of rate ``speed · ρ_c²``, ``ρ_c = max(ρ, RHO_RATE_FAR_PER_M) − σ`` within
+    ``[RHO_RATE_FLOOR_PER_M, rho_max]``, then
     the packet's inverse range, gated, its innovation clipped at 2σ). ``vz``: the variance the
     packet is weighted with; the tracker passes :func:`packet_weight_variance`'s, not the
     packet's own (docs/tracker.md, "Equal weights").
@@ -393,7 +397,8 @@ def rho_filter_update(
         r_new = max(1.0 / rho + drift_m_s * dt, 1.0 / rho_max_per_m)
         slope = (rho * r_new) ** -2  # dρ'/dρ of ρ' = 1/(1/ρ + ṙ dt)
         rho, var = 1.0 / r_new, var * slope * slope
-    rate = speed_m_s * min(max(rho, RHO_RATE_FLOOR_PER_M), rho_max_per_m) ** 2
+    rc = max(rho, RHO_RATE_FAR_PER_M) - math.sqrt(max(var, 0.0))
+    rate = speed_m_s * min(max(rc, RHO_RATE_FLOOR_PER_M), rho_max_per_m) ** 2
     var = var + rate * rate * dt
     y = z - rho
     if y * y > gate_d2 * (var + vz):

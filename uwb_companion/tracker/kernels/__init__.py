@@ -124,6 +124,7 @@ from uwb_companion.tracker.kernels._layout import O_CURV_INFO as O_CURV_INFO
 from uwb_companion.tracker.kernels._layout import O_DISP as O_DISP
 from uwb_companion.tracker.kernels._layout import O_DISP_VAR as O_DISP_VAR
 from uwb_companion.tracker.kernels._layout import O_RHO as O_RHO
+from uwb_companion.tracker.kernels._layout import O_RHO_DRIFT as O_RHO_DRIFT
 from uwb_companion.tracker.kernels._layout import O_RHO_N as O_RHO_N
 from uwb_companion.tracker.kernels._layout import O_RHO_RATE as O_RHO_RATE
 from uwb_companion.tracker.kernels._layout import O_RHO_VAR as O_RHO_VAR

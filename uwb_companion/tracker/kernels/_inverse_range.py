@@ -15,6 +15,7 @@ from uwb_companion.tracker.kernels._layout import (
     _HUBER,
     _LOG_CONSIDER,
     _MIN_RANGE_M,
+    _RHO_RATE_FAR_PER_M,
     _RHO_RATE_FLOOR_PER_M,
     C_FUSED_CURVATURE,
     C_GATED_CURVATURE,
@@ -139,20 +140,22 @@ def _rho_predicted(
     OS: Float64Array, IS: IntArray, s: int, t: int, cf: Float64Array
 ) -> tuple[float, float]:
     """The inverse-range filter's mean and variance at ``t``: moved by the known range rate
-    ``O_RHO_DRIFT`` (``_rho_drifted``; 0 without payloads), then a random walk of rate ``v ρ²``
+    ``O_RHO_DRIFT`` (``_rho_drifted``; 0 without payloads), then a random walk of rate ``v ρ_c²``
     (a neighbour closing or leaving at ``v`` = ``O_RHO_RATE``, ``range_rate_std_m_s`` unless
-    both drones are landed, moves ρ by ``v ρ²``), ρ within
-    ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]``. (Taking ρ at its upper 2σ there was
-    measured worse: the rate feeds its own σ, and at dw1000 noise the bound runs to
-    range_prior_min_m.) The walk's rate is kept whole with a known drift: the payload's
-    velocity passed only the mixture's gate, which a bearing-only track's wide velocity
+    both drones are landed, moves ρ by ``v ρ²``), the rate taken at
+    ``ρ_c = max(ρ, _RHO_RATE_FAR_PER_M) − σ`` within
+    ``[_RHO_RATE_FLOOR_PER_M, 1/range_prior_min_m]`` (see ``_RHO_RATE_FAR_PER_M``; taking ρ at
+    its upper 2σ there was measured worse: the rate feeds its own σ, and at dw1000 noise the
+    bound runs to range_prior_min_m). The walk's rate is kept whole with a known drift: the
+    payload's velocity passed only the mixture's gate, which a bearing-only track's wide velocity
     passes easily; a neighbour reporting the wrong velocity is then no worse off than one
     reporting none, save the drift."""
     dt = max(t - IS[s, I_LRHO], 0) * 1e-9
     rho, var = _rho_drifted(
         OS[s, O_RHO], OS[s, O_RHO_VAR], OS[s, O_RHO_DRIFT], dt, cf[F_RMIN], cf[F_RMAX]
     )
-    rc = min(max(rho, _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
+    rc = max(rho, _RHO_RATE_FAR_PER_M) - math.sqrt(max(var, 0.0))
+    rc = min(max(rc, _RHO_RATE_FLOOR_PER_M), 1.0 / cf[F_RMIN])
     rate = OS[s, O_RHO_RATE] * rc * rc
     return rho, float(var + rate * rate * dt)
 

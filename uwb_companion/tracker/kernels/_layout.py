@@ -155,6 +155,15 @@ packets' noise pulls ρ down: the filter locked on a far range (measured with
 ``benchmarks/bench_range.py``: 10 % of outputs above the truth for neighbours closing at
 1-3 m/s, 2-tick noise; 0 % with the floor). Keep equal to
 ``mixture.RHO_RATE_FLOOR_PER_M``."""
+_RHO_RATE_FAR_PER_M: Final = 0.8
+"""The walk's rate is taken at ``max(ρ, _RHO_RATE_FAR_PER_M) − σ`` (σ the filter's own std),
+not below ``_RHO_RATE_FLOOR_PER_M``: at the filter's lower 1σ point, so a noise excursion
+towards near ranges does not widen its own bound (the ``ρ²`` feedback, most of the static
+swarm's blocking outputs at 2 ticks), and a neighbour the filter puts beyond 1.25 m walked as
+one at 1.25 m less that σ, so a precise filter (2 ticks: σ ≈ 0.18 /m, the rate of one at
+1.6 m) does not lag a neighbour that closes unseen, while a wide one (dw1000: σ ≈ 0.48 /m,
+whose bound is near already) keeps the floor's (docs/tracker.md, "issue 13, ninth session").
+Keep equal to ``mixture.RHO_RATE_FAR_PER_M``."""
 MIXTURE_ALPHA: Final = 0.1
 """The mixture's bound is taken at this share of ``1 − distance_probability``: its linearised
 range std is optimistic where altitude or velocity make the range observable (measured with
