@@ -95,6 +95,8 @@ _COASTING: Final = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.35}
 _COASTING_LINE: Final = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.8}
 _FUSED: Final = {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.35}
 _FUSED_LINE: Final = {"r": 0.0, "g": 0.9, "b": 0.3, "a": 0.8}
+_NEVER: Final = {"sec": 0, "nsec": 0}  # an entity's lifetime: until deleted
+_NONE: Final[list[Any]] = []  # the primitives a neighbour entity has none of (never appended to)
 
 
 def _label(position: dict[str, float], font_size: float, text: str) -> dict[str, Any]:
@@ -127,14 +129,14 @@ def _neighbour(
         "timestamp": stamp,
         "frame_id": SCENE_FRAME_ID,
         "id": f"neighbour/{eid}",
-        "lifetime": {"sec": 0, "nsec": 0},
+        "lifetime": _NEVER,
         "frame_locked": True,
         "metadata": [
             {"key": "emitter_id", "value": str(eid)},
             {"key": "coasting", "value": "true" if coasting else "false"},
         ],
-        "arrows": [],
-        "cubes": [],
+        "arrows": _NONE,
+        "cubes": _NONE,
         "spheres": [
             {
                 "pose": {"position": position, "orientation": orientation},
@@ -142,7 +144,7 @@ def _neighbour(
                 "color": _COASTING if coasting else _FUSED,
             }
         ],
-        "cylinders": [],
+        "cylinders": _NONE,
         "lines": [
             {
                 "type": 0,
@@ -151,11 +153,11 @@ def _neighbour(
                 "scale_invariant": False,
                 "points": [_ORIGIN, position],
                 "color": _COASTING_LINE if coasting else _FUSED_LINE,
-                "colors": [],
-                "indices": [],
+                "colors": _NONE,
+                "indices": _NONE,
             }
         ],
-        "triangles": [],
+        "triangles": _NONE,
         "texts": [
             {
                 "pose": {"position": position, "orientation": _IDENTITY_Q},
@@ -163,10 +165,11 @@ def _neighbour(
                 "font_size": 14.0,
                 "scale_invariant": True,
                 "color": _WHITE,
-                "text": f"{eid:#06x} {t.range_m:.2f}±{t.range_std_m:.2f} m{rng}",
+                # (%-formatting: the f-string's text, ~0.2 us sooner)
+                "text": "%#06x %.2f±%.2f m%s" % (eid, t.range_m, t.range_std_m, rng),  # noqa: UP031
             }
         ],
-        "models": [],
+        "models": _NONE,
     }
 
 
