@@ -33,23 +33,24 @@ def _stamp(t_ns: int) -> dict[str, int]:
 
 def _rotation_to_quaternion(R: Sequence[Sequence[float]]) -> dict[str, float]:
     """Proper rotation matrix (3 rows of 3) -> ``{"x","y","z","w"}`` (Shepperd's method)."""
-    tr = float(R[0][0] + R[1][1] + R[2][2])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = float(r00 + r11 + r22)
     if tr > 0:
         s = math.sqrt(tr + 1.0) * 2.0
-        w, x = 0.25 * s, (R[2][1] - R[1][2]) / s
-        y, z = (R[0][2] - R[2][0]) / s, (R[1][0] - R[0][1]) / s
-    elif R[0][0] > R[1][1] and R[0][0] > R[2][2]:
-        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2.0
-        w, x = (R[2][1] - R[1][2]) / s, 0.25 * s
-        y, z = (R[0][1] + R[1][0]) / s, (R[0][2] + R[2][0]) / s
-    elif R[1][1] > R[2][2]:
-        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2.0
-        w, x = (R[0][2] - R[2][0]) / s, (R[0][1] + R[1][0]) / s
-        y, z = 0.25 * s, (R[1][2] + R[2][1]) / s
+        w, x = 0.25 * s, (r21 - r12) / s
+        y, z = (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2.0
+        w, x = (r21 - r12) / s, 0.25 * s
+        y, z = (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2.0
+        w, x = (r02 - r20) / s, (r01 + r10) / s
+        y, z = 0.25 * s, (r12 + r21) / s
     else:
-        s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2.0
-        w, x = (R[1][0] - R[0][1]) / s, (R[0][2] + R[2][0]) / s
-        y, z = (R[1][2] + R[2][1]) / s, 0.25 * s
+        s = math.sqrt(1.0 + r22 - r00 - r11) * 2.0
+        w, x = (r10 - r01) / s, (r02 + r20) / s
+        y, z = (r12 + r21) / s, 0.25 * s
     return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
 
 
