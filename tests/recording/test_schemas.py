@@ -320,3 +320,43 @@ def test_the_scene_of_many_tracks_is_the_scene_of_each_track() -> None:
     single = [e for t in tracks for e in scene_update([t], rx, 7)["entities"][1:]]
     assert whole[1:] == single
     assert len(single) == 12
+
+
+@given(
+    st.lists(
+        st.tuples(
+            st.lists(st.floats(-3, 3), min_size=9, max_size=9),
+            st.lists(st.floats(1e-3, 10.0), min_size=3, max_size=3),
+        ),
+        min_size=1,
+        max_size=6,
+    )
+)
+def test_every_scene_ellipsoid_is_a_proper_rotation_of_its_covariance(
+    shapes: list[tuple[list[float], list[float]]],
+) -> None:
+    """Each neighbour's sphere: the rotation of its quaternion (a proper one, whatever the sign
+    LAPACK gives the eigenvectors) times its semi-axes squared rebuilds the covariance."""
+    tracks = []
+    covs = []
+    for i, (entries, axes) in enumerate(shapes):
+        q_mat, _ = np.linalg.qr(np.array(entries).reshape(3, 3) + 4 * np.eye(3))
+        cov = q_mat @ np.diag(np.square(axes)) @ q_mat.T
+        covs.append(cov)
+        tracks.append(dataclasses.replace(fakes.track(i, 5), covariance_body_m2=cov))
+    entities = scene_update(tracks, np.eye(3), 5)["entities"][1:]
+    assert len(entities) == len(tracks)
+    for ent, cov in zip(entities, covs, strict=True):
+        sphere = ent["spheres"][0]
+        q = sphere["pose"]["orientation"]
+        w, x, y, z = q["w"], q["x"], q["y"], q["z"]
+        assert w * w + x * x + y * y + z * z == pytest.approx(1.0)
+        m = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        half = np.array([sphere["size"][k] for k in "xyz"]) / 2
+        assert m @ np.diag(half**2) @ m.T == pytest.approx(cov, abs=1e-9 * (1 + np.abs(cov).max()))
