@@ -434,10 +434,22 @@ class TcpServerTransport(Transport):
 
 
 class SerialTransport(Transport):
-    """A serial port opened with pyserial, driven by the loop's reader/writer on its fd."""
+    """A serial port opened with pyserial, driven by the loop's reader/writer on its fd.
+
+    The writes of one event-loop pass go out in one ``write(2)``; a write that would take the
+    output buffer past ``max_buffer_bytes`` first hands the kernel what is queued (if its
+    buffer is not known full), then is dropped only if there is still no room. Every byte
+    offered is counted once: ``tx_bytes`` (accepted: written, or queued to be),
+    ``tx_dropped_bytes`` (refused, ``write`` returned False) or ``tx_discarded_bytes``
+    (accepted, then thrown away unwritten because the port failed or closed; taken back out
+    of ``tx_bytes``).
+    """
 
     def __init__(self, endpoint: Endpoint, on_data: Callable[[bytes], None], **kw: Any) -> None:
         super().__init__(endpoint, on_data, **kw)
+        # accepted by write (in tx_bytes then), thrown away unwritten when the port failed or
+        # closed: taken back out of tx_bytes, which is then the bytes written to the device
+        self.counters["tx_discarded_bytes"] = 0
         self._serial: Any = None
         self._fd = -1
         self._out = bytearray()
@@ -489,8 +501,15 @@ class SerialTransport(Transport):
             self._drop(data)
             return False
         if len(self._out) + len(data) > self._max_buffer:
-            self._drop(data)
-            return False
+            if self._writer_on or self._fd < 0:  # the kernel's buffer is full already
+                self._drop(data)
+                return False
+            # Full before this pass's write(2): give the kernel what is queued first, as
+            # writing each message at once did, and drop only if that does not make room.
+            self._flush()
+            if self._serial is None or len(self._out) + len(data) > self._max_buffer:
+                self._drop(data)
+                return False
         self._out += data
         self.counters["tx_bytes"] += len(data)
         # One write(2) per event-loop pass, not per message: an output cycle's messages (~40
@@ -534,6 +553,10 @@ class SerialTransport(Transport):
         self.mark_lost(why)
 
     def _release(self) -> None:
+        if self._out:  # accepted, never written: the device failed or the port closes
+            self.counters["tx_discarded_bytes"] += len(self._out)
+            self.counters["tx_bytes"] -= len(self._out)
+            self._out.clear()
         if self._loop is not None and self._fd >= 0:
             self._loop.remove_reader(self._fd)
             if self._writer_on:
