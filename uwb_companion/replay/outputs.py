@@ -6,6 +6,7 @@ from typing import Any
 
 from uwb_companion.config import Config
 from uwb_companion.outputs import dialect
+from uwb_companion.outputs.messages import pack_fields
 from uwb_companion.outputs.scheduler import OutputScheduler
 from uwb_companion.pipeline import Pipeline
 
@@ -14,7 +15,8 @@ __all__ = ["OutputsReplay"]
 
 class OutputsReplay:
     """What the autopilot link would have sent: the pure ``OutputScheduler`` driven at the
-    recording's time, its messages packed with the dialect codec (``/mavlink/tx`` of OUT).
+    recording's time, its messages framed as the link frames them (``messages.pack_fields``
+    under the dialect codec: ``/mavlink/tx`` of OUT).
 
     Only the track outputs (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE, UWB_NEIGHBOUR) are
     regenerated, stamped with host time (no TIMESYNC), from the system id in the config (else
@@ -43,10 +45,12 @@ class OutputsReplay:
             autopilot_time=False,
         )
         out = []
+        codec = self._codec
         for item in planned:
-            buf = bytes(item.message.pack(self._codec))
-            self._codec.seq = (self._codec.seq + 1) % 256
-            out.append((item.message.get_type(), buf))
+            # the live link's encoder (io/mavlink_link.py): the generated pack's bytes
+            buf = pack_fields(item.message_type, item.fields, codec)
+            codec.seq = (codec.seq + 1) % 256
+            out.append((item.message_type.msgname, buf))
         self.messages += len(out)
         return out
 
