@@ -262,3 +262,18 @@ def test_the_outputs_table_matches_the_config() -> None:
     separate = MavlinkConfig(uwb_neighbour=UwbNeighbourConfig(url="udpout:127.0.0.1:1"))
     assert [o.route(separate) for o in OUTPUTS] == ["main", "main", "neighbour"]
     assert [o.route(cfg) for o in OUTPUTS] == ["main", "main", "main"]
+
+
+def test_a_scheduled_message_is_an_identity_and_message_builds_afresh() -> None:
+    # eq=False: two plans of the same fields are different items (hashable, by identity);
+    # .message builds a new message at each access, so a change made to one is not kept.
+    sched = OutputScheduler(cfg(), start_ns=0)
+    a = sched.poll(0, [], time_boot_ms=5, time_usec=0, autopilot_time=False)[0]
+    twin = dataclasses.replace(a)
+    assert twin.fields == a.fields
+    assert twin != a
+    assert len({a, twin, a}) == 2
+    msg = a.message
+    assert msg is not a.message
+    msg.time_boot_ms += 1
+    assert a.message.time_boot_ms == msg.time_boot_ms - 1

@@ -68,14 +68,18 @@ class OutputKind(enum.Enum):
     UWB_NEIGHBOUR = "uwb_neighbour"
 
 
-@dataclass(slots=True, kw_only=True)
+@dataclass(slots=True, kw_only=True, eq=False)
 class ScheduledMessage:
     """One message due now, as its class and :data:`~.messages.Fields`: ``message`` builds it,
-    :func:`~.messages.pack_fields` frames it without building it (what the link does);
-    ``emitter_id`` is ``None`` for keepalives and the 72-bin map.
+    :func:`~.messages.pack_fields` frames it without building it (what the link and replay
+    do); ``emitter_id`` is ``None`` for keepalives and the 72-bin map.
 
     Not frozen: a frozen dataclass's ``__init__`` (``object.__setattr__`` per field) cost 1 us
     more per message, ~600 messages per second; nothing keeps or changes one after the cycle.
+    ``eq=False``: compared and hashed by identity (a mutable value with field equality would
+    be unhashable; nothing compares them). ``message`` is not stored: each access builds a new
+    message from ``fields``, so a change made to ``item.message`` is lost; what is sent is
+    ``fields``.
     """
 
     kind: OutputKind
@@ -87,7 +91,7 @@ class ScheduledMessage:
 
     @property
     def message(self) -> dialect.MAVLink_message:
-        """The message (built on each call)."""
+        """A new message built from ``fields`` at each access (changing it changes nothing)."""
         return self.message_type(*self.fields)
 
 
