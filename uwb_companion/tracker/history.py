@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
@@ -43,6 +44,9 @@ _MAX_SPEED_M_S: Final = 1e4
 _MAX_CACHE: Final = 4096
 """Attitude matrices / positions kept per asked time (cleared by every new sample)."""
 
+
+_BUFFER_ROWS: Final = 256
+"""Rows of a series' first buffer (it moves to one twice its length when full)."""
 
 _SMALL: Final = 4
 """Up to this many times, the vectorised lookups loop over the scalar ones (cheaper)."""
@@ -84,22 +88,30 @@ def _matrix(q: Float64Array) -> Float64Array:
 
 
 class _Series:
-    """Sorted times with a value per time, trimmed to ``history_ns`` behind the newest."""
+    """Sorted times with a value per time, trimmed to ``history_ns`` behind the newest.
 
-    __slots__ = ("_arrays", "_dim", "_history_ns", "_times", "_values")
+    The values live in a numpy buffer (rows ``[_lo, _lo + n)``), so ``arrays`` hands out views
+    instead of stacking every sample at each call (the tracker asks at every update, and a
+    50 Hz attitude sample arrives at about every other one). A row once handed out is never
+    written again: a sample appended goes past it, one replaced or inserted out of order
+    moves the whole series to a new buffer."""
+
+    __slots__ = ("_arrays", "_dim", "_history_ns", "_lo", "_tbuf", "_times", "_vbuf")
 
     def __init__(self, history_ns: int, dim: int) -> None:
         self._history_ns = history_ns
         self._dim = dim
         self._times: list[int] = []
-        self._values: list[Float64Array] = []
+        self._lo = 0
+        self._tbuf: IntArray = np.zeros(_BUFFER_ROWS, dtype=np.int64)
+        self._vbuf: Float64Array = np.zeros((_BUFFER_ROWS, dim))
         self._arrays: tuple[IntArray, Float64Array] | None = None
 
     def arrays(self) -> tuple[IntArray, Float64Array]:
-        """Times (n,) and values (n, d) as arrays (cached until the next insert)."""
+        """Times (n,) and values (n, d) as arrays (views, cached until the next insert)."""
         if self._arrays is None:
-            values = np.stack(self._values) if self._values else np.zeros((0, self._dim))
-            self._arrays = (np.array(self._times, dtype=np.int64), values)
+            lo, hi = self._lo, self._lo + len(self._times)
+            self._arrays = (self._tbuf[lo:hi], self._vbuf[lo:hi])
         return self._arrays
 
     def brackets(self, t_ns: IntArray) -> tuple[IntArray, IntArray, Float64Array]:
@@ -122,32 +134,53 @@ class _Series:
     def __len__(self) -> int:
         return len(self._times)
 
-    def insert(self, t_ns: int, value: Float64Array) -> None:
-        if self._times and t_ns >= self._times[-1]:
-            if t_ns == self._times[-1]:
-                self._values[-1] = value
-                self._arrays = None
-                return
-            self._times.append(t_ns)
-            self._values.append(value)
-        else:
-            self._arrays = None
-            i = bisect.bisect_left(self._times, t_ns)
-            if i < len(self._times) and self._times[i] == t_ns:
-                self._values[i] = value
-                self._arrays = None
-                return
-            self._times.insert(i, t_ns)
-            self._values.insert(i, value)
+    def _move(self, at: int) -> None:
+        """The series into a new buffer, with a free row at index ``at`` (``at`` = n: none
+        inside, only room at the end)."""
+        n = len(self._times)
+        rows = max(2 * (n + 1), _BUFFER_ROWS)
+        tb = np.zeros(rows, dtype=np.int64)
+        vb = np.zeros((rows, self._dim))
+        lo = self._lo
+        tb[:at], vb[:at] = self._tbuf[lo : lo + at], self._vbuf[lo : lo + at]
+        tb[at + 1 : n + 1] = self._tbuf[lo + at : lo + n]
+        vb[at + 1 : n + 1] = self._vbuf[lo + at : lo + n]
+        self._tbuf, self._vbuf, self._lo = tb, vb, 0
+
+    def insert(self, t_ns: int, value: Sequence[float] | Float64Array) -> None:
+        """Add (or replace, at an equal time) the sample ``value`` (d,) at ``t_ns``."""
+        times = self._times
+        n = len(times)
         self._arrays = None
-        horizon = self._times[-1] - self._history_ns
+        if times and t_ns == times[-1]:
+            self._move(n)  # not in place: a view handed out keeps its values
+            self._vbuf[n - 1] = value
+            return
+        if not times or t_ns > times[-1]:
+            if self._lo + n == self._tbuf.shape[0]:
+                self._move(n)
+            row = self._lo + n
+            self._tbuf[row] = t_ns
+            self._vbuf[row] = value
+            times.append(t_ns)
+        else:
+            i = bisect.bisect_left(times, t_ns)
+            if times[i] == t_ns:
+                self._move(n)
+                self._vbuf[i] = value
+                return
+            self._move(i)
+            self._tbuf[i] = t_ns
+            self._vbuf[i] = value
+            times.insert(i, t_ns)
+        horizon = times[-1] - self._history_ns
         drop = 0
-        while drop < len(self._times) - 2 and self._times[drop + 1] < horizon:
+        while drop < len(times) - 2 and times[drop + 1] < horizon:
             drop += 1
-        drop = max(drop, len(self._times) - _MAX_SAMPLES)
+        drop = max(drop, len(times) - _MAX_SAMPLES)
         if drop > 0:
-            del self._times[:drop]
-            del self._values[:drop]
+            del times[:drop]
+            self._lo += drop
 
     def bracket(self, t_ns: int) -> tuple[int, int, float]:
         """Indices (i, j) around ``t_ns`` and the fraction between them (i == j at the ends)."""
@@ -165,7 +198,8 @@ class _Series:
         return self._times[i]
 
     def value(self, i: int) -> Float64Array:
-        return self._values[i]
+        out: Float64Array = self._vbuf[self._lo + i]
+        return out
 
 
 class AttitudeHistory:
@@ -186,14 +220,18 @@ class AttitudeHistory:
 
     def push(self, s: AttitudeSample) -> bool:
         """Add a sample; ``False`` (refused) when it is not a finite, non-zero quaternion."""
-        q = np.asarray(s.q_body_to_ned, dtype=np.float64)
-        if q.shape != (4,) or not bool(np.all(np.isfinite(q))):
+        try:  # in scalars: numpy's calls on a 4-vector cost ~1 µs each, at 50 Hz
+            w, x, y, z = (float(v) for v in s.q_body_to_ned)
+        except (TypeError, ValueError):
             return False
-        scale = float(np.max(np.abs(q)))
+        if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return False
+        scale = max(abs(w), abs(x), abs(y), abs(z))
         if not scale > 1e-6:
             return False
-        q = q / scale
-        self._series.insert(s.host_time_ns, q / float(np.linalg.norm(q)))
+        w, x, y, z = w / scale, x / scale, y / scale, z / scale
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        self._series.insert(s.host_time_ns, (w / n, x / n, y / n, z / n))
         self._cache.clear()
         return True
 
@@ -280,12 +318,14 @@ class PositionHistory:
 
         A non-finite velocity is taken as zero (only extrapolation uses it).
         """
-        v = np.array([*s.position_ned_m, *s.velocity_ned_m_s], dtype=np.float64)
-        if v.shape != (6,) or not np.all(np.isfinite(v[:3])):
+        v = [float(a) for a in (*s.position_ned_m, *s.velocity_ned_m_s)]
+        if len(v) != 6 or not all(math.isfinite(a) for a in v[:3]):
             return False
-        if float(np.max(np.abs(v[:3]))) > _MAX_POSITION_M:
+        if max(abs(v[0]), abs(v[1]), abs(v[2])) > _MAX_POSITION_M:
             return False
-        v[3:] = np.where(np.isfinite(v[3:]) & (np.abs(v[3:]) < _MAX_SPEED_M_S), v[3:], 0.0)
+        for i in range(3, 6):
+            if not (math.isfinite(v[i]) and abs(v[i]) < _MAX_SPEED_M_S):
+                v[i] = 0.0
         self._series.insert(s.host_time_ns, v)
         self._cache.clear()
         return True
@@ -360,7 +400,7 @@ class AltitudeHistory:
         """Add a sample; ``False`` when it is not finite."""
         if not math.isfinite(s.altitude_m) or abs(s.altitude_m) > _MAX_POSITION_M:
             return False
-        self._series.insert(s.host_time_ns, np.array([s.altitude_m]))
+        self._series.insert(s.host_time_ns, (s.altitude_m,))
         return True
 
     def altitude(self, t_ns: int) -> float | None:
