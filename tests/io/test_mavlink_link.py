@@ -998,3 +998,29 @@ def test_wire_bytes_are_those_of_the_old_encoder(tmp_path: Path, signed: bool) -
     assert counters["dropped_stale"] > 0
     assert counters["dropped_out_of_range"] > 0
     assert (digest, counted) == GOLDEN_WIRE_SHA256[signed]
+
+
+async def test_what_a_transport_discards_as_the_link_stops_is_in_the_links_counters(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The link closes a route's transport before it takes the transport's counters in: bytes
+    a serial port throws away at that last close (``tx_discarded_bytes``) are reported, not
+    counted on a transport nobody reads any more."""
+    from uwb_companion.io.transports import make_transport as real
+
+    def factory(*args: object, **kwargs: object) -> Transport:
+        t = real(*args, **kwargs)  # type: ignore[arg-type]
+        close = t.close
+
+        def close_discarding() -> None:  # as a serial port with bytes still queued
+            t.counters["tx_discarded_bytes"] = t.counters.get("tx_discarded_bytes", 0) + 123
+            close()
+
+        t.close = close_discarding  # type: ignore[method-assign]
+        return t
+
+    monkeypatch.setattr("uwb_companion.io.mavlink_link.make_transport", factory)
+    link = AutopilotLink(link_cfg(free_udp_port()), Tracks(), Events())
+    async with running(link):
+        await asyncio.sleep(0.05)
+    assert link.counters()["main.tx_discarded_bytes"] == 123

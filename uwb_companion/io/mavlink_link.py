@@ -565,8 +565,10 @@ class AutopilotLink:
                     t.cancel()
                 await asyncio.gather(lost, stopping, return_exceptions=True)
                 route.transport = None
-                self._fold_transport_counters(route, transport)
+                # closed first: what a serial port throws away at its close is counted
+                # (tx_discarded_bytes) before its counters are taken into the route's
                 transport.close()
+                self._fold_transport_counters(route, transport)
             if stop.is_set():
                 return
             route.counters["losses"] = route.counters.get("losses", 0) + 1
