@@ -479,6 +479,84 @@ def test_every_kind_of_line_parses_into_validated_records(
             g.data = b""  # type: ignore[misc]
 
 
+_HEX = b"0123456789abcdefABCDEF"
+_NOT_HEX = st.one_of(
+    st.sampled_from(b" \t\n\x0b\x0c\x1c+-_xX.\x00\xa0\xff"),  # what int(..., 16) takes or trims
+    st.integers(0, 255).filter(lambda b: b not in _HEX and b not in b"\r\a"),
+)
+"""A byte no digit of an slcan line may be (not ``\\r``, which ends a line, nor ``\\a``, which
+ends a NACK)."""
+
+
+@given(_line_frames(), st.sampled_from(["id", "dlc", "data"]), st.data())
+def test_a_non_hex_digit_makes_a_bad_line_never_a_frame(
+    frame: RawCanFrame, where: str, data: st.DataObject
+) -> None:
+    """A line whose id, DLC or data digits hold a non-hex byte (one put over a digit, or in
+    before one) is a bad line: counted, no frame, no exception; line by line, through the heads
+    memo (warm: the good line before and after it) and through reads, and the memo never learns
+    its head."""
+    line = format_slcan_frame(frame)[:-1]
+    n_id = 8 if frame.is_extended_id else 3
+    first, last = {  # the digits' positions in the line
+        "id": (1, n_id),
+        "dlc": (1 + n_id, 1 + n_id),
+        "data": (2 + n_id, 1 + n_id + 2 * len(frame.data)),
+    }[where]
+    if first > last:  # no data digits (a remote frame, or no data): any digit
+        first = 1
+    pos = data.draw(st.integers(first, last), label="pos")
+    byte = bytes((data.draw(_NOT_HEX, label="byte"),))
+    over = data.draw(st.booleans(), label="over")
+    bad = line[:pos] + byte + line[pos + over :]
+    assert _parse(bad) == (None, 1)
+    bus = _stand_in_bus([])
+    got: list[RawCanFrame] = []
+    bus._parse_lines([line, bad, line, bad], 5, got)
+    assert got == [frame, frame]
+    assert bus.bad_lines == 2
+    assert set(bus._std_heads) <= {line[:5]}  # learned from the good line only
+    reads = (
+        ([line + b"\r" + bad + b"\r" + line + b"\r"], 2),
+        ([bad + b"\r", line + b"\r"], 1),
+        ([line + b"\r" + bad[:3], bad[3:] + b"\r"], 1),  # the bad line across two reads
+    )
+    for chunks, n_frames in reads:
+        reader = _stand_in_bus(chunks)
+        read: list[RawCanFrame] = []
+        for _ in range(len(chunks) + 2):
+            read += reader.recv_frames(64, 0)
+        assert [dataclasses.replace(f, host_time_ns=5) for f in read] == [frame] * n_frames
+        assert reader.bad_lines == 1
+
+
+def test_id_digits_int_would_take_are_bad_lines() -> None:
+    """The reviewer's lines: int(digits, 16) takes spaces, signs, "_" and "0x"; each is a bad
+    line, line by line and through the heads memo (which must not learn it)."""
+    fd = b"00" * 64
+    for bad in (
+        b"t 7F1AA",
+        b"t7F 1AA",
+        b"t-001AA",
+        b"t+7F1AA",
+        b"t7_F1AA",
+        b"t0x11AA",
+        b"t\t7F1AA",
+        b"T 12345671AA",
+        b"T1_2345671AA",
+        b"T0x1234561AA",
+        b"r 7F0",
+        b"b 12F" + fd,
+        b"d0x1F" + fd,
+        b"b+12F" + fd,
+    ):
+        assert _parse(bad) == (None, 1), bad
+        bus = _stand_in_bus([])
+        got: list[RawCanFrame] = []
+        bus._parse_lines([bad, bad], 5, got)
+        assert (got, bus.bad_lines, bus._std_heads) == ([], 2, {}), bad
+
+
 def test_frames_of_one_read_share_its_host_time(peer: SlcanPtyPeer) -> None:
     bus = open_bus(_cfg(peer.path))
     assert isinstance(bus, FastSlcanBus)

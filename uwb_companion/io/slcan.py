@@ -30,7 +30,7 @@ import os
 import select
 import time
 from collections.abc import Callable, Iterable
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import can
 from can.interfaces.slcan import slcanBus
@@ -54,6 +54,10 @@ _SLCAN_KINDS: Final[dict[int, tuple[bool, bool, bool, bool, int, int]]] = {
     ord("B"): (True, True, False, True, 8, 0x1FFFFFFF),
 }
 _HEX_DIGITS: Final = {ord(c): int(c, 16) for c in "0123456789abcdefABCDEF"}
+"""A hex digit's value: what the id and DLC digits may be (``int(digits, 16)`` would also take
+whitespace around them, a sign, ``_`` between them and a ``0x`` prefix: ``t 7F1AA``,
+``t-001AA`` and ``t0x11AA`` would be frames). The data digits go through ``binascii.unhexlify``,
+as strict (``bytes.fromhex`` would skip whitespace)."""
 _READ_BYTES: Final = 65536
 
 # what python-can 4.6's slcanBus.set_bitrate accepts ("S0"-"S9", "Y2"/"Y5")
@@ -80,10 +84,12 @@ _DLC_F_BYTES: Final = bytes(range(0x0F, 256, 16))
 # layout (_FrameSlots: RawCanFrame's __slots__, no frozen __setattr__; eight plain attribute
 # stores), then make it a RawCanFrame (CPython allows __class__ assignment between two classes
 # of the same slots: the object is then exactly what the generated __init__ makes). The values
-# are checked by the parser (id <= 0x7FF, at most 64 bytes). The field list is checked here,
-# and one frame is made at import and compared with the validated constructor's, so a field
-# added to RawCanFrame fails at import instead of being left unset;
-# tests/io/test_can_bus_slcan.py checks the records equal the validated parser's.
+# are checked by the parser (id <= 0x7FF, at most 64 bytes). The field list is checked here;
+# the slots are filled in three places (_new_frame, and inlined in FastSlcanBus._fd64_chunk and
+# _parse_lines, where a call costs a fifth of a line), and each is run once at import
+# (_check_trusted_constructors) and its record compared with the validated constructor's, so
+# a field added to RawCanFrame but missed in one of them fails at import instead of being left
+# unset; tests/io/test_can_bus_slcan.py checks the records equal the validated parser's.
 _FRAME_FIELDS: Final = (
     "arbitration_id",
     "data",
@@ -145,19 +151,6 @@ def _new_std_fd_frame(
 ) -> RawCanFrame:
     """``RawCanFrame(...)`` of an FD data frame with a standard id, without the checks."""
     return _new_frame(arbitration_id, data, host_time_ns, True, False, False, bitrate_switch)
-
-
-def _check_new_std_fd_frame() -> None:
-    """At import: the trusted constructor makes the validated constructor's records."""
-    want = RawCanFrame(
-        arbitration_id=0x123, data=b"\x01", host_time_ns=5, is_fd=True, bitrate_switch=True
-    )
-    got = _new_std_fd_frame(0x123, b"\x01", 5, True)
-    if type(got) is not RawCanFrame or got != want:  # pragma: no cover
-        raise ImportError("slcan._new_frame does not make RawCanFrame's records")
-
-
-_check_new_std_fd_frame()
 
 
 class FastSlcanBus(slcanBus):
@@ -533,7 +526,12 @@ class FastSlcanBus(slcanBus):
             return None
         ext, fd, remote, brs, n_id, max_id = spec
         try:
-            aid = int(line[1 : 1 + n_id], 16)
+            # hex digits only: not int(digits, 16), which takes " 7F", "-01", "7_F", "0x1"
+            if n_id == 3:
+                h = _HEX_DIGITS
+                aid = h[line[1]] << 8 | h[line[2]] << 4 | h[line[3]]
+            else:
+                aid = int.from_bytes(binascii.unhexlify(line[1:9]), "big")
             dlc = _HEX_DIGITS[line[1 + n_id]]
             length = _FD_LENGTHS[dlc] if fd else dlc
             if remote:
@@ -568,3 +566,58 @@ class FastSlcanBus(slcanBus):
             _logger.debug("slcan shutdown: adapter already gone (%s)", exc)
             with contextlib.suppress(Exception):
                 self.serialPortOrig.close()
+
+
+def _is_record(got: object, want: RawCanFrame) -> bool:
+    """``got`` is a record equal to ``want`` (``False`` if one of its slots was left unset)."""
+    try:
+        return type(got) is RawCanFrame and got == want and hash(got) == hash(want)
+    except AttributeError:  # a slot the trusted constructor did not fill
+        return False
+
+
+class _ParserStandIn:
+    """What :meth:`FastSlcanBus._parse_lines` uses of a bus (no port, no python-can state:
+    a bus made without its ``__init__`` would log "not properly shut down" when collected)."""
+
+    def __init__(self, heads: dict[bytes, tuple[int, bool, int]]) -> None:
+        self.bad_lines = 0
+        self._std_heads = heads
+
+    def _parse_frame(self, line: bytes, host_time_ns: int) -> RawCanFrame | None:
+        bus = cast(FastSlcanBus, self)
+        return FastSlcanBus._parse_frame(bus, line, host_time_ns)  # noqa: SLF001 - its class
+
+
+def _check_trusted_constructors() -> None:
+    """At import: each place that fills a record's slots (:func:`_new_frame`, the inlined
+    copies in :meth:`FastSlcanBus._fd64_chunk` and :meth:`FastSlcanBus._parse_lines`) makes
+    the validated constructor's record, run once on a known line."""
+    data = bytes(range(64))
+    want = RawCanFrame(
+        arbitration_id=0x123, data=data, host_time_ns=5, is_fd=True, bitrate_switch=True
+    )
+    line = b"b123F" + data.hex().encode()
+    got: list[object] = [_new_std_fd_frame(0x123, data, 5, True)]
+    fd64: list[RawCanFrame] = []
+    took = FastSlcanBus._fd64_chunk(line + b"\r", 5, fd64, 1)  # noqa: SLF001 - its class
+    lines: list[RawCanFrame] = []
+    heads: dict[bytes, tuple[int, bool, int]] = {}
+    stand_in = _ParserStandIn(heads)
+    # the first line through _parse_frame (it learns the head), the second through the memo
+    parse_lines = FastSlcanBus._parse_lines  # noqa: SLF001 - its class
+    parse_lines(cast(FastSlcanBus, stand_in), (line, line), 5, lines)
+    got += fd64 + lines
+    if (
+        not took
+        or len(got) != 4
+        or stand_in.bad_lines
+        or line[:5] not in heads
+        or not all(_is_record(g, want) for g in got)
+    ):  # pragma: no cover
+        raise ImportError(
+            "slcan: _new_frame, _fd64_chunk or _parse_lines does not make RawCanFrame's records"
+        )
+
+
+_check_trusted_constructors()
