@@ -137,8 +137,10 @@ _U40_MASK: Final = WRAP_TICKS - 1
 # stores), then made an ArrivalSet (CPython allows __class__ assignment between two classes of
 # the same slots: the object is then exactly what the generated __init__ makes), ~0.5 µs a set
 # (object.__new__ and the slot descriptors' __set__, mapped column by column, ~0.85 µs). The
-# field list is checked here, and one set is made at import and compared with the validated
-# constructor's, so a field added to ArrivalSet fails at import instead of being left unset;
+# field list is checked here, and one set is made at import by each of _new_arrival_set and
+# _new_arrival_sets (its loop inlines the slot stores) and compared with the validated
+# constructor's, so a field added to ArrivalSet but missed in one fails at import instead of
+# being left unset;
 # tests/board/test_assembler.py checks the records equal the validated constructor's.
 _ARRIVAL_FIELDS: Final = (
     "emitter_id",
@@ -230,12 +232,33 @@ def _new_arrival_sets(*columns: Sequence[Any]) -> list[ArrivalSet]:
 
 
 def _check_new_arrival_set() -> None:
-    """At import: the trusted constructor makes the validated constructor's records."""
+    """At import: both trusted constructors (:func:`_new_arrival_set` and its inlined copy in
+    :func:`_new_arrival_sets`, the batch path's) make the validated constructor's records."""
     ticks = (1, 2, 0, 0, 0, 0, 0, 0)
-    want = ArrivalSet(emitter_id=3, seq=4, host_time_ns=5, rx_mask=3, ticks=ticks, payload=b"p")
-    got = _new_arrival_set(3, 4, 5, 3, ticks, None, None, None, 0, b"p")
-    if type(got) is not ArrivalSet or got != want:  # pragma: no cover
-        raise ImportError("assembler._new_arrival_set does not make ArrivalSet's records")
+    rxp = (-80.0, -81.0, *_NAN8[2:])
+    fpp = (-90.0, -91.0, *_NAN8[2:])
+    want = ArrivalSet(
+        emitter_id=3,
+        seq=4,
+        host_time_ns=5,
+        rx_mask=3,
+        ticks=ticks,
+        rx_power_dbm=rxp,
+        fp_power_dbm=fpp,
+        board_seq=6,
+        unhealthy_mask=2,
+        payload=b"p",
+    )
+    row = (3, 4, 5, 3, ticks, rxp, fpp, 6, 2, b"p")
+    got = [_new_arrival_set(*row), *_new_arrival_sets(*([x] for x in row))]
+    try:  # a slot left unset raises AttributeError in __eq__
+        ok = len(got) == 2 and all(type(g) is ArrivalSet and g == want for g in got)
+    except AttributeError:  # pragma: no cover
+        ok = False
+    if not ok:  # pragma: no cover
+        raise ImportError(
+            "assembler._new_arrival_set or _new_arrival_sets does not make ArrivalSet's records"
+        )
 
 
 _check_new_arrival_set()
