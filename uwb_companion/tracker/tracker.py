@@ -71,8 +71,6 @@ __all__ = ["Tracker", "warm_up"]
 
 _logger = logging.getLogger(__name__)
 
-_ALTITUDE_VALID: Final = int(NeighbourStateFlag.ALTITUDE_VALID)
-_VELOCITY_VALID: Final = int(NeighbourStateFlag.VELOCITY_VALID)
 _LANDED: Final = int(NeighbourStateFlag.LANDED)
 _ALTITUDE_MAX_GAP_NS: Final = 1_000_000_000
 _MAX_ANGLE_STD_RAD: Final = 0.5 * math.pi
@@ -607,22 +605,15 @@ class Tracker:
         without states."""
         if states is None or not self._cfg.use_payloads:
             return np.empty(0), np.empty((0, 3))
-        present = states.present
-        fresh = present & (states.age_ms <= self._cfg.payload_max_age_ms)
-        self._counts[_C_STALE_PAYLOAD] += int(np.count_nonzero(present)) - int(
-            np.count_nonzero(fresh)
+        alt, vel, stale = kn.payload_columns(
+            _arr(states.present, np.bool_),
+            _arr(states.flags, np.int64),
+            _arr(states.altitude_m, np.float64),
+            _arr(states.velocity_ned_m_s, np.float64),
+            _arr(states.age_ms, np.int64),
+            self._cfg.payload_max_age_ms,
         )
-        flags = states.flags
-        a = states.altitude_m
-        alt_ok = fresh & ((flags & _ALTITUDE_VALID) != 0) & np.isfinite(a) & (np.abs(a) < 1e6)
-        alt: Float64Array = np.where(alt_ok, a, math.nan)
-        v = states.velocity_ned_m_s
-        vel_ok = (
-            fresh
-            & ((flags & _VELOCITY_VALID) != 0)
-            & np.all(np.isfinite(v) & (np.abs(v) < 1e3), axis=1)
-        )
-        vel: Float64Array = np.where(vel_ok[:, None], v, math.nan)
+        self._counts[_C_STALE_PAYLOAD] += stale
         return alt, vel
 
     def _rate_array(

@@ -30,8 +30,9 @@ array in place.
 Modules, one concept each: ``_layout`` (columns, parameters, counters, constants), ``_own``
 (own state at a time), ``_ekf`` (the mixture EKF predict/update), ``_inverse_range`` (the
 curvature's 1-D inverse-range filter), ``_bounds`` (the mixture's range bound), ``_altitude``
-(the altitude model and its bound), ``_payload`` (the reported velocity), ``_track`` (a track
-slot), ``_fuse`` (the batch driver), ``_outputs`` (``Track`` values), ``_iso`` (``update_iso``).
+(the altitude model and its bound), ``_payload`` (the reported velocity; the payload columns'
+checks), ``_track`` (a track slot), ``_fuse`` (the batch driver), ``_outputs`` (``Track``
+values), ``_iso`` (``update_iso``).
 Every public name is re-exported here, and the private kernels the tests call directly.
 """
 
@@ -148,6 +149,7 @@ from uwb_companion.tracker.kernels._outputs import outputs as outputs
 from uwb_companion.tracker.kernels._payload import (
     _fuse_velocity as _fuse_velocity,
 )
+from uwb_companion.tracker.kernels._payload import payload_columns as payload_columns
 from uwb_companion.tracker.kernels._track import _moments as _moments
 from uwb_companion.tracker.kernels._track import _workspace as _workspace
 
@@ -158,5 +160,6 @@ __all__ = [
     "NEVER",
     "fuse_rows",
     "outputs",
+    "payload_columns",
     "update_iso",
 ]

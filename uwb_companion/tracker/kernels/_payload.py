@@ -5,9 +5,12 @@ Part of :mod:`uwb_companion.tracker.kernels` (see there for the state layout).""
 from __future__ import annotations
 
 import math
+from typing import Final
+
+import numpy as np
 
 from uwb_companion._jit import jit
-from uwb_companion.model import BoolArray, Float64Array, IntArray
+from uwb_companion.model import BoolArray, Float64Array, IntArray, NeighbourStateFlag
 from uwb_companion.tracker.kernels._ekf import _follow, _linear_update
 from uwb_companion.tracker.kernels._layout import (
     C_FUSED_PAYLOAD_VELOCITY,
@@ -23,6 +26,9 @@ from uwb_companion.tracker.kernels._layout import (
     O_VEL,
     STATE_DIM,
 )
+
+_ALTITUDE_VALID: Final = int(NeighbourStateFlag.ALTITUDE_VALID)
+_VELOCITY_VALID: Final = int(NeighbourStateFlag.VELOCITY_VALID)
 
 
 @jit
@@ -149,3 +155,36 @@ def _reset_velocity(
                 v = p[c, j] - ph[c] * ph[j] / sv
                 p[c, j] = v
                 p[j, c] = v
+
+
+@jit
+def payload_columns(
+    present: BoolArray,  # (n,)
+    flags: IntArray,  # (n,)
+    altitude: Float64Array,  # (n,)
+    velocity: Float64Array,  # (n, 3)
+    age_ms: IntArray,  # (n,)
+    max_age_ms: int,
+) -> tuple[Float64Array, Float64Array, int]:
+    """Per row: the payload's altitude (n,) and velocity (n, 3), NaN where absent, not valid
+    (its flag clear, not finite, beyond 10⁶ m or 10³ m/s) or older than ``max_age_ms``; and
+    the number of present rows that were too old (``Tracker._payload_arrays``, one call
+    instead of ~20 numpy ones on the step's columns)."""
+    n = present.shape[0]
+    alt = np.empty(n)
+    vel = np.empty((n, 3))
+    stale = 0
+    for i in range(n):
+        fresh = bool(present[i]) and age_ms[i] <= max_age_ms
+        if present[i] and not fresh:
+            stale += 1
+        a = altitude[i]
+        a_ok = fresh and (flags[i] & _ALTITUDE_VALID) != 0 and math.isfinite(a) and abs(a) < 1e6
+        alt[i] = a if a_ok else math.nan
+        v_ok = fresh and (flags[i] & _VELOCITY_VALID) != 0
+        for c in range(3):
+            v = velocity[i, c]
+            v_ok = v_ok and math.isfinite(v) and abs(v) < 1e3
+        for c in range(3):
+            vel[i, c] = velocity[i, c] if v_ok else math.nan
+    return alt, vel, stale
