@@ -67,3 +67,25 @@ def test_attitude_push_normalises_like_numpy() -> None:
     bad = ((math.nan, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0), ((1.0,), 0, 0, 0))
     for q in bad:
         assert not hist.push(AttitudeSample(host_time_ns=0, q_body_to_ned=q))  # type: ignore[arg-type]
+
+
+def test_tracker_counts_a_malformed_position_sample_instead_of_raising() -> None:
+    from uwb_companion.config import TrackerConfig
+    from uwb_companion.tracker import Tracker
+
+    trk = Tracker(TrackerConfig())
+    bad = (
+        ((1.0, 2.0), (0.0, 0.0, 0.0)),  # five values
+        ((1.0, (2.0,), 3.0), (0.0, 0.0, 0.0)),  # ragged (fe13dc7: numpy's ValueError)
+        ((math.inf, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        ((2e7, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    )
+    for k, (p, v) in enumerate(bad):
+        trk.push_position(OwnPositionSample(host_time_ns=k, position_ned_m=p, velocity_ned_m_s=v))  # type: ignore[arg-type]
+    assert trk.counters()["bad_position"] == len(bad)
+    trk.push_position(
+        OwnPositionSample(
+            host_time_ns=9, position_ned_m=(1.0, 2.0, 3.0), velocity_ned_m_s=(math.nan, 2e4, 1.0)
+        )
+    )
+    assert trk.counters()["bad_position"] == len(bad)

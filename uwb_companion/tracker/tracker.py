@@ -260,10 +260,10 @@ class Tracker:
         ci[kn.P_USE_CURV] = int(cfg.use_curvature)
         ci[kn.P_USE_PAYLOAD] = int(cfg.use_payloads)
         self._cf, self._ci = cf, ci
-        self._own_offset: Float64Array | None = None
+        self._own_offset: tuple[float, float, float] | None = None
         """The local frame's position of our first sample (plus every detected jump): our
         positions are relative to it (None: no sample yet)."""
-        self._own_last: tuple[int, Float64Array] | None = None
+        self._own_last: tuple[int, tuple[float, ...]] | None = None
         """The newest raw position sample: time, position and velocity."""
         self._landed: tuple[int, bool] | None = None
         """Our newest landed state from the autopilot (``AttitudeSample.landed``): time, state."""
@@ -307,32 +307,46 @@ class Tracker:
         explain (an EKF reset, a restarted autopilot) is absorbed into that offset and counted
         (``own_position_resets``): neither shows as parallax."""
         self._own_version += 1
-        raw = np.array([*s.position_ned_m, *s.velocity_ned_m_s], dtype=np.float64)
-        if raw.shape != (6,) or not _bounded(raw[:3], 1e7):
+        try:  # in scalars (10 Hz; numpy's calls on 3-vectors cost ~1 µs each): the same values
+            raw = [float(v) for v in (*s.position_ned_m, *s.velocity_ned_m_s)]
+        except (TypeError, ValueError):
+            raw = []
+        if len(raw) != 6 or not all(math.isfinite(v) and abs(v) <= 1e7 for v in raw[:3]):
             self._counts[_C_BAD_POSITION] += 1
             return
-        vel = np.where(np.isfinite(raw[3:]) & (np.abs(raw[3:]) < 1e4), raw[3:], 0.0)
+        p0, p1, p2 = raw[0], raw[1], raw[2]
+        v0, v1, v2 = (v if math.isfinite(v) and abs(v) < 1e4 else 0.0 for v in raw[3:])
         t = s.host_time_ns
         if self._own_offset is None:
-            self._own_offset = raw[:3].copy()
+            self._own_offset = (p0, p1, p2)
         else:
             last = self._own_last
             if last is not None and t > last[0]:
                 dt = (t - last[0]) * 1e-9
                 lv = last[1]
-                pred = lv[:3] + 0.5 * dt * (lv[3:] + vel)
-                step = raw[:3] - pred
+                step = np.array(
+                    [
+                        p0 - (lv[0] + 0.5 * dt * (lv[3] + v0)),
+                        p1 - (lv[1] + 0.5 * dt * (lv[4] + v1)),
+                        p2 - (lv[2] + 0.5 * dt * (lv[5] + v2)),
+                    ]
+                )
                 limit = self._cfg.own_position_jump_m + 0.5 * _OWN_JUMP_ACCEL_M_S2 * dt * dt
                 if float(np.linalg.norm(step)) > limit:
-                    self._own_offset = self._own_offset + step
+                    o = self._own_offset
+                    self._own_offset = (
+                        o[0] + float(step[0]),
+                        o[1] + float(step[1]),
+                        o[2] + float(step[2]),
+                    )
                     self._counts[_C_OWN_RESETS] += 1
         if self._own_last is None or t > self._own_last[0]:
-            self._own_last = (t, np.concatenate((raw[:3], vel)))
-        rel = raw[:3] - self._own_offset
+            self._own_last = (t, (p0, p1, p2, v0, v1, v2))
+        o = self._own_offset
         rs = OwnPositionSample(
             host_time_ns=t,
-            position_ned_m=(float(rel[0]), float(rel[1]), float(rel[2])),
-            velocity_ned_m_s=(float(vel[0]), float(vel[1]), float(vel[2])),
+            position_ned_m=(p0 - o[0], p1 - o[1], p2 - o[2]),
+            velocity_ned_m_s=(v0, v1, v2),
         )
         if not self._position.push(rs):
             self._counts[_C_BAD_POSITION] += 1
