@@ -97,6 +97,17 @@ def test_line_format_round_trip() -> None:
     assert parse_slcan_line(b"tXYZ8", 0) is None
 
 
+@pytest.mark.parametrize(
+    "line",
+    [b"t 7F1AA", b"t-001AA", b"t+7F1AA", b"t7_F1AA", b"t0x11AA", b"T 12345671AA", b"t7F1 AA",
+     b"t7F12AA 1", b"t7F1\tAA", b"b 12F" + b"00" * 64, b"d3009" + b"01" * 11 + b" 1"],
+)  # fmt: skip
+def test_the_simulators_parser_takes_hex_digits_only(line: bytes) -> None:
+    # as the daemon's parser (test_id_digits_int_would_take_are_bad_lines): int(..., 16)
+    # and bytes.fromhex took spaces, signs, "_" and "0x"
+    assert parse_slcan_line(line, 0) is None
+
+
 async def test_fd_and_classic_over_the_pty_give_the_same_sets(peer: SlcanPtyPeer) -> None:
     sets = expected_sets(seed=3, count=300)
     async with CanReader(_cfg(peer.path)) as reader:

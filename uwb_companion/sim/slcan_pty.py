@@ -35,6 +35,7 @@ symlink; :meth:`replug` opens a new pty and atomically points the symlink at it.
 from __future__ import annotations
 
 import asyncio
+import binascii
 import collections
 import contextlib
 import errno
@@ -98,6 +99,9 @@ def format_slcan_frame(frame: RawCanFrame) -> bytes:
     return f"{head}{len(data)}{data.hex().upper()}\r".encode()
 
 
+_HEX_DIGITS: Final = b"0123456789abcdefABCDEF"
+
+
 def parse_slcan_line(line: bytes, host_time_ns: int) -> RawCanFrame | None:
     """Parse one slcan frame line (without its ``\\r``); ``None`` if it is not a valid frame."""
     if not line:
@@ -109,14 +113,18 @@ def parse_slcan_line(line: bytes, host_time_ns: int) -> RawCanFrame | None:
     if kind not in "tTrRdDbB":
         return None
     id_len = 8 if ext else 3
+    head = line[1 : 2 + id_len]
+    if len(head) != 1 + id_len or head.translate(None, _HEX_DIGITS):
+        return None  # int(..., 16) would take spaces, signs, "_" and "0x" there
     try:
-        aid = int(line[1 : 1 + id_len], 16)
-        dlc = int(line[1 + id_len : 2 + id_len], 16)
+        aid = int(head[:id_len], 16)
+        dlc = int(head[id_len:], 16)
         n = FD_LENGTHS[dlc] if fd else dlc
         if not fd and n > 8:
             return None
         start = 2 + id_len
-        payload = b"" if remote else bytes.fromhex(line[start : start + 2 * n].decode("ascii"))
+        # unhexlify: hex digits only (bytes.fromhex skips whitespace between bytes)
+        payload = b"" if remote else binascii.unhexlify(line[start : start + 2 * n])
         if len(payload) != (0 if remote else n):
             return None
         return RawCanFrame(
@@ -128,7 +136,7 @@ def parse_slcan_line(line: bytes, host_time_ns: int) -> RawCanFrame | None:
             is_remote_frame=remote,
             bitrate_switch=kind in "bB",
         )
-    except (ValueError, IndexError, UnicodeDecodeError):
+    except (ValueError, IndexError, binascii.Error):
         return None
 
 
