@@ -31,7 +31,7 @@ import os
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, Final, TypeVar, cast
+from typing import Any, Final, TypeVar, cast, overload
 
 import numba
 
@@ -70,9 +70,29 @@ def _njit(fn: F, **options: Any) -> F:
         return cast(F, numba.njit(cache=False, nogil=True, **options)(fn))
 
 
-def jit(fn: F) -> F:
-    """``numba.njit(cache=True, nogil=True)``, typed (in-memory if nothing can be cached)."""
-    return _njit(fn)
+@overload
+def jit(fn: F, /) -> F: ...
+
+
+@overload
+def jit(*, inline: bool = ...) -> Callable[[F], F]: ...
+
+
+def jit(fn: F | None = None, /, *, inline: bool = False) -> F | Callable[[F], F]:
+    """``numba.njit(cache=True, nogil=True)``, typed (in-memory if nothing can be cached).
+
+    ``@jit(inline=True)``: also ``inline="always"``, the function's IR inlined into every
+    kernel that calls it (and compiled with it), for the small helpers called per component:
+    no call, so no atomic reference counts of the arrays passed to it (docs/tracker.md,
+    "Cost"). As with any callee, a caller's cached code does not see an edit of it: clear
+    numba's cache (``*.nbi``/``*.nbc``) after editing a kernel.
+    """
+    wrap = _njit_inline if inline else _njit
+    return wrap if fn is None else wrap(fn)
+
+
+def _njit_inline(fn: F) -> F:
+    return _njit(fn, inline="always")
 
 
 def jit_numpy_errors(fn: F) -> F:

@@ -19,7 +19,7 @@ from uwb_companion.tracker.kernels._layout import (
 )
 
 
-@jit
+@jit(inline=True)
 def _predict(
     x: Float64Array, P: Float64Array, nc: int, dt: float, cf: Float64Array, bias_std: float
 ) -> None:
@@ -35,23 +35,26 @@ def _predict(
         for i in range(3):
             x[k, i] += dt * x[k, 3 + i]
         x[k, 6] *= phi
-        p = P[k]
         for i in range(3):  # F P: rows 0-2 += dt rows 3-5 (read before any write to them)
             for c in range(STATE_DIM):
-                p[i, c] += dt * p[3 + i, c]
+                P[k, i, c] += dt * P[k, 3 + i, c]
         for c in range(STATE_DIM):
-            p[6, c] *= phi
+            P[k, 6, c] *= phi
         for r in range(STATE_DIM):  # (F P) Fᵀ: columns likewise
             for i in range(3):
-                p[r, i] += dt * p[r, 3 + i]
-            p[r, 6] *= phi
+                P[k, r, i] += dt * P[k, r, 3 + i]
+            P[k, r, 6] *= phi
         for i in range(3):
-            p[i, i] += q3
-            p[i, 3 + i] += q2
-            p[3 + i, i] += q2
-            p[3 + i, 3 + i] += q1
-        p[6, 6] += qb
-        _symmetrise(p, STATE_DIM)
+            P[k, i, i] += q3
+            P[k, i, 3 + i] += q2
+            P[k, 3 + i, i] += q2
+            P[k, 3 + i, 3 + i] += q1
+        P[k, 6, 6] += qb
+        for r in range(STATE_DIM):  # _symmetrise(P[k]), without the view
+            for c in range(r + 1, STATE_DIM):
+                v = (P[k, r, c] + P[k, c, r]) * 0.5
+                P[k, r, c] = v
+                P[k, c, r] = v
 
 
 @jit
@@ -71,22 +74,20 @@ def _predict_position(
     for k in range(nc):
         for i in range(3):
             xs[k, i] = x[k, i] + dt * x[k, 3 + i]
-        p = P[k]
-        o = ps[k]
         for i in range(3):
             for j in range(3):
-                a = p[i, j] + dt * p[3 + i, j]  # F P, rows
-                a3 = p[i, 3 + j] + dt * p[3 + i, 3 + j]
-                o[i, j] = a + dt * a3  # (F P) Fᵀ, columns
-            o[i, i] += q3
+                a = P[k, i, j] + dt * P[k, 3 + i, j]  # F P, rows
+                a3 = P[k, i, 3 + j] + dt * P[k, 3 + i, 3 + j]
+                ps[k, i, j] = a + dt * a3  # (F P) Fᵀ, columns
+            ps[k, i, i] += q3
         for i in range(3):
             for j in range(i + 1, 3):
-                v = (o[i, j] + o[j, i]) * 0.5
-                o[i, j] = v
-                o[j, i] = v
+                v = (ps[k, i, j] + ps[k, j, i]) * 0.5
+                ps[k, i, j] = v
+                ps[k, j, i] = v
 
 
-@jit
+@jit(inline=True)
 def _symmetrise(p: Float64Array, n: int) -> None:
     """``p[:n, :n] = (p + pᵀ) / 2``, in place."""
     for r in range(n):
@@ -96,7 +97,7 @@ def _symmetrise(p: Float64Array, n: int) -> None:
             p[c, r] = v
 
 
-@jit
+@jit(inline=True)
 def _normalise(lw: Float64Array, nc: int) -> None:
     """``lw[:nc]`` -= its logsumexp."""
     top = -math.inf
@@ -112,7 +113,7 @@ def _normalise(lw: Float64Array, nc: int) -> None:
         lw[k] = lw[k] - lse
 
 
-@jit
+@jit(inline=True)
 def _finite_state(xn: Float64Array, Pn: Float64Array, k: int) -> bool:
     for i in range(STATE_DIM):
         if not math.isfinite(xn[k, i]):
@@ -123,7 +124,7 @@ def _finite_state(xn: Float64Array, Pn: Float64Array, k: int) -> bool:
     return True
 
 
-@jit
+@jit(inline=True)
 def _commit(
     x: Float64Array,
     P: Float64Array,
@@ -138,8 +139,10 @@ def _commit(
     m = 0
     for k in range(nc):
         if keep[k]:
-            x[m] = xn[k]
-            P[m] = Pn[k]
+            for i in range(STATE_DIM):  # x[m] = xn[k], P[m] = Pn[k], without views
+                x[m, i] = xn[k, i]
+                for j in range(STATE_DIM):
+                    P[m, i, j] = Pn[k, i, j]
             lw[m] = lwn[k]
             m += 1
     if m < nc:
@@ -147,31 +150,32 @@ def _commit(
     return m
 
 
-@jit
+@jit(inline=True)
 def _a_minus_khp(
-    p: Float64Array, K: Float64Array, HP: Float64Array, d: int, out: Float64Array
+    P: Float64Array, K: Float64Array, HP: Float64Array, d: int, Pn: Float64Array, k: int
 ) -> None:
-    """``out = A = P − K (H P)``, the first half of the Joseph form (``K`` (7, d))."""
+    """``Pn[k] = A = P[k] − K (H P)``, the first half of the Joseph form (``K`` (7, d)).
+    The stacks and an index, not ``P[k]``: no view (and its reference counts) per call."""
     for r in range(STATE_DIM):
         for c in range(STATE_DIM):
             v = 0.0
             for a in range(d):
                 v += K[r, a] * HP[a, c]
-            out[r, c] = p[r, c] - v
+            Pn[k, r, c] = P[k, r, c] - v
 
 
-@jit
-def _minus_mkt(pn: Float64Array, M: Float64Array, K: Float64Array, d: int) -> None:
-    """``pn = A − M Kᵀ`` with ``pn`` holding ``A`` and ``M = A Hᵀ − K R``: the Joseph form
+@jit(inline=True)
+def _minus_mkt(Pn: Float64Array, k: int, M: Float64Array, K: Float64Array, d: int) -> None:
+    """``Pn[k] = A − M Kᵀ`` with ``Pn[k]`` holding ``A`` and ``M = A Hᵀ − K R``: the Joseph form
     ``A − (A Hᵀ) Kᵀ + K R Kᵀ``, symmetric, so its upper triangle is computed and mirrored."""
     for r in range(STATE_DIM):
         for c in range(r, STATE_DIM):
             v = 0.0
             for a in range(d):
                 v += M[r, a] * K[c, a]
-            v = pn[r, c] - v
-            pn[r, c] = v
-            pn[c, r] = v
+            v = Pn[k, r, c] - v
+            Pn[k, r, c] = v
+            Pn[k, c, r] = v
 
 
 @jit
@@ -203,9 +207,7 @@ def _bearing_update(
         wmax = max(wmax, lw[k])
     d2_min = math.inf
     for k in range(nc):
-        xk = x[k]
-        p = P[k]
-        r0, r1, r2 = xk[0] - own[0], xk[1] - own[1], xk[2] - own[2]
+        r0, r1, r2 = x[k, 0] - own[0], x[k, 1] - own[1], x[k, 2] - own[2]
         nn = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), _MIN_RANGE_M)
         h[0], h[1], h[2] = r0 / nn, r1 / nn, r2 / nn
         eh0 = h[0] * e[0, 0] + h[1] * e[1, 0] + h[2] * e[2, 0]
@@ -217,7 +219,7 @@ def _bearing_update(
         valid = h[0] * u[0] + h[1] * u[1] + h[2] * u[2] > 0.0
         for r in range(STATE_DIM):
             for a in range(2):
-                PHt[r, a] = p[r, 0] * H3[a, 0] + p[r, 1] * H3[a, 1] + p[r, 2] * H3[a, 2]
+                PHt[r, a] = P[k, r, 0] * H3[a, 0] + P[k, r, 1] * H3[a, 1] + P[k, r, 2] * H3[a, 2]
         s00 = H3[0, 0] * PHt[0, 0] + H3[0, 1] * PHt[1, 0] + H3[0, 2] * PHt[2, 0] + R[0, 0]
         s01 = H3[0, 0] * PHt[0, 1] + H3[0, 1] * PHt[1, 1] + H3[0, 2] * PHt[2, 1] + R[0, 1]
         s10 = H3[1, 0] * PHt[0, 0] + H3[1, 1] * PHt[1, 0] + H3[1, 2] * PHt[2, 0] + R[1, 0]
@@ -242,18 +244,17 @@ def _bearing_update(
         for r in range(STATE_DIM):
             K[r, 0] = PHt[r, 0] * i00 + PHt[r, 1] * i01
             K[r, 1] = PHt[r, 0] * i01 + PHt[r, 1] * i11
-            xn[k, r] = xk[r] + (K[r, 0] * y0 + K[r, 1] * y1)
+            xn[k, r] = x[k, r] + (K[r, 0] * y0 + K[r, 1] * y1)
         for a in range(2):
             for c in range(STATE_DIM):
-                HP[a, c] = H3[a, 0] * p[0, c] + H3[a, 1] * p[1, c] + H3[a, 2] * p[2, c]
-        pn = Pn[k]
-        _a_minus_khp(p, K, HP, 2, pn)  # pn = A
+                HP[a, c] = H3[a, 0] * P[k, 0, c] + H3[a, 1] * P[k, 1, c] + H3[a, 2] * P[k, 2, c]
+        _a_minus_khp(P, K, HP, 2, Pn, k)  # Pn[k] = A
         for r in range(STATE_DIM):  # M = A Hᵀ − K R
             for a in range(2):
-                AHt[r, a] = (pn[r, 0] * H3[a, 0] + pn[r, 1] * H3[a, 1] + pn[r, 2] * H3[a, 2]) - (
-                    K[r, 0] * R[0, a] + K[r, 1] * R[1, a]
-                )
-        _minus_mkt(pn, AHt, K, 2)
+                AHt[r, a] = (
+                    Pn[k, r, 0] * H3[a, 0] + Pn[k, r, 1] * H3[a, 1] + Pn[k, r, 2] * H3[a, 2]
+                ) - (K[r, 0] * R[0, a] + K[r, 1] * R[1, a])
+        _minus_mkt(Pn, k, AHt, K, 2)
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):
@@ -270,7 +271,7 @@ def _bearing_update(
     return _commit(x, P, lw, nc, xn, Pn, lwn, keep)
 
 
-@jit
+@jit(inline=True)
 def _inv3(s: Float64Array, out: Float64Array) -> float:
     """Inverse of the 3×3 ``s`` into ``out`` by cofactors; returns det (``out`` unset if 0)."""
     c00 = s[1, 1] * s[2, 2] - s[1, 2] * s[2, 1]
@@ -324,22 +325,20 @@ def _linear_update(
         wmax = max(wmax, lw[k])
     d2_min = math.inf
     for k in range(nc):
-        xk = x[k]
-        p = P[k]
         if d == 3:
             for i in range(3):
-                y[i] = z[i] - (xk[off + i] - own[i] if off == 0 else xk[off + i])
+                y[i] = z[i] - (x[k, off + i] - own[i] if off == 0 else x[k, off + i])
                 for c in range(STATE_DIM):
-                    HP[i, c] = p[off + i, c]
+                    HP[i, c] = P[k, off + i, c]
         else:
-            y[0] = z[0] - (xk[2] - own[2] + xk[6])
+            y[0] = z[0] - (x[k, 2] - own[2] + x[k, 6])
             for c in range(STATE_DIM):
-                HP[0, c] = p[2, c] + p[6, c]
+                HP[0, c] = P[k, 2, c] + P[k, 6, c]
         for r in range(STATE_DIM):
             if d == 3:
-                PHt[r, 0], PHt[r, 1], PHt[r, 2] = p[r, off], p[r, off + 1], p[r, off + 2]
+                PHt[r, 0], PHt[r, 1], PHt[r, 2] = P[k, r, off], P[k, r, off + 1], P[k, r, off + 2]
             else:
-                PHt[r, 0] = p[r, 2] + p[r, 6]
+                PHt[r, 0] = P[k, r, 2] + P[k, r, 6]
         for a in range(d):
             for b in range(d):
                 S[a, b] = (PHt[2, b] + PHt[6, b] if d == 1 else PHt[off + a, b]) + R[a, b]
@@ -380,16 +379,15 @@ def _linear_update(
                     kv += PHt[r, b] * Si[b, a]
                 K[r, a] = kv
                 v += kv * y[a]
-            xn[k, r] = xk[r] + v
-        pn = Pn[k]
-        _a_minus_khp(p, K, HP, d, pn)  # pn = A
+            xn[k, r] = x[k, r] + v
+        _a_minus_khp(P, K, HP, d, Pn, k)  # Pn[k] = A
         for r in range(STATE_DIM):  # M = A Hᵀ − K R
             for a in range(d):
                 v = 0.0
                 for b in range(d):
                     v += K[r, b] * R[b, a]
-                AHt[r, a] = (pn[r, 2] + pn[r, 6] if d == 1 else pn[r, off + a]) - v
-        _minus_mkt(pn, AHt, K, d)
+                AHt[r, a] = (Pn[k, r, 2] + Pn[k, r, 6] if d == 1 else Pn[k, r, off + a]) - v
+        _minus_mkt(Pn, k, AHt, K, d)
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):
@@ -425,8 +423,10 @@ def _prune(
         alive = lw[k] >= _LOG_PRUNE or (both and lr[k] >= _LOG_PRUNE)
         if alive if kept > 0 else (lw[k] == top):
             if m != k:
-                x[m] = x[k]
-                P[m] = P[k]
+                for i in range(STATE_DIM):  # x[m] = x[k], P[m] = P[k], without views
+                    x[m, i] = x[k, i]
+                    for j in range(STATE_DIM):
+                        P[m, i, j] = P[k, i, j]
                 lw[m] = lw[k]
                 lr[m] = lr[k]
             m += 1

@@ -69,7 +69,7 @@ from uwb_companion.tracker.kernels._track import (
 )
 
 
-@jit
+@jit(inline=True)
 def _known_range_rate(
     IS: IntArray,
     OS: Float64Array,

@@ -69,16 +69,14 @@ def _inverse_range_update(
         wmax = max(wmax, lw[k])
     d2_min = math.inf
     for k in range(nc):
-        xk = x[k]
-        p = P[k]
-        r0, r1, r2 = xk[0] - own[0], xk[1] - own[1], xk[2] - own[2]
+        r0, r1, r2 = x[k, 0] - own[0], x[k, 1] - own[1], x[k, 2] - own[2]
         nn = max(math.sqrt(r0 * r0 + r1 * r1 + r2 * r2), _MIN_RANGE_M)
         inv = 1.0 / nn
         c3 = inv * inv * inv
         H[0], H[1], H[2] = -r0 * c3, -r1 * c3, -r2 * c3
         y = z - inv
         for r in range(STATE_DIM):
-            PHt[r, 0] = p[r, 0] * H[0] + p[r, 1] * H[1] + p[r, 2] * H[2]
+            PHt[r, 0] = P[k, r, 0] * H[0] + P[k, r, 1] * H[1] + P[k, r, 2] * H[2]
         sv = H[0] * PHt[0, 0] + H[1] * PHt[1, 0] + H[2] * PHt[2, 0] + var
         if not sv > 0.0 or not math.isfinite(sv):
             oks[k] = False
@@ -94,16 +92,15 @@ def _inverse_range_update(
         lwn[k] = lw[k] - 0.5 * (d2 + math.log(sv))
         for r in range(STATE_DIM):
             K[r, 0] = PHt[r, 0] * si
-            xn[k, r] = xk[r] + K[r, 0] * y
+            xn[k, r] = x[k, r] + K[r, 0] * y
         # P⁺ = P − S K Kᵀ = P − (P Hᵀ)(P Hᵀ)ᵀ / S: the Joseph form's value with the optimal
         # gain of a scalar measurement (equal up to rounding), symmetric by construction
-        pn = Pn[k]
         for r in range(STATE_DIM):
             a = PHt[r, 0] * si
             for c in range(r, STATE_DIM):
-                v = p[r, c] - a * PHt[c, 0]
-                pn[r, c] = v
-                pn[c, r] = v
+                v = P[k, r, c] - a * PHt[c, 0]
+                Pn[k, r, c] = v
+                Pn[k, c, r] = v
     if not d2_min <= gate_d2:
         return 0
     for k in range(nc):

@@ -13,7 +13,7 @@ from uwb_companion.model import Float64Array, IntArray
 from uwb_companion.tracker.kernels._layout import _MAX_EXTRAPOLATION_NS
 
 
-@jit
+@jit(inline=True)
 def _bracket(times: IntArray, t: int) -> tuple[int, int, float]:
     """``history._Series.bracket`` (needs a non-empty series)."""
     n = times.shape[0]
@@ -48,7 +48,7 @@ def _own_at(pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Fl
             out[c] = pos_v[i, c]
 
 
-@jit
+@jit(inline=True)
 def _own_velocity_at(
     pos_t: IntArray, pos_v: Float64Array, use_own: bool, t: int, out: Float64Array
 ) -> bool:

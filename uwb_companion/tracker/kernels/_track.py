@@ -367,7 +367,7 @@ def _maybe_prune(
         IS[s, I_VERSION] += 1
 
 
-@jit
+@jit(inline=True)
 def _note_own(OS: Float64Array, IS: IntArray, s: int, own: Float64Array) -> None:
     """Our position at a fused packet, less the neighbour's reported displacement (the
     relative baseline: parallax, or the neighbour's known motion)."""
