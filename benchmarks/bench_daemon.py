@@ -377,7 +377,7 @@ def main() -> None:
         f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
         + (", daemon pinned to core 0" if args.one_core else "")
     )
-    labels = {repo: _label(repo) for repo in repos}
+    labels = {repo: tree_label(repo) for repo in repos}
     width = max(len(v) for v in labels.values())
     header = (
         f"{'tree':<{width}} {'offered/s':>9} {'solved/s':>9} {'lost':>6} {'reader':>6} "
@@ -443,7 +443,9 @@ def _print_paired(
         print()
 
 
-def _label(repo: Path) -> str:
+def tree_label(repo: Path) -> str:
+    """``name@sha`` of a source tree, ``+`` when its package has uncommitted changes (the
+    benchmarks that run old code beside new label their rows with it)."""
     sha = subprocess.run(
         ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
         capture_output=True, text=True, check=False,

@@ -369,6 +369,8 @@ async def child(seconds: float, *, serial: bool) -> dict[str, float]:
 
 def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: bool) -> None:
     """Section 6 for each tree in a child process, alternating; medians and new/old."""
+    from benchmarks.bench_daemon import tree_label  # this tree's (the children run another's)
+
     runs: dict[Path, list[dict[str, float]]] = {r: [] for r in repos}
     for _ in range(repeat):
         for repo in repos:
@@ -404,7 +406,7 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: boo
             )
         )
         print(
-            f"  {_label(repo)}: out {med['out_ms_s']:.2f} ms/s "
+            f"  {tree_label(repo)}: out {med['out_ms_s']:.2f} ms/s "
             f"({med['us_per_message_out']:.1f} us/message, {med['messages_out_s']:.0f}/s), "
             f"in {med['in_ms_s']:.2f} ms/s{ratio}\n"
             f"    encode + send OBSTACLE_DISTANCE_3D {med['encode_send_unsigned_s']:,.0f} "
@@ -415,22 +417,6 @@ def compare_trees(repos: list[Path], repeat: int, seconds: float, *, serial: boo
             f"    7. the link running, data-aligned outputs every 4 ms: "
             f"{med['realtime_cpu_percent']:.2f} % CPU"
         )
-
-
-def _label(repo: Path) -> str:
-    sha = subprocess.run(
-        ["git", "-C", str(repo), "rev-parse", "--short", "HEAD"],
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout.strip()
-    dirty = subprocess.run(
-        ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout.strip()
-    return f"{repo}@{sha}{'+dirty' if dirty else ''}"
 
 
 def main() -> int:

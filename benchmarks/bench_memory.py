@@ -204,7 +204,7 @@ def main() -> None:
     for repo in repos:
         for i, env in enumerate(envs):
             envs_text = ",".join(f"{k}={v}" for k, v in env.items())
-            labels[(repo, i)] = bench_daemon._label(repo) + (f" {envs_text}" if env else "")  # noqa: SLF001
+            labels[(repo, i)] = bench_daemon.tree_label(repo) + (f" {envs_text}" if env else "")
     width = max(len(v) for v in labels.values())
     print(
         f"machine: {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; {args.rate:g} "
